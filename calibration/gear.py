@@ -1,0 +1,438 @@
+"""Gear description: the parameter file (TOML), its validation, variants, and strut stiffness.
+
+A gear file names every parameter of MODEL.md section 5 in SI units, grouped in sections; keys are
+unique across sections so that any of them can be overridden by its bare name. See
+``data/gears/paper-nlg.toml`` for a commented example.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.errors import GearFileError
+
+#: Directory of the bundled gear files (``data/gears`` of the project).
+GEAR_DIR = Path(__file__).resolve().parent.parent / "data" / "gears"
+
+
+@dataclass(frozen=True)
+class Key:
+    """Schema entry of one gear-file key.
+
+    ``lo``/``hi`` bound the physically meaningful values (exclusive unless ``lo_inclusive``);
+    ``scale`` is the plausible range of magnitudes, used to catch a value typed in the wrong unit
+    (E = 210 instead of 210e9).
+    """
+
+    section: str
+    unit: str
+    meaning: str
+    lo: float = -math.inf
+    hi: float = math.inf
+    scale: tuple[float, float] | None = None
+    scale_hint: str = ""
+    lo_inclusive: bool = False
+
+
+_POS = 0.0
+#: Keys that a gear file may leave out, with the value that reproduces the paper's assumption 3
+#: (geometry and inertia independent of L1).
+OPTIONAL: dict[str, float] = {"dH_dL1": 0.0, "m_low": 0.0, "m_tube": 0.0}
+#: Every numeric key of a gear file: section, unit, meaning, admissible range.
+SCHEMA: dict[str, Key] = {
+    # geometry
+    "e": Key("geometry", "m", "mechanical caster (trail)", -5.0, 5.0, (1e-4, 5.0), "m (0.12, not 120 mm)"),
+    "delta": Key("geometry", "rad", "rake angle", -math.pi / 2, math.pi / 2, None, "rad in (-pi/2, pi/2)"),
+    "H": Key("geometry", "m", "attachment point to tyre contact at the nominal L1", _POS, 50.0, (1e-3, 50.0), "m"),
+    "dH_dL1": Key("geometry", "-", "change of H per change of L1 (0: H fixed, paper assumption 3; 1: the "
+                  "strut is re-clamped and lowered to the same contact, BENCH.md section 1.2)", -10.0, 10.0),
+    "R": Key("geometry", "m", "wheel radius", _POS, 5.0, (1e-3, 5.0), "m (0.362, not 362 mm)"),
+    "D": Key("geometry", "m", "wheel centre-plane spacing", _POS, 10.0, (1e-3, 10.0), "m"),
+    # inertia
+    "I_theta": Key("inertia", "kg m^2", "strut torsional moment of inertia", _POS, 1e6),
+    "I_phi": Key("inertia", "kg m^2", "fixed part of the lateral-bending moment of inertia about the attachment",
+                 0.0, 1e6, lo_inclusive=True),
+    "m_low": Key("inertia", "kg", "mass lumped at the contact height H(L1), adds m_low H^2 to I_phi", 0.0, 1e6,
+                 lo_inclusive=True),
+    "m_tube": Key("inertia", "kg", "outer-cylinder mass (uniform bar of length L1), adds m_tube L1^2/3 to I_phi",
+                  0.0, 1e6, lo_inclusive=True),
+    "I_w": Key("inertia", "kg m^2", "spin inertia of one wheel", 0.0, 1e5, lo_inclusive=True),
+    # damping
+    "C_theta": Key("damping", "N m s/rad", "strut torsional damping", 0.0, 1e8, lo_inclusive=True),
+    "C_phi": Key("damping", "N m s/rad", "strut lateral-bending damping", 0.0, 1e8, lo_inclusive=True),
+    "C_sh": Key("damping", "N m s/rad", "shimmy damper", 0.0, 1e8, lo_inclusive=True),
+    # tyre
+    "k_v": Key("tyre", "N/m", "nominal tyre vertical stiffness", _POS, math.inf, (1e2, 1e10), "N/m (4.0e6)"),
+    "w": Key("tyre", "m", "tyre width", _POS, 5.0, (1e-3, 5.0), "m (0.245, not 245 mm)"),
+    "eta_m": Key("tyre", "rad", "limit slip angle of the aligning moment", _POS, math.pi / 2, None,
+                 "rad in (0, pi/2), e.g. 0.1745 for 10 deg"),
+    "p_L": Key("tyre", "-", "left tyre pressure / rated pressure", _POS, 3.5, None, "ratio, 1 = rated"),
+    "p_R": Key("tyre", "-", "right tyre pressure / rated pressure", _POS, 3.5, None, "ratio, 1 = rated"),
+    # strut (Eqs. 19-20)
+    "d1": Key("strut", "m", "outer diameter of the strut outer cylinder", _POS, 5.0, (1e-4, 5.0), "m"),
+    "d2": Key("strut", "m", "inner diameter of the strut outer cylinder", 0.0, 5.0, (0.0, 5.0), "m",
+              lo_inclusive=True),
+    "d3": Key("strut", "m", "diameter of the strut inner cylinder", _POS, 5.0, (1e-4, 5.0), "m"),
+    "d4": Key("strut", "m", "equivalent diameter of the wheel rod", _POS, 5.0, (1e-5, 5.0), "m"),
+    "L1": Key("strut", "m", "nominal length of the strut outer cylinder", _POS, 50.0, (1e-3, 50.0), "m"),
+    "L2": Key("strut", "m", "length of the strut inner cylinder", 0.0, 50.0, (0.0, 50.0), "m", lo_inclusive=True),
+    "L3": Key("strut", "m", "equivalent length of the wheel rod", 0.0, 50.0, (0.0, 50.0), "m", lo_inclusive=True),
+    "E": Key("strut", "Pa", "elastic modulus", _POS, math.inf, (1e8, 1e13), "Pa (210e9 for steel, not 210)"),
+    "G": Key("strut", "Pa", "shear modulus", _POS, math.inf, (1e8, 1e13), "Pa (80e9 for steel, not 80)"),
+    # operating point
+    "load": Key("operating", "N", "nominal total vertical load on the gear", _POS, math.inf),
+    "speed": Key("operating", "m/s", "nominal speed", _POS, 1e4),
+}
+
+#: Optional ``[bench]`` section: the flywheel-bench disturbance and measurement (BENCH.md sections 2-3).
+BENCH_SCHEMA: dict[str, Key] = {
+    "q": Key("bench", "m", "disturbance level, S_w = q V (BENCH.md section 2)", _POS, 1.0),
+    "z_m": Key("bench", "m", "default vibrometer spot distance below the clamp", _POS, 50.0),
+    "noise_asd": Key("bench", "m/s/sqrt(Hz)", "vibrometer noise density", 0.0, 1.0, lo_inclusive=True),
+    "fs": Key("bench", "Hz", "default sampling rate of synthetic records", _POS, 1e7),
+}
+
+#: Model switches (MODEL.md section 4) and their admissible values.
+SWITCHES: dict[str, str] = {
+    "c_sh": "shimmy damper C_sh adds to torsional damping (0 or 1)",
+    "g": "sign of the gyroscopic pair (+1 or -1)",
+    "s_H": "sign of H sin(phi) in the right-wheel arm (+1 or -1)",
+    "s_L": "sign of the D/2 term in Eq. (3) for wheel L (+1 or -1)",
+    "caster": "caster moment of the lateral tyre force in torsion (0 or 1)",
+    "k_lambda": "lateral force coefficient of Eq. (7) (> 0)",
+    "sig_sqrt": "square-root reading of Eq. (12) (0 or 1)",
+}
+SWITCH_VALUES: dict[str, tuple[float, ...]] = {
+    "c_sh": (0.0, 1.0), "g": (-1.0, 1.0), "s_H": (-1.0, 1.0), "s_L": (-1.0, 1.0),
+    "caster": (0.0, 1.0), "sig_sqrt": (0.0, 1.0),
+}
+
+#: The three named variants of MODEL.md section 4.
+VARIANTS: dict[str, dict[str, float]] = {
+    "printed": {"c_sh": 0, "g": 1, "s_H": -1, "s_L": 1, "caster": 0, "k_lambda": 1.0, "sig_sqrt": 0},
+    "paper": {"c_sh": 1, "g": -1, "s_H": 1, "s_L": -1, "caster": 0, "k_lambda": 0.3, "sig_sqrt": 0},
+    "physical": {"c_sh": 1, "g": -1, "s_H": 1, "s_L": -1, "caster": 1, "k_lambda": 20.0 / 7.0, "sig_sqrt": 0},
+}
+DEFAULT_VARIANT = "paper"
+
+
+@dataclass(frozen=True)
+class Gear:
+    """A validated gear description.
+
+    Attributes
+    ----------
+    name : str
+        Gear name (file stem for bundled gears).
+    params : Mapping[str, float]
+        Every key of :data:`SCHEMA` [SI units, see the schema].
+    variant : str
+        Default model variant.
+    switches : Mapping[str, float]
+        Switch overrides given in the file (on top of the variant).
+    description : str
+        Free text.
+    source : str
+        Path of the file it was read from, or ``"<dict>"``.
+    text : str
+        The exact file content (for provenance).
+    """
+
+    name: str
+    params: Mapping[str, float]
+    variant: str = DEFAULT_VARIANT
+    switches: Mapping[str, float] = field(default_factory=dict)
+    description: str = ""
+    source: str = "<dict>"
+    text: str = ""
+    bench: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def sha256(self) -> str:
+        """Hash of the file content [hex], the gear's identity in provenance records."""
+        return hashlib.sha256(self.text.encode()).hexdigest()
+
+    def switch_values(self, variant: str | None = None) -> dict[str, float]:
+        """Switches of ``variant`` (default: the gear's) with the file's overrides applied."""
+        name = variant or self.variant
+        if name not in VARIANTS:
+            raise GearFileError("variant", f"unknown variant {name!r}; expected one of {', '.join(VARIANTS)}")
+        out = dict(VARIANTS[name])
+        out.update(self.switches)
+        return out
+
+    def with_overrides(self, **values: float) -> Gear:
+        """A copy with some keys or switches replaced (validated like the file)."""
+        params = dict(self.params)
+        switches = dict(self.switches)
+        for key, value in values.items():
+            if key in SCHEMA:
+                params[key] = _check_value(key, value, self.source)
+            elif key in SWITCHES:
+                switches[key] = _check_switch(key, value, self.source)
+            else:
+                raise GearFileError(key, f"unknown key {key!r}; expected a gear-file key or switch ({known_keys()})")
+        _check_cross(params, self.source)
+        return Gear(self.name, params, self.variant, switches, self.description, self.source, self.text,
+                    self.bench)
+
+
+def known_keys() -> str:
+    """Comma-separated list of every overridable name."""
+    return ", ".join([*SCHEMA, *SWITCHES])
+
+
+def _check_value(key: str, value: Any, source: str, spec: Key | None = None) -> float:
+    spec = spec or SCHEMA[key]
+    where = f"{source}: [{spec.section}] {key}"
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise GearFileError(key, f"{where} = {value!r}: expected a number in {spec.unit} ({spec.meaning})")
+    v = float(value)
+    if not math.isfinite(v):
+        raise GearFileError(key, f"{where} = {v}: expected a finite number in {spec.unit}")
+    lo_ok = v >= spec.lo if spec.lo_inclusive else v > spec.lo
+    if not lo_ok or not v < spec.hi:
+        lo_b = "[" if spec.lo_inclusive else "("
+        raise GearFileError(
+            key, f"{where} = {v:g} is not physical: {spec.meaning} must lie in {lo_b}{spec.lo:g}, {spec.hi:g}) "
+                 f"{spec.unit}" + (f"; expected {spec.scale_hint}" if spec.scale_hint else ""))
+    if spec.scale is not None and v != 0.0 and not spec.scale[0] <= abs(v) <= spec.scale[1]:
+        raise GearFileError(
+            key, f"{where} = {v:g} is outside the plausible range {spec.scale[0]:g}..{spec.scale[1]:g} "
+                 f"{spec.unit} for the {spec.meaning}: wrong unit? expected {spec.scale_hint}")
+    return v
+
+
+def _check_switch(key: str, value: Any, source: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise GearFileError(key, f"{source}: [switches] {key} = {value!r}: expected a number ({SWITCHES[key]})")
+    v = float(value)
+    allowed = SWITCH_VALUES.get(key)
+    if allowed is not None and v not in allowed:
+        raise GearFileError(key, f"{source}: [switches] {key} = {v:g}: expected one of "
+                                 f"{', '.join(f'{a:g}' for a in allowed)} ({SWITCHES[key]})")
+    if key == "k_lambda" and not (math.isfinite(v) and v > 0):
+        raise GearFileError(key, f"{source}: [switches] k_lambda = {v:g}: expected a positive number")
+    return v
+
+
+def _check_cross(params: Mapping[str, float], source: str) -> None:
+    if params["I_phi"] + params["m_low"] * params["H"] ** 2 + params["m_tube"] * params["L1"] ** 2 / 3 <= 0:
+        raise GearFileError("I_phi", f"{source}: [inertia] I_phi = {params['I_phi']:g} kg m^2: the bending inertia "
+                                     "I_phi + m_low H^2 + m_tube L1^2/3 must be > 0")
+    if params["d2"] >= params["d1"]:
+        raise GearFileError("d2", f"{source}: [strut] d2 = {params['d2']:g} m must be smaller than "
+                                  f"d1 = {params['d1']:g} m (inner diameter of a hollow cylinder)")
+
+
+def gear_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: str = "<dict>",
+                   text: str = "") -> Gear:
+    """Validate a parsed gear file.
+
+    Raises
+    ------
+    GearFileError
+        Naming the first offending key and what is expected.
+    """
+    if not isinstance(data, Mapping):
+        raise GearFileError("", f"{source}: expected a TOML table at the top level")
+    meta = data.get("gear", {})
+    sections = {s.section for s in SCHEMA.values()}
+    unknown_sections = set(data) - sections - {"gear", "switches", "bench"}
+    if unknown_sections:
+        bad = sorted(unknown_sections)[0]
+        raise GearFileError(bad, f"{source}: unknown section [{bad}]; expected "
+                                 f"{', '.join(['gear', *sorted(sections), 'switches', 'bench'])}")
+    params: dict[str, float] = {}
+    for section in sorted(sections):
+        table = data.get(section, {})
+        if not isinstance(table, Mapping):
+            raise GearFileError(section, f"{source}: [{section}] must be a table")
+        for key in table:
+            if key not in SCHEMA or SCHEMA[key].section != section:
+                home = f" (it belongs in [{SCHEMA[key].section}])" if key in SCHEMA else ""
+                raise GearFileError(key, f"{source}: unknown key {key!r} in [{section}]{home}")
+    for key, spec in SCHEMA.items():
+        table = data.get(spec.section, {})
+        if key not in table and key in OPTIONAL:
+            params[key] = OPTIONAL[key]
+            continue
+        if key not in table:
+            raise GearFileError(key, f"{source}: missing key [{spec.section}] {key}: "
+                                     f"{spec.meaning} in {spec.unit}")
+        params[key] = _check_value(key, table[key], source)
+    _check_cross(params, source)
+    switches: dict[str, float] = {}
+    for key, value in data.get("switches", {}).items():
+        if key not in SWITCHES:
+            raise GearFileError(key, f"{source}: unknown switch {key!r} in [switches]; "
+                                     f"expected one of {', '.join(SWITCHES)}")
+        switches[key] = _check_switch(key, value, source)
+    bench: dict[str, float] = {}
+    for key, value in data.get("bench", {}).items():
+        if key not in BENCH_SCHEMA:
+            raise GearFileError(key, f"{source}: unknown key {key!r} in [bench]; expected one of "
+                                     f"{', '.join(BENCH_SCHEMA)}")
+        bench[key] = _check_value(key, value, source, BENCH_SCHEMA[key])
+    variant = meta.get("variant", DEFAULT_VARIANT)
+    if variant not in VARIANTS:
+        raise GearFileError("variant", f"{source}: [gear] variant = {variant!r}: expected one of "
+                                       f"{', '.join(VARIANTS)}")
+    gear_name = name or str(meta.get("name") or Path(source).stem)
+    return Gear(gear_name, params, variant, switches, str(meta.get("description", "")), source, text, bench)
+
+
+def resolve_gear_path(name_or_path: str | Path) -> Path:
+    """A bundled gear name (``paper-nlg``) or a path to a TOML file -> the file's path."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists() or len(p.parts) > 1:
+        if not p.is_file():
+            raise GearFileError("gear", f"gear file {str(p)!r} not found")
+        return p
+    candidate = GEAR_DIR / f"{name_or_path}.toml"
+    if not candidate.is_file():
+        names = ", ".join(sorted(x.stem for x in GEAR_DIR.glob("*.toml")))
+        raise GearFileError("gear", f"unknown gear {str(name_or_path)!r}; bundled gears: {names} "
+                                    "(or give a path to a .toml file)")
+    return candidate
+
+
+def load_gear(name_or_path: str | Path) -> Gear:
+    """Load and validate a gear file by bundled name or path."""
+    path = resolve_gear_path(name_or_path)
+    text = path.read_text(encoding="utf-8")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise GearFileError("", f"{path}: not valid TOML: {exc}") from None
+    stem = path.stem if path.parent.resolve() == GEAR_DIR else None
+    return gear_from_dict(data, name=stem, source=str(path), text=text)
+
+
+def bundled_gears() -> list[str]:
+    """Names of the gear files under ``data/gears``."""
+    return sorted(p.stem for p in GEAR_DIR.glob("*.toml"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Strut stiffness (Eqs. 19-20)
+
+def lateral_stiffness(strut_outer_length: Any, d1: Any, d2: Any, d3: Any, L2: Any, E: Any) -> np.ndarray:
+    """Lateral bending stiffness of the strut, Eq. (19) of the paper.
+
+    K_phi = 1 / [ L1^3 / (3 E pi (d1^4 - d2^4) / 64) + L2^3 / (3 E pi d3^4 / 64) ]
+
+    Parameters
+    ----------
+    strut_outer_length : array_like
+        Outer-cylinder length L1 [m].
+    d1, d2 : array_like
+        Outer and inner diameter of the outer cylinder [m].
+    d3 : array_like
+        Diameter of the inner cylinder [m].
+    L2 : array_like
+        Length of the inner cylinder [m].
+    E : array_like
+        Elastic modulus [Pa].
+
+    Returns
+    -------
+    numpy.ndarray
+        K_phi [N/m], used by the model directly as [N m/rad] (MODEL.md section 3).
+    """
+    L1 = np.asarray(strut_outer_length, dtype=float)
+    d1, d2, d3, L2, E = (np.asarray(a, dtype=float) for a in (d1, d2, d3, L2, E))
+    i_outer = np.pi * (d1**4 - d2**4) / 64.0
+    i_inner = np.pi * d3**4 / 64.0
+    return 1.0 / (L1**3 / (3.0 * E * i_outer) + L2**3 / (3.0 * E * i_inner))
+
+
+def torsional_stiffness(strut_outer_length: Any, d1: Any, d2: Any, d4: Any, L3: Any, G: Any) -> np.ndarray:
+    """Torsional stiffness of the strut, Eq. (20) of the paper.
+
+    K_theta = 1 / [ L1 / (G pi (d1^4 - d2^4) / 32) + L3 / (G pi d4^4 / 32) ]
+
+    Parameters
+    ----------
+    strut_outer_length : array_like
+        Outer-cylinder length L1 [m].
+    d1, d2 : array_like
+        Outer and inner diameter of the outer cylinder [m].
+    d4 : array_like
+        Equivalent diameter of the wheel rod [m].
+    L3 : array_like
+        Equivalent length of the wheel rod [m].
+    G : array_like
+        Shear modulus [Pa].
+
+    Returns
+    -------
+    numpy.ndarray
+        K_theta [N m/rad].
+    """
+    L1 = np.asarray(strut_outer_length, dtype=float)
+    d1, d2, d4, L3, G = (np.asarray(a, dtype=float) for a in (d1, d2, d4, L3, G))
+    j_outer = np.pi * (d1**4 - d2**4) / 32.0
+    j_rod = np.pi * d4**4 / 32.0
+    return 1.0 / (L1 / (G * j_outer) + L3 / (G * j_rod))
+
+
+def contact_height(H: Any, dH_dL1: Any, L1_nominal: Any, strut_outer_length: Any) -> np.ndarray:
+    """Attachment-to-contact height H(L1) = H + dH_dL1 (L1 - L1_nominal) [m] (BENCH.md section 1.2).
+
+    With ``dH_dL1 = 0`` (the paper's assumption 3) H does not depend on the strut length.
+
+    Parameters
+    ----------
+    H : array_like
+        Height at the nominal outer-cylinder length [m].
+    dH_dL1 : array_like
+        Change of H per change of L1 [-].
+    L1_nominal, strut_outer_length : array_like
+        Nominal and actual outer-cylinder length [m].
+    """
+    L1 = np.asarray(strut_outer_length, dtype=float)
+    return np.asarray(H, dtype=float) + np.asarray(dH_dL1, dtype=float) * (L1 - np.asarray(L1_nominal, dtype=float))
+
+
+def bending_inertia(I_phi: Any, m_low: Any, m_tube: Any, H: Any, strut_outer_length: Any) -> np.ndarray:
+    """Lateral-bending inertia about the attachment, I_phi + m_low H^2 + m_tube L1^2/3 [kg m^2].
+
+    (BENCH.md section 1.2; with m_low = m_tube = 0 it is the fixed I_phi of the paper's Table 1.)
+
+    Parameters
+    ----------
+    I_phi : array_like
+        Fixed part [kg m^2].
+    m_low : array_like
+        Mass lumped at the contact height [kg].
+    m_tube : array_like
+        Outer-cylinder mass, a uniform bar from the attachment [kg].
+    H : array_like
+        Contact height [m].
+    strut_outer_length : array_like
+        L1 [m].
+    """
+    H = np.asarray(H, dtype=float)
+    L1 = np.asarray(strut_outer_length, dtype=float)
+    return np.asarray(I_phi, dtype=float) + np.asarray(m_low, dtype=float) * H**2 + \
+        np.asarray(m_tube, dtype=float) * L1**2 / 3.0
+
+
+def strut_stiffness(gear: Gear, strut_outer_length: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """(K_phi [N/m], K_theta [N m/rad]) of ``gear`` at outer-cylinder length(s) [m], Eqs. (19)-(20).
+
+    Defaults to the gear's nominal L1.
+    """
+    p = gear.params
+    L1 = p["L1"] if strut_outer_length is None else strut_outer_length
+    return (lateral_stiffness(L1, p["d1"], p["d2"], p["d3"], p["L2"], p["E"]),
+            torsional_stiffness(L1, p["d1"], p["d2"], p["d4"], p["L3"], p["G"]))
