@@ -144,6 +144,10 @@ class Gear:
         Path of the file it was read from, or ``"<dict>"``.
     text : str
         The exact file content (for provenance).
+    bench : Mapping[str, float]
+        The optional ``[bench]`` section (BENCH.md sections 2-3): q [m], z_m [m], noise_asd [m/s/sqrt(Hz)], fs [Hz].
+    cache : dict
+        Derived data memoised by the model (e.g. the nominal parameter row); not part of the identity.
     """
 
     name: str
@@ -154,6 +158,7 @@ class Gear:
     source: str = "<dict>"
     text: str = ""
     bench: Mapping[str, float] = field(default_factory=dict)
+    cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def sha256(self) -> str:
@@ -323,7 +328,12 @@ def bundled_gears() -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Strut stiffness (Eqs. 19-20)
+# Strut stiffness (Eqs. 19-20) and the geometry that follows the strut length.
+# These accept floats (returning floats, for speed at single points) or array_likes (returning arrays).
+
+def _num(x: Any) -> Any:
+    return x if isinstance(x, float) else np.asarray(x, dtype=float)
+
 
 def lateral_stiffness(strut_outer_length: Any, d1: Any, d2: Any, d3: Any, L2: Any, E: Any) -> np.ndarray:
     """Lateral bending stiffness of the strut, Eq. (19) of the paper.
@@ -348,8 +358,7 @@ def lateral_stiffness(strut_outer_length: Any, d1: Any, d2: Any, d3: Any, L2: An
     numpy.ndarray
         K_phi [N/m], used by the model directly as [N m/rad] (MODEL.md section 3).
     """
-    L1 = np.asarray(strut_outer_length, dtype=float)
-    d1, d2, d3, L2, E = (np.asarray(a, dtype=float) for a in (d1, d2, d3, L2, E))
+    L1, d1, d2, d3, L2, E = (_num(a) for a in (strut_outer_length, d1, d2, d3, L2, E))
     i_outer = np.pi * (d1**4 - d2**4) / 64.0
     i_inner = np.pi * d3**4 / 64.0
     return 1.0 / (L1**3 / (3.0 * E * i_outer) + L2**3 / (3.0 * E * i_inner))
@@ -378,8 +387,7 @@ def torsional_stiffness(strut_outer_length: Any, d1: Any, d2: Any, d4: Any, L3: 
     numpy.ndarray
         K_theta [N m/rad].
     """
-    L1 = np.asarray(strut_outer_length, dtype=float)
-    d1, d2, d4, L3, G = (np.asarray(a, dtype=float) for a in (d1, d2, d4, L3, G))
+    L1, d1, d2, d4, L3, G = (_num(a) for a in (strut_outer_length, d1, d2, d4, L3, G))
     j_outer = np.pi * (d1**4 - d2**4) / 32.0
     j_rod = np.pi * d4**4 / 32.0
     return 1.0 / (L1 / (G * j_outer) + L3 / (G * j_rod))
@@ -399,8 +407,7 @@ def contact_height(H: Any, dH_dL1: Any, L1_nominal: Any, strut_outer_length: Any
     L1_nominal, strut_outer_length : array_like
         Nominal and actual outer-cylinder length [m].
     """
-    L1 = np.asarray(strut_outer_length, dtype=float)
-    return np.asarray(H, dtype=float) + np.asarray(dH_dL1, dtype=float) * (L1 - np.asarray(L1_nominal, dtype=float))
+    return _num(H) + _num(dH_dL1) * (_num(strut_outer_length) - _num(L1_nominal))
 
 
 def bending_inertia(I_phi: Any, m_low: Any, m_tube: Any, H: Any, strut_outer_length: Any) -> np.ndarray:
@@ -421,10 +428,8 @@ def bending_inertia(I_phi: Any, m_low: Any, m_tube: Any, H: Any, strut_outer_len
     strut_outer_length : array_like
         L1 [m].
     """
-    H = np.asarray(H, dtype=float)
-    L1 = np.asarray(strut_outer_length, dtype=float)
-    return np.asarray(I_phi, dtype=float) + np.asarray(m_low, dtype=float) * H**2 + \
-        np.asarray(m_tube, dtype=float) * L1**2 / 3.0
+    H, L1 = _num(H), _num(strut_outer_length)
+    return _num(I_phi) + _num(m_low) * H**2 + _num(m_tube) * L1**2 / 3.0
 
 
 def strut_stiffness(gear: Gear, strut_outer_length: Any = None) -> tuple[np.ndarray, np.ndarray]:

@@ -103,71 +103,101 @@ def model_parameters(gear: Gear, *, speed: Any = None, load: Any = None, strut_o
     -------
     ModelParameters
     """
-    p = gear.params
-    switches = gear.switch_values(variant)
-    given: dict[str, Any] = {
-        "speed": p["speed"] if speed is None else speed,
-        "load": p["load"] if load is None else load,
-        "L1": p["L1"] if strut_outer_length is None else strut_outer_length,
-    }
+    given: dict[str, Any] = {}
+    for name, value in (("V", speed), ("F_z", load), ("L1", strut_outer_length)):
+        if value is not None:
+            given[name] = value
     for key, value in overrides.items():
-        if key in ("speed", "load", "L1", "strut_outer_length"):
+        if key in ("speed", "load", "L1", "strut_outer_length", "V", "F_z"):
             raise GearFileError(key, f"give {key!r} as the speed=/load=/strut_outer_length= condition")
         if key not in SCHEMA and key not in SWITCHES and key not in ("K_theta", "K_phi"):
             raise GearFileError(key, f"unknown parameter {key!r}; expected a gear-file key, a switch "
                                      f"or K_theta/K_phi")
         given[key] = value
     arrays = {k: np.asarray(v, dtype=float) for k, v in given.items()}
-    shape = np.broadcast_shapes(*(a.shape for a in arrays.values()))
     _validate(arrays)
+    shape = np.broadcast_shapes(*(a.shape for a in arrays.values())) if arrays else ()
     n = math.prod(shape)
-    values = np.empty((n, NP))
+    values = np.repeat(_base_row(gear, variant)[None, :], n, axis=0)
+    for key, a in arrays.items():
+        j = IDX.get(key)
+        if j is not None:
+            values[:, j] = np.broadcast_to(a, shape).reshape(n)
+    if not _DERIVED_INPUTS.isdisjoint(arrays):
+        p = gear.params
 
-    def col(name: str, default: float) -> np.ndarray:
-        a = arrays.get(name)
-        return np.broadcast_to(default if a is None else a, shape).reshape(n)
+        def col(name: str) -> Any:
+            a = arrays.get(name)
+            if a is None:
+                return p[name]
+            return float(a) if a.ndim == 0 else np.broadcast_to(a, shape).reshape(n)
 
-    strut = {k: col(k, p[k]) for k in ("d1", "d2", "d3", "d4", "L2", "L3", "E", "G")}
-    if np.any(strut["d2"] >= strut["d1"]):
-        raise GearFileError("d2", "d2 must be smaller than d1 (inner diameter of a hollow cylinder)")
-    L1 = col("L1", p["L1"])
-    k_phi = lateral_stiffness(L1, strut["d1"], strut["d2"], strut["d3"], strut["L2"], strut["E"])
-    k_theta = torsional_stiffness(L1, strut["d1"], strut["d2"], strut["d4"], strut["L3"], strut["G"])
-    H = contact_height(col("H", p["H"]), col("dH_dL1", p["dH_dL1"]), p["L1"], L1)
-    I_phi = bending_inertia(col("I_phi", p["I_phi"]), col("m_low", p["m_low"]), col("m_tube", p["m_tube"]), H, L1)
-    if np.any(I_phi <= 0):
-        raise GearFileError("I_phi", "the bending inertia I_phi + m_low H^2 + m_tube L1^2/3 must be > 0")
-    for j, name in enumerate(PARAMS):
-        if name == "H":
-            values[:, j] = H
-        elif name == "I_phi":
-            values[:, j] = I_phi
-        elif name == "V":
-            values[:, j] = col("speed", p["speed"])
-        elif name == "F_z":
-            values[:, j] = col("load", p["load"])
-        elif name == "K_theta":
-            values[:, j] = col("K_theta", 0.0) if "K_theta" in arrays else k_theta
-        elif name == "K_phi":
-            values[:, j] = col("K_phi", 0.0) if "K_phi" in arrays else k_phi
-        elif name in SWITCHES:
-            values[:, j] = col(name, switches[name])
-        else:
-            values[:, j] = col(name, p[name])
+        if np.any(col("d2") >= col("d1")):
+            raise GearFileError("d2", "d2 must be smaller than d1 (inner diameter of a hollow cylinder)")
+        k_phi, k_theta, H, I_phi = _derived(col, p["L1"])
+        if np.any(I_phi <= 0):
+            raise GearFileError("I_phi", "the bending inertia I_phi + m_low H^2 + m_tube L1^2/3 must be > 0")
+        values[:, _H] = H
+        values[:, _IPH] = I_phi
+        if "K_phi" not in arrays:
+            values[:, _KPH] = k_phi
+        if "K_theta" not in arrays:
+            values[:, _KTH] = k_theta
     return ModelParameters(values, tuple(shape), variant or gear.variant, gear.name)
+
+
+#: Inputs of the quantities derived from the strut length: K_phi, K_theta (Eqs. 19-20), H(L1), I_phi(L1).
+_DERIVED_INPUTS = frozenset({"L1", "d1", "d2", "d3", "d4", "L2", "L3", "E", "G", "H", "dH_dL1", "I_phi",
+                             "m_low", "m_tube"})
+
+
+def _derived(col: Any, L1_nominal: float) -> tuple[Any, Any, Any, Any]:
+    """(K_phi, K_theta, H, I_phi) from a column getter ``col(name)`` (scalars or arrays), Eqs. (19)-(20)."""
+    L1 = col("L1")
+    k_phi = lateral_stiffness(L1, col("d1"), col("d2"), col("d3"), col("L2"), col("E"))
+    k_theta = torsional_stiffness(L1, col("d1"), col("d2"), col("d4"), col("L3"), col("G"))
+    H = contact_height(col("H"), col("dH_dL1"), L1_nominal, L1)
+    I_phi = bending_inertia(col("I_phi"), col("m_low"), col("m_tube"), H, L1)
+    return k_phi, k_theta, H, I_phi
+
+
+def _base_row(gear: Gear, variant: str | None) -> np.ndarray:
+    """The parameter row of the gear's nominal condition (cached on the gear)."""
+    key = ("row", variant or gear.variant)
+    row = gear.cache.get(key)
+    if row is None:
+        p = gear.params
+        switches = gear.switch_values(variant)
+        row = np.empty(NP)
+        for j, name in enumerate(PARAMS):
+            if name == "V":
+                row[j] = p["speed"]
+            elif name == "F_z":
+                row[j] = p["load"]
+            elif name in SWITCHES:
+                row[j] = switches[name]
+            elif name in p:
+                row[j] = p[name]
+        k_phi, k_theta, H, I_phi = _derived(lambda k: p[k], p["L1"])
+        row[_KPH], row[_KTH], row[_H], row[_IPH] = k_phi, k_theta, H, I_phi
+        row.setflags(write=False)
+        gear.cache[key] = row
+    return row
 
 
 def _validate(arrays: Mapping[str, np.ndarray]) -> None:
     for key, a in arrays.items():
         if not np.all(np.isfinite(a)):
             raise ConditionError(f"{key}: expected finite values")
-    if np.any(arrays["speed"] <= 0):
+    if "V" in arrays and np.any(arrays["V"] <= 0):
         raise ConditionError("speed must be > 0 m/s (the tread damping of Eqs. 16 and 18 goes as 1/V)")
-    if np.any(arrays["load"] <= 0):
+    if "F_z" in arrays and np.any(arrays["F_z"] <= 0):
         raise ConditionError("load must be > 0 N (total vertical load on the gear)")
-    if np.any(arrays["L1"] <= 0):
+    if "L1" in arrays and np.any(arrays["L1"] <= 0):
         raise ConditionError("strut_outer_length must be > 0 m")
     for key, a in arrays.items():
+        if key in ("V", "F_z", "L1"):
+            continue
         if key in SCHEMA:
             spec = SCHEMA[key]
             lo_bad = a < spec.lo if spec.lo_inclusive else a <= spec.lo

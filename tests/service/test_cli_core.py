@@ -1,0 +1,77 @@
+"""The science-core CLI: JSON shapes, human output and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from calibration.gear import load_gear, strut_stiffness
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    code = "from service.cli import main; main()"
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
+
+
+def test_stiffness_json():
+    out = run("stiffness", "--gear", "paper-nlg", "--l1", "1.688", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert set(d) == {"l1", "k_phi", "k_theta"}
+    k_phi, k_theta = strut_stiffness(load_gear("paper-nlg"), 1.688)
+    assert d["l1"] == 1.688 and d["k_phi"] == pytest.approx(float(k_phi)) and d["k_theta"] == pytest.approx(float(k_theta))
+
+
+@pytest.mark.parametrize("variant", ["paper", "printed", "physical"])
+def test_modes_json_all_variants(variant):
+    out = run("modes", "--gear", "paper-nlg", "--variant", variant, "--speed", "50", "--load", "50000",
+              "--l1", "1.688", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert isinstance(d["stable"], bool)
+    assert len(d["eigenvalues"]) == 6
+    assert d["modes"] and all(m["label"] in ("torsional", "lateral") for m in d["modes"])
+    assert d["stable"] is (variant == "paper")  # paper: point A stable; printed is unstable almost everywhere
+
+
+def test_modes_set_override_changes_answer():
+    base = json.loads(run("modes", "--speed", "50", "--load", "50000", "--json").stdout)
+    damped = json.loads(run("modes", "--speed", "50", "--load", "50000", "--set", "C_sh=2000",
+                            "--set", "k_lambda=0.3", "--json").stdout)
+    assert damped["eigenvalues"] != base["eigenvalues"]
+
+
+def test_modes_gear_by_path(tmp_path):
+    from calibration.gear import GEAR_DIR
+
+    path = tmp_path / "copy.toml"
+    path.write_text((GEAR_DIR / "paper-nlg.toml").read_text())
+    out = run("modes", "--gear", str(path), "--speed", "50", "--load", "50000", "--json")
+    assert out.returncode == 0 and json.loads(out.stdout)["stable"] is True
+
+
+def test_human_readable_default():
+    out = run("modes", "--speed", "50", "--load", "50000")
+    assert out.returncode == 0
+    assert "STABLE" in out.stdout and "torsional" in out.stdout and "Hz" in out.stdout
+
+
+@pytest.mark.parametrize("args", [
+    ("modes", "--gear", "no-such-gear"),
+    ("modes", "--speed", "-3"),
+    ("modes", "--speed", "fast"),
+    ("modes", "--set", "nonsense=1"),
+    ("modes", "--set", "C_sh=abc"),
+    ("modes", "--set", "E=210"),
+    ("modes", "--variant", "other"),
+    ("stiffness", "--l1", "0"),
+])
+def test_bad_input_one_clear_line(args):
+    out = run(*args)
+    assert out.returncode != 0
+    assert "Traceback" not in out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), out.stderr
