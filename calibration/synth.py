@@ -1,0 +1,285 @@
+"""Synthetic flywheel-bench records with a known truth: the generator of BENCH.md section 7.
+
+A record is the vibrometer velocity v = z_m phi' + n of the bench gear (BENCH.md section 3) under the rim
+disturbance w of BENCH.md section 2, simulated with the nonlinear model (variant ``paper``) by the ETD2
+integrator of :mod:`calibration.simulate` at h = 0.2 ms with the exactly discretised process noise.
+
+Steps (BENCH.md section 7):
+
+1. Parameters from the gear, the run (L1, V, F_z, p) and the truth theta = (k_lambda, c_theta, C_phi, q),
+   with c_theta entering as C_theta = c_theta, C_sh = 0 (BENCH.md section 4); A = the analytic Jacobian at
+   straight rolling; S_w = q V.
+2. Start: linearly stable -> x0 ~ N(0, Sigma_inf), A Sigma + Sigma A^T + (S_w/2) B B^T = 0 (sampled via
+   ``eigh``), 2 s pre-roll; unstable -> x0 = (0, 0, 0, 0, 1e-3 m, 1e-3 m), 30 s pre-roll. 0.5 s post-roll.
+3. ETD2 with xi_k ~ N(0, Q_d) (Van Loan), drawn as L z with L L^T = Q_d.
+4. v_k = z_m phi'_k at every step; ``resample_poly`` 5 kHz -> fs (up/down = fs/5000 reduced); pre- and
+   post-roll cut, exactly round(T fs) samples kept.
+5. Measurement noise sigma_n N(0, 1) i.i.d., sigma_n = noise_asd sqrt(fs/2).
+6. ``numpy.random.default_rng(seed)``, drawn in this order: x0 (6 normals, stable start only), then the
+   process noise in chunks of 100,000 steps (an (n, 6) standard-normal array per chunk), then the
+   measurement noise (round(T fs) normals).
+
+The integration has N = round((pre + T + post) / h) steps and N + 1 states x_0 ... x_N (v_0 ... v_N).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+from calibration.errors import ConditionError
+from calibration.gear import Gear, load_gear
+from calibration.model import IDX, ModelParameters, jacobian_point, model_parameters
+from calibration.simulate import ETD2Integrator, process_noise_covariance, psd_factor
+
+#: Generator version, written to every record's metadata and to the bundled manifest.
+GENERATOR_VERSION = "1.0"
+#: Integration step of the generator, h = 0.2 ms (5 kHz) [s], BENCH.md section 7 step 3.
+GENERATOR_STEP = 2.0e-4
+#: Integration rate 1/h [Hz].
+GENERATOR_RATE = 5000
+#: Pre-roll of a linearly stable condition (stationary start) [s].
+PRE_ROLL_STABLE = 2.0
+#: Pre-roll of an unstable condition (deterministic start, limit cycle) [s].
+PRE_ROLL_UNSTABLE = 30.0
+#: Post-roll against resampler edge effects [s].
+POST_ROLL = 0.5
+#: Process noise is drawn in chunks of this many steps (BENCH.md section 7 step 6).
+NOISE_CHUNK = 100_000
+#: Deterministic start of an unstable condition [rad, rad/s, rad, rad/s, m, m] (BENCH.md section 4).
+UNSTABLE_X0: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 1.0e-3, 1.0e-3)
+#: Input vector of the rim disturbance: the same lateral slip velocity on both tyres (BENCH.md section 2).
+NOISE_INPUT = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
+#: Distance of the hypothetical torsion-channel spot from the steering axis [m] (BENCH.md section 9.3).
+TORSION_RADIUS = 0.05
+
+
+@dataclass(frozen=True)
+class Truth:
+    """The calibrated parameter set theta of BENCH.md section 4 (the "truth" of a synthetic record).
+
+    Attributes
+    ----------
+    k_lambda : float
+        Lateral force coefficient of Eq. (7) [-].
+    c_theta : float
+        Torsional damping C_theta + C_sh [N m s/rad]; enters as C_theta = c_theta, C_sh = 0.
+    C_phi : float
+        Lateral bending damping [N m s/rad].
+    q : float
+        Disturbance level, S_w = q V [m] (BENCH.md section 2).
+    """
+
+    k_lambda: float
+    c_theta: float
+    C_phi: float
+    q: float
+
+    def as_dict(self) -> dict[str, float]:
+        """``{"k_lambda": ..., "c_theta": ..., "C_phi": ..., "q": ...}``."""
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+def nominal_truth(gear: Gear) -> Truth:
+    """The gear file's values of theta: k_lambda (switch), C_theta + C_sh, C_phi and ``[bench] q``.
+
+    c_theta = C_theta + C_sh is rounded to 12 significant digits, so that 0.2 + 0.1 is the spec's 0.30
+    (BENCH.md section 1.1) rather than 0.30000000000000004.
+    """
+    if "q" not in gear.bench:
+        raise ConditionError(f"gear {gear.name!r} has no [bench] q; give the truth explicitly")
+    p = gear.params
+    return Truth(float(gear.switch_values("paper")["k_lambda"]), float(f"{p['C_theta'] + p['C_sh']:.12g}"),
+                 float(p["C_phi"]), float(gear.bench["q"]))
+
+
+def _truth(gear: Gear, truth: Truth | dict | None) -> Truth:
+    """``truth`` as a :class:`Truth`; a dict's missing keys come from :func:`nominal_truth`."""
+    if isinstance(truth, Truth):
+        return truth
+    keys = ("k_lambda", "c_theta", "C_phi", "q")
+    given = {} if truth is None else dict(truth)
+    unknown = set(given) - set(keys)
+    if unknown:
+        raise ConditionError(f"truth: unknown keys {sorted(unknown)}; expected {', '.join(keys)}")
+    merged = {} if set(given) == set(keys) else nominal_truth(gear).as_dict()
+    merged.update({k: float(v) for k, v in given.items()})
+    for k, v in merged.items():
+        ok = math.isfinite(v) and (v > 0 or (v == 0 and k in ("c_theta", "C_phi")))
+        if not ok:
+            raise ConditionError(f"truth {k} = {v}: expected a positive number")
+    return Truth(**merged)
+
+
+def bench_parameters(gear: Gear, strut_outer_length: float, speed: float, *, load: float | None = None,
+                     p: float | tuple[float, float] = 1.0, truth: Truth | dict | None = None) -> ModelParameters:
+    """Model parameters of one bench condition (BENCH.md section 4), variant ``paper``.
+
+    Parameters
+    ----------
+    gear : Gear
+        The bench gear.
+    strut_outer_length : float
+        L1 [m].
+    speed : float
+        Flywheel surface speed V [m/s].
+    load : float, optional
+        Total bench load F_z [N]; default the gear's.
+    p : float or (float, float)
+        Tyre pressure ratio(s) p_L, p_R [-].
+    truth : Truth or dict, optional
+        theta; default :func:`nominal_truth` (missing keys of a dict are filled from it).
+    """
+    th = _truth(gear, truth)
+    p_l, p_r = (float(p), float(p)) if np.isscalar(p) else (float(p[0]), float(p[1]))
+    return model_parameters(gear, speed=speed, load=load, strut_outer_length=strut_outer_length, variant="paper",
+                            k_lambda=th.k_lambda, C_theta=th.c_theta, C_sh=0.0, C_phi=th.C_phi, p_L=p_l, p_R=p_r)
+
+
+def stationary_covariance(A: np.ndarray, intensity: float, noise_input: np.ndarray = NOISE_INPUT) -> np.ndarray:
+    """Sigma_inf solving A Sigma + Sigma A^T + W B B^T = 0 (BENCH.md section 7 step 2).
+
+    Parameters
+    ----------
+    A : numpy.ndarray
+        (6, 6) stable linear part [1/s and mixed].
+    intensity : float
+        Two-sided noise intensity W = S_w / 2 [(m/s)^2 s].
+    noise_input : numpy.ndarray
+        B (6,).
+
+    Returns
+    -------
+    numpy.ndarray
+        (6, 6) stationary state covariance [state units squared].
+    """
+    b = np.asarray(noise_input, dtype=float).reshape(-1, 1)
+    S = scipy.linalg.solve_continuous_lyapunov(np.asarray(A, dtype=float), -intensity * (b @ b.T))
+    return 0.5 * (S + S.T)
+
+
+def _rates(fs: float) -> tuple[int, int]:
+    if not (math.isfinite(fs) and fs > 0 and float(fs).is_integer()):
+        raise ConditionError(f"fs = {fs}: expected a positive integer sampling rate [Hz] (BENCH.md section 6)")
+    r = Fraction(int(fs), GENERATOR_RATE)
+    return r.numerator, r.denominator
+
+
+def synth_record(gear: Gear | str, strut_outer_length: float, speed: float, *, load: float | None = None,
+                 p: float | tuple[float, float] = 1.0, z_m: float | None = None, fs: float | None = None,
+                 duration: float = 60.0, seed: int = 0, truth: Truth | dict | None = None,
+                 noise_asd: float | None = None, channel: str = "lateral") -> tuple[np.ndarray, dict[str, Any]]:
+    """One synthetic bench record (BENCH.md section 7), in m/s, with its metadata.
+
+    Parameters
+    ----------
+    gear : Gear or str
+        The bench gear (``bench-uav``) or its name.
+    strut_outer_length : float
+        L1 [m].
+    speed : float
+        Flywheel speed V [m/s].
+    load : float, optional
+        Total bench load F_z [N]; default the gear's.
+    p : float or (float, float)
+        Tyre pressure ratio(s) [-].
+    z_m : float, optional
+        Laser-spot distance below the clamp [m]; default ``[bench] z_m``.
+    fs : float, optional
+        Sampling rate, an integer [Hz]; default ``[bench] fs``.
+    duration : float
+        Record length T [s] (after the pre-roll).
+    seed : int
+        Seed of ``numpy.random.default_rng``.
+    truth : Truth or dict, optional
+        theta = (k_lambda, c_theta, C_phi, q); default :func:`nominal_truth`.
+    noise_asd : float, optional
+        Vibrometer noise density [m/s/sqrt(Hz)]; default ``[bench] noise_asd``.
+    channel : str
+        ``"lateral"``: v = z_m phi' (BENCH.md section 3). ``"torsion"``: v = r theta' with r =
+        :data:`TORSION_RADIUS`, the hypothetical second spot of BENCH.md section 9.3, on the same noise
+        path for the same seed.
+
+    Returns
+    -------
+    samples : numpy.ndarray
+        (round(T fs),) float64 velocity [m/s], sample j at t = j / fs.
+    metadata : dict
+        The run and generator description (SI units).
+    """
+    g = load_gear(gear) if isinstance(gear, str) else gear
+    bench = g.bench
+    z = float(bench.get("z_m", math.nan) if z_m is None else z_m)
+    rate = float(bench.get("fs", math.nan) if fs is None else fs)
+    asd = float(bench.get("noise_asd", 0.0) if noise_asd is None else noise_asd)
+    if not (math.isfinite(z) and z > 0):
+        raise ConditionError(f"z_m = {z}: expected the laser-spot distance below the clamp > 0 m")
+    if not (math.isfinite(duration) and duration > 0):
+        raise ConditionError(f"duration = {duration}: expected a record length > 0 s")
+    if channel not in ("lateral", "torsion"):
+        raise ConditionError(f"channel = {channel!r}: expected 'lateral' or 'torsion'")
+    if not asd >= 0:
+        raise ConditionError(f"noise_asd = {asd}: expected >= 0 m/s/sqrt(Hz)")
+    up, down = _rates(rate)
+    th = _truth(g, truth)
+    params = bench_parameters(g, strut_outer_length, speed, load=load, p=p, truth=th)
+    q = params.values[0]
+    A = np.empty((6, 6))
+    jacobian_point(q, A)
+    max_re = float(np.max(np.linalg.eigvals(A).real))
+    stable = max_re < 0.0
+    V = float(q[IDX["V"]])
+    intensity = 0.5 * th.q * V                      # two-sided, S_w / 2
+    rng = np.random.default_rng(seed)
+    if stable:
+        x0 = psd_factor(stationary_covariance(A, intensity)) @ rng.standard_normal(6)
+        pre = PRE_ROLL_STABLE
+    else:
+        x0 = np.array(UNSTABLE_X0)
+        pre = PRE_ROLL_UNSTABLE
+    h = GENERATOR_STEP
+    n_steps = int(round((pre + duration + POST_ROLL) / h))
+    L = psd_factor(process_noise_covariance(A, NOISE_INPUT, intensity, h))
+    C = np.zeros((1, 6))
+    if channel == "lateral":
+        C[0, 3] = z
+    else:
+        C[0, 1] = TORSION_RADIUS
+    integ = ETD2Integrator(q, x0, h)
+    v = np.empty(n_steps + 1)
+    for start in range(0, n_steps, NOISE_CHUNK):
+        n = min(NOISE_CHUNK, n_steps - start)
+        xi = rng.standard_normal((n, 6)) @ L.T
+        out = integ.advance(n, C, noise=xi, bound=1e6)
+        if integ.stopped:
+            raise ConditionError(f"synth_record: the simulation diverged at t = {integ.k * h:.3f} s "
+                                 f"(L1 = {strut_outer_length} m, V = {speed} m/s)")
+        v[start:start + n] = out[:, 0]
+    v[n_steps] = float(C[0] @ integ.x)
+    y = scipy.signal.resample_poly(v, up, down)
+    i0 = int(round(pre * rate))
+    n_out = int(round(duration * rate))
+    if i0 + n_out > y.size:
+        raise ConditionError("synth_record: resampled record shorter than expected")  # pragma: no cover
+    samples = np.array(y[i0:i0 + n_out], dtype=np.float64)
+    sigma_n = asd * math.sqrt(rate / 2.0)
+    samples += sigma_n * rng.standard_normal(n_out)
+    meta: dict[str, Any] = {
+        "gear": g.name, "variant": "paper",
+        "strut_outer_length": float(strut_outer_length), "speed": V, "load": float(q[IDX["F_z"]]),
+        "p_L": float(q[IDX["p_L"]]), "p_R": float(q[IDX["p_R"]]), "z_m": z if channel == "lateral" else None,
+        "channel": channel, "fs": rate, "duration": float(duration), "n_samples": n_out,
+        "quantity": "velocity", "unit": "m/s", "seed": int(seed),
+        "truth": th.as_dict(), "noise_asd": asd, "noise_rms": sigma_n,
+        "linearly_stable": stable, "max_real_eigenvalue": max_re,
+        "start": "stationary" if stable else "deterministic", "pre_roll": pre, "post_roll": POST_ROLL,
+        "generator": {"module": __name__, "version": GENERATOR_VERSION, "integrator": "ETD2, h = 0.2 ms",
+                      "step": h, "noise_chunk": NOISE_CHUNK, "resample": f"resample_poly(up={up}, down={down})"},
+    }
+    return samples, meta

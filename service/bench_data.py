@@ -1,0 +1,223 @@
+"""The bundled synthetic bench dataset: writing it (UFF 58b, a CSV example, manifest.json).
+
+The records come from :func:`calibration.synth.synth_record` (BENCH.md section 7): the bench gear
+``bench-uav``, variant ``paper``, the paper's 3 x 4 grid H1-H3 (L1 = 0.17 / 0.14 / 0.11 m) x 5 / 10 / 15 /
+20 m/s, with the gear file's calibrated values as the known truth. They are SYNTHETIC, not measured.
+
+File formats (issue 4, item 6):
+
+- one UFF dataset 58b per run (binary, little-endian float64 ordinates, even abscissa; function type 1 =
+  time response; ordinate specific data type 11 = velocity, unit label ``m/s``; response node 1,
+  direction +2 = +Y, lateral). Known pyuff traps avoided: each file is written fresh with
+  ``write_sets(mode='add')`` to a new temporary path and then renamed into place (``mode='overwrite'``
+  breaks binary files), and only double precision is written (pyuff's single-precision 58b is broken).
+  The header's sampling interval has 6 significant digits, so the exact ``fs`` is in the manifest.
+- one run additionally as a CSV example: a header line ``time [s],velocity [m/s]``, then t = j / fs and
+  the sample (17 significant digits, lossless for float64). It is listed under ``examples`` in the
+  manifest, not under ``runs``, so that ingesting the directory gives the 12 runs once.
+- ``manifest.json``: the generator, the truth, and per run its condition, file, format, seed and sha256.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.gear import Gear, load_gear
+from calibration.synth import GENERATOR_VERSION, nominal_truth, synth_record
+
+#: Strut settings of the bench (paper section 4, Figure 11): name -> outer-cylinder length L1 [m].
+SETTINGS: dict[str, float] = {"H1": 0.17, "H2": 0.14, "H3": 0.11}
+#: Flywheel speeds of the bench [m/s].
+SPEEDS: tuple[float, ...] = (5.0, 10.0, 15.0, 20.0)
+#: Default base seed of the bundled dataset.
+DEFAULT_SEED = 20260414
+#: Default sampling rate [Hz] and record length [s] of the bundled dataset (kept small for the repo).
+DEFAULT_FS = 2000
+DEFAULT_DURATION = 60.0
+#: The run written additionally as a CSV example.
+CSV_EXAMPLE = "H1-V05"
+#: UFF response node and direction (+Y: the lateral vibrometer spot).
+UFF_NODE = 1
+UFF_DIRECTION = 2
+MANIFEST_NAME = "manifest.json"
+WARNING = ("SYNTHETIC data, not measured: simulated bench records of the invented bench gear 'bench-uav' "
+           "(BENCH.md) with a known truth, for testing ingestion and calibration. Do not use them as evidence "
+           "about a real landing gear.")
+
+
+def run_id(setting: str, speed: float) -> str:
+    """Run name, e.g. ``H1-V05`` for H1 at 5 m/s."""
+    return f"{setting}-V{int(round(speed)):02d}"
+
+
+def run_table() -> list[tuple[str, str, float, float]]:
+    """(id, setting, L1 [m], V [m/s]) of the 12 runs in manifest order."""
+    return [(run_id(s, v), s, length, v) for s, length in SETTINGS.items() for v in SPEEDS]
+
+
+def run_seeds(seed: int, n: int) -> list[int]:
+    """Per-run seeds: ``numpy.random.SeedSequence(seed).generate_state(n)`` (independent streams)."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)]
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_uff58b(path: str | Path, samples: np.ndarray, fs: float, *, id1: str = "NONE", id2: str = "NONE",
+                 node: int = UFF_NODE, direction: int = UFF_DIRECTION) -> None:
+    """Write one velocity record [m/s] as a binary UFF dataset 58 (double precision) to a NEW file.
+
+    The file is written to a temporary name beside ``path`` with pyuff's ``write_sets(mode='add')``
+    (never 'overwrite', which corrupts binary files) and then renamed over ``path``.
+
+    Parameters
+    ----------
+    path : str or Path
+        Destination.
+    samples : numpy.ndarray
+        (n,) float64 samples [m/s].
+    fs : float
+        Sampling rate [Hz] (the header keeps 1/fs to 6 significant digits).
+    id1, id2 : str
+        UFF ID lines 1-2 (at most 80 characters).
+    node, direction : int
+        Response node and direction (record 6).
+    """
+    import pyuff
+
+    dest = Path(path)
+    tmp = dest.with_name(f".{dest.name}.partial")
+    if tmp.exists():
+        tmp.unlink()
+    data = np.ascontiguousarray(samples, dtype=np.float64)
+    dset = {
+        "type": 58, "binary": 1, "func_type": 1, "id1": id1[:80], "id2": id2[:80], "id3": "NONE",
+        "id4": "NONE", "id5": "NONE", "rsp_ent_name": "VIBROMETER", "rsp_node": int(node), "rsp_dir": int(direction),
+        "ref_ent_name": "NONE", "ref_node": 0, "ref_dir": 0, "abscissa_spacing": 1,
+        "abscissa_spec_data_type": 17, "abscissa_axis_lab": "Time", "abscissa_axis_units_lab": "s",
+        "ordinate_spec_data_type": 11, "ordinate_axis_lab": "Velocity", "ordinate_axis_units_lab": "m/s",
+        "orddenom_spec_data_type": 0, "z_axis_spec_data_type": 0,
+        "data": data, "x": np.arange(data.size) / float(fs),
+    }
+    try:
+        pyuff.UFF(str(tmp)).write_sets([dset], mode="add")
+        os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_csv(path: str | Path, samples: np.ndarray, fs: float) -> None:
+    """Write a record as CSV: header ``time [s],velocity [m/s]``, then t = j/fs and v [m/s].
+
+    t is printed with 12 significant digits (exact for j / fs with fs = 2000 or 25000 Hz), v with 17
+    (lossless for float64).
+    """
+    dest = Path(path)
+    tmp = dest.with_name(f".{dest.name}.partial")
+    t = np.arange(samples.size) / float(fs)
+    try:
+        np.savetxt(tmp, np.column_stack([t, samples]), fmt=("%.12g", "%.17g"), delimiter=",",
+                   header="time [s],velocity [m/s]", comments="")
+        os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _write_json(path: Path, payload: Any) -> None:
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def write_bench_dataset(out_dir: str | Path, *, seed: int = DEFAULT_SEED, fs: int = DEFAULT_FS,
+                        duration: float = DEFAULT_DURATION, gear: Gear | str = "bench-uav",
+                        csv_example: bool = True,
+                        progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
+    """Generate the 12 synthetic bench runs into ``out_dir`` and write their manifest.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Directory (created if missing); existing files of the same names are replaced.
+    seed : int
+        Base seed; the run seeds are :func:`run_seeds`.
+    fs : int
+        Sampling rate [Hz] (integer).
+    duration : float
+        Record length [s].
+    gear : Gear or str
+        The bench gear; its calibrated values are the truth.
+    csv_example : bool
+        Also write :data:`CSV_EXAMPLE` as CSV (listed under ``examples`` in the manifest).
+    progress : callable, optional
+        ``progress(done, total, run_id)`` after each run.
+
+    Returns
+    -------
+    dict
+        The manifest (as written to ``manifest.json``).
+    """
+    g = load_gear(gear) if isinstance(gear, str) else gear
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    truth = nominal_truth(g)
+    table = run_table()
+    seeds = run_seeds(seed, len(table))
+    runs: list[dict[str, Any]] = []
+    examples: list[dict[str, Any]] = []
+    for i, ((rid, setting, length, speed), run_seed) in enumerate(zip(table, seeds, strict=True)):
+        samples, meta = synth_record(g, length, speed, fs=fs, duration=duration, seed=run_seed, truth=truth)
+        base = {
+            "id": rid, "setting": setting, "strut_outer_length": length, "speed": speed, "load": meta["load"],
+            "p_L": meta["p_L"], "p_R": meta["p_R"], "z_m": meta["z_m"], "fs": float(fs), "duration": float(duration),
+            "n_samples": int(samples.size), "quantity": "velocity", "unit": "m/s", "seed": run_seed,
+            "noise_rms": meta["noise_rms"], "start": meta["start"],
+        }
+        uff_name = f"{rid}.uff"
+        id2 = (f"SYNTHETIC {rid}: L1={length:g} m V={speed:g} m/s Fz={meta['load']:g} N z_m={meta['z_m']:g} m "
+               f"seed={run_seed}")
+        write_uff58b(out / uff_name, samples, fs, id1=f"shimmylab synthetic bench record {rid} (not measured)",
+                     id2=id2)
+        runs.append({**base, "file": uff_name, "format": "uff58b", "node": UFF_NODE, "direction": UFF_DIRECTION,
+                     "sha256": sha256_file(out / uff_name)})
+        if csv_example and rid == CSV_EXAMPLE:
+            csv_name = f"{rid}.csv"
+            write_csv(out / csv_name, samples, fs)
+            examples.append({**base, "file": csv_name, "format": "csv", "same_samples_as": uff_name,
+                             "sha256": sha256_file(out / csv_name)})
+        if progress is not None:
+            progress(i + 1, len(table), rid)
+    manifest: dict[str, Any] = {
+        "synthetic": True,
+        "warning": WARNING,
+        "generator": {"module": "calibration.synth", "version": GENERATOR_VERSION, "seed": int(seed),
+                      "run_seeds": "numpy.random.SeedSequence(seed).generate_state(12, dtype=uint32), in run order",
+                      "fs": float(fs), "duration": float(duration), "integrator": "ETD2, h = 0.2 ms",
+                      "spec": "BENCH.md section 7",
+                      "command": f"shimmylab bench synth --out {out.as_posix()} --seed {seed} --fs {fs} "
+                                 f"--duration {duration:g}"},
+        "gear": g.name,
+        "gear_sha256": g.sha256,
+        "variant": "paper",
+        "truth": truth.as_dict(),
+        "noise_asd": float(g.bench.get("noise_asd", 0.0)),
+        "runs": runs,
+        "examples": examples,
+    }
+    _write_json(out / MANIFEST_NAME, manifest)
+    return manifest

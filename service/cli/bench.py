@@ -1,0 +1,61 @@
+"""``shimmylab bench synth``: regenerate the synthetic bench dataset (issue 4, item 6; BENCH.md section 7)."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import typer
+
+from service.bench_data import DEFAULT_DURATION, DEFAULT_FS, DEFAULT_SEED, write_bench_dataset
+from service.cli.app import app, emit, fail
+
+bench_app = typer.Typer(name="bench", help="Flywheel-bench data: the synthetic dataset with a known truth.",
+                        no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("synth")
+def synth(
+    out: Path = typer.Option(..., "--out", help="Output directory (created; files of the same names replaced)."),
+    seed: int = typer.Option(DEFAULT_SEED, help="Base seed; run seeds derive from it (see manifest.json)."),
+    fs: int = typer.Option(DEFAULT_FS, "--fs", help="Sampling rate [Hz], an integer (25000 for full-size records)."),
+    duration: float = typer.Option(DEFAULT_DURATION, help="Record length [s] (180 for full-size records)."),
+    gear: str = typer.Option("bench-uav", help="Bench gear (its calibrated values are the truth)."),
+    csv_example: bool = typer.Option(True, "--csv-example/--no-csv-example",
+                                     help="Also write run H1-V05 as a CSV example."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar on stderr."),
+    json_out: bool = typer.Option(False, "--json", help="Machine-readable output (the manifest)."),
+) -> None:
+    """Write the 12 SYNTHETIC bench runs (H1-H3 x 5/10/15/20 m/s) as UFF 58b files with manifest.json."""
+    if fs <= 0:
+        fail(f"--fs {fs}: expected a positive integer sampling rate [Hz]")
+    if not (math.isfinite(duration) and duration >= 1.0):
+        fail(f"--duration {duration}: expected a record length >= 1 s (BENCH.md section 5.1 needs >= 30 s)")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=12, unit="run", file=sys.stderr, desc="bench synth", leave=True)
+
+    def step(done: int, total: int, run: str) -> None:
+        if bar is not None:
+            bar.set_postfix_str(run)
+            bar.update(1)
+
+    t0 = time.perf_counter()
+    try:
+        manifest = write_bench_dataset(out, seed=seed, fs=fs, duration=duration, gear=gear,
+                                       csv_example=csv_example, progress=step)
+    finally:
+        if bar is not None:
+            bar.close()
+    elapsed = time.perf_counter() - t0
+    size = sum(p.stat().st_size for p in Path(out).iterdir() if p.is_file())
+    files = [r["file"] for r in manifest["runs"]] + [e["file"] for e in manifest["examples"]]
+    emit(manifest, json_out,
+         f"wrote {len(manifest['runs'])} SYNTHETIC runs ({duration:g} s at {fs} Hz, seed {seed}) to {out} in "
+         f"{elapsed:.1f} s: {', '.join(files)} + manifest.json ({size / 1e6:.1f} MB)\n"
+         f"truth: " + ", ".join(f"{k} = {v:g}" for k, v in manifest["truth"].items()))
