@@ -1,0 +1,118 @@
+"""Alembic migrations, configured in code (no ``alembic.ini`` needed).
+
+    >>> from service.migrate import upgrade, current, head
+    >>> upgrade("sqlite:///./var/shimmylab.db")      # doctest: +SKIP
+    >>> current("sqlite:///./var/shimmylab.db") == head()   # doctest: +SKIP
+
+The scripts live in the project's ``migrations/`` directory (``env.py``, ``versions/``). The same
+functions serve the CLI (``shimmylab db upgrade``), the service at start-up and the tests, on SQLite and
+PostgreSQL alike; ``migrations/env.py`` uses batch mode (``render_as_batch``) so that SQLite can alter
+tables too.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from alembic import command
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import Engine, inspect
+
+from service.db import make_engine
+from service.settings import get_settings
+
+#: The Alembic script directory: ``migrations/`` at the project root.
+MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
+
+
+def alembic_config(url: str | None = None, *, engine: Engine | None = None) -> Config:
+    """An Alembic :class:`~alembic.config.Config` for ``url`` (default: the settings' database URL).
+
+    When ``engine`` is given, ``migrations/env.py`` runs on a connection of that engine (so the SQLite
+    pragmas and an existing pool are reused).
+    """
+    if not (MIGRATIONS_DIR / "env.py").is_file():
+        raise FileNotFoundError(f"Alembic scripts not found in {MIGRATIONS_DIR}")
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    # '%' must be doubled for configparser interpolation.
+    db_url = url if url is not None else (engine.url.render_as_string(hide_password=False) if engine
+                                          else get_settings().database_url)
+    cfg.set_main_option("sqlalchemy.url", str(db_url).replace("%", "%%"))
+    cfg.attributes["engine"] = engine
+    return cfg
+
+
+def _engine_for(url: str | None, engine: Engine | None) -> tuple[Engine, bool]:
+    if engine is not None:
+        return engine, False
+    return make_engine(url), True
+
+
+def upgrade(url: str | None = None, revision: str = "head", *, engine: Engine | None = None) -> None:
+    """Apply migrations up to ``revision`` (default the newest)."""
+    eng, owned = _engine_for(url, engine)
+    try:
+        command.upgrade(alembic_config(engine=eng), revision)
+    finally:
+        if owned:
+            eng.dispose()
+
+
+def downgrade(url: str | None = None, revision: str = "-1", *, engine: Engine | None = None) -> None:
+    """Revert migrations down to ``revision`` (``base`` removes every table of the schema)."""
+    eng, owned = _engine_for(url, engine)
+    try:
+        command.downgrade(alembic_config(engine=eng), revision)
+    finally:
+        if owned:
+            eng.dispose()
+
+
+def current(url: str | None = None, *, engine: Engine | None = None) -> str | None:
+    """The database's current revision, or None for a database without migrations applied."""
+    eng, owned = _engine_for(url, engine)
+    try:
+        with eng.connect() as conn:
+            return MigrationContext.configure(conn).get_current_revision()
+    finally:
+        if owned:
+            eng.dispose()
+
+
+def head() -> str:
+    """The newest revision of the migration scripts."""
+    heads = ScriptDirectory.from_config(alembic_config("sqlite://")).get_heads()
+    if len(heads) != 1:
+        raise RuntimeError(f"migrations have {len(heads)} heads ({', '.join(heads)}); expected one")
+    return heads[0]
+
+
+def is_empty(engine: Engine) -> bool:
+    """True when the database holds no tables (a fresh database, or one downgraded to base)."""
+    with engine.connect() as conn:
+        return not (set(inspect(conn).get_table_names()) - {"alembic_version"})
+
+
+def ensure_schema(engine: Engine, *, initialise_empty: bool = True) -> str:
+    """Check that the database is at the newest revision; apply the migrations to a fresh, empty one.
+
+    Returns the action taken: ``"current"`` or ``"initialised"``.
+
+    Raises
+    ------
+    RuntimeError
+        When the database is behind (or unknown to the migrations): it asks for ``shimmylab db upgrade``,
+        which is never run implicitly on a database that already holds data.
+    """
+    rev = current(engine=engine)
+    target = head()
+    if rev == target:
+        return "current"
+    if rev is None and initialise_empty and is_empty(engine):
+        upgrade(engine=engine)
+        return "initialised"
+    raise RuntimeError(f"database {engine.url.render_as_string(hide_password=True)} is at revision "
+                       f"{rev or 'none'}, the code needs {target}: run `shimmylab db upgrade`")

@@ -1,0 +1,259 @@
+"""Database tables (SQLAlchemy 2 typed ORM): gears, runs, raw samples, features.
+
+The schema is created and changed only by the Alembic migrations in ``migrations/`` (``shimmylab db
+upgrade``); the application never calls ``create_all``. Rows that results depend on are never edited in
+place: a run, its samples and its features are written once, in one transaction, and later work
+(calibrations, issue 5) refers to them by id.
+
+Units are SI unless a column says otherwise; the raw samples are kept exactly as the file gave them,
+in the file's unit (``runs.unit``), with ``runs.si_scale`` converting them to SI.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    CheckConstraint,
+    DateTime,
+    Double,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.dialects.postgresql import JSONB
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+#: Constraint names are explicit so that later migrations (batch mode on SQLite) can address them.
+NAMING_CONVENTION = {
+    "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+#: JSON on SQLite, JSONB on PostgreSQL.
+JSONType = JSON().with_variant(JSONB(), "postgresql")
+
+
+def utcnow() -> datetime:
+    """Current time, timezone-aware UTC."""
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    """Declarative base with the project's constraint naming convention."""
+
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+class Gear(Base):
+    """A gear parameter file, stored verbatim; its identity is the sha256 of the content.
+
+    Editing a gear file and ingesting again stores a second row with the same name and a new hash, so a
+    run always points at the exact file it was measured against.
+    """
+
+    __tablename__ = "gears"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    #: Gear name (``[gear] name`` or file stem, e.g. ``bench-uav``); not unique across versions.
+    name: Mapped[str] = mapped_column(String(200), index=True)
+    #: The TOML file's exact text.
+    content: Mapped[str] = mapped_column(Text)
+    #: sha256 of the UTF-8 content [hex]; unique.
+    sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    runs: Mapped[list[Run]] = relationship(back_populates="gear")
+
+
+class Run(Base):
+    """One bench record and its test condition.
+
+    Identity: ``(source_sha256, metadata_sha256)`` is unique -- the same bytes with the same metadata are
+    the same run, and the database refuses a second insert even from concurrent uploads. The metadata
+    hash covers the fields that change what the record means (:data:`service.ingest.pipeline.IDENTITY_FIELDS`:
+    gear hash, strut length, speed, load, pressures, z_m, selected record, sampling rate, quantity, unit);
+    descriptive fields (start time, operator, notes, label, file name) do not make a new run.
+    """
+
+    __tablename__ = "runs"
+    __table_args__ = (
+        UniqueConstraint("source_sha256", "metadata_sha256", name="uq_runs_source_metadata"),
+        CheckConstraint("strut_outer_length > 0", name="strut_outer_length_positive"),
+        CheckConstraint("speed > 0", name="speed_positive"),
+        CheckConstraint("sampling_rate > 0", name="sampling_rate_positive"),
+        CheckConstraint("z_m > 0", name="z_m_positive"),
+        CheckConstraint("load > 0", name="load_positive"),
+        CheckConstraint("p_l > 0 AND p_r > 0", name="pressures_positive"),
+        CheckConstraint("si_scale > 0", name="si_scale_positive"),
+        CheckConstraint("quantity IN ('velocity', 'displacement', 'acceleration')", name="quantity_known"),
+        Index("ix_runs_condition", "gear_id", "strut_outer_length", "speed"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    gear_id: Mapped[int] = mapped_column(ForeignKey("gears.id", ondelete="RESTRICT"))
+    #: Optional short label, e.g. the bundled dataset's ``H1-V05``.
+    label: Mapped[str | None] = mapped_column(String(200))
+    #: Strut outer-cylinder free length L1 [m].
+    strut_outer_length: Mapped[float] = mapped_column(Double)
+    #: Flywheel surface speed V [m/s].
+    speed: Mapped[float] = mapped_column(Double)
+    #: Total vertical load on both wheels F_z [N].
+    load: Mapped[float] = mapped_column(Double)
+    #: Left / right tyre pressure over rated pressure [-].
+    p_L: Mapped[float] = mapped_column("p_l", Double)
+    p_R: Mapped[float] = mapped_column("p_r", Double)
+    #: Vibrometer spot distance below the clamp z_m [m].
+    z_m: Mapped[float] = mapped_column(Double)
+    #: ``velocity``, ``displacement`` or ``acceleration``.
+    quantity: Mapped[str] = mapped_column(String(20))
+    #: The unit label as the file (or the user) gave it, e.g. ``mm/s``, ``µm``, ``g``.
+    unit: Mapped[str] = mapped_column(String(40))
+    #: Factor from the stored samples to SI (m/s, m or m/s^2) [SI unit / file unit].
+    si_scale: Mapped[float] = mapped_column(Double)
+    #: Sampling rate fs [Hz] (the given value when it is more precise than the file header's).
+    sampling_rate: Mapped[float] = mapped_column(Double)
+    #: Number of samples [-] and record length n / fs [s].
+    n_samples: Mapped[int] = mapped_column(Integer)
+    duration: Mapped[float] = mapped_column(Double)
+    #: Start of the record, timezone-aware (naive inputs are taken as UTC), if known.
+    start_time: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    operator: Mapped[str | None] = mapped_column(String(200))
+    notes: Mapped[str | None] = mapped_column(Text)
+    #: File name as uploaded (no directories) and its format: ``uff58``, ``uff58b``, ``csv``, ``txt``.
+    source_filename: Mapped[str] = mapped_column(String(500))
+    source_format: Mapped[str] = mapped_column(String(20))
+    #: sha256 of the file's bytes [hex] and its size [bytes].
+    source_sha256: Mapped[str] = mapped_column(String(64), index=True)
+    source_size: Mapped[int] = mapped_column(BigInteger)
+    #: 1-based number of the selected record among the file's records (1 for CSV).
+    record_number: Mapped[int] = mapped_column(Integer)
+    #: UFF response node and direction of the selected record (None for CSV).
+    record_node: Mapped[int | None] = mapped_column(Integer)
+    record_direction: Mapped[int | None] = mapped_column(Integer)
+    #: sha256 of the canonical JSON of the identity fields [hex] (see the class docstring).
+    metadata_sha256: Mapped[str] = mapped_column(String(64))
+    #: Everything resolved at ingestion: identity fields, which values were defaults, header details.
+    metadata_json: Mapped[dict[str, Any]] = mapped_column("metadata", JSONType)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    gear: Mapped[Gear] = relationship(back_populates="runs")
+    samples: Mapped[RawSamples] = relationship(back_populates="run", cascade="all, delete-orphan",
+                                               passive_deletes=True)
+    features: Mapped[list[Features]] = relationship(back_populates="run", cascade="all, delete-orphan",
+                                                    passive_deletes=True, order_by="Features.id")
+
+
+class RawSamples(Base):
+    """The record's samples, lossless: one row per run, one binary column.
+
+    ``data`` holds the ``n_samples`` values exactly as the file gave them, as a contiguous array of
+    ``dtype`` (a numpy dtype string with its byte order: ``<f8`` little-endian float64, ``<f4`` for a
+    single-precision 58b file); ``byte_order`` repeats it in words. Decode with :meth:`array`.
+
+    Why one ``bytea``/``BLOB`` and not one row per sample: issue 4 measured a 180 s x 25 kHz float32
+    record (4.5 M samples) inserting in ~0.1 s as one bytea against 1.4-5 s as 4.5 M rows; here
+    ``benchmarks/bench_ingest.py`` inserts the same record as float64 (36 MB) in one row in 0.17-0.19 s on
+    SQLite and ~0.5 s on PostgreSQL. Every consumer (features, the samples download, re-analysis) reads the
+    whole record and none queries single samples, so rows would buy nothing but 10-50x the insert time and
+    several times the storage (a row header, a run id and an index entry per 4- or 8-byte sample). The
+    bytes are exactly the samples as read (no compression: float noise barely compresses, and a bytea is
+    what the samples download streams back).
+    """
+
+    __tablename__ = "raw_samples"
+    __table_args__ = (CheckConstraint("n_samples > 0", name="n_samples_positive"),)
+
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    #: numpy dtype string with explicit byte order, e.g. ``<f8``.
+    dtype: Mapped[str] = mapped_column(String(10))
+    #: ``little`` or ``big``.
+    byte_order: Mapped[str] = mapped_column(String(10))
+    #: Number of samples [-].
+    n_samples: Mapped[int] = mapped_column(Integer)
+    #: sha256 of ``data`` [hex], to check integrity on read.
+    sha256: Mapped[str] = mapped_column(String(64))
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+
+    run: Mapped[Run] = relationship(back_populates="samples")
+
+    def array(self) -> np.ndarray:
+        """The samples as a numpy array of :attr:`dtype` [the run's unit]."""
+        out = np.frombuffer(self.data, dtype=np.dtype(self.dtype))
+        if out.size != self.n_samples:
+            raise ValueError(f"raw samples of run {self.run_id}: {out.size} values stored, {self.n_samples} expected")
+        return out
+
+
+class Features(Base):
+    """Spectral features of a run (BENCH.md section 5), computed on velocity by ``calibration.spectrum``.
+
+    One row per (run, algorithm version, parameters): a new feature algorithm adds rows, it never edits
+    old ones. ``zeta`` and ``zeta_std`` are NULL when the peak is unresolved (a tone; BENCH.md 5.2 step 3);
+    every uncertainty is NULL for an ``edge`` record (no valid peak: it must not enter a calibration). The
+    reduced PSD for plotting (the analysis bins 0.1-60 Hz) is stored as two little-endian float64 arrays.
+    """
+
+    __tablename__ = "features"
+    __table_args__ = (
+        UniqueConstraint("run_id", "algorithm_version", "params_sha256", name="uq_features_run_algorithm"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    #: ``calibration.spectrum.ALGORITHM_VERSION`` and ``ANALYSIS_PARAMS`` used.
+    algorithm_version: Mapped[str] = mapped_column(String(50))
+    params: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    params_sha256: Mapped[str] = mapped_column(String(64))
+    #: Dominant frequency f_d and its standard uncertainty [Hz] (NULL uncertainty: none, e.g. ``edge``).
+    frequency_hz: Mapped[float] = mapped_column(Double)
+    frequency_std: Mapped[float | None] = mapped_column(Double)
+    #: Band-RMS velocity amplitude A_d and its standard uncertainty [m/s] (NULL uncertainty as above).
+    amplitude: Mapped[float] = mapped_column(Double)
+    amplitude_std: Mapped[float | None] = mapped_column(Double)
+    #: Peak damping feature zeta_d and its standard uncertainty [-]; NULL when unresolved.
+    zeta: Mapped[float | None] = mapped_column(Double)
+    zeta_std: Mapped[float | None] = mapped_column(Double)
+    resolved: Mapped[bool] = mapped_column(Boolean)
+    #: Quality flags, e.g. ``["clipping", "non_stationary"]``.
+    flags: Mapped[list[str]] = mapped_column(JSONType)
+    #: Number of Welch segments averaged [-].
+    n_segments: Mapped[int] = mapped_column(Integer)
+    #: Reduced PSD: frequencies [Hz] and velocity PSD [(m/s)^2/Hz], ``<f8`` arrays of ``psd_n`` values.
+    psd_n: Mapped[int] = mapped_column(Integer)
+    psd_freq: Mapped[bytes] = mapped_column(LargeBinary)
+    psd: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    run: Mapped[Run] = relationship(back_populates="features")
+
+    def psd_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(frequencies [Hz], PSD [(m/s)^2/Hz]) as float64 arrays."""
+        return np.frombuffer(self.psd_freq, dtype="<f8"), np.frombuffer(self.psd, dtype="<f8")
+
+    def summary(self) -> dict[str, Any]:
+        """The scalar features as a JSON-serialisable dict (NaN for an unresolved zeta becomes None)."""
+        def num(x: float | None) -> float | None:
+            return None if x is None or not math.isfinite(x) else float(x)
+
+        return {
+            "algorithm_version": self.algorithm_version,
+            "frequency_hz": num(self.frequency_hz), "frequency_std": num(self.frequency_std),
+            "amplitude": num(self.amplitude), "amplitude_std": num(self.amplitude_std),
+            "zeta": num(self.zeta), "zeta_std": num(self.zeta_std),
+            "resolved": bool(self.resolved), "flags": list(self.flags or []), "n_segments": int(self.n_segments),
+        }
