@@ -33,9 +33,11 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
+from calibration import bench
+from calibration.bench import BenchRuns
 from calibration.errors import ConditionError
 from calibration.gear import Gear, load_gear
-from calibration.model import IDX, ModelParameters, jacobian_point, model_parameters
+from calibration.model import IDX, ModelParameters, jacobian_point
 from calibration.simulate import ETD2Integrator, process_noise_covariance, psd_factor
 
 #: Generator version, written to every record's metadata and to the bundled manifest.
@@ -94,9 +96,8 @@ def nominal_truth(gear: Gear) -> Truth:
     """
     if "q" not in gear.bench:
         raise ConditionError(f"gear {gear.name!r} has no [bench] q; give the truth explicitly")
-    p = gear.params
-    return Truth(float(gear.switch_values("paper")["k_lambda"]), float(f"{p['C_theta'] + p['C_sh']:.12g}"),
-                 float(p["C_phi"]), float(gear.bench["q"]))
+    c = bench.nominal_coefficients(gear, "paper")
+    return Truth(c["k_lambda"], c["c_theta"], c["C_phi"], c["q"])
 
 
 def _truth(gear: Gear, truth: Truth | dict | None) -> Truth:
@@ -138,8 +139,10 @@ def bench_parameters(gear: Gear, strut_outer_length: float, speed: float, *, loa
     """
     th = _truth(gear, truth)
     p_l, p_r = (float(p), float(p)) if np.isscalar(p) else (float(p[0]), float(p[1]))
-    return model_parameters(gear, speed=speed, load=load, strut_outer_length=strut_outer_length, variant="paper",
-                            k_lambda=th.k_lambda, C_theta=th.c_theta, C_sh=0.0, C_phi=th.C_phi, p_L=p_l, p_R=p_r)
+    runs = BenchRuns.from_records(gear, [{"strut_outer_length": strut_outer_length, "speed": speed, "load": load,
+                                          "p_L": p_l, "p_R": p_r, "z_m": 1.0}])
+    one = bench.bench_parameters(gear, runs, th.as_dict(), "paper")
+    return ModelParameters(one.values, (), one.variant, one.gear)
 
 
 def stationary_covariance(A: np.ndarray, intensity: float, noise_input: np.ndarray = NOISE_INPUT) -> np.ndarray:

@@ -1,0 +1,430 @@
+"""Calibration of chosen model coefficients to measured bench features (lmfit; BENCH.md sections 5.3 and 9).
+
+Residuals (BENCH.md section 5.3), per run:
+
+    (f_meas - f_pred) / u_f,   (ln A_meas - ln A_pred) / (u_A / A_meas),   (zeta_meas - zeta_pred) / u_zeta
+
+the last one only where both peaks are resolved (and ``use_zeta``). Positive coefficients are fitted in
+log form, so a standard error of a log-parameter is a relative error. The default varied set is
+``k_lambda, c_theta, q``: C_phi is not identifiable from the 2-50 Hz features (BENCH.md section 9.2).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import lmfit
+import numpy as np
+from scipy import stats
+
+from calibration.bench import BenchRuns, PredictedFeatures, nominal_coefficients, predict_features
+from calibration.errors import ShimmyError
+from calibration.gear import SCHEMA, SWITCHES, Gear
+
+DEFAULT_VARY = ("k_lambda", "c_theta", "q")
+#: Default bounds as factors of the start value (log-parameters).
+DEFAULT_BOUND_FACTOR = 20.0
+FEATURES = ("frequency", "amplitude", "zeta")
+
+
+class CalibrationError(ShimmyError):
+    """A calibration that cannot be set up (unknown parameter, no usable runs, bad bounds)."""
+
+
+@dataclass(frozen=True)
+class MeasuredFeatures:
+    """Measured features of N runs with their standard uncertainties (BENCH.md section 5.3), arrays (N,).
+
+    ``zeta``/``zeta_std`` are NaN where the measured peak is unresolved.
+    """
+
+    frequency_hz: np.ndarray
+    frequency_std: np.ndarray
+    amplitude: np.ndarray
+    amplitude_std: np.ndarray
+    zeta: np.ndarray
+    zeta_std: np.ndarray
+    resolved: np.ndarray
+
+    @classmethod
+    def from_features(cls, items: Sequence[Any]) -> MeasuredFeatures:
+        """From :class:`calibration.spectrum.Features` objects (or dicts with the same keys)."""
+        def col(name: str) -> np.ndarray:
+            out = []
+            for it in items:
+                v = it[name] if isinstance(it, Mapping) else getattr(it, name)
+                out.append(np.nan if v is None else float(v))
+            return np.asarray(out)
+
+        resolved = np.asarray([bool(it["resolved"] if isinstance(it, Mapping) else it.resolved) for it in items])
+        return cls(col("frequency_hz"), col("frequency_std"), col("amplitude"), col("amplitude_std"),
+                   col("zeta"), col("zeta_std"), resolved)
+
+
+def start_values(gear: Gear, variant: str | None = None) -> dict[str, float]:
+    """Nominal coefficients of a gear: k_lambda, c_theta = C_theta + c_sh C_sh, C_phi, q and every gear key."""
+    out: dict[str, float] = dict(gear.params)
+    out.update(nominal_coefficients(gear, variant))
+    return out
+
+
+def _is_positive(name: str) -> bool:
+    if name in ("k_lambda", "c_theta", "q"):
+        return True
+    spec = SCHEMA.get(name)
+    return spec is not None and spec.lo >= 0.0
+
+
+@dataclass
+class _Problem:
+    gear: Gear
+    runs: BenchRuns
+    measured: MeasuredFeatures
+    names: tuple[str, ...]
+    fixed: dict[str, float]
+    variant: str
+    use_zeta: bool
+    progress: Callable[[int, float], None] | None = None
+    nfev: int = 0
+    last: PredictedFeatures | None = None
+
+    def theta(self, x: Sequence[float]) -> dict[str, float]:
+        th = dict(self.fixed)
+        for name, v in zip(self.names, x, strict=True):
+            th[name] = math.exp(v) if _is_positive(name) else float(v)
+        return th
+
+    def residual_blocks(self, pred: PredictedFeatures) -> np.ndarray:
+        m = self.measured
+        rf = (m.frequency_hz - pred.frequency_hz) / m.frequency_std
+        ra = (np.log(m.amplitude) - np.log(pred.amplitude)) / (m.amplitude_std / m.amplitude)
+        rz = np.full_like(rf, np.nan)
+        if self.use_zeta:
+            ok = m.resolved & pred.resolved
+            rz[ok] = (m.zeta[ok] - pred.zeta[ok]) / m.zeta_std[ok]
+        return np.stack([rf, ra, rz], axis=1)
+
+    def mask(self) -> np.ndarray:
+        m = self.measured
+        z = self.use_zeta & m.resolved & np.isfinite(m.zeta_std)
+        return np.stack([np.ones_like(z), np.ones_like(z), z], axis=1)
+
+    def residual(self, x: Sequence[float]) -> np.ndarray:
+        pred = predict_features(self.gear, self.runs, self.theta(x), self.variant)
+        self.nfev += 1
+        self.last = pred
+        r = self.residual_blocks(pred)
+        keep = self.mask()
+        # a run whose prediction loses its resolved peak keeps a residual slot: penalise softly
+        r = np.where(keep & ~np.isfinite(r), 10.0, r)
+        out = r[keep]
+        if self.progress is not None:
+            self.progress(self.nfev, float(np.sum(out**2)))
+        return out
+
+
+@dataclass(frozen=True)
+class ParameterEstimate:
+    """A fitted coefficient: value, standard error (linearised; for log-parameters value x SE(ln)).
+
+    ``start``, ``lower`` and ``upper`` are the start value and bounds [SI units]; ``log`` says whether it
+    was fitted as ln(value).
+    """
+
+    value: float
+    stderr: float | None
+    start: float
+    lower: float
+    upper: float
+    log: bool
+
+    def to_dict(self) -> dict:
+        """JSON-friendly dict."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """Everything a calibration produced (serialises with :meth:`to_dict`)."""
+
+    parameters: dict[str, ParameterEstimate]
+    correlation: dict[str, dict[str, float]]
+    chisqr: float
+    redchi: float
+    aic: float
+    bic: float
+    ndata: int
+    nvarys: int
+    nfev: int
+    success: bool
+    message: str
+    residuals: list[dict]
+    warnings: list[str]
+    identifiability: dict
+    method: str
+    variant: str
+    fixed: dict[str, float]
+    wall_time: float
+    posterior: dict | None = None
+    run_ids: list = field(default_factory=list)
+    covariance: list | None = None
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable form (NaN -> None)."""
+        d = asdict(self)
+        return _clean(d)
+
+    def log_covariance(self) -> np.ndarray | None:
+        """Covariance of the fitted internal parameters (ln theta for positive ones), order of :attr:`parameters`."""
+        return None if self.covariance is None else np.asarray(self.covariance, dtype=float)
+
+    def values(self) -> dict[str, float]:
+        """Fitted values by name, plus the fixed ones."""
+        out = dict(self.fixed)
+        out.update({k: v.value for k, v in self.parameters.items()})
+        return out
+
+
+def _clean(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: Sequence[str] = DEFAULT_VARY,
+              start: Mapping[str, float] | None = None, bounds: Mapping[str, tuple[float, float]] | None = None,
+              variant: str = "paper", method: str = "least_squares", use_zeta: bool = True,
+              global_start: bool = False, posterior: bool = False, posterior_steps: int = 300,
+              posterior_walkers: int | None = None, seed: int = 0,
+              progress: Callable[[int, float], None] | None = None) -> CalibrationResult:
+    """Fit coefficients ``vary`` of the bench forward model to measured features.
+
+    Parameters
+    ----------
+    gear : Gear
+        Bench gear (its values are the starts and the fixed values).
+    runs : BenchRuns
+        Conditions of the N runs.
+    measured : MeasuredFeatures
+        Their measured features and standard uncertainties.
+    vary : sequence of str
+        Names to fit: ``k_lambda``, ``c_theta`` (C_theta + C_sh), ``C_phi``, ``q`` or any gear-file key.
+    start, bounds : mapping, optional
+        Start values and (lower, upper) bounds [SI units]; defaults: the gear's values and start / 20 ..
+        start x 20 for positive parameters.
+    variant : str
+        Model variant.
+    method : str
+        ``least_squares`` (scipy trust-region reflective) or ``leastsq`` (Levenberg-Marquardt).
+    use_zeta : bool
+        Include the zeta residuals of resolved peaks (BENCH.md section 5.3 recommends it).
+    global_start : bool
+        Run ``differential_evolution`` inside the bounds first, then polish locally.
+    posterior : bool
+        Sample the posterior with lmfit's ``emcee`` after the fit (progress bar on stderr).
+    posterior_steps, posterior_walkers : int
+        emcee chain length and walkers (default 8 per parameter).
+    seed : int
+        Seed of the global start and the sampler (same inputs -> same result).
+    progress : callable, optional
+        Called as ``progress(n_evaluations, chi_square)`` after every forward-model evaluation.
+    """
+    t0 = time.perf_counter()
+    vary = tuple(dict.fromkeys(vary))
+    if not vary:
+        raise CalibrationError("nothing to vary: name at least one parameter")
+    allowed = set(SCHEMA) | set(SWITCHES) | {"c_theta", "q"}
+    for name in vary:
+        if name not in allowed or name in ("speed", "load", "L1"):
+            raise CalibrationError(f"cannot vary {name!r}: expected k_lambda, c_theta, C_phi, q or a gear-file key")
+    if "c_theta" in vary and ("C_theta" in vary or "C_sh" in vary):
+        raise CalibrationError("vary c_theta (= C_theta + C_sh) or C_theta/C_sh, not both")
+    nominal = start_values(gear, variant)
+    if "q" not in nominal:
+        raise CalibrationError(f"gear {gear.name!r} has no [bench] q: a bench calibration needs the disturbance level")
+    starts = {k: float((start or {}).get(k, nominal[k])) for k in vary}
+    fixed = {k: nominal[k] for k in ("k_lambda", "c_theta", "C_phi", "q") if k not in vary}
+    if "C_theta" in vary or "C_sh" in vary:
+        fixed.pop("c_theta", None)
+    ok = np.isfinite(measured.frequency_hz) & np.isfinite(measured.amplitude) & (measured.amplitude > 0) \
+        & np.isfinite(measured.frequency_std) & np.isfinite(measured.amplitude_std)
+    if not np.all(ok):
+        raise CalibrationError("every run needs finite f_d, A_d and their uncertainties (drop 'edge' runs first)")
+
+    params = lmfit.Parameters()
+    for name in vary:
+        s = starts[name]
+        lo, hi = (bounds or {}).get(name, (s / DEFAULT_BOUND_FACTOR, s * DEFAULT_BOUND_FACTOR) if _is_positive(name)
+                                    else (-np.inf, np.inf))
+        if not lo < s < hi:
+            raise CalibrationError(f"start of {name} = {s:g} lies outside its bounds ({lo:g}, {hi:g})")
+        if _is_positive(name):
+            if lo <= 0:
+                raise CalibrationError(f"{name} is fitted in log form: its lower bound must be > 0")
+            params.add(_pname(name), value=math.log(s), min=math.log(lo), max=math.log(hi))
+        else:
+            params.add(_pname(name), value=s, min=lo, max=hi)
+    problem = _Problem(gear, runs, measured, vary, fixed, variant, use_zeta, progress)
+
+    def fcn(p: lmfit.Parameters) -> np.ndarray:
+        return problem.residual([p[_pname(n)].value for n in vary])
+
+    used = method
+    if global_start:
+        for name in vary:
+            if not np.all(np.isfinite([params[_pname(name)].min, params[_pname(name)].max])):
+                raise CalibrationError(f"--global needs finite bounds for {name}")
+        de = lmfit.minimize(fcn, params, method="differential_evolution", seed=seed, maxiter=30, popsize=8,
+                            polish=False, tol=1e-3)
+        params = de.params
+        used = f"differential_evolution + {method}"
+    kws = ({"diff_step": 1e-3, "xtol": 1e-7, "ftol": 1e-7} if method == "least_squares"
+           else {"epsfcn": 1e-6, "xtol": 1e-7, "ftol": 1e-7})
+    if method not in ("least_squares", "leastsq"):
+        raise CalibrationError(f"unknown method {method!r}: expected least_squares or leastsq")
+    out = lmfit.minimize(fcn, params, method=method, **kws)
+    best = [out.params[_pname(n)].value for n in vary]
+    final = predict_features(gear, runs, problem.theta(best), variant)
+
+    estimates: dict[str, ParameterEstimate] = {}
+    for name in vary:
+        par = out.params[_pname(name)]
+        log = _is_positive(name)
+        value = math.exp(par.value) if log else par.value
+        se = None if par.stderr is None or not np.isfinite(par.stderr) else float(par.stderr) * (value if log else 1)
+        lo, hi = (math.exp(par.min), math.exp(par.max)) if log else (par.min, par.max)
+        estimates[name] = ParameterEstimate(float(value), se, starts[name], float(lo), float(hi), log)
+    correlation: dict[str, dict[str, float]] = {}
+    for name in vary:
+        par = out.params[_pname(name)]
+        correlation[name] = {other: (1.0 if other == name else float(par.correl.get(_pname(other), np.nan)))
+                             for other in vary} if par.correl else {}
+
+    blocks = problem.residual_blocks(final)
+    mask = problem.mask()
+    residuals = []
+    for k in range(runs.size):
+        row = {"run": runs.ids[k] if k < len(runs.ids) else k,
+               "strut_outer_length": float(runs.strut_outer_length[k]), "speed": float(runs.speed[k]),
+               "stable": bool(final.stable[k])}
+        for j, feat in enumerate(FEATURES):
+            row[feat] = float(blocks[k, j]) if mask[k, j] else None
+        row["predicted"] = {"frequency_hz": float(final.frequency_hz[k]), "amplitude": float(final.amplitude[k]),
+                            "zeta": float(final.zeta[k])}
+        residuals.append(row)
+
+    ident = identifiability(problem, best)
+    warnings = _warnings(out, estimates, correlation, ident)
+    post = None
+    if posterior:
+        post = _posterior(fcn, out.params, vary, posterior_steps, posterior_walkers, seed)
+    return CalibrationResult(
+        parameters=estimates, correlation=correlation, chisqr=float(out.chisqr), redchi=float(out.redchi),
+        aic=float(out.aic), bic=float(out.bic), ndata=int(out.ndata), nvarys=int(out.nvarys), nfev=problem.nfev,
+        success=bool(out.success), message=str(out.message), residuals=residuals, warnings=warnings,
+        identifiability=ident, method=used, variant=variant, fixed=fixed, wall_time=time.perf_counter() - t0,
+        posterior=post, run_ids=list(runs.ids),
+        covariance=None if out.covar is None else np.asarray(out.covar, dtype=float).tolist())
+
+
+def _pname(name: str) -> str:
+    return ("log_" if _is_positive(name) else "") + name
+
+
+def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-3) -> dict:
+    """SVD of the weighted sensitivity matrix J = d residual / d(ln theta) at ``x`` (BENCH.md section 9.2).
+
+    Returns singular values, right singular vectors (columns = varied parameters), the linearised
+    standard error of each direction (1/s), and a sentence per direction: which combination of the
+    parameters the data determine, and how well.
+    """
+    x = np.asarray(x, dtype=float)
+    r0 = problem.residual(x)
+    cols = []
+    for j in range(x.size):
+        xp = x.copy()
+        xp[j] += rel_step
+        cols.append((problem.residual(xp) - r0) / rel_step)
+    J = np.stack(cols, axis=1)
+    _, s, vt = np.linalg.svd(J, full_matrices=False)
+    names = list(problem.names)
+    words = []
+    for i, si in enumerate(s):
+        v = vt[i] * np.sign(vt[i][np.argmax(np.abs(vt[i]))])
+        terms = [f"{n}^{c:+.2f}" if _is_positive(n) else f"{c:+.2f} {n}" for n, c in zip(names, v, strict=True)
+                 if abs(c) >= 0.05]
+        se = 1.0 / si if si > 0 else math.inf
+        combo = " * ".join(terms) if terms else "(none)"
+        if se < 0.1:
+            verdict = f"well determined (about {100 * se:.2g} % in this direction)"
+        elif se < 1.0:
+            verdict = f"weakly determined (about {100 * se:.0f} % in this direction)"
+        else:
+            verdict = "NOT determined by these features"
+        words.append(f"{combo}: {verdict}")
+    return {"parameters": names, "singular_values": s.tolist(), "vectors": vt.tolist(),
+            "direction_stderr": [1.0 / v if v > 0 else None for v in s], "summary": words}
+
+
+def _warnings(out: lmfit.minimizer.MinimizerResult, est: Mapping[str, ParameterEstimate],
+              corr: Mapping[str, Mapping[str, float]], ident: dict) -> list[str]:
+    w: list[str] = []
+    if not out.success:
+        w.append(f"the optimiser did not report convergence: {out.message}")
+    for name, e in est.items():
+        span = math.log(e.upper / e.lower) if e.log else (e.upper - e.lower)
+        pos = math.log(e.value / e.lower) if e.log else e.value - e.lower
+        if span > 0 and (pos < 1e-3 * span or pos > (1 - 1e-3) * span):
+            w.append(f"{name} = {e.value:.4g} is at its bound ({e.lower:.4g}, {e.upper:.4g}): the data push it out")
+        if e.stderr is None:
+            w.append(f"{name}: standard error unavailable (singular or ill-conditioned curvature)")
+    seen = set()
+    for a, row in corr.items():
+        for b, c in row.items():
+            if a != b and (b, a) not in seen and np.isfinite(c) and abs(c) > 0.95:
+                w.append(f"{a} and {b} are strongly correlated ({c:+.3f}): the data determine a combination, "
+                         "not each one")
+            seen.add((a, b))
+    dof = out.ndata - out.nvarys
+    if dof > 0 and np.isfinite(out.chisqr):
+        p_hi = stats.chi2.sf(out.chisqr, dof)
+        if p_hi < 0.01:
+            w.append(f"reduced chi-square {out.redchi:.2f} is far above 1 (p = {p_hi:.2g}): the model does not "
+                     "explain the data within their uncertainties")
+        elif p_hi > 0.99:
+            w.append(f"reduced chi-square {out.redchi:.2f} is far below 1: the uncertainties look overestimated")
+    for sentence, s in zip(ident["summary"], ident["singular_values"], strict=True):
+        if s < 1.0:
+            w.append(f"not identifiable: {sentence}")
+    return w
+
+
+def _posterior(fcn: Callable, params: lmfit.Parameters, vary: Sequence[str], steps: int, walkers: int | None,
+               seed: int) -> dict:
+    nwalkers = walkers or max(8 * len(vary), 16)
+    mini = lmfit.Minimizer(fcn, params.copy())
+    res = mini.minimize(method="emcee", steps=steps, nwalkers=nwalkers, burn=steps // 3, thin=1,
+                        is_weighted=True, progress=True, seed=seed)
+    chain = res.flatchain
+    out: dict[str, Any] = {"steps": steps, "walkers": nwalkers, "burn": steps // 3, "samples": {}}
+    for name in vary:
+        col = chain[_pname(name)].to_numpy()
+        vals = np.exp(col) if _is_positive(name) else col
+        q = np.percentile(vals, [2.5, 16, 50, 84, 97.5])
+        out["samples"][name] = vals[-min(2000, vals.size):].tolist()
+        out[name] = {"median": float(q[2]), "p16": float(q[1]), "p84": float(q[3]), "p2.5": float(q[0]),
+                     "p97.5": float(q[4])}
+    af = getattr(res, "acceptance_fraction", None)
+    if af is not None:
+        out["acceptance_fraction"] = float(np.mean(af))
+    return out

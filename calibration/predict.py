@@ -1,0 +1,240 @@
+"""Predictions for strut heights nobody has tested, with uncertainty carried from a calibration.
+
+For a calibration (fitted coefficients and their covariance, or posterior samples) and a condition
+(strut length, speed, load, pressures): the stability verdict and the probability of stability, the
+shimmy modes, the critical speeds over a speed range with a standard deviation and a 95 % interval each,
+and the predicted dominant frequency and amplitude of the bench features (BENCH.md section 4).
+
+Uncertainty, two ways:
+
+- ``linearised``: ln theta ~ N(ln theta_hat, Sigma) pushed through a first-order (finite-difference)
+  expansion of each output; intervals +- 1.96 sigma.
+- ``samples``: posterior samples (or, without them, draws from that Gaussian) pushed through the model;
+  intervals from the 2.5 / 97.5 % quantiles. The probability of stability always uses samples (the
+  modal computation is vectorised, so a few hundred samples cost milliseconds).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calibration.bench import BenchRuns, bench_parameters, predict_features
+from calibration.fit import CalibrationResult
+from calibration.gear import Gear
+from calibration.hopf import critical_speeds
+from calibration.stability import modes
+
+Z95 = 1.959963984540054
+_FD_STEP = 1e-3  # step in ln theta for the linearised propagation
+
+
+@dataclass(frozen=True)
+class Condition:
+    """A condition to predict: strut length [m], speed [m/s], load [N] (default the gear's), pressures [-]."""
+
+    strut_outer_length: float
+    speed: float
+    load: float | None = None
+    p_L: float | None = None
+    p_R: float | None = None
+    z_m: float | None = None
+
+    def runs(self, gear: Gear) -> BenchRuns:
+        """The condition as a one-run :class:`BenchRuns` (z_m and noise from the gear's [bench])."""
+        rec = {"strut_outer_length": self.strut_outer_length, "speed": self.speed, "load": self.load,
+               "p_L": self.p_L, "p_R": self.p_R, "z_m": self.z_m}
+        return BenchRuns.from_records(gear, [rec])
+
+
+def _names_and_centre(cal: CalibrationResult) -> tuple[list[str], np.ndarray, list[bool]]:
+    names = list(cal.parameters)
+    logs = [cal.parameters[n].log for n in names]
+    centre = np.array([math.log(cal.parameters[n].value) if lg else cal.parameters[n].value
+                       for n, lg in zip(names, logs, strict=True)])
+    return names, centre, logs
+
+
+def _theta(cal: CalibrationResult, names: list[str], logs: list[bool], x: np.ndarray) -> dict[str, Any]:
+    th: dict[str, Any] = dict(cal.fixed)
+    for n, lg, v in zip(names, logs, x, strict=True):
+        th[n] = np.exp(v) if lg else v
+    return th
+
+
+def parameter_samples(cal: CalibrationResult, n: int = 400, seed: int = 0) -> np.ndarray:
+    """(n, p) samples of the internal (log) parameters: posterior samples if the calibration has them,
+    else draws from the linearised Gaussian; the point estimate repeated if neither is available."""
+    names, centre, logs = _names_and_centre(cal)
+    rng = np.random.default_rng(seed)
+    post = cal.posterior or {}
+    if post.get("samples"):
+        cols = [np.asarray(post["samples"][nm], dtype=float) for nm in names]
+        m = min(c.size for c in cols)
+        X = np.stack([np.log(c[:m]) if lg else c[:m] for c, lg in zip(cols, logs, strict=True)], axis=1)
+        return X[rng.choice(m, size=min(n, m), replace=False)]
+    cov = cal.log_covariance()
+    if cov is None or not np.all(np.isfinite(cov)):
+        return centre[None, :].repeat(1, axis=0)
+    return rng.multivariate_normal(centre, cov, size=n, method="eigh")
+
+
+def _theta_arrays(cal: CalibrationResult, X: np.ndarray) -> dict[str, Any]:
+    names, _, logs = _names_and_centre(cal)
+    return _theta(cal, names, logs, X.T)
+
+
+def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
+            speed_range: tuple[float, float] | None = None, uncertainty: str = "linearised",
+            n_samples: int = 400, seed: int = 0, features: bool = True) -> dict:
+    """Prediction at ``condition`` under calibration ``cal`` (module docstring).
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear the calibration belongs to.
+    cal : CalibrationResult
+        Fitted coefficients (``cal.values()``) and their covariance / posterior.
+    condition : Condition
+        Strut length [m], speed [m/s], optional load [N], pressures [-], z_m [m].
+    speed_range : (float, float), optional
+        Speeds searched for critical speeds [m/s]; default 0.25 x to 4 x the condition's speed.
+    uncertainty : str
+        ``linearised`` or ``samples`` (for the critical speeds and the predicted features).
+    n_samples : int
+        Samples for the probability of stability (and for ``samples`` uncertainty).
+    seed : int
+        Seed of the sampling (same inputs -> same answer).
+    features : bool
+        Also predict the bench features (dominant frequency and amplitude) with their uncertainty.
+
+    Returns
+    -------
+    dict
+        JSON-ready: ``stable``, ``probability_stable``, ``modes``, ``critical_speeds`` (speed, std, ci95,
+        label, direction, frequency_hz), ``predicted`` (frequency_hz, frequency_std, amplitude,
+        amplitude_std), ``uncertainty``.
+    """
+    if uncertainty not in ("linearised", "samples"):
+        raise ValueError(f"uncertainty {uncertainty!r}: expected linearised or samples")
+    names, centre, logs = _names_and_centre(cal)
+    theta = _theta(cal, names, logs, centre)
+    runs = condition.runs(gear)
+    params = bench_parameters(gear, runs, theta, cal.variant)
+    m = modes(params)
+    point = m.point(0)
+
+    # probability of stability from samples (vectorised over samples)
+    X = parameter_samples(cal, n_samples, seed)
+    rep = BenchRuns(*(np.repeat(a, X.shape[0]) for a in (runs.strut_outer_length, runs.speed, runs.load,
+                                                          runs.p_L, runs.p_R, runs.z_m, runs.noise_psd)))
+    ms = modes(bench_parameters(gear, rep, _theta_arrays(cal, X), cal.variant))
+    prob_stable = float(np.mean(ms.stable))
+
+    # critical speeds with uncertainty
+    lo, hi = speed_range or (0.25 * condition.speed, 4.0 * condition.speed)
+    fixed_conditions = _model_conditions(gear, runs, theta)
+    crossings = critical_speeds(gear, (lo, hi), variant=cal.variant, lyapunov=False,
+                                strut_outer_length=condition.strut_outer_length, **fixed_conditions)
+    crit = []
+    for c in crossings:
+        values = _crossing_spread(gear, cal, condition, runs, c, names, logs, centre, X, uncertainty, (lo, hi))
+        entry = {"speed": c.value, "label": c.label, "direction": c.direction, "frequency_hz": c.frequency_hz}
+        entry.update(values)
+        crit.append(entry)
+
+    out: dict[str, Any] = {
+        "stable": point["stable"], "probability_stable": prob_stable, "modes": point["modes"],
+        "eigenvalues": point["eigenvalues"], "critical_speeds": crit,
+        "speed_range": [lo, hi], "uncertainty": uncertainty, "n_samples": int(X.shape[0]),
+    }
+    if features:
+        out["predicted"] = _feature_prediction(gear, cal, runs, names, logs, centre, X, uncertainty)
+    return out
+
+
+def _model_conditions(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any]) -> dict[str, Any]:
+    """The fixed conditions and coefficient overrides of a one-run prediction, as model_parameters kwargs."""
+    kw: dict[str, Any] = {"load": float(runs.load[0]), "p_L": float(runs.p_L[0]), "p_R": float(runs.p_R[0])}
+    for key, value in theta.items():
+        if key == "q":
+            continue
+        if key == "c_theta":
+            kw["C_theta"] = float(value)
+            kw["C_sh"] = 0.0
+        else:
+            kw[key] = float(value)
+    return kw
+
+
+def _crossing_speed_near(gear: Gear, cal: CalibrationResult, condition: Condition, runs: BenchRuns,
+                         theta: Mapping[str, Any], target: Any, window: tuple[float, float]) -> float:
+    """The crossing of the same kind (label, direction) as ``target`` nearest to it under ``theta``; NaN if none."""
+    cs = critical_speeds(gear, window, variant=cal.variant, lyapunov=False, samples=60,
+                         strut_outer_length=condition.strut_outer_length, **_model_conditions(gear, runs, theta))
+    same = [c.value for c in cs if c.direction == target.direction]
+    if not same:
+        return math.nan
+    return min(same, key=lambda v: abs(v - target.value))
+
+
+def _crossing_spread(gear: Gear, cal: CalibrationResult, condition: Condition, runs: BenchRuns, target: Any,
+                     names: list[str], logs: list[bool], centre: np.ndarray, X: np.ndarray, how: str,
+                     box: tuple[float, float]) -> dict[str, Any]:
+    v0 = target.value
+    window = (max(box[0], 0.5 * v0), min(box[1] * 2, 2.0 * v0))
+    if how == "samples":
+        vals = np.array([_crossing_speed_near(gear, cal, condition, runs, _theta(cal, names, logs, x), target,
+                                              window) for x in X[:100]])
+        vals = vals[np.isfinite(vals)]
+        if vals.size < 10:
+            return {"std": None, "ci95": None}
+        return {"std": float(np.std(vals, ddof=1)), "ci95": [float(np.percentile(vals, 2.5)),
+                                                           float(np.percentile(vals, 97.5))]}
+    cov = cal.log_covariance()
+    if cov is None:
+        return {"std": None, "ci95": None}
+    grad = np.zeros(len(names))
+    for j in range(len(names)):
+        xp, xm = centre.copy(), centre.copy()
+        xp[j] += _FD_STEP
+        xm[j] -= _FD_STEP
+        vp = _crossing_speed_near(gear, cal, condition, runs, _theta(cal, names, logs, xp), target, window)
+        vm = _crossing_speed_near(gear, cal, condition, runs, _theta(cal, names, logs, xm), target, window)
+        grad[j] = (vp - vm) / (2 * _FD_STEP)
+    if not np.all(np.isfinite(grad)):
+        return {"std": None, "ci95": None}
+    std = float(math.sqrt(max(grad @ cov @ grad, 0.0)))
+    return {"std": std, "ci95": [v0 - Z95 * std, v0 + Z95 * std]}
+
+
+def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, names: list[str], logs: list[bool],
+                        centre: np.ndarray, X: np.ndarray, how: str) -> dict[str, Any]:
+    def feats(x: np.ndarray) -> tuple[float, float]:
+        pf = predict_features(gear, runs, _theta(cal, names, logs, x), cal.variant)
+        return float(pf.frequency_hz[0]), float(pf.amplitude[0])
+
+    f0, a0 = feats(centre)
+    out: dict[str, Any] = {"frequency_hz": f0, "amplitude": a0, "frequency_std": None, "amplitude_std": None}
+    if how == "samples":
+        vals = np.array([feats(x) for x in X[:50]])
+        out["frequency_std"] = float(np.std(vals[:, 0], ddof=1))
+        out["amplitude_std"] = float(np.std(vals[:, 1], ddof=1))
+        return out
+    cov = cal.log_covariance()
+    if cov is None:
+        return out
+    J = np.zeros((2, len(names)))
+    for j in range(len(names)):
+        xp, xm = centre.copy(), centre.copy()
+        xp[j] += _FD_STEP
+        xm[j] -= _FD_STEP
+        J[:, j] = (np.array(feats(xp)) - np.array(feats(xm))) / (2 * _FD_STEP)
+    var = np.einsum("ij,jk,ik->i", J, cov, J)
+    out["frequency_std"] = float(math.sqrt(max(var[0], 0.0)))
+    out["amplitude_std"] = float(math.sqrt(max(var[1], 0.0)))
+    return out

@@ -1,0 +1,82 @@
+"""Bench forward model (BENCH.md section 4) against the spec's independent check values and synthetic records."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from calibration.bench import BenchRuns, bench_parameters, predict_features, velocity_psd
+from calibration.model import jacobian
+from calibration.spectrum import measure_features
+from calibration.synth import synth_record
+
+TRUTH = {"k_lambda": 1.0, "c_theta": 0.30, "C_phi": 3.0, "q": 1.0e-6}
+
+# BENCH.md section 1.3: predicted f_d [Hz], A_d [m/s], zeta_d on the 3 x 4 grid (independent implementation)
+TABLE_1_3 = {
+    (0.17, 5): (9.783, 2.889e-05, 0.0134), (0.17, 10): (10.384, 1.532e-05, 0.0356),
+    (0.17, 15): (10.616, 1.085e-05, 0.0518), (0.17, 20): (10.730, 8.708e-06, 0.0629),
+    (0.14, 5): (9.786, 1.946e-05, 0.0146), (0.14, 10): (10.379, 1.040e-05, 0.0390),
+    (0.14, 15): (10.606, 7.405e-06, 0.0575), (0.14, 20): (10.708, 5.981e-06, 0.0703),
+    (0.11, 5): (9.784, 1.362e-05, 0.0160), (0.11, 10): (10.366, 7.336e-06, 0.0428),
+    (0.11, 15): (10.583, 5.275e-06, 0.0617), (0.11, 20): (10.680, 4.308e-06, 0.0729),
+}
+
+
+def grid_runs(gear, cells):
+    return BenchRuns.from_records(gear, [{"strut_outer_length": L, "speed": V, "id": f"{L}-{V}"} for L, V in cells])
+
+
+def test_predicted_features_match_spec_table(bench_gear):
+    runs = grid_runs(bench_gear, TABLE_1_3)
+    pf = predict_features(bench_gear, runs, TRUTH)
+    expected = np.array(list(TABLE_1_3.values()))
+    assert np.all(pf.stable) and np.all(pf.resolved)
+    np.testing.assert_allclose(pf.frequency_hz, expected[:, 0], atol=6e-4)
+    np.testing.assert_allclose(pf.amplitude, expected[:, 1], rtol=6e-4)
+    np.testing.assert_allclose(pf.zeta, expected[:, 2], atol=6e-5)
+
+
+def test_amplitude_falls_as_strut_shortens(bench_gear):
+    """The paper's bench claim (Figure 12b), reproduced through 1/K_phi(L1): A(11 cm)/A(17 cm) = 0.47-0.49."""
+    runs = grid_runs(bench_gear, [(L, V) for V in (5, 10, 15, 20) for L in (0.17, 0.11)])
+    a = predict_features(bench_gear, runs, TRUTH).amplitude.reshape(4, 2)
+    np.testing.assert_allclose(a[:, 1] / a[:, 0], [0.47, 0.48, 0.49, 0.49], atol=0.006)
+
+
+def test_limit_cycle_branch_matches_spec(bench_gear):
+    """BENCH.md section 8.4: c_theta = 0.20, V = 5 m/s is unstable; predicted features of the limit cycle."""
+    runs = grid_runs(bench_gear, [(0.17, 5), (0.11, 5)])
+    pf = predict_features(bench_gear, runs, dict(TRUTH, c_theta=0.20))
+    assert not np.any(pf.stable) and not np.any(pf.resolved)
+    np.testing.assert_allclose(pf.max_real, [1.280, 1.250], atol=6e-4)
+    np.testing.assert_allclose(pf.frequency_hz, [8.8401, 8.8629], atol=3e-3)
+    np.testing.assert_allclose(pf.amplitude, [2.7834e-04, 1.3319e-04], rtol=3e-3)
+
+
+def test_velocity_psd_integrates_to_stationary_variance(bench_gear):
+    runs = grid_runs(bench_gear, [(0.17, 5), (0.14, 15), (0.11, 20)])
+    params = bench_parameters(bench_gear, runs, TRUTH)
+    f = np.linspace(0.0, 3000.0, 600_001)
+    var = np.trapezoid(velocity_psd(params, runs.z_m, TRUTH["q"], f), f, axis=1)
+    A = jacobian(params)
+    B = np.zeros((6, 1))
+    B[4] = B[5] = 1.0
+    for k in range(runs.size):
+        Q = TRUTH["q"] * runs.speed[k] / 2.0  # two-sided intensity S_w/2
+        sigma = scipy.linalg.solve_continuous_lyapunov(A[k], -Q * (B @ B.T))
+        assert var[k] == pytest.approx(runs.z_m[k] ** 2 * sigma[3, 3], rel=2e-4)
+
+
+@pytest.mark.slow
+def test_prediction_matches_long_synthetic_records(bench_gear):
+    """The forward model's features agree with those measured on 180 s synthetic records (BENCH.md 8.2)."""
+    cells = [(0.17, 10), (0.14, 20), (0.11, 15)]
+    pf = predict_features(bench_gear, grid_runs(bench_gear, cells), TRUTH)
+    for k, (L, V) in enumerate(cells):
+        v, meta = synth_record(bench_gear, L, V, fs=2000.0, duration=180.0, seed=100 + k, truth=TRUTH)
+        m = measure_features(v, meta["fs"])
+        assert abs(m.frequency_hz - pf.frequency_hz[k]) < 3.5 * m.frequency_std
+        assert abs(np.log(m.amplitude / pf.amplitude[k])) < 3.5 * m.amplitude_std / m.amplitude
+        assert abs(m.zeta - pf.zeta[k]) < 3.5 * m.zeta_std

@@ -1,0 +1,130 @@
+"""Calibration against synthetic bench data with a known truth (BENCH.md section 9)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import pyuff
+
+from calibration.bench import BenchRuns, bench_parameters
+from calibration.errors import ShimmyError
+from calibration.fit import MeasuredFeatures, calibrate
+from calibration.spectrum import measure_features
+from calibration.stability import modes
+from calibration.synth import synth_record
+
+BENCH_DIR = Path(__file__).resolve().parents[2] / "data" / "bench"
+GRID = [(L, V) for L in (0.17, 0.14, 0.11) for V in (5.0, 10.0, 15.0, 20.0)]
+
+
+def _within(result, truth, n_se=2.0):
+    for name, est in result.parameters.items():
+        assert est.stderr is not None and est.stderr > 0, name
+        z = (est.value - truth[name]) / est.stderr
+        assert abs(z) < n_se, f"{name}: {est.value:.4g} +- {est.stderr:.2g}, truth {truth[name]:.4g} (z = {z:+.2f})"
+
+
+@pytest.fixture(scope="module")
+def bundled(bench_gear):
+    manifest = json.loads((BENCH_DIR / "manifest.json").read_text())
+    runs_meta = [r for r in manifest["runs"] if r["format"] == "uff58b"]
+    feats = []
+    for r in runs_meta:
+        data = pyuff.UFF(str(BENCH_DIR / r["file"])).read_sets()
+        feats.append(measure_features(np.asarray(data["data"], dtype=float), r["fs"]))
+    runs = BenchRuns.from_records(bench_gear, [{"strut_outer_length": r["strut_outer_length"], "speed": r["speed"],
+                                                "load": r["load"], "z_m": r["z_m"], "id": r["id"]} for r in runs_meta])
+    return manifest, runs, MeasuredFeatures.from_features(feats)
+
+
+@pytest.fixture(scope="module")
+def bundled_fit(bench_gear, bundled):
+    manifest, runs, measured = bundled
+    start = {"k_lambda": 0.6, "c_theta": 0.42, "q": 6.5e-7}  # -40 %, +40 %, -35 % (BENCH.md section 9)
+    return calibrate(bench_gear, runs, measured, start=start)
+
+
+def test_bundled_runs_recover_the_truth(bundled, bundled_fit):
+    manifest, runs, _ = bundled
+    assert manifest["synthetic"] is True and runs.size == 12
+    _within(bundled_fit, manifest["truth"])
+    assert bundled_fit.success
+    assert 0.3 < bundled_fit.redchi < 3.0
+    assert bundled_fit.parameters["c_theta"].stderr / bundled_fit.parameters["c_theta"].value < 0.03
+
+
+def test_result_reports_what_an_engineer_needs(bundled_fit):
+    d = bundled_fit.to_dict()
+    json.dumps(d)  # serialisable, strict
+    assert set(d["parameters"]) == {"k_lambda", "c_theta", "q"}
+    assert d["nfev"] > 3 and d["ndata"] == len([x for r in d["residuals"] for x in
+                                                (r["frequency"], r["amplitude"], r["zeta"]) if x is not None])
+    assert d["aic"] < d["bic"]  # n > e^2: BIC penalises more
+    corr = d["correlation"]
+    assert corr["k_lambda"]["q"] == pytest.approx(corr["q"]["k_lambda"])
+    # BENCH.md section 9.1: ln k_lambda and ln q are correlated -0.995 .. -0.998 -> a warning
+    assert corr["k_lambda"]["q"] < -0.95
+    assert any("k_lambda and q are strongly correlated" in w for w in d["warnings"])
+    # identifiability: c_theta is the best-determined direction (BENCH.md section 9.2)
+    ident = d["identifiability"]
+    first = np.abs(np.asarray(ident["vectors"][0]))
+    assert ident["parameters"][int(np.argmax(first))] == "c_theta"
+    assert ident["singular_values"] == sorted(ident["singular_values"], reverse=True)
+
+
+def test_fresh_dataset_other_seed_other_truth(bench_gear):
+    truth = {"k_lambda": 0.8, "c_theta": 0.34, "C_phi": 3.0, "q": 1.6e-6}
+    runs = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": V} for L, V in GRID])
+    feats = []
+    for k, (L, V) in enumerate(GRID):
+        v, meta = synth_record(bench_gear, L, V, fs=2000.0, duration=90.0, seed=9000 + k, truth=truth)
+        feats.append(measure_features(v, meta["fs"]))
+    result = calibrate(bench_gear, runs, MeasuredFeatures.from_features(feats),
+                       start={"k_lambda": 1.2, "c_theta": 0.25, "q": 1.0e-6})
+    _within(result, truth)
+
+
+def test_uninfluential_parameter_is_flagged(bench_gear, bundled):
+    """C_phi only damps the 180-290 Hz bending mode: invisible in the 2-50 Hz features (BENCH.md 9.2)."""
+    _, runs, measured = bundled
+    result = calibrate(bench_gear, runs, measured, vary=("k_lambda", "c_theta", "C_phi", "q"),
+                       start={"k_lambda": 1.0, "c_theta": 0.3, "C_phi": 3.0, "q": 1e-6})
+    ident = result.identifiability
+    weakest = np.abs(np.asarray(ident["vectors"][-1]))
+    assert ident["parameters"][int(np.argmax(weakest))] == "C_phi"
+    assert ident["singular_values"][-1] < 0.05 * ident["singular_values"][-2]
+    assert any(w.startswith("not identifiable") and "C_phi" in w for w in result.warnings)
+
+
+def test_same_inputs_same_calibration(bench_gear, bundled, bundled_fit):
+    _, runs, measured = bundled
+    again = calibrate(bench_gear, runs, measured, start={"k_lambda": 0.6, "c_theta": 0.42, "q": 6.5e-7})
+    a, b = bundled_fit.to_dict(), again.to_dict()
+    a.pop("wall_time")
+    b.pop("wall_time")
+    assert a == b
+
+
+def test_calibrated_parameters_feed_the_model(bench_gear, bundled, bundled_fit):
+    _, runs, _ = bundled
+    theta = bundled_fit.values()
+    p = bench_parameters(bench_gear, runs, theta)
+    assert np.allclose(p["C_theta"], theta["c_theta"]) and np.all(p["C_sh"] == 0.0)
+    assert np.allclose(p["k_lambda"], theta["k_lambda"])
+    assert np.all(modes(p).stable)
+
+
+@pytest.mark.parametrize(("kwargs", "fragment"), [
+    (dict(vary=()), "nothing to vary"),
+    (dict(vary=("no_such",)), "cannot vary"),
+    (dict(vary=("c_theta", "C_sh")), "not both"),
+    (dict(start={"k_lambda": 100.0}, bounds={"k_lambda": (0.1, 10.0)}), "outside its bounds"),
+    (dict(method="nelder"), "unknown method"),
+])
+def test_bad_setup_is_refused(bench_gear, bundled, kwargs, fragment):
+    _, runs, measured = bundled
+    with pytest.raises(ShimmyError, match=fragment):
+        calibrate(bench_gear, runs, measured, **kwargs)
