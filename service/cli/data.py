@@ -74,7 +74,7 @@ def db_current(
          f"{' (head)' if rev == head else f'; head is {head}: run `shimmylab db upgrade`'}")
 
 
-def _engine(url: str | None) -> Any:
+def open_engine(url: str | None) -> Any:
     from service.db import make_engine
     from service.migrate import ensure_schema
 
@@ -189,7 +189,7 @@ def ingest(
                        record=record, node=node, direction=direction, sampling_rate=fs, unit=unit,
                        start_time=start_time, operator=operator, notes=notes, label=label)
     validate_metadata(meta)  # metadata errors before the database is touched
-    engine = _engine(url)
+    engine = open_engine(url)
     bar = _Progress(_show_progress(path, progress), path.name)
     try:
         result = ingest_file(engine, path, meta, progress=bar)
@@ -206,7 +206,7 @@ def _ingest_directory(path: Path, url: str | None, progress: bool | None, json_o
 
     entries = manifest_entries(path)  # fails early on a bad manifest
     show = progress if progress is not None else True
-    engine = _engine(url)
+    engine = open_engine(url)
     state: dict[str, Any] = {"bar": None, "label": None}
 
     def cb(label: str, index: int, total: int, stage: str, fraction: float) -> None:
@@ -256,7 +256,7 @@ def runs(
 
     from service.ingest import list_runs
 
-    engine = _engine(url)
+    engine = open_engine(url)
     try:
         with Session(engine) as session, session.begin():
             rows = list_runs(session)
