@@ -205,7 +205,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
               start: Mapping[str, float] | None = None, bounds: Mapping[str, tuple[float, float]] | None = None,
               variant: str = "paper", method: str = "least_squares", use_zeta: bool = True,
               global_start: bool = False, posterior: bool = False, posterior_steps: int = 300,
-              posterior_walkers: int | None = None, seed: int = 0,
+              posterior_walkers: int | None = None, posterior_exact: bool = False, seed: int = 0,
               progress: Callable[[int, float], None] | None = None) -> CalibrationResult:
     """Fit coefficients ``vary`` of the bench forward model to measured features.
 
@@ -234,6 +234,9 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
         Sample the posterior with lmfit's ``emcee`` after the fit (progress bar on stderr).
     posterior_steps, posterior_walkers : int
         emcee chain length and walkers (default 8 per parameter).
+    posterior_exact : bool
+        Sample on the exact forward model instead of its validated quadratic surrogate (see
+        :func:`_posterior`; exact is walkers x steps forward evaluations).
     seed : int
         Seed of the global start and the sampler (same inputs -> same result).
     progress : callable, optional
@@ -327,7 +330,14 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
     warnings = _warnings(out, estimates, correlation, ident)
     post = None
     if posterior:
-        post = _posterior(fcn, out.params, vary, posterior_steps, posterior_walkers, seed)
+        post = _posterior(problem, out.params, vary, None if out.covar is None else np.asarray(out.covar),
+                          posterior_steps, posterior_walkers, seed, posterior_exact)
+        if post.get("surrogate_max_error", 0.0) > 0.1:
+            warnings.append(f"posterior surrogate error up to {post['surrogate_max_error']:.2f} measurement "
+                            "uncertainties: the posterior is approximate (use posterior_exact)")
+        if post["fraction_near_box_edge"] > 0.01:
+            warnings.append(f"{100 * post['fraction_near_box_edge']:.1f} % of the posterior samples lie near the "
+                            f"+-{POSTERIOR_BOX_SIGMA:g} sigma prior box: the posterior is wider than the linearised one")
     return CalibrationResult(
         parameters=estimates, correlation=correlation, chisqr=float(out.chisqr), redchi=float(out.redchi),
         aic=float(out.aic), bic=float(out.bic), ndata=int(out.ndata), nvarys=int(out.nvarys), nfev=problem.nfev,
@@ -409,21 +419,98 @@ def _warnings(out: lmfit.minimizer.MinimizerResult, est: Mapping[str, ParameterE
     return w
 
 
-def _posterior(fcn: Callable, params: lmfit.Parameters, vary: Sequence[str], steps: int, walkers: int | None,
-               seed: int) -> dict:
-    nwalkers = walkers or max(8 * len(vary), 16)
-    mini = lmfit.Minimizer(fcn, params.copy())
-    res = mini.minimize(method="emcee", steps=steps, nwalkers=nwalkers, burn=steps // 3, thin=1,
-                        is_weighted=True, progress=True, seed=seed)
-    chain = res.flatchain
-    out: dict[str, Any] = {"steps": steps, "walkers": nwalkers, "burn": steps // 3, "samples": {}}
-    for name in vary:
-        col = chain[_pname(name)].to_numpy()
-        vals = np.exp(col) if _is_positive(name) else col
+def _poly_terms(Z: np.ndarray, degree: int = 3) -> np.ndarray:
+    """Design matrix of a full polynomial of ``degree`` (2 or 3) in the columns of Z."""
+    from itertools import combinations_with_replacement
+
+    n, p = Z.shape
+    cols = [np.ones(n)]
+    for d in range(1, degree + 1):
+        for idx in combinations_with_replacement(range(p), d):
+            cols.append(np.prod(Z[:, list(idx)], axis=1))
+    return np.stack(cols, axis=1)
+
+
+#: Half-width of the posterior box in standard deviations along the principal axes of the covariance.
+POSTERIOR_BOX_SIGMA = 4.0
+
+
+def _posterior(problem: _Problem, params: lmfit.Parameters, vary: Sequence[str], covar: np.ndarray | None,
+               steps: int, walkers: int | None, seed: int, exact: bool = False, design_points: int = 128) -> dict:
+    """Posterior samples with lmfit's ``emcee`` (Gaussian likelihood of the weighted residuals).
+
+    The sampler works in whitened coordinates z = L^-1 (x - x_hat), with x the internal (log) parameters
+    and L L^T their covariance from the fit, so that the strongly correlated k_lambda-q valley of
+    BENCH.md section 9.2 is an axis. The prior is uniform on |z_i| <= 4 inside the fit bounds.
+
+    By default the likelihood uses a *surrogate* of the residual vector: a full cubic in z fitted to
+    ``design_points`` exact forward-model evaluations on a scrambled Sobol design over the box, checked
+    on 16 held-out exact evaluations (``surrogate_max_error``, in units of the measurement uncertainty;
+    a warning is added above 0.1). With ``exact=True`` every likelihood evaluation runs the forward
+    model (walkers x steps evaluations: hours for 12 runs).
+    """
+    from scipy.stats import qmc
+
+    names = [_pname(n) for n in vary]
+    p = len(names)
+    x_hat = np.array([params[n].value for n in names])
+    lo_b = np.array([params[n].min for n in names])
+    hi_b = np.array([params[n].max for n in names])
+    if covar is None or not np.all(np.isfinite(covar)):
+        covar = np.diag(np.full(p, 0.1**2))
+    w, V = np.linalg.eigh(0.5 * (covar + covar.T))
+    L = V * np.sqrt(np.maximum(w, 1e-12))
+    box = POSTERIOR_BOX_SIGMA
+    nwalkers = walkers or max(8 * p, 16)
+    out: dict[str, Any] = {"steps": steps, "walkers": nwalkers, "burn": steps // 3, "samples": {},
+                           "whitening": L.tolist(), "box_sigma": box}
+
+    def to_x(z: np.ndarray) -> np.ndarray:
+        return x_hat + z @ L.T
+
+    def outside(x: np.ndarray) -> np.ndarray:
+        return np.any((x < lo_b) | (x > hi_b), axis=-1)
+
+    if exact:
+        def resid_z(z: np.ndarray) -> np.ndarray:
+            return problem.residual(to_x(z))
+        out["method"] = "emcee on the exact forward model"
+    else:
+        design = qmc.scale(qmc.Sobol(p, scramble=True, seed=seed).random(design_points), -box, box)
+        held = qmc.scale(qmc.Sobol(p, scramble=True, seed=seed + 1).random(16), -box, box)
+        design = design[~outside(to_x(design))]
+        held = held[~outside(to_x(held))]
+        R = np.stack([problem.residual(to_x(z)) for z in design])
+        coef, *_ = np.linalg.lstsq(_poly_terms(design), R, rcond=None)
+        err = float(np.max(np.abs(_poly_terms(held) @ coef - np.stack([problem.residual(to_x(z)) for z in held]))))
+
+        def resid_z(z: np.ndarray) -> np.ndarray:
+            return (_poly_terms(z[None, :]) @ coef)[0]
+        out["method"] = (f"emcee on a cubic surrogate of the residuals ({len(design)} exact design evaluations, "
+                         f"{len(held)} held out)")
+        out["surrogate_max_error"] = err
+
+    zp = lmfit.Parameters()
+    for i in range(p):
+        zp.add(f"z{i}", value=0.0, min=-box, max=box)
+    big = np.full(problem.mask().sum(), 1e3)
+
+    def fcn(par: lmfit.Parameters) -> np.ndarray:
+        z = np.array([par[f"z{i}"].value for i in range(p)])
+        return big if outside(to_x(z)) else resid_z(z)
+
+    pos = np.clip(np.random.default_rng(seed).normal(0.0, 0.5, size=(nwalkers, p)), -box + 0.1, box - 0.1)
+    res = lmfit.Minimizer(fcn, zp).minimize(method="emcee", steps=steps, nwalkers=nwalkers, burn=steps // 3, thin=1,
+                                            is_weighted=True, progress=True, seed=seed, pos=pos)
+    X = to_x(res.flatchain[[f"z{i}" for i in range(p)]].to_numpy())
+    for j, name in enumerate(vary):
+        vals = np.exp(X[:, j]) if _is_positive(name) else X[:, j]
         q = np.percentile(vals, [2.5, 16, 50, 84, 97.5])
         out["samples"][name] = vals[-min(2000, vals.size):].tolist()
         out[name] = {"median": float(q[2]), "p16": float(q[1]), "p84": float(q[3]), "p2.5": float(q[0]),
                      "p97.5": float(q[4])}
+    z_abs = np.abs(res.flatchain.to_numpy()[:, :p])
+    out["fraction_near_box_edge"] = float(np.mean(np.any(z_abs > 0.95 * box, axis=1)))
     af = getattr(res, "acceptance_fraction", None)
     if af is not None:
         out["acceptance_fraction"] = float(np.mean(af))

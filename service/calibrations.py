@@ -24,8 +24,14 @@ from sqlalchemy.orm import Session, selectinload
 
 from calibration.bench import BenchRuns
 from calibration.errors import ShimmyError
-from calibration.fit import DEFAULT_VARY, CalibrationError, CalibrationResult, MeasuredFeatures, ParameterEstimate, \
-    calibrate
+from calibration.fit import (
+    DEFAULT_VARY,
+    CalibrationError,
+    CalibrationResult,
+    MeasuredFeatures,
+    ParameterEstimate,
+    calibrate,
+)
 from calibration.gear import Gear, gear_from_dict
 from calibration.spectrum import ALGORITHM_VERSION
 from service import tables

@@ -128,3 +128,25 @@ def test_bad_setup_is_refused(bench_gear, bundled, kwargs, fragment):
     _, runs, measured = bundled
     with pytest.raises(ShimmyError, match=fragment):
         calibrate(bench_gear, runs, measured, **kwargs)
+
+
+@pytest.mark.slow
+def test_posterior_brackets_the_truth_and_feeds_predictions(bench_gear, bundled):
+    from calibration.predict import Condition, predict
+
+    manifest, runs, measured = bundled
+    result = calibrate(bench_gear, runs, measured, posterior=True, posterior_steps=400, seed=3)
+    post = result.posterior
+    assert post["surrogate_max_error"] < 0.5  # in measurement uncertainties, on held-out exact evaluations
+    for name in ("k_lambda", "c_theta", "q"):
+        samples = np.asarray(post["samples"][name])
+        assert samples.size > 1000
+        # the bundled fit has c_theta 1.7 linearised SE below the truth: a 99 % interval must hold it
+        lo, hi = np.quantile(samples, [0.005, 0.995])
+        assert lo < manifest["truth"][name] < hi, name
+        assert post[name]["p2.5"] < post[name]["median"] < post[name]["p97.5"]
+    # c_theta is well determined: the posterior agrees with the linearised standard error
+    width = (post["c_theta"]["p84"] - post["c_theta"]["p16"]) / 2
+    assert width == pytest.approx(result.parameters["c_theta"].stderr, rel=0.35)
+    out = predict(bench_gear, result, Condition(0.125, 12.0), uncertainty="samples", n_samples=200)
+    assert out["predicted"]["frequency_std"] > 0 and out["n_samples"] == 200
