@@ -202,6 +202,9 @@ class PredictedFeatures:
         Largest real part of the eigenvalues [1/s].
     flags : tuple
         Feature flags per run.
+    fit_states : tuple
+        The peak fit of each run (:class:`calibration.spectrum.PeakFit` or None), to warm-start the next
+        evaluation of a nearby parameter set.
     """
 
     frequency_hz: np.ndarray
@@ -211,6 +214,7 @@ class PredictedFeatures:
     stable: np.ndarray
     max_real: np.ndarray
     flags: tuple
+    fit_states: tuple = ()
 
 
 def _welch_bins() -> np.ndarray:
@@ -251,8 +255,8 @@ def limit_cycle_psd(q_row: np.ndarray, z_m: float, noise_psd: float) -> tuple[np
     return f, P + noise_psd
 
 
-def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], variant: str = "paper"
-                     ) -> PredictedFeatures:
+def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], variant: str = "paper",
+                     starts: Sequence[Any] | None = None) -> PredictedFeatures:
     """Predicted features of every run under coefficients ``theta`` (BENCH.md section 4).
 
     Stable runs: features of the expected Welch estimate of S_v (one batched linear evaluation for all
@@ -270,6 +274,11 @@ def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
         missing ones take the gear's nominal values.
     variant : str
         Model variant (BENCH.md uses ``paper``).
+    starts : sequence, optional
+        Per-run peak fits to warm-start the stable runs' feature extraction from (``fit_states`` of an
+        evaluation at nearby parameters). The result differs from a cold start by ~1e-7 Hz (far below
+        any feature uncertainty) and costs a third; the calibration uses it between its evaluations and
+        reports cold-start features.
     """
     from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd
     from calibration.stability import modes
@@ -282,6 +291,7 @@ def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
     fd, ad, zd = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
     resolved = np.zeros(n, dtype=bool)
     flags: list[tuple[str, ...]] = [()] * n
+    states: list[Any] = [None] * n
     bins = _welch_bins()
     idx = np.flatnonzero(stable)
     if idx.size:
@@ -290,8 +300,10 @@ def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
         S = velocity_psd(sub, runs.z_m[idx], q, grid, runs.noise_psd[idx])
         P = expected_welch(bins, S)
         for row, k in enumerate(idx):
-            fd[k], ad[k], zd[k], resolved[k], flags[k], _ = features_from_psd(bins, P[row])
+            start = starts[k] if starts is not None else None
+            fd[k], ad[k], zd[k], resolved[k], flags[k], states[k] = features_from_psd(bins, P[row], start=start)
     for k in np.flatnonzero(~stable):
         f, P = limit_cycle_psd(params.values[k], float(runs.z_m[k]), float(runs.noise_psd[k]))
         fd[k], ad[k], zd[k], resolved[k], flags[k], _ = features_from_psd(f, P)
-    return PredictedFeatures(fd, ad, np.where(resolved, zd, np.nan), resolved, stable, max_real, tuple(flags))
+    return PredictedFeatures(fd, ad, np.where(resolved, zd, np.nan), resolved, stable, max_real, tuple(flags),
+                             tuple(states))

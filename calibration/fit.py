@@ -114,7 +114,8 @@ class _Problem:
         return np.stack([np.ones_like(z), np.ones_like(z), z], axis=1)
 
     def residual(self, x: Sequence[float]) -> np.ndarray:
-        pred = predict_features(self.gear, self.runs, self.theta(x), self.variant)
+        starts = self.last.fit_states if self.last is not None and self.last.fit_states else None
+        pred = predict_features(self.gear, self.runs, self.theta(x), self.variant, starts=starts)
         self.nfev += 1
         self.last = pred
         r = self.residual_blocks(pred)
