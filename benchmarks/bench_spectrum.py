@@ -14,6 +14,7 @@ import argparse
 import time
 
 import numpy as np
+import scipy.signal
 
 from calibration.spectrum import measure_features
 
@@ -57,6 +58,15 @@ def main():
         print(f"{duration:5.0f} s at {fs / 1000:4.0f} kHz ({feats.n_segments} segments): best {min(times):.3f} s, "
               f"median {sorted(times)[len(times) // 2]:.3f} s; f_d = {feats.frequency_hz:.3f} +- "
               f"{feats.frequency_std:.3f} Hz, zeta_d = {feats.zeta:.4f} +- {feats.zeta_std:.4f}, flags {feats.flags}")
+        nper = int(round(10.0 * fs))
+        base = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            scipy.signal.welch(x, fs, window="hann", nperseg=nper, noverlap=nper // 2, detrend="constant")
+            base.append(time.perf_counter() - t0)
+        print(f"      baseline scipy.signal.welch, same settings: best {min(base):.3f} s;  "
+              f"ratio features/welch {min(times) / min(base):.1f} (features add the peak fit and the "
+              f"{feats.n_segments}-replicate jackknife)")
         if args.profile:
             from pyinstrument import Profiler
 
