@@ -45,7 +45,8 @@ def main() -> None:
     print(f"(a) modes, 200 x 200 grid (40,000 conditions):  {t_grid * 1e3:8.1f} ms "
           f"({t_grid_params * 1e3:.1f} ms with parameter building)")
     print(f"(b) numpy.linalg.eigvals, 40,000 random 6x6:   {t_eig * 1e3:8.1f} ms")
-    print(f"    ratio (a)/(b) = {t_grid / t_eig:.2f}   (with parameter building: {t_grid_params / t_eig:.2f}; goal <= 1.5)")
+    print(f"    ratio (a)/(b) = {t_grid / t_eig:.2f}   "
+          f"(with parameter building: {t_grid_params / t_eig:.2f}; goal <= 1.5)")
 
     def one() -> None:
         modes(model_parameters(gear, speed=50.0, load=50e3, strut_outer_length=1.688)).point()

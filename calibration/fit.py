@@ -338,7 +338,8 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
                             "uncertainties: the posterior is approximate (use posterior_exact)")
         if post["fraction_near_box_edge"] > 0.01:
             warnings.append(f"{100 * post['fraction_near_box_edge']:.1f} % of the posterior samples lie near the "
-                            f"+-{POSTERIOR_BOX_SIGMA:g} sigma prior box: the posterior is wider than the linearised one")
+                            f"+-{POSTERIOR_BOX_SIGMA:g} sigma prior box: the posterior is wider than the "
+                            "linearised one")
     return CalibrationResult(
         parameters=estimates, correlation=correlation, chisqr=float(out.chisqr), redchi=float(out.redchi),
         aic=float(out.aic), bic=float(out.bic), ndata=int(out.ndata), nvarys=int(out.nvarys), nfev=problem.nfev,

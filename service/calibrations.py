@@ -180,7 +180,8 @@ def _store(engine: Engine, req: CalibrationRequest, gear_id: int, gear_name: str
 
 def latest_calibration(session: Session, gear: str) -> tables.Calibration | None:
     """The newest succeeded calibration of ``gear`` (by id), or None."""
-    q = (select(tables.Calibration).where(tables.Calibration.gear_name == gear, tables.Calibration.status == "succeeded")
+    c = tables.Calibration
+    q = (select(c).where(c.gear_name == gear, c.status == "succeeded")
          .order_by(tables.Calibration.id.desc()).limit(1).options(selectinload(tables.Calibration.runs)))
     return session.scalars(q).first()
 

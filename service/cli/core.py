@@ -84,4 +84,5 @@ def main_job(
         from calibration.stability import LABELS
 
         typer.echo(f"   {v:7.1f}   {f / 1e3:8.1f}   {length:6.3f}   {'stable  ' if m.stable[i] else 'UNSTABLE'}   "
-                   f"{LABELS[int(m.label[i, j])]:9s} {m.frequency_hz[i, j]:6.2f} Hz, zeta = {m.damping_ratio[i, j]:+.4f}")
+                   f"{LABELS[int(m.label[i, j])]:9s} {m.frequency_hz[i, j]:6.2f} Hz, "
+                   f"zeta = {m.damping_ratio[i, j]:+.4f}")

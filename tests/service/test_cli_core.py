@@ -22,7 +22,8 @@ def test_stiffness_json():
     d = json.loads(out.stdout)
     assert set(d) == {"l1", "k_phi", "k_theta"}
     k_phi, k_theta = strut_stiffness(load_gear("paper-nlg"), 1.688)
-    assert d["l1"] == 1.688 and d["k_phi"] == pytest.approx(float(k_phi)) and d["k_theta"] == pytest.approx(float(k_theta))
+    assert d["l1"] == 1.688
+    assert d["k_phi"] == pytest.approx(float(k_phi)) and d["k_theta"] == pytest.approx(float(k_theta))
 
 
 @pytest.mark.parametrize("variant", ["paper", "printed", "physical"])
