@@ -1,0 +1,216 @@
+"""Dependencies shared by the routers: settings, engine, sessions, API-key authentication.
+
+    from service.api.deps import Principal, get_session, require_role
+
+    @router.post("/things", status_code=201)
+    def create_thing(principal: Principal = Depends(require_role("uploader")),
+                     session: Session = Depends(get_session)) -> ...: ...
+
+Authentication: the key comes in the header ``X-API-Key: shm_...`` or ``Authorization: Bearer shm_...``.
+``require_role(role)`` answers 401 without a key or with an unknown or revoked one, 403 when the key's
+role is below ``role`` (reader < uploader < admin). ``require_role("reader")`` lets requests without a
+key through (as :data:`ANONYMOUS`) unless the setting ``read_requires_key`` is true; a key that is given
+is always checked.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Awaitable, Callable, Iterator
+from dataclasses import dataclass
+
+from fastapi import Depends, Request, Security
+from fastapi.concurrency import run_in_threadpool
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session
+
+from service.api.errors import ApiError
+from service.auth import KeyInfo, has_role, hash_key, role_rank, verify_key
+from service.db import make_engine
+from service.settings import Settings
+
+api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="ApiKey",
+                              description="API key `shm_...` (`shimmylab keys create --role ...`)")
+bearer_scheme = HTTPBearer(auto_error=False, scheme_name="Bearer",
+                           description="API key `shm_...` as a bearer token")
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who is calling.
+
+    Attributes
+    ----------
+    key_id : int | None
+        The API key's id; None for an anonymous reader (open reads).
+    name : str
+        The key's name (``anonymous`` without a key).
+    role : str
+        ``reader``, ``uploader`` or ``admin``.
+    """
+
+    key_id: int | None
+    name: str
+    role: str
+
+    @property
+    def anonymous(self) -> bool:
+        """True when no key was given (open reads)."""
+        return self.key_id is None
+
+
+#: The principal of a keyless read when reads are open.
+ANONYMOUS = Principal(key_id=None, name="anonymous", role="reader")
+
+
+def get_settings_dep(request: Request) -> Settings:
+    """The app's :class:`Settings` (``app.state.settings``)."""
+    return request.app.state.settings
+
+
+_engine_lock = threading.Lock()
+
+
+def get_engine(request: Request) -> Engine:
+    """The app's engine (``app.state.engine``; built from the settings on first use if the lifespan did not)."""
+    state = request.app.state
+    engine = getattr(state, "engine", None)
+    if engine is None:
+        with _engine_lock:
+            engine = getattr(state, "engine", None)
+            if engine is None:
+                engine = state.engine = make_engine(settings=state.settings)
+                state.owned_engine = engine
+    return engine
+
+
+def get_session(engine: Engine = Depends(get_engine)) -> Iterator[Session]:
+    """A read session for one request (closed afterwards; writers use :func:`service.db.session_scope`)."""
+    with Session(engine, expire_on_commit=False) as session:
+        yield session
+
+
+def single_query_values(request: Request) -> None:
+    """Refuse a query parameter given more than once (422): every parameter of this API is a single value."""
+    seen: set[str] = set()
+    for name, _ in request.query_params.multi_items():
+        if name in seen:
+            raise ApiError(422, "invalid_request", f"query parameter {name!r} given more than once; expected one value",
+                           field=name)
+        seen.add(name)
+
+
+def presented_key(request: Request) -> str | None:
+    """The API key of the request (``X-API-Key`` or ``Authorization: Bearer``), or None."""
+    key = request.headers.get("x-api-key")
+    if key:
+        return key.strip()
+    auth = request.headers.get("authorization")
+    if auth:
+        scheme, _, credentials = auth.partition(" ")
+        if scheme.lower() == "bearer" and credentials.strip():
+            return credentials.strip()
+    return None
+
+
+class KeyCache:
+    """Checked keys remembered for ``ttl`` seconds (only valid keys; revocation via :meth:`forget`)."""
+
+    def __init__(self, ttl: float) -> None:
+        self.ttl = ttl
+        self._items: dict[str, tuple[KeyInfo, float]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, digest: str) -> KeyInfo | None:
+        """The cached key of this sha256, or None."""
+        if self.ttl <= 0:
+            return None
+        with self._lock:
+            item = self._items.get(digest)
+            if item is None:
+                return None
+            if item[1] < time.monotonic():
+                del self._items[digest]
+                return None
+            return item[0]
+
+    def put(self, digest: str, info: KeyInfo) -> None:
+        """Remember a valid key."""
+        if self.ttl <= 0:
+            return
+        with self._lock:
+            if len(self._items) > 10_000:
+                self._items.clear()
+            self._items[digest] = (info, time.monotonic() + self.ttl)
+
+    def forget(self, key_id: int | None = None) -> None:
+        """Drop key ``key_id`` (or every key)."""
+        with self._lock:
+            if key_id is None:
+                self._items.clear()
+            else:
+                for digest in [d for d, (info, _) in self._items.items() if info.id == key_id]:
+                    del self._items[digest]
+
+
+def _key_cache(request: Request) -> KeyCache:
+    state = request.app.state
+    cache = getattr(state, "key_cache", None)
+    if cache is None:
+        cache = state.key_cache = KeyCache(state.settings.api_key_cache_s)
+    return cache
+
+
+def _unauthorized(message: str, code: str = "unauthorized") -> ApiError:
+    return ApiError(401, code, message, field="X-API-Key", headers={"WWW-Authenticate": 'Bearer realm="shimmylab"'})
+
+
+async def authenticate(request: Request) -> KeyInfo | None:
+    """The valid key of the request; None when no key is given. 401 for an unknown or revoked key."""
+    key = presented_key(request)
+    if key is None:
+        return None
+    digest = hash_key(key)
+    cache = _key_cache(request)
+    info = cache.get(digest)
+    if info is None:
+        engine = get_engine(request)
+        info = await run_in_threadpool(verify_key, engine, key)
+        if info is None:
+            raise _unauthorized("the API key is unknown or revoked; create one with "
+                                "`shimmylab keys create --role ...`", code="invalid_api_key")
+        cache.put(digest, info)
+    return info
+
+
+def require_role(role: str) -> Callable[..., Awaitable[Principal]]:
+    """Dependency factory: the caller must hold a key of at least ``role`` (reads may be open).
+
+    Returns a dependency that yields the :class:`Principal` (also stored as ``request.state.principal``).
+    401 without a key, or with an unknown or revoked key; 403 when the role is too low.
+    """
+    role_rank(role)
+
+    async def dependency(request: Request,
+                         _x_api_key: str | None = Security(api_key_header),
+                         _bearer: HTTPAuthorizationCredentials | None = Security(bearer_scheme)) -> Principal:
+        info = await authenticate(request)
+        if info is None:
+            settings: Settings = request.app.state.settings
+            if role == "reader" and not settings.read_requires_key:
+                request.state.principal = ANONYMOUS
+                return ANONYMOUS
+            what = "reading" if role == "reader" else f"this request (role {role} or above)"
+            raise _unauthorized(f"an API key is needed for {what}: send it as `X-API-Key: shm_...` or "
+                                "`Authorization: Bearer shm_...`")
+        if not has_role(info.role, role):
+            raise ApiError(403, "forbidden", f"the API key {info.prefix}... (id {info.id}) has role {info.role}; "
+                           f"this request needs role {role} or above")
+        principal = Principal(key_id=info.id, name=info.name, role=info.role)
+        request.state.principal = principal
+        return principal
+
+    dependency.__name__ = f"require_{role}"
+    return dependency

@@ -1,0 +1,165 @@
+"""JSON error bodies for every error response of the REST API.
+
+Every 4xx (and the rare 5xx) answers with one shape::
+
+    {"error": {"code": "invalid_metadata", "message": "speed = -1 m/s: expected > 0", "field": "speed"}}
+
+``code`` is stable (clients and tests switch on it), ``message`` says what was wrong and what is expected,
+``field`` names the request field at fault (or null). Some errors add keys: ``kind`` for ingestion errors,
+``errors`` (every failed check) for request validation, ``retry_after`` [s] for 429.
+
+Raise :class:`ApiError` from a route for a specific error; :func:`install_error_handlers` maps it, the
+ingestion errors (:class:`service.ingest.IngestError`, by their ``http_status``), FastAPI's request
+validation (422) and Starlette's HTTP exceptions (404, 405, ...) to that shape.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.ingest.errors import IngestError
+
+log = logging.getLogger("shimmylab.api")
+
+#: Default ``code`` of an HTTP status.
+STATUS_CODES: dict[int, str] = {
+    400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
+    406: "not_acceptable", 409: "conflict", 411: "length_required", 413: "too_large", 415: "unsupported_format",
+    422: "invalid_request", 429: "rate_limited", 500: "internal_error", 503: "unavailable",
+}
+
+
+class ErrorDetail(BaseModel):
+    """What went wrong."""
+
+    model_config = ConfigDict(extra="allow")
+
+    code: str = Field(description="stable machine-readable error code, e.g. `not_found`, `invalid_metadata`")
+    message: str = Field(description="what was wrong and what is expected")
+    field: str | None = Field(None, description="the request field at fault, if any")
+
+
+class ErrorResponse(BaseModel):
+    """Body of every error response."""
+
+    error: ErrorDetail
+
+
+class ApiError(Exception):
+    """An error response: raise it from a route or a dependency.
+
+    Parameters
+    ----------
+    status : int
+        HTTP status.
+    code : str
+        Stable error code (see :data:`STATUS_CODES` for the defaults).
+    message : str
+        What was wrong and what is expected.
+    field : str, optional
+        The request field at fault.
+    headers : mapping, optional
+        Extra response headers (``WWW-Authenticate``, ``Retry-After``).
+    extra : mapping, optional
+        More keys of the ``error`` object.
+    """
+
+    def __init__(self, status: int, code: str, message: str, *, field: str | None = None,
+                 headers: Mapping[str, str] | None = None, extra: Mapping[str, Any] | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code
+        self.message = message
+        self.field = field
+        self.headers = dict(headers or {})
+        self.extra = dict(extra or {})
+
+
+def error_body(code: str, message: str, field: str | None = None, **extra: Any) -> dict[str, Any]:
+    """The JSON error body ``{"error": {...}}``."""
+    return {"error": {"code": code, "message": message, "field": field, **extra}}
+
+
+def error_response(status: int, code: str, message: str, field: str | None = None, *,
+                   headers: Mapping[str, str] | None = None, **extra: Any) -> JSONResponse:
+    """A :class:`JSONResponse` with the error body."""
+    return JSONResponse(error_body(code, message, field, **extra), status_code=status, headers=dict(headers or {}))
+
+
+_DESCRIPTIONS = {
+    400: "Malformed request", 401: "No API key, or an unknown or revoked one", 403: "The API key's role is too low",
+    404: "Not found", 406: "The requested representation is not available", 413: "Upload over the size limit",
+    415: "Unknown file format", 422: "Invalid request, content or metadata (the field is named)",
+    429: "Too many requests (see Retry-After)", 503: "Unavailable",
+}
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses=`` entries with the error body for these statuses."""
+    return {s: {"model": ErrorResponse, "description": _DESCRIPTIONS.get(s, "Error")} for s in statuses}
+
+
+def _loc_field(loc: Iterable[Any]) -> str | None:
+    parts = [str(p) for p in loc]
+    if parts and parts[0] in ("body", "query", "path", "header", "cookie", "form"):
+        parts = parts[1:]
+    return ".".join(parts) or None
+
+
+def validation_error_body(errors: list[Mapping[str, Any]]) -> dict[str, Any]:
+    """Error body of a request-validation failure: the first failed field in ``field``, all in ``errors``."""
+    items = []
+    for e in errors:
+        loc = list(e.get("loc", ()))
+        items.append({"field": _loc_field(loc), "location": str(loc[0]) if loc else None,
+                      "message": str(e.get("msg", "invalid")), "type": str(e.get("type", ""))})
+    first = items[0] if items else {"field": None, "message": "invalid request"}
+    where = f"{first['field']}: " if first.get("field") else ""
+    return error_body("invalid_request", f"{where}{first['message']}", first.get("field"), errors=items)
+
+
+async def _api_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ApiError)
+    return error_response(exc.status, exc.code, exc.message, exc.field, headers=exc.headers, **exc.extra)
+
+
+async def _ingest_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, IngestError)
+    return error_response(exc.http_status, exc.code, str(exc), exc.field, kind=exc.kind)
+
+
+async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    return JSONResponse(validation_error_body(list(exc.errors())), status_code=422)
+
+
+async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    detail = exc.detail
+    if isinstance(detail, Mapping) and "code" in detail:
+        return error_response(exc.status_code, str(detail["code"]), str(detail.get("message", "")),
+                              detail.get("field"), headers=exc.headers)
+    code = STATUS_CODES.get(exc.status_code, "error" if exc.status_code < 500 else "internal_error")
+    return error_response(exc.status_code, code, str(detail), headers=exc.headers)
+
+
+async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    return error_response(500, "internal_error", "internal server error (logged); please report it")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Register the handlers that give every error the JSON body of this module."""
+    app.add_exception_handler(ApiError, _api_error)
+    app.add_exception_handler(IngestError, _ingest_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(Exception, _unexpected)

@@ -1,0 +1,438 @@
+"""Bench runs: upload (``POST /runs``), list and filter, one run, its spectrum (JSON or PNG), its samples.
+
+Units: SI throughout (m, m/s, N, Hz, s); the raw samples are served in the unit they were stored in
+(``unit`` of the run; ``si_scale`` converts them to SI).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import re
+from collections.abc import Iterator
+from typing import Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, StreamingResponse
+from pydantic import BaseModel, Field
+from sqlalchemy import Engine, Select, func, select
+from sqlalchemy.orm import Session, selectinload
+from starlette.requests import ClientDisconnect
+
+from calibration.gear import GEAR_DIR, bundled_gears
+from service import tables
+from service.api._multipart import receive_upload
+from service.api.deps import (
+    Principal,
+    get_engine,
+    get_session,
+    get_settings_dep,
+    require_role,
+    single_query_values,
+)
+from service.api.errors import ApiError, error_responses
+from service.ingest import IngestError, InvalidMetadataError, RunMetadata, ingest, run_summary
+from service.ingest.pipeline import current_features
+from service.settings import Settings
+
+router = APIRouter(tags=["runs"], dependencies=[Depends(single_query_values)])
+
+#: Largest id accepted in a path [-] (ids are 32-bit integers).
+MAX_ID = 2**31 - 1
+#: Default tolerance of the ``strut_length`` filter [m].
+STRUT_LENGTH_TOL = 5e-4
+#: Rows of the CSV samples download per chunk.
+CSV_ROWS = 65_536
+
+
+# ------------------------------------------------------------------------------------------- models
+
+
+class FeaturesOut(BaseModel):
+    """Spectral features of a run (BENCH.md section 5), on velocity."""
+
+    algorithm_version: str = Field(description="feature algorithm (`calibration.spectrum.ALGORITHM_VERSION`)")
+    frequency_hz: float | None = Field(description="dominant frequency f_d [Hz]")
+    frequency_std: float | None = Field(description="standard uncertainty of f_d [Hz]; null for an `edge` record")
+    amplitude: float | None = Field(description="band-RMS velocity amplitude A_d [m/s]")
+    amplitude_std: float | None = Field(description="standard uncertainty of A_d [m/s]")
+    zeta: float | None = Field(description="peak damping feature ζ_d [-]; null when the peak is unresolved")
+    zeta_std: float | None = Field(description="standard uncertainty of ζ_d [-]")
+    resolved: bool = Field(description="true when the peak is resolved (ζ_d defined)")
+    flags: list[str] = Field(description="quality flags of the analysis, e.g. `clipping`, `non_stationary`")
+    n_segments: int = Field(description="Welch segments averaged [-]")
+
+
+class RunOut(BaseModel):
+    """A stored run: its test condition, record facts, features and quality flags."""
+
+    run_id: int = Field(description="run id")
+    label: str | None = Field(description="short label, e.g. `H1-V05`")
+    gear: str | None = Field(description="gear name")
+    strut_outer_length: float = Field(description="strut outer-cylinder free length L1 [m]")
+    speed: float = Field(description="flywheel surface speed V [m/s]")
+    load: float = Field(description="total vertical load on both wheels F_z [N]")
+    p_L: float = Field(description="left tyre pressure / rated pressure [-]")
+    p_R: float = Field(description="right tyre pressure / rated pressure [-]")
+    z_m: float = Field(description="vibrometer spot distance below the clamp [m]")
+    quantity: str = Field(description="`velocity`, `displacement` or `acceleration`")
+    unit: str = Field(description="unit of the stored samples, as the file gave it (e.g. `mm/s`)")
+    si_scale: float = Field(description="factor from the stored samples to SI (m/s, m or m/s²) [SI unit / unit]")
+    sampling_rate: float = Field(description="sampling rate fs [Hz]")
+    n_samples: int = Field(description="number of samples [-]")
+    duration: float = Field(description="record length [s]")
+    start_time: str | None = Field(description="start of the record, ISO 8601 UTC")
+    operator: str | None = Field(description="who measured")
+    notes: str | None = Field(description="notes")
+    source_filename: str = Field(description="uploaded file name")
+    source_format: str = Field(description="`uff58`, `uff58b`, `csv` or `txt`")
+    source_sha256: str = Field(description="sha256 of the file's bytes [hex]")
+    record_number: int = Field(description="1-based record number in the file")
+    defaults: list[str] = Field(description="metadata fields taken from the gear file's defaults")
+    features: FeaturesOut | None = Field(description="spectral features (current algorithm)")
+    flags: list[str] = Field(description="quality flags (of the features and of ingestion)")
+
+
+class UploadOut(RunOut):
+    """The run of an upload: ``created`` false when the same bytes and metadata were stored before."""
+
+    created: bool = Field(description="true: stored by this request (201); false: an existing run (200)")
+
+
+class RunPage(BaseModel):
+    """A page of runs."""
+
+    total: int = Field(description="runs matching the filters [-]")
+    limit: int = Field(description="page size [-]")
+    offset: int = Field(description="runs skipped [-]")
+    items: list[RunOut]
+
+
+class PsdOut(BaseModel):
+    """The reduced velocity PSD of the analysis band."""
+
+    frequency: list[float] = Field(description="frequencies [Hz]")
+    psd: list[float] = Field(description="velocity power spectral density [(m/s)²/Hz]")
+
+
+class SpectrumOut(BaseModel):
+    """A run's spectrum: the reduced PSD and the features detected in it."""
+
+    run_id: int
+    gear: str | None
+    strut_outer_length: float = Field(description="L1 [m]")
+    speed: float = Field(description="V [m/s]")
+    features: FeaturesOut
+    psd: PsdOut
+
+
+# ------------------------------------------------------------------------------------------- upload
+
+_INT_FIELDS = ("record", "node")
+_FLOAT_FIELDS = ("strut_outer_length", "speed", "load", "p_L", "p_R", "z_m", "sampling_rate")
+_TEXT_FIELDS = ("gear", "direction", "unit", "start_time", "operator", "notes", "label")
+UPLOAD_FIELDS = ("gear", "strut_outer_length", "speed", "load", "p_L", "p_R", "z_m", "sampling_rate", "record",
+                 "node", "direction", "unit", "start_time", "operator", "notes", "label")
+
+_FIELD_DOCS = {
+    "file": "the record: UFF 58 / 58b, or CSV / TXT (time,value or one value column with `sampling_rate`)",
+    "gear": "gear name (a bundled gear, e.g. `bench-uav`)",
+    "strut_outer_length": "strut outer-cylinder free length L1 [m], > 0",
+    "speed": "flywheel surface speed V [m/s], > 0",
+    "load": "total vertical load F_z [N]; default the gear's",
+    "p_L": "left tyre pressure / rated [-]; default the gear's",
+    "p_R": "right tyre pressure / rated [-]; default the gear's",
+    "z_m": "vibrometer spot below the clamp [m]; default the gear's [bench] z_m",
+    "sampling_rate": "sampling rate fs [Hz]: needed for a one-column text file",
+    "record": "1-based record number in a multi-record UFF file",
+    "node": "select the UFF record by response node (with `direction`)",
+    "direction": "UFF response direction: -6..6 or +X, -Y, ...",
+    "unit": "unit of the values when the file does not say (m/s, mm/s, µm, g, ...)",
+    "start_time": "start of the record, ISO 8601",
+    "operator": "who measured", "notes": "free text", "label": "short label of the run, e.g. H1-V05",
+}
+
+
+def _upload_schema() -> dict[str, Any]:
+    props: dict[str, Any] = {"file": {"type": "string", "format": "binary", "description": _FIELD_DOCS["file"]}}
+    for name in UPLOAD_FIELDS:
+        kind = "number" if name in _FLOAT_FIELDS else "integer" if name in _INT_FIELDS else "string"
+        props[name] = {"type": kind, "description": _FIELD_DOCS[name]}
+        if name in _FLOAT_FIELDS:
+            props[name]["exclusiveMinimum"] = 0
+        elif name in _INT_FIELDS:
+            props[name].update(minimum=0, maximum=MAX_ID)
+    props["gear"]["enum"] = bundled_gears()
+    props["start_time"]["format"] = "date-time"
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+        "type": "object", "required": ["file", "gear", "strut_outer_length", "speed"], "properties": props}}}}}
+
+
+_GEAR_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,199}")
+
+
+def resolve_gear_name(name: str) -> str:
+    """The gear file of a bundled gear name; 422 (``unknown_gear``) for anything else, paths included."""
+    gears = bundled_gears()
+    if not _GEAR_NAME.fullmatch(name) or name not in gears:
+        raise InvalidMetadataError(f"unknown gear {name[:200]!r}; bundled gears: {', '.join(gears)}",
+                                   code="unknown_gear", field="gear")
+    return str(GEAR_DIR / f"{name}.toml")
+
+
+def metadata_from_form(fields: dict[str, str]) -> RunMetadata:
+    """The :class:`RunMetadata` of the upload's text fields (empty fields count as not given).
+
+    Raises
+    ------
+    InvalidMetadataError
+        An unknown, missing or malformed field (422 with the field named).
+    """
+    data: dict[str, Any] = {}
+    for name, raw in fields.items():
+        value = raw.strip()
+        if value == "":
+            continue
+        if name in _INT_FIELDS:
+            try:
+                number = int(value)
+            except ValueError:
+                raise InvalidMetadataError(f"{name} = {value[:40]!r}: expected an integer", code=name,
+                                           field=name) from None
+            if not 0 <= number <= MAX_ID:
+                raise InvalidMetadataError(f"{name} = {number}: expected 0..{MAX_ID}", code=name, field=name)
+            data[name] = number
+        elif name in _FLOAT_FIELDS:
+            try:
+                number = float(value)
+            except ValueError:
+                raise InvalidMetadataError(f"{name} = {value[:40]!r}: expected a number", code=name,
+                                           field=name) from None
+            if not math.isfinite(number):
+                raise InvalidMetadataError(f"{name} = {value[:40]!r}: expected a finite number", code=name,
+                                           field=name)
+            data[name] = number
+        elif name in _TEXT_FIELDS:
+            data[name] = int(value) if name == "direction" and re.fullmatch(r"[+-]?\d{1,2}", value) else value
+        else:
+            raise InvalidMetadataError(f"unknown form field {name[:60]!r}; expected file and "
+                                       f"{', '.join(UPLOAD_FIELDS)}", code="unknown_field", field=name[:60])
+    for required in ("gear", "strut_outer_length", "speed"):
+        if required not in data:
+            raise InvalidMetadataError(f"form field {required!r} is required ({_FIELD_DOCS[required]})",
+                                       code="missing", field=required)
+    data["gear"] = resolve_gear_name(str(data["gear"]))
+    return RunMetadata.from_mapping(data)
+
+
+@router.post(
+    "/runs", response_model=UploadOut, status_code=201, summary="Upload a bench record",
+    openapi_extra=_upload_schema(),
+    responses={200: {"model": UploadOut, "description": "The same bytes and metadata were uploaded before: "
+                                                         "the existing run"},
+               201: {"description": "Stored: the new run (Location header)"},
+               **error_responses(400, 401, 403, 413, 415, 422, 429)},
+)
+async def upload_run(request: Request, principal: Principal = Depends(require_role("uploader")),
+                     engine: Engine = Depends(get_engine), settings: Settings = Depends(get_settings_dep)) -> Any:
+    """Upload a record file with its test condition: validated, features computed, stored in one transaction.
+
+    Multipart form: `file` plus the metadata fields (SI units). 201 with the new run and a `Location`
+    header; 200 with the existing run when the same bytes and metadata were uploaded before; 413 over the
+    size limit; 415 an unknown file format; 422 invalid content or metadata, with the reason and the field.
+    Needs an API key of role uploader or admin.
+    """
+    limiter = request.app.state.upload_limiter
+    wait = limiter.acquire(f"key:{principal.key_id}")
+    if wait > 0:
+        retry = max(1, math.ceil(wait))
+        raise ApiError(429, "rate_limited", f"too many uploads: over {settings.upload_rate_limit_per_minute} per "
+                       f"minute; retry in {retry} s", headers={"Retry-After": str(retry)}, extra={"retry_after": retry})
+    try:
+        upload = await receive_upload(request, file_field="file", max_file_bytes=settings.max_upload_bytes,
+                                      chunk_bytes=settings.upload_chunk_bytes, tmp_dir=settings.upload_tmp_dir)
+    except ClientDisconnect:
+        raise ApiError(400, "client_disconnected", "the client went away during the upload") from None
+    try:
+        if upload.path is None:
+            raise ApiError(422, "missing", "form field 'file' (the record file) is required", field="file")
+        if upload.repeated:
+            raise ApiError(422, "repeated_field", f"form field {upload.repeated[0]!r} given more than once",
+                           field=upload.repeated[0])
+        meta = metadata_from_form(upload.fields)
+        filename = upload.filename or "upload"
+        result = await run_in_threadpool(ingest, engine, upload.path, meta, settings=settings, filename=filename)
+    except IngestError as exc:
+        if exc.field is None and exc.kind != "invalid_metadata":
+            exc.field = "file"
+        raise
+    finally:
+        upload.cleanup()
+    body = UploadOut.model_validate({**result.summary, "created": result.created}).model_dump(mode="json")
+    headers = {"Location": f"{request.scope.get('root_path', '')}/api/v1/runs/{result.run_id}"}
+    return JSONResponse(body, status_code=201 if result.created else 200, headers=headers)
+
+
+# ------------------------------------------------------------------------------------------- reads
+
+
+def _run_query() -> Select[tuple[tables.Run]]:
+    return select(tables.Run).options(selectinload(tables.Run.features), selectinload(tables.Run.gear))
+
+
+def _get_run(session: Session, run_id: int) -> tables.Run:
+    run = session.scalars(_run_query().where(tables.Run.id == run_id)).one_or_none()
+    if run is None:
+        raise ApiError(404, "not_found", f"run {run_id} not found", field="run_id")
+    return run
+
+
+_Finite = dict(allow_inf_nan=False)
+
+
+@router.get("/runs", response_model=RunPage, summary="List runs", responses=error_responses(401, 403, 422, 429))
+def list_runs(
+    gear: str | None = Query(None, max_length=200, description="gear name"),
+    strut_length: float | None = Query(None, gt=0, description="strut outer length L1 [m], within `strut_length_tol`",
+                                       **_Finite),
+    strut_length_tol: float = Query(STRUT_LENGTH_TOL, ge=0, le=10, description="tolerance of `strut_length` [m]",
+                                    **_Finite),
+    strut_length_min: float | None = Query(None, description="smallest L1 [m]", **_Finite),
+    strut_length_max: float | None = Query(None, description="largest L1 [m]", **_Finite),
+    speed_min: float | None = Query(None, description="smallest speed V [m/s]", **_Finite),
+    speed_max: float | None = Query(None, description="largest speed V [m/s]", **_Finite),
+    limit: int = Query(100, ge=1, le=1000, description="page size [-]"),
+    offset: int = Query(0, ge=0, le=MAX_ID, description="runs to skip [-]"),
+    _principal: Principal = Depends(require_role("reader")),
+    session: Session = Depends(get_session),
+) -> Any:
+    """Runs matching the filters, by id, with the total count. Bounds are inclusive."""
+    R = tables.Run
+    conds = []
+    if gear is not None:
+        conds.append(R.gear_id.in_(select(tables.Gear.id).where(tables.Gear.name == gear)))
+    if strut_length is not None:
+        conds += [R.strut_outer_length >= strut_length - strut_length_tol,
+                  R.strut_outer_length <= strut_length + strut_length_tol]
+    for col, lo, hi in ((R.strut_outer_length, strut_length_min, strut_length_max), (R.speed, speed_min, speed_max)):
+        if lo is not None:
+            conds.append(col >= lo)
+        if hi is not None:
+            conds.append(col <= hi)
+    total = session.scalar(select(func.count()).select_from(R).where(*conds)) or 0
+    runs = session.scalars(_run_query().where(*conds).order_by(R.id).limit(limit).offset(offset)).all()
+    return {"total": total, "limit": limit, "offset": offset, "items": [run_summary(r) for r in runs]}
+
+
+RunId = Path(..., ge=1, le=MAX_ID, description="run id")
+
+
+@router.get("/runs/{run_id}", response_model=RunOut, summary="One run", responses=error_responses(401, 403, 404, 422))
+def get_run(run_id: int = RunId, _principal: Principal = Depends(require_role("reader")),
+            session: Session = Depends(get_session)) -> Any:
+    """The run: condition, record facts, features and flags."""
+    return run_summary(_get_run(session, run_id))
+
+
+def _wants_png(request: Request, format: str | None) -> bool:
+    if format is not None:
+        return format == "png"
+    accept = request.headers.get("accept", "")
+    return ("image/png" in accept or "image/*" in accept) and "application/json" not in accept
+
+
+@router.get(
+    "/runs/{run_id}/spectrum", response_model=SpectrumOut, summary="A run's spectrum (JSON or PNG)",
+    responses={200: {"content": {"image/png": {}}, "description": "JSON, or a PNG with `format=png` or "
+                                                                "`Accept: image/png`"},
+               **error_responses(401, 403, 404, 422)},
+)
+def get_spectrum(request: Request, run_id: int = RunId,
+                 format: Literal["json", "png"] | None = Query(None, description="`json` (default) or `png`"),
+                 _principal: Principal = Depends(require_role("reader")),
+                 session: Session = Depends(get_session)) -> Any:
+    """The reduced velocity PSD of the analysis band and the features detected in it; as a PNG the PSD with
+    the dominant peak marked and f_d ± u, A_d ± u in the legend."""
+    run = _get_run(session, run_id)
+    feats = current_features(run)
+    if feats is None:
+        raise ApiError(404, "not_found", f"run {run_id} has no features", field="run_id")
+    freq, psd = feats.psd_arrays()
+    summary = feats.summary()
+    if _wants_png(request, format):
+        from service.plots.spectrum import spectrum_png
+
+        name = run.gear.name if run.gear else ""
+        condition = (f"$L_1$ = {run.strut_outer_length:g} m, $V$ = {run.speed:g} m/s, $F_z$ = {run.load:g} N, "
+                     f"$p_L$/$p_R$ = {run.p_L:g}/{run.p_R:g}, {run.quantity} record at {run.sampling_rate:g} Hz, "
+                     f"{run.duration:.4g} s")
+        png = spectrum_png(freq, psd, frequency_hz=summary["frequency_hz"], frequency_std=summary["frequency_std"],
+                           amplitude=summary["amplitude"], amplitude_std=summary["amplitude_std"],
+                           zeta=summary["zeta"], zeta_std=summary["zeta_std"], flags=summary["flags"], gear=name,
+                           run=f"run {run.id}" + (f" ({run.label})" if run.label else ""), condition=condition)
+        return Response(png, media_type="image/png",
+                        headers={"Content-Disposition": f'inline; filename="run-{run.id}-spectrum.png"'})
+    return {"run_id": run.id, "gear": run.gear.name if run.gear else None,
+            "strut_outer_length": run.strut_outer_length, "speed": run.speed, "features": summary,
+            "psd": {"frequency": [float(x) for x in freq], "psd": [float(x) for x in psd]}}
+
+
+def _load_raw(session: Session, run_id: int) -> tuple[tables.Run, tables.RawSamples]:
+    run = _get_run(session, run_id)
+    raw = session.get(tables.RawSamples, run_id)
+    if raw is None:
+        raise ApiError(404, "not_found", f"run {run_id} has no stored samples", field="run_id")
+    return run, raw
+
+
+def _unit_token(unit: str) -> str:
+    return re.sub(r"[^A-Za-z0-9µ]+", "_", unit).strip("_") or "unit"
+
+
+def csv_chunks(samples: np.ndarray, fs: float, header: str) -> Iterator[bytes]:
+    """CSV rows ``time,value``: time k / fs [s] and the stored value, both as the shortest decimal that reads back
+    as the same double (``repr``), so the values round-trip exactly (a float32 record's too)."""
+    yield (header + "\n").encode("utf-8")
+    for start in range(0, samples.size, CSV_ROWS):
+        block = samples[start:start + CSV_ROWS]
+        t = (np.arange(start, start + block.size) / fs).tolist()
+        yield "".join([f"{a!r},{b!r}\n" for a, b in zip(t, block.tolist(), strict=True)]).encode("ascii")
+
+
+@router.get(
+    "/runs/{run_id}/samples", summary="A run's raw samples (CSV or .npy)",
+    responses={200: {"content": {"text/csv": {}, "application/octet-stream": {}},
+                     "description": "CSV `time,value` (header names the quantity and unit) or an .npy array"},
+               **error_responses(401, 403, 404, 422)},
+)
+def get_samples(run_id: int = RunId,
+                format: Literal["csv", "npy"] = Query("csv", description="`csv` (time [s], value [unit]) or `npy`"),
+                _principal: Principal = Depends(require_role("reader")),
+                session: Session = Depends(get_session)) -> Response:
+    """The samples exactly as stored, in the run's unit (`si_scale` converts to SI): a CSV of time [s] and
+    value, or a NumPy .npy array of the stored dtype."""
+    run, raw = _load_raw(session, run_id)
+    samples = raw.array()
+    stem = f"run-{run.id}-samples"
+    if format == "npy":
+        head = io.BytesIO()
+        np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(samples))
+        header = head.getvalue()
+        data = raw.data
+
+        def npy() -> Iterator[bytes]:
+            yield header
+            view = memoryview(data)
+            for i in range(0, len(view), 1 << 20):
+                yield bytes(view[i:i + (1 << 20)])
+
+        return StreamingResponse(npy(), media_type="application/octet-stream",
+                                 headers={"Content-Disposition": f'attachment; filename="{stem}.npy"',
+                                          "Content-Length": str(len(header) + len(data)),
+                                          "X-Sample-Unit": run.unit.encode("utf-8").decode("latin-1", "replace")})
+    header = f"time [s],{run.quantity} [{run.unit}]"
+    disposition = f'attachment; filename="{stem}-{_unit_token(run.unit)}.csv"'
+    return StreamingResponse(csv_chunks(samples, run.sampling_rate, header), media_type="text/csv; charset=utf-8",
+                             headers={"Content-Disposition": disposition})
