@@ -56,7 +56,7 @@ def main(argv: list[str]) -> int:
     if cmd == "test":
         args = [str(_python()), "-m", "pytest", "-n", "2", "-q", *rest]
     else:
-        args = [str(BIN / "shimmylab"), "main", *rest]
+        args = [str(BIN / "shimmylab"), "serve", *rest]
     return subprocess.call(args, cwd=ROOT)
 
 

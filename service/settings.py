@@ -18,7 +18,7 @@ MiB = 1024 * 1024
 
 
 class Settings(BaseSettings):
-    """Configuration of the shimmylab service (database, ingestion limits).
+    """Configuration of the shimmylab service (database, ingestion limits, REST API access and limits).
 
     Attributes
     ----------
@@ -38,6 +38,65 @@ class Settings(BaseSettings):
         (``IngestError`` kind ``too_large``, HTTP 413 at the API).
     progress_min_bytes : int
         Files at least this large show a progress bar on the command line [bytes]. Default 8 MiB.
+    read_requires_key : bool
+        When true, every read route of the REST API needs an API key (role reader or above); default
+        false: reads are open and only writes need a key.
+    rate_limit_per_minute : int
+        Requests per minute one client may make to the REST API (token bucket per API key, else per client
+        address; the burst is the same number) [1/min]. 0, the default, switches the limit off (a lab
+        network behind a proxy that limits already; the prediction benchmark runs unthrottled).
+    upload_rate_limit_per_minute : int
+        Uploads (``POST /api/v1/runs``) per minute per client, on top of the general limit [1/min].
+        Default 120; 0 switches it off.
+    cors_origins : str
+        Comma-separated origins allowed by CORS (e.g. ``http://localhost:5173``), or ``*`` for any.
+        Default empty: no CORS headers (same-origin use, curl, scripts).
+    worker_seen_within_s : float
+        ``/health`` counts the job worker healthy when a heartbeat (``workers.seen_at``) is at most this
+        old [s]. Default 120. On SQLite jobs run in-process and this check does not apply.
+    api_key_cache_s : float
+        How long the API remembers a checked API key before looking it up again [s]. Default 5: a key
+        revoked from the command line stops working within this time (at once when revoked through the
+        same process). 0 looks the key up on every request.
+    upload_chunk_bytes : int
+        Size of the chunks an upload is written to its temporary file in [bytes]. Default 1 MiB.
+    upload_tmp_dir : str | None
+        Directory of the temporary upload files; default the system's temporary directory.
+    job_retries : int
+        How often a calibration job that failed on a transient error (database outage, a killed process is
+        not one: see ``worker_stalled_s``) is retried, with exponential backoff [-]. Default 2. A calibration
+        that fails for a reason in the data (too few runs, a fit error) is recorded ``failed`` at once.
+    job_retry_wait_s : int
+        Base of the exponential backoff between retries: the n-th retry waits ``job_retry_wait_s ** n`` [s].
+        Default 5 (5 s, 25 s).
+    job_progress_interval_s : float
+        A running job writes its progress (forward-model evaluations, chi-square) to ``jobs.progress`` at
+        most this often [s]. Default 1.
+    schedule_tick_s : int
+        How often the recalibration schedules are checked, and stalled jobs looked for [s]; must divide 60.
+        Default 15. A cron expression is therefore honoured to within this time.
+    worker_heartbeat_s : float
+        Interval of the job workers' heartbeats (procrastinate's and ``workers.seen_at``) [s]. Default 10.
+    worker_stalled_s : float
+        A job whose worker sent no heartbeat for this long is taken as stalled (its worker was killed) and
+        retried [s]. Default 30; keep it several times ``worker_heartbeat_s``.
+    worker_concurrency : int
+        Jobs one ``shimmylab worker`` runs at the same time [-]. Default 2 (a calibration and the periodic
+        schedule check can run side by side).
+    max_map_points : int
+        Largest stability-map grid ``nx * ny`` the API computes [-]; larger requests get 422. Default 40 401
+        (201 x 201).
+    map_band_samples : int
+        Parameter samples behind the uncertainty band of a stability map's critical boundary [-]. Default 24.
+    max_batch_predictions : int
+        Most conditions in one ``POST /predictions`` [-]; more get 422. Default 200.
+    prediction_cache_size : int
+        Predictions remembered per process, by calibration and rounded condition [-]. Default 8192.
+    calibration_cache_size : int
+        Loaded calibrations (fit result and gear) remembered per process [-]. Default 64 (immutable rows).
+    latest_calibration_ttl_s : float
+        How long ``calibration=latest`` is resolved from memory before the database is asked again [s].
+        Default 5: a new calibration is used by predictions within this time.
     """
 
     model_config = SettingsConfigDict(env_prefix="SHIMMYLAB_", extra="ignore")
@@ -47,11 +106,40 @@ class Settings(BaseSettings):
     sqlite_busy_timeout_ms: int = Field(30_000, ge=0, description="SQLite busy timeout [ms]")
     max_upload_bytes: int = Field(512 * MiB, gt=0, description="largest accepted record file [bytes]")
     progress_min_bytes: int = Field(8 * MiB, ge=0, description="files this large show progress [bytes]")
+    read_requires_key: bool = Field(False, description="reads of the REST API need an API key too")
+    rate_limit_per_minute: int = Field(0, ge=0, description="API requests per minute per client; 0 = no limit")
+    upload_rate_limit_per_minute: int = Field(120, ge=0, description="uploads per minute per client; 0 = no limit")
+    cors_origins: str = Field("", description="comma-separated CORS origins, or *; empty = no CORS")
+    worker_seen_within_s: float = Field(120.0, gt=0, description="a worker heartbeat this recent is healthy [s]")
+    api_key_cache_s: float = Field(5.0, ge=0, description="how long a checked API key is remembered [s]")
+    upload_chunk_bytes: int = Field(1 * MiB, gt=0, description="upload write chunk [bytes]")
+    upload_tmp_dir: str | None = Field(None, description="directory of temporary upload files")
+    job_retries: int = Field(2, ge=0, description="retries of a job after a transient error")
+    job_retry_wait_s: int = Field(5, ge=1, description="exponential backoff base between retries [s]")
+    job_progress_interval_s: float = Field(1.0, ge=0, description="how often a job writes its progress [s]")
+    schedule_tick_s: int = Field(15, ge=1, le=60, description="schedule and stalled-job check interval [s]")
+    worker_heartbeat_s: float = Field(10.0, gt=0, description="worker heartbeat interval [s]")
+    worker_stalled_s: float = Field(30.0, gt=0, description="no heartbeat this long: the worker's jobs stalled [s]")
+    worker_concurrency: int = Field(2, ge=1, description="jobs a worker runs at once")
+    max_map_points: int = Field(40_401, ge=4, description="largest stability-map grid nx*ny")
+    map_band_samples: int = Field(24, ge=0, description="parameter samples of a map's uncertainty band")
+    max_batch_predictions: int = Field(200, ge=1, description="most conditions in one batch prediction")
+    prediction_cache_size: int = Field(8192, ge=0, description="predictions remembered per process")
+    calibration_cache_size: int = Field(64, ge=1, description="loaded calibrations remembered per process")
+    latest_calibration_ttl_s: float = Field(5.0, ge=0, description="'latest' calibration remembered this long [s]")
 
     @field_validator("database_url")
     @classmethod
     def _normalise_url(cls, value: str) -> str:
         return normalise_database_url(value)
+
+    @field_validator("schedule_tick_s")
+    @classmethod
+    def _tick_divides_minute(cls, value: int) -> int:
+        if 60 % value:
+            raise ValueError(f"schedule_tick_s = {value}: expected a divisor of 60 (1, 2, 3, 4, 5, 6, 10, 12, 15, 20, "
+                             "30 or 60)")
+        return value
 
 
 def normalise_database_url(url: str) -> str:

@@ -74,7 +74,7 @@ def emit(payload: Any, as_json: bool, human: str) -> None:
 def run() -> None:
     """Run the app, turning user errors into one line on stderr and a non-zero exit."""
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)  # returns the code of a typer.Exit
     except (CliError, ShimmyError) as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)
@@ -88,3 +88,4 @@ def run() -> None:
             typer.echo(f"error: {exc.format_message()}", err=True)
             sys.exit(getattr(exc, "exit_code", 2) or 2)
         raise
+    sys.exit(rc if isinstance(rc, int) else 0)

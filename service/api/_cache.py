@@ -1,0 +1,204 @@
+"""Per-app caches of the prediction and map routes: loaded calibrations, resolved "latest", results.
+
+Calibration rows are immutable (issue 5), so a calibration loaded once -- its fit result and its gear file --
+stays valid for the life of the process: an LRU by calibration id is safe. ``latest`` of a gear is a query;
+it is remembered for ``latest_calibration_ttl_s`` so that a hot prediction does not touch the database,
+and a new calibration is picked up within that time. Results (predictions, maps) are cached by calibration
+id and the (rounded) inputs; a computation that several requests need at once runs once (per-key lock).
+
+Everything lives on ``app.state.shimmylab_cache`` (one :class:`CalibrationStore` per app), so apps on
+different databases never share entries.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+from fastapi import Request
+from sqlalchemy import Engine
+
+from calibration.fit import CalibrationResult
+from calibration.gear import Gear
+from service import tables
+from service.api.deps import get_engine
+from service.api.errors import ApiError
+from service.calibrations import gear_of_row, get_calibration, latest_calibration, result_of_row
+from service.db import session_scope
+from service.settings import Settings
+
+V = TypeVar("V")
+
+
+class LRU(Generic[V]):
+    """A thread-safe least-recently-used mapping of at most ``maxsize`` entries (0: caches nothing)."""
+
+    def __init__(self, maxsize: int) -> None:
+        self.maxsize = int(maxsize)
+        self._data: OrderedDict[Hashable, V] = OrderedDict()
+        self._lock = threading.Lock()
+        self._key_locks: dict[Hashable, threading.Lock] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: Hashable) -> V | None:
+        """The entry of ``key`` (now the most recent), or None."""
+        with self._lock:
+            value = self._data.get(key)
+            if value is None:
+                self.misses += 1
+                return None
+            self._data.move_to_end(key)
+            self.hits += 1
+            return value
+
+    def put(self, key: Hashable, value: V) -> None:
+        """Store ``value`` under ``key``, evicting the least recent entry beyond ``maxsize``."""
+        if self.maxsize <= 0:
+            return
+        with self._lock:
+            self._data[key] = value
+            self._data.move_to_end(key)
+            while len(self._data) > self.maxsize:
+                self._data.popitem(last=False)
+
+    def get_or_compute(self, key: Hashable, compute: Callable[[], V]) -> V:
+        """The entry of ``key``; computed (once, however many threads ask at the same time) when missing."""
+        value = self.get(key)
+        if value is not None:
+            return value
+        with self._lock:
+            lock = self._key_locks.setdefault(key, threading.Lock())
+        try:
+            with lock:
+                with self._lock:
+                    value = self._data.get(key)
+                if value is None:
+                    value = compute()
+                    self.put(key, value)
+        finally:
+            with self._lock:
+                self._key_locks.pop(key, None)
+        return value
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._data)
+
+
+@dataclass(frozen=True)
+class LoadedCalibration:
+    """A succeeded calibration, ready for predictions.
+
+    Attributes
+    ----------
+    id : int
+        Calibration id.
+    gear_name : str
+        Its gear.
+    result : CalibrationResult
+        The fit (values, covariance, posterior samples).
+    gear : Gear
+        The exact gear file the runs were measured against.
+    created_at : str
+        ISO 8601 time the calibration was stored.
+    """
+
+    id: int
+    gear_name: str
+    result: CalibrationResult
+    gear: Gear
+    created_at: str
+
+
+class CalibrationStore:
+    """Loaded calibrations by id (LRU), ``latest`` per gear (TTL), and result caches, for one app."""
+
+    def __init__(self, engine: Engine, settings: Settings) -> None:
+        self.engine = engine
+        self.settings = settings
+        self.calibrations: LRU[LoadedCalibration] = LRU(settings.calibration_cache_size)
+        self.predictions: LRU[bytes] = LRU(settings.prediction_cache_size)
+        self.maps: LRU[Any] = LRU(32)
+        self._latest: dict[str, tuple[int, float]] = {}
+        self._lock = threading.Lock()
+
+    # ---- lookups that never touch the database
+    def latest_cached(self, gear: str) -> int | None:
+        """The remembered latest calibration id of ``gear`` while fresh, else None."""
+        with self._lock:
+            item = self._latest.get(gear)
+        if item is None or item[1] < time.monotonic():
+            return None
+        return item[0]
+
+    def loaded_cached(self, cal_id: int) -> LoadedCalibration | None:
+        """The loaded calibration ``cal_id`` if it is in memory."""
+        return self.calibrations.get(cal_id)
+
+    # ---- lookups that may (blocking: call from a threadpool)
+    def resolve(self, gear: str, ident: str | int) -> LoadedCalibration:
+        """The succeeded calibration ``ident`` (an id, or ``latest``) of ``gear``.
+
+        Raises
+        ------
+        ApiError
+            404 when the gear has no succeeded calibration or the id does not exist; 422 when the id belongs
+            to another gear or did not succeed (``failed``, ``skipped``).
+        """
+        if str(ident) == "latest":
+            cal_id = self.latest_cached(gear)
+            if cal_id is None:
+                with session_scope(self.engine) as session:
+                    row = latest_calibration(session, gear)
+                    if row is None:
+                        raise ApiError(404, "no_calibration",
+                                       f"gear {gear!r} has no succeeded calibration yet: calibrate it first "
+                                       "(POST /api/v1/calibrations, or `shimmylab calibrate`)", field="gear")
+                    cal_id = int(row.id)
+                with self._lock:
+                    self._latest[gear] = (cal_id, time.monotonic() + self.settings.latest_calibration_ttl_s)
+            loaded = self.load(cal_id)
+        else:
+            loaded = self.load(int(ident))
+            if loaded.gear_name != gear:
+                raise ApiError(422, "wrong_gear", f"calibration {loaded.id} belongs to gear {loaded.gear_name!r}, "
+                               f"not {gear!r}", field="calibration")
+        return loaded
+
+    def load(self, cal_id: int) -> LoadedCalibration:
+        """Calibration ``cal_id`` with its fit result and gear (cached: the rows are immutable)."""
+        def read() -> LoadedCalibration:
+            with session_scope(self.engine) as session:
+                try:
+                    row = get_calibration(session, int(cal_id))
+                except LookupError as exc:
+                    raise ApiError(404, "not_found", str(exc), field="calibration") from None
+                if row.status != "succeeded":
+                    raise ApiError(422, "calibration_not_succeeded",
+                                   f"calibration {row.id} is {row.status}; predictions need a succeeded calibration "
+                                   f"(use calibration=latest)", field="calibration")
+                gear = gear_of_row(session.get(tables.Gear, row.gear_id))
+                return LoadedCalibration(int(row.id), row.gear_name, result_of_row(row), gear,
+                                         row.created_at.isoformat())
+
+        return self.calibrations.get_or_compute(int(cal_id), read)
+
+
+_store_lock = threading.Lock()
+
+
+def calibration_store(request: Request) -> CalibrationStore:
+    """The app's :class:`CalibrationStore` (created on first use)."""
+    state = request.app.state
+    store = getattr(state, "shimmylab_cache", None)
+    if store is None:
+        with _store_lock:
+            store = getattr(state, "shimmylab_cache", None)
+            if store is None:
+                store = state.shimmylab_cache = CalibrationStore(get_engine(request), state.settings)
+    return store

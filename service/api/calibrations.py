@@ -1,0 +1,354 @@
+"""Calibrations: ``POST /calibrations`` (a job, 202), ``GET /calibrations``, ``GET /calibrations/{id}``, and the
+measured-vs-predicted picture ``GET /calibrations/{id}/plot.png``.
+
+``POST`` needs role **uploader** or above: the people who upload runs recalibrate on them (a fit is a few
+seconds of CPU and adds an immutable row; it changes no data). The request is checked (gear with stored runs,
+run ids of that gear, parameter names, variant, method) before a job is created, so a bad request is a 422
+naming the field, not a failed job. The answer is 202 with the job and ``Location: /api/v1/jobs/{id}``; poll
+that until ``status`` is ``succeeded`` / ``failed`` / ``skipped`` and follow ``calibration_id``.
+
+A calibration row is written once, when its fit has ended: ``status`` here is ``succeeded``, ``failed`` (with
+``error``) or ``skipped``; a calibration still running is a job.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from typing import Any, Literal
+
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import Engine, func, select
+from sqlalchemy.orm import Session, selectinload
+
+from calibration.fit import DEFAULT_VARY
+from calibration.gear import SCHEMA, SWITCHES, VARIANTS, bundled_gears
+from service import tables
+from service.api.deps import Principal, get_engine, get_session, require_role
+from service.api.errors import ApiError, error_responses
+from service.api.jobs import JobOut, get_dispatcher, job_out
+from service.calibrations import summary
+from service.db import session_scope
+from service.jobs import get_job, submit_job
+from service.plots.calibration import figure_bytes, plot_calibration_fit
+
+router = APIRouter(tags=["calibrations"])
+MAX_ID = 2**31 - 1
+METHODS = ("least_squares", "leastsq")
+#: Names a calibration may vary besides the gear-file keys and switches.
+EXTRA_VARY = ("c_theta", "q")
+
+
+# ------------------------------------------------------------------------------------------- checks
+
+
+def check_method_variant_vary(method: str, variant: str, vary: list[str], *, field_prefix: str = "") -> None:
+    """422 for an unknown method, variant or parameter name (``field`` names the request field)."""
+    if method not in METHODS:
+        raise ApiError(422, "invalid_request", f"method {method!r}: expected one of {', '.join(METHODS)}",
+                       field=f"{field_prefix}method")
+    if variant not in VARIANTS:
+        raise ApiError(422, "invalid_request", f"variant {variant!r}: expected one of {', '.join(VARIANTS)}",
+                       field=f"{field_prefix}variant")
+    allowed = set(SCHEMA) | set(SWITCHES) | set(EXTRA_VARY)
+    if not vary:
+        raise ApiError(422, "invalid_request", "vary: name at least one parameter to fit", field=f"{field_prefix}vary")
+    for name in vary:
+        if name not in allowed or name in ("speed", "load", "L1"):
+            raise ApiError(422, "invalid_request", f"cannot vary {name!r}: expected k_lambda, c_theta, C_phi, q or "
+                           "a gear-file key", field=f"{field_prefix}vary")
+    if len(set(vary)) != len(vary):
+        raise ApiError(422, "invalid_request", "vary: a parameter is named twice", field=f"{field_prefix}vary")
+
+
+def check_gear_known(engine: Engine, gear: str, *, field: str = "gear", status: int = 404) -> None:
+    """``status`` (404) unless ``gear`` is stored (it has runs or a gear row) or a bundled gear file."""
+    if gear in bundled_gears():
+        return
+    with session_scope(engine) as session:
+        if session.scalar(select(func.count()).select_from(tables.Gear).where(tables.Gear.name == gear)):
+            return
+    raise ApiError(status, "unknown_gear", f"unknown gear {gear!r}: no stored runs and no bundled gear file of "
+                   f"that name (bundled: {', '.join(bundled_gears())})", field=field)
+
+
+# ------------------------------------------------------------------------------------------- models
+
+
+class CalibrationIn(BaseModel):
+    """A calibration to run (on the stored runs of one gear)."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+    gear: str = Field(min_length=1, max_length=200, examples=["bench-uav"], description="gear name")
+    runs: Literal["all"] | list[int] = Field("all", description="`all` (every stored run of the gear's newest file "
+                                             "version) or run ids", examples=["all", [1, 2, 3, 4]])
+    vary: list[str] = Field(default_factory=lambda: list(DEFAULT_VARY), min_length=1, max_length=12,
+                            description="parameters to fit: `k_lambda`, `c_theta` (C_θ + C_sh), `C_phi`, `q` or any "
+                                        "gear-file key")
+    variant: str = Field("paper", description="model variant: `paper`, `printed` or `physical`")
+    method: str = Field("least_squares", description="`least_squares` (trust-region reflective) or `leastsq`")
+    global_start: bool = Field(False, alias="global", description="differential-evolution start inside the bounds")
+    posterior: bool = Field(False, description="also sample the posterior (emcee); slower")
+    posterior_steps: int = Field(300, ge=20, le=5000, description="emcee steps per walker [-]")
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of the global start and the sampler")
+    use_zeta: bool = Field(True, description="include the peak damping feature ζ_d in the fit")
+
+
+class CalibrationAccepted(BaseModel):
+    """The job that will run the calibration."""
+
+    job_id: int = Field(description="job id: poll `GET /api/v1/jobs/{job_id}`")
+    status: str = Field(description="job status (`queued`)")
+    location: str = Field(description="the job's URL")
+    job: JobOut
+
+
+class ParameterOut(BaseModel):
+    """A fitted parameter."""
+
+    value: float | None = Field(description="fitted value [SI unit of the parameter]")
+    stderr: float | None = Field(description="standard error [same unit]; null when unavailable")
+
+
+class CalibrationSummary(BaseModel):
+    """A stored calibration (list view)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: int
+    gear: str
+    status: Literal["succeeded", "failed", "skipped"] = Field(description="outcome of the fit")
+    variant: str
+    varied: list[str] = Field(description="fitted parameter names")
+    method: str
+    posterior: bool
+    seed: int
+    runs: list[int] = Field(description="run ids used")
+    feature_algorithm: str
+    parameters: dict[str, ParameterOut] = Field(description="fitted values ± standard errors [SI units]")
+    redchi: float | None = Field(description="reduced chi-square [-]")
+    chisqr: float | None = Field(description="chi-square [-]")
+    aic: float | None
+    bic: float | None
+    nfev: int | None = Field(description="forward-model evaluations [-]")
+    warnings: list[str]
+    error: str | None
+    code_version: str
+    wall_time: float = Field(description="fit wall time [s]")
+    trigger: str = Field(description="who asked: `cli`, or `<api|schedule|bootstrap>/job/<id>`")
+    created_at: datetime
+
+
+class CalibrationPage(BaseModel):
+    """A page of calibrations, newest first."""
+
+    items: list[CalibrationSummary]
+    total: int = Field(description="calibrations matching the filters [-]")
+    limit: int
+    offset: int
+
+
+class CalibrationDetail(CalibrationSummary):
+    """A calibration with everything the fit produced."""
+
+    correlation: dict[str, dict[str, float | None]] = Field(description="correlation matrix of the fitted "
+                                                            "parameters [-]")
+    ndata: int | None = Field(description="residuals in the fit [-]")
+    nvarys: int | None = Field(description="fitted parameters [-]")
+    success: bool | None = Field(description="the optimiser's convergence flag")
+    message: str | None = Field(description="the optimiser's message")
+    fixed: dict[str, float | None] = Field(description="calibrated coefficients held at the gear's values")
+    residuals: list[dict[str, Any]] = Field(description="per run: normalised residuals (model − measured)/σ of "
+                                            "`frequency`, `amplitude`, `zeta`, and the `predicted` features")
+    identifiability: dict[str, Any] = Field(description="singular values of the weighted sensitivity matrix and, in "
+                                            "words, the parameter combinations the data do and do not determine")
+    posterior: dict[str, Any] | None = Field(description="posterior summary (without the raw samples), if sampled")
+    jobs: list[int] = Field(description="ids of the jobs that produced it")
+    links: dict[str, str]
+
+
+# ------------------------------------------------------------------------------------------- routes
+
+
+def _prepare(engine: Engine, body: CalibrationIn) -> dict[str, Any]:
+    check_method_variant_vary(body.method, body.variant, body.vary)
+    gear = body.gear
+    with session_scope(engine) as session:
+        gear_ids = list(session.scalars(select(tables.Gear.id).where(tables.Gear.name == gear)))
+        if not gear_ids:
+            raise ApiError(422, "no_runs", f"gear {gear!r} has no stored runs: upload some first (POST /api/v1/runs)",
+                           field="gear")
+        runs = None
+        if body.runs != "all":
+            ids = sorted(set(body.runs))
+            if not ids:
+                raise ApiError(422, "invalid_request", "runs: give 'all' or at least one run id", field="runs")
+            found = dict(session.execute(select(tables.Run.id, tables.Run.gear_id).where(tables.Run.id.in_(ids))).all())
+            missing = [i for i in ids if i not in found]
+            if missing:
+                raise ApiError(422, "invalid_request", f"runs not found: {', '.join(map(str, missing))}", field="runs")
+            other = [i for i in ids if found[i] not in gear_ids]
+            if other:
+                raise ApiError(422, "invalid_request", f"runs {other} belong to another gear than {gear!r}",
+                               field="runs")
+            runs = ids
+            n = len(ids)
+        else:
+            n = session.scalar(select(func.count()).select_from(tables.Run).where(tables.Run.gear_id.in_(gear_ids)))
+        if n < len(body.vary) + 1:
+            raise ApiError(422, "invalid_request", f"{n} runs cannot determine {len(body.vary)} parameters: give at "
+                           f"least {len(body.vary) + 1} runs or vary fewer", field="runs")
+    return {"gear": gear, "runs": runs, "vary": list(body.vary), "variant": body.variant, "method": body.method,
+            "global_start": body.global_start, "posterior": body.posterior, "posterior_steps": body.posterior_steps,
+            "seed": body.seed, "use_zeta": body.use_zeta}
+
+
+@router.post("/calibrations", status_code=202, response_model=CalibrationAccepted,
+             summary="Start a calibration (a job; role uploader)",
+             responses=error_responses(401, 403, 422, 429, 503))
+async def create_calibration(body: CalibrationIn, request: Request, response: Response,
+                             _principal: Principal = Depends(require_role("uploader")),
+                             engine: Engine = Depends(get_engine)) -> Any:
+    """Fit the chosen coefficients to the stored runs' features, as a durable job.
+
+    202 with the job (``Location: /api/v1/jobs/{id}``). 422 (naming the field) for an unknown method,
+    variant or parameter, a gear without stored runs, run ids that do not exist or belong to another gear,
+    or fewer runs than parameters + 1. 503 when the job queue cannot be reached (the job stays queued and is
+    deferred again later). Needs role uploader or admin.
+    """
+    req = await run_in_threadpool(_prepare, engine, body)
+    dispatcher = await run_in_threadpool(get_dispatcher, request)
+    try:
+        job_id = await run_in_threadpool(submit_job, engine, dispatcher, req, kind="calibration", source="api")
+    except Exception as exc:  # noqa: BLE001 - the queue (PostgreSQL) is unreachable
+        raise ApiError(503, "queue_unavailable", f"the job queue cannot be reached ({type(exc).__name__}); the "
+                       "job was recorded and will be deferred again", headers={"Retry-After": "60"}) from None
+    job = await run_in_threadpool(get_job, engine, job_id)
+    location = f"/api/v1/jobs/{job_id}"
+    response.headers["Location"] = location
+    return {"job_id": job_id, "status": job.status, "location": location, "job": job_out(job)}
+
+
+def _query(gear: str | None, status: str | None) -> list[Any]:
+    C = tables.Calibration
+    conds = []
+    if gear is not None:
+        conds.append(C.gear_name == gear)
+    if status is not None:
+        conds.append(C.status == status)
+    return conds
+
+
+@router.get("/calibrations", response_model=CalibrationPage, summary="List calibrations",
+            responses=error_responses(401, 403, 422))
+def list_calibrations(gear: str | None = Query(None, max_length=200, description="gear name"),
+                      status: Literal["succeeded", "failed", "skipped"] | None = Query(None, description="outcome"),
+                      limit: int = Query(50, ge=1, le=500, description="page size [-]"),
+                      offset: int = Query(0, ge=0, le=MAX_ID, description="calibrations to skip [-]"),
+                      _principal: Principal = Depends(require_role("reader")),
+                      session: Session = Depends(get_session)) -> Any:
+    """Calibrations matching the filters, newest first, with the total count."""
+    C = tables.Calibration
+    conds = _query(gear, status)
+    total = session.scalar(select(func.count()).select_from(C).where(*conds)) or 0
+    rows = session.scalars(select(C).where(*conds).options(selectinload(C.runs)).order_by(C.id.desc())
+                           .limit(limit).offset(offset)).all()
+    return {"items": [summary(r) for r in rows], "total": total, "limit": limit, "offset": offset}
+
+
+CalId = Path(..., ge=1, le=MAX_ID, description="calibration id")
+
+
+def _row(session: Session, cal_id: int) -> tables.Calibration:
+    row = session.get(tables.Calibration, cal_id, options=[selectinload(tables.Calibration.runs)])
+    if row is None:
+        raise ApiError(404, "not_found", f"calibration {cal_id} not found", field="calibration_id")
+    return row
+
+
+def detail(session: Session, row: tables.Calibration) -> dict[str, Any]:
+    """The :class:`CalibrationDetail` body of a calibration row."""
+    out = summary(row)
+    res = dict(row.result or {})
+    post = res.get("posterior")
+    if isinstance(post, dict):
+        post = {k: v for k, v in post.items() if k != "samples"}
+    out.update({
+        "correlation": res.get("correlation") or {}, "ndata": res.get("ndata"), "nvarys": res.get("nvarys"),
+        "success": res.get("success"), "message": res.get("message"), "fixed": res.get("fixed") or {},
+        "residuals": res.get("residuals") or [], "identifiability": res.get("identifiability") or {},
+        "posterior": post,
+        "jobs": list(session.scalars(select(tables.Job.id).where(tables.Job.calibration_id == row.id)
+                                     .order_by(tables.Job.id))),
+        "links": {"self": f"/api/v1/calibrations/{row.id}", "plot": f"/api/v1/calibrations/{row.id}/plot.png",
+                  **({"predictions": f"/api/v1/predictions?gear={row.gear_name}&calibration={row.id}"
+                      "&strut_length=...&speed=..."} if row.status == "succeeded" else {})},
+    })
+    return out
+
+
+@router.get("/calibrations/{calibration_id}", response_model=CalibrationDetail, summary="One calibration",
+            responses=error_responses(401, 403, 404, 422))
+def get_calibration_route(calibration_id: int = CalId, _principal: Principal = Depends(require_role("reader")),
+                          session: Session = Depends(get_session)) -> Any:
+    """Status, parameters ± standard errors, correlations, fit statistics (χ², reduced χ², AIC, BIC),
+    per-run residuals, warnings and the identifiability report of a calibration."""
+    return detail(session, _row(session, calibration_id))
+
+
+def _num(x: Any) -> float | None:
+    return None if x is None or not math.isfinite(float(x)) else float(x)
+
+
+def plot_data(session: Session, row: tables.Calibration) -> list[dict[str, Any]]:
+    """Per run of a calibration: condition, measured features (the feature rows it used), prediction, residuals."""
+    res = {int(r["run"]): r for r in (row.result or {}).get("residuals", []) if r.get("run") is not None}
+    out = []
+    for cr in row.runs:
+        run = session.get(tables.Run, cr.run_id)
+        feats = session.get(tables.Features, cr.features_id)
+        r = res.get(int(cr.run_id), {})
+        out.append({
+            "run": cr.run_id, "strut_outer_length": run.strut_outer_length, "speed": run.speed,
+            "measured": {"frequency_hz": _num(feats.frequency_hz), "frequency_std": _num(feats.frequency_std),
+                         "amplitude": _num(feats.amplitude), "amplitude_std": _num(feats.amplitude_std)},
+            "predicted": r.get("predicted") or {},
+            "residuals": {k: r.get(k) for k in ("frequency", "amplitude", "zeta")},
+        })
+    return out
+
+
+def _plot(engine: Engine, cal_id: int) -> bytes:
+    with session_scope(engine) as session:
+        row = _row(session, cal_id)
+        if row.status != "succeeded":
+            raise ApiError(409, "calibration_not_succeeded", f"calibration {cal_id} is {row.status}: it has no fit "
+                           "to draw", field="calibration_id")
+        data = plot_data(session, row)
+        title = (f"calibration {row.id} of {row.gear_name} ({row.variant} variant, {len(data)} runs): "
+                 f"reduced χ² = {row.redchi:.3g}")
+        fig = plot_calibration_fit(data, title=title, parameters=row.parameters)
+    return figure_bytes(fig, "png")
+
+
+@router.get("/calibrations/{calibration_id}/plot.png", summary="Measured vs predicted features (PNG)",
+            response_class=Response,
+            responses={200: {"content": {"image/png": {}}, "description": "PNG picture"},
+                       **error_responses(401, 403, 404, 409, 422)})
+async def calibration_plot(request: Request, calibration_id: int = CalId,
+                           _principal: Principal = Depends(require_role("reader")),
+                           engine: Engine = Depends(get_engine)) -> Response:
+    """Per run used: the measured dominant frequency and amplitude with ± 1 σ error bars against the calibrated
+    model's prediction (by speed, one colour per strut length), and the normalised residuals of every feature.
+    409 for a calibration that did not succeed."""
+    from service.api._cache import calibration_store
+
+    store = calibration_store(request)
+    png = store.maps.get(("calibration-plot", calibration_id))
+    if png is None:
+        png = await run_in_threadpool(_plot, engine, calibration_id)
+        store.maps.put(("calibration-plot", calibration_id), png)
+    return Response(png, media_type="image/png", headers={"Cache-Control": "public, max-age=3600"})
