@@ -158,8 +158,8 @@ def plot_map_with_band(smap: StabilityMap, band: BoundaryBand | None, *, title: 
     """
     fig = plot_stability_map(smap, title=title, figsize=figsize)
     ax = fig.axes[0]
-    _, fx = axis_spec(smap.names[0])
-    _, fy = axis_spec(smap.names[1])
+    _, fx = axis_spec(smap.names[0], smap.x)
+    _, fy = axis_spec(smap.names[1], smap.y)
     legend = ax.get_legend()
     handles = list(legend.legend_handles) if legend is not None else []
     labels = [t.get_text() for t in legend.get_texts()] if legend is not None else []

@@ -35,10 +35,15 @@ _SYMBOLS = {"speed": ("V", "m/s", 1.0), "load": ("F_z", "kN", 1e-3), "strut_oute
             "pressure": ("p", "-", 1.0)}
 
 
-def axis_spec(name: str) -> tuple[str, float]:
-    """Axis label (with unit) and the factor from SI to the drawn unit for a canonical parameter name."""
+def axis_spec(name: str, values: np.ndarray | None = None) -> tuple[str, float]:
+    """Axis label (with unit) and the factor from SI to the drawn unit for a canonical parameter name.
+
+    Loads are drawn in kN, except when every value is below 10 kN (a bench gear), then in N.
+    """
     if name in _SYMBOLS:
         sym, unit, factor = _SYMBOLS[name]
+        if name == "load" and values is not None and np.nanmax(np.abs(values)) < 1e4:
+            unit, factor = "N", 1.0
         words = {"speed": "speed", "load": "vertical load", "strut_outer_length": "strut outer-cylinder length",
                  "pressure": "tyre pressure ratio"}[name]
         return f"{words} ${sym}$ [{unit}]", factor
@@ -51,7 +56,7 @@ def _fixed_text(fixed: dict) -> str:
         if k == "strut_outer_length":
             parts.append(f"$L_1$ = {float(v):g} m")
         elif k == "load":
-            parts.append(f"$F_z$ = {float(v) / 1e3:g} kN")
+            parts.append(f"$F_z$ = {float(v) / 1e3:g} kN" if float(v) >= 1e4 else f"$F_z$ = {float(v):g} N")
         elif k == "speed":
             parts.append(f"$V$ = {float(v):g} m/s")
         else:
@@ -130,8 +135,8 @@ def plot_stability_map(smap: StabilityMap, *, points: Sequence[tuple[str, float,
     -------
     matplotlib.figure.Figure
     """
-    xl, fx = axis_spec(smap.names[0])
-    yl, fy = axis_spec(smap.names[1])
+    xl, fx = axis_spec(smap.names[0], smap.x)
+    yl, fy = axis_spec(smap.names[1], smap.y)
     fig, ax = plt.subplots(figsize=figsize, layout="constrained")
     cmap = ListedColormap(CLASS_COLOURS)
     norm = BoundaryNorm([-0.5, 0.5, 1.5, 2.5, 3.5], cmap.N)
@@ -161,7 +166,7 @@ def plot_stability_map(smap: StabilityMap, *, points: Sequence[tuple[str, float,
     fixed = _fixed_text(smap.fixed)
     ax.set_title(title or f"{smap.gear} ({smap.variant} variant): stability of straight rolling"
                  + (f"\n{fixed}" if fixed else ""), fontsize=11)
-    ax.legend(handles=handles, loc="upper right", fontsize=8.5, framealpha=0.9)
+    ax.legend(handles=handles, loc="best", fontsize=8.5, framealpha=0.9)
     _save(fig, png, svg)
     return fig
 
@@ -189,8 +194,8 @@ def plot_hopf_overlay(maps: Sequence[tuple[str, StabilityMap]], *, title: str | 
     matplotlib.figure.Figure
     """
     first = maps[0][1]
-    xl, fx = axis_spec(first.names[0])
-    yl, fy = axis_spec(first.names[1])
+    xl, fx = axis_spec(first.names[0], first.x)
+    yl, fy = axis_spec(first.names[1], first.y)
     fig, ax = plt.subplots(figsize=figsize, layout="constrained")
     colours = plt.get_cmap("viridis")(np.linspace(0.0, 0.85, len(maps)))
     handles: list = []
