@@ -288,8 +288,9 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
         for name in vary:
             if not np.all(np.isfinite([params[_pname(name)].min, params[_pname(name)].max])):
                 raise CalibrationError(f"--global needs finite bounds for {name}")
-        de = lmfit.minimize(fcn, params, method="differential_evolution", seed=seed, maxiter=30, popsize=8,
-                            polish=False, tol=1e-3)
+        # a coarse global search (about 6 x p x 16 evaluations), then the local fit polishes
+        de = lmfit.minimize(fcn, params, method="differential_evolution", seed=seed, maxiter=15, popsize=6,
+                            polish=False, tol=1e-2)
         params = de.params
         used = f"differential_evolution + {method}"
     kws = ({"diff_step": 1e-3, "xtol": 1e-7, "ftol": 1e-7} if method == "least_squares"

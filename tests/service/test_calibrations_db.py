@@ -142,3 +142,15 @@ def test_cli_calibrate_and_predict_json(loaded, db_url):
         assert np.isfinite(p["predicted"]["frequency_hz"])
     bad = _cli("predict", "--gear", "bench-uav", "--l1", "0.1", "--speed", "12", "--calibration", "999", url=db_url)
     assert bad.returncode != 0 and "not found" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_compare_variants_side_by_side(loaded):
+    """Issue 5 item 6: the same runs under `paper` and `physical`, chi-square / AIC / BIC side by side."""
+    from service.calibrations import compare_variants
+
+    engine, ids = loaded
+    rows = compare_variants(engine, CalibrationRequest(gear="bench-uav", runs=ids[:6], **QUICK))
+    assert [r["variant"] for r in rows] == ["paper", "physical"]  # best (lowest AIC) first: the data's own variant
+    assert all(r["status"] == "succeeded" and r["runs"] == ids[:6] for r in rows)
+    assert rows[0]["delta_aic"] == 0.0 and rows[1]["delta_aic"] > 10.0
+    assert rows[1]["chisqr"] > rows[0]["chisqr"] and rows[1]["delta_bic"] == pytest.approx(rows[1]["delta_aic"])
