@@ -30,7 +30,6 @@ from typing import Any
 import numpy as np
 
 from calibration.gear import Gear, load_gear
-from calibration.synth import GENERATOR_VERSION, nominal_truth, synth_record
 
 #: Strut settings of the bench (paper section 4, Figure 11): name -> outer-cylinder length L1 [m].
 SETTINGS: dict[str, float] = {"H1": 0.17, "H2": 0.14, "H3": 0.11}
@@ -175,6 +174,8 @@ def write_bench_dataset(out_dir: str | Path, *, seed: int = DEFAULT_SEED, fs: in
     g = load_gear(gear) if isinstance(gear, str) else gear
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    from calibration.synth import GENERATOR_VERSION, nominal_truth, synth_record
+
     truth = nominal_truth(g)
     table = run_table()
     seeds = run_seeds(seed, len(table))

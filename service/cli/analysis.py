@@ -12,8 +12,6 @@ from pathlib import Path
 
 import typer
 
-from calibration.hopf import canonical_parameter, critical_speeds, hopf_curves, parameter_unit
-from calibration.maps import CLASSES, stability_map
 from service.cli.app import GEAR_HELP, SET_HELP, app, emit, fail, gear_and_overrides
 
 AXIS_HELP = ("NAME:LO:HI, NAME one of speed [m/s], load [N], strut_outer_length or l1 [m], pressure [-] "
@@ -34,6 +32,8 @@ def _range(text: str, option: str) -> tuple[float, float]:
 
 
 def _axis(text: str, option: str) -> tuple[str, float, float]:
+    from calibration.hopf import canonical_parameter
+
     name, sep, rest = text.partition(":")
     if not sep:
         fail(f"{option} {text!r}: expected NAME:LO:HI, e.g. speed:2:200")
@@ -63,6 +63,8 @@ def _conditions(speed: float | None, load: float | None, l1: float | None, extra
 
 
 def _fmt_value(name: str, v: float) -> str:
+    from calibration.hopf import parameter_unit
+
     if name == "load":
         return f"{v / 1e3:.4g} kN"
     return f"{v:.6g} {parameter_unit(name)}".rstrip(" -")
@@ -84,6 +86,8 @@ def critical_speeds_cmd(
     Roots of Re(lambda) of the tracked pair to 1e-10 m/s, with the mode label, frequency, direction and
     the first Lyapunov coefficient (sub-/supercritical onset).
     """
+    from calibration.hopf import critical_speeds
+
     lo, hi = _range(speed_range, "--speed-range")
     if lo <= 0:
         fail(f"--speed-range {speed_range!r}: speeds must be > 0 m/s (the model is singular at V = 0)")
@@ -145,6 +149,9 @@ def hopf(
     svg: Path = typer.Option(None, "--svg", help="Write the picture as SVG."),
 ) -> None:
     """Two-parameter Hopf curves and double-Hopf points in a box, by pseudo-arclength continuation."""
+    from calibration.hopf import hopf_curves
+    from calibration.maps import stability_map
+
     ax, ay = _axis(x, "--x"), _axis(y, "--y")
     if ax[0] == ay[0]:
         fail(f"--x and --y: expected two different parameters, got {ax[0]} twice")
@@ -186,6 +193,8 @@ def map_cmd(
     svg: Path = typer.Option(None, "--svg", help="Write the map picture as SVG."),
 ) -> None:
     """Stability map: stable / torsional / lateral / both on a grid, with Hopf curves and double-Hopf points."""
+    from calibration.maps import CLASSES, stability_map
+
     ax, ay = _axis(x, "--x"), _axis(y, "--y")
     if ax[0] == ay[0]:
         fail(f"--x and --y: expected two different parameters, got {ax[0]} twice")

@@ -9,8 +9,6 @@ import numpy as np
 import typer
 
 from calibration.model import STATE, model_parameters
-from calibration.simulate import DEFAULT_X0, DOFS, classify, convergence, spectra
-from calibration.simulate import simulate as run_simulation
 from calibration.stability import modes as compute_modes
 from service.cli.app import GEAR_HELP, SET_HELP, app, emit, fail, gear_and_overrides
 
@@ -18,6 +16,8 @@ _UNITS = ("rad", "rad/s", "rad", "rad/s", "m", "m")
 
 
 def _parse_x0(text: str | None) -> tuple[float, ...]:
+    from calibration.simulate import DEFAULT_X0
+
     if text is None:
         return DEFAULT_X0
     try:
@@ -65,6 +65,9 @@ def simulate(
 ) -> None:
     """Nonlinear time history (ETD2): converging / diverging / limit cycle, per-DOF amplitude and frequency,
     spectral peaks of each DOF and the convergence time of theta."""
+    from calibration.simulate import DOFS, classify, convergence, spectra
+    from calibration.simulate import simulate as run_simulation
+
     if not (math.isfinite(duration) and duration > 0):
         fail(f"--duration {duration}: expected a simulated time > 0 s")
     if step is not None and not (math.isfinite(step) and 0 < step <= duration):
