@@ -22,18 +22,15 @@ scratch database is created and dropped.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pyuff
 import scipy.signal
-from sqlalchemy import Column, Integer, LargeBinary, MetaData, Table, create_engine, insert, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import Column, Integer, LargeBinary, MetaData, Table, insert
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -43,9 +40,11 @@ from service.ingest import ingest  # noqa: E402
 from service.migrate import upgrade  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _scratch_db import scratch_postgres  # noqa: E402
+
 FS = 25_000.0
 DURATION = 180.0
-PG_ADMIN = os.environ.get("SHIMMYLAB_TEST_POSTGRES_URL") or "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 
 
 def synthetic_record(fs: float = FS, duration: float = DURATION, seed: int = 4) -> np.ndarray:
@@ -148,24 +147,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.backend in ("sqlite", "all"):
             report("sqlite", measure(f"sqlite:///{Path(tmp) / 'bench.db'}", path, args.repeat))
         if args.backend in ("postgresql", "all"):
-            admin_url = make_url(PG_ADMIN).set(drivername="postgresql+psycopg")
-            try:
-                admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
-                with admin.connect() as conn:
-                    conn.execute(text("SELECT 1"))
-            except Exception as exc:
-                print(f"[postgresql] skipped: not reachable ({type(exc).__name__})")
-                return 0
-            name = f"shimmylab_bench_{uuid.uuid4().hex[:8]}"
-            with admin.connect() as conn:
-                conn.execute(text(f'CREATE DATABASE "{name}"'))
-            try:
-                report("postgresql", measure(admin_url.set(database=name).render_as_string(hide_password=False),
-                                             path, args.repeat))
-            finally:
-                with admin.connect() as conn:
-                    conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-                admin.dispose()
+            with scratch_postgres() as url:
+                if url is not None:
+                    report("postgresql", measure(url, path, args.repeat))
     return 0
 
 
