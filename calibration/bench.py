@@ -276,9 +276,9 @@ def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
         Model variant (BENCH.md uses ``paper``).
     starts : sequence, optional
         Per-run peak fits to warm-start the stable runs' feature extraction from (``fit_states`` of an
-        evaluation at nearby parameters). The result differs from a cold start by ~1e-7 Hz (far below
-        any feature uncertainty) and costs a third; the calibration uses it between its evaluations and
-        reports cold-start features.
+        evaluation at nearby parameters): about 3x faster, but the features can differ from the cold
+        start's (the definition) by a few hundredths of their uncertainty, so the calibration does not
+        use it.
     """
     from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd
     from calibration.stability import modes

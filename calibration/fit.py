@@ -114,8 +114,9 @@ class _Problem:
         return np.stack([np.ones_like(z), np.ones_like(z), z], axis=1)
 
     def residual(self, x: Sequence[float]) -> np.ndarray:
-        starts = self.last.fit_states if self.last is not None and self.last.fit_states else None
-        pred = predict_features(self.gear, self.runs, self.theta(x), self.variant, starts=starts)
+        # Cold-started feature extraction at every evaluation: warm starts from the previous evaluation
+        # were 3x faster but shifted features by up to 0.05 u, i.e. made the objective path-dependent.
+        pred = predict_features(self.gear, self.runs, self.theta(x), self.variant)
         self.nfev += 1
         self.last = pred
         r = self.residual_blocks(pred)
@@ -301,19 +302,25 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
     best = [out.params[_pname(n)].value for n in vary]
     final = predict_features(gear, runs, problem.theta(best), variant)
 
+    # Covariance from a cold-start central-difference Jacobian at the optimum (not lmfit's, whose Jacobian
+    # comes from warm-started evaluations): Cov = (J^T J)^-1, unscaled, since the residuals are already
+    # divided by their measured uncertainties (BENCH.md section 9).
+    ident, J = identifiability(problem, best, return_jacobian=True)
+    jtj = J.T @ J
+    cov = np.linalg.inv(jtj) if np.linalg.cond(jtj) < 1e14 else None
     estimates: dict[str, ParameterEstimate] = {}
-    for name in vary:
+    for i, name in enumerate(vary):
         par = out.params[_pname(name)]
         log = _is_positive(name)
         value = math.exp(par.value) if log else par.value
-        se = None if par.stderr is None or not np.isfinite(par.stderr) else float(par.stderr) * (value if log else 1)
+        se = None if cov is None else float(math.sqrt(max(cov[i, i], 0.0))) * (value if log else 1.0)
         lo, hi = (math.exp(par.min), math.exp(par.max)) if log else (par.min, par.max)
         estimates[name] = ParameterEstimate(float(value), se, starts[name], float(lo), float(hi), log)
     correlation: dict[str, dict[str, float]] = {}
-    for name in vary:
-        par = out.params[_pname(name)]
-        correlation[name] = {other: (1.0 if other == name else float(par.correl.get(_pname(other), np.nan)))
-                             for other in vary} if par.correl else {}
+    if cov is not None:
+        d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+        corr = cov / np.outer(d, d)
+        correlation = {a: {b: float(corr[i, j]) for j, b in enumerate(vary)} for i, a in enumerate(vary)}
 
     blocks = problem.residual_blocks(final)
     mask = problem.mask()
@@ -328,12 +335,10 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
                             "zeta": float(final.zeta[k])}
         residuals.append(row)
 
-    ident = identifiability(problem, best)
     warnings = _warnings(out, estimates, correlation, ident)
     post = None
     if posterior:
-        post = _posterior(problem, out.params, vary, None if out.covar is None else np.asarray(out.covar),
-                          posterior_steps, posterior_walkers, seed, posterior_exact)
+        post = _posterior(problem, out.params, vary, cov, posterior_steps, posterior_walkers, seed, posterior_exact)
         if post.get("surrogate_max_error", 0.0) > 0.1:
             warnings.append(f"posterior surrogate error up to {post['surrogate_max_error']:.2f} measurement "
                             "uncertainties: the posterior is approximate (use posterior_exact)")
@@ -347,27 +352,29 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
         success=bool(out.success), message=str(out.message), residuals=residuals, warnings=warnings,
         identifiability=ident, method=used, variant=variant, fixed=fixed, wall_time=time.perf_counter() - t0,
         posterior=post, run_ids=list(runs.ids),
-        covariance=None if out.covar is None else np.asarray(out.covar, dtype=float).tolist())
+        covariance=None if cov is None else cov.tolist())
 
 
 def _pname(name: str) -> str:
     return ("log_" if _is_positive(name) else "") + name
 
 
-def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-3) -> dict:
+def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-3,
+                    return_jacobian: bool = False) -> dict | tuple[dict, np.ndarray]:
     """SVD of the weighted sensitivity matrix J = d residual / d(ln theta) at ``x`` (BENCH.md section 9.2).
 
-    Returns singular values, right singular vectors (columns = varied parameters), the linearised
-    standard error of each direction (1/s), and a sentence per direction: which combination of the
-    parameters the data determine, and how well.
+    J is a central difference with step ``rel_step`` in the internal (log) parameters. Returns singular values,
+    right singular vectors (columns = varied parameters), the linearised standard error of each direction
+    (1/s), and a sentence per direction: which combination of the parameters the data determine, and how
+    well; with ``return_jacobian`` also J.
     """
     x = np.asarray(x, dtype=float)
-    r0 = problem.residual(x)
     cols = []
     for j in range(x.size):
-        xp = x.copy()
+        xp, xm = x.copy(), x.copy()
         xp[j] += rel_step
-        cols.append((problem.residual(xp) - r0) / rel_step)
+        xm[j] -= rel_step
+        cols.append((problem.residual(xp) - problem.residual(xm)) / (2 * rel_step))
     J = np.stack(cols, axis=1)
     _, s, vt = np.linalg.svd(J, full_matrices=False)
     names = list(problem.names)
@@ -385,8 +392,9 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
         else:
             verdict = "NOT determined by these features"
         words.append(f"{combo}: {verdict}")
-    return {"parameters": names, "singular_values": s.tolist(), "vectors": vt.tolist(),
-            "direction_stderr": [1.0 / v if v > 0 else None for v in s], "summary": words}
+    out = {"parameters": names, "singular_values": s.tolist(), "vectors": vt.tolist(),
+           "direction_stderr": [1.0 / v if v > 0 else None for v in s], "summary": words}
+    return (out, J) if return_jacobian else out
 
 
 def _warnings(out: lmfit.minimizer.MinimizerResult, est: Mapping[str, ParameterEstimate],

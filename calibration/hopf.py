@@ -411,7 +411,7 @@ _PERMS = list(itertools.permutations(range(3)))
 
 
 def track_pairs(pairs_at: Callable[[np.ndarray], np.ndarray], t: np.ndarray, max_rounds: int = 40,
-                ambiguity: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+                ambiguity: float = 0.25, max_samples: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
     """Sample eigenvalue pairs along a parameter and order them into continuous tracks.
 
     Consecutive samples are matched by the permutation of minimal total eigenvalue distance; where the
@@ -429,6 +429,9 @@ def track_pairs(pairs_at: Callable[[np.ndarray], np.ndarray], t: np.ndarray, max
         Refinement rounds.
     ambiguity : float
         Largest accepted ratio of best to second-best matching cost.
+    max_samples : int
+        Refinement stops before the samples exceed this number (a sweep where pairs keep appearing and
+        vanishing would otherwise double them every round); the tracks are then the best matching found.
 
     Returns
     -------
@@ -442,7 +445,7 @@ def track_pairs(pairs_at: Callable[[np.ndarray], np.ndarray], t: np.ndarray, max
     for _ in range(max_rounds):
         _, c1, c2 = _assignments(P[:-1], P[1:])
         amb = (c1 > ambiguity * c2) & (np.diff(t) > min_width)
-        if not np.any(amb):
+        if not np.any(amb) or t.size + int(np.count_nonzero(amb)) > max_samples:
             break
         mids = 0.5 * (t[:-1][amb] + t[1:][amb])
         Pm = pairs_at(mids)

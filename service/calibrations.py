@@ -121,8 +121,9 @@ def run_calibration(engine: Engine, req: CalibrationRequest,
                     skip_if_unchanged: bool = False) -> int:
     """Calibrate ``req`` on the stored runs and persist the result; return the calibration id.
 
-    With ``skip_if_unchanged`` (scheduled recalibration), a gear whose newest succeeded calibration used
-    exactly the same runs gets a ``skipped`` row instead of a new fit. A fit that raises a
+    With ``skip_if_unchanged`` (scheduled recalibration), a gear whose newest succeeded calibration had
+    exactly the same inputs (runs and their features, gear file, varied set, variant, options, code
+    version: :func:`inputs_hash`) gets a ``skipped`` row instead of a new fit. A fit that raises a
     :class:`~calibration.errors.ShimmyError` is recorded as ``failed`` with its message; any other
     exception propagates and nothing is written.
     """
@@ -136,8 +137,8 @@ def run_calibration(engine: Engine, req: CalibrationRequest,
         pairs = [(r.id, f.id) for r, f in used]
         digest = inputs_hash(gear_row, pairs, req)
         if skip_if_unchanged:
-            last = latest_calibration(session, req.gear)
-            if last is not None and sorted([cr.run_id for cr in last.runs]) == sorted(p[0] for p in pairs):
+            last = latest_calibration(session, req.gear, req.variant)
+            if last is not None and last.inputs_sha256 == digest:
                 return _store(engine, req, gear_row.id, gear_row.name, gear_row.sha256, "skipped", pairs, digest,
                               None, [f"no new runs since calibration {last.id}"], None, started,
                               time.perf_counter() - t0)
@@ -178,10 +179,18 @@ def _store(engine: Engine, req: CalibrationRequest, gear_id: int, gear_name: str
         return int(row.id)
 
 
-def latest_calibration(session: Session, gear: str) -> tables.Calibration | None:
-    """The newest succeeded calibration of ``gear`` (by id), or None."""
+def latest_calibration(session: Session, gear: str, variant: str | None = None) -> tables.Calibration | None:
+    """The newest succeeded calibration of ``gear`` (by id) under ``variant``, or None.
+
+    ``variant`` None means the default variant of the gear's newest stored file, so that the fits of
+    other readings (e.g. from :func:`compare_variants`) do not silently become "latest".
+    """
     c = tables.Calibration
-    q = (select(c).where(c.gear_name == gear, c.status == "succeeded")
+    if variant is None:
+        row = session.scalars(select(tables.Gear).where(tables.Gear.name == gear)
+                              .order_by(tables.Gear.id.desc()).limit(1)).first()
+        variant = gear_of_row(row).variant if row is not None else "paper"
+    q = (select(c).where(c.gear_name == gear, c.status == "succeeded", c.variant == variant)
          .order_by(tables.Calibration.id.desc()).limit(1).options(selectinload(tables.Calibration.runs)))
     return session.scalars(q).first()
 

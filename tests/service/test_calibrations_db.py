@@ -154,3 +154,7 @@ def test_compare_variants_side_by_side(loaded):
     assert all(r["status"] == "succeeded" and r["runs"] == ids[:6] for r in rows)
     assert rows[0]["delta_aic"] == 0.0 and rows[1]["delta_aic"] > 10.0
     assert rows[1]["chisqr"] > rows[0]["chisqr"] and rows[1]["delta_bic"] == pytest.approx(rows[1]["delta_aic"])
+    # the other reading's fit, stored last, does not become "latest": that follows the gear's own variant
+    with session_scope(engine) as s:
+        assert latest_calibration(s, "bench-uav").variant == "paper"
+        assert latest_calibration(s, "bench-uav", "physical").id == rows[1]["id"]
