@@ -108,21 +108,28 @@ def nominal_coefficients(gear: Gear, variant: str | None = None) -> dict[str, fl
     return out
 
 
+def calibrated_overrides(theta: Mapping[str, Any]) -> dict[str, Any]:
+    """Model overrides of a coefficient set (BENCH.md section 4): c_theta -> C_theta with C_sh = 0; q dropped
+    (it is the disturbance level, not a model parameter); every other key passes through."""
+    out: dict[str, Any] = {}
+    for key, value in theta.items():
+        if key == "q":
+            continue
+        if key == "c_theta":
+            out["C_theta"] = value
+            out["C_sh"] = 0.0
+        else:
+            out[key] = value
+    return out
+
+
 def bench_parameters(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], variant: str = "paper") -> ModelParameters:
     """Model parameters of the runs under coefficient set ``theta`` (BENCH.md section 4).
 
     ``theta`` may hold ``k_lambda``, ``c_theta`` (entering as C_theta = c_theta, C_sh = 0), ``C_phi`` and
     any other gear-file key; ``q`` is not a model parameter and is ignored here.
     """
-    overrides: dict[str, Any] = {}
-    for key, value in theta.items():
-        if key == "q":
-            continue
-        if key == "c_theta":
-            overrides["C_theta"] = value
-            overrides["C_sh"] = 0.0
-        else:
-            overrides[key] = value
+    overrides = calibrated_overrides(theta)
     return model_parameters(gear, speed=runs.speed, load=runs.load, strut_outer_length=runs.strut_outer_length,
                             variant=variant, p_L=runs.p_L, p_R=runs.p_R, **overrides)
 

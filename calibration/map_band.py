@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration.bench import calibrated_overrides
 from calibration.fit import CalibrationResult
 from calibration.gear import Gear
 from calibration.hopf import canonical_parameter
@@ -29,20 +30,6 @@ from calibration.predict import parameter_samples
 
 __all__ = ["BoundaryBand", "crossings_along_x", "boundary_band", "calibrated_overrides", "map_overrides",
            "sample_values"]
-
-
-def calibrated_overrides(theta: Mapping[str, Any]) -> dict[str, Any]:
-    """Model overrides of a coefficient set (BENCH.md section 4): c_theta -> C_theta with C_sh = 0; q dropped."""
-    out: dict[str, Any] = {}
-    for key, value in theta.items():
-        if key == "q":
-            continue
-        if key == "c_theta":
-            out["C_theta"] = value
-            out["C_sh"] = 0.0
-        else:
-            out[key] = value
-    return out
 
 
 def map_overrides(theta: Mapping[str, Any], x: tuple[str, float, float], y: tuple[str, float, float]

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.bench import BenchRuns, bench_parameters, predict_features
+from calibration.bench import BenchRuns, bench_parameters, calibrated_overrides, predict_features
 from calibration.fit import CalibrationResult
 from calibration.gear import Gear
 from calibration.hopf import critical_speeds
@@ -160,14 +160,7 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
 def _model_conditions(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any]) -> dict[str, Any]:
     """The fixed conditions and coefficient overrides of a one-run prediction, as model_parameters kwargs."""
     kw: dict[str, Any] = {"load": float(runs.load[0]), "p_L": float(runs.p_L[0]), "p_R": float(runs.p_R[0])}
-    for key, value in theta.items():
-        if key == "q":
-            continue
-        if key == "c_theta":
-            kw["C_theta"] = float(value)
-            kw["C_sh"] = 0.0
-        else:
-            kw[key] = float(value)
+    kw.update({k: float(v) for k, v in calibrated_overrides(theta).items()})
     return kw
 
 
