@@ -668,6 +668,23 @@ def _solve_small(M: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
+def _bordered_solve(A: np.ndarray, omega: float, b: np.ndarray, c: np.ndarray, Bd: np.ndarray, BdH: np.ndarray,
+                    rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Solve the bordered Hopf system [[A - i omega I, b], [c^H, 0]] x = e_7 and its adjoint (workspaces Bd, BdH)."""
+    for i in range(6):
+        for j in range(6):
+            Bd[i, j] = A[i, j]
+        Bd[i, i] -= 1j * omega
+        Bd[i, 6] = b[i]
+        Bd[6, i] = np.conj(c[i])
+    Bd[6, 6] = 0.0
+    for i in range(7):
+        for j in range(7):
+            BdH[i, j] = np.conj(Bd[j, i])
+    return _solve_small(Bd, rhs), _solve_small(BdH, rhs)
+
+
+@njit(cache=True)
 def _bordered_kernel(A_all: np.ndarray, omega: np.ndarray, b: np.ndarray, c: np.ndarray,
                      h: float):  # noqa: ANN202
     """Bordered Hopf system for K lanes; A_all (5K, 6, 6) = A at s, s +/- h e1, s +/- h e2 (blocks of K)."""
@@ -681,18 +698,7 @@ def _bordered_kernel(A_all: np.ndarray, omega: np.ndarray, b: np.ndarray, c: np.
     rhs = np.zeros(7, dtype=np.complex128)
     rhs[6] = 1.0
     for k in range(K):
-        for i in range(6):
-            for j in range(6):
-                Bd[i, j] = A_all[k, i, j]
-            Bd[i, i] -= 1j * omega[k]
-            Bd[i, 6] = b[k, i]
-            Bd[6, i] = np.conj(c[k, i])
-        Bd[6, 6] = 0.0
-        for i in range(7):
-            for j in range(7):
-                BdH[i, j] = np.conj(Bd[j, i])
-        x = _solve_small(Bd, rhs)
-        xh = _solve_small(BdH, rhs)
+        x, xh = _bordered_solve(A_all[k], omega[k], b[k], c[k], Bd, BdH, rhs)
         g[k] = x[6]
         wv = 0.0 + 0.0j
         for i in range(6):
@@ -754,18 +760,7 @@ def _newton_direct_kernel(base: np.ndarray, cols: np.ndarray, ncols: np.ndarray,
                         row[cols[a, q]] = val
                 jacobian_point(row, A5[m])
             n_eval += 1
-            for i in range(6):
-                for j in range(6):
-                    Bd[i, j] = A5[0, i, j]
-                Bd[i, i] -= 1j * y[2]
-                Bd[i, 6] = B[k, i]
-                Bd[6, i] = np.conj(Cv[k, i])
-            Bd[6, 6] = 0.0
-            for i in range(7):
-                for j in range(7):
-                    BdH[i, j] = np.conj(Bd[j, i])
-            x = _solve_small(Bd, rhs)
-            xh = _solve_small(BdH, rhs)
+            x, xh = _bordered_solve(A5[0], y[2], B[k], Cv[k], Bd, BdH, rhs)
             g = x[6]
             wv = 0.0 + 0.0j
             for i in range(6):
