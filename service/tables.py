@@ -12,7 +12,7 @@ in the file's unit (``runs.unit``), with ``runs.si_scale`` converting them to SI
 from __future__ import annotations
 
 import math
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -21,7 +21,6 @@ from sqlalchemy import (
     BigInteger,
     Boolean,
     CheckConstraint,
-    DateTime,
     Double,
     ForeignKey,
     Index,
@@ -35,6 +34,8 @@ from sqlalchemy import (
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from service.common import UTCDateTime, utcnow
+
 #: Constraint names are explicit so that later migrations (batch mode on SQLite) can address them.
 NAMING_CONVENTION = {
     "ix": "ix_%(table_name)s_%(column_0_N_name)s",
@@ -46,11 +47,6 @@ NAMING_CONVENTION = {
 
 #: JSON on SQLite, JSONB on PostgreSQL.
 JSONType = JSON().with_variant(JSONB(), "postgresql")
-
-
-def utcnow() -> datetime:
-    """Current time, timezone-aware UTC."""
-    return datetime.now(UTC)
 
 
 class Base(DeclarativeBase):
@@ -75,7 +71,7 @@ class Gear(Base):
     content: Mapped[str] = mapped_column(Text)
     #: sha256 of the UTF-8 content [hex]; unique.
     sha256: Mapped[str] = mapped_column(String(64), unique=True)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     runs: Mapped[list[Run]] = relationship(back_populates="gear")
 
@@ -131,7 +127,7 @@ class Run(Base):
     n_samples: Mapped[int] = mapped_column(Integer)
     duration: Mapped[float] = mapped_column(Double)
     #: Start of the record, timezone-aware (naive inputs are taken as UTC), if known.
-    start_time: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    start_time: Mapped[datetime | None] = mapped_column(UTCDateTime())
     operator: Mapped[str | None] = mapped_column(String(200))
     notes: Mapped[str | None] = mapped_column(Text)
     #: File name as uploaded (no directories) and its format: ``uff58``, ``uff58b``, ``csv``, ``txt``.
@@ -149,7 +145,7 @@ class Run(Base):
     metadata_sha256: Mapped[str] = mapped_column(String(64))
     #: Everything resolved at ingestion: identity fields, which values were defaults, header details.
     metadata_json: Mapped[dict[str, Any]] = mapped_column("metadata", JSONType)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     gear: Mapped[Gear] = relationship(back_populates="runs")
     samples: Mapped[RawSamples] = relationship(back_populates="run", cascade="all, delete-orphan",
@@ -237,7 +233,7 @@ class Features(Base):
     psd_n: Mapped[int] = mapped_column(Integer)
     psd_freq: Mapped[bytes] = mapped_column(LargeBinary)
     psd: Mapped[bytes] = mapped_column(LargeBinary)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     run: Mapped[Run] = relationship(back_populates="features")
 
@@ -310,8 +306,8 @@ class Calibration(Base):
     wall_time: Mapped[float] = mapped_column(Double)
     #: Who asked: ``cli``, ``api``, ``schedule`` (with the job id in ``options`` when a job ran it).
     trigger: Mapped[str] = mapped_column(String(40))
-    started_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     runs: Mapped[list[CalibrationRun]] = relationship(back_populates="calibration", cascade="all, delete-orphan",
                                                       order_by="CalibrationRun.run_id")
@@ -341,8 +337,8 @@ class ApiKey(Base):
     role: Mapped[str] = mapped_column(String(20))
     prefix: Mapped[str] = mapped_column(String(16), index=True)
     key_sha256: Mapped[str] = mapped_column(String(64), unique=True)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
 class Job(Base):
@@ -371,9 +367,9 @@ class Job(Base):
     progress: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
     #: The procrastinate job id when the job runs on a worker (PostgreSQL), else NULL (in-process).
     queue_job_id: Mapped[int | None] = mapped_column(BigInteger)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
-    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
 class Schedule(Base):
@@ -386,8 +382,8 @@ class Schedule(Base):
     enabled: Mapped[bool] = mapped_column(Boolean, default=True)
     #: The calibration request the schedule runs, as JSON (default: the default request of the gear).
     request: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
-    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    last_enqueued_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    last_enqueued_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
 class Worker(Base):
@@ -396,4 +392,4 @@ class Worker(Base):
     __tablename__ = "workers"
 
     name: Mapped[str] = mapped_column(String(200), primary_key=True)
-    seen_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    seen_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
