@@ -36,7 +36,7 @@ Assumptions and limits:
 - The stable branch only. If the Jacobian at straight rolling is unstable the condition is returned
   unconverged (the forward model uses its limit-cycle branch there, BENCH.md section 4). Approaching the
   Hopf point from the stable side the linear variance grows as 1/|zeta|; the iteration then needs more
-  steps (it is under-relaxed when an update would be unstable) and the Gaussian assumption degrades
+  steps (it is under-relaxed) and the Gaussian assumption degrades
   (the response becomes a noisy limit cycle with a non-Gaussian amplitude density), see BENCH.md
   section 10.2.
 """
@@ -186,8 +186,11 @@ def equivalent_linear_iteration(J: np.ndarray, jacobian_at: Callable[[np.ndarray
 
     Iterates A_{k+1} = E_{P_k}[df/dx], P_k from :func:`lyapunov_covariance` of A_k, from A_0 = J, until
     the largest change |A_{k+1} - A_k|_ij, in the state scales D = sqrt(diag P_0) (i.e. of D^-1 A D),
-    relative to |(D^-1 J D)_ij| + CHANGE_FLOOR max_j |(D^-1 J D)_ij|, is <= tol. An update that would make A unstable
-    is under-relaxed (halved up to 6 times) before the condition is given up.
+    relative to |(D^-1 J D)_ij| + CHANGE_FLOOR max_j |(D^-1 J D)_ij|, is <= tol (A is then the last iterate
+    A_k, whose E_{P_k}[df/dx] differs from it by less than tol). When the change falls by less than half in an
+    iteration (slow or oscillating: a strong nonlinearity, or near the Hopf point) the update is
+    under-relaxed, A <- A + omega (A_new - A), omega halved down to 1/8; an update that would make A
+    unstable is halved up to 6 more times before the condition is given up.
 
     Parameters
     ----------
@@ -229,6 +232,7 @@ def equivalent_linear_iteration(J: np.ndarray, jacobian_at: Callable[[np.ndarray
     converged = np.zeros(N, dtype=bool)
     failed = ~linear_stable
     change = np.full(N, np.nan)
+    omega = np.ones(N)
     for _ in range(max_iter):
         active = np.flatnonzero(~converged & ~failed)
         if active.size == 0:
@@ -248,7 +252,14 @@ def equivalent_linear_iteration(J: np.ndarray, jacobian_at: Callable[[np.ndarray
         for row, k in enumerate(active):
             step = A_new[row] - A[k]
             iterations[k] += 1
+            previous = change[k]
             change[k] = float(np.max(np.abs(step) / scale[k]))
+            if change[k] <= tol:
+                converged[k] = True
+                continue
+            if iterations[k] > 1 and change[k] > 0.5 * previous:
+                omega[k] = max(0.5 * omega[k], 0.125)     # slow or oscillating: under-relax
+            step = omega[k] * step
             for _halving in range(7):
                 P_try = lyapunov_covariance(A[k] + step, W[k], noise_input)
                 if np.all(np.isfinite(P_try)):
@@ -259,8 +270,6 @@ def equivalent_linear_iteration(J: np.ndarray, jacobian_at: Callable[[np.ndarray
                 continue
             A[k] = A[k] + step
             P[k] = P_try
-            if change[k] <= tol:
-                converged[k] = True
     A = np.where(failed[:, None, None], J, A)
     P = np.where(failed[:, None, None], np.nan, P)
     return Linearisation(A, P, J, iterations, converged, linear_stable, change)
