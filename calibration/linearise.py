@@ -62,7 +62,7 @@ DEFAULT_TOL = 1e-9
 #: Floor of the change scale of an entry, relative to its row's largest (state-scaled) entry [-].
 CHANGE_FLOOR = 1e-6
 #: Maximum number of fixed-point iterations.
-DEFAULT_MAX_ITER = 50
+DEFAULT_MAX_ITER = 200
 #: Principal directions with a correlation eigenvalue below this fraction of the largest are dropped [-].
 RANK_TOL = 1e-12
 _PHI_DOT = 3
@@ -388,7 +388,8 @@ def velocity_psd_matrix(A: np.ndarray, speed: Any, z_m: Any, q: Any, f: Any, noi
 
 
 def predict_features_linearised(gear: Any, runs: Any, theta: Mapping[str, Any], variant: str = "paper", *,
-                                nodes: int = DEFAULT_NODES) -> tuple[Any, Linearisation]:
+                                nodes: int = DEFAULT_NODES, max_iter: int = DEFAULT_MAX_ITER
+                                ) -> tuple[Any, Linearisation]:
     """Predicted features with A_eq in place of the Jacobian (BENCH.md section 4, stable branch).
 
     Identical to :func:`calibration.bench.predict_features` except that the stable runs' S_v is that of
@@ -407,6 +408,8 @@ def predict_features_linearised(gear: Any, runs: Any, theta: Mapping[str, Any], 
         Model variant.
     nodes : int
         Gauss-Hermite points per direction.
+    max_iter : int
+        Iteration limit of :func:`statistical_linearisation`.
 
     Returns
     -------
@@ -417,7 +420,7 @@ def predict_features_linearised(gear: Any, runs: Any, theta: Mapping[str, Any], 
 
     q = float(theta["q"]) if "q" in theta else float(gear.bench["q"])
     params = bench.bench_parameters(gear, runs, theta, variant)
-    lin = statistical_linearisation(params, q, nodes=nodes)
+    lin = statistical_linearisation(params, q, nodes=nodes, max_iter=max_iter)
     n = runs.size
     use = np.asarray(lin.converged).reshape(-1)
     fd, ad, zd = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
