@@ -1,4 +1,5 @@
-"""Calibrations in the database: run one on stored runs, persist it whole, find the latest, predict from it.
+"""Calibrations in the database: the request (:class:`CalibrationRequest`, the one model of what to fit), run
+one on stored runs, persist it whole, find the latest, predict from it.
 
 The physics is :mod:`calibration.fit` / :mod:`calibration.predict`; this module only gathers the stored
 runs and features, and writes one immutable ``calibrations`` row (with its ``calibration_runs``) in one
@@ -8,17 +9,18 @@ mid-fit leaves no trace.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
 import tomllib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, selectinload
 
@@ -32,7 +34,7 @@ from calibration.fit import (
     ParameterEstimate,
     calibrate,
 )
-from calibration.gear import Gear, gear_from_dict
+from calibration.gear import SCHEMA, SWITCHES, Gear, gear_from_dict
 from calibration.spectrum import ALGORITHM_VERSION
 from service import tables
 from service.db import session_scope
@@ -52,52 +54,106 @@ def gear_of_row(row: tables.Gear) -> Gear:
     return gear_from_dict(tomllib.loads(row.content), name=row.name, source=f"db:gear/{row.id}", text=row.content)
 
 
-@dataclass(frozen=True)
-class CalibrationRequest:
-    """What to calibrate. ``runs`` None means every stored run of the gear (its newest file version)."""
+#: Names a calibration may vary besides the gear-file keys and switches (``c_theta`` = C_theta + C_sh).
+EXTRA_VARY = ("c_theta", "q")
+#: Largest id of an integer column [-].
+MAX_ID = 2**31 - 1
 
-    gear: str
-    runs: Sequence[int] | None = None
-    vary: Sequence[str] = DEFAULT_VARY
-    variant: str = "paper"
-    method: str = "least_squares"
-    global_start: bool = False
-    posterior: bool = False
-    posterior_steps: int = 300
-    seed: int = 0
-    use_zeta: bool = True
-    start: dict[str, float] | None = None
-    bounds: dict[str, tuple[float, float]] | None = None
-    trigger: str = "cli"
+
+def _check_vary(names: list[str]) -> list[str]:
+    """The ``vary`` validator: known, fittable, distinct parameter names (at least one)."""
+    allowed = (set(SCHEMA) | set(SWITCHES) | set(EXTRA_VARY)) - {"speed", "load", "L1"}
+    for name in names:
+        if name not in allowed:
+            raise ValueError(f"cannot vary {name!r}: expected k_lambda, c_theta, C_phi, q or a gear-file key")
+    if len(set(names)) != len(names):
+        raise ValueError("a parameter is named twice")
+    return names
+
+
+class FitSettings(BaseModel):
+    """How to fit (the part of a request a recalibration schedule sets; the defaults are written only here)."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, frozen=True)
+
+    vary: Annotated[list[str], AfterValidator(_check_vary)] = Field(
+        default_factory=lambda: list(DEFAULT_VARY), min_length=1, max_length=12,
+        description="parameters to fit: `k_lambda`, `c_theta` (C_θ + C_sh), `C_phi`, `q` or any gear-file key")
+    variant: Literal["paper", "printed", "physical"] = Field("paper", description="model variant")
+    method: Literal["least_squares", "leastsq"] = Field(
+        "least_squares", description="`least_squares` (trust-region reflective) or `leastsq`")
+    use_zeta: bool = Field(True, description="include the peak damping feature ζ_d in the fit")
+
+
+class CalibrationRequest(FitSettings):
+    """What to calibrate: the body of ``POST /calibrations``, a job's payload, the CLI's ``calibrate``.
+
+    ``runs`` ``"all"`` (or None) means every stored run of the gear's newest file version; it is held as None
+    and run ids sorted, without repeats.
+    """
+
+    gear: str = Field(min_length=1, max_length=200, examples=["bench-uav"], description="gear name")
+    runs: Literal["all"] | list[Annotated[int, Field(ge=1, le=MAX_ID)]] | None = Field(
+        "all", validate_default=True, examples=["all", [1, 2, 3, 4]],
+        description="`all` (every stored run of the gear's newest file version) or run ids")
+    global_start: bool = Field(False, alias="global", description="differential-evolution start inside the bounds")
+    posterior: bool = Field(False, description="also sample the posterior (emcee); slower")
+    posterior_steps: int = Field(300, ge=20, le=5000, description="emcee steps per walker [-]")
+    seed: int = Field(0, ge=0, le=MAX_ID, description="seed of the global start and the sampler")
+
+    @field_validator("runs")
+    @classmethod
+    def _runs(cls, value: Any) -> list[int] | None:
+        if value is None or value == "all":
+            return None
+        if not value:
+            raise ValueError("give 'all' or at least one run id")
+        return sorted(set(value))
 
     def options(self) -> dict[str, Any]:
-        """The options stored with the calibration (JSON)."""
-        return {"use_zeta": self.use_zeta, "start": self.start or {}, "global_start": self.global_start,
-                "bounds": {k: list(v) for k, v in (self.bounds or {}).items()},
+        """The options stored with the calibration (JSON; ``start``/``bounds`` stay in the shape earlier
+        calibrations hashed, so that :func:`inputs_hash` of unchanged inputs is unchanged)."""
+        return {"use_zeta": self.use_zeta, "start": {}, "global_start": self.global_start, "bounds": {},
                 "posterior_steps": self.posterior_steps if self.posterior else None}
 
 
-def _select_runs(session: Session, req: CalibrationRequest) -> tuple[tables.Gear, list[tables.Run]]:
+class RunSelectionError(CalibrationError):
+    """The runs of a request cannot be selected (``field`` names the request field, ``code`` the error)."""
+
+    def __init__(self, message: str, field: str = "runs", code: str = "invalid_request") -> None:
+        super().__init__(message)
+        self.field = field
+        self.code = code
+
+
+def select_runs(session: Session, req: CalibrationRequest, *, enough: bool = False
+                ) -> tuple[tables.Gear, list[tables.Run]]:
+    """The gear row and the stored runs ``req`` names (all runs of the gear's newest file version for None).
+
+    With ``enough``, also at least ``len(req.vary) + 1`` runs (the API checks it before making a job; a fit
+    checks it on the usable runs). Raises :class:`RunSelectionError` naming the request field.
+    """
     q = select(tables.Run).options(selectinload(tables.Run.features), selectinload(tables.Run.gear))
     if req.runs is not None:
-        ids = sorted(set(int(i) for i in req.runs))
-        runs = list(session.scalars(q.where(tables.Run.id.in_(ids)).order_by(tables.Run.id)))
-        missing = sorted(set(ids) - {r.id for r in runs})
+        runs = list(session.scalars(q.where(tables.Run.id.in_(req.runs)).order_by(tables.Run.id)))
+        missing = sorted(set(req.runs) - {r.id for r in runs})
         if missing:
-            raise CalibrationError(f"runs not found: {', '.join(map(str, missing))}")
+            raise RunSelectionError(f"runs not found: {', '.join(map(str, missing))}")
         wrong = [r.id for r in runs if r.gear.name != req.gear]
         if wrong:
-            raise CalibrationError(f"runs {wrong} belong to another gear than {req.gear!r}")
+            raise RunSelectionError(f"runs {wrong} belong to another gear than {req.gear!r}")
     else:
         runs = list(session.scalars(q.join(tables.Gear).where(tables.Gear.name == req.gear).order_by(tables.Run.id)))
         if not runs:
-            raise CalibrationError(f"no stored runs of gear {req.gear!r}: ingest some first")
+            raise RunSelectionError(f"gear {req.gear!r} has no stored runs: upload some first", "gear", "no_runs")
         newest = max(r.gear_id for r in runs)
         runs = [r for r in runs if r.gear_id == newest]
-    gear_ids = {r.gear_id for r in runs}
-    if len(gear_ids) > 1:
-        raise CalibrationError("the runs were measured against different versions of the gear file; "
-                               "calibrate one version at a time (pass --runs)")
+    if len({r.gear_id for r in runs}) > 1:
+        raise RunSelectionError("the runs were measured against different versions of the gear file; "
+                                "calibrate one version at a time (name its runs)")
+    if enough and len(runs) < len(req.vary) + 1:
+        raise RunSelectionError(f"{len(runs)} runs cannot determine {len(req.vary)} parameters: give at least "
+                                f"{len(req.vary) + 1} runs or vary fewer")
     return runs[0].gear, runs
 
 
@@ -116,32 +172,50 @@ def inputs_hash(gear_row: tables.Gear, pairs: Sequence[tuple[int, int]], req: Ca
     return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
+#: Errors of the science layer that mean the data cannot be calibrated (a diverging simulation raises
+#: FloatingPointError, a singular covariance LinAlgError): recorded as a failed calibration, never retried.
+DATA_ERRORS: tuple[type[Exception], ...] = (ShimmyError, ArithmeticError, np.linalg.LinAlgError)
+
+
+def _skip_reason(session: Session, req: CalibrationRequest, digest: str) -> str | None:
+    """Why a recalibration with inputs ``digest`` is pointless: the newest succeeded calibration, or a failed
+    one after it, had exactly these inputs (a deterministic fit would give the same result)."""
+    last = latest_calibration(session, req.gear, req.variant)
+    if last is not None and last.inputs_sha256 == digest:
+        return f"no new runs since calibration {last.id}"
+    c = tables.Calibration
+    failed = session.scalars(select(c).where(
+        c.gear_name == req.gear, c.variant == req.variant, c.status == "failed", c.inputs_sha256 == digest,
+        c.id > (last.id if last is not None else 0)).order_by(c.id.desc()).limit(1)).first()
+    if failed is not None:
+        return f"inputs unchanged since calibration {failed.id} failed: {failed.error}"
+    return None
+
+
 def run_calibration(engine: Engine, req: CalibrationRequest,
-                    progress: Callable[[int, float], None] | None = None, *,
+                    progress: Callable[[int, float], None] | None = None, *, trigger: str = "cli",
                     skip_if_unchanged: bool = False) -> int:
     """Calibrate ``req`` on the stored runs and persist the result; return the calibration id.
 
-    With ``skip_if_unchanged`` (scheduled recalibration), a gear whose newest succeeded calibration had
-    exactly the same inputs (runs and their features, gear file, varied set, variant, options, code
-    version: :func:`inputs_hash`) gets a ``skipped`` row instead of a new fit. A fit that raises a
-    :class:`~calibration.errors.ShimmyError` is recorded as ``failed`` with its message; any other
-    exception propagates and nothing is written.
+    ``trigger`` (who asked: ``cli`` or ``<source>/job/<id>``) is stored with it. With ``skip_if_unchanged``
+    (scheduled recalibration), a gear whose newest succeeded calibration -- or a failed one after it -- had
+    exactly the same inputs (runs and their features, gear file, varied set, variant, options, code version:
+    :func:`inputs_hash`) gets a ``skipped`` row instead of a new fit. A fit that fails on its data
+    (:data:`DATA_ERRORS`) is recorded as ``failed`` with the reason. Runs that cannot be selected raise
+    :class:`RunSelectionError`; any other exception propagates and nothing is written.
     """
     started = datetime.now(UTC)
     t0 = time.perf_counter()
     with session_scope(engine) as session:
-        gear_row, runs = _select_runs(session, req)
+        gear_row, runs = select_runs(session, req)
         gear = gear_of_row(gear_row)
         used = [(r, f) for r in runs if (f := _usable(r)) is not None]
         excluded = [r.id for r in runs if _usable(r) is None]
         pairs = [(r.id, f.id) for r, f in used]
         digest = inputs_hash(gear_row, pairs, req)
-        if skip_if_unchanged:
-            last = latest_calibration(session, req.gear, req.variant)
-            if last is not None and last.inputs_sha256 == digest:
-                return _store(engine, req, gear_row.id, gear_row.name, gear_row.sha256, "skipped", pairs, digest,
-                              None, [f"no new runs since calibration {last.id}"], None, started,
-                              time.perf_counter() - t0)
+        store = functools.partial(_store, engine, req, trigger, gear_row, pairs, digest, started=started, t0=t0)
+        if skip_if_unchanged and (why := _skip_reason(session, req, digest)) is not None:
+            return store("skipped", None, [why], None)
         records = [{"strut_outer_length": r.strut_outer_length, "speed": r.speed, "load": r.load, "p_L": r.p_L,
                     "p_R": r.p_R, "z_m": r.z_m, "id": r.id} for r, _ in used]
         measured = [f.summary() for _, f in used]
@@ -150,28 +224,27 @@ def run_calibration(engine: Engine, req: CalibrationRequest,
         if len(used) < len(req.vary) + 1:
             raise CalibrationError(f"{len(used)} usable runs cannot determine {len(req.vary)} parameters")
         result = calibrate(gear, BenchRuns.from_records(gear, records), MeasuredFeatures.from_features(measured),
-                           vary=req.vary, start=req.start, bounds=req.bounds, variant=req.variant, method=req.method,
-                           use_zeta=req.use_zeta, global_start=req.global_start, posterior=req.posterior,
+                           vary=req.vary, variant=req.variant, method=req.method, use_zeta=req.use_zeta,
+                           global_start=req.global_start, posterior=req.posterior,
                            posterior_steps=req.posterior_steps, seed=req.seed, progress=progress)
-    except ShimmyError as exc:
-        return _store(engine, req, gear_row.id, gear_row.name, gear_row.sha256, "failed", pairs, digest, None,
-                      notes, str(exc), started, time.perf_counter() - t0)
-    return _store(engine, req, gear_row.id, gear_row.name, gear_row.sha256, "succeeded", pairs, digest, result,
-                  notes + list(result.warnings), None, started, time.perf_counter() - t0)
+    except DATA_ERRORS as exc:
+        why = str(exc) if isinstance(exc, ShimmyError) else f"{type(exc).__name__}: {exc}"
+        return store("failed", None, notes, why)
+    return store("succeeded", result, notes + list(result.warnings), None)
 
 
-def _store(engine: Engine, req: CalibrationRequest, gear_id: int, gear_name: str, gear_sha: str, status: str,
-           pairs: Sequence[tuple[int, int]], digest: str, result: CalibrationResult | None, warnings: list[str],
-           error: str | None, started: datetime, wall: float) -> int:
+def _store(engine: Engine, req: CalibrationRequest, trigger: str, gear_row: tables.Gear,
+           pairs: Sequence[tuple[int, int]], digest: str, status: str, result: CalibrationResult | None,
+           warnings: list[str], error: str | None, *, started: datetime, t0: float) -> int:
     d = result.to_dict() if result is not None else {}
     row = tables.Calibration(
-        gear_id=gear_id, gear_name=gear_name, gear_sha256=gear_sha, status=status, variant=req.variant,
-        varied=list(req.vary), method=d.get("method", req.method), posterior=req.posterior, seed=req.seed,
-        feature_algorithm=ALGORITHM_VERSION, options=req.options(), inputs_sha256=digest,
+        gear_id=gear_row.id, gear_name=gear_row.name, gear_sha256=gear_row.sha256, status=status,
+        variant=req.variant, varied=list(req.vary), method=d.get("method", req.method), posterior=req.posterior,
+        seed=req.seed, feature_algorithm=ALGORITHM_VERSION, options=req.options(), inputs_sha256=digest,
         parameters={k: {"value": v["value"], "stderr": v["stderr"]} for k, v in d.get("parameters", {}).items()},
         chisqr=d.get("chisqr"), redchi=d.get("redchi"), aic=d.get("aic"), bic=d.get("bic"), nfev=d.get("nfev"),
-        result=d, warnings=warnings, error=error, code_version=code_version(), wall_time=wall, trigger=req.trigger,
-        started_at=started)
+        result=d, warnings=warnings, error=error, code_version=code_version(),
+        wall_time=time.perf_counter() - t0, trigger=trigger, started_at=started)
     row.runs = [tables.CalibrationRun(run_id=r, features_id=f) for r, f in pairs]
     with session_scope(engine, write=True) as session:
         session.add(row)
@@ -243,7 +316,7 @@ def compare_variants(engine: Engine, req: CalibrationRequest, variants: Sequence
     """
     rows = []
     for v in variants:
-        sub = CalibrationRequest(**{**req.__dict__, "variant": v})
+        sub = req.model_copy(update={"variant": v})
         cb = (lambda n, c, _v=v: progress(_v, n, c)) if progress else None
         cid = run_calibration(engine, sub, cb)
         with session_scope(engine) as session:

@@ -23,44 +23,21 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session, selectinload
 
-from calibration.fit import DEFAULT_VARY
-from calibration.gear import SCHEMA, SWITCHES, VARIANTS, bundled_gears
+from calibration.gear import bundled_gears
 from service import tables
 from service.api.deps import Principal, get_engine, get_session, require_role
 from service.api.errors import ApiError, error_responses
-from service.api.jobs import JobOut, get_dispatcher, job_out
-from service.calibrations import summary
+from service.api.jobs import JobOut, get_dispatcher, job_summary
+from service.calibrations import CalibrationRequest, RunSelectionError, select_runs, summary
 from service.db import session_scope
-from service.jobs import get_job, submit_job
+from service.jobs import QueueUnavailableError, get_job, submit_job
 from service.plots.calibration import figure_bytes, plot_calibration_fit
 
 router = APIRouter(tags=["calibrations"])
 MAX_ID = 2**31 - 1
-METHODS = ("least_squares", "leastsq")
-#: Names a calibration may vary besides the gear-file keys and switches.
-EXTRA_VARY = ("c_theta", "q")
 
 
 # ------------------------------------------------------------------------------------------- checks
-
-
-def check_method_variant_vary(method: str, variant: str, vary: list[str], *, field_prefix: str = "") -> None:
-    """422 for an unknown method, variant or parameter name (``field`` names the request field)."""
-    if method not in METHODS:
-        raise ApiError(422, "invalid_request", f"method {method!r}: expected one of {', '.join(METHODS)}",
-                       field=f"{field_prefix}method")
-    if variant not in VARIANTS:
-        raise ApiError(422, "invalid_request", f"variant {variant!r}: expected one of {', '.join(VARIANTS)}",
-                       field=f"{field_prefix}variant")
-    allowed = set(SCHEMA) | set(SWITCHES) | set(EXTRA_VARY)
-    if not vary:
-        raise ApiError(422, "invalid_request", "vary: name at least one parameter to fit", field=f"{field_prefix}vary")
-    for name in vary:
-        if name not in allowed or name in ("speed", "load", "L1"):
-            raise ApiError(422, "invalid_request", f"cannot vary {name!r}: expected k_lambda, c_theta, C_phi, q or "
-                           "a gear-file key", field=f"{field_prefix}vary")
-    if len(set(vary)) != len(vary):
-        raise ApiError(422, "invalid_request", "vary: a parameter is named twice", field=f"{field_prefix}vary")
 
 
 def check_gear_known(engine: Engine, gear: str, *, field: str = "gear", status: int = 404) -> None:
@@ -77,24 +54,8 @@ def check_gear_known(engine: Engine, gear: str, *, field: str = "gear", status: 
 # ------------------------------------------------------------------------------------------- models
 
 
-class CalibrationIn(BaseModel):
-    """A calibration to run (on the stored runs of one gear)."""
-
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
-
-    gear: str = Field(min_length=1, max_length=200, examples=["bench-uav"], description="gear name")
-    runs: Literal["all"] | list[int] = Field("all", description="`all` (every stored run of the gear's newest file "
-                                             "version) or run ids", examples=["all", [1, 2, 3, 4]])
-    vary: list[str] = Field(default_factory=lambda: list(DEFAULT_VARY), min_length=1, max_length=12,
-                            description="parameters to fit: `k_lambda`, `c_theta` (C_θ + C_sh), `C_phi`, `q` or any "
-                                        "gear-file key")
-    variant: str = Field("paper", description="model variant: `paper`, `printed` or `physical`")
-    method: str = Field("least_squares", description="`least_squares` (trust-region reflective) or `leastsq`")
-    global_start: bool = Field(False, alias="global", description="differential-evolution start inside the bounds")
-    posterior: bool = Field(False, description="also sample the posterior (emcee); slower")
-    posterior_steps: int = Field(300, ge=20, le=5000, description="emcee steps per walker [-]")
-    seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of the global start and the sampler")
-    use_zeta: bool = Field(True, description="include the peak damping feature ζ_d in the fit")
+#: The body of ``POST /calibrations``: the one request model (variant, method and ``vary`` are checked there).
+CalibrationIn = CalibrationRequest
 
 
 class CalibrationAccepted(BaseModel):
@@ -173,37 +134,13 @@ class CalibrationDetail(CalibrationSummary):
 # ------------------------------------------------------------------------------------------- routes
 
 
-def _prepare(engine: Engine, body: CalibrationIn) -> dict[str, Any]:
-    check_method_variant_vary(body.method, body.variant, body.vary)
-    gear = body.gear
+def _prepare(engine: Engine, body: CalibrationRequest) -> None:
+    """422 naming the field unless the runs of ``body`` exist, belong to its gear and can determine the fit."""
     with session_scope(engine) as session:
-        gear_ids = list(session.scalars(select(tables.Gear.id).where(tables.Gear.name == gear)))
-        if not gear_ids:
-            raise ApiError(422, "no_runs", f"gear {gear!r} has no stored runs: upload some first (POST /api/v1/runs)",
-                           field="gear")
-        runs = None
-        if body.runs != "all":
-            ids = sorted(set(body.runs))
-            if not ids:
-                raise ApiError(422, "invalid_request", "runs: give 'all' or at least one run id", field="runs")
-            found = dict(session.execute(select(tables.Run.id, tables.Run.gear_id).where(tables.Run.id.in_(ids))).all())
-            missing = [i for i in ids if i not in found]
-            if missing:
-                raise ApiError(422, "invalid_request", f"runs not found: {', '.join(map(str, missing))}", field="runs")
-            other = [i for i in ids if found[i] not in gear_ids]
-            if other:
-                raise ApiError(422, "invalid_request", f"runs {other} belong to another gear than {gear!r}",
-                               field="runs")
-            runs = ids
-            n = len(ids)
-        else:
-            n = session.scalar(select(func.count()).select_from(tables.Run).where(tables.Run.gear_id.in_(gear_ids)))
-        if n < len(body.vary) + 1:
-            raise ApiError(422, "invalid_request", f"{n} runs cannot determine {len(body.vary)} parameters: give at "
-                           f"least {len(body.vary) + 1} runs or vary fewer", field="runs")
-    return {"gear": gear, "runs": runs, "vary": list(body.vary), "variant": body.variant, "method": body.method,
-            "global_start": body.global_start, "posterior": body.posterior, "posterior_steps": body.posterior_steps,
-            "seed": body.seed, "use_zeta": body.use_zeta}
+        try:
+            select_runs(session, body, enough=True)
+        except RunSelectionError as exc:
+            raise ApiError(422, exc.code, str(exc), field=exc.field) from None
 
 
 @router.post("/calibrations", status_code=202, response_model=CalibrationAccepted,
@@ -219,17 +156,17 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
     or fewer runs than parameters + 1. 503 when the job queue cannot be reached (the job stays queued and is
     deferred again later). Needs role uploader or admin.
     """
-    req = await run_in_threadpool(_prepare, engine, body)
+    await run_in_threadpool(_prepare, engine, body)
     dispatcher = await run_in_threadpool(get_dispatcher, request)
     try:
-        job_id = await run_in_threadpool(submit_job, engine, dispatcher, req, kind="calibration", source="api")
-    except Exception as exc:  # noqa: BLE001 - the queue (PostgreSQL) is unreachable
-        raise ApiError(503, "queue_unavailable", f"the job queue cannot be reached ({type(exc).__name__}); the "
-                       "job was recorded and will be deferred again", headers={"Retry-After": "60"}) from None
+        job_id = await run_in_threadpool(submit_job, engine, dispatcher, body, kind="calibration", source="api")
+    except QueueUnavailableError as exc:
+        raise ApiError(503, "queue_unavailable", f"the job queue cannot be reached ({exc.__cause__.__class__.__name__})"
+                       "; the job was recorded and will be deferred again", headers={"Retry-After": "60"}) from None
     job = await run_in_threadpool(get_job, engine, job_id)
     location = f"/api/v1/jobs/{job_id}"
     response.headers["Location"] = location
-    return {"job_id": job_id, "status": job.status, "location": location, "job": job_out(job)}
+    return {"job_id": job_id, "status": job.status, "location": location, "job": job_summary(job)}
 
 
 def _query(gear: str | None, status: str | None) -> list[Any]:

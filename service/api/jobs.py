@@ -1,14 +1,13 @@
 """Jobs: ``GET /jobs/{id}`` (status, progress, calibration, error, timestamps) and ``GET /jobs``.
 
-This router also owns the job machinery of the API process (its lifespan, merged into the app's): on SQLite
-it starts the :class:`service.jobs.InProcessRunner` (calibrations in a background thread, the schedule check
-on a timer, recovery of interrupted jobs); on PostgreSQL it provides a :class:`service.jobs.QueueDispatcher`
-that defers to procrastinate (``shimmylab worker`` runs the jobs), opening its connection on first use.
+This router also owns the job dispatcher of the API process (its lifespan, merged into the app's):
+:func:`service.jobs.make_dispatcher` -- on SQLite the :class:`~service.jobs.InProcessRunner` (jobs in a
+background thread), on PostgreSQL a :class:`~service.jobs.QueueDispatcher` that defers to procrastinate
+(``shimmylab worker`` runs the jobs), opening its connection on first use.
 """
 
 from __future__ import annotations
 
-import logging
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -18,76 +17,31 @@ from typing import Any, Literal
 from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
-from sqlalchemy import Engine, func, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service.api.deps import Principal, get_engine, get_session, require_role
 from service.api.errors import ApiError, error_responses
-from service.db import is_sqlite
-from service.jobs import Dispatcher, InProcessRunner, QueueDispatcher, build_queue_app, close_dispatcher, job_summary
-from service.settings import Settings
+from service.jobs import Dispatcher, make_dispatcher
 from service.tables import Job
 
-log = logging.getLogger("shimmylab.api.jobs")
 MAX_ID = 2**31 - 1
-
-
-class LazyQueueDispatcher:
-    """A :class:`~service.jobs.QueueDispatcher` whose procrastinate app is opened at the first defer."""
-
-    mode = "procrastinate"
-
-    def __init__(self, engine: Engine, settings: Settings) -> None:
-        self.engine = engine
-        self.settings = settings
-        self._inner: QueueDispatcher | None = None
-        self._lock = threading.Lock()
-
-    def submit(self, job_id: int, gear: str) -> None:
-        """Defer job ``job_id`` to procrastinate."""
-        with self._lock:
-            if self._inner is None:
-                app = build_queue_app(self.engine, self.settings)
-                app.open()
-                self._inner = QueueDispatcher(self.engine, app)
-        self._inner.submit(job_id, gear)
-
-    def close(self) -> None:
-        """Close the queue connections (if opened)."""
-        with self._lock:
-            if self._inner is not None:
-                self._inner.close()
-                self._inner = None
-
-
-def _make_dispatcher(engine: Engine, settings: Settings) -> Dispatcher:
-    if is_sqlite(engine):
-        return InProcessRunner(engine, settings).start()
-    return LazyQueueDispatcher(engine, settings)
-
-
-def _close(dispatcher: Any) -> None:
-    if isinstance(dispatcher, LazyQueueDispatcher):
-        dispatcher.close()
-    else:
-        close_dispatcher(dispatcher)
 
 
 @asynccontextmanager
 async def job_lifespan(app: FastAPI) -> AsyncIterator[None]:
     """Start the job dispatcher of the API process (module docstring); stop it at shutdown."""
     state = app.state
-    engine = getattr(state, "engine", None)
     dispatcher = None
-    if engine is not None and getattr(state, "job_dispatcher", None) is None:
-        dispatcher = await run_in_threadpool(_make_dispatcher, engine, state.settings)
-        state.job_dispatcher = dispatcher
+    if getattr(state, "engine", None) is not None and getattr(state, "job_dispatcher", None) is None:
+        dispatcher = make_dispatcher(state.engine, state.settings)
+        state.job_dispatcher = await run_in_threadpool(dispatcher.start)
     try:
         yield
     finally:
         if dispatcher is not None:
             state.job_dispatcher = None
-            await run_in_threadpool(_close, dispatcher)
+            await run_in_threadpool(dispatcher.stop)
 
 
 router = APIRouter(tags=["jobs"], lifespan=job_lifespan)
@@ -97,13 +51,10 @@ _dispatcher_lock = threading.Lock()
 def get_dispatcher(request: Request) -> Dispatcher:
     """The app's job dispatcher (started by the lifespan; made here when the lifespan did not run)."""
     state = request.app.state
-    dispatcher = getattr(state, "job_dispatcher", None)
-    if dispatcher is None:
-        with _dispatcher_lock:
-            dispatcher = getattr(state, "job_dispatcher", None)
-            if dispatcher is None:
-                dispatcher = state.job_dispatcher = _make_dispatcher(get_engine(request), state.settings)
-    return dispatcher
+    with _dispatcher_lock:
+        if getattr(state, "job_dispatcher", None) is None:
+            state.job_dispatcher = make_dispatcher(get_engine(request), state.settings).start()
+    return state.job_dispatcher
 
 
 class JobOut(BaseModel):
@@ -137,14 +88,17 @@ class JobPage(BaseModel):
     offset: int = Field(description="jobs skipped [-]")
 
 
-def job_out(job: Job) -> dict[str, Any]:
+def job_summary(job: Job) -> dict[str, Any]:
     """The :class:`JobOut` body of a job row."""
-    out = job_summary(job)
+    progress = dict(job.progress or {})
     links = {"self": f"/api/v1/jobs/{job.id}"}
     if job.calibration_id is not None:
         links["calibration"] = f"/api/v1/calibrations/{job.calibration_id}"
-    out["links"] = links
-    return out
+    return {"id": job.id, "kind": job.kind, "gear": job.gear_name, "status": job.status,
+            "calibration_id": job.calibration_id, "error": job.error, "attempts": job.attempts,
+            "progress": progress, "message": progress.get("message"), "request": job.request,
+            "queue_job_id": job.queue_job_id, "created_at": job.created_at, "started_at": job.started_at,
+            "finished_at": job.finished_at, "links": links}
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="One job",
@@ -155,7 +109,7 @@ def get_job(job_id: int = Path(..., ge=1, le=MAX_ID, description="job id"),
     job = session.get(Job, job_id)
     if job is None:
         raise ApiError(404, "not_found", f"job {job_id} not found", field="job_id")
-    return job_out(job)
+    return job_summary(job)
 
 
 @router.get("/jobs", response_model=JobPage, summary="List jobs", responses=error_responses(401, 403, 422))
@@ -177,4 +131,4 @@ def list_jobs(gear: str | None = Query(None, max_length=200, description="gear n
         conds.append(Job.kind == kind)
     total = session.scalar(select(func.count()).select_from(Job).where(*conds)) or 0
     rows = session.scalars(select(Job).where(*conds).order_by(Job.id.desc()).limit(limit).offset(offset)).all()
-    return {"items": [job_out(j) for j in rows], "total": total, "limit": limit, "offset": offset}
+    return {"items": [job_summary(j) for j in rows], "total": total, "limit": limit, "offset": offset}

@@ -10,7 +10,7 @@ in the ``serve`` process on SQLite), so a cron is honoured to within that time.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any
 
 from fastapi import APIRouter, Depends, Path, Response
 from fastapi.concurrency import run_in_threadpool
@@ -18,12 +18,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
-from calibration.fit import DEFAULT_VARY
-from service.api.calibrations import check_gear_known, check_method_variant_vary
+from service.api.calibrations import check_gear_known
 from service.api.deps import Principal, get_engine, get_session, require_role
 from service.api.errors import ApiError, error_responses
+from service.calibrations import FitSettings
 from service.db import session_scope
-from service.jobs import schedule_summary, validate_cron
+from service.jobs import CronError, schedule_summary, validate_cron
 from service.tables import Schedule, utcnow
 
 router = APIRouter(tags=["schedules"])
@@ -31,16 +31,8 @@ router = APIRouter(tags=["schedules"])
 GearName = Path(..., min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="gear name")
 
 
-class ScheduleRequest(BaseModel):
+class ScheduleRequest(FitSettings):
     """What a scheduled recalibration fits (every stored run of the gear)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    vary: list[str] = Field(default_factory=lambda: list(DEFAULT_VARY), min_length=1, max_length=12,
-                            description="parameters to fit: `k_lambda`, `c_theta`, `C_phi`, `q` or gear-file keys")
-    variant: Literal["paper", "printed", "physical"] = Field("paper", description="model variant")
-    method: Literal["least_squares", "leastsq"] = Field("least_squares", description="local optimiser")
-    use_zeta: bool = Field(True, description="include the peak damping feature ζ_d")
 
 
 class ScheduleIn(BaseModel):
@@ -91,11 +83,10 @@ def get_schedule(gear: str = GearName, _principal: Principal = Depends(require_r
 def _put(engine: Engine, gear: str, body: ScheduleIn) -> tuple[dict[str, Any], bool]:
     try:
         cron = validate_cron(body.cron)
-    except ValueError as exc:
+    except CronError as exc:
         raise ApiError(422, "invalid_cron", f"cron: {exc}", field="cron") from None
     req = (body.request or ScheduleRequest()).model_dump()
     check_gear_known(engine, gear, field="gear")
-    check_method_variant_vary(req["method"], req["variant"], req["vary"], field_prefix="request.")
     with session_scope(engine, write=True) as session:
         row = session.get(Schedule, gear)
         created = row is None

@@ -13,22 +13,27 @@ from service.cli.data import URL_HELP, open_engine
 
 def _request(gear: str, runs: str, vary: str, variant: str, method: str, global_start: bool, posterior: bool,
              steps: int, seed: int, no_zeta: bool) -> Any:
-    from calibration.gear import VARIANTS, load_gear
+    from pydantic import ValidationError
+
+    from calibration.gear import load_gear
     from service.calibrations import CalibrationRequest
 
     load_gear(gear)  # a clear error for an unknown gear
-    if variant not in VARIANTS:
-        fail(f"--variant {variant!r}: expected one of {', '.join(VARIANTS)}")
-    ids = None
-    if runs != "all":
-        try:
-            ids = [int(x) for x in runs.split(",") if x.strip()]
-        except ValueError:
-            fail(f"--runs {runs!r}: expected 'all' or comma-separated run ids, e.g. 1,2,5")
-    names = tuple(v.strip() for v in vary.split(",") if v.strip())
-    return CalibrationRequest(gear=gear, runs=ids, vary=names, variant=variant, method=method,
-                              global_start=global_start, posterior=posterior, posterior_steps=steps, seed=seed,
-                              use_zeta=not no_zeta)
+    try:
+        ids = None if runs == "all" else [int(x) for x in runs.split(",") if x.strip()]
+    except ValueError:
+        fail(f"--runs {runs!r}: expected 'all' or comma-separated run ids, e.g. 1,2,5")
+    names = [v.strip() for v in vary.split(",") if v.strip()]
+    flags = {"runs": "--runs", "vary": "--vary", "variant": "--variant", "method": "--method",
+             "posterior_steps": "--steps", "seed": "--seed"}
+    try:
+        return CalibrationRequest(gear=gear, runs=ids, vary=names, variant=variant, method=method,
+                                  global_start=global_start, posterior=posterior, posterior_steps=steps, seed=seed,
+                                  use_zeta=not no_zeta)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        name = str(err["loc"][0]) if err["loc"] else ""
+        fail(f"{flags.get(name, name)} {err.get('input')!r}: {err['msg']}")
 
 
 class _Progress:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 from datetime import UTC, datetime, timedelta
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select, text
@@ -33,6 +34,7 @@ from tests.service.jobs_support import (
     FAST_VARY,
     Proc,
     auth,
+    drain_queue,
     fast_settings,
     ingest_labels,
     wait_job,
@@ -42,6 +44,8 @@ from tests.service.jobs_support import (
 pytest_plugins = ["tests.service.conftest_jobs"]
 
 FAST = {"gear": "bench-uav", "vary": list(FAST_VARY)}
+#: Where the job function looks up the fit (monkeypatched to make it fail).
+RUN = "service.jobs.execute.run_calibration"
 
 
 def _calibrations(engine) -> list[tuple[int, str, str]]:
@@ -95,8 +99,8 @@ def test_job_that_died_after_its_calibration_is_finished_not_refitted(jobs_engin
     with session_scope(jobs_engine, write=True) as s:  # an attempt that died after writing the calibration
         job = s.get(tables.Job, job_id)
         job.status, job.attempts, job.progress = "running", 1, {"worker": "dead-worker"}
-    cid = run_calibration(jobs_engine, CalibrationRequest(gear="bench-uav", vary=FAST_VARY,
-                                                          trigger=job_trigger(job_id, "api")))
+    cid = run_calibration(jobs_engine, CalibrationRequest(gear="bench-uav", vary=FAST_VARY),
+                          trigger=job_trigger(job_id, "api"))
     assert run_calibration_job(jobs_engine, job_id, settings=jobs_settings) == "succeeded"
     job = get_job(jobs_engine, job_id)
     assert job.calibration_id == cid and job.attempts == 1
@@ -118,7 +122,7 @@ def test_data_errors_fail_at_once_transient_errors_retry(jobs_engine, jobs_setti
             raise ConnectionError("database went away")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr("service.jobs.run_calibration", flaky)
+    monkeypatch.setattr(RUN, flaky)
     job_id = create_job(jobs_engine, FAST)
     with pytest.raises(ConnectionError):
         run_calibration_job(jobs_engine, job_id, settings=jobs_settings, final_attempt=False)
@@ -131,7 +135,7 @@ def test_data_errors_fail_at_once_transient_errors_retry(jobs_engine, jobs_setti
     def broken(*args, **kwargs):
         raise ConnectionError("still down")
 
-    monkeypatch.setattr("service.jobs.run_calibration", broken)
+    monkeypatch.setattr(RUN, broken)
     last = create_job(jobs_engine, FAST)
     with pytest.raises(ConnectionError):
         run_calibration_job(jobs_engine, last, settings=jobs_settings, final_attempt=True)
@@ -141,9 +145,122 @@ def test_data_errors_fail_at_once_transient_errors_retry(jobs_engine, jobs_setti
     def shimmy(*args, **kwargs):
         raise CalibrationError("no usable runs")
 
-    monkeypatch.setattr("service.jobs.run_calibration", shimmy)
+    monkeypatch.setattr(RUN, shimmy)
     data = create_job(jobs_engine, FAST)
     assert run_calibration_job(jobs_engine, data, settings=jobs_settings, final_attempt=False) == "failed"
+
+
+def _diverging(calls: dict, exc: Exception):
+    """A stand-in for :func:`calibration.fit.calibrate` that counts its calls and raises ``exc``."""
+    def fit(*args, **kwargs):
+        calls["n"] = calls.get("n", 0) + 1
+        raise exc
+    return fit
+
+
+@pytest.mark.parametrize("error", [FloatingPointError("the limit-cycle simulation diverged"),
+                                   np.linalg.LinAlgError("Singular matrix")])
+def test_a_fit_that_fails_on_its_data_fails_at_once_with_a_failed_calibration(jobs_engine, jobs_settings,
+                                                                              monkeypatch, error):
+    """Issue 13 item 1: a data error of the science layer is not transient: no retry, a failed row saying why."""
+    calls: dict = {}
+    monkeypatch.setattr("service.calibrations.calibrate", _diverging(calls, error))
+    job_id = create_job(jobs_engine, FAST)
+    assert run_calibration_job(jobs_engine, job_id, settings=jobs_settings, final_attempt=False) == "failed"
+    job = get_job(jobs_engine, job_id)
+    assert job.status == "failed" and job.attempts == 1 and calls["n"] == 1
+    assert type(error).__name__ in job.error and str(error) in job.error
+    assert _calibrations(jobs_engine) == [(job.calibration_id, "failed", f"api/job/{job_id}")]
+
+
+def test_a_bug_fails_the_job_at_once_and_surfaces(jobs_engine, jobs_settings, monkeypatch):
+    """Only infrastructure errors are retried: a programming error fails the job and propagates."""
+    calls: dict = {}
+    monkeypatch.setattr("service.calibrations.calibrate", _diverging(calls, TypeError("bad argument")))
+    job_id = create_job(jobs_engine, FAST)
+    with pytest.raises(TypeError):
+        run_calibration_job(jobs_engine, job_id, settings=jobs_settings, final_attempt=False)
+    job = get_job(jobs_engine, job_id)
+    assert job.status == "failed" and "internal error: TypeError" in job.error and calls["n"] == 1
+
+
+def test_data_errors_are_not_retried_by_either_backend(jobs_client, jobs_engine, jobs_settings, api_keys,
+                                                       monkeypatch):
+    """Through the API and the backend's runner (in-process on SQLite, a procrastinate worker on PostgreSQL)."""
+    calls: dict = {}
+    monkeypatch.setattr("service.calibrations.calibrate", _diverging(calls, FloatingPointError("diverged")))
+    r = jobs_client.post("/api/v1/calibrations", json=FAST, headers=auth(api_keys["uploader"]))
+    assert r.status_code == 202, r.text
+    job_id = r.json()["job_id"]
+    if jobs_engine.dialect.name == "postgresql":
+        drain_queue(jobs_engine, jobs_settings)
+        with jobs_engine.connect() as conn:
+            assert conn.execute(text("SELECT status FROM procrastinate.procrastinate_jobs WHERE id = :i"),
+                                {"i": get_job(jobs_engine, job_id).queue_job_id}).scalar_one() == "succeeded"
+    job = wait_job(jobs_client.get, job_id)
+    assert job["status"] == "failed" and job["attempts"] == 1 and calls["n"] == 1
+    cal = jobs_client.get(f"/api/v1/calibrations/{job['calibration_id']}").json()
+    assert cal["status"] == "failed" and cal["error"] == "FloatingPointError: diverged"
+
+
+def test_schedule_skips_unchanged_inputs_after_a_failure(jobs_engine, jobs_settings, monkeypatch):
+    """Issue 13 item 1: a recalibration whose inputs have not changed since a failed one records 'skipped'
+    without fitting; a new run changes the inputs and it fits again."""
+    calls: dict = {}
+    monkeypatch.setattr("service.calibrations.calibrate", _diverging(calls, FloatingPointError("diverged")))
+    with session_scope(jobs_engine, write=True) as s:
+        s.add(tables.Schedule(gear_name="bench-uav", cron="0 * * * *", enabled=True,
+                              request={"vary": list(FAST_VARY)}, updated_at=datetime(2026, 1, 1, tzinfo=UTC)))
+
+    def tick(hour: int) -> str:
+        (job_id,) = schedule_tick(jobs_engine, None, datetime(2026, 1, 1, hour, 0, 5, tzinfo=UTC))
+        return run_calibration_job(jobs_engine, job_id, settings=jobs_settings, final_attempt=False)
+
+    assert tick(1) == "failed" and calls["n"] == 1
+    assert tick(2) == "skipped" and calls["n"] == 1
+    failed = _calibrations(jobs_engine)[0][0]
+    job = get_job(jobs_engine, _latest_job(jobs_engine))
+    why = f"inputs unchanged since calibration {failed} failed: FloatingPointError: diverged"
+    assert job.status == "skipped" and why in job.progress["message"]
+    ingest_labels(jobs_engine, ("H2-V10",))
+    assert tick(3) == "failed" and calls["n"] == 2
+
+
+def _latest_job(engine) -> int:
+    with session_scope(engine) as s:
+        return s.scalar(select(func.max(tables.Job.id)))
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
+def test_in_process_runner_resumes_a_killed_job_first_once_its_lease_expires(jobs_engine, jobs_url, monkeypatch):
+    """Issue 13 item 4: serve was killed mid-fit and restarted at once (its heartbeat is still fresh), with
+    another job queued. The killed job is resumed as soon as its lease (heartbeat + worker_stalled_s) expires,
+    before the younger job -- not after the queue has emptied."""
+    settings = fast_settings(jobs_url, worker_stalled_s=2.0, worker_heartbeat_s=0.25, schedule_tick_s=1)
+    started: dict[str, float] = {}
+
+    def fake(engine, req, progress=None, *, trigger="cli", skip_if_unchanged=False):
+        started[trigger] = time.monotonic()
+        time.sleep(3.5 if trigger == f"api/job/{younger}" else 0)
+        raise CalibrationError("stop here")
+
+    monkeypatch.setattr(RUN, fake)
+    killed = create_job(jobs_engine, FAST)
+    with session_scope(jobs_engine, write=True) as s:
+        job = s.get(tables.Job, killed)
+        job.status, job.attempts, job.progress = "running", 1, {"worker": "serve:lab:1"}
+        s.add(tables.Worker(name="serve:lab:1", seen_at=tables.utcnow()))
+    younger = create_job(jobs_engine, FAST)
+    t0 = time.monotonic()
+    runner = InProcessRunner(jobs_engine, settings).start()
+    try:
+        assert runner.wait_idle(30)
+    finally:
+        runner.stop()
+    assert started[f"api/job/{killed}"] - t0 < settings.worker_stalled_s + 1.0
+    assert started[f"api/job/{killed}"] < started[f"api/job/{younger}"]
+    job = get_job(jobs_engine, killed)
+    assert job.attempts == 2 and job.progress["recovered_from"] == "serve:lab:1"
 
 
 @pytest.mark.parametrize("backend", ["sqlite"])
@@ -158,7 +275,7 @@ def test_in_process_runner_end_to_end_with_retry(jobs_engine, jobs_url, monkeypa
             raise ConnectionError("transient")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr("service.jobs.run_calibration", flaky)
+    monkeypatch.setattr(RUN, flaky)
     runner = InProcessRunner(jobs_engine, settings).start()
     try:
         job_id = submit_job(jobs_engine, runner, FAST)
