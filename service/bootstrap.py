@@ -22,7 +22,8 @@ from sqlalchemy import Engine, func, select
 from service import migrate, tables
 from service.auth import CreatedKey, create_key, list_keys
 from service.db import session_scope
-from service.jobs import ACTIVE, create_job, default_worker_name, get_job, run_calibration_job
+from service.jobs.execute import default_worker_name, run_calibration_job
+from service.jobs.requests import ACTIVE, create_job, get_job
 from service.settings import Settings, get_settings
 
 #: The bundled bench dataset (synthetic; see its README).

@@ -16,11 +16,11 @@ import time
 import tomllib
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
-from importlib.metadata import PackageNotFoundError, version
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
+from pydantic_core import PydanticCustomError
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, selectinload
 
@@ -37,16 +37,9 @@ from calibration.fit import (
 from calibration.gear import SCHEMA, SWITCHES, Gear, gear_from_dict
 from calibration.spectrum import ALGORITHM_VERSION
 from service import tables
+from service.common import code_version
 from service.db import session_scope
 from service.ingest.pipeline import current_features
-
-
-def code_version() -> str:
-    """The installed shimmylab version."""
-    try:
-        return version("shimmylab")
-    except PackageNotFoundError:  # pragma: no cover - source tree without install
-        return "0+unknown"
 
 
 def gear_of_row(row: tables.Gear) -> Gear:
@@ -65,10 +58,24 @@ def _check_vary(names: list[str]) -> list[str]:
     allowed = (set(SCHEMA) | set(SWITCHES) | set(EXTRA_VARY)) - {"speed", "load", "L1"}
     for name in names:
         if name not in allowed:
-            raise ValueError(f"cannot vary {name!r}: expected k_lambda, c_theta, C_phi, q or a gear-file key")
+            raise PydanticCustomError("vary", "cannot vary '{name}': expected k_lambda, c_theta, C_phi, q or a "
+                                      "gear-file key", {"name": name})
     if len(set(names)) != len(names):
-        raise ValueError("a parameter is named twice")
+        raise PydanticCustomError("vary", "a parameter is named twice")
     return names
+
+
+def _runs(value: list[int] | None) -> list[int] | None:
+    """Run ids sorted, without repeats (at least one); None for all runs."""
+    if value is not None and not value:
+        raise PydanticCustomError("runs", "give 'all' or at least one run id")
+    return None if value is None else sorted(set(value))
+
+
+RunIds = Annotated[list[Annotated[int, Field(ge=1, le=MAX_ID)]] | None, AfterValidator(_runs),
+                   BeforeValidator(lambda v: None if v == "all" else v), WithJsonSchema(
+    {"anyOf": [{"const": "all", "type": "string"}, {"type": "array", "minItems": 1,
+                                                   "items": {"type": "integer", "minimum": 1, "maximum": MAX_ID}}]})]
 
 
 class FitSettings(BaseModel):
@@ -93,22 +100,12 @@ class CalibrationRequest(FitSettings):
     """
 
     gear: str = Field(min_length=1, max_length=200, examples=["bench-uav"], description="gear name")
-    runs: Literal["all"] | list[Annotated[int, Field(ge=1, le=MAX_ID)]] | None = Field(
-        "all", validate_default=True, examples=["all", [1, 2, 3, 4]],
-        description="`all` (every stored run of the gear's newest file version) or run ids")
+    runs: RunIds = Field("all", validate_default=True, examples=["all", [1, 2, 3, 4]],
+                         description="`all` (every stored run of the gear's newest file version) or run ids")
     global_start: bool = Field(False, alias="global", description="differential-evolution start inside the bounds")
     posterior: bool = Field(False, description="also sample the posterior (emcee); slower")
     posterior_steps: int = Field(300, ge=20, le=5000, description="emcee steps per walker [-]")
     seed: int = Field(0, ge=0, le=MAX_ID, description="seed of the global start and the sampler")
-
-    @field_validator("runs")
-    @classmethod
-    def _runs(cls, value: Any) -> list[int] | None:
-        if value is None or value == "all":
-            return None
-        if not value:
-            raise ValueError("give 'all' or at least one run id")
-        return sorted(set(value))
 
     def options(self) -> dict[str, Any]:
         """The options stored with the calibration (JSON; ``start``/``bounds`` stay in the shape earlier

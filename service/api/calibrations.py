@@ -13,7 +13,6 @@ A calibration row is written once, when its fit has ended: ``status`` here is ``
 
 from __future__ import annotations
 
-import math
 from datetime import datetime
 from typing import Any, Literal
 
@@ -29,6 +28,7 @@ from service.api.deps import Principal, get_engine, get_session, require_role
 from service.api.errors import ApiError, error_responses
 from service.api.jobs import JobOut, get_dispatcher, job_summary
 from service.calibrations import CalibrationRequest, RunSelectionError, select_runs, summary
+from service.common import finite_or_none
 from service.db import session_scope
 from service.jobs import QueueUnavailableError, get_job, submit_job
 from service.plots.calibration import figure_bytes, plot_calibration_fit
@@ -169,16 +169,6 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
     return {"job_id": job_id, "status": job.status, "location": location, "job": job_summary(job)}
 
 
-def _query(gear: str | None, status: str | None) -> list[Any]:
-    C = tables.Calibration
-    conds = []
-    if gear is not None:
-        conds.append(C.gear_name == gear)
-    if status is not None:
-        conds.append(C.status == status)
-    return conds
-
-
 @router.get("/calibrations", response_model=CalibrationPage, summary="List calibrations",
             responses=error_responses(401, 403, 422))
 def list_calibrations(gear: str | None = Query(None, max_length=200, description="gear name"),
@@ -189,7 +179,7 @@ def list_calibrations(gear: str | None = Query(None, max_length=200, description
                       session: Session = Depends(get_session)) -> Any:
     """Calibrations matching the filters, newest first, with the total count."""
     C = tables.Calibration
-    conds = _query(gear, status)
+    conds = [col == value for col, value in ((C.gear_name, gear), (C.status, status)) if value is not None]
     total = session.scalar(select(func.count()).select_from(C).where(*conds)) or 0
     rows = session.scalars(select(C).where(*conds).options(selectinload(C.runs)).order_by(C.id.desc())
                            .limit(limit).offset(offset)).all()
@@ -236,10 +226,6 @@ def get_calibration_route(calibration_id: int = CalId, _principal: Principal = D
     return detail(session, _row(session, calibration_id))
 
 
-def _num(x: Any) -> float | None:
-    return None if x is None or not math.isfinite(float(x)) else float(x)
-
-
 def plot_data(session: Session, row: tables.Calibration) -> list[dict[str, Any]]:
     """Per run of a calibration: condition, measured features (the feature rows it used), prediction, residuals."""
     res = {int(r["run"]): r for r in (row.result or {}).get("residuals", []) if r.get("run") is not None}
@@ -250,8 +236,8 @@ def plot_data(session: Session, row: tables.Calibration) -> list[dict[str, Any]]
         r = res.get(int(cr.run_id), {})
         out.append({
             "run": cr.run_id, "strut_outer_length": run.strut_outer_length, "speed": run.speed,
-            "measured": {"frequency_hz": _num(feats.frequency_hz), "frequency_std": _num(feats.frequency_std),
-                         "amplitude": _num(feats.amplitude), "amplitude_std": _num(feats.amplitude_std)},
+            "measured": {k: finite_or_none(getattr(feats, k))
+                         for k in ("frequency_hz", "frequency_std", "amplitude", "amplitude_std")},
             "predicted": r.get("predicted") or {},
             "residuals": {k: r.get(k) for k in ("frequency", "amplitude", "zeta")},
         })

@@ -122,13 +122,8 @@ def list_jobs(gear: str | None = Query(None, max_length=200, description="gear n
               _principal: Principal = Depends(require_role("reader")),
               session: Session = Depends(get_session)) -> Any:
     """Jobs matching the filters, newest first, with the total count."""
-    conds = []
-    if gear is not None:
-        conds.append(Job.gear_name == gear)
-    if status is not None:
-        conds.append(Job.status == status)
-    if kind is not None:
-        conds.append(Job.kind == kind)
+    conds = [col == value for col, value in ((Job.gear_name, gear), (Job.status, status), (Job.kind, kind))
+             if value is not None]
     total = session.scalar(select(func.count()).select_from(Job).where(*conds)) or 0
     rows = session.scalars(select(Job).where(*conds).order_by(Job.id.desc()).limit(limit).offset(offset)).all()
     return {"items": [job_summary(j) for j in rows], "total": total, "limit": limit, "offset": offset}

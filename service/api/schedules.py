@@ -23,7 +23,7 @@ from service.api.deps import Principal, get_engine, get_session, require_role
 from service.api.errors import ApiError, error_responses
 from service.calibrations import FitSettings
 from service.db import session_scope
-from service.jobs import CronError, schedule_summary, validate_cron
+from service.jobs.schedules import CronError, schedule_summary, validate_cron
 from service.tables import Schedule, utcnow
 
 router = APIRouter(tags=["schedules"])

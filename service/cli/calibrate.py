@@ -24,8 +24,6 @@ def _request(gear: str, runs: str, vary: str, variant: str, method: str, global_
     except ValueError:
         fail(f"--runs {runs!r}: expected 'all' or comma-separated run ids, e.g. 1,2,5")
     names = [v.strip() for v in vary.split(",") if v.strip()]
-    flags = {"runs": "--runs", "vary": "--vary", "variant": "--variant", "method": "--method",
-             "posterior_steps": "--steps", "seed": "--seed"}
     try:
         return CalibrationRequest(gear=gear, runs=ids, vary=names, variant=variant, method=method,
                                   global_start=global_start, posterior=posterior, posterior_steps=steps, seed=seed,
@@ -33,7 +31,7 @@ def _request(gear: str, runs: str, vary: str, variant: str, method: str, global_
     except ValidationError as exc:
         err = exc.errors()[0]
         name = str(err["loc"][0]) if err["loc"] else ""
-        fail(f"{flags.get(name, name)} {err.get('input')!r}: {err['msg']}")
+        fail(f"--{ {'posterior_steps': 'steps'}.get(name, name)} {err.get('input')!r}: {err['msg']}")
 
 
 class _Progress:

@@ -27,7 +27,7 @@ def worker(
     import logging
 
     from service.db import is_sqlite
-    from service.jobs import run_worker
+    from service.jobs.queue import run_worker
     from service.settings import get_settings
 
     engine = open_engine(url)

@@ -5,7 +5,7 @@ A job is a ``jobs`` row (:class:`service.tables.Job`) that moves ``queued`` -> `
 it on both backends, :func:`~service.jobs.execute.run_calibration_job`. Modules:
 
 - :mod:`~service.jobs.requests`: job rows (create, read, the payload, :class:`Dispatcher`);
-- :mod:`~service.jobs.execute`: the job function, what is retried (:data:`TRANSIENT`), worker heartbeats;
+- :mod:`~service.jobs.execute`: the job function, what is retried (``TRANSIENT``), worker heartbeats;
 - :mod:`~service.jobs.schedules`: cron expressions and the tick that defers due recalibrations;
 - :mod:`~service.jobs.runner`: SQLite, :class:`InProcessRunner` (jobs in the ``serve`` process);
 - :mod:`~service.jobs.queue`: PostgreSQL, procrastinate (:class:`QueueDispatcher`, ``shimmylab worker``).
@@ -19,7 +19,7 @@ Both:
   row is written once, whole, at the end of the fit, and a job re-run after its calibration was written is
   finished from that row (its ``trigger``), so a job makes one calibration -- unless a live worker lost its
   lease (no heartbeat for ``worker_stalled_s`` while still fitting), when two may be written;
-- **retries**: only infrastructure errors (:data:`TRANSIENT`: database or network) are retried, ``job_retries``
+- **retries**: only infrastructure errors (``execute.TRANSIENT``: database or network) are retried, ``job_retries``
   times, after ``job_retry_wait_s ** n`` seconds (exponential backoff). A calibration that fails on its data
   (a :class:`~calibration.errors.ShimmyError`, a diverging simulation's ``FloatingPointError``, a singular
   covariance) fails at once with a ``failed`` calibration row saying why; a bug fails the job at once;
@@ -48,56 +48,16 @@ from __future__ import annotations
 from sqlalchemy import Engine
 
 from service.db import is_sqlite
-from service.jobs.execute import (
-    TRANSIENT,
-    default_worker_name,
-    forget_worker,
-    heartbeat,
-    run_calibration_job,
-)
-from service.jobs.queue import (
-    ORPHAN_AFTER_S,
-    QUEUE,
-    TASK_CALIBRATE,
-    TASK_RECOVER,
-    TASK_SCHEDULE_TICK,
-    QueueDispatcher,
-    QueueUnavailableError,
-    build_queue_app,
-    procrastinate_conninfo,
-    recover_stalled,
-    run_worker,
-    sweep_orphans,
-)
-from service.jobs.requests import (
-    ACTIVE,
-    FINAL,
-    KINDS,
-    SOURCES,
-    Dispatcher,
-    create_job,
-    get_job,
-    job_payload,
-    job_trigger,
-    request_of_job,
-    submit_job,
-)
+from service.jobs.queue import QueueDispatcher, QueueUnavailableError
+from service.jobs.requests import Dispatcher, create_job, get_job, submit_job
 from service.jobs.runner import InProcessRunner
-from service.jobs.schedules import CronError, cron_next, cron_previous, schedule_summary, schedule_tick, validate_cron
 from service.settings import Settings
+
+__all__ = ["Dispatcher", "InProcessRunner", "QueueDispatcher", "QueueUnavailableError", "create_job", "get_job",
+           "make_dispatcher", "submit_job"]
 
 
 def make_dispatcher(engine: Engine, settings: Settings | None = None) -> InProcessRunner | QueueDispatcher:
     """The dispatcher for ``engine``, not started: an :class:`InProcessRunner` on SQLite, else a
     :class:`QueueDispatcher`. ``start()`` it (returns itself), ``stop()`` it at shutdown."""
     return InProcessRunner(engine, settings) if is_sqlite(engine) else QueueDispatcher(engine, settings)
-
-
-__all__ = [
-    "ACTIVE", "FINAL", "KINDS", "ORPHAN_AFTER_S", "QUEUE", "SOURCES", "TASK_CALIBRATE", "TASK_RECOVER",
-    "TASK_SCHEDULE_TICK", "TRANSIENT", "CronError", "Dispatcher", "InProcessRunner", "QueueDispatcher",
-    "QueueUnavailableError", "build_queue_app", "create_job", "cron_next", "cron_previous", "default_worker_name",
-    "forget_worker", "get_job", "heartbeat", "job_payload", "job_trigger", "make_dispatcher",
-    "procrastinate_conninfo", "recover_stalled", "request_of_job", "run_calibration_job", "run_worker",
-    "schedule_summary", "schedule_tick", "submit_job", "sweep_orphans", "validate_cron",
-]

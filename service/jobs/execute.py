@@ -1,21 +1,17 @@
 """The job function both backends run (:func:`run_calibration_job`), what counts as transient, worker heartbeats.
 
-A job runs in three steps:
+A job runs in three steps. **Claim** (one write transaction): a finished job is left alone (idempotent); a job
+whose calibration already exists (found by its trigger ``<source>/job/<id>``: a process died between writing
+it and finishing the job) is finished from it, not fitted again; otherwise the job becomes ``running`` under
+the worker's name (its lease: the worker's heartbeat), ``attempts`` + 1. **Fit**:
+:func:`service.calibrations.run_calibration`, which writes the calibration row once, whole, at the end (a job
+that dies mid-fit leaves none); progress goes to ``jobs.progress`` every ``job_progress_interval_s``.
+**Finish**: the job's status from the calibration row.
 
-1. **claim** (one write transaction): a finished job is left alone (idempotent); a job that already produced
-   its calibration -- a process died between writing the calibration and finishing the job -- is finished
-   from that calibration (found by its trigger ``<source>/job/<id>``), not fitted again. Otherwise the job
-   becomes ``running`` under the worker's name (its lease: the worker's heartbeat), ``attempts`` + 1;
-2. **fit**: :func:`service.calibrations.run_calibration` (``skip_if_unchanged`` for a recalibration). Its
-   progress callback writes ``jobs.progress`` at most every ``job_progress_interval_s``. The calibration row
-   is written once, whole, at the end, so a job that dies mid-fit leaves no partial calibration;
-3. **finish**: ``status`` from the calibration row (``succeeded`` / ``failed`` / ``skipped``).
-
-Errors: a calibration that fails on its data is a ``failed`` calibration row (``run_calibration`` records
-it), and runs that cannot be selected fail the job at once; neither is retried. Only :data:`TRANSIENT`
-errors (the database or the network went away) put the job back to ``queued`` and propagate for a retry,
-until the last attempt fails it. Any other exception is a bug: the job fails at once and the exception
-propagates (logged with its traceback, not retried).
+Errors: a fit that fails on its data is a ``failed`` calibration row, and runs that cannot be selected fail
+the job; neither is retried. Only :data:`TRANSIENT` errors put the job back to ``queued`` and propagate for a
+retry, until the last attempt fails it. Any other exception is a bug: the job fails and the exception
+propagates (logged, not retried).
 """
 
 from __future__ import annotations
@@ -114,11 +110,6 @@ def _finish_from(job: Job, cal: tables.Calibration, progress: dict[str, Any]) ->
     return job.status
 
 
-def _set(engine: Engine, job_id: int, progress: dict[str, Any], **values: Any) -> None:
-    with session_scope(engine, write=True) as session:
-        session.execute(update(Job).where(Job.id == int(job_id)).values(progress=progress, **values))
-
-
 def run_calibration_job(engine: Engine, job_id: int, *, worker: str | None = None, final_attempt: bool = True,
                         takeover: bool = True, settings: Settings | None = None,
                         on_progress: Callable[[int, float], None] | None = None) -> str:
@@ -186,27 +177,28 @@ def run_calibration_job(engine: Engine, job_id: int, *, worker: str | None = Non
                     **({"recovered_from": holder} if holder and holder != worker else {})}
         job.progress, kind = progress, job.kind
     writer = _ProgressWriter(engine, int(job_id), dict(progress), settings.job_progress_interval_s, on_progress)
+
+    def record(status: str, error: str, stage: str = "done") -> None:
+        values = {"status": status, "error": error, **({"finished_at": utcnow()} if status == "failed" else {})}
+        with session_scope(engine, write=True) as session:
+            session.execute(update(Job).where(Job.id == int(job_id)).values(
+                progress={**writer.base, "stage": stage, "message": error}, **values))
+
     try:
         cid = run_calibration(engine, request, writer, trigger=trigger, skip_if_unchanged=kind == "recalibration")
     except ShimmyError as exc:  # the runs cannot be selected: a data error, not retried
-        _set(engine, job_id, {**writer.base, "stage": "done", "message": str(exc)}, status="failed", error=str(exc),
-             finished_at=utcnow())
+        record("failed", str(exc))
         return "failed"
     except TRANSIENT as exc:
-        message = f"{type(exc).__name__}: {exc}"
         with contextlib.suppress(*TRANSIENT):  # the database may be the transient problem
+            message = f"{type(exc).__name__}: {exc}"
             if final_attempt:
-                error = f"gave up after a transient error: {message}"
-                _set(engine, job_id, {**writer.base, "stage": "done", "message": error}, status="failed",
-                     error=error, finished_at=utcnow())
+                record("failed", f"gave up after a transient error: {message}")
             else:
-                _set(engine, job_id, {**writer.base, "stage": "retrying", "message": message}, status="queued",
-                     error=f"attempt {progress['attempt']} failed: {message}; retrying")
+                record("queued", f"attempt {progress['attempt']} failed: {message}; retrying", "retrying")
         raise
     except Exception as exc:
-        error = f"internal error: {type(exc).__name__}: {exc}"
-        _set(engine, job_id, {**writer.base, "stage": "done", "message": error}, status="failed", error=error,
-             finished_at=utcnow())
+        record("failed", f"internal error: {type(exc).__name__}: {exc}")
         raise
     with session_scope(engine, write=True) as session:
         return _finish_from(session.get(Job, int(job_id)), session.get(tables.Calibration, cid), writer.base)

@@ -84,15 +84,6 @@ class QueueDispatcher:
         """Nothing to start: the connection opens at the first :meth:`submit`."""
         return self
 
-    def _open(self) -> procrastinate.App:
-        with self._lock:
-            if self.app is None:
-                self.app = build_queue_app(self.engine, self.settings)
-            if not self._opened:
-                self.app.open()
-                self._opened = True
-            return self.app
-
     def submit(self, job_id: int, gear: str) -> None:
         """Defer job ``job_id`` (task ``shimmylab.calibrate``, lock per gear); store ``jobs.queue_job_id``.
 
@@ -102,7 +93,12 @@ class QueueDispatcher:
         import psycopg
 
         try:
-            task = self._open().tasks[TASK_CALIBRATE]
+            with self._lock:
+                if not self._opened:
+                    self.app = self.app or build_queue_app(self.engine, self.settings)
+                    self.app.open()
+                    self._opened = True
+            task = self.app.tasks[TASK_CALIBRATE]
             queue_id = task.configure(lock=f"shimmylab-gear:{gear}", queue=QUEUE).defer(job_id=int(job_id))
         except (procrastinate.exceptions.ConnectorException, psycopg.Error, *TRANSIENT) as exc:
             raise QueueUnavailableError(f"{type(exc).__name__}: {exc}") from exc

@@ -33,14 +33,9 @@ class Dispatcher(Protocol):
     #: ``in-process`` or ``procrastinate``.
     mode: str
 
-    def submit(self, job_id: int, gear: str) -> None:
-        """Arrange for job ``job_id`` (of gear ``gear``) to be run."""
-
-    def start(self) -> Dispatcher:
-        """Start (threads, connections); returns itself."""
-
-    def stop(self) -> None:
-        """Stop; a running job is recovered later."""
+    def submit(self, job_id: int, gear: str) -> None: ...  # arrange for job ``job_id`` (of ``gear``) to be run
+    def start(self) -> Dispatcher: ...  # start threads / connections; returns itself
+    def stop(self) -> None: ...  # stop; a running job is recovered later
 
 
 def job_payload(req: CalibrationRequest | Mapping[str, Any], source: str = "api") -> dict[str, Any]:

@@ -75,7 +75,7 @@ class Calibrated:
 
 def drain_queue(engine: Engine, settings: Settings, timeout: float = 120.0) -> None:
     """Run a real procrastinate worker (in a thread of this process) until the queue has no job left."""
-    from service.jobs import QUEUE, build_queue_app
+    from service.jobs.queue import QUEUE, build_queue_app
 
     app = build_queue_app(engine, settings, worker_name="test-drain")
     error: list[BaseException] = []

@@ -18,18 +18,18 @@ from service.app import create_app
 from service.auth import create_key
 from service.calibrations import CalibrationRequest, run_calibration
 from service.db import make_engine, session_scope
-from service.jobs import (
-    InProcessRunner,
-    create_job,
-    cron_previous,
-    get_job,
-    job_trigger,
+from service.jobs import InProcessRunner, create_job, get_job, submit_job
+from service.jobs.execute import run_calibration_job
+from service.jobs.queue import (
+    QUEUE,
+    TASK_CALIBRATE,
+    TASK_RECOVER,
+    TASK_SCHEDULE_TICK,
+    build_queue_app,
     procrastinate_conninfo,
-    run_calibration_job,
-    schedule_tick,
-    submit_job,
-    validate_cron,
 )
+from service.jobs.requests import job_trigger, request_of_job
+from service.jobs.schedules import cron_previous, schedule_tick, validate_cron
 from tests.service.jobs_support import (
     FAST_VARY,
     Proc,
@@ -92,6 +92,25 @@ def test_job_runs_and_is_idempotent(jobs_engine, jobs_settings):
     # a retry of a finished job does nothing
     assert run_calibration_job(jobs_engine, job_id, settings=jobs_settings) == "succeeded"
     assert _calibrations(jobs_engine) == cals and get_job(jobs_engine, job_id).attempts == 1
+
+
+def test_payloads_stored_before_the_request_model_still_load(jobs_engine):
+    """The exact shape the old ``request_to_json`` wrote (``start``/``bounds`` null) reads as the same request."""
+    old = {"gear": "bench-uav", "runs": [2, 1], "vary": ["k_lambda", "c_theta"], "variant": "physical",
+           "method": "leastsq", "global_start": True, "posterior": False, "posterior_steps": 300, "seed": 7,
+           "use_zeta": False, "start": None, "bounds": None, "source": "schedule"}
+    with session_scope(jobs_engine, write=True) as s:
+        job = tables.Job(kind="recalibration", gear_name="bench-uav", status="queued", request=old, attempts=0)
+        s.add(job)
+        s.flush()
+        job_id = job.id
+    req, trigger = request_of_job(get_job(jobs_engine, job_id))
+    assert trigger == f"schedule/job/{job_id}"
+    assert req == CalibrationRequest(gear="bench-uav", runs=[1, 2], vary=["k_lambda", "c_theta"], variant="physical",
+                                     method="leastsq", global_start=True, seed=7, use_zeta=False)
+    new = create_job(jobs_engine, req, source="schedule")
+    stored = {k: v for k, v in old.items() if k not in ("start", "bounds")} | {"runs": [1, 2]}
+    assert get_job(jobs_engine, new).request == stored
 
 
 def test_job_that_died_after_its_calibration_is_finished_not_refitted(jobs_engine, jobs_settings):
@@ -446,8 +465,6 @@ def test_killed_worker_job_completes_on_another_worker(fresh_pg, tmp_path):
 
 
 def test_queue_app_tasks_retry_with_backoff_and_tick_periodically():
-    from service.jobs import QUEUE, TASK_CALIBRATE, TASK_RECOVER, TASK_SCHEDULE_TICK, build_queue_app
-
     settings = fast_settings("postgresql+psycopg://u@127.0.0.1:1/none", job_retries=3, job_retry_wait_s=4,
                              schedule_tick_s=15)
     app = build_queue_app(make_engine(settings.database_url), settings)  # nothing connects until opened
