@@ -36,7 +36,7 @@ from calibration.gear import Gear, gear_from_dict
 from calibration.spectrum import ALGORITHM_VERSION
 from service import tables
 from service.db import session_scope
-from service.ingest.pipeline import current_features
+from service.ingest.queries import current_features
 
 
 def code_version() -> str:

@@ -81,7 +81,7 @@ class Run(Base):
 
     Identity: ``(source_sha256, metadata_sha256)`` is unique -- the same bytes with the same metadata are
     the same run, and the database refuses a second insert even from concurrent uploads. The metadata
-    hash covers the fields that change what the record means (:data:`service.ingest.pipeline.IDENTITY_FIELDS`:
+    hash covers the fields that change what the record means (:data:`service.ingest.preparation.IDENTITY_FIELDS`:
     gear hash, strut length, speed, load, pressures, z_m, selected record, sampling rate, quantity, unit);
     descriptive fields (start time, operator, notes, label, file name) do not make a new run.
     """

@@ -9,8 +9,9 @@ Every 4xx (and the rare 5xx) answers with one shape::
 ``errors`` (every failed check) for request validation, ``retry_after`` [s] for 429.
 
 Raise :class:`ApiError` from a route for a specific error; :func:`install_error_handlers` maps it, the
-ingestion errors (:class:`service.ingest.IngestError`, by their ``http_status``), FastAPI's request
-validation (422) and Starlette's HTTP exceptions (404, 405, ...) to that shape.
+errors of the lower layers (:class:`calibration.errors.ShimmyError`, ingestion errors included, by the
+table :data:`ERROR_STATUS`), FastAPI's request validation (422) and Starlette's HTTP exceptions (404, 405,
+...) to that shape. Anything else is a programming error: 500 ``internal_error``, logged.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.ingest.errors import IngestError
+from calibration.errors import ConditionError, GearFileError, ShimmyError
+from service.ingest.errors import FileTooLargeError, IngestError, UnsupportedFormatError
 
 log = logging.getLogger("shimmylab.api")
 
@@ -35,6 +37,26 @@ STATUS_CODES: dict[int, str] = {
     406: "not_acceptable", 409: "conflict", 411: "length_required", 413: "too_large", 415: "unsupported_format",
     422: "invalid_request", 429: "rate_limited", 500: "internal_error", 503: "unavailable",
 }
+
+#: HTTP status and ``code`` of the errors of the lower layers (a bad input, worded for the user): the first
+#: row whose type the error is an instance of wins, so subclasses come first. An error with a ``code``
+#: attribute of its own (ingestion errors, :class:`calibration.spectrum.SpectrumError`) answers with it;
+#: ingestion errors add their ``kind`` and ``field``.
+ERROR_STATUS: tuple[tuple[type[ShimmyError], int, str], ...] = (
+    (FileTooLargeError, 413, "too_large"),
+    (UnsupportedFormatError, 415, "unsupported_format"),
+    (IngestError, 422, "invalid_content"),
+    (ConditionError, 422, "invalid_condition"),
+    (GearFileError, 422, "invalid_gear"),
+    (ShimmyError, 422, "invalid_input"),
+)
+
+
+def error_status(exc: ShimmyError) -> tuple[int, str]:
+    """(HTTP status, error ``code``) of a lower-layer error, from :data:`ERROR_STATUS`."""
+    status, code = next((s, c) for t, s, c in ERROR_STATUS if isinstance(exc, t))
+    own = getattr(exc, "code", None)
+    return status, own if isinstance(own, str) and own else code
 
 
 class ErrorDetail(BaseModel):
@@ -131,9 +153,12 @@ async def _api_error(_request: Request, exc: Exception) -> JSONResponse:
     return error_response(exc.status, exc.code, exc.message, exc.field, headers=exc.headers, **exc.extra)
 
 
-async def _ingest_error(_request: Request, exc: Exception) -> JSONResponse:
-    assert isinstance(exc, IngestError)
-    return error_response(exc.http_status, exc.code, str(exc), exc.field, kind=exc.kind)
+async def _shimmy_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ShimmyError)
+    status, code = error_status(exc)
+    if isinstance(exc, IngestError):
+        return error_response(status, code, str(exc), exc.field, kind=exc.kind)
+    return error_response(status, code, str(exc))
 
 
 async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
@@ -159,7 +184,7 @@ async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
 def install_error_handlers(app: FastAPI) -> None:
     """Register the handlers that give every error the JSON body of this module."""
     app.add_exception_handler(ApiError, _api_error)
-    app.add_exception_handler(IngestError, _ingest_error)
+    app.add_exception_handler(ShimmyError, _shimmy_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(Exception, _unexpected)

@@ -34,7 +34,7 @@ from service.api.deps import (
 )
 from service.api.errors import ApiError, error_responses
 from service.ingest import IngestError, InvalidMetadataError, RunMetadata, ingest, run_summary
-from service.ingest.pipeline import current_features
+from service.ingest.queries import current_features
 from service.settings import Settings
 
 router = APIRouter(tags=["runs"], dependencies=[Depends(single_query_values)])

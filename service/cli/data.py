@@ -202,7 +202,7 @@ def ingest(
 
 def _ingest_directory(path: Path, url: str | None, progress: bool | None, json_out: bool) -> None:
     from service.ingest import ingest_manifest
-    from service.ingest.pipeline import manifest_entries
+    from service.ingest.manifest import manifest_entries
 
     entries = manifest_entries(path)  # fails early on a bad manifest
     show = progress if progress is not None else True

@@ -9,7 +9,22 @@ Public API::
     RunMetadata(gear=..., strut_outer_length=..., speed=..., ...)
 
 Errors are :class:`IngestError` subclasses with ``kind`` (``too_large``, ``unsupported_format``,
-``invalid_content``, ``invalid_metadata``: HTTP 413/415/422/422) and a specific ``code``.
+``invalid_content``, ``invalid_metadata``) and a specific ``code``; the REST API maps the kinds to HTTP
+statuses (:mod:`service.api.errors`).
+
+Modules, by responsibility:
+
+- :mod:`~service.ingest.errors`: the typed errors (kind, code, field);
+- :mod:`~service.ingest.units`: unit labels -> quantity and SI factor;
+- :mod:`~service.ingest.record`: the :class:`Record` every reader returns, format detection, sampling rate;
+- :mod:`~service.ingest.uff`: UFF 58/58b records (pyuff): listing, selection, reading;
+- :mod:`~service.ingest.text`: CSV/TXT records;
+- :mod:`~service.ingest.readers`: :func:`read_record`, the dispatcher over the two readers;
+- :mod:`~service.ingest.validate`: metadata and sample checks;
+- :mod:`~service.ingest.preparation`: a file and its metadata checked, read and hashed (no database);
+- :mod:`~service.ingest.persistence`: the atomic, idempotent write of a prepared run (:func:`ingest`);
+- :mod:`~service.ingest.manifest`: bench-data directories (``manifest.json``) ingested run by run;
+- :mod:`~service.ingest.queries`: stored runs read back (run, samples, features, summary).
 """
 
 from service.ingest.errors import (
@@ -20,20 +35,14 @@ from service.ingest.errors import (
     RecordSelectionError,
     UnsupportedFormatError,
 )
-from service.ingest.pipeline import (
-    IDENTITY_FIELDS,
-    IngestResult,
-    ManifestOutcome,
-    ingest,
-    ingest_manifest,
-    list_runs,
-    load_run,
-    load_samples,
-    prepare,
-    read_manifest,
-    run_summary,
-)
-from service.ingest.readers import Record, RecordInfo, list_records, parse_unit, read_record
+from service.ingest.manifest import ManifestOutcome, ingest_manifest, read_manifest
+from service.ingest.persistence import IngestResult, ingest
+from service.ingest.preparation import IDENTITY_FIELDS, prepare
+from service.ingest.queries import list_runs, load_run, load_samples, run_summary
+from service.ingest.readers import read_record
+from service.ingest.record import Record
+from service.ingest.uff import RecordInfo, list_records
+from service.ingest.units import parse_unit
 from service.ingest.validate import ResolvedMetadata, RunMetadata, validate_metadata
 
 __all__ = [

@@ -1,21 +1,18 @@
-"""Typed ingestion errors. Each carries a ``kind`` (the class of problem, mapped to an HTTP status by the
-REST API) and a ``code`` (the specific check that failed, stable for tests and clients).
+"""Typed ingestion errors. Each carries a ``kind`` (the class of problem) and a ``code`` (the specific check
+that failed, stable for tests and clients). The REST API maps the classes to HTTP statuses
+(:data:`service.api.errors.ERROR_STATUS`); the CLI prints the message.
 
-| kind                 | class                     | HTTP |
-|----------------------|---------------------------|------|
-| ``too_large``        | :class:`FileTooLargeError`     | 413  |
-| ``unsupported_format`` | :class:`UnsupportedFormatError` | 415  |
-| ``invalid_content``  | :class:`InvalidContentError`   | 422  |
-| ``invalid_metadata`` | :class:`InvalidMetadataError`  | 422  |
+| kind                   | class                           |
+|------------------------|---------------------------------|
+| ``too_large``          | :class:`FileTooLargeError`      |
+| ``unsupported_format`` | :class:`UnsupportedFormatError` |
+| ``invalid_content``    | :class:`InvalidContentError`    |
+| ``invalid_metadata``   | :class:`InvalidMetadataError`   |
 """
 
 from __future__ import annotations
 
 from calibration.errors import ShimmyError
-
-#: HTTP status for each error kind (used by the REST API).
-HTTP_STATUS: dict[str, int] = {"too_large": 413, "unsupported_format": 415, "invalid_content": 422,
-                               "invalid_metadata": 422}
 
 
 class IngestError(ShimmyError):
@@ -38,13 +35,8 @@ class IngestError(ShimmyError):
         self.code = code
         self.field = field
 
-    @property
-    def http_status(self) -> int:
-        """The HTTP status the REST API answers with [-]."""
-        return HTTP_STATUS[self.kind]
-
     def to_dict(self) -> dict[str, str | None]:
-        """JSON body for an API error response."""
+        """JSON-serialisable form: kind, code, field, message."""
         return {"kind": self.kind, "code": self.code, "field": self.field, "message": str(self)}
 
 

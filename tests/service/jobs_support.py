@@ -21,7 +21,7 @@ from sqlalchemy import Engine, text
 
 from service.bootstrap import BENCH_DIR
 from service.ingest import ingest
-from service.ingest.pipeline import manifest_entries
+from service.ingest.manifest import manifest_entries
 from service.settings import Settings
 
 #: Bundled bench runs the test databases hold (L1 = 0.17 m and 0.11 m).

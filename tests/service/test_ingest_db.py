@@ -3,6 +3,7 @@ atomicity, concurrency, lossless samples, unit conversion."""
 
 from __future__ import annotations
 
+import json
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -23,7 +24,7 @@ from service.ingest import (
     ingest,
     list_runs,
     load_samples,
-    pipeline,
+    persistence,
 )
 from service.settings import Settings
 from tests.service.conftest import row_counts
@@ -212,7 +213,7 @@ def test_ingest_stores_run_samples_and_features(engine, good, v, settings):
         assert (run.sampling_rate, run.quantity, run.unit, run.source_format) == (FS, "velocity", "m/s", "uff58b")
         feats = run.features[0]
         assert feats.algorithm_version == spectrum.ALGORITHM_VERSION
-        assert feats.params == pipeline.json.loads(pipeline.canonical_json(spectrum.ANALYSIS_PARAMS))
+        assert feats.params == json.loads(persistence.canonical_json(spectrum.ANALYSIS_PARAMS))
         f, p = feats.psd_arrays()
         assert f.size == p.size == feats.psd_n and f[0] == pytest.approx(0.1) and f[-1] == pytest.approx(60.0)
     direct = spectrum.measure_features(v, FS)
@@ -273,7 +274,7 @@ def test_failure_after_run_insert_leaves_nothing(engine, good, settings, monkeyp
     def boom(*args, **kwargs):
         raise RuntimeError("features insert failed (injected)")
 
-    monkeypatch.setattr(pipeline, "_insert_features", boom)
+    monkeypatch.setattr(persistence, "_insert_features", boom)
     with pytest.raises(RuntimeError, match="injected"):
         ingest(engine, good, META, settings=settings)
     assert row_counts(engine) == {"features": 0, "raw_samples": 0, "runs": 0, "gears": 0}
@@ -306,14 +307,14 @@ def test_inside_callers_transaction(engine, good, settings):
 def test_concurrent_duplicate_uploads_make_one_run(engine, good, settings, monkeypatch):
     n = 4
     barrier = threading.Barrier(n, timeout=60)
-    real = pipeline.compute_features
+    real = persistence.compute_features
 
     def synchronised(prepared):
         out = real(prepared)
         barrier.wait()  # every upload passed the existence check: all insert together
         return out
 
-    monkeypatch.setattr(pipeline, "compute_features", synchronised)
+    monkeypatch.setattr(persistence, "compute_features", synchronised)
     with ThreadPoolExecutor(n) as pool:
         results = list(pool.map(lambda _: ingest(engine, good, META, settings=settings), range(n)))
     assert len({r.run_id for r in results}) == 1

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.ingest import readers
+from service.api.errors import error_status
+from service.ingest import list_records, parse_unit, read_record, uff
 from service.ingest.errors import (
     InvalidContentError,
     InvalidMetadataError,
     RecordSelectionError,
     UnsupportedFormatError,
 )
-from service.ingest.readers import list_records, parse_unit, read_record
 from tests.service.records import (
     FS,
     dataset,
@@ -79,7 +79,7 @@ def test_txt_one_column_needs_fs(tmp_path, v):
     assert rec.format == "txt" and np.array_equal(rec.samples, v) and rec.sampling_rate == FS
     with pytest.raises(InvalidMetadataError) as exc:
         read_record(path)
-    assert exc.value.code == "fs_missing" and "--fs" in str(exc.value)
+    assert exc.value.code == "fs_missing" and "sampling rate [Hz]" in str(exc.value)
 
 
 def test_text_without_unit_needs_unit(tmp_path, v):
@@ -105,7 +105,7 @@ def test_multi_record_without_selector_lists_records(multi):
     with pytest.raises(RecordSelectionError) as exc:
         read_record(multi)
     msg = str(exc.value)
-    assert "holds 3 records" in msg and "--record" in msg and "--node" in msg
+    assert "holds 3 records" in msg and "by its number (1-3)" in msg and "by node and direction" in msg
     assert msg.count("time response (1)") == 3 and "velocity [m/s]" in msg and "+Y" in msg and "+Z" in msg
     assert exc.value.kind == "invalid_metadata"
 
@@ -123,8 +123,22 @@ def test_multi_record_select_by_number_and_node_direction(multi, v):
 @pytest.mark.parametrize("kwargs", [{"record": 4}, {"record": 0}, {"node": 9, "direction": 2}, {"node": 1},
                                     {"record": 1, "node": 1, "direction": 2}])
 def test_bad_selection(multi, kwargs):
-    with pytest.raises(RecordSelectionError):
+    with pytest.raises(RecordSelectionError) as exc:
         read_record(multi, **kwargs)
+    assert "--" not in str(exc.value)  # the same message serves the API and the CLI: it names no CLI flag
+
+
+@pytest.mark.parametrize("header, kwargs, code", [
+    ("# velocity [m/s]", {"fs": FS, "record": 2}, "record_selection"),
+    ("# velocity [m/s]", {"fs": FS, "node": 1, "direction": 2}, "record_selection"),
+    (None, {"fs": FS}, "unit"),
+    ("# velocity [m/s]", {}, "fs_missing"),
+])
+def test_text_refusals_name_no_cli_flag(tmp_path, v, header, kwargs, code):
+    path = write_txt(tmp_path / "r.txt", v, header=header)
+    with pytest.raises(InvalidMetadataError) as exc:
+        read_record(path, **kwargs)
+    assert exc.value.code == code and "--" not in str(exc.value)
 
 
 # ------------------------------------------------------------------------------------------ quantities
@@ -285,7 +299,7 @@ def test_binary_non_uff_is_unsupported(tmp_path):
     (tmp_path / "x.wav").write_bytes(b"RIFF\x00\x00\x00\x00WAVEfmt " + bytes(range(256)) * 10)
     with pytest.raises(UnsupportedFormatError) as exc:
         read_record(tmp_path / "x.wav")
-    assert exc.value.kind == "unsupported_format" and exc.value.http_status == 415
+    assert exc.value.kind == "unsupported_format" and error_status(exc.value) == (415, "unsupported_format")
 
 
 def test_text_not_numbers(tmp_path):
@@ -304,7 +318,7 @@ def test_text_too_many_columns(tmp_path):
 
 def test_binary_retried_through_fix_58b(tmp_path, v, monkeypatch):
     path = write_uff(tmp_path / "r.uff", [dataset(v)])
-    real = readers._UffFile.read
+    real = uff._UffFile.read
     calls = []
 
     def flaky(self, number, header_only=False):
@@ -313,7 +327,7 @@ def test_binary_retried_through_fix_58b(tmp_path, v, monkeypatch):
             raise InvalidContentError("simulated pyuff failure", code="corrupt")
         return real(self, number, header_only)
 
-    monkeypatch.setattr(readers._UffFile, "read", flaky)
+    monkeypatch.setattr(uff._UffFile, "read", flaky)
     rec = read_record(path)
     assert rec.details["fixed_with_fix_58b"] is True and np.array_equal(rec.samples, v)
     assert calls[-1][0] != path and not calls[-1][1]  # the data came from the fixed copy
@@ -322,7 +336,7 @@ def test_binary_retried_through_fix_58b(tmp_path, v, monkeypatch):
 
 def test_fix_58b_failure_reports_the_original_error(tmp_path, v, monkeypatch):
     path = write_uff(tmp_path / "r.uff", [dataset(v)])
-    monkeypatch.setattr(readers._UffFile, "read", lambda self, number, header_only=False: (_ for _ in ()).throw(
+    monkeypatch.setattr(uff._UffFile, "read", lambda self, number, header_only=False: (_ for _ in ()).throw(
         InvalidContentError("simulated pyuff failure", code="corrupt")) if not header_only else {
         "func_type": 1, "num_pts": v.size, "binary": 1, "abscissa_inc": 1e-3, "ordinate_spec_data_type": 11})
     with pytest.raises(InvalidContentError, match="simulated"):

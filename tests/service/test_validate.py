@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from service.api.errors import error_status
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
 from service.ingest.validate import (
     RunMetadata,
@@ -72,7 +73,7 @@ def test_file_size_limit(tmp_path):
     assert check_file_size(p, 2000) == 2000
     with pytest.raises(FileTooLargeError) as exc:
         check_file_size(p, 1999)
-    assert exc.value.kind == "too_large" and exc.value.http_status == 413
+    assert exc.value.kind == "too_large" and error_status(exc.value)[0] == 413
 
 
 def test_zero_run_flag():

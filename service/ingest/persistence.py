@@ -1,0 +1,261 @@
+"""Persistence of a prepared run: one write transaction inserts the gear (if new), the run, its raw samples
+and its features -- atomic and idempotent.
+
+    >>> from service.db import make_engine
+    >>> from service.ingest import ingest, RunMetadata
+    >>> engine = make_engine()                                        # doctest: +SKIP
+    >>> meta = RunMetadata(gear="bench-uav", strut_outer_length=0.17, speed=5.0)
+    >>> result = ingest(engine, "H1-V05.uff", meta)                   # doctest: +SKIP
+    >>> result.run_id, result.created                                 # doctest: +SKIP
+    (1, True)
+
+Order of work: :func:`~service.ingest.preparation.prepare` (every check); then -- unless the run already
+exists -- the features (``calibration.spectrum.measure_features``, on velocity); last the write transaction.
+Nothing is written before every check has passed, and any failure inside the transaction rolls all of it back.
+
+Idempotency: the pair (sha256 of the bytes, sha256 of the identity fields,
+:data:`~service.ingest.preparation.IDENTITY_FIELDS`) is a unique constraint of ``runs``. Concurrent uploads
+of the same run both compute, one insert wins, and the other gets an IntegrityError, rolls back and returns
+the winner (``created=False``). On SQLite the write transaction begins ``IMMEDIATE`` (see :mod:`service.db`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Engine, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from calibration import spectrum
+from calibration.gear import Gear
+from service import tables
+from service.db import writer
+from service.ingest.preparation import (
+    PreparedRun,
+    ProgressCallback,
+    canonical_json,
+    compute_features,
+    params_hash,
+    prepare,
+    report_progress,
+)
+from service.ingest.queries import load_run, run_summary
+from service.ingest.record import Record
+from service.ingest.validate import RunMetadata
+from service.settings import Settings
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    """Outcome of :func:`ingest`.
+
+    Attributes
+    ----------
+    run_id : int
+        The run's id.
+    created : bool
+        True when this call stored the run; False when the same bytes and metadata were stored before.
+    summary : dict
+        :func:`run_summary` of the run (condition, record facts, features, flags).
+    """
+
+    run_id: int
+    created: bool
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def existing(self) -> bool:
+        """True when the run was already stored."""
+        return not self.created
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable form."""
+        return {"run_id": self.run_id, "created": self.created, **self.summary}
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def find_run(session: Session, source_sha256: str, metadata_sha256: str) -> tables.Run | None:
+    """The run with this identity, or None."""
+    return session.scalars(select(tables.Run).where(tables.Run.source_sha256 == source_sha256,
+                                                    tables.Run.metadata_sha256 == metadata_sha256)).one_or_none()
+
+
+def get_or_create_gear(session: Session, gear: Gear) -> tables.Gear:
+    """The gears row of ``gear``'s exact file content, inserted if new (safe under concurrency)."""
+    row = session.scalars(select(tables.Gear).where(tables.Gear.sha256 == gear.sha256)).one_or_none()
+    if row is not None:
+        return row
+    try:
+        with session.begin_nested():
+            row = tables.Gear(name=gear.name, content=gear.text, sha256=gear.sha256)
+            session.add(row)
+    except IntegrityError:
+        row = session.scalars(select(tables.Gear).where(tables.Gear.sha256 == gear.sha256)).one()
+    return row
+
+
+def _insert_run(session: Session, prepared: PreparedRun, gear_row: tables.Gear) -> tables.Run:
+    rec, meta = prepared.record, prepared.meta
+    metadata_json = {
+        "identity": prepared.identity,
+        "defaults": list(meta.defaults),
+        "gear": {"name": meta.gear.name, "sha256": meta.gear.sha256},
+        "record": {"format": rec.format, "number": rec.number, "n_records": rec.n_records, "node": rec.node,
+                   "direction": rec.direction, "time_offset": rec.time_offset, "dtype": rec.dtype,
+                   **{k: v for k, v in rec.details.items()}},
+        "ingest_flags": list(prepared.flags),
+    }
+    run = tables.Run(
+        gear_id=gear_row.id, label=meta.label, strut_outer_length=meta.strut_outer_length, speed=meta.speed,
+        load=meta.load, p_L=meta.p_L, p_R=meta.p_R, z_m=meta.z_m, quantity=rec.quantity, unit=rec.unit,
+        si_scale=rec.si_scale, sampling_rate=float(rec.sampling_rate), n_samples=rec.n_samples,
+        duration=rec.duration, start_time=meta.start_time or rec.start_time, operator=meta.operator,
+        notes=meta.notes, source_filename=prepared.filename, source_format=rec.format,
+        source_sha256=prepared.sha256, source_size=prepared.size, record_number=rec.number,
+        record_node=rec.node, record_direction=rec.direction, metadata_sha256=prepared.metadata_sha256,
+        metadata_json=json.loads(canonical_json(metadata_json)),
+    )
+    session.add(run)
+    session.flush()  # the unique constraint fires here for a concurrent duplicate
+    return run
+
+
+def _insert_samples(session: Session, run: tables.Run, record: Record) -> tables.RawSamples:
+    data = np.ascontiguousarray(record.samples)
+    dtype = data.dtype.newbyteorder("<") if data.dtype.byteorder not in ("<", "|") else data.dtype
+    if dtype != data.dtype:
+        data = data.astype(dtype)
+    raw = data.tobytes()
+    row = tables.RawSamples(run_id=run.id, dtype=data.dtype.str, byte_order="little", n_samples=int(data.size),
+                            sha256=hashlib.sha256(raw).hexdigest(), data=raw)
+    session.add(row)
+    return row
+
+
+def _insert_features(session: Session, run: tables.Run, feats: spectrum.Features,
+                     extra_flags: tuple[str, ...]) -> tables.Features:
+    params = json.loads(canonical_json(spectrum.ANALYSIS_PARAMS))
+    flags = list(feats.flags) + [f for f in extra_flags if f not in feats.flags]
+    row = tables.Features(
+        run_id=run.id, algorithm_version=feats.algorithm_version, params=params, params_sha256=params_hash(params),
+        frequency_hz=float(feats.frequency_hz), frequency_std=_finite_or_none(feats.frequency_std),
+        amplitude=float(feats.amplitude), amplitude_std=_finite_or_none(feats.amplitude_std),
+        zeta=_finite_or_none(feats.zeta), zeta_std=_finite_or_none(feats.zeta_std), resolved=bool(feats.resolved),
+        flags=flags, n_segments=int(feats.n_segments), psd_n=int(feats.psd.size),
+        psd_freq=np.ascontiguousarray(feats.psd_freq, dtype="<f8").tobytes(),
+        psd=np.ascontiguousarray(feats.psd, dtype="<f8").tobytes(),
+    )
+    session.add(row)
+    return row
+
+
+def _store(session: Session, prepared: PreparedRun, feats: spectrum.Features) -> tables.Run:
+    gear_row = get_or_create_gear(session, prepared.meta.gear)
+    run = _insert_run(session, prepared, gear_row)
+    _insert_samples(session, run, prepared.record)
+    _insert_features(session, run, feats, prepared.flags)
+    session.flush()
+    return run
+
+
+@contextmanager
+def _transaction(session: Session) -> Iterator[None]:
+    """A transaction of its own, or a SAVEPOINT inside the caller's open transaction."""
+    if session.in_transaction():
+        with session.begin_nested():
+            yield
+    else:
+        with session.begin():
+            yield
+
+
+def _lookup(session: Session, prepared: PreparedRun) -> tables.Run | None:
+    if session.in_transaction():
+        return find_run(session, prepared.sha256, prepared.metadata_sha256)
+    with session.begin():
+        return find_run(session, prepared.sha256, prepared.metadata_sha256)
+
+
+def _summary_in(session: Session, run_id: int) -> dict[str, Any]:
+    if session.in_transaction():
+        return run_summary(load_run(session, run_id))
+    with session.begin():
+        return run_summary(load_run(session, run_id))
+
+
+def ingest(target: Engine | Session, path: str | Path, metadata: RunMetadata | Mapping[str, Any], *,
+           settings: Settings | None = None, filename: str | None = None,
+           progress: ProgressCallback | None = None) -> IngestResult:
+    """Ingest one record: validate, compute features, store the run, samples and features in one transaction.
+
+    Parameters
+    ----------
+    target : Engine or Session
+        An engine (a session and its transaction are made here and committed), or a session: without an
+        open transaction one is begun and committed; inside the caller's transaction a SAVEPOINT is used and
+        the commit is left to the caller. For concurrent writers on SQLite, bind such a session to
+        :func:`service.db.writer` (``BEGIN IMMEDIATE``); an engine given here is wrapped so already.
+    path : str or Path
+        The record file.
+    metadata : RunMetadata or mapping
+        The run's condition and record selection.
+    settings : Settings, optional
+        Size limit; default from the environment.
+    filename : str, optional
+        The name to store (an upload's original file name).
+    progress : callable, optional
+        ``progress(stage, fraction)``, see :data:`ProgressCallback`.
+
+    Returns
+    -------
+    IngestResult
+        ``created=False`` with the stored run when the same bytes and metadata were ingested before.
+
+    Raises
+    ------
+    IngestError
+        Refused file or metadata; the database is unchanged.
+    """
+    prepared = prepare(path, metadata, settings=settings, filename=filename, progress=progress)
+    if isinstance(target, Session):
+        return _ingest_session(target, prepared, progress)
+    with Session(writer(target), expire_on_commit=False) as session:
+        return _ingest_session(session, prepared, progress)
+
+
+def _ingest_session(session: Session, prepared: PreparedRun, progress: ProgressCallback | None) -> IngestResult:
+    existing = _lookup(session, prepared)
+    if existing is not None:
+        report_progress(progress, "done", 1.0)
+        return IngestResult(existing.id, False, _summary_in(session, existing.id))
+    report_progress(progress, "features", 0.5)
+    feats = compute_features(prepared)
+    report_progress(progress, "store", 0.85)
+    try:
+        with _transaction(session):
+            # Re-check inside the write transaction (another upload may have finished meanwhile).
+            again = find_run(session, prepared.sha256, prepared.metadata_sha256)
+            if again is not None:
+                run_id, created = again.id, False
+            else:
+                run_id, created = _store(session, prepared, feats).id, True
+    except IntegrityError:
+        # A concurrent ingestion of the same run won the unique constraint; ours was rolled back.
+        winner = _lookup(session, prepared)
+        if winner is None:
+            raise
+        run_id, created = winner.id, False
+    report_progress(progress, "done", 1.0)
+    return IngestResult(run_id, created, _summary_in(session, run_id))

@@ -1,0 +1,434 @@
+"""UFF dataset 58 (ASCII) and 58b (binary) records, read through pyuff: listing, selection and reading.
+
+A file may hold several datasets 58; they are numbered 1, 2, ... in file order (other dataset types are
+skipped). Without a selector a file with several records is refused with a listing; select with
+``record=N`` or ``node=..., direction=...``. Known pyuff traps handled here:
+
+- the header's sampling interval has 6 significant digits (``%13.5e``): a given sampling rate that agrees
+  with it is stored instead, and without one a rate within that precision of an integer is snapped to the
+  integer (PSV-500 rates are integers in Hz);
+- a binary file that pyuff cannot read, or that yields fewer values than its header announces, is retried
+  once after :func:`pyuff.fix_58b` (written to a temporary file, never beside the original);
+- pyuff does not check that a file is complete: a file that does not end with the ``    -1`` delimiter, or
+  whose value count differs from the header's, is refused as truncated;
+- pyuff writes NaN as 0 and inf as the largest double (``np.nan_to_num``), so the validation refuses
+  magnitudes >= 1e300 like inf; ``fix_58b`` prints to stdout, silenced here under a lock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import tempfile
+import threading
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.ingest.errors import (
+    InvalidContentError,
+    InvalidMetadataError,
+    RecordSelectionError,
+    UnsupportedFormatError,
+)
+from service.ingest.record import Record, detect_format, resolve_sampling_rate
+from service.ingest.units import REFUSED_UNITS, SI_UNITS, TIME_UNITS, accepted_units, normalise_unit, parse_unit
+
+#: UFF specific data types (record 9 field 1) of the accepted quantities.
+UFF_QUANTITY_TYPES: dict[int, str] = {8: "displacement", 11: "velocity", 12: "acceleration"}
+#: Names of the other UFF specific data types, to refuse them by name.
+UFF_DATA_TYPE_NAMES: dict[int, str] = {
+    0: "unknown", 1: "general", 2: "stress", 3: "strain", 5: "temperature", 6: "heat flux",
+    8: "displacement", 9: "reaction force", 11: "velocity", 12: "acceleration", 13: "excitation force",
+    15: "pressure", 16: "mass", 17: "time", 18: "frequency", 19: "rpm", 20: "order",
+}
+#: UFF function types (record 6 field 1).
+UFF_FUNCTION_TYPES: dict[int, str] = {
+    0: "general", 1: "time response", 2: "auto spectrum", 3: "cross spectrum",
+    4: "frequency response function", 5: "transmissibility", 6: "coherence", 7: "auto correlation",
+    8: "cross correlation", 9: "power spectral density", 10: "energy spectral density",
+    11: "probability density function", 12: "spectrum", 13: "cumulative frequency distribution",
+    14: "peaks valley", 15: "stress/cycles", 16: "strain/cycles", 17: "orbit", 18: "mode indicator function",
+    19: "force pattern", 20: "partial power", 21: "partial coherence", 22: "eigenvalue", 23: "eigenvector",
+    24: "shock response spectrum", 25: "finite impulse response filter", 26: "multiple coherence",
+    27: "order function",
+}
+#: UFF response directions (record 6 field 7) and their labels.
+DIRECTION_LABELS: dict[int, str] = {0: "scalar", 1: "+X", -1: "-X", 2: "+Y", -2: "-Y", 3: "+Z", -3: "-Z",
+                                    4: "+RX", -4: "-RX", 5: "+RY", -5: "-RY", 6: "+RZ", -6: "-RZ"}
+
+#: Relative precision of the UFF header's abscissa increment (``%13.5e``: 6 significant digits).
+UFF_DT_REL_PRECISION = 5e-6
+_STDOUT_LOCK = threading.Lock()
+
+
+@dataclass(frozen=True)
+class RecordInfo:
+    """One dataset 58 of a UFF file, as listed for selection (header only)."""
+
+    number: int
+    node: int
+    direction: int
+    function_type: int
+    quantity: str
+    unit: str
+    n_samples: int
+    dt: float
+    binary: bool
+    description: str = ""
+
+    @property
+    def function_name(self) -> str:
+        """Name of the UFF function type, e.g. ``time response``."""
+        return UFF_FUNCTION_TYPES.get(self.function_type, "unknown")
+
+    def line(self) -> str:
+        """One line of the record listing."""
+        direction = DIRECTION_LABELS.get(self.direction, str(self.direction))
+        quantity = f"{self.quantity} [{self.unit}]" if self.unit else self.quantity
+        return (f"  {self.number:>3}  {self.node:>6}  {direction:>5} ({self.direction:+d})  "
+                f"{self.function_name + f' ({self.function_type})':<28}  {quantity:<28}  {self.n_samples:>9}  "
+                f"{self.dt:.6g}")
+
+
+def format_listing(records: Sequence[RecordInfo]) -> str:
+    """Table of records: number, node, direction, function type, quantity [unit], samples, dt [s]."""
+    header = (f"  {'#':>3}  {'node':>6}  {'dir':>10}  {'function type':<28}  {'quantity [unit]':<28}  "
+              f"{'samples':>9}  dt [s]")
+    return "\n".join([header, *(r.line() for r in records)])
+
+
+def _direction_code(direction: int | str) -> int:
+    if isinstance(direction, int | np.integer):
+        return int(direction)
+    s = str(direction).strip().upper().replace(" ", "")
+    try:
+        return int(s)
+    except ValueError:
+        pass
+    sign = -1 if ("-" in s) else 1
+    axis = s.replace("+", "").replace("-", "")
+    axes = {"X": 1, "Y": 2, "Z": 3, "RX": 4, "RY": 5, "RZ": 6, "XR": 4, "YR": 5, "ZR": 6}
+    if axis not in axes:
+        raise InvalidMetadataError(f"direction {direction!r} not understood; expected an integer -6..6 or a label "
+                                   "such as +Y, -Z, RX", code="direction", field="direction")
+    return sign * axes[axis]
+
+
+def _describe_uff_quantity(dset: Mapping[str, Any]) -> tuple[str, str]:
+    """(quantity text for listings, unit label) of a dataset 58 header, without raising."""
+    label = str(dset.get("ordinate_axis_units_lab") or "").strip()
+    if label.upper() == "NONE":
+        label = ""
+    try:
+        quantity, label, _ = _uff_quantity(dset)
+        return quantity, label
+    except (InvalidContentError, InvalidMetadataError):
+        pass
+    code = int(dset.get("ordinate_spec_data_type") or 0)
+    quantity = UFF_DATA_TYPE_NAMES.get(code, f"type {code}")
+    if code in (0, 1) and label:
+        quantity = REFUSED_UNITS.get(normalise_unit(label).lower(), "unknown")
+    return quantity, label
+
+
+def _uff_quantity(dset: Mapping[str, Any], unit_override: str | None = None) -> tuple[str, str, float]:
+    """(quantity, unit label, SI factor) of a dataset 58 from its specific data type and unit label."""
+    code = int(dset.get("ordinate_spec_data_type") or 0)
+    label = str(dset.get("ordinate_axis_units_lab") or "").strip()
+    if label.upper() == "NONE":
+        label = ""
+    type_quantity = UFF_QUANTITY_TYPES.get(code)
+    if code not in UFF_QUANTITY_TYPES and code not in (0, 1):
+        name = UFF_DATA_TYPE_NAMES.get(code, f"specific data type {code}")
+        unit_txt = f" [{label}]" if label else ""
+        raise InvalidContentError(
+            f"the record's ordinate is {name}{unit_txt} (UFF specific data type {code}): only velocity, "
+            "displacement or acceleration records can be ingested", code="unsupported_quantity")
+    if unit_override:
+        quantity, scale = parse_unit(unit_override)
+        if label:
+            file_quantity, file_scale = parse_unit(label)
+            if (file_quantity, file_scale) != (quantity, scale):
+                raise InvalidMetadataError(f"unit {unit_override!r} given, but the file says {label!r}",
+                                           code="unit", field="unit")
+        label = unit_override
+    elif label:
+        quantity, scale = parse_unit(label)
+    elif type_quantity is not None:
+        # No unit label: UFF without a units dataset means SI.
+        quantity, scale, label = type_quantity, 1.0, SI_UNITS[type_quantity]
+    else:
+        raise InvalidMetadataError(
+            "the record states neither its quantity (UFF specific data type 0/1) nor a unit label: give the unit "
+            f"of the values (one of {', '.join(accepted_units())})", code="unit", field="unit")
+    if type_quantity is not None and quantity != type_quantity:
+        raise InvalidContentError(
+            f"inconsistent record: UFF specific data type {code} says {type_quantity}, the unit {label!r} says "
+            f"{quantity}", code="inconsistent_quantity")
+    return quantity, label, scale
+
+
+class _UffFile:
+    """One pyuff handle on a file (pyuff scans the whole file once, on opening) and its datasets 58."""
+
+    def __init__(self, path: Path) -> None:
+        import pyuff
+
+        self.path = path
+        try:
+            self.uff = pyuff.UFF(str(path))
+            types = list(self.uff.get_set_types())
+        except Exception as exc:  # pyuff raises bare Exceptions
+            raise _corrupt(path, exc) from None
+        #: pyuff set index of record number k (1-based) at position k - 1.
+        self.indices = [i for i, t in enumerate(types) if int(t) == 58]
+
+    def read(self, number: int, header_only: bool = False) -> dict[str, Any]:
+        """Dataset 58 number ``number`` (1-based among the file's datasets 58)."""
+        try:
+            dset = self.uff.read_sets(self.indices[number - 1], header_only=header_only)
+        except Exception as exc:
+            raise _corrupt(self.path, exc) from None
+        if not isinstance(dset, dict):
+            raise _corrupt(self.path, "no dataset returned")
+        return dset
+
+
+def _corrupt(path: Path, exc: object) -> InvalidContentError:
+    return InvalidContentError(f"{path.name}: corrupt UFF file: pyuff could not read it ({exc})", code="corrupt")
+
+
+def _open_uff(path: Path) -> _UffFile:
+    if detect_format(path) != "uff":
+        raise UnsupportedFormatError(f"{path.name}: not a UFF file", code="unsupported_format")
+    _check_uff_complete(path)
+    f = _UffFile(path)
+    if not f.indices:
+        raise InvalidContentError(f"{path.name}: the UFF file holds no dataset 58 (function at nodal DOF)",
+                                  code="no_records")
+    return f
+
+
+def _check_uff_complete(path: Path) -> None:
+    with open(path, "rb") as fh:
+        fh.seek(0, 2)
+        size = fh.tell()
+        fh.seek(max(0, size - 256))
+        tail = fh.read()
+    if not tail.rstrip(b" \t\r\n\x00").endswith(b"-1"):
+        raise InvalidContentError(f"{path.name}: truncated UFF file: it does not end with the '    -1' delimiter "
+                                  "of its last dataset", code="truncated")
+
+
+def _info(number: int, dset: Mapping[str, Any]) -> RecordInfo:
+    quantity, unit = _describe_uff_quantity(dset)
+    return RecordInfo(
+        number=number, node=int(dset.get("rsp_node") or 0), direction=int(dset.get("rsp_dir") or 0),
+        function_type=int(dset.get("func_type") or 0), quantity=quantity, unit=unit,
+        n_samples=int(dset.get("num_pts") or 0), dt=float(dset.get("abscissa_inc") or 0.0),
+        binary=bool(dset.get("binary")), description=str(dset.get("id1") or "").strip())
+
+
+def list_records(path: str | Path) -> list[RecordInfo]:
+    """The datasets 58 of a UFF file, numbered from 1 in file order (headers only).
+
+    Raises
+    ------
+    InvalidContentError
+        The file is empty, truncated, corrupt or holds no dataset 58.
+    """
+    f = _open_uff(Path(path))
+    return [_info(k, f.read(k, header_only=True)) for k in range(1, len(f.indices) + 1)]
+
+
+def select_record(records: Sequence[RecordInfo], *, record: int | None = None, node: int | None = None,
+                  direction: int | str | None = None, filename: str = "the file") -> RecordInfo:
+    """The record chosen by 1-based ``record`` number or by ``node`` and ``direction``.
+
+    Raises
+    ------
+    RecordSelectionError
+        Several records and no selector, a selector that matches none or several, or a bad number; the
+        message lists the records.
+    """
+    listing = format_listing(records)
+    n = len(records)
+    if record is not None:
+        if node is not None or direction is not None:
+            raise RecordSelectionError("select the record either by its number or by node and direction, not both",
+                                       code="record_selection", field="record")
+        if not 1 <= int(record) <= n:
+            raise RecordSelectionError(f"record {record} does not exist: {filename} holds {n} record(s):\n{listing}",
+                                       code="record_selection", field="record")
+        return records[int(record) - 1]
+    if node is not None or direction is not None:
+        if node is None or direction is None:
+            raise RecordSelectionError("select the record by node and direction together (or by its number)",
+                                       code="record_selection", field="node" if node is None else "direction")
+        d = _direction_code(direction)
+        matches = [r for r in records if r.node == int(node) and r.direction == d]
+        if len(matches) == 1:
+            return matches[0]
+        what = "no record" if not matches else f"{len(matches)} records"
+        hint = "" if not matches else "; select one by its number"
+        raise RecordSelectionError(
+            f"{what} at node {node}, direction {DIRECTION_LABELS.get(d, d)} in {filename}{hint}. It holds:\n{listing}",
+            code="record_selection", field="node")
+    if n == 1:
+        return records[0]
+    raise RecordSelectionError(
+        f"{filename} holds {n} records; select one by its number (1-{n}) or by node and direction:\n{listing}",
+        code="record_selection", field="record")
+
+
+def _parse_uff_date(text: str) -> datetime | None:
+    """The date of UFF ID line 3 (``DD-MMM-YY HH:MM:SS`` by convention, or ISO 8601), as UTC; None otherwise."""
+    s = " ".join(text.split())
+    if not s or s.upper() == "NONE":
+        return None
+    for fmt in ("%d-%b-%y %H:%M:%S", "%d-%b-%Y %H:%M:%S", "%Y-%m-%d %H:%M:%S"):
+        for head in (s, s[:20], s[:19], s[:18]):  # the date may be followed by other text
+            with contextlib.suppress(ValueError):
+                return datetime.strptime(head.strip(), fmt).replace(tzinfo=UTC)
+    with contextlib.suppress(ValueError):
+        dt = datetime.fromisoformat(s)
+        return dt if dt.tzinfo else dt.replace(tzinfo=UTC)
+    return None
+
+
+def _uff_values(dset: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray | None]:
+    """(samples in the file's precision, abscissa for uneven spacing or None)."""
+    ord_type = int(dset.get("ord_data_type") or 0)
+    data = np.asarray(dset["data"])
+    if np.iscomplexobj(data) or ord_type in (5, 6):
+        raise InvalidContentError("the record holds complex values: not a time response", code="not_time_response")
+    binary = bool(dset.get("binary"))
+    dtype = "<f4" if (binary and ord_type == 2) else "<f8"
+    samples = np.ascontiguousarray(data, dtype=dtype)
+    x = None if int(dset.get("abscissa_spacing", 1)) == 1 else np.asarray(dset["x"], dtype=np.float64)
+    return samples, x
+
+
+def read_uff(path: str | Path, *, record: int | None = None, node: int | None = None,
+             direction: int | str | None = None, fs: float | None = None, unit: str | None = None) -> Record:
+    """Read one time response from a UFF dataset 58 / 58b file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+    record : int, optional
+        1-based record number (the order of :func:`list_records`).
+    node, direction : optional
+        Response node and direction (int -6..6 or a label such as ``+Y``), instead of ``record``.
+    fs : float, optional
+        Sampling rate [Hz], when known more precisely than the header's 6 digits; must agree with it.
+    unit : str, optional
+        Unit label for records that state none (must agree with the file's when it states one).
+
+    Raises
+    ------
+    InvalidContentError, InvalidMetadataError, RecordSelectionError
+        See :mod:`service.ingest.errors`.
+    """
+    p = Path(path)
+    uff = _open_uff(p)
+    full: dict[str, Any] | None = None
+    error: InvalidContentError | None = None
+    if len(uff.indices) == 1:
+        # One record: read it once (a header-only pass would read the whole block too).
+        try:
+            full = uff.read(1)
+            infos = [_info(1, full)]
+        except InvalidContentError as exc:
+            error = exc
+            infos = [_info(1, uff.read(1, header_only=True))]
+    else:
+        infos = [_info(k, uff.read(k, header_only=True)) for k in range(1, len(uff.indices) + 1)]
+    chosen = select_record(infos, record=record, node=node, direction=direction, filename=p.name)
+    if chosen.function_type != 1:
+        raise InvalidContentError(
+            f"record {chosen.number} of {p.name} is a {chosen.function_name} (UFF function type "
+            f"{chosen.function_type}), not a time response (function type 1)", code="not_time_response")
+    dset, fixed = _read_uff_full(uff, chosen, full, error)
+    abscissa_type = int(dset.get("abscissa_spec_data_type") or 0)
+    if abscissa_type in (18, 19, 20):
+        raise InvalidContentError(
+            f"record {chosen.number}: the abscissa is {UFF_DATA_TYPE_NAMES[abscissa_type]}, not time: not a time "
+            "response", code="not_time_response")
+    quantity, label, scale = _uff_quantity(dset, unit)
+    samples, x = _uff_values(dset)
+    t_unit = str(dset.get("abscissa_axis_units_lab") or "s").strip().lower()
+    t_scale = TIME_UNITS.get(t_unit, 1.0)
+    from service.ingest.validate import check_even_spacing
+
+    if x is None:
+        dt_header = float(dset.get("abscissa_inc") or 0.0) * t_scale
+        fs_value, fs_source = resolve_sampling_rate(dt_header, fs, rel_precision=UFF_DT_REL_PRECISION)
+        t0 = float(dset.get("abscissa_min") or 0.0) * t_scale
+    else:
+        # Uneven-spacing storage: the abscissa must still be evenly spaced.
+        t = x * t_scale
+        resolution = 0.0 if dset.get("binary") else float(np.max(np.abs(t))) * UFF_DT_REL_PRECISION if t.size else 0
+        dt_header = check_even_spacing(t, abs_tol=resolution)
+        rel = (resolution / (dt_header * max(t.size - 1, 1))) if dt_header > 0 else 0.0
+        fs_value, fs_source = resolve_sampling_rate(dt_header, fs, rel_precision=max(rel, 1e-12),
+                                                    what="the file's time column")
+        t0 = float(t[0]) if t.size else 0.0
+    details = {
+        "function_type": chosen.function_type, "ord_data_type": int(dset.get("ord_data_type") or 0),
+        "specific_data_type": int(dset.get("ordinate_spec_data_type") or 0), "header_dt": dt_header,
+        "sampling_rate_source": fs_source, "id1": str(dset.get("id1") or "").strip(),
+        "abscissa_spacing": "even" if x is None else "uneven", "fixed_with_fix_58b": fixed,
+    }
+    return Record(samples=samples, sampling_rate=fs_value, quantity=quantity, unit=label, si_scale=scale,
+                  format="uff58b" if dset.get("binary") else "uff58", number=chosen.number, n_records=len(infos),
+                  node=chosen.node, direction=chosen.direction, time_offset=t0,
+                  start_time=_parse_uff_date(str(dset.get("id3") or "")), details=details)
+
+
+def _value_count_ok(dset: Mapping[str, Any]) -> bool:
+    n = int(dset.get("num_pts") or 0)
+    data = dset.get("data")
+    return data is not None and len(data) == n
+
+
+def _read_uff_full(uff: _UffFile, info: RecordInfo, full: dict[str, Any] | None = None,
+                   error: InvalidContentError | None = None) -> tuple[dict[str, Any], bool]:
+    """The full dataset of ``info`` (``full`` if already read); binary files are retried once through
+    ``pyuff.fix_58b`` when pyuff fails or yields another value count than the header's."""
+    path = uff.path
+    if full is None and error is None:
+        try:
+            full = uff.read(info.number)
+        except InvalidContentError as exc:
+            error = exc
+    if full is not None:
+        if _value_count_ok(full):
+            return full, False
+        held = 0 if full.get("data") is None else len(full["data"])
+        error = InvalidContentError(
+            f"{path.name}: truncated or corrupt record {info.number}: the header announces {info.n_samples} values, "
+            f"the file holds {held}", code="truncated")
+    if not info.binary or error is None:
+        raise error
+    import pyuff
+
+    with tempfile.TemporaryDirectory(prefix="shimmylab-fix58b-") as tmp:
+        fixed_path = Path(tmp) / path.name
+        try:
+            # fix_58b prints "fixed file saved as ..." to stdout (it would corrupt JSON written there). Swapping
+            # sys.stdout is process-global, hence the lock; this path is rare (malformed files only).
+            with _STDOUT_LOCK, contextlib.redirect_stdout(io.StringIO()):
+                pyuff.fix_58b(str(path), fixed_filename=str(fixed_path))
+            dset = _UffFile(fixed_path).read(info.number)
+        except Exception:
+            raise error from None
+        if not _value_count_ok(dset):
+            raise error
+        return dset, True
