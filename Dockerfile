@@ -3,8 +3,8 @@
 #   docker build -t shimmylab .
 #   docker run --rm -p 8000:8000 shimmylab                 # embedded SQLite, bundled runs calibrated at start
 #
-# The project is installed in editable mode from /app so that the bundled data (data/gears, data/bench) and the
-# Alembic scripts (migrations/) are found next to the code, as in a clone.
+# The project is installed as a wheel (not editable): the bundled data (data/gears, data/bench) and the Alembic
+# scripts (migrations/) are package data of it (the resource packages shimmylab_data, shimmylab_migrations).
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -16,15 +16,15 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 WORKDIR /app
 # Dependencies first (a layer that survives code changes), then the code.
 COPY pyproject.toml README.md ./
-RUN mkdir -p calibration service \
-    && touch calibration/__init__.py service/__init__.py \
-    && pip install -e . \
-    && rm -rf calibration service
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
+        > /tmp/requirements.txt \
+    && pip install -r /tmp/requirements.txt
 COPY calibration/ calibration/
 COPY service/ service/
 COPY migrations/ migrations/
 COPY data/ data/
-RUN pip install --no-deps -e . \
+RUN pip install --no-deps . \
+    && rm -rf build *.egg-info \
     && useradd --create-home --uid 10001 shimmylab \
     && mkdir -p /app/var && chown shimmylab /app/var
 USER shimmylab

@@ -12,6 +12,7 @@ import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +20,9 @@ import numpy as np
 
 from calibration.errors import GearFileError
 
-#: Directory of the bundled gear files (``data/gears`` of the project).
-GEAR_DIR = Path(__file__).resolve().parent.parent / "data" / "gears"
+#: Directory of the bundled gear files: ``data/gears`` of the project, installed as package data of the
+#: resource package ``shimmylab_data`` (an installed package is a directory on disk: no zip imports).
+GEAR_DIR = Path(str(resources.files("shimmylab_data") / "gears")).resolve()
 
 
 @dataclass(frozen=True)

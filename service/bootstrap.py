@@ -14,6 +14,7 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -25,8 +26,9 @@ from service.db import session_scope
 from service.jobs import ACTIVE, create_job, default_worker_name, get_job, run_calibration_job
 from service.settings import Settings, get_settings
 
-#: The bundled bench dataset (synthetic; see its README).
-BENCH_DIR = Path(__file__).resolve().parent.parent / "data" / "bench"
+#: The bundled bench dataset (synthetic; see its README): ``data/bench`` of the project, installed as package
+#: data of the resource package ``shimmylab_data``.
+BENCH_DIR = Path(str(resources.files("shimmylab_data") / "bench")).resolve()
 
 
 @dataclass

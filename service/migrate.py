@@ -4,7 +4,8 @@
     >>> upgrade("sqlite:///./var/shimmylab.db")      # doctest: +SKIP
     >>> current("sqlite:///./var/shimmylab.db") == head()   # doctest: +SKIP
 
-The scripts live in the project's ``migrations/`` directory (``env.py``, ``versions/``). The same
+The scripts live in the project's ``migrations/`` directory (``env.py``, ``versions/``), installed as the
+resource package ``shimmylab_migrations``. The same
 functions serve the CLI (``shimmylab db upgrade``), the service at start-up and the tests, on SQLite and
 PostgreSQL alike; ``migrations/env.py`` uses batch mode (``render_as_batch``) so that SQLite can alter
 tables too.
@@ -12,6 +13,7 @@ tables too.
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 
 from alembic import command
@@ -23,8 +25,9 @@ from sqlalchemy import Engine, inspect
 from service.db import make_engine
 from service.settings import get_settings
 
-#: The Alembic script directory: ``migrations/`` at the project root.
-MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
+#: The Alembic script directory: ``migrations/`` of the project, installed as the resource package
+#: ``shimmylab_migrations`` (a directory on disk, as Alembic needs).
+MIGRATIONS_DIR = Path(str(resources.files("shimmylab_migrations"))).resolve()
 
 
 def alembic_config(url: str | None = None, *, engine: Engine | None = None) -> Config:
