@@ -101,7 +101,9 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path):
                      tmp_path).strip())
     deps = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
     (site / "_shimmylab_test_deps.pth").write_text("\n".join(sorted(deps)) + "\n")
-    _run([*pip, "--python", str(python), "install", "-q", "--no-deps", "--no-index", str(wheel)], tmp_path)
+    # --ignore-installed: the shimmylab of the dependencies' environment is not ours to uninstall.
+    _run([*pip, "--python", str(python), "install", "-q", "--no-deps", "--no-index", "--ignore-installed",
+          str(wheel)], tmp_path)
 
     work = tmp_path / "elsewhere"  # not the source tree, which must not be importable
     work.mkdir()
