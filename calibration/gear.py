@@ -177,7 +177,10 @@ class Gear:
         return out
 
     def with_overrides(self, **values: float) -> Gear:
-        """A copy with some keys or switches replaced (validated like the file)."""
+        """A copy with some keys or switches replaced (validated like the file).
+
+        ``values`` maps gear-file keys or switches to new values [the key's SI unit, as in the file].
+        """
         params = dict(self.params)
         switches = dict(self.switches)
         for key, value in values.items():
@@ -244,6 +247,17 @@ def gear_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: 
                    text: str = "") -> Gear:
     """Validate a parsed gear file.
 
+    Parameters
+    ----------
+    data : mapping
+        The parsed TOML (sections of keys in SI units, see ``data/gears/paper-nlg.toml``).
+    name : str, optional
+        The gear's name; default the file's ``[meta] name``.
+    source : str
+        Where the data came from (a path), for messages.
+    text : str
+        The file's text, kept for its sha256 and for storage.
+
     Raises
     ------
     GearFileError
@@ -298,7 +312,7 @@ def gear_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: 
 
 
 def resolve_gear_path(name_or_path: str | Path) -> Path:
-    """A bundled gear name (``paper-nlg``) or a path to a TOML file -> the file's path."""
+    """``name_or_path``, a bundled gear name (``paper-nlg``) or a path to a TOML file -> the file's path."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists() or len(p.parts) > 1:
         if not p.is_file():
@@ -313,7 +327,7 @@ def resolve_gear_path(name_or_path: str | Path) -> Path:
 
 
 def load_gear(name_or_path: str | Path) -> Gear:
-    """Load and validate a gear file by bundled name or path."""
+    """Load and validate a gear file by ``name_or_path``: a bundled name or a path to a TOML file."""
     path = resolve_gear_path(name_or_path)
     text = path.read_text(encoding="utf-8")
     try:
@@ -437,7 +451,7 @@ def bending_inertia(I_phi: Any, m_low: Any, m_tube: Any, H: Any, strut_outer_len
 def strut_stiffness(gear: Gear, strut_outer_length: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """(K_phi [N/m], K_theta [N m/rad]) of ``gear`` at outer-cylinder length(s) [m], Eqs. (19)-(20).
 
-    Defaults to the gear's nominal L1.
+    ``strut_outer_length`` [m] (scalar or array) defaults to the gear's nominal L1.
     """
     p = gear.params
     L1 = p["L1"] if strut_outer_length is None else strut_outer_length

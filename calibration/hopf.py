@@ -140,7 +140,7 @@ def canonical_parameter(name: str) -> str:
 
 
 def parameter_unit(name: str) -> str:
-    """SI unit of a canonical parameter (for axis labels and messages)."""
+    """SI unit of a canonical parameter ``name`` (for axis labels and messages)."""
     units = {"speed": "m/s", "load": "N", "strut_outer_length": "m", "pressure": "-", "K_theta": "N m/rad",
              "K_phi": "N/m", "k_lambda": "-"}
     if name in units:
@@ -232,11 +232,11 @@ class ParameterPlane:
 
     # physical <-> scaled
     def to_physical(self, s: np.ndarray) -> np.ndarray:
-        """Scaled coordinates (..., n) -> parameter values [SI units]."""
+        """Scaled coordinates ``s`` (..., n) [-] -> parameter values [SI units]."""
         return self.lo + np.asarray(s) * (self.hi - self.lo)
 
     def to_scaled(self, p: np.ndarray) -> np.ndarray:
-        """Parameter values (..., n) [SI units] -> scaled coordinates."""
+        """Parameter values ``p`` (..., n) [SI units] -> scaled coordinates [-]."""
         return (np.asarray(p) - self.lo) / (self.hi - self.lo)
 
     def _kwargs(self, p: np.ndarray) -> dict[str, Any]:
@@ -266,7 +266,10 @@ class ParameterPlane:
         return cols
 
     def rows(self, s: np.ndarray, count: bool = True) -> np.ndarray:
-        """Parameter matrix ``(n, NP)`` at scaled points ``s`` of shape (n, len(names))."""
+        """Parameter matrix ``(n, NP)`` at scaled points ``s`` of shape (n, len(names)) [-].
+
+        ``count`` adds the rows to :attr:`n_rows`.
+        """
         s = np.atleast_2d(np.asarray(s, dtype=float))
         if count:
             self.n_rows += s.shape[0]
@@ -291,16 +294,17 @@ class ParameterPlane:
         return self._base, cols, np.array([len(c) for c in self._direct], dtype=np.int64)
 
     def params(self, s: np.ndarray) -> ModelParameters:
-        """:class:`ModelParameters` at scaled points ``s`` (n, len(names))."""
+        """:class:`ModelParameters` at scaled points ``s`` (n, len(names)) [-]."""
         values = self.rows(s)
         return ModelParameters(values, (values.shape[0],), self.variant, self.gear.name)
 
     def jacobians(self, s: np.ndarray) -> np.ndarray:
-        """Analytic Jacobians (n, 6, 6) at straight rolling at scaled points ``s``."""
+        """Analytic Jacobians (n, 6, 6) [1/s] at straight rolling at scaled points ``s`` [-]."""
         return jacobian(self.params(s))
 
     def pairs(self, s: np.ndarray) -> np.ndarray:
-        """Oscillatory eigenvalues (Im > 0 members, by frequency, NaN-padded) (n, 3) at scaled points."""
+        """Oscillatory eigenvalues [1/s] (Im > 0 members, by frequency, NaN-padded) (n, 3) at scaled points
+        ``s`` [-]."""
         return _pairs_of(np.linalg.eigvals(self.jacobians(s)))
 
 
@@ -424,11 +428,11 @@ def track_pairs(pairs_at: Callable[[np.ndarray], np.ndarray], t: np.ndarray, max
     pairs_at : callable
         ``pairs_at(t) -> (len(t), 3)`` complex: the Im > 0 eigenvalues at the samples, NaN-padded.
     t : numpy.ndarray
-        Initial samples, increasing.
+        Initial samples, increasing [the unit of the swept parameter].
     max_rounds : int
         Refinement rounds.
     ambiguity : float
-        Largest accepted ratio of best to second-best matching cost.
+        Largest accepted ratio of best to second-best matching cost [-].
     max_samples : int
         Refinement stops before the samples exceed this number (a sweep where pairs keep appearing and
         vanishing would otherwise double them every round); the tracks are then the best matching found.
@@ -607,8 +611,9 @@ def critical_speeds(gear: Gear, speed_range: tuple[float, float] = (1.0, 250.0),
                     **conditions: Any) -> list[Crossing]:
     """Critical shimmy speeds: every speed in ``speed_range`` [m/s] where a shimmy pair crosses the axis.
 
-    See :func:`critical_values`; ``conditions`` are the fixed load [N], strut_outer_length [m] and any
-    overrides. Roots to ``xtol`` [m/s] (default 1e-10 m/s).
+    See :func:`critical_values` for ``gear``, ``variant``, ``samples`` and ``lyapunov``; ``conditions`` are
+    the fixed load [N], strut_outer_length [m] and any overrides. Roots to ``xtol`` [m/s] (default
+    1e-10 m/s).
     """
     if "speed" in conditions:
         raise HopfError("speed is the swept parameter; give speed_range instead")
@@ -1630,8 +1635,23 @@ def hopf_points_grid(gear: Gear, x: tuple[str, float, float], y: tuple[str, floa
 
     Every grid edge whose matched pair changes the sign of its real part is bisected (all edges at
     once, one batched eigenvalue call per bisection step), following the eigenvalue nearest the one at
-    the previous bracket end, until the bracket is below ``tol`` box units. With grid spacing
+    the previous bracket end, until the bracket is below ``tol`` [-] (box units). With grid spacing
     Delta the points of one curve are at most sqrt(2) Delta apart.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    x, y : (name, lo, hi)
+        The two parameters (:func:`canonical_parameter`) and their ranges [SI units].
+    n : int or (int, int)
+        Grid nodes per axis.
+    variant : str, optional
+        Model variant; default the gear's.
+    tol : float
+        Bisection tolerance [-] (box units).
+    **conditions
+        Fixed conditions and overrides [SI units].
     """
     t0 = time.perf_counter()
     plane = ParameterPlane(gear, [x, y], variant, conditions)

@@ -158,7 +158,7 @@ def first_lyapunov_coefficient(f: Callable[[np.ndarray], np.ndarray], A: np.ndar
     scales : array_like, optional
         Nonlinear scale of each state component [state units]; default 1.
     step : float
-        Finite-difference step in units of ``scales``.
+        Finite-difference step [-], in units of ``scales``.
 
     Returns
     -------
@@ -190,6 +190,9 @@ def first_lyapunov_coefficient(f: Callable[[np.ndarray], np.ndarray], A: np.ndar
 def model_scales(q_row: np.ndarray, omega: float) -> np.ndarray:
     """Nonlinear scales of the model's state at straight rolling [rad, rad/s, rad, rad/s, m, m].
 
+    ``q_row`` is one row of :attr:`calibration.model.ModelParameters.values` [SI units], ``omega`` the
+    Hopf frequency [rad/s].
+
     Angles 0.05 rad (the wheel load of Eq. 6 and the lever arms change by order one over ~0.17 rad),
     rates omega times that, tyre deformations sigma0 eta_m / pi (the aligning moment of Eq. 5 changes
     by order one over a slip angle eta_m/pi; sigma0 the relaxation length at F_z/2, Eq. 12).
@@ -213,7 +216,7 @@ def model_first_lyapunov(q_row: Any, omega: float | None = None, step: float = 1
     omega : float, optional
         Hopf frequency [rad/s]; default the pair closest to the imaginary axis.
     step : float
-        Finite-difference step in units of :func:`model_scales`.
+        Finite-difference step [-], in units of :func:`model_scales`.
 
     Returns
     -------

@@ -34,14 +34,16 @@ __all__ = ["BoundaryBand", "crossings_along_x", "boundary_band", "calibrated_ove
 
 def map_overrides(theta: Mapping[str, Any], x: tuple[str, float, float], y: tuple[str, float, float]
                   ) -> dict[str, Any]:
-    """:func:`calibrated_overrides` of ``theta`` without the map's axis parameters (an axis wins)."""
+    """:func:`calibrated_overrides` of ``theta`` without the map's axis parameters ``x`` and ``y``, each
+    (name, lo [SI unit], hi [SI unit]): an axis wins."""
     axes = {canonical_parameter(x[0]), canonical_parameter(y[0])}
     return {k: v for k, v in calibrated_overrides(theta).items() if k not in axes}
 
 
 def sample_values(cal: CalibrationResult, n: int, seed: int = 0) -> list[dict[str, float]]:
-    """``n`` coefficient sets drawn from the calibration (posterior samples, else its linearised Gaussian in
-    the fitted, partly logarithmic, coordinates), each with the fixed values too [SI units]."""
+    """``n`` coefficient sets drawn from the calibration ``cal`` (posterior samples, else its linearised
+    Gaussian in the fitted, partly logarithmic, coordinates; random ``seed``), each with the fixed values
+    too [SI units]."""
     names = list(cal.parameters)
     X = parameter_samples(cal, n, seed)
     out = []

@@ -143,8 +143,11 @@ def stability_map(gear: Gear, x: tuple[str, float, float], y: tuple[str, float, 
         Also compute the Hopf curves and double-Hopf points (:func:`calibration.hopf.hopf_curves`).
     variant : str, optional
         Model variant; default the gear's.
-    max_step, scan :
-        Passed to :func:`calibration.hopf.hopf_curves`.
+    max_step : float
+        Largest chord between consecutive curve points [-] (box units), as in
+        :func:`calibration.hopf.hopf_curves`.
+    scan : int or (int, int)
+        Nodes per axis of the seeding scan of :func:`calibration.hopf.hopf_curves`.
     **conditions
         Fixed conditions and overrides [SI units].
 

@@ -404,10 +404,11 @@ def jacobian(params: ModelParameters) -> np.ndarray:
 
 
 def jacobian_fd(params: ModelParameters, x: Any = None, rel_step: float = 1e-6) -> np.ndarray:
-    """Central finite-difference Jacobian of :func:`rhs` at state(s) ``x`` (default straight rolling).
+    """Central finite-difference Jacobian [1/s] of :func:`rhs` for ``params`` at state(s) ``x``
+    [rad, rad/s, rad, rad/s, m, m] (default straight rolling).
 
-    The step of state component j is ``rel_step * scale_j`` with scales 1 rad, 1 rad/s, 1 rad,
-    1 rad/s and the relaxation length's order 0.1 m for the tyres.
+    The step of state component j is ``rel_step * scale_j`` (``rel_step`` [-]) with scales 1 rad, 1 rad/s,
+    1 rad, 1 rad/s and the relaxation length's order 0.1 m for the tyres.
     """
     x0 = np.zeros((*params.shape, 6)) if x is None else np.broadcast_to(np.asarray(x, float), (*params.shape, 6))
     scales = np.array([1.0, 1.0, 1.0, 1.0, 0.1, 0.1]) * rel_step
@@ -425,7 +426,8 @@ def equilibrium(params: ModelParameters, x0: Any = None, tol: float = 1e-12, max
     Vectorised over conditions, with the finite-difference Jacobian of the nonlinear right-hand side
     at each iterate. Straight rolling is an exact equilibrium for any tyre pressures (MODEL.md
     section 1); this solve checks it numerically (e.g. for p_L != p_R) and converges from a nearby
-    start.
+    start ``x0`` [rad, rad/s, rad, rad/s, m, m]: at most ``max_iter`` Newton steps, until the residual
+    is below ``tol`` [SI units of dx/dt].
 
     Returns
     -------

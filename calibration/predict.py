@@ -67,8 +67,9 @@ def _theta(cal: CalibrationResult, names: list[str], logs: list[bool], x: np.nda
 
 
 def parameter_samples(cal: CalibrationResult, n: int = 400, seed: int = 0) -> np.ndarray:
-    """(n, p) samples of the internal (log) parameters: posterior samples if the calibration has them,
-    else draws from the linearised Gaussian; the point estimate repeated if neither is available."""
+    """(``n``, p) samples of the internal (log) parameters of the calibration ``cal``: posterior samples if it
+    has them, else draws from the linearised Gaussian (random ``seed``); the point estimate repeated if
+    neither is available."""
     names, centre, logs = _names_and_centre(cal)
     rng = np.random.default_rng(seed)
     post = cal.posterior or {}

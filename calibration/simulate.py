@@ -152,7 +152,7 @@ def process_noise_covariance(A: np.ndarray, noise_input: np.ndarray, intensity: 
 
 
 def psd_factor(S: np.ndarray) -> np.ndarray:
-    """A factor L with L L^T = S of a symmetric positive semi-definite matrix, by ``eigh``.
+    """A factor L with L L^T = S of a symmetric positive semi-definite matrix ``S`` [any unit^2], by ``eigh``.
 
     Eigenvalues below zero (round-off of a rank-deficient covariance) are set to zero, so the factor
     exists where a Cholesky factorisation would fail (Q_d of a single noise input is nearly singular).
@@ -162,7 +162,7 @@ def psd_factor(S: np.ndarray) -> np.ndarray:
 
 
 def default_step(A: np.ndarray) -> float:
-    """Automatic ETD2 step h = min(MAX_STEP, STEP_FRACTION / max |lambda(A)|) [s].
+    """Automatic ETD2 step h = min(MAX_STEP, STEP_FRACTION / max |lambda(A)|) [s] for the Jacobian ``A`` [1/s].
 
     ETD2 is exact for the linear part, so the step is set by how fast the nonlinear remainder g(x(t))
     varies along the solution: the time scale of the state itself, i.e. the fastest eigenvalue of A
@@ -288,13 +288,14 @@ class ETD2Integrator:
         n_steps : int
             Number of steps.
         C : numpy.ndarray
-            (m, 6) observation matrix.
+            (m, 6) observation matrix [observation unit per state unit].
         decimate : int
             Store every ``decimate``-th state (by the global step index).
         noise : numpy.ndarray, optional
             (n_steps, 6) process-noise increments xi_k [state units].
         bound : float
-            Stop at a non-finite state or a component beyond this magnitude; :attr:`stopped` is set.
+            Stop at a non-finite state or a component beyond this magnitude [rad, rad/s, m];
+            :attr:`stopped` is set.
 
         Returns
         -------
@@ -420,6 +421,8 @@ def _resolve(gear: Gear | str | ModelParameters, speed: Any, load: Any, strut_ou
 def startup_time(A: np.ndarray, step: float) -> float:
     """Initial interval integrated with refined steps by :func:`simulate` [s].
 
+    ``A`` is the Jacobian (6, 6) at the start [1/s], ``step`` the ETD2 step h [s].
+
     An initial state off the slow manifold (the paper's Delta_L = Delta_R = 0.01 m) excites the
     non-oscillatory tyre eigenvalues -V/sigma (|lambda| h up to ~0.5 at 1 ms and 200 m/s). While they
     decay, the nonlinear remainder g changes on their time scale and the linear extrapolation of g in
@@ -462,7 +465,8 @@ def simulate(gear: Gear | str | ModelParameters, duration: float, x0: Any = DEFA
         The first :func:`startup_time` seconds are integrated with step h / startup_refine
         (1 disables it).
     bound : float
-        Stop when a state component exceeds this magnitude or is not finite (``completed = False``).
+        Stop when a state component exceeds this magnitude [rad, rad/s, m] or is not finite
+        (``completed = False``).
     **overrides
         Gear keys and switches, as for :func:`calibration.model.model_parameters`.
 
@@ -949,7 +953,8 @@ class Convergence:
 
 
 def envelope(history: TimeHistory, dof: str = "theta") -> tuple[np.ndarray, np.ndarray]:
-    """Peak envelope of a DOF about the equilibrium: the local maxima of |x(t)|, parabola-refined.
+    """Peak envelope of the DOF ``dof`` of ``history`` about the equilibrium: the local maxima of |x(t)|,
+    parabola-refined.
 
     Returns
     -------
@@ -975,7 +980,7 @@ def convergence(history: TimeHistory, dof: str = "theta", fraction: float = 0.1)
     dof : str
         State name; default the torsion angle theta.
     fraction : float
-        Threshold fraction of the envelope maximum, in (0, 1).
+        Threshold fraction of the envelope maximum [-], in (0, 1).
 
     Returns
     -------

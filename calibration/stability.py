@@ -138,7 +138,8 @@ class Modes:
         return (tor.astype(np.int8) + 2 * lat.astype(np.int8)).astype(np.int8)
 
     def point(self, index: tuple[int, ...] | int = ()) -> dict:
-        """The modes of one condition as plain Python (the CLI's and API's JSON shape)."""
+        """The modes of the condition at ``index`` (into the condition shape ``S``) as plain Python (the CLI's
+        and API's JSON shape)."""
         sl = index if isinstance(index, tuple) else (index,)
         eig = self.eigenvalues[sl]
         out_modes = []
