@@ -23,12 +23,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from sqlalchemy import Engine, select
@@ -38,6 +37,7 @@ from sqlalchemy.orm import Session
 from calibration import spectrum
 from calibration.gear import Gear
 from service import tables
+from service.common import finite_or_none
 from service.db import writer
 from service.ingest.preparation import (
     PreparedRun,
@@ -52,6 +52,8 @@ from service.ingest.queries import load_run, run_summary
 from service.ingest.record import Record
 from service.ingest.validate import RunMetadata
 from service.settings import Settings
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -80,10 +82,6 @@ class IngestResult:
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form."""
         return {"run_id": self.run_id, "created": self.created, **self.summary}
-
-
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if x is not None and math.isfinite(x) else None
 
 
 def find_run(session: Session, source_sha256: str, metadata_sha256: str) -> tables.Run | None:
@@ -150,9 +148,9 @@ def _insert_features(session: Session, run: tables.Run, feats: spectrum.Features
     flags = list(feats.flags) + [f for f in extra_flags if f not in feats.flags]
     row = tables.Features(
         run_id=run.id, algorithm_version=feats.algorithm_version, params=params, params_sha256=params_hash(params),
-        frequency_hz=float(feats.frequency_hz), frequency_std=_finite_or_none(feats.frequency_std),
-        amplitude=float(feats.amplitude), amplitude_std=_finite_or_none(feats.amplitude_std),
-        zeta=_finite_or_none(feats.zeta), zeta_std=_finite_or_none(feats.zeta_std), resolved=bool(feats.resolved),
+        frequency_hz=float(feats.frequency_hz), frequency_std=finite_or_none(feats.frequency_std),
+        amplitude=float(feats.amplitude), amplitude_std=finite_or_none(feats.amplitude_std),
+        zeta=finite_or_none(feats.zeta), zeta_std=finite_or_none(feats.zeta_std), resolved=bool(feats.resolved),
         flags=flags, n_segments=int(feats.n_segments), psd_n=int(feats.psd.size),
         psd_freq=np.ascontiguousarray(feats.psd_freq, dtype="<f8").tobytes(),
         psd=np.ascontiguousarray(feats.psd, dtype="<f8").tobytes(),
@@ -181,18 +179,20 @@ def _transaction(session: Session) -> Iterator[None]:
             yield
 
 
-def _lookup(session: Session, prepared: PreparedRun) -> tables.Run | None:
+def _read(session: Session, query: Callable[[], T]) -> T:
+    """``query()`` inside the caller's open transaction, else in a transaction of its own."""
     if session.in_transaction():
-        return find_run(session, prepared.sha256, prepared.metadata_sha256)
+        return query()
     with session.begin():
-        return find_run(session, prepared.sha256, prepared.metadata_sha256)
+        return query()
+
+
+def _lookup(session: Session, prepared: PreparedRun) -> tables.Run | None:
+    return _read(session, lambda: find_run(session, prepared.sha256, prepared.metadata_sha256))
 
 
 def _summary_in(session: Session, run_id: int) -> dict[str, Any]:
-    if session.in_transaction():
-        return run_summary(load_run(session, run_id))
-    with session.begin():
-        return run_summary(load_run(session, run_id))
+    return _read(session, lambda: run_summary(load_run(session, run_id)))
 
 
 def ingest(target: Engine | Session, path: str | Path, metadata: RunMetadata | Mapping[str, Any], *,

@@ -1,13 +1,6 @@
-"""Reading a bench record from a file, whatever its format: the dispatcher over the readers.
-
-- :mod:`service.ingest.uff`: UFF dataset 58 / 58b (listing, selection, pyuff traps);
-- :mod:`service.ingest.text`: delimited text (CSV/TXT);
-- :mod:`service.ingest.units`: unit labels -> quantity and SI factor;
-- :mod:`service.ingest.record`: the :class:`~service.ingest.record.Record` every reader returns, format
-  detection and the sampling-rate rule.
-
-Readers check what only the file can tell (format, record selection, function type, quantity, even
-sampling, value count); :mod:`service.ingest.validate` checks the samples themselves.
+"""Reading a bench record from a file, whatever its format: the dispatcher over :mod:`service.ingest.uff` and
+:mod:`service.ingest.text`. Readers check what only the file can tell (format, record selection, function
+type, quantity, even sampling, value count); :mod:`service.ingest.validate` checks the samples themselves.
 """
 
 from __future__ import annotations
