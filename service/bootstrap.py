@@ -14,6 +14,7 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -26,8 +27,9 @@ from service.jobs.execute import default_worker_name, run_calibration_job
 from service.jobs.requests import ACTIVE, create_job, get_job
 from service.settings import Settings, get_settings
 
-#: The bundled bench dataset (synthetic; see its README).
-BENCH_DIR = Path(__file__).resolve().parent.parent / "data" / "bench"
+#: The bundled bench dataset (synthetic; see its README): ``data/bench`` of the project, installed as package
+#: data of the resource package ``shimmylab_data``.
+BENCH_DIR = Path(str(resources.files("shimmylab_data") / "bench")).resolve()
 
 
 @dataclass

@@ -39,7 +39,7 @@ from calibration.spectrum import ALGORITHM_VERSION
 from service import tables
 from service.common import code_version
 from service.db import session_scope
-from service.ingest.pipeline import current_features
+from service.ingest.queries import current_features
 
 
 def gear_of_row(row: tables.Gear) -> Gear:
