@@ -84,26 +84,25 @@ import numpy as np
 from numba import njit
 from scipy import optimize
 
-from calibration.errors import ConditionError, GearFileError, ShimmyError
-from calibration.gear import SCHEMA, SWITCH_VALUES, SWITCHES, Gear
+from calibration.errors import ConditionError, GearFileError
+from calibration.gear import Gear
 from calibration.model import IDX, ModelParameters, jacobian, jacobian_point, model_parameters
+from calibration.parameters import (
+    PLANE_CONDITIONS,
+    ParameterError,
+    canonical_parameter,
+    condition_kwargs,
+    parameter_unit,
+)
+from calibration.parameters import model_kwargs as _model_kwargs
 from calibration.stability import LABELS, LATERAL, TORSIONAL
 
 __all__ = [
-    "PARAMETER_ALIASES", "Crossing", "DoubleHopf", "GridHopfPoints", "HopfCurve", "HopfDiagram",
+    "Crossing", "DoubleHopf", "GridHopfPoints", "HopfCurve", "HopfDiagram", "HopfError",
     "ParameterPlane", "canonical_parameter", "condition_kwargs", "critical_speeds", "critical_values", "hopf_curves",
     "hopf_points_grid", "parameter_unit", "track_pairs",
 ]
 
-#: Names accepted for the plane and sweep parameters, and the canonical name they stand for.
-#: ``pressure`` sets both tyre pressures (p_L = p_R).
-PARAMETER_ALIASES: dict[str, str] = {
-    "speed": "speed", "v": "speed", "V": "speed",
-    "load": "load", "F_z": "load", "fz": "load", "Fz": "load",
-    "strut_outer_length": "strut_outer_length", "l1": "strut_outer_length", "L1": "strut_outer_length",
-    "pressure": "pressure", "p": "pressure",
-}
-_CONDITIONS = ("speed", "load", "strut_outer_length")
 _ITH, _IPH = IDX["I_theta"], IDX["I_phi"]
 _FD_STEP = 1e-6          # central-difference step of dA/ds, box units
 #: Hopf-condition tolerance of every computed point: |lambda - i omega| < G_TOL max(omega, 1) [1/s],
@@ -114,57 +113,8 @@ _COMPILED_CORRECTOR = True
 _EYE6 = np.eye(6)
 
 
-class HopfError(ShimmyError):
-    """A bad request to the Hopf analysis (unknown parameter, empty box, ...)."""
-
-
-def canonical_parameter(name: str) -> str:
-    """Canonical name of a sweep/plane parameter.
-
-    ``speed``, ``load``, ``strut_outer_length`` (alias ``l1``/``L1``), ``pressure`` (both tyres), or any
-    continuous gear-file key or switch (``p_L``, ``C_sh``, ``k_lambda``, ``K_theta``, ...).
-
-    Raises
-    ------
-    HopfError
-        For an unknown name or a discrete switch (``c_sh``, ``g``, ...).
-    """
-    if name in PARAMETER_ALIASES:
-        return PARAMETER_ALIASES[name]
-    if name in SWITCH_VALUES:
-        raise HopfError(f"{name!r} is a discrete switch ({SWITCHES[name]}); it cannot be a continuous parameter")
-    if name in SCHEMA or name in SWITCHES or name in ("K_theta", "K_phi"):
-        return name
-    raise HopfError(f"unknown parameter {name!r}; expected speed, load, strut_outer_length (l1), pressure, "
-                    f"K_theta, K_phi or a gear-file key/switch ({', '.join([*SCHEMA, 'k_lambda'])})")
-
-
-def parameter_unit(name: str) -> str:
-    """SI unit of a canonical parameter (for axis labels and messages)."""
-    units = {"speed": "m/s", "load": "N", "strut_outer_length": "m", "pressure": "-", "K_theta": "N m/rad",
-             "K_phi": "N/m", "k_lambda": "-"}
-    if name in units:
-        return units[name]
-    return SCHEMA[name].unit if name in SCHEMA else "-"
-
-
-def _model_kwargs(name: str, value: Any) -> dict[str, Any]:
-    if name == "pressure":
-        return {"p_L": value, "p_R": value}
-    return {name: value}
-
-
-def condition_kwargs(conditions: Mapping[str, Any]) -> dict[str, Any]:
-    """Keyword arguments of :func:`calibration.model.model_parameters` for named conditions.
-
-    Names as in :func:`canonical_parameter` (aliases ``l1``, ``pressure``, ...); None values are dropped.
-    """
-    out: dict[str, Any] = {}
-    for key, value in conditions.items():
-        if value is None:
-            continue
-        out.update(_model_kwargs(canonical_parameter(key), value))
-    return out
+#: A bad request to the Hopf analysis (unknown parameter, empty box, ...).
+HopfError = ParameterError
 
 
 # ---------------------------------------------------------------------------------------------
@@ -220,7 +170,7 @@ class ParameterPlane:
             canon = canonical_parameter(key)
             if canon in self.names:
                 raise HopfError(f"{key} is a plane parameter; it cannot also be fixed")
-            fixed.update(_model_kwargs(canon, value) if canon not in _CONDITIONS else {canon: value})
+            fixed.update(_model_kwargs(canon, value) if canon not in PLANE_CONDITIONS else {canon: value})
         if "pressure" in self.names and ({"p_L", "p_R"} & set(fixed)):
             raise HopfError("pressure sets p_L and p_R; do not fix them as well")
         self.fixed = fixed

@@ -24,8 +24,8 @@ import numpy as np
 from calibration.bench import calibrated_overrides
 from calibration.fit import CalibrationResult
 from calibration.gear import Gear
-from calibration.hopf import canonical_parameter
 from calibration.maps import stability_map
+from calibration.parameters import canonical_parameter
 from calibration.predict import parameter_samples
 
 __all__ = ["BoundaryBand", "crossings_along_x", "boundary_band", "calibrated_overrides", "map_overrides",

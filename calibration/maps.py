@@ -16,8 +16,9 @@ from typing import Any
 import numpy as np
 
 from calibration.gear import Gear
-from calibration.hopf import HopfDiagram, HopfError, ParameterPlane, condition_kwargs, hopf_curves, parameter_unit
+from calibration.hopf import HopfDiagram, HopfError, ParameterPlane, hopf_curves
 from calibration.model import model_parameters
+from calibration.parameters import condition_kwargs, parameter_unit
 from calibration.stability import modes
 
 __all__ = ["CLASSES", "StabilityMap", "classify", "stability_map"]

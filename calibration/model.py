@@ -43,10 +43,6 @@ STATE: tuple[str, ...] = ("theta", "theta_dot", "phi", "phi_dot", "Delta_L", "De
 (_V, _FZ, _KTH, _KPH, _E, _DELTA, _H, _R, _D, _ITH, _IPH, _IW, _CTH, _CPH, _CSH, _KV, _W, _ETAM,
  _PL, _PR, _SW_CSH, _SW_G, _SW_SH, _SW_SL, _SW_CASTER, _KLAM, _SW_SQRT) = range(NP)
 
-#: Names accepted for the three primary conditions, and the model columns they set.
-CONDITION_ALIASES = {"speed": "V", "load": "F_z"}
-
-
 @dataclass(frozen=True)
 class ModelParameters:
     """Resolved model parameters for an array of conditions.

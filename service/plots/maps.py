@@ -24,8 +24,9 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from calibration.hopf import HopfDiagram, parameter_unit  # noqa: E402
+from calibration.hopf import HopfDiagram  # noqa: E402
 from calibration.maps import CLASSES, StabilityMap  # noqa: E402
+from calibration.parameters import parameter_unit  # noqa: E402
 
 #: Fill colours of the four classes (stable, torsional, lateral, both).
 CLASS_COLOURS = ("#e5f5e0", "#fdd9b5", "#c6dbef", "#dcd0ea")
