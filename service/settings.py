@@ -59,7 +59,7 @@ class Settings(BaseSettings):
         revoked from the command line stops working within this time (at once when revoked through the
         same process). 0 looks the key up on every request.
     upload_chunk_bytes : int
-        Size of the chunks an upload is written to its temporary file in [bytes]. Default 1 MiB.
+        Size of the chunks an upload is copied to its named temporary file in [bytes]. Default 1 MiB.
     upload_tmp_dir : str | None
         Directory of the temporary upload files; default the system's temporary directory.
     job_retries : int

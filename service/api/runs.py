@@ -130,44 +130,20 @@ class SpectrumOut(BaseModel):
 
 # ------------------------------------------------------------------------------------------- upload
 
-_INT_FIELDS = ("record", "node")
-_FLOAT_FIELDS = ("strut_outer_length", "speed", "load", "p_L", "p_R", "z_m", "sampling_rate")
-_TEXT_FIELDS = ("gear", "direction", "unit", "start_time", "operator", "notes", "label")
-UPLOAD_FIELDS = ("gear", "strut_outer_length", "speed", "load", "p_L", "p_R", "z_m", "sampling_rate", "record",
-                 "node", "direction", "unit", "start_time", "operator", "notes", "label")
-
-_FIELD_DOCS = {
-    "file": "the record: UFF 58 / 58b, or CSV / TXT (time,value or one value column with `sampling_rate`)",
-    "gear": "gear name (a bundled gear, e.g. `bench-uav`)",
-    "strut_outer_length": "strut outer-cylinder free length L1 [m], > 0",
-    "speed": "flywheel surface speed V [m/s], > 0",
-    "load": "total vertical load F_z [N]; default the gear's",
-    "p_L": "left tyre pressure / rated [-]; default the gear's",
-    "p_R": "right tyre pressure / rated [-]; default the gear's",
-    "z_m": "vibrometer spot below the clamp [m]; default the gear's [bench] z_m",
-    "sampling_rate": "sampling rate fs [Hz]: needed for a one-column text file",
-    "record": "1-based record number in a multi-record UFF file",
-    "node": "select the UFF record by response node (with `direction`)",
-    "direction": "UFF response direction: -6..6 or +X, -Y, ...",
-    "unit": "unit of the values when the file does not say (m/s, mm/s, µm, g, ...)",
-    "start_time": "start of the record, ISO 8601",
-    "operator": "who measured", "notes": "free text", "label": "short label of the run, e.g. H1-V05",
-}
-
-
 def _upload_schema() -> dict[str, Any]:
-    props: dict[str, Any] = {"file": {"type": "string", "format": "binary", "description": _FIELD_DOCS["file"]}}
-    for name in UPLOAD_FIELDS:
-        kind = "number" if name in _FLOAT_FIELDS else "integer" if name in _INT_FIELDS else "string"
-        props[name] = {"type": kind, "description": _FIELD_DOCS[name]}
-        if name in _FLOAT_FIELDS:
-            props[name]["exclusiveMinimum"] = 0
-        elif name in _INT_FIELDS:
-            props[name].update(minimum=0, maximum=MAX_ID)
-    props["gear"]["enum"] = bundled_gears()
-    props["start_time"]["format"] = "date-time"
+    """The multipart request body of ``POST /runs``: the file and the fields of :class:`RunMetadata` (the model
+    that validates them), ``gear`` restricted to the bundled gears (:func:`resolve_gear_name`)."""
+    schema = RunMetadata.model_json_schema()
+    props: dict[str, Any] = {"file": {"type": "string", "format": "binary", "description": "the record: UFF 58 / 58b, "
+                                      "or CSV / TXT (time,value or one value column with `sampling_rate`)"}}
+    for name, prop in schema["properties"].items():
+        prop = {k: v for k, v in prop.items() if k not in ("title", "default")}
+        options = [p for p in prop.pop("anyOf", []) if p.get("type") != "null"]  # a form field is absent, not null
+        prop.update(options[0] if len(options) == 1 else {"anyOf": options} if options else {})
+        props[name] = prop
+    props["gear"] = {"type": "string", "enum": bundled_gears(), "description": "gear name (a bundled gear)"}
     return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
-        "type": "object", "required": ["file", "gear", "strut_outer_length", "speed"], "properties": props}}}}}
+        "type": "object", "required": ["file", *schema["required"]], "properties": props}}}}}
 
 
 _GEAR_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,199}")
@@ -180,51 +156,6 @@ def resolve_gear_name(name: str) -> str:
         raise InvalidMetadataError(f"unknown gear {name[:200]!r}; bundled gears: {', '.join(gears)}",
                                    code="unknown_gear", field="gear")
     return str(GEAR_DIR / f"{name}.toml")
-
-
-def metadata_from_form(fields: dict[str, str]) -> RunMetadata:
-    """The :class:`RunMetadata` of the upload's text fields (empty fields count as not given).
-
-    Raises
-    ------
-    InvalidMetadataError
-        An unknown, missing or malformed field (422 with the field named).
-    """
-    data: dict[str, Any] = {}
-    for name, raw in fields.items():
-        value = raw.strip()
-        if value == "":
-            continue
-        if name in _INT_FIELDS:
-            try:
-                number = int(value)
-            except ValueError:
-                raise InvalidMetadataError(f"{name} = {value[:40]!r}: expected an integer", code=name,
-                                           field=name) from None
-            if not 0 <= number <= MAX_ID:
-                raise InvalidMetadataError(f"{name} = {number}: expected 0..{MAX_ID}", code=name, field=name)
-            data[name] = number
-        elif name in _FLOAT_FIELDS:
-            try:
-                number = float(value)
-            except ValueError:
-                raise InvalidMetadataError(f"{name} = {value[:40]!r}: expected a number", code=name,
-                                           field=name) from None
-            if not math.isfinite(number):
-                raise InvalidMetadataError(f"{name} = {value[:40]!r}: expected a finite number", code=name,
-                                           field=name)
-            data[name] = number
-        elif name in _TEXT_FIELDS:
-            data[name] = int(value) if name == "direction" and re.fullmatch(r"[+-]?\d{1,2}", value) else value
-        else:
-            raise InvalidMetadataError(f"unknown form field {name[:60]!r}; expected file and "
-                                       f"{', '.join(UPLOAD_FIELDS)}", code="unknown_field", field=name[:60])
-    for required in ("gear", "strut_outer_length", "speed"):
-        if required not in data:
-            raise InvalidMetadataError(f"form field {required!r} is required ({_FIELD_DOCS[required]})",
-                                       code="missing", field=required)
-    data["gear"] = resolve_gear_name(str(data["gear"]))
-    return RunMetadata.from_mapping(data)
 
 
 @router.post(
@@ -261,7 +192,8 @@ async def upload_run(request: Request, principal: Principal = Depends(require_ro
         if upload.repeated:
             raise ApiError(422, "repeated_field", f"form field {upload.repeated[0]!r} given more than once",
                            field=upload.repeated[0])
-        meta = metadata_from_form(upload.fields)
+        meta = RunMetadata.from_mapping(upload.fields)
+        meta = meta.model_copy(update={"gear": resolve_gear_name(meta.gear)})
         filename = upload.filename or "upload"
         result = await run_in_threadpool(ingest, engine, upload.path, meta, settings=settings, filename=filename)
     except IngestError as exc:

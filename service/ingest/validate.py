@@ -33,17 +33,20 @@ non-stationary dominant frequency, low peak-to-floor ratio, ...) plus ``zero_run
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from calibration import spectrum
 from calibration.errors import GearFileError
 from calibration.gear import Gear, load_gear
+from calibration.parameters import QUANTITIES, canonical_name
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
 
 #: Magnitudes at or above this are refused like inf: pyuff writes inf as the largest double [file unit].
@@ -193,92 +196,116 @@ def ingest_flags(samples: np.ndarray, fs: float) -> list[str]:
 # ------------------------------------------------------------------------------------------ metadata
 
 
-@dataclass(frozen=True)
-class RunMetadata:
-    """What the user states about a run (BENCH.md section 6). SI units.
+#: Largest record number, node or id [-] (32-bit integers).
+MAX_ID = 2**31 - 1
+#: Form and manifest spellings of non-quantity fields, on top of :data:`calibration.parameters.ALIASES`.
+_FIELD_ALIASES = {"gear": ("gear_id",), "label": ("id", "run_id")}
 
-    Attributes
-    ----------
-    gear : str
-        Gear name under ``data/gears`` or a path to a gear TOML file.
-    strut_outer_length : float
-        L1 [m], > 0.
-    speed : float
-        Flywheel surface speed V [m/s], > 0.
-    load : float, optional
-        Total vertical load F_z [N]; default the gear's ``[operating] load``.
-    p_L, p_R : float, optional
-        Tyre pressure / rated pressure [-]; default the gear's.
-    z_m : float, optional
-        Vibrometer spot below the clamp [m]; default the gear's ``[bench] z_m`` if it has one.
-    record : int, optional
-        1-based record number in a multi-record UFF file.
-    node, direction : optional
-        UFF response node and direction, instead of ``record``.
-    sampling_rate : float, optional
-        fs [Hz]: required for a one-column text file; otherwise checked against the file and used when more
-        precise than a UFF header.
-    unit : str, optional
-        Unit of the values when the file does not state it.
-    quantity : str, optional
-        The quantity the caller expects (``velocity``, ...); refused if the record holds another.
-    start_time : datetime or ISO 8601 str, optional
-        Start of the record (naive times are taken as UTC).
-    operator, notes, label : str, optional
-        Descriptive; not part of the run's identity.
+
+def _names(field: str) -> AliasChoices:
+    q = QUANTITIES.get(field)
+    return AliasChoices(*(q.names if q else (field, *_FIELD_ALIASES.get(field, ()))))
+
+
+def _positive(field: str, hi: float, meaning: str) -> Any:
+    """A finite float in (0, hi) [SI unit of ``field``], optional unless the field is required."""
+    return Field(None, gt=0, lt=hi, allow_inf_nan=False, validation_alias=_names(field), description=meaning)
+
+
+class RunMetadata(BaseModel):
+    """What the user states about a run (BENCH.md section 6), SI units: the one model of the upload form, the
+    manifest entries and the CLI's ``ingest`` options, and the OpenAPI schema of ``POST /runs``.
+
+    Fields take their public names (:mod:`calibration.parameters`) or an alias (``l1``, ``fs``, ``p_l``, ...);
+    empty strings and None count as not given. Construction raises
+    :class:`~service.ingest.errors.InvalidMetadataError` naming the field as it was sent: ``missing``,
+    ``unknown_field``, or the field's public name as ``code`` for a malformed or out-of-range value.
     """
 
-    gear: str
-    strut_outer_length: float
-    speed: float
-    load: float | None = None
-    p_L: float | None = None
-    p_R: float | None = None
-    z_m: float | None = None
-    record: int | None = None
-    node: int | None = None
-    direction: int | str | None = None
-    sampling_rate: float | None = None
-    unit: str | None = None
-    quantity: str | None = None
-    start_time: datetime | str | None = None
-    operator: str | None = None
-    notes: str | None = None
-    label: str | None = None
+    model_config = ConfigDict(extra="forbid", frozen=True, str_strip_whitespace=True)
 
-    #: Accepted alternative keys in :meth:`from_mapping`.
-    ALIASES = {"l1": "strut_outer_length", "L1": "strut_outer_length", "v": "speed", "V": "speed",
-               "fs": "sampling_rate", "p_l": "p_L", "p_r": "p_R", "Fz": "load", "F_z": "load",
-               "gear_id": "gear", "id": "label", "run_id": "label"}
+    gear: str = Field(min_length=1, max_length=400, validation_alias=_names("gear"),
+                      description="gear name (a bundled gear, e.g. `bench-uav`; the CLI also takes a path)")
+    strut_outer_length: float = Field(gt=0, lt=50.0, allow_inf_nan=False, validation_alias=_names("strut_outer_length"),
+                                      description="strut outer-cylinder free length L1 [m], e.g. 0.17")
+    speed: float = Field(gt=0, lt=1e4, allow_inf_nan=False, validation_alias=_names("speed"),
+                         description="flywheel surface speed V [m/s]")
+    load: float | None = _positive("load", math.inf, "total vertical load on both wheels F_z [N]; default the gear's")
+    p_L: float | None = _positive("p_L", 3.5, "left tyre pressure / rated pressure [-]; default the gear's")
+    p_R: float | None = _positive("p_R", 3.5, "right tyre pressure / rated pressure [-]; default the gear's")
+    z_m: float | None = _positive("z_m", 50.0, "vibrometer spot distance below the clamp [m]; default the gear's "
+                                  "[bench] z_m")
+    record: int | None = Field(None, ge=0, le=MAX_ID, description="1-based record number in a multi-record UFF file")
+    node: int | None = Field(None, ge=0, le=MAX_ID, description="UFF response node of the record (with `direction`)")
+    direction: int | Annotated[str, Field(max_length=8)] | None = Field(
+        None, description="UFF response direction: -6..6 or +X, -Y, ...")
+    sampling_rate: float | None = _positive("sampling_rate", math.inf, "sampling rate fs [Hz]: needed for a one-column "
+                                            "text file; else checked against the file")
+    unit: str | None = Field(None, max_length=40, description="unit of the values when the file does not say "
+                             "(m/s, mm/s, µm, g, ...)")
+    quantity: str | None = Field(None, max_length=40, description="the quantity expected (`velocity`, ...); refused "
+                                 "if the record holds another")
+    start_time: datetime | None = Field(None, description="start of the record, ISO 8601 (naive times are UTC)")
+    operator: str | None = Field(None, max_length=200, description="who measured")
+    notes: str | None = Field(None, max_length=100_000, description="free text")
+    label: str | None = Field(None, max_length=200, validation_alias=_names("label"),
+                              description="short label of the run, e.g. H1-V05")
+
+    def __init__(self, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            raise metadata_error(exc) from None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _drop_empty(cls, data: Any) -> Any:
+        if isinstance(data, Mapping):
+            return {k: v for k, v in data.items() if v is not None and not (isinstance(v, str) and not v.strip())}
+        return data
+
+    @field_validator("direction", mode="before")
+    @classmethod
+    def _direction_number(cls, value: Any) -> Any:
+        if isinstance(value, str) and re.fullmatch(r"\s*[+-]?\d{1,2}\s*", value):
+            return int(value)
+        return value
+
+    @field_validator("start_time")
+    @classmethod
+    def _utc(cls, value: datetime | None) -> datetime | None:
+        return value.replace(tzinfo=UTC) if value is not None and value.tzinfo is None else value
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> RunMetadata:
-        """Build from a dict (API form, manifest entry); unknown keys are refused.
-
-        Raises
-        ------
-        InvalidMetadataError
-            ``code="unknown_field"`` or ``missing`` (gear, strut_outer_length, speed).
-        """
-        names = set(cls.__dataclass_fields__)
-        kwargs: dict[str, Any] = {}
-        for key, value in data.items():
-            name = cls.ALIASES.get(key, key)
-            if name not in names:
-                raise InvalidMetadataError(f"unknown metadata field {key!r}; expected {', '.join(sorted(names))}",
-                                           code="unknown_field", field=key)
-            kwargs[name] = value
-        for required in ("gear", "strut_outer_length", "speed"):
-            if kwargs.get(required) is None:
-                raise InvalidMetadataError(f"metadata field {required!r} is required", code="missing", field=required)
-        return cls(**kwargs)
+        """Build from a dict (API form, manifest entry); unknown keys are refused (``unknown_field``)."""
+        return cls(**{str(k): v for k, v in data.items()})
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain dict of the fields."""
-        out = asdict(self)
-        if isinstance(self.start_time, datetime):
-            out["start_time"] = self.start_time.isoformat()
-        return out
+        """Plain JSON-ready dict of the fields."""
+        return self.model_dump(mode="json")
+
+
+def metadata_error(exc: ValidationError) -> InvalidMetadataError:
+    """The :class:`InvalidMetadataError` of a failed :class:`RunMetadata`: the first failed field, named as sent."""
+    err = exc.errors()[0]
+    sent = str(err["loc"][0])[:60] if err["loc"] else None
+    name = canonical_name(sent) if sent else None
+    name = _ALIAS_FIELD.get(name, name)
+    info = RunMetadata.model_fields.get(name or "")
+    meaning = f" ({info.description})" if info is not None and info.description else ""
+    if err["type"] == "missing":
+        return InvalidMetadataError(f"metadata field {sent!r} is required{meaning}", code="missing", field=sent)
+    if err["type"] == "extra_forbidden":
+        return InvalidMetadataError(f"unknown metadata field {sent!r}; expected {', '.join(RunMetadata.model_fields)}",
+                                    code="unknown_field", field=sent)
+    value = err.get("input")
+    shown = f" = {value!r}"[:80] if value is not None else ""
+    return InvalidMetadataError(f"{sent}{shown}: {err['msg'].removeprefix('Value error, ')}{meaning}",
+                                code=name or "invalid_metadata", field=sent)
+
+
+_ALIAS_FIELD = {alias: field for field, aliases in _FIELD_ALIASES.items() for alias in aliases}
 
 
 @dataclass(frozen=True)
@@ -299,45 +326,6 @@ class ResolvedMetadata:
     defaults: tuple[str, ...] = field(default_factory=tuple)
 
 
-def _number(name: str, value: Any, unit: str, *, lo: float = 0.0, hi: float = math.inf, meaning: str = "") -> float:
-    if isinstance(value, bool):
-        value = None
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InvalidMetadataError(f"{name} = {value!r}: expected a number in {unit}{meaning}", code=name,
-                                   field=name) from None
-    if not math.isfinite(v) or not (lo < v < hi):
-        upper = f" and < {hi:g} {unit}" if math.isfinite(hi) else ""
-        raise InvalidMetadataError(f"{name} = {v:g} {unit}: expected a finite value > {lo:g}{upper}{meaning}",
-                                   code=name, field=name)
-    return v
-
-
-def _start_time(value: datetime | str | None) -> datetime | None:
-    if value is None or value == "":
-        return None
-    if isinstance(value, str):
-        try:
-            value = datetime.fromisoformat(value.strip().replace("Z", "+00:00"))
-        except ValueError:
-            raise InvalidMetadataError(f"start_time {value!r}: expected ISO 8601, e.g. 2025-03-01T10:15:00+01:00",
-                                       code="start_time", field="start_time") from None
-    if not isinstance(value, datetime):
-        raise InvalidMetadataError(f"start_time {value!r}: expected a date and time", code="start_time",
-                                   field="start_time")
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
-
-
-def _text(name: str, value: Any, limit: int) -> str | None:
-    if value is None:
-        return None
-    s = str(value).strip()
-    if len(s) > limit:
-        raise InvalidMetadataError(f"{name} is {len(s)} characters long; at most {limit}", code=name, field=name)
-    return s or None
-
-
 def validate_metadata(meta: RunMetadata) -> ResolvedMetadata:
     """Check the run metadata, load the gear and apply the documented defaults.
 
@@ -347,32 +335,27 @@ def validate_metadata(meta: RunMetadata) -> ResolvedMetadata:
         ``unknown_gear``, ``strut_outer_length``, ``speed``, ``load``, ``p_L``, ``p_R``, ``z_m``,
         ``z_m_missing``, ``start_time``, ...
     """
-    length = _number("strut_outer_length", meta.strut_outer_length, "m", hi=50.0,
-                     meaning=" (the strut outer-cylinder free length L1 in metres, e.g. 0.17)")
-    speed = _number("speed", meta.speed, "m/s", hi=1e4, meaning=" (the flywheel surface speed)")
     try:
         gear = load_gear(meta.gear)
     except GearFileError as exc:
         raise InvalidMetadataError(f"unknown gear: {exc}", code="unknown_gear", field="gear") from None
     defaults: list[str] = []
 
-    def default(name: str, value: Any, fallback: float | None) -> Any:
+    def default(name: str, value: float | None, fallback: Any) -> float | None:
+        # the gear file's values are checked by load_gear against the same bounds (calibration.gear.SCHEMA)
         if value is None and fallback is not None:
             defaults.append(name)
-            return fallback
+            return float(fallback)
         return value
 
-    load = _number("load", default("load", meta.load, gear.params.get("load")), "N",
-                   meaning=" (total vertical load on both wheels)")
-    p_L = _number("p_L", default("p_L", meta.p_L, gear.params.get("p_L")), "(pressure / rated pressure)", hi=3.5)
-    p_R = _number("p_R", default("p_R", meta.p_R, gear.params.get("p_R")), "(pressure / rated pressure)", hi=3.5)
-    z_value = default("z_m", meta.z_m, gear.bench.get("z_m") if gear.bench else None)
-    if z_value is None:
+    load = default("load", meta.load, gear.params.get("load"))
+    p_L, p_R = default("p_L", meta.p_L, gear.params.get("p_L")), default("p_R", meta.p_R, gear.params.get("p_R"))
+    z_m = default("z_m", meta.z_m, gear.bench.get("z_m") if gear.bench else None)
+    if z_m is None:
         raise InvalidMetadataError(
-            f"z_m is missing: give the vibrometer spot distance below the clamp [m] (--z-m); gear {gear.name!r} has "
-            "no [bench] z_m default", code="z_m_missing", field="z_m")
-    z_m = _number("z_m", z_value, "m", hi=50.0, meaning=" (vibrometer spot distance below the clamp)")
+            f"z_m is missing: give the vibrometer spot distance below the clamp z_m [m]; gear {gear.name!r} has no "
+            "[bench] z_m default", code="z_m_missing", field="z_m")
     return ResolvedMetadata(
-        gear=gear, strut_outer_length=length, speed=speed, load=load, p_L=p_L, p_R=p_R, z_m=z_m,
-        start_time=_start_time(meta.start_time), operator=_text("operator", meta.operator, 200),
-        notes=_text("notes", meta.notes, 100_000), label=_text("label", meta.label, 200), defaults=tuple(defaults))
+        gear=gear, strut_outer_length=meta.strut_outer_length, speed=meta.speed,
+        load=load, p_L=p_L, p_R=p_R, z_m=z_m, start_time=meta.start_time,
+        operator=meta.operator, notes=meta.notes, label=meta.label, defaults=tuple(defaults))
