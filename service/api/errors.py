@@ -25,6 +25,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from calibration.errors import ShimmyError
 from service.ingest.errors import IngestError
 
 log = logging.getLogger("shimmylab.api")
@@ -136,6 +137,11 @@ async def _ingest_error(_request: Request, exc: Exception) -> JSONResponse:
     return error_response(exc.http_status, exc.code, str(exc), exc.field, kind=exc.kind)
 
 
+async def _shimmy_error(_request: Request, exc: Exception) -> JSONResponse:
+    """A bad input to a computation (:class:`calibration.errors.ShimmyError`): 422 with its message."""
+    return error_response(422, "invalid_request", str(exc))
+
+
 async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
     return JSONResponse(validation_error_body(list(exc.errors())), status_code=422)
@@ -160,6 +166,7 @@ def install_error_handlers(app: FastAPI) -> None:
     """Register the handlers that give every error the JSON body of this module."""
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(IngestError, _ingest_error)
+    app.add_exception_handler(ShimmyError, _shimmy_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(Exception, _unexpected)

@@ -17,25 +17,30 @@ in ``condition``). A repeated prediction is a dictionary lookup (no database, no
 from __future__ import annotations
 
 import json
-import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
+from calibration.errors import ShimmyError
+from calibration.gear import SCHEMA
+from calibration.parameters import QUANTITIES
 from calibration.predict import Condition, predict
 from service.api._cache import CalibrationStore, calibration_store
-from service.api.deps import Principal, require_role
+from service.api.deps import Principal, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
+from service.common import jsonable
 
-router = APIRouter(tags=["predictions"])
+router = APIRouter(tags=["predictions"], dependencies=[Depends(single_query_values)])
 
-CalibrationRef = Query("latest", pattern=r"^(latest|[1-9][0-9]{0,9})$",
-                       description="`latest` (the gear's newest succeeded calibration) or a calibration id")
 Uncertainty = Literal["linearised", "samples"]
+CALIBRATION_REF = r"^(latest|[1-9][0-9]{0,9})$"
 _Finite = {"allow_inf_nan": False}
+#: Upper bound of the tyre pressure ratio [-], the gear file's (calibration.gear.SCHEMA["p_L"]).
+PRESSURE_MAX = SCHEMA["p_L"].hi
+#: Upper bound of L1 [m], the gear file's (calibration.gear.SCHEMA["L1"]).
+LENGTH_MAX = SCHEMA["L1"].hi
 
 
 def _sig(x: float | None, digits: int = 6) -> float | None:
@@ -43,48 +48,55 @@ def _sig(x: float | None, digits: int = 6) -> float | None:
     return None if x is None else float(f"{float(x):.{digits}g}")
 
 
-def _clean(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    if isinstance(x, bool) or x is None or isinstance(x, int | str):
-        return x
-    try:
-        f = float(x)
-    except (TypeError, ValueError):
-        return str(x)
-    return f if math.isfinite(f) else None
+def _names(name: str) -> AliasChoices:
+    return AliasChoices(*QUANTITIES[name].names)
 
 
 class ConditionIn(BaseModel):
-    """One condition to predict [SI units]."""
+    """One condition to predict [SI units]; names as in :mod:`calibration.parameters` (deprecated alias of
+    ``strut_outer_length``: ``strut_length``)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    strut_length: float = Field(gt=0, le=100, description="strut outer-cylinder length L1 [m]", **_Finite)
+    strut_outer_length: float = Field(gt=0, lt=LENGTH_MAX, validation_alias=_names("strut_outer_length"),
+                                      description="strut outer-cylinder free length L1 [m] (deprecated alias "
+                                      "`strut_length`)", **_Finite)
     speed: float = Field(gt=0, le=1000, description="speed V [m/s]", **_Finite)
     load: float | None = Field(None, gt=0, le=1e8, description="total vertical load F_z [N]; default the gear's",
                                **_Finite)
-    pressure: float | None = Field(None, gt=0, le=10, description="tyre pressure ratio, both tyres [-]; default the "
-                                   "gear's", **_Finite)
-    speed_min: float | None = Field(None, gt=0, le=1000, description="lowest speed searched for critical speeds "
-                                    "[m/s]; default 0.25 x speed", **_Finite)
+    pressure: float | None = Field(None, gt=0, lt=PRESSURE_MAX, description="tyre pressure ratio, both tyres [-]; "
+                                   "default the gear's", **_Finite)
     speed_max: float | None = Field(None, gt=0, le=4000, description="highest speed searched [m/s]; default "
                                     "4 x speed", **_Finite)
+    speed_min: float | None = Field(None, gt=0, le=1000, validate_default=True, description="lowest speed searched "
+                                    "for critical speeds [m/s]; default 0.25 x speed", **_Finite)
 
-    @model_validator(mode="after")
-    def _range(self) -> ConditionIn:
-        if (self.speed_min is None) != (self.speed_max is None):
+    @field_validator("speed_min")
+    @classmethod
+    def _range(cls, value: float | None, info: ValidationInfo) -> float | None:
+        if "speed_max" not in info.data:  # speed_max itself failed: its error is reported
+            return value
+        top = info.data["speed_max"]
+        if (value is None) != (top is None):
             raise ValueError("give both speed_min and speed_max, or neither")
-        if self.speed_min is not None and not self.speed_min < self.speed_max:
-            raise ValueError(f"speed_min = {self.speed_min} m/s must be below speed_max = {self.speed_max} m/s")
-        return self
+        if value is not None and not value < top:
+            raise ValueError(f"speed_min = {value} m/s must be below speed_max = {top} m/s")
+        return value
 
     def key(self) -> tuple:
         """The rounded condition (cache key and the values predicted)."""
-        return (_sig(self.strut_length), _sig(self.speed), _sig(self.load), _sig(self.pressure), _sig(self.speed_min),
-                _sig(self.speed_max))
+        return (_sig(self.strut_outer_length), _sig(self.speed), _sig(self.load), _sig(self.pressure),
+                _sig(self.speed_min), _sig(self.speed_max))
+
+
+class PredictionQuery(ConditionIn):
+    """The query of ``GET /predictions``: a condition, the gear, the calibration and what to compute."""
+
+    gear: str = Field(min_length=1, max_length=200, description="gear name, e.g. `bench-uav`")
+    calibration: str = Field("latest", pattern=CALIBRATION_REF, description="`latest` (the gear's newest succeeded "
+                             "calibration) or a calibration id")
+    uncertainty: Uncertainty = Field("linearised", description="`linearised` (covariance) or `samples`")
+    features: bool = Field(True, description="also predict the bench features f_d and A_d")
 
 
 class CriticalSpeedOut(BaseModel):
@@ -133,8 +145,7 @@ class PredictionBatchIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     gear: str = Field(min_length=1, max_length=200, examples=["bench-uav"])
-    calibration: str = Field("latest", pattern=r"^(latest|[1-9][0-9]{0,9})$",
-                             description="`latest` or a calibration id")
+    calibration: str = Field("latest", pattern=CALIBRATION_REF, description="`latest` or a calibration id")
     uncertainty: Uncertainty = Field("linearised", description="`linearised` (covariance) or `samples`")
     features: bool = Field(True, description="also predict the bench features")
     conditions: list[ConditionIn] = Field(min_length=1, description="the conditions (at most "
@@ -156,19 +167,16 @@ def _compute(store: CalibrationStore, cal_id: int, gear_name: str, cond: Conditi
     gear = loaded.gear
 
     def run() -> bytes:
-        try:
-            out = predict(gear, loaded.result, Condition(L1, V, load, p, p),
-                          speed_range=(vmin, vmax) if vmin is not None else None, uncertainty=uncertainty,
-                          features=features)
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # ShimmyError is a ValueError
-            raise ApiError(422, "invalid_condition", f"cannot predict at L1 = {L1:g} m, V = {V:g} m/s: {exc}") from None
+        out = predict(gear, loaded.result, Condition(L1, V, load, p, p),
+                      speed_range=(vmin, vmax) if vmin is not None else None, uncertainty=uncertainty,
+                      features=features)  # a ShimmyError is a 422 (service.api.errors)
         condition = {"strut_outer_length": L1, "speed": V,
                      "load": load if load is not None else float(gear.params["load"]),
                      "p_L": p if p is not None else float(gear.params["p_L"]),
                      "p_R": p if p is not None else float(gear.params["p_R"])}
         body = {"calibration_id": loaded.id, "gear": gear_name, "variant": loaded.result.variant,
                 "condition": condition, **out}
-        return json.dumps(_clean(body), separators=(",", ":"), allow_nan=False).encode()
+        return json.dumps(jsonable(body), separators=(",", ":"), allow_nan=False).encode()
 
     key = (loaded.id, gear_name, cond.key(), uncertainty, features)
     return store.predictions.get_or_compute(key, run)
@@ -180,51 +188,24 @@ def _resolve_and_compute(store: CalibrationStore, gear: str, calibration: str, c
     return _compute(store, loaded.id, gear, cond, uncertainty, features)
 
 
-def _condition(**fields: Any) -> ConditionIn:
-    try:
-        return ConditionIn(**fields)
-    except ValueError as exc:
-        errors = getattr(exc, "errors", lambda: [])()
-        msg = errors[0]["msg"] if errors else str(exc)
-        loc = errors[0].get("loc") if errors else ()
-        field = str(loc[0]) if loc else ("speed_min" if "speed_min" in str(exc) else None)
-        raise ApiError(422, "invalid_request", msg.removeprefix("Value error, "), field=field) from None
-
-
 @router.get("/predictions", summary="Predict stability at one condition", response_class=Response,
             responses={200: {"model": PredictionOut, "description": "The prediction"},
                        **error_responses(401, 403, 404, 422, 429)})
-async def get_prediction(
-    request: Request,
-    gear: str = Query(..., min_length=1, max_length=200, description="gear name, e.g. `bench-uav`"),
-    strut_length: float = Query(..., gt=0, le=100, description="strut outer-cylinder length L1 [m]", **_Finite),
-    speed: float = Query(..., gt=0, le=1000, description="speed V [m/s]", **_Finite),
-    load: float | None = Query(None, gt=0, le=1e8, description="total vertical load F_z [N]; default the gear's",
-                               **_Finite),
-    pressure: float | None = Query(None, gt=0, le=10, description="tyre pressure ratio, both tyres [-]", **_Finite),
-    calibration: str = CalibrationRef,
-    speed_min: float | None = Query(None, gt=0, le=1000, description="lowest speed searched for critical speeds "
-                                    "[m/s]; default 0.25 x speed", **_Finite),
-    speed_max: float | None = Query(None, gt=0, le=4000, description="highest speed searched [m/s]; default 4 x "
-                                    "speed", **_Finite),
-    uncertainty: Uncertainty = Query("linearised", description="`linearised` (covariance) or `samples`"),
-    features: bool = Query(True, description="also predict the bench features f_d and A_d"),
-    _principal: Principal = Depends(require_role("reader")),
-) -> Response:
+async def get_prediction(request: Request, query: Annotated[PredictionQuery, Query()],
+                         _principal: Principal = Depends(require_role("reader"))) -> Response:
     """Stability, probability of stability, modes, critical speeds (± std, 95 % interval) and predicted bench
     features (± std) at a condition, from the gear's latest (or the named) succeeded calibration.
 
     404 when the gear has no succeeded calibration (or the id does not exist); 422 for an invalid condition,
     a calibration of another gear or one that did not succeed."""
-    cond = _condition(strut_length=strut_length, speed=speed, load=load, pressure=pressure, speed_min=speed_min,
-                      speed_max=speed_max)
+    q = query
     store = calibration_store(request)
-    cal_id = store.latest_cached(gear) if calibration == "latest" else int(calibration)
+    cal_id = store.latest_cached(q.gear) if q.calibration == "latest" else int(q.calibration)
     if cal_id is not None:
-        body = store.predictions.get((cal_id, gear, cond.key(), uncertainty, features))
+        body = store.predictions.get((cal_id, q.gear, q.key(), q.uncertainty, q.features))
         if body is not None:
             return Response(body, media_type="application/json")
-    body = await run_in_threadpool(_resolve_and_compute, store, gear, calibration, cond, uncertainty, features)
+    body = await run_in_threadpool(_resolve_and_compute, store, q.gear, q.calibration, q, q.uncertainty, q.features)
     return Response(body, media_type="application/json")
 
 
@@ -236,6 +217,8 @@ def _batch(store: CalibrationStore, body: PredictionBatchIn) -> bytes:
             items.append(_compute(store, loaded.id, body.gear, cond, body.uncertainty, body.features))
         except ApiError as exc:
             raise ApiError(exc.status, exc.code, f"conditions[{i}]: {exc.message}", field=f"conditions.{i}") from None
+        except ShimmyError as exc:
+            raise ApiError(422, "invalid_request", f"conditions[{i}]: {exc}", field=f"conditions.{i}") from None
     head = json.dumps({"gear": body.gear, "calibration_id": loaded.id}, separators=(",", ":"))[:-1]
     return head.encode() + b',"items":[' + b",".join(items) + b"]}"
 

@@ -20,7 +20,7 @@ from tests.service.jobs_support import fast_settings
 pytest_plugins = ["tests.service.conftest_jobs"]
 
 #: A condition with a critical speed in its search range (V = 30 m/s -> 7.5-120 m/s).
-SHIMMY = {"strut_length": 0.2, "speed": 30.0, "load": 200.0}
+SHIMMY = {"strut_outer_length": 0.2, "speed": 30.0, "load": 200.0}
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def test_prediction_names_its_calibration_and_equals_predict(client, calibrated)
 
 
 def test_repeated_prediction_is_served_from_the_cache(client, calibrated):
-    params = {"gear": "bench-uav", "strut_length": 0.125, "speed": 12.0}
+    params = {"gear": "bench-uav", "strut_outer_length": 0.125, "speed": 12.0}
     t0 = time.perf_counter()
     first = client.get("/api/v1/predictions", params=params)
     cold = time.perf_counter() - t0
@@ -93,7 +93,7 @@ def test_repeated_prediction_is_served_from_the_cache(client, calibrated):
     hits = store.predictions.hits
     t0 = time.perf_counter()
     for _ in range(20):
-        again = client.get("/api/v1/predictions", params={**params, "strut_length": 0.1250000001})  # same rounded
+        again = client.get("/api/v1/predictions", params={**params, "strut_outer_length": 0.1250000001})  # same rounded
     warm = (time.perf_counter() - t0) / 20
     assert again.content == first.content and store.predictions.hits >= hits + 20
     assert warm < max(0.02, cold / 5), (cold, warm)
@@ -102,7 +102,7 @@ def test_repeated_prediction_is_served_from_the_cache(client, calibrated):
 
 
 def test_batch_predictions(client, calibrated):
-    conds = [{"strut_length": 0.125, "speed": 12.0}, {**SHIMMY}, {"strut_length": 0.15, "speed": 8.0,
+    conds = [{"strut_outer_length": 0.125, "speed": 12.0}, {**SHIMMY}, {"strut_outer_length": 0.15, "speed": 8.0,
                                                                    "speed_min": 2.0, "speed_max": 40.0}]
     r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": conds})
     assert r.status_code == 200, r.text
@@ -114,25 +114,46 @@ def test_batch_predictions(client, calibrated):
     assert out["items"][2]["speed_range"] == [2.0, 40.0]
     r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": conds + conds[:1]})
     assert r.status_code == 422 and r.json()["error"]["field"] == "conditions"
-    r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": [{"strut_length": -1, "speed": 1}]})
+    r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": [{"strut_outer_length": -1, "speed": 1}]})
     assert r.status_code == 422 and r.json()["error"]["field"].startswith("conditions.0")
 
 
 def test_prediction_errors(client, calibrated):
     get = client.get
-    r = get("/api/v1/predictions", params={"gear": "paper-nlg", "strut_length": 1.6, "speed": 50})
+    r = get("/api/v1/predictions", params={"gear": "paper-nlg", "strut_outer_length": 1.6, "speed": 50})
     assert r.status_code == 404 and r.json()["error"]["code"] == "no_calibration"
     assert "no succeeded calibration" in r.json()["error"]["message"]
-    r = get("/api/v1/predictions", params={"gear": "bench-uav", "strut_length": 0.1, "speed": 5, "calibration": 9999})
+    r = get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5, "calibration": 9999})
     assert r.status_code == 404
-    r = client.post("/api/v1/predictions", json={"gear": "nope", "conditions": [{"strut_length": 0.1, "speed": 5}]})
+    r = client.post("/api/v1/predictions", json={"gear": "nope", "conditions": [{"strut_outer_length": 0.1, "speed": 5}]})
     assert r.status_code == 404
-    for params, field in (({"strut_length": 0, "speed": 5}, "strut_length"), ({"strut_length": 0.1}, "speed"),
-                          ({"strut_length": 0.1, "speed": 5, "speed_min": 3}, "speed_min"),
-                          ({"strut_length": 0.1, "speed": 5, "calibration": "newest"}, "calibration"),
-                          ({"strut_length": 0.1, "speed": "inf"}, "speed")):
+    for params, field in (({"strut_outer_length": 0, "speed": 5}, "strut_outer_length"),
+                          ({"strut_length": 0, "speed": 5}, "strut_length"),  # the deprecated alias, named as sent
+                          ({"strut_outer_length": 0.1, "speed": 5, "pressure": 3.5}, "pressure"),
+                          ({"strut_outer_length": 0.1}, "speed"),
+                          ({"strut_outer_length": 0.1, "speed": 5, "speed_min": 3}, "speed_min"),
+                          ({"strut_outer_length": 0.1, "speed": 5, "calibration": "newest"}, "calibration"),
+                          ({"strut_outer_length": 0.1, "speed": "inf"}, "speed")):
         r = get("/api/v1/predictions", params={"gear": "bench-uav", **params})
         assert r.status_code == 422 and r.json()["error"]["field"] == field, (params, r.text)
+    repeated = [("gear", "bench-uav"), ("strut_outer_length", "0.1"), ("strut_outer_length", "0.2"), ("speed", "5")]
+    r = get("/api/v1/predictions", params=repeated)
+    assert r.status_code == 422 and r.json()["error"]["field"] == "strut_outer_length", r.text
+
+
+def test_deprecated_strut_length_alias_still_predicts(client, calibrated):
+    new = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5})
+    old = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_length": 0.1, "speed": 5})
+    assert new.status_code == old.status_code == 200 and new.json() == old.json()
+
+
+def test_schema_bounds_are_the_validation_bounds(client):
+    params = {p["name"]: p["schema"] for p in client.get("/openapi.json").json()["paths"]["/api/v1/predictions"]
+              ["get"]["parameters"]}
+    top = params["pressure"]["anyOf"][0]["exclusiveMaximum"]
+    ok = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5,
+                                                   "pressure": top})
+    assert ok.status_code == 422 and ok.json()["error"]["field"] == "pressure"
 
 
 def test_prediction_needs_a_succeeded_calibration(client, calibrated):
@@ -143,10 +164,10 @@ def test_prediction_needs_a_succeeded_calibration(client, calibrated):
         failed = run_calibration(engine, CalibrationRequest(gear="bench-uav", runs=[1], vary=("k_lambda", "c_theta")))
     finally:
         engine.dispose()
-    r = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_length": 0.1, "speed": 5,
+    r = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5,
                                                   "calibration": failed})
     assert r.status_code == 422 and r.json()["error"]["code"] == "calibration_not_succeeded"
-    latest = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_length": 0.1, "speed": 5}).json()
+    latest = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5}).json()
     assert latest["calibration_id"] == calibrated.calibration_id  # latest = newest *succeeded*
 
 
