@@ -285,7 +285,7 @@ def detail(session: Session, row: tables.Calibration) -> dict[str, Any]:
                                      .order_by(tables.Job.id))),
         "links": {"self": f"/api/v1/calibrations/{row.id}", "plot": f"/api/v1/calibrations/{row.id}/plot.png",
                   **({"predictions": f"/api/v1/predictions?gear={row.gear_name}&calibration={row.id}"
-                      "&strut_length=...&speed=..."} if row.status == "succeeded" else {})},
+                      "&strut_outer_length=...&speed=..."} if row.status == "succeeded" else {})},
     })
     return out
 

@@ -10,13 +10,13 @@ import io
 import math
 import re
 from collections.abc import Iterator
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
-from pydantic import BaseModel, Field
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 from sqlalchemy import Engine, Select, func, select
 from sqlalchemy.orm import Session, selectinload
 from starlette.requests import ClientDisconnect
@@ -224,38 +224,51 @@ def _get_run(session: Session, run_id: int) -> tables.Run:
 _Finite = dict(allow_inf_nan=False)
 
 
+def _length(suffix: str) -> AliasChoices:
+    """``strut_outer_length<suffix>``, also under the deprecated ``strut_length<suffix>``."""
+    return AliasChoices(f"strut_outer_length{suffix}", f"strut_length{suffix}")
+
+
+class RunFilter(BaseModel):
+    """The query of ``GET /runs`` [SI units]; bounds are inclusive (deprecated aliases ``strut_length...``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    gear: str | None = Field(None, max_length=200, description="gear name")
+    strut_outer_length: float | None = Field(None, gt=0, validation_alias=_length(""), description="strut outer "
+                                             "length L1 [m], within `strut_outer_length_tol`", **_Finite)
+    strut_outer_length_tol: float = Field(STRUT_LENGTH_TOL, ge=0, le=10, validation_alias=_length("_tol"),
+                                          description="tolerance of `strut_outer_length` [m]", **_Finite)
+    strut_outer_length_min: float | None = Field(None, validation_alias=_length("_min"), description="smallest L1 [m]",
+                                                 **_Finite)
+    strut_outer_length_max: float | None = Field(None, validation_alias=_length("_max"), description="largest L1 [m]",
+                                                 **_Finite)
+    speed_min: float | None = Field(None, description="smallest speed V [m/s]", **_Finite)
+    speed_max: float | None = Field(None, description="largest speed V [m/s]", **_Finite)
+    limit: int = Field(100, ge=1, le=1000, description="page size [-]")
+    offset: int = Field(0, ge=0, le=MAX_ID, description="runs to skip [-]")
+
+
 @router.get("/runs", response_model=RunPage, summary="List runs", responses=error_responses(401, 403, 422, 429))
-def list_runs(
-    gear: str | None = Query(None, max_length=200, description="gear name"),
-    strut_length: float | None = Query(None, gt=0, description="strut outer length L1 [m], within `strut_length_tol`",
-                                       **_Finite),
-    strut_length_tol: float = Query(STRUT_LENGTH_TOL, ge=0, le=10, description="tolerance of `strut_length` [m]",
-                                    **_Finite),
-    strut_length_min: float | None = Query(None, description="smallest L1 [m]", **_Finite),
-    strut_length_max: float | None = Query(None, description="largest L1 [m]", **_Finite),
-    speed_min: float | None = Query(None, description="smallest speed V [m/s]", **_Finite),
-    speed_max: float | None = Query(None, description="largest speed V [m/s]", **_Finite),
-    limit: int = Query(100, ge=1, le=1000, description="page size [-]"),
-    offset: int = Query(0, ge=0, le=MAX_ID, description="runs to skip [-]"),
-    _principal: Principal = Depends(require_role("reader")),
-    session: Session = Depends(get_session),
-) -> Any:
+def list_runs(q: Annotated[RunFilter, Query()], _principal: Principal = Depends(require_role("reader")),
+              session: Session = Depends(get_session)) -> Any:
     """Runs matching the filters, by id, with the total count. Bounds are inclusive."""
+    length, tol = q.strut_outer_length, q.strut_outer_length_tol
     R = tables.Run
     conds = []
-    if gear is not None:
-        conds.append(R.gear_id.in_(select(tables.Gear.id).where(tables.Gear.name == gear)))
-    if strut_length is not None:
-        conds += [R.strut_outer_length >= strut_length - strut_length_tol,
-                  R.strut_outer_length <= strut_length + strut_length_tol]
-    for col, lo, hi in ((R.strut_outer_length, strut_length_min, strut_length_max), (R.speed, speed_min, speed_max)):
+    if q.gear is not None:
+        conds.append(R.gear_id.in_(select(tables.Gear.id).where(tables.Gear.name == q.gear)))
+    if length is not None:
+        conds += [R.strut_outer_length >= length - tol, R.strut_outer_length <= length + tol]
+    for col, lo, hi in ((R.strut_outer_length, q.strut_outer_length_min, q.strut_outer_length_max),
+                        (R.speed, q.speed_min, q.speed_max)):
         if lo is not None:
             conds.append(col >= lo)
         if hi is not None:
             conds.append(col <= hi)
     total = session.scalar(select(func.count()).select_from(R).where(*conds)) or 0
-    runs = session.scalars(_run_query().where(*conds).order_by(R.id).limit(limit).offset(offset)).all()
-    return {"total": total, "limit": limit, "offset": offset, "items": [run_summary(r) for r in runs]}
+    runs = session.scalars(_run_query().where(*conds).order_by(R.id).limit(q.limit).offset(q.offset)).all()
+    return {"total": total, "limit": q.limit, "offset": q.offset, "items": [run_summary(r) for r in runs]}
 
 
 RunId = Path(..., ge=1, le=MAX_ID, description="run id")

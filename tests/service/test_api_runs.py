@@ -266,16 +266,17 @@ def test_list_filters_and_pagination(client, three_runs):
     assert ids() == (3, [a, b, c])
     assert ids(gear="bench-uav") == (3, [a, b, c])
     assert ids(gear="paper-nlg") == (0, [])
-    assert ids(strut_length=0.17) == (1, [b])
-    assert ids(strut_length=0.1702, strut_length_tol=0.0001) == (0, [])
-    assert ids(strut_length_min=0.16) == (2, [b, c])
-    assert ids(strut_length_min=0.15, strut_length_max=0.17) == (2, [a, b])
+    assert ids(strut_outer_length=0.17) == (1, [b])
+    assert ids(strut_length=0.17) == (1, [b])  # the deprecated name, for one release
+    assert ids(strut_outer_length=0.1702, strut_outer_length_tol=0.0001) == (0, [])
+    assert ids(strut_outer_length_min=0.16) == (2, [b, c])
+    assert ids(strut_outer_length_min=0.15, strut_outer_length_max=0.17) == (2, [a, b])
     assert ids(speed_min=6, speed_max=25) == (2, [b, c])
     assert ids(limit=2) == (3, [a, b])
     assert ids(limit=2, offset=2) == (3, [c])
     page = client.get(RUNS, params={"limit": 1, "offset": 1}).json()
     assert (page["limit"], page["offset"]) == (1, 1)
-    for bad in ({"limit": 0}, {"limit": 5000}, {"offset": -1}, {"speed_min": "nan"}, {"strut_length": "x"}):
+    for bad in ({"limit": 0}, {"limit": 5000}, {"offset": -1}, {"speed_min": "nan"}, {"strut_outer_length": "x"}):
         r = client.get(RUNS, params=bad)
         assert r.status_code == 422 and error_of(r)["field"] == next(iter(bad)), (bad, r.text)
 
