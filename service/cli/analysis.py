@@ -1,8 +1,8 @@
 """Bifurcation-analysis commands: ``critical-speeds``, ``hopf`` and ``map`` (issue 3, item 6).
 
 SI units on the command line; the plane axes are given as ``NAME:LO:HI`` with NAME one of speed, load,
-strut_outer_length (alias l1), pressure (both tyres) or any gear-file key/switch (C_sh, p_L, k_lambda,
-K_theta, ...).
+strut_outer_length (alias l1), pressure (both tyres) or any gear-file key/switch (C_sh, p_L, k_lambda, K_theta,
+...); names and aliases: :mod:`calibration.parameters`.
 """
 
 from __future__ import annotations
@@ -19,30 +19,23 @@ AXIS_HELP = ("NAME:LO:HI, NAME one of speed [m/s], load [N], strut_outer_length 
 
 
 def _range(text: str, option: str) -> tuple[float, float]:
-    parts = text.split(":")
-    if len(parts) != 2:
-        fail(f"{option} {text!r}: expected LO:HI, e.g. 1:250")
+    from calibration.parameters import ParameterError, parse_range
+
     try:
-        lo, hi = float(parts[0]), float(parts[1])
-    except ValueError:
-        fail(f"{option} {text!r}: expected two numbers LO:HI")
-    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
-        fail(f"{option} {text!r}: expected finite LO < HI")
-    return lo, hi
+        return parse_range(text)
+    except ParameterError as exc:
+        fail(f"{option} {exc}")
+        raise
 
 
 def _axis(text: str, option: str) -> tuple[str, float, float]:
-    from calibration.hopf import canonical_parameter
+    from calibration.parameters import ParameterError, parse_axis
 
-    name, sep, rest = text.partition(":")
-    if not sep:
-        fail(f"{option} {text!r}: expected NAME:LO:HI, e.g. speed:2:200")
     try:
-        canon = canonical_parameter(name.strip())
-    except ValueError as exc:
-        fail(f"{option} {text!r}: {exc}")
-    lo, hi = _range(rest, option)
-    return canon, lo, hi
+        return parse_axis(text)
+    except ParameterError as exc:
+        fail(f"{option} {exc}")
+        raise
 
 
 def _conditions(speed: float | None, load: float | None, l1: float | None, extra: dict,
@@ -50,7 +43,7 @@ def _conditions(speed: float | None, load: float | None, l1: float | None, extra
     given = {"speed": speed, "load": load, "strut_outer_length": l1}
     for name, value in given.items():
         if value is not None and name in axes:
-            flag = {"speed": "--speed", "load": "--load", "strut_outer_length": "--l1"}[name]
+            flag = {"speed": "--speed", "load": "--load", "strut_outer_length": "--strut-outer-length"}[name]
             fail(f"{flag}: {name} is a plane axis; do not also fix it")
     set_keys = {item.partition("=")[0].strip() for item in sets or []}
     for name in axes:
@@ -63,7 +56,7 @@ def _conditions(speed: float | None, load: float | None, l1: float | None, extra
 
 
 def _fmt_value(name: str, v: float) -> str:
-    from calibration.hopf import parameter_unit
+    from calibration.parameters import parameter_unit
 
     if name == "load":
         return f"{v / 1e3:.4g} kN"
@@ -75,7 +68,8 @@ def critical_speeds_cmd(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
     variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
     load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
-    l1: float = typer.Option(None, "--l1", help="Strut outer-cylinder length L1 [m]; default the gear's."),
+    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
+        help="Strut outer-cylinder length L1 [m]; default the gear's. (--l1: deprecated alias)"),
     speed_range: str = typer.Option("1:250", "--speed-range", help="Speeds to search, LO:HI [m/s], LO > 0."),
     samples: int = typer.Option(400, help="Initial samples of the speed range (refined where needed)."),
     set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
@@ -139,7 +133,8 @@ def hopf(
     y: str = typer.Option("load:10000:600000", "--y", help="y axis, " + AXIS_HELP),
     speed: float = typer.Option(None, help="Fixed speed V [m/s] when it is not an axis."),
     load: float = typer.Option(None, help="Fixed load F_z [N] when it is not an axis."),
-    l1: float = typer.Option(None, "--l1", help="Fixed strut outer-cylinder length L1 [m] when it is not an axis."),
+    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
+        help="Fixed strut outer-cylinder length L1 [m] when it is not an axis. (--l1: deprecated alias)"),
     max_step: float = typer.Option(0.01, "--max-step", help="Resolution: largest chord between curve points, "
                                                             "as a fraction of the box."),
     scan: int = typer.Option(31, help="Nodes per axis of the seeding scan."),
@@ -185,7 +180,8 @@ def map_cmd(
     ny: int = typer.Option(121, "--ny", help="Grid nodes along y."),
     speed: float = typer.Option(None, help="Fixed speed V [m/s] when it is not an axis."),
     load: float = typer.Option(None, help="Fixed load F_z [N] when it is not an axis."),
-    l1: float = typer.Option(None, "--l1", help="Fixed strut outer-cylinder length L1 [m] when it is not an axis."),
+    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
+        help="Fixed strut outer-cylinder length L1 [m] when it is not an axis. (--l1: deprecated alias)"),
     curves: bool = typer.Option(True, "--curves/--no-curves", help="Also compute the Hopf curves."),
     set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),

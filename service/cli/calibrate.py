@@ -145,7 +145,8 @@ def calibrations(
 @app.command()
 def predict(
     gear: str = typer.Option("bench-uav", help=GEAR_HELP),
-    l1: float = typer.Option(..., "--l1", help="Strut outer-cylinder length L1 [m]."),
+    l1: float = typer.Option(..., "--strut-outer-length", "--l1",
+        help="Strut outer-cylinder length L1 [m]. (--l1: deprecated alias)"),
     speed: float = typer.Option(..., help="Speed V [m/s], > 0."),
     load: float = typer.Option(None, help="Total vertical load F_z [N]; default the gear's."),
     pressure: float = typer.Option(None, help="Tyre pressure ratio, both tyres [-]; default the gear's."),
@@ -164,7 +165,7 @@ def predict(
     from service.db import session_scope
 
     if not speed > 0 or not l1 > 0:
-        fail("--speed and --l1 must be > 0")
+        fail("--speed and --strut-outer-length must be > 0")
     rng = None
     if speed_range:
         try:

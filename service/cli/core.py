@@ -13,7 +13,8 @@ from service.cli.app import GEAR_HELP, SET_HELP, app, emit, gear_and_overrides
 @app.command()
 def stiffness(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    l1: float = typer.Option(None, "--l1", help="Strut outer-cylinder length L1 [m]; default the gear's."),
+    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
+        help="Strut outer-cylinder length L1 [m]; default the gear's. (--l1: deprecated alias)"),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """Strut stiffness K_phi, K_theta at an outer-cylinder length (Eqs. 19-20)."""
@@ -22,9 +23,10 @@ def stiffness(
     if not length > 0:
         from service.cli.app import fail
 
-        fail(f"--l1 {length}: expected a length > 0 m")
+        fail(f"--strut-outer-length {length}: expected a length > 0 m")
     k_phi, k_theta = strut_stiffness(g, length)
-    payload = {"l1": length, "k_phi": float(k_phi), "k_theta": float(k_theta)}
+    payload = {"strut_outer_length": length, "l1": length,  # l1: deprecated key, one release
+               "k_phi": float(k_phi), "k_theta": float(k_theta)}
     emit(payload, json_out, f"{g.name}: L1 = {length:g} m\n"
                             f"  K_phi   = {float(k_phi):,.1f} N/m (used as N m/rad)   Eq. (19)\n"
                             f"  K_theta = {float(k_theta):,.1f} N m/rad              Eq. (20)")
@@ -47,7 +49,8 @@ def modes(
     variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
     speed: float = typer.Option(None, help="Rolling speed V [m/s], > 0; default the gear's nominal."),
     load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
-    l1: float = typer.Option(None, "--l1", help="Strut outer-cylinder length L1 [m]; default the gear's."),
+    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
+        help="Strut outer-cylinder length L1 [m]; default the gear's. (--l1: deprecated alias)"),
     set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:

@@ -144,7 +144,8 @@ def ingest(
     path: Path = typer.Argument(..., help="A record file (UFF 58/58b, CSV, TXT), or a directory with a "
                                           "manifest.json (e.g. data/bench) to ingest all its runs."),
     gear: str = typer.Option(None, help="Gear: a name under data/gears/ (e.g. bench-uav) or a TOML path."),
-    l1: float = typer.Option(None, "--l1", help="Strut outer-cylinder free length L1 [m], > 0 (e.g. 0.17)."),
+    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
+        help="Strut outer-cylinder free length L1 [m], > 0 (e.g. 0.17). (--l1: deprecated alias)"),
     speed: float = typer.Option(None, help="Flywheel surface speed V [m/s], > 0."),
     load: float = typer.Option(None, help="Total vertical load on both wheels F_z [N]; default the gear's."),
     p_l: float = typer.Option(None, "--p-l", help="Left tyre pressure / rated [-]; default the gear's."),
@@ -154,7 +155,8 @@ def ingest(
     record: int = typer.Option(None, "--record", help="Record number (1-based) in a multi-record UFF file."),
     node: int = typer.Option(None, "--node", help="Select the UFF record by response node (with --direction)."),
     direction: str = typer.Option(None, "--direction", help="UFF response direction: -6..6 or +X, -Y, ..."),
-    fs: float = typer.Option(None, "--fs", help="Sampling rate [Hz]: needed for a one-column text file; for UFF "
+    fs: float = typer.Option(None, "--sampling-rate", "--fs", help="(--fs: deprecated alias)\n"
+                             "Sampling rate [Hz]: needed for a one-column text file; for UFF "
                                                 "it replaces the header's 6-digit value when consistent."),
     unit: str = typer.Option(None, "--unit", help="Unit of the values if the file does not say (m/s, mm/s, µm, "
                                                   "m/s2, g, ...)."),
@@ -174,15 +176,16 @@ def ingest(
     if not path.exists():
         fail(f"{path}: no such file or directory")
     if path.is_dir():
-        given = {"--gear": gear, "--l1": l1, "--speed": speed, "--load": load, "--p-l": p_l, "--p-r": p_r,
-                 "--z-m": z_m, "--record": record, "--node": node, "--direction": direction, "--fs": fs,
-                 "--unit": unit, "--start-time": start_time, "--label": label}
+        given = {"--gear": gear, "--strut-outer-length": l1, "--speed": speed, "--load": load, "--p-l": p_l,
+                 "--p-r": p_r, "--z-m": z_m, "--record": record, "--node": node, "--direction": direction,
+                 "--sampling-rate": fs, "--unit": unit, "--start-time": start_time, "--label": label}
         extra = [k for k, v in given.items() if v is not None]
         if extra:
             fail(f"{path} is a directory: its manifest.json gives the metadata; drop {', '.join(extra)}")
         _ingest_directory(path, url, progress, json_out)
         return
-    missing = [name for name, value in (("--gear", gear), ("--l1", l1), ("--speed", speed)) if value is None]
+    required = (("--gear", gear), ("--strut-outer-length", l1), ("--speed", speed))
+    missing = [name for name, value in required if value is None]
     if missing:
         fail(f"{path.name}: give {', '.join(missing)} (the run's gear, strut length L1 [m] and speed [m/s])")
     meta = RunMetadata(gear=gear, strut_outer_length=l1, speed=speed, load=load, p_L=p_l, p_R=p_r, z_m=z_m,

@@ -48,7 +48,8 @@ def simulate(
     variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
     speed: float = typer.Option(None, help="Rolling speed V [m/s], > 0; default the gear's nominal."),
     load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
-    l1: float = typer.Option(None, "--l1", help="Strut outer-cylinder length L1 [m]; default the gear's."),
+    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
+        help="Strut outer-cylinder length L1 [m]; default the gear's. (--l1: deprecated alias)"),
     duration: float = typer.Option(10.0, help="Simulated time [s]."),
     x0: str = typer.Option(None, "--x0", help="Initial state a,b,c,d,e,f = theta [rad], theta_dot [rad/s], "
                                               "phi [rad], phi_dot [rad/s], Delta_L [m], Delta_R [m]; default "

@@ -114,7 +114,8 @@ def test_batch_predictions(client, calibrated):
     assert out["items"][2]["speed_range"] == [2.0, 40.0]
     r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": conds + conds[:1]})
     assert r.status_code == 422 and r.json()["error"]["field"] == "conditions"
-    r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": [{"strut_outer_length": -1, "speed": 1}]})
+    r = client.post("/api/v1/predictions",
+                    json={"gear": "bench-uav", "conditions": [{"strut_outer_length": -1, "speed": 1}]})
     assert r.status_code == 422 and r.json()["error"]["field"].startswith("conditions.0")
 
 
@@ -123,9 +124,11 @@ def test_prediction_errors(client, calibrated):
     r = get("/api/v1/predictions", params={"gear": "paper-nlg", "strut_outer_length": 1.6, "speed": 50})
     assert r.status_code == 404 and r.json()["error"]["code"] == "no_calibration"
     assert "no succeeded calibration" in r.json()["error"]["message"]
-    r = get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5, "calibration": 9999})
+    r = get("/api/v1/predictions",
+            params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5, "calibration": 9999})
     assert r.status_code == 404
-    r = client.post("/api/v1/predictions", json={"gear": "nope", "conditions": [{"strut_outer_length": 0.1, "speed": 5}]})
+    r = client.post("/api/v1/predictions",
+                    json={"gear": "nope", "conditions": [{"strut_outer_length": 0.1, "speed": 5}]})
     assert r.status_code == 404
     for params, field in (({"strut_outer_length": 0, "speed": 5}, "strut_outer_length"),
                           ({"strut_length": 0, "speed": 5}, "strut_length"),  # the deprecated alias, named as sent
@@ -167,7 +170,8 @@ def test_prediction_needs_a_succeeded_calibration(client, calibrated):
     r = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5,
                                                   "calibration": failed})
     assert r.status_code == 422 and r.json()["error"]["code"] == "calibration_not_succeeded"
-    latest = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5}).json()
+    latest = client.get("/api/v1/predictions",
+                        params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5}).json()
     assert latest["calibration_id"] == calibrated.calibration_id  # latest = newest *succeeded*
 
 

@@ -25,7 +25,7 @@ def run(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_critical_speeds_json(paper_gear):
-    out = invoke("critical-speeds", "--gear", "paper-nlg", "--l1", "1.4", "--load", "160000",
+    out = invoke("critical-speeds", "--gear", "paper-nlg", "--strut-outer-length", "1.4", "--load", "160000",
                  "--speed-range", "1:250", "--json")
     d = json.loads(out.stdout)
     assert set(d) >= {"crossings"}

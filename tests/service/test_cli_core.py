@@ -17,10 +17,10 @@ def run(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_stiffness_json():
-    out = run("stiffness", "--gear", "paper-nlg", "--l1", "1.688", "--json")
+    out = run("stiffness", "--gear", "paper-nlg", "--strut-outer-length", "1.688", "--json")
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
-    assert set(d) == {"l1", "k_phi", "k_theta"}
+    assert set(d) == {"strut_outer_length", "l1", "k_phi", "k_theta"}  # l1: deprecated key, one release
     k_phi, k_theta = strut_stiffness(load_gear("paper-nlg"), 1.688)
     assert d["l1"] == 1.688
     assert d["k_phi"] == pytest.approx(float(k_phi)) and d["k_theta"] == pytest.approx(float(k_theta))
@@ -68,6 +68,7 @@ def test_human_readable_default():
     ("modes", "--set", "C_sh=abc"),
     ("modes", "--set", "E=210"),
     ("modes", "--variant", "other"),
+    ("stiffness", "--strut-outer-length", "0"),
     ("stiffness", "--l1", "0"),
 ])
 def test_bad_input_one_clear_line(args):

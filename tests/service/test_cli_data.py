@@ -77,7 +77,7 @@ def test_ingest_file_and_runs(tmp_path):
     table = cli(tmp_path, "runs")[1]
     assert "f_d ± u" in table and "bench-uav" in table
     code, _, exc = cli(tmp_path, "ingest", str(path), "--gear", "bench-uav")
-    assert code != 0 and "--l1" in str(exc)
+    assert code != 0 and "--strut-outer-length" in str(exc)
 
 
 def test_errors_are_one_line_exit_2(tmp_path):
