@@ -20,11 +20,15 @@ from typing import Any
 from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from sqlalchemy import Engine
+from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 import service.api
+from service.api._cache import CalibrationStore
+from service.api.deps import KeyCache
 from service.api.errors import error_response, install_error_handlers
-from service.auth import hash_key
+from service.auth import api_key_of, hash_key
+from service.common import code_version
 from service.db import make_engine
 from service.ratelimit import TokenBucketLimiter
 from service.settings import Settings, get_settings
@@ -75,24 +79,11 @@ class RateLimitMiddleware:
 
 def client_id(scope: Scope) -> str:
     """Rate-limit identity of a request: ``key:<sha256 prefix>`` of the API key sent, else ``addr:<host>``."""
-    headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
-    key = headers.get("x-api-key")
-    if not key:
-        scheme, _, cred = headers.get("authorization", "").partition(" ")
-        key = cred.strip() if scheme.lower() == "bearer" else ""
+    key = api_key_of(Headers(scope=scope))
     if key:
-        return "key:" + hash_key(key.strip())[:24]
+        return "key:" + hash_key(key)[:24]
     client = scope.get("client")
     return f"addr:{client[0] if client else 'unknown'}"
-
-
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("shimmylab")
-    except PackageNotFoundError:  # pragma: no cover - source tree without install
-        return "0+unknown"
 
 
 def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
@@ -110,19 +101,20 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        if getattr(app.state, "engine", None) is None:
-            app.state.engine = app.state.owned_engine = make_engine(settings=settings)
+        """Build the app's state once: the engine (unless given), the calibration/result caches, the key cache."""
+        owned = make_engine(settings=settings) if engine is None else None
+        app.state.engine = engine or owned
+        app.state.calibration_store = CalibrationStore(app.state.engine, settings)
+        app.state.key_cache = KeyCache(settings.api_key_cache_s)
         try:
             yield
         finally:
-            owned = getattr(app.state, "owned_engine", None)
             if owned is not None:
                 owned.dispose()
-                app.state.engine = app.state.owned_engine = None
 
     app = FastAPI(
         title="shimmylab",
-        version=_version(),
+        version=code_version(),
         description="Landing-gear shimmy: bench runs and their spectral features, calibrations of the 4-DOF "
                     "nose-gear model, and stability predictions for untested strut heights. SI units "
                     "throughout (m, m/s, N, Hz) unless a field says otherwise. Writes need an API key "
@@ -130,8 +122,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         docs_url="/docs", redoc_url=None, openapi_url="/openapi.json", lifespan=lifespan,
     )
     app.state.settings = settings
-    app.state.engine = engine
-    app.state.owned_engine = None
+    app.state.engine = engine  # a given engine serves without the lifespan too (tests of /health)
+    # the limiters are built with the app: the middleware takes its limiter when it is added
     app.state.limiter = TokenBucketLimiter(settings.rate_limit_per_minute)
     app.state.upload_limiter = TokenBucketLimiter(settings.upload_rate_limit_per_minute)
     install_error_handlers(app)

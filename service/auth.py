@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import secrets
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -46,6 +47,19 @@ def has_role(actual: str, required: str) -> bool:
 def hash_key(key: str) -> str:
     """sha256 of the key's UTF-8 bytes [hex]."""
     return hashlib.sha256(key.encode("utf-8")).hexdigest()
+
+
+def api_key_of(headers: Mapping[str, str]) -> str | None:
+    """The API key a request presents (``X-API-Key: shm_...`` or ``Authorization: Bearer shm_...``), or None.
+
+    The one reader of the key: authentication and the rate limiter's client identity both use it. ``headers``
+    is case-insensitive (Starlette's ``Headers``).
+    """
+    key = (headers.get("x-api-key") or "").strip()
+    if key:
+        return key
+    scheme, _, credentials = (headers.get("authorization") or "").partition(" ")
+    return credentials.strip() or None if scheme.lower() == "bearer" else None
 
 
 def generate_key() -> str:

@@ -6,26 +6,25 @@ it is remembered for ``latest_calibration_ttl_s`` so that a hot prediction does 
 and a new calibration is picked up within that time. Results (predictions, maps) are cached by calibration
 id and the (rounded) inputs; a computation that several requests need at once runs once (per-key lock).
 
-Everything lives on ``app.state.shimmylab_cache`` (one :class:`CalibrationStore` per app), so apps on
-different databases never share entries.
+Everything lives on ``app.state.calibration_store`` (one :class:`CalibrationStore` per app, built in its
+lifespan), so apps on different databases never share entries. The caches are :mod:`cachetools`' LRU and TTL
+caches; only the compute-once lock (:class:`ComputeOnce`) is written here.
 """
 
 from __future__ import annotations
 
 import threading
-import time
-from collections import OrderedDict
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
+import cachetools
 from fastapi import Request
 from sqlalchemy import Engine
 
 from calibration.fit import CalibrationResult
 from calibration.gear import Gear
 from service import tables
-from service.api.deps import get_engine
 from service.api.errors import ApiError
 from service.calibrations import gear_of_row, get_calibration, latest_calibration, result_of_row
 from service.db import session_scope
@@ -34,37 +33,33 @@ from service.settings import Settings
 V = TypeVar("V")
 
 
-class LRU(Generic[V]):
-    """A thread-safe least-recently-used mapping of at most ``maxsize`` entries (0: caches nothing)."""
+class ComputeOnce(Generic[V]):
+    """A thread-safe :class:`cachetools.LRUCache` of at most ``maxsize`` entries (0: caches nothing) whose
+    :meth:`get_or_compute` runs a missing entry's computation once, however many threads ask at the same time."""
 
     def __init__(self, maxsize: int) -> None:
         self.maxsize = int(maxsize)
-        self._data: OrderedDict[Hashable, V] = OrderedDict()
+        self._data: cachetools.LRUCache[Hashable, V] = cachetools.LRUCache(max(1, self.maxsize))
         self._lock = threading.Lock()
         self._key_locks: dict[Hashable, threading.Lock] = {}
         self.hits = 0
         self.misses = 0
 
     def get(self, key: Hashable) -> V | None:
-        """The entry of ``key`` (now the most recent), or None."""
+        """The entry of ``key`` (now the most recent), or None; counted in :attr:`hits` / :attr:`misses`."""
         with self._lock:
             value = self._data.get(key)
             if value is None:
                 self.misses += 1
-                return None
-            self._data.move_to_end(key)
-            self.hits += 1
+            else:
+                self.hits += 1
             return value
 
     def put(self, key: Hashable, value: V) -> None:
         """Store ``value`` under ``key``, evicting the least recent entry beyond ``maxsize``."""
-        if self.maxsize <= 0:
-            return
-        with self._lock:
-            self._data[key] = value
-            self._data.move_to_end(key)
-            while len(self._data) > self.maxsize:
-                self._data.popitem(last=False)
+        if self.maxsize > 0:
+            with self._lock:
+                self._data[key] = value
 
     def get_or_compute(self, key: Hashable, compute: Callable[[], V]) -> V:
         """The entry of ``key``; computed (once, however many threads ask at the same time) when missing."""
@@ -121,20 +116,20 @@ class CalibrationStore:
     def __init__(self, engine: Engine, settings: Settings) -> None:
         self.engine = engine
         self.settings = settings
-        self.calibrations: LRU[LoadedCalibration] = LRU(settings.calibration_cache_size)
-        self.predictions: LRU[bytes] = LRU(settings.prediction_cache_size)
-        self.maps: LRU[Any] = LRU(32)
-        self._latest: dict[str, tuple[int, float]] = {}
+        self.calibrations: ComputeOnce[LoadedCalibration] = ComputeOnce(settings.calibration_cache_size)
+        self.predictions: ComputeOnce[bytes] = ComputeOnce(settings.prediction_cache_size)
+        self.maps: ComputeOnce[Any] = ComputeOnce(32)
+        ttl = settings.latest_calibration_ttl_s
+        self._latest: cachetools.TTLCache[str, int] | None = cachetools.TTLCache(1024, ttl) if ttl > 0 else None
         self._lock = threading.Lock()
 
     # ---- lookups that never touch the database
     def latest_cached(self, gear: str) -> int | None:
         """The remembered latest calibration id of ``gear`` while fresh, else None."""
-        with self._lock:
-            item = self._latest.get(gear)
-        if item is None or item[1] < time.monotonic():
+        if self._latest is None:
             return None
-        return item[0]
+        with self._lock:
+            return self._latest.get(gear)
 
     def loaded_cached(self, cal_id: int) -> LoadedCalibration | None:
         """The loaded calibration ``cal_id`` if it is in memory."""
@@ -160,8 +155,9 @@ class CalibrationStore:
                                        f"gear {gear!r} has no succeeded calibration yet: calibrate it first "
                                        "(POST /api/v1/calibrations, or `shimmylab calibrate`)", field="gear")
                     cal_id = int(row.id)
-                with self._lock:
-                    self._latest[gear] = (cal_id, time.monotonic() + self.settings.latest_calibration_ttl_s)
+                if self._latest is not None:
+                    with self._lock:
+                        self._latest[gear] = cal_id
             loaded = self.load(cal_id)
         else:
             loaded = self.load(int(ident))
@@ -189,16 +185,6 @@ class CalibrationStore:
         return self.calibrations.get_or_compute(int(cal_id), read)
 
 
-_store_lock = threading.Lock()
-
-
 def calibration_store(request: Request) -> CalibrationStore:
-    """The app's :class:`CalibrationStore` (created on first use)."""
-    state = request.app.state
-    store = getattr(state, "shimmylab_cache", None)
-    if store is None:
-        with _store_lock:
-            store = getattr(state, "shimmylab_cache", None)
-            if store is None:
-                store = state.shimmylab_cache = CalibrationStore(get_engine(request), state.settings)
-    return store
+    """The app's :class:`CalibrationStore` (``app.state.calibration_store``, built in the app's lifespan)."""
+    return request.app.state.calibration_store

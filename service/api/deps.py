@@ -16,10 +16,10 @@ is always checked.
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 
+import cachetools
 from fastapi import Depends, Request, Security
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
@@ -27,8 +27,7 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
 from service.api.errors import ApiError
-from service.auth import KeyInfo, has_role, hash_key, role_rank, verify_key
-from service.db import make_engine
+from service.auth import KeyInfo, api_key_of, has_role, hash_key, role_rank, verify_key
 from service.settings import Settings
 
 api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="ApiKey",
@@ -70,20 +69,9 @@ def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
-_engine_lock = threading.Lock()
-
-
 def get_engine(request: Request) -> Engine:
-    """The app's engine (``app.state.engine``; built from the settings on first use if the lifespan did not)."""
-    state = request.app.state
-    engine = getattr(state, "engine", None)
-    if engine is None:
-        with _engine_lock:
-            engine = getattr(state, "engine", None)
-            if engine is None:
-                engine = state.engine = make_engine(settings=state.settings)
-                state.owned_engine = engine
-    return engine
+    """The app's engine (``app.state.engine``, given to :func:`service.app.create_app` or made in its lifespan)."""
+    return request.app.state.engine
 
 
 def get_session(engine: Engine = Depends(get_engine)) -> Iterator[Session]:
@@ -102,65 +90,25 @@ def single_query_values(request: Request) -> None:
         seen.add(name)
 
 
-def presented_key(request: Request) -> str | None:
-    """The API key of the request (``X-API-Key`` or ``Authorization: Bearer``), or None."""
-    key = request.headers.get("x-api-key")
-    if key:
-        return key.strip()
-    auth = request.headers.get("authorization")
-    if auth:
-        scheme, _, credentials = auth.partition(" ")
-        if scheme.lower() == "bearer" and credentials.strip():
-            return credentials.strip()
-    return None
-
-
 class KeyCache:
-    """Checked keys remembered for ``ttl`` seconds (only valid keys; revocation via :meth:`forget`)."""
+    """Checked keys remembered for ``ttl`` seconds (a :class:`cachetools.TTLCache`; only valid keys)."""
 
     def __init__(self, ttl: float) -> None:
-        self.ttl = ttl
-        self._items: dict[str, tuple[KeyInfo, float]] = {}
+        self._items: cachetools.TTLCache[str, KeyInfo] | None = cachetools.TTLCache(10_000, ttl) if ttl > 0 else None
         self._lock = threading.Lock()
 
     def get(self, digest: str) -> KeyInfo | None:
         """The cached key of this sha256, or None."""
-        if self.ttl <= 0:
+        if self._items is None:
             return None
         with self._lock:
-            item = self._items.get(digest)
-            if item is None:
-                return None
-            if item[1] < time.monotonic():
-                del self._items[digest]
-                return None
-            return item[0]
+            return self._items.get(digest)
 
     def put(self, digest: str, info: KeyInfo) -> None:
         """Remember a valid key."""
-        if self.ttl <= 0:
-            return
-        with self._lock:
-            if len(self._items) > 10_000:
-                self._items.clear()
-            self._items[digest] = (info, time.monotonic() + self.ttl)
-
-    def forget(self, key_id: int | None = None) -> None:
-        """Drop key ``key_id`` (or every key)."""
-        with self._lock:
-            if key_id is None:
-                self._items.clear()
-            else:
-                for digest in [d for d, (info, _) in self._items.items() if info.id == key_id]:
-                    del self._items[digest]
-
-
-def _key_cache(request: Request) -> KeyCache:
-    state = request.app.state
-    cache = getattr(state, "key_cache", None)
-    if cache is None:
-        cache = state.key_cache = KeyCache(state.settings.api_key_cache_s)
-    return cache
+        if self._items is not None:
+            with self._lock:
+                self._items[digest] = info
 
 
 def _unauthorized(message: str, code: str = "unauthorized") -> ApiError:
@@ -169,11 +117,11 @@ def _unauthorized(message: str, code: str = "unauthorized") -> ApiError:
 
 async def authenticate(request: Request) -> KeyInfo | None:
     """The valid key of the request; None when no key is given. 401 for an unknown or revoked key."""
-    key = presented_key(request)
+    key = api_key_of(request.headers)
     if key is None:
         return None
     digest = hash_key(key)
-    cache = _key_cache(request)
+    cache: KeyCache = request.app.state.key_cache
     info = cache.get(digest)
     if info is None:
         engine = get_engine(request)

@@ -89,7 +89,7 @@ def test_repeated_prediction_is_served_from_the_cache(client, calibrated):
     t0 = time.perf_counter()
     first = client.get("/api/v1/predictions", params=params)
     cold = time.perf_counter() - t0
-    store = client.app.state.shimmylab_cache
+    store = client.app.state.calibration_store
     hits = store.predictions.hits
     t0 = time.perf_counter()
     for _ in range(20):
