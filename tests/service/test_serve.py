@@ -59,7 +59,7 @@ def test_serve_bootstraps_an_empty_database_once(tmp_path):
         assert "[12/12]" in err and "calibrating" in err
         assert _counts(url) == {"runs": 12, "calibrations": 1, "jobs": 1, "admin_keys": 1}
         base = f"http://127.0.0.1:{port}/api/v1"
-        pred = httpx.get(f"{base}/predictions", params={"gear": "bench-uav", "strut_length": 0.125, "speed": 12},
+        pred = httpx.get(f"{base}/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.125, "speed": 12},
                          timeout=60).json()
         assert pred["calibration_id"] == 1 and pred["predicted"]["frequency_std"] > 0
         r = httpx.put(f"{base}/schedules/bench-uav", json={"cron": "0 3 * * *"}, headers=auth(key.group(1)))
@@ -141,7 +141,7 @@ def test_compose_commands_against_postgresql(pg_server, tmp_path):
         assert r.status_code == 202, r.text
         job = wait_job_http(base, r.json()["job_id"], worker)
         assert job["status"] == "succeeded" and job["progress"]["worker"].startswith("worker:"), job
-        pred = httpx.get(f"{base}/predictions", params={"gear": "bench-uav", "strut_length": 0.14, "speed": 10},
+        pred = httpx.get(f"{base}/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.14, "speed": 10},
                          timeout=60).json()
         assert pred["calibration_id"] == job["calibration_id"]
     finally:
