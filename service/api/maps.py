@@ -34,6 +34,7 @@ from service.api._cache import CalibrationStore, LoadedCalibration, calibration_
 from service.api.calibrations import check_gear_known
 from service.api.deps import Principal, get_engine, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
+from service.api.predictions import ID_PATTERN
 from service.plots.calibration import figure_bytes, plot_map_with_band
 
 router = APIRouter(tags=["maps"], dependencies=[Depends(single_query_values)])
@@ -54,7 +55,7 @@ class MapQuery(BaseModel):
     y: str = Field("strut_outer_length:0.10:0.20", max_length=120, description="y axis NAME:LO:HI [SI units]")
     nx: int = Field(61, ge=2, le=2001, description="grid nodes along x [-]")
     ny: int = Field(61, ge=2, le=2001, description="grid nodes along y [-]")
-    calibration: str | None = Field(None, pattern=r"^(latest|none|[1-9][0-9]{0,9})$",
+    calibration: str | None = Field(None, pattern=f"^(latest|none|{ID_PATTERN})$",
                                     description="`latest`, an id, or `none` (nominal coefficients); default the "
                                                 "latest succeeded calibration if the gear has one, else nominal")
     speed: float | None = Field(None, gt=0, le=1000, description="fixed speed [m/s] when not an axis", **_Finite)

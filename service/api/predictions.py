@@ -35,7 +35,10 @@ from service.common import jsonable
 router = APIRouter(tags=["predictions"], dependencies=[Depends(single_query_values)])
 
 Uncertainty = Literal["linearised", "samples"]
-CALIBRATION_REF = r"^(latest|[1-9][0-9]{0,9})$"
+#: A calibration id 1..2**31 - 1 (ids are 32-bit integers), as a pattern so that the schema says what is accepted.
+ID_PATTERN = ("[1-9][0-9]{0,8}|1[0-9]{9}|20[0-9]{8}|21[0-3][0-9]{7}|214[0-6][0-9]{6}|2147[0-3][0-9]{5}"
+              "|21474[0-7][0-9]{4}|214748[0-2][0-9]{3}|2147483[0-5][0-9]{2}|21474836[0-3][0-9]|214748364[0-7]")
+CALIBRATION_REF = f"^(latest|{ID_PATTERN})$"
 _Finite = {"allow_inf_nan": False}
 #: Upper bound of the tyre pressure ratio [-], the gear file's (calibration.gear.SCHEMA["p_L"]).
 PRESSURE_MAX = SCHEMA["p_L"].hi
