@@ -120,7 +120,7 @@ def canonical_parameter(name: str) -> str:
 
 
 def parameter_unit(name: str) -> str:
-    """SI unit of a canonical parameter (for axis labels and messages)."""
+    """SI unit of the canonical parameter ``name`` (for axis labels and messages)."""
     if name in QUANTITIES:
         return QUANTITIES[name].unit
     if name in _UNITS:
@@ -129,8 +129,8 @@ def parameter_unit(name: str) -> str:
 
 
 def model_kwargs(name: str, value: Any) -> dict[str, Any]:
-    """Keyword arguments of :func:`calibration.model.model_parameters` for one canonical parameter
-    (``pressure`` sets p_L and p_R)."""
+    """Keyword arguments of :func:`calibration.model.model_parameters` that set the canonical parameter
+    ``name`` to ``value`` [SI unit of ``name``, scalar or array] (``pressure`` sets p_L and p_R)."""
     if name == "pressure":
         return {"p_L": value, "p_R": value}
     return {name: value}
@@ -149,7 +149,7 @@ def condition_kwargs(conditions: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def parse_range(text: str) -> tuple[float, float]:
-    """``LO:HI`` -> (lo, hi) [SI units], finite with lo < hi.
+    """``text`` of the form ``LO:HI`` -> (lo, hi) [SI units], finite with lo < hi.
 
     Raises
     ------
@@ -169,7 +169,8 @@ def parse_range(text: str) -> tuple[float, float]:
 
 
 def parse_axis(text: str) -> tuple[str, float, float]:
-    """``NAME:LO:HI`` -> (canonical parameter, lo, hi) [SI units]; the axis syntax of the CLI and the API.
+    """``text`` of the form ``NAME:LO:HI`` -> (canonical parameter, lo, hi) [SI units]; the axis syntax of
+    the CLI and the API.
 
     Raises
     ------
