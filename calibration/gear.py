@@ -3,6 +3,10 @@
 A gear file names every parameter of MODEL.md section 5 in SI units, grouped in sections; keys are
 unique across sections so that any of them can be overridden by its bare name. See
 ``data/gears/paper-nlg.toml`` for a commented example.
+
+The optional ``[envelope]`` section declares the range of conditions the gear description is valid for
+(strut length, speed, load, tyre pressure); :func:`envelope` completes it with defaults derived from the
+geometry and :func:`check_condition` lists the violations of a condition.
 """
 
 from __future__ import annotations
@@ -100,6 +104,22 @@ BENCH_SCHEMA: dict[str, Key] = {
     "fs": Key("bench", "Hz", "default sampling rate of synthetic records", _POS, 1e7),
 }
 
+#: Optional ``[envelope]`` section: the valid range ``[lo, hi]`` of each condition quantity, inclusive (a lower
+#: bound of 0 excludes 0: every one of them must be > 0 in the model). Where a key is not given,
+#: :func:`envelope` derives a default (its docstring states the rules).
+ENVELOPE_SCHEMA: dict[str, Key] = {
+    "strut_length": Key("envelope", "m", "strut outer-cylinder length L1", 0.0, 50.0, lo_inclusive=True),
+    "speed": Key("envelope", "m/s", "rolling speed V", 0.0, 1e4, lo_inclusive=True),
+    "load": Key("envelope", "N", "total vertical load on the gear F_z", 0.0, math.inf, lo_inclusive=True),
+    "pressure": Key("envelope", "-", "tyre pressure / rated pressure (p_L and p_R)", 0.0, 3.5, lo_inclusive=True),
+}
+#: Condition field -> the envelope key that bounds it.
+CONDITION_ENVELOPE: dict[str, str] = {"strut_outer_length": "strut_length", "speed": "speed", "load": "load",
+                                      "p_L": "pressure", "p_R": "pressure"}
+#: Keys of the ``[gear]`` section (all text).
+GEAR_META: dict[str, str] = {"name": "gear name", "description": "free text",
+                             "variant": "default model variant (MODEL.md section 4)"}
+
 #: Model switches (MODEL.md section 4) and their admissible values.
 SWITCHES: dict[str, str] = {
     "c_sh": "shimmy damper C_sh adds to torsional damping (0 or 1)",
@@ -146,6 +166,9 @@ class Gear:
         The exact file content (for provenance).
     bench : Mapping[str, float]
         The optional ``[bench]`` section (BENCH.md sections 2-3): q [m], z_m [m], noise_asd [m/s/sqrt(Hz)], fs [Hz].
+    declared_envelope : Mapping[str, tuple[float, float]]
+        The ``[envelope]`` ranges the file declares, by key of :data:`ENVELOPE_SCHEMA` (units there); the
+        complete envelope, with the derived defaults, is :func:`envelope`.
     cache : dict
         Derived data memoised by the model (e.g. the nominal parameter row); not part of the identity.
     """
@@ -158,6 +181,7 @@ class Gear:
     source: str = "<dict>"
     text: str = ""
     bench: Mapping[str, float] = field(default_factory=dict)
+    declared_envelope: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -187,7 +211,7 @@ class Gear:
                 raise GearFileError(key, f"unknown key {key!r}; expected a gear-file key or switch ({known_keys()})")
         _check_cross(params, self.source)
         return Gear(self.name, params, self.variant, switches, self.description, self.source, self.text,
-                    self.bench)
+                    self.bench, self.declared_envelope)
 
 
 def known_keys() -> str:
@@ -249,13 +273,23 @@ def gear_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: 
     """
     if not isinstance(data, Mapping):
         raise GearFileError("", f"{source}: expected a TOML table at the top level")
-    meta = data.get("gear", {})
     sections = {s.section for s in SCHEMA.values()}
-    unknown_sections = set(data) - sections - {"gear", "switches", "bench"}
+    extra = ("switches", "bench", "envelope")
+    unknown_sections = set(data) - sections - {"gear", *extra}
     if unknown_sections:
         bad = sorted(unknown_sections)[0]
         raise GearFileError(bad, f"{source}: unknown section [{bad}]; expected "
-                                 f"{', '.join(['gear', *sorted(sections), 'switches', 'bench'])}")
+                                 f"{', '.join(['gear', *sorted(sections), *extra])}")
+    for section in ("gear", *extra):
+        if not isinstance(data.get(section, {}), Mapping):
+            raise GearFileError(section, f"{source}: [{section}] must be a table")
+    meta = data.get("gear", {})
+    for key, value in meta.items():
+        if key not in GEAR_META:
+            raise GearFileError(key, f"{source}: unknown key {key!r} in [gear]; expected one of "
+                                     f"{', '.join(GEAR_META)}")
+        if not isinstance(value, str):
+            raise GearFileError(key, f"{source}: [gear] {key} = {value!r}: expected text ({GEAR_META[key]})")
     params: dict[str, float] = {}
     for section in sorted(sections):
         table = data.get(section, {})
@@ -287,12 +321,43 @@ def gear_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: 
             raise GearFileError(key, f"{source}: unknown key {key!r} in [bench]; expected one of "
                                      f"{', '.join(BENCH_SCHEMA)}")
         bench[key] = _check_value(key, value, source, BENCH_SCHEMA[key])
+    declared = _check_envelope(data.get("envelope", {}), params, source)
     variant = meta.get("variant", DEFAULT_VARIANT)
     if variant not in VARIANTS:
         raise GearFileError("variant", f"{source}: [gear] variant = {variant!r}: expected one of "
                                        f"{', '.join(VARIANTS)}")
     gear_name = name or str(meta.get("name") or Path(source).stem)
-    return Gear(gear_name, params, variant, switches, str(meta.get("description", "")), source, text, bench)
+    return Gear(gear_name, params, variant, switches, str(meta.get("description", "")), source, text, bench,
+                declared)
+
+
+#: The nominal value(s) of the gear file that each envelope range must contain.
+_NOMINAL_OF = {"strut_length": ("L1",), "speed": ("speed",), "load": ("load",), "pressure": ("p_L", "p_R")}
+
+
+def _check_envelope(table: Mapping[str, Any], params: Mapping[str, float],
+                    source: str) -> dict[str, tuple[float, float]]:
+    """The declared ``[envelope]`` ranges, validated: ``key = [lo, hi]`` with 0 <= lo < hi, in the key's unit,
+    containing the file's own nominal value (``L1``, ``speed``, ``load``, ``p_L``/``p_R``)."""
+    out: dict[str, tuple[float, float]] = {}
+    for key, value in table.items():
+        spec = ENVELOPE_SCHEMA.get(key)
+        if spec is None:
+            raise GearFileError(key, f"{source}: unknown key {key!r} in [envelope]; expected one of "
+                                     f"{', '.join(ENVELOPE_SCHEMA)}")
+        where = f"{source}: [envelope] {key}"
+        if not isinstance(value, list) or len(value) != 2:
+            raise GearFileError(key, f"{where} = {value!r}: expected [lo, hi] in {spec.unit} ({spec.meaning})")
+        lo, hi = (_check_value(key, v, source, spec) for v in value)
+        if not lo < hi:
+            raise GearFileError(key, f"{where} = [{lo:g}, {hi:g}] {spec.unit}: expected lo < hi")
+        for nominal in _NOMINAL_OF[key]:
+            v = params[nominal]
+            if not (lo < v if lo == 0.0 else lo <= v) or v > hi:
+                raise GearFileError(key, f"{where} = [{lo:g}, {hi:g}] {spec.unit} does not contain the file's own "
+                                         f"{nominal} = {v:g} {spec.unit}")
+        out[key] = (lo, hi)
+    return out
 
 
 def resolve_gear_path(name_or_path: str | Path) -> Path:
@@ -441,3 +506,216 @@ def strut_stiffness(gear: Gear, strut_outer_length: Any = None) -> tuple[np.ndar
     L1 = p["L1"] if strut_outer_length is None else strut_outer_length
     return (lateral_stiffness(L1, p["d1"], p["d2"], p["d3"], p["L2"], p["E"]),
             torsional_stiffness(L1, p["d1"], p["d2"], p["d4"], p["L3"], p["G"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Envelope: the range of conditions a gear description is valid for.
+
+#: Default envelope of a gear file without ``[envelope]`` (rules in :func:`envelope`).
+DEFAULT_STRUT_FRACTION = (0.5, 1.5)
+DEFAULT_SPEED_FACTOR = 4.0
+DEFAULT_LOAD_FACTOR = 4.0
+DEFAULT_PRESSURE = (0.5, 1.5)
+
+
+@dataclass(frozen=True)
+class Range:
+    """A valid range ``[lo, hi]`` of one condition quantity (a lower bound of 0 excludes 0).
+
+    Attributes
+    ----------
+    key : str
+        Envelope key (:data:`ENVELOPE_SCHEMA`).
+    lo, hi : float
+        Bounds [the key's unit].
+    unit : str
+        Unit of the bounds.
+    declared : bool
+        True when the gear file's ``[envelope]`` gives it, False for a derived default.
+    rule : str
+        Where it comes from: the gear file, or the rule that derived it.
+    """
+
+    key: str
+    lo: float
+    hi: float
+    unit: str
+    declared: bool
+    rule: str
+
+    def contains(self, value: float) -> bool:
+        """``lo <= value <= hi`` (``0 < value`` when lo is 0)."""
+        return (value > self.lo if self.lo == 0.0 else value >= self.lo) and value <= self.hi
+
+    def text(self) -> str:
+        """The range in words, e.g. ``0.11..0.17 m`` or ``(0, 280] N``."""
+        unit = "" if self.unit == "-" else f" {self.unit}"
+        return (f"(0, {self.hi:g}]" if self.lo == 0.0 else f"{self.lo:g}..{self.hi:g}") + unit
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON shape: ``{"lo", "hi", "unit", "declared", "rule"}``."""
+        return {"lo": self.lo, "hi": self.hi, "unit": self.unit, "declared": self.declared, "rule": self.rule}
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """The complete envelope of a gear: one :class:`Range` per key of :data:`ENVELOPE_SCHEMA`."""
+
+    gear: str
+    ranges: Mapping[str, Range]
+
+    def __getitem__(self, key: str) -> Range:
+        return self.ranges[key]
+
+    def text(self) -> str:
+        """All ranges in words: ``strut_length 0.11..0.17 m, speed 5..20 m/s, ...``."""
+        return ", ".join(f"{k} {r.text()}" for k, r in self.ranges.items())
+
+    def as_dict(self) -> dict[str, dict[str, Any]]:
+        """JSON shape: ``{key: Range.as_dict()}``."""
+        return {k: r.as_dict() for k, r in self.ranges.items()}
+
+
+@dataclass(frozen=True)
+class Violation:
+    """A condition quantity outside the gear's envelope (or outside the tyre model's domain).
+
+    Attributes
+    ----------
+    field : str
+        The condition field at fault (``strut_outer_length``, ``speed``, ``load``, ``p_L``, ``p_R``).
+    key : str
+        The envelope key that bounds it (``strut_length``, ``speed``, ``load``, ``pressure``).
+    value : float
+        The offending value (the extreme one of an array) [unit of the key].
+    range : Range | None
+        The envelope range; None for the tyre-domain check.
+    message : str
+        What is wrong, with the envelope.
+    """
+
+    field: str
+    key: str
+    value: float
+    range: Range | None
+    message: str
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON shape."""
+        return {"field": self.field, "key": self.key, "value": self.value, "message": self.message,
+                "envelope": self.range.as_dict() if self.range is not None else None}
+
+
+def envelope(gear: Gear) -> Envelope:
+    """The envelope of ``gear``: the declared ``[envelope]`` ranges, completed by defaults.
+
+    Default rules, for a key the gear file does not declare (nominal values are the file's own):
+
+    - ``strut_length`` [m]: 0.5 to 1.5 x the nominal L1, narrowed so that the contact height
+      H(L1) = H + dH_dL1 (L1 - L1_nominal) (BENCH.md section 1.2) stays at least the wheel radius R: the
+      strut cannot be shortened or extended past the point where the attachment would sit below the axle.
+    - ``speed`` [m/s]: (0, 4 x the nominal speed] (the paper's gear: 50 m/s nominal, 0-200 m/s in Table 1).
+    - ``pressure`` [-]: 0.5 to 1.5 x rated, widened to contain the file's p_L and p_R. The tyre laws of
+      Eqs. (12)-(17) are fits about the rated pressure; their coefficients stay positive for 0.03 < p < 1.89.
+    - ``load`` [N]: (0, 4 x the nominal load], capped at the total load 2 F_zi at which the relaxation length
+      of Eq. (12), (2.8 - 0.8 p)(1 - 2.25 F_zi / (k_vi R)) w, vanishes at rated pressure
+      (k_vi = (0.813 - 0.024) k_v, Eq. 14), and never below the nominal load.
+
+    Returns
+    -------
+    Envelope
+        Each range says whether the file declared it and, if not, the rule.
+    """
+    cached = gear.cache.get("envelope")
+    if cached is not None:
+        return cached
+    p = gear.params
+    units = {k: s.unit for k, s in ENVELOPE_SCHEMA.items()}
+    ranges: dict[str, Range] = {}
+
+    def put(key: str, lo: float, hi: float, rule: str) -> None:
+        if key in gear.declared_envelope:
+            dlo, dhi = gear.declared_envelope[key]
+            ranges[key] = Range(key, dlo, dhi, units[key], True, "declared in the gear file's [envelope]")
+        else:
+            ranges[key] = Range(key, float(lo), float(hi), units[key], False, rule)
+
+    L1n = p["L1"]
+    lo, hi = DEFAULT_STRUT_FRACTION[0] * L1n, DEFAULT_STRUT_FRACTION[1] * L1n
+    slope = p["dH_dL1"]
+    if slope > 0:
+        lo = max(lo, L1n + (p["R"] - p["H"]) / slope)
+    elif slope < 0:
+        hi = min(hi, L1n + (p["R"] - p["H"]) / slope)
+    put("strut_length", lo, max(hi, lo), f"default: {DEFAULT_STRUT_FRACTION[0]:g}..{DEFAULT_STRUT_FRACTION[1]:g} x "
+        f"the nominal L1 = {L1n:g} m, with the contact height H(L1) >= R = {p['R']:g} m")
+    put("speed", 0.0, DEFAULT_SPEED_FACTOR * p["speed"],
+        f"default: (0, {DEFAULT_SPEED_FACTOR:g} x the nominal speed {p['speed']:g} m/s]")
+    put("pressure", min(DEFAULT_PRESSURE[0], p["p_L"], p["p_R"]), max(DEFAULT_PRESSURE[1], p["p_L"], p["p_R"]),
+        f"default: {DEFAULT_PRESSURE[0]:g}..{DEFAULT_PRESSURE[1]:g} x rated (the fitted tyre laws, Eqs. 12-17)")
+    k_v_rated = (0.813 - 0.024) * p["k_v"]
+    f_sigma = 2.0 * k_v_rated * p["R"] / 2.25
+    put("load", 0.0, max(min(DEFAULT_LOAD_FACTOR * p["load"], f_sigma), p["load"]),
+        f"default: (0, {DEFAULT_LOAD_FACTOR:g} x the nominal load {p['load']:g} N], at most {f_sigma:.4g} N "
+        "where the relaxation length of Eq. (12) vanishes at rated pressure")
+    out = Envelope(gear.name, {k: ranges[k] for k in ENVELOPE_SCHEMA})
+    gear.cache["envelope"] = out
+    return out
+
+
+def _condition_value(condition: Any, name: str) -> Any:
+    if isinstance(condition, Mapping):
+        return condition.get(name)
+    return getattr(condition, name, None)
+
+
+def check_condition(gear: Gear, condition: Any) -> list[Violation]:
+    """The violations of ``gear``'s :func:`envelope` by a condition; an empty list when it lies inside.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    condition : Mapping or object
+        ``strut_outer_length`` [m], ``speed`` [m/s], ``load`` [N], ``p_L``, ``p_R`` [-] as keys or attributes
+        (e.g. a :class:`calibration.predict.Condition`); None or absent means the gear's nominal value (inside
+        by construction). Values may be arrays (a map's axis): the extreme values are checked.
+
+    Returns
+    -------
+    list[Violation]
+        One per offending field, with a message that gives the envelope; and one ``load`` violation when the
+        tyre relaxation length of Eq. (12) is not positive at the condition's load and pressures (the model's
+        tyre domain, whatever the envelope).
+    """
+    env = envelope(gear)
+    out: list[Violation] = []
+    values: dict[str, float] = {}
+    for name, key in CONDITION_ENVELOPE.items():
+        raw = _condition_value(condition, name)
+        if raw is None:
+            values[name] = gear.params[{"strut_outer_length": "L1"}.get(name, name)]
+            continue
+        a = np.asarray(raw, dtype=float)
+        if a.size == 0:
+            continue
+        rng = env[key]
+        lo_v, hi_v = float(np.nanmin(a)), float(np.nanmax(a))
+        values[name] = hi_v if name in ("load",) else lo_v
+        for v in dict.fromkeys((lo_v, hi_v)):
+            if not rng.contains(v) or not math.isfinite(v):
+                out.append(Violation(name, key, v, rng, f"{name} = {v:g} {rng.unit} is outside the envelope of gear "
+                                     f"{gear.name!r}: {key} {rng.text()} ({rng.rule})"))
+                break
+    if not any(v.key in ("load", "pressure") for v in out):
+        p = gear.params
+        for side in ("p_L", "p_R"):
+            k_vi = (0.813 * values[side] - 0.024) * p["k_v"]
+            f_zi = values["load"] / 2.0
+            if k_vi <= 0 or 2.25 * f_zi / (k_vi * p["R"]) >= 1.0:
+                out.append(Violation("load", "load", values["load"], None,
+                                     f"load = {values['load']:g} N with {side} = {values[side]:g}: the tyre relaxation "
+                                     "length of Eq. (12) is not positive (F_zi >= k_vi R / 2.25); the model's tyre "
+                                     f"laws do not apply. Envelope of gear {gear.name!r}: {env.text()}"))
+                break
+    return out
