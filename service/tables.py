@@ -30,6 +30,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    event,
 )
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -56,24 +57,50 @@ class Base(DeclarativeBase):
 
 
 class Gear(Base):
-    """A gear parameter file, stored verbatim; its identity is the sha256 of the content.
+    """A gear parameter file, stored verbatim and immutably; addressed by ``(name, version)``.
 
-    Editing a gear file and ingesting again stores a second row with the same name and a new hash, so a
-    run always points at the exact file it was measured against.
+    Its identity is the sha256 of the content: the same file again is the same row. New content under an
+    existing name is the next version (1, 2, ... per name; :mod:`service.gears` registers them), so a run or
+    a calibration always points at the exact file it used. Rows are never updated (an ORM update raises);
+    a version that no run and no calibration uses may be deleted.
     """
 
     __tablename__ = "gears"
+    __table_args__ = (
+        UniqueConstraint("name", "version", name="uq_gears_name_version"),
+        CheckConstraint("version >= 1", name="version_positive"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     #: Gear name (``[gear] name`` or file stem, e.g. ``bench-uav``); not unique across versions.
     name: Mapped[str] = mapped_column(String(200), index=True)
+    #: Version of the name: 1, 2, ... in order of registration (default: one above the name's highest).
+    version: Mapped[int] = mapped_column(Integer, default=lambda ctx: _next_gear_version(ctx))
     #: The TOML file's exact text.
     content: Mapped[str] = mapped_column(Text)
     #: sha256 of the UTF-8 content [hex]; unique.
     sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    #: Who registered it: ``bundled``, ``cli``, ``api:key <id>``, ``ingest`` (None: before versions existed).
+    source: Mapped[str | None] = mapped_column(String(200))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     runs: Mapped[list[Run]] = relationship(back_populates="gear")
+
+
+def _next_gear_version(context: Any) -> int:
+    """Column default of ``gears.version``: one above the highest stored version of the row's name."""
+    from sqlalchemy import func, select
+
+    name = context.get_current_parameters()["name"]
+    table = Gear.__table__
+    top = context.connection.execute(select(func.max(table.c.version)).where(table.c.name == name)).scalar()
+    return int(top or 0) + 1
+
+
+@event.listens_for(Gear, "before_update")
+def _gear_rows_are_immutable(_mapper: Any, _connection: Any, target: Gear) -> None:
+    raise ValueError(f"gear {target.name!r} version {target.version} is immutable: register new content as a "
+                     "new version instead of editing it")
 
 
 class Run(Base):
