@@ -36,6 +36,9 @@ class Settings(BaseSettings):
         Largest record file accepted for ingestion [bytes]. Default 512 MiB; a 180 s x 25 kHz record
         is ~36 MB as double-precision 58b and ~90 MB as ASCII 58. Larger files are refused
         (``IngestError`` kind ``too_large``, HTTP 413 at the API).
+    max_gear_bytes : int
+        Largest gear file (TOML text) the gear registry accepts [bytes]. Default 256 KiB (a commented gear file
+        is ~5 kB); larger ones are refused with 422 and the limit.
     progress_min_bytes : int
         Files at least this large show a progress bar on the command line [bytes]. Default 8 MiB.
     read_requires_key : bool
@@ -105,6 +108,7 @@ class Settings(BaseSettings):
     database_echo: bool = Field(False, description="log SQL statements")
     sqlite_busy_timeout_ms: int = Field(30_000, ge=0, description="SQLite busy timeout [ms]")
     max_upload_bytes: int = Field(512 * MiB, gt=0, description="largest accepted record file [bytes]")
+    max_gear_bytes: int = Field(256 * 1024, gt=0, description="largest accepted gear file (TOML) [bytes]")
     progress_min_bytes: int = Field(8 * MiB, ge=0, description="files this large show progress [bytes]")
     read_requires_key: bool = Field(False, description="reads of the REST API need an API key too")
     rate_limit_per_minute: int = Field(0, ge=0, description="API requests per minute per client; 0 = no limit")
