@@ -278,6 +278,9 @@ def gear_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: 
     unknown_sections = set(data) - sections - {"gear", *extra}
     if unknown_sections:
         bad = sorted(unknown_sections)[0]
+        if not isinstance(data[bad], Mapping):
+            home = f"; it belongs in [{SCHEMA[bad].section}]" if bad in SCHEMA else ""
+            raise GearFileError(bad, f"{source}: unknown key {bad!r} outside any section{home}")
         raise GearFileError(bad, f"{source}: unknown section [{bad}]; expected "
                                  f"{', '.join(['gear', *sorted(sections), *extra])}")
     for section in ("gear", *extra):

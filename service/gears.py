@@ -205,7 +205,8 @@ def _by_sha(session: Session, sha256: str) -> tables.Gear | None:
 
 
 def register(session: Session, toml_text: str | bytes, *, source: str, name: str | None = None,
-             default_name: str | None = None, max_bytes: int = MAX_GEAR_BYTES) -> tuple[tables.Gear, bool]:
+             default_name: str | None = None, max_bytes: int = MAX_GEAR_BYTES,
+             label: str | None = None) -> tuple[tables.Gear, bool]:
     """Validate and store a gear file; the caller commits.
 
     Parameters
@@ -220,6 +221,8 @@ def register(session: Session, toml_text: str | bytes, *, source: str, name: str
         The name given explicitly, and the name when the file has none (see :func:`parse`).
     max_bytes : int
         Size limit [bytes].
+    label : str, optional
+        How the file is called in error messages (its path); default the name or ``<upload>``.
 
     Returns
     -------
@@ -233,7 +236,7 @@ def register(session: Session, toml_text: str | bytes, *, source: str, name: str
     GearConflictError
         The same content is registered under another name.
     """
-    gear = parse(toml_text, name=name, default_name=default_name, source=name or default_name or "<upload>",
+    gear = parse(toml_text, name=name, default_name=default_name, source=label or name or default_name or "<upload>",
                  max_bytes=max_bytes)
     for _attempt in range(5):
         row = _by_sha(session, gear.sha256)

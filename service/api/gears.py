@@ -1,0 +1,357 @@
+"""Gears: register a gear file (``POST /gears``), list them, show one with its versions, envelope and derived
+quantities, delete an unused version.
+
+A gear file is the TOML of ``data/gears/paper-nlg.toml`` (SI units). ``POST /gears`` takes it as the raw body
+(``Content-Type: application/toml`` or ``text/plain``) or as the multipart file field ``file``, by role
+**uploader** or above:
+
+- 201 and ``Location: /api/v1/gears/{name}/versions/{version}``: stored as a new version (1 for a new name,
+  N+1 for new content under an existing name);
+- 200: the same content was registered before, the existing version;
+- 422 ``invalid_gear`` (not TOML, a missing or unknown key, a value out of range or in the wrong unit, over
+  the size limit ``SHIMMYLAB_MAX_GEAR_BYTES``): ``field`` names the key, the message the expected unit;
+  nothing is stored;
+- 409 ``gear_conflict``: the same content is registered under another name.
+
+The name is the file's ``[gear] name``; for a file without one, the ``name`` query parameter or the multipart
+file name's stem. ``DELETE /gears/{name}/versions/{version}`` (role admin) answers 409 ``gear_in_use`` when runs
+or calibrations use the version.
+"""
+
+from __future__ import annotations
+
+from pathlib import PurePath
+from typing import Any
+
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session
+from starlette.requests import ClientDisconnect
+
+from service import gears
+from service.api._multipart import FORM_OVERHEAD, receive_upload
+from service.api.deps import Principal, get_engine, get_session, get_settings_dep, require_role
+from service.api.errors import ApiError, error_responses
+from service.db import session_scope
+from service.settings import Settings
+
+router = APIRouter(tags=["gears"])
+
+#: Content types of a raw gear-file body.
+TOML_TYPES = ("application/toml", "text/plain", "text/toml", "application/x-toml")
+
+GearName = Path(..., pattern=f"^{gears.NAME_PATTERN}$", max_length=200, description="gear name, e.g. `bench-uav`")
+GearVersion = Path(..., ge=1, le=gears.MAX_VERSION, description="version of the gear name (1, 2, ...)")
+
+
+# ------------------------------------------------------------------------------------------- models
+
+
+class GearVersionOut(BaseModel):
+    """One stored version of a gear name."""
+
+    version: int = Field(description="version number (1, 2, ... per name)")
+    sha256: str = Field(description="sha256 of the file's exact text [hex]")
+    source: str | None = Field(description="who registered it: `bundled`, `cli`, `api:key <id>`, ...")
+    created_at: str | None = Field(description="when it was stored, ISO 8601 UTC")
+    runs: int = Field(description="runs measured against this version [-]")
+    calibrations: int = Field(description="calibrations made with this version [-]")
+
+
+class RangeOut(BaseModel):
+    """The valid range of one condition quantity (a lower bound of 0 excludes 0)."""
+
+    lo: float = Field(description="lower bound [unit]")
+    hi: float = Field(description="upper bound [unit]")
+    unit: str = Field(description="unit of the bounds (`-`: ratio to the rated tyre pressure)")
+    declared: bool = Field(description="true: the gear file's `[envelope]` declares it; false: a derived default")
+    rule: str = Field(description="where the range comes from (the gear file, or the default rule)")
+
+
+class EnvelopeOut(BaseModel):
+    """The envelope: the conditions the gear description is valid for."""
+
+    strut_length: RangeOut = Field(description="strut outer-cylinder length L1 [m]")
+    speed: RangeOut = Field(description="rolling speed V [m/s]")
+    load: RangeOut = Field(description="total vertical load on the gear F_z [N]")
+    pressure: RangeOut = Field(description="tyre pressure / rated pressure p_L, p_R [-]")
+
+
+class StrutPointOut(BaseModel):
+    """Strut quantities at one outer-cylinder length (Eqs. 19-20, BENCH.md section 1.2)."""
+
+    strut_outer_length: float = Field(description="L1 [m]")
+    K_phi: float = Field(description="lateral bending stiffness K_φ, Eq. (19) [N/m, used as N m/rad]")
+    K_theta: float = Field(description="torsional stiffness K_θ, Eq. (20) [N m/rad]")
+    H: float = Field(description="attachment-to-contact height H(L1) [m]")
+    I_phi: float = Field(description="lateral-bending inertia I_φ(L1) [kg m²]")
+    nominal: bool = Field(description="true at the gear's nominal L1")
+
+
+class ConditionOut(BaseModel):
+    """The gear's default condition (its nominal values)."""
+
+    strut_outer_length: float = Field(description="L1 [m]")
+    speed: float = Field(description="V [m/s]")
+    load: float = Field(description="F_z [N]")
+    p_L: float = Field(description="left tyre pressure / rated [-]")
+    p_R: float = Field(description="right tyre pressure / rated [-]")
+
+
+class ModeOut(BaseModel):
+    """One shimmy mode (an oscillatory eigenvalue pair)."""
+
+    eigenvalue: list[float] = Field(description="[Re, Im] of the eigenvalue [1/s]")
+    frequency_hz: float = Field(description="damped frequency [Hz]")
+    damping_ratio: float = Field(description="damping ratio [-] (negative: unstable)")
+    torsional_fraction: float = Field(description="torsional share of the kinetic energy [-]")
+    label: str = Field(description="`torsional` or `lateral`")
+
+
+class ModesOut(BaseModel):
+    """Eigenvalues and shimmy modes of the linearisation at straight rolling (MODEL.md section 7)."""
+
+    stable: bool = Field(description="every eigenvalue has a negative real part")
+    eigenvalues: list[list[float]] = Field(description="all eigenvalues as [Re, Im] [1/s]")
+    modes: list[ModeOut]
+
+
+class DerivedOut(BaseModel):
+    """Quantities derived from the gear file."""
+
+    strut: list[StrutPointOut] = Field(description="K_φ, K_θ, H, I_φ over the envelope's L1 range and at the "
+                                                   "nominal L1")
+    nominal_condition: ConditionOut
+    variant: str = Field(description="model variant of the nominal modes (the gear's default)")
+    nominal_modes: ModesOut = Field(description="modes at the nominal condition, from the gear file's own "
+                                                "coefficients (no calibration)")
+
+
+class GearOut(BaseModel):
+    """A gear version: its content, every version of its name, its envelope and derived quantities."""
+
+    name: str = Field(description="gear name")
+    version: int = Field(description="the version shown")
+    latest_version: int = Field(description="the newest version of the name")
+    sha256: str = Field(description="sha256 of the content [hex]")
+    description: str = Field(description="the file's `[gear] description`")
+    variant: str = Field(description="default model variant")
+    source: str | None = Field(description="who registered this version")
+    created_at: str | None = Field(description="when this version was stored, ISO 8601 UTC")
+    content: str = Field(description="the TOML file, exactly as registered")
+    versions: list[GearVersionOut] = Field(description="every version of the name, oldest first")
+    envelope: EnvelopeOut
+    derived: DerivedOut
+
+
+class GearRegisteredOut(GearOut):
+    """The gear version of a registration."""
+
+    created: bool = Field(description="true: stored now as a new version (201); false: the same content was "
+                                      "registered before (200)")
+
+
+class GearSummaryOut(BaseModel):
+    """A registered gear name and its latest version."""
+
+    name: str
+    latest_version: int = Field(description="the newest version")
+    n_versions: int = Field(description="versions stored [-]")
+    sha256: str = Field(description="sha256 of the latest version's content [hex]")
+    description: str = Field(description="`[gear] description` of the latest version")
+    created_at: str | None = Field(description="when the latest version was stored, ISO 8601 UTC")
+
+
+class GearList(BaseModel):
+    """Every registered gear name."""
+
+    total: int = Field(description="gear names [-]")
+    items: list[GearSummaryOut]
+
+
+# ------------------------------------------------------------------------------------------- helpers
+
+
+def registry_error(exc: gears.GearRegistryError) -> ApiError:
+    """The :class:`ApiError` of a registry error (its status, code and key as ``field``)."""
+    field = exc.key if exc.key else ("file" if exc.status == 422 else None)
+    return ApiError(exc.status, exc.code, str(exc), field=field, extra={"key": exc.key})
+
+
+def _show(session: Session, name: str, version: int | None = None) -> dict[str, Any]:
+    try:
+        return gears.show(session, name, version)
+    except gears.GearRegistryError as exc:
+        raise registry_error(exc) from None
+
+
+async def _read_raw(request: Request, limit: int) -> bytes:
+    length = request.headers.get("content-length")
+    if length is not None and length.isdigit() and int(length) > limit:
+        raise registry_error(gears.GearTooLargeError(
+            f"the gear file is {int(length):,} bytes; the limit is {limit:,} bytes (setting "
+            "SHIMMYLAB_MAX_GEAR_BYTES; a commented gear file is about 5 kB)", key="file"))
+    body = bytearray()
+    try:
+        async for chunk in request.stream():
+            body.extend(chunk)
+            if len(body) > limit:
+                raise registry_error(gears.GearTooLargeError(
+                    f"the gear file is over the limit of {limit:,} bytes (setting SHIMMYLAB_MAX_GEAR_BYTES; a "
+                    "commented gear file is about 5 kB)", key="file"))
+    except ClientDisconnect:
+        raise ApiError(400, "client_disconnected", "the client went away during the upload") from None
+    return bytes(body)
+
+
+async def _read_multipart(request: Request, limit: int,
+                          settings: Settings) -> tuple[bytes, str | None, str | None]:
+    """(file bytes, the form field ``name`` or None, the file name's stem or None)."""
+    length = request.headers.get("content-length")
+    if length is not None and length.isdigit() and int(length) > limit + FORM_OVERHEAD:
+        raise registry_error(gears.GearTooLargeError(
+            f"the request is {int(length):,} bytes; the limit of a gear file is {limit:,} bytes (setting "
+            "SHIMMYLAB_MAX_GEAR_BYTES)", key="file"))
+    try:
+        upload = await receive_upload(request, file_field="file", max_file_bytes=limit,
+                                      chunk_bytes=settings.upload_chunk_bytes, tmp_dir=settings.upload_tmp_dir)
+    except ClientDisconnect:
+        raise ApiError(400, "client_disconnected", "the client went away during the upload") from None
+    except ApiError as exc:
+        if exc.status == 413:
+            raise registry_error(gears.GearTooLargeError(
+                f"the gear file is over the limit of {limit:,} bytes (setting SHIMMYLAB_MAX_GEAR_BYTES)",
+                key="file")) from None
+        raise
+    try:
+        if upload.path is None:
+            raise ApiError(422, "missing", "multipart field 'file' (the gear's TOML file) is required", field="file")
+        unknown = sorted(set(upload.fields) - {"name"})
+        if unknown:
+            raise ApiError(422, "unknown_field", f"unknown form field {unknown[0][:60]!r}; expected file and "
+                           "optionally name", field=unknown[0][:60])
+        if upload.repeated:
+            raise ApiError(422, "repeated_field", f"form field {upload.repeated[0]!r} given more than once",
+                           field=upload.repeated[0])
+        data = upload.path.read_bytes()
+        stem = PurePath(upload.filename).stem if upload.filename else None
+        return data, upload.fields.get("name") or None, stem
+    finally:
+        upload.cleanup()
+
+
+def _toml_body_schema() -> dict[str, Any]:
+    text = {"schema": {"type": "string", "description": "the gear file (TOML, SI units; see "
+                                                        "`shimmylab gears new --from bench-uav`)"}}
+    return {"requestBody": {"required": True, "content": {
+        "application/toml": text, "text/plain": text,
+        "multipart/form-data": {"schema": {"type": "object", "required": ["file"], "properties": {
+            "file": {"type": "string", "format": "binary", "description": "the gear file (TOML)"},
+            "name": {"type": "string", "description": "the name, for a file without `[gear] name`"}}}}}}}
+
+
+# ------------------------------------------------------------------------------------------- routes
+
+
+@router.post(
+    "/gears", response_model=GearRegisteredOut, status_code=201, summary="Register a gear file",
+    openapi_extra=_toml_body_schema(),
+    responses={200: {"model": GearRegisteredOut, "description": "The same content was registered before: the "
+                                                                "existing version"},
+               201: {"description": "Stored as a new version (Location header)"},
+               409: {"model": error_responses(409)[409]["model"],
+                     "description": "The same content is registered under another name"},
+               **error_responses(400, 401, 403, 415, 422, 429)},
+)
+async def register_gear(
+    request: Request,
+    name: str | None = Query(None, pattern=f"^{gears.NAME_PATTERN}$", max_length=200,
+                             description="the gear's name, for a file without `[gear] name`"),
+    principal: Principal = Depends(require_role("uploader")),
+    engine: Engine = Depends(get_engine),
+    settings: Settings = Depends(get_settings_dep),
+) -> Any:
+    """Validate and store a gear file (raw TOML body or multipart `file`): 201 new version, 200 the same
+    content as an existing version, 422 naming the key at fault (nothing stored). Role uploader or above."""
+    limit = settings.max_gear_bytes
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    default_name = None
+    if ctype == "multipart/form-data":
+        data, form_name, default_name = await _read_multipart(request, limit, settings)
+        if form_name is not None:
+            if name is not None and form_name != name:
+                raise ApiError(422, "invalid_request", f"name given twice, as {name!r} (query) and {form_name!r} "
+                               "(form field)", field="name")
+            try:
+                name = gears.check_name(form_name)
+            except gears.GearRegistryError as exc:
+                raise registry_error(exc) from None
+    elif ctype in TOML_TYPES:
+        data = await _read_raw(request, limit)
+    else:
+        raise ApiError(415, "unsupported_media_type", f"expected the gear file as a {', '.join(TOML_TYPES)} body or "
+                       f"as the multipart field 'file', got {ctype or 'no Content-Type'}", field="Content-Type")
+
+    source = f"api:key {principal.key_id}" if principal.key_id is not None else "api"
+
+    def store() -> dict[str, Any]:
+        with session_scope(engine) as session:
+            row, created = gears.register(session, data, source=source, name=name, default_name=default_name,
+                                          max_bytes=limit)
+            session.flush()
+            return {**gears.show(session, row.name, row.version), "created": created}
+
+    try:
+        body = await run_in_threadpool(store)
+    except gears.GearRegistryError as exc:
+        raise registry_error(exc) from None
+    out = GearRegisteredOut.model_validate(body).model_dump(mode="json")
+    headers = {"Location": f"{request.scope.get('root_path', '')}/api/v1/gears/{out['name']}/versions/"
+                           f"{out['version']}"}
+    return JSONResponse(out, status_code=201 if out["created"] else 200, headers=headers)
+
+
+@router.get("/gears", response_model=GearList, summary="List the registered gears",
+            responses=error_responses(401, 403, 422, 429))
+def list_gears(_principal: Principal = Depends(require_role("reader")),
+               session: Session = Depends(get_session)) -> Any:
+    """Every registered gear name with its latest version, by name."""
+    items = [g.as_dict() for g in gears.list_gears(session)]
+    return {"total": len(items), "items": items}
+
+
+@router.get("/gears/{name}", response_model=GearOut, summary="A gear: its latest version, every version",
+            responses=error_responses(401, 403, 404, 422, 429))
+def get_gear(name: str = GearName, _principal: Principal = Depends(require_role("reader")),
+             session: Session = Depends(get_session)) -> Any:
+    """The latest version's content, envelope and derived quantities (K_φ and K_θ over the envelope's L1 range,
+    the nominal modes at the gear's default condition), and the list of versions."""
+    return _show(session, name)
+
+
+@router.get("/gears/{name}/versions/{version}", response_model=GearOut, summary="One version of a gear",
+            responses=error_responses(401, 403, 404, 422, 429))
+def get_gear_version(name: str = GearName, version: int = GearVersion,
+                     _principal: Principal = Depends(require_role("reader")),
+                     session: Session = Depends(get_session)) -> Any:
+    """Exactly this version: its content, envelope and derived quantities."""
+    return _show(session, name, version)
+
+
+@router.delete("/gears/{name}/versions/{version}", status_code=204, summary="Delete an unused gear version",
+               responses={409: {"model": error_responses(409)[409]["model"],
+                                "description": "Runs or calibrations use the version"},
+                          **error_responses(401, 403, 404, 422, 429)})
+def delete_gear_version(name: str = GearName, version: int = GearVersion,
+                        _principal: Principal = Depends(require_role("admin")),
+                        engine: Engine = Depends(get_engine)) -> Response:
+    """Delete a version no run and no calibration uses (409 `gear_in_use`, naming them, otherwise). Role admin."""
+    try:
+        with session_scope(engine) as session:
+            gears.delete(session, name, version)
+    except gears.GearRegistryError as exc:
+        raise registry_error(exc) from None
+    return Response(status_code=204)
