@@ -99,6 +99,7 @@ def _manifest_gear(directory: Path) -> str:
 def bootstrap_data(engine: Engine, settings: Settings | None = None, *, bench_dir: Path = BENCH_DIR,
                    out: TextIO | None = None) -> BootstrapReport:
     """Ingest the bundled runs into an empty database and make a first calibration (module docstring)."""
+    from service.gears import register_bundled
     from service.ingest import ingest_manifest
 
     settings = settings or get_settings()
@@ -111,6 +112,7 @@ def bootstrap_data(engine: Engine, settings: Settings | None = None, *, bench_di
         out.write(f"[bootstrap] {msg}\n")
         out.flush()
 
+    log("bundled gears: " + ", ".join(f"{n} v{v}" + (" (new)" if c else "") for n, v, c in register_bundled(engine)))
     with session_scope(engine) as session:
         n_runs = session.scalar(select(func.count()).select_from(tables.Run)) or 0
     report.gear = gear = _manifest_gear(bench_dir)
