@@ -17,6 +17,7 @@ from sqlalchemy import func, select
 
 from service import tables
 from service.db import make_engine, session_scope
+from service.migrate import head
 from tests.service.jobs_support import (
     FAST_VARY,
     ROOT,
@@ -125,7 +126,7 @@ def test_compose_commands_against_postgresql(pg_server, tmp_path):
     env = worker_env(url)
     up = subprocess.run([SHIMMYLAB, "db", "upgrade"], env={**os.environ, **env}, capture_output=True, text=True,
                         timeout=120, cwd=tmp_path)
-    assert up.returncode == 0 and "empty -> 0004" in up.stdout, up.stdout + up.stderr
+    assert up.returncode == 0 and f"empty -> {head()}" in up.stdout, up.stdout + up.stderr
     api = Proc(["serve", "--no-bootstrap", "--host", "0.0.0.0", "--port", str(port)], env, tmp_path, "api")
     worker = Proc(["worker"], env, tmp_path, "worker")
     engine = make_engine(url)
