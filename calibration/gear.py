@@ -563,7 +563,7 @@ class Range:
     rule: str
 
     def contains(self, value: float) -> bool:
-        """``lo <= value <= hi`` (``0 < value`` when lo is 0)."""
+        """Whether ``lo <= value <= hi`` (``0 < value`` when lo is 0); ``value`` [unit of the range]."""
         return (value > self.lo if self.lo == 0.0 else value >= self.lo) and value <= self.hi
 
     def text(self) -> str:
