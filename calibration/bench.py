@@ -6,26 +6,101 @@ of one-sided PSD N0 (section 3). For a stable run the predicted features are tho
 Welch estimate of the linear model's velocity PSD (section 4); for an unstable run, those of the
 noise-free limit cycle.
 
-Everything is vectorised over the runs of a calibration.
+A run can carry several channels (issue 10): ``lateral`` spots read z_m phi' at z_m below the clamp
+(BENCH.md section 3), ``torsion`` spots read r theta' at radius r from the steering axis (BENCH.md 9.3).
+:func:`predict_channels` predicts, for every channel present, the main features (f_d, A_d, zeta_d,
+BENCH.md 5.2) and, for lateral channels, the bending-peak features (f_b, A_b, zeta_b,
+:mod:`calibration.bending`), with the same feature code that measures records.
+
+The linear step (the state matrix A whose transfer function gives the expected PSD) is one function,
+:func:`linear_system`; its ``linearisation`` argument substitutes another (e.g. an equivalent-linear)
+Jacobian. Everything is vectorised over the runs and channels of a calibration.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numba import njit
 
+from calibration.errors import ConditionError
 from calibration.gear import Gear
 from calibration.model import IDX, ModelParameters, jacobian, model_parameters
 
 #: The coefficients BENCH.md calibrates: Eq. (7) coefficient, total torsional damping C_theta + C_sh
 #: [N m s/rad], lateral-bending damping [N m s/rad], disturbance level [m].
 CALIBRATED = ("k_lambda", "c_theta", "C_phi", "q")
+_THETA_DOT = 1
 _PHI_DOT = 3
 _TYRES = (4, 5)
+#: Channel roles the forward model predicts: lateral (z_m phi') and torsion (r theta').
+ROLES = ("lateral", "torsion")
+#: A linearisation: ModelParameters of N runs -> (N, 6, 6) state matrices [1/s and mixed].
+Linearisation = Callable[[ModelParameters], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One measurement channel of a run (issue 10, item 1).
+
+    Attributes
+    ----------
+    role : str
+        ``lateral`` (v = z phi', z below the clamp along the strut) or ``torsion`` (v = r theta', r from
+        the steering axis).
+    position : float
+        z [m] for a lateral channel, r [m] for a torsion channel.
+    noise_psd : float or None
+        One-sided measurement-noise PSD N0 of this channel [(m/s)^2/Hz]; None: the run's ``noise_psd``.
+    label : Any
+        Bookkeeping (e.g. the record number or the database id of the channel).
+    """
+
+    role: str
+    position: float
+    noise_psd: float | None = None
+    label: Any = None
+
+
+@dataclass(frozen=True)
+class ChannelTable:
+    """The channels of N runs flattened to C rows (arrays of shape (C,)).
+
+    Attributes
+    ----------
+    run : numpy.ndarray
+        Run index of each channel (int).
+    role : tuple[str, ...]
+        Role of each channel.
+    position : numpy.ndarray
+        z [m] (lateral) or r [m] (torsion).
+    noise_psd : numpy.ndarray
+        N0 [(m/s)^2/Hz].
+    labels : tuple
+        Channel labels.
+    """
+
+    run: np.ndarray
+    role: tuple[str, ...]
+    position: np.ndarray
+    noise_psd: np.ndarray
+    labels: tuple
+
+    @property
+    def size(self) -> int:
+        """Number of channels C."""
+        return int(self.run.size)
+
+    def output_matrix(self) -> np.ndarray:
+        """(C, 6) output rows: z e_phi' (lateral) or r e_theta' (torsion) [m]."""
+        out = np.zeros((self.size, 6))
+        for i, (role, pos) in enumerate(zip(self.role, self.position, strict=True)):
+            out[i, _PHI_DOT if role == "lateral" else _THETA_DOT] = pos
+        return out
 
 
 @dataclass(frozen=True)
@@ -48,6 +123,10 @@ class BenchRuns:
         One-sided vibrometer noise PSD N0 [(m/s)^2/Hz].
     ids : tuple
         Run identifiers (bookkeeping only).
+    channels : tuple
+        Per run a tuple of :class:`Channel`; empty (the default) means one lateral channel per run at
+        ``z_m`` with ``noise_psd`` (the single-channel runs of issue 4). The service fills it from its
+        channels table: one Channel(role, position, noise_psd, label) per stored channel.
     """
 
     strut_outer_length: np.ndarray
@@ -58,18 +137,42 @@ class BenchRuns:
     z_m: np.ndarray
     noise_psd: np.ndarray
     ids: tuple = field(default=())
+    channels: tuple = field(default=())
 
     @property
     def size(self) -> int:
         """Number of runs."""
         return int(self.speed.shape[0])
 
+    def run_channels(self, k: int) -> tuple[Channel, ...]:
+        """The channels of run ``k`` (the default single lateral channel when none are given)."""
+        if self.channels:
+            return tuple(self.channels[k])
+        return (Channel("lateral", float(self.z_m[k]), float(self.noise_psd[k])),)
+
+    def channel_table(self) -> ChannelTable:
+        """All channels of all runs, flattened in run order (:class:`ChannelTable`)."""
+        if self.channels and len(self.channels) != self.size:
+            raise ConditionError(f"channels: {len(self.channels)} channel lists for {self.size} runs")
+        run, role, pos, noise, labels = [], [], [], [], []
+        for k in range(self.size):
+            for ch in self.run_channels(k):
+                run.append(k)
+                role.append(ch.role)
+                pos.append(float(ch.position))
+                noise.append(float(self.noise_psd[k] if ch.noise_psd is None else ch.noise_psd))
+                labels.append(ch.label)
+        return ChannelTable(np.asarray(run, dtype=int), tuple(role), np.asarray(pos, dtype=float),
+                            np.asarray(noise, dtype=float), tuple(labels))
+
     @classmethod
     def from_records(cls, gear: Gear, records: Sequence[Mapping[str, Any]]) -> BenchRuns:
         """Build from dicts with keys strut_outer_length, speed and optionally load, p_L, p_R, z_m, noise_psd, id.
 
         Missing values default to the gear's nominal load, its pressures, and its ``[bench]`` z_m and
-        noise density (N0 = noise_asd^2, BENCH.md section 3).
+        noise density (N0 = noise_asd^2, BENCH.md section 3). An optional ``channels`` key holds a list
+        of :class:`Channel` or of dicts ``{"role", "position", "noise_psd"?, "label"?}``; if any record
+        has it, every record without it gets the single lateral channel at its z_m.
         """
         bench = gear.bench
         n0 = bench.get("noise_asd", 0.0) ** 2
@@ -85,11 +188,23 @@ class BenchRuns:
                 vals.append(float(v))
             return np.asarray(vals)
 
+        has_channels = any(r.get("channels") for r in records)
+        z_m = get("z_m", bench.get("z_m", math.nan if has_channels else None))
+        noise = get("noise_psd", n0)
+        channels: tuple = ()
+        if has_channels:
+            lists = []
+            for k, r in enumerate(records):
+                given = r.get("channels") or [Channel("lateral", float(z_m[k]))]
+                lists.append(tuple(c if isinstance(c, Channel) else
+                                   Channel(str(c["role"]), float(c["position"]), c.get("noise_psd"), c.get("label"))
+                                   for c in given))
+            channels = tuple(lists)
         return cls(
             strut_outer_length=get("strut_outer_length", None), speed=get("speed", None),
             load=get("load", gear.params["load"]), p_L=get("p_L", gear.params["p_L"]),
-            p_R=get("p_R", gear.params["p_R"]), z_m=get("z_m", bench.get("z_m")),
-            noise_psd=get("noise_psd", n0), ids=tuple(r.get("id") for r in records))
+            p_R=get("p_R", gear.params["p_R"]), z_m=z_m,
+            noise_psd=noise, ids=tuple(r.get("id") for r in records), channels=channels)
 
 
 def nominal_coefficients(gear: Gear, variant: str | None = None) -> dict[str, float]:
@@ -134,17 +249,121 @@ def bench_parameters(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
                             variant=variant, p_L=runs.p_L, p_R=runs.p_R, **overrides)
 
 
-def velocity_response(params: ModelParameters, z_m: Any) -> tuple[np.ndarray, np.ndarray]:
+def linear_system(params: ModelParameters, linearisation: Linearisation | None = None) -> np.ndarray:
+    """THE linear step of the forward model: the state matrix A of each run (BENCH.md section 4).
+
+    Default: the exact analytic Jacobian at straight rolling (MODEL.md section 7). ``linearisation``
+    substitutes another, e.g. an equivalent-linear (statistically linearised) Jacobian; every expected
+    PSD, stability verdict and transfer function of this module comes from the A returned here.
+
+    Parameters
+    ----------
+    params : ModelParameters
+        N run conditions.
+    linearisation : callable, optional
+        ``linearisation(params) -> (N, 6, 6)`` state matrices [1/s and mixed units of the state].
+
+    Returns
+    -------
+    numpy.ndarray
+        (N, 6, 6) state matrices.
+    """
+    A = jacobian(params) if linearisation is None else linearisation(params)
+    A = np.asarray(A, dtype=float).reshape(-1, 6, 6)
+    if A.shape[0] != params.values.shape[0]:
+        raise ConditionError(f"linearisation returned {A.shape[0]} matrices for {params.values.shape[0]} runs")
+    return A
+
+
+def channel_response(A: np.ndarray, outputs: np.ndarray, run: Any | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Modal form of the transfer from the rim slip velocity w to each output y = C x (BENCH.md 2-4, 9.3).
+
+    H(s) = C (sI - A)^-1 B = sum_k r_k / (s - lambda_k), B = (0, 0, 0, 0, 1, 1)^T.
+
+    Parameters
+    ----------
+    A : numpy.ndarray
+        (N, 6, 6) state matrices from :func:`linear_system` [1/s and mixed].
+    outputs : numpy.ndarray
+        (C, 6) output rows [m]: z_m e_phi' (lateral) or r e_theta' (torsion).
+    run : array_like, optional
+        (C,) run index of each output row; default row c belongs to run c (C = N).
+
+    Returns
+    -------
+    (lam, r) : tuple of numpy.ndarray
+        Eigenvalues of each row's run [1/s] and residues [m/s per m/s], each (C, 6) complex.
+    """
+    lam, vec = np.linalg.eig(A)
+    vinv = np.linalg.inv(vec)
+    vb = vinv[:, :, _TYRES[0]] + vinv[:, :, _TYRES[1]]
+    idx = np.arange(A.shape[0]) if run is None else np.asarray(run, dtype=int)
+    cv = np.einsum("cs,csk->ck", np.asarray(outputs, dtype=float), vec[idx])
+    return lam[idx], cv * vb[idx]
+
+
+@njit(cache=True)
+def _modal_psd_kernel(lam: np.ndarray, r: np.ndarray, omega: np.ndarray, gain: np.ndarray, noise: np.ndarray,
+                      out: np.ndarray) -> None:
+    for c in range(lam.shape[0]):
+        for g in range(omega.size):
+            h = 0j
+            s = 1j * omega[g]
+            for k in range(lam.shape[1]):
+                h += r[c, k] / (s - lam[c, k])
+            out[c, g] = (h.real * h.real + h.imag * h.imag) * gain[c] + noise[c]
+
+
+def modal_psd(lam: np.ndarray, r: np.ndarray, f: Any, s_w: Any, noise_psd: Any) -> np.ndarray:
+    """S(f) = |sum_k r_k/(j 2 pi f - lambda_k)|^2 S_w + N0 per output row (BENCH.md section 4.1) [(m/s)^2/Hz].
+
+    Parameters
+    ----------
+    lam, r : numpy.ndarray
+        (C, 6) eigenvalues [1/s] and residues [-] of :func:`channel_response`.
+    f : array_like
+        (G,) frequencies [Hz].
+    s_w : array_like
+        (C,) one-sided disturbance PSD S_w = q V [(m/s)^2/Hz].
+    noise_psd : array_like
+        (C,) one-sided measurement-noise PSD N0 [(m/s)^2/Hz].
+
+    Returns
+    -------
+    numpy.ndarray
+        (C, G).
+    """
+    omega = 2.0 * math.pi * np.ascontiguousarray(f, dtype=float).ravel()
+    C = lam.shape[0]
+    out = np.empty((C, omega.size))
+    _modal_psd_kernel(np.ascontiguousarray(lam, dtype=complex), np.ascontiguousarray(r, dtype=complex), omega,
+                      np.broadcast_to(np.asarray(s_w, dtype=float), (C,)).copy(),
+                      np.broadcast_to(np.asarray(noise_psd, dtype=float), (C,)).copy(), out)
+    return out
+
+
+def velocity_response(params: ModelParameters, z_m: Any,
+                      linearisation: Linearisation | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Modal form of the transfer from the rim slip velocity w to v_m = z_m phi' (BENCH.md sections 2-4).
 
-    H(s) = C (sI - A)^-1 B = sum_k r_k / (s - lambda_k), with B = (0, 0, 0, 0, 1, 1)^T and C = z_m e_phi_dot.
+    H(s) = C (sI - A)^-1 B = sum_k r_k / (s - lambda_k), with B = (0, 0, 0, 0, 1, 1)^T and C = z_m e_phi_dot;
+    A from :func:`linear_system`.
+
+    Parameters
+    ----------
+    params : ModelParameters
+        N run conditions.
+    z_m : array_like
+        Spot distance below the clamp [m], (N,) or scalar.
+    linearisation : callable, optional
+        Substitute for the exact Jacobian (:func:`linear_system`).
 
     Returns
     -------
     (lam, r) : tuple of numpy.ndarray
         Eigenvalues [1/s] and residues [m/s per m/s], each ``(N, 6)`` complex.
     """
-    A = jacobian(params).reshape(-1, 6, 6)
+    A = linear_system(params, linearisation)
     lam, vec = np.linalg.eig(A)
     vinv = np.linalg.inv(vec)
     cv = np.asarray(z_m, dtype=float).reshape(-1, 1) * vec[:, _PHI_DOT, :]
@@ -231,16 +450,25 @@ def _welch_bins() -> np.ndarray:
     return df * np.arange(1, int(round(F_MAX / df)) + 1)
 
 
-def limit_cycle_psd(q_row: np.ndarray, z_m: float, noise_psd: float) -> tuple[np.ndarray, np.ndarray]:
-    """Welch PSD of the noise-free limit cycle of one unstable run (BENCH.md section 4, unstable branch).
+def limit_cycle_psds(q_row: np.ndarray, outputs: np.ndarray, noise_psd: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSDs of the noise-free limit cycle of one unstable run, one per output row (BENCH.md 4, unstable).
 
-    ETD2 at h = 0.2 ms from x0 = (0, 0, 0, 0, 1 mm, 1 mm); 30 s discarded; the next 40 s of z_m phi'
+    ETD2 at h = 0.2 ms from x0 = (0, 0, 0, 0, 1 mm, 1 mm); 30 s discarded; the next 40 s of each output
     resampled 5 kHz -> 1 kHz; Welch PSD with the section 5.1 settings (7 segments), plus N0 in every bin.
+
+    Parameters
+    ----------
+    q_row : numpy.ndarray
+        One run's model-parameter row.
+    outputs : numpy.ndarray
+        (m, 6) output rows [m] (z_m e_phi' or r e_theta').
+    noise_psd : array_like
+        (m,) or scalar N0 [(m/s)^2/Hz].
 
     Returns
     -------
     (f, P) : tuple of numpy.ndarray
-        Bins [Hz] and PSD [(m/s)^2/Hz].
+        Bins (K,) [Hz] and PSDs (m, K) [(m/s)^2/Hz].
     """
     from scipy.signal import resample_poly
 
@@ -250,16 +478,42 @@ def limit_cycle_psd(q_row: np.ndarray, z_m: float, noise_psd: float) -> tuple[np
     lc = LIMIT_CYCLE
     h = lc["step"]
     integ = ETD2Integrator(q_row, lc["x0"], h)
-    C = np.zeros((1, 6))
-    C[0, _PHI_DOT] = z_m
+    C = np.atleast_2d(np.asarray(outputs, dtype=float))
     integ.advance(int(round(lc["discard"] / h)), C, decimate=10**9)
-    v = integ.advance(int(round(lc["keep"] / h)), C)[:, 0]
+    v = integ.advance(int(round(lc["keep"] / h)), C)
     if integ.stopped:
         raise FloatingPointError("the limit-cycle simulation diverged (no bounded limit cycle)")
     fs = 1.0 / h / lc["resample_down"]
-    v = resample_poly(v, 1, lc["resample_down"])
-    f, P = welch_psd(v, fs)
-    return f, P + noise_psd
+    noise = np.broadcast_to(np.asarray(noise_psd, dtype=float), (C.shape[0],))
+    rows = []
+    f = None
+    for i in range(C.shape[0]):
+        f, P = welch_psd(resample_poly(v[:, i], 1, lc["resample_down"]), fs)
+        rows.append(P + noise[i])
+    return f, np.stack(rows)
+
+
+def limit_cycle_psd(q_row: np.ndarray, z_m: float, noise_psd: float) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSD of the noise-free limit cycle of one unstable run, lateral output z_m phi' (BENCH.md section 4).
+
+    Parameters
+    ----------
+    q_row : numpy.ndarray
+        One run's model-parameter row.
+    z_m : float
+        Spot distance below the clamp [m].
+    noise_psd : float
+        N0 [(m/s)^2/Hz].
+
+    Returns
+    -------
+    (f, P) : tuple of numpy.ndarray
+        Bins [Hz] and PSD [(m/s)^2/Hz].
+    """
+    C = np.zeros((1, 6))
+    C[0, _PHI_DOT] = z_m
+    f, P = limit_cycle_psds(q_row, C, noise_psd)
+    return f, P[0]
 
 
 def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], variant: str = "paper",
@@ -314,3 +568,189 @@ def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
         fd[k], ad[k], zd[k], resolved[k], flags[k], _ = features_from_psd(f, P)
     return PredictedFeatures(fd, ad, np.where(resolved, zd, np.nan), resolved, stable, max_real, tuple(flags),
                              tuple(states))
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-channel predictions (issue 10)
+
+@dataclass(frozen=True)
+class PredictedChannels:
+    """Predicted features of every channel of N runs (BENCH.md 4, 5.2, 9.3), arrays of shape (C,).
+
+    Row c is channel c of :meth:`BenchRuns.channel_table` (run order, then channel order).
+
+    Attributes
+    ----------
+    table : ChannelTable
+        The channels (run index, role, position [m], N0 [(m/s)^2/Hz]).
+    frequency_hz, amplitude, zeta : numpy.ndarray
+        Main features f_d [Hz], A_d [m/s], zeta_d [-] (NaN where unresolved) of every channel.
+    resolved : numpy.ndarray
+        bool, the main peak is resolved.
+    flags : tuple
+        Main-feature flags per channel.
+    bending_frequency_hz, bending_amplitude, bending_zeta : numpy.ndarray
+        f_b [Hz], A_b [m/s], zeta_b [-]; NaN for torsion channels, where not requested or unavailable.
+    bending_available : numpy.ndarray
+        bool, the bending features exist for this channel.
+    bending_reason : tuple
+        Why a lateral channel has no bending features (None where it has them or is not lateral).
+    stable : numpy.ndarray
+        bool per channel: its run's linearisation is stable.
+    max_real : numpy.ndarray
+        Largest real part of the eigenvalues of the channel's run [1/s].
+    """
+
+    table: ChannelTable
+    frequency_hz: np.ndarray
+    amplitude: np.ndarray
+    zeta: np.ndarray
+    resolved: np.ndarray
+    flags: tuple
+    bending_frequency_hz: np.ndarray
+    bending_amplitude: np.ndarray
+    bending_zeta: np.ndarray
+    bending_available: np.ndarray
+    bending_reason: tuple
+    stable: np.ndarray
+    max_real: np.ndarray
+
+
+def strut_length(gear: Gear, strut_outer_length: Any) -> np.ndarray:
+    """Length of the strut below the clamp that a lateral spot may sit on: L1 + L2 (outer cylinder plus the
+    inner rod below it) [m].
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear (its ``L2`` [m]).
+    strut_outer_length : array_like
+        L1 [m].
+    """
+    return np.asarray(strut_outer_length, dtype=float) + float(gear.params.get("L2", 0.0))
+
+
+def validate_channels(gear: Gear, runs: BenchRuns) -> ChannelTable:
+    """The runs' channel table, checked: known roles, finite positions, a lateral spot on the strut
+    (0 < z <= L1 + L2), a torsion spot off the steering axis (r > 0), N0 >= 0.
+
+    Parameters
+    ----------
+    gear : Gear
+        The bench gear (strut length L2 [m]).
+    runs : BenchRuns
+        Runs with their channels (positions [m]).
+
+    Raises
+    ------
+    ConditionError
+        Naming the run, the channel and the field.
+    """
+    table = runs.channel_table()
+    top = strut_length(gear, runs.strut_outer_length)
+    for c in range(table.size):
+        k = int(table.run[c])
+        rid = runs.ids[k] if k < len(runs.ids) and runs.ids[k] is not None else k
+        where = f"run {rid}, channel {c - int(np.searchsorted(table.run, k))} ({table.role[c]})"
+        role, pos = table.role[c], float(table.position[c])
+        if role not in ROLES:
+            raise ConditionError(f"{where}: role {role!r} is not predicted by the forward model; expected one of "
+                                 f"{', '.join(ROLES)} ('other' channels are stored but not used by the fit)")
+        if not math.isfinite(pos):
+            raise ConditionError(f"{where}: position = {pos}: a {role} channel needs its position [m]")
+        if role == "lateral" and not 0.0 < pos <= top[k] + 1e-12:
+            raise ConditionError(
+                f"{where}: position = {pos:g} m lies outside the strut: a lateral spot must be 0 < z_m <= "
+                f"L1 + L2 = {top[k]:g} m below the clamp (BENCH.md section 3)")
+        if role == "torsion" and not pos > 0.0:
+            raise ConditionError(
+                f"{where}: position = {pos:g} m: a torsion spot on the steering axis (r = 0) sees no r theta'; "
+                f"r must be > 0 m (BENCH.md section 9.3)")
+        if not (math.isfinite(table.noise_psd[c]) and table.noise_psd[c] >= 0):
+            raise ConditionError(f"{where}: noise_psd = {table.noise_psd[c]}: expected N0 >= 0 [(m/s)^2/Hz]")
+    return table
+
+
+def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], variant: str = "paper", *,
+                     bending: bool = True, linearisation: Linearisation | None = None) -> PredictedChannels:
+    """Predicted features of every channel of every run under coefficients ``theta`` (BENCH.md 4, 9.3).
+
+    Stable runs: the features of the expected Welch estimate of each channel's linear PSD
+    S_c(f) = |c (j 2 pi f I - A)^-1 B|^2 q V + N0_c, with c = z e_phi' (lateral) or r e_theta' (torsion) and
+    A from :func:`linear_system`; one batched evaluation for all channels. Main features by
+    :func:`calibration.spectrum.features_from_psd`, bending features (lateral channels) by
+    :func:`calibration.bending.bending_from_psd`: the code that measures records. Unstable runs: the main
+    features of the noise-free limit cycle of each channel; no bending features (the limit-cycle record is
+    sampled at 1 kHz).
+
+    Parameters
+    ----------
+    gear : Gear
+        The bench gear.
+    runs : BenchRuns
+        N runs and their channels (positions [m], noise N0 [(m/s)^2/Hz]).
+    theta : Mapping[str, Any]
+        ``k_lambda`` [-], ``c_theta`` [N m s/rad], ``C_phi`` [N m s/rad], ``q`` [m], any other gear key.
+    variant : str
+        Model variant.
+    bending : bool
+        Predict the bending features of lateral channels (BENCH.md 9.3).
+    linearisation : callable, optional
+        Substitute for the exact Jacobian in the linear step (:func:`linear_system`).
+    """
+    from calibration import bending as bend
+    from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd
+
+    table = validate_channels(gear, runs)
+    q = float(theta["q"]) if "q" in theta else gear.bench["q"]
+    params = bench_parameters(gear, runs, theta, variant)
+    A = linear_system(params, linearisation)
+    max_real_run = np.linalg.eigvals(A).real.max(axis=1)
+    stable_run = max_real_run < 0.0
+    C = table.size
+    nan = np.full(C, np.nan)
+    fd, ad, zd = nan.copy(), nan.copy(), nan.copy()
+    fb, ab, zb = nan.copy(), nan.copy(), nan.copy()
+    resolved = np.zeros(C, dtype=bool)
+    b_ok = np.zeros(C, dtype=bool)
+    flags: list[tuple[str, ...]] = [()] * C
+    reasons: list[str | None] = [None] * C
+    outputs = table.output_matrix()
+    stable = stable_run[table.run]
+    rows = np.flatnonzero(stable)
+    speed = params.values[:, IDX["V"]]
+    if rows.size:
+        lam, r = channel_response(A, outputs[rows], table.run[rows])
+        s_w = q * speed[table.run[rows]]
+        bins = _welch_bins()
+        P = expected_welch(bins, modal_psd(lam, r, expected_welch_grid(bins), s_w, table.noise_psd[rows]))
+        for i, c in enumerate(rows):
+            fd[c], ad[c], z, resolved[c], flags[c], _ = features_from_psd(bins, P[i])
+            zd[c] = z if resolved[c] else np.nan
+        lat = np.array([table.role[c] == "lateral" for c in rows], dtype=bool)
+        if bending and lat.any():
+            sel = np.flatnonzero(lat)
+            Pb = bend.expected_welch_bending(modal_psd(lam[sel], r[sel], bend.bending_grid(), s_w[sel],
+                                                       table.noise_psd[rows[sel]]))
+            fbins = bend.bending_bins()
+            for i, c in zip(sel, rows[sel], strict=True):
+                feats, _ = bend.bending_from_psd(fbins, Pb[list(sel).index(i)])
+                b_ok[c] = feats.available
+                reasons[c] = feats.reason
+                fb[c], ab[c], zb[c] = feats.frequency_hz, feats.amplitude, feats.zeta
+    for k in np.flatnonzero(~stable_run):
+        cs = np.flatnonzero(table.run == k)
+        if not cs.size:
+            continue
+        f, P = limit_cycle_psds(params.values[k], outputs[cs], table.noise_psd[cs])
+        for i, c in enumerate(cs):
+            fd[c], ad[c], z, resolved[c], flags[c], _ = features_from_psd(f, P[i])
+            zd[c] = z if resolved[c] else np.nan
+            if table.role[c] == "lateral" and bending:
+                reasons[c] = ("unstable run: the limit-cycle prediction is sampled at 1 kHz and has no bending "
+                              "band")
+    for c in range(C):
+        if table.role[c] == "lateral" and not bending:
+            reasons[c] = "bending features not requested"
+    return PredictedChannels(table, fd, ad, zd, resolved, tuple(flags), fb, ab, zb, b_ok, tuple(reasons),
+                             stable, max_real_run[table.run])

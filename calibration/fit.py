@@ -5,8 +5,30 @@ Residuals (BENCH.md section 5.3), per run:
     (f_meas - f_pred) / u_f,   (ln A_meas - ln A_pred) / (u_A / A_meas),   (zeta_meas - zeta_pred) / u_zeta
 
 the last one only where both peaks are resolved (and ``use_zeta``). Positive coefficients are fitted in
-log form, so a standard error of a log-parameter is a relative error. The default varied set is
-``k_lambda, c_theta, q``: C_phi is not identifiable from the 2-50 Hz features (BENCH.md section 9.2).
+log form, so a standard error of a log-parameter is a relative error.
+
+Features (issue 10). A run may carry several channels (:class:`calibration.bench.Channel`); every channel
+contributes its features, named
+
+- ``lateral.frequency``, ``lateral.amplitude``, ``lateral.zeta``: the main features (f_d, A_d, zeta_d) of a
+  lateral channel (group ``main``);
+- ``bending.frequency``, ``bending.amplitude``, ``bending.zeta``: the bending-peak features (f_b, A_b,
+  zeta_b) of a lateral channel (group ``bending``, BENCH.md 9.3);
+- ``torsion.frequency``, ``torsion.amplitude``, ``torsion.zeta``: the main features of a torsion channel
+  (group ``torsion``).
+
+The bending residuals have the same three forms as the main ones. ``features=`` selects groups or single
+features; the default is every feature the measurements hold.
+
+**Default vary set** (:func:`default_vary`), decided from the features used (BENCH.md 9.2-9.3):
+
+- any main feature (lateral or torsion) -> ``k_lambda, c_theta, q``: c_theta sets the shimmy-mode damping,
+  the amplitudes set k_lambda^1.6 q (lateral) and q (torsion);
+- any bending feature -> additionally ``C_phi``: zeta_b is mostly C_phi / (2 sqrt(K_phi I_phi)), and
+  A_b ~ sqrt(q) k_lambda separates k_lambda from q.
+
+So single-lateral-channel runs without bending features keep today's three, and C_phi stays fixed at the
+gear's value whenever no bending feature is used (it is not identifiable from the 2-50 Hz band).
 """
 
 from __future__ import annotations
@@ -21,7 +43,7 @@ import lmfit
 import numpy as np
 from scipy import stats
 
-from calibration.bench import BenchRuns, PredictedFeatures, nominal_coefficients, predict_features
+from calibration.bench import BenchRuns, Linearisation, PredictedChannels, nominal_coefficients, predict_channels
 from calibration.errors import ShimmyError
 from calibration.gear import SCHEMA, SWITCHES, Gear
 
@@ -29,6 +51,75 @@ DEFAULT_VARY = ("k_lambda", "c_theta", "q")
 #: Default bounds as factors of the start value (log-parameters).
 DEFAULT_BOUND_FACTOR = 20.0
 FEATURES = ("frequency", "amplitude", "zeta")
+#: Every feature a channel can contribute, in residual order within a channel.
+FEATURE_NAMES = ("lateral.frequency", "lateral.amplitude", "lateral.zeta",
+                 "bending.frequency", "bending.amplitude", "bending.zeta",
+                 "torsion.frequency", "torsion.amplitude", "torsion.zeta")
+#: Feature groups accepted by ``features=``.
+FEATURE_GROUPS = {"main": FEATURE_NAMES[0:3], "lateral": FEATURE_NAMES[0:3], "bending": FEATURE_NAMES[3:6],
+                  "torsion": FEATURE_NAMES[6:9]}
+#: In words: what each feature mainly pins (BENCH.md 9.2-9.3); used in the identifiability report.
+FEATURE_ROLE = {
+    "lateral.frequency": "f_d of the lateral spot (shimmy-mode frequency, weakly k_lambda)",
+    "lateral.amplitude": "A_d of the lateral spot (~ sqrt(q) k_lambda^0.8 over c_theta)",
+    "lateral.zeta": "zeta_d of the lateral spot (shimmy-mode damping: c_theta)",
+    "bending.frequency": "f_b of the lateral spot (bending mode K_phi/I_phi)",
+    "bending.amplitude": "A_b of the lateral spot (~ sqrt(q) k_lambda over C_phi)",
+    "bending.zeta": "zeta_b of the lateral spot (~ C_phi / 2 sqrt(K_phi I_phi))",
+    "torsion.frequency": "f_d of the torsion spot",
+    "torsion.amplitude": "A_d of the torsion spot (~ sqrt(q), free of k_lambda)",
+    "torsion.zeta": "zeta_d of the torsion spot (c_theta)",
+}
+_CALIBRATED_ORDER = ("k_lambda", "c_theta", "C_phi", "q")
+
+
+def select_features(features: Sequence[str] | str | None) -> tuple[str, ...] | None:
+    """Expand a feature selection: group names (``main``/``lateral``, ``bending``, ``torsion``) and single
+    names of :data:`FEATURE_NAMES`, comma-separated or as a sequence; None means every feature present.
+
+    Raises
+    ------
+    CalibrationError
+        For an unknown name.
+    """
+    if features is None:
+        return None
+    items = [x.strip() for x in features.split(",")] if isinstance(features, str) else list(features)
+    out: list[str] = []
+    for item in items:
+        if not item:
+            continue
+        if item in FEATURE_GROUPS:
+            out.extend(FEATURE_GROUPS[item])
+        elif item in FEATURE_NAMES:
+            out.append(item)
+        else:
+            raise CalibrationError(f"features: unknown feature {item!r}; expected a group "
+                                   f"({', '.join(FEATURE_GROUPS)}) or one of {', '.join(FEATURE_NAMES)}")
+    if not out:
+        raise CalibrationError("features: the selection is empty")
+    return tuple(dict.fromkeys(out))
+
+
+def default_vary(features: Sequence[str]) -> tuple[str, ...]:
+    """The coefficients the given features identify (module docstring, BENCH.md 9.2-9.3).
+
+    Any main feature (``lateral.*`` or ``torsion.*``) -> k_lambda, c_theta, q; any ``bending.*`` feature ->
+    additionally C_phi (and k_lambda, q).
+
+    Parameters
+    ----------
+    features : sequence of str
+        Feature names of :data:`FEATURE_NAMES` that enter the fit.
+    """
+    names: set[str] = set()
+    for feat in features:
+        group = feat.split(".")[0]
+        if group in ("lateral", "torsion"):
+            names.update(("k_lambda", "c_theta", "q"))
+        elif group == "bending":
+            names.update(("k_lambda", "C_phi", "q"))
+    return tuple(n for n in _CALIBRATED_ORDER if n in names)
 
 
 class CalibrationError(ShimmyError):
@@ -65,6 +156,106 @@ class MeasuredFeatures:
                    col("zeta"), col("zeta_std"), resolved)
 
 
+    def to_channels(self) -> MeasuredChannels:
+        """As one lateral channel per run without bending features."""
+        n = self.frequency_hz.size
+        nan = np.full(n, np.nan)
+        return MeasuredChannels(("lateral",) * n, self.frequency_hz, self.frequency_std, self.amplitude,
+                                self.amplitude_std, self.zeta, self.zeta_std, self.resolved,
+                                nan, nan, nan, nan, nan, nan, np.zeros(n, dtype=bool))
+
+
+@dataclass(frozen=True)
+class MeasuredChannels:
+    """Measured features of every channel of N runs, arrays (C,) in the order of
+    :meth:`calibration.bench.BenchRuns.channel_table` (run order, then channel order).
+
+    Attributes
+    ----------
+    role : tuple[str, ...]
+        ``lateral`` or ``torsion`` per channel (must match the runs' channel table).
+    frequency_hz, frequency_std : numpy.ndarray
+        Main f_d and its uncertainty [Hz].
+    amplitude, amplitude_std : numpy.ndarray
+        Main A_d and its uncertainty [m/s].
+    zeta, zeta_std : numpy.ndarray
+        Main zeta_d and its uncertainty [-], NaN where unresolved.
+    resolved : numpy.ndarray
+        bool, the main peak is resolved.
+    bending_frequency_hz, bending_frequency_std : numpy.ndarray
+        f_b and u(f_b) [Hz]; NaN where unavailable (torsion channels, ``bending_unavailable``).
+    bending_amplitude, bending_amplitude_std : numpy.ndarray
+        A_b and u(A_b) [m/s].
+    bending_zeta, bending_zeta_std : numpy.ndarray
+        zeta_b and u(zeta_b) [-].
+    bending_available : numpy.ndarray
+        bool, the channel has bending features.
+    """
+
+    role: tuple
+    frequency_hz: np.ndarray
+    frequency_std: np.ndarray
+    amplitude: np.ndarray
+    amplitude_std: np.ndarray
+    zeta: np.ndarray
+    zeta_std: np.ndarray
+    resolved: np.ndarray
+    bending_frequency_hz: np.ndarray
+    bending_frequency_std: np.ndarray
+    bending_amplitude: np.ndarray
+    bending_amplitude_std: np.ndarray
+    bending_zeta: np.ndarray
+    bending_zeta_std: np.ndarray
+    bending_available: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """Number of channels C."""
+        return len(self.role)
+
+    @classmethod
+    def from_features(cls, roles: Sequence[str], main: Sequence[Any],
+                      bending: Sequence[Any | None] | None = None) -> MeasuredChannels:
+        """From per-channel :class:`calibration.spectrum.Features` (or dicts) and, optionally, per-channel
+        :class:`calibration.bending.BendingFeatures` (or dicts, or None for none)."""
+        m = MeasuredFeatures.from_features(main)
+        n = len(roles)
+        if len(main) != n:
+            raise CalibrationError(f"{len(main)} main feature sets for {n} channels")
+        cols = {k: np.full(n, np.nan) for k in ("f", "fs", "a", "as", "z", "zs")}
+        ok = np.zeros(n, dtype=bool)
+        for i, b in enumerate(bending or [None] * n):
+            if b is None:
+                continue
+            get = (lambda key, b=b: b.get(key)) if isinstance(b, Mapping) else (lambda key, b=b: getattr(b, key))
+            if not get("available"):
+                continue
+            ok[i] = True
+            for k, key in (("f", "frequency_hz"), ("fs", "frequency_std"), ("a", "amplitude"),
+                           ("as", "amplitude_std"), ("z", "zeta"), ("zs", "zeta_std")):
+                v = get(key)
+                cols[k][i] = np.nan if v is None else float(v)
+        return cls(tuple(roles), m.frequency_hz, m.frequency_std, m.amplitude, m.amplitude_std, m.zeta,
+                   m.zeta_std, m.resolved, cols["f"], cols["fs"], cols["a"], cols["as"], cols["z"], cols["zs"], ok)
+
+    def present(self) -> tuple[str, ...]:
+        """The feature names these measurements can contribute (:data:`FEATURE_NAMES` order)."""
+        roles = set(self.role)
+        out = []
+        for name in FEATURE_NAMES:
+            group, feat = name.split(".")
+            if group == "bending":
+                if not np.any(self.bending_available & np.isfinite(self.bending_frequency_std)):
+                    continue
+            elif group not in roles:
+                continue
+            if name.endswith("zeta") and group != "bending" and not np.any(
+                    np.array([r == group for r in self.role]) & self.resolved):
+                continue
+            out.append(name)
+        return tuple(out)
+
+
 def start_values(gear: Gear, variant: str | None = None) -> dict[str, float]:
     """Nominal coefficients of a gear: k_lambda, c_theta = C_theta + c_sh C_sh, C_phi, q and every gear key."""
     out: dict[str, float] = dict(gear.params)
@@ -79,18 +270,23 @@ def _is_positive(name: str) -> bool:
     return spec is not None and spec.lo >= 0.0
 
 
+_COLUMNS = ("frequency", "amplitude", "zeta")
+
+
 @dataclass
 class _Problem:
     gear: Gear
     runs: BenchRuns
-    measured: MeasuredFeatures
+    measured: MeasuredChannels
     names: tuple[str, ...]
     fixed: dict[str, float]
     variant: str
     use_zeta: bool
     progress: Callable[[int, float], None] | None = None
+    features: tuple[str, ...] = FEATURE_NAMES[:3]
+    linearisation: Linearisation | None = None
     nfev: int = 0
-    last: PredictedFeatures | None = None
+    last: PredictedChannels | None = None
 
     def theta(self, x: Sequence[float]) -> dict[str, float]:
         th = dict(self.fixed)
@@ -98,30 +294,62 @@ class _Problem:
             th[name] = math.exp(v) if _is_positive(name) else float(v)
         return th
 
-    def residual_blocks(self, pred: PredictedFeatures) -> np.ndarray:
+    @property
+    def bending(self) -> bool:
+        return any(f.startswith("bending.") for f in self.features)
+
+    def column_names(self) -> np.ndarray:
+        """(C, 6) feature name of each residual slot: main f/A/zeta, then bending f/A/zeta."""
+        out = np.empty((self.measured.size, 6), dtype=object)
+        for c, role in enumerate(self.measured.role):
+            for j, col in enumerate(_COLUMNS):
+                out[c, j] = f"{role}.{col}"
+                out[c, 3 + j] = f"bending.{col}" if role == "lateral" else None
+        return out
+
+    def predict(self, x: Sequence[float]) -> PredictedChannels:
+        return predict_channels(self.gear, self.runs, self.theta(x), self.variant, bending=self.bending,
+                                linearisation=self.linearisation)
+
+    def residual_blocks(self, pred: PredictedChannels) -> np.ndarray:
         m = self.measured
-        rf = (m.frequency_hz - pred.frequency_hz) / m.frequency_std
-        ra = (np.log(m.amplitude) - np.log(pred.amplitude)) / (m.amplitude_std / m.amplitude)
-        rz = np.full_like(rf, np.nan)
-        if self.use_zeta:
-            ok = m.resolved & pred.resolved
-            rz[ok] = (m.zeta[ok] - pred.zeta[ok]) / m.zeta_std[ok]
-        return np.stack([rf, ra, rz], axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rf = (m.frequency_hz - pred.frequency_hz) / m.frequency_std
+            ra = (np.log(m.amplitude) - np.log(pred.amplitude)) / (m.amplitude_std / m.amplitude)
+            rz = np.full_like(rf, np.nan)
+            if self.use_zeta:
+                ok = m.resolved & pred.resolved
+                rz[ok] = (m.zeta[ok] - pred.zeta[ok]) / m.zeta_std[ok]
+            bf = (m.bending_frequency_hz - pred.bending_frequency_hz) / m.bending_frequency_std
+            ba = ((np.log(m.bending_amplitude) - np.log(pred.bending_amplitude))
+                  / (m.bending_amplitude_std / m.bending_amplitude))
+            bz = (m.bending_zeta - pred.bending_zeta) / m.bending_zeta_std
+        return np.stack([rf, ra, rz, bf, ba, bz], axis=1)
 
     def mask(self) -> np.ndarray:
         m = self.measured
+        names = self.column_names()
+        sel = np.vectorize(lambda n: n is not None and n in self.features, otypes=[bool])(names)
         z = self.use_zeta & m.resolved & np.isfinite(m.zeta_std)
-        return np.stack([np.ones_like(z), np.ones_like(z), z], axis=1)
+        b = m.bending_available & np.isfinite(m.bending_frequency_std)
+        have = np.stack([np.ones_like(z), np.ones_like(z), z, b, b,
+                         b & self.use_zeta & np.isfinite(m.bending_zeta_std)], axis=1)
+        return sel & have
+
+    def labels(self) -> list[str]:
+        """Feature name of every residual, in residual order."""
+        return [str(n) for n in self.column_names()[self.mask()]]
 
     def residual(self, x: Sequence[float]) -> np.ndarray:
         # Cold-started feature extraction at every evaluation: warm starts from the previous evaluation
         # were 3x faster but shifted features by up to 0.05 u, i.e. made the objective path-dependent.
-        pred = predict_features(self.gear, self.runs, self.theta(x), self.variant)
+        pred = self.predict(x)
         self.nfev += 1
         self.last = pred
         r = self.residual_blocks(pred)
         keep = self.mask()
-        # a run whose prediction loses its resolved peak keeps a residual slot: penalise softly
+        # a channel whose prediction loses its resolved peak (or its bending peak) keeps a residual slot:
+        # penalise softly
         r = np.where(keep & ~np.isfinite(r), 10.0, r)
         out = r[keep]
         if self.progress is not None:
@@ -174,6 +402,7 @@ class CalibrationResult:
     posterior: dict | None = None
     run_ids: list = field(default_factory=list)
     covariance: list | None = None
+    features: list = field(default_factory=lambda: list(FEATURE_NAMES[:3]))
 
     def to_dict(self) -> dict:
         """JSON-serialisable form (NaN -> None)."""
@@ -203,12 +432,14 @@ def _clean(x: Any) -> Any:
     return x
 
 
-def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: Sequence[str] = DEFAULT_VARY,
+def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | MeasuredChannels, *,
+              vary: Sequence[str] | None = None, features: Sequence[str] | str | None = None,
               start: Mapping[str, float] | None = None, bounds: Mapping[str, tuple[float, float]] | None = None,
               variant: str = "paper", method: str = "least_squares", use_zeta: bool = True,
               global_start: bool = False, posterior: bool = False, posterior_steps: int = 300,
               posterior_walkers: int | None = None, posterior_exact: bool = False, seed: int = 0,
-              progress: Callable[[int, float], None] | None = None) -> CalibrationResult:
+              progress: Callable[[int, float], None] | None = None,
+              linearisation: Linearisation | None = None) -> CalibrationResult:
     """Fit coefficients ``vary`` of the bench forward model to measured features.
 
     Parameters
@@ -217,10 +448,15 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
         Bench gear (its values are the starts and the fixed values).
     runs : BenchRuns
         Conditions of the N runs.
-    measured : MeasuredFeatures
-        Their measured features and standard uncertainties.
-    vary : sequence of str
+    measured : MeasuredFeatures or MeasuredChannels
+        Their measured features and standard uncertainties: one lateral channel per run
+        (:class:`MeasuredFeatures`), or every channel of ``runs.channel_table()`` (:class:`MeasuredChannels`).
+    vary : sequence of str, optional
         Names to fit: ``k_lambda``, ``c_theta`` (C_theta + C_sh), ``C_phi``, ``q`` or any gear-file key.
+        Default: :func:`default_vary` of the features used (module docstring).
+    features : sequence of str or str, optional
+        Feature groups (``main``, ``bending``, ``torsion``) or names of :data:`FEATURE_NAMES`; default
+        every feature the measurements hold.
     start, bounds : mapping, optional
         Start values and (lower, upper) bounds [SI units]; defaults: the gear's values and start / 20 ..
         start x 20 for positive parameters.
@@ -243,8 +479,28 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
         Seed of the global start and the sampler (same inputs -> same result).
     progress : callable, optional
         Called as ``progress(n_evaluations, chi_square)`` after every forward-model evaluation.
+    linearisation : callable, optional
+        Substitute for the exact Jacobian in the forward model's linear step
+        (:func:`calibration.bench.linear_system`).
     """
     t0 = time.perf_counter()
+    channels = measured.to_channels() if isinstance(measured, MeasuredFeatures) else measured
+    table = runs.channel_table()
+    if table.size != channels.size or tuple(table.role) != tuple(channels.role):
+        raise CalibrationError(f"measured features of {channels.size} channels ({', '.join(channels.role)}) do not "
+                               f"match the runs' {table.size} channels ({', '.join(table.role)})")
+    present = channels.present()
+    chosen = select_features(features)
+    if chosen is None:
+        chosen = present
+    missing = [f for f in chosen if f not in present and not f.endswith("zeta")]
+    if missing:
+        raise CalibrationError(f"features {', '.join(missing)} were selected but no channel has them "
+                               f"(present: {', '.join(present) or 'none'})")
+    if not use_zeta:
+        chosen = tuple(f for f in chosen if not f.endswith("zeta"))
+    if vary is None:
+        vary = default_vary(chosen)
     vary = tuple(dict.fromkeys(vary))
     if not vary:
         raise CalibrationError("nothing to vary: name at least one parameter")
@@ -261,8 +517,8 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
     fixed = {k: nominal[k] for k in ("k_lambda", "c_theta", "C_phi", "q") if k not in vary}
     if "C_theta" in vary or "C_sh" in vary:
         fixed.pop("c_theta", None)
-    ok = np.isfinite(measured.frequency_hz) & np.isfinite(measured.amplitude) & (measured.amplitude > 0) \
-        & np.isfinite(measured.frequency_std) & np.isfinite(measured.amplitude_std)
+    ok = np.isfinite(channels.frequency_hz) & np.isfinite(channels.amplitude) & (channels.amplitude > 0) \
+        & np.isfinite(channels.frequency_std) & np.isfinite(channels.amplitude_std)
     if not np.all(ok):
         raise CalibrationError("every run needs finite f_d, A_d and their uncertainties (drop 'edge' runs first)")
 
@@ -279,7 +535,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
             params.add(_pname(name), value=math.log(s), min=math.log(lo), max=math.log(hi))
         else:
             params.add(_pname(name), value=s, min=lo, max=hi)
-    problem = _Problem(gear, runs, measured, vary, fixed, variant, use_zeta, progress)
+    problem = _Problem(gear, runs, channels, vary, fixed, variant, use_zeta, progress, chosen, linearisation)
 
     def fcn(p: lmfit.Parameters) -> np.ndarray:
         return problem.residual([p[_pname(n)].value for n in vary])
@@ -288,7 +544,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
     if global_start:
         for name in vary:
             if not np.all(np.isfinite([params[_pname(name)].min, params[_pname(name)].max])):
-                raise CalibrationError(f"--global needs finite bounds for {name}")
+                raise CalibrationError(f"a global start needs finite bounds for {name}")
         # a coarse global search (about 6 x p x 16 evaluations), then the local fit polishes
         de = lmfit.minimize(fcn, params, method="differential_evolution", seed=seed, maxiter=15, popsize=6,
                             polish=False, tol=1e-2)
@@ -300,7 +556,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
         raise CalibrationError(f"unknown method {method!r}: expected least_squares or leastsq")
     out = lmfit.minimize(fcn, params, method=method, **kws)
     best = [out.params[_pname(n)].value for n in vary]
-    final = predict_features(gear, runs, problem.theta(best), variant)
+    final = problem.predict(best)
 
     # Covariance from a cold-start central-difference Jacobian at the optimum (not lmfit's, whose Jacobian
     # comes from warm-started evaluations): Cov = (J^T J)^-1, unscaled, since the residuals are already
@@ -322,18 +578,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
         corr = cov / np.outer(d, d)
         correlation = {a: {b: float(corr[i, j]) for j, b in enumerate(vary)} for i, a in enumerate(vary)}
 
-    blocks = problem.residual_blocks(final)
-    mask = problem.mask()
-    residuals = []
-    for k in range(runs.size):
-        row = {"run": runs.ids[k] if k < len(runs.ids) else k,
-               "strut_outer_length": float(runs.strut_outer_length[k]), "speed": float(runs.speed[k]),
-               "stable": bool(final.stable[k])}
-        for j, feat in enumerate(FEATURES):
-            row[feat] = float(blocks[k, j]) if mask[k, j] else None
-        row["predicted"] = {"frequency_hz": float(final.frequency_hz[k]), "amplitude": float(final.amplitude[k]),
-                            "zeta": float(final.zeta[k])}
-        residuals.append(row)
+    residuals = _residual_rows(problem, final)
 
     warnings = _warnings(out, estimates, correlation, ident)
     post = None
@@ -352,7 +597,45 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures, *, vary: 
         success=bool(out.success), message=str(out.message), residuals=residuals, warnings=warnings,
         identifiability=ident, method=used, variant=variant, fixed=fixed, wall_time=time.perf_counter() - t0,
         posterior=post, run_ids=list(runs.ids),
-        covariance=None if cov is None else cov.tolist())
+        covariance=None if cov is None else cov.tolist(), features=list(chosen))
+
+
+def _residual_rows(problem: _Problem, final: PredictedChannels) -> list[dict]:
+    """Per run: the first lateral channel's main residuals under the legacy keys (``frequency``,
+    ``amplitude``, ``zeta``, ``predicted``), and ``channels``: every channel's per-feature residuals and
+    predictions."""
+    runs = problem.runs
+    blocks = problem.residual_blocks(final)
+    mask = problem.mask()
+    names = problem.column_names()
+    table = final.table
+    rows = []
+    for k in range(runs.size):
+        cs = np.flatnonzero(table.run == k)
+        row: dict[str, Any] = {"run": runs.ids[k] if k < len(runs.ids) else k,
+                               "strut_outer_length": float(runs.strut_outer_length[k]),
+                               "speed": float(runs.speed[k]), "stable": bool(final.stable[cs[0]]) if cs.size else None}
+        lateral = [c for c in cs if table.role[c] == "lateral"]
+        first = lateral[0] if lateral else None
+        for j, feat in enumerate(FEATURES):
+            row[feat] = float(blocks[first, j]) if first is not None and mask[first, j] else None
+        if first is not None:
+            row["predicted"] = {"frequency_hz": float(final.frequency_hz[first]),
+                                "amplitude": float(final.amplitude[first]), "zeta": float(final.zeta[first])}
+        chans = []
+        for c in cs:
+            res = {str(names[c, j]): float(blocks[c, j]) for j in range(6) if mask[c, j]}
+            pred = {"frequency_hz": float(final.frequency_hz[c]), "amplitude": float(final.amplitude[c]),
+                    "zeta": float(final.zeta[c])}
+            if table.role[c] == "lateral":
+                pred.update({"bending_frequency_hz": float(final.bending_frequency_hz[c]),
+                             "bending_amplitude": float(final.bending_amplitude[c]),
+                             "bending_zeta": float(final.bending_zeta[c])})
+            chans.append({"channel": table.labels[c], "role": table.role[c], "position": float(table.position[c]),
+                          "residuals": res, "predicted": pred})
+        row["channels"] = chans
+        rows.append(row)
+    return rows
 
 
 def _pname(name: str) -> str:
@@ -392,9 +675,71 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
         else:
             verdict = "NOT determined by these features"
         words.append(f"{combo}: {verdict}")
+    pinned, pin_words = _pinning(J, problem.labels(), names)
     out = {"parameters": names, "singular_values": s.tolist(), "vectors": vt.tolist(),
-           "direction_stderr": [1.0 / v if v > 0 else None for v in s], "summary": words}
+           "direction_stderr": [1.0 / v if v > 0 else None for v in s], "summary": words,
+           "features": sorted(set(problem.labels()), key=FEATURE_NAMES.index), "pinned_by": pinned,
+           "pinning": pin_words}
     return (out, J) if return_jacobian else out
+
+
+#: A feature "pins" a coefficient if leaving it out raises the coefficient's standard error by this factor.
+PIN_FACTOR = 1.25
+
+
+def _stderrs(J: np.ndarray) -> np.ndarray:
+    """Linearised SEs sqrt(diag((J^T J)^-1)) [internal units], inf where the curvature is singular."""
+    p = J.shape[1]
+    if J.shape[0] == 0:
+        return np.full(p, np.inf)
+    jtj = J.T @ J
+    if np.linalg.cond(jtj) > 1e14:
+        # per-parameter: a direction the data do not see makes every parameter in it undetermined
+        w, V = np.linalg.eigh(jtj)
+        big = w > w.max() * 1e-14
+        inv = (V[:, big] / w[big]) @ V[:, big].T
+        se = np.sqrt(np.maximum(np.diag(inv), 0.0))
+        null = np.abs(V[:, ~big]).max(axis=1) if (~big).any() else np.zeros(p)
+        return np.where(null > 1e-3, np.inf, se)
+    return np.sqrt(np.maximum(np.diag(np.linalg.inv(jtj)), 0.0))
+
+
+def _pinning(J: np.ndarray, labels: Sequence[str], names: Sequence[str]) -> tuple[dict, list[str]]:
+    """Which feature pins which coefficient: for each feature kind, the SEs without its residuals.
+
+    Returns ``pinned_by`` {coefficient: [{feature, stderr_without}, ...]} (features whose removal raises the
+    SE by >= :data:`PIN_FACTOR`, strongest first) and one sentence per coefficient.
+    """
+    labels = np.asarray(list(labels), dtype=object)
+    full = _stderrs(J)
+    kinds = [f for f in FEATURE_NAMES if f in set(labels)]
+    without = {k: _stderrs(J[labels != k]) for k in kinds}
+    pinned: dict[str, list[dict]] = {}
+    words: list[str] = []
+
+    def pct(v: float) -> str:
+        return "not determined" if not math.isfinite(v) or v >= 1.0 else f"{100 * v:.2g} %"
+
+    for i, name in enumerate(names):
+        rows = []
+        for k in kinds:
+            se = float(without[k][i])
+            if not math.isfinite(full[i]) or se >= PIN_FACTOR * full[i]:
+                rows.append({"feature": k, "stderr_without": se if math.isfinite(se) else None})
+        rows.sort(key=lambda r: -(r["stderr_without"] if r["stderr_without"] is not None else math.inf))
+        pinned[name] = rows
+        unit = "relative" if _is_positive(name) else "absolute"
+        if not math.isfinite(full[i]) or full[i] >= 1.0:
+            words.append(f"{name}: NOT determined by the features used ({', '.join(kinds)})")
+        elif not rows:
+            words.append(f"{name}: SE {pct(full[i])} ({unit}), shared by several features (no single one is "
+                         "indispensable)")
+        else:
+            parts = [f"{r['feature']} [{FEATURE_ROLE[r['feature']]}] (without it: "
+                     f"{pct(r['stderr_without'] if r['stderr_without'] is not None else math.inf)})"
+                     for r in rows[:3]]
+            words.append(f"{name}: SE {pct(full[i])} ({unit}), pinned by " + "; ".join(parts))
+    return pinned, words
 
 
 def _warnings(out: lmfit.minimizer.MinimizerResult, est: Mapping[str, ParameterEstimate],
