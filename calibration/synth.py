@@ -25,6 +25,7 @@ The integration has N = round((pre + T + post) / h) steps and N + 1 states x_0 .
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from fractions import Fraction
 from typing import Any
@@ -174,6 +175,75 @@ def _rates(fs: float) -> tuple[int, int]:
     return r.numerator, r.denominator
 
 
+def _simulate_outputs(g: Gear, strut_outer_length: float, speed: float, load: float | None,
+                      p: float | tuple[float, float], rate: float, duration: float, seed: int, th: Truth,
+                      C: np.ndarray) -> tuple[np.ndarray, np.random.Generator, dict[str, Any]]:
+    """One noise path of the nonlinear model observed through the rows of C, resampled to ``rate``
+    (BENCH.md section 7 steps 1-4); returns (round(T fs), m) outputs, the generator (for the measurement
+    noise) and the run description."""
+    up, down = _rates(rate)
+    params = bench_parameters(g, strut_outer_length, speed, load=load, p=p, truth=th)
+    q = params.values[0]
+    A = np.empty((6, 6))
+    jacobian_point(q, A)
+    max_re = float(np.max(np.linalg.eigvals(A).real))
+    stable = max_re < 0.0
+    V = float(q[IDX["V"]])
+    intensity = 0.5 * th.q * V                      # two-sided, S_w / 2
+    rng = np.random.default_rng(seed)
+    if stable:
+        x0 = psd_factor(stationary_covariance(A, intensity)) @ rng.standard_normal(6)
+        pre = PRE_ROLL_STABLE
+    else:
+        x0 = np.array(UNSTABLE_X0)
+        pre = PRE_ROLL_UNSTABLE
+    h = GENERATOR_STEP
+    n_steps = int(round((pre + duration + POST_ROLL) / h))
+    L = psd_factor(process_noise_covariance(A, NOISE_INPUT, intensity, h))
+    m = C.shape[0]
+    integ = ETD2Integrator(q, x0, h)
+    v = np.empty((n_steps + 1, m))
+    for start in range(0, n_steps, NOISE_CHUNK):
+        n = min(NOISE_CHUNK, n_steps - start)
+        xi = rng.standard_normal((n, 6)) @ L.T
+        out = integ.advance(n, C, noise=xi, bound=1e6)
+        if integ.stopped:
+            raise ConditionError(f"synth_record: the simulation diverged at t = {integ.k * h:.3f} s "
+                                 f"(L1 = {strut_outer_length} m, V = {speed} m/s)")
+        v[start:start + n] = out
+    v[n_steps] = C @ integ.x
+    i0 = int(round(pre * rate))
+    n_out = int(round(duration * rate))
+    y = np.empty((n_out, m))
+    for j in range(m):
+        yj = scipy.signal.resample_poly(v[:, j], up, down)
+        if i0 + n_out > yj.size:
+            raise ConditionError("synth_record: resampled record shorter than expected")  # pragma: no cover
+        y[:, j] = yj[i0:i0 + n_out]
+    info = {"q": q, "V": V, "stable": stable, "max_re": max_re, "pre": pre, "h": h, "up": up, "down": down,
+            "n_out": n_out}
+    return y, rng, info
+
+
+def _meta(g: Gear, strut_outer_length: float, info: dict[str, Any], rate: float, duration: float, seed: int,
+          th: Truth, asd: float, sigma_n: float) -> dict[str, Any]:
+    q = info["q"]
+    return {
+        "gear": g.name, "variant": "paper",
+        "strut_outer_length": float(strut_outer_length), "speed": info["V"], "load": float(q[IDX["F_z"]]),
+        "p_L": float(q[IDX["p_L"]]), "p_R": float(q[IDX["p_R"]]),
+        "fs": rate, "duration": float(duration), "n_samples": info["n_out"],
+        "quantity": "velocity", "unit": "m/s", "seed": int(seed),
+        "truth": th.as_dict(), "noise_asd": asd, "noise_rms": sigma_n,
+        "linearly_stable": info["stable"], "max_real_eigenvalue": info["max_re"],
+        "start": "stationary" if info["stable"] else "deterministic", "pre_roll": info["pre"],
+        "post_roll": POST_ROLL,
+        "generator": {"module": __name__, "version": GENERATOR_VERSION, "integrator": "ETD2, h = 0.2 ms",
+                      "step": info["h"], "noise_chunk": NOISE_CHUNK,
+                      "resample": f"resample_poly(up={info['up']}, down={info['down']})"},
+    }
+
+
 def synth_record(gear: Gear | str, strut_outer_length: float, speed: float, *, load: float | None = None,
                  p: float | tuple[float, float] = 1.0, z_m: float | None = None, fs: float | None = None,
                  duration: float = 60.0, seed: int = 0, truth: Truth | dict | None = None,
@@ -229,60 +299,102 @@ def synth_record(gear: Gear | str, strut_outer_length: float, speed: float, *, l
         raise ConditionError(f"channel = {channel!r}: expected 'lateral' or 'torsion'")
     if not asd >= 0:
         raise ConditionError(f"noise_asd = {asd}: expected >= 0 m/s/sqrt(Hz)")
-    up, down = _rates(rate)
     th = _truth(g, truth)
-    params = bench_parameters(g, strut_outer_length, speed, load=load, p=p, truth=th)
-    q = params.values[0]
-    A = np.empty((6, 6))
-    jacobian_point(q, A)
-    max_re = float(np.max(np.linalg.eigvals(A).real))
-    stable = max_re < 0.0
-    V = float(q[IDX["V"]])
-    intensity = 0.5 * th.q * V                      # two-sided, S_w / 2
-    rng = np.random.default_rng(seed)
-    if stable:
-        x0 = psd_factor(stationary_covariance(A, intensity)) @ rng.standard_normal(6)
-        pre = PRE_ROLL_STABLE
-    else:
-        x0 = np.array(UNSTABLE_X0)
-        pre = PRE_ROLL_UNSTABLE
-    h = GENERATOR_STEP
-    n_steps = int(round((pre + duration + POST_ROLL) / h))
-    L = psd_factor(process_noise_covariance(A, NOISE_INPUT, intensity, h))
     C = np.zeros((1, 6))
     if channel == "lateral":
         C[0, 3] = z
     else:
         C[0, 1] = TORSION_RADIUS
-    integ = ETD2Integrator(q, x0, h)
-    v = np.empty(n_steps + 1)
-    for start in range(0, n_steps, NOISE_CHUNK):
-        n = min(NOISE_CHUNK, n_steps - start)
-        xi = rng.standard_normal((n, 6)) @ L.T
-        out = integ.advance(n, C, noise=xi, bound=1e6)
-        if integ.stopped:
-            raise ConditionError(f"synth_record: the simulation diverged at t = {integ.k * h:.3f} s "
-                                 f"(L1 = {strut_outer_length} m, V = {speed} m/s)")
-        v[start:start + n] = out[:, 0]
-    v[n_steps] = float(C[0] @ integ.x)
-    y = scipy.signal.resample_poly(v, up, down)
-    i0 = int(round(pre * rate))
-    n_out = int(round(duration * rate))
-    if i0 + n_out > y.size:
-        raise ConditionError("synth_record: resampled record shorter than expected")  # pragma: no cover
-    samples = np.array(y[i0:i0 + n_out], dtype=np.float64)
+    y, rng, info = _simulate_outputs(g, strut_outer_length, speed, load, p, rate, duration, seed, th, C)
+    n_out = info["n_out"]
+    samples = np.array(y[:, 0], dtype=np.float64)
     sigma_n = asd * math.sqrt(rate / 2.0)
     samples += sigma_n * rng.standard_normal(n_out)
-    meta: dict[str, Any] = {
-        "gear": g.name, "variant": "paper",
-        "strut_outer_length": float(strut_outer_length), "speed": V, "load": float(q[IDX["F_z"]]),
-        "p_L": float(q[IDX["p_L"]]), "p_R": float(q[IDX["p_R"]]), "z_m": z if channel == "lateral" else None,
-        "channel": channel, "fs": rate, "duration": float(duration), "n_samples": n_out,
-        "quantity": "velocity", "unit": "m/s", "seed": int(seed),
-        "truth": th.as_dict(), "noise_asd": asd, "noise_rms": sigma_n,
-        "linearly_stable": stable, "max_real_eigenvalue": max_re,
-        "start": "stationary" if stable else "deterministic", "pre_roll": pre, "post_roll": POST_ROLL,
-        "generator": {"module": __name__, "version": GENERATOR_VERSION, "integrator": "ETD2, h = 0.2 ms",
-                      "step": h, "noise_chunk": NOISE_CHUNK, "resample": f"resample_poly(up={up}, down={down})"},
-    }
+    meta = _meta(g, strut_outer_length, info, rate, duration, seed, th, asd, sigma_n)
+    meta["z_m"] = z if channel == "lateral" else None
+    meta["channel"] = channel
     return samples, meta
+
+
+def synth_run(gear: Gear | str, strut_outer_length: float, speed: float, *,
+              channels: Sequence[tuple[str, float]] | None = None, load: float | None = None,
+              p: float | tuple[float, float] = 1.0, fs: float | None = None, duration: float = 60.0,
+              seed: int = 0, truth: Truth | dict | None = None,
+              noise_asd: float | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    """One synthetic multi-channel bench run: ONE noise path seen by every channel (BENCH.md 7, 9.3).
+
+    The nonlinear model is integrated once (steps 1-4 of :func:`synth_record`, same seed -> same path as
+    :func:`synth_record`); each channel's output (z phi' for ``lateral``, r theta' for ``torsion``) is
+    resampled to fs, and each gets its own, independent vibrometer noise sigma_n N(0, 1), drawn after the
+    process noise in channel order.
+
+    Parameters
+    ----------
+    gear : Gear or str
+        The bench gear or its name.
+    strut_outer_length : float
+        L1 [m].
+    speed : float
+        Flywheel speed V [m/s].
+    channels : sequence of (role, position), optional
+        ``("lateral", z [m])`` and/or ``("torsion", r [m])``; default lateral at ``[bench] z_m`` and torsion
+        at :data:`TORSION_RADIUS`.
+    load : float, optional
+        Total bench load F_z [N].
+    p : float or (float, float)
+        Tyre pressure ratio(s) [-].
+    fs : float, optional
+        Sampling rate, an integer [Hz]; default ``[bench] fs``.
+    duration : float
+        Record length T [s].
+    seed : int
+        Seed of ``numpy.random.default_rng``.
+    truth : Truth or dict, optional
+        theta; default :func:`nominal_truth`.
+    noise_asd : float, optional
+        Vibrometer noise density of every channel [m/s/sqrt(Hz)]; default ``[bench] noise_asd``.
+
+    Returns
+    -------
+    samples : numpy.ndarray
+        (round(T fs), m) float64 velocities [m/s], one column per channel.
+    metadata : dict
+        As :func:`synth_record`, with ``channels``: [{"role", "position"}, ...] in column order.
+    """
+    g = load_gear(gear) if isinstance(gear, str) else gear
+    bench_cfg = g.bench
+    if channels is None:
+        channels = (("lateral", float(bench_cfg.get("z_m", math.nan))), ("torsion", TORSION_RADIUS))
+    channels = [(str(r), float(pos)) for r, pos in channels]
+    if not channels:
+        raise ConditionError("channels: expected at least one (role, position)")
+    rate = float(bench_cfg.get("fs", math.nan) if fs is None else fs)
+    asd = float(bench_cfg.get("noise_asd", 0.0) if noise_asd is None else noise_asd)
+    if not (math.isfinite(duration) and duration > 0):
+        raise ConditionError(f"duration = {duration}: expected a record length > 0 s")
+    if not asd >= 0:
+        raise ConditionError(f"noise_asd = {asd}: expected >= 0 m/s/sqrt(Hz)")
+    C = np.zeros((len(channels), 6))
+    L_strut = float(strut_outer_length) + float(g.params.get("L2", 0.0))
+    for i, (role, pos) in enumerate(channels):
+        if role == "lateral":
+            if not (math.isfinite(pos) and 0.0 < pos <= L_strut):
+                raise ConditionError(f"channel {i} (lateral): position = {pos} m lies outside the strut "
+                                     f"(0 < z_m <= L1 + L2 = {L_strut:g} m)")
+            C[i, 3] = pos
+        elif role == "torsion":
+            if not (math.isfinite(pos) and pos > 0.0):
+                raise ConditionError(f"channel {i} (torsion): position = {pos} m: r must be > 0 "
+                                     "(a spot on the steering axis sees no r theta')")
+            C[i, 1] = pos
+        else:
+            raise ConditionError(f"channel {i}: role = {role!r}: expected 'lateral' or 'torsion'")
+    th = _truth(g, truth)
+    y, rng, info = _simulate_outputs(g, strut_outer_length, speed, load, p, rate, duration, seed, th, C)
+    sigma_n = asd * math.sqrt(rate / 2.0)
+    for i in range(C.shape[0]):
+        y[:, i] += sigma_n * rng.standard_normal(info["n_out"])
+    meta = _meta(g, strut_outer_length, info, rate, duration, seed, th, asd, sigma_n)
+    meta["channels"] = [{"role": r, "position": pos} for r, pos in channels]
+    meta["z_m"] = next((pos for r, pos in channels if r == "lateral"), None)
+    return y, meta

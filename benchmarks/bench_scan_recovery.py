@@ -1,0 +1,85 @@
+"""Recovery and speed on fresh SYNTHETIC scan runs (issue 10, "Must show": recovery and speed).
+
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/bench_scan_recovery.py [--seed S] [--duration T] [--fs FS]
+
+12 runs (the BENCH.md grid) of ``--duration`` s at ``--fs`` Hz, lateral (z_m = 0.08 m) + torsion
+(r = 0.05 m) on one noise path each, with a truth and a seed that are NOT the bundled ones; all four
+coefficients free from the start of BENCH.md section 9 (k_lambda -40 %, c_theta +40 %, C_phi +50 %,
+q -35 % of the truth). Prints estimates, SEs, z against the truth, chi^2, the identifiability sentences,
+the calibration time and its ratio to the bare forward evaluations it contains (nfev x one evaluation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from calibration.bench import BenchRuns, Channel, predict_channels
+from calibration.channels import ChannelRecord, measure_channels
+from calibration.fit import MeasuredChannels, calibrate
+from calibration.gear import load_gear
+from calibration.synth import synth_run
+
+TRUTH = {"k_lambda": 0.85, "c_theta": 0.33, "C_phi": 3.6, "q": 1.3e-6}
+GRID = [(L, V) for L in (0.17, 0.14, 0.11) for V in (5.0, 10.0, 15.0, 20.0)]
+Z_M, R_T = 0.08, 0.05
+
+
+def scan_set(gear, truth, seed: int, duration: float, fs: int):
+    """Simulate and measure the 12 scan runs; returns (BenchRuns, MeasuredChannels, seconds)."""
+    t0 = time.perf_counter()
+    seeds = np.random.SeedSequence(seed).generate_state(len(GRID), dtype=np.uint32)
+    recs, roles, mains, bends = [], [], [], []
+    for (L, V), s in zip(GRID, seeds, strict=True):
+        y, meta = synth_run(gear, L, V, channels=[("lateral", Z_M), ("torsion", R_T)], fs=fs, duration=duration,
+                            seed=int(s), truth=truth)
+        chans = [ChannelRecord("lateral", Z_M, y[:, 0], fs), ChannelRecord("torsion", R_T, y[:, 1], fs)]
+        feats = measure_channels(chans, strut_length=L + gear.params["L2"])
+        for cf in feats:
+            roles.append(cf.role)
+            mains.append(cf.main)
+            bends.append(cf.bending)
+        recs.append({"strut_outer_length": L, "speed": V, "load": meta["load"], "id": f"L{L:g}-V{V:g}",
+                     "channels": [Channel("lateral", Z_M), Channel("torsion", R_T)]})
+    runs = BenchRuns.from_records(gear, recs)
+    return runs, MeasuredChannels.from_features(roles, mains, bends), time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seed", type=int, default=99173)
+    ap.add_argument("--duration", type=float, default=180.0)
+    ap.add_argument("--fs", type=int, default=2000)
+    ap.add_argument("--features", default=None, help="e.g. main,bending (default: every feature present)")
+    args = ap.parse_args()
+    gear = load_gear("bench-uav")
+    runs, measured, t_data = scan_set(gear, TRUTH, args.seed, args.duration, args.fs)
+    print(f"data: 12 runs x {args.duration:g} s at {args.fs} Hz, lateral + torsion, seed {args.seed}: {t_data:.1f} s")
+    start = {"k_lambda": 0.6 * TRUTH["k_lambda"], "c_theta": 1.4 * TRUTH["c_theta"], "C_phi": 1.5 * TRUTH["C_phi"],
+             "q": 0.65 * TRUTH["q"]}
+    predict_channels(gear, runs, TRUTH)  # warm-up (numba)
+    t0 = time.perf_counter()
+    res = calibrate(gear, runs, measured, features=args.features, start=start)
+    t_cal = time.perf_counter() - t0
+    evals = []
+    for _ in range(3):
+        t1 = time.perf_counter()
+        predict_channels(gear, runs, TRUTH, bending=any(f.startswith("bending") for f in res.features))
+        evals.append(time.perf_counter() - t1)
+    t_eval = min(evals)
+    print(f"features: {', '.join(res.features)}; vary: {', '.join(res.parameters)}")
+    for name, est in res.parameters.items():
+        z = (est.value - TRUTH[name]) / est.stderr if est.stderr else float("nan")
+        print(f"  {name:9s} {est.value:.5g} +- {est.stderr:.3g} ({100 * est.stderr / est.value:.2f} %)  truth "
+              f"{TRUTH[name]:.5g}  error {100 * (est.value / TRUTH[name] - 1):+.2f} %  z = {z:+.2f}")
+    print(f"  chi2 {res.chisqr:.1f} / {res.ndata - res.nvarys} dof, success {res.success}, nfev {res.nfev}")
+    for line in res.identifiability["pinning"]:
+        print("  " + line)
+    print(f"calibration {t_cal:.1f} s; one forward evaluation {1e3 * t_eval:.0f} ms; nfev x evaluation "
+          f"{res.nfev * t_eval:.1f} s; ratio {t_cal / (res.nfev * t_eval):.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,150 @@
+"""Features of every channel of a multi-channel bench run (issue 10, items 1 and 3).
+
+A run is one test condition measured by one or more channels: ``lateral`` spots (z_m phi' at z_m below the
+clamp, BENCH.md section 3), ``torsion`` spots (r theta' at radius r from the steering axis, BENCH.md 9.3)
+and ``other`` channels (kept, not used by the fit). :func:`measure_channels` checks the channels against
+each other and the strut, then measures the main features (BENCH.md 5) of every lateral and torsion channel
+and the bending-peak features (BENCH.md 9.3, :mod:`calibration.bending`) of every lateral one.
+
+Pure functions: the service maps file records to :class:`ChannelRecord` and stores the results.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calibration.bending import BendingFeatures, measure_bending
+from calibration.errors import ShimmyError
+from calibration.spectrum import Features, measure_features
+
+#: Channel roles: the two the forward model predicts, and ``other`` (stored only).
+CHANNEL_ROLES = ("lateral", "torsion", "other")
+
+
+class ChannelError(ShimmyError):
+    """A multi-channel run that cannot be analysed; ``field`` names the offending input."""
+
+    def __init__(self, message: str, field: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class ChannelRecord:
+    """One channel's record.
+
+    Attributes
+    ----------
+    role : str
+        ``lateral``, ``torsion`` or ``other``.
+    position : float or None
+        z_m below the clamp [m] (lateral) or r from the steering axis [m] (torsion); may be None for other.
+    samples : numpy.ndarray
+        The steady part of the record, SI units of ``quantity`` [m/s, m or m/s^2].
+    fs : float
+        Sampling rate [Hz].
+    quantity : str
+        ``velocity``, ``displacement`` or ``acceleration``.
+    label : Any
+        Bookkeeping (record number, node/direction).
+    """
+
+    role: str
+    position: float | None
+    samples: Any
+    fs: float
+    quantity: str = "velocity"
+    label: Any = None
+
+
+@dataclass(frozen=True)
+class ChannelFeatures:
+    """Measured features of one channel: main (lateral and torsion) and bending (lateral only)."""
+
+    role: str
+    position: float | None
+    main: Features | None
+    bending: BendingFeatures | None
+    label: Any = None
+
+
+def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None) -> None:
+    """Check a run's channels (issue 10, bad input): known roles, positions, a common sampling rate and length.
+
+    Parameters
+    ----------
+    records : sequence of ChannelRecord
+        The channels (positions [m], fs [Hz]).
+    strut_length : float, optional
+        L1 + L2 [m]: a lateral spot must lie at 0 < z_m <= strut_length (only z_m > 0 is checked without it).
+
+    Raises
+    ------
+    ChannelError
+        With ``field`` naming the offending input (``channels[i].role``, ``channels[i].position``,
+        ``channels[i].fs``, ``channels[i].samples``, ``channels``).
+    """
+    if not records:
+        raise ChannelError("a run needs at least one channel", "channels")
+    fs0 = float(records[0].fs)
+    n0 = int(np.size(records[0].samples))
+    for i, rec in enumerate(records):
+        if rec.role not in CHANNEL_ROLES:
+            raise ChannelError(f"channels[{i}].role = {rec.role!r}: expected one of {', '.join(CHANNEL_ROLES)}",
+                               f"channels[{i}].role")
+        pos = rec.position
+        if rec.role in ("lateral", "torsion"):
+            if pos is None or not math.isfinite(float(pos)):
+                raise ChannelError(f"channels[{i}].position: a {rec.role} channel needs its position [m]",
+                                   f"channels[{i}].position")
+            pos = float(pos)
+            if rec.role == "lateral" and (pos <= 0.0 or (strut_length is not None and pos > strut_length + 1e-12)):
+                top = f"{strut_length:g} m" if strut_length is not None else "the strut length"
+                raise ChannelError(f"channels[{i}].position = {pos:g} m lies outside the strut: a lateral spot "
+                                   f"must be 0 < z_m <= L1 + L2 = {top} below the clamp", f"channels[{i}].position")
+            if rec.role == "torsion" and pos <= 0.0:
+                raise ChannelError(f"channels[{i}].position = {pos:g} m: a torsion spot on the steering axis "
+                                   "(r = 0) sees no r theta'; r must be > 0 m", f"channels[{i}].position")
+        if float(rec.fs) != fs0:
+            raise ChannelError(f"channels[{i}].fs = {float(rec.fs):g} Hz differs from channels[0].fs = {fs0:g} Hz: "
+                               "all channels of a run must share the sampling rate", f"channels[{i}].fs")
+        if int(np.size(rec.samples)) != n0:
+            raise ChannelError(f"channels[{i}].samples has {int(np.size(rec.samples))} samples, channels[0] has "
+                               f"{n0}: all channels of a run must have the same length", f"channels[{i}].samples")
+
+
+def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None,
+                     uncertainty: bool = True) -> list[ChannelFeatures]:
+    """Features of every channel of a run (BENCH.md 5 and 9.3) after :func:`check_channels`.
+
+    Parameters
+    ----------
+    records : sequence of ChannelRecord
+        The channels (samples in SI units, fs [Hz], positions [m]).
+    strut_length : float, optional
+        L1 + L2 [m], for the lateral-position check.
+    uncertainty : bool
+        Jackknife uncertainties (BENCH.md 5.3).
+
+    Returns
+    -------
+    list of ChannelFeatures
+        In the order of ``records``; ``other`` channels carry no features, torsion channels no bending ones.
+    """
+    check_channels(records, strut_length=strut_length)
+    out = []
+    for rec in records:
+        if rec.role == "other":
+            out.append(ChannelFeatures(rec.role, rec.position, None, None, rec.label))
+            continue
+        main = measure_features(rec.samples, rec.fs, rec.quantity, uncertainty=uncertainty)
+        bend = (measure_bending(rec.samples, rec.fs, rec.quantity, uncertainty=uncertainty)
+                if rec.role == "lateral" else None)
+        out.append(ChannelFeatures(rec.role, None if rec.position is None else float(rec.position), main, bend,
+                                   rec.label))
+    return out
