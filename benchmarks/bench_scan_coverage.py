@@ -1,0 +1,72 @@
+"""Coverage of the +-2 SE intervals over seeds (issue 10, "Must show": coverage). LONG: run under nice.
+
+    PYTHONPATH=$PWD nice -n 10 .venv/bin/python benchmarks/bench_scan_coverage.py [--seeds 20] [--out FILE]
+
+Per seed: 12 fresh SYNTHETIC scan runs (the BENCH.md grid, --duration s at 2 kHz, lateral z_m = 0.08 m +
+torsion r = 0.05 m, truth of bench_scan_recovery.py), calibrated three times: features ``main`` (default
+vary k_lambda, c_theta, q; C_phi fixed at the truth), ``main,bending`` and ``main,bending,torsion`` (all
+four). Each fit starts at the truth (coverage is a property of the optimum; starting elsewhere only costs
+evaluations). Counts how often |estimate - truth| <= 2 SE per coefficient. Results are appended per seed
+to --out (JSON lines), so an interrupted run still reports the seeds it finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from bench_scan_recovery import TRUTH, scan_set
+
+from calibration.fit import calibrate
+from calibration.gear import load_gear
+
+SETS = {"main": "main", "main+bending": "main,bending", "main+bending+torsion": "main,bending,torsion"}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=5000)
+    ap.add_argument("--duration", type=float, default=180.0)
+    ap.add_argument("--out", default="coverage.jsonl")
+    args = ap.parse_args()
+    gear = load_gear("bench-uav")
+    out = Path(args.out)
+    done = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
+    for i in range(len(done), args.seeds):
+        seed = args.first_seed + i
+        t0 = time.perf_counter()
+        runs, measured, _ = scan_set(gear, TRUTH, seed, args.duration, 2000)
+        row = {"seed": seed, "sets": {}}
+        for label, feats in SETS.items():
+            start = {k: v for k, v in TRUTH.items()}
+            fixed_cphi = label == "main"
+            res = calibrate(gear, runs, measured, features=feats, start=start)
+            row["sets"][label] = {
+                name: {"value": e.value, "stderr": e.stderr,
+                       "covered": e.stderr is not None and abs(e.value - TRUTH[name]) <= 2 * e.stderr}
+                for name, e in res.parameters.items()}
+            row["sets"][label]["_chisqr"] = res.chisqr
+            row["sets"][label]["_C_phi_fixed"] = fixed_cphi
+        row["seconds"] = time.perf_counter() - t0
+        with out.open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        done.append(row)
+        print(f"seed {seed}: {row['seconds']:.0f} s", flush=True)
+    print(f"{len(done)} seeds")
+    for label in SETS:
+        counts = {}
+        for row in done:
+            for name, v in row["sets"][label].items():
+                if name.startswith("_"):
+                    continue
+                counts.setdefault(name, [0, 0])
+                counts[name][0] += int(v["covered"])
+                counts[name][1] += 1
+        print(f"  {label:22s} " + "  ".join(f"{n} {c}/{t}" for n, (c, t) in counts.items()))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,101 @@
+"""Calibration over every feature of multi-channel (scan) runs: recovery, default vary set, report."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calibration.bench import BenchRuns, Channel
+from calibration.channels import ChannelRecord, measure_channels
+from calibration.fit import CalibrationError, MeasuredChannels, calibrate, default_vary, select_features
+from calibration.synth import synth_run
+
+#: A truth that is not the gear file's, and seeds not used by the bundled data.
+TRUTH = {"k_lambda": 0.85, "c_theta": 0.33, "C_phi": 3.6, "q": 1.3e-6}
+#: Fast form of the issue's recovery check: 6 runs (2 strut lengths x 3 speeds) of 60 s instead of
+#: 12 of 180 s, so the SEs are about 2.5x those of the benchmark (benchmarks/bench_scan_recovery.py).
+GRID = [(L, V) for L in (0.17, 0.11) for V in (5.0, 10.0, 20.0)]
+
+
+@pytest.fixture(scope="module")
+def scan(bench_gear):
+    recs, roles, mains, bends = [], [], [], []
+    for i, (L, V) in enumerate(GRID):
+        y, meta = synth_run(bench_gear, L, V, channels=[("lateral", 0.08), ("torsion", 0.05)], fs=2000,
+                            duration=60.0, seed=31337 + i, truth=TRUTH)
+        for cf in measure_channels([ChannelRecord("lateral", 0.08, y[:, 0], 2000.0),
+                                    ChannelRecord("torsion", 0.05, y[:, 1], 2000.0)], strut_length=L + 0.08):
+            roles.append(cf.role)
+            mains.append(cf.main)
+            bends.append(cf.bending)
+        recs.append({"strut_outer_length": L, "speed": V, "id": f"{L}-{V}",
+                     "channels": [Channel("lateral", 0.08, label=1), Channel("torsion", 0.05, label=2)]})
+    return BenchRuns.from_records(bench_gear, recs), MeasuredChannels.from_features(roles, mains, bends)
+
+
+@pytest.fixture(scope="module")
+def full_fit(bench_gear, scan):
+    runs, measured = scan
+    start = {"k_lambda": 0.6 * 0.85, "c_theta": 1.4 * 0.33, "C_phi": 1.5 * 3.6, "q": 0.65 * 1.3e-6}  # BENCH.md 9
+    return calibrate(bench_gear, runs, measured, start=start)
+
+
+def test_all_four_coefficients_recovered_from_scan_runs(full_fit):
+    assert set(full_fit.parameters) == {"k_lambda", "c_theta", "C_phi", "q"}
+    assert full_fit.success
+    for name, est in full_fit.parameters.items():
+        assert est.stderr is not None
+        assert abs(est.value - TRUTH[name]) < 2.5 * est.stderr, (name, est.value, est.stderr)
+    rel = {n: e.stderr / e.value for n, e in full_fit.parameters.items()}
+    # 6 x 60 s: the 12 x 180 s goals (2 / 3 / 3 %) scaled by ~2.5
+    assert rel["k_lambda"] < 0.05 and rel["C_phi"] < 0.075 and rel["q"] < 0.075
+    # the 12 x 180 s goal "within 1 %" scaled by the same ~2.5 (c_theta also carries the linear prediction's
+    # known +0.5..1.4 % model-form bias against nonlinear records, BENCH.md 9.1 / 10.1)
+    assert abs(full_fit.parameters["c_theta"].value / TRUTH["c_theta"] - 1) < 0.025
+
+
+def test_report_says_which_feature_pins_which_coefficient(full_fit):
+    d = full_fit.to_dict()
+    json.dumps(d)
+    pins = d["identifiability"]["pinned_by"]
+    assert any(p["feature"].startswith("torsion.") for p in pins["q"])        # k_lambda-free amplitude
+    assert any(p["feature"].startswith("bending.") for p in pins["C_phi"])    # the bending peak
+    words = " ".join(d["identifiability"]["pinning"])
+    assert "C_phi: SE" in words and "pinned by" in words
+    row = d["residuals"][0]
+    kinds = {k for ch in row["channels"] for k in ch["residuals"]}
+    assert {"lateral.amplitude", "bending.zeta", "torsion.amplitude"} <= kinds
+    assert row["channels"][1]["channel"] == 2 and row["channels"][0]["predicted"]["bending_frequency_hz"] > 100
+
+
+def test_main_features_only_keep_todays_vary_set_and_say_what_is_missing(bench_gear, scan):
+    runs, measured = scan
+    res = calibrate(bench_gear, runs, measured, features="main")
+    assert tuple(res.parameters) == ("k_lambda", "c_theta", "q")
+    assert res.fixed["C_phi"] == pytest.approx(3.0)       # the gear's value, not identifiable here
+    assert set(res.features) == {"lateral.frequency", "lateral.amplitude", "lateral.zeta"}
+    assert any("k_lambda and q are strongly correlated" in w for w in res.warnings)
+
+
+def test_default_vary_rule_and_feature_selection():
+    assert default_vary(select_features("main")) == ("k_lambda", "c_theta", "q")
+    assert default_vary(select_features("torsion")) == ("k_lambda", "c_theta", "q")
+    assert default_vary(select_features("main,bending")) == ("k_lambda", "c_theta", "C_phi", "q")
+    assert default_vary(select_features(["main", "bending", "torsion"])) == ("k_lambda", "c_theta", "C_phi", "q")
+    assert select_features("bending.zeta,lateral.amplitude") == ("bending.zeta", "lateral.amplitude")
+    with pytest.raises(CalibrationError, match="unknown feature 'bend'"):
+        select_features("bend")
+
+
+def test_selecting_a_feature_the_runs_lack_is_refused(bench_gear, scan):
+    runs, measured = scan
+    lateral_only = MeasuredChannels(*(getattr(measured, f) for f in (
+        "role", "frequency_hz", "frequency_std", "amplitude", "amplitude_std", "zeta", "zeta_std", "resolved")),
+        *(np.full(measured.size, np.nan) for _ in range(6)), np.zeros(measured.size, dtype=bool))
+    with pytest.raises(CalibrationError, match="bending.frequency"):
+        calibrate(bench_gear, runs, lateral_only, features="bending")
+    wrong = BenchRuns.from_records(bench_gear, [{"strut_outer_length": 0.17, "speed": 5.0}])
+    with pytest.raises(CalibrationError, match="do not match"):
+        calibrate(bench_gear, wrong, measured)
