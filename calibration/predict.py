@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.bench import BenchRuns, bench_parameters, calibrated_overrides, predict_features
+from calibration.bench import BenchRuns, Channel, bench_parameters, calibrated_overrides, predict_channels
 from calibration.fit import CalibrationResult
 from calibration.gear import Gear
 from calibration.hopf import critical_speeds
@@ -205,29 +205,57 @@ def _crossing_spread(gear: Gear, cal: CalibrationResult, condition: Condition, r
     return {"std": std, "ci95": [v0 - Z95 * std, v0 + Z95 * std]}
 
 
+#: Radius of the torsion spot of the predicted torsion features [m] (BENCH.md 9.3).
+PREDICTED_TORSION_RADIUS = 0.05
+_FEATURE_KEYS = ("frequency_hz", "amplitude", "bending_frequency_hz", "bending_amplitude", "bending_zeta",
+                 "torsion_frequency_hz", "torsion_amplitude", "torsion_zeta")
+
+
 def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, names: list[str], logs: list[bool],
                         centre: np.ndarray, X: np.ndarray, how: str) -> dict[str, Any]:
-    def feats(x: np.ndarray) -> tuple[float, float]:
-        pf = predict_features(gear, runs, _theta(cal, names, logs, x), cal.variant)
-        return float(pf.frequency_hz[0]), float(pf.amplitude[0])
+    """The ``predicted`` block: main features f_d [Hz], A_d [m/s] of the lateral spot at z_m, the bending-peak
+    features f_b [Hz], A_b [m/s], zeta_b [-] of that spot (BENCH.md 9.3), and the main features of a torsion
+    spot at r = :data:`PREDICTED_TORSION_RADIUS` [m], each with its standard deviation (linearised or from
+    samples, as the rest of the prediction)."""
+    ch = (Channel("lateral", float(runs.z_m[0])), Channel("torsion", PREDICTED_TORSION_RADIUS))
+    two = BenchRuns(runs.strut_outer_length, runs.speed, runs.load, runs.p_L, runs.p_R, runs.z_m, runs.noise_psd,
+                    runs.ids, (ch,))
 
-    f0, a0 = feats(centre)
-    out: dict[str, Any] = {"frequency_hz": f0, "amplitude": a0, "frequency_std": None, "amplitude_std": None}
+    def feats(x: np.ndarray) -> np.ndarray:
+        pc = predict_channels(gear, two, _theta(cal, names, logs, x), cal.variant)
+        return np.array([pc.frequency_hz[0], pc.amplitude[0], pc.bending_frequency_hz[0], pc.bending_amplitude[0],
+                         pc.bending_zeta[0], pc.frequency_hz[1], pc.amplitude[1], pc.zeta[1]])
+
+    v0 = feats(centre)
+    std = np.full(v0.size, np.nan)
     if how == "samples":
         vals = np.array([feats(x) for x in X[:50]])
-        out["frequency_std"] = float(np.std(vals[:, 0], ddof=1))
-        out["amplitude_std"] = float(np.std(vals[:, 1], ddof=1))
-        return out
-    cov = cal.log_covariance()
-    if cov is None:
-        return out
-    J = np.zeros((2, len(names)))
-    for j in range(len(names)):
-        xp, xm = centre.copy(), centre.copy()
-        xp[j] += _FD_STEP
-        xm[j] -= _FD_STEP
-        J[:, j] = (np.array(feats(xp)) - np.array(feats(xm))) / (2 * _FD_STEP)
-    var = np.einsum("ij,jk,ik->i", J, cov, J)
-    out["frequency_std"] = float(math.sqrt(max(var[0], 0.0)))
-    out["amplitude_std"] = float(math.sqrt(max(var[1], 0.0)))
-    return out
+        std = np.std(vals, axis=0, ddof=1)
+    else:
+        cov = cal.log_covariance()
+        if cov is not None:
+            J = np.zeros((v0.size, len(names)))
+            for j in range(len(names)):
+                xp, xm = centre.copy(), centre.copy()
+                xp[j] += _FD_STEP
+                xm[j] -= _FD_STEP
+                J[:, j] = (feats(xp) - feats(xm)) / (2 * _FD_STEP)
+            std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
+
+    def num(v: float) -> float | None:
+        return float(v) if math.isfinite(v) else None
+
+    val = dict(zip(_FEATURE_KEYS, v0, strict=True))
+    sd = dict(zip(_FEATURE_KEYS, std, strict=True))
+    return {
+        "frequency_hz": float(val["frequency_hz"]), "amplitude": float(val["amplitude"]),
+        "frequency_std": num(sd["frequency_hz"]), "amplitude_std": num(sd["amplitude"]),
+        "bending": {"available": bool(math.isfinite(val["bending_frequency_hz"])),
+                    "frequency_hz": num(val["bending_frequency_hz"]), "frequency_std": num(sd["bending_frequency_hz"]),
+                    "amplitude": num(val["bending_amplitude"]), "amplitude_std": num(sd["bending_amplitude"]),
+                    "zeta": num(val["bending_zeta"]), "zeta_std": num(sd["bending_zeta"])},
+        "torsion": {"radius": PREDICTED_TORSION_RADIUS,
+                    "frequency_hz": num(val["torsion_frequency_hz"]), "frequency_std": num(sd["torsion_frequency_hz"]),
+                    "amplitude": num(val["torsion_amplitude"]), "amplitude_std": num(sd["torsion_amplitude"]),
+                    "zeta": num(val["torsion_zeta"]), "zeta_std": num(sd["torsion_zeta"])},
+    }

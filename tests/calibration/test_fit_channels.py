@@ -99,3 +99,14 @@ def test_selecting_a_feature_the_runs_lack_is_refused(bench_gear, scan):
     wrong = BenchRuns.from_records(bench_gear, [{"strut_outer_length": 0.17, "speed": 5.0}])
     with pytest.raises(CalibrationError, match="do not match"):
         calibrate(bench_gear, wrong, measured)
+
+
+def test_prediction_block_has_bending_and_torsion_features_with_std(bench_gear, full_fit):
+    from calibration.predict import Condition, predict
+
+    p = predict(bench_gear, full_fit, Condition(0.14, 12.0, z_m=0.08), speed_range=(10.0, 14.0))["predicted"]
+    b, t = p["bending"], p["torsion"]
+    assert b["available"] and 220 < b["frequency_hz"] < 240          # H2 bending mode (BENCH.md 1.3: 229.6 Hz)
+    assert 0 < b["zeta_std"] < b["zeta"] and b["amplitude_std"] > 0
+    assert t["radius"] == 0.05 and 9.5 < t["frequency_hz"] < 11.0 and 0 < t["amplitude_std"] < t["amplitude"]
+    json.dumps(p)
