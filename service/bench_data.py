@@ -222,3 +222,163 @@ def write_bench_dataset(out_dir: str | Path, *, seed: int = DEFAULT_SEED, fs: in
     }
     _write_json(out / MANIFEST_NAME, manifest)
     return manifest
+
+
+# ------------------------------------------------------------------------------- scan runs (issue 10)
+
+#: Folder of the bundled SYNTHETIC scan set, beside the single-channel set.
+SCAN_DIR = "scan"
+#: Default base seed of the scan set (not the single-channel set's).
+SCAN_SEED = 20261016
+#: Lateral spot below the clamp [m] and torsion spot radius from the steering axis [m] (BENCH.md 3, 9.3).
+SCAN_Z_M = 0.08
+SCAN_RADIUS = 0.05
+#: UFF nodes of the two spots (dataset 15 point numbers).
+SCAN_NODES = {"lateral": 1, "torsion": 2}
+
+
+def scan_geometry(strut_outer_length: float, z_m: float = SCAN_Z_M, radius: float = SCAN_RADIUS) -> dict[str, Any]:
+    """Point coordinates of the scan spots [m], origin at the clamp pivot O on the steering (strut) axis,
+    x forward, y lateral, z up: the lateral spot on the strut axis at z = -z_m, the torsion spot at radius r
+    forward of the axis at the lower end of the outer cylinder (z = -L1); both measure +Y velocity.
+
+    Parameters
+    ----------
+    strut_outer_length : float
+        L1 [m].
+    z_m : float
+        Lateral spot below the clamp [m].
+    radius : float
+        Torsion spot distance from the steering axis [m].
+    """
+    return {"lateral": (0.0, 0.0, -float(z_m)), "torsion": (float(radius), 0.0, -float(strut_outer_length))}
+
+
+def write_uff_scan(path: str | Path, samples: np.ndarray, fs: float, geometry: dict[str, tuple[float, float, float]],
+                   roles: list[str], *, id1: str = "NONE", id2: str = "NONE") -> None:
+    """Write a multi-channel velocity run [m/s] as ONE UFF file: a geometry dataset 15 with the spots'
+    coordinates [m], then one binary dataset 58 (double precision) per channel (node per role, direction +Y).
+
+    Parameters
+    ----------
+    path : str or Path
+        Destination (written to a temporary name, then renamed).
+    samples : numpy.ndarray
+        (n, m) samples [m/s], one column per channel.
+    fs : float
+        Sampling rate [Hz].
+    geometry : dict
+        role -> (x, y, z) [m].
+    roles : list of str
+        Role of each column.
+    id1, id2 : str
+        UFF ID lines.
+    """
+    import pyuff
+
+    dest = Path(path)
+    tmp = dest.with_name(f".{dest.name}.partial")
+    if tmp.exists():
+        tmp.unlink()
+    nodes = [SCAN_NODES[r] for r in roles]
+    xyz = np.array([geometry[r] for r in roles], dtype=float)
+    sets: list[dict[str, Any]] = [{"type": 15, "node_nums": np.array(nodes, dtype=float),
+                                   "def_cs": np.zeros(len(nodes)), "disp_cs": np.zeros(len(nodes)),
+                                   "color": np.ones(len(nodes)), "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}]
+    for j, role in enumerate(roles):
+        data = np.ascontiguousarray(samples[:, j], dtype=np.float64)
+        sets.append({
+            "type": 58, "binary": 1, "func_type": 1, "id1": id1[:80], "id2": id2[:80], "id3": f"{role} spot"[:80],
+            "id4": "NONE", "id5": "NONE", "rsp_ent_name": "VIBROMETER", "rsp_node": nodes[j],
+            "rsp_dir": UFF_DIRECTION, "ref_ent_name": "NONE", "ref_node": 0, "ref_dir": 0, "abscissa_spacing": 1,
+            "abscissa_spec_data_type": 17, "abscissa_axis_lab": "Time", "abscissa_axis_units_lab": "s",
+            "ordinate_spec_data_type": 11, "ordinate_axis_lab": "Velocity", "ordinate_axis_units_lab": "m/s",
+            "orddenom_spec_data_type": 0, "z_axis_spec_data_type": 0,
+            "data": data, "x": np.arange(data.size) / float(fs)})
+    try:
+        pyuff.UFF(str(tmp)).write_sets(sets, mode="add")
+        os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = DEFAULT_FS,
+                       duration: float = DEFAULT_DURATION, gear: Gear | str = "bench-uav",
+                       channels: tuple[str, ...] = ("lateral", "torsion"),
+                       progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
+    """Generate the 12 SYNTHETIC scan runs (one noise path per run, every channel with its own noise,
+    :func:`calibration.synth.synth_run`) as one UFF file per run with a geometry dataset 15, and a manifest.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Directory (created if missing).
+    seed : int
+        Base seed; run seeds are :func:`run_seeds`.
+    fs : int
+        Sampling rate [Hz].
+    duration : float
+        Record length [s].
+    gear : Gear or str
+        The bench gear; its calibrated values are the truth.
+    channels : tuple of str
+        Roles to write, from ``lateral`` (z_m = 0.08 m) and ``torsion`` (r = 0.05 m).
+    progress : callable, optional
+        ``progress(done, total, run_id)``.
+
+    Returns
+    -------
+    dict
+        The manifest.
+    """
+    from calibration.synth import GENERATOR_VERSION, nominal_truth, synth_run
+
+    g = load_gear(gear) if isinstance(gear, str) else gear
+    unknown = [c for c in channels if c not in SCAN_NODES]
+    if unknown or not channels:
+        raise ValueError(f"channels {list(channels)}: expected roles from {', '.join(SCAN_NODES)}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    truth = nominal_truth(g)
+    table = run_table()
+    seeds = run_seeds(seed, len(table))
+    positions = {"lateral": SCAN_Z_M, "torsion": SCAN_RADIUS}
+    runs: list[dict[str, Any]] = []
+    for i, ((rid, setting, length, speed), run_seed) in enumerate(zip(table, seeds, strict=True)):
+        y, meta = synth_run(g, length, speed, channels=[(c, positions[c]) for c in channels], fs=fs,
+                            duration=duration, seed=run_seed, truth=truth)
+        geom = scan_geometry(length)
+        name = f"{rid}.uff"
+        write_uff_scan(out / name, y, fs, geom, list(channels),
+                       id1=f"shimmylab SYNTHETIC scan run {rid} (not measured)",
+                       id2=f"SYNTHETIC {rid}: L1={length:g} m V={speed:g} m/s Fz={meta['load']:g} N seed={run_seed}")
+        runs.append({
+            "id": rid, "setting": setting, "strut_outer_length": length, "speed": speed, "load": meta["load"],
+            "p_L": meta["p_L"], "p_R": meta["p_R"], "fs": float(fs), "duration": float(duration),
+            "n_samples": int(y.shape[0]), "quantity": "velocity", "unit": "m/s", "seed": run_seed,
+            "noise_rms": meta["noise_rms"], "file": name, "format": "uff58b",
+            "channels": [{"record": j + 2, "dataset": 58, "node": SCAN_NODES[c], "direction": UFF_DIRECTION,
+                          "role": c, "position": positions[c], "coordinates": list(geom[c])}
+                         for j, c in enumerate(channels)],
+            "sha256": sha256_file(out / name)})
+        if progress is not None:
+            progress(i + 1, len(table), rid)
+    manifest: dict[str, Any] = {
+        "synthetic": True,
+        "warning": WARNING,
+        "kind": "scan: one UFF file per run, a geometry dataset 15 (record 1) and one dataset 58 per channel",
+        "generator": {"module": "calibration.synth.synth_run", "version": GENERATOR_VERSION, "seed": int(seed),
+                      "run_seeds": "numpy.random.SeedSequence(seed).generate_state(12, dtype=uint32), in run order",
+                      "fs": float(fs), "duration": float(duration), "integrator": "ETD2, h = 0.2 ms",
+                      "spec": "BENCH.md sections 7 and 9.3 (one noise path, independent noise per channel)",
+                      "command": f"shimmylab bench synth --out {out.as_posix()} --seed {seed} --fs {fs} "
+                                 f"--duration {duration:g} --channels {','.join(channels)}"},
+        "geometry": {"origin": "clamp pivot O on the steering axis", "axes": "x forward, y lateral, z up [m]",
+                     "lateral": "on the strut axis at z = -z_m (v = z_m phi')",
+                     "torsion": "at radius r forward of the steering axis, z = -L1 (v = r theta')"},
+        "gear": g.name, "gear_sha256": g.sha256, "variant": "paper", "truth": truth.as_dict(),
+        "noise_asd": float(g.bench.get("noise_asd", 0.0)), "runs": runs, "examples": [],
+    }
+    _write_json(out / MANIFEST_NAME, manifest)
+    return manifest

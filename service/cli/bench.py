@@ -9,7 +9,15 @@ from pathlib import Path
 
 import typer
 
-from service.bench_data import DEFAULT_DURATION, DEFAULT_FS, DEFAULT_SEED, write_bench_dataset
+from service.bench_data import (
+    DEFAULT_DURATION,
+    DEFAULT_FS,
+    DEFAULT_SEED,
+    SCAN_NODES,
+    SCAN_SEED,
+    write_bench_dataset,
+    write_scan_dataset,
+)
 from service.cli.app import app, emit, fail
 
 bench_app = typer.Typer(name="bench", help="Flywheel-bench data: the synthetic dataset with a known truth.",
@@ -20,7 +28,8 @@ app.add_typer(bench_app, name="bench")
 @bench_app.command("synth")
 def synth(
     out: Path = typer.Option(..., "--out", help="Output directory (created; files of the same names replaced)."),
-    seed: int = typer.Option(DEFAULT_SEED, help="Base seed; run seeds derive from it (see manifest.json)."),
+    seed: int | None = typer.Option(None, help="Base seed; run seeds derive from it (see manifest.json). Default "
+                                               f"{DEFAULT_SEED} (single-channel set) or {SCAN_SEED} (scan set)."),
     fs: int = typer.Option(DEFAULT_FS, "--fs", help="Sampling rate [Hz], an integer (25000 for full-size records)."),
     duration: float = typer.Option(DEFAULT_DURATION, help="Record length [s] (180 for full-size records)."),
     gear: str = typer.Option("bench-uav", help="Bench gear (its calibrated values are the truth)."),
@@ -28,8 +37,16 @@ def synth(
                                      help="Also write run H1-V05 as a CSV example."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar on stderr."),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output (the manifest)."),
+    channels: str = typer.Option("lateral", "--channels",
+                                 help="Comma-separated roles: 'lateral' (the single-channel set) or e.g. "
+                                      "'lateral,torsion': one noise path per run, every channel with its own "
+                                      "noise, one UFF file per run with a geometry dataset 15."),
 ) -> None:
     """Write the 12 SYNTHETIC bench runs (H1-H3 x 5/10/15/20 m/s) as UFF 58b files with manifest.json."""
+    roles = tuple(c.strip() for c in channels.split(",") if c.strip())
+    bad = [r for r in roles if r not in SCAN_NODES]
+    if bad or not roles or len(set(roles)) != len(roles):
+        fail(f"--channels {channels!r}: expected distinct roles from {', '.join(SCAN_NODES)}")
     if fs <= 0:
         fail(f"--fs {fs}: expected a positive integer sampling rate [Hz]")
     if not (math.isfinite(duration) and duration >= 1.0):
@@ -47,8 +64,14 @@ def synth(
 
     t0 = time.perf_counter()
     try:
-        manifest = write_bench_dataset(out, seed=seed, fs=fs, duration=duration, gear=gear,
-                                       csv_example=csv_example, progress=step)
+        if roles == ("lateral",):
+            seed = DEFAULT_SEED if seed is None else seed
+            manifest = write_bench_dataset(out, seed=seed, fs=fs, duration=duration, gear=gear,
+                                           csv_example=csv_example, progress=step)
+        else:
+            seed = SCAN_SEED if seed is None else seed
+            manifest = write_scan_dataset(out, seed=seed, fs=fs, duration=duration, gear=gear, channels=roles,
+                                          progress=step)
     finally:
         if bar is not None:
             bar.close()
