@@ -459,7 +459,7 @@ def limit_cycle_psds(q_row: np.ndarray, outputs: np.ndarray, noise_psd: Any) -> 
     Parameters
     ----------
     q_row : numpy.ndarray
-        One run's model-parameter row.
+        One run's model-parameter row (:data:`calibration.model.PARAMS` order, SI units [m, kg, N, s, rad]).
     outputs : numpy.ndarray
         (m, 6) output rows [m] (z_m e_phi' or r e_theta').
     noise_psd : array_like
@@ -499,7 +499,7 @@ def limit_cycle_psd(q_row: np.ndarray, z_m: float, noise_psd: float) -> tuple[np
     Parameters
     ----------
     q_row : numpy.ndarray
-        One run's model-parameter row.
+        One run's model-parameter row (:data:`calibration.model.PARAMS` order, SI units [m, kg, N, s, rad]).
     z_m : float
         Spot distance below the clamp [m].
     noise_psd : float
