@@ -287,16 +287,23 @@ def _lm(x0: np.ndarray, fw: np.ndarray, lw: np.ndarray, sw: np.ndarray, fc: floa
     cost = _resid_jac(x, fw, lw, sw, fc, r, J)
     mu = 1e-3
     it = 0
+    if not math.isfinite(cost):
+        return x, math.inf, it
     while it < max_iter:
         it += 1
         A = J.T @ J
         g = J.T @ r
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
+            return x, cost, it
         improved = False
         for _ in range(30):
             H = A.copy()
             for i in range(5):
                 H[i, i] += mu * max(A[i, i], 1e-300)
             step = np.linalg.solve(H, -g)
+            if not np.all(np.isfinite(step)):
+                mu *= 4.0
+                continue
             xt = np.minimum(np.maximum(x + step, lb), ub)
             ct = _resid_jac(xt, fw, lw, sw, fc, rt, Jt)
             if math.isfinite(ct) and ct <= cost:
@@ -357,6 +364,8 @@ def _fit(f: np.ndarray, P: np.ndarray, lnP: np.ndarray, fp: float, start: Bendin
     else:
         fc = start.centre
         x, W, cost = _pass(f, lnP, fc, np.asarray(start.params, dtype=float))
+        if not math.isfinite(cost):      # the warm start overflowed on this spectrum: start cold here
+            return _fit(f, P, lnP, fc, None)
     n = 1
     while n < BENDING_MAX_PASSES and abs(x[1] - fc) >= BENDING_RECENTRE_TOL:
         x = sp._recentre(x, fc, float(x[1]))
