@@ -143,7 +143,8 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
                                 strut_outer_length=condition.strut_outer_length, **fixed_conditions)
     crit = []
     for c in crossings:
-        values = _crossing_spread(gear, cal, condition, runs, c, names, logs, centre, X, uncertainty, (lo, hi))
+        window = (max(lo, 0.5 * c.value), min(2.0 * hi, 2.0 * c.value))
+        values = _crossing_spread(gear, cal, runs, c, names, centre, X, uncertainty, window)
         entry = {"speed": c.value, "label": c.label, "direction": c.direction, "frequency_hz": c.frequency_hz}
         entry.update(values)
         crit.append(entry)
@@ -165,25 +166,87 @@ def _model_conditions(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any]) -> 
     return kw
 
 
-def _crossing_speed_near(gear: Gear, cal: CalibrationResult, condition: Condition, runs: BenchRuns,
-                         theta: Mapping[str, Any], target: Any, window: tuple[float, float]) -> float:
-    """The crossing of the same kind (label, direction) as ``target`` nearest to it under ``theta``; NaN if none."""
-    cs = critical_speeds(gear, window, variant=cal.variant, lyapunov=False, samples=60,
-                         strut_outer_length=condition.strut_outer_length, **_model_conditions(gear, runs, theta))
-    same = [c.value for c in cs if c.direction == target.direction]
-    if not same:
-        return math.nan
-    return min(same, key=lambda v: abs(v - target.value))
+def _critical_real_parts(gear: Gear, cal: CalibrationResult, runs: BenchRuns, X: np.ndarray, speed: np.ndarray,
+                         lam_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Re and the whole eigenvalue of the pair nearest to ``lam_ref`` [1/s], for each row of ``X`` (internal
+    parameters) at flywheel speeds ``speed`` [m/s]: one vectorised modal evaluation for all rows."""
+    k = X.shape[0]
+    rep = BenchRuns(*(np.repeat(a, k) for a in (runs.strut_outer_length, runs.speed, runs.load, runs.p_L,
+                                                  runs.p_R, runs.z_m, runs.noise_psd)))
+    rep = BenchRuns(rep.strut_outer_length, np.asarray(speed, dtype=float) * np.ones(k), rep.load, rep.p_L,
+                    rep.p_R, rep.z_m, rep.noise_psd)
+    eig = modes(bench_parameters(gear, rep, _theta_arrays(cal, X), cal.variant)).eigenvalues.reshape(k, -1)
+    pick = np.argmin(np.abs(eig - np.asarray(lam_ref).reshape(-1, 1)), axis=1)
+    lam = eig[np.arange(k), pick]
+    return lam.real, lam
 
 
-def _crossing_spread(gear: Gear, cal: CalibrationResult, condition: Condition, runs: BenchRuns, target: Any,
-                     names: list[str], logs: list[bool], centre: np.ndarray, X: np.ndarray, how: str,
-                     box: tuple[float, float]) -> dict[str, Any]:
-    v0 = target.value
-    window = (max(box[0], 0.5 * v0), min(box[1] * 2, 2.0 * v0))
+def crossing_samples(gear: Gear, cal: CalibrationResult, runs: BenchRuns, target: Any, X: np.ndarray,
+                     window: tuple[float, float], max_iter: int = 12) -> np.ndarray:
+    """The critical speed [m/s] of the crossing ``target`` under each parameter sample, NaN where lost.
+
+    A vectorised Newton/secant iteration on Re lambda(V) = 0 from ``target.value``, all samples at once
+    (one modal evaluation per iteration), following the eigenvalue pair nearest to the previous one, so each
+    sample keeps the same crossing (label and direction) as the point estimate.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear of the calibration.
+    cal : CalibrationResult
+        The calibration (names, variant and fixed coefficients of the samples).
+    runs : BenchRuns
+        The one-run condition (strut length [m], load [N], pressures [-]).
+    target : Crossing
+        The point estimate's crossing (speed [m/s], frequency [Hz], slope [1/s per m/s]).
+    X : numpy.ndarray
+        (n, p) internal parameter samples (ln theta for positive coefficients) [-].
+    window : (float, float)
+        Speeds a sample's crossing may take [m/s]; outside it the sample is NaN.
+    max_iter : int
+        Iterations at most.
+    """
+    v0, slope = float(target.value), float(target.slope)
+    n = X.shape[0]
+    lam = np.full(n, 1j * 2.0 * math.pi * float(target.frequency_hz))
+    v = np.full(n, v0)
+    re, lam = _critical_real_parts(gear, cal, runs, X, v, lam)
+    v_prev, re_prev = v, re
+    v = v - re / slope
+    for _ in range(max_iter):
+        v = np.clip(v, 0.5 * window[0], 2.0 * window[1])
+        re, lam = _critical_real_parts(gear, cal, runs, X, v, lam)
+        dv = v - v_prev
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sec = (re - re_prev) / dv
+        sec = np.where(np.isfinite(sec) & (np.sign(sec) == np.sign(slope)) & (np.abs(dv) > 0), sec, slope)
+        v_prev, re_prev = v, re
+        v = v - re / sec
+        if np.all(np.abs(v - v_prev) < 1e-10 * max(v0, 1.0)):
+            break
+    ok = (np.abs(v - v_prev) < 1e-7 * max(v0, 1.0)) & (v >= window[0]) & (v <= window[1]) & np.isfinite(v)
+    return np.where(ok, v, np.nan)
+
+
+def _crossing_spread(gear: Gear, cal: CalibrationResult, runs: BenchRuns, target: Any,
+                     names: list[str], centre: np.ndarray, X: np.ndarray, how: str,
+                     window: tuple[float, float]) -> dict[str, Any]:
+    """Standard deviation and 95 % interval of the critical speed ``target`` [m/s] under the calibration's
+    uncertainty, by the implicit-function theorem on Re lambda(V, theta) = 0 of the critical pair.
+
+    ``linearised``: dV*/d ln theta_j = -(d Re lambda/d ln theta_j) / (d Re lambda/dV), the numerator by a
+    central difference of the eigenvalue at V* (one vectorised modal call), the denominator the crossing's
+    analytic slope; sigma = sqrt(g^T Sigma g). ``samples``: every parameter sample's own crossing, by a
+    vectorised Newton/secant iteration from V* that follows the same eigenvalue pair; samples whose
+    crossing leaves ``window`` [m/s] or does not converge are dropped (fewer than 10 left: no interval).
+    """
+    v0 = float(target.value)
+    lam0 = 1j * 2.0 * math.pi * float(target.frequency_hz)
+    slope = float(target.slope)
+    if not (math.isfinite(slope) and slope != 0.0):
+        return {"std": None, "ci95": None}
     if how == "samples":
-        vals = np.array([_crossing_speed_near(gear, cal, condition, runs, _theta(cal, names, logs, x), target,
-                                              window) for x in X[:100]])
+        vals = crossing_samples(gear, cal, runs, target, X[:200], window)
         vals = vals[np.isfinite(vals)]
         if vals.size < 10:
             return {"std": None, "ci95": None}
@@ -192,14 +255,10 @@ def _crossing_spread(gear: Gear, cal: CalibrationResult, condition: Condition, r
     cov = cal.log_covariance()
     if cov is None:
         return {"std": None, "ci95": None}
-    grad = np.zeros(len(names))
-    for j in range(len(names)):
-        xp, xm = centre.copy(), centre.copy()
-        xp[j] += _FD_STEP
-        xm[j] -= _FD_STEP
-        vp = _crossing_speed_near(gear, cal, condition, runs, _theta(cal, names, logs, xp), target, window)
-        vm = _crossing_speed_near(gear, cal, condition, runs, _theta(cal, names, logs, xm), target, window)
-        grad[j] = (vp - vm) / (2 * _FD_STEP)
+    p = len(names)
+    steps = np.vstack([centre + _FD_STEP * np.eye(p), centre - _FD_STEP * np.eye(p)])
+    re, _ = _critical_real_parts(gear, cal, runs, steps, np.full(2 * p, v0), np.full(2 * p, lam0))
+    grad = -(re[:p] - re[p:]) / (2.0 * _FD_STEP) / slope
     if not np.all(np.isfinite(grad)):
         return {"std": None, "ci95": None}
     std = float(math.sqrt(max(grad @ cov @ grad, 0.0)))
