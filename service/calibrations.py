@@ -13,7 +13,6 @@ import functools
 import hashlib
 import json
 import time
-import tomllib
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
@@ -22,7 +21,7 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
 from pydantic_core import PydanticCustomError
 from sqlalchemy import Engine, select
-from sqlalchemy.orm import Session, selectinload
+from sqlalchemy.orm import Session, object_session, selectinload
 
 from calibration.bench import BenchRuns
 from calibration.errors import ShimmyError
@@ -34,7 +33,7 @@ from calibration.fit import (
     ParameterEstimate,
     calibrate,
 )
-from calibration.gear import SCHEMA, SWITCHES, Gear, gear_from_dict
+from calibration.gear import SCHEMA, SWITCHES, Gear
 from calibration.spectrum import ALGORITHM_VERSION
 from service import tables
 from service.common import code_version
@@ -43,8 +42,10 @@ from service.ingest.queries import current_features
 
 
 def gear_of_row(row: tables.Gear) -> Gear:
-    """The :class:`~calibration.gear.Gear` stored in a gears row (its exact file text)."""
-    return gear_from_dict(tomllib.loads(row.content), name=row.name, source=f"db:gear/{row.id}", text=row.content)
+    """The :class:`~calibration.gear.Gear` stored in a gears row (its exact file text; :func:`service.gears.load`)."""
+    from service.gears import load
+
+    return load(row)
 
 
 #: Names a calibration may vary besides the gear-file keys and switches (``c_theta`` = C_theta + C_sh).
@@ -143,8 +144,8 @@ def select_runs(session: Session, req: CalibrationRequest, *, enough: bool = Fal
         runs = list(session.scalars(q.join(tables.Gear).where(tables.Gear.name == req.gear).order_by(tables.Run.id)))
         if not runs:
             raise RunSelectionError(f"gear {req.gear!r} has no stored runs: upload some first", "gear", "no_runs")
-        newest = max(r.gear_id for r in runs)
-        runs = [r for r in runs if r.gear_id == newest]
+        newest = max(r.gear.version for r in runs)
+        runs = [r for r in runs if r.gear.version == newest]
     if len({r.gear_id for r in runs}) > 1:
         raise RunSelectionError("the runs were measured against different versions of the gear file; "
                                 "calibrate one version at a time (name its runs)")
@@ -257,9 +258,12 @@ def latest_calibration(session: Session, gear: str, variant: str | None = None) 
     """
     c = tables.Calibration
     if variant is None:
-        row = session.scalars(select(tables.Gear).where(tables.Gear.name == gear)
-                              .order_by(tables.Gear.id.desc()).limit(1)).first()
-        variant = gear_of_row(row).variant if row is not None else "paper"
+        from service.gears import GearNotFoundError, load, resolve
+
+        try:
+            variant = load(resolve(session, gear)).variant
+        except GearNotFoundError:
+            variant = "paper"
     q = (select(c).where(c.gear_name == gear, c.status == "succeeded", c.variant == variant)
          .order_by(tables.Calibration.id.desc()).limit(1).options(selectinload(tables.Calibration.runs)))
     return session.scalars(q).first()
@@ -295,8 +299,11 @@ def result_of_row(row: tables.Calibration) -> CalibrationResult:
 
 def summary(row: tables.Calibration) -> dict[str, Any]:
     """JSON description of a calibration row (what ``calibrations`` lists and the API returns)."""
+    session = object_session(row)
+    gear_row = session.get(tables.Gear, row.gear_id) if session is not None and row.gear_id is not None else None
     return {
-        "id": row.id, "gear": row.gear_name, "status": row.status, "variant": row.variant, "varied": row.varied,
+        "id": row.id, "gear": row.gear_name, "gear_version": gear_row.version if gear_row is not None else None,
+        "gear_sha256": row.gear_sha256, "status": row.status, "variant": row.variant, "varied": row.varied,
         "method": row.method, "posterior": row.posterior, "seed": row.seed, "runs": [cr.run_id for cr in row.runs],
         "feature_algorithm": row.feature_algorithm,
         "parameters": row.parameters, "redchi": row.redchi, "chisqr": row.chisqr, "aic": row.aic, "bic": row.bic,

@@ -306,6 +306,49 @@ def resolve(session: Session, name: str, version: int | None = None) -> tables.G
                             "(register one with POST /api/v1/gears or `shimmylab gears add FILE`)", key="name")
 
 
+def resolve_or_bundled(session: Session, name: str, version: int | None = None) -> tables.Gear:
+    """:func:`resolve`, registering a bundled gear file (``data/gears/NAME.toml``, source ``bundled``) on first
+    use when the registry does not hold that name yet (a database that was not bootstrapped); the caller
+    commits. Needs a session that may write.
+
+    Raises
+    ------
+    GearNotFoundError
+        Neither registered nor bundled (or no such version).
+    """
+    try:
+        return resolve(session, name, version)
+    except GearNotFoundError:
+        if version is not None or name not in bundled_gears():
+            raise
+    row, _ = register(session, (GEAR_DIR / f"{name}.toml").read_text(encoding="utf-8"), source="bundled",
+                      name=name, max_bytes=math.inf)  # type: ignore[arg-type]
+    return row
+
+
+def resolve_gear(engine: Engine, name: str, version: int | None = None) -> tuple[tables.Gear, Gear]:
+    """The row (detached, loaded) and the :class:`~calibration.gear.Gear` of gear ``name`` (latest version, or
+    exactly ``version``) through the registry; a bundled gear not yet registered is registered first
+    (:func:`resolve_or_bundled`).
+
+    Raises
+    ------
+    GearNotFoundError
+        Unknown name or version (the message lists what is registered).
+    """
+    from service.db import session_scope
+
+    try:
+        with session_scope(engine) as session:
+            row = resolve(session, name, version)
+    except GearNotFoundError:
+        if version is not None or name not in bundled_gears():
+            raise
+        with session_scope(engine, write=True) as session:
+            row = resolve_or_bundled(session, name)
+    return row, load(row)
+
+
 @dataclass(frozen=True)
 class Usage:
     """Which runs and calibrations use a gear version (ids, ascending)."""

@@ -22,8 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session, selectinload
 
-from calibration.gear import bundled_gears
-from service import tables
+from service import gears, tables
 from service.api.deps import Principal, get_engine, get_session, require_role
 from service.api.errors import ApiError, error_responses
 from service.api.jobs import JobOut, get_dispatcher, job_summary
@@ -41,14 +40,12 @@ MAX_ID = 2**31 - 1
 
 
 def check_gear_known(engine: Engine, gear: str, *, field: str = "gear", status: int = 404) -> None:
-    """``status`` (404) unless ``gear`` is stored (it has runs or a gear row) or a bundled gear file."""
-    if gear in bundled_gears():
-        return
-    with session_scope(engine) as session:
-        if session.scalar(select(func.count()).select_from(tables.Gear).where(tables.Gear.name == gear)):
-            return
-    raise ApiError(status, "unknown_gear", f"unknown gear {gear!r}: no stored runs and no bundled gear file of "
-                   f"that name (bundled: {', '.join(bundled_gears())})", field=field)
+    """``status`` (404) unless ``gear`` is registered (:func:`service.gears.resolve_gear`; a bundled gear not yet
+    registered is registered on first use); the message lists the registered gears."""
+    try:
+        gears.resolve_gear(engine, gear)
+    except gears.GearNotFoundError as exc:
+        raise ApiError(status, "unknown_gear", str(exc), field=field) from None
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -81,6 +78,8 @@ class CalibrationSummary(BaseModel):
 
     id: int
     gear: str
+    gear_version: int | None = Field(None, description="the version of the gear file the runs were measured against")
+    gear_sha256: str | None = Field(None, description="sha256 of that gear file [hex]")
     status: Literal["succeeded", "failed", "skipped"] = Field(description="outcome of the fit")
     variant: str
     varied: list[str] = Field(description="fitted parameter names")

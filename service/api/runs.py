@@ -21,8 +21,7 @@ from sqlalchemy import Engine, Select, func, select
 from sqlalchemy.orm import Session, selectinload
 from starlette.requests import ClientDisconnect
 
-from calibration.gear import GEAR_DIR, bundled_gears
-from service import tables
+from service import gears, tables
 from service.api._multipart import receive_upload
 from service.api.deps import (
     Principal,
@@ -71,6 +70,7 @@ class RunOut(BaseModel):
     run_id: int = Field(description="run id")
     label: str | None = Field(description="short label, e.g. `H1-V05`")
     gear: str | None = Field(description="gear name")
+    gear_version: int | None = Field(None, description="the gear file's version the run was measured against")
     strut_outer_length: float = Field(description="strut outer-cylinder free length L1 [m]")
     speed: float = Field(description="flywheel surface speed V [m/s]")
     load: float = Field(description="total vertical load on both wheels F_z [N]")
@@ -132,7 +132,7 @@ class SpectrumOut(BaseModel):
 
 def _upload_schema() -> dict[str, Any]:
     """The multipart request body of ``POST /runs``: the file and the fields of :class:`RunMetadata` (the model
-    that validates them), ``gear`` restricted to the bundled gears (:func:`resolve_gear_name`)."""
+    that validates them), ``gear`` a registered gear's name (:func:`resolve_gear_name`)."""
     schema = RunMetadata.model_json_schema()
     props: dict[str, Any] = {"file": {"type": "string", "format": "binary", "description": "the record: UFF 58 / 58b, "
                                       "or CSV / TXT (time,value or one value column with `sampling_rate`)"}}
@@ -141,21 +141,24 @@ def _upload_schema() -> dict[str, Any]:
         options = [p for p in prop.pop("anyOf", []) if p.get("type") != "null"]  # a form field is absent, not null
         prop.update(options[0] if len(options) == 1 else {"anyOf": options} if options else {})
         props[name] = prop
-    props["gear"] = {"type": "string", "enum": bundled_gears(), "description": "gear name (a bundled gear)"}
+    props["gear"] = {"type": "string", "pattern": f"^{gears.NAME_PATTERN}$", "maxLength": 200,
+                     "description": "gear name: a registered gear (`GET /api/v1/gears`); its latest version is used"}
     return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
         "type": "object", "required": ["file", *schema["required"]], "properties": props}}}}}
 
 
-_GEAR_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,199}")
-
-
-def resolve_gear_name(name: str) -> str:
-    """The gear file of a bundled gear name; 422 (``unknown_gear``) for anything else, paths included."""
-    gears = bundled_gears()
-    if not _GEAR_NAME.fullmatch(name) or name not in gears:
-        raise InvalidMetadataError(f"unknown gear {name[:200]!r}; bundled gears: {', '.join(gears)}",
+def resolve_gear_name(engine: Engine, name: str) -> str:
+    """``name`` if it names a registered gear (or a bundled one, registered on first use:
+    :func:`service.gears.resolve_gear`); 422 (``unknown_gear``) for anything else, paths included. The run is
+    stored against the gear's latest version."""
+    if not gears._NAME.fullmatch(name):
+        raise InvalidMetadataError(f"gear {name[:200]!r}: expected a gear name (letters, digits, '_', '.', '-')",
                                    code="unknown_gear", field="gear")
-    return str(GEAR_DIR / f"{name}.toml")
+    try:
+        gears.resolve_gear(engine, name)
+    except gears.GearNotFoundError as exc:
+        raise InvalidMetadataError(str(exc), code="unknown_gear", field="gear") from None
+    return name
 
 
 @router.post(
@@ -193,7 +196,7 @@ async def upload_run(request: Request, principal: Principal = Depends(require_ro
             raise ApiError(422, "repeated_field", f"form field {upload.repeated[0]!r} given more than once",
                            field=upload.repeated[0])
         meta = RunMetadata.from_mapping(upload.fields)
-        meta = meta.model_copy(update={"gear": resolve_gear_name(meta.gear)})
+        meta = meta.model_copy(update={"gear": await run_in_threadpool(resolve_gear_name, engine, meta.gear)})
         filename = upload.filename or "upload"
         result = await run_in_threadpool(ingest, engine, upload.path, meta, settings=settings, filename=filename)
     except IngestError as exc:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -39,10 +40,12 @@ from calibration.gear import Gear
 from service import tables
 from service.common import finite_or_none
 from service.db import writer
+from service.ingest.errors import InvalidMetadataError
 from service.ingest.preparation import (
     PreparedRun,
     ProgressCallback,
     canonical_json,
+    coerce_metadata,
     compute_features,
     params_hash,
     prepare,
@@ -91,17 +94,48 @@ def find_run(session: Session, source_sha256: str, metadata_sha256: str) -> tabl
 
 
 def get_or_create_gear(session: Session, gear: Gear) -> tables.Gear:
-    """The gears row of ``gear``'s exact file content, inserted if new (safe under concurrency)."""
+    """The registry row of ``gear``'s exact file content (:func:`service.gears.register`): the existing version
+    when the content is registered, else the next version of its name (a gear file given by path on the
+    command line; source ``bundled`` for an unregistered bundled file, else ``ingest``). Safe under
+    concurrency."""
+    from calibration.gear import GEAR_DIR
+    from service import gears
+
     row = session.scalars(select(tables.Gear).where(tables.Gear.sha256 == gear.sha256)).one_or_none()
     if row is not None:
         return row
+    bundled = GEAR_DIR / f"{gear.name}.toml"
+    source = "bundled" if bundled.is_file() and bundled.read_text(encoding="utf-8") == gear.text else "ingest"
     try:
-        with session.begin_nested():
-            row = tables.Gear(name=gear.name, content=gear.text, sha256=gear.sha256)
-            session.add(row)
-    except IntegrityError:
-        row = session.scalars(select(tables.Gear).where(tables.Gear.sha256 == gear.sha256)).one()
+        row, _created = gears.register(session, gear.text or "", source=source, name=gear.name,
+                                       max_bytes=math.inf)  # type: ignore[arg-type]
+    except gears.GearRegistryError as exc:
+        raise InvalidMetadataError(f"gear {gear.name!r}: {exc}", code="unknown_gear", field="gear") from None
     return row
+
+
+def registry_gear(target: Engine | Session, name: str) -> Gear | None:
+    """The gear a run's ``gear`` names, through the registry (:func:`service.gears.resolve`: the latest version
+    of a registered name); None when the name is not registered (then a bundled file of that name, or a
+    path on the command line, is read by :func:`~service.ingest.validate.validate_metadata` and registered
+    with the run)."""
+    from service import gears
+    from service.db import session_scope
+
+    if not gears._NAME.fullmatch(name):
+        return None
+    try:
+        if isinstance(target, Session):
+            opened = not target.in_transaction()
+            try:
+                return gears.load(gears.resolve(target, name))
+            finally:
+                if opened:  # leave a session without a transaction as it was (the ingestion commits its own)
+                    target.rollback()
+        with session_scope(target) as session:
+            return gears.load(gears.resolve(session, name))
+    except gears.GearNotFoundError:
+        return None
 
 
 def _insert_run(session: Session, prepared: PreparedRun, gear_row: tables.Gear) -> tables.Run:
@@ -228,7 +262,9 @@ def ingest(target: Engine | Session, path: str | Path, metadata: RunMetadata | M
     IngestError
         Refused file or metadata; the database is unchanged.
     """
-    prepared = prepare(path, metadata, settings=settings, filename=filename, progress=progress)
+    meta_in = coerce_metadata(metadata)
+    prepared = prepare(path, meta_in, settings=settings, filename=filename, progress=progress,
+                       gear=registry_gear(target, meta_in.gear))
     if isinstance(target, Session):
         return _ingest_session(target, prepared, progress)
     with Session(writer(target), expire_on_commit=False) as session:

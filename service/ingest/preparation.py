@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from calibration import spectrum
+from calibration.gear import Gear
 from service.ingest.errors import InvalidContentError, InvalidMetadataError
 from service.ingest.readers import read_record
 from service.ingest.record import Record
@@ -89,7 +90,7 @@ def params_hash(params: Mapping[str, Any]) -> str:
     return hashlib.sha256(canonical_json(params).encode()).hexdigest()
 
 
-def _coerce_metadata(metadata: RunMetadata | Mapping[str, Any]) -> RunMetadata:
+def coerce_metadata(metadata: RunMetadata | Mapping[str, Any]) -> RunMetadata:
     if isinstance(metadata, RunMetadata):
         return metadata
     if isinstance(metadata, Mapping):
@@ -104,7 +105,8 @@ def report_progress(progress: ProgressCallback | None, stage: str, fraction: flo
 
 
 def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, settings: Settings | None = None,
-            filename: str | None = None, progress: ProgressCallback | None = None) -> PreparedRun:
+            filename: str | None = None, progress: ProgressCallback | None = None,
+            gear: Gear | None = None) -> PreparedRun:
     """Check a file and its metadata and read the record, touching no database.
 
     Parameters
@@ -117,6 +119,9 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
         For the size limit; default :func:`~service.settings.get_settings`.
     filename : str, optional
         Name to store (an upload's original name); default the path's name.
+    gear : Gear, optional
+        The gear the metadata's ``gear`` names, already resolved through the registry (by the caller, from
+        the database); default: read the bundled file or the path it names.
 
     Raises
     ------
@@ -125,10 +130,10 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
     """
     settings = settings or get_settings()
     p = Path(path)
-    meta_in = _coerce_metadata(metadata)
+    meta_in = coerce_metadata(metadata)
     report_progress(progress, "hash", 0.0)
     size = check_file_size(p, settings.max_upload_bytes)
-    meta = validate_metadata(meta_in)
+    meta = validate_metadata(meta_in, gear=gear)
     sha = file_sha256(p, (lambda f: report_progress(progress, "hash", 0.1 * f)) if progress else None)
     report_progress(progress, "read", 0.1)
     record = read_record(p, record=meta_in.record, node=meta_in.node, direction=meta_in.direction,

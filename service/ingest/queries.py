@@ -48,6 +48,7 @@ def run_summary(run: tables.Run) -> dict[str, Any]:
     feats = current_features(run)
     return {
         "run_id": run.id, "label": run.label, "gear": run.gear.name if run.gear else None,
+        "gear_version": run.gear.version if run.gear else None,
         "strut_outer_length": run.strut_outer_length, "speed": run.speed, "load": run.load, "p_L": run.p_L,
         "p_R": run.p_R, "z_m": run.z_m, "quantity": run.quantity, "unit": run.unit, "si_scale": run.si_scale,
         "sampling_rate": run.sampling_rate, "n_samples": run.n_samples, "duration": run.duration,

@@ -326,8 +326,9 @@ class ResolvedMetadata:
     defaults: tuple[str, ...] = field(default_factory=tuple)
 
 
-def validate_metadata(meta: RunMetadata) -> ResolvedMetadata:
-    """Check the run metadata, load the gear and apply the documented defaults.
+def validate_metadata(meta: RunMetadata, gear: Gear | None = None) -> ResolvedMetadata:
+    """Check the run metadata, load the gear (unless ``gear``, resolved through the registry, is given) and
+    apply the documented defaults.
 
     Raises
     ------
@@ -336,7 +337,7 @@ def validate_metadata(meta: RunMetadata) -> ResolvedMetadata:
         ``z_m_missing``, ``start_time``, ...
     """
     try:
-        gear = load_gear(meta.gear)
+        gear = gear if gear is not None else load_gear(meta.gear)
     except GearFileError as exc:
         raise InvalidMetadataError(f"unknown gear: {exc}", code="unknown_gear", field="gear") from None
     defaults: list[str] = []
