@@ -100,6 +100,16 @@ class Settings(BaseSettings):
     latest_calibration_ttl_s : float
         How long ``calibration=latest`` is resolved from memory before the database is asked again [s].
         Default 5: a new calibration is used by predictions within this time.
+    compute_time_budget_s : float
+        Wall-time budget of one heavy request (a prediction, a batch of predictions, a stability map) [s].
+        Default 30. The computation runs in a forked child process that is killed when the budget ends (or the
+        client goes away); the answer is then 503 ``over_budget`` with ``Retry-After``. 0 switches the budget
+        off (computed in the request's thread, no limit).
+    max_speed_samples : int
+        Most grid nodes along a stability map's ``speed`` axis [-]; more get 422 naming the limit. Default 2001.
+    max_posterior_steps : int
+        Most emcee steps per walker (``posterior_steps``) a calibration requested over REST may sample [-];
+        more get 422 naming the limit. Default 5000.
     """
 
     model_config = SettingsConfigDict(env_prefix="SHIMMYLAB_", extra="ignore")
@@ -131,6 +141,10 @@ class Settings(BaseSettings):
     prediction_cache_size: int = Field(8192, ge=0, description="predictions remembered per process")
     calibration_cache_size: int = Field(64, ge=1, description="loaded calibrations remembered per process")
     latest_calibration_ttl_s: float = Field(5.0, ge=0, description="'latest' calibration remembered this long [s]")
+    # ---- bounded cost of heavy requests (issue 11); also max_map_points, map_band_samples, max_batch_predictions
+    compute_time_budget_s: float = Field(30.0, ge=0, description="wall-time budget of a prediction or map [s]; 0: none")
+    max_speed_samples: int = Field(2001, ge=2, description="most grid nodes along a map's speed axis")
+    max_posterior_steps: int = Field(5000, ge=20, description="most emcee steps per walker of a REST calibration")
 
     @field_validator("database_url")
     @classmethod

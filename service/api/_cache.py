@@ -101,6 +101,8 @@ class LoadedCalibration:
         The exact gear file the runs were measured against.
     created_at : str
         ISO 8601 time the calibration was stored.
+    gear_version : int
+        The version of that gear file in the registry.
     """
 
     id: int
@@ -108,6 +110,7 @@ class LoadedCalibration:
     result: CalibrationResult
     gear: Gear
     created_at: str
+    gear_version: int = 0
 
 
 class CalibrationStore:
@@ -178,9 +181,9 @@ class CalibrationStore:
                     raise ApiError(422, "calibration_not_succeeded",
                                    f"calibration {row.id} is {row.status}; predictions need a succeeded calibration "
                                    f"(use calibration=latest)", field="calibration")
-                gear = gear_of_row(session.get(tables.Gear, row.gear_id))
-                return LoadedCalibration(int(row.id), row.gear_name, result_of_row(row), gear,
-                                         row.created_at.isoformat())
+                gear_row = session.get(tables.Gear, row.gear_id)
+                return LoadedCalibration(int(row.id), row.gear_name, result_of_row(row), gear_of_row(gear_row),
+                                         row.created_at.isoformat(), int(gear_row.version))
 
         return self.calibrations.get_or_compute(int(cal_id), read)
 

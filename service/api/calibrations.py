@@ -152,9 +152,13 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
 
     202 with the job (``Location: /api/v1/jobs/{id}``). 422 (naming the field) for an unknown method,
     variant or parameter, a gear without stored runs, run ids that do not exist or belong to another gear,
-    or fewer runs than parameters + 1. 503 when the job queue cannot be reached (the job stays queued and is
-    deferred again later). Needs role uploader or admin.
+    or fewer runs than parameters + 1, ``posterior_steps`` above ``max_posterior_steps``. 503 when the job
+    queue cannot be reached (the job stays queued and is deferred again later). Needs role uploader or admin.
     """
+    limit = request.app.state.settings.max_posterior_steps
+    if body.posterior and body.posterior_steps > limit:
+        raise ApiError(422, "too_many_posterior_steps", f"posterior_steps = {body.posterior_steps}: at most {limit} "
+                       "(setting max_posterior_steps)", field="posterior_steps")
     await run_in_threadpool(_prepare, engine, body)
     dispatcher = await run_in_threadpool(get_dispatcher, request)
     try:

@@ -7,6 +7,20 @@ stability (parameter samples pushed through the modal analysis), the modes, the 
 range with a standard deviation and a 95 % interval each, and the predicted dominant frequency and amplitude
 of the bench features with their standard deviations. 404 when the gear has no succeeded calibration.
 
+``calibration=nominal`` predicts from the gear file's own coefficients instead (no calibration needed, e.g. the
+paper's ``paper-nlg``): stability, modes and the critical speeds of :func:`calibration.hopf.critical_speeds`
+(the numbers of ``shimmylab critical-speeds``), without uncertainty (``uncertainty`` null, with a ``note``)
+and without bench features.
+
+Envelope (issue 11): the condition is checked against the gear's envelope
+(:func:`calibration.gear.check_condition`) before anything is computed; outside it the answer is 422
+``outside_envelope`` naming the field, with the envelope and the ``violations``. ``extrapolate=true``
+computes anyway and the answer says ``"extrapolated": true``.
+
+Cost: a new computation runs under the wall-time budget ``compute_time_budget_s``
+(:mod:`service.api.budget`: a forked child killed at the deadline, 503 with ``Retry-After``); a batch is at
+most ``max_batch_predictions`` conditions and shares one budget.
+
 Speed: a calibration's result and gear are cached per calibration id (the rows are immutable), ``latest`` is
 resolved from memory for ``latest_calibration_ttl_s``, and every answer is cached as its JSON bytes by
 calibration id and condition -- the condition rounded to 6 significant digits (the values used are echoed
@@ -17,17 +31,21 @@ in ``condition``). A repeated prediction is a dictionary lookup (no database, no
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
+import cachetools
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from calibration.errors import ShimmyError
-from calibration.gear import SCHEMA
+from calibration.gear import SCHEMA, Gear, check_condition, envelope
 from calibration.parameters import QUANTITIES
 from calibration.predict import Condition, predict
-from service.api._cache import CalibrationStore, calibration_store
+from service import gears
+from service.api._cache import LoadedCalibration, calibration_store
+from service.api.budget import bounded, run_bounded
 from service.api.deps import Principal, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
 from service.common import jsonable
@@ -38,7 +56,14 @@ Uncertainty = Literal["linearised", "samples"]
 #: A calibration id 1..2**31 - 1 (ids are 32-bit integers), as a pattern so that the schema says what is accepted.
 ID_PATTERN = ("[1-9][0-9]{0,8}|1[0-9]{9}|20[0-9]{8}|21[0-3][0-9]{7}|214[0-6][0-9]{6}|2147[0-3][0-9]{5}"
               "|21474[0-7][0-9]{4}|214748[0-2][0-9]{3}|2147483[0-5][0-9]{2}|21474836[0-3][0-9]|214748364[0-7]")
-CALIBRATION_REF = f"^(latest|{ID_PATTERN})$"
+CALIBRATION_REF = f"^(latest|nominal|{ID_PATTERN})$"
+#: The note of a nominal prediction.
+NOMINAL_NOTE = ("nominal: the gear file's own coefficients, no calibration; no uncertainty is available (calibrate "
+                "the gear on bench runs for standard deviations and intervals)")
+#: Initial samples of the speed range in the nominal critical-speed search [-] (as `shimmylab critical-speeds`).
+NOMINAL_SPEED_SAMPLES = 400
+#: Condition fields (calibration.gear.check_condition) -> the request's names.
+USER_FIELD = {"p_L": "pressure", "p_R": "pressure"}
 _Finite = {"allow_inf_nan": False}
 #: Upper bound of the tyre pressure ratio [-], the gear file's (calibration.gear.SCHEMA["p_L"]).
 PRESSURE_MAX = SCHEMA["p_L"].hi
@@ -97,9 +122,12 @@ class PredictionQuery(ConditionIn):
 
     gear: str = Field(min_length=1, max_length=200, description="gear name, e.g. `bench-uav`")
     calibration: str = Field("latest", pattern=CALIBRATION_REF, description="`latest` (the gear's newest succeeded "
-                             "calibration) or a calibration id")
+                             "calibration), a calibration id, or `nominal` (the gear file's own coefficients, no "
+                             "uncertainty)")
     uncertainty: Uncertainty = Field("linearised", description="`linearised` (covariance) or `samples`")
     features: bool = Field(True, description="also predict the bench features f_d and A_d")
+    extrapolate: bool = Field(False, description="compute even outside the gear's envelope (the answer says "
+                              "`extrapolated: true`); default: 422 `outside_envelope`")
 
 
 class CriticalSpeedOut(BaseModel):
@@ -127,19 +155,26 @@ class PredictionOut(BaseModel):
 
     model_config = ConfigDict(extra="allow")
 
-    calibration_id: int = Field(description="the succeeded calibration the prediction comes from")
+    calibration_id: int | None = Field(description="the succeeded calibration the prediction comes from; null for "
+                                       "`calibration=nominal`")
+    calibration: str = Field(description="`nominal`, or the calibration id used")
     gear: str
+    gear_version: int = Field(description="the gear file's version")
+    extrapolated: bool = Field(description="true when the condition lies outside the gear's envelope "
+                               "(`extrapolate=true`)")
     condition: dict[str, float | None] = Field(description="the condition predicted (rounded to 6 significant "
                                                "digits): strut_outer_length [m], speed [m/s], load [N], p_L, p_R [-]")
     stable: bool = Field(description="straight rolling is stable at the calibrated values")
-    probability_stable: float = Field(description="share of the parameter samples that are stable [-]")
+    probability_stable: float | None = Field(description="share of the parameter samples that are stable [-]; null "
+                                             "for nominal")
     modes: list[dict[str, Any]] = Field(description="oscillatory modes: eigenvalue, frequency_hz [Hz], damping_ratio "
                                         "[-], torsional_fraction [-], label")
     critical_speeds: list[CriticalSpeedOut]
     predicted: PredictedFeaturesOut | None = Field(None, description="predicted bench features (if `features`)")
     speed_range: list[float] = Field(description="speeds searched for critical speeds [m/s]")
-    uncertainty: str = Field(description="`linearised` (covariance) or `samples`")
+    uncertainty: str | None = Field(description="`linearised` (covariance) or `samples`; null for nominal")
     n_samples: int = Field(description="parameter samples behind probability_stable [-]")
+    note: str | None = Field(None, description="what a nominal prediction leaves out")
 
 
 class PredictionBatchIn(BaseModel):
@@ -148,9 +183,10 @@ class PredictionBatchIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     gear: str = Field(min_length=1, max_length=200, examples=["bench-uav"])
-    calibration: str = Field("latest", pattern=CALIBRATION_REF, description="`latest` or a calibration id")
+    calibration: str = Field("latest", pattern=CALIBRATION_REF, description="`latest`, a calibration id or `nominal`")
     uncertainty: Uncertainty = Field("linearised", description="`linearised` (covariance) or `samples`")
     features: bool = Field(True, description="also predict the bench features")
+    extrapolate: bool = Field(False, description="compute even outside the gear's envelope")
     conditions: list[ConditionIn] = Field(min_length=1, description="the conditions (at most "
                                           "`max_batch_predictions`, default 200)")
 
@@ -159,36 +195,123 @@ class PredictionBatchOut(BaseModel):
     """Predictions in the order of the conditions."""
 
     gear: str
-    calibration_id: int
+    calibration_id: int | None
     items: list[PredictionOut]
 
 
-def _compute(store: CalibrationStore, cal_id: int, gear_name: str, cond: ConditionIn, uncertainty: str,
-             features: bool) -> bytes:
-    loaded = store.load(cal_id)
-    L1, V, load, p, vmin, vmax = cond.key()
-    gear = loaded.gear
+@dataclass(frozen=True)
+class Source:
+    """Where a prediction's coefficients come from: a loaded calibration, or the gear file (nominal)."""
 
-    def run() -> bytes:
-        out = predict(gear, loaded.result, Condition(L1, V, load, p, p),
+    gear: Gear
+    gear_version: int
+    calibration: str
+    loaded: LoadedCalibration | None
+
+    @property
+    def ident(self) -> Any:
+        """Cache identity: the calibration id, or the nominal gear's content hash."""
+        return self.loaded.id if self.loaded is not None else ("nominal", self.gear.sha256)
+
+
+def _nominal_gear(request: Request, name: str) -> tuple[Gear, int]:
+    """The gear ``name`` (latest version) for nominal predictions; remembered ``latest_calibration_ttl_s``."""
+    state = request.app.state
+    cache = getattr(state, "nominal_gears", None)
+    ttl = state.settings.latest_calibration_ttl_s
+    if cache is None and ttl > 0:
+        cache = state.nominal_gears = cachetools.TTLCache(256, ttl)
+    hit = cache.get(name) if cache is not None else None
+    if hit is not None:
+        return hit
+    try:
+        row, gear = gears.resolve_gear(calibration_store(request).engine, name)
+    except gears.GearNotFoundError as exc:
+        raise ApiError(404, "unknown_gear", str(exc), field="gear") from None
+    if cache is not None:
+        cache[name] = (gear, int(row.version))
+    return gear, int(row.version)
+
+
+def resolve_source(request: Request, gear: str, calibration: str) -> Source:
+    """The coefficients of ``calibration`` (``latest``, an id or ``nominal``) of ``gear`` (blocking)."""
+    if calibration == "nominal":
+        g, version = _nominal_gear(request, gear)
+        return Source(g, version, "nominal", None)
+    loaded = calibration_store(request).resolve(gear, calibration)
+    return Source(loaded.gear, loaded.gear_version, str(loaded.id), loaded)
+
+
+def envelope_error(gear: Gear, violations: list[Any], prefix: str = "", field_prefix: str = "") -> ApiError:
+    """422 ``outside_envelope``: the first violating field (the request's name), the envelope, every violation."""
+    first = violations[0]
+    field = USER_FIELD.get(first.field, first.field)
+    env = envelope(gear)
+    return ApiError(422, "outside_envelope", f"{prefix}{first.message}. Envelope of gear {gear.name!r}: {env.text()}; "
+                    "pass extrapolate=true to compute anyway (the answer is marked extrapolated: true)",
+                    field=field_prefix + field,
+                    extra={"violations": [{**v.as_dict(), "field": USER_FIELD.get(v.field, v.field)}
+                                          for v in violations], "envelope": env.as_dict()})
+
+
+def check_envelope(gear: Gear, cond: ConditionIn, extrapolate: bool, prefix: str = "",
+                   field_prefix: str = "") -> bool:
+    """True when ``cond`` lies outside the envelope and ``extrapolate`` allows it; 422 when it does not."""
+    L1, V, load, p, _vmin, _vmax = cond.key()
+    violations = check_condition(gear, {"strut_outer_length": L1, "speed": V, "load": load, "p_L": p, "p_R": p})
+    if violations and not extrapolate:
+        raise envelope_error(gear, violations, prefix, field_prefix)
+    return bool(violations)
+
+
+def _nominal_prediction(gear: Gear, cond: ConditionIn) -> dict[str, Any]:
+    """Stability, modes and critical speeds from the gear file's coefficients (MODEL.md section 7; the search
+    of :func:`calibration.hopf.critical_speeds`, as ``shimmylab critical-speeds``), no uncertainty."""
+    from calibration.hopf import critical_speeds
+    from calibration.model import model_parameters
+    from calibration.stability import modes
+
+    L1, V, load, p, vmin, vmax = cond.key()
+    fixed: dict[str, float] = {"strut_outer_length": L1}
+    if load is not None:
+        fixed["load"] = load
+    if p is not None:
+        fixed.update(p_L=p, p_R=p)
+    point = modes(model_parameters(gear, speed=V, **fixed)).point()
+    lo, hi = (vmin, vmax) if vmin is not None else (0.25 * V, 4.0 * V)
+    found = critical_speeds(gear, (lo, hi), samples=NOMINAL_SPEED_SAMPLES, lyapunov=False, **fixed)
+    crit = [{"speed": c.value, "std": None, "ci95": None, "label": c.label, "direction": c.direction,
+             "frequency_hz": c.frequency_hz} for c in found]
+    return {"stable": point["stable"], "probability_stable": None, "modes": point["modes"],
+            "eigenvalues": point["eigenvalues"], "critical_speeds": crit, "predicted": None, "speed_range": [lo, hi],
+            "uncertainty": None, "n_samples": 0, "note": NOMINAL_NOTE}
+
+
+def _compute(src: Source, gear_name: str, cond: ConditionIn, uncertainty: str, features: bool,
+             extrapolated: bool) -> bytes:
+    """One prediction's JSON bytes (pure computation: runs in the budgeted child)."""
+    L1, V, load, p, vmin, vmax = cond.key()
+    gear = src.gear
+    if src.loaded is None:
+        out = _nominal_prediction(gear, cond)
+        variant = gear.variant
+    else:
+        out = predict(gear, src.loaded.result, Condition(L1, V, load, p, p),
                       speed_range=(vmin, vmax) if vmin is not None else None, uncertainty=uncertainty,
                       features=features)  # a ShimmyError is a 422 (service.api.errors)
-        condition = {"strut_outer_length": L1, "speed": V,
-                     "load": load if load is not None else float(gear.params["load"]),
-                     "p_L": p if p is not None else float(gear.params["p_L"]),
-                     "p_R": p if p is not None else float(gear.params["p_R"])}
-        body = {"calibration_id": loaded.id, "gear": gear_name, "variant": loaded.result.variant,
-                "condition": condition, **out}
-        return json.dumps(jsonable(body), separators=(",", ":"), allow_nan=False).encode()
+        variant = src.loaded.result.variant
+    condition = {"strut_outer_length": L1, "speed": V,
+                 "load": load if load is not None else float(gear.params["load"]),
+                 "p_L": p if p is not None else float(gear.params["p_L"]),
+                 "p_R": p if p is not None else float(gear.params["p_R"])}
+    body = {"calibration_id": src.loaded.id if src.loaded else None, "calibration": src.calibration,
+            "gear": gear_name, "gear_version": src.gear_version, "variant": variant, "condition": condition,
+            "extrapolated": extrapolated, **out}
+    return json.dumps(jsonable(body), separators=(",", ":"), allow_nan=False).encode()
 
-    key = (loaded.id, gear_name, cond.key(), uncertainty, features)
-    return store.predictions.get_or_compute(key, run)
 
-
-def _resolve_and_compute(store: CalibrationStore, gear: str, calibration: str, cond: ConditionIn, uncertainty: str,
-                         features: bool) -> bytes:
-    loaded = store.resolve(gear, calibration)
-    return _compute(store, loaded.id, gear, cond, uncertainty, features)
+def _key(src_ident: Any, gear: str, cond: ConditionIn, uncertainty: str, features: bool, extrapolate: bool) -> tuple:
+    return (src_ident, gear, cond.key(), uncertainty, features, extrapolate)
 
 
 @router.get("/predictions", summary="Predict stability at one condition", response_class=Response,
@@ -199,31 +322,61 @@ async def get_prediction(request: Request, query: Annotated[PredictionQuery, Que
     """Stability, probability of stability, modes, critical speeds (± std, 95 % interval) and predicted bench
     features (± std) at a condition, from the gear's latest (or the named) succeeded calibration.
 
-    404 when the gear has no succeeded calibration (or the id does not exist); 422 for an invalid condition,
-    a calibration of another gear or one that did not succeed."""
+    ``calibration=nominal``: the gear file's own coefficients, no uncertainty. 404 when the gear has no
+    succeeded calibration (or the id does not exist); 422 for an invalid condition, a condition outside the
+    gear's envelope (``outside_envelope``, unless ``extrapolate=true``), a calibration of another gear or one
+    that did not succeed; 503 (``Retry-After``) when the computation exceeds the time budget."""
     q = query
     store = calibration_store(request)
-    cal_id = store.latest_cached(q.gear) if q.calibration == "latest" else int(q.calibration)
+    cal_id = store.latest_cached(q.gear) if q.calibration == "latest" else (
+        None if q.calibration == "nominal" else int(q.calibration))
     if cal_id is not None:
-        body = store.predictions.get((cal_id, q.gear, q.key(), q.uncertainty, q.features))
+        body = store.predictions.get(_key(cal_id, q.gear, q, q.uncertainty, q.features, q.extrapolate))
         if body is not None:
             return Response(body, media_type="application/json")
-    body = await run_in_threadpool(_resolve_and_compute, store, q.gear, q.calibration, q, q.uncertainty, q.features)
+    src = await run_in_threadpool(resolve_source, request, q.gear, q.calibration)
+    extrapolated = check_envelope(src.gear, q, q.extrapolate)  # before any computation
+    key = _key(src.ident, q.gear, q, q.uncertainty, q.features, q.extrapolate)
+    body = store.predictions.get(key)
+    if body is None:
+        budget = request.app.state.settings.compute_time_budget_s
+        body = await bounded(request, _compute, src, q.gear, q, q.uncertainty, q.features, extrapolated,
+                             budget_s=budget, what="the prediction")
+        store.predictions.put(key, body)
     return Response(body, media_type="application/json")
 
 
-def _batch(store: CalibrationStore, body: PredictionBatchIn) -> bytes:
-    loaded = store.resolve(body.gear, body.calibration)
-    items = []
-    for i, cond in enumerate(body.conditions):
+def _batch_compute(src: Source, body: PredictionBatchIn, todo: list[tuple[int, bool]]) -> list[bytes]:
+    """The predictions of the conditions ``todo`` (index, extrapolated), in the budgeted child."""
+    out = []
+    for i, extrapolated in todo:
         try:
-            items.append(_compute(store, loaded.id, body.gear, cond, body.uncertainty, body.features))
+            out.append(_compute(src, body.gear, body.conditions[i], body.uncertainty, body.features, extrapolated))
         except ApiError as exc:
             raise ApiError(exc.status, exc.code, f"conditions[{i}]: {exc.message}", field=f"conditions.{i}") from None
         except ShimmyError as exc:
             raise ApiError(422, "invalid_request", f"conditions[{i}]: {exc}", field=f"conditions.{i}") from None
-    head = json.dumps({"gear": body.gear, "calibration_id": loaded.id}, separators=(",", ":"))[:-1]
-    return head.encode() + b',"items":[' + b",".join(items) + b"]}"
+    return out
+
+
+def _batch(request: Request, body: PredictionBatchIn) -> bytes:
+    store = calibration_store(request)
+    src = resolve_source(request, body.gear, body.calibration)
+    flags = [check_envelope(src.gear, c, body.extrapolate, f"conditions[{i}]: ", f"conditions.{i}.")
+             for i, c in enumerate(body.conditions)]  # every condition before any computation
+    keys = [_key(src.ident, body.gear, c, body.uncertainty, body.features, body.extrapolate) for c in body.conditions]
+    items: list[bytes | None] = [store.predictions.get(k) for k in keys]
+    todo = [(i, flags[i]) for i, item in enumerate(items) if item is None]
+    if todo:
+        budget = request.app.state.settings.compute_time_budget_s
+        done = run_bounded(_batch_compute, src, body, todo, budget_s=budget,
+                           what=f"the batch of {len(body.conditions)} predictions")
+        for (i, _), item in zip(todo, done, strict=True):
+            items[i] = item
+            store.predictions.put(keys[i], item)
+    head = json.dumps({"gear": body.gear, "gear_version": src.gear_version, "calibration": src.calibration,
+                       "calibration_id": src.loaded.id if src.loaded else None}, separators=(",", ":"))[:-1]
+    return head.encode() + b',"items":[' + b",".join(items) + b"]}"  # type: ignore[arg-type]
 
 
 @router.post("/predictions", summary="Predict stability at several conditions", response_class=Response,
@@ -234,12 +387,13 @@ async def post_predictions(body: PredictionBatchIn, request: Request,
     """The predictions of ``GET /predictions`` for each condition, all from one calibration (named once).
 
     422 beyond ``max_batch_predictions`` conditions (default 200) or for an invalid condition (``field``
-    names it, e.g. ``conditions.3``); 404 when the gear has no succeeded calibration."""
+    names it, e.g. ``conditions.3``; ``outside_envelope`` for a condition outside the gear's envelope unless
+    ``extrapolate``); 404 when the gear has no succeeded calibration; 503 over the time budget."""
     limit = request.app.state.settings.max_batch_predictions
     if len(body.conditions) > limit:
         raise ApiError(422, "too_many_conditions", f"{len(body.conditions)} conditions: at most {limit} per request",
                        field="conditions")
-    out = await run_in_threadpool(_batch, calibration_store(request), body)
+    out = await run_in_threadpool(_batch, request, body)
     return Response(out, media_type="application/json")
 
 

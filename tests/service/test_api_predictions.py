@@ -19,8 +19,10 @@ from tests.service.jobs_support import fast_settings
 
 pytest_plugins = ["tests.service.conftest_jobs"]
 
-#: A condition with a critical speed in its search range (V = 30 m/s -> 7.5-120 m/s).
+#: A condition with a critical speed in its search range (V = 30 m/s -> 7.5-120 m/s); outside the bench gear's
+#: envelope (L1 0.11-0.17 m, V 5-20 m/s), so asked for with extrapolate=true.
 SHIMMY = {"strut_outer_length": 0.2, "speed": 30.0, "load": 200.0}
+EXTRA = {"extrapolate": "true"}
 
 
 @pytest.fixture(scope="module")
@@ -64,10 +66,11 @@ def _close(a, b, path="") -> None:
 
 
 def test_prediction_names_its_calibration_and_equals_predict(client, calibrated):
-    r = client.get("/api/v1/predictions", params={"gear": "bench-uav", **SHIMMY})
+    r = client.get("/api/v1/predictions", params={"gear": "bench-uav", **SHIMMY, **EXTRA})
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["calibration_id"] == calibrated.calibration_id and out["gear"] == "bench-uav"
+    assert out["gear_version"] == 1 and out["extrapolated"] is True and out["calibration"] == str(out["calibration_id"])
     assert out["condition"] == {"strut_outer_length": 0.2, "speed": 30.0, "load": 200.0, "p_L": 1.0, "p_R": 1.0}
     assert isinstance(out["stable"], bool) and 0.0 <= out["probability_stable"] <= 1.0
     assert out["modes"] and {"frequency_hz", "damping_ratio", "label"} <= set(out["modes"][0])
@@ -77,10 +80,11 @@ def test_prediction_names_its_calibration_and_equals_predict(client, calibrated)
     p = out["predicted"]
     assert p["frequency_hz"] > 0 and p["frequency_std"] > 0 and p["amplitude"] > 0 and p["amplitude_std"] > 0
     direct = _direct(calibrated.url, calibrated.calibration_id, Condition(0.2, 30.0, 200.0))
-    _close({k: v for k, v in out.items() if k not in ("calibration_id", "gear", "variant", "condition")}, direct)
-    # by id, and the other uncertainty
+    _close({k: v for k, v in out.items() if k not in ("calibration_id", "calibration", "gear", "gear_version",
+                                                        "extrapolated", "variant", "condition")}, direct)
+    # by id
     by_id = client.get("/api/v1/predictions", params={"gear": "bench-uav", "calibration": calibrated.calibration_id,
-                                                      **SHIMMY}).json()
+                                                      **SHIMMY, **EXTRA}).json()
     assert by_id == out
 
 
@@ -104,14 +108,17 @@ def test_repeated_prediction_is_served_from_the_cache(client, calibrated):
 def test_batch_predictions(client, calibrated):
     conds = [{"strut_outer_length": 0.125, "speed": 12.0}, {**SHIMMY}, {"strut_outer_length": 0.15, "speed": 8.0,
                                                                    "speed_min": 2.0, "speed_max": 40.0}]
-    r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": conds})
+    r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": conds, "extrapolate": True})
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["calibration_id"] == calibrated.calibration_id and len(out["items"]) == 3
     assert all(i["calibration_id"] == calibrated.calibration_id for i in out["items"])
-    single = client.get("/api/v1/predictions", params={"gear": "bench-uav", **SHIMMY}).json()
-    assert out["items"][1] == single
+    single = client.get("/api/v1/predictions", params={"gear": "bench-uav", **SHIMMY, **EXTRA}).json()
+    assert out["items"][1] == single and [i["extrapolated"] for i in out["items"]] == [False, True, False]
     assert out["items"][2]["speed_range"] == [2.0, 40.0]
+    r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": conds})  # SHIMMY is outside
+    assert r.status_code == 422 and r.json()["error"]["code"] == "outside_envelope", r.text
+    assert r.json()["error"]["field"] == "conditions.1.strut_outer_length"
     r = client.post("/api/v1/predictions", json={"gear": "bench-uav", "conditions": conds + conds[:1]})
     assert r.status_code == 422 and r.json()["error"]["field"] == "conditions"
     r = client.post("/api/v1/predictions",
@@ -145,8 +152,8 @@ def test_prediction_errors(client, calibrated):
 
 
 def test_deprecated_strut_length_alias_still_predicts(client, calibrated):
-    new = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5})
-    old = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_length": 0.1, "speed": 5})
+    new = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.12, "speed": 5})
+    old = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_length": 0.12, "speed": 5})
     assert new.status_code == old.status_code == 200 and new.json() == old.json()
 
 
@@ -171,12 +178,12 @@ def test_prediction_needs_a_succeeded_calibration(client, calibrated):
                                                   "calibration": failed})
     assert r.status_code == 422 and r.json()["error"]["code"] == "calibration_not_succeeded"
     latest = client.get("/api/v1/predictions",
-                        params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5}).json()
+                        params={"gear": "bench-uav", "strut_outer_length": 0.12, "speed": 5}).json()
     assert latest["calibration_id"] == calibrated.calibration_id  # latest = newest *succeeded*
 
 
 def test_stability_map_json_with_band(client, calibrated):
-    params = {"gear": "bench-uav", "x": "speed:1:60", "y": "load:10:400", "nx": 31, "ny": 21}
+    params = {"gear": "bench-uav", "x": "speed:1:60", "y": "load:10:400", "nx": 31, "ny": 21, **EXTRA}
     r = client.get("/api/v1/stability-map", params=params)
     assert r.status_code == 200, r.text
     m = r.json()
@@ -192,12 +199,16 @@ def test_stability_map_json_with_band(client, calibrated):
     assert rows
     for i in rows:
         assert b0["lo"][i] <= b0["hi"][i] and b0["n"][i] > 0
-    nominal = client.get("/api/v1/stability-map", params={**params, "calibration": "none"}).json()
+    assert m["extrapolated"] is True and m["gear_version"] == 1
+    nominal = client.get("/api/v1/stability-map", params={**params, "calibration": "nominal"}).json()
     assert nominal["calibration_id"] is None and nominal["band"] is None and nominal["coefficients"] == "nominal"
+    assert nominal["calibration"] == "nominal"
+    alias = client.get("/api/v1/stability-map", params={**params, "calibration": "none"}).json()  # deprecated
+    assert alias == nominal
 
 
 def test_stability_map_pictures_and_errors(client):
-    base = {"gear": "bench-uav", "x": "speed:1:60", "y": "pressure:0.4:1.4", "nx": 21, "ny": 15}
+    base = {"gear": "bench-uav", "x": "speed:1:60", "y": "pressure:0.4:1.4", "nx": 21, "ny": 15, **EXTRA}
     png = client.get("/api/v1/stability-map", params={**base, "format": "png"})
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
     assert png.content[:8] == b"\x89PNG\r\n\x1a\n"
@@ -205,6 +216,9 @@ def test_stability_map_pictures_and_errors(client):
     assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml") and b"<svg" in svg.content
     default = client.get("/api/v1/stability-map", params={"gear": "bench-uav", "nx": 11, "ny": 11}).json()
     assert default["x"]["name"] == "speed" and default["y"]["name"] == "strut_outer_length"
+    ys = default["y"]["values"]
+    assert (ys[0], ys[-1]) == pytest.approx((0.11, 0.17))  # the envelope's strut range (bench-uav.toml)
+    assert default["extrapolated"] is False
     for params, field in (({"nx": 300, "ny": 300}, "nx"), ({"x": "speed:5"}, "x"), ({"x": "speed:9:5"}, "x"),
                           ({"y": "bogus:1:2"}, "y"), ({"y": "speed:1:3"}, "y"), ({"speed": 5}, "speed"),
                           ({"calibration": "first"}, "calibration")):
@@ -212,3 +226,103 @@ def test_stability_map_pictures_and_errors(client):
         assert r.status_code == 422 and r.json()["error"]["field"] == field, (params, r.text)
     assert client.get("/api/v1/stability-map", params={**base, "gear": "no-such"}).status_code == 404
     assert client.get("/api/v1/ping").json() == {"ok": True}
+
+
+# ------------------------------------------------------------------------------------------- envelope (issue 11)
+
+
+@pytest.mark.parametrize("params, field", [({"strut_outer_length": 5.0, "speed": 10.0}, "strut_outer_length"),
+                                           ({"strut_outer_length": 0.14, "speed": 10.0, "load": 1e7}, "load"),
+                                           ({"strut_outer_length": 0.14, "speed": 40.0}, "speed")])
+def test_prediction_outside_the_envelope_is_422_within_100_ms(client, calibrated, params, field):
+    client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.14, "speed": 10.0,
+                                              "features": "false"})  # warm: the calibration is loaded
+    t0 = time.perf_counter()
+    r = client.get("/api/v1/predictions", params={"gear": "bench-uav", **params})
+    elapsed = time.perf_counter() - t0
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "outside_envelope" and err["field"] == field
+    assert "0.11..0.17 m" in err["message"] and "extrapolate=true" in err["message"]
+    assert err["violations"] and err["violations"][0]["field"] == field
+    assert elapsed < 0.1, elapsed
+
+
+def test_map_outside_the_envelope_names_the_axis(client):
+    r = client.get("/api/v1/stability-map", params={"gear": "bench-uav", "x": "speed:1:60", "nx": 5, "ny": 5})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "outside_envelope"
+    assert r.json()["error"]["field"] == "x" and "pass extrapolate=true" in r.json()["error"]["message"]
+    r = client.get("/api/v1/stability-map", params={"gear": "bench-uav", "nx": 5, "ny": 5, "load": 1e7})
+    assert r.status_code == 422 and r.json()["error"]["field"] == "load"
+
+
+# ------------------------------------------------------------------------------------------- nominal (issue 11)
+
+
+def test_nominal_prediction_equals_the_cli_critical_speeds(client, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    r = client.get("/api/v1/predictions", params={"gear": "paper-nlg", "calibration": "nominal",
+                                                  "strut_outer_length": 1.4, "speed": 100, "load": 160000})
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["calibration"] == "nominal" and out["calibration_id"] is None and out["uncertainty"] is None
+    assert "no uncertainty" in out["note"] and out["extrapolated"] is False and out["predicted"] is None
+    lo, hi = out["speed_range"]
+    args = ["critical-speeds", "--gear", "paper-nlg", "--strut-outer-length", "1.4", "--load", "160000",
+            "--speed-range", f"{lo}:{hi}", "--json"]
+    cli = subprocess.run([sys.executable, "-c", "from service.cli import main; main()", *args],
+                         capture_output=True, text=True, timeout=300, check=True)
+    crossings = json.loads(cli.stdout)["crossings"]
+    assert crossings, "the condition has critical speeds in its range"
+    assert [c["speed"] for c in out["critical_speeds"]] == pytest.approx([c["speed"] for c in crossings], rel=1e-9)
+    assert [c["label"] for c in out["critical_speeds"]] == [c["label"] for c in crossings]
+    assert all(c["std"] is None and c["ci95"] is None for c in out["critical_speeds"])
+
+
+def test_paper_figure_planes_over_rest(client):
+    """Figure 6's (V, L1) plane at 160 kN (docs/img/make_figures.py), on a coarse grid: JSON and PNG."""
+    params = {"gear": "paper-nlg", "calibration": "nominal", "x": "speed:2:250", "y": "strut_outer_length:1.2:1.8",
+              "load": 160000, "nx": 13, "ny": 9}
+    r = client.get("/api/v1/stability-map", params=params)
+    assert r.status_code == 200, r.text
+    m = r.json()
+    assert m["coefficients"] == "nominal" and m["fixed"]["load"] == 160000 and m["extrapolated"] is False
+    assert m["x"]["values"][0] == 2 and m["x"]["values"][-1] == 250 and len(m["y"]["values"]) == 9
+    assert 0 < m["fractions"]["stable"] < 1  # the plane holds both stable and shimmy regions
+    png = client.get("/api/v1/stability-map", params={**params, "format": "png"})
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    fig5 = client.get("/api/v1/stability-map", params={"gear": "paper-nlg", "calibration": "nominal",
+                                                       "x": "speed:2:200", "y": "load:10000:600000",
+                                                       "strut_outer_length": 1.388, "nx": 9, "ny": 7})
+    assert fig5.status_code == 200 and fig5.json()["fixed"]["strut_outer_length"] == 1.388
+
+
+# ------------------------------------------------------------------------------------------- bounded cost (issue 11)
+
+
+def test_request_over_the_time_budget_answers_503_in_about_the_budget(calibrated):
+    engine = make_engine(calibrated.url)
+    app = create_app(fast_settings(calibrated.url, compute_time_budget_s=0.5), engine=engine)
+    try:
+        with TestClient(app) as c:
+            t0 = time.perf_counter()
+            r = c.get("/api/v1/stability-map", params={"gear": "paper-nlg", "calibration": "nominal",
+                                                       "x": "speed:2:250", "y": "strut_outer_length:1.2:1.8",
+                                                       "load": 160000, "nx": 201, "ny": 201})
+            elapsed = time.perf_counter() - t0
+            assert r.status_code == 503, r.text
+            assert r.json()["error"]["code"] == "over_budget" and r.headers["Retry-After"] == "1"
+            assert "time budget of 0.5 s" in r.json()["error"]["message"]
+            assert elapsed < 2.0, elapsed
+            import multiprocessing
+
+            assert not multiprocessing.active_children()  # the computation was killed, not left running
+            # the limits of size are 422 naming them
+            r = c.get("/api/v1/stability-map", params={"gear": "paper-nlg", "calibration": "nominal",
+                                                       "nx": 3000, "ny": 2})
+            assert r.status_code == 422 and r.json()["error"]["field"] == "nx"
+    finally:
+        engine.dispose()
