@@ -154,11 +154,20 @@ def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
         proc.join(1.0)
 
 
-async def bounded(request: Request, fn: Callable[..., T], *args: Any, budget_s: float, what: str) -> T:
-    """:func:`run_bounded` from a route: waits in the thread pool and stops the child when the client goes away."""
+async def bounded(request: Request, fn: Callable[..., T], *args: Any, budget_s: float, what: str,
+                  once: tuple[Any, Any] | None = None) -> T:
+    """:func:`run_bounded` from a route: waits in the thread pool and stops the child when the client goes away.
+
+    ``once = (cache, key)``: the result is ``cache.get_or_compute(key, ...)`` (a
+    :class:`service.api._cache.ComputeOnce`), so that concurrent requests of the same key compute once.
+    """
     cancel = threading.Event()
-    task: Awaitable[T] = asyncio.ensure_future(run_in_threadpool(run_bounded, fn, *args, budget_s=budget_s,
-                                                                 what=what, cancel=cancel))
+
+    def call() -> T:
+        return run_bounded(fn, *args, budget_s=budget_s, what=what, cancel=cancel)
+
+    target = call if once is None else (lambda: once[0].get_or_compute(once[1], call))
+    task: Awaitable[T] = asyncio.ensure_future(run_in_threadpool(target))
     try:
         while True:
             done, _ = await asyncio.wait({task}, timeout=0.25)  # type: ignore[arg-type]

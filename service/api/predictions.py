@@ -337,12 +337,9 @@ async def get_prediction(request: Request, query: Annotated[PredictionQuery, Que
     src = await run_in_threadpool(resolve_source, request, q.gear, q.calibration)
     extrapolated = check_envelope(src.gear, q, q.extrapolate)  # before any computation
     key = _key(src.ident, q.gear, q, q.uncertainty, q.features, q.extrapolate)
-    body = store.predictions.get(key)
-    if body is None:
-        budget = request.app.state.settings.compute_time_budget_s
-        body = await bounded(request, _compute, src, q.gear, q, q.uncertainty, q.features, extrapolated,
-                             budget_s=budget, what="the prediction")
-        store.predictions.put(key, body)
+    body = await bounded(request, _compute, src, q.gear, q, q.uncertainty, q.features, extrapolated,
+                         budget_s=request.app.state.settings.compute_time_budget_s, what="the prediction",
+                         once=(store.predictions, key))
     return Response(body, media_type="application/json")
 
 
