@@ -7,7 +7,9 @@ has gone away (``cancel`` is set by the route, which watches the connection), th
 loops (the critical-speed search, the map's grid, numba kernels) have no checkpoints. The answer is then 503
 ``over_budget`` with ``Retry-After`` and the reason (or nothing, for a client that is gone).
 
-Fork (not spawn) keeps the start cheap (a few ms): the child inherits the imported modules, the numba
+Fork (not spawn) keeps the start cheap -- tens of ms (56 ms per call measured on a loaded 2-core machine,
+against seconds to re-import and re-compile in a spawned process), paid by cold computations only (cached
+answers never fork): the child inherits the imported modules, the numba
 functions already compiled and the loaded gear and calibration; it only computes and sends back a
 picklable result, touching no database, lock or socket of the parent. What a child compiles is lost with
 it, so the parent compiles the science layer's numba kernels once (:func:`warm_up`, before the first
@@ -127,6 +129,7 @@ def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(send, fn, args), daemon=True)
     deadline = time.monotonic() + budget_s
+    answered = False
     proc.start()
     send.close()
     try:
@@ -142,6 +145,7 @@ def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
                 except EOFError:
                     raise RuntimeError(f"{what}: the worker process ended without an answer "
                                        f"(exit code {proc.exitcode})") from None
+                answered = True
                 if status == "error":
                     raise value.api_error() if isinstance(value, _RemoteApiError) else value
                 return value
@@ -149,9 +153,10 @@ def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
                 raise RuntimeError(f"{what}: the worker process died (exit code {proc.exitcode})")
     finally:
         recv.close()
-        if proc.is_alive():
+        if not answered:  # over budget, cancelled or failed: stop the CPU work now
             proc.kill()
-        proc.join(1.0)
+            proc.join(1.0)
+        # an answered child exits by itself; multiprocessing reaps it at the next start (no wait here)
 
 
 async def bounded(request: Request, fn: Callable[..., T], *args: Any, budget_s: float, what: str,
