@@ -134,6 +134,10 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         if isinstance(root, APIRouter):
             app.include_router(root)
 
+    from service.web import install as install_dashboard
+
+    install_dashboard(app)  # the dashboard's pages at /
+
     app.add_middleware(RateLimitMiddleware, limiter=app.state.limiter)
     origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
     if origins:

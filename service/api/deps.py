@@ -118,8 +118,10 @@ def _unauthorized(message: str, code: str = "unauthorized") -> ApiError:
 async def authenticate(request: Request) -> KeyInfo | None:
     """The valid key of the request; None when no key is given. 401 for an unknown or revoked key."""
     key = api_key_of(request.headers)
-    if key is None:
-        return None
+    if key is None:  # the dashboard's session cookie (+ CSRF header for writes) stands in for a key
+        from service.web.session import session_key_info
+
+        return await session_key_info(request, request.method)
     digest = hash_key(key)
     cache: KeyCache = request.app.state.key_cache
     info = cache.get(digest)

@@ -1,0 +1,362 @@
+/* shimmylab dashboard: the small client layer (fetch + DOM, no framework). Writes go to the REST API with the
+   session cookie and the X-CSRF-Token header; errors of the API ({error: {code, message, field}}) are shown next
+   to the form field they name. */
+"use strict";
+const shimmy = (() => {
+  const csrf = document.querySelector('meta[name="csrf-token"]')?.content || "";
+  const $ = (sel, root = document) => root.querySelector(sel);
+  const fmt = (x, d = 4) => (x === null || x === undefined || !isFinite(x)) ? "–" : Number(x).toPrecision(d).replace(/\.?0+(e|$)/, "$1");
+  const pm = (x, s, d = 4) => s === null || s === undefined ? fmt(x, d) : `${fmt(x, d)} ± ${fmt(s, 2)}`;
+  const esc = (s) => String(s).replace(/[&<>"']/g, (c) => ({"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;"}[c]));
+  const plotCfg = {responsive: true, displaylogo: false};
+  const layoutBase = {margin: {l: 60, r: 20, t: 20, b: 50}, font: {family: "system-ui, sans-serif", size: 12},
+                      paper_bgcolor: "rgba(0,0,0,0)", plot_bgcolor: "#fff"};
+
+  async function api(method, url, body) {
+    const opts = {method, headers: {"Accept": "application/json"}, credentials: "same-origin"};
+    if (method !== "GET") opts.headers["X-CSRF-Token"] = csrf;
+    if (body instanceof FormData) opts.body = body;
+    else if (body !== undefined) { opts.body = JSON.stringify(body); opts.headers["Content-Type"] = "application/json"; }
+    const r = await fetch(url, opts);
+    let data = null;
+    try { data = await r.json(); } catch (e) { data = null; }
+    return {status: r.status, ok: r.ok, data};
+  }
+
+  function errorOf(data) {
+    const e = (data && (data.error || data.detail)) || {};
+    if (Array.isArray(e)) return {message: e.map((d) => d.msg).join("; "), field: null};
+    return {message: e.message || JSON.stringify(data), field: e.field || null};
+  }
+
+  function clearErrors(form) { form.querySelectorAll("[data-error-for]").forEach((el) => { el.textContent = ""; }); }
+
+  function showError(form, data, fallback) {
+    const {message, field} = errorOf(data);
+    const name = field ? String(field).split(".").pop() : null;
+    const slot = name && form.querySelector(`[data-error-for="${name}"]`);
+    if (slot) { slot.textContent = message; slot.closest("label")?.classList.add("invalid"); }
+    else if (fallback) fallback.textContent = message;
+    return message;
+  }
+
+  // ------------------------------------------------------------------ run spectrum
+  function spectrum(id, d) {
+    if (!d) return;
+    const f = d.features, el = document.getElementById(id);
+    const traces = [{x: d.frequency, y: d.psd, type: "scatter", mode: "lines", name: "PSD", line: {color: "#1f5fa8"},
+                     hovertemplate: "%{x:.2f} Hz<br>%{y:.3e} (m/s)²/Hz<extra></extra>"}];
+    const shapes = [];
+    if (f && f.frequency_hz !== null) {
+      const B = d.band_half_width || 0;
+      shapes.push({type: "rect", xref: "x", yref: "paper", x0: f.frequency_hz - B, x1: f.frequency_hz + B, y0: 0, y1: 1,
+                   fillcolor: "rgba(230,140,20,0.15)", line: {width: 0}});
+      shapes.push({type: "line", xref: "x", yref: "paper", x0: f.frequency_hz, x1: f.frequency_hz, y0: 0, y1: 1,
+                   line: {color: "#c0392b", dash: "dash", width: 1.5}});
+      let k = 0;
+      d.frequency.forEach((x, i) => { if (Math.abs(x - f.frequency_hz) < Math.abs(d.frequency[k] - f.frequency_hz)) k = i; });
+      traces.push({x: [f.frequency_hz], y: [d.psd[k]], type: "scatter", mode: "markers", name: "fitted peak",
+                   marker: {color: "#c0392b", size: 9, symbol: "diamond"},
+                   hovertemplate: `f_d = ${pm(f.frequency_hz, f.frequency_std)} Hz<br>A_d = ${pm(f.amplitude, f.amplitude_std, 3)} m/s<extra></extra>`});
+    }
+    Plotly.newPlot(el, traces, {...layoutBase, shapes, showlegend: true, legend: {x: 1, xanchor: "right", y: 1},
+      xaxis: {title: {text: "frequency [Hz]"}}, yaxis: {title: {text: "velocity PSD [(m/s)²/Hz]"}, type: "log", exponentformat: "power"}}, plotCfg);
+  }
+
+  // ------------------------------------------------------------------ upload
+  function upload(defaults) {
+    const form = $("#upload-form"), drop = $("#drop"), input = $("#file"), gear = $("#gear");
+    const bar = $("#progress"), barText = $("#progress-text"), msg = $("#upload-message");
+    let file = null;
+    const setFile = (f) => { file = f; $("#file-name").textContent = f ? `${f.name} (${(f.size / 1048576).toFixed(2)} MiB)` : ""; };
+    const applyDefaults = () => {
+      const d = defaults[gear.value] || {};
+      form.querySelectorAll("[data-default]").forEach((el) => { const v = d[el.dataset.default]; el.placeholder = v === undefined ? "" : `${v} (gear default)`; });
+    };
+    gear.addEventListener("change", applyDefaults); applyDefaults();
+    input.addEventListener("change", () => setFile(input.files[0] || null));
+    ["dragenter", "dragover"].forEach((ev) => drop.addEventListener(ev, (e) => { e.preventDefault(); drop.classList.add("over"); }));
+    ["dragleave", "drop"].forEach((ev) => drop.addEventListener(ev, (e) => { e.preventDefault(); drop.classList.remove("over"); }));
+    drop.addEventListener("drop", (e) => { if (e.dataTransfer.files.length) setFile(e.dataTransfer.files[0]); });
+    form.addEventListener("submit", (e) => {
+      e.preventDefault(); clearErrors(form); form.querySelectorAll(".invalid").forEach((el) => el.classList.remove("invalid"));
+      msg.textContent = ""; msg.className = "";
+      if (!file) { $('[data-error-for="file"]').textContent = "Choose or drop a record file first."; return; }
+      const body = new FormData();
+      body.append("file", file, file.name);
+      new FormData(form).forEach((v, k) => { if (k !== "file" && String(v).trim() !== "") body.append(k, v); });
+      const xhr = new XMLHttpRequest();
+      xhr.open("POST", "/api/v1/runs");
+      xhr.setRequestHeader("X-CSRF-Token", csrf);
+      xhr.setRequestHeader("Accept", "application/json");
+      bar.hidden = false; bar.value = 0;
+      xhr.upload.addEventListener("progress", (ev) => {
+        if (ev.lengthComputable) { bar.value = 100 * ev.loaded / ev.total; barText.textContent = `${Math.round(bar.value)} % of ${(ev.total / 1048576).toFixed(2)} MiB sent`; }
+      });
+      xhr.upload.addEventListener("load", () => { barText.textContent = "sent; computing the features…"; });
+      xhr.addEventListener("load", () => {
+        let data = null; try { data = JSON.parse(xhr.responseText); } catch (err) { data = null; }
+        if (xhr.status === 201) { barText.textContent = "stored"; window.location.assign(`/runs/${data.run_id}`); }
+        else if (xhr.status === 200 && data) {
+          msg.className = "warn";
+          msg.innerHTML = `This file was already uploaded with the same metadata: <a id="existing-run" href="/runs/${data.run_id}">run ${data.run_id}</a>.`;
+          barText.textContent = "";
+        } else { msg.className = "error"; barText.textContent = ""; showError(form, data, msg); }
+      });
+      xhr.addEventListener("error", () => { msg.className = "error"; msg.textContent = "The upload failed (network)."; });
+      xhr.send(body);
+    });
+  }
+
+  // ------------------------------------------------------------------ calibrations
+  function heat(el, names, z, title) {
+    Plotly.newPlot(el, [{type: "heatmap", x: names, y: names, z, zmin: -1, zmax: 1, colorscale: "RdBu", reversescale: true,
+      text: z.map((row) => row.map((v) => v === null ? "" : v.toFixed(2))), texttemplate: "%{text}", hovertemplate: "%{y} / %{x}: %{z:.3f}<extra></extra>"}],
+      {...layoutBase, margin: {l: 90, r: 10, t: 10, b: 80}, yaxis: {autorange: "reversed"}, title}, plotCfg);
+  }
+
+  function calibration(corr, residuals) {
+    const names = Object.keys(corr);
+    if (names.length) heat(document.getElementById("correlation"), names, names.map((a) => names.map((b) => corr[a][b] ?? null)));
+    else $("#correlation").textContent = "No correlation matrix (fewer than two parameters, or no covariance).";
+    const el = document.getElementById("residuals");
+    if (!residuals.length) { el.textContent = "No residuals."; return; }
+    const keys = Object.keys(residuals[0]).filter((k) => k.startsWith("r_") || k.endsWith("_residual") || ["frequency", "amplitude", "zeta"].includes(k));
+    const runLabel = (r) => r.label || `run ${r.run_id}`;
+    const features = keys.length ? keys : Object.keys(residuals[0]).filter((k) => typeof residuals[0][k] === "number" && !["run_id", "strut_outer_length", "speed", "load"].includes(k));
+    const traces = features.map((k) => ({type: "bar", name: k, x: residuals.map(runLabel), y: residuals.map((r) => r[k])}));
+    Plotly.newPlot(el, traces, {...layoutBase, barmode: "group", yaxis: {title: {text: "(model − measured) / σ"}, zeroline: true},
+      shapes: [-2, 2].map((y) => ({type: "line", xref: "paper", x0: 0, x1: 1, y0: y, y1: y, line: {dash: "dot", color: "#999"}}))}, plotCfg);
+  }
+
+  function pollJob(id, statusEl, onDone) {
+    const tick = async () => {
+      const r = await api("GET", `/api/v1/jobs/${id}`);
+      if (!r.ok) { statusEl.textContent = `job ${id}: ${errorOf(r.data).message}`; return; }
+      const j = r.data, p = j.progress || {};
+      statusEl.innerHTML = `job <a href="/jobs">${j.id}</a>: <span class="status status-${j.status}" data-job-status>${j.status}</span>` +
+        (p.stage ? ` · ${esc(p.stage)}` : "") + (p.evaluations ? ` · ${p.evaluations} evaluations` : "") +
+        (j.calibration_id ? ` · <a href="/calibrations/${j.calibration_id}">calibration ${j.calibration_id}</a>` : "") +
+        (j.error ? ` · <span class="error">${esc(j.error)}</span>` : "");
+      if (["succeeded", "failed", "skipped"].includes(j.status)) { if (onDone) onDone(j); } else setTimeout(tick, 500);
+    };
+    tick();
+  }
+
+  function recalibrate() {
+    const form = $("#recalibrate"), status = $("#job-status");
+    form.addEventListener("submit", async (e) => {
+      e.preventDefault(); clearErrors(form);
+      const fd = new FormData(form), body = {gear: fd.get("gear")};
+      const vary = String(fd.get("vary") || "").split(/[\s,]+/).filter(Boolean);
+      if (vary.length) body.vary = vary;
+      status.textContent = "submitting…";
+      const r = await api("POST", "/api/v1/calibrations", body);
+      if (r.status !== 202) { status.textContent = ""; showError(form, r.data, status); return; }
+      pollJob(r.data.job_id, status);
+    });
+  }
+
+  function jobs() {
+    document.querySelectorAll('#jobs tr[data-status="queued"], #jobs tr[data-status="running"]').forEach((row) => {
+      const cell = row.querySelector("td:nth-child(4)");
+      pollJob(row.dataset.jobId, cell, (j) => { row.dataset.status = j.status; });
+    });
+  }
+
+  // ------------------------------------------------------------------ gears
+  function gearForm() {
+    const form = $("#gear-form"), msg = $("#gear-message");
+    form.addEventListener("submit", async (e) => {
+      e.preventDefault(); clearErrors(form); msg.textContent = "";
+      const fd = new FormData(form);
+      if (!String(fd.get("name") || "").trim()) fd.delete("name");
+      const r = await api("POST", "/api/v1/gears", fd);
+      if (r.status === 201 || r.status === 200) {
+        msg.className = "ok";
+        msg.innerHTML = `${r.status === 201 ? "Registered" : "Already registered as"} <a href="/gears/${esc(r.data.name)}?version=${r.data.version}">${esc(r.data.name)} v${r.data.version}</a>.`;
+      } else {
+        const {message, field} = errorOf(r.data);
+        $('[data-error-for="file"]', form).textContent = field && field !== "file" ? `${field}: ${message}` : message;
+      }
+    });
+  }
+
+  // ------------------------------------------------------------------ predictions
+  function fillGears(select, gears) {
+    Object.keys(gears).forEach((g) => { const o = document.createElement("option"); o.textContent = g; select.appendChild(o); });
+    const want = new URLSearchParams(location.search).get("gear");
+    if (want && gears[want]) select.value = want;
+  }
+
+  function linspace(lo, hi, n) { return Array.from({length: n}, (_, i) => lo + (hi - lo) * i / (n - 1)); }
+
+  function predictions(gears, tested) {
+    const form = $("#predict-form"), gear = $("#p-gear"), err = $("#p-error"), busy = $("#p-busy");
+    fillGears(gear, gears);
+    const qs = new URLSearchParams(location.search);
+    if (qs.get("calibration")) $("#p-cal").value = qs.get("calibration");
+    const init = () => {
+      const g = gears[gear.value], env = g.envelope;
+      const mid = (env.strut_length.lo + env.strut_length.hi) / 2;
+      if (!$("#p-length").value) $("#p-length").value = Number(mid.toFixed(4));
+      if (!$("#p-speed").value) $("#p-speed").value = Number(((env.speed.lo + env.speed.hi) / 2).toFixed(3));
+      $("#p-load").placeholder = `${g.load} (gear default)`;
+    };
+    gear.addEventListener("change", () => { $("#p-length").value = ""; $("#p-speed").value = ""; init(); });
+    init();
+    let curveKey = null;
+    form.addEventListener("submit", async (e) => {
+      e.preventDefault(); clearErrors(form); err.textContent = ""; busy.textContent = "computing…";
+      const fd = new FormData(form), params = new URLSearchParams();
+      for (const [k, v] of fd) if (String(v).trim() !== "") params.set(k, String(v).trim());
+      const r = await api("GET", `/api/v1/predictions?${params}`);
+      busy.textContent = "";
+      if (!r.ok) { showError(form, r.data, err); return; }
+      showPrediction(r.data);
+      const key = `${params.get("gear")}|${params.get("load") || ""}|${params.get("calibration")}`;
+      if (key !== curveKey) { curveKey = key; drawCurve(gears[params.get("gear")], params, tested[params.get("gear")] || [], r.data); }
+      else markCondition(r.data);
+    });
+    form.requestSubmit();
+  }
+
+  function showPrediction(p) {
+    $("#verdict-card").hidden = false;
+    const v = $("#verdict");
+    v.textContent = p.stable ? "Stable" : "Shimmy (unstable)";
+    v.className = `verdict ${p.stable ? "ok" : "bad"}`;
+    v.dataset.stable = String(p.stable);
+    const c = p.condition;
+    v.insertAdjacentHTML("beforeend", ` <span class="small muted">at L1 = ${fmt(c.strut_outer_length)} m, V = ${fmt(c.speed)} m/s, F_z = ${fmt(c.load)} N</span>`);
+    $("#p-stable").textContent = `${(100 * p.probability_stable).toFixed(1)} % (${p.n_samples} samples, ${p.uncertainty})`;
+    $("#p-calid").innerHTML = `<a href="/calibrations/${p.calibration_id}">${p.calibration_id}</a> (${esc(p.variant)} variant)`;
+    $("#p-fd").textContent = p.predicted ? `${pm(p.predicted.frequency_hz, p.predicted.frequency_std)} Hz` : "–";
+    $("#p-ad").textContent = p.predicted ? `${pm(p.predicted.amplitude, p.predicted.amplitude_std, 3)} m/s` : "–";
+    const crit = $("#critical tbody"); crit.innerHTML = "";
+    (p.critical_speeds || []).forEach((s) => {
+      const ci = s.ci95 || [null, null];
+      crit.insertAdjacentHTML("beforeend", `<tr class="crit"><td>${esc(s.label)}</td><td class="num vcrit" data-speed="${s.speed}">${pm(s.speed, s.std)}</td>` +
+        `<td class="num">${fmt(ci[0])} – ${fmt(ci[1])}</td><td>${esc(s.direction)}</td><td class="num">${fmt(s.frequency_hz)}</td></tr>`);
+    });
+    if (!(p.critical_speeds || []).length) crit.innerHTML = `<tr><td colspan="5" class="muted">No critical speed in ${fmt(p.speed_range[0])}–${fmt(p.speed_range[1])} m/s.</td></tr>`;
+    const modes = $("#modes tbody"); modes.innerHTML = "";
+    (p.modes || []).forEach((m) => modes.insertAdjacentHTML("beforeend",
+      `<tr><td>${esc(m.label || "")}</td><td class="num">${fmt(m.frequency_hz)}</td><td class="num ${m.damping_ratio < 0 ? "bad" : ""}">${fmt(m.damping_ratio, 3)}</td></tr>`));
+  }
+
+  let curveCondition = null;
+  function markCondition(p) {
+    const el = document.getElementById("curve");
+    if (!el.data) return;
+    const c = p.condition, i = el.data.findIndex((t) => t.name === "your condition");
+    if (i >= 0) Plotly.restyle(el, {x: [[c.strut_outer_length]], y: [[c.speed]]}, [i]);
+    curveCondition = c;
+  }
+
+  async function drawCurve(g, params, tested, first) {
+    const el = document.getElementById("curve"), note = $("#curve-note");
+    const env = g.envelope.strut_length, lengths = linspace(env.lo, env.hi, 9);
+    const conditions = lengths.map((L) => { const c = {strut_outer_length: Number(L.toFixed(5)), speed: Number(params.get("speed"))};
+                                            if (params.get("load")) c.load = Number(params.get("load")); return c; });
+    el.textContent = "computing the curve…";
+    const r = await api("POST", "/api/v1/predictions", {gear: params.get("gear"), calibration: params.get("calibration") || "latest", features: false, conditions});
+    el.textContent = "";
+    if (!r.ok) { el.textContent = errorOf(r.data).message; return; }
+    const byLabel = {};
+    r.data.items.forEach((p) => (p.critical_speeds || []).forEach((s) => {
+      const ci = s.ci95 || [null, null], key = `${s.label} (${s.direction})`;
+      (byLabel[key] = byLabel[key] || []).push({L: p.condition.strut_outer_length, v: s.speed, lo: ci[0], hi: ci[1]});
+    }));
+    const colors = ["#1f5fa8", "#c0392b", "#2a8a4a", "#8e44ad"], traces = [];
+    if (!Object.keys(byLabel).length) note.textContent = `No critical speed between ${fmt(r.data.items[0].speed_range[0])} and ${fmt(r.data.items[0].speed_range[1])} m/s at any strut length of the envelope for this load: straight rolling is predicted stable throughout. Try another load.`;
+    Object.entries(byLabel).forEach(([label, pts], n) => {
+      const col = colors[n % colors.length];
+      const withCi = pts.filter((q) => q.lo !== null && q.hi !== null);
+      if (withCi.length) traces.push({x: withCi.map((q) => q.L).concat(withCi.map((q) => q.L).reverse()), y: withCi.map((q) => q.hi).concat(withCi.map((q) => q.lo).reverse()),
+        fill: "toself", fillcolor: col + "30", line: {width: 0}, hoverinfo: "skip", name: `${label} 95 % band`, type: "scatter"});
+      traces.push({x: pts.map((q) => q.L), y: pts.map((q) => q.v), mode: "lines+markers", name: `${label} V_crit`, line: {color: col}, type: "scatter",
+        hovertemplate: "L1 = %{x:.4f} m<br>V_crit = %{y:.2f} m/s<extra>" + label + "</extra>"});
+    });
+    const c = first.condition;
+    traces.push({x: [c.strut_outer_length], y: [c.speed], mode: "markers", name: "your condition", type: "scatter",
+                 marker: {symbol: "diamond", size: 12, color: "#222"}});
+    const sp = g.envelope.speed;
+    const shapes = tested.map((L) => ({type: "line", xref: "x", yref: "paper", x0: L, x1: L, y0: 0, y1: 1, line: {dash: "dot", color: "#888"}}));
+    const annotations = tested.map((L) => ({x: L, y: 1, xref: "x", yref: "paper", text: "tested", showarrow: false, yanchor: "bottom", font: {size: 10, color: "#666"}}));
+    Plotly.newPlot(el, traces, {...layoutBase, shapes, annotations, margin: {l: 60, r: 20, t: 30, b: 50},
+      xaxis: {title: {text: "strut outer length L1 [m]"}}, yaxis: {title: {text: "critical speed [m/s]"}, range: [0, sp.hi * 1.6]},
+      legend: {orientation: "h", y: -0.25}}, plotCfg);
+    el.dataset.points = String(r.data.items.length);
+    note.dataset.load = String(r.data.items[0]?.condition.load ?? "");
+  }
+
+  // ------------------------------------------------------------------ stability map
+  function map(gears, tested) {
+    const form = $("#map-form"), gear = $("#m-gear"), err = $("#m-error"), busy = $("#m-busy");
+    fillGears(gear, gears);
+    const ranges = (name) => {
+      const env = gears[gear.value].envelope;
+      const key = {strut_outer_length: "strut_length", speed: "speed", load: "load", pressure: "pressure"}[name];
+      const r = env[key];
+      if (name === "strut_outer_length") return [r.lo * 0.85, r.hi * 1.15];
+      if (name === "speed") return [Math.max(r.lo, r.hi / 40), 1.5 * r.hi];  // past the envelope: where shimmy starts
+      if (name === "load") return [Math.max(r.lo, r.hi / 40), r.hi];
+      return [r.lo, r.hi];
+    };
+    const setAxis = (axis) => { const [lo, hi] = ranges($(`#m-${axis}`).value); $(`#m-${axis}lo`).value = Number(lo.toPrecision(4)); $(`#m-${axis}hi`).value = Number(hi.toPrecision(4)); };
+    ["x", "y"].forEach((a) => $(`#m-${a}`).addEventListener("change", () => setAxis(a)));
+    const setLoad = () => { $("#m-load").placeholder = `${gears[gear.value].load} (gear default)`; };
+    gear.addEventListener("change", () => { setAxis("x"); setAxis("y"); setLoad(); });
+    setLoad();
+    setAxis("x"); setAxis("y");
+    form.addEventListener("submit", async (e) => {
+      e.preventDefault(); err.textContent = ""; busy.textContent = "computing…";
+      const n = Math.max(5, Math.min(81, Number($("#m-n").value) || 41));
+      const q = new URLSearchParams({gear: gear.value, x: `${$("#m-x").value}:${$("#m-xlo").value}:${$("#m-xhi").value}`,
+                                     y: `${$("#m-y").value}:${$("#m-ylo").value}:${$("#m-yhi").value}`, nx: n, ny: n});
+      const load = $("#m-load").value.trim();
+      if (load && ![$("#m-x").value, $("#m-y").value].includes("load")) q.set("load", load);
+      const r = await api("GET", `/api/v1/stability-map?${q}`);
+      busy.textContent = "";
+      if (!r.ok) { err.textContent = errorOf(r.data).message; return; }
+      drawMap(r.data, $("#m-y").value === "strut_outer_length" ? tested[gear.value] || [] : []);
+    });
+    form.requestSubmit();
+  }
+
+  function drawMap(m, tested) {
+    const el = document.getElementById("map");
+    const xs = m.x.values, ys = m.y.values, xn = m.x.name, yn = m.y.name, xu = m.x.unit || "", yu = m.y.unit || "";
+    const z = m.least_damping_ratio, freqs = m.least_damped_frequency_hz, cls = m.classification;
+    const text = z.map((row, i) => row.map((v, j) => `least-damped mode: ${fmt(freqs[i][j])} Hz, ζ = ${fmt(v, 3)}` +
+      `<br>${esc(m.classes[String(cls[i][j])] || "")}`));
+    const zmax = Math.max(0.02, ...z.flat().filter((v) => v !== null).map(Math.abs));
+    const traces = [{type: "heatmap", x: xs, y: ys, z, text, hovertemplate: `${xn} = %{x:.4g} ${xu}<br>${yn} = %{y:.4g} ${yu}<br>%{text}<extra></extra>`,
+                     colorscale: [[0, "#b2182b"], [0.5, "#f7f7f7"], [1, "#2166ac"]], zmid: 0, zmin: -zmax, zmax, colorbar: {title: {text: "ζ"}}}];
+    let nHopf = 0;
+    (m.curves || []).forEach((c, i) => {
+      const pts = c.points || [];
+      const cx = pts.map((p) => p[0]), cy = pts.map((p) => p[1]);
+      if (!cx.length) return;
+      nHopf += 1;
+      traces.push({type: "scatter", mode: "lines", x: cx, y: cy, name: `Hopf: ${c.label || "curve " + (i + 1)}`, line: {color: c.label === "lateral" ? "#7b3294" : "#111", width: 2.5},
+                   hovertemplate: `Hopf (${c.label || ""})<br>%{x:.4g}, %{y:.4g}<extra></extra>`, meta: "hopf"});
+    });
+    const band = m.band;
+    if (band && band.boundaries) band.boundaries.forEach((b, i) => {
+      const y = b.y || band.y || ys, lo = b.lo || b.lower, hi = b.hi || b.upper;
+      if (!lo || !hi) return;
+      const ok = y.map((_, k) => lo[k] !== null && hi[k] !== null);
+      const yy = y.filter((_, k) => ok[k]);
+      traces.push({type: "scatter", x: lo.filter((_, k) => ok[k]).concat(hi.filter((_, k) => ok[k]).reverse()), y: yy.concat([...yy].reverse()),
+                   fill: "toself", fillcolor: "rgba(0,0,0,0.15)", line: {width: 0}, name: `95 % band ${b.label || i + 1}`, hoverinfo: "skip"});
+    });
+    const shapes = tested.map((L) => ({type: "line", xref: "paper", yref: "y", x0: 0, x1: 1, y0: L, y1: L, line: {dash: "dot", color: "#555", width: 1}}));
+    Plotly.newPlot(el, traces, {...layoutBase, shapes, xaxis: {title: {text: `${xn} [${xu}]`}}, yaxis: {title: {text: `${yn} [${yu}]`}},
+      legend: {orientation: "h", y: -0.2}}, plotCfg);
+    el.dataset.hopfCurves = String(nHopf);
+  }
+
+  return {api, spectrum, upload, calibration, recalibrate, jobs, gearForm, predictions, map};
+})();

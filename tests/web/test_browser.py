@@ -1,0 +1,118 @@
+"""The dashboard in a real Chromium (issue 12, "Must show"): sign-in, upload, live calibration job, prediction,
+stability map, roles and CSRF. Against a real uvicorn server with a SQLite database (``tests/web/server.py``)."""
+
+from __future__ import annotations
+
+import re
+
+import httpx
+import pytest
+
+from tests.web.server import FAST_VARY, UPLOAD_LABEL
+
+pytestmark = pytest.mark.slow
+
+
+def test_sign_in_with_an_uploader_key_and_upload_a_record(server, page_as):
+    page = page_as("uploader")
+    assert page.locator(".role").inner_text() == "uploader"
+    cookie = next(c for c in page.context.cookies() if c["name"] == "shimmylab_session")
+    assert cookie["httpOnly"] and cookie["sameSite"] == "Strict" and server.keys["uploader"] not in cookie["value"]
+    page.click("#upload-link")
+    page.set_input_files("#file", str(server.upload_file))
+    page.fill("#strut_outer_length", "0.14")
+    page.fill("#speed", "15")
+    page.fill("input[name=label]", UPLOAD_LABEL)
+    page.click("#upload-button")
+    page.wait_for_url(re.compile(r".*/runs/\d+$"))
+    run_id = int(page.url.rsplit("/", 1)[1])
+    api = httpx.get(f"{server.base}/api/v1/runs/{run_id}").json()
+    assert api["label"] == UPLOAD_LABEL and api["source_filename"] == server.upload_file.name
+    assert f"{api['features']['frequency_hz']:.4g}" in page.locator("#features .fd").inner_text()
+    assert api["source_sha256"] in page.content()
+    page.wait_for_selector("#spectrum .main-svg")  # Plotly drew the spectrum
+    # the runs table shows it with its features
+    page.goto("/runs?sort=id&order=desc")
+    row = page.locator(f'#runs-table tr[data-run-id="{run_id}"]')
+    assert UPLOAD_LABEL in row.inner_text()
+    assert f"{api['features']['frequency_hz']:.4g}" in row.locator(".fd").inner_text()
+    assert f"{api['features']['amplitude']:.3g}" in row.locator(".ad").inner_text()
+    # the same file again: "already uploaded", linking to the run
+    page.goto("/upload")
+    page.set_input_files("#file", str(server.upload_file))
+    page.fill("#strut_outer_length", "0.14")
+    page.fill("#speed", "15")
+    page.click("#upload-button")
+    page.wait_for_selector("#existing-run")
+    assert "already uploaded" in page.locator("#upload-message").inner_text()
+    assert page.locator("#existing-run").get_attribute("href") == f"/runs/{run_id}"
+    # an invalid value: the API's error next to the field it names
+    page.fill("#speed", "-3")
+    page.click("#upload-button")
+    slot = page.locator('[data-error-for="speed"]')
+    slot.wait_for(state="visible")
+    assert "speed" in slot.inner_text() or "greater than 0" in slot.inner_text()
+
+
+def test_admin_recalibrates_and_the_job_succeeds_without_a_reload(page_as):
+    page = page_as("admin")
+    page.goto("/calibrations")
+    page.evaluate("window.__same_page = true")
+    page.fill("#recalibrate input[name=vary]", ", ".join(FAST_VARY))
+    page.click("#recalibrate-button")
+    page.wait_for_selector('[data-job-status]:text("succeeded")', timeout=60_000)
+    assert page.evaluate("window.__same_page") is True  # no reload happened
+    assert "calibration" in page.locator("#job-status").inner_text()
+
+
+def test_prediction_at_an_untested_strut_length_equals_the_api(server, page_as):
+    page = page_as("reader")
+    page.goto("/predictions")
+    page.wait_for_selector("#verdict-card:not([hidden])")
+    condition = {"strut_outer_length": "0.125", "speed": "12", "load": "250"}  # 0.125 m: no run was measured there
+    page.fill("#p-length", condition["strut_outer_length"])
+    page.fill("#p-speed", condition["speed"])
+    page.fill("#p-load", condition["load"])
+    with page.expect_response(lambda r: "/api/v1/predictions?" in r.url):
+        page.click("#predict-button")
+    page.wait_for_function("document.querySelector('#verdict').textContent.includes('L1 = 0.125')")
+    api = httpx.get(f"{server.base}/api/v1/predictions", params={"gear": "bench-uav", **condition}).json()
+    assert page.locator("#verdict").get_attribute("data-stable") == str(api["stable"]).lower()
+    shown = [float(x) for x in page.locator("#critical .vcrit").evaluate_all("els => els.map(e => e.dataset.speed)")]
+    assert api["critical_speeds"], "the condition was chosen to have a critical speed"
+    assert shown == [c["speed"] for c in api["critical_speeds"]]
+    assert f"{100 * api['probability_stable']:.1f} %" in page.locator("#p-stable").inner_text()
+    page.wait_for_selector("#curve .main-svg")  # the critical speed against strut length
+
+
+def test_map_draws_a_hopf_curve(page_as):
+    page = page_as("reader")
+    page.goto("/map")
+    page.wait_for_selector("#map .main-svg")
+    page.fill("#m-load", "250")  # a heavy gear: shimmy at low speed, stable again above about 27 m/s
+    page.fill("#m-xlo", "5")
+    page.fill("#m-xhi", "48")
+    page.click("#map-button")
+    page.wait_for_function("Number(document.querySelector('#map').dataset.hopfCurves || 0) >= 1", timeout=20_000)
+    assert page.locator("#map .scatterlayer .trace").count() >= 1
+
+
+def test_reader_sees_no_upload_control_and_csrf_is_enforced(server, page_as):
+    page = page_as("reader")
+    assert page.locator("#upload-link").count() == 0
+    assert page.locator('header nav a[href="/upload"]').count() == 0
+    assert page.goto("/upload").status == 403  # the server refuses anyway
+    page.goto("/calibrations")
+    assert page.locator("#recalibrate").count() == 0
+    # a POST with the session cookie but without the CSRF token: 403 (form route and API)
+    for url in ("/logout", "/api/v1/calibrations"):
+        r = page.request.post(server.base + url, form={"x": "1"} if url == "/logout" else None,
+                              data=None if url == "/logout" else {"gear": "bench-uav"})
+        assert r.status == 403, (url, r.status, r.text())
+    up = page_as("uploader")
+    r = up.request.post(server.base + "/api/v1/runs", multipart={"gear": "bench-uav", "speed": "5"})
+    assert r.status == 403 and r.json()["error"]["code"] == "csrf_failed"
+    # with the token the same session may write
+    token = up.locator('meta[name="csrf-token"]').get_attribute("content")
+    r = up.request.post(server.base + "/logout", form={"csrf_token": token}, max_redirects=0)
+    assert r.status == 303
