@@ -116,3 +116,17 @@ def test_reader_sees_no_upload_control_and_csrf_is_enforced(server, page_as):
     token = up.locator('meta[name="csrf-token"]').get_attribute("content")
     r = up.request.post(server.base + "/logout", form={"csrf_token": token}, max_redirects=0)
     assert r.status == 303
+
+
+def test_admin_edits_a_schedule_and_sees_the_next_run_times(page_as):
+    page = page_as("admin")
+    page.goto("/jobs")
+    page.fill('#schedule-paper-nlg input[name="cron"]', "30 2 * * *")
+    page.click("#schedule-paper-nlg button")
+    page.wait_for_selector("text=Schedule of paper-nlg saved")
+    row = page.locator("#schedules tr", has=page.locator("#schedule-paper-nlg"))
+    times = row.locator(".next-runs").inner_text().split("\n")
+    assert len([t for t in times if t.strip()]) == 3 and all("02:30:00 UTC" in t for t in times if t.strip())
+    page.fill('#schedule-paper-nlg input[name="cron"]', "61 * * * *")
+    page.click("#schedule-paper-nlg button")
+    assert "cron" in page.locator('[data-error-for="cron"]').inner_text()

@@ -121,11 +121,11 @@ const shimmy = (() => {
     else $("#correlation").textContent = "No correlation matrix (fewer than two parameters, or no covariance).";
     const el = document.getElementById("residuals");
     if (!residuals.length) { el.textContent = "No residuals."; return; }
-    const keys = Object.keys(residuals[0]).filter((k) => k.startsWith("r_") || k.endsWith("_residual") || ["frequency", "amplitude", "zeta"].includes(k));
-    const runLabel = (r) => r.label || `run ${r.run_id}`;
-    const features = keys.length ? keys : Object.keys(residuals[0]).filter((k) => typeof residuals[0][k] === "number" && !["run_id", "strut_outer_length", "speed", "load"].includes(k));
-    const traces = features.map((k) => ({type: "bar", name: k, x: residuals.map(runLabel), y: residuals.map((r) => r[k])}));
-    Plotly.newPlot(el, traces, {...layoutBase, barmode: "group", yaxis: {title: {text: "(model − measured) / σ"}, zeroline: true},
+    const runLabel = (r) => `run ${r.run ?? r.run_id} (L1 ${fmt(r.strut_outer_length, 3)} m, V ${fmt(r.speed, 3)} m/s)`;
+    const features = ["frequency", "amplitude", "zeta"].filter((k) => residuals.some((r) => typeof r[k] === "number"));
+    const traces = features.map((k) => ({type: "bar", name: {frequency: "f_d", amplitude: "A_d", zeta: "ζ_d"}[k], x: residuals.map(runLabel),
+                                         y: residuals.map((r) => r[k]), hovertemplate: "%{x}<br>%{y:.2f} σ<extra>%{fullData.name}</extra>"}));
+    Plotly.newPlot(el, traces, {...layoutBase, barmode: "group", yaxis: {title: {text: "(model − measured) / σ"}, zeroline: true}, xaxis: {automargin: true, tickangle: -20},
       shapes: [-2, 2].map((y) => ({type: "line", xref: "paper", x0: 0, x1: 1, y0: y, y1: y, line: {dash: "dot", color: "#999"}}))}, plotCfg);
   }
 
@@ -260,12 +260,14 @@ const shimmy = (() => {
     const conditions = lengths.map((L) => { const c = {strut_outer_length: Number(L.toFixed(5)), speed: Number(params.get("speed"))};
                                             if (params.get("load")) c.load = Number(params.get("load")); return c; });
     el.textContent = "computing the curve…";
+    note.textContent = note.dataset.text || (note.dataset.text = note.textContent);
     const r = await api("POST", "/api/v1/predictions", {gear: params.get("gear"), calibration: params.get("calibration") || "latest", features: false, conditions});
     el.textContent = "";
     if (!r.ok) { el.textContent = errorOf(r.data).message; return; }
     const byLabel = {};
     r.data.items.forEach((p) => (p.critical_speeds || []).forEach((s) => {
-      const ci = s.ci95 || [null, null], key = `${s.label} (${s.direction})`;
+      const ci = s.ci95 || [null, null];
+      const key = `${s.label}: shimmy ${s.direction === "stabilising" ? "below" : "above"} V_crit`;
       (byLabel[key] = byLabel[key] || []).push({L: p.condition.strut_outer_length, v: s.speed, lo: ci[0], hi: ci[1]});
     }));
     const colors = ["#1f5fa8", "#c0392b", "#2a8a4a", "#8e44ad"], traces = [];
@@ -274,8 +276,8 @@ const shimmy = (() => {
       const col = colors[n % colors.length];
       const withCi = pts.filter((q) => q.lo !== null && q.hi !== null);
       if (withCi.length) traces.push({x: withCi.map((q) => q.L).concat(withCi.map((q) => q.L).reverse()), y: withCi.map((q) => q.hi).concat(withCi.map((q) => q.lo).reverse()),
-        fill: "toself", fillcolor: col + "30", line: {width: 0}, hoverinfo: "skip", name: `${label} 95 % band`, type: "scatter"});
-      traces.push({x: pts.map((q) => q.L), y: pts.map((q) => q.v), mode: "lines+markers", name: `${label} V_crit`, line: {color: col}, type: "scatter",
+        fill: "toself", fillcolor: col + "30", line: {width: 0}, mode: "lines", hoverinfo: "skip", name: "95 % interval", type: "scatter"});
+      traces.push({x: pts.map((q) => q.L), y: pts.map((q) => q.v), mode: "lines+markers", name: label, line: {color: col}, type: "scatter",
         hovertemplate: "L1 = %{x:.4f} m<br>V_crit = %{y:.2f} m/s<extra>" + label + "</extra>"});
     });
     const c = first.condition;
@@ -350,7 +352,7 @@ const shimmy = (() => {
       const ok = y.map((_, k) => lo[k] !== null && hi[k] !== null);
       const yy = y.filter((_, k) => ok[k]);
       traces.push({type: "scatter", x: lo.filter((_, k) => ok[k]).concat(hi.filter((_, k) => ok[k]).reverse()), y: yy.concat([...yy].reverse()),
-                   fill: "toself", fillcolor: "rgba(0,0,0,0.15)", line: {width: 0}, name: `95 % band ${b.label || i + 1}`, hoverinfo: "skip"});
+                   fill: "toself", fillcolor: "rgba(0,0,0,0.15)", line: {width: 0}, mode: "lines", name: `95 % band ${b.label || i + 1}`, hoverinfo: "skip"});
     });
     const shapes = tested.map((L) => ({type: "line", xref: "paper", yref: "y", x0: 0, x1: 1, y0: L, y1: L, line: {dash: "dot", color: "#555", width: 1}}));
     Plotly.newPlot(el, traces, {...layoutBase, shapes, xaxis: {title: {text: `${xn} [${xu}]`}}, yaxis: {title: {text: `${yn} [${yu}]`}},
