@@ -288,7 +288,7 @@ const shimmy = (() => {
     const annotations = tested.map((L) => ({x: L, y: 1, xref: "x", yref: "paper", text: "tested", showarrow: false, yanchor: "bottom", font: {size: 10, color: "#666"}}));
     Plotly.newPlot(el, traces, {...layoutBase, shapes, annotations, margin: {l: 60, r: 20, t: 30, b: 50},
       xaxis: {title: {text: "strut outer length L1 [m]"}}, yaxis: {title: {text: "critical speed [m/s]"}, range: [0, sp.hi * 1.6]},
-      legend: {orientation: "h", y: -0.25}}, plotCfg);
+      legend: {orientation: "h", y: -0.3, yanchor: "top"}}, plotCfg);
     el.dataset.points = String(r.data.items.length);
     note.dataset.load = String(r.data.items[0]?.condition.load ?? "");
   }
