@@ -22,7 +22,7 @@ from __future__ import annotations
 from fastapi import FastAPI, Request
 from fastapi.responses import RedirectResponse, Response
 
-from service.web.pages import SignInRequiredError, router
+from service.web.pages import PageError, SignInRequiredError, page_error, router
 
 __all__ = ["install", "router"]
 
@@ -37,4 +37,5 @@ def install(app: FastAPI) -> None:
         return RedirectResponse("/login?" + urlencode({"next": exc.next_url}), status_code=303)
 
     app.add_exception_handler(SignInRequiredError, to_login)
+    app.add_exception_handler(PageError, page_error)
     app.include_router(router)

@@ -36,7 +36,7 @@ from service.auth import has_role, verify_key
 from service.common import utcnow
 from service.ingest.queries import current_features, run_summary
 from service.jobs.schedules import cron_next, schedule_summary
-from service.web.session import COOKIE, CSRF_FIELD, WebSession, csrf_ok, current_session, signer_of
+from service.web.session import COOKIE, WebSession, csrf_ok, current_session, signer_of
 
 HERE = Path(__file__).resolve().parent
 templates = Jinja2Templates(directory=str(HERE / "templates"))
@@ -65,6 +65,15 @@ class SignInRequiredError(Exception):
     def __init__(self, next_url: str) -> None:
         super().__init__(next_url)
         self.next_url = next_url
+
+
+class PageError(Exception):
+    """An error of a dashboard page, answered as an HTML page (the API's errors stay JSON)."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
 
 
 def _fmt(x: Any, digits: int = 4) -> str:
@@ -106,7 +115,7 @@ def web_user(role: str = "reader"):  # noqa: ANN201 - a dependency factory
             target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
             raise SignInRequiredError(target)
         if not has_role(session.key.role, role):
-            raise ApiError(403, "forbidden", f"your key has role {session.key.role}; this page needs role {role}")
+            raise PageError(403, f"Your key has role {session.key.role}; this page needs role {role} or above.")
         return session
 
     return dependency
@@ -127,8 +136,7 @@ def render(request: Request, template: str, session: WebSession | None, *, statu
 
 def _check_form_csrf(session: WebSession, token: str | None) -> None:
     if not csrf_ok(session, token):
-        raise ApiError(403, "csrf_failed", "the form's CSRF token is missing or wrong: reload the page and try again",
-                       field=CSRF_FIELD)
+        raise PageError(403, "The form's CSRF token is missing or wrong: reload the page and try again.")
 
 
 # ------------------------------------------------------------------------------------------- static
@@ -145,7 +153,7 @@ def plotly_js() -> Response:
 def static_file(name: str) -> Response:
     """``app.js`` and ``style.css`` of the package."""
     if name not in ("app.js", "style.css"):
-        raise ApiError(404, "not_found", f"no static file {name!r}")
+        raise PageError(404, f"No static file {name!r}.")
     media = "text/javascript" if name.endswith(".js") else "text/css"
     return FileResponse(str(HERE / "static" / name), media_type=media, headers={"Cache-Control": "no-cache"})
 
@@ -172,8 +180,7 @@ def login(request: Request, api_key: str = Form(""), csrf_token: str = Form(""),
     """Check the key; on success set the session cookie (HttpOnly, SameSite=Strict) and go to ``next``."""
     expected = request.cookies.get(LOGIN_CSRF)
     if not expected or not csrf_token or not secrets.compare_digest(expected, csrf_token):
-        raise ApiError(403, "csrf_failed", "the sign-in form's CSRF token is missing or wrong: reload the page",
-                       field=CSRF_FIELD)
+        raise PageError(403, "The sign-in form's CSRF token is missing or wrong: reload the page and try again.")
     info = verify_key(engine, api_key.strip())
     if info is None:
         return render(request, "login.html", None, status=401, next=_safe_next(next), login_csrf=expected,
@@ -193,6 +200,13 @@ def logout(csrf_token: str = Form(""), session: WebSession = Depends(web_user())
     response = RedirectResponse("/login", status_code=303)
     response.delete_cookie(COOKIE, path="/")
     return response
+
+
+async def page_error(request: Request, exc: Exception) -> Response:
+    """The HTML page of a :class:`PageError` (with the navigation when signed in)."""
+    assert isinstance(exc, PageError)
+    session = await run_in_threadpool(current_session, request)
+    return render(request, "error.html", session, status=exc.status, message=exc.message, code=exc.status)
 
 
 @router.get("/")
@@ -276,7 +290,7 @@ def run_page(request: Request, run_id: int, user: WebSession = Depends(web_user(
     run = session.scalars(select(tables.Run).where(tables.Run.id == run_id)
                           .options(selectinload(tables.Run.features), selectinload(tables.Run.gear))).one_or_none()
     if run is None:
-        raise ApiError(404, "not_found", f"run {run_id} not found", field="run_id")
+        raise PageError(404, f"Run {run_id} not found.")
     summary = run_summary(run)
     feats = current_features(run)
     plot = None
@@ -323,7 +337,7 @@ def calibration_page(request: Request, calibration_id: int, user: WebSession = D
     """A calibration: coefficients ± SE, correlation heat map, identifiability, residuals, warnings."""
     row = session.get(tables.Calibration, calibration_id, options=[selectinload(tables.Calibration.runs)])
     if row is None:
-        raise ApiError(404, "not_found", f"calibration {calibration_id} not found", field="calibration_id")
+        raise PageError(404, f"Calibration {calibration_id} not found.")
     cal = cal_api.detail(session, row)
     return render(request, "calibration.html", user, active="calibrations", cal=cal,
                   corr=json.dumps(cal.get("correlation") or {}, allow_nan=False, default=str),
@@ -439,5 +453,5 @@ def gear_page(request: Request, name: str, version: int | None = None, user: Web
     try:
         shown = gear_registry.show(session, name, version)
     except gear_registry.GearRegistryError as exc:
-        raise ApiError(exc.status, exc.code, str(exc)) from None
+        raise PageError(exc.status, str(exc)) from None
     return render(request, "gear.html", user, active="gears", gear=shown)

@@ -7,7 +7,8 @@ Forms carry it as the hidden field ``csrf_token``, the JavaScript layer as the h
 state-changing request with the cookie but without the matching token answers 403.
 
 Settings (environment, prefix ``SHIMMYLAB_``): ``session_ttl_s`` (session lifetime [s], default 8 h),
-``session_secret`` (signing secret; default a random one per process, so a restart signs everyone out).
+``session_secret`` (signing secret; default a random one per process, so a restart signs everyone out: set it
+when uvicorn runs several worker processes).
 """
 
 from __future__ import annotations

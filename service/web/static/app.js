@@ -121,11 +121,13 @@ const shimmy = (() => {
     else $("#correlation").textContent = "No correlation matrix (fewer than two parameters, or no covariance).";
     const el = document.getElementById("residuals");
     if (!residuals.length) { el.textContent = "No residuals."; return; }
-    const runLabel = (r) => `run ${r.run ?? r.run_id} (L1 ${fmt(r.strut_outer_length, 3)} m, V ${fmt(r.speed, 3)} m/s)`;
+    const runLabel = (r) => `run ${r.run ?? r.run_id}`;
+    const cond = (r) => `L1 ${fmt(r.strut_outer_length, 3)} m, V ${fmt(r.speed, 3)} m/s`;
     const features = ["frequency", "amplitude", "zeta"].filter((k) => residuals.some((r) => typeof r[k] === "number"));
     const traces = features.map((k) => ({type: "bar", name: {frequency: "f_d", amplitude: "A_d", zeta: "ζ_d"}[k], x: residuals.map(runLabel),
-                                         y: residuals.map((r) => r[k]), hovertemplate: "%{x}<br>%{y:.2f} σ<extra>%{fullData.name}</extra>"}));
-    Plotly.newPlot(el, traces, {...layoutBase, barmode: "group", yaxis: {title: {text: "(model − measured) / σ"}, zeroline: true}, xaxis: {automargin: true, tickangle: -20},
+                                         y: residuals.map((r) => r[k]), text: residuals.map(cond),
+                                         hovertemplate: "%{x}: %{text}<br>%{y:.2f} σ<extra>%{fullData.name}</extra>"}));
+    Plotly.newPlot(el, traces, {...layoutBase, barmode: "group", yaxis: {title: {text: "(model − measured) / σ"}, zeroline: true}, xaxis: {automargin: true},
       shapes: [-2, 2].map((y) => ({type: "line", xref: "paper", x0: 0, x1: 1, y0: y, y1: y, line: {dash: "dot", color: "#999"}}))}, plotCfg);
   }
 
