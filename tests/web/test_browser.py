@@ -130,3 +130,27 @@ def test_admin_edits_a_schedule_and_sees_the_next_run_times(page_as):
     page.fill('#schedule-paper-nlg input[name="cron"]', "61 * * * *")
     page.click("#schedule-paper-nlg button")
     assert "cron" in page.locator('[data-error-for="cron"]').inner_text()
+
+
+def test_uploader_registers_a_gear_file_and_sees_its_validation_error(page_as, tmp_path):
+    from calibration.gear import GEAR_DIR
+
+    text = (GEAR_DIR / "bench-uav.toml").read_text()
+    bad = tmp_path / "bad-gear.toml"
+    bad.write_text(text.replace('name = "bench-uav"', 'name = "bench-bad"').replace("k_v = 5.0e4", "k_v = -5.0e4"))
+    good = tmp_path / "bench-stiff.toml"
+    good.write_text(text.replace('name = "bench-uav"', 'name = "bench-stiff"').replace("k_v = 5.0e4", "k_v = 6.0e4"))
+    page = page_as("uploader")
+    page.goto("/gears")
+    page.set_input_files("#gear-file", str(bad))
+    page.click("#gear-form button[type=submit]")
+    error = page.locator('#gear-form [data-error-for="file"]')
+    error.wait_for(state="visible")
+    assert "k_v" in error.inner_text()
+    page.set_input_files("#gear-file", str(good))
+    page.click("#gear-form button[type=submit]")
+    page.wait_for_selector("#gear-message a")
+    assert "Registered" in page.locator("#gear-message").inner_text()
+    page.click("#gear-message a")
+    page.wait_for_url("**/gears/bench-stiff**")
+    assert "Nominal modes" in page.content() and "torsional" in page.locator("main").inner_text()
