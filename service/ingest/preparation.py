@@ -21,6 +21,7 @@ from service.ingest.record import Record
 from service.ingest.validate import (
     ResolvedMetadata,
     RunMetadata,
+    check_envelope,
     check_file_size,
     check_samples,
     ingest_flags,
@@ -129,6 +130,7 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
     report_progress(progress, "hash", 0.0)
     size = check_file_size(p, settings.max_upload_bytes)
     meta = validate_metadata(meta_in)
+    check_envelope(meta_in, meta)
     sha = file_sha256(p, (lambda f: report_progress(progress, "hash", 0.1 * f)) if progress else None)
     report_progress(progress, "read", 0.1)
     record = read_record(p, record=meta_in.record, node=meta_in.node, direction=meta_in.direction,

@@ -41,11 +41,20 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AliasChoices,
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from calibration import spectrum
 from calibration.errors import GearFileError
-from calibration.gear import Gear, load_gear
+from calibration.gear import Gear, check_condition, load_gear
 from calibration.parameters import QUANTITIES, canonical_name
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
 
@@ -207,9 +216,23 @@ def _names(field: str) -> AliasChoices:
     return AliasChoices(*(q.names if q else (field, *_FIELD_ALIASES.get(field, ()))))
 
 
-def _positive(field: str, hi: float, meaning: str) -> Any:
-    """A finite float in (0, hi) [SI unit of ``field``], optional unless the field is required."""
-    return Field(None, gt=0, lt=hi, allow_inf_nan=False, validation_alias=_names(field), description=meaning)
+#: Absolute physical bounds of the numeric upload fields, ``(lo, hi)`` exclusive of 0 and inclusive of ``hi``
+#: [SI unit of the field] (issue 13 item 1). They hold whatever the gear; the gear's own envelope
+#: (:func:`calibration.gear.envelope`) narrows them at ingestion (:func:`check_envelope`).
+#: strut length and z_m: no landing gear is 50 m long; speed: 1000 m/s is beyond any take-off or bench
+#: flywheel; load: 1e7 N is about the weight of a 1000 t aircraft; pressures: 3.5 x rated bursts any tyre;
+#: sampling rate: 10 MHz is beyond any vibrometer's output.
+BOUNDS: dict[str, tuple[float, float]] = {
+    "strut_outer_length": (0.0, 50.0), "speed": (0.0, 1000.0), "load": (0.0, 1e7), "p_L": (0.0, 3.5),
+    "p_R": (0.0, 3.5), "z_m": (0.0, 50.0), "sampling_rate": (0.0, 1e7),
+}
+
+
+def _positive(field: str, meaning: str, *, required: bool = False) -> Any:
+    """A finite float in (0, hi] of :data:`BOUNDS` [SI unit of ``field``], optional unless ``required``."""
+    hi = BOUNDS[field][1]
+    return Field(... if required else None, gt=0, le=hi, allow_inf_nan=False, validation_alias=_names(field),
+                 description=f"{meaning}; range (0, {hi:g}]")
 
 
 class RunMetadata(BaseModel):
@@ -226,20 +249,19 @@ class RunMetadata(BaseModel):
 
     gear: str = Field(min_length=1, max_length=400, validation_alias=_names("gear"),
                       description="gear name (a bundled gear, e.g. `bench-uav`; the CLI also takes a path)")
-    strut_outer_length: float = Field(gt=0, lt=50.0, allow_inf_nan=False, validation_alias=_names("strut_outer_length"),
-                                      description="strut outer-cylinder free length L1 [m], e.g. 0.17")
-    speed: float = Field(gt=0, lt=1e4, allow_inf_nan=False, validation_alias=_names("speed"),
-                         description="flywheel surface speed V [m/s]")
-    load: float | None = _positive("load", math.inf, "total vertical load on both wheels F_z [N]; default the gear's")
-    p_L: float | None = _positive("p_L", 3.5, "left tyre pressure / rated pressure [-]; default the gear's")
-    p_R: float | None = _positive("p_R", 3.5, "right tyre pressure / rated pressure [-]; default the gear's")
-    z_m: float | None = _positive("z_m", 50.0, "vibrometer spot distance below the clamp [m]; default the gear's "
+    strut_outer_length: float = _positive("strut_outer_length", "strut outer-cylinder free length L1 [m], e.g. 0.17",
+                                          required=True)
+    speed: float = _positive("speed", "flywheel surface speed V [m/s]", required=True)
+    load: float | None = _positive("load", "total vertical load on both wheels F_z [N]; default the gear's")
+    p_L: float | None = _positive("p_L", "left tyre pressure / rated pressure [-]; default the gear's")
+    p_R: float | None = _positive("p_R", "right tyre pressure / rated pressure [-]; default the gear's")
+    z_m: float | None = _positive("z_m", "vibrometer spot distance below the clamp [m]; default the gear's "
                                   "[bench] z_m")
     record: int | None = Field(None, ge=0, le=MAX_ID, description="1-based record number in a multi-record UFF file")
     node: int | None = Field(None, ge=0, le=MAX_ID, description="UFF response node of the record (with `direction`)")
     direction: int | Annotated[str, Field(max_length=8)] | None = Field(
         None, description="UFF response direction: -6..6 or +X, -Y, ...")
-    sampling_rate: float | None = _positive("sampling_rate", math.inf, "sampling rate fs [Hz]: needed for a one-column "
+    sampling_rate: float | None = _positive("sampling_rate", "sampling rate fs [Hz]: needed for a one-column "
                                             "text file; else checked against the file")
     unit: str | None = Field(None, max_length=40, description="unit of the values when the file does not say "
                              "(m/s, mm/s, µm, g, ...)")
@@ -251,11 +273,22 @@ class RunMetadata(BaseModel):
     label: str | None = Field(None, max_length=200, validation_alias=_names("label"),
                               description="short label of the run, e.g. H1-V05")
 
+    #: The name each field was sent under (``l1``, ``fs``, ...), to name it as sent in later errors.
+    _sent: dict[str, str] = PrivateAttr(default_factory=dict)
+
     def __init__(self, **data: Any) -> None:
         try:
             super().__init__(**data)
         except ValidationError as exc:
             raise metadata_error(exc) from None
+        for key in data:
+            name = _ALIAS_FIELD.get(canonical_name(str(key)), canonical_name(str(key)))
+            if name in type(self).model_fields:
+                self._sent[name] = str(key)
+
+    def sent_name(self, field: str) -> str:
+        """The name ``field`` was sent under (its public name when it was not sent)."""
+        return self._sent.get(field, field)
 
     @model_validator(mode="before")
     @classmethod
@@ -359,3 +392,25 @@ def validate_metadata(meta: RunMetadata) -> ResolvedMetadata:
         gear=gear, strut_outer_length=meta.strut_outer_length, speed=meta.speed,
         load=load, p_L=p_L, p_R=p_R, z_m=z_m, start_time=meta.start_time,
         operator=meta.operator, notes=meta.notes, label=meta.label, defaults=tuple(defaults))
+
+
+def check_envelope(meta: RunMetadata, resolved: ResolvedMetadata) -> None:
+    """Refuse a stated condition outside the gear's envelope (:func:`calibration.gear.check_condition`).
+
+    Only the values the user gave are checked (a default is the gear's nominal value, inside by construction):
+    ``strut_outer_length`` [m], ``speed`` [m/s], ``load`` [N], ``p_L``, ``p_R`` [-]. One run far outside,
+    e.g. ``load = 1e300``, would otherwise make every later calibration of the gear diverge (issue 13 item 1).
+
+    Raises
+    ------
+    InvalidMetadataError
+        ``code`` the public field name, ``field`` the name as sent; the message gives the envelope range.
+    """
+    given = {name: getattr(resolved, name) for name in ("strut_outer_length", "speed", "load", "p_L", "p_R")
+             if getattr(meta, name) is not None}
+    violations = check_condition(resolved.gear, given)
+    if violations:
+        v = violations[0]
+        sent = meta.sent_name(v.field)
+        message = v.message if sent == v.field else f"{sent} ({v.field}): {v.message}"
+        raise InvalidMetadataError(message, code=v.field, field=sent)

@@ -246,7 +246,7 @@ def test_32_concurrent_uploads_with_8_duplicates(live_server, keys, records, eng
 @pytest.fixture
 def three_runs(client, keys, records):
     ids = []
-    for length, speed in ((0.15, 5.0), (0.17, 10.0), (0.19, 20.0)):
+    for length, speed in ((0.12, 5.0), (0.14, 10.0), (0.16, 20.0)):  # inside the envelope 0.11..0.17 m
         r = upload(client, records.uff58b(), keys["uploader"],
                    meta={**META, "strut_outer_length": str(length), "speed": str(speed)})
         assert r.status_code == 201, r.text
@@ -266,11 +266,11 @@ def test_list_filters_and_pagination(client, three_runs):
     assert ids() == (3, [a, b, c])
     assert ids(gear="bench-uav") == (3, [a, b, c])
     assert ids(gear="paper-nlg") == (0, [])
-    assert ids(strut_outer_length=0.17) == (1, [b])
-    assert ids(strut_length=0.17) == (1, [b])  # the deprecated name, for one release
-    assert ids(strut_outer_length=0.1702, strut_outer_length_tol=0.0001) == (0, [])
-    assert ids(strut_outer_length_min=0.16) == (2, [b, c])
-    assert ids(strut_outer_length_min=0.15, strut_outer_length_max=0.17) == (2, [a, b])
+    assert ids(strut_outer_length=0.14) == (1, [b])
+    assert ids(strut_length=0.14) == (1, [b])  # the deprecated name, for one release
+    assert ids(strut_outer_length=0.1402, strut_outer_length_tol=0.0001) == (0, [])
+    assert ids(strut_outer_length_min=0.13) == (2, [b, c])
+    assert ids(strut_outer_length_min=0.12, strut_outer_length_max=0.14) == (2, [a, b])
     assert ids(speed_min=6, speed_max=25) == (2, [b, c])
     assert ids(limit=2) == (3, [a, b])
     assert ids(limit=2, offset=2) == (3, [c])
@@ -279,6 +279,17 @@ def test_list_filters_and_pagination(client, three_runs):
     for bad in ({"limit": 0}, {"limit": 5000}, {"offset": -1}, {"speed_min": "nan"}, {"strut_outer_length": "x"}):
         r = client.get(RUNS, params=bad)
         assert r.status_code == 422 and error_of(r)["field"] == next(iter(bad)), (bad, r.text)
+
+
+def test_absurd_load_is_refused_with_field_and_range(client, keys, records):
+    """Issue 13 item 1: ``load=1e300`` answered 201 and then broke every calibration of the gear."""
+    r = upload(client, records.uff58b(), keys["uploader"], meta={**META, "load": "1e300"})
+    assert r.status_code == 422, r.text
+    err = error_of(r)
+    assert err["field"] == "load" and "range (0, 1e+07]" in err["message"]
+    r = upload(client, records.uff58b(), keys["uploader"], meta={**META, "load": "5e5"})  # over the gear's envelope
+    assert r.status_code == 422 and error_of(r)["field"] == "load" and "envelope" in error_of(r)["message"], r.text
+    assert client.get(RUNS).json()["total"] == 0
 
 
 def test_unknown_run_is_404(client):

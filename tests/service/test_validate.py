@@ -123,3 +123,41 @@ def test_from_mapping_aliases_and_unknown_fields():
     with pytest.raises(InvalidMetadataError) as exc:
         RunMetadata.from_mapping({"gear": "bench-uav", "speed": 10})
     assert exc.value.code == "missing" and exc.value.field == "strut_outer_length"
+
+
+def _condition(**kw):
+    base = {"gear": "bench-uav", "strut_outer_length": 0.14, "speed": 10.0}
+    if "l1" in kw:
+        del base["strut_outer_length"]
+    return {**base, **kw}
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"load": 1e300}, "load"), ({"load": 2e7}, "load"), ({"speed": 5e3}, "speed"), ({"z_m": 60.0}, "z_m"),
+    ({"p_R": 4.0}, "p_R"), ({"sampling_rate": 1e300}, "sampling_rate"), ({"fs": 1e300}, "fs"),
+    ({"l1": 51.0}, "l1"),
+])
+def test_absolute_bounds_name_the_field_as_sent_and_the_range(kw, field):
+    """Issue 13 item 1: ``load=1e300`` was accepted (only > 0 was checked); the error names the field and range."""
+    with pytest.raises(InvalidMetadataError) as exc:
+        RunMetadata.from_mapping(_condition(**kw))
+    assert exc.value.field == field
+    assert "range (0, " in str(exc.value)
+    assert error_status(exc.value)[0] == 422
+
+
+@pytest.mark.parametrize("kw, field, sent", [
+    ({"load": 1e6}, "load", "load"), ({"speed": 100.0}, "speed", "speed"), ({"l1": 0.5}, "strut_outer_length", "l1"),
+    ({"p_l": 3.0}, "p_L", "p_l"),
+])
+def test_envelope_bounds_at_ingestion(kw, field, sent):
+    """Within the absolute bounds but outside bench-uav's envelope: refused naming the field as sent and the range."""
+    from service.ingest.validate import check_envelope
+
+    meta = RunMetadata.from_mapping(_condition(**kw))
+    with pytest.raises(InvalidMetadataError) as exc:
+        check_envelope(meta, validate_metadata(meta))
+    assert exc.value.code == field and exc.value.field == sent
+    assert "envelope" in str(exc.value)
+    inside = RunMetadata.from_mapping({"gear": "bench-uav", "strut_outer_length": 0.14, "speed": 10.0})
+    check_envelope(inside, validate_metadata(inside))  # defaults are the gear's nominal values: inside
