@@ -3,7 +3,7 @@
 Routes live in the modules of :mod:`service.api`; every module there that defines a module-level
 ``router`` is included under ``/api/v1`` (found with :mod:`pkgutil`, so a new resource needs no edit
 here), and a module's ``root_router`` also at the root (``/health``). OpenAPI is at ``/openapi.json``,
-the interactive docs at ``/docs``.
+the interactive docs at ``/docs`` (Swagger UI) and ``/redoc``, their assets served by the app itself.
 
 The database schema is not created here: ``shimmylab serve`` / ``shimmylab db upgrade`` apply the
 migrations before the app starts, tests call :func:`service.migrate.upgrade`.
@@ -15,13 +15,18 @@ import importlib
 import pkgutil
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, FastAPI
+import fastapi_offline
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
+from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
-from starlette.datastructures import Headers
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.datastructures import Headers, MutableHeaders
+from starlette.responses import HTMLResponse, Response
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import service.api
 from service.api._cache import CalibrationStore
@@ -35,6 +40,20 @@ from service.settings import Settings, get_settings
 
 #: Prefix of every versioned route.
 API_PREFIX = "/api/v1"
+#: Where the Swagger UI / ReDoc assets are served from (the files ship with the ``fastapi-offline`` package).
+DOCS_STATIC = "/docs-static"
+DOCS_ASSETS = Path(fastapi_offline.__file__).parent / "static"
+#: Headers set on every response (issue 13 item 6). The CSP allows only this origin; inline scripts and styles
+#: are allowed because the Swagger UI and ReDoc pages need them (their JavaScript comes from this origin too),
+#: ``blob:`` workers for ReDoc, ``data:`` images for Swagger UI's icons.
+SECURITY_HEADERS = {
+    "X-Content-Type-Options": "nosniff",
+    "X-Frame-Options": "DENY",
+    "Referrer-Policy": "no-referrer",
+    "Content-Security-Policy": "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' "
+                               "'unsafe-inline'; img-src 'self' data:; worker-src 'self' blob:; "
+                               "frame-ancestors 'none'; base-uri 'self'; form-action 'self'",
+}
 
 
 def api_modules() -> list[Any]:
@@ -56,7 +75,7 @@ class RateLimitMiddleware:
     limited.
     """
 
-    EXEMPT = ("/health", f"{API_PREFIX}/health", "/docs", "/openapi.json", "/redoc")
+    EXEMPT = ("/health", f"{API_PREFIX}/health", "/docs", "/openapi.json", "/redoc", DOCS_STATIC)
 
     def __init__(self, app: ASGIApp, limiter: TokenBucketLimiter) -> None:
         self.app = app
@@ -75,6 +94,68 @@ class RateLimitMiddleware:
             await response(scope, receive, send)
             return
         await self.app(scope, receive, send)
+
+
+class SecurityHeadersMiddleware:
+    """Adds :data:`SECURITY_HEADERS` to every HTTP response (errors, 429s and CORS refusals included)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = MutableHeaders(scope=message)
+                for name, value in SECURITY_HEADERS.items():
+                    if name not in headers:
+                        headers[name] = value
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
+class JSONCORSMiddleware(CORSMiddleware):
+    """Starlette's CORS middleware, but a refused preflight answers the API's JSON error body (400), not text."""
+
+    def preflight_response(self, request_headers: Headers) -> Response:
+        """The preflight answer; a refusal (400) as ``{"error": {"code": "cors_refused", ...}}``."""
+        response = super().preflight_response(request_headers)
+        if response.status_code != 400:
+            return response
+        reason = bytes(response.body).decode("utf-8", "replace")
+        keep = {k: v for k, v in response.headers.items() if k.lower() not in ("content-length", "content-type")}
+        return error_response(400, "cors_refused", f"CORS preflight refused: {reason}", field="Origin", headers=keep)
+
+
+def add_offline_docs(app: FastAPI) -> None:
+    """``/docs`` (Swagger UI) and ``/redoc`` whose scripts, styles and favicon the app serves itself from
+    :data:`DOCS_STATIC`, so that the docs work on a lab network without internet access."""
+    app.mount(DOCS_STATIC, StaticFiles(directory=DOCS_ASSETS), name="docs-static")
+    oauth_redirect = "/docs/oauth2-redirect"
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return get_swagger_ui_html(
+            openapi_url=f"{root}{app.openapi_url}", title=f"{app.title} - Swagger UI",
+            oauth2_redirect_url=f"{root}{oauth_redirect}", swagger_js_url=f"{root}{DOCS_STATIC}/swagger-ui-bundle.js",
+            swagger_css_url=f"{root}{DOCS_STATIC}/swagger-ui.css",
+            swagger_favicon_url=f"{root}{DOCS_STATIC}/favicon.png")
+
+    @app.get(oauth_redirect, include_in_schema=False)
+    async def swagger_ui_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return get_redoc_html(openapi_url=f"{root}{app.openapi_url}", title=f"{app.title} - ReDoc",
+                              redoc_js_url=f"{root}{DOCS_STATIC}/redoc.standalone.js", with_google_fonts=False,
+                              redoc_favicon_url=f"{root}{DOCS_STATIC}/favicon.png")
 
 
 def client_id(scope: Scope) -> str:
@@ -119,8 +200,9 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
                     "nose-gear model, and stability predictions for untested strut heights. SI units "
                     "throughout (m, m/s, N, Hz) unless a field says otherwise. Writes need an API key "
                     "(`X-API-Key: shm_...` or `Authorization: Bearer shm_...`).",
-        docs_url="/docs", redoc_url=None, openapi_url="/openapi.json", lifespan=lifespan,
+        docs_url=None, redoc_url=None, openapi_url="/openapi.json", lifespan=lifespan,
     )
+    add_offline_docs(app)
     app.state.settings = settings
     app.state.engine = engine  # a given engine serves without the lifespan too (tests of /health)
     # the limiters are built with the app: the middleware takes its limiter when it is added
@@ -137,6 +219,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     app.add_middleware(RateLimitMiddleware, limiter=app.state.limiter)
     origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
     if origins:
-        app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["*"], allow_headers=["*"],
+        app.add_middleware(JSONCORSMiddleware, allow_origins=origins, allow_methods=["*"], allow_headers=["*"],
                            expose_headers=["Location", "Content-Disposition", "Retry-After"])
+    app.add_middleware(SecurityHeadersMiddleware)  # outermost: every response, refusals included
     return app

@@ -88,9 +88,15 @@ class JobPage(BaseModel):
     offset: int = Field(description="jobs skipped [-]")
 
 
-def job_summary(job: Job) -> dict[str, Any]:
-    """The :class:`JobOut` body of a job row."""
+def job_summary(job: Job, *, show_worker: bool = True) -> dict[str, Any]:
+    """The :class:`JobOut` body of a job row.
+
+    ``show_worker`` false (callers below role admin) cuts ``progress.worker`` (``<kind>:<host>:<pid>``) to its
+    kind, so the host name and PID of the worker are shown to admins only (issue 13 item 7).
+    """
     progress = dict(job.progress or {})
+    if not show_worker and isinstance(progress.get("worker"), str):
+        progress["worker"] = progress["worker"].split(":", 1)[0]
     links = {"self": f"/api/v1/jobs/{job.id}"}
     if job.calibration_id is not None:
         links["calibration"] = f"/api/v1/calibrations/{job.calibration_id}"
@@ -104,12 +110,13 @@ def job_summary(job: Job) -> dict[str, Any]:
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="One job",
             responses=error_responses(401, 403, 404, 422))
 def get_job(job_id: int = Path(..., ge=1, le=MAX_ID, description="job id"),
-            _principal: Principal = Depends(require_role("reader")), session: Session = Depends(get_session)) -> Any:
-    """Status, progress, the calibration it produced, error, attempts and timestamps of a job."""
+            principal: Principal = Depends(require_role("reader")), session: Session = Depends(get_session)) -> Any:
+    """Status, progress, the calibration it produced, error, attempts and timestamps of a job. The worker's host
+    name and PID (`progress.worker`) are shown to admin keys only."""
     job = session.get(Job, job_id)
     if job is None:
         raise ApiError(404, "not_found", f"job {job_id} not found", field="job_id")
-    return job_summary(job)
+    return job_summary(job, show_worker=principal.role == "admin")
 
 
 @router.get("/jobs", response_model=JobPage, summary="List jobs", responses=error_responses(401, 403, 422))
@@ -119,11 +126,13 @@ def list_jobs(gear: str | None = Query(None, max_length=200, description="gear n
               kind: Literal["calibration", "recalibration"] | None = Query(None, description="job kind"),
               limit: int = Query(50, ge=1, le=500, description="page size [-]"),
               offset: int = Query(0, ge=0, le=MAX_ID, description="jobs to skip [-]"),
-              _principal: Principal = Depends(require_role("reader")),
+              principal: Principal = Depends(require_role("reader")),
               session: Session = Depends(get_session)) -> Any:
-    """Jobs matching the filters, newest first, with the total count."""
+    """Jobs matching the filters, newest first, with the total count (worker host and PID for admins only)."""
     conds = [col == value for col, value in ((Job.gear_name, gear), (Job.status, status), (Job.kind, kind))
              if value is not None]
     total = session.scalar(select(func.count()).select_from(Job).where(*conds)) or 0
     rows = session.scalars(select(Job).where(*conds).order_by(Job.id.desc()).limit(limit).offset(offset)).all()
-    return {"items": [job_summary(j) for j in rows], "total": total, "limit": limit, "offset": offset}
+    admin = principal.role == "admin"
+    return {"items": [job_summary(j, show_worker=admin) for j in rows], "total": total, "limit": limit,
+            "offset": offset}
