@@ -139,10 +139,15 @@ def select_runs(session: Session, req: CalibrationRequest, *, enough: bool = Fal
         wrong = [r.id for r in runs if r.gear.name != req.gear]
         if wrong:
             raise RunSelectionError(f"runs {wrong} belong to another gear than {req.gear!r}")
+        excluded = [r.id for r in runs if r.excluded_at is not None]  # service.exclusions
+        if excluded:
+            raise RunSelectionError(f"runs {excluded} are excluded from calibrations (include them again first)")
     else:
-        runs = list(session.scalars(q.join(tables.Gear).where(tables.Gear.name == req.gear).order_by(tables.Run.id)))
+        runs = list(session.scalars(q.join(tables.Gear).where(tables.Gear.name == req.gear,
+                                                              tables.Run.excluded_at.is_(None)).order_by(tables.Run.id)))
         if not runs:
-            raise RunSelectionError(f"gear {req.gear!r} has no stored runs: upload some first", "gear", "no_runs")
+            raise RunSelectionError(f"gear {req.gear!r} has no stored runs (none that is not "
+                                    "excluded): upload some first", "gear", "no_runs")
         newest = max(r.gear_id for r in runs)
         runs = [r for r in runs if r.gear_id == newest]
     if len({r.gear_id for r in runs}) > 1:

@@ -173,6 +173,13 @@ class Run(Base):
     #: Everything resolved at ingestion: identity fields, which values were defaults, header details.
     metadata_json: Mapped[dict[str, Any]] = mapped_column("metadata", JSONType)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: Exclusion (issue 13, :mod:`service.exclusions`): when, by whom (API key name or ``cli``) and why the run
+    #: was excluded from new calibrations; all NULL while the run is included. The run itself, its features and
+    #: the calibrations that used it are never changed. ``exclusion_log`` lists every exclude / include event.
+    excluded_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    excluded_by: Mapped[str | None] = mapped_column(String(200))
+    exclusion_reason: Mapped[str | None] = mapped_column(Text)
+    exclusion_log: Mapped[list[dict[str, Any]] | None] = mapped_column(JSONType)
 
     gear: Mapped[Gear] = relationship(back_populates="runs")
     samples: Mapped[RawSamples] = relationship(back_populates="run", cascade="all, delete-orphan",

@@ -65,6 +65,23 @@ class FeaturesOut(BaseModel):
     n_segments: int = Field(description="Welch segments averaged [-]")
 
 
+class ExclusionOut(BaseModel):
+    """Why a run is excluded from new calibrations."""
+
+    at: str = Field(description="when (RFC 3339, UTC)")
+    by: str | None = Field(description="the API key's name (or `cli`)")
+    reason: str | None = Field(description="why")
+
+
+class ExclusionIn(BaseModel):
+    """The reason for excluding a run."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    reason: str = Field(min_length=1, max_length=2000, pattern=r"\S", description="why the run is excluded, e.g. "
+                        "`load mistyped: 1e300 N`")
+
+
 class RunOut(BaseModel):
     """A stored run: its test condition, record facts, features and quality flags."""
 
@@ -93,6 +110,9 @@ class RunOut(BaseModel):
     defaults: list[str] = Field(description="metadata fields taken from the gear file's defaults")
     features: FeaturesOut | None = Field(description="spectral features (current algorithm)")
     flags: list[str] = Field(description="quality flags (of the features and of ingestion)")
+    excluded: bool = Field(False, description="true: excluded from new calibrations (kept, and still named by "
+                           "the calibrations that used it)")
+    exclusion: ExclusionOut | None = Field(None, description="who excluded it, when and why; null when included")
 
 
 class UploadOut(RunOut):
@@ -381,3 +401,39 @@ def get_samples(run_id: int = RunId,
     disposition = f'attachment; filename="{stem}-{_unit_token(run.unit)}.csv"'
     return StreamingResponse(csv_chunks(samples, run.sampling_rate, header), media_type="text/csv; charset=utf-8",
                              headers={"Content-Disposition": disposition})
+
+
+# ---------------------------------------------------------------------------------------------- exclusion
+
+
+def _exclusion_call(fn: Any, *args: Any, **kw: Any) -> Any:
+    from service.exclusions import ExclusionError
+
+    try:
+        return fn(*args, **kw)
+    except ExclusionError as exc:
+        raise ApiError(404 if exc.code == "not_found" else 409, exc.code, str(exc), field="run_id") from None
+
+
+@router.post("/runs/{run_id}/exclusion", response_model=RunOut, summary="Exclude a run from new calibrations",
+             responses=error_responses(401, 403, 404, 409, 422))
+async def exclude_run(body: ExclusionIn, run_id: int = RunId,
+                      principal: Principal = Depends(require_role("uploader")),
+                      engine: Engine = Depends(get_engine)) -> Any:
+    """Mark the run excluded, with a reason: it is kept and listed (`excluded: true`) but new calibrations
+    leave it out; earlier calibrations still name it. Who, when and why are recorded. 409 when it is
+    excluded already. Needs role uploader or admin."""
+    from service.exclusions import exclude_run as exclude
+
+    return await run_in_threadpool(_exclusion_call, exclude, engine, run_id, body.reason, by=principal.name)
+
+
+@router.delete("/runs/{run_id}/exclusion", response_model=RunOut, summary="Include an excluded run again",
+               responses=error_responses(401, 403, 404, 409, 422))
+async def include_run(run_id: int = RunId, principal: Principal = Depends(require_role("uploader")),
+                      engine: Engine = Depends(get_engine)) -> Any:
+    """End the run's exclusion (the event is recorded); new calibrations use it again. 409 when it is not
+    excluded. Needs role uploader or admin."""
+    from service.exclusions import include_run as include
+
+    return await run_in_threadpool(_exclusion_call, include, engine, run_id, by=principal.name)

@@ -248,13 +248,21 @@ def _ingest_directory(path: Path, url: str | None, progress: bool | None, json_o
         raise typer.Exit(2)
 
 
-@app.command()
+runs_app = typer.Typer(name="runs", help="The stored runs: list them (`shimmylab runs`), exclude a run from new "
+                       "calibrations or include it again.", invoke_without_command=True)
+app.add_typer(runs_app, name="runs")
+
+
+@runs_app.callback()
 def runs(
+    ctx: typer.Context,
     gear: str = typer.Option(None, help="Only runs of this gear name."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
-    """The stored runs: id, gear, L1, V, f_d ± u, A_d ± u, flags."""
+    """The stored runs: id, gear, L1, V, f_d ± u, A_d ± u, flags (``EXCLUDED`` for an excluded run)."""
+    if ctx.invoked_subcommand is not None:
+        return
     from sqlalchemy.orm import Session
 
     from service.ingest import list_runs
@@ -274,7 +282,46 @@ def runs(
         lines.append(f"{r['run_id']:>4}  {(r['label'] or '-'):<10}  {r['gear']:<12}  {r['strut_outer_length']:>6.3f}  "
                      f"{r['speed']:>7.2f}  {_fmt_pm(f.get('frequency_hz'), f.get('frequency_std'), '.3f'):>18}  "
                      f"{_fmt_pm(f.get('amplitude'), f.get('amplitude_std'), '.3e'):>22}  "
-                     f"{', '.join(r['flags']) or '-'}")
+                     f"{', '.join(r['flags']) or '-'}"
+                     + (f"  EXCLUDED ({r['exclusion']['reason']})" if r.get("excluded") else ""))
     if not rows:
         lines.append("  (no runs: `shimmylab ingest FILE ...` or `shimmylab ingest data/bench`)")
     emit(rows, json_out, "\n".join(lines))
+
+
+def _exclusion(run_id: int, url: str | None, json_out: bool, exclude: bool, reason: str | None) -> None:
+    from service.exclusions import ExclusionError, exclude_run, include_run
+
+    engine = open_engine(url)
+    try:
+        summary = (exclude_run(engine, run_id, reason or "", by="cli") if exclude
+                   else include_run(engine, run_id, by="cli", reason=reason))
+    except (ExclusionError, ValueError) as exc:
+        fail(str(exc))
+    finally:
+        engine.dispose()
+    text = (f"run {run_id} excluded from new calibrations: {summary['exclusion']['reason']}" if exclude
+            else f"run {run_id} included again")
+    emit(summary, json_out, text)
+
+
+@runs_app.command("exclude")
+def runs_exclude(
+    run_id: int = typer.Argument(..., min=1, max=2**31 - 1, help="Run id."),
+    reason: str = typer.Option(..., "--reason", help="Why the run is excluded (recorded with who and when)."),
+    url: str = typer.Option(None, "--url", help=URL_HELP),
+    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+) -> None:
+    """Exclude a run from new calibrations (it is kept; earlier calibrations still name it)."""
+    _exclusion(run_id, url, json_out, True, reason)
+
+
+@runs_app.command("include")
+def runs_include(
+    run_id: int = typer.Argument(..., min=1, max=2**31 - 1, help="Run id."),
+    reason: str = typer.Option(None, "--reason", help="Why (optional; recorded in the exclusion log)."),
+    url: str = typer.Option(None, "--url", help=URL_HELP),
+    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+) -> None:
+    """Include an excluded run again in new calibrations."""
+    _exclusion(run_id, url, json_out, False, reason)

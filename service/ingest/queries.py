@@ -57,6 +57,9 @@ def run_summary(run: tables.Run) -> dict[str, Any]:
         "defaults": list((run.metadata_json or {}).get("defaults", [])),
         "features": feats.summary() if feats is not None else None,
         "flags": list(feats.flags) if feats is not None else [],
+        "excluded": run.excluded_at is not None,
+        "exclusion": ({"at": run.excluded_at.isoformat(), "by": run.excluded_by, "reason": run.exclusion_reason}
+                      if run.excluded_at is not None else None),
     }
 
 
