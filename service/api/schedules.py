@@ -14,7 +14,7 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, Path, Response
 from fastapi.concurrency import run_in_threadpool
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictBool
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
@@ -43,7 +43,8 @@ class ScheduleIn(BaseModel):
     cron: str = Field(min_length=1, max_length=100, examples=["0 3 * * *"],
                       description="cron expression in UTC: minute hour day-of-month month day-of-week "
                                   "(a sixth field, seconds, is allowed), or an alias such as `@daily`")
-    enabled: bool = Field(True, description="false pauses the schedule")
+    enabled: StrictBool = Field(True, description="false pauses the schedule (JSON true or false only: 0, 1 or "
+                                "\"yes\" are refused)")
     request: ScheduleRequest | None = Field(None, description="what to fit; default the default calibration")
 
 

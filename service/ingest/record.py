@@ -141,11 +141,12 @@ def resolve_sampling_rate(dt: float, given: float | None, *, rel_precision: floa
     tol = rel_precision + FS_REL_TOL
     if given is not None:
         if not (math.isfinite(given) and given > 0):
-            raise InvalidMetadataError(f"sampling rate {given!r} Hz: expected a number > 0", code="fs", field="fs")
+            raise InvalidMetadataError(f"sampling rate {given!r} Hz: expected a number > 0", code="fs",
+                                       field="sampling_rate")
         if abs(given * dt - 1.0) > tol:
             raise InvalidMetadataError(
                 f"sampling rate {given:g} Hz given, but {what} is dt = {dt:.6g} s, i.e. {fs_file:.6g} Hz",
-                code="fs_mismatch", field="fs")
+                code="fs_mismatch", field="sampling_rate")
         return float(given), "given"
     nearest = round(fs_file)
     if nearest > 0 and abs(nearest * dt - 1.0) <= tol:

@@ -15,7 +15,7 @@ import numpy as np
 
 from service.ingest.errors import InvalidContentError, InvalidMetadataError
 from service.ingest.record import Record, resolve_sampling_rate
-from service.ingest.units import TIME_UNITS, accepted_units, parse_unit
+from service.ingest.units import TIME_UNITS, accepted_units, parse_given_unit, parse_unit
 
 _UNIT_IN_NAME = re.compile(r"^(?P<name>.*?)\s*[\[(](?P<unit>[^\])]*)[\])]\s*$")
 
@@ -134,6 +134,8 @@ def read_text(path: str | Path, *, fs: float | None = None, unit: str | None = N
         with contextlib.suppress(InvalidContentError):
             parse_unit(value_name)
             file_unit, value_name = value_name, ""
+    if unit:
+        parse_given_unit(unit)  # an unknown unit is the `unit` field's fault, not the file's
     if unit and file_unit:
         if parse_unit(unit) != parse_unit(file_unit):
             raise InvalidMetadataError(f"unit {unit!r} given, but the file's header says {file_unit!r}",
@@ -151,9 +153,10 @@ def read_text(path: str | Path, *, fs: float | None = None, unit: str | None = N
         if fs is None:
             raise InvalidMetadataError(
                 f"{p.name} has one value column and no time column: give the sampling rate [Hz]",
-                code="fs_missing", field="fs")
+                code="fs_missing", field="sampling_rate")
         if not (math.isfinite(fs) and fs > 0):
-            raise InvalidMetadataError(f"sampling rate {fs!r} Hz: expected a number > 0", code="fs", field="fs")
+            raise InvalidMetadataError(f"sampling rate {fs!r} Hz: expected a number > 0", code="fs",
+                                       field="sampling_rate")
         details["sampling_rate_source"] = "given"
         return Record(samples=values, sampling_rate=float(fs), quantity=quantity, unit=label, si_scale=scale,
                       format=fmt, details=details)

@@ -36,7 +36,15 @@ from service.ingest.errors import (
     UnsupportedFormatError,
 )
 from service.ingest.record import Record, detect_format, resolve_sampling_rate
-from service.ingest.units import REFUSED_UNITS, SI_UNITS, TIME_UNITS, accepted_units, normalise_unit, parse_unit
+from service.ingest.units import (
+    REFUSED_UNITS,
+    SI_UNITS,
+    TIME_UNITS,
+    accepted_units,
+    normalise_unit,
+    parse_given_unit,
+    parse_unit,
+)
 
 #: UFF specific data types (record 9 field 1) of the accepted quantities.
 UFF_QUANTITY_TYPES: dict[int, str] = {8: "displacement", 11: "velocity", 12: "acceleration"}
@@ -150,7 +158,7 @@ def _uff_quantity(dset: Mapping[str, Any], unit_override: str | None = None) -> 
             f"the record's ordinate is {name}{unit_txt} (UFF specific data type {code}): only velocity, "
             "displacement or acceleration records can be ingested", code="unsupported_quantity")
     if unit_override:
-        quantity, scale = parse_unit(unit_override)
+        quantity, scale = parse_given_unit(unit_override)
         if label:
             file_quantity, file_scale = parse_unit(label)
             if (file_quantity, file_scale) != (quantity, scale):
@@ -267,10 +275,10 @@ def select_record(records: Sequence[RecordInfo], *, record: int | None = None, n
                                        code="record_selection", field="record")
         return records[int(record) - 1]
     if node is not None or direction is not None:
-        if node is None or direction is None:
+        d = _direction_code(direction) if direction is not None else None  # a bad direction is named first
+        if node is None or d is None:
             raise RecordSelectionError("select the record by node and direction together (or by its number)",
                                        code="record_selection", field="node" if node is None else "direction")
-        d = _direction_code(direction)
         matches = [r for r in records if r.node == int(node) and r.direction == d]
         if len(matches) == 1:
             return matches[0]

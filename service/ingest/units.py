@@ -6,7 +6,7 @@ brackets dropped); units of other quantities (Pa, N, V, ...) are refused by name
 
 from __future__ import annotations
 
-from service.ingest.errors import InvalidContentError
+from service.ingest.errors import InvalidContentError, InvalidMetadataError
 
 G0 = 9.80665  # standard gravity [m/s^2]
 
@@ -83,6 +83,20 @@ def parse_unit(label: str) -> tuple[str, float]:
             f"ingested (a vibrometer or accelerometer signal)", code="unsupported_quantity")
     raise InvalidContentError(
         f"unit {label!r} not recognised; expected one of {', '.join(accepted_units())}", code="unknown_unit")
+
+
+def parse_given_unit(label: str) -> tuple[str, float]:
+    """:func:`parse_unit` of a unit the user gave (the ``unit`` field): its errors name the field ``unit``.
+
+    Raises
+    ------
+    InvalidMetadataError
+        ``code`` ``unknown_unit`` or ``unsupported_quantity``, ``field="unit"``.
+    """
+    try:
+        return parse_unit(label)
+    except InvalidContentError as exc:
+        raise InvalidMetadataError(str(exc), code=exc.code, field="unit") from None
 
 
 def accepted_units() -> list[str]:

@@ -348,3 +348,21 @@ def test_start_time_from_id_line_3(tmp_path, v):
     d["id3"] = "14-Dec-25 10:11:12 bench run"
     rec = read_record(write_uff(tmp_path / "d.uff", [d]))
     assert rec.start_time is not None and rec.start_time.isoformat() == "2025-12-14T10:11:12+00:00"
+
+
+# ------------------------------------------------------------------ fields named as the user sent them (issue 13)
+
+
+def test_refusals_name_the_field_the_user_sent(tmp_path, v, multi):
+    """``unit=furlongs`` reported ``file``, a mismatched ``sampling_rate`` reported ``fs``, ``direction=zz``
+    reported ``node``; each now names the form field the user sent."""
+    uff_path = write_uff(tmp_path / "r.uff", [dataset(v, FS)])
+    csv_path = write_csv(tmp_path / "r.csv", v)
+    cases = [(dict(path=uff_path, unit="furlongs"), "unit"), (dict(path=csv_path, unit="furlongs"), "unit"),
+             (dict(path=uff_path, fs=FS * 1.5), "sampling_rate"), (dict(path=multi, direction="zz"), "direction"),
+             (dict(path=multi, node=1, direction="zz"), "direction")]
+    for kwargs, field in cases:
+        with pytest.raises(InvalidMetadataError) as exc:
+            read_record(**kwargs)
+        assert exc.value.field == field, (kwargs, exc.value.field, str(exc.value))
+        assert "--" not in str(exc.value) and error_status(exc.value)[0] == 422
