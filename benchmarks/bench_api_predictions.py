@@ -75,7 +75,8 @@ def start_server(url: str, port: int, directory: Path) -> subprocess.Popen:
     log = (directory / "server.log").open("wb")
     proc = subprocess.Popen([str(exe), "serve", "--no-bootstrap", "--host", "127.0.0.1", "--port", str(port),
                              "--log-level", "warning"], cwd=directory, stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "SHIMMYLAB_DATABASE_URL": url, "SHIMMYLAB_RATE_LIMIT_PER_MINUTE": "0"})
+                            env={**os.environ, "SHIMMYLAB_DATABASE_URL": url, "SHIMMYLAB_RATE_LIMIT_PER_MINUTE": "0",
+                                 "SHIMMYLAB_EXPENSIVE_RATE_LIMIT_PER_MINUTE": "0"})
     end = time.monotonic() + 90
     while time.monotonic() < end:
         if proc.poll() is not None:

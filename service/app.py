@@ -20,6 +20,7 @@ from typing import Any
 
 import fastapi_offline
 from fastapi import APIRouter, FastAPI, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.staticfiles import StaticFiles
@@ -32,10 +33,10 @@ import service.api
 from service.api._cache import CalibrationStore
 from service.api.deps import KeyCache
 from service.api.errors import error_response, install_error_handlers
-from service.auth import api_key_of, hash_key
+from service.auth import api_key_of, has_role, hash_key, verify_key
 from service.common import code_version
 from service.db import make_engine
-from service.ratelimit import TokenBucketLimiter
+from service.ratelimit import TokenBucketLimiter, is_expensive
 from service.settings import Settings, get_settings
 
 #: Prefix of every versioned route.
@@ -158,6 +159,59 @@ def add_offline_docs(app: FastAPI) -> None:
                               redoc_favicon_url=f"{root}{DOCS_STATIC}/favicon.png")
 
 
+class ExpensiveReadLimitMiddleware:
+    """HTTP 429 (JSON, ``Retry-After``) when a client exceeds ``expensive_rate_limit_per_minute`` on the expensive
+    reads (:func:`service.ratelimit.is_expensive`: predictions, stability maps, plot PNGs).
+
+    On by default (issue 13: one anonymous request could hold a core for half a minute). A valid API key of role
+    ``rate_limit_exempt_role`` or above lifts it; an unknown key counts as none (the route answers 401).
+    """
+
+    def __init__(self, app: ASGIApp, limiter: TokenBucketLimiter, exempt_role: str) -> None:
+        self.app = app
+        self.limiter = limiter
+        self.exempt_role = exempt_role
+
+    async def _exempt(self, scope: Scope, key: str) -> bool:
+        if self.exempt_role == "none":
+            return False
+        state = scope["app"].state
+        digest = hash_key(key)
+        cache: KeyCache | None = getattr(state, "key_cache", None)
+        info = cache.get(digest) if cache is not None else None
+        if info is None:
+            info = await run_in_threadpool(verify_key, state.engine, key)
+            if info is not None and cache is not None:
+                cache.put(digest, info)
+        return info is not None and has_role(info.role, self.exempt_role)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not self.limiter.enabled:
+            await self.app(scope, receive, send)
+            return
+        headers = Headers(scope=scope)
+        query = scope.get("query_string", b"").decode("latin-1")
+        if not is_expensive(scope["method"], scope.get("path", ""), query, headers.get("accept", "")):
+            await self.app(scope, receive, send)
+            return
+        key = api_key_of(headers)
+        if key is not None and await self._exempt(scope, key):
+            await self.app(scope, receive, send)
+            return
+        wait = self.limiter.acquire(client_id(scope))
+        if wait > 0:
+            retry = max(1, int(wait + 0.999))
+            lift = ("" if self.exempt_role == "none" else
+                    f"; an API key of role {self.exempt_role} or above lifts the limit")
+            response = error_response(
+                429, "rate_limited", f"too many expensive requests (predictions, stability maps, plots): over "
+                f"{int(round(self.limiter.rate * 60))} per minute; retry in {retry} s{lift}",
+                headers={"Retry-After": str(retry)}, retry_after=retry)
+            await response(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
+
+
 def client_id(scope: Scope) -> str:
     """Rate-limit identity of a request: ``key:<sha256 prefix>`` of the API key sent, else ``addr:<host>``."""
     key = api_key_of(Headers(scope=scope))
@@ -217,6 +271,10 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
             app.include_router(root)
 
     app.add_middleware(RateLimitMiddleware, limiter=app.state.limiter)
+    app.state.expensive_limiter = TokenBucketLimiter(settings.expensive_rate_limit_per_minute,
+                                                     settings.expensive_rate_limit_burst)
+    app.add_middleware(ExpensiveReadLimitMiddleware, limiter=app.state.expensive_limiter,
+                       exempt_role=settings.rate_limit_exempt_role)
     origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
     if origins:
         app.add_middleware(JSONCORSMiddleware, allow_origins=origins, allow_methods=["*"], allow_headers=["*"],

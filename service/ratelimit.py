@@ -8,6 +8,7 @@ enforces the limit on its own. Idle buckets are dropped so that the memory stays
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -75,3 +76,24 @@ class TokenBucketLimiter:
         if len(self._buckets) >= self.max_clients:  # all busy: forget the oldest half
             for k in sorted(self._buckets, key=lambda k: self._buckets[k].updated)[: self.max_clients // 2]:
                 del self._buckets[k]
+
+
+#: Paths of the expensive reads (model computations and rendered plots), below ``/api/v1``.
+_EXPENSIVE_PATH = re.compile(r"^/api/v1/(predictions|stability-map|calibrations/[^/]+/plot\.png)/?$")
+_SPECTRUM_PATH = re.compile(r"^/api/v1/runs/[^/]+/spectrum/?$")
+
+
+def is_expensive(method: str, path: str, query: str, accept: str) -> bool:
+    """True for the requests limited by ``expensive_rate_limit_per_minute``: ``/predictions`` (GET, POST),
+    ``/stability-map``, ``/calibrations/{id}/plot.png`` and a run's spectrum as PNG (``format=png`` or an
+    ``Accept`` of images without JSON). Preflights (OPTIONS) and HEAD are not."""
+    if method not in ("GET", "POST"):
+        return False
+    if _EXPENSIVE_PATH.match(path):
+        return True
+    if _SPECTRUM_PATH.match(path):
+        if re.search(r"(^|&)format=png(&|$)", query):
+            return True
+        return "format=json" not in query and ("image/png" in accept or "image/*" in accept) and \
+            "application/json" not in accept
+    return False

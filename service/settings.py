@@ -8,6 +8,7 @@ process; tests build ``Settings(...)`` directly or call ``get_settings.cache_cle
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -48,6 +49,16 @@ class Settings(BaseSettings):
         Requests per minute one client may make to the REST API (token bucket per API key, else per client
         address; the burst is the same number) [1/min]. 0, the default, switches the limit off (a lab
         network behind a proxy that limits already; the prediction benchmark runs unthrottled).
+    expensive_rate_limit_per_minute : int
+        Expensive reads -- ``/predictions`` (GET and POST), ``/stability-map``, a run's spectrum as PNG, a
+        calibration's ``plot.png`` -- per minute per client (token bucket per API key, else per address) [1/min].
+        Default 12, on top of the general limit; 0 switches it off. Issue 13: one anonymous request could hold a
+        core for half a minute.
+    expensive_rate_limit_burst : int
+        Expensive reads a client may make at once before the rate applies [requests]. Default 3.
+    rate_limit_exempt_role : str
+        API keys of this role or above are not subject to ``expensive_rate_limit_per_minute`` (a key lifts the
+        limit): ``reader``, ``uploader`` (default) or ``admin``; ``none`` exempts no key.
     upload_rate_limit_per_minute : int
         Uploads (``POST /api/v1/runs``) per minute per client, on top of the general limit [1/min].
         Default 120; 0 switches it off.
@@ -112,6 +123,12 @@ class Settings(BaseSettings):
     progress_min_bytes: int = Field(8 * MiB, ge=0, description="files this large show progress [bytes]")
     read_requires_key: bool = Field(False, description="reads of the REST API need an API key too")
     rate_limit_per_minute: int = Field(0, ge=0, description="API requests per minute per client; 0 = no limit")
+    # -- expensive reads (issue 13): rate limit by default, lifted by a key of rate_limit_exempt_role or above
+    expensive_rate_limit_per_minute: int = Field(12, ge=0, description="expensive reads per minute per client; "
+                                                 "0 = no limit")
+    expensive_rate_limit_burst: int = Field(3, ge=1, description="expensive reads a client may make at once")
+    rate_limit_exempt_role: Literal["reader", "uploader", "admin", "none"] = Field(
+        "uploader", description="keys of this role or above are not limited on expensive reads")
     upload_rate_limit_per_minute: int = Field(120, ge=0, description="uploads per minute per client; 0 = no limit")
     cors_origins: str = Field("", description="comma-separated CORS origins, or *; empty = no CORS")
     worker_seen_within_s: float = Field(120.0, gt=0, description="a worker heartbeat this recent is healthy [s]")
