@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import fastapi_offline
-from fastapi import APIRouter, FastAPI, Request
+from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
@@ -31,7 +31,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import service.api
 from service.api._cache import CalibrationStore
-from service.api.deps import KeyCache
+from service.api.deps import KeyCache, single_query_values
 from service.api.errors import error_response, install_error_handlers
 from service.auth import api_key_of, has_role, hash_key, verify_key
 from service.common import code_version
@@ -265,7 +265,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     install_error_handlers(app)
 
     for module in api_modules():
-        app.include_router(module.router, prefix=API_PREFIX)
+        # a repeated query parameter is refused on every route the same way (422), not only where a router asks
+        app.include_router(module.router, prefix=API_PREFIX, dependencies=[Depends(single_query_values)])
         root = getattr(module, "root_router", None)
         if isinstance(root, APIRouter):
             app.include_router(root)

@@ -112,3 +112,22 @@ def test_every_timestamp_in_json_is_rfc3339_with_offset(client, keys, records, e
             assert datetime.fromisoformat(value.replace("Z", "+00:00")).utcoffset() is not None
     for key in ("created_at", "start_time", "at", "updated_at", "started_at", "finished_at"):
         assert key in seen, (key, seen)
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
+def test_a_repeated_query_parameter_is_refused_on_every_route(client, keys):
+    """Every operation's query parameters, from the OpenAPI document: given twice, 422 naming the parameter
+    (``GET /calibrations?gear=a&gear=b`` answered 200, found by bench_schemathesis.py)."""
+    spec = client.get("/openapi.json").json()
+    checked = 0
+    for route, ops in spec["paths"].items():
+        for method, op in ops.items():
+            for p in op.get("parameters", []):
+                if p["in"] != "query":
+                    continue
+                url = re.sub(r"\{(\w+)\}", lambda m: "bench-uav" if m.group(1) in ("gear", "name") else "1", route)
+                r = client.request(method.upper(), url, params=[(p["name"], "1"), (p["name"], "2")],
+                                   headers=auth(keys["admin"]))
+                assert r.status_code == 422 and r.json()["error"]["field"] == p["name"], (method, route, r.text)
+                checked += 1
+    assert checked >= 20
