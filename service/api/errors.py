@@ -172,6 +172,9 @@ async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
     if isinstance(detail, Mapping) and "code" in detail:
         return error_response(exc.status_code, str(detail["code"]), str(detail.get("message", "")),
                               detail.get("field"), headers=exc.headers)
+    if exc.status_code == 400 and detail == "There was an error parsing the body":
+        # FastAPI's answer to a JSON body that is not UTF-8 text: the documented 422 of a body that is no JSON
+        return error_response(422, "invalid_request", "body: not a JSON document (expected UTF-8 JSON text)", "body")
     code = STATUS_CODES.get(exc.status_code, "error" if exc.status_code < 500 else "internal_error")
     return error_response(exc.status_code, code, str(detail), headers=exc.headers)
 

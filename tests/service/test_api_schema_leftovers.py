@@ -30,6 +30,7 @@ def test_schedule_refusals_are_documented_json_422(client, keys):
     assert "422" in documented and "400" not in documented
     admin = auth(keys["admin"])
     for content, ctype in ((b"not json", "application/json"), (b"not json", "text/plain"), (b"{", None),
+                           (b"\xff\xfe\x00eR\x9b", "application/json"),  # not UTF-8: FastAPI's undocumented 400
                            (b"cron=1", "application/x-www-form-urlencoded")):
         headers = {**admin, **({"content-type": ctype} if ctype else {})}
         r = client.put(SCHEDULE, content=content, headers=headers)
