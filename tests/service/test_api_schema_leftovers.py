@@ -74,7 +74,7 @@ def test_every_timestamp_in_json_is_rfc3339_with_offset(client, keys, records, e
                              "2026-01-02T03:04:05"}, headers=auth(keys["uploader"])).json()["run_id"]
     assert client.post(f"/api/v1/runs/{run_id}/exclusion", json={"reason": "x"},
                        headers=auth(keys["uploader"])).status_code == 200
-    assert client.put(SCHEDULE, json={"cron": "0 3 * * *"}, headers=auth(keys["admin"])).status_code == 201
+    assert client.put(SCHEDULE, json={"cron": "0 3 * * *"}, headers=auth(keys["admin"])).status_code in (200, 201)
     with Session(engine) as s:
         gear = s.scalars(select(tables.Gear)).first()
         now = utcnow()

@@ -387,7 +387,9 @@ def test_real_worker_runs_jobs_and_schedules(fresh_pg, tmp_path):
             assert r.status_code == 202, r.text
             job = wait_job(client.get, r.json()["job_id"])
             assert job["status"] == "succeeded" and job["queue_job_id"] is not None
-            assert job["progress"]["worker"].startswith("worker:")
+            assert job["progress"]["worker"] == "worker"  # host and PID for admins only (issue 13)
+            admin_view = client.get(f"/api/v1/jobs/{job['id']}", headers=auth(key)).json()
+            assert admin_view["progress"]["worker"].startswith("worker:")
             ingest_labels(engine, ("H3-V20",))  # a new run: the scheduled recalibration has work to do
             r = client.put("/api/v1/schedules/bench-uav", headers=auth(key),
                            json={"cron": "* * * * * *", "request": {"vary": list(FAST_VARY)}})
