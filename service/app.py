@@ -164,7 +164,8 @@ class ExpensiveReadLimitMiddleware:
     reads (:func:`service.ratelimit.is_expensive`: predictions, stability maps, plot PNGs).
 
     On by default (issue 13: one anonymous request could hold a core for half a minute). A valid API key of role
-    ``rate_limit_exempt_role`` or above lifts it; an unknown key counts as none (the route answers 401).
+    ``rate_limit_exempt_role`` or above lifts it, sent as ``X-API-Key`` or held by a signed-in dashboard session;
+    an unknown key counts as none (the route answers 401).
     """
 
     def __init__(self, app: ASGIApp, limiter: TokenBucketLimiter, exempt_role: str) -> None:
@@ -185,6 +186,14 @@ class ExpensiveReadLimitMiddleware:
                 cache.put(digest, info)
         return info is not None and has_role(info.role, self.exempt_role)
 
+    async def _session_exempt(self, scope: Scope) -> bool:
+        from service.web.session import COOKIE, current_session
+
+        if self.exempt_role == "none" or COOKIE not in Request(scope).cookies:
+            return False
+        web = await run_in_threadpool(current_session, Request(scope))
+        return web is not None and has_role(web.key.role, self.exempt_role)
+
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or not self.limiter.enabled:
             await self.app(scope, receive, send)
@@ -195,7 +204,7 @@ class ExpensiveReadLimitMiddleware:
             await self.app(scope, receive, send)
             return
         key = api_key_of(headers)
-        if key is not None and await self._exempt(scope, key):
+        if (key is not None and await self._exempt(scope, key)) or await self._session_exempt(scope):
             await self.app(scope, receive, send)
             return
         wait = self.limiter.acquire(client_id(scope))

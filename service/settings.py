@@ -58,7 +58,8 @@ class Settings(BaseSettings):
         Expensive reads a client may make at once before the rate applies [requests]. Default 3.
     rate_limit_exempt_role : str
         API keys of this role or above are not subject to ``expensive_rate_limit_per_minute`` (a key lifts the
-        limit): ``reader``, ``uploader`` (default) or ``admin``; ``none`` exempts no key.
+        limit; a signed-in dashboard session counts as its key): ``reader`` (default: any valid key, so only
+        anonymous clients are limited), ``uploader`` or ``admin``; ``none`` exempts no key.
     upload_rate_limit_per_minute : int
         Uploads (``POST /api/v1/runs``) per minute per client, on top of the general limit [1/min].
         Default 120; 0 switches it off.
@@ -138,7 +139,7 @@ class Settings(BaseSettings):
                                                  "0 = no limit")
     expensive_rate_limit_burst: int = Field(3, ge=1, description="expensive reads a client may make at once")
     rate_limit_exempt_role: Literal["reader", "uploader", "admin", "none"] = Field(
-        "uploader", description="keys of this role or above are not limited on expensive reads")
+        "reader", description="keys of this role or above are not limited on expensive reads")
     upload_rate_limit_per_minute: int = Field(120, ge=0, description="uploads per minute per client; 0 = no limit")
     cors_origins: str = Field("", description="comma-separated CORS origins, or *; empty = no CORS")
     worker_seen_within_s: float = Field(120.0, gt=0, description="a worker heartbeat this recent is healthy [s]")

@@ -30,8 +30,8 @@ def _predict(page: Page) -> None:
     page.fill("#p-speed", "12")
     page.fill("#p-load", "250")
     page.click("#predict-button")
-    page.wait_for_function("document.querySelector('#verdict').textContent.includes('0.125')")
-    page.wait_for_function("document.querySelector('#curve').dataset.points")
+    page.wait_for_selector("#verdict:has-text('0.125')")
+    page.wait_for_selector("#curve[data-points]", state="attached", timeout=60_000)
     page.wait_for_timeout(500)
 
 
@@ -39,8 +39,9 @@ def _map(page: Page) -> None:
     page.wait_for_selector("#map .main-svg")
     page.fill("#m-load", "250")
     page.fill("#m-xhi", "48")
+    page.check("#m-extrapolate")
     page.click("#map-button")
-    page.wait_for_function("Number(document.querySelector('#map').dataset.hopfCurves || 0) >= 1", timeout=60_000)
+    page.wait_for_selector("#map[data-hopf-curves]:not([data-hopf-curves='0'])", state="attached", timeout=60_000)
     page.wait_for_timeout(500)
 
 

@@ -42,8 +42,17 @@ def test_which_requests_are_expensive():
 
 
 @pytest.mark.parametrize("backend", ["sqlite"])  # the limiter lives in the process, not the database
+def test_by_default_any_key_lifts_the_limit_and_anonymous_clients_are_limited(make_app, keys):
+    with TestClient(make_app(expensive_rate_limit_per_minute=6, expensive_rate_limit_burst=2)) as client:
+        query = {"gear": "bench-uav"}
+        codes = {client.get(PREDICTION, params=query, headers=auth(keys["reader"])).status_code for _ in range(6)}
+        assert codes == {422}
+        assert [client.get(PREDICTION, params=query).status_code for _ in range(3)][-1] == 429
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
 def test_expensive_reads_are_limited_per_client_and_a_key_lifts_it(make_app, keys):
-    app = make_app(expensive_rate_limit_per_minute=6, expensive_rate_limit_burst=2)
+    app = make_app(expensive_rate_limit_per_minute=6, expensive_rate_limit_burst=2, rate_limit_exempt_role="uploader")
     query = {"gear": "bench-uav"}  # refused fast (422: no condition), but it counts as an expensive request
     with TestClient(app) as client:
         assert [client.get(PREDICTION, params=query).status_code for _ in range(2)] == [422, 422]

@@ -75,7 +75,7 @@ def test_prediction_at_an_untested_strut_length_equals_the_api(server, page_as):
     page.fill("#p-load", condition["load"])
     with page.expect_response(lambda r: "/api/v1/predictions?" in r.url):
         page.click("#predict-button")
-    page.wait_for_function("document.querySelector('#verdict').textContent.includes('L1 = 0.125')")
+    page.wait_for_selector("#verdict:has-text('L1 = 0.125')")  # selectors, not eval: the app's CSP forbids it
     api = httpx.get(f"{server.base}/api/v1/predictions", params={"gear": "bench-uav", **condition}).json()
     assert page.locator("#verdict").get_attribute("data-stable") == str(api["stable"]).lower()
     shown = [float(x) for x in page.locator("#critical .vcrit").evaluate_all("els => els.map(e => e.dataset.speed)")]
@@ -91,9 +91,10 @@ def test_map_draws_a_hopf_curve(page_as):
     page.wait_for_selector("#map .main-svg")
     page.fill("#m-load", "250")  # a heavy gear: shimmy at low speed, stable again above about 27 m/s
     page.fill("#m-xlo", "5")
-    page.fill("#m-xhi", "48")
+    page.fill("#m-xhi", "48")  # past the bench gear's 5-20 m/s envelope: extrapolated on purpose
+    page.check("#m-extrapolate")
     page.click("#map-button")
-    page.wait_for_function("Number(document.querySelector('#map').dataset.hopfCurves || 0) >= 1", timeout=20_000)
+    page.wait_for_selector("#map[data-hopf-curves]:not([data-hopf-curves='0'])", state="attached", timeout=20_000)
     assert page.locator("#map .scatterlayer .trace").count() >= 1
 
 

@@ -303,8 +303,8 @@ const shimmy = (() => {
       const env = gears[gear.value].envelope;
       const key = {strut_outer_length: "strut_length", speed: "speed", load: "load", pressure: "pressure"}[name];
       const r = env[key];
-      if (name === "strut_outer_length") return [r.lo * 0.85, r.hi * 1.15];
-      if (name === "speed") return [Math.max(r.lo, r.hi / 40), 1.5 * r.hi];  // past the envelope: where shimmy starts
+      if (name === "strut_outer_length") return [r.lo, r.hi];  // the envelope (tick "extrapolate" to go past it)
+      if (name === "speed") return [Math.max(r.lo, r.hi / 40), r.hi];
       if (name === "load") return [Math.max(r.lo, r.hi / 40), r.hi];
       return [r.lo, r.hi];
     };
@@ -321,6 +321,7 @@ const shimmy = (() => {
                                      y: `${$("#m-y").value}:${$("#m-ylo").value}:${$("#m-yhi").value}`, nx: n, ny: n});
       const load = $("#m-load").value.trim();
       if (load && ![$("#m-x").value, $("#m-y").value].includes("load")) q.set("load", load);
+      if ($("#m-extrapolate").checked) q.set("extrapolate", "true");
       const r = await api("GET", `/api/v1/stability-map?${q}`);
       busy.textContent = "";
       if (!r.ok) { err.textContent = errorOf(r.data).message; return; }
