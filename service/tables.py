@@ -179,6 +179,8 @@ class Run(Base):
                                                passive_deletes=True)
     features: Mapped[list[Features]] = relationship(back_populates="run", cascade="all, delete-orphan",
                                                     passive_deletes=True, order_by="Features.id")
+    channels: Mapped[list[RunChannel]] = relationship(back_populates="run", cascade="all, delete-orphan",
+                                                      passive_deletes=True, order_by="RunChannel.number")
 
 
 class RawSamples(Base):
@@ -220,6 +222,83 @@ class RawSamples(Base):
         if out.size != self.n_samples:
             raise ValueError(f"raw samples of run {self.run_id}: {out.size} values stored, {self.n_samples} expected")
         return out
+
+
+class RunChannel(Base):
+    """One channel of a run (issue 10): a lateral spot (z_m phi' at ``position`` = z_m below the clamp), a
+    torsion spot (r theta' at ``position`` = r from the steering axis) or ``other`` (stored, not fitted).
+
+    Every run has at least one channel, and exactly one *primary* channel (``primary``): its first lateral
+    channel. The run's own columns (``runs.z_m``, ``quantity``, ``unit``, ``si_scale``, ``record_*``) describe
+    the primary channel, and its samples and main features stay where a single-channel run keeps them --
+    ``raw_samples`` and ``features`` -- because calibrations (``calibration_runs.features_id``), the samples
+    download and re-analysis refer to those rows by id. So for the primary channel ``data`` is NULL (the
+    samples are ``run.samples``; ``sha256`` repeats their hash); every other channel holds its samples here,
+    exactly as the file gave them (``dtype``, little-endian, in ``unit``; ``si_scale`` to SI).
+
+    ``features`` (JSON) holds this channel's features as computed by :func:`calibration.channels.measure_channels`
+    (one definition): ``main`` (f_d, A_d, zeta_d with their std, BENCH.md 5; lateral and torsion channels),
+    ``bending`` (f_b, A_b, zeta_b, BENCH.md 9.3; lateral only, ``available: false`` with the ``reason``
+    when fs is too low), and ``flags`` (``bending_unavailable``, the main-feature flags, ...). Runs stored
+    before channels existed were given one lateral channel by migration 0007 with ``bending`` not computed
+    (``reason: "not computed (run stored before channels, migration 0007)"``).
+    """
+
+    __tablename__ = "run_channels"
+    __table_args__ = (
+        UniqueConstraint("run_id", "number", name="uq_run_channels_run_number"),
+        CheckConstraint("role IN ('lateral', 'torsion', 'other')", name="role_known"),
+        CheckConstraint("quantity IN ('velocity', 'displacement', 'acceleration')", name="quantity_known"),
+        CheckConstraint("si_scale > 0", name="si_scale_positive"),
+        CheckConstraint("n_samples > 0", name="n_samples_positive"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    #: 1-based channel number within the run (file order of the mapped records).
+    number: Mapped[int] = mapped_column(Integer)
+    #: ``lateral``, ``torsion`` or ``other``.
+    role: Mapped[str] = mapped_column(String(20))
+    #: z_m below the clamp (lateral) or r from the steering axis (torsion) [m]; may be NULL for ``other``.
+    position: Mapped[float | None] = mapped_column(Double)
+    #: True for the run's primary channel (samples in ``raw_samples``, main features in ``features``).
+    primary: Mapped[bool] = mapped_column(Boolean)
+    #: 1-based record number in the file (dataset 58 count, or value column of a CSV), UFF node and direction.
+    record_number: Mapped[int] = mapped_column(Integer)
+    record_node: Mapped[int | None] = mapped_column(Integer)
+    record_direction: Mapped[int | None] = mapped_column(Integer)
+    quantity: Mapped[str] = mapped_column(String(20))
+    unit: Mapped[str] = mapped_column(String(40))
+    #: Factor from the stored samples to SI [SI unit / file unit].
+    si_scale: Mapped[float] = mapped_column(Double)
+    n_samples: Mapped[int] = mapped_column(Integer)
+    #: numpy dtype string of the samples, e.g. ``<f8``; sha256 of their bytes [hex].
+    dtype: Mapped[str] = mapped_column(String(10))
+    sha256: Mapped[str] = mapped_column(String(64))
+    #: The samples (NULL for the primary channel: they are the run's ``raw_samples``).
+    data: Mapped[bytes | None] = mapped_column(LargeBinary)
+    #: ``{"main": {...} | None, "bending": {...} | None, "flags": [...], "algorithm": {...}}`` (see above).
+    features: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+    run: Mapped[Run] = relationship(back_populates="channels")
+
+    def array(self) -> np.ndarray:
+        """The channel's samples as stored [``unit``] (the primary channel's come from ``run.samples``)."""
+        if self.data is None:
+            return self.run.samples.array()
+        out = np.frombuffer(self.data, dtype=np.dtype(self.dtype))
+        if out.size != self.n_samples:
+            raise ValueError(f"channel {self.number} of run {self.run_id}: {out.size} values stored, "
+                             f"{self.n_samples} expected")
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready description of the channel and its features (no samples)."""
+        return {"number": self.number, "role": self.role, "position": self.position, "primary": bool(self.primary),
+                "record": self.record_number, "node": self.record_node, "direction": self.record_direction,
+                "quantity": self.quantity, "unit": self.unit, "n_samples": self.n_samples,
+                "sha256": self.sha256, "features": dict(self.features or {})}
 
 
 class Features(Base):

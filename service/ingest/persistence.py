@@ -35,6 +35,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from calibration import spectrum
+from calibration.channels import ChannelFeatures
 from calibration.gear import Gear
 from service import tables
 from service.common import finite_or_none
@@ -43,7 +44,7 @@ from service.ingest.preparation import (
     PreparedRun,
     ProgressCallback,
     canonical_json,
-    compute_features,
+    compute_channel_features,
     params_hash,
     prepare,
     report_progress,
@@ -115,6 +116,8 @@ def _insert_run(session: Session, prepared: PreparedRun, gear_row: tables.Gear) 
                    **{k: v for k, v in rec.details.items()}},
         "ingest_flags": list(prepared.flags),
     }
+    if "channels" in prepared.identity:
+        metadata_json["channels"] = {"rule": prepared.channel_rule, "mapping": prepared.identity["channels"]}
     run = tables.Run(
         gear_id=gear_row.id, label=meta.label, strut_outer_length=meta.strut_outer_length, speed=meta.speed,
         load=meta.load, p_L=meta.p_L, p_R=meta.p_R, z_m=meta.z_m, quantity=rec.quantity, unit=rec.unit,
@@ -130,12 +133,17 @@ def _insert_run(session: Session, prepared: PreparedRun, gear_row: tables.Gear) 
     return run
 
 
-def _insert_samples(session: Session, run: tables.Run, record: Record) -> tables.RawSamples:
+def _sample_bytes(record: Record) -> tuple[np.ndarray, bytes]:
+    """The samples as a little-endian contiguous array and its bytes (stored exactly as read)."""
     data = np.ascontiguousarray(record.samples)
     dtype = data.dtype.newbyteorder("<") if data.dtype.byteorder not in ("<", "|") else data.dtype
     if dtype != data.dtype:
         data = data.astype(dtype)
-    raw = data.tobytes()
+    return data, data.tobytes()
+
+
+def _insert_samples(session: Session, run: tables.Run, record: Record) -> tables.RawSamples:
+    data, raw = _sample_bytes(record)
     row = tables.RawSamples(run_id=run.id, dtype=data.dtype.str, byte_order="little", n_samples=int(data.size),
                             sha256=hashlib.sha256(raw).hexdigest(), data=raw)
     session.add(row)
@@ -159,11 +167,49 @@ def _insert_features(session: Session, run: tables.Run, feats: spectrum.Features
     return row
 
 
-def _store(session: Session, prepared: PreparedRun, feats: spectrum.Features) -> tables.Run:
+def _main_dict(feats: spectrum.Features, features_id: int | None = None) -> dict[str, Any]:
+    out = {"algorithm_version": feats.algorithm_version, "frequency_hz": finite_or_none(feats.frequency_hz),
+           "frequency_std": finite_or_none(feats.frequency_std), "amplitude": finite_or_none(feats.amplitude),
+           "amplitude_std": finite_or_none(feats.amplitude_std), "zeta": finite_or_none(feats.zeta),
+           "zeta_std": finite_or_none(feats.zeta_std), "resolved": bool(feats.resolved), "flags": list(feats.flags),
+           "n_segments": int(feats.n_segments)}
+    return out if features_id is None else {"features_id": features_id, **out}
+
+
+def channel_features_json(cf: ChannelFeatures, features_id: int | None = None) -> dict[str, Any]:
+    """The ``run_channels.features`` JSON of a channel's measured features (see :class:`service.tables.RunChannel`)."""
+    main = None if cf.main is None else _main_dict(cf.main, features_id)
+    bending = None if cf.bending is None else cf.bending.to_dict()
+    flags = list(main["flags"] if main else [])
+    flags += [f for f in (bending["flags"] if bending else []) if f not in flags]
+    return {"main": main, "bending": bending, "flags": flags}
+
+
+def _insert_channels(session: Session, run: tables.Run, prepared: PreparedRun, feats: list[ChannelFeatures],
+                     primary_features: tables.Features) -> None:
+    primary = prepared.primary_index
+    for i, (ch, cf) in enumerate(zip(prepared.channels, feats, strict=True)):
+        data, raw = _sample_bytes(ch.record)
+        is_primary = i == primary
+        session.add(tables.RunChannel(
+            run_id=run.id, number=i + 1, role=ch.spec.role, position=ch.spec.position, primary=is_primary,
+            record_number=ch.record.number, record_node=ch.record.node, record_direction=ch.record.direction,
+            quantity=ch.record.quantity, unit=ch.record.unit, si_scale=ch.record.si_scale,
+            n_samples=int(data.size), dtype=data.dtype.str, sha256=hashlib.sha256(raw).hexdigest(),
+            data=None if is_primary else raw,
+            features=json.loads(canonical_json(channel_features_json(cf, primary_features.id if is_primary
+                                                                     else None)))))
+
+
+def _store(session: Session, prepared: PreparedRun, feats: list[ChannelFeatures]) -> tables.Run:
     gear_row = get_or_create_gear(session, prepared.meta.gear)
     run = _insert_run(session, prepared, gear_row)
     _insert_samples(session, run, prepared.record)
-    _insert_features(session, run, feats, prepared.flags)
+    main = feats[prepared.primary_index].main
+    assert main is not None  # the primary channel is lateral: it has main features
+    row = _insert_features(session, run, main, prepared.flags)
+    session.flush()
+    _insert_channels(session, run, prepared, feats, row)
     session.flush()
     return run
 
@@ -198,7 +244,8 @@ def _summary_in(session: Session, run_id: int) -> dict[str, Any]:
 def ingest(target: Engine | Session, path: str | Path, metadata: RunMetadata | Mapping[str, Any], *,
            settings: Settings | None = None, filename: str | None = None,
            progress: ProgressCallback | None = None) -> IngestResult:
-    """Ingest one record: validate, compute features, store the run, samples and features in one transaction.
+    """Ingest one run: validate, compute every channel's features, store the run, its channels, samples and
+    features in one transaction (a multi-channel file is one run, :mod:`service.ingest.channels`).
 
     Parameters
     ----------
@@ -241,7 +288,7 @@ def _ingest_session(session: Session, prepared: PreparedRun, progress: ProgressC
         report_progress(progress, "done", 1.0)
         return IngestResult(existing.id, False, _summary_in(session, existing.id))
     report_progress(progress, "features", 0.5)
-    feats = compute_features(prepared)
+    feats = compute_channel_features(prepared)
     report_progress(progress, "store", 0.85)
     try:
         with _transaction(session):

@@ -10,14 +10,27 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from calibration import spectrum
-from service.ingest.errors import InvalidContentError, InvalidMetadataError
+from calibration.bench import strut_length
+from calibration.channels import ChannelError, ChannelFeatures, ChannelRecord, check_channels, measure_channels
+from service.ingest.channels import (
+    GEOMETRY_RULE,
+    ChannelRead,
+    ChannelSpec,
+    channel_error,
+    check_specs,
+    geometry_mapping,
+    read_geometry,
+)
+from service.ingest.errors import IngestError, InvalidContentError, InvalidMetadataError
 from service.ingest.readers import read_record
-from service.ingest.record import Record
+from service.ingest.record import Record, detect_format
 from service.ingest.validate import (
     ResolvedMetadata,
     RunMetadata,
@@ -54,6 +67,15 @@ class PreparedRun:
     identity: dict[str, Any]
     metadata_sha256: str
     flags: tuple[str, ...]
+    #: Every channel of the run, the primary (first lateral) one's record being ``record`` (issue 10).
+    channels: tuple[ChannelRead, ...] = ()
+    #: How the records were mapped to roles: ``single``, ``explicit`` or the geometry rule in words.
+    channel_rule: str = "single"
+
+    @property
+    def primary_index(self) -> int:
+        """Index of the primary channel in :attr:`channels`."""
+        return next((i for i, c in enumerate(self.channels) if c.record is self.record), 0)
 
 
 def file_sha256(path: str | Path, progress: Callable[[float], None] | None = None) -> str:
@@ -81,7 +103,9 @@ def metadata_hash(identity: Mapping[str, Any]) -> str:
     missing = [k for k in IDENTITY_FIELDS if k not in identity]
     if missing:
         raise ValueError(f"identity lacks {missing}")
-    return hashlib.sha256(canonical_json({k: identity[k] for k in IDENTITY_FIELDS}).encode()).hexdigest()
+    # A multi-channel run's mapping is part of its identity; single-record runs hash as they always did.
+    keys = IDENTITY_FIELDS + (("channels",) if "channels" in identity else ())
+    return hashlib.sha256(canonical_json({k: identity[k] for k in keys}).encode()).hexdigest()
 
 
 def params_hash(params: Mapping[str, Any]) -> str:
@@ -131,21 +155,84 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
     meta = validate_metadata(meta_in)
     sha = file_sha256(p, (lambda f: report_progress(progress, "hash", 0.1 * f)) if progress else None)
     report_progress(progress, "read", 0.1)
-    record = read_record(p, record=meta_in.record, node=meta_in.node, direction=meta_in.direction,
-                         fs=meta_in.sampling_rate, unit=meta_in.unit)
+    selector = meta_in.record is not None or meta_in.node is not None or meta_in.direction is not None
+    specs = check_specs(meta_in.channels) if meta_in.channels else None
+    rule = "explicit" if specs else "single"
+    if specs and selector:
+        raise InvalidMetadataError("give either a channel mapping (channels) or one record (record, or node and "
+                                   "direction), not both", code="channels", field="channels")
+    if specs is None and not selector and detect_format(p) == "uff":
+        specs = _geometry_specs(p, meta.z_m)
+        rule = GEOMETRY_RULE if specs else rule
+    if specs is None:
+        record = read_record(p, record=meta_in.record, node=meta_in.node, direction=meta_in.direction,
+                             fs=meta_in.sampling_rate, unit=meta_in.unit)
+        channels = (ChannelRead(ChannelSpec(record=record.number, role="lateral", position=meta.z_m), record),)
+    else:
+        channels = _read_channels(p, specs, meta_in.sampling_rate, meta_in.unit)
+        primary = next(c for c in channels if c.spec.role == "lateral")
+        record = primary.record
+        meta = _lateral_z_m(meta, float(primary.spec.position))
+        try:
+            check_channels([ChannelRecord(c.spec.role, c.spec.position, c.record.samples, c.record.sampling_rate,
+                                          c.record.quantity) for c in channels],
+                           strut_length=float(strut_length(meta.gear, meta.strut_outer_length)))
+        except ChannelError as exc:
+            raise InvalidMetadataError(f"{p.name}: {exc}", code="channels", field=exc.field) from None
     report_progress(progress, "validate", 0.4)
-    if meta_in.quantity is not None and meta_in.quantity != record.quantity:
-        raise InvalidMetadataError(f"{p.name}: quantity {meta_in.quantity!r} expected, the record holds "
-                                   f"{record.quantity} [{record.unit}]", code="quantity", field="quantity")
-    check_samples(record.samples, record.sampling_rate)
+    for i, c in enumerate(channels):
+        if meta_in.quantity is not None and meta_in.quantity != c.record.quantity:
+            raise InvalidMetadataError(f"{p.name}: quantity {meta_in.quantity!r} expected, the record holds "
+                                       f"{c.record.quantity} [{c.record.unit}]", code="quantity", field="quantity")
+        try:
+            check_samples(c.record.samples, c.record.sampling_rate)
+        except IngestError as exc:
+            if len(channels) == 1:
+                raise
+            raise channel_error(exc, i, c.spec) from None
     identity = {
         "gear_sha256": meta.gear.sha256, "strut_outer_length": meta.strut_outer_length, "speed": meta.speed,
         "load": meta.load, "p_L": meta.p_L, "p_R": meta.p_R, "z_m": meta.z_m, "record_number": record.number,
         "sampling_rate": float(record.sampling_rate), "quantity": record.quantity, "unit": record.unit,
     }
+    if specs is not None:
+        identity["channels"] = [c.spec.model_dump() | {"unit": c.record.unit} for c in channels]
+    flags = {f for c in channels for f in ingest_flags(c.record.samples, c.record.sampling_rate)}
     return PreparedRun(path=p, filename=Path(filename or p.name).name, size=size, sha256=sha, record=record,
                        meta=meta, identity=identity, metadata_sha256=metadata_hash(identity),
-                       flags=tuple(ingest_flags(record.samples, record.sampling_rate)))
+                       flags=tuple(sorted(flags)), channels=channels, channel_rule=rule)
+
+
+def _geometry_specs(path: Path, z_m: float) -> tuple[ChannelSpec, ...] | None:
+    """The geometry mapping of a multi-record UFF file (None: one record, or no usable geometry)."""
+    from service.ingest.uff import list_records
+
+    infos = list_records(path)
+    if len(infos) < 2:
+        return None
+    specs = geometry_mapping([i.node for i in infos], read_geometry(path), z_m)
+    return check_specs(specs) if specs else None
+
+
+def _read_channels(path: Path, specs: tuple[ChannelSpec, ...], fs: float | None,
+                   unit: str | None) -> tuple[ChannelRead, ...]:
+    out = []
+    for i, spec in enumerate(specs):
+        try:
+            rec = read_record(path, record=spec.record, fs=fs, unit=unit)
+        except IngestError as exc:
+            raise channel_error(exc, i, spec) from None
+        out.append(ChannelRead(spec, rec))
+    return tuple(out)
+
+
+def _lateral_z_m(meta: ResolvedMetadata, position: float) -> ResolvedMetadata:
+    """The run's z_m is its lateral channel's position; a stated z_m must agree with it."""
+    if "z_m" not in meta.defaults and not np.isclose(meta.z_m, position, rtol=1e-9, atol=0.0):
+        raise InvalidMetadataError(f"z_m = {meta.z_m:g} m given, but the lateral channel is at {position:g} m: the "
+                                   "run's z_m is its lateral channel's position (give one of them)",
+                                   code="z_m", field="z_m")
+    return replace(meta, z_m=position, defaults=tuple(d for d in meta.defaults if d != "z_m"))
 
 
 def compute_features(prepared: PreparedRun) -> spectrum.Features:
@@ -162,3 +249,25 @@ def compute_features(prepared: PreparedRun) -> spectrum.Features:
     except spectrum.SpectrumError as exc:
         code = {"sampling_rate": "fs_below_band"}.get(exc.code, exc.code)
         raise InvalidContentError(f"{prepared.filename}: {exc}", code=code) from None
+
+
+def compute_channel_features(prepared: PreparedRun) -> list[ChannelFeatures]:
+    """Features of every channel (``calibration.channels.measure_channels``: main on lateral and torsion,
+    bending on lateral, BENCH.md 5 and 9.3), in the order of ``prepared.channels``.
+
+    Raises
+    ------
+    InvalidContentError
+        The analysis refused a channel (``code`` from :class:`calibration.spectrum.SpectrumError`).
+    InvalidMetadataError
+        The channels disagree (``code="channels"``, ``field`` naming the channel).
+    """
+    recs = [ChannelRecord(c.spec.role, c.spec.position, c.record.si(), c.record.sampling_rate, c.record.quantity,
+                          c.spec.record) for c in prepared.channels]
+    try:
+        return measure_channels(recs)
+    except spectrum.SpectrumError as exc:
+        code = {"sampling_rate": "fs_below_band"}.get(exc.code, exc.code)
+        raise InvalidContentError(f"{prepared.filename}: {exc}", code=code) from None
+    except ChannelError as exc:
+        raise InvalidMetadataError(f"{prepared.filename}: {exc}", code="channels", field=exc.field) from None

@@ -18,13 +18,15 @@ def read_record(path: str | Path, *, record: int | None = None, node: int | None
     """Read a record from a UFF 58/58b or CSV/TXT file (format detected from the content).
 
     Parameters are those of :func:`read_uff` and :func:`read_text`; ``record``/``node``/``direction`` only
-    apply to UFF files (a text file holds one record: ``record`` may only be 1).
+    apply to UFF files; for a text file ``record`` is the 1-based value column (a table with a time column and
+several value columns, issue 10).
     """
     p = Path(path)
     kind = detect_format(p)
     if kind == "uff":
         return read_uff(p, record=record, node=node, direction=direction, fs=fs, unit=unit)
-    if node is not None or direction is not None or (record not in (None, 1)):
-        raise RecordSelectionError(f"{p.name} is a text file with one record: a record number, node or direction "
-                                   "does not apply", code="record_selection", field="record")
-    return read_text(p, fs=fs, unit=unit)
+    if node is not None or direction is not None:
+        raise RecordSelectionError(f"{p.name} is a text file: a node or direction does not apply (select a value "
+                                   "column by its record number)", code="record_selection", field="record")
+    # A text record number is a value column (1 = the only one, or the first after the time column).
+    return read_text(p, fs=fs, unit=unit, column=record)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from service.ingest.errors import InvalidContentError, InvalidMetadataError
+from service.ingest.errors import InvalidContentError, InvalidMetadataError, RecordSelectionError
 from service.ingest.record import Record, resolve_sampling_rate
 from service.ingest.units import TIME_UNITS, accepted_units, parse_unit
 
@@ -86,7 +86,8 @@ def _sniff_text(path: Path) -> tuple[str | None, str, list[str], int]:
     return sep, decimal, header, n_before
 
 
-def read_text(path: str | Path, *, fs: float | None = None, unit: str | None = None) -> Record:
+def read_text(path: str | Path, *, fs: float | None = None, unit: str | None = None,
+              column: int | None = None) -> Record:
     """Read a CSV/TXT record: a time [s] and a value column, or one value column with ``fs`` given.
 
     Parameters
@@ -97,6 +98,9 @@ def read_text(path: str | Path, *, fs: float | None = None, unit: str | None = N
         Sampling rate [Hz]: required for one value column; with a time column it must agree with it.
     unit : str, optional
         Unit of the values, when the header does not state it (must agree when it does).
+    column : int, optional
+        1-based value column after the time column, for a table with a time column and several value columns
+        (a multi-channel run, issue 10); a table with more than two columns needs it.
 
     Raises
     ------
@@ -124,11 +128,22 @@ def read_text(path: str | Path, *, fs: float | None = None, unit: str | None = N
     names = list(header[:frame.shape[1]]) + [""] * max(0, frame.shape[1] - len(header))
     if frame.shape[0] == 0:
         raise InvalidContentError(f"{p.name}: the file holds no data lines", code="empty")
+    n_values = frame.shape[1] - 1 if frame.shape[1] > 1 else 1
+    if column is not None and frame.shape[1] > 2:
+        if not 1 <= column <= n_values:
+            raise RecordSelectionError(f"{p.name}: value column {column} does not exist: the file has a time column "
+                                       f"and {n_values} value column(s)", code="record_selection", field="record")
+        frame = frame.iloc[:, [0, column]]
+        names = [names[0], names[column]]
+    elif column not in (None, 1):
+        raise RecordSelectionError(f"{p.name} holds one value column: record {column} does not exist",
+                                   code="record_selection", field="record")
     if frame.shape[1] > 2:
         shown = ", ".join(n or f"column {i + 1}" for i, n in enumerate(names))
         raise InvalidContentError(
             f"{p.name}: {frame.shape[1]} columns ({shown}); expected a time and a value column, or one value column "
-            "(with the sampling rate given)", code="columns")
+            "(with the sampling rate given); for several channels map the value columns 1-"
+            f"{frame.shape[1] - 1} to roles (channels / --channel RECORD:ROLE:POSITION)", code="columns")
     value_name, file_unit = _split_name_unit(names[-1]) if names[-1] else ("", None)
     if file_unit is None and value_name:
         with contextlib.suppress(InvalidContentError):

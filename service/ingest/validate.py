@@ -32,6 +32,7 @@ non-stationary dominant frequency, low peak-to-floor ratio, ...) plus ``zero_run
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from collections.abc import Mapping
@@ -47,6 +48,7 @@ from calibration import spectrum
 from calibration.errors import GearFileError
 from calibration.gear import Gear, load_gear
 from calibration.parameters import QUANTITIES, canonical_name
+from service.ingest.channels import ChannelSpec
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
 
 #: Magnitudes at or above this are refused like inf: pyuff writes inf as the largest double [file unit].
@@ -250,6 +252,10 @@ class RunMetadata(BaseModel):
     notes: str | None = Field(None, max_length=100_000, description="free text")
     label: str | None = Field(None, max_length=200, validation_alias=_names("label"),
                               description="short label of the run, e.g. H1-V05")
+    channels: list[ChannelSpec] | None = Field(
+        None, max_length=10_000, description='channel mapping of a multi-record file, JSON: [{"record": 1, "role": '
+        '"lateral", "position": 0.08}, {"record": 2, "role": "torsion", "position": 0.05}] (position [m]: z_m '
+        'below the clamp, or r from the steering axis); default: one record, or the file\'s geometry')
 
     def __init__(self, **data: Any) -> None:
         try:
@@ -271,6 +277,16 @@ class RunMetadata(BaseModel):
             return int(value)
         return value
 
+    @field_validator("channels", mode="before")
+    @classmethod
+    def _channels_json(cls, value: Any) -> Any:
+        if isinstance(value, str | bytes):
+            try:
+                return json.loads(value)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"not valid JSON ({exc.msg} at character {exc.pos})") from None
+        return value
+
     @field_validator("start_time")
     @classmethod
     def _utc(cls, value: datetime | None) -> datetime | None:
@@ -290,6 +306,11 @@ def metadata_error(exc: ValidationError) -> InvalidMetadataError:
     """The :class:`InvalidMetadataError` of a failed :class:`RunMetadata`: the first failed field, named as sent."""
     err = exc.errors()[0]
     sent = str(err["loc"][0])[:60] if err["loc"] else None
+    if sent == "channels" and len(err["loc"]) > 1:  # name the channel and its key: channels[1].role
+        sent += "".join(f"[{x}]" if isinstance(x, int) else f".{x}" for x in err["loc"][1:3])
+        return InvalidMetadataError(f"{sent}: {err['msg'].removeprefix('Value error, ')} (expected "
+                                    '{"record": N, "role": "lateral"|"torsion"|"other", "position": metres})',
+                                    code="channels", field=sent)
     name = canonical_name(sent) if sent else None
     name = _ALIAS_FIELD.get(name, name)
     info = RunMetadata.model_fields.get(name or "")
