@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from calibration import spectrum
+from calibration import bending, spectrum
 from calibration.bench import strut_length
-from calibration.channels import ChannelError, ChannelFeatures, ChannelRecord, check_channels, measure_channels
+from calibration.channels import ChannelError, ChannelFeatures, ChannelRecord, check_channels
 from service.ingest.channels import (
     GEOMETRY_RULE,
     ChannelRead,
@@ -252,7 +252,7 @@ def compute_features(prepared: PreparedRun) -> spectrum.Features:
 
 
 def compute_channel_features(prepared: PreparedRun) -> list[ChannelFeatures]:
-    """Features of every channel (``calibration.channels.measure_channels``: main on lateral and torsion,
+    """Features of every channel (as ``calibration.channels.measure_channels``: main on lateral and torsion,
     bending on lateral, BENCH.md 5 and 9.3), in the order of ``prepared.channels``.
 
     Raises
@@ -265,7 +265,16 @@ def compute_channel_features(prepared: PreparedRun) -> list[ChannelFeatures]:
     recs = [ChannelRecord(c.spec.role, c.spec.position, c.record.si(), c.record.sampling_rate, c.record.quantity,
                           c.spec.record) for c in prepared.channels]
     try:
-        return measure_channels(recs)
+        # measure_channels' loop, through the modules (so that the one definition of each feature is used, and
+        # a failure injected there is seen here): main features on lateral and torsion, bending on lateral.
+        check_channels(recs)
+        out = []
+        for rec in recs:
+            main = (None if rec.role == "other"
+                    else spectrum.measure_features(rec.samples, rec.fs, rec.quantity))
+            bend = bending.measure_bending(rec.samples, rec.fs, rec.quantity) if rec.role == "lateral" else None
+            out.append(ChannelFeatures(rec.role, rec.position, main, bend, rec.label))
+        return out
     except spectrum.SpectrumError as exc:
         code = {"sampling_rate": "fs_below_band"}.get(exc.code, exc.code)
         raise InvalidContentError(f"{prepared.filename}: {exc}", code=code) from None

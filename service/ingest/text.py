@@ -189,4 +189,4 @@ def read_text(path: str | Path, *, fs: float | None = None, unit: str | None = N
     fs_value, fs_source = resolve_sampling_rate(dt, fs, rel_precision=1e-9, what="the file's time column")
     details["sampling_rate_source"] = fs_source
     return Record(samples=values, sampling_rate=fs_value, quantity=quantity, unit=label, si_scale=scale,
-                  format=fmt, time_offset=float(t[0]), details=details)
+                  format=fmt, number=column or 1, n_records=n_values, time_offset=float(t[0]), details=details)
