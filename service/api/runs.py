@@ -65,6 +65,46 @@ class FeaturesOut(BaseModel):
     n_segments: int = Field(description="Welch segments averaged [-]")
 
 
+class BendingOut(BaseModel):
+    """Bending-peak features of a lateral channel (BENCH.md section 9.3)."""
+
+    available: bool = Field(description="false: no bending features (`reason` says why, e.g. fs too low)")
+    reason: str | None = Field(None, description="why the bending features are unavailable")
+    flags: list[str] = Field(default_factory=list, description="`bending_unavailable`, `zeta_at_bound`")
+    frequency_hz: float | None = Field(None, description="bending frequency f_b [Hz]")
+    frequency_std: float | None = Field(None, description="standard uncertainty of f_b [Hz]")
+    amplitude: float | None = Field(None, description="band-RMS velocity amplitude A_b over f_b ± 0.02 f_b [m/s]")
+    amplitude_std: float | None = Field(None, description="standard uncertainty of A_b [m/s]")
+    zeta: float | None = Field(None, description="bending damping ζ_b [-]")
+    zeta_std: float | None = Field(None, description="standard uncertainty of ζ_b [-]")
+
+
+class ChannelFeaturesOut(BaseModel):
+    """A channel's features: main (lateral, torsion), bending (lateral) and all flags."""
+
+    main: FeaturesOut | None = Field(None, description="f_d, A_d, ζ_d (BENCH.md 5); null for `other` channels")
+    bending: BendingOut | None = Field(None, description="f_b, A_b, ζ_b (BENCH.md 9.3); lateral channels only")
+    flags: list[str] = Field(default_factory=list, description="flags of the channel's features")
+
+
+class ChannelOut(BaseModel):
+    """One channel of a run (issue 10): which record, which spot, its features."""
+
+    number: int = Field(description="1-based channel number in the run")
+    role: str = Field(description="`lateral` (z_m φ′), `torsion` (r θ′) or `other` (stored, not fitted)")
+    position: float | None = Field(description="z_m below the clamp (lateral) or r from the steering axis "
+                                   "(torsion) [m]")
+    primary: bool = Field(description="the run's primary channel (its samples are the run's samples download)")
+    record: int = Field(description="1-based record number in the file (dataset 58 or value column)")
+    node: int | None = Field(description="UFF response node")
+    direction: int | None = Field(description="UFF response direction")
+    quantity: str = Field(description="`velocity`, `displacement` or `acceleration`")
+    unit: str = Field(description="unit of the stored samples")
+    n_samples: int = Field(description="number of samples [-]")
+    sha256: str = Field(description="sha256 of the stored samples' bytes [hex]")
+    features: ChannelFeaturesOut
+
+
 class RunOut(BaseModel):
     """A stored run: its test condition, record facts, features and quality flags."""
 
@@ -93,6 +133,10 @@ class RunOut(BaseModel):
     defaults: list[str] = Field(description="metadata fields taken from the gear file's defaults")
     features: FeaturesOut | None = Field(description="spectral features (current algorithm)")
     flags: list[str] = Field(description="quality flags (of the features and of ingestion)")
+    channels: list[ChannelOut] = Field(default_factory=list, description="the run's channels (the first lateral "
+                                       "one is the primary: the fields above describe it)")
+    channel_rule: str = Field("single", description="how records were mapped to roles: `single`, `explicit` or "
+                              "the geometry rule in words")
 
 
 class UploadOut(RunOut):
@@ -211,7 +255,8 @@ async def upload_run(request: Request, principal: Principal = Depends(require_ro
 
 
 def _run_query() -> Select[tuple[tables.Run]]:
-    return select(tables.Run).options(selectinload(tables.Run.features), selectinload(tables.Run.gear))
+    return select(tables.Run).options(selectinload(tables.Run.features), selectinload(tables.Run.gear),
+                                      selectinload(tables.Run.channels))
 
 
 def _get_run(session: Session, run_id: int) -> tables.Run:
@@ -322,6 +367,70 @@ def get_spectrum(request: Request, run_id: int = RunId,
     return {"run_id": run.id, "gear": run.gear.name if run.gear else None,
             "strut_outer_length": run.strut_outer_length, "speed": run.speed, "features": summary,
             "psd": {"frequency": [float(x) for x in freq], "psd": [float(x) for x in psd]}}
+
+
+class ChannelSpectrumOut(BaseModel):
+    """A channel's spectrum: the Welch PSD of the main band (0.1-60 Hz) and, for a lateral channel with a
+    bending peak, of the bending band (95-525 Hz), with the stored features."""
+
+    run_id: int
+    channel: ChannelOut
+    psd: PsdOut = Field(description="main band 0.1-60 Hz")
+    bending_psd: PsdOut | None = Field(description="bending band 95-525 Hz (lateral channels with fs > 1050 Hz)")
+
+
+@router.get(
+    "/runs/{run_id}/channels/{number}/spectrum", response_model=ChannelSpectrumOut,
+    summary="A channel's spectrum (JSON or PNG), both peaks marked",
+    responses={200: {"content": {"image/png": {}}, "description": "JSON, or a PNG with `format=png` or "
+                                                                "`Accept: image/png`"},
+               **error_responses(401, 403, 404, 422)},
+)
+def get_channel_spectrum(request: Request, run_id: int = RunId,
+                         number: int = Path(..., ge=1, le=MAX_ID, description="channel number"),
+                         format: Literal["json", "png"] | None = Query(None, description="`json` (default) or `png`"),
+                         _principal: Principal = Depends(require_role("reader")),
+                         session: Session = Depends(get_session)) -> Any:
+    """The channel's velocity PSD, computed from its stored samples by the feature analysis' own Welch
+    estimate (``calibration.spectrum.welch_psd``, ``calibration.bending.bending_segments``), with its stored
+    features; as a PNG the PSD with the dominant peak f_d and the bending peak f_b marked."""
+    from calibration import bending, spectrum
+
+    run = _get_run(session, run_id)
+    ch = next((c for c in run.channels if c.number == number), None)
+    if ch is None:
+        raise ApiError(404, "not_found", f"run {run_id} has no channel {number} (it has {len(run.channels)})",
+                       field="number")
+    x = np.asarray(ch.array(), dtype=np.float64) * ch.si_scale
+    fs = run.sampling_rate
+    f_main, p_main = spectrum.welch_psd(x, fs, ch.quantity)
+    bend = (ch.features or {}).get("bending") or None
+    bending_psd = None
+    if bend and bend.get("available"):
+        f_b, segs = bending.bending_segments(x, fs, ch.quantity)
+        bending_psd = {"frequency": [float(v) for v in f_b], "psd": [float(v) for v in segs.mean(axis=0)]}
+    summary = ch.summary()
+    if _wants_png(request, format):
+        from service.plots.spectrum import spectrum_png
+
+        main = summary["features"].get("main") or {}
+        freq = np.concatenate([f_main, np.asarray(bending_psd["frequency"])]) if bending_psd else f_main
+        psd = np.concatenate([p_main, np.asarray(bending_psd["psd"])]) if bending_psd else p_main
+        pos = "" if ch.position is None else f" at {ch.position:g} m"
+        png = spectrum_png(freq, psd, frequency_hz=main.get("frequency_hz"), frequency_std=main.get("frequency_std"),
+                           amplitude=main.get("amplitude"), amplitude_std=main.get("amplitude_std"),
+                           zeta=main.get("zeta"), zeta_std=main.get("zeta_std"),
+                           flags=summary["features"].get("flags", []), gear=run.gear.name if run.gear else "",
+                           run=f"run {run.id}" + (f" ({run.label})" if run.label else "")
+                           + f", channel {ch.number}: {ch.role}{pos}",
+                           condition=f"$L_1$ = {run.strut_outer_length:g} m, $V$ = {run.speed:g} m/s, "
+                                     f"record {ch.record_number}, {ch.quantity} at {fs:g} Hz",
+                           bending=bend)
+        return Response(png, media_type="image/png", headers={
+            "Content-Disposition": f'inline; filename="run-{run.id}-channel-{ch.number}-spectrum.png"'})
+    return {"run_id": run.id, "channel": summary,
+            "psd": {"frequency": [float(v) for v in f_main], "psd": [float(v) for v in p_main]},
+            "bending_psd": bending_psd}
 
 
 def _load_raw(session: Session, run_id: int) -> tuple[tables.Run, tables.RawSamples]:

@@ -126,6 +126,23 @@ def _fmt_pm(value: float | None, std: float | None, fmt: str) -> str:
     return f"{value:{fmt}} ± {std:{fmt}}" if std is not None else f"{value:{fmt}} ± ?"
 
 
+def _describe_channels(summary: dict[str, Any]) -> str:
+    """One line per channel of a multi-channel run (role, position, record, f_d, f_b)."""
+    chans = summary.get("channels") or []
+    if len(chans) < 2:
+        return ""
+    lines = [f"\n  channels ({summary.get('channel_rule') or 'explicit'}):"]
+    for c in chans:
+        m, b = (c["features"].get("main") or {}), (c["features"].get("bending") or {})
+        pos = "-" if c["position"] is None else f"{c['position']:g} m"
+        bend = (f", f_b = {_fmt_pm(b.get('frequency_hz'), b.get('frequency_std'), '.2f')} Hz" if b.get("available")
+                else (f", bending unavailable ({b.get('reason')})" if b else ""))
+        lines.append(f"    {c['number']}: record {c['record']} (node {c['node']}) {c['role']} at {pos}"
+                     + (f", f_d = {_fmt_pm(m.get('frequency_hz'), m.get('frequency_std'), '.4f')} Hz" if m else "")
+                     + bend)
+    return "\n".join(lines)
+
+
 def _describe(summary: dict[str, Any]) -> str:
     f = summary.get("features") or {}
     zeta = (f"ζ_d = {f['zeta']:.4f} ± {f['zeta_std']:.4f}" if f.get("zeta") is not None
@@ -136,7 +153,8 @@ def _describe(summary: dict[str, Any]) -> str:
             f"{summary['quantity']} [{summary['unit']}] at {summary['sampling_rate']:g} Hz, "
             f"{summary['duration']:.4g} s{defaults}\n"
             f"  f_d = {_fmt_pm(f.get('frequency_hz'), f.get('frequency_std'), '.4f')} Hz, "
-            f"A_d = {_fmt_pm(f.get('amplitude'), f.get('amplitude_std'), '.4e')} m/s, {zeta}; flags: {flags}")
+            f"A_d = {_fmt_pm(f.get('amplitude'), f.get('amplitude_std'), '.4e')} m/s, {zeta}; flags: {flags}"
+            + _describe_channels(summary))
 
 
 @app.command()
@@ -164,6 +182,11 @@ def ingest(
     operator: str = typer.Option(None, "--operator", help="Who measured (free text)."),
     notes: str = typer.Option(None, "--notes", help="Notes (free text)."),
     label: str = typer.Option(None, "--label", help="Short label of the run, e.g. H1-V05."),
+    channel: list[str] = typer.Option(None, "--channel", help="RECORD:ROLE:POSITION, repeatable: map a record "
+                                      "(dataset 58, or value column of a CSV) to lateral (position z_m below the "
+                                      "clamp [m]), torsion (r from the steering axis [m]) or other; e.g. "
+                                      "--channel 1:lateral:0.08 --channel 2:torsion:0.05. Default: one record, or "
+                                      "the file's geometry."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
     progress: bool = typer.Option(None, "--progress/--no-progress", help="Progress bar on stderr; default for "
                                                                          "files over 8 MiB."),
@@ -178,7 +201,8 @@ def ingest(
     if path.is_dir():
         given = {"--gear": gear, "--strut-outer-length": l1, "--speed": speed, "--load": load, "--p-l": p_l,
                  "--p-r": p_r, "--z-m": z_m, "--record": record, "--node": node, "--direction": direction,
-                 "--sampling-rate": fs, "--unit": unit, "--start-time": start_time, "--label": label}
+                 "--sampling-rate": fs, "--unit": unit, "--start-time": start_time, "--label": label,
+                 "--channel": channel or None}
         extra = [k for k, v in given.items() if v is not None]
         if extra:
             fail(f"{path} is a directory: its manifest.json gives the metadata; drop {', '.join(extra)}")
@@ -188,9 +212,13 @@ def ingest(
     missing = [name for name, value in required if value is None]
     if missing:
         fail(f"{path.name}: give {', '.join(missing)} (the run's gear, strut length L1 [m] and speed [m/s])")
+    from service.ingest.channels import parse_channel_option, parse_channels
+
+    specs = parse_channels([parse_channel_option(c, i) for i, c in enumerate(channel)]) if channel else None
     meta = RunMetadata(gear=gear, strut_outer_length=l1, speed=speed, load=load, p_L=p_l, p_R=p_r, z_m=z_m,
                        record=record, node=node, direction=direction, sampling_rate=fs, unit=unit,
-                       start_time=start_time, operator=operator, notes=notes, label=label)
+                       start_time=start_time, operator=operator, notes=notes, label=label,
+                       channels=list(specs) if specs else None)
     validate_metadata(meta)  # metadata errors before the database is touched
     engine = open_engine(url)
     bar = _Progress(_show_progress(path, progress), path.name)

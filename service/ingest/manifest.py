@@ -78,9 +78,36 @@ def manifest_entries(directory: str | Path) -> list[tuple[Path, RunMetadata, str
             notes = (f"synthetic bench run {label} from {root.name}/{MANIFEST_NAME}"
                      + (f" (seed {seed})" if seed is not None else ""))
         fields = {k: entry[k] for k in _MANIFEST_RUN_KEYS if entry.get(k) is not None}
+        channels = _manifest_channels(root / entry["file"], entry.get("channels"))
         meta = RunMetadata(gear=str(manifest["gear"]), sampling_rate=entry.get("fs"), label=label, notes=notes,
-                           operator=entry.get("operator"), **fields)
+                           operator=entry.get("operator"), channels=channels, **fields)
         out.append((root / entry["file"], meta, entry.get("sha256"), entry))
+    return out
+
+
+def _manifest_channels(path: Path, channels: Any) -> list[dict[str, Any]] | None:
+    """A manifest entry's ``channels`` (role, position, node, direction per dataset 58) as the channel mapping.
+
+    The entries name each record by UFF node and direction (their ``record`` counts every dataset of the file,
+    the geometry dataset included), so they are matched to the record listing by node and direction. None
+    (single record, or the file's geometry) when the entry has no channels or the file cannot be listed here
+    (its ingestion then reports the problem).
+    """
+    if not channels or not isinstance(channels, list):
+        return None
+    from service.ingest.uff import list_records
+
+    try:
+        infos = list_records(path)
+    except (IngestError, OSError):
+        return None
+    by_point = {(i.node, i.direction): i.number for i in infos}
+    out = []
+    for c in channels:
+        number = by_point.get((c.get("node"), c.get("direction"))) if isinstance(c, dict) else None
+        if number is None:
+            return None
+        out.append({"record": number, "role": c.get("role"), "position": c.get("position")})
     return out
 
 

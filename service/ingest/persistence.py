@@ -282,13 +282,19 @@ def ingest(target: Engine | Session, path: str | Path, metadata: RunMetadata | M
         return _ingest_session(session, prepared, progress)
 
 
+def compute_features(prepared: PreparedRun) -> list[ChannelFeatures]:
+    """Features of every channel of a prepared run, the slow step before the write transaction
+    (:func:`~service.ingest.preparation.compute_channel_features`)."""
+    return compute_channel_features(prepared)
+
+
 def _ingest_session(session: Session, prepared: PreparedRun, progress: ProgressCallback | None) -> IngestResult:
     existing = _lookup(session, prepared)
     if existing is not None:
         report_progress(progress, "done", 1.0)
         return IngestResult(existing.id, False, _summary_in(session, existing.id))
     report_progress(progress, "features", 0.5)
-    feats = compute_channel_features(prepared)
+    feats = compute_features(prepared)
     report_progress(progress, "store", 0.85)
     try:
         with _transaction(session):

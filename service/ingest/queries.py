@@ -17,7 +17,8 @@ from service import tables
 def load_run(session: Session, run_id: int) -> tables.Run:
     """A run with its gear and features loaded (not its samples)."""
     run = session.scalars(select(tables.Run).where(tables.Run.id == run_id)
-                          .options(selectinload(tables.Run.features), selectinload(tables.Run.gear))).one_or_none()
+                          .options(selectinload(tables.Run.features), selectinload(tables.Run.gear),
+                                   selectinload(tables.Run.channels))).one_or_none()
     if run is None:
         raise LookupError(f"run {run_id} not found")
     return run
@@ -44,7 +45,8 @@ def current_features(run: tables.Run) -> tables.Features | None:
 
 
 def run_summary(run: tables.Run) -> dict[str, Any]:
-    """JSON-serialisable description of a run: condition, record, features, flags."""
+    """JSON-serialisable description of a run: condition, record, features, flags, and its channels (issue 10:
+    role, position, record, features per channel; ``channel_rule`` says how the records were mapped)."""
     feats = current_features(run)
     return {
         "run_id": run.id, "label": run.label, "gear": run.gear.name if run.gear else None,
@@ -57,11 +59,14 @@ def run_summary(run: tables.Run) -> dict[str, Any]:
         "defaults": list((run.metadata_json or {}).get("defaults", [])),
         "features": feats.summary() if feats is not None else None,
         "flags": list(feats.flags) if feats is not None else [],
+        "channels": [c.summary() for c in run.channels],
+        "channel_rule": ((run.metadata_json or {}).get("channels") or {}).get("rule", "single"),
     }
 
 
 def list_runs(session: Session) -> list[dict[str, Any]]:
     """Summaries of every run, by id."""
     runs = session.scalars(select(tables.Run).order_by(tables.Run.id)
-                           .options(selectinload(tables.Run.features), selectinload(tables.Run.gear))).all()
+                           .options(selectinload(tables.Run.features), selectinload(tables.Run.gear),
+                                    selectinload(tables.Run.channels))).all()
     return [run_summary(r) for r in runs]

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import matplotlib
 
@@ -47,7 +48,7 @@ def _pm_sci(value: float | None, std: float | None, digits: int = 3) -> str:
 def spectrum_figure(freq: np.ndarray, psd: np.ndarray, *, frequency_hz: float | None, frequency_std: float | None,
                     amplitude: float | None, amplitude_std: float | None, zeta: float | None = None,
                     zeta_std: float | None = None, flags: Sequence[str] = (), gear: str = "", run: str = "",
-                    condition: str = "") -> Figure:
+                    condition: str = "", bending: Mapping[str, Any] | None = None) -> Figure:
     """The PSD figure.
 
     Parameters
@@ -66,6 +67,10 @@ def spectrum_figure(freq: np.ndarray, psd: np.ndarray, *, frequency_hz: float | 
         Quality flags, shown under the title when there are any.
     gear, run, condition : str
         Title parts: gear name, run id/label, test condition (e.g. ``L1 = 0.17 m, V = 10 m/s``).
+    bending : mapping, optional
+        Bending-peak features of a lateral channel (``calibration.bending.BendingFeatures.to_dict``: f_b, A_b,
+        ζ_b [Hz, m/s, -] with their std; BENCH.md 9.3): the peak is marked too and the frequency axis is
+        logarithmic (0.1-525 Hz); unavailable ones are stated with their reason.
     """
     freq = np.asarray(freq, dtype=float)
     psd = np.asarray(psd, dtype=float)
@@ -87,6 +92,22 @@ def spectrum_figure(freq: np.ndarray, psd: np.ndarray, *, frequency_hz: float | 
         ax.plot([], [], " ", label=f"$\\zeta_d$ = {_pm(zeta, zeta_std, '.4f')}")
     else:
         ax.plot([], [], " ", label="$\\zeta_d$ unresolved")
+    if bending is not None:
+        fb, ub = bending.get("frequency_hz"), bending.get("frequency_std")
+        if bending.get("available") and fb is not None and math.isfinite(fb):
+            if ub is not None and math.isfinite(ub) and ub > 0:
+                ax.axvspan(fb - ub, fb + ub, color="#1b7837", alpha=0.15, lw=0)
+            ax.axvline(fb, color="#1b7837", lw=0.9, ls="--")
+            near = positive & (np.abs(freq - fb) <= max(3 * (ub or 0.0), 2.0))
+            top = float(psd[near].max()) * 1.4 if near.any() else np.nan
+            ax.plot([fb], [top], "v", color="#1b7837", ms=8,
+                    label=f"bending peak $f_b$ = {_pm(fb, ub, '.2f')} Hz")
+            ax.plot([], [], " ", label=f"$A_b$ = {_pm_sci(bending.get('amplitude'), bending.get('amplitude_std'))} "
+                                       f"m/s, $\\zeta_b$ = {_pm(bending.get('zeta'), bending.get('zeta_std'), '.4f')}")
+        else:
+            ax.plot([], [], " ", label=f"bending peak unavailable ({bending.get('reason') or 'no peak'})")
+        if freq.size and float(freq.min()) > 0:
+            ax.set_xscale("log")
     ax.set_xlabel("frequency $f$ [Hz]")
     ax.set_ylabel("velocity PSD [(m/s)$^2$/Hz]")
     if freq.size:
