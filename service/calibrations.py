@@ -24,15 +24,17 @@ from pydantic_core import PydanticCustomError
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, selectinload
 
-from calibration.bench import BenchRuns
+from calibration.bench import BenchRuns, Channel
 from calibration.errors import ShimmyError
 from calibration.fit import (
     DEFAULT_VARY,
     CalibrationError,
     CalibrationResult,
-    MeasuredFeatures,
+    MeasuredChannels,
     ParameterEstimate,
     calibrate,
+    default_vary,
+    select_features,
 )
 from calibration.gear import SCHEMA, SWITCHES, Gear, gear_from_dict
 from calibration.spectrum import ALGORITHM_VERSION
@@ -65,6 +67,15 @@ def _check_vary(names: list[str]) -> list[str]:
     return names
 
 
+def _check_features(names: list[str]) -> list[str]:
+    """The ``features`` validator: known groups or feature names (:func:`calibration.fit.select_features`)."""
+    try:
+        select_features(names)
+    except CalibrationError as exc:
+        raise PydanticCustomError("features", str(exc)) from None
+    return names
+
+
 def _runs(value: list[int] | None) -> list[int] | None:
     """Run ids sorted, without repeats (at least one); None for all runs."""
     if value is not None and not value:
@@ -83,9 +94,20 @@ class FitSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True, frozen=True)
 
-    vary: Annotated[list[str], AfterValidator(_check_vary)] = Field(
-        default_factory=lambda: list(DEFAULT_VARY), min_length=1, max_length=12,
-        description="parameters to fit: `k_lambda`, `c_theta` (C_θ + C_sh), `C_phi`, `q` or any gear-file key")
+    vary: Annotated[list[str], Field(min_length=1, max_length=12), AfterValidator(_check_vary)] | None = Field(
+        None, description="parameters to fit: `k_lambda`, `c_theta` (C_θ + C_sh), `C_phi`, `q` or any gear-file "
+        "key; default (null) every coefficient the features used identify (`calibration.fit.default_vary`: "
+        "k_lambda, c_theta, q from main features, plus C_phi with bending features)")
+    features: Annotated[list[str], Field(min_length=1, max_length=12), AfterValidator(_check_features)] | None = Field(
+        None, description="features to fit: groups `main`, `bending`, `torsion` or names such as "
+        "`bending.frequency`; default (null) every feature the stored channels hold")
+
+    def vary_or_default(self, features: Sequence[str] | None = None) -> list[str]:
+        """``vary``, or the default of the features used (:func:`calibration.fit.default_vary`; without them
+        the single-channel default k_lambda, c_theta, q)."""
+        if self.vary:
+            return list(self.vary)
+        return list(default_vary(features)) if features else list(DEFAULT_VARY)
     variant: Literal["paper", "printed", "physical"] = Field("paper", description="model variant")
     method: Literal["least_squares", "leastsq"] = Field(
         "least_squares", description="`least_squares` (trust-region reflective) or `leastsq`")
@@ -110,8 +132,11 @@ class CalibrationRequest(FitSettings):
     def options(self) -> dict[str, Any]:
         """The options stored with the calibration (JSON; ``start``/``bounds`` stay in the shape earlier
         calibrations hashed, so that :func:`inputs_hash` of unchanged inputs is unchanged)."""
-        return {"use_zeta": self.use_zeta, "start": {}, "global_start": self.global_start, "bounds": {},
-                "posterior_steps": self.posterior_steps if self.posterior else None}
+        out = {"use_zeta": self.use_zeta, "start": {}, "global_start": self.global_start, "bounds": {},
+               "posterior_steps": self.posterior_steps if self.posterior else None}
+        if self.features:
+            out["features"] = list(self.features)
+        return out
 
 
 class RunSelectionError(CalibrationError):
@@ -127,10 +152,12 @@ def select_runs(session: Session, req: CalibrationRequest, *, enough: bool = Fal
                 ) -> tuple[tables.Gear, list[tables.Run]]:
     """The gear row and the stored runs ``req`` names (all runs of the gear's newest file version for None).
 
-    With ``enough``, also at least ``len(req.vary) + 1`` runs (the API checks it before making a job; a fit
-    checks it on the usable runs). Raises :class:`RunSelectionError` naming the request field.
+    With ``enough``, also at least ``len(vary) + 1`` runs (vary as given, else k_lambda, c_theta, q; the API
+    checks it before making a job; a fit checks it on the usable runs).
+    Raises :class:`RunSelectionError` naming the request field.
     """
-    q = select(tables.Run).options(selectinload(tables.Run.features), selectinload(tables.Run.gear))
+    q = select(tables.Run).options(selectinload(tables.Run.features), selectinload(tables.Run.gear),
+                                   selectinload(tables.Run.channels))
     if req.runs is not None:
         runs = list(session.scalars(q.where(tables.Run.id.in_(req.runs)).order_by(tables.Run.id)))
         missing = sorted(set(req.runs) - {r.id for r in runs})
@@ -148,9 +175,10 @@ def select_runs(session: Session, req: CalibrationRequest, *, enough: bool = Fal
     if len({r.gear_id for r in runs}) > 1:
         raise RunSelectionError("the runs were measured against different versions of the gear file; "
                                 "calibrate one version at a time (name its runs)")
-    if enough and len(runs) < len(req.vary) + 1:
-        raise RunSelectionError(f"{len(runs)} runs cannot determine {len(req.vary)} parameters: give at least "
-                                f"{len(req.vary) + 1} runs or vary fewer")
+    n_vary = len(req.vary or DEFAULT_VARY)
+    if enough and len(runs) < n_vary + 1:
+        raise RunSelectionError(f"{len(runs)} runs cannot determine {n_vary} parameters: give at least "
+                                f"{n_vary + 1} runs or vary fewer")
     return runs[0].gear, runs
 
 
@@ -163,7 +191,8 @@ def _usable(run: tables.Run) -> tables.Features | None:
 
 def inputs_hash(gear_row: tables.Gear, pairs: Sequence[tuple[int, int]], req: CalibrationRequest) -> str:
     """sha256 of everything a calibration's result depends on [hex]."""
-    doc = {"gear": gear_row.sha256, "runs": [list(p) for p in pairs], "vary": list(req.vary), "variant": req.variant,
+    doc = {"gear": gear_row.sha256, "runs": [list(p) for p in pairs],
+           "vary": list(req.vary) if req.vary else "default", "variant": req.variant,
            "method": req.method, "posterior": req.posterior, "seed": req.seed, "features": ALGORITHM_VERSION,
            "options": req.options(), "code": code_version()}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
@@ -213,15 +242,16 @@ def run_calibration(engine: Engine, req: CalibrationRequest,
         store = functools.partial(_store, engine, req, trigger, gear_row, pairs, digest, started=started, t0=t0)
         if skip_if_unchanged and (why := _skip_reason(session, req, digest)) is not None:
             return store("skipped", None, [why], None)
-        records = [{"strut_outer_length": r.strut_outer_length, "speed": r.speed, "load": r.load, "p_L": r.p_L,
-                    "p_R": r.p_R, "z_m": r.z_m, "id": r.id} for r, _ in used]
-        measured = [f.summary() for _, f in used]
+        runs_in, measured = bench_inputs(gear, used)
     notes = [f"runs {excluded} excluded: no valid peak (edge) or no uncertainties"] if excluded else []
     try:
-        if len(used) < len(req.vary) + 1:
-            raise CalibrationError(f"{len(used)} usable runs cannot determine {len(req.vary)} parameters")
-        result = calibrate(gear, BenchRuns.from_records(gear, records), MeasuredFeatures.from_features(measured),
-                           vary=req.vary, variant=req.variant, method=req.method, use_zeta=req.use_zeta,
+        chosen = select_features(req.features)
+        present = measured.present()
+        vary = req.vary_or_default([f for f in present if chosen is None or f in chosen])
+        if len(used) < len(vary) + 1:
+            raise CalibrationError(f"{len(used)} usable runs cannot determine {len(vary)} parameters")
+        result = calibrate(gear, runs_in, measured, features=chosen,
+                           vary=vary, variant=req.variant, method=req.method, use_zeta=req.use_zeta,
                            global_start=req.global_start, posterior=req.posterior,
                            posterior_steps=req.posterior_steps, seed=req.seed, progress=progress)
     except DATA_ERRORS as exc:
@@ -230,13 +260,49 @@ def run_calibration(engine: Engine, req: CalibrationRequest,
     return store("succeeded", result, notes + list(result.warnings), None)
 
 
+def _usable_channel(ch: tables.RunChannel) -> bool:
+    """A lateral or torsion channel with main features that carry uncertainties (not ``edge``)."""
+    main = (ch.features or {}).get("main") or {}
+    return (ch.role in ("lateral", "torsion") and "edge" not in (main.get("flags") or [])
+            and main.get("frequency_std") is not None and main.get("amplitude_std") is not None)
+
+
+def bench_inputs(gear: Gear, used: Sequence[tuple[tables.Run, tables.Features]]
+                 ) -> tuple[BenchRuns, MeasuredChannels]:
+    """The fit's inputs from stored runs: :class:`~calibration.bench.BenchRuns` with every usable channel
+    (lateral z_m phi', torsion r theta'; the primary lateral channel always, with the run's ``features`` row)
+    and :class:`~calibration.fit.MeasuredChannels` from their stored features (main and bending), in the
+    order of ``BenchRuns.channel_table()``. A run stored before channels (no channel rows) is one lateral
+    channel at z_m without bending features -- exactly today's single-channel calibration.
+    """
+    records, roles, main, bending = [], [], [], []
+    for run, feats in used:
+        chans = [c for c in run.channels if c.primary or _usable_channel(c)]
+        if not chans:
+            chans_spec = [Channel("lateral", float(run.z_m), label=f"{run.id}/1")]
+            roles.append("lateral")
+            main.append(feats.summary())
+            bending.append(None)
+        else:
+            chans_spec = []
+            for c in chans:
+                chans_spec.append(Channel(c.role, float(c.position), label=f"{run.id}/{c.number}"))
+                roles.append(c.role)
+                main.append(feats.summary() if c.primary else c.features["main"])
+                bending.append((c.features or {}).get("bending") if c.role == "lateral" else None)
+        records.append({"strut_outer_length": run.strut_outer_length, "speed": run.speed, "load": run.load,
+                        "p_L": run.p_L, "p_R": run.p_R, "z_m": run.z_m, "id": run.id, "channels": chans_spec})
+    return BenchRuns.from_records(gear, records), MeasuredChannels.from_features(roles, main, bending)
+
+
 def _store(engine: Engine, req: CalibrationRequest, trigger: str, gear_row: tables.Gear,
            pairs: Sequence[tuple[int, int]], digest: str, status: str, result: CalibrationResult | None,
            warnings: list[str], error: str | None, *, started: datetime, t0: float) -> int:
     d = result.to_dict() if result is not None else {}
     row = tables.Calibration(
         gear_id=gear_row.id, gear_name=gear_row.name, gear_sha256=gear_row.sha256, status=status,
-        variant=req.variant, varied=list(req.vary), method=d.get("method", req.method), posterior=req.posterior,
+        variant=req.variant, varied=list(d.get("parameters") or req.vary_or_default()),
+        method=d.get("method", req.method), posterior=req.posterior,
         seed=req.seed, feature_algorithm=ALGORITHM_VERSION, options=req.options(), inputs_sha256=digest,
         parameters={k: {"value": v["value"], "stderr": v["stderr"]} for k, v in d.get("parameters", {}).items()},
         chisqr=d.get("chisqr"), redchi=d.get("redchi"), aic=d.get("aic"), bic=d.get("bic"), nfev=d.get("nfev"),
