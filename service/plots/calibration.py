@@ -3,7 +3,9 @@
 :func:`plot_calibration_fit` draws, for one calibration, the measured dominant frequency f_d and amplitude A_d
 of every run used (with their standard uncertainties as error bars) against the features the fitted model
 predicts for the same condition, by speed and one colour per strut length, and the normalised residuals
-(model minus measurement over the measurement's standard uncertainty) of every feature.
+(model minus measurement over the measurement's standard uncertainty) of every feature the fit used: the
+main features of lateral spots, the bending peak (f_b, A_b, zeta_b, BENCH.md 9.3) and the torsion spots'
+main features (issue 10), one marker per feature.
 
 :func:`plot_map_with_band` draws a stability map (:func:`service.plots.maps.plot_stability_map`) with the
 uncertainty band of its stability boundaries (:class:`calibration.map_band.BoundaryBand`) shaded on top.
@@ -30,6 +32,33 @@ from calibration.maps import StabilityMap  # noqa: E402
 from service.plots.maps import axis_spec, plot_stability_map  # noqa: E402
 
 _FEATURES = (("frequency", "f_d"), ("amplitude", "A_d"), ("zeta", r"\zeta_d"))
+#: Every feature a calibration may fit (``calibration.fit.FEATURE_NAMES``): symbol, marker, x offset.
+_ALL_FEATURES = {
+    "lateral.frequency": (r"f_d", "o", -0.32), "lateral.amplitude": (r"A_d", "s", -0.24),
+    "lateral.zeta": (r"\zeta_d", "^", -0.16), "bending.frequency": (r"f_b", "P", -0.04),
+    "bending.amplitude": (r"A_b", "X", 0.04), "bending.zeta": (r"\zeta_b", "*", 0.12),
+    "torsion.frequency": (r"f_d^\theta", "D", 0.24), "torsion.amplitude": (r"A_d^\theta", "v", 0.32),
+    "torsion.zeta": (r"\zeta_d^\theta", "<", 0.40),
+}
+
+
+def feature_residuals(run: Mapping[str, Any]) -> dict[str, list[float]]:
+    """Normalised residuals [-] of one run by feature name (``lateral.frequency``, ``bending.zeta``, ...): from
+    the run's ``channels`` (every channel's per-feature residuals) when given, else its legacy ``residuals``
+    (``frequency``, ``amplitude``, ``zeta`` of the lateral spot)."""
+    out: dict[str, list[float]] = {}
+    chans = run.get("channels")
+    if chans:
+        for ch in chans:
+            for name, value in (ch.get("residuals") or {}).items():
+                if value is not None and name in _ALL_FEATURES:
+                    out.setdefault(name, []).append(float(value))
+        return out
+    for feat, _ in _FEATURES:
+        value = (run.get("residuals") or {}).get(feat)
+        if value is not None:
+            out[f"lateral.{feat}"] = [float(value)]
+    return out
 
 
 def figure_bytes(fig: Figure, fmt: str = "png", dpi: int = 120) -> bytes:
@@ -51,7 +80,8 @@ def plot_calibration_fit(runs: Sequence[Mapping[str, Any]], *, title: str,
         One per run: ``run`` (id), ``strut_outer_length`` [m], ``speed`` [m/s], ``measured`` and
         ``predicted`` mappings with ``frequency_hz`` [Hz], ``amplitude`` [m/s] (and ``frequency_std``,
         ``amplitude_std`` in ``measured``), ``residuals`` (normalised ``frequency``, ``amplitude``, ``zeta``
-        [-], None where not used).
+        [-], None where not used) and optionally ``channels`` (the calibration result's per-channel rows with
+        ``residuals`` by feature name, e.g. ``bending.zeta``), which then give the residual panel.
     title : str
         Figure title (calibration id, gear, fit statistics).
     parameters : mapping, optional
@@ -92,25 +122,28 @@ def plot_calibration_fit(runs: Sequence[Mapping[str, Any]], *, title: str,
     ax = axes[2]
     ids = [int(r["run"]) for r in runs]
     xpos = np.arange(len(runs))
-    markers = {"frequency": "o", "amplitude": "s", "zeta": "^"}
-    offsets = {"frequency": -0.2, "amplitude": 0.0, "zeta": 0.2}
-    for feat, sym in _FEATURES:
-        vals = np.array([np.nan if (r.get("residuals") or {}).get(feat) is None else r["residuals"][feat]
-                         for r in runs], float)
-        if np.all(np.isnan(vals)):
-            continue
-        cols = [colours[round(float(r["strut_outer_length"]), 6)] for r in runs]
-        ax.scatter(xpos + offsets[feat], vals, marker=markers[feat], c=cols, s=30, edgecolors="k", linewidths=0.5,
-                   zorder=3, label=f"${sym}$")
+    per_run = [feature_residuals(r) for r in runs]
+    shown = [f for f in _ALL_FEATURES if any(f in pr for pr in per_run)]
+    for feat in shown:
+        sym, marker, offset = _ALL_FEATURES[feat]
+        xs, ys, cols = [], [], []
+        for i, (r, pr) in enumerate(zip(runs, per_run, strict=True)):
+            for value in pr.get(feat, ()):
+                xs.append(xpos[i] + offset * (1.0 if len(shown) > 3 else 0.6))
+                ys.append(value)
+                cols.append(colours[round(float(r["strut_outer_length"]), 6)])
+        ax.scatter(xs, ys, marker=marker, c=cols, s=30, edgecolors="k", linewidths=0.5, zorder=3, label=f"${sym}$")
     ax.axhspan(-1, 1, color="0.85", zorder=0)
     ax.axhspan(-2, 2, color="0.93", zorder=0)
     ax.axhline(0, color="0.4", lw=0.8)
     ax.set_xticks(xpos, [str(i) for i in ids], fontsize=7, rotation=90 if len(ids) > 16 else 0)
     ax.set_xlabel("run id")
     ax.set_ylabel("(model − measured) / σ [-]")
-    ax.legend(handles=[Line2D([], [], marker=markers[f], color="0.3", mfc="0.6", ls="none", label=f"${s}$")
-                       for f, s in _FEATURES] + [Patch(color="0.85", label="±1"), Patch(color="0.93", label="±2")],
-              fontsize=8, loc="best", ncol=2, framealpha=0.9)
+    ax.legend(handles=[Line2D([], [], marker=_ALL_FEATURES[f][1], color="0.3", mfc="0.6", ls="none",
+                              label=f"${_ALL_FEATURES[f][0]}$") for f in shown]
+              + [Patch(color="0.85", label="±1"), Patch(color="0.93", label="±2")],
+              fontsize=8, framealpha=0.9, **({"loc": "upper left", "bbox_to_anchor": (1.0, 1.0), "ncol": 1}
+                                             if len(shown) > 3 else {"loc": "best", "ncol": 2}))
     ax.grid(alpha=0.3, axis="y")
     sub = ""
     if parameters:
