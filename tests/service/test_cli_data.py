@@ -97,3 +97,19 @@ def test_ingest_manifest_directory(tmp_path, bench_dir):
     assert (again["created"], again["existing"]) == (0, 2)
     code, _, exc = cli(tmp_path, "ingest", str(bench_dir), "--gear", "bench-uav")
     assert code != 0 and "manifest" in str(exc)
+
+
+def test_ingest_scan_with_channel_options(tmp_path):
+    from pathlib import Path
+
+    scan = Path(__file__).resolve().parents[2] / "data" / "bench" / "scan" / "H1-V05.uff"
+    base = ["ingest", str(scan), "--gear", "bench-uav", "--strut-outer-length", "0.17", "--speed", "5"]
+    code, out, exc = cli(tmp_path, *base, "--channel", "1:lateral:0.08", "--channel", "2:torsion:0.05", "--json")
+    assert code == 0, (out, exc)
+    body = json.loads(out)
+    assert body["created"] and [(c["role"], c["position"]) for c in body["channels"]] == [("lateral", 0.08),
+                                                                                         ("torsion", 0.05)]
+    code, out, exc = cli(tmp_path, *base, "--channel", "1:lateral:0.08", "--channel", "1:torsion:0.05")
+    assert code != 0 and "channels[1].record" in str(exc) + out
+    code, out, exc = cli(tmp_path, *base, "--channel", "1:lateral")
+    assert code != 0 and "channels[0].position" in str(exc) + out

@@ -1,0 +1,71 @@
+"""Calibration from the database over every channel (issue 10 item 4, service side), SQLite and PostgreSQL:
+the fit's inputs built from stored channels, the default vary set by the features present, ``features=``,
+per-feature residuals in the stored result, and single-channel runs calibrated as before."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from sqlalchemy import select
+from sqlalchemy.orm import Session, selectinload
+
+from service import tables
+from service.calibrations import CalibrationRequest, bench_inputs, gear_of_row, run_calibration
+from service.ingest import ingest, ingest_manifest
+from service.ingest.queries import current_features
+from tests.service.test_run_channels import _ingest_old_way
+
+DATA = Path(__file__).resolve().parents[2] / "data" / "bench"
+TRUTH = json.loads((DATA / "scan" / "manifest.json").read_text())["truth"]
+
+
+def _used(engine):
+    with Session(engine) as session:
+        runs = session.scalars(select(tables.Run).options(selectinload(tables.Run.channels),
+                                                          selectinload(tables.Run.features),
+                                                          selectinload(tables.Run.gear)).order_by(tables.Run.id)).all()
+        gear = gear_of_row(runs[0].gear)
+        return bench_inputs(gear, [(r, current_features(r)) for r in runs])
+
+
+def test_fit_inputs_hold_every_channel_and_old_runs_stay_single(engine):
+    ingest(engine, DATA / "scan" / "H1-V05.uff", {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 5.0})
+    _ingest_old_way(engine, DATA / "H2-V10.uff", {"gear": "bench-uav", "strut_outer_length": 0.14, "speed": 10.0})
+    runs, measured = _used(engine)
+    table = runs.channel_table()
+    assert list(table.run) == [0, 0, 1] and table.role == ("lateral", "torsion", "lateral")
+    assert list(table.position) == pytest.approx([0.08, 0.05, 0.08])
+    assert measured.role == table.role
+    assert list(measured.bending_available) == [True, False, False]  # old run: no bending features
+    assert {"bending.frequency", "torsion.amplitude"} <= set(measured.present())
+
+
+def test_scan_runs_calibrate_all_four_coefficients_by_default(engine):
+    outcomes = ingest_manifest(engine, DATA / "scan")
+    assert all(o.error is None for o in outcomes)
+    cid = run_calibration(engine, CalibrationRequest(gear="bench-uav"))
+    with Session(engine) as session:
+        row = session.get(tables.Calibration, cid)
+        assert row.status == "succeeded", row.error
+        assert row.varied == ["k_lambda", "c_theta", "C_phi", "q"]
+        for name, p in row.parameters.items():
+            assert abs(p["value"] - TRUTH[name]) <= 3 * p["stderr"], (name, p, TRUTH[name])
+        assert set(row.result["features"]) >= {"bending.zeta", "torsion.frequency", "lateral.amplitude"}
+        chans = row.result["residuals"][0]["channels"]
+        assert [c["role"] for c in chans] == ["lateral", "torsion"]
+        assert "bending.frequency" in chans[0]["residuals"] and "torsion.amplitude" in chans[1]["residuals"]
+    main = run_calibration(engine, CalibrationRequest(gear="bench-uav", features=["main"]))
+    with Session(engine) as session:
+        row = session.get(tables.Calibration, main)
+        assert row.status == "succeeded" and row.varied == ["k_lambda", "c_theta", "q"]
+        assert row.result["features"] == ["lateral.frequency", "lateral.amplitude", "lateral.zeta"]
+        assert row.options["features"] == ["main"]
+
+
+def test_unknown_feature_is_refused_by_the_request():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="unknown feature"):
+        CalibrationRequest(gear="bench-uav", features=["bending.colour"])
