@@ -186,6 +186,10 @@ def _upload_schema() -> dict[str, Any]:
         prop.update(options[0] if len(options) == 1 else {"anyOf": options} if options else {})
         props[name] = prop
     props["gear"] = {"type": "string", "enum": bundled_gears(), "description": "gear name (a bundled gear)"}
+    props["channels"] = {"type": "string", "description": "channel mapping of a multi-record file as JSON: "
+                         '[{"record": 1, "role": "lateral", "position": 0.08}, {"record": 2, "role": "torsion", '
+                         '"position": 0.05}] (role lateral / torsion / other; position [m]: z_m below the clamp, or '
+                         "r from the steering axis); default: one record, or the file's geometry (dataset 15/2411)"}
     return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
         "type": "object", "required": ["file", *schema["required"]], "properties": props}}}}}
 
