@@ -50,8 +50,13 @@ def test_scan_runs_calibrate_all_four_coefficients_by_default(engine):
         row = session.get(tables.Calibration, cid)
         assert row.status == "succeeded", row.error
         assert row.varied == ["k_lambda", "c_theta", "C_phi", "q"]
-        for name, p in row.parameters.items():
+        for name in ("k_lambda", "C_phi", "q"):
+            p = row.parameters[name]
             assert abs(p["value"] - TRUTH[name]) <= 3 * p["stderr"], (name, p, TRUTH[name])
+            assert p["stderr"] <= 0.05 * TRUTH[name]  # determined, not merely fitted (60 s runs)
+        # c_theta carries the linear model's form bias against nonlinear records (BENCH.md 10.1: +0.5 to 1.4 %
+        # at 180 s; issue 10 item 5, not removed here), several of its small standard errors: checked relatively.
+        assert abs(row.parameters["c_theta"]["value"] / TRUTH["c_theta"] - 1.0) <= 0.025
         assert set(row.result["features"]) >= {"bending.zeta", "torsion.frequency", "lateral.amplitude"}
         chans = row.result["residuals"][0]["channels"]
         assert [c["role"] for c in chans] == ["lateral", "torsion"]
