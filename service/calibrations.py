@@ -19,7 +19,16 @@ from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    WithJsonSchema,
+    model_serializer,
+)
 from pydantic_core import PydanticCustomError
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, selectinload
@@ -128,6 +137,14 @@ class CalibrationRequest(FitSettings):
     posterior: bool = Field(False, description="also sample the posterior (emcee); slower")
     posterior_steps: int = Field(300, ge=20, le=5000, description="emcee steps per walker [-]")
     seed: int = Field(0, ge=0, le=MAX_ID, description="seed of the global start and the sampler")
+
+    @model_serializer(mode="wrap")
+    def _without_default_features(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        """Dumps omit ``features`` when not given, so stored job payloads keep their earlier shape."""
+        out = handler(self)
+        if isinstance(out, dict) and out.get("features") is None:
+            out.pop("features", None)
+        return out
 
     def options(self) -> dict[str, Any]:
         """The options stored with the calibration (JSON; ``start``/``bounds`` stay in the shape earlier
