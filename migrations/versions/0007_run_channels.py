@@ -11,7 +11,7 @@ The revision id is named so that it can be re-chained after other branches' migr
 ``down_revision`` needs to change.
 
 Revision ID: 0007_run_channels
-Revises: 0005_gear_versions
+Revises: 0006_run_exclusion
 Create Date: 2026-12-16
 """
 from __future__ import annotations

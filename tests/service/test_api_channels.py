@@ -58,6 +58,9 @@ def test_upload_by_geometry_states_the_rule(client, keys):
 
 
 def test_bad_mapping_is_refused_naming_the_field_and_nothing_stored(client, keys, engine):
+    from service.gears import register_bundled
+
+    register_bundled(engine)  # as `serve` does: the bundled gear is registered before any upload
     before = row_counts(engine)
     bad = [{"record": 1, "role": "lateral", "position": 0.08}, {"record": 1, "role": "torsion", "position": 0.05}]
     r = _upload(client, keys["uploader"], {**META, "channels": json.dumps(bad)})

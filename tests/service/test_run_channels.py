@@ -63,7 +63,7 @@ def _snapshot(engine) -> dict:
 
 
 def test_migration_0007_turns_every_run_into_one_lateral_channel_losing_nothing(empty_db_url):
-    upgrade(empty_db_url, "0005_gear_versions")
+    upgrade(empty_db_url, "0006_run_exclusion")
     engine = make_engine(empty_db_url)
     try:
         for name, l1, v in (("H1-V05", 0.17, 5.0), ("H2-V10", 0.14, 10.0), ("H3-V20", 0.11, 20.0)):
