@@ -167,7 +167,8 @@ class BenchRuns:
 
     @classmethod
     def from_records(cls, gear: Gear, records: Sequence[Mapping[str, Any]]) -> BenchRuns:
-        """Build from dicts with keys strut_outer_length, speed and optionally load, p_L, p_R, z_m, noise_psd, id.
+        """Build from ``records``: dicts with keys strut_outer_length [m], speed [m/s] and optionally load [N],
+        p_L, p_R [Pa], z_m [m], noise_psd [(m/s)^2/Hz], id.
 
         Missing values default to the gear's nominal load, its pressures, and its ``[bench]`` z_m and
         noise density (N0 = noise_asd^2, BENCH.md section 3). An optional ``channels`` key holds a list
@@ -208,8 +209,9 @@ class BenchRuns:
 
 
 def nominal_coefficients(gear: Gear, variant: str | None = None) -> dict[str, float]:
-    """The gear file's values of theta (BENCH.md section 4): k_lambda (switch), c_theta = C_theta + c_sh C_sh,
-    C_phi, and ``[bench] q`` when present.
+    """The gear file's values of theta (BENCH.md section 4): k_lambda (switch) [-], c_theta = C_theta + c_sh C_sh
+    [N m s/rad], C_phi [N m s/rad], and ``[bench] q`` [m] when present, for the switch ``variant`` (None: the
+    gear's default).
 
     c_theta is rounded to 12 significant digits, so that 0.2 + 0.1 is the spec's 0.30 rather than
     0.30000000000000004.
@@ -224,8 +226,8 @@ def nominal_coefficients(gear: Gear, variant: str | None = None) -> dict[str, fl
 
 
 def calibrated_overrides(theta: Mapping[str, Any]) -> dict[str, Any]:
-    """Model overrides of a coefficient set (BENCH.md section 4): c_theta -> C_theta with C_sh = 0; q dropped
-    (it is the disturbance level, not a model parameter); every other key passes through."""
+    """Model overrides of a coefficient set ``theta`` (BENCH.md section 4): c_theta -> C_theta with C_sh = 0;
+    q dropped (it is the disturbance level, not a model parameter); every other key passes through."""
     out: dict[str, Any] = {}
     for key, value in theta.items():
         if key == "q":
@@ -242,7 +244,8 @@ def bench_parameters(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
     """Model parameters of the runs under coefficient set ``theta`` (BENCH.md section 4).
 
     ``theta`` may hold ``k_lambda``, ``c_theta`` (entering as C_theta = c_theta, C_sh = 0), ``C_phi`` and
-    any other gear-file key; ``q`` is not a model parameter and is ignored here.
+    any other gear-file key; ``q`` is not a model parameter and is ignored here. ``variant`` is the gear's
+    switch variant (MODEL.md, reading R is ``paper``).
     """
     overrides = calibrated_overrides(theta)
     return model_parameters(gear, speed=runs.speed, load=runs.load, strut_outer_length=runs.strut_outer_length,

@@ -159,7 +159,7 @@ class BendingFeatures:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> BendingFeatures:
-        """Inverse of :meth:`to_dict`."""
+        """Inverse of :meth:`to_dict`: ``data`` is its dict (None values become NaN)."""
         def un(v: Any) -> float:
             return math.nan if v is None else float(v)
         return cls(bool(data["available"]), data.get("reason"), un(data.get("frequency_hz")),

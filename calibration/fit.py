@@ -74,7 +74,7 @@ _CALIBRATED_ORDER = ("k_lambda", "c_theta", "C_phi", "q")
 
 
 def select_features(features: Sequence[str] | str | None) -> tuple[str, ...] | None:
-    """Expand a feature selection: group names (``main``/``lateral``, ``bending``, ``torsion``) and single
+    """Expand a feature selection ``features``: group names (``main``/``lateral``, ``bending``, ``torsion``) and single
     names of :data:`FEATURE_NAMES`, comma-separated or as a sequence; None means every feature present.
 
     Raises
@@ -143,7 +143,8 @@ class MeasuredFeatures:
 
     @classmethod
     def from_features(cls, items: Sequence[Any]) -> MeasuredFeatures:
-        """From :class:`calibration.spectrum.Features` objects (or dicts with the same keys)."""
+        """From ``items``, one per run: :class:`calibration.spectrum.Features` objects (or dicts with the same
+        keys)."""
         def col(name: str) -> np.ndarray:
             out = []
             for it in items:
@@ -216,8 +217,9 @@ class MeasuredChannels:
     @classmethod
     def from_features(cls, roles: Sequence[str], main: Sequence[Any],
                       bending: Sequence[Any | None] | None = None) -> MeasuredChannels:
-        """From per-channel :class:`calibration.spectrum.Features` (or dicts) and, optionally, per-channel
-        :class:`calibration.bending.BendingFeatures` (or dicts, or None for none)."""
+        """From the channels' ``roles`` (``lateral``/``torsion``), their ``main`` features
+        (:class:`calibration.spectrum.Features` or dicts) and, optionally, their ``bending`` features
+        (:class:`calibration.bending.BendingFeatures`, dicts, or None for none)."""
         m = MeasuredFeatures.from_features(main)
         n = len(roles)
         if len(main) != n:
@@ -257,7 +259,8 @@ class MeasuredChannels:
 
 
 def start_values(gear: Gear, variant: str | None = None) -> dict[str, float]:
-    """Nominal coefficients of a gear: k_lambda, c_theta = C_theta + c_sh C_sh, C_phi, q and every gear key."""
+    """Nominal coefficients of a gear for the switch ``variant``: k_lambda [-], c_theta = C_theta + c_sh C_sh
+    [N m s/rad], C_phi [N m s/rad], q [m] and every gear key (in the gear file's units)."""
     out: dict[str, float] = dict(gear.params)
     out.update(nominal_coefficients(gear, variant))
     return out
@@ -644,9 +647,11 @@ def _pname(name: str) -> str:
 
 def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-3,
                     return_jacobian: bool = False) -> dict | tuple[dict, np.ndarray]:
-    """SVD of the weighted sensitivity matrix J = d residual / d(ln theta) at ``x`` (BENCH.md section 9.2).
+    """SVD of the weighted sensitivity matrix J = d residual / d(ln theta) of ``problem`` at ``x`` (BENCH.md
+    section 9.2).
 
-    J is a central difference with step ``rel_step`` in the internal (log) parameters. Returns singular values,
+    ``x`` holds the internal parameters [-] (ln theta for positive coefficients). J is a central difference
+    with step ``rel_step`` [-] in these internal (log) parameters. Returns singular values,
     right singular vectors (columns = varied parameters), the linearised standard error of each direction
     (1/s), and a sentence per direction: which combination of the parameters the data determine, and how
     well; with ``return_jacobian`` also J.

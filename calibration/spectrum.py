@@ -335,6 +335,15 @@ def _periodograms(x: np.ndarray, fs: float, lay: _Layout) -> tuple[np.ndarray, n
 def welch_psd(samples: Any, fs: float, quantity: str = "velocity") -> tuple[np.ndarray, np.ndarray]:
     """Mean Welch PSD of a record in velocity on the bins 0.1-60 Hz (BENCH.md section 5.1).
 
+    Parameters
+    ----------
+    samples : array_like
+        The steady-speed part of the record, 1-D, in SI units of ``quantity`` [m/s, m or m/s^2].
+    fs : float
+        Sampling rate [Hz].
+    quantity : str
+        ``velocity``, ``displacement`` or ``acceleration`` (as :func:`welch_segments`).
+
     Returns
     -------
     f : numpy.ndarray
@@ -571,7 +580,7 @@ class PeakFit:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PeakFit:
-        """Inverse of :meth:`to_dict`."""
+        """Inverse of :meth:`to_dict`: ``data`` is its dict."""
         d = dict(data)
         d["params"] = tuple(float(v) for v in d["params"])
         return cls(**d)
@@ -977,7 +986,7 @@ class Features:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Features:
-        """Inverse of :meth:`to_dict` (None becomes NaN)."""
+        """Inverse of :meth:`to_dict`: ``data`` is its dict (None becomes NaN)."""
         return cls(
             frequency_hz=_unnum(data["frequency_hz"]), frequency_std=_unnum(data["frequency_std"]),
             amplitude=_unnum(data["amplitude"]), amplitude_std=_unnum(data["amplitude_std"]),

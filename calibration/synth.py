@@ -156,7 +156,7 @@ def stationary_covariance(A: np.ndarray, intensity: float, noise_input: np.ndarr
     intensity : float
         Two-sided noise intensity W = S_w / 2 [(m/s)^2 s].
     noise_input : numpy.ndarray
-        B (6,).
+        B (6,), the input vector of the disturbance (lateral slip velocity of both tyres) [-].
 
     Returns
     -------

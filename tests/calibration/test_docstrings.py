@@ -28,13 +28,8 @@ import pytest
 
 import calibration
 
-#: Modules being rewritten elsewhere (issue 9): skipped until that work is merged, then this set is emptied.
-PENDING = {
-    "calibration.spectrum",
-    "calibration.bench",
-    "calibration.fit",
-    "calibration.synth",
-}
+#: Modules being rewritten elsewhere: skipped (with the reason shown) until that work is merged; empty now.
+PENDING: set[str] = set()
 
 MODULES = sorted(m.name for m in pkgutil.iter_modules(calibration.__path__, "calibration."))
 
