@@ -1,13 +1,16 @@
 """Coverage of the +-2 SE intervals over seeds (issue 10, "Must show": coverage). LONG: run under nice.
 
     PYTHONPATH=$PWD nice -n 10 .venv/bin/python benchmarks/bench_scan_coverage.py [--seeds 20] [--out FILE]
+        [--statistical]
 
 Per seed: 12 fresh SYNTHETIC scan runs (the BENCH.md grid, --duration s at 2 kHz, lateral z_m = 0.08 m +
 torsion r = 0.05 m, truth of bench_scan_recovery.py), calibrated three times: features ``main`` (default
 vary k_lambda, c_theta, q; C_phi fixed at the truth), ``main,bending`` and ``main,bending,torsion`` (all
 four). Each fit starts at the truth (coverage is a property of the optimum; starting elsewhere only costs
 evaluations). Counts how often |estimate - truth| <= 2 SE per coefficient. Results are appended per seed
-to --out (JSON lines), so an interrupted run still reports the seeds it finished.
+to --out (JSON lines), so an interrupted run still reports the seeds it finished. ``--statistical`` also
+calibrates every feature with the statistically linearised forward model (``linearisation="statistical"``,
+issue 10 item 5) on the same records, as the set ``all (statistical)``; seeds run without it lack that row.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from calibration.fit import calibrate
 from calibration.gear import load_gear
 
 SETS = {"main": "main", "main+bending": "main,bending", "main+bending+torsion": "main,bending,torsion"}
+STATISTICAL = "all (statistical)"
 
 
 def main() -> None:
@@ -31,7 +35,11 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=5000)
     ap.add_argument("--duration", type=float, default=180.0)
     ap.add_argument("--out", default="coverage.jsonl")
+    ap.add_argument("--statistical", action="store_true", help="also fit every feature with the statistical A_eq")
     args = ap.parse_args()
+    sets = dict(SETS)
+    if args.statistical:
+        sets[STATISTICAL] = "main,bending,torsion"
     gear = load_gear("bench-uav")
     out = Path(args.out)
     done = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
@@ -40,10 +48,11 @@ def main() -> None:
         t0 = time.perf_counter()
         runs, measured, _ = scan_set(gear, TRUTH, seed, args.duration, 2000)
         row = {"seed": seed, "sets": {}}
-        for label, feats in SETS.items():
+        for label, feats in sets.items():
             start = {k: v for k, v in TRUTH.items()}
             fixed_cphi = label == "main"
-            res = calibrate(gear, runs, measured, features=feats, start=start)
+            lin = "statistical" if label == STATISTICAL else "jacobian"
+            res = calibrate(gear, runs, measured, features=feats, start=start, linearisation=lin)
             row["sets"][label] = {
                 name: {"value": e.value, "stderr": e.stderr,
                        "covered": e.stderr is not None and abs(e.value - TRUTH[name]) <= 2 * e.stderr}
@@ -56,10 +65,10 @@ def main() -> None:
         done.append(row)
         print(f"seed {seed}: {row['seconds']:.0f} s", flush=True)
     print(f"{len(done)} seeds")
-    for label in SETS:
+    for label in sets:
         counts = {}
         for row in done:
-            for name, v in row["sets"][label].items():
+            for name, v in row["sets"].get(label, {}).items():
                 if name.startswith("_"):
                     continue
                 counts.setdefault(name, [0, 0])

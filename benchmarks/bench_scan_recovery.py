@@ -1,17 +1,22 @@
 """Recovery and speed on fresh SYNTHETIC scan runs (issue 10, "Must show": recovery and speed).
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/bench_scan_recovery.py [--seed S] [--duration T] [--fs FS]
+        [--features F] [--linearisation jacobian|statistical] [--data CACHE.pkl]
 
 12 runs (the BENCH.md grid) of ``--duration`` s at ``--fs`` Hz, lateral (z_m = 0.08 m) + torsion
 (r = 0.05 m) on one noise path each, with a truth and a seed that are NOT the bundled ones; all four
 coefficients free from the start of BENCH.md section 9 (k_lambda -40 %, c_theta +40 %, C_phi +50 %,
 q -35 % of the truth). Prints estimates, SEs, z against the truth, chi^2, the identifiability sentences,
 the calibration time and its ratio to the bare forward evaluations it contains (nfev x one evaluation).
+``--data`` keeps the simulated and measured runs in a pickle (written if absent, read if present), so the
+same records can be calibrated with both linearisations.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import pickle
 import time
 
 import numpy as np
@@ -53,20 +58,32 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=180.0)
     ap.add_argument("--fs", type=int, default=2000)
     ap.add_argument("--features", default=None, help="e.g. main,bending (default: every feature present)")
+    ap.add_argument("--linearisation", default=None, help="jacobian or statistical (default: calibrate's)")
+    ap.add_argument("--data", default=None, help="pickle cache of the simulated runs")
     args = ap.parse_args()
     gear = load_gear("bench-uav")
-    runs, measured, t_data = scan_set(gear, TRUTH, args.seed, args.duration, args.fs)
+    if args.data and os.path.exists(args.data):
+        with open(args.data, "rb") as fh:
+            runs, measured, t_data, key = pickle.load(fh)
+        if key != (args.seed, args.duration, args.fs):
+            raise SystemExit(f"{args.data} holds seed/duration/fs {key}, not {(args.seed, args.duration, args.fs)}")
+    else:
+        runs, measured, t_data = scan_set(gear, TRUTH, args.seed, args.duration, args.fs)
+        if args.data:
+            with open(args.data, "wb") as fh:
+                pickle.dump((runs, measured, t_data, (args.seed, args.duration, args.fs)), fh)
+    lin = {} if args.linearisation is None else {"linearisation": args.linearisation}
     print(f"data: 12 runs x {args.duration:g} s at {args.fs} Hz, lateral + torsion, seed {args.seed}: {t_data:.1f} s")
     start = {"k_lambda": 0.6 * TRUTH["k_lambda"], "c_theta": 1.4 * TRUTH["c_theta"], "C_phi": 1.5 * TRUTH["C_phi"],
              "q": 0.65 * TRUTH["q"]}
-    predict_channels(gear, runs, TRUTH)  # warm-up (numba)
+    predict_channels(gear, runs, TRUTH, **lin)  # warm-up (numba)
     t0 = time.perf_counter()
-    res = calibrate(gear, runs, measured, features=args.features, start=start)
+    res = calibrate(gear, runs, measured, features=args.features, start=start, **lin)
     t_cal = time.perf_counter() - t0
     evals = []
     for _ in range(3):
         t1 = time.perf_counter()
-        predict_channels(gear, runs, TRUTH, bending=any(f.startswith("bending") for f in res.features))
+        predict_channels(gear, runs, TRUTH, bending=any(f.startswith("bending") for f in res.features), **lin)
         evals.append(time.perf_counter() - t1)
     t_eval = min(evals)
     print(f"features: {', '.join(res.features)}; vary: {', '.join(res.parameters)}")

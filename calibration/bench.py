@@ -40,7 +40,12 @@ _TYRES = (4, 5)
 #: Channel roles the forward model predicts: lateral (z_m phi') and torsion (r theta').
 ROLES = ("lateral", "torsion")
 #: A linearisation: ModelParameters of N runs -> (N, 6, 6) state matrices [1/s and mixed].
-Linearisation = Callable[[ModelParameters], np.ndarray]
+LinearisationFunction = Callable[[ModelParameters], np.ndarray]
+#: The linear step's choice: None or ``"jacobian"`` (the exact Jacobian at straight rolling), ``"statistical"``
+#: (the Gaussian-equivalent A_eq of :mod:`calibration.linearise` at the run's q), or a callable.
+Linearisation = LinearisationFunction | str
+#: Names accepted for the ``linearisation`` argument.
+LINEARISATIONS = ("jacobian", "statistical")
 
 
 @dataclass(frozen=True)
@@ -252,26 +257,47 @@ def bench_parameters(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
                             variant=variant, p_L=runs.p_L, p_R=runs.p_R, **overrides)
 
 
-def linear_system(params: ModelParameters, linearisation: Linearisation | None = None) -> np.ndarray:
+def linear_system(params: ModelParameters, linearisation: Linearisation | None = None,
+                  q: Any = None) -> np.ndarray:
     """THE linear step of the forward model: the state matrix A of each run (BENCH.md section 4).
 
-    Default: the exact analytic Jacobian at straight rolling (MODEL.md section 7). ``linearisation``
-    substitutes another, e.g. an equivalent-linear (statistically linearised) Jacobian; every expected
-    PSD, stability verdict and transfer function of this module comes from the A returned here.
+    Default (None or ``"jacobian"``): the exact analytic Jacobian J at straight rolling (MODEL.md section 7).
+    ``"statistical"``: the Gaussian-equivalent matrix A_eq = E[df/dx] of
+    :func:`calibration.linearise.statistical_linearisation` at the disturbance level ``q`` (issue 10 item 5;
+    Roberts & Spanos ch. 5-6), which removes the linear prediction's model-form bias of BENCH.md 8.3/10.1;
+    it is J where J is unstable (the forward model then uses its limit-cycle branch) or where the iteration
+    did not converge. A callable substitutes any other matrix. Every expected PSD and transfer function of
+    this module comes from the A returned here; stability is always decided from J
+    (:func:`predict_channels`).
 
     Parameters
     ----------
     params : ModelParameters
         N run conditions.
-    linearisation : callable, optional
-        ``linearisation(params) -> (N, 6, 6)`` state matrices [1/s and mixed units of the state].
+    linearisation : str or callable, optional
+        None/``"jacobian"``, ``"statistical"``, or ``linearisation(params) -> (N, 6, 6)`` state matrices
+        [1/s and mixed units of the state].
+    q : array_like, optional
+        Disturbance level [m], (N,) or scalar; required by ``"statistical"`` (S_w = q V).
 
     Returns
     -------
     numpy.ndarray
         (N, 6, 6) state matrices.
     """
-    A = jacobian(params) if linearisation is None else linearisation(params)
+    if linearisation is None or linearisation == "jacobian":
+        A = jacobian(params)
+    elif linearisation == "statistical":
+        from calibration.linearise import statistical_linearisation
+
+        if q is None:
+            raise ConditionError("the statistical linearisation needs the disturbance level q [m]")
+        A = statistical_linearisation(params, q).matrix
+    elif isinstance(linearisation, str):
+        raise ConditionError(f"linearisation {linearisation!r}: expected one of {', '.join(LINEARISATIONS)}, "
+                             "None or a callable")
+    else:
+        A = linearisation(params)
     A = np.asarray(A, dtype=float).reshape(-1, 6, 6)
     if A.shape[0] != params.values.shape[0]:
         raise ConditionError(f"linearisation returned {A.shape[0]} matrices for {params.values.shape[0]} runs")
@@ -698,8 +724,11 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
         Model variant.
     bending : bool
         Predict the bending features of lateral channels (BENCH.md 9.3).
-    linearisation : callable, optional
-        Substitute for the exact Jacobian in the linear step (:func:`linear_system`).
+    linearisation : str or callable, optional
+        The linear step (:func:`linear_system`): None/``"jacobian"`` (exact Jacobian), ``"statistical"``
+        (Gaussian-equivalent A_eq at q, issue 10 item 5) or a callable; applied to the stable runs only,
+        stability being decided from the Jacobian. Every channel (lateral main and bending, torsion) uses
+        the same A.
     """
     from calibration import bending as bend
     from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd
@@ -707,9 +736,16 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
     table = validate_channels(gear, runs)
     q = float(theta["q"]) if "q" in theta else gear.bench["q"]
     params = bench_parameters(gear, runs, theta, variant)
-    A = linear_system(params, linearisation)
-    max_real_run = np.linalg.eigvals(A).real.max(axis=1)
+    J = linear_system(params)
+    max_real_run = np.linalg.eigvals(J).real.max(axis=1)
     stable_run = max_real_run < 0.0
+    if linearisation is None or linearisation == "jacobian":
+        A = J
+    else:   # the substitute on the stable branch only; unstable runs keep the limit cycle, decided from J
+        A = J.copy()
+        if stable_run.any():
+            sub = ModelParameters(params.values[stable_run], (int(stable_run.sum()),), params.variant, params.gear)
+            A[stable_run] = linear_system(sub, linearisation, q)
     C = table.size
     nan = np.full(C, np.nan)
     fd, ad, zd = nan.copy(), nan.copy(), nan.copy()

@@ -482,9 +482,10 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         Seed of the global start and the sampler (same inputs -> same result).
     progress : callable, optional
         Called as ``progress(n_evaluations, chi_square)`` after every forward-model evaluation.
-    linearisation : callable, optional
-        Substitute for the exact Jacobian in the forward model's linear step
-        (:func:`calibration.bench.linear_system`).
+    linearisation : str or callable, optional
+        The forward model's linear step (:func:`calibration.bench.linear_system`): None/``"jacobian"`` (the
+        exact Jacobian, BENCH.md section 4), ``"statistical"`` (the Gaussian-equivalent A_eq at the current q,
+        issue 10 item 5), or a callable; stable runs only, for every channel.
     """
     t0 = time.perf_counter()
     channels = measured.to_channels() if isinstance(measured, MeasuredFeatures) else measured

@@ -58,6 +58,45 @@ def test_the_linear_step_can_be_substituted(bench_gear):
     assert np.all(other.frequency_hz < base.frequency_hz)
 
 
+def test_statistical_linear_step_is_the_studied_equivalent_linearisation_on_every_channel(bench_gear):
+    """linearisation="statistical" gives, on the lateral channel, exactly the A_eq prediction whose Monte
+    Carlo study (benchmarks/bench_linearisation_bias.py) removed the 5 m/s bias; torsion and bending move
+    the same way (softening: lower f, lower A), and "jacobian" is the default."""
+    from calibration.linearise import predict_features_linearised
+
+    runs = _runs(bench_gear, [Channel("lateral", 0.08), Channel("torsion", 0.05)])
+    base = predict_channels(bench_gear, runs, TRUTH)
+    jac = predict_channels(bench_gear, runs, TRUTH, linearisation="jacobian")
+    np.testing.assert_array_equal(jac.amplitude, base.amplitude)
+    stat = predict_channels(bench_gear, runs, TRUTH, linearisation="statistical")
+    single = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": V} for L, V in GRID])
+    study, _ = predict_features_linearised(bench_gear, single, TRUTH)
+    lat = np.array([r == "lateral" for r in stat.table.role])
+    np.testing.assert_allclose(stat.frequency_hz[lat], study.frequency_hz, rtol=1e-12)
+    np.testing.assert_allclose(stat.amplitude[lat], study.amplitude, rtol=1e-12)
+    assert np.all(stat.frequency_hz < base.frequency_hz) and np.all(stat.amplitude < base.amplitude)
+    assert np.all(stat.bending_frequency_hz[lat] < base.bending_frequency_hz[lat])
+    # at 5 m/s the correction is the size BENCH.md 8.3 measured (f_d -0.013 Hz, A_d -1.5 to -1.8 %)
+    slow = lat & (runs.speed[stat.table.run] == 5.0)
+    assert -0.02 < float(np.diff([base.frequency_hz[slow][0], stat.frequency_hz[slow][0]])[0]) < -0.005
+    with pytest.raises(ConditionError, match="linearisation"):
+        predict_channels(bench_gear, runs, TRUTH, linearisation="equivalent")
+
+
+def test_statistical_linear_step_keeps_the_limit_cycle_of_unstable_runs(bench_gear):
+    """Stability is decided from the Jacobian: an unstable run is the same limit cycle either way."""
+    runs = BenchRuns.from_records(bench_gear, [{"strut_outer_length": 0.17, "speed": V,
+                                                "channels": [Channel("lateral", 0.08)]} for V in (5.0, 20.0)])
+    theta = dict(TRUTH, c_theta=0.20)
+    base = predict_channels(bench_gear, runs, theta, bending=False)
+    stat = predict_channels(bench_gear, runs, theta, bending=False, linearisation="statistical")
+    assert not base.stable[0] and not stat.stable[0]
+    np.testing.assert_array_equal(stat.max_real, base.max_real)
+    assert stat.frequency_hz[0] == base.frequency_hz[0] and stat.amplitude[0] == base.amplitude[0]
+    if base.stable[1]:
+        assert stat.frequency_hz[1] != base.frequency_hz[1]
+
+
 def test_synth_run_one_path_two_outputs_independent_noise(bench_gear):
     y, meta = synth_run(bench_gear, 0.14, 10.0, channels=[("lateral", 0.08), ("torsion", 0.05)], fs=2000,
                         duration=5.0, seed=7)
