@@ -7,7 +7,9 @@
 (r = 0.05 m) on one noise path each, with a truth and a seed that are NOT the bundled ones; all four
 coefficients free from the start of BENCH.md section 9 (k_lambda -40 %, c_theta +40 %, C_phi +50 %,
 q -35 % of the truth). Prints estimates, SEs, z against the truth, chi^2, the identifiability sentences,
-the calibration time and its ratio to the bare forward evaluations it contains (nfev x one evaluation).
+the calibration time and its ratio to the bare forward evaluations it contains (the forward evaluations the
+calibration actually ran, counted, x one evaluation at the truth), in wall and in CPU (process) time; CPU
+time is the figure to quote on a shared machine.
 ``--data`` keeps the simulated and measured runs in a pickle (written if absent, read if present), so the
 same records can be calibrated with both linearisations.
 """
@@ -21,6 +23,7 @@ import time
 
 import numpy as np
 
+import calibration.fit as fit
 from calibration.bench import BenchRuns, Channel, predict_channels
 from calibration.channels import ChannelRecord, measure_channels
 from calibration.fit import MeasuredChannels, calibrate
@@ -77,25 +80,38 @@ def main() -> None:
     start = {"k_lambda": 0.6 * TRUTH["k_lambda"], "c_theta": 1.4 * TRUTH["c_theta"], "C_phi": 1.5 * TRUTH["C_phi"],
              "q": 0.65 * TRUTH["q"]}
     predict_channels(gear, runs, TRUTH, **lin)  # warm-up (numba)
-    t0 = time.perf_counter()
+    n_forward = [0]
+
+    def counting(*a, **k):
+        n_forward[0] += 1
+        return predict_channels(*a, **k)
+
+    fit.predict_channels = counting
+    t0, c0 = time.perf_counter(), time.process_time()
     res = calibrate(gear, runs, measured, features=args.features, start=start, **lin)
-    t_cal = time.perf_counter() - t0
-    evals = []
+    t_cal, c_cal = time.perf_counter() - t0, time.process_time() - c0
+    fit.predict_channels = predict_channels
+    evals, cpus = [], []
     for _ in range(3):
-        t1 = time.perf_counter()
-        predict_channels(gear, runs, TRUTH, bending=any(f.startswith("bending") for f in res.features), **lin)
+        t1, c1 = time.perf_counter(), time.process_time()
+        predict_channels(gear, runs, TRUTH, bending=any(f.startswith("bending") for f in res.features),
+                         linearisation=res.linearisation)
         evals.append(time.perf_counter() - t1)
-    t_eval = min(evals)
+        cpus.append(time.process_time() - c1)
+    t_eval, c_eval = min(evals), min(cpus)
     print(f"features: {', '.join(res.features)}; vary: {', '.join(res.parameters)}")
     for name, est in res.parameters.items():
         z = (est.value - TRUTH[name]) / est.stderr if est.stderr else float("nan")
         print(f"  {name:9s} {est.value:.5g} +- {est.stderr:.3g} ({100 * est.stderr / est.value:.2f} %)  truth "
               f"{TRUTH[name]:.5g}  error {100 * (est.value / TRUTH[name] - 1):+.2f} %  z = {z:+.2f}")
-    print(f"  chi2 {res.chisqr:.1f} / {res.ndata - res.nvarys} dof, success {res.success}, nfev {res.nfev}")
+    print(f"  chi2 {res.chisqr:.1f} / {res.ndata - res.nvarys} dof, success {res.success}, nfev {res.nfev} "
+          f"(residual calls), forward evaluations {n_forward[0]}, linearisation {res.linearisation}")
     for line in res.identifiability["pinning"]:
         print("  " + line)
-    print(f"calibration {t_cal:.1f} s; one forward evaluation {1e3 * t_eval:.0f} ms; nfev x evaluation "
-          f"{res.nfev * t_eval:.1f} s; ratio {t_cal / (res.nfev * t_eval):.2f}")
+    n = n_forward[0]
+    print(f"calibration wall {t_cal:.1f} s, CPU {c_cal:.1f} s; one forward evaluation wall {1e3 * t_eval:.0f} ms, "
+          f"CPU {1e3 * c_eval:.0f} ms; {n} evaluations x one: wall {n * t_eval:.1f} s, CPU {n * c_eval:.1f} s; "
+          f"ratio wall {t_cal / (n * t_eval):.2f}, CPU {c_cal / (n * c_eval):.2f}")
 
 
 if __name__ == "__main__":

@@ -50,6 +50,21 @@ from calibration.gear import SCHEMA, SWITCHES, Gear
 DEFAULT_VARY = ("k_lambda", "c_theta", "q")
 #: Default bounds as factors of the start value (log-parameters).
 DEFAULT_BOUND_FACTOR = 20.0
+#: Forward evaluations the calibration memoises (keyed by the internal parameters).
+MEMO_SIZE = 16
+#: Relative finite-difference step of the local fit's Jacobian (scipy ``diff_step``) and of the covariance [-].
+DIFF_STEP = 1e-3
+#: Termination of the local fit (scipy least_squares / MINPACK): relative step in the internal (log)
+#: parameters and relative change of chi^2 [-].
+#: The forward model's linear step of a calibration (issue 10 item 5). The Jacobian stays the default: the
+#: statistical linearisation removes the prediction's 5 m/s feature bias (benchmarks/bench_linearisation_bias.py)
+#: and moved c_theta from +0.19 % to -0.07 % on fresh scan runs, but on the bundled 60 s single-channel runs
+#: it moved c_theta from -1.6 % (z -1.9) to -2.1 % (z -2.3) and made q "identifiable" (SE 68 % -> 15 %)
+#: through the amplitude dependence of A_eq alone; and c_theta's coverage shortfall over seeds is scatter
+#: (SD of z ~1.8), not bias (mean z -0.3). See BENCHMARKS.md, issue 10. Pass "statistical" to use it.
+DEFAULT_LINEARISATION = "jacobian"
+FIT_XTOL = 1e-5
+FIT_FTOL = 1e-5
 FEATURES = ("frequency", "amplitude", "zeta")
 #: Every feature a channel can contribute, in residual order within a channel.
 FEATURE_NAMES = ("lateral.frequency", "lateral.amplitude", "lateral.zeta",
@@ -290,6 +305,7 @@ class _Problem:
     linearisation: Linearisation | None = None
     nfev: int = 0
     last: PredictedChannels | None = None
+    _memo: dict = field(default_factory=dict)
 
     def theta(self, x: Sequence[float]) -> dict[str, float]:
         th = dict(self.fixed)
@@ -311,8 +327,17 @@ class _Problem:
         return out
 
     def predict(self, x: Sequence[float]) -> PredictedChannels:
-        return predict_channels(self.gear, self.runs, self.theta(x), self.variant, bending=self.bending,
-                                linearisation=self.linearisation)
+        """The forward model at internal parameters ``x`` [-]; the last few evaluations are memoised (the
+        forward model is deterministic, so the final prediction at the optimum is not recomputed)."""
+        key = tuple(float(v) for v in x)
+        pred = self._memo.get(key)
+        if pred is None:
+            pred = predict_channels(self.gear, self.runs, self.theta(x), self.variant, bending=self.bending,
+                                    linearisation=self.linearisation)
+            if len(self._memo) >= MEMO_SIZE:
+                self._memo.pop(next(iter(self._memo)))
+            self._memo[key] = pred
+        return pred
 
     def residual_blocks(self, pred: PredictedChannels) -> np.ndarray:
         m = self.measured
@@ -406,6 +431,9 @@ class CalibrationResult:
     run_ids: list = field(default_factory=list)
     covariance: list | None = None
     features: list = field(default_factory=lambda: list(FEATURE_NAMES[:3]))
+    #: The forward model's linear step (``jacobian`` or ``statistical``; a callable's name); results stored
+    #: before issue 10 item 5 were all ``jacobian``.
+    linearisation: str = "jacobian"
 
     def to_dict(self) -> dict:
         """JSON-serialisable form (NaN -> None)."""
@@ -442,7 +470,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
               global_start: bool = False, posterior: bool = False, posterior_steps: int = 300,
               posterior_walkers: int | None = None, posterior_exact: bool = False, seed: int = 0,
               progress: Callable[[int, float], None] | None = None,
-              linearisation: Linearisation | None = None) -> CalibrationResult:
+              linearisation: Linearisation | None = DEFAULT_LINEARISATION) -> CalibrationResult:
     """Fit coefficients ``vary`` of the bench forward model to measured features.
 
     Parameters
@@ -483,9 +511,10 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
     progress : callable, optional
         Called as ``progress(n_evaluations, chi_square)`` after every forward-model evaluation.
     linearisation : str or callable, optional
-        The forward model's linear step (:func:`calibration.bench.linear_system`): None/``"jacobian"`` (the
-        exact Jacobian, BENCH.md section 4), ``"statistical"`` (the Gaussian-equivalent A_eq at the current q,
-        issue 10 item 5), or a callable; stable runs only, for every channel.
+        The forward model's linear step (:func:`calibration.bench.linear_system`): ``"jacobian"`` (the
+        default, :data:`DEFAULT_LINEARISATION`, and None: the exact Jacobian, BENCH.md section 4),
+        ``"statistical"`` (the Gaussian-equivalent A_eq at the current q, which removes the linear
+        prediction's model-form bias, issue 10 item 5), or a callable; stable runs only, for every channel.
     """
     t0 = time.perf_counter()
     channels = measured.to_channels() if isinstance(measured, MeasuredFeatures) else measured
@@ -554,18 +583,25 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
                             polish=False, tol=1e-2)
         params = de.params
         used = f"differential_evolution + {method}"
-    kws = ({"diff_step": 1e-3, "xtol": 1e-7, "ftol": 1e-7} if method == "least_squares"
-           else {"epsfcn": 1e-6, "xtol": 1e-7, "ftol": 1e-7})
+    kws = ({"diff_step": DIFF_STEP, "xtol": FIT_XTOL, "ftol": FIT_FTOL} if method == "least_squares"
+           else {"epsfcn": 1e-6, "xtol": FIT_XTOL, "ftol": FIT_FTOL})
     if method not in ("least_squares", "leastsq"):
         raise CalibrationError(f"unknown method {method!r}: expected least_squares or leastsq")
     out = lmfit.minimize(fcn, params, method=method, **kws)
     best = [out.params[_pname(n)].value for n in vary]
     final = problem.predict(best)
 
-    # Covariance from a cold-start central-difference Jacobian at the optimum (not lmfit's, whose Jacobian
-    # comes from warm-started evaluations): Cov = (J^T J)^-1, unscaled, since the residuals are already
-    # divided by their measured uncertainties (BENCH.md section 9).
-    ident, J = identifiability(problem, best, return_jacobian=True)
+    # Covariance from the Jacobian at the optimum: Cov = (J^T J)^-1, unscaled, since the residuals are already
+    # divided by their measured uncertainties (BENCH.md section 9). After least_squares, the forward difference
+    # at scipy's own steps: scipy evaluated exactly these points for its last Jacobian, so the memoised
+    # evaluations are reused (every evaluation is cold-started, so they are the forward model's values).
+    if method == "least_squares":
+        lower = np.array([out.params[_pname(n)].min for n in vary])
+        upper = np.array([out.params[_pname(n)].max for n in vary])
+        ident, J = identifiability(problem, best, DIFF_STEP, return_jacobian=True, scheme="forward",
+                                   bounds=(lower, upper))
+    else:
+        ident, J = identifiability(problem, best, return_jacobian=True)
     jtj = J.T @ J
     cov = np.linalg.inv(jtj) if np.linalg.cond(jtj) < 1e14 else None
     estimates: dict[str, ParameterEstimate] = {}
@@ -601,7 +637,9 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         success=bool(out.success), message=str(out.message), residuals=residuals, warnings=warnings,
         identifiability=ident, method=used, variant=variant, fixed=fixed, wall_time=time.perf_counter() - t0,
         posterior=post, run_ids=list(runs.ids),
-        covariance=None if cov is None else cov.tolist(), features=list(chosen))
+        covariance=None if cov is None else cov.tolist(), features=list(chosen),
+        linearisation=("jacobian" if linearisation is None else linearisation if isinstance(linearisation, str)
+                       else getattr(linearisation, "__name__", "callable")))
 
 
 def _residual_rows(problem: _Problem, final: PredictedChannels) -> list[dict]:
@@ -646,24 +684,50 @@ def _pname(name: str) -> str:
     return ("log_" if _is_positive(name) else "") + name
 
 
+def _forward_steps(x: np.ndarray, rel_step: float, lower: np.ndarray | None, upper: np.ndarray | None
+                   ) -> np.ndarray:
+    """scipy's 2-point steps h_j = rel_step sign(x_j) max(1, |x_j|), reversed where x_j + h_j leaves the
+    bounds, and rounded to representable differences (scipy.optimize._numdiff)."""
+    h = rel_step * np.where(x >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(x))
+    if lower is not None and upper is not None:
+        out = (x + h < lower) | (x + h > upper)
+        h = np.where(out, -h, h)
+    return (x + h) - x
+
+
 def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-3,
-                    return_jacobian: bool = False) -> dict | tuple[dict, np.ndarray]:
+                    return_jacobian: bool = False, scheme: str = "central",
+                    bounds: tuple[np.ndarray, np.ndarray] | None = None) -> dict | tuple[dict, np.ndarray]:
     """SVD of the weighted sensitivity matrix J = d residual / d(ln theta) of ``problem`` at ``x`` (BENCH.md
     section 9.2).
 
-    ``x`` holds the internal parameters [-] (ln theta for positive coefficients). J is a central difference
-    with step ``rel_step`` [-] in these internal (log) parameters. Returns singular values,
+    ``x`` holds the internal parameters [-] (ln theta for positive coefficients). With ``scheme`` ``central``
+    J is a central difference with step ``rel_step`` [-] in these internal (log) parameters (2 p
+    evaluations); with ``forward`` it is scipy's 2-point forward difference, steps rel_step max(1, |x_j|)
+    [-] kept inside ``bounds`` (lower, upper) [-] -- the points where ``least_squares`` (diff_step =
+    rel_step) evaluated its last Jacobian, so that after a fit the memoised evaluations are reused
+    (0-p new evaluations). Returns singular values,
     right singular vectors (columns = varied parameters), the linearised standard error of each direction
     (1/s), and a sentence per direction: which combination of the parameters the data determine, and how
     well; with ``return_jacobian`` also J.
     """
     x = np.asarray(x, dtype=float)
     cols = []
-    for j in range(x.size):
-        xp, xm = x.copy(), x.copy()
-        xp[j] += rel_step
-        xm[j] -= rel_step
-        cols.append((problem.residual(xp) - problem.residual(xm)) / (2 * rel_step))
+    if scheme == "forward":
+        h = _forward_steps(x, rel_step, *(bounds if bounds is not None else (None, None)))
+        base = problem.residual(x)
+        for j in range(x.size):
+            xp = x.copy()
+            xp[j] += h[j]
+            cols.append((problem.residual(xp) - base) / h[j])
+    elif scheme == "central":
+        for j in range(x.size):
+            xp, xm = x.copy(), x.copy()
+            xp[j] += rel_step
+            xm[j] -= rel_step
+            cols.append((problem.residual(xp) - problem.residual(xm)) / (2 * rel_step))
+    else:
+        raise CalibrationError(f"identifiability: scheme {scheme!r}: expected central or forward")
     J = np.stack(cols, axis=1)
     _, s, vt = np.linalg.svd(J, full_matrices=False)
     names = list(problem.names)

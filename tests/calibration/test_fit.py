@@ -99,13 +99,38 @@ def test_uninfluential_parameter_is_flagged(bench_gear, bundled):
     assert any(w.startswith("not identifiable") and "C_phi" in w for w in result.warnings)
 
 
-def test_same_inputs_same_calibration(bench_gear, bundled, bundled_fit):
+def test_same_inputs_same_calibration(bench_gear, bundled, bundled_fit, monkeypatch):
+    """Deterministic; and the calibration costs fewer forward evaluations than residual calls: lmfit's
+    repeated evaluation of the start and the final prediction at the optimum are memoised, not recomputed."""
+    import calibration.fit as fit
+
     _, runs, measured = bundled
+    calls = []
+    original = fit.predict_channels
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(fit, "predict_channels", counting)
     again = calibrate(bench_gear, runs, measured, start={"k_lambda": 0.6, "c_theta": 0.42, "q": 6.5e-7})
+    assert len(calls) < again.nfev
     a, b = bundled_fit.to_dict(), again.to_dict()
     a.pop("wall_time")
     b.pop("wall_time")
     assert a == b
+
+
+def test_statistical_linearisation_is_passed_through_and_recorded(bench_gear, bundled):
+    """linearisation="statistical" reaches the forward model (softening read as damping by the Jacobian:
+    the equivalent-linear model needs less c_theta) and the result says which linear step it used."""
+    _, runs, measured = bundled
+    kw = {"vary": ("c_theta",), "start": {"c_theta": 0.42}}    # k_lambda, q at the gear's values (the truth)
+    jac = calibrate(bench_gear, runs, measured, **kw)
+    stat = calibrate(bench_gear, runs, measured, linearisation="statistical", **kw)
+    assert jac.linearisation == "jacobian" and stat.linearisation == "statistical"
+    assert stat.to_dict()["linearisation"] == "statistical"
+    assert stat.parameters["c_theta"].value < jac.parameters["c_theta"].value
 
 
 def test_calibrated_parameters_feed_the_model(bench_gear, bundled, bundled_fit):
