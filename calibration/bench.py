@@ -173,7 +173,7 @@ class BenchRuns:
     @classmethod
     def from_records(cls, gear: Gear, records: Sequence[Mapping[str, Any]]) -> BenchRuns:
         """Build from ``records``: dicts with keys strut_outer_length [m], speed [m/s] and optionally load [N],
-        p_L, p_R [Pa], z_m [m], noise_psd [(m/s)^2/Hz], id.
+        p_L, p_R [-] (pressure ratios), z_m [m], noise_psd [(m/s)^2/Hz], id.
 
         Missing values default to the gear's nominal load, its pressures, and its ``[bench]`` z_m and
         noise density (N0 = noise_asd^2, BENCH.md section 3). An optional ``channels`` key holds a list
@@ -736,6 +736,9 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
     table = validate_channels(gear, runs)
     q = float(theta["q"]) if "q" in theta else gear.bench["q"]
     params = bench_parameters(gear, runs, theta, variant)
+    if isinstance(linearisation, str) and linearisation not in LINEARISATIONS:
+        raise ConditionError(f"linearisation {linearisation!r}: expected one of {', '.join(LINEARISATIONS)}, "
+                             "None or a callable")
     J = linear_system(params)
     max_real_run = np.linalg.eigvals(J).real.max(axis=1)
     stable_run = max_real_run < 0.0
