@@ -61,7 +61,8 @@ DIFF_STEP = 1e-3
 #: and moved c_theta from +0.19 % to -0.07 % on fresh scan runs, but on the bundled 60 s single-channel runs
 #: it moved c_theta from -1.6 % (z -1.9) to -2.1 % (z -2.3) and made q "identifiable" (SE 68 % -> 15 %)
 #: through the amplitude dependence of A_eq alone; and c_theta's coverage shortfall over seeds is scatter
-#: (SD of z ~1.8), not bias (mean z -0.3). See BENCHMARKS.md, issue 10. Pass "statistical" to use it.
+#: (SD of z 1.4-1.8, mean near 0), not bias: covered 6/9 with it, 8/9 without, on the same seeds. See
+#: BENCHMARKS.md, issue 10. Pass "statistical" to use it.
 DEFAULT_LINEARISATION = "jacobian"
 FIT_XTOL = 1e-5
 FIT_FTOL = 1e-5
