@@ -140,7 +140,7 @@ def test_compose_commands_against_postgresql(pg_server, tmp_path):
         r = httpx.post(f"{base}/calibrations", json={"gear": "bench-uav", "vary": list(FAST_VARY)},
                        headers=auth(key), timeout=30)
         assert r.status_code == 202, r.text
-        job = wait_job_http(base, r.json()["job_id"], worker)
+        job = wait_job_http(base, r.json()["job_id"], worker, headers=auth(key))  # admin: sees the worker's host
         assert job["status"] == "succeeded" and job["progress"]["worker"].startswith("worker:"), job
         pred = httpx.get(f"{base}/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.14, "speed": 10},
                          timeout=60).json()
@@ -152,12 +152,12 @@ def test_compose_commands_against_postgresql(pg_server, tmp_path):
         assert worker_code == 0 and api_ok, (worker.output()[1][-2000:], api.output()[1][-2000:])
 
 
-def wait_job_http(base: str, job_id: int, proc: Proc, timeout: float = 90.0) -> dict:
+def wait_job_http(base: str, job_id: int, proc: Proc, timeout: float = 90.0, headers: dict | None = None) -> dict:
     end = time.monotonic() + timeout
     body: dict = {}
     while time.monotonic() < end:
         assert proc.alive(), proc.output()[1]
-        body = httpx.get(f"{base}/jobs/{job_id}", timeout=10).json()
+        body = httpx.get(f"{base}/jobs/{job_id}", headers=headers, timeout=10).json()
         if body["status"] in ("succeeded", "failed", "skipped"):
             return body
         time.sleep(0.1)
