@@ -44,8 +44,11 @@ _warm = False
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels of maps, Hopf curves, critical speeds and modes in
-    this process, once: a tiny map with curves and a critical-speed search on the bench gear."""
+    """Compile (or load from numba's cache) the kernels of maps, Hopf curves, critical speeds, modes and the
+    bench forward model in this process, once: a tiny map with curves, a critical-speed search, and the
+    predicted features of a lateral + torsion run that is stable (expected Welch spectrum, bending peak) and
+    one that is not (limit-cycle simulation), on the bench gear. Without the last two every forked prediction
+    with features compiled them again (2-7 s a request)."""
     global _warm
     with _warm_lock:
         if _warm:
@@ -57,6 +60,14 @@ def warm_up() -> None:
         gear = load_gear("bench-uav")
         stability_map(gear, ("speed", 5.0, 60.0), ("load", 10.0, 400.0), nx=5, ny=5, curves=True)
         critical_speeds(gear, (2.0, 60.0), samples=16, strut_outer_length=0.2)
+        from dataclasses import replace
+
+        from calibration.bench import BenchRuns, Channel, nominal_coefficients, predict_channels
+
+        channels = ((Channel("lateral", 0.08), Channel("torsion", 0.05)),)
+        for load in (70.0, 250.0):  # stable and unstable at 12 m/s on the bench gear
+            runs = BenchRuns.from_records(gear, [{"strut_outer_length": 0.125, "speed": 12.0, "load": load}])
+            predict_channels(gear, replace(runs, channels=channels), nominal_coefficients(gear))
         _warm = True
 
 
