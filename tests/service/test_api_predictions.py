@@ -305,9 +305,13 @@ def test_paper_figure_planes_over_rest(client):
 
 def test_request_over_the_time_budget_answers_503_in_about_the_budget(calibrated):
     engine = make_engine(calibrated.url)
-    app = create_app(fast_settings(calibrated.url, compute_time_budget_s=0.5), engine=engine)
+    # 20 ms: with the kernels compiled, a 201 x 201 map with its Hopf curves takes well over that, but under 0.5 s
+    app = create_app(fast_settings(calibrated.url, compute_time_budget_s=0.02), engine=engine)
     try:
         with TestClient(app) as c:
+            from service.api.budget import warm_up
+
+            warm_up()  # the once-per-process compilation is not part of any budget (service.api.budget)
             t0 = time.perf_counter()
             r = c.get("/api/v1/stability-map", params={"gear": "paper-nlg", "calibration": "nominal",
                                                        "x": "speed:2:250", "y": "strut_outer_length:1.2:1.8",
@@ -315,7 +319,7 @@ def test_request_over_the_time_budget_answers_503_in_about_the_budget(calibrated
             elapsed = time.perf_counter() - t0
             assert r.status_code == 503, r.text
             assert r.json()["error"]["code"] == "over_budget" and r.headers["Retry-After"] == "1"
-            assert "time budget of 0.5 s" in r.json()["error"]["message"]
+            assert "time budget of 0.02 s" in r.json()["error"]["message"]
             assert elapsed < 2.0, elapsed
             import multiprocessing
 
