@@ -700,13 +700,106 @@ def validate_channels(gear: Gear, runs: BenchRuns) -> ChannelTable:
     return table
 
 
+@dataclass(frozen=True)
+class ChannelSpectra:
+    """Expected Welch spectra of every channel of N runs under coefficients theta (BENCH.md 4.1, 9.3).
+
+    Attributes
+    ----------
+    table : ChannelTable
+        The channels (C rows).
+    params : ModelParameters
+        The runs' model parameters.
+    max_real_run : numpy.ndarray
+        (N,) largest real part of the Jacobian's eigenvalues per run [1/s].
+    stable : numpy.ndarray
+        (C,) bool: the channel's run is linearly stable (its spectra exist).
+    bins, psd : numpy.ndarray
+        Main-band bins (K,) [Hz] and PSDs (C, K) [(m/s)^2/Hz] (NaN rows for unstable runs).
+    bending_bins, bending_psd : numpy.ndarray
+        Bending-band bins (Kb,) [Hz] and PSDs (C, Kb) (NaN rows for unstable runs and non-lateral channels,
+        or all NaN when not requested).
+    """
+
+    table: ChannelTable
+    params: ModelParameters
+    max_real_run: np.ndarray
+    stable: np.ndarray
+    bins: np.ndarray
+    psd: np.ndarray
+    bending_bins: np.ndarray
+    bending_psd: np.ndarray
+
+
+def channel_spectra(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], variant: str = "paper", *,
+                    bending: bool = True, linearisation: Linearisation | None = None) -> ChannelSpectra:
+    """The expected Welch PSD of every channel of every stable run (BENCH.md 4.1, 9.3), one batched
+    evaluation: S_c(f) = |c (j 2 pi f I - A)^-1 B|^2 q V + N0_c, c = z e_phi' (lateral) or r e_theta'
+    (torsion), A from :func:`linear_system`.
+
+    Parameters
+    ----------
+    gear : Gear
+        The bench gear.
+    runs : BenchRuns
+        N runs and their channels (positions [m], noise N0 [(m/s)^2/Hz]).
+    theta : Mapping[str, Any]
+        Coefficients (``k_lambda`` [-], ``c_theta`` [N m s/rad], ``C_phi`` [N m s/rad], ``q`` [m], any other
+        gear key), scalars or (N,) arrays (one value per run; the Jacobian linearisation only).
+    variant : str
+        Model variant.
+    bending : bool
+        Also the bending-band PSD of lateral channels.
+    linearisation : str or callable, optional
+        As :func:`predict_channels`.
+    """
+    from calibration import bending as bend
+    from calibration.spectrum import expected_welch, expected_welch_grid
+
+    table = validate_channels(gear, runs)
+    q = np.broadcast_to(np.asarray(theta["q"] if "q" in theta else gear.bench["q"], dtype=float), (runs.size,))
+    params = bench_parameters(gear, runs, theta, variant)
+    if isinstance(linearisation, str) and linearisation not in LINEARISATIONS:
+        raise ConditionError(f"linearisation {linearisation!r}: expected one of {', '.join(LINEARISATIONS)}, "
+                             "None or a callable")
+    J = linear_system(params)
+    max_real_run = np.linalg.eigvals(J).real.max(axis=1)
+    stable_run = max_real_run < 0.0
+    if linearisation is None or linearisation == "jacobian":
+        A = J
+    else:   # the substitute on the stable branch only; unstable runs keep the limit cycle, decided from J
+        if np.ptp(q) > 0:
+            raise ConditionError("a linearisation other than the Jacobian needs one q for every run")
+        A = J.copy()
+        if stable_run.any():
+            sub = ModelParameters(params.values[stable_run], (int(stable_run.sum()),), params.variant, params.gear)
+            A[stable_run] = linear_system(sub, linearisation, float(q[0]))
+    C = table.size
+    bins = _welch_bins()
+    fbins = bend.bending_bins()
+    P = np.full((C, bins.size), np.nan)
+    Pb = np.full((C, fbins.size), np.nan)
+    stable = stable_run[table.run]
+    rows = np.flatnonzero(stable)
+    speed = params.values[:, IDX["V"]]
+    if rows.size:
+        lam, r = channel_response(A, table.output_matrix()[rows], table.run[rows])
+        s_w = q[table.run[rows]] * speed[table.run[rows]]
+        P[rows] = expected_welch(bins, modal_psd(lam, r, expected_welch_grid(bins), s_w, table.noise_psd[rows]))
+        lat = np.array([table.role[c] == "lateral" for c in rows], dtype=bool)
+        if bending and lat.any():
+            sel = np.flatnonzero(lat)
+            Pb[rows[sel]] = bend.expected_welch_bending(modal_psd(lam[sel], r[sel], bend.bending_grid(), s_w[sel],
+                                                                  table.noise_psd[rows[sel]]))
+    return ChannelSpectra(table, params, max_real_run, stable, bins, P, fbins, Pb)
+
+
 def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], variant: str = "paper", *,
                      bending: bool = True, linearisation: Linearisation | None = None) -> PredictedChannels:
     """Predicted features of every channel of every run under coefficients ``theta`` (BENCH.md 4, 9.3).
 
     Stable runs: the features of the expected Welch estimate of each channel's linear PSD
-    S_c(f) = |c (j 2 pi f I - A)^-1 B|^2 q V + N0_c, with c = z e_phi' (lateral) or r e_theta' (torsion) and
-    A from :func:`linear_system`; one batched evaluation for all channels. Main features by
+    (:func:`channel_spectra`, one batched evaluation for all channels). Main features by
     :func:`calibration.spectrum.features_from_psd`, bending features (lateral channels) by
     :func:`calibration.bending.bending_from_psd`: the code that measures records. Unstable runs: the main
     features of the noise-free limit cycle of each channel; no bending features (the limit-cycle record is
@@ -731,24 +824,10 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
         the same A.
     """
     from calibration import bending as bend
-    from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd
+    from calibration.spectrum import features_from_psd
 
-    table = validate_channels(gear, runs)
-    q = float(theta["q"]) if "q" in theta else gear.bench["q"]
-    params = bench_parameters(gear, runs, theta, variant)
-    if isinstance(linearisation, str) and linearisation not in LINEARISATIONS:
-        raise ConditionError(f"linearisation {linearisation!r}: expected one of {', '.join(LINEARISATIONS)}, "
-                             "None or a callable")
-    J = linear_system(params)
-    max_real_run = np.linalg.eigvals(J).real.max(axis=1)
-    stable_run = max_real_run < 0.0
-    if linearisation is None or linearisation == "jacobian":
-        A = J
-    else:   # the substitute on the stable branch only; unstable runs keep the limit cycle, decided from J
-        A = J.copy()
-        if stable_run.any():
-            sub = ModelParameters(params.values[stable_run], (int(stable_run.sum()),), params.variant, params.gear)
-            A[stable_run] = linear_system(sub, linearisation, q)
+    sp = channel_spectra(gear, runs, theta, variant, bending=bending, linearisation=linearisation)
+    table, params = sp.table, sp.params
     C = table.size
     nan = np.full(C, np.nan)
     fd, ad, zd = nan.copy(), nan.copy(), nan.copy()
@@ -757,30 +836,16 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
     b_ok = np.zeros(C, dtype=bool)
     flags: list[tuple[str, ...]] = [()] * C
     reasons: list[str | None] = [None] * C
+    for c in np.flatnonzero(sp.stable):
+        fd[c], ad[c], z, resolved[c], flags[c], _ = features_from_psd(sp.bins, sp.psd[c])
+        zd[c] = z if resolved[c] else np.nan
+        if bending and table.role[c] == "lateral":
+            feats, _ = bend.bending_from_psd(sp.bending_bins, sp.bending_psd[c])
+            b_ok[c] = feats.available
+            reasons[c] = feats.reason
+            fb[c], ab[c], zb[c] = feats.frequency_hz, feats.amplitude, feats.zeta
     outputs = table.output_matrix()
-    stable = stable_run[table.run]
-    rows = np.flatnonzero(stable)
-    speed = params.values[:, IDX["V"]]
-    if rows.size:
-        lam, r = channel_response(A, outputs[rows], table.run[rows])
-        s_w = q * speed[table.run[rows]]
-        bins = _welch_bins()
-        P = expected_welch(bins, modal_psd(lam, r, expected_welch_grid(bins), s_w, table.noise_psd[rows]))
-        for i, c in enumerate(rows):
-            fd[c], ad[c], z, resolved[c], flags[c], _ = features_from_psd(bins, P[i])
-            zd[c] = z if resolved[c] else np.nan
-        lat = np.array([table.role[c] == "lateral" for c in rows], dtype=bool)
-        if bending and lat.any():
-            sel = np.flatnonzero(lat)
-            Pb = bend.expected_welch_bending(modal_psd(lam[sel], r[sel], bend.bending_grid(), s_w[sel],
-                                                       table.noise_psd[rows[sel]]))
-            fbins = bend.bending_bins()
-            for i, c in zip(sel, rows[sel], strict=True):
-                feats, _ = bend.bending_from_psd(fbins, Pb[list(sel).index(i)])
-                b_ok[c] = feats.available
-                reasons[c] = feats.reason
-                fb[c], ab[c], zb[c] = feats.frequency_hz, feats.amplitude, feats.zeta
-    for k in np.flatnonzero(~stable_run):
+    for k in np.flatnonzero(sp.max_real_run >= 0.0):
         cs = np.flatnonzero(table.run == k)
         if not cs.size:
             continue
@@ -795,4 +860,4 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
         if table.role[c] == "lateral" and not bending:
             reasons[c] = "bending features not requested"
     return PredictedChannels(table, fd, ad, zd, resolved, tuple(flags), fb, ab, zb, b_ok, tuple(reasons),
-                             stable, max_real_run[table.run])
+                             sp.stable, sp.max_real_run[table.run])

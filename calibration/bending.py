@@ -22,7 +22,8 @@ Definition (BENCH.md section 9.3; the choices that section leaves open are fixed
    and the cos-tapered weight w_k = 1 for |f_k - f_c| <= W/2, cos^2(pi (|f_k - f_c| - W/2)/W) beyond
    (zero at the window edge, so a bin that enters or leaves the window changes nothing). The bending peak
    is ~36 bins wide at half power, so the Hann kernel (ENBW 0.15 Hz) is not convolved in.
-   A compiled Levenberg-Marquardt (analytic Jacobian, Marquardt scaling, projection on the bounds f_n in
+   The compiled Levenberg-Marquardt of :mod:`calibration.lm` (analytic Jacobian, Marquardt scaling,
+   projection on the bounds f_n in
    [f_c - W, f_c + W], zeta in [1e-4, 0.5], b0 <= ln max P; stops when cost and step change by < 1e-12
    relative) -- ~20x cheaper than ``scipy.optimize.least_squares``, which matters because the
    calibration extracts these features at every evaluation. First pass: four starts zeta0 = 0.003,
@@ -54,6 +55,7 @@ import numpy as np
 from numba import njit
 
 from calibration import spectrum as sp
+from calibration.lm import levenberg_marquardt, minimiser_sensitivity
 
 #: Peak search band [Hz] (BENCH.md 9.3).
 BENDING_BAND = (100.0, 500.0)
@@ -245,9 +247,10 @@ def _window(f: np.ndarray, fc: float) -> tuple[int, int, float]:
 
 
 @njit(cache=True)
-def _resid_jac(x: np.ndarray, fw: np.ndarray, lw: np.ndarray, sw: np.ndarray, fc: float,
-               r: np.ndarray, J: np.ndarray) -> float:
-    """Weighted log residuals r = sw (ln P - ln M), their Jacobian, and the cost 0.5 sum r^2 (compiled)."""
+def _resid_jac(x: np.ndarray, args: tuple, r: np.ndarray, J: np.ndarray) -> float:
+    """Weighted log residuals r = sw (ln P - ln M), their Jacobian, and the cost 0.5 sum r^2 (compiled);
+    ``args`` = (fw [Hz], ln P, sqrt of the taper weights [-], f_c [Hz])."""
+    fw, lw, sw, fc = args
     a = math.exp(x[0])
     fn = x[1]
     z = math.exp(x[2])
@@ -274,58 +277,6 @@ def _resid_jac(x: np.ndarray, fw: np.ndarray, lw: np.ndarray, sw: np.ndarray, fc
     return cost
 
 
-@njit(cache=True)
-def _lm(x0: np.ndarray, fw: np.ndarray, lw: np.ndarray, sw: np.ndarray, fc: float, lb: np.ndarray,
-        ub: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarray, float, int]:
-    """Levenberg-Marquardt with projection on the bounds (Marquardt scaling by diag(J^T J)); compiled."""
-    n = fw.size
-    x = x0.copy()
-    r = np.empty(n)
-    J = np.empty((n, 5))
-    rt = np.empty(n)
-    Jt = np.empty((n, 5))
-    cost = _resid_jac(x, fw, lw, sw, fc, r, J)
-    mu = 1e-3
-    it = 0
-    if not math.isfinite(cost):
-        return x, math.inf, it
-    while it < max_iter:
-        it += 1
-        A = J.T @ J
-        g = J.T @ r
-        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
-            return x, cost, it
-        improved = False
-        for _ in range(30):
-            H = A.copy()
-            for i in range(5):
-                H[i, i] += mu * max(A[i, i], 1e-300)
-            step = np.linalg.solve(H, -g)
-            if not np.all(np.isfinite(step)):
-                mu *= 4.0
-                continue
-            xt = np.minimum(np.maximum(x + step, lb), ub)
-            ct = _resid_jac(xt, fw, lw, sw, fc, rt, Jt)
-            if math.isfinite(ct) and ct <= cost:
-                dx = 0.0
-                for i in range(5):
-                    dx = max(dx, abs(xt[i] - x[i]) / (abs(x[i]) + 1.0))
-                dc = cost - ct
-                x[:] = xt
-                r[:] = rt
-                J[:, :] = Jt
-                cost = ct
-                mu = max(mu / 3.0, 1e-12)
-                improved = True
-                if dc <= tol * max(cost, 1e-300) and dx <= tol:
-                    return x, cost, it
-                break
-            mu *= 4.0
-        if not improved:
-            return x, cost, it
-    return x, cost, it
-
-
 #: Relative tolerance on cost decrease and step of the compiled fit, and its iteration cap.
 BENDING_LM_TOL = 1e-12
 BENDING_LM_MAX_ITER = 200
@@ -340,7 +291,8 @@ def _pass(f: np.ndarray, lnP: np.ndarray, fc: float, x0: np.ndarray) -> tuple[np
     lb = np.array([-1e300, fc - W, math.log(sp.ZETA_BOUNDS[0]), -1e300, -1e300])
     ub = np.array([1e300, fc + W, math.log(sp.ZETA_BOUNDS[1]), float(lw.max()), 1e300])
     x0 = np.clip(np.asarray(x0, dtype=float), lb, ub)
-    x, cost, _ = _lm(x0, fw, lw, sw, float(fc), lb, ub, BENDING_LM_TOL, BENDING_LM_MAX_ITER)
+    x, cost, _, _ = levenberg_marquardt(_resid_jac, (fw, lw, sw, float(fc)), x0, fw.size, lb, ub, BENDING_LM_TOL,
+                                        BENDING_LM_MAX_ITER)
     return x, W, float(cost)
 
 
@@ -427,6 +379,62 @@ def bending_from_psd(f: Any, P: Any) -> tuple[BendingFeatures, BendingFit | None
     if reason is not None:
         return unavailable(reason), None
     return BendingFeatures(True, None, fb, math.nan, amp, math.nan, zeta, math.nan, _zflags(zeta)), fit
+
+
+def bending_sensitivity(f: Any, P: Any, dP: Any, fit: BendingFit) -> np.ndarray:
+    """First-order change of (f_b, A_b, zeta_b) of :func:`bending_from_psd` when the PSD moves along each
+    row of ``dP``, without re-fitting (the prediction's uncertainty path; as
+    :func:`calibration.spectrum.feature_sensitivity`, on the tapered residuals of the fit's window, plus
+    the motion of the window with the peak).
+
+    Parameters
+    ----------
+    f : array_like
+        Bins (K,) [Hz], as given to :func:`bending_from_psd`.
+    P : array_like
+        The PSD (K,) that was fitted [(m/s)^2/Hz].
+    dP : array_like
+        (m, K) directions of change of P [(m/s)^2/Hz per unit of the direction].
+    fit : BendingFit
+        The fit of ``P``.
+
+    Returns
+    -------
+    numpy.ndarray
+        (3, m): d f_b [Hz], d A_b [m/s], d zeta_b [-] per unit of each direction.
+    """
+    f = np.asarray(f, dtype=float)
+    P = np.asarray(P, dtype=float)
+    dP = np.atleast_2d(np.asarray(dP, dtype=float))
+    lnP = np.log(P)
+    lo, hi, W = _window(f, fit.centre)
+    fw, lw = np.ascontiguousarray(f[lo:hi]), np.ascontiguousarray(lnP[lo:hi])
+    sw = np.sqrt(_taper(fw, fit.centre, W))
+    args = (fw, lw, sw, float(fit.centre))
+
+    def resid_jac(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r, J = np.empty(fw.size), np.empty((fw.size, 5))
+        _resid_jac(np.ascontiguousarray(y, dtype=float), args, r, J)
+        return r, J
+
+    x = np.asarray(fit.params, dtype=float)
+    dx = minimiser_sensitivity(resid_jac, x, sw * dP[:, lo:hi] / P[lo:hi], 1e-5 * np.array(sp.X_SCALE))
+    # The window follows the peak (re-centring to f_c = f_n) and its taper makes that a smooth first-order
+    # effect: with g = d(f_n, ln zeta)/d f_c at a fixed spectrum (two warm passes at f_c +- eps), the fixed
+    # point f_c = f_n gives d f_n = dx_fn / (1 - g_fn) and d ln zeta = dx_lnz + g_lnz d f_n.
+    eps = 1e-4 * fit.centre
+    ends = [_pass(f, lnP, fit.centre + s * eps, sp._recentre(x, fit.centre, fit.centre + s * eps))[0]
+            for s in (1.0, -1.0)]
+    g = (ends[0][1:3] - ends[1][1:3]) / (2.0 * eps)
+    d_fb = dx[1] / (1.0 - g[0])
+    d_lnz = dx[2] + g[1] * d_fb
+
+    def amp(Q: np.ndarray, fb: float) -> float:
+        B = BENDING_AMPLITUDE_REL * fb
+        return math.sqrt(max(sp._band_integral(f, Q, fb - B, fb + B), 0.0))
+
+    d_amp = sp._directional(f, P, dP, d_fb, amp, fit.natural_frequency)
+    return np.vstack([d_fb, d_amp, math.exp(x[2]) * d_lnz])
 
 
 def _zflags(zeta: float) -> tuple[str, ...]:

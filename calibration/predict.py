@@ -23,7 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from calibration.bench import BenchRuns, Channel, bench_parameters, calibrated_overrides, predict_channels
+from calibration.bench import (
+    BenchRuns,
+    Channel,
+    bench_parameters,
+    calibrated_overrides,
+    channel_spectra,
+    predict_channels,
+)
 from calibration.fit import CalibrationResult
 from calibration.gear import Gear
 from calibration.hopf import critical_speeds
@@ -276,7 +283,15 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
     """The ``predicted`` block: main features f_d [Hz], A_d [m/s] of the lateral spot at z_m, the bending-peak
     features f_b [Hz], A_b [m/s], zeta_b [-] of that spot (BENCH.md 9.3), and the main features of a torsion
     spot at r = :data:`PREDICTED_TORSION_RADIUS` [m], each with its standard deviation (linearised or from
-    samples, as the rest of the prediction)."""
+    samples, as the rest of the prediction).
+
+    Linearised, at a stable condition: the Jacobian of the features in ln theta is the sensitivity of the
+    centre's peak fits to their spectra (:func:`calibration.spectrum.feature_sensitivity`,
+    :func:`calibration.bending.bending_sensitivity`: implicit-function theorem on each fit) times the
+    central difference of the expected spectra, all 2p + 1 spectra in one batched evaluation: three peak
+    fits in all instead of 3 (2p + 1). Near the boundary (a perturbed spectrum unstable) and at unstable
+    conditions (limit cycles), the central difference of the re-extracted features.
+    """
     ch = (Channel("lateral", float(runs.z_m[0])), Channel("torsion", PREDICTED_TORSION_RADIUS))
     two = BenchRuns(runs.strut_outer_length, runs.speed, runs.load, runs.p_L, runs.p_R, runs.z_m, runs.noise_psd,
                     runs.ids, (ch,))
@@ -286,14 +301,17 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
         return np.array([pc.frequency_hz[0], pc.amplitude[0], pc.bending_frequency_hz[0], pc.bending_amplitude[0],
                          pc.bending_zeta[0], pc.frequency_hz[1], pc.amplitude[1], pc.zeta[1]])
 
-    v0 = feats(centre)
-    std = np.full(v0.size, np.nan)
-    if how == "samples":
-        vals = np.array([feats(x) for x in X[:50]])
-        std = np.std(vals, axis=0, ddof=1)
+    cov = cal.log_covariance() if how != "samples" else None
+    fast = _linearised_features(gear, cal, two, names, logs, centre, cov) if cov is not None else None
+    if fast is not None:
+        v0, std = fast
     else:
-        cov = cal.log_covariance()
-        if cov is not None:
+        v0 = feats(centre)
+        std = np.full(v0.size, np.nan)
+        if how == "samples":
+            vals = np.array([feats(x) for x in X[:50]])
+            std = np.std(vals, axis=0, ddof=1)
+        elif cov is not None:
             J = np.zeros((v0.size, len(names)))
             for j in range(len(names)):
                 xp, xm = centre.copy(), centre.copy()
@@ -319,3 +337,37 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
                     "amplitude": num(val["torsion_amplitude"]), "amplitude_std": num(sd["torsion_amplitude"]),
                     "zeta": num(val["torsion_zeta"]), "zeta_std": num(sd["torsion_zeta"])},
     }
+
+
+def _linearised_features(gear: Gear, cal: CalibrationResult, two: BenchRuns, names: list[str], logs: list[bool],
+                         centre: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(values, std) of the eight predicted features at a stable condition by the fit sensitivities
+    (:func:`_feature_prediction`); None where the centre or a perturbed spectrum is unstable."""
+    from calibration import bending as bend
+    from calibration import spectrum as sp
+
+    p = len(names)
+    X = np.vstack([centre, centre + _FD_STEP * np.eye(p), centre - _FD_STEP * np.eye(p)])
+    n = X.shape[0]
+    rep = BenchRuns(*(np.repeat(a, n) for a in (two.strut_outer_length, two.speed, two.load, two.p_L, two.p_R,
+                                                   two.z_m, two.noise_psd)), (), two.channels * n)
+    spec = channel_spectra(gear, rep, _theta_arrays(cal, X), cal.variant)
+    if not spec.stable.all():
+        return None
+    P, Pb = spec.psd.reshape(n, 2, -1), spec.bending_psd.reshape(n, 2, -1)
+    dP = (P[1:p + 1] - P[p + 1:]) / (2.0 * _FD_STEP)           # (p, 2, K) per unit ln theta
+    dPb = (Pb[1:p + 1] - Pb[p + 1:]) / (2.0 * _FD_STEP)
+    values = np.full(8, np.nan)
+    J = np.full((8, p), np.nan)
+    for c, (i_f, i_a, i_z) in enumerate(((0, 1, None), (5, 6, 7))):   # lateral main, torsion main
+        fd, ad, z, resolved, _, state = sp.features_from_psd(spec.bins, P[0, c])
+        sens = sp.feature_sensitivity(spec.bins, P[0, c], dP[:, c], state, resolved)
+        values[i_f], values[i_a], J[i_f], J[i_a] = fd, ad, sens[0], sens[1]
+        if i_z is not None:
+            values[i_z], J[i_z] = z, sens[2]
+    bfeats, bfit = bend.bending_from_psd(spec.bending_bins, Pb[0, 0])
+    if bfeats.available and bfit is not None:
+        values[2:5] = bfeats.frequency_hz, bfeats.amplitude, bfeats.zeta
+        J[2:5] = bend.bending_sensitivity(spec.bending_bins, Pb[0, 0], dPb[:, 0], bfit)
+    std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
+    return values, std

@@ -34,6 +34,7 @@ from numba import njit
 from scipy.optimize import least_squares
 
 from calibration.errors import ShimmyError
+from calibration.lm import minimiser_sensitivity
 
 #: Version of the feature algorithm; stored with every feature row. Bump it whenever any number in
 #: :data:`ANALYSIS_PARAMS` or any step of the definition changes.
@@ -887,6 +888,76 @@ def features_from_psd(f: Any, P: Any, *, start: PeakFit | None = None
         flags.add("unresolved")
     fd = fn if resolved else fp
     return fd, _amplitude(f, P, fd), (zeta if resolved else math.nan), bool(resolved), _order_flags(flags), state
+
+
+def _directional(f: np.ndarray, P: np.ndarray, dP: np.ndarray, d_fd: np.ndarray,
+                 value: Callable[[np.ndarray, float], float], fd: float) -> np.ndarray:
+    """d value(P, f_d) along each direction (dP row, d f_d), by a central difference of relative size 1e-4."""
+    out = np.empty(dP.shape[0])
+    for i in range(dP.shape[0]):
+        scale = float(np.max(np.abs(dP[i] / P)))
+        eps = 1e-4 / scale if scale > 0 else 1.0
+        out[i] = (value(P + eps * dP[i], fd + eps * d_fd[i]) - value(P - eps * dP[i], fd - eps * d_fd[i])) / (2 * eps)
+    return out
+
+
+def feature_sensitivity(f: Any, P: Any, dP: Any, state: PeakFit | None, resolved: bool) -> np.ndarray:
+    """First-order change of the features (f_d, A_d, zeta_d) of :func:`features_from_psd` when the PSD
+    moves along each row of ``dP``, without re-fitting: the prediction's uncertainty path.
+
+    Resolved peak: the fit's minimiser moves by dx = -H^-1 J^T d(ln P) on the fit window
+    (:func:`calibration.lm.minimiser_sensitivity`, window held at the fit's), so d f_d = dx_fn and
+    d zeta_d = zeta dx_(ln zeta). Unresolved: f_d is the coarse log-parabola peak, differenced. A_d
+    (section 5.2 step 3) is differenced along (dP, d f_d). Equal to the difference of re-fitted features
+    to first order (``tests/calibration/test_predict.py`` compares them).
+
+    Parameters
+    ----------
+    f : array_like
+        Bins (K,) [Hz], as given to :func:`features_from_psd`.
+    P : array_like
+        The PSD (K,) that was fitted [(m/s)^2/Hz].
+    dP : array_like
+        (m, K) directions of change of P [(m/s)^2/Hz per unit of the direction].
+    state : PeakFit or None
+        The fit of ``P`` (None at the edge: then f_d is the coarse peak and zeta_d NaN).
+    resolved : bool
+        The peak of ``P`` is resolved.
+
+    Returns
+    -------
+    numpy.ndarray
+        (3, m): d f_d [Hz], d A_d [m/s], d zeta_d [-] per unit of each direction (NaN where undefined).
+    """
+    f, P, df = _check_psd(f, P)
+    dP = np.atleast_2d(np.asarray(dP, dtype=float))
+    lnP = np.log(P)
+    m = dP.shape[0]
+    d_zeta = np.full(m, np.nan)
+    if resolved and state is not None:
+        x = np.asarray(state.params, dtype=float)
+        tol = 1e-9 * df
+        lo = int(np.searchsorted(f, state.centre - state.half_width - tol, side="left"))
+        hi = int(np.searchsorted(f, state.centre + state.half_width + tol, side="right"))
+        fw, lw = f[lo:hi], lnP[lo:hi]
+
+        def resid_jac(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            M, J = _model(y, fw, state.centre, df, True)
+            return lw - np.log(M), -J / M[:, None]
+
+        dx = minimiser_sensitivity(resid_jac, x, dP[:, lo:hi] / P[lo:hi], 1e-5 * np.array(X_SCALE))
+        d_fd = dx[1]
+        d_zeta = math.exp(x[2]) * dx[2]
+    else:
+        lo, hi = _band(f, df)
+
+        def fp(Q: np.ndarray, _fd: float) -> float:
+            return _coarse_peak(f, np.log(Q), lo, hi, df)[1]
+
+        d_fd = _directional(f, P, dP, np.zeros(m), fp, 0.0)
+    fd = state.natural_frequency if (resolved and state is not None) else _coarse_peak(f, lnP, *_band(f, df), df)[1]
+    d_amp = _directional(f, P, dP, d_fd, lambda Q, g: _amplitude(f, Q, g), fd)
+    return np.vstack([d_fd, d_amp, d_zeta])
 
 
 def _replicate(f: np.ndarray, P: np.ndarray, df: float, state: PeakFit, resolved: bool,
