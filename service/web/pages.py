@@ -24,7 +24,7 @@ from fastapi.templating import Jinja2Templates
 from sqlalchemy import Engine, String, and_, cast, func, select
 from sqlalchemy.orm import Session, selectinload
 
-from calibration import spectrum
+from calibration import bending, spectrum
 from service import gears as gear_registry
 from service import tables
 from service.api import calibrations as cal_api
@@ -34,7 +34,8 @@ from service.api.errors import ApiError
 from service.api.jobs import job_summary
 from service.auth import has_role, verify_key
 from service.common import utcnow
-from service.ingest.queries import current_features, run_summary
+from service.ingest.queries import run_summary
+from service.ingest.uff import DIRECTION_LABELS
 from service.jobs.schedules import cron_next, schedule_summary
 from service.web.session import COOKIE, WebSession, csrf_ok, current_session, signer_of
 
@@ -283,25 +284,53 @@ def runs_page(request: Request, gear: str | None = None, strut_min: str | None =
                   sort=sort, order=order, link=link, f=kept, gears=gears, known_flags=KNOWN_FLAGS)
 
 
+#: What a channel's ``position`` is, by role: (symbol, meaning) (``tables.RunChannel.position``).
+POSITION_MEANING = {"lateral": ("z_m", "below the clamp"), "torsion": ("r", "from the steering axis")}
+
+
+def main_half_band(fd: float | None) -> float | None:
+    """Half width B of the main feature band f_d ± B where A_d is integrated [Hz] (BENCH.md section 5.2)."""
+    return max(spectrum.AMPLITUDE_BAND_MIN, spectrum.AMPLITUDE_BAND_REL * fd) if fd is not None else None
+
+
+def bending_half_band(fb: float | None) -> float | None:
+    """Half width of the bending feature band f_b ± 0.02 f_b where A_b is integrated [Hz] (BENCH.md 9.3)."""
+    return bending.BENDING_AMPLITUDE_REL * fb if fb is not None else None
+
+
+def channel_view(ch: dict[str, Any]) -> dict[str, Any]:
+    """A channel of ``run_summary`` for the run page: its features split into main and bending, what its
+    position means, its UFF direction in words, and the half widths of its feature bands."""
+    feats = ch.get("features") or {}
+    main, bend = feats.get("main") or None, feats.get("bending") or None
+    symbol, meaning = POSITION_MEANING.get(ch["role"], (None, None))
+    direction = ch.get("direction")
+    return {**ch, "main": main, "bending": bend, "flags": list(feats.get("flags") or []),
+            "position_symbol": symbol, "position_meaning": meaning,
+            "direction_label": None if direction is None else DIRECTION_LABELS.get(direction, str(direction)),
+            "main_half_band": main_half_band((main or {}).get("frequency_hz")),
+            "bending_half_band": bending_half_band((bend or {}).get("frequency_hz")
+                                                   if bend and bend.get("available") else None)}
+
+
 @router.get("/runs/{run_id}")
 def run_page(request: Request, run_id: int, user: WebSession = Depends(web_user()),
              session: Session = Depends(get_session)) -> Response:
-    """One run: metadata, provenance, the interactive spectrum with the fitted peak and band, downloads."""
+    """One run: metadata, provenance, features, its channels (a table when there are several) and the
+    interactive spectrum of each channel -- main band with f_d and its feature band, bending band with f_b
+    for a lateral channel -- drawn in the browser from ``GET /api/v1/runs/{id}/channels/{n}/spectrum``."""
     run = session.scalars(select(tables.Run).where(tables.Run.id == run_id)
-                          .options(selectinload(tables.Run.features), selectinload(tables.Run.gear))).one_or_none()
+                          .options(selectinload(tables.Run.features), selectinload(tables.Run.gear),
+                                   selectinload(tables.Run.channels))).one_or_none()
     if run is None:
         raise PageError(404, f"Run {run_id} not found.")
     summary = run_summary(run)
-    feats = current_features(run)
-    plot = None
-    if feats is not None:
-        freq, psd = feats.psd_arrays()
-        fd = feats.frequency_hz  # feature band: f_d ± B, B = max(B_min, rel * f_d) (BENCH.md section 5.2)
-        band = max(spectrum.AMPLITUDE_BAND_MIN, spectrum.AMPLITUDE_BAND_REL * fd) if fd is not None else None
-        plot = {"frequency": [float(x) for x in freq], "psd": [float(x) for x in psd],
-                "features": feats.summary(), "band_half_width": band}
-    return render(request, "run.html", user, active="runs", run=summary, plot=json.dumps(plot, allow_nan=False)
-                  if plot else "null", params=(feats.params if feats is not None else {}))
+    channels = [channel_view(c) for c in summary["channels"]]
+    primary = next((c for c in channels if c["primary"]), channels[0] if channels else None)
+    return render(request, "run.html", user, active="runs", run=summary, channels=channels, primary=primary,
+                  main_band=spectrum.PEAK_BAND, bending_band=bending.BENDING_BAND,
+                  band_min=spectrum.AMPLITUDE_BAND_MIN, band_rel=spectrum.AMPLITUDE_BAND_REL,
+                  bending_rel=bending.BENDING_AMPLITUDE_REL)
 
 
 @router.get("/upload")

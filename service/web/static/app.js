@@ -40,27 +40,99 @@ const shimmy = (() => {
     return message;
   }
 
-  // ------------------------------------------------------------------ run spectrum
-  function spectrum(id, d) {
-    if (!d) return;
-    const f = d.features, el = document.getElementById(id);
-    const traces = [{x: d.frequency, y: d.psd, type: "scatter", mode: "lines", name: "PSD", line: {color: "#1f5fa8"},
+  // ------------------------------------------------------------------ run: the spectrum of each channel
+  // Wired by data attributes (no inline script): #spectra[data-widget="channel-spectra"] names the run and the
+  // bands; each channel is an element with data-channel (the rows of #channels-table, or #spectra itself for a
+  // single-channel run) giving its title and the half widths of its feature bands, computed by the server.
+  // The PSDs and features come from GET /api/v1/runs/{id}/channels/{n}/spectrum.
+  const nearest = (xs, x) => xs.reduce((k, v, i) => (Math.abs(v - x) < Math.abs(xs[k] - x) ? i : k), 0);
+
+  function bandPlot(el, psd, band, peak) {
+    const [lo, hi] = band, f = psd.frequency, p = psd.psd;
+    const shown = p.filter((v, i) => f[i] >= lo && f[i] <= hi && v > 0);
+    const traces = [{x: f, y: p, type: "scatter", mode: "lines", name: "PSD", line: {color: "#1f5fa8", width: 1.3},
                      hovertemplate: "%{x:.2f} Hz<br>%{y:.3e} (m/s)²/Hz<extra></extra>"}];
     const shapes = [];
-    if (f && f.frequency_hz !== null) {
-      const B = d.band_half_width || 0;
-      shapes.push({type: "rect", xref: "x", yref: "paper", x0: f.frequency_hz - B, x1: f.frequency_hz + B, y0: 0, y1: 1,
-                   fillcolor: "rgba(230,140,20,0.15)", line: {width: 0}});
-      shapes.push({type: "line", xref: "x", yref: "paper", x0: f.frequency_hz, x1: f.frequency_hz, y0: 0, y1: 1,
+    if (peak && peak.f !== null && peak.f !== undefined) {
+      const B = peak.half || 0;
+      shapes.push({type: "rect", xref: "x", yref: "paper", x0: peak.f - B, x1: peak.f + B, y0: 0, y1: 1, layer: "below",
+                   fillcolor: "rgba(230,140,20,0.18)", line: {width: 0}, showlegend: true, name: `${peak.sym} ± ${fmt(B, 2)} Hz`});
+      shapes.push({type: "line", xref: "x", yref: "paper", x0: peak.f, x1: peak.f, y0: 0, y1: 1,
                    line: {color: "#c0392b", dash: "dash", width: 1.5}});
-      let k = 0;
-      d.frequency.forEach((x, i) => { if (Math.abs(x - f.frequency_hz) < Math.abs(d.frequency[k] - f.frequency_hz)) k = i; });
-      traces.push({x: [f.frequency_hz], y: [d.psd[k]], type: "scatter", mode: "markers", name: "fitted peak",
-                   marker: {color: "#c0392b", size: 9, symbol: "diamond"},
-                   hovertemplate: `f_d = ${pm(f.frequency_hz, f.frequency_std)} Hz<br>A_d = ${pm(f.amplitude, f.amplitude_std, 3)} m/s<extra></extra>`});
+      const k = nearest(f, peak.f);
+      traces.push({x: [peak.f], y: [p[k]], type: "scatter", mode: "markers", name: `${peak.sym} = ${pm(peak.f, peak.std)} Hz`,
+                   marker: {color: "#c0392b", size: 10, symbol: "diamond"}, meta: "peak", hovertemplate: `${peak.hover}<extra></extra>`});
     }
-    Plotly.newPlot(el, traces, {...layoutBase, shapes, showlegend: true, legend: {x: 1, xanchor: "right", y: 1},
-      xaxis: {title: {text: "frequency [Hz]"}}, yaxis: {title: {text: "velocity PSD [(m/s)²/Hz]"}, type: "log", exponentformat: "power"}}, plotCfg);
+    const logs = shown.map(Math.log10), range = logs.length ? [Math.min(...logs) - 0.3, Math.max(...logs) + 0.4] : undefined;
+    const narrow = el.clientWidth < 520;  // a phone: the legend above the plot, not over the PSD
+    return Plotly.newPlot(el, traces, {...layoutBase, shapes, margin: {l: 62, r: 12, t: narrow ? 10 : 34, b: 48}, showlegend: true,
+      title: narrow ? undefined : {text: peak.title, font: {size: 13}, x: 0.01, xanchor: "left"},
+      legend: narrow ? {orientation: "h", x: 0, y: 1.02, yanchor: "bottom"} : {x: 1, xanchor: "right", y: 1, bgcolor: "rgba(255,255,255,0.8)"},
+      xaxis: {title: {text: "frequency [Hz]"}, range: [lo, hi]},
+      yaxis: {title: {text: "velocity PSD [(m/s)²/Hz]"}, type: "log", exponentformat: "power", range,
+              dtick: range && range[1] - range[0] > 2.5 ? 1 : undefined}}, plotCfg);
+  }
+
+  function channelSpectra(box) {
+    const run = box.dataset.run, bands = (s) => s.split(",").map(Number);
+    const mainBand = bands(box.dataset.mainBand), bendBand = bands(box.dataset.bendingBand);
+    const rows = [...document.querySelectorAll("#channels-table tbody tr[data-channel]")];
+    const defs = rows.length ? rows : [box];
+    const mainEl = $("#spectrum", box), bendEl = $("#spectrum-bending", box), status = $("#spectrum-status", box);
+    const title = $("#spectrum-title"), cache = new Map();
+    let current = null;
+    const num = (v) => (v === undefined ? null : Number(v));
+
+    async function show(n) {
+      const def = defs.find((d) => d.dataset.channel === String(n)) || defs[0];
+      n = def.dataset.channel; current = n;
+      rows.forEach((r) => { const on = r === def; r.classList.toggle("sel", on); r.querySelector("button.pick")?.setAttribute("aria-pressed", String(on)); });
+      if (title) title.textContent = `Spectrum of ${def.dataset.title}`;
+      delete box.dataset.drawn;
+      status.textContent = cache.has(n) ? "" : `loading the spectrum of channel ${n}…`;
+      let d = cache.get(n);
+      if (!d) {
+        const r = await api("GET", `/api/v1/runs/${run}/channels/${n}/spectrum`);
+        if (current !== n) return;
+        if (!r.ok) { status.textContent = `channel ${n}: ${errorOf(r.data).message}`; status.className = "error small"; return; }
+        d = r.data; cache.set(n, d);
+      }
+      status.textContent = ""; status.className = "muted small";
+      const feats = d.channel.features || {}, m = feats.main, b = feats.bending;
+      const peaks = [];
+      const mainPeak = m ? {f: m.frequency_hz, std: m.frequency_std, sym: "f_d", half: num(def.dataset.mainHalfBand),
+        title: `main band ${mainBand[0]}–${mainBand[1]} Hz`,
+        hover: `f_d = ${pm(m.frequency_hz, m.frequency_std)} Hz<br>A_d = ${pm(m.amplitude, m.amplitude_std, 3)} m/s<br>ζ_d = ${m.zeta === null ? "unresolved" : pm(m.zeta, m.zeta_std, 3)}`}
+        : {f: null, title: `main band ${mainBand[0]}–${mainBand[1]} Hz (${d.channel.role} channel: not fitted)`};
+      if (m && m.frequency_hz !== null) peaks.push("f_d");
+      const withBending = Boolean(d.bending_psd && b && b.available);
+      bendEl.hidden = !withBending;
+      box.querySelector(".spectra").classList.toggle("two", withBending);
+      const drawn = [bandPlot(mainEl, d.psd, mainBand, mainPeak)];
+      if (withBending) {
+        peaks.push("f_b");
+        drawn.push(bandPlot(bendEl, d.bending_psd, bendBand, {f: b.frequency_hz, std: b.frequency_std, sym: "f_b",
+          half: num(def.dataset.bendingHalfBand), title: `bending band ${bendBand[0]}–${bendBand[1]} Hz`,
+          hover: `f_b = ${pm(b.frequency_hz, b.frequency_std)} Hz<br>A_b = ${pm(b.amplitude, b.amplitude_std, 3)} m/s<br>ζ_b = ${pm(b.zeta, b.zeta_std, 3)}`}));
+      } else {
+        Plotly.purge(bendEl);
+        if (b && !b.available) status.textContent = `No bending peak: ${b.reason || "unavailable"}.`;
+      }
+      await Promise.all(drawn);
+      if (current !== n) return;
+      box.dataset.drawn = n;
+      box.dataset.peaks = peaks.join(",");
+    }
+
+    rows.forEach((r) => r.addEventListener("click", (e) => {
+      if (e.target.closest("a")) return;
+      show(r.dataset.channel);
+      history.replaceState(null, "", `#channel-${r.dataset.channel}`);
+      const at = box.getBoundingClientRect(), vh = window.innerHeight;  // bring the plots into view (a phone)
+      if (at.top < 0 || at.bottom > vh) (at.height <= vh ? box : title || box).scrollIntoView({behavior: "smooth", block: at.height <= vh ? "end" : "start"});
+    }));
+    const wanted = /^#channel-(\d+)$/.exec(location.hash);
+    show(wanted ? wanted[1] : (defs.find((d) => d.dataset.primary === "true") || defs[0]).dataset.channel);
   }
 
   // ------------------------------------------------------------------ upload
@@ -363,5 +435,9 @@ const shimmy = (() => {
     el.dataset.hopfCurves = String(nHopf);
   }
 
-  return {api, spectrum, upload, calibration, recalibrate, jobs, gearForm, predictions, map};
+  // Widgets wired by data attributes: <div data-widget="name" data-...> (no inline script needed).
+  const widgets = {"channel-spectra": channelSpectra};
+  document.querySelectorAll("[data-widget]").forEach((el) => widgets[el.dataset.widget]?.(el));
+
+  return {api, upload, calibration, recalibrate, jobs, gearForm, predictions, map};
 })();
