@@ -1,7 +1,8 @@
 """A real dashboard server for the browser tests and the screenshot script: a SQLite database in a temporary
-directory with the bundled gears, the bundled bench runs but one (the browser uploads it), one fast
-calibration (2 parameters) and a key of each role; ``uvicorn service.app:create_app --factory`` on a free
-loopback port as a subprocess (as ``tests/service/test_serve.py`` does)."""
+directory with the bundled gears, the bundled bench runs but one (the browser uploads it), one bundled scan
+run (lateral + torsion channels), one fast calibration (2 parameters) and a key of each role;
+``uvicorn service.app:create_app --factory`` on a free loopback port as a subprocess (as
+``tests/service/test_serve.py`` does)."""
 
 from __future__ import annotations
 
@@ -29,19 +30,23 @@ ROOT = Path(__file__).resolve().parents[2]
 UPLOAD_LABEL = "H2-V15"
 #: The bundled runs in the prepared database (L1 = 0.17 m and 0.11 m; few, to start fast).
 PREPARED_LABELS = ("H1-V05", "H1-V10", "H1-V15", "H1-V20", "H3-V10", "H3-V20")
+#: The bundled scan run in the prepared database (data/bench/scan: a lateral and a torsion channel).
+SCAN_LABEL = "H2-V10"
 #: The fit of the prepared calibration and of the browser's recalibration (fast, well determined).
 FAST_VARY = ("k_lambda", "c_theta")
 
 
 @dataclass
 class Server:
-    """A running dashboard: its base URL, database URL, keys by role and the uvicorn process."""
+    """A running dashboard: its base URL, database URL, keys by role, the scan run's id and the uvicorn
+    process."""
 
     base: str
     url: str
     keys: dict[str, str]
     proc: subprocess.Popen
     log: Path
+    scan_run_id: int
     upload_file: Path = field(default=BENCH_DIR / f"{UPLOAD_LABEL}.uff")
 
     def stop(self) -> None:
@@ -63,9 +68,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def prepare_database(directory: Path, *, labels: tuple[str, ...] = PREPARED_LABELS) -> tuple[str, dict]:
-    """Migrate a new SQLite database, register the gears, ingest the bundled runs ``labels``,
-    calibrate once (:data:`FAST_VARY`) and create a reader, an uploader and an admin key; (URL, keys)."""
+def prepare_database(directory: Path, *, labels: tuple[str, ...] = PREPARED_LABELS,
+                     scan_label: str = SCAN_LABEL) -> tuple[str, dict, int]:
+    """Migrate a new SQLite database, register the gears, ingest the bundled runs ``labels`` and the bundled
+    scan run ``scan_label``, calibrate once (:data:`FAST_VARY`) and create a reader, an uploader and an admin
+    key; (URL, keys, the scan run's id)."""
     url = f"sqlite:///{directory / 'dashboard.db'}"
     upgrade(url)
     engine = make_engine(url)
@@ -74,6 +81,8 @@ def prepare_database(directory: Path, *, labels: tuple[str, ...] = PREPARED_LABE
         for path, meta, _sha, _entry in manifest_entries(BENCH_DIR):
             if meta.label in labels:
                 ingest(engine, path, meta)
+        scan_run_id = next(ingest(engine, path, meta).run_id for path, meta, _sha, _entry
+                           in manifest_entries(BENCH_DIR / "scan") if meta.label == scan_label)
         job = create_job(engine, {"gear": "bench-uav", "vary": list(FAST_VARY)}, kind="calibration", source="api")
         status = run_calibration_job(engine, job)
         assert status == "succeeded", status
@@ -81,12 +90,12 @@ def prepare_database(directory: Path, *, labels: tuple[str, ...] = PREPARED_LABE
                                                                                             "admin")}
     finally:
         engine.dispose()
-    return url, keys
+    return url, keys, scan_run_id
 
 
 def start_server(directory: Path, timeout: float = 60.0) -> Server:
     """Prepare the database and start uvicorn on a free port; wait until ``/health`` answers."""
-    url, keys = prepare_database(directory)
+    url, keys, scan_run_id = prepare_database(directory)
     port = free_port()
     log = directory / "uvicorn.log"
     env = {**os.environ, "SHIMMYLAB_DATABASE_URL": url, "SHIMMYLAB_RATE_LIMIT_PER_MINUTE": "0",
@@ -97,7 +106,7 @@ def start_server(directory: Path, timeout: float = 60.0) -> Server:
                                  "127.0.0.1", "--port", str(port), "--log-level", "warning"], env=env, cwd=directory,
                                 stdout=out, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
-    server = Server(base=base, url=url, keys=keys, proc=proc, log=log)
+    server = Server(base=base, url=url, keys=keys, proc=proc, log=log, scan_run_id=scan_run_id)
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if proc.poll() is not None:

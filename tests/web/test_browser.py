@@ -1,5 +1,6 @@
 """The dashboard in a real Chromium (issue 12, "Must show"): sign-in, upload, live calibration job, prediction,
-stability map, roles and CSRF. Against a real uvicorn server with a SQLite database (``tests/web/server.py``)."""
+stability map, a scan run's channels and their spectra, roles and CSRF. Against a real uvicorn server with a
+SQLite database (``tests/web/server.py``)."""
 
 from __future__ import annotations
 
@@ -96,6 +97,67 @@ def test_map_draws_a_hopf_curve(page_as):
     page.click("#map-button")
     page.wait_for_selector("#map[data-hopf-curves]:not([data-hopf-curves='0'])", state="attached", timeout=20_000)
     assert page.locator("#map .scatterlayer .trace").count() >= 1
+
+
+def _shown(text: str) -> str:
+    return " ".join(text.split())
+
+
+def _peak(page, plot: str) -> dict:
+    """The drawn PSD trace and peak marker of a Plotly plot (their data, and the marker's SVG points)."""
+    data = page.evaluate("""(id) => { const gd = document.getElementById(id), psd = gd.data[0];
+        const peak = gd.data.find((t) => t.meta === "peak");
+        return {x: psd.x, y: psd.y, peak: peak ? peak.x[0] : null}; }""", plot)
+    data["points"] = page.locator(f"#{plot} .scatterlayer .trace path.point").count()
+    return data
+
+
+def test_scan_run_lists_its_channels_and_draws_each_spectrum_with_its_peaks(server, page_as):
+    run_id = server.scan_run_id
+    key = {"X-API-Key": server.keys["reader"]}
+    api = httpx.get(f"{server.base}/api/v1/runs/{run_id}", headers=key).json()
+    assert [c["role"] for c in api["channels"]] == ["lateral", "torsion"]
+    page = page_as("reader")
+    page.goto(f"/runs/{run_id}")
+    assert page.locator("#channels-table tbody tr").count() == len(api["channels"]) == 2
+    for ch in api["channels"]:
+        row = page.locator(f'#channels-table tr[data-channel="{ch["number"]}"]')
+        assert row.locator(".ch-role").inner_text() == ch["role"]
+        assert f"{ch['position']:.4g}" in row.locator(".position").inner_text()
+        main = ch["features"]["main"]
+        assert _shown(row.locator(".fd").inner_text()) == f"{main['frequency_hz']:.4g} ± {main['frequency_std']:.2g}"
+        assert _shown(row.locator(".ad").inner_text()) == f"{main['amplitude']:.3g} ± {main['amplitude_std']:.2g}"
+        assert _shown(row.locator(".zd").inner_text()) == f"{main['zeta']:.3g} ± {main['zeta_std']:.2g}"
+        bend = ch["features"]["bending"]
+        if ch["role"] == "lateral":
+            assert bend["available"]
+            fb, ab, zb = (_shown(row.locator(c).inner_text()) for c in (".fb", ".ab", ".zb"))
+            assert fb == f"{bend['frequency_hz']:.4g} ± {bend['frequency_std']:.2g}"
+            assert ab == f"{bend['amplitude']:.3g} ± {bend['amplitude_std']:.2g}"
+            assert zb == f"{bend['zeta']:.3g} ± {bend['zeta_std']:.2g}"
+        else:
+            assert bend is None and row.locator(".fb").count() == 0
+    # every channel's spectrum: the primary (lateral) drawn first, then each chosen by its row's button
+    lateral, torsion = api["channels"]
+    for ch, click in ((lateral, False), (torsion, True), (lateral, True)):
+        n = ch["number"]
+        if click:
+            page.click(f'#channels-table tr[data-channel="{n}"] button.pick')
+        page.wait_for_selector(f'#spectra[data-drawn="{n}"]', state="attached")
+        spec = httpx.get(f"{server.base}/api/v1/runs/{run_id}/channels/{n}/spectrum", headers=key).json()
+        pick = page.locator(f'#channels-table tr[data-channel="{n}"] button.pick')
+        assert pick.get_attribute("aria-pressed") == "true"
+        assert f"channel {n}: {ch['role']}" in page.locator("#spectrum-title").inner_text()
+        main = _peak(page, "spectrum")
+        assert (main["x"], main["y"]) == (spec["psd"]["frequency"], spec["psd"]["psd"])  # this channel's PSD
+        assert main["peak"] == ch["features"]["main"]["frequency_hz"] and main["points"] == 1  # f_d marked
+        if ch["role"] == "lateral":
+            page.wait_for_selector("#spectrum-bending .main-svg")
+            bend = _peak(page, "spectrum-bending")
+            assert (bend["x"], bend["y"]) == (spec["bending_psd"]["frequency"], spec["bending_psd"]["psd"])
+            assert bend["peak"] == ch["features"]["bending"]["frequency_hz"] and bend["points"] == 1  # f_b marked
+        else:
+            assert spec["bending_psd"] is None and page.locator("#spectrum-bending").is_hidden()
 
 
 def test_reader_sees_no_upload_control_and_csrf_is_enforced(server, page_as):
