@@ -64,7 +64,7 @@ const shimmy = (() => {
                    marker: {color: "#c0392b", size: 10, symbol: "diamond"}, meta: "peak", hovertemplate: `${peak.hover}<extra></extra>`});
     }
     const logs = shown.map(Math.log10), range = logs.length ? [Math.min(...logs) - 0.3, Math.max(...logs) + 0.4] : undefined;
-    const narrow = el.clientWidth < 520;  // a phone: the legend above the plot, not over the PSD
+    const narrow = el.clientWidth < 440;  // a phone: the legend above the plot, not over the PSD
     return Plotly.newPlot(el, traces, {...layoutBase, shapes, margin: {l: 62, r: 12, t: narrow ? 10 : 34, b: 48}, showlegend: true,
       title: narrow ? undefined : {text: peak.title, font: {size: 13}, x: 0.01, xanchor: "left"},
       legend: narrow ? {orientation: "h", x: 0, y: 1.02, yanchor: "bottom"} : {x: 1, xanchor: "right", y: 1, bgcolor: "rgba(255,255,255,0.8)"},
