@@ -1,13 +1,16 @@
 """Screenshots of every dashboard page at 1280x800 and at phone width (390x844) into docs/img/dashboard-*.png.
 
-Uses the browser tests' server set-up (tests/web/server.py: SQLite, bundled runs, one calibration) and Debian's
-Chromium through Playwright. Run from the repository root:
+Uses the browser tests' server set-up (tests/web/server.py: SQLite, bundled runs and one scan run, one
+calibration) and Debian's Chromium through Playwright. The run page is the scan run's (two channels). Run from
+the repository root:
 
-    PYTHONPATH=$PWD python docs/img/make_screenshots.py
+    PYTHONPATH=$PWD python docs/img/make_screenshots.py          # every page
+    PYTHONPATH=$PWD python docs/img/make_screenshots.py run map  # only these pages
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import tempfile
 from pathlib import Path
@@ -61,7 +64,7 @@ def _plots(selector: str):
 PAGES = [
     ("login", "/login", None, False),
     ("runs", "/runs", None, True),
-    ("run", "/runs/1", _plots("#spectrum .main-svg"), True),
+    ("run", "/runs/{scan_run_id}", _plots("#spectra[data-drawn] #spectrum .main-svg"), True),
     ("upload", "/upload", None, True),
     ("calibrations", "/calibrations", None, True),
     ("calibration", "/calibrations/1", _plots("#residuals .main-svg"), True),
@@ -73,7 +76,19 @@ PAGES = [
 ]
 
 
-def main() -> None:
+#: Pages taken as full-page screenshots at desktop size too (at phone width every page is).
+FULL_PAGE = ("run", "calibration", "predictions")
+
+
+def main(argv: list[str] | None = None) -> None:
+    names = [name for name, *_ in PAGES]
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("pages", nargs="*", metavar="PAGE", help=f"pages to take: {', '.join(names)} (default: all)")
+    args = parser.parse_args(argv)
+    unknown = [p for p in args.pages if p not in names]
+    if unknown:
+        parser.error(f"unknown page(s) {', '.join(unknown)}; expected some of {', '.join(names)}")
+    chosen = [p for p in PAGES if not args.pages or p[0] in args.pages]
     with tempfile.TemporaryDirectory() as tmp:
         server = start_server(Path(tmp))
         try:
@@ -84,18 +99,17 @@ def main() -> None:
                                               device_scale_factor=1)
                     page = ctx.new_page()
                     page.set_default_timeout(30_000)
-                    for name, url, ready, signed_in in PAGES:
+                    for name, url, ready, signed_in in chosen:
                         if signed_in and not any(c["name"] == "shimmylab_session" for c in ctx.cookies()):
                             page.goto("/login")
                             page.fill("#api_key", server.keys["admin"])
                             page.click("button[type=submit]")
                             page.wait_for_url("**/runs**")
-                        page.goto(url)
+                        page.goto(url.format(scan_run_id=server.scan_run_id))
                         if ready:
                             ready(page)
                         path = OUT / f"dashboard-{name}-{size}.png"
-                        page.screenshot(path=str(path), full_page=size == "phone" or name in ("calibration",
-                                                                                                "predictions"))
+                        page.screenshot(path=str(path), full_page=size == "phone" or name in FULL_PAGE)
                         print(path.relative_to(ROOT))
                     ctx.close()
                 browser.close()
