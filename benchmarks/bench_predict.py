@@ -2,8 +2,10 @@
 
 Calibrates the bundled bench runs once (in memory, no database), then times :func:`calibration.predict.predict`
 at strut lengths 0.111-0.169 m (each a new condition: nothing is cached) with and without the bench
-features, linearised and sample uncertainty. Baseline in the same run: one :func:`calibration.stability.modes`
-call at the same condition (the floor of any prediction). Prints medians and ratios.
+features, linearised and sample uncertainty: at 250 N, 12 m/s (unstable: one critical speed, limit-cycle
+features) and at the gear's nominal 70 N over 6, 12 and 18 m/s (stable: linear spectra). Baseline in the same
+run: one :func:`calibration.stability.modes` call at the same condition (the floor of any prediction). Prints
+medians and ratios.
 
     .venv/bin/python benchmarks/bench_predict.py [--repeats 9]
 """
@@ -40,7 +42,8 @@ def _calibration():
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeats", type=int, default=9, help="conditions timed per case")
+    ap.add_argument("--repeats", type=int, default=9, help="strut lengths timed per case and speed")
+    ap.add_argument("--all", action="store_true", help="also samples uncertainty with features at 250 N (slow)")
     args = ap.parse_args()
     gear, cal = _calibration()
     lengths = np.linspace(0.111, 0.169, args.repeats)
@@ -53,18 +56,22 @@ def main() -> None:
         base.append(time.perf_counter() - t)
     b = statistics.median(base)
     print(f"baseline: one modal evaluation {b * 1e3:.2f} ms (median of {len(base)})")
-    for how in ("linearised", "samples"):
-        for feats in (False, True):
-            ts = []
-            for k, L in enumerate(lengths):
-                cond = Condition(float(L) + 1e-6 * k * (how == "samples") + 1e-7 * feats, 12.0, 250.0)
-                t = time.perf_counter()
-                out = predict(gear, cal, cond, uncertainty=how, features=feats)
-                ts.append(time.perf_counter() - t)
-            m = statistics.median(ts)
-            n = len(out["critical_speeds"])
-            print(f"predict uncertainty={how:10s} features={feats!s:5s}: median {m * 1e3:7.1f} ms "
-                  f"(ratio {m / b:6.0f} to the baseline; {n} critical speeds)")
+    cases = [("250 N, 12 m/s (unstable)", 250.0, (12.0,)), ("70 N, 6-18 m/s (stable)", 70.0, (6.0, 12.0, 18.0))]
+    for label, load, speeds in cases:
+        for how in ("linearised", "samples"):
+            for feats in (False, True):
+                if how == "samples" and feats and load == 250.0 and not args.all:
+                    continue  # 50 limit cycles per condition: minutes (--all to include)
+                ts = []
+                for V in speeds:
+                    for k, L in enumerate(lengths):
+                        cond = Condition(float(L) + 1e-6 * k * (how == "samples") + 1e-7 * feats, V, load)
+                        t = time.perf_counter()
+                        predict(gear, cal, cond, uncertainty=how, features=feats)
+                        ts.append(time.perf_counter() - t)
+                m = statistics.median(ts)
+                print(f"{label:26s} uncertainty={how:10s} features={feats!s:5s}: median {m * 1e3:7.1f} ms "
+                      f"(ratio {m / b:6.0f} to the baseline; {len(ts)} conditions)")
 
 
 if __name__ == "__main__":

@@ -11,6 +11,9 @@ evaluations). Counts how often |estimate - truth| <= 2 SE per coefficient. Resul
 to --out (JSON lines), so an interrupted run still reports the seeds it finished. ``--statistical`` also
 calibrates every feature with the statistically linearised forward model (``linearisation="statistical"``,
 issue 10 item 5) on the same records, as the set ``all (statistical)``; seeds run without it lack that row.
+Every set weighs the features of a run by their jackknife correlation (generalised least squares,
+:func:`calibration.channels.feature_correlation`); the set ``all (independent)`` fits every feature as the
+calibration did before, each feature independent (skip it with ``--no-independent``).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from bench_scan_recovery import TRUTH, scan_set
@@ -27,6 +31,9 @@ from calibration.gear import load_gear
 
 SETS = {"main": "main", "main+bending": "main,bending", "main+bending+torsion": "main,bending,torsion"}
 STATISTICAL = "all (statistical)"
+#: Every feature, each weighed as independent (residual / u only): the calibration before the run's feature
+#: correlation was used.
+INDEPENDENT = "all (independent)"
 
 
 def main() -> None:
@@ -36,10 +43,14 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=180.0)
     ap.add_argument("--out", default="coverage.jsonl")
     ap.add_argument("--statistical", action="store_true", help="also fit every feature with the statistical A_eq")
+    ap.add_argument("--no-independent", action="store_true",
+                    help="skip the fit that treats every feature as independent (the former calibration)")
     args = ap.parse_args()
     sets = dict(SETS)
     if args.statistical:
         sets[STATISTICAL] = "main,bending,torsion"
+    if not args.no_independent:
+        sets[INDEPENDENT] = "main,bending,torsion"
     gear = load_gear("bench-uav")
     out = Path(args.out)
     done = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
@@ -52,7 +63,8 @@ def main() -> None:
             start = {k: v for k, v in TRUTH.items()}
             fixed_cphi = label == "main"
             lin = "statistical" if label == STATISTICAL else "jacobian"
-            res = calibrate(gear, runs, measured, features=feats, start=start, linearisation=lin)
+            data = replace(measured, correlation=None) if label == INDEPENDENT else measured
+            res = calibrate(gear, runs, data, features=feats, start=start, linearisation=lin)
             row["sets"][label] = {
                 name: {"value": e.value, "stderr": e.stderr,
                        "covered": e.stderr is not None and abs(e.value - TRUTH[name]) <= 2 * e.stderr}

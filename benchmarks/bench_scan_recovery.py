@@ -25,7 +25,7 @@ import numpy as np
 
 import calibration.fit as fit
 from calibration.bench import BenchRuns, Channel, predict_channels
-from calibration.channels import ChannelRecord, measure_channels
+from calibration.channels import ChannelRecord, feature_correlation, measure_channels
 from calibration.fit import MeasuredChannels, calibrate
 from calibration.gear import load_gear
 from calibration.synth import synth_run
@@ -36,15 +36,17 @@ Z_M, R_T = 0.08, 0.05
 
 
 def scan_set(gear, truth, seed: int, duration: float, fs: int):
-    """Simulate and measure the 12 scan runs; returns (BenchRuns, MeasuredChannels, seconds)."""
+    """Simulate and measure the 12 scan runs; returns (BenchRuns, MeasuredChannels with each run's feature
+    correlation, seconds)."""
     t0 = time.perf_counter()
     seeds = np.random.SeedSequence(seed).generate_state(len(GRID), dtype=np.uint32)
-    recs, roles, mains, bends = [], [], [], []
+    recs, roles, mains, bends, corrs = [], [], [], [], []
     for (L, V), s in zip(GRID, seeds, strict=True):
         y, meta = synth_run(gear, L, V, channels=[("lateral", Z_M), ("torsion", R_T)], fs=fs, duration=duration,
                             seed=int(s), truth=truth)
         chans = [ChannelRecord("lateral", Z_M, y[:, 0], fs), ChannelRecord("torsion", R_T, y[:, 1], fs)]
         feats = measure_channels(chans, strut_length=L + gear.params["L2"])
+        corrs.append(feature_correlation(feats))
         for cf in feats:
             roles.append(cf.role)
             mains.append(cf.main)
@@ -52,7 +54,7 @@ def scan_set(gear, truth, seed: int, duration: float, fs: int):
         recs.append({"strut_outer_length": L, "speed": V, "load": meta["load"], "id": f"L{L:g}-V{V:g}",
                      "channels": [Channel("lateral", Z_M), Channel("torsion", R_T)]})
     runs = BenchRuns.from_records(gear, recs)
-    return runs, MeasuredChannels.from_features(roles, mains, bends), time.perf_counter() - t0
+    return runs, MeasuredChannels.from_features(roles, mains, bends, corrs), time.perf_counter() - t0
 
 
 def main() -> None:

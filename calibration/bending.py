@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -149,6 +149,8 @@ class BendingFeatures:
     zeta: float = math.nan
     zeta_std: float = math.nan
     flags: tuple[str, ...] = ()
+    #: (M, 3) delete-one-segment replicates of (f_b, A_b, zeta_b) (BENCH.md 5.3); not stored, not compared.
+    replicates: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (NaN -> None)."""
@@ -520,7 +522,8 @@ def measure_bending(samples: Any, fs: float, quantity: str = "velocity", *,
     u_f = max(sp._jackknife_u(reps[:, 0]), BENDING_FLOOR_FREQUENCY)
     u_a = max(sp._jackknife_u(reps[:, 1]), BENDING_FLOOR_AMPLITUDE_REL * feats.amplitude)
     u_z = max(sp._jackknife_u(reps[:, 2]), BENDING_FLOOR_ZETA)
-    return BendingFeatures(True, None, feats.frequency_hz, u_f, feats.amplitude, u_a, feats.zeta, u_z, feats.flags)
+    return BendingFeatures(True, None, feats.frequency_hz, u_f, feats.amplitude, u_a, feats.zeta, u_z, feats.flags,
+                           replicates=reps)
 
 
 # --------------------------------------------------------------------- expected Welch on the bending bins

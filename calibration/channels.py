@@ -148,3 +148,52 @@ def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | 
         out.append(ChannelFeatures(rec.role, None if rec.position is None else float(rec.position), main, bend,
                                    rec.label))
     return out
+
+
+#: The six feature slots of a channel, in the order of the calibration's residual blocks.
+FEATURE_SLOTS = ("frequency", "amplitude", "zeta", "bending.frequency", "bending.amplitude", "bending.zeta")
+
+
+def feature_correlation(channels: Sequence[ChannelFeatures]) -> np.ndarray:
+    """Correlation of all the features of one run, from their joint delete-one-segment replicates.
+
+    The channels of a run are measured on one record length and sampling rate, so their Welch segments
+    coincide; deleting segment i from every channel at once gives one replicate of the run's whole feature
+    vector (main f_d, A_d, zeta_d; bending f_b, A_b, zeta_b per channel). The correlation of these M
+    replicates estimates that of the features' errors, which the jackknife u of each feature alone does not
+    carry: within a channel (A_d and zeta_d trade against each other) and across channels (a lateral and a
+    torsion spot see the same oscillation). ``benchmarks/bench_feature_correlation.py`` prints it for the
+    bundled scan runs (|rho| up to 0.99).
+
+    Parameters
+    ----------
+    channels : sequence of ChannelFeatures
+        The run's channels, measured with uncertainties (their ``replicates``).
+
+    Returns
+    -------
+    numpy.ndarray
+        (6 C, 6 C) correlation [-], slots in channel order then :data:`FEATURE_SLOTS` order; NaN rows and
+        columns where a slot has no replicates (``other`` channels, torsion bending slots, unresolved zeta,
+        features measured without uncertainty, replicates that do not vary).
+    """
+    cols = []
+    m = None
+    for cf in channels:
+        for block in (cf.main, cf.bending):
+            reps = None if block is None else getattr(block, "replicates", None)
+            if reps is not None:
+                m = reps.shape[0] if m is None else m
+                if reps.shape[0] != m:
+                    raise ChannelError("the channels' features were measured on different segments", "channels")
+            cols.append(reps)
+    n = 3 * len(cols)
+    out = np.full((n, n), np.nan)
+    if m is None:
+        return out
+    R = np.column_stack([np.full((m, 3), np.nan) if c is None else np.asarray(c, dtype=float) for c in cols])
+    ok = np.all(np.isfinite(R), axis=0) & (np.std(R, axis=0) > 0)
+    idx = np.flatnonzero(ok)
+    if idx.size:
+        out[np.ix_(idx, idx)] = np.corrcoef(R[:, idx], rowvar=False).reshape(idx.size, idx.size)
+    return out

@@ -66,6 +66,9 @@ DIFF_STEP = 1e-3
 DEFAULT_LINEARISATION = "jacobian"
 FIT_XTOL = 1e-5
 FIT_FTOL = 1e-5
+#: Shrinkage of a run's jackknife feature correlation towards the identity (the sampling noise of a correlation
+#: from M = 11-35 replicates is about 1/sqrt(M), 0.17-0.3) [-].
+CORRELATION_SHRINKAGE = 0.1
 FEATURES = ("frequency", "amplitude", "zeta")
 #: Every feature a channel can contribute, in residual order within a channel.
 FEATURE_NAMES = ("lateral.frequency", "lateral.amplitude", "lateral.zeta",
@@ -207,6 +210,12 @@ class MeasuredChannels:
         zeta_b and u(zeta_b) [-].
     bending_available : numpy.ndarray
         bool, the channel has bending features.
+    correlation : numpy.ndarray or None
+        (6 C, 6 C) correlation of the features' errors [-], slots in channel order then
+        :data:`calibration.channels.FEATURE_SLOTS` order: the runs' jackknife correlations
+        (:func:`calibration.channels.feature_correlation`) on the diagonal blocks, NaN where unknown (other
+        runs are independent); the calibration's standard errors carry it (sandwich). None: every feature
+        independent.
     """
 
     role: tuple
@@ -224,6 +233,7 @@ class MeasuredChannels:
     bending_zeta: np.ndarray
     bending_zeta_std: np.ndarray
     bending_available: np.ndarray
+    correlation: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -232,10 +242,13 @@ class MeasuredChannels:
 
     @classmethod
     def from_features(cls, roles: Sequence[str], main: Sequence[Any],
-                      bending: Sequence[Any | None] | None = None) -> MeasuredChannels:
+                      bending: Sequence[Any | None] | None = None,
+                      correlations: Sequence[Any | None] | None = None) -> MeasuredChannels:
         """From the channels' ``roles`` (``lateral``/``torsion``), their ``main`` features
-        (:class:`calibration.spectrum.Features` or dicts) and, optionally, their ``bending`` features
-        (:class:`calibration.bending.BendingFeatures`, dicts, or None for none)."""
+        (:class:`calibration.spectrum.Features` or dicts), optionally their ``bending`` features
+        (:class:`calibration.bending.BendingFeatures`, dicts, or None for none) and, optionally, one
+        correlation per run in run order (:func:`calibration.channels.feature_correlation`, (6 c, 6 c) for
+        its c channels, or None: independent)."""
         m = MeasuredFeatures.from_features(main)
         n = len(roles)
         if len(main) != n:
@@ -253,8 +266,25 @@ class MeasuredChannels:
                            ("as", "amplitude_std"), ("z", "zeta"), ("zs", "zeta_std")):
                 v = get(key)
                 cols[k][i] = np.nan if v is None else float(v)
+        corr = None
+        if correlations is not None:
+            corr = np.full((6 * n, 6 * n), np.nan)
+            at = 0
+            for R in correlations:
+                if R is None:
+                    raise CalibrationError("a correlation of None inside correlations: give None for all runs, "
+                                           "or a (6 c, 6 c) matrix (NaN where unknown) for every run")
+                R = np.asarray(R, dtype=float)
+                k = R.shape[0]
+                if R.shape != (k, k) or k % 6 or at + k > 6 * n:
+                    raise CalibrationError(f"correlation of shape {R.shape} does not fit the {n} channels")
+                corr[at:at + k, at:at + k] = R
+                at += k
+            if at != 6 * n:
+                raise CalibrationError(f"the correlations cover {at // 6} channels, not {n}")
         return cls(tuple(roles), m.frequency_hz, m.frequency_std, m.amplitude, m.amplitude_std, m.zeta,
-                   m.zeta_std, m.resolved, cols["f"], cols["fs"], cols["a"], cols["as"], cols["z"], cols["zs"], ok)
+                   m.zeta_std, m.resolved, cols["f"], cols["fs"], cols["a"], cols["as"], cols["z"], cols["zs"], ok,
+                   corr)
 
     def present(self) -> tuple[str, ...]:
         """The feature names these measurements can contribute (:data:`FEATURE_NAMES` order)."""
@@ -368,6 +398,18 @@ class _Problem:
     def labels(self) -> list[str]:
         """Feature name of every residual, in residual order."""
         return [str(n) for n in self.column_names()[self.mask()]]
+
+    def correlation_of(self, keep: np.ndarray | None = None) -> np.ndarray | None:
+        """The (shrunk) correlation of the residuals kept (default: the problem's mask), None if every
+        feature is independent: unknown entries 0, diagonal 1, then (1 - s) R + s I with
+        s = :data:`CORRELATION_SHRINKAGE` (a correlation estimated from M replicates is noisy)."""
+        corr = self.measured.correlation
+        if corr is None:
+            return None
+        idx = np.flatnonzero((self.mask() if keep is None else keep).reshape(-1))
+        R = np.nan_to_num(corr[np.ix_(idx, idx)], nan=0.0)
+        np.fill_diagonal(R, 1.0)
+        return (1.0 - CORRELATION_SHRINKAGE) * R + CORRELATION_SHRINKAGE * np.eye(idx.size)
 
     def residual(self, x: Sequence[float]) -> np.ndarray:
         # Cold-started feature extraction at every evaluation: warm starts from the previous evaluation
@@ -603,8 +645,14 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
                                    bounds=(lower, upper))
     else:
         ident, J = identifiability(problem, best, return_jacobian=True)
+    ident["correlation"] = _correlation_note(problem)
     jtj = J.T @ J
     cov = np.linalg.inv(jtj) if np.linalg.cond(jtj) < 1e14 else None
+    R = problem.correlation_of()
+    if cov is not None and R is not None:
+        # the sandwich: the estimate weighs every feature by 1/u alone; its covariance carries the features'
+        # correlation within each run, (J^T J)^-1 J^T R J (J^T J)^-1 (BENCH.md 5.3; issue 10, coverage)
+        cov = cov @ (J.T @ R @ J) @ cov
     estimates: dict[str, ParameterEstimate] = {}
     for i, name in enumerate(vary):
         par = out.params[_pname(name)]
@@ -681,6 +729,22 @@ def _residual_rows(problem: _Problem, final: PredictedChannels) -> list[dict]:
     return rows
 
 
+def _correlation_note(problem: _Problem) -> str:
+    """How the features were weighed: by their runs' correlation (generalised least squares), or independent."""
+    R = problem.correlation_of()
+    if R is None or np.allclose(R, np.eye(R.shape[0])):
+        return ("every feature weighed by 1/u and taken as independent: the runs carry no feature correlation "
+                "(stored before it was measured, or measured without uncertainties)")
+    keep = problem.mask()
+    runs = problem.runs.channel_table().run
+    slot_run = np.repeat(runs, 6).reshape(keep.shape)[keep]
+    off = np.abs(R - np.diag(np.diag(R))) > 0
+    with_corr = len({int(slot_run[i]) for i, j in zip(*np.nonzero(off), strict=True)})
+    return (f"each feature weighed by 1/u; the standard errors carry the features' correlation within each run "
+            f"(sandwich estimator; jackknife correlation of {with_corr} of {problem.runs.size} runs, shrunk by "
+            f"{CORRELATION_SHRINKAGE:g} towards independence; the other runs independent)")
+
+
 def _pname(name: str) -> str:
     return ("log_" if _is_positive(name) else "") + name
 
@@ -746,7 +810,7 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
         else:
             verdict = "NOT determined by these features"
         words.append(f"{combo}: {verdict}")
-    pinned, pin_words = _pinning(J, problem.labels(), names)
+    pinned, pin_words = _pinning(J, problem.labels(), names, problem)
     out = {"parameters": names, "singular_values": s.tolist(), "vectors": vt.tolist(),
            "direction_stderr": [1.0 / v if v > 0 else None for v in s], "summary": words,
            "features": sorted(set(problem.labels()), key=FEATURE_NAMES.index), "pinned_by": pinned,
@@ -758,12 +822,16 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
 PIN_FACTOR = 1.25
 
 
-def _stderrs(J: np.ndarray) -> np.ndarray:
-    """Linearised SEs sqrt(diag((J^T J)^-1)) [internal units], inf where the curvature is singular."""
+def _stderrs(J: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+    """Linearised SEs sqrt(diag((J^T J)^-1)) [internal units], inf where the curvature is singular; with the
+    residuals' correlation ``R``, of the sandwich (J^T J)^-1 J^T R J (J^T J)^-1."""
     p = J.shape[1]
     if J.shape[0] == 0:
         return np.full(p, np.inf)
     jtj = J.T @ J
+    if R is not None and np.linalg.cond(jtj) <= 1e14:
+        inv = np.linalg.inv(jtj)
+        return np.sqrt(np.maximum(np.diag(inv @ (J.T @ R @ J) @ inv), 0.0))
     if np.linalg.cond(jtj) > 1e14:
         # per-parameter: a direction the data do not see makes every parameter in it undetermined
         w, V = np.linalg.eigh(jtj)
@@ -775,16 +843,20 @@ def _stderrs(J: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(np.diag(np.linalg.inv(jtj)), 0.0))
 
 
-def _pinning(J: np.ndarray, labels: Sequence[str], names: Sequence[str]) -> tuple[dict, list[str]]:
-    """Which feature pins which coefficient: for each feature kind, the SEs without its residuals.
+def _pinning(J: np.ndarray, labels: Sequence[str], names: Sequence[str], problem: _Problem | None = None
+             ) -> tuple[dict, list[str]]:
+    """Which feature pins which coefficient: for each feature kind, the SEs without its residuals (with the
+    problem's feature correlation, sandwich SEs).
 
     Returns ``pinned_by`` {coefficient: [{feature, stderr_without}, ...]} (features whose removal raises the
     SE by >= :data:`PIN_FACTOR`, strongest first) and one sentence per coefficient.
     """
     labels = np.asarray(list(labels), dtype=object)
-    full = _stderrs(J)
     kinds = [f for f in FEATURE_NAMES if f in set(labels)]
-    without = {k: _stderrs(J[labels != k]) for k in kinds}
+    R = problem.correlation_of() if problem is not None else None
+    full = _stderrs(J, R)
+    without = {k: _stderrs(J[labels != k], None if R is None else R[np.ix_(labels != k, labels != k)])
+               for k in kinds}
     pinned: dict[str, list[dict]] = {}
     words: list[str] = []
 

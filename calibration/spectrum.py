@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
 
@@ -1025,6 +1025,9 @@ class Features:
     psd: np.ndarray
     n_segments: int
     algorithm_version: str = ALGORITHM_VERSION
+    #: (M, 3) delete-one-segment replicates of (f_d, A_d, zeta_d) (section 5.3), for the correlation of the
+    #: features of one run (:func:`calibration.channels.feature_correlation`); not stored, not compared.
+    replicates: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         for name in ("psd_freq", "psd"):
@@ -1145,4 +1148,4 @@ def measure_features(samples: Any, fs: float, quantity: str = "velocity", *, unc
                 flags.add("non_stationary")
                 break
     return Features(float(fd), u_f, float(amp), u_a, float(zeta), u_z, bool(resolved), _order_flags(flags),
-                    f, mean, int(M))
+                    f, mean, int(M), replicates=reps if uncertainty and state is not None else None)

@@ -33,6 +33,7 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, object_session, selectinload
 
 from calibration.bench import BenchRuns, Channel
+from calibration.channels import FEATURE_SLOTS
 from calibration.errors import ShimmyError
 from calibration.fit import (
     DEFAULT_VARY,
@@ -298,9 +299,10 @@ def bench_inputs(gear: Gear, used: Sequence[tuple[tables.Run, tables.Features]]
     order of ``BenchRuns.channel_table()``. A run stored before channels (no channel rows) is one lateral
     channel at z_m without bending features -- exactly today's single-channel calibration.
     """
-    records, roles, main, bending = [], [], [], []
+    records, roles, main, bending, corrs = [], [], [], [], []
     for run, feats in used:
         chans = [c for c in run.channels if c.primary or _usable_channel(c)]
+        corrs.append(run_correlation(run, [c.number for c in chans] or [1]))
         if not chans:
             chans_spec = [Channel("lateral", float(run.z_m), label=f"{run.id}/1")]
             roles.append("lateral")
@@ -315,7 +317,24 @@ def bench_inputs(gear: Gear, used: Sequence[tuple[tables.Run, tables.Features]]
                 bending.append((c.features or {}).get("bending") if c.role == "lateral" else None)
         records.append({"strut_outer_length": run.strut_outer_length, "speed": run.speed, "load": run.load,
                         "p_L": run.p_L, "p_R": run.p_R, "z_m": run.z_m, "id": run.id, "channels": chans_spec})
-    return BenchRuns.from_records(gear, records), MeasuredChannels.from_features(roles, main, bending)
+    return BenchRuns.from_records(gear, records), MeasuredChannels.from_features(roles, main, bending, corrs)
+
+
+def run_correlation(run: tables.Run, numbers: Sequence[int]) -> np.ndarray:
+    """The stored feature correlation of ``run`` (``runs.feature_correlation``) for its channels ``numbers``
+    in that order: (6 c, 6 c), slots :data:`calibration.channels.FEATURE_SLOTS` per channel, NaN where
+    unknown (all NaN for a run stored before migration 0008: its features are weighed as independent)."""
+    n = 6 * len(numbers)
+    out = np.full((n, n), np.nan)
+    stored = run.feature_correlation or {}
+    index = {slot: i for i, slot in enumerate(stored.get("slots", []))}
+    matrix = stored.get("matrix", [])
+    pos = [index.get(f"{num}:{slot}") for num in numbers for slot in FEATURE_SLOTS]
+    for a, ia in enumerate(pos):
+        for b, ib in enumerate(pos):
+            if ia is not None and ib is not None and matrix[ia][ib] is not None:
+                out[a, b] = float(matrix[ia][ib])
+    return out
 
 
 def _store(engine: Engine, req: CalibrationRequest, trigger: str, gear_row: tables.Gear,

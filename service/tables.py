@@ -180,6 +180,10 @@ class Run(Base):
     excluded_by: Mapped[str | None] = mapped_column(String(200))
     exclusion_reason: Mapped[str | None] = mapped_column(Text)
     exclusion_log: Mapped[list[dict[str, Any]] | None] = mapped_column(JSONType)
+    #: Correlation of the run's features from their joint jackknife replicates (migration 0008,
+    #: :func:`calibration.channels.feature_correlation`): ``{"slots": ["1:frequency", ...], "matrix": [[...]]}``
+    #: (channel number : feature slot; null where unknown). NULL for runs stored before it: independent.
+    feature_correlation: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
 
     gear: Mapped[Gear] = relationship(back_populates="runs")
     samples: Mapped[RawSamples] = relationship(back_populates="run", cascade="all, delete-orphan",

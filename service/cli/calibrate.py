@@ -12,7 +12,7 @@ from service.cli.data import URL_HELP, open_engine
 
 
 def _request(gear: str, runs: str, vary: str, variant: str, method: str, global_start: bool, posterior: bool,
-             steps: int, seed: int, no_zeta: bool) -> Any:
+             steps: int, seed: int, no_zeta: bool, features: str = "") -> Any:
     from pydantic import ValidationError
 
     from calibration.gear import load_gear
@@ -24,10 +24,11 @@ def _request(gear: str, runs: str, vary: str, variant: str, method: str, global_
     except ValueError:
         fail(f"--runs {runs!r}: expected 'all' or comma-separated run ids, e.g. 1,2,5")
     names = [v.strip() for v in vary.split(",") if v.strip()]
+    feats = [v.strip() for v in features.split(",") if v.strip()]
     try:
-        return CalibrationRequest(gear=gear, runs=ids, vary=names, variant=variant, method=method,
-                                  global_start=global_start, posterior=posterior, posterior_steps=steps, seed=seed,
-                                  use_zeta=not no_zeta)
+        return CalibrationRequest(gear=gear, runs=ids, vary=names or None, features=feats or None, variant=variant,
+                                  method=method, global_start=global_start, posterior=posterior,
+                                  posterior_steps=steps, seed=seed, use_zeta=not no_zeta)
     except ValidationError as exc:
         err = exc.errors()[0]
         name = str(err["loc"][0]) if err["loc"] else ""
@@ -76,8 +77,11 @@ def _format_calibration(s: dict) -> str:
 def calibrate(
     gear: str = typer.Option("bench-uav", help=GEAR_HELP),
     runs: str = typer.Option("all", help="'all' (every stored run of the gear) or run ids, e.g. 1,2,5."),
-    vary: str = typer.Option("k_lambda,c_theta,q", help="Parameters to fit: k_lambda, c_theta, C_phi, q or any "
-                             "gear-file key, comma-separated."),
+    vary: str = typer.Option("", help="Parameters to fit: k_lambda, c_theta, C_phi, q or any gear-file key, "
+                             "comma-separated; default every coefficient the features used identify (k_lambda, "
+                             "c_theta, q from the main features, plus C_phi with bending features)."),
+    features: str = typer.Option("", help="Features to fit, comma-separated: groups main, bending, torsion or names "
+                                 "such as bending.frequency; default every feature the stored channels hold."),
     variant: str = typer.Option("paper", help="Model variant."),
     method: str = typer.Option("least_squares", help="least_squares or leastsq."),
     global_start: bool = typer.Option(False, "--global", help="Differential-evolution start inside the bounds."),
@@ -92,7 +96,7 @@ def calibrate(
     from service.calibrations import get_calibration, run_calibration, summary
     from service.db import session_scope
 
-    req = _request(gear, runs, vary, variant, method, global_start, posterior, steps, seed, no_zeta)
+    req = _request(gear, runs, vary, variant, method, global_start, posterior, steps, seed, no_zeta, features)
     engine = open_engine(url)
     progress = _Progress()
     try:

@@ -36,7 +36,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from calibration import spectrum
-from calibration.channels import ChannelFeatures
+from calibration.channels import FEATURE_SLOTS, ChannelFeatures, feature_correlation
 from calibration.gear import Gear
 from service import tables
 from service.common import finite_or_none
@@ -235,9 +235,20 @@ def _insert_channels(session: Session, run: tables.Run, prepared: PreparedRun, f
                                                                      else None)))))
 
 
+def correlation_json(feats: list[ChannelFeatures]) -> dict[str, Any] | None:
+    """The ``runs.feature_correlation`` JSON of a run's channels (:func:`calibration.channels.feature_correlation`):
+    slots ``"<channel number>:<feature>"`` and the matrix (null where unknown); None if no slot has one."""
+    R = feature_correlation(feats)
+    if not np.isfinite(R).any():
+        return None
+    slots = [f"{i + 1}:{slot}" for i in range(len(feats)) for slot in FEATURE_SLOTS]
+    return {"slots": slots, "matrix": [[finite_or_none(v) for v in row] for row in R]}
+
+
 def _store(session: Session, prepared: PreparedRun, feats: list[ChannelFeatures]) -> tables.Run:
     gear_row = get_or_create_gear(session, prepared.meta.gear)
     run = _insert_run(session, prepared, gear_row)
+    run.feature_correlation = correlation_json(feats)
     _insert_samples(session, run, prepared.record)
     main = feats[prepared.primary_index].main
     assert main is not None  # the primary channel is lateral: it has main features

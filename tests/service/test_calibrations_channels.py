@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session, selectinload
@@ -42,6 +43,32 @@ def test_fit_inputs_hold_every_channel_and_old_runs_stay_single(engine):
     assert {"bending.frequency", "torsion.amplitude"} <= set(measured.present())
 
 
+def test_a_scan_run_stores_the_correlation_of_its_features_and_the_fit_uses_it(engine):
+    """Ingest measures the joint jackknife correlation of every feature of the run (migration 0008); an old
+    run has none (independent features, as before)."""
+    ingest(engine, DATA / "scan" / "H1-V05.uff", {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 5.0})
+    _ingest_old_way(engine, DATA / "H2-V10.uff", {"gear": "bench-uav", "strut_outer_length": 0.14, "speed": 10.0})
+    with Session(engine) as session:
+        scan, old = session.scalars(select(tables.Run).order_by(tables.Run.id)).all()
+        stored = scan.feature_correlation
+        assert old.feature_correlation is None
+    slots = stored["slots"]
+    assert slots[:3] == ["1:frequency", "1:amplitude", "1:zeta"] and len(slots) == 12
+    R = np.array([[np.nan if v is None else v for v in row] for row in stored["matrix"]])
+    have = [i for i, s in enumerate(slots) if not np.isnan(R[i, i])]
+    assert [slots[i] for i in have] == ["1:frequency", "1:amplitude", "1:zeta", "1:bending.frequency",
+                                        "1:bending.amplitude", "1:bending.zeta", "2:frequency", "2:amplitude",
+                                        "2:zeta"]  # torsion: no bending slots
+    sub = R[np.ix_(have, have)]
+    assert np.allclose(sub, sub.T) and np.allclose(np.diag(sub), 1.0) and np.all(np.abs(sub) <= 1.0 + 1e-12)
+    # the two spots see one oscillation: their amplitudes' errors move together
+    assert R[slots.index("1:amplitude"), slots.index("2:amplitude")] > 0.5
+    runs, measured = _used(engine)
+    assert measured.correlation.shape == (18, 18)
+    assert np.isnan(measured.correlation[12:, :12]).all()       # runs are independent of each other
+    assert np.isnan(measured.correlation[12:, 12:]).all()       # the old run: no correlation
+
+
 def test_scan_runs_calibrate_all_four_coefficients_by_default(engine):
     outcomes = ingest_manifest(engine, DATA / "scan")
     assert all(o.error is None for o in outcomes)
@@ -58,6 +85,8 @@ def test_scan_runs_calibrate_all_four_coefficients_by_default(engine):
         # at 180 s; issue 10 item 5, not removed here), several of its small standard errors: checked relatively.
         assert abs(row.parameters["c_theta"]["value"] / TRUTH["c_theta"] - 1.0) <= 0.025
         assert set(row.result["features"]) >= {"bending.zeta", "torsion.frequency", "lateral.amplitude"}
+        assert "sandwich" in row.result["identifiability"]["correlation"]
+        assert "of 12 runs" in row.result["identifiability"]["correlation"]
         chans = row.result["residuals"][0]["channels"]
         assert [c["role"] for c in chans] == ["lateral", "torsion"]
         assert "bending.frequency" in chans[0]["residuals"] and "torsion.amplitude" in chans[1]["residuals"]

@@ -120,6 +120,22 @@ def _cli(*args: str, url: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=300)
 
 
+def test_cli_calibrate_features_choose_the_default_vary_set(loaded, db_url):
+    """--features selects the features; without --vary the coefficients they identify are fitted
+    (main: k_lambda, c_theta, q; with the bending peak also C_phi); an unknown feature is refused by name."""
+    engine, ids = loaded
+    runs = ",".join(map(str, ids[:6]))
+    main = _cli("calibrate", "--gear", "bench-uav", "--runs", runs, "--features", "main", "--json", url=db_url)
+    assert main.returncode == 0, main.stderr
+    assert set(json.loads(main.stdout)["parameters"]) == {"k_lambda", "c_theta", "q"}
+    both = _cli("calibrate", "--gear", "bench-uav", "--runs", runs, "--features", "main,bending", "--json",
+                url=db_url)
+    assert both.returncode == 0, both.stderr
+    assert set(json.loads(both.stdout)["parameters"]) == {"k_lambda", "c_theta", "q", "C_phi"}
+    bad = _cli("calibrate", "--gear", "bench-uav", "--features", "main,wobble", url=db_url)
+    assert bad.returncode != 0 and "--features" in bad.stderr and "wobble" in bad.stderr
+
+
 def test_cli_calibrate_and_predict_json(loaded, db_url):
     engine, ids = loaded
     out = _cli("calibrate", "--gear", "bench-uav", "--runs", ",".join(map(str, ids[:6])), "--vary", "c_theta,q",

@@ -86,6 +86,27 @@ def test_prediction_at_an_untested_strut_length_equals_the_api(server, page_as):
     page.wait_for_selector("#curve .main-svg")  # the critical speed against strut length
 
 
+def test_prediction_form_answers_first_then_fills_the_bench_features(server, page_as):
+    """The verdict comes from a request without bench features; the predicted f_d and A_d follow in a second
+    one and equal the API's."""
+    page = page_as("reader")
+    page.goto("/predictions")
+    page.wait_for_selector("#verdict-card:not([hidden])")
+    condition = {"strut_outer_length": "0.155", "speed": "9", "load": "70"}  # stable: linear spectra
+    page.fill("#p-length", condition["strut_outer_length"])
+    page.fill("#p-speed", condition["speed"])
+    page.fill("#p-load", condition["load"])
+    urls = []
+    page.on("request", lambda r: urls.append(r.url) if "/api/v1/predictions?" in r.url else None)
+    page.click("#predict-button")
+    page.wait_for_selector("#verdict:has-text('L1 = 0.155')")
+    page.wait_for_selector("#p-fd[data-ready='true']", timeout=20_000)
+    api = httpx.get(f"{server.base}/api/v1/predictions", params={"gear": "bench-uav", **condition}).json()
+    assert float(page.locator("#p-fd").get_attribute("data-value")) == api["predicted"]["frequency_hz"]
+    assert float(page.locator("#p-ad").get_attribute("data-value")) == api["predicted"]["amplitude"]
+    assert "features=false" in urls[0] and "features=true" in urls[1]
+
+
 def test_map_draws_a_hopf_curve(page_as):
     page = page_as("reader")
     page.goto("/map")

@@ -279,20 +279,38 @@ const shimmy = (() => {
     };
     gear.addEventListener("change", () => { $("#p-length").value = ""; $("#p-speed").value = ""; init(); });
     init();
-    let curveKey = null;
+    let curveKey = null, requestToken = 0;
     form.addEventListener("submit", async (e) => {
       e.preventDefault(); clearErrors(form); err.textContent = ""; busy.textContent = "computing…";
       const fd = new FormData(form), params = new URLSearchParams();
       for (const [k, v] of fd) if (String(v).trim() !== "") params.set(k, String(v).trim());
+      // the verdict, critical speeds and modes first (no bench features: tens of ms), then the predicted
+      // bench features in a second request (the spectra and peak fits), so the form answers at once
+      const token = ++requestToken;
+      params.set("features", "false");
       const r = await api("GET", `/api/v1/predictions?${params}`);
       busy.textContent = "";
+      if (token !== requestToken) return;
       if (!r.ok) { showError(form, r.data, err); return; }
       showPrediction(r.data);
       const key = `${params.get("gear")}|${params.get("load") || ""}|${params.get("calibration")}`;
       if (key !== curveKey) { curveKey = key; drawCurve(gears[params.get("gear")], params, tested[params.get("gear")] || [], r.data); }
       else markCondition(r.data);
+      $("#p-fd").textContent = $("#p-ad").textContent = "computing…";
+      params.set("features", "true");
+      const rf = await api("GET", `/api/v1/predictions?${params}`);
+      if (token !== requestToken) return;
+      showFeatures(rf.ok ? rf.data.predicted : null);
     });
     form.requestSubmit();
+  }
+
+  function showFeatures(q) {
+    $("#p-fd").textContent = q ? `${pm(q.frequency_hz, q.frequency_std)} Hz` : "–";
+    $("#p-ad").textContent = q ? `${pm(q.amplitude, q.amplitude_std, 3)} m/s` : "–";
+    $("#p-fd").dataset.ready = $("#p-ad").dataset.ready = String(Boolean(q));
+    $("#p-fd").dataset.value = q ? String(q.frequency_hz) : "";
+    $("#p-ad").dataset.value = q ? String(q.amplitude) : "";
   }
 
   function showPrediction(p) {
@@ -305,8 +323,7 @@ const shimmy = (() => {
     v.insertAdjacentHTML("beforeend", ` <span class="small muted">at L1 = ${fmt(c.strut_outer_length)} m, V = ${fmt(c.speed)} m/s, F_z = ${fmt(c.load)} N</span>`);
     $("#p-stable").textContent = `${(100 * p.probability_stable).toFixed(1)} % (${p.n_samples} samples, ${p.uncertainty})`;
     $("#p-calid").innerHTML = `<a href="/calibrations/${p.calibration_id}">${p.calibration_id}</a> (${esc(p.variant)} variant)`;
-    $("#p-fd").textContent = p.predicted ? `${pm(p.predicted.frequency_hz, p.predicted.frequency_std)} Hz` : "–";
-    $("#p-ad").textContent = p.predicted ? `${pm(p.predicted.amplitude, p.predicted.amplitude_std, 3)} m/s` : "–";
+    showFeatures(p.predicted);
     const crit = $("#critical tbody"); crit.innerHTML = "";
     (p.critical_speeds || []).forEach((s) => {
       const ci = s.ci95 || [null, null];

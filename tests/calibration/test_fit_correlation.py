@@ -1,0 +1,73 @@
+"""Correlated features in the calibration (issue 10: coverage): standard errors that carry each run's feature
+correlation (sandwich estimator), against the analytic limit of a duplicated measurement.
+
+Two identical lateral channels on every run carry the information of one if their errors are fully
+correlated, and of two if independent. With the correlation rho between the duplicates (after the
+shrinkage s: rho' = (1 - s) rho), the linearised standard error of every coefficient is the single channel's
+times sqrt((1 + rho') / 2) -- exactly, since the duplicates have the same Jacobian and weight.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from calibration.bench import BenchRuns, Channel, predict_channels
+from calibration.fit import CORRELATION_SHRINKAGE, MeasuredChannels, calibrate
+
+TRUTH = {"k_lambda": 0.9, "c_theta": 0.31, "q": 1.1e-6}
+GRID = [(0.17, 6.0), (0.14, 11.0), (0.11, 17.0), (0.155, 14.0)]
+
+
+def _perfect(gear, n_channels: int, rho: float | None) -> tuple[BenchRuns, MeasuredChannels]:
+    """Runs whose measured main features equal the prediction at TRUTH, u = (0.02 Hz, 2 %, 0.003), with
+    ``n_channels`` identical lateral channels; correlation rho between the duplicates' same features."""
+    recs = [{"strut_outer_length": L, "speed": V, "load": 70.0, "id": f"{L}-{V}",
+             "channels": [Channel("lateral", 0.08)] * n_channels} for L, V in GRID]
+    runs = BenchRuns.from_records(gear, recs)
+    pred = predict_channels(gear, runs, TRUTH, bending=False)
+    n = pred.frequency_hz.size
+    nan = np.full(n, np.nan)
+    corr = None
+    if rho is not None:
+        block = np.eye(6 * n_channels)
+        for a in range(n_channels):
+            for b in range(n_channels):
+                if a != b:
+                    block[6 * a:6 * a + 3, 6 * b:6 * b + 3] = rho * np.eye(3)
+        corr = np.full((6 * n, 6 * n), np.nan)
+        for k in range(len(GRID)):
+            at = 6 * n_channels * k
+            corr[at:at + 6 * n_channels, at:at + 6 * n_channels] = block
+    m = MeasuredChannels(("lateral",) * n, pred.frequency_hz, np.full(n, 0.02), pred.amplitude,
+                         0.02 * pred.amplitude, pred.zeta, np.full(n, 0.003), pred.resolved, nan, nan, nan, nan,
+                         nan, nan, np.zeros(n, dtype=bool), corr)
+    return runs, m
+
+
+def _stderrs(gear, runs, measured) -> dict[str, float]:
+    res = calibrate(gear, runs, measured, vary=tuple(TRUTH), start=dict(TRUTH), features="main")
+    for name, e in res.parameters.items():
+        assert e.value == pytest.approx(TRUTH[name], rel=1e-6)          # perfect data: the fit stays put
+    return {n: e.stderr / e.value for n, e in res.parameters.items()}
+
+
+def test_duplicated_channels_count_once_when_fully_correlated(bench_gear):
+    single = _stderrs(bench_gear, *_perfect(bench_gear, 1, None))
+    independent = _stderrs(bench_gear, *_perfect(bench_gear, 2, None))
+    correlated = _stderrs(bench_gear, *_perfect(bench_gear, 2, 1.0))
+    rho = (1.0 - CORRELATION_SHRINKAGE) * 1.0
+    for name in TRUTH:
+        assert independent[name] == pytest.approx(single[name] / math.sqrt(2.0), rel=1e-3), name
+        assert correlated[name] == pytest.approx(single[name] * math.sqrt((1.0 + rho) / 2.0), rel=1e-3), name
+
+
+def test_partial_correlation_follows_the_same_law(bench_gear):
+    single = _stderrs(bench_gear, *_perfect(bench_gear, 1, None))
+    half = _stderrs(bench_gear, *_perfect(bench_gear, 2, 0.5))
+    rho = (1.0 - CORRELATION_SHRINKAGE) * 0.5
+    for name in TRUTH:
+        assert half[name] == pytest.approx(single[name] * math.sqrt((1.0 + rho) / 2.0), rel=1e-3), name
+
