@@ -3,9 +3,10 @@ interval covers the truth 16-17 times in 20, not 19).
 
 For each bundled synthetic scan run (data/bench/scan: lateral z_m = 0.08 m and torsion r = 0.05 m on one
 simulated path), the delete-one-segment replicates of BENCH.md 5.3 are formed for both channels on the same
-segments, and the correlation matrix of (f_d, A_d, zeta_d) of the two channels is printed. The calibration
-weighs every feature as an independent measurement (residual / u); strong correlations mean the same
-information is counted more than once and the standard errors come out too small.
+segments, and the correlation matrix of (f_d, A_d, zeta_d) of the two channels is printed. A calibration
+that takes every feature as an independent measurement (residual / u) counts the same information more than
+once where the correlations are strong, and its standard errors come out too small; the calibration's
+covariance is therefore the sandwich with these correlations (calibration.fit, issue 10).
 
     PYTHONPATH=$PWD nice .venv/bin/python benchmarks/bench_feature_correlation.py
 """

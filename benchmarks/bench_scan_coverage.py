@@ -11,9 +11,10 @@ evaluations). Counts how often |estimate - truth| <= 2 SE per coefficient. Resul
 to --out (JSON lines), so an interrupted run still reports the seeds it finished. ``--statistical`` also
 calibrates every feature with the statistically linearised forward model (``linearisation="statistical"``,
 issue 10 item 5) on the same records, as the set ``all (statistical)``; seeds run without it lack that row.
-Every set weighs the features of a run by their jackknife correlation (generalised least squares,
-:func:`calibration.channels.feature_correlation`); the set ``all (independent)`` fits every feature as the
-calibration did before, each feature independent (skip it with ``--no-independent``).
+Every set's standard errors carry the features' correlation within each run (the sandwich of
+calibration.fit with :func:`calibration.channels.feature_correlation`); the set ``all (independent)`` takes
+every feature as independent, as the calibration did before (skip it with ``--no-independent``: its
+estimates are the same, only its standard errors differ).
 """
 
 from __future__ import annotations

@@ -768,7 +768,7 @@ def channel_spectra(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], varia
     if linearisation is None or linearisation == "jacobian":
         A = J
     else:   # the substitute on the stable branch only; unstable runs keep the limit cycle, decided from J
-        if np.ptp(q) > 0:
+        if q.size and np.ptp(q) > 0:
             raise ConditionError("a linearisation other than the Jacobian needs one q for every run")
         A = J.copy()
         if stable_run.any():

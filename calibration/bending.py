@@ -22,8 +22,7 @@ Definition (BENCH.md section 9.3; the choices that section leaves open are fixed
    and the cos-tapered weight w_k = 1 for |f_k - f_c| <= W/2, cos^2(pi (|f_k - f_c| - W/2)/W) beyond
    (zero at the window edge, so a bin that enters or leaves the window changes nothing). The bending peak
    is ~36 bins wide at half power, so the Hann kernel (ENBW 0.15 Hz) is not convolved in.
-   The compiled Levenberg-Marquardt of :mod:`calibration.lm` (analytic Jacobian, Marquardt scaling,
-   projection on the bounds f_n in
+   A compiled Levenberg-Marquardt (analytic Jacobian, Marquardt scaling, projection on the bounds f_n in
    [f_c - W, f_c + W], zeta in [1e-4, 0.5], b0 <= ln max P; stops when cost and step change by < 1e-12
    relative) -- ~20x cheaper than ``scipy.optimize.least_squares``, which matters because the
    calibration extracts these features at every evaluation. First pass: four starts zeta0 = 0.003,
@@ -55,7 +54,7 @@ import numpy as np
 from numba import njit
 
 from calibration import spectrum as sp
-from calibration.lm import levenberg_marquardt, minimiser_sensitivity
+from calibration.lm import minimiser_sensitivity
 
 #: Peak search band [Hz] (BENCH.md 9.3).
 BENDING_BAND = (100.0, 500.0)
@@ -249,10 +248,9 @@ def _window(f: np.ndarray, fc: float) -> tuple[int, int, float]:
 
 
 @njit(cache=True)
-def _resid_jac(x: np.ndarray, args: tuple, r: np.ndarray, J: np.ndarray) -> float:
-    """Weighted log residuals r = sw (ln P - ln M), their Jacobian, and the cost 0.5 sum r^2 (compiled);
-    ``args`` = (fw [Hz], ln P, sqrt of the taper weights [-], f_c [Hz])."""
-    fw, lw, sw, fc = args
+def _resid_jac(x: np.ndarray, fw: np.ndarray, lw: np.ndarray, sw: np.ndarray, fc: float,
+               r: np.ndarray, J: np.ndarray) -> float:
+    """Weighted log residuals r = sw (ln P - ln M), their Jacobian, and the cost 0.5 sum r^2 (compiled)."""
     a = math.exp(x[0])
     fn = x[1]
     z = math.exp(x[2])
@@ -279,6 +277,58 @@ def _resid_jac(x: np.ndarray, args: tuple, r: np.ndarray, J: np.ndarray) -> floa
     return cost
 
 
+@njit(cache=True)
+def _lm(x0: np.ndarray, fw: np.ndarray, lw: np.ndarray, sw: np.ndarray, fc: float, lb: np.ndarray,
+        ub: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarray, float, int]:
+    """Levenberg-Marquardt with projection on the bounds (Marquardt scaling by diag(J^T J)); compiled."""
+    n = fw.size
+    x = x0.copy()
+    r = np.empty(n)
+    J = np.empty((n, 5))
+    rt = np.empty(n)
+    Jt = np.empty((n, 5))
+    cost = _resid_jac(x, fw, lw, sw, fc, r, J)
+    mu = 1e-3
+    it = 0
+    if not math.isfinite(cost):
+        return x, math.inf, it
+    while it < max_iter:
+        it += 1
+        A = J.T @ J
+        g = J.T @ r
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
+            return x, cost, it
+        improved = False
+        for _ in range(30):
+            H = A.copy()
+            for i in range(5):
+                H[i, i] += mu * max(A[i, i], 1e-300)
+            step = np.linalg.solve(H, -g)
+            if not np.all(np.isfinite(step)):
+                mu *= 4.0
+                continue
+            xt = np.minimum(np.maximum(x + step, lb), ub)
+            ct = _resid_jac(xt, fw, lw, sw, fc, rt, Jt)
+            if math.isfinite(ct) and ct <= cost:
+                dx = 0.0
+                for i in range(5):
+                    dx = max(dx, abs(xt[i] - x[i]) / (abs(x[i]) + 1.0))
+                dc = cost - ct
+                x[:] = xt
+                r[:] = rt
+                J[:, :] = Jt
+                cost = ct
+                mu = max(mu / 3.0, 1e-12)
+                improved = True
+                if dc <= tol * max(cost, 1e-300) and dx <= tol:
+                    return x, cost, it
+                break
+            mu *= 4.0
+        if not improved:
+            return x, cost, it
+    return x, cost, it
+
+
 #: Relative tolerance on cost decrease and step of the compiled fit, and its iteration cap.
 BENDING_LM_TOL = 1e-12
 BENDING_LM_MAX_ITER = 200
@@ -293,8 +343,7 @@ def _pass(f: np.ndarray, lnP: np.ndarray, fc: float, x0: np.ndarray) -> tuple[np
     lb = np.array([-1e300, fc - W, math.log(sp.ZETA_BOUNDS[0]), -1e300, -1e300])
     ub = np.array([1e300, fc + W, math.log(sp.ZETA_BOUNDS[1]), float(lw.max()), 1e300])
     x0 = np.clip(np.asarray(x0, dtype=float), lb, ub)
-    x, cost, _, _ = levenberg_marquardt(_resid_jac, (fw, lw, sw, float(fc)), x0, fw.size, lb, ub, BENDING_LM_TOL,
-                                        BENDING_LM_MAX_ITER)
+    x, cost, _ = _lm(x0, fw, lw, sw, float(fc), lb, ub, BENDING_LM_TOL, BENDING_LM_MAX_ITER)
     return x, W, float(cost)
 
 
@@ -412,11 +461,10 @@ def bending_sensitivity(f: Any, P: Any, dP: Any, fit: BendingFit) -> np.ndarray:
     lo, hi, W = _window(f, fit.centre)
     fw, lw = np.ascontiguousarray(f[lo:hi]), np.ascontiguousarray(lnP[lo:hi])
     sw = np.sqrt(_taper(fw, fit.centre, W))
-    args = (fw, lw, sw, float(fit.centre))
 
     def resid_jac(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         r, J = np.empty(fw.size), np.empty((fw.size, 5))
-        _resid_jac(np.ascontiguousarray(y, dtype=float), args, r, J)
+        _resid_jac(np.ascontiguousarray(y, dtype=float), fw, lw, sw, float(fit.centre), r, J)
         return r, J
 
     x = np.asarray(fit.params, dtype=float)

@@ -170,6 +170,10 @@ def feature_correlation(channels: Sequence[ChannelFeatures]) -> np.ndarray:
     channels : sequence of ChannelFeatures
         The run's channels, measured with uncertainties (their ``replicates``).
 
+    Where a floor of BENCH.md 5.3 lifted a feature's u above the jackknife's own s (u(f_d) >= 0.01 Hz,
+    u(zeta_b) >= 0.001, ...), its residual error/u varies less than one u, and the entry is the correlation
+    of the residuals, rho_ij min(1, s_i/u_i) min(1, s_j/u_j), unit diagonal.
+
     Returns
     -------
     numpy.ndarray
@@ -177,7 +181,9 @@ def feature_correlation(channels: Sequence[ChannelFeatures]) -> np.ndarray:
         columns where a slot has no replicates (``other`` channels, torsion bending slots, unresolved zeta,
         features measured without uncertainty, replicates that do not vary).
     """
-    cols = []
+    from calibration.spectrum import _jackknife_u
+
+    cols, stds = [], []
     m = None
     for cf in channels:
         for block in (cf.main, cf.bending):
@@ -187,6 +193,8 @@ def feature_correlation(channels: Sequence[ChannelFeatures]) -> np.ndarray:
                 if reps.shape[0] != m:
                     raise ChannelError("the channels' features were measured on different segments", "channels")
             cols.append(reps)
+            stds.append([math.nan] * 3 if block is None else
+                        [float(getattr(block, k)) for k in ("frequency_std", "amplitude_std", "zeta_std")])
     n = 3 * len(cols)
     out = np.full((n, n), np.nan)
     if m is None:
@@ -195,5 +203,13 @@ def feature_correlation(channels: Sequence[ChannelFeatures]) -> np.ndarray:
     ok = np.all(np.isfinite(R), axis=0) & (np.std(R, axis=0) > 0)
     idx = np.flatnonzero(ok)
     if idx.size:
-        out[np.ix_(idx, idx)] = np.corrcoef(R[:, idx], rowvar=False).reshape(idx.size, idx.size)
+        rho = np.corrcoef(R[:, idx], rowvar=False).reshape(idx.size, idx.size)
+        # where a floor lifted u above the jackknife's own s, the residual r = error/u varies less than 1 and
+        # its correlation with the others is rho s_i s_j / (u_i u_j): scale by a = min(1, s/u)
+        u = np.asarray(stds, dtype=float).reshape(-1)[idx]
+        s = np.array([_jackknife_u(R[:, i]) for i in idx])
+        a = np.where(np.isfinite(u) & (u > 0), np.minimum(1.0, s / u), 1.0)
+        rho = rho * np.outer(a, a)
+        np.fill_diagonal(rho, 1.0)
+        out[np.ix_(idx, idx)] = rho
     return out

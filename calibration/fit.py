@@ -730,7 +730,7 @@ def _residual_rows(problem: _Problem, final: PredictedChannels) -> list[dict]:
 
 
 def _correlation_note(problem: _Problem) -> str:
-    """How the features were weighed: by their runs' correlation (generalised least squares), or independent."""
+    """How the standard errors treat the features: with their runs' correlation (sandwich), or independent."""
     R = problem.correlation_of()
     if R is None or np.allclose(R, np.eye(R.shape[0])):
         return ("every feature weighed by 1/u and taken as independent: the runs carry no feature correlation "

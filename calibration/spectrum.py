@@ -909,7 +909,7 @@ def feature_sensitivity(f: Any, P: Any, dP: Any, state: PeakFit | None, resolved
     (:func:`calibration.lm.minimiser_sensitivity`, window held at the fit's), so d f_d = dx_fn and
     d zeta_d = zeta dx_(ln zeta). Unresolved: f_d is the coarse log-parabola peak, differenced. A_d
     (section 5.2 step 3) is differenced along (dP, d f_d). Equal to the difference of re-fitted features
-    to first order (``tests/calibration/test_predict.py`` compares them).
+    to first order (``tests/calibration/test_feature_sensitivity.py`` compares them).
 
     Parameters
     ----------

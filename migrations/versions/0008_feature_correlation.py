@@ -1,11 +1,11 @@
 """Correlation of a run's features (issue 10): ``runs.feature_correlation``.
 
 The delete-one-segment replicates of every feature of every channel of a run, taken on the same segments,
-give the correlation of the run's features (``calibration.channels.feature_correlation``); the calibration
-weighs the features by it (generalised least squares). Stored as JSON ``{"slots": ["1:frequency", ...,
+give the correlation of the run's features (``calibration.channels.feature_correlation``); the calibration's
+standard errors carry it (sandwich estimator). Stored as JSON ``{"slots": ["1:frequency", ...,
 "2:bending.zeta"], "matrix": [[...]]}`` (channel number : feature; null where unknown). Runs stored before
-this revision keep NULL: their features are weighed as independent, as before (re-ingest a file to give it
-one).
+this revision keep NULL: their features are taken as independent, as before (ingestion de-duplicates by
+the file's sha256, so to give such a run a correlation, delete it and ingest its file again).
 
 Revision ID: 0008_feature_correlation
 Revises: 0007_run_channels

@@ -103,3 +103,25 @@ def test_unknown_feature_is_refused_by_the_request():
 
     with pytest.raises(ValidationError, match="unknown feature"):
         CalibrationRequest(gear="bench-uav", features=["bending.colour"])
+
+
+def test_stored_correlation_maps_to_the_channels_the_fit_uses():
+    """A run whose channel 2 is `other` (not fitted): the fit's channels 1 and 3 get their own slots."""
+    from types import SimpleNamespace
+
+    from calibration.channels import FEATURE_SLOTS
+    from service.calibrations import run_correlation
+
+    slots = [f"{c}:{f}" for c in (1, 2, 3) for f in FEATURE_SLOTS]
+    M = [[None] * 18 for _ in range(18)]
+    for i in range(18):
+        M[i][i] = 1.0
+    a, b = slots.index("1:amplitude"), slots.index("3:amplitude")
+    M[a][b] = M[b][a] = 0.9
+    o = slots.index("2:amplitude")
+    M[a][o] = M[o][a] = 0.5   # a slot of the skipped channel must not leak in
+    R = run_correlation(SimpleNamespace(feature_correlation={"slots": slots, "matrix": M}), [1, 3])
+    assert R.shape == (12, 12)
+    assert R[1, 7] == R[7, 1] == 0.9                       # 1:amplitude with 3:amplitude
+    assert np.nansum(np.abs(R)) == pytest.approx(12 + 2 * 0.9)
+    assert np.isnan(run_correlation(SimpleNamespace(feature_correlation=None), [1])).all()

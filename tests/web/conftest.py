@@ -61,7 +61,7 @@ def page_as(server, browser):
         ctx = browser.new_context(viewport={"width": 1280, "height": 800}, base_url=server.base)
         contexts.append(ctx)
         page = ctx.new_page()
-        page.set_default_timeout(20_000)
+        page.set_default_timeout(60_000)  # ingest and fits on a slow, shared machine
         page.goto("/login")
         page.fill("#api_key", server.keys[role])
         page.click("button[type=submit]")

@@ -77,7 +77,8 @@ def test_prediction_at_an_untested_strut_length_equals_the_api(server, page_as):
     with page.expect_response(lambda r: "/api/v1/predictions?" in r.url):
         page.click("#predict-button")
     page.wait_for_selector("#verdict:has-text('L1 = 0.125')")  # selectors, not eval: the app's CSP forbids it
-    api = httpx.get(f"{server.base}/api/v1/predictions", params={"gear": "bench-uav", **condition}).json()
+    api = httpx.get(f"{server.base}/api/v1/predictions", params={"gear": "bench-uav", **condition, "features": "false"},
+                    timeout=60).json()   # the verdict's request; the limit-cycle bench features follow in a second
     assert page.locator("#verdict").get_attribute("data-stable") == str(api["stable"]).lower()
     shown = [float(x) for x in page.locator("#critical .vcrit").evaluate_all("els => els.map(e => e.dataset.speed)")]
     assert api["critical_speeds"], "the condition was chosen to have a critical speed"
@@ -100,8 +101,8 @@ def test_prediction_form_answers_first_then_fills_the_bench_features(server, pag
     page.on("request", lambda r: urls.append(r.url) if "/api/v1/predictions?" in r.url else None)
     page.click("#predict-button")
     page.wait_for_selector("#verdict:has-text('L1 = 0.155')")
-    page.wait_for_selector("#p-fd[data-ready='true']", timeout=20_000)
-    api = httpx.get(f"{server.base}/api/v1/predictions", params={"gear": "bench-uav", **condition}).json()
+    page.wait_for_selector("#p-fd[data-ready='true']", timeout=60_000)
+    api = httpx.get(f"{server.base}/api/v1/predictions", params={"gear": "bench-uav", **condition}, timeout=60).json()
     assert float(page.locator("#p-fd").get_attribute("data-value")) == api["predicted"]["frequency_hz"]
     assert float(page.locator("#p-ad").get_attribute("data-value")) == api["predicted"]["amplitude"]
     assert "features=false" in urls[0] and "features=true" in urls[1]
@@ -116,7 +117,7 @@ def test_map_draws_a_hopf_curve(page_as):
     page.fill("#m-xhi", "48")  # past the bench gear's 5-20 m/s envelope: extrapolated on purpose
     page.check("#m-extrapolate")
     page.click("#map-button")
-    page.wait_for_selector("#map[data-hopf-curves]:not([data-hopf-curves='0'])", state="attached", timeout=20_000)
+    page.wait_for_selector("#map[data-hopf-curves]:not([data-hopf-curves='0'])", state="attached", timeout=60_000)
     assert page.locator("#map .scatterlayer .trace").count() >= 1
 
 

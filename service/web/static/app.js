@@ -289,8 +289,8 @@ const shimmy = (() => {
       const token = ++requestToken;
       params.set("features", "false");
       const r = await api("GET", `/api/v1/predictions?${params}`);
+      if (token !== requestToken) return;  // a newer request owns the form
       busy.textContent = "";
-      if (token !== requestToken) return;
       if (!r.ok) { showError(form, r.data, err); return; }
       showPrediction(r.data);
       const key = `${params.get("gear")}|${params.get("load") || ""}|${params.get("calibration")}`;
@@ -298,9 +298,11 @@ const shimmy = (() => {
       else markCondition(r.data);
       $("#p-fd").textContent = $("#p-ad").textContent = "computing…";
       params.set("features", "true");
+      params.set("calibration", String(r.data.calibration_id));  // the verdict's calibration, not a newer one
       const rf = await api("GET", `/api/v1/predictions?${params}`);
       if (token !== requestToken) return;
       showFeatures(rf.ok ? rf.data.predicted : null);
+      if (!rf.ok) $("#p-fd").textContent = `not available: ${errorOf(rf.data).message}`;
     });
     form.requestSubmit();
   }
