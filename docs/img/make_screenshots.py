@@ -35,6 +35,7 @@ def _predict(page: Page) -> None:
     page.click("#predict-button")
     page.wait_for_selector("#verdict:has-text('0.125')")
     page.wait_for_selector("#curve[data-points]", state="attached", timeout=60_000)
+    page.wait_for_selector("#p-fd[data-ready='true']", timeout=180_000)  # the bench features (limit cycles)
     page.wait_for_timeout(500)
 
 
