@@ -246,9 +246,9 @@ class MeasuredChannels:
                       correlations: Sequence[Any | None] | None = None) -> MeasuredChannels:
         """From the channels' ``roles`` (``lateral``/``torsion``), their ``main`` features
         (:class:`calibration.spectrum.Features` or dicts), optionally their ``bending`` features
-        (:class:`calibration.bending.BendingFeatures`, dicts, or None for none) and, optionally, one
-        correlation per run in run order (:func:`calibration.channels.feature_correlation`, (6 c, 6 c) for
-        its c channels, or None: independent)."""
+        (:class:`calibration.bending.BendingFeatures`, dicts, or None for none) and, optionally,
+        ``correlations``: one per run in run order (:func:`calibration.channels.feature_correlation`,
+        (6 c, 6 c) [-] for its c channels; None for the whole argument: independent)."""
         m = MeasuredFeatures.from_features(main)
         n = len(roles)
         if len(main) != n:
