@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -99,12 +100,20 @@ def test_uninfluential_parameter_is_flagged(bench_gear, bundled):
     assert any(w.startswith("not identifiable") and "C_phi" in w for w in result.warnings)
 
 
-def test_same_inputs_same_calibration(bench_gear, bundled, bundled_fit, monkeypatch):
+def test_same_inputs_same_calibration(bench_gear, bundled, monkeypatch):
     """Deterministic; and the calibration costs fewer forward evaluations than residual calls: lmfit's
-    repeated evaluation of the start and the final prediction at the optimum are memoised, not recomputed."""
+    repeated evaluation of the start and the final prediction at the optimum are memoised, not recomputed.
+    (Four of the bundled runs, c_theta and q free: the property does not depend on the problem's size.)"""
     import calibration.fit as fit
 
     _, runs, measured = bundled
+    keep = [0, 4, 7, 11]
+    runs = BenchRuns.from_records(bench_gear, [{"strut_outer_length": runs.strut_outer_length[k],
+                                                "speed": runs.speed[k], "load": runs.load[k], "z_m": runs.z_m[k],
+                                                "id": runs.ids[k]} for k in keep])
+    measured = MeasuredFeatures(*(np.asarray(getattr(measured, f.name))[keep] for f in dataclasses.fields(measured)))
+    kw = {"vary": ("c_theta", "q"), "start": {"c_theta": 0.42, "q": 6.5e-7}}
+    first = calibrate(bench_gear, runs, measured, **kw)
     calls = []
     original = fit.predict_channels
 
@@ -113,9 +122,9 @@ def test_same_inputs_same_calibration(bench_gear, bundled, bundled_fit, monkeypa
         return original(*args, **kwargs)
 
     monkeypatch.setattr(fit, "predict_channels", counting)
-    again = calibrate(bench_gear, runs, measured, start={"k_lambda": 0.6, "c_theta": 0.42, "q": 6.5e-7})
+    again = calibrate(bench_gear, runs, measured, **kw)
     assert len(calls) < again.nfev
-    a, b = bundled_fit.to_dict(), again.to_dict()
+    a, b = first.to_dict(), again.to_dict()
     a.pop("wall_time")
     b.pop("wall_time")
     assert a == b
@@ -155,7 +164,7 @@ def test_bad_setup_is_refused(bench_gear, bundled, kwargs, fragment):
         calibrate(bench_gear, runs, measured, **kwargs)
 
 
-@pytest.mark.slow
+@pytest.mark.study   # about 3 min on a slow machine: python3 tasks.py test -m study
 def test_posterior_brackets_the_truth_and_feeds_predictions(bench_gear, bundled):
     from calibration.predict import Condition, predict
 

@@ -69,6 +69,7 @@ def test_a_scan_run_stores_the_correlation_of_its_features_and_the_fit_uses_it(e
     assert np.isnan(measured.correlation[12:, 12:]).all()       # the old run: no correlation
 
 
+@pytest.mark.parametrize("backend", ["sqlite"])  # calibration maths: one backend (storage: both, elsewhere)
 def test_scan_runs_calibrate_all_four_coefficients_by_default(engine):
     outcomes = ingest_manifest(engine, DATA / "scan")
     assert all(o.error is None for o in outcomes)

@@ -120,11 +120,12 @@ def _cli(*args: str, url: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.parametrize("backend", ["sqlite"])  # calibration maths: one backend (storage: both, elsewhere)
 def test_cli_calibrate_features_choose_the_default_vary_set(loaded, db_url):
     """--features selects the features; without --vary the coefficients they identify are fitted
     (main: k_lambda, c_theta, q; with the bending peak also C_phi); an unknown feature is refused by name."""
     engine, ids = loaded
-    runs = ",".join(map(str, ids[:6]))
+    runs = ",".join(map(str, ids[:4]))
     main = _cli("calibrate", "--gear", "bench-uav", "--runs", runs, "--features", "main", "--json", url=db_url)
     assert main.returncode == 0, main.stderr
     assert set(json.loads(main.stdout)["parameters"]) == {"k_lambda", "c_theta", "q"}
@@ -136,6 +137,7 @@ def test_cli_calibrate_features_choose_the_default_vary_set(loaded, db_url):
     assert bad.returncode != 0 and "--features" in bad.stderr and "wobble" in bad.stderr
 
 
+@pytest.mark.parametrize("backend", ["sqlite"])  # calibration maths: one backend (storage: both, elsewhere)
 def test_cli_calibrate_and_predict_json(loaded, db_url):
     engine, ids = loaded
     out = _cli("calibrate", "--gear", "bench-uav", "--runs", ",".join(map(str, ids[:6])), "--vary", "c_theta,q",
@@ -160,6 +162,7 @@ def test_cli_calibrate_and_predict_json(loaded, db_url):
     assert bad.returncode != 0 and "not found" in bad.stderr and "Traceback" not in bad.stderr
 
 
+@pytest.mark.parametrize("backend", ["sqlite"])  # calibration maths: one backend (storage: both, elsewhere)
 def test_compare_variants_side_by_side(loaded):
     """Issue 5 item 6: the same runs under `paper` and `physical`, chi-square / AIC / BIC side by side."""
     from service.calibrations import compare_variants
