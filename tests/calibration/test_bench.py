@@ -69,7 +69,7 @@ def test_velocity_psd_integrates_to_stationary_variance(bench_gear):
         assert var[k] == pytest.approx(runs.z_m[k] ** 2 * sigma[3, 3], rel=2e-4)
 
 
-@pytest.mark.slow
+@pytest.mark.study   # long simulated records
 def test_prediction_matches_long_synthetic_records(bench_gear):
     """The forward model's features agree with those measured on 180 s synthetic records (BENCH.md 8.2)."""
     cells = [(0.17, 10), (0.14, 20), (0.11, 15)]

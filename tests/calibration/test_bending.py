@@ -27,6 +27,7 @@ def test_expected_welch_bending_is_the_spec_sum():
     np.testing.assert_allclose(expected_welch_bending(S(bending_grid())), expected_welch(f, S), rtol=1e-12)
 
 
+@pytest.mark.study   # long simulated records
 @pytest.mark.parametrize("L1, V, seed", [(0.17, 10.0, 11), (0.11, 20.0, 12)])
 def test_measured_bending_agrees_with_prediction(bench_gear, L1, V, seed):
     x, _ = synth_record(bench_gear, L1, V, fs=2000, duration=60.0, seed=seed)

@@ -76,6 +76,7 @@ def test_result_reports_what_an_engineer_needs(bundled_fit):
     assert ident["singular_values"] == sorted(ident["singular_values"], reverse=True)
 
 
+@pytest.mark.study   # 12 records of 90 s simulated and calibrated (benchmarks/bench_scan_recovery.py: scans)
 def test_fresh_dataset_other_seed_other_truth(bench_gear):
     truth = {"k_lambda": 0.8, "c_theta": 0.34, "C_phi": 3.0, "q": 1.6e-6}
     runs = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": V} for L, V in GRID])

@@ -130,7 +130,7 @@ def test_limit_cycle_amplitude_and_frequency_against_dop853(paper_gear):
         assert a.dofs[name].amplitude == pytest.approx(r.dofs[name].amplitude, rel=1e-3)   # measured 3e-4
 
 
-@pytest.mark.slow
+@pytest.mark.study   # BENCH.md 8.1 check values from long generated records
 def test_bench_section_8_1_generator_integrator(bench_gear):
     """BENCH.md section 8.1 with the generator's ETD2 at h = 0.2 ms from x0 = (0, 0, 0, 0, 1e-3, 1e-3)."""
     x0 = (0.0, 0.0, 0.0, 0.0, 1e-3, 1e-3)

@@ -125,7 +125,7 @@ def test_cli_calibrate_features_choose_the_default_vary_set(loaded, db_url):
     """--features selects the features; without --vary the coefficients they identify are fitted
     (main: k_lambda, c_theta, q; with the bending peak also C_phi); an unknown feature is refused by name."""
     engine, ids = loaded
-    runs = ",".join(map(str, ids[:4]))
+    runs = ",".join(map(str, ids[:5]))   # four coefficients need at least five runs
     main = _cli("calibrate", "--gear", "bench-uav", "--runs", runs, "--features", "main", "--json", url=db_url)
     assert main.returncode == 0, main.stderr
     assert set(json.loads(main.stdout)["parameters"]) == {"k_lambda", "c_theta", "q"}
