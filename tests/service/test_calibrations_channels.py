@@ -69,6 +69,7 @@ def test_a_scan_run_stores_the_correlation_of_its_features_and_the_fit_uses_it(e
     assert np.isnan(measured.correlation[12:, 12:]).all()       # the old run: no correlation
 
 
+@pytest.mark.study   # 12 scan runs ingested and calibrated (about 2 min); the fit itself: test_fit_channels.py
 @pytest.mark.parametrize("backend", ["sqlite"])  # calibration maths: one backend (storage: both, elsewhere)
 def test_scan_runs_calibrate_all_four_coefficients_by_default(engine):
     outcomes = ingest_manifest(engine, DATA / "scan")

@@ -162,6 +162,7 @@ def test_cli_calibrate_and_predict_json(loaded, db_url):
     assert bad.returncode != 0 and "not found" in bad.stderr and "Traceback" not in bad.stderr
 
 
+@pytest.mark.study   # two full calibrations
 @pytest.mark.parametrize("backend", ["sqlite"])  # calibration maths: one backend (storage: both, elsewhere)
 def test_compare_variants_side_by_side(loaded):
     """Issue 5 item 6: the same runs under `paper` and `physical`, chi-square / AIC / BIC side by side."""
