@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 import calibration.fit as fit
-from calibration.bench import BenchRuns, Channel, predict_channels
+from calibration.bench import BenchRuns, Channel, channel_features, predict_channels
 from calibration.channels import ChannelRecord, feature_correlation, measure_channels
 from calibration.fit import MeasuredChannels, calibrate
 from calibration.gear import load_gear
@@ -86,13 +86,13 @@ def main() -> None:
 
     def counting(*a, **k):
         n_forward[0] += 1
-        return predict_channels(*a, **k)
+        return channel_features(*a, **k)
 
-    fit.predict_channels = counting
+    fit.channel_features = counting
     t0, c0 = time.perf_counter(), time.process_time()
     res = calibrate(gear, runs, measured, features=args.features, start=start, **lin)
     t_cal, c_cal = time.perf_counter() - t0, time.process_time() - c0
-    fit.predict_channels = predict_channels
+    fit.channel_features = channel_features
     evals, cpus = [], []
     for _ in range(3):
         t1, c1 = time.perf_counter(), time.process_time()
@@ -107,7 +107,8 @@ def main() -> None:
         print(f"  {name:9s} {est.value:.5g} +- {est.stderr:.3g} ({100 * est.stderr / est.value:.2f} %)  truth "
               f"{TRUTH[name]:.5g}  error {100 * (est.value / TRUTH[name] - 1):+.2f} %  z = {z:+.2f}")
     print(f"  chi2 {res.chisqr:.1f} / {res.ndata - res.nvarys} dof, success {res.success}, nfev {res.nfev} "
-          f"(residual calls), forward evaluations {n_forward[0]}, linearisation {res.linearisation}")
+          f"(residual calls), forward evaluations {n_forward[0]}, analytic Jacobians {res.njev}, "
+          f"linearisation {res.linearisation}")
     for line in res.identifiability["pinning"]:
         print("  " + line)
     n = n_forward[0]

@@ -823,10 +823,31 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
         stability being decided from the Jacobian. Every channel (lateral main and bending, torsion) uses
         the same A.
     """
+    return channel_features(channel_spectra(gear, runs, theta, variant, bending=bending,
+                                            linearisation=linearisation), bending=bending)[0]
+
+
+@dataclass(frozen=True)
+class ChannelFits:
+    """The peak fits behind a :class:`PredictedChannels`, one entry per channel (None where there is no fit:
+    an edge peak, an unstable run's limit cycle, a torsion channel's bending band, bending not requested or
+    unavailable)."""
+
+    main: tuple
+    bending: tuple
+
+
+def channel_features(sp: ChannelSpectra, *, bending: bool = True) -> tuple[PredictedChannels, ChannelFits]:
+    """The features of every channel from its spectra (the second half of :func:`predict_channels`), and the
+    stable channels' peak fits, which :func:`feature_derivatives` linearises.
+
+    Stable runs: :func:`calibration.spectrum.features_from_psd` and, with ``bending``, for lateral channels
+    :func:`calibration.bending.bending_from_psd` on ``sp``'s expected spectra. Unstable runs: the main
+    features of each channel's noise-free limit cycle (no fit state kept).
+    """
     from calibration import bending as bend
     from calibration.spectrum import features_from_psd
 
-    sp = channel_spectra(gear, runs, theta, variant, bending=bending, linearisation=linearisation)
     table, params = sp.table, sp.params
     C = table.size
     nan = np.full(C, np.nan)
@@ -836,11 +857,13 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
     b_ok = np.zeros(C, dtype=bool)
     flags: list[tuple[str, ...]] = [()] * C
     reasons: list[str | None] = [None] * C
+    main_fits: list[Any] = [None] * C
+    bend_fits: list[Any] = [None] * C
     for c in np.flatnonzero(sp.stable):
-        fd[c], ad[c], z, resolved[c], flags[c], _ = features_from_psd(sp.bins, sp.psd[c])
+        fd[c], ad[c], z, resolved[c], flags[c], main_fits[c] = features_from_psd(sp.bins, sp.psd[c])
         zd[c] = z if resolved[c] else np.nan
         if bending and table.role[c] == "lateral":
-            feats, _ = bend.bending_from_psd(sp.bending_bins, sp.bending_psd[c])
+            feats, bend_fits[c] = bend.bending_from_psd(sp.bending_bins, sp.bending_psd[c])
             b_ok[c] = feats.available
             reasons[c] = feats.reason
             fb[c], ab[c], zb[c] = feats.frequency_hz, feats.amplitude, feats.zeta
@@ -859,5 +882,85 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
     for c in range(C):
         if table.role[c] == "lateral" and not bending:
             reasons[c] = "bending features not requested"
-    return PredictedChannels(table, fd, ad, zd, resolved, tuple(flags), fb, ab, zb, b_ok, tuple(reasons),
+    pred = PredictedChannels(table, fd, ad, zd, resolved, tuple(flags), fb, ab, zb, b_ok, tuple(reasons),
                              sp.stable, sp.max_real_run[table.run])
+    return pred, ChannelFits(tuple(main_fits), tuple(bend_fits))
+
+
+def tiled_runs(runs: BenchRuns, n: int) -> BenchRuns:
+    """``runs`` repeated ``n`` times, block after block (block j = every run, in order): the runs of a
+    batched evaluation at n parameter sets (theta arrays ``np.repeat(values, runs.size)``)."""
+    return BenchRuns(*(np.tile(a, n) for a in (runs.strut_outer_length, runs.speed, runs.load, runs.p_L,
+                                                runs.p_R, runs.z_m, runs.noise_psd)),
+                     tuple(runs.ids) * n, tuple(runs.channels) * n)
+
+
+def subset_runs(runs: BenchRuns, index: Any) -> BenchRuns:
+    """The runs at ``index`` (integer array, in the order given), with their channels and ids."""
+    idx = np.asarray(index, dtype=int)
+    return BenchRuns(*(np.asarray(a)[idx] for a in (runs.strut_outer_length, runs.speed, runs.load, runs.p_L,
+                                                     runs.p_R, runs.z_m, runs.noise_psd)),
+                     tuple(runs.ids[i] for i in idx) if runs.ids else (),
+                     tuple(runs.channels[i] for i in idx) if runs.channels else ())
+
+
+def feature_derivatives(sp: ChannelSpectra, fits: ChannelFits, perturbed: ChannelSpectra, steps: Any, *,
+                        bending: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Derivatives of every channel's features along p parameter directions, without re-fitting.
+
+    The expected spectra are smooth in theta, the features are minimisers of peak fits to them: each
+    stable channel's d feature = (fit sensitivity to its spectrum) x (d spectrum), the fit sensitivity by
+    the implicit-function theorem on the centre's fit (:func:`calibration.spectrum.feature_sensitivity`,
+    :func:`calibration.bending.bending_sensitivity`), d spectrum by a forward difference of the expected
+    spectra (exact to the step's truncation; no fit noise). The same linearisation as the prediction's
+    feature uncertainty (:func:`calibration.predict._linearised_features`).
+
+    Parameters
+    ----------
+    sp, fits : ChannelSpectra, ChannelFits
+        The centre's spectra and fits (:func:`channel_spectra`, :func:`channel_features`), C channels.
+    perturbed : ChannelSpectra
+        The spectra at the p perturbed parameter sets, of :func:`tiled_runs` (runs, p): C p channels, block
+        j at direction j.
+    steps : array_like
+        (p,) the steps of the p directions [parameter units].
+    bending : bool
+        The bending features were predicted.
+
+    Returns
+    -------
+    (d, exact) : (numpy.ndarray, numpy.ndarray)
+        d (C, 6, p): d(f_d [Hz], A_d [m/s], zeta_d [-], f_b [Hz], A_b [m/s], zeta_b [-]) per unit step (0
+        where a feature does not exist); exact (C,) bool: False where the linearisation does not hold (an
+        unstable run, a run whose stability changes within a step, a fit on a bound), to be differenced
+        by re-extraction instead.
+    """
+    from calibration import bending as bend
+    from calibration import spectrum as spec
+
+    steps = np.asarray(steps, dtype=float)
+    p = steps.size
+    C = sp.table.size
+    if perturbed.table.size != C * p:
+        raise ConditionError(f"feature_derivatives: {perturbed.table.size} perturbed channels for {C} x {p}")
+    d = np.zeros((C, 6, p))
+    exact = np.zeros(C, dtype=bool)
+    blocks = np.arange(p) * C
+    for c in np.flatnonzero(sp.stable):
+        if not perturbed.stable[blocks + c].all():
+            continue
+        state = fits.main[c]
+        resolved = state is not None and 2.0 * state.zeta * state.natural_frequency >= \
+            spec.RESOLVED_WIDTH_BINS * state.df
+        if resolved and not spec.fit_inside(state.params, state.centre, state.half_width):
+            continue
+        bfit = fits.bending[c] if bending and sp.table.role[c] == "lateral" else None
+        if bfit is not None and not spec.fit_inside(bfit.params, bfit.centre, bfit.half_width):
+            continue
+        dP = (perturbed.psd[blocks + c] - sp.psd[c]) / steps[:, None]
+        d[c, 0:3] = spec.feature_sensitivity(sp.bins, sp.psd[c], dP, state, resolved)
+        if bfit is not None:
+            dPb = (perturbed.bending_psd[blocks + c] - sp.bending_psd[c]) / steps[:, None]
+            d[c, 3:6] = bend.bending_sensitivity(sp.bending_bins, sp.bending_psd[c], dPb, bfit)
+        exact[c] = True
+    return np.nan_to_num(d, nan=0.0), exact

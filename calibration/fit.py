@@ -43,7 +43,20 @@ import lmfit
 import numpy as np
 from scipy import stats
 
-from calibration.bench import BenchRuns, Linearisation, PredictedChannels, nominal_coefficients, predict_channels
+from calibration.bench import (
+    BenchRuns,
+    ChannelFits,
+    ChannelSpectra,
+    Linearisation,
+    PredictedChannels,
+    channel_features,
+    channel_spectra,
+    feature_derivatives,
+    nominal_coefficients,
+    predict_channels,
+    subset_runs,
+    tiled_runs,
+)
 from calibration.errors import ShimmyError
 from calibration.gear import SCHEMA, SWITCHES, Gear
 
@@ -54,6 +67,9 @@ DEFAULT_BOUND_FACTOR = 20.0
 MEMO_SIZE = 16
 #: Relative finite-difference step of the local fit's Jacobian (scipy ``diff_step``) and of the covariance [-].
 DIFF_STEP = 1e-3
+#: Forward-difference step of the expected spectra in the analytic Jacobian (internal, log parameters) [-]:
+#: the spectra are smooth and free of fit noise, so the truncation error (~1e-6 relative) rules.
+SPECTRUM_STEP = 1e-6
 #: Termination of the local fit (scipy least_squares / MINPACK): relative step in the internal (log)
 #: parameters and relative change of chi^2 [-].
 #: The forward model's linear step of a calibration (issue 10 item 5). The Jacobian stays the default: the
@@ -322,6 +338,12 @@ def _is_positive(name: str) -> bool:
 _COLUMNS = ("frequency", "amplitude", "zeta")
 
 
+def _feature_matrix(pred: PredictedChannels) -> np.ndarray:
+    """(C, 6) f_d, A_d, zeta_d, f_b, A_b, zeta_b of every channel, the residual blocks' column order."""
+    return np.stack([pred.frequency_hz, pred.amplitude, pred.zeta, pred.bending_frequency_hz,
+                     pred.bending_amplitude, pred.bending_zeta], axis=1)
+
+
 @dataclass
 class _Problem:
     gear: Gear
@@ -335,8 +357,10 @@ class _Problem:
     features: tuple[str, ...] = FEATURE_NAMES[:3]
     linearisation: Linearisation | None = None
     nfev: int = 0
+    njev: int = 0
     last: PredictedChannels | None = None
     _memo: dict = field(default_factory=dict)
+    _jac_memo: dict = field(default_factory=dict)
 
     def theta(self, x: Sequence[float]) -> dict[str, float]:
         th = dict(self.fixed)
@@ -357,18 +381,77 @@ class _Problem:
                 out[c, 3 + j] = f"bending.{col}" if role == "lateral" else None
         return out
 
-    def predict(self, x: Sequence[float]) -> PredictedChannels:
-        """The forward model at internal parameters ``x`` [-]; the last few evaluations are memoised (the
-        forward model is deterministic, so the final prediction at the optimum is not recomputed)."""
+    def _evaluate(self, x: Sequence[float]) -> tuple[PredictedChannels, ChannelSpectra, ChannelFits]:
+        """The forward model at internal parameters ``x`` [-] with its spectra and fits; the last few
+        evaluations are memoised (the forward model is deterministic, so the prediction at the optimum and
+        the Jacobian's centre are not recomputed)."""
         key = tuple(float(v) for v in x)
-        pred = self._memo.get(key)
-        if pred is None:
-            pred = predict_channels(self.gear, self.runs, self.theta(x), self.variant, bending=self.bending,
-                                    linearisation=self.linearisation)
+        hit = self._memo.get(key)
+        if hit is None:
+            sp = channel_spectra(self.gear, self.runs, self.theta(x), self.variant, bending=self.bending,
+                                 linearisation=self.linearisation)
+            pred, fits = channel_features(sp, bending=self.bending)
+            hit = (pred, sp, fits)
             if len(self._memo) >= MEMO_SIZE:
                 self._memo.pop(next(iter(self._memo)))
-            self._memo[key] = pred
-        return pred
+            self._memo[key] = hit
+        return hit
+
+    def predict(self, x: Sequence[float]) -> PredictedChannels:
+        """The forward model's features at internal parameters ``x`` [-] (memoised)."""
+        return self._evaluate(x)[0]
+
+    @property
+    def analytic(self) -> bool:
+        """The Jacobian comes from the fit sensitivities (:meth:`jacobian`): with the Jacobian linearisation,
+        whose spectra take per-run parameter arrays."""
+        return self.linearisation is None or self.linearisation == "jacobian"
+
+    def jacobian(self, x: Sequence[float]) -> np.ndarray:
+        """d residual / d x (n, p) at internal parameters ``x`` [-], without re-fitting the peaks.
+
+        Each stable channel's feature derivatives are its fits' sensitivities times the forward difference
+        of its expected spectra (step :data:`SPECTRUM_STEP`, the p perturbed spectra in one batched
+        evaluation; :func:`calibration.bench.feature_derivatives`). Runs where that linearisation does not
+        hold (unstable, stability changing within the step, a fit on a bound) are differenced by
+        re-extracting their features (forward step :data:`DIFF_STEP`), as scipy's 2-point scheme did for
+        every run. Residual slots that hold the soft penalty (a predicted peak lost) have derivative 0.
+        """
+        x = np.asarray(x, dtype=float)
+        key = tuple(float(v) for v in x)
+        if self._jac_memo.get("key") == key:   # scipy's last Jacobian is the covariance's
+            return self._jac_memo["J"].copy()
+        pred, sp, fits = self._evaluate(x)
+        self.njev += 1
+        p, n_runs = x.size, self.runs.size
+        sets = [self.theta(x + SPECTRUM_STEP * e) for e in np.eye(p)]
+        thetas = {k: np.repeat([t[k] for t in sets], n_runs) for k in sets[0]}
+        psp = channel_spectra(self.gear, tiled_runs(self.runs, p), thetas, self.variant, bending=self.bending)
+        d, exact = feature_derivatives(sp, fits, psp, np.full(p, SPECTRUM_STEP), bending=self.bending)
+        run = sp.table.run
+        bad = np.unique(run[~exact])
+        if bad.size:
+            sub = subset_runs(self.runs, bad)
+            rows = np.flatnonzero(np.isin(run, bad))
+            base = _feature_matrix(pred)[rows]
+            for j in range(p):
+                h = float(_forward_steps(x[j:j + 1], DIFF_STEP, None, None)[0])
+                xj = x.copy()
+                xj[j] += h
+                pj = predict_channels(self.gear, sub, self.theta(xj), self.variant, bending=self.bending,
+                                      linearisation=self.linearisation)
+                d[rows, :, j] = np.nan_to_num((_feature_matrix(pj) - base) / h, nan=0.0)
+        m = self.measured
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = -np.stack([1.0 / m.frequency_std, m.amplitude / m.amplitude_std / pred.amplitude,
+                               1.0 / m.zeta_std, 1.0 / m.bending_frequency_std,
+                               m.bending_amplitude / m.bending_amplitude_std / pred.bending_amplitude,
+                               1.0 / m.bending_zeta_std], axis=1)
+        live = np.isfinite(self.residual_blocks(pred)) & np.isfinite(scale)
+        dr = np.where(live[:, :, None], d * np.where(live, scale, 0.0)[:, :, None], 0.0)
+        J = dr[self.mask()]
+        self._jac_memo.update(key=key, J=J.copy())
+        return J
 
     def residual_blocks(self, pred: PredictedChannels) -> np.ndarray:
         m = self.measured
@@ -477,6 +560,9 @@ class CalibrationResult:
     #: The forward model's linear step (``jacobian`` or ``statistical``; a callable's name); results stored
     #: before issue 10 item 5 were all ``jacobian``.
     linearisation: str = "jacobian"
+    #: Analytic Jacobian evaluations (fit sensitivities x batched spectra, :meth:`_Problem.jacobian`); 0 when
+    #: the Jacobian was a finite difference of forward evaluations (``nfev`` counts those).
+    njev: int = 0
 
     def to_dict(self) -> dict:
         """JSON-serialisable form (NaN -> None)."""
@@ -630,15 +716,24 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
            else {"epsfcn": 1e-6, "xtol": FIT_XTOL, "ftol": FIT_FTOL})
     if method not in ("least_squares", "leastsq"):
         raise CalibrationError(f"unknown method {method!r}: expected least_squares or leastsq")
+    analytic = method == "least_squares" and problem.analytic
+    if analytic:
+        # the Jacobian from the fits' sensitivities (one cold-started forward evaluation per iterate, the
+        # perturbed spectra batched) instead of p + 1 cold-started evaluations (_Problem.jacobian)
+        kws.pop("diff_step")
+        kws["jac"] = lambda p: problem.jacobian([p[_pname(n)].value for n in vary])
     out = lmfit.minimize(fcn, params, method=method, **kws)
     best = [out.params[_pname(n)].value for n in vary]
     final = problem.predict(best)
 
     # Covariance from the Jacobian at the optimum: Cov = (J^T J)^-1, unscaled, since the residuals are already
-    # divided by their measured uncertainties (BENCH.md section 9). After least_squares, the forward difference
-    # at scipy's own steps: scipy evaluated exactly these points for its last Jacobian, so the memoised
-    # evaluations are reused (every evaluation is cold-started, so they are the forward model's values).
-    if method == "least_squares":
+    # divided by their measured uncertainties (BENCH.md section 9). With the analytic Jacobian, that Jacobian
+    # at the optimum. Otherwise, after least_squares, the forward difference at scipy's own steps: scipy
+    # evaluated exactly these points for its last Jacobian, so the memoised evaluations are reused (every
+    # evaluation is cold-started, so they are the forward model's values).
+    if analytic:
+        ident, J = identifiability(problem, best, return_jacobian=True, scheme="analytic")
+    elif method == "least_squares":
         lower = np.array([out.params[_pname(n)].min for n in vary])
         upper = np.array([out.params[_pname(n)].max for n in vary])
         ident, J = identifiability(problem, best, DIFF_STEP, return_jacobian=True, scheme="forward",
@@ -688,7 +783,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         posterior=post, run_ids=list(runs.ids),
         covariance=None if cov is None else cov.tolist(), features=list(chosen),
         linearisation=("jacobian" if linearisation is None else linearisation if isinstance(linearisation, str)
-                       else getattr(linearisation, "__name__", "callable")))
+                       else getattr(linearisation, "__name__", "callable")), njev=problem.njev)
 
 
 def _residual_rows(problem: _Problem, final: PredictedChannels) -> list[dict]:
@@ -771,14 +866,17 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
     evaluations); with ``forward`` it is scipy's 2-point forward difference, steps rel_step max(1, |x_j|)
     [-] kept inside ``bounds`` (lower, upper) [-] -- the points where ``least_squares`` (diff_step =
     rel_step) evaluated its last Jacobian, so that after a fit the memoised evaluations are reused
-    (0-p new evaluations). Returns singular values,
+    (0-p new evaluations); with ``analytic`` it is :meth:`_Problem.jacobian` (the fits' sensitivities times
+    the spectra's difference, the default after a fit). Returns singular values,
     right singular vectors (columns = varied parameters), the linearised standard error of each direction
     (1/s), and a sentence per direction: which combination of the parameters the data determine, and how
     well; with ``return_jacobian`` also J.
     """
     x = np.asarray(x, dtype=float)
     cols = []
-    if scheme == "forward":
+    if scheme == "analytic":
+        cols = list(problem.jacobian(x).T)
+    elif scheme == "forward":
         h = _forward_steps(x, rel_step, *(bounds if bounds is not None else (None, None)))
         base = problem.residual(x)
         for j in range(x.size):
@@ -792,7 +890,7 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
             xm[j] -= rel_step
             cols.append((problem.residual(xp) - problem.residual(xm)) / (2 * rel_step))
     else:
-        raise CalibrationError(f"identifiability: scheme {scheme!r}: expected central or forward")
+        raise CalibrationError(f"identifiability: scheme {scheme!r}: expected central, forward or analytic")
     J = np.stack(cols, axis=1)
     _, s, vt = np.linalg.svd(J, full_matrices=False)
     names = list(problem.names)

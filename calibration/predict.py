@@ -361,14 +361,14 @@ def _linearised_features(gear: Gear, cal: CalibrationResult, two: BenchRuns, nam
     J = np.full((8, p), np.nan)
     for c, (i_f, i_a, i_z) in enumerate(((0, 1, None), (5, 6, 7))):   # lateral main, torsion main
         fd, ad, z, resolved, _, state = sp.features_from_psd(spec.bins, P[0, c])
-        if resolved and state is not None and not _inside(state.params, state.centre, state.half_width):
+        if resolved and state is not None and not sp.fit_inside(state.params, state.centre, state.half_width):
             return None   # a fit on a bound: the implicit-function theorem does not hold there
         sens = sp.feature_sensitivity(spec.bins, P[0, c], dP[:, c], state, resolved)
         values[i_f], values[i_a], J[i_f], J[i_a] = fd, ad, sens[0], sens[1]
         if i_z is not None:
             values[i_z], J[i_z] = z, sens[2]
     bfeats, bfit = bend.bending_from_psd(spec.bending_bins, Pb[0, 0])
-    if bfeats.available and bfit is not None and not _inside(bfit.params, bfit.centre, bfit.half_width):
+    if bfeats.available and bfit is not None and not sp.fit_inside(bfit.params, bfit.centre, bfit.half_width):
         return None
     if bfeats.available and bfit is not None:
         values[2:5] = bfeats.frequency_hz, bfeats.amplitude, bfeats.zeta
@@ -376,11 +376,3 @@ def _linearised_features(gear: Gear, cal: CalibrationResult, two: BenchRuns, nam
     std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
     return values, std
 
-
-def _inside(params: Any, centre: float, half_width: float) -> bool:
-    """A peak fit's f_n [Hz] and zeta [-] strictly inside their bounds (window, :data:`ZETA_BOUNDS`)."""
-    from calibration.spectrum import ZETA_BOUNDS
-
-    fn, zeta = float(params[1]), math.exp(float(params[2]))
-    return (abs(fn - centre) < (1.0 - 1e-6) * half_width
-            and ZETA_BOUNDS[0] * (1 + 1e-6) < zeta < ZETA_BOUNDS[1] * (1 - 1e-6))

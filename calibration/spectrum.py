@@ -721,6 +721,18 @@ def _fit_pass(f: np.ndarray, lnP: np.ndarray, fc: float, x0: np.ndarray, df: flo
     return res.x, W, float(res.cost), int(fw.size)
 
 
+def fit_inside(params: Any, centre: float, half_width: float) -> bool:
+    """A peak fit's f_n [Hz] and zeta [-] strictly inside their bounds: where the implicit-function theorem on
+    the fit holds (a fit on a bound does not move smoothly with its spectrum).
+
+    ``params`` are the fit's (ln a, f_n [Hz], ln zeta, b0, b1); its f_n bound is ``centre`` +- ``half_width``
+    [Hz], its zeta bounds :data:`ZETA_BOUNDS`.
+    """
+    fn, zeta = float(params[1]), math.exp(float(params[2]))
+    return (abs(fn - centre) < (1.0 - 1e-6) * half_width
+            and ZETA_BOUNDS[0] * (1 + 1e-6) < zeta < ZETA_BOUNDS[1] * (1 - 1e-6))
+
+
 def _recentre(x: np.ndarray, fc: float, fc_new: float) -> np.ndarray:
     """Re-express the background b0 + b1 (f - fc)/fc about fc_new (same line in f)."""
     y = np.array(x, dtype=float)

@@ -46,7 +46,7 @@ class _Progress:
         msg = f"\r{self.prefix}calibrating: {n} forward-model evaluations, chi-square {chi2:.4g}   "
         if self.tty:
             sys.stderr.write(msg)
-        elif n % 10 == 0:
+        else:   # a log: one line per evaluation (an analytic-Jacobian fit takes 5-30 of them)
             sys.stderr.write(msg.strip("\r") + "\n")
         sys.stderr.flush()
 
