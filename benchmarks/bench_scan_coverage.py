@@ -1,7 +1,7 @@
 """Coverage of the +-2 SE intervals over seeds (issue 10, "Must show": coverage). LONG: run under nice.
 
     PYTHONPATH=$PWD nice -n 10 .venv/bin/python benchmarks/bench_scan_coverage.py [--seeds 20] [--out FILE]
-        [--statistical]
+        [--statistical] [--no-independent] [--keep DIR]
 
 Per seed: 12 fresh SYNTHETIC scan runs (the BENCH.md grid, --duration s at 2 kHz, lateral z_m = 0.08 m +
 torsion r = 0.05 m, truth of bench_scan_recovery.py), calibrated three times: features ``main`` (default
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -44,6 +45,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=180.0)
     ap.add_argument("--out", default="coverage.jsonl")
     ap.add_argument("--statistical", action="store_true", help="also fit every feature with the statistical A_eq")
+    ap.add_argument("--keep", default=None, help="directory: pickle each seed's runs and measured features")
     ap.add_argument("--no-independent", action="store_true",
                     help="skip the fit that treats every feature as independent (the former calibration)")
     args = ap.parse_args()
@@ -59,6 +61,10 @@ def main() -> None:
         seed = args.first_seed + i
         t0 = time.perf_counter()
         runs, measured, _ = scan_set(gear, TRUTH, seed, args.duration, 2000)
+        if args.keep:
+            Path(args.keep).mkdir(parents=True, exist_ok=True)
+            with (Path(args.keep) / f"seed{seed}.pkl").open("wb") as fh:
+                pickle.dump((runs, measured), fh)
         row = {"seed": seed, "sets": {}}
         for label, feats in sets.items():
             start = {k: v for k, v in TRUTH.items()}

@@ -9,7 +9,8 @@ coefficients free from the start of BENCH.md section 9 (k_lambda -40 %, c_theta 
 q -35 % of the truth). Prints estimates, SEs, z against the truth, chi^2, the identifiability sentences,
 the calibration time and its ratio to the bare forward evaluations it contains (the forward evaluations the
 calibration actually ran, counted, x one evaluation at the truth), in wall and in CPU (process) time; CPU
-time is the figure to quote on a shared machine.
+time is the figure to quote on a shared machine. The rest is the analytic Jacobians (their CPU time is
+printed, and its ratio to one forward evaluation) and the optimiser.
 ``--data`` keeps the simulated and measured runs in a pickle (written if absent, read if present), so the
 same records can be calibrated with both linearisations.
 """
@@ -88,11 +89,23 @@ def main() -> None:
         n_forward[0] += 1
         return channel_features(*a, **k)
 
+    jac_cpu = [0.0]
+    jacobian = fit._Problem.jacobian
+
+    def timed_jacobian(self, x):
+        c = time.process_time()
+        try:
+            return jacobian(self, x)
+        finally:
+            jac_cpu[0] += time.process_time() - c
+
     fit.channel_features = counting
+    fit._Problem.jacobian = timed_jacobian
     t0, c0 = time.perf_counter(), time.process_time()
     res = calibrate(gear, runs, measured, features=args.features, start=start, **lin)
     t_cal, c_cal = time.perf_counter() - t0, time.process_time() - c0
     fit.channel_features = channel_features
+    fit._Problem.jacobian = jacobian
     evals, cpus = [], []
     for _ in range(3):
         t1, c1 = time.perf_counter(), time.process_time()
@@ -115,6 +128,9 @@ def main() -> None:
     print(f"calibration wall {t_cal:.1f} s, CPU {c_cal:.1f} s; one forward evaluation wall {1e3 * t_eval:.0f} ms, "
           f"CPU {1e3 * c_eval:.0f} ms; {n} evaluations x one: wall {n * t_eval:.1f} s, CPU {n * c_eval:.1f} s; "
           f"ratio wall {t_cal / (n * t_eval):.2f}, CPU {c_cal / (n * c_eval):.2f}")
+    print(f"  of which {res.njev} analytic Jacobians (fit sensitivities x batched spectra): CPU {jac_cpu[0]:.1f} s "
+          f"({1e3 * jac_cpu[0] / max(res.njev, 1):.0f} ms each = {jac_cpu[0] / max(res.njev, 1) / c_eval:.2f} forward "
+          f"evaluations; a 2-point difference costs {len(res.parameters)})")
 
 
 if __name__ == "__main__":

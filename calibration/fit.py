@@ -424,10 +424,13 @@ class _Problem:
         pred, sp, fits = self._evaluate(x)
         self.njev += 1
         p, n_runs = x.size, self.runs.size
-        sets = [self.theta(x + SPECTRUM_STEP * e) for e in np.eye(p)]
-        thetas = {k: np.repeat([t[k] for t in sets], n_runs) for k in sets[0]}
-        psp = channel_spectra(self.gear, tiled_runs(self.runs, p), thetas, self.variant, bending=self.bending)
-        d, exact = feature_derivatives(sp, fits, psp, np.full(p, SPECTRUM_STEP), bending=self.bending)
+        if self.analytic:
+            sets = [self.theta(x + SPECTRUM_STEP * e) for e in np.eye(p)]
+            thetas = {k: np.repeat([t[k] for t in sets], n_runs) for k in sets[0]}
+            psp = channel_spectra(self.gear, tiled_runs(self.runs, p), thetas, self.variant, bending=self.bending)
+            d, exact = feature_derivatives(sp, fits, psp, np.full(p, SPECTRUM_STEP), bending=self.bending)
+        else:   # another linear step takes one q for all runs: every run by re-extraction
+            d, exact = np.zeros((sp.table.size, 6, p)), np.zeros(sp.table.size, dtype=bool)
         run = sp.table.run
         bad = np.unique(run[~exact])
         if bad.size:
