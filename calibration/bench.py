@@ -932,8 +932,8 @@ def feature_derivatives(sp: ChannelSpectra, fits: ChannelFits, perturbed: Channe
     (d, exact) : (numpy.ndarray, numpy.ndarray)
         d (C, 6, p): d(f_d [Hz], A_d [m/s], zeta_d [-], f_b [Hz], A_b [m/s], zeta_b [-]) per unit step (0
         where a feature does not exist); exact (C,) bool: False where the linearisation does not hold (an
-        unstable run, a run whose stability changes within a step, a fit on a bound), to be differenced
-        by re-extraction instead.
+        unstable run, a run whose stability changes within a step, a fit on a bound or stopped before its
+        re-centring converged), to be differenced by re-extraction instead.
     """
     from calibration import bending as bend
     from calibration import spectrum as spec
@@ -952,10 +952,10 @@ def feature_derivatives(sp: ChannelSpectra, fits: ChannelFits, perturbed: Channe
         state = fits.main[c]
         resolved = state is not None and 2.0 * state.zeta * state.natural_frequency >= \
             spec.RESOLVED_WIDTH_BINS * state.df
-        if resolved and not spec.fit_inside(state.params, state.centre, state.half_width):
+        if resolved and not (state.converged and spec.fit_inside(state.params, state.centre, state.half_width)):
             continue
         bfit = fits.bending[c] if bending and sp.table.role[c] == "lateral" else None
-        if bfit is not None and not spec.fit_inside(bfit.params, bfit.centre, bfit.half_width):
+        if bfit is not None and not bend.sensitivity_applies(sp.bending_bins, sp.bending_psd[c], bfit):
             continue
         dP = (perturbed.psd[blocks + c] - sp.psd[c]) / steps[:, None]
         d[c, 0:3] = spec.feature_sensitivity(sp.bins, sp.psd[c], dP, state, resolved)

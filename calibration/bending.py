@@ -432,6 +432,19 @@ def bending_from_psd(f: Any, P: Any) -> tuple[BendingFeatures, BendingFit | None
     return BendingFeatures(True, None, fb, math.nan, amp, math.nan, zeta, math.nan, _zflags(zeta)), fit
 
 
+def sensitivity_applies(f: Any, P: Any, fit: BendingFit) -> bool:
+    """Whether :func:`bending_sensitivity` linearises ``fit`` of the PSD ``P`` on bins ``f`` [Hz]: the fit
+    converged (its last re-centring moved f_c by < BENDING_RECENTRE_TOL, so f_c = f_n) and sits strictly
+    inside every bound (f_n in the window, zeta in ZETA_BOUNDS, b0 below the window's largest ln P)."""
+    if abs(fit.params[1] - fit.centre) >= BENDING_RECENTRE_TOL:
+        return False
+    if not sp.fit_inside(fit.params, fit.centre, fit.half_width):
+        return False
+    lo, hi, _ = _window(np.asarray(f, dtype=float), fit.centre)
+    top = float(np.log(np.asarray(P, dtype=float)[lo:hi]).max())
+    return fit.params[3] < top - 1e-9 * max(1.0, abs(top))
+
+
 def bending_sensitivity(f: Any, P: Any, dP: Any, fit: BendingFit) -> np.ndarray:
     """First-order change of (f_b, A_b, zeta_b) of :func:`bending_from_psd` when the PSD moves along each
     row of ``dP``, without re-fitting (the prediction's uncertainty path; as

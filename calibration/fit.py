@@ -67,8 +67,9 @@ DEFAULT_BOUND_FACTOR = 20.0
 MEMO_SIZE = 16
 #: Relative finite-difference step of the local fit's Jacobian (scipy ``diff_step``) and of the covariance [-].
 DIFF_STEP = 1e-3
-#: Forward-difference step of the expected spectra in the analytic Jacobian (internal, log parameters) [-]:
-#: the spectra are smooth and free of fit noise, so the truncation error (~1e-6 relative) rules.
+#: Forward-difference step of the expected spectra in the analytic Jacobian, in the internal parameters (ln theta
+#: for the positive coefficients, the value itself for the others) [-]: the spectra are smooth and free of fit
+#: noise, so the truncation error (~1e-6 relative) rules.
 SPECTRUM_STEP = 1e-6
 #: Termination of the local fit (scipy least_squares / MINPACK): relative step in the internal (log)
 #: parameters and relative change of chi^2 [-].
@@ -358,6 +359,8 @@ class _Problem:
     linearisation: Linearisation | None = None
     nfev: int = 0
     njev: int = 0
+    #: (lower, upper) of the internal parameters, where the fit has bounds: the re-extraction steps stay inside.
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
     last: PredictedChannels | None = None
     _memo: dict = field(default_factory=dict)
     _jac_memo: dict = field(default_factory=dict)
@@ -437,12 +440,14 @@ class _Problem:
             sub = subset_runs(self.runs, bad)
             rows = np.flatnonzero(np.isin(run, bad))
             base = _feature_matrix(pred)[rows]
+            steps = _forward_steps(x, DIFF_STEP, *(self.bounds if self.bounds is not None else (None, None)))
             for j in range(p):
-                h = float(_forward_steps(x[j:j + 1], DIFF_STEP, None, None)[0])
+                h = float(steps[j])
                 xj = x.copy()
                 xj[j] += h
                 pj = predict_channels(self.gear, sub, self.theta(xj), self.variant, bending=self.bending,
                                       linearisation=self.linearisation)
+                self.nfev += 1      # a forward evaluation (of these runs only)
                 d[rows, :, j] = np.nan_to_num((_feature_matrix(pj) - base) / h, nan=0.0)
         m = self.measured
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -701,6 +706,8 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         else:
             params.add(_pname(name), value=s, min=lo, max=hi)
     problem = _Problem(gear, runs, channels, vary, fixed, variant, use_zeta, progress, chosen, linearisation)
+    problem.bounds = (np.array([params[_pname(n)].min for n in vary], dtype=float),
+                      np.array([params[_pname(n)].max for n in vary], dtype=float))
 
     def fcn(p: lmfit.Parameters) -> np.ndarray:
         return problem.residual([p[_pname(n)].value for n in vary])

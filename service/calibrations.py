@@ -9,6 +9,7 @@ mid-fit leaves no trace.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -401,7 +402,9 @@ def result_of_row(row: tables.Calibration) -> CalibrationResult:
     d["parameters"] = {k: ParameterEstimate(**{**v, "stderr": v["stderr"]}) for k, v in d["parameters"].items()}
     for key in ("chisqr", "redchi", "aic", "bic"):
         d[key] = float("nan") if d.get(key) is None else d[key]
-    return CalibrationResult(**d)
+    # keys this version does not know (a result stored by a newer one, after a rollback) are ignored
+    known = {f.name for f in dataclasses.fields(CalibrationResult)}
+    return CalibrationResult(**{k: v for k, v in d.items() if k in known})
 
 
 def summary(row: tables.Calibration) -> dict[str, Any]:

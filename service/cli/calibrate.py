@@ -46,7 +46,7 @@ class _Progress:
         msg = f"\r{self.prefix}calibrating: {n} forward-model evaluations, chi-square {chi2:.4g}   "
         if self.tty:
             sys.stderr.write(msg)
-        else:   # a log: one line per evaluation (an analytic-Jacobian fit takes 5-30 of them)
+        elif n < 10 or n % 10 == 0:   # a log: the first ten (an analytic-Jacobian fit takes 5-30), then every 10th
             sys.stderr.write(msg.strip("\r") + "\n")
         sys.stderr.flush()
 

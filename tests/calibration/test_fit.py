@@ -116,15 +116,15 @@ def test_same_inputs_same_calibration(bench_gear, bundled, monkeypatch):
     kw = {"vary": ("c_theta", "q"), "start": {"c_theta": 0.42, "q": 6.5e-7}}
     first = calibrate(bench_gear, runs, measured, **kw)
     calls = []
-    original = fit.predict_channels
+    original = fit.channel_features      # one call per forward evaluation (fit._Problem._evaluate)
 
     def counting(*args, **kwargs):
         calls.append(1)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(fit, "predict_channels", counting)
+    monkeypatch.setattr(fit, "channel_features", counting)
     again = calibrate(bench_gear, runs, measured, **kw)
-    assert len(calls) < again.nfev
+    assert 0 < len(calls) < again.nfev
     a, b = first.to_dict(), again.to_dict()
     a.pop("wall_time")
     b.pop("wall_time")

@@ -63,10 +63,13 @@ def test_analytic_jacobian_equals_the_refitted_central_difference(bench_gear):
     run = np.repeat(np.arange(problem.measured.size), 6).reshape(-1, 6)[problem.mask()]
     unstable_rows[:] = np.isin(problem.runs.channel_table().run[run], [len(CONDITIONS) - 1])
     assert unstable_rows.any() and not unstable_rows.all()
-    # every column to 1 % of its size: sensitivities (stable runs) and re-extraction (the unstable run)
+    # every column: the stable runs' rows (fit sensitivities) to 1e-3 of the column's size (measured: 1e-4 and
+    # less), the unstable run's (re-extraction: a forward against a central difference of limit cycles) to 1 %
     for j in range(J.shape[1]):
         scale = np.max(np.abs(J_ref[:, j]))
-        assert np.max(np.abs(J[:, j] - J_ref[:, j])) <= 0.01 * scale, (problem.names[j], labels)
+        err = np.abs(J[:, j] - J_ref[:, j])
+        assert err[~unstable_rows].max() <= 1e-3 * scale, (problem.names[j], labels[int(np.argmax(err))])
+        assert err[unstable_rows].max() <= 1e-2 * scale, (problem.names[j], labels[int(np.argmax(err))])
     # the unstable run's rows are live (re-extracted), not zeros
     assert np.abs(J[unstable_rows]).max() > 0.1 * np.abs(J_ref).max()
 

@@ -60,6 +60,14 @@ def test_calibration_is_persisted_whole(loaded):
         assert row.parameters["c_theta"]["value"] == cal.parameters["c_theta"].value
         assert row.redchi == pytest.approx(cal.redchi) and row.nfev == cal.nfev > 0
         assert row.code_version and row.wall_time > 0
+        assert cal.njev > 0          # the analytic Jacobian drove the fit
+        # a result stored by another version loads: without a newer field (njev), with one this version lacks
+        older, newer = dict(row.result), {**row.result, "a_later_field": [1, 2]}
+        older.pop("njev")
+        for stored in (older, newer):
+            again = result_of_row(tables.Calibration(status="succeeded", result=stored))
+            assert again.parameters["c_theta"].value == cal.parameters["c_theta"].value
+        assert result_of_row(tables.Calibration(status="succeeded", result=older)).njev == 0
 
 
 def test_latest_is_a_query_and_failures_do_not_replace_it(loaded):
