@@ -45,7 +45,8 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=180.0)
     ap.add_argument("--out", default="coverage.jsonl")
     ap.add_argument("--statistical", action="store_true", help="also fit every feature with the statistical A_eq")
-    ap.add_argument("--keep", default=None, help="directory: pickle each seed's runs and measured features")
+    ap.add_argument("--keep", default=None,
+                    help="directory of each seed's runs and measured features: written, or read where present")
     ap.add_argument("--no-independent", action="store_true",
                     help="skip the fit that treats every feature as independent (the former calibration)")
     args = ap.parse_args()
@@ -60,11 +61,18 @@ def main() -> None:
     for i in range(len(done), args.seeds):
         seed = args.first_seed + i
         t0 = time.perf_counter()
-        runs, measured, _ = scan_set(gear, TRUTH, seed, args.duration, 2000)
-        if args.keep:
-            Path(args.keep).mkdir(parents=True, exist_ok=True)
-            with (Path(args.keep) / f"seed{seed}.pkl").open("wb") as fh:
-                pickle.dump((runs, measured), fh)
+        kept = Path(args.keep) / f"seed{seed}.pkl" if args.keep else None
+        if kept is not None and kept.exists():      # the same records, measured before
+            with kept.open("rb") as fh:
+                runs, measured, duration = pickle.load(fh)
+            if duration != args.duration:
+                raise SystemExit(f"{kept} holds {duration} s records, not {args.duration} s")
+        else:
+            runs, measured, _ = scan_set(gear, TRUTH, seed, args.duration, 2000)
+            if kept is not None:
+                kept.parent.mkdir(parents=True, exist_ok=True)
+                with kept.open("wb") as fh:
+                    pickle.dump((runs, measured, args.duration), fh)
         row = {"seed": seed, "sets": {}}
         for label, feats in sets.items():
             start = {k: v for k, v in TRUTH.items()}

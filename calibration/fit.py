@@ -753,6 +753,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
     ident["correlation"] = _correlation_note(problem)
     jtj = J.T @ J
     cov = np.linalg.inv(jtj) if np.linalg.cond(jtj) < 1e14 else None
+    cov_independent = cov
     R = problem.correlation_of()
     if cov is not None and R is not None:
         # the sandwich: the estimate weighs every feature by 1/u alone; its covariance carries the features'
@@ -777,7 +778,8 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
     warnings = _warnings(out, estimates, correlation, ident)
     post = None
     if posterior:
-        post = _posterior(problem, out.params, vary, cov, posterior_steps, posterior_walkers, seed, posterior_exact)
+        post = _posterior(problem, out.params, vary, cov, posterior_steps, posterior_walkers, seed, posterior_exact,
+                          covar_independent=cov_independent)
         if post.get("surrogate_max_error", 0.0) > 0.1:
             warnings.append(f"posterior surrogate error up to {post['surrogate_max_error']:.2f} measurement "
                             "uncertainties: the posterior is approximate (use posterior_exact)")
@@ -1042,13 +1044,28 @@ def _poly_terms(Z: np.ndarray, degree: int = 3) -> np.ndarray:
 POSTERIOR_BOX_SIGMA = 4.0
 
 
+def _whitening(covar: np.ndarray) -> np.ndarray:
+    """L with L L^T = covar (eigen-decomposition; eigenvalues floored at 1e-12)."""
+    w, V = np.linalg.eigh(0.5 * (covar + covar.T))
+    return V * np.sqrt(np.maximum(w, 1e-12))
+
+
 def _posterior(problem: _Problem, params: lmfit.Parameters, vary: Sequence[str], covar: np.ndarray | None,
-               steps: int, walkers: int | None, seed: int, exact: bool = False, design_points: int = 128) -> dict:
+               steps: int, walkers: int | None, seed: int, exact: bool = False, design_points: int = 128,
+               covar_independent: np.ndarray | None = None) -> dict:
     """Posterior samples with lmfit's ``emcee`` (Gaussian likelihood of the weighted residuals).
 
     The sampler works in whitened coordinates z = L^-1 (x - x_hat), with x the internal (log) parameters
-    and L L^T their covariance from the fit, so that the strongly correlated k_lambda-q valley of
-    BENCH.md section 9.2 is an axis. The prior is uniform on |z_i| <= 4 inside the fit bounds.
+    and L L^T their covariance from the fit (``covar``, the sandwich where the features are correlated), so
+    that the strongly correlated k_lambda-q valley of BENCH.md section 9.2 is an axis. The prior is uniform
+    on |z_i| <= 4 inside the fit bounds.
+
+    Correlated features (``covar_independent``, (J^T J)^-1, differs from ``covar``): the likelihood is the
+    independence likelihood of the weighted residuals, curvature-adjusted (Chandler & Bate 2007, Biometrika
+    94, 167-183): evaluated at x_hat + C (x - x_hat) with C = L_I L^-1 (L_I L_I^T = covar_independent), so
+    that C^T J^T J C = covar^-1: the posterior keeps the shape of the residuals' likelihood and has the
+    sandwich's curvature at the optimum. In z that is the residuals at x_hat + L_I z, reported at
+    x_hat + L z.
 
     By default the likelihood uses a *surrogate* of the residual vector: a full cubic in z fitted to
     ``design_points`` exact forward-model evaluations on a scrambled Sobol design over the box, checked
@@ -1065,31 +1082,40 @@ def _posterior(problem: _Problem, params: lmfit.Parameters, vary: Sequence[str],
     hi_b = np.array([params[n].max for n in names])
     if covar is None or not np.all(np.isfinite(covar)):
         covar = np.diag(np.full(p, 0.1**2))
-    w, V = np.linalg.eigh(0.5 * (covar + covar.T))
-    L = V * np.sqrt(np.maximum(w, 1e-12))
+        covar_independent = None
+    L = _whitening(covar)
+    adjusted = covar_independent is not None and np.all(np.isfinite(covar_independent)) \
+        and not np.allclose(covar_independent, covar, rtol=1e-12, atol=0.0)
+    L_eval = _whitening(covar_independent) if adjusted else L
     box = POSTERIOR_BOX_SIGMA
     nwalkers = walkers or max(8 * p, 16)
     out: dict[str, Any] = {"steps": steps, "walkers": nwalkers, "burn": steps // 3, "samples": {},
-                           "whitening": L.tolist(), "box_sigma": box}
+                           "whitening": L.tolist(), "box_sigma": box,
+                           "likelihood": ("independence likelihood of the weighted residuals, curvature-adjusted to "
+                                          "the sandwich covariance (Chandler & Bate 2007)" if adjusted else
+                                          "Gaussian, independent weighted residuals")}
 
     def to_x(z: np.ndarray) -> np.ndarray:
         return x_hat + z @ L.T
 
-    def outside(x: np.ndarray) -> np.ndarray:
-        return np.any((x < lo_b) | (x > hi_b), axis=-1)
+    def at(z: np.ndarray) -> np.ndarray:       # where the residuals are evaluated
+        return x_hat + z @ L_eval.T
+
+    def outside(z: np.ndarray) -> np.ndarray:
+        return np.any((to_x(z) < lo_b) | (to_x(z) > hi_b) | (at(z) < lo_b) | (at(z) > hi_b), axis=-1)
 
     if exact:
         def resid_z(z: np.ndarray) -> np.ndarray:
-            return problem.residual(to_x(z))
+            return problem.residual(at(z))
         out["method"] = "emcee on the exact forward model"
     else:
         design = qmc.scale(qmc.Sobol(p, scramble=True, seed=seed).random(design_points), -box, box)
         held = qmc.scale(qmc.Sobol(p, scramble=True, seed=seed + 1).random(16), -box, box)
-        design = design[~outside(to_x(design))]
-        held = held[~outside(to_x(held))]
-        R = np.stack([problem.residual(to_x(z)) for z in design])
+        design = design[~outside(design)]
+        held = held[~outside(held)]
+        R = np.stack([problem.residual(at(z)) for z in design])
         coef, *_ = np.linalg.lstsq(_poly_terms(design), R, rcond=None)
-        err = float(np.max(np.abs(_poly_terms(held) @ coef - np.stack([problem.residual(to_x(z)) for z in held]))))
+        err = float(np.max(np.abs(_poly_terms(held) @ coef - np.stack([problem.residual(at(z)) for z in held]))))
 
         def resid_z(z: np.ndarray) -> np.ndarray:
             return (_poly_terms(z[None, :]) @ coef)[0]
@@ -1104,7 +1130,7 @@ def _posterior(problem: _Problem, params: lmfit.Parameters, vary: Sequence[str],
 
     def fcn(par: lmfit.Parameters) -> np.ndarray:
         z = np.array([par[f"z{i}"].value for i in range(p)])
-        return big if outside(to_x(z)) else resid_z(z)
+        return big if outside(z) else resid_z(z)
 
     pos = np.clip(np.random.default_rng(seed).normal(0.0, 0.5, size=(nwalkers, p)), -box + 0.1, box - 0.1)
     res = lmfit.Minimizer(fcn, zp).minimize(method="emcee", steps=steps, nwalkers=nwalkers, burn=steps // 3, thin=1,

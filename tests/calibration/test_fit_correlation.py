@@ -71,3 +71,22 @@ def test_partial_correlation_follows_the_same_law(bench_gear):
     for name in TRUTH:
         assert half[name] == pytest.approx(single[name] * math.sqrt((1.0 + rho) / 2.0), rel=1e-3), name
 
+
+
+def test_posterior_carries_the_correlation(bench_gear):
+    """The posterior's likelihood is curvature-adjusted to the sandwich (Chandler & Bate 2007): fully
+    correlated duplicates give the posterior width of the sandwich SE, not the independent one (which is
+    1.38x narrower here)."""
+    runs, m = _perfect(bench_gear, 2, 1.0)
+    res = calibrate(bench_gear, runs, m, vary=tuple(TRUTH), start=dict(TRUTH), features="main", posterior=True,
+                    posterior_steps=600, seed=5)
+    post = res.posterior
+    assert "curvature-adjusted" in post["likelihood"] and post["surrogate_max_error"] < 0.1
+    single = _stderrs(bench_gear, *_perfect(bench_gear, 1, None))
+    for name, est in res.parameters.items():
+        samples = np.log(np.asarray(post["samples"][name]))
+        half = (np.percentile(samples, 84) - np.percentile(samples, 16)) / 2     # in ln theta
+        sandwich = est.stderr / est.value
+        assert sandwich == pytest.approx(single[name] * math.sqrt((1.0 + 0.9) / 2.0), rel=1e-3)
+        assert half == pytest.approx(sandwich, rel=0.15), name
+        assert half > 1.2 * single[name] / math.sqrt(2.0), name      # not the independent width
