@@ -881,7 +881,7 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
     (0-p new evaluations); with ``analytic`` it is :meth:`_Problem.jacobian` (the fits' sensitivities times
     the spectra's difference, the default after a fit). Returns singular values,
     right singular vectors (columns = varied parameters), the linearised standard error of each direction
-    (1/s), and a sentence per direction: which combination of the parameters the data determine, and how
+    (1/s; with the features' correlation, the sandwich's sqrt(u^T R u)/s), and a sentence per direction: which combination of the parameters the data determine, and how
     well; with ``return_jacobian`` also J.
     """
     x = np.asarray(x, dtype=float)
@@ -906,12 +906,20 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
     J = np.stack(cols, axis=1)
     _, s, vt = np.linalg.svd(J, full_matrices=False)
     names = list(problem.names)
+    # the SE along each direction v_i: 1/s_i, or with the features' correlation R the sandwich's
+    # sqrt(v_i^T (J^T J)^-1 J^T R J (J^T J)^-1 v_i) = sqrt(u_i^T R u_i) / s_i (u_i the left singular vector)
+    R = problem.correlation_of()
+    if R is not None and np.all(s > 0):
+        U = J @ vt.T / s
+        dir_se = np.sqrt(np.maximum(np.einsum("ki,kl,li->i", U, R, U), 0.0)) / s
+    else:
+        dir_se = np.array([1.0 / si if si > 0 else math.inf for si in s])
     words = []
     for i, si in enumerate(s):
         v = vt[i] * np.sign(vt[i][np.argmax(np.abs(vt[i]))])
         terms = [f"{n}^{c:+.2f}" if _is_positive(n) else f"{c:+.2f} {n}" for n, c in zip(names, v, strict=True)
                  if abs(c) >= 0.05]
-        se = 1.0 / si if si > 0 else math.inf
+        se = float(dir_se[i])
         combo = " * ".join(terms) if terms else "(none)"
         if se < 0.1:
             verdict = f"well determined (about {100 * se:.2g} % in this direction)"
@@ -922,7 +930,7 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
         words.append(f"{combo}: {verdict}")
     pinned, pin_words = _pinning(J, problem.labels(), names, problem)
     out = {"parameters": names, "singular_values": s.tolist(), "vectors": vt.tolist(),
-           "direction_stderr": [1.0 / v if v > 0 else None for v in s], "summary": words,
+           "direction_stderr": [float(v) if math.isfinite(v) else None for v in dir_se], "summary": words,
            "features": sorted(set(problem.labels()), key=FEATURE_NAMES.index), "pinned_by": pinned,
            "pinning": pin_words}
     return (out, J) if return_jacobian else out

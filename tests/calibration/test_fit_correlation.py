@@ -90,3 +90,15 @@ def test_posterior_carries_the_correlation(bench_gear):
         assert sandwich == pytest.approx(single[name] * math.sqrt((1.0 + 0.9) / 2.0), rel=1e-3)
         assert half == pytest.approx(sandwich, rel=0.15), name
         assert half > 1.2 * single[name] / math.sqrt(2.0), name      # not the independent width
+
+
+def test_direction_standard_errors_carry_the_correlation(bench_gear):
+    """The identifiability report's per-direction SEs follow the same law as the coefficients' SEs."""
+    def directions(n_channels, rho):
+        runs, m = _perfect(bench_gear, n_channels, rho)
+        res = calibrate(bench_gear, runs, m, vary=tuple(TRUTH), start=dict(TRUTH), features="main")
+        return np.asarray(res.identifiability["direction_stderr"])
+
+    single, correlated = directions(1, None), directions(2, 1.0)
+    rho = (1.0 - CORRELATION_SHRINKAGE) * 1.0
+    assert correlated == pytest.approx(single * math.sqrt((1.0 + rho) / 2.0), rel=1e-3)
