@@ -879,10 +879,10 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
     [-] kept inside ``bounds`` (lower, upper) [-] -- the points where ``least_squares`` (diff_step =
     rel_step) evaluated its last Jacobian, so that after a fit the memoised evaluations are reused
     (0-p new evaluations); with ``analytic`` it is :meth:`_Problem.jacobian` (the fits' sensitivities times
-    the spectra's difference, the default after a fit). Returns singular values,
-    right singular vectors (columns = varied parameters), the linearised standard error of each direction
-    (1/s; with the features' correlation, the sandwich's sqrt(u^T R u)/s), and a sentence per direction: which combination of the parameters the data determine, and how
-    well; with ``return_jacobian`` also J.
+    the spectra's difference, the default after a fit). Returns singular values, right singular vectors
+    (columns = varied parameters), the linearised standard error of each direction (1/s; with the features'
+    correlation, the sandwich's sqrt(u^T R u)/s), and a sentence per direction: which combination of the
+    parameters the data determine, and how well; with ``return_jacobian`` also J.
     """
     x = np.asarray(x, dtype=float)
     cols = []
@@ -915,7 +915,7 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
     else:
         dir_se = np.array([1.0 / si if si > 0 else math.inf for si in s])
     words = []
-    for i, si in enumerate(s):
+    for i in range(s.size):
         v = vt[i] * np.sign(vt[i][np.argmax(np.abs(vt[i]))])
         terms = [f"{n}^{c:+.2f}" if _is_positive(n) else f"{c:+.2f} {n}" for n, c in zip(names, v, strict=True)
                  if abs(c) >= 0.05]
