@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import scipy.fft
 import scipy.signal
+import scipy.sparse
 from numba import njit
 from scipy.optimize import least_squares
 
@@ -438,18 +439,24 @@ def hann_kernel_weights(df: float = 1.0 / SEGMENT_DURATION) -> tuple[np.ndarray,
 
 
 @lru_cache(maxsize=16)
-def _lattice_plan(k_bytes: bytes, df: float) -> tuple[np.ndarray, np.ndarray]:
+def _lattice_plan(k_bytes: bytes, df: float) -> tuple[np.ndarray, np.ndarray, scipy.sparse.csr_matrix]:
+    """Grid, gather index and the (K, G) sparse kernel matrix of the bins k df (the Welch lattice)."""
     k = np.frombuffer(k_bytes, dtype=np.int64)
     r = KERNEL_OVERSAMPLE * KERNEL_HALF_WIDTH_BINS
     m = np.arange(-r, r + 1)
     j = np.abs(KERNEL_OVERSAMPLE * k[:, None] - m[None, :])
     grid = np.arange(int(j.max()) + 1) * (df / KERNEL_OVERSAMPLE)
+    _, w = hann_kernel_weights(df)
+    rows = np.repeat(np.arange(k.size), m.size)
+    # folded |f_k - m delta| can repeat a grid point: the duplicates' weights add, as in the gathered sum
+    mat = scipy.sparse.csr_matrix((np.tile(w, k.size), (rows, j.ravel())), shape=(k.size, grid.size))
+    mat.sum_duplicates()
     grid.setflags(write=False)  # cached: shared between calls
     j.setflags(write=False)
-    return grid, j
+    return grid, j, mat
 
 
-def _welch_plan(f_bins: Any, df: float) -> tuple[np.ndarray, np.ndarray]:
+def _welch_plan(f_bins: Any, df: float) -> tuple[np.ndarray, np.ndarray, scipy.sparse.csr_matrix | None]:
     f = np.asarray(f_bins, dtype=float).ravel()
     if f.size == 0 or not np.all(np.isfinite(f)) or np.any(f < 0) or not (math.isfinite(df) and df > 0):
         raise SpectrumError("expected_welch needs finite bin frequencies >= 0 [Hz] and a bin spacing df > 0 [Hz]")
@@ -459,7 +466,7 @@ def _welch_plan(f_bins: Any, df: float) -> tuple[np.ndarray, np.ndarray]:
         return _lattice_plan(k.astype(np.int64).tobytes(), float(df))
     nu, _ = hann_kernel_weights(df)
     grid = np.abs(f[:, None] - nu[None, :])
-    return grid.ravel(), np.arange(grid.size).reshape(grid.shape)
+    return grid.ravel(), np.arange(grid.size).reshape(grid.shape), None
 
 
 def expected_welch_grid(f_bins: Any, df: float = 1.0 / SEGMENT_DURATION) -> np.ndarray:
@@ -508,11 +515,14 @@ def expected_welch(f_bins: Any, psd: Callable[[np.ndarray], Any] | Any,
     numpy.ndarray
         Expected Welch PSD on ``f_bins``, shape (..., K) [(m/s)^2/Hz].
     """
-    grid, index = _welch_plan(f_bins, df)
+    grid, index, mat = _welch_plan(f_bins, df)
     S = np.asarray(psd(grid) if callable(psd) else psd, dtype=float)
     if S.shape[-1:] != grid.shape:
         raise SpectrumError(f"the model PSD has shape {S.shape}; expected (..., {grid.size}) values on "
                             f"expected_welch_grid(f_bins, df)")
+    if mat is not None:   # the lattice: one sparse product, no (..., K, 257) gather
+        S2 = S.reshape(-1, grid.size)
+        return np.asarray(mat @ S2.T).T.reshape(*S.shape[:-1], index.shape[0])
     _, w = hann_kernel_weights(df)
     return S[..., index] @ w
 
