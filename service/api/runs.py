@@ -1,21 +1,18 @@
-"""Bench runs: upload (``POST /runs``), list and filter, one run, its spectrum (JSON or PNG), its samples.
+"""Bench runs: upload (``POST /runs``), list and filter, one run, its spectrum and each channel's (JSON or PNG),
+exclusion; the samples downloads are in :mod:`service.api.samples`.
 
-Units: SI throughout (m, m/s, N, Hz, s); the raw samples are served in the unit they were stored in
-(``unit`` of the run; ``si_scale`` converts them to SI).
+Units: SI throughout (m, m/s, N, Hz, s).
 """
 
 from __future__ import annotations
 
-import io
 import math
-import re
-from collections.abc import Iterator
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import JSONResponse
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 from sqlalchemy import Engine, Select, func, select
 from sqlalchemy.orm import Session, selectinload
@@ -42,8 +39,6 @@ router = APIRouter(tags=["runs"], dependencies=[Depends(single_query_values)])
 MAX_ID = 2**31 - 1
 #: Default tolerance of the ``strut_length`` filter [m].
 STRUT_LENGTH_TOL = 5e-4
-#: Rows of the CSV samples download per chunk.
-CSV_ROWS = 65_536
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -344,6 +339,16 @@ def list_runs(q: Annotated[RunFilter, Query()], _principal: Principal = Depends(
 
 
 RunId = Path(..., ge=1, le=MAX_ID, description="run id")
+ChannelNumber = Path(..., ge=1, le=MAX_ID, description="channel number")
+
+
+def run_channel(run: tables.Run, number: int) -> tables.RunChannel:
+    """The run's channel ``number``; 404 (field ``number``) naming how many channels the run has."""
+    ch = next((c for c in run.channels if c.number == number), None)
+    if ch is None:
+        raise ApiError(404, "not_found", f"run {run.id} has no channel {number} (it has {len(run.channels)})",
+                       field="number")
+    return ch
 
 
 @router.get("/runs/{run_id}", response_model=RunOut, summary="One run", responses=error_responses(401, 403, 404, 422))
@@ -414,7 +419,7 @@ class ChannelSpectrumOut(BaseModel):
                **error_responses(401, 403, 404, 422)},
 )
 def get_channel_spectrum(request: Request, run_id: int = RunId,
-                         number: int = Path(..., ge=1, le=MAX_ID, description="channel number"),
+                         number: int = ChannelNumber,
                          format: Literal["json", "png"] | None = Query(None, description="`json` (default) or `png`"),
                          _principal: Principal = Depends(require_role("reader")),
                          session: Session = Depends(get_session)) -> Any:
@@ -424,10 +429,7 @@ def get_channel_spectrum(request: Request, run_id: int = RunId,
     from calibration import bending, spectrum
 
     run = _get_run(session, run_id)
-    ch = next((c for c in run.channels if c.number == number), None)
-    if ch is None:
-        raise ApiError(404, "not_found", f"run {run_id} has no channel {number} (it has {len(run.channels)})",
-                       field="number")
+    ch = run_channel(run, number)
     x = np.asarray(ch.array(), dtype=np.float64) * ch.si_scale
     fs = run.sampling_rate
     f_main, p_main = spectrum.welch_psd(x, fs, ch.quantity)
@@ -458,65 +460,6 @@ def get_channel_spectrum(request: Request, run_id: int = RunId,
     return {"run_id": run.id, "channel": summary,
             "psd": {"frequency": [float(v) for v in f_main], "psd": [float(v) for v in p_main]},
             "bending_psd": bending_psd}
-
-
-def _load_raw(session: Session, run_id: int) -> tuple[tables.Run, tables.RawSamples]:
-    run = _get_run(session, run_id)
-    raw = session.get(tables.RawSamples, run_id)
-    if raw is None:
-        raise ApiError(404, "not_found", f"run {run_id} has no stored samples", field="run_id")
-    return run, raw
-
-
-def _unit_token(unit: str) -> str:
-    return re.sub(r"[^A-Za-z0-9µ]+", "_", unit).strip("_") or "unit"
-
-
-def csv_chunks(samples: np.ndarray, fs: float, header: str) -> Iterator[bytes]:
-    """CSV rows ``time,value``: time k / fs [s] and the stored value, both as the shortest decimal that reads back
-    as the same double (``repr``), so the values round-trip exactly (a float32 record's too)."""
-    yield (header + "\n").encode("utf-8")
-    for start in range(0, samples.size, CSV_ROWS):
-        block = samples[start:start + CSV_ROWS]
-        t = (np.arange(start, start + block.size) / fs).tolist()
-        yield "".join([f"{a!r},{b!r}\n" for a, b in zip(t, block.tolist(), strict=True)]).encode("ascii")
-
-
-@router.get(
-    "/runs/{run_id}/samples", summary="A run's raw samples (CSV or .npy)",
-    responses={200: {"content": {"text/csv": {}, "application/octet-stream": {}},
-                     "description": "CSV `time,value` (header names the quantity and unit) or an .npy array"},
-               **error_responses(401, 403, 404, 422)},
-)
-def get_samples(run_id: int = RunId,
-                format: Literal["csv", "npy"] = Query("csv", description="`csv` (time [s], value [unit]) or `npy`"),
-                _principal: Principal = Depends(require_role("reader")),
-                session: Session = Depends(get_session)) -> Response:
-    """The samples exactly as stored, in the run's unit (`si_scale` converts to SI): a CSV of time [s] and
-    value, or a NumPy .npy array of the stored dtype."""
-    run, raw = _load_raw(session, run_id)
-    samples = raw.array()
-    stem = f"run-{run.id}-samples"
-    if format == "npy":
-        head = io.BytesIO()
-        np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(samples))
-        header = head.getvalue()
-        data = raw.data
-
-        def npy() -> Iterator[bytes]:
-            yield header
-            view = memoryview(data)
-            for i in range(0, len(view), 1 << 20):
-                yield bytes(view[i:i + (1 << 20)])
-
-        return StreamingResponse(npy(), media_type="application/octet-stream",
-                                 headers={"Content-Disposition": f'attachment; filename="{stem}.npy"',
-                                          "Content-Length": str(len(header) + len(data)),
-                                          "X-Sample-Unit": run.unit.encode("utf-8").decode("latin-1", "replace")})
-    header = f"time [s],{run.quantity} [{run.unit}]"
-    disposition = f'attachment; filename="{stem}-{_unit_token(run.unit)}.csv"'
-    return StreamingResponse(csv_chunks(samples, run.sampling_rate, header), media_type="text/csv; charset=utf-8",
-                             headers={"Content-Disposition": disposition})
 
 
 # ---------------------------------------------------------------------------------------------- exclusion

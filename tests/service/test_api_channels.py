@@ -1,13 +1,18 @@
 """REST API of multi-channel runs (issue 10 item 7), SQLite and PostgreSQL: upload with a ``channels`` mapping,
-``GET /runs/{id}`` lists the channels and their features, a spectrum per channel (JSON and PNG), refusals."""
+``GET /runs/{id}`` lists the channels and their features, a spectrum and the raw samples per channel (JSON and PNG;
+CSV and .npy), refusals."""
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
+import numpy as np
+
 from tests.service.api_support import auth
 from tests.service.conftest import row_counts
+from tests.service.records import FS, dataset, velocity, write_uff
 
 pytest_plugins = ["tests.service.conftest_api"]
 
@@ -70,3 +75,73 @@ def test_bad_mapping_is_refused_naming_the_field_and_nothing_stored(client, keys
     r = _upload(client, keys["uploader"], {**META, "channels": "not json"})
     assert r.status_code == 422 and r.json()["error"]["field"] == "channels", r.text
     assert row_counts(engine) == before
+
+
+# ------------------------------------------------------------------------------------------- samples
+
+#: A scan file's records: lateral [m/s], torsion [mm/s], other [m/s] (distinct signals, so a mix-up shows).
+SCAN_RECORDS = [(velocity(1), "m/s"), (velocity(2, f0=11.0) * 1e3, "mm/s"), (velocity(3, f0=9.0), "m/s")]
+SCAN3_MAPPING = [*MAPPING, {"record": 3, "role": "other"}]
+
+
+def _samples(client, key, rid, number=None, fmt="csv"):
+    path = f"{RUNS}/{rid}/samples" if number is None else f"{RUNS}/{rid}/channels/{number}/samples"
+    r = client.get(path, params={"format": fmt}, headers=auth(key))
+    assert r.status_code == 200, r.text
+    return r
+
+
+def test_every_channel_downloads_its_own_samples_exactly(client, keys, tmp_path):
+    path = write_uff(tmp_path / "scan3.uff", [dataset(data, node=i, unit=unit)
+                                              for i, (data, unit) in enumerate(SCAN_RECORDS, start=1)])
+    with open(path, "rb") as fh:
+        r = client.post(RUNS, files={"file": (path.name, fh)}, data={**META, "channels": json.dumps(SCAN3_MAPPING)},
+                        headers=auth(keys["uploader"]))
+    assert r.status_code == 201, r.text
+    run = r.json()
+    rid, reader = run["run_id"], keys["reader"]
+    assert [c["number"] for c in run["channels"]] == [1, 2, 3] and run["channels"][0]["primary"]
+    for ch, (data, unit) in zip(run["channels"], SCAN_RECORDS, strict=True):
+        n = ch["number"]
+        assert ch["unit"] == unit
+        csv = _samples(client, reader, rid, n)
+        assert csv.headers["content-type"].startswith("text/csv")
+        assert f'filename="run-{rid}-channel-{n}-samples-' in csv.headers["content-disposition"]
+        header, _, _ = csv.text.partition("\n")
+        assert header == f"time [s],{ch['quantity']} [{unit}]"
+        table = np.loadtxt(io.StringIO(csv.text), delimiter=",", skiprows=1)
+        assert np.array_equal(table[:, 1], data)  # repr values: exact
+        assert np.allclose(table[:, 0], np.arange(data.size) / FS, rtol=0, atol=1e-9)
+        npy = _samples(client, reader, rid, n, "npy")
+        assert npy.headers["content-type"] == "application/octet-stream"
+        assert f'filename="run-{rid}-channel-{n}-samples.npy"' in npy.headers["content-disposition"]
+        assert npy.headers["x-sample-unit"] == unit and int(npy.headers["content-length"]) == len(npy.content)
+        arr = np.load(io.BytesIO(npy.content), allow_pickle=False)
+        assert arr.dtype == np.float64 and np.array_equal(arr, data)
+        if ch["primary"]:  # the primary channel's samples are the run's: the same bytes
+            assert csv.content == _samples(client, reader, rid).content
+            assert npy.content == _samples(client, reader, rid, fmt="npy").content
+
+
+def test_a_missing_channel_or_run_is_404_naming_the_field(client, keys):
+    r = _upload(client, keys["uploader"], {**META, "channels": json.dumps(MAPPING)})
+    rid = r.json()["run_id"]
+    for fmt in ("csv", "npy"):
+        missing = client.get(f"{RUNS}/{rid}/channels/3/samples", params={"format": fmt}, headers=auth(keys["reader"]))
+        assert missing.status_code == 404, missing.text
+        assert missing.json()["error"] == {"code": "not_found", "field": "number",
+                                           "message": f"run {rid} has no channel 3 (it has 2)"}
+    gone = client.get(f"{RUNS}/{rid + 1}/channels/1/samples", headers=auth(keys["reader"]))
+    assert gone.status_code == 404 and gone.json()["error"]["field"] == "run_id"
+    assert client.get(f"{RUNS}/{rid}/channels/0/samples", headers=auth(keys["reader"])).status_code == 422
+
+
+def test_single_channel_run_channel_1_is_the_run_download(client, keys, records):
+    with open(records.uff58b(), "rb") as fh:
+        r = client.post(RUNS, files={"file": ("run.uff", fh)}, data=META, headers=auth(keys["uploader"]))
+    assert r.status_code == 201, r.text
+    rid, reader = r.json()["run_id"], keys["reader"]
+    for fmt in ("csv", "npy"):
+        channel, whole = _samples(client, reader, rid, 1, fmt), _samples(client, reader, rid, fmt=fmt)
+        assert channel.content == whole.content and channel.headers["content-type"] == whole.headers["content-type"]
+    assert np.array_equal(np.load(io.BytesIO(channel.content)), records.samples)

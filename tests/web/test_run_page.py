@@ -1,6 +1,7 @@
 """The run page without a browser (TestClient, SQLite): a multi-channel run lists every channel -- role, what
 its position means, record, the main and bending features or why there are none -- and wires one spectrum
-view per channel by data attributes; a single-channel run shows one spectrum and no channels table."""
+view per channel by data attributes, and links each channel's samples download (CSV, .npy); a single-channel run
+shows one spectrum and no channels table."""
 
 from __future__ import annotations
 
@@ -94,6 +95,17 @@ def test_multi_channel_run_page_lists_every_channel_with_its_features(env):
     assert "bending_unavailable" in _cell(rows[1], "flags")
     assert "lateral channels only" in _cell(rows[2], "bending-none") and torsion["features"]["bending"] is None
     assert other["role"] == "other" and 'data-primary="true"' in rows[1] and 'data-primary="false"' in rows[3]
+    # each row links to its own channel's samples (CSV and .npy); the top button stays the run's (primary) download
+    for n, row in rows.items():
+        links = re.findall(r'<a href="([^"]+)"[^>]*\bdownload\b', row.split('class="samples"', 1)[1])
+        assert links == [f"/api/v1/runs/{run['run_id']}/channels/{n}/samples",
+                         f"/api/v1/runs/{run['run_id']}/channels/{n}/samples?format=npy"], (n, links)
+        assert 'data-label="Samples"' in row
+    top = re.search(r'<a [^>]*id="samples-link"[^>]*>', page.text).group(0)
+    assert f'href="/api/v1/runs/{run["run_id"]}/samples"' in top
+    for n in rows:  # the links answer with that channel's samples
+        r = client.get(f"/api/v1/runs/{run['run_id']}/channels/{n}/samples")
+        assert r.status_code == 200 and r.text.startswith(f"time [s],velocity [{run['channels'][n - 1]['unit']}]")
     # one spectrum view, wired by data attributes (no inline script: the CSP allows none)
     assert page.text.count('data-widget="channel-spectra"') == 1
     assert f'data-run="{run["run_id"]}"' in page.text

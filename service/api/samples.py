@@ -1,0 +1,117 @@
+"""Raw samples downloads: a run's (``GET /runs/{id}/samples``, its primary channel) and any channel's
+(``GET /runs/{id}/channels/{n}/samples``), as CSV or .npy, exactly as stored.
+
+Units: time in s; the samples in the unit they were stored in (``unit`` of the run or channel; ``si_scale``
+converts them to SI). The primary channel's samples are the run's ``raw_samples``, so its download is the
+run's byte for byte.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+from collections.abc import Iterator
+from typing import Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Response
+from fastapi.responses import StreamingResponse
+from sqlalchemy.orm import Session
+
+from service import tables
+from service.api.deps import Principal, get_session, require_role, single_query_values
+from service.api.errors import ApiError, error_responses
+from service.api.runs import ChannelNumber, RunId, _get_run, run_channel
+
+router = APIRouter(tags=["runs"], dependencies=[Depends(single_query_values)])
+
+#: Rows of the CSV samples download per chunk [-].
+CSV_ROWS = 65_536
+#: Bytes of the .npy samples download per chunk [bytes].
+NPY_CHUNK = 1 << 20
+
+_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"content": {"text/csv": {}, "application/octet-stream": {}},
+          "description": "CSV `time,value` (header names the quantity and unit) or an .npy array"},
+    **error_responses(401, 403, 404, 422)}
+_FORMAT = Query("csv", description="`csv` (time [s], value [unit]) or `npy`")
+
+
+def _no_samples(run_id: int) -> ApiError:
+    return ApiError(404, "not_found", f"run {run_id} has no stored samples", field="run_id")
+
+
+def _load_raw(session: Session, run_id: int) -> tuple[tables.Run, tables.RawSamples]:
+    """The run and its stored samples; 404 (field ``run_id``) when either is missing."""
+    run = _get_run(session, run_id)
+    raw = session.get(tables.RawSamples, run_id)
+    if raw is None:
+        raise _no_samples(run_id)
+    return run, raw
+
+
+def _unit_token(unit: str) -> str:
+    """``unit`` as a file-name token, e.g. ``mm/s`` -> ``mm_s``."""
+    return re.sub(r"[^A-Za-z0-9µ]+", "_", unit).strip("_") or "unit"
+
+
+def csv_chunks(samples: np.ndarray, fs: float, header: str) -> Iterator[bytes]:
+    """CSV rows ``time,value``: time k / fs [s] (fs [Hz]) and the stored value, both as the shortest decimal that
+    reads back as the same double (``repr``), so the values round-trip exactly (a float32 record's too)."""
+    yield (header + "\n").encode("utf-8")
+    for start in range(0, samples.size, CSV_ROWS):
+        block = samples[start:start + CSV_ROWS]
+        t = (np.arange(start, start + block.size) / fs).tolist()
+        yield "".join([f"{a!r},{b!r}\n" for a, b in zip(t, block.tolist(), strict=True)]).encode("ascii")
+
+
+def samples_response(samples: np.ndarray, *, fs: float, quantity: str, unit: str, stem: str,
+                     format: Literal["csv", "npy"]) -> StreamingResponse:
+    """Stream ``samples`` (as stored, in ``unit``) sampled at ``fs`` [Hz]: an .npy file of their dtype and bytes
+    (``Content-Length``, ``X-Sample-Unit``), or a CSV ``time [s],<quantity> [<unit>]`` (:func:`csv_chunks`);
+    the file is named ``<stem>.npy`` or ``<stem>-<unit>.csv``."""
+    if format == "npy":
+        head = io.BytesIO()
+        np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(samples))
+        header = head.getvalue()
+        data = memoryview(np.ascontiguousarray(samples)).cast("B")
+
+        def npy() -> Iterator[bytes]:
+            yield header
+            for i in range(0, len(data), NPY_CHUNK):
+                yield bytes(data[i:i + NPY_CHUNK])
+
+        return StreamingResponse(npy(), media_type="application/octet-stream",
+                                 headers={"Content-Disposition": f'attachment; filename="{stem}.npy"',
+                                          "Content-Length": str(len(header) + len(data)),
+                                          "X-Sample-Unit": unit.encode("utf-8").decode("latin-1", "replace")})
+    disposition = f'attachment; filename="{stem}-{_unit_token(unit)}.csv"'
+    return StreamingResponse(csv_chunks(samples, fs, f"time [s],{quantity} [{unit}]"),
+                             media_type="text/csv; charset=utf-8", headers={"Content-Disposition": disposition})
+
+
+@router.get("/runs/{run_id}/samples", summary="A run's raw samples (CSV or .npy)", responses=_RESPONSES)
+def get_samples(run_id: int = RunId, format: Literal["csv", "npy"] = _FORMAT,
+                _principal: Principal = Depends(require_role("reader")),
+                session: Session = Depends(get_session)) -> Response:
+    """The samples exactly as stored, in the run's unit (`si_scale` converts to SI): a CSV of time [s] and
+    value, or a NumPy .npy array of the stored dtype."""
+    run, raw = _load_raw(session, run_id)
+    return samples_response(raw.array(), fs=run.sampling_rate, quantity=run.quantity, unit=run.unit,
+                            stem=f"run-{run.id}-samples", format=format)
+
+
+@router.get("/runs/{run_id}/channels/{number}/samples", summary="A channel's raw samples (CSV or .npy)",
+            responses=_RESPONSES)
+def get_channel_samples(run_id: int = RunId, number: int = ChannelNumber, format: Literal["csv", "npy"] = _FORMAT,
+                        _principal: Principal = Depends(require_role("reader")),
+                        session: Session = Depends(get_session)) -> Response:
+    """The channel's samples exactly as stored, in the channel's unit (its `si_scale` converts to SI): a CSV of
+    time [s] and value, or a NumPy .npy array of the stored dtype. The primary channel's are the run's samples
+    (the same bytes as `GET /runs/{run_id}/samples`)."""
+    run = _get_run(session, run_id)
+    ch = run_channel(run, number)
+    if ch.data is None and run.samples is None:  # the primary channel's samples are the run's raw_samples
+        raise _no_samples(run_id)
+    return samples_response(ch.array(), fs=run.sampling_rate, quantity=ch.quantity, unit=ch.unit,
+                            stem=f"run-{run.id}-channel-{ch.number}-samples", format=format)
