@@ -83,8 +83,13 @@ def pg_session_url(pg_server: PostgresServer) -> str:
 
 
 def _truncate(engine: Engine) -> None:
+    """Empty every table of the shared database but Alembic's (api keys, jobs and schedules included: a test
+    that lists them must see only its own)."""
     with engine.begin() as conn:
-        conn.execute(text(f"TRUNCATE {', '.join(TABLES)} RESTART IDENTITY CASCADE"))
+        names = conn.execute(text("SELECT tablename FROM pg_tables WHERE schemaname = current_schema() "
+                                  "AND tablename <> 'alembic_version'")).scalars().all()
+        quoted = ", ".join('"' + n + '"' for n in names)
+        conn.execute(text(f"TRUNCATE {quoted} RESTART IDENTITY CASCADE"))
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
