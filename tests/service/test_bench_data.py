@@ -51,8 +51,18 @@ def test_manifest_lists_12_synthetic_runs_with_the_truth(manifest):
     assert ex["format"] == "csv" and ex["same_samples_as"] == "H1-V05.uff"
 
 
+#: Where regenerated samples may differ from the bundled ones, as a fraction of the record's RMS: in the
+#: first seconds (the stationary start x0 = factor of the Lyapunov covariance) and after them (the factor of
+#: the nearly singular process-noise covariance Q_d). Both factors come from LAPACK ``eigh``, whose rounding
+#: depends on the CPU (OpenBLAS picks its kernels at run time). Measured between two machines: up to 2.3 % of
+#: the RMS in the first 5 s (the 5 m/s runs, least damped), decaying with the modes' damping to 2e-8-1.2e-4
+#: after; another seed differs by 5-7 RMS.
+START_SECONDS, START_TOL, LATER_TOL = 5.0, 0.05, 1e-3
+
+
 def test_bundled_files_read_back_bit_exactly(manifest):
-    """Every UFF file: sha256 as listed; pyuff reads float64 samples identical to the generator's at the seed."""
+    """Every UFF file: sha256 as listed (the bytes are bit-exact); pyuff reads float64 samples, and they are the
+    generator's at the manifest's seed and truth, to the LAPACK rounding of its covariance factors."""
     gear = load_gear(manifest["gear"])
     for r in manifest["runs"]:
         path = BENCH_DIR / r["file"]
@@ -65,7 +75,11 @@ def test_bundled_files_read_back_bit_exactly(manifest):
         assert 1.0 / d["abscissa_inc"] == pytest.approx(r["fs"], rel=5e-6)     # 6 significant digits
         expected, _ = synth_record(gear, r["strut_outer_length"], r["speed"], load=r["load"], z_m=r["z_m"],
                                    fs=r["fs"], duration=r["duration"], seed=r["seed"], truth=manifest["truth"])
-        np.testing.assert_array_equal(d["data"], expected)
+        rms = float(np.sqrt(np.mean(expected**2)))
+        start = int(START_SECONDS * r["fs"])
+        diff = np.abs(d["data"] - expected)
+        assert diff[:start].max() <= START_TOL * rms, (r["id"], diff[:start].max() / rms)
+        assert diff[start:].max() <= LATER_TOL * rms, (r["id"], diff[start:].max() / rms)
 
 
 def test_bundled_csv_example_equals_its_uff(manifest):
