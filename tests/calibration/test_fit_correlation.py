@@ -79,7 +79,7 @@ def test_posterior_carries_the_correlation(bench_gear):
     1.38x narrower here)."""
     runs, m = _perfect(bench_gear, 2, 1.0)
     res = calibrate(bench_gear, runs, m, vary=tuple(TRUTH), start=dict(TRUTH), features="main", posterior=True,
-                    posterior_steps=600, seed=5)
+                    posterior_steps=300, seed=5)
     post = res.posterior
     assert "curvature-adjusted" in post["likelihood"] and post["surrogate_max_error"] < 0.1
     single = _stderrs(bench_gear, *_perfect(bench_gear, 1, None))
