@@ -94,6 +94,8 @@ class CalibrationSummary(BaseModel):
     aic: float | None
     bic: float | None
     nfev: int | None = Field(description="forward-model evaluations [-]")
+    njev: int | None = Field(None, description="analytic Jacobians (the peak fits' sensitivities x batched spectra) "
+                                               "[-]; 0 or null: the Jacobian was a finite difference")
     warnings: list[str]
     error: str | None
     code_version: str

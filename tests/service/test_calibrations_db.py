@@ -23,6 +23,7 @@ from service.calibrations import (
     latest_calibration,
     result_of_row,
     run_calibration,
+    summary,
 )
 from service.db import session_scope
 from service.ingest import ingest_manifest
@@ -61,6 +62,7 @@ def test_calibration_is_persisted_whole(loaded):
         assert row.redchi == pytest.approx(cal.redchi) and row.nfev == cal.nfev > 0
         assert row.code_version and row.wall_time > 0
         assert cal.njev > 0          # the analytic Jacobian drove the fit
+        assert summary(row)["njev"] == cal.njev
         # a result stored by another version loads: without a newer field (njev), with one this version lacks
         older, newer = dict(row.result), {**row.result, "a_later_field": [1, 2]}
         older.pop("njev")
