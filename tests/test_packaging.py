@@ -123,6 +123,13 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path):
         assert Path(path).resolve().is_relative_to(site.resolve()), f"{path} is not from the installed wheel"
     assert gears == sorted(p.stem for p in (ROOT / "data" / "gears").glob("*.toml"))
     assert bench_files == sorted(p.name for p in (ROOT / "data" / "bench").iterdir())
+    # the dashboard's templates and static files (icon included) are in the wheel
+    web = json.loads(_run([str(python), "-c", "import json, pathlib, service.web as w; d = pathlib.Path(w.__file__)"
+                           ".parent; print(json.dumps({k: sorted(p.name for p in (d / k).iterdir()) for k in "
+                           "('static', 'templates')}))"], work, env))
+    src = ROOT / "service" / "web"
+    assert web == {k: sorted(p.name for p in (src / k).iterdir() if p.suffix in (".js", ".css", ".svg", ".html"))
+                   for k in ("static", "templates")}
 
     out = _run([shimmylab, "db", "upgrade"], work, env)
     heads = sorted(p.name.split("_")[0] for p in (ROOT / "migrations" / "versions").glob("*.py"))

@@ -150,13 +150,23 @@ def plotly_js() -> Response:
     return FileResponse(str(path), media_type="text/javascript", headers={"Cache-Control": "public, max-age=86400"})
 
 
+#: The package's static files and their media types.
+STATIC = {"app.js": "text/javascript", "style.css": "text/css", "favicon.svg": "image/svg+xml"}
+
+
 @router.get("/static/{name}")
 def static_file(name: str) -> Response:
-    """``app.js`` and ``style.css`` of the package."""
-    if name not in ("app.js", "style.css"):
+    """``app.js``, ``style.css`` and ``favicon.svg`` of the package."""
+    if name not in STATIC:
         raise PageError(404, f"No static file {name!r}.")
-    media = "text/javascript" if name.endswith(".js") else "text/css"
-    return FileResponse(str(HERE / "static" / name), media_type=media, headers={"Cache-Control": "no-cache"})
+    return FileResponse(str(HERE / "static" / name), media_type=STATIC[name], headers={"Cache-Control": "no-cache"})
+
+
+@router.get("/favicon.ico", include_in_schema=False)
+def favicon() -> Response:
+    """The icon at the address browsers ask for by default (the API docs' pages, a bookmark): the SVG."""
+    return FileResponse(str(HERE / "static" / "favicon.svg"), media_type="image/svg+xml",
+                        headers={"Cache-Control": "public, max-age=86400"})
 
 
 # ------------------------------------------------------------------------------------------- sign-in

@@ -125,3 +125,24 @@ def test_single_channel_run_page_has_one_spectrum_and_no_channels_table(env):
     fd = ch["features"]["main"]["frequency_hz"]
     assert f"{fd:.4g} ± " in _text(page.split('id="features"', 1)[1].split("</dl>", 1)[0])
     assert "Bending peak" in page and "unavailable" in page  # 1000 Hz: no bending band, and the page says so
+
+
+def test_runs_list_counts_each_runs_channels(env):
+    """The runs table says how many channels a run has and, for a scan run, their roles."""
+    client, runs = env
+    page = client.get("/runs?sort=id&order=asc").text
+    cells = {int(rid): _text(cell) for rid, cell in
+             re.findall(r'<tr data-run-id="(\d+)">.*?<td class="channels"[^>]*>(.*?)</td>', page, re.S)}
+    assert cells[runs["scan"]["run_id"]] == "3 (lateral, torsion, other)"
+    assert cells[runs["single"]["run_id"]] == "1"
+
+
+def test_pages_name_an_icon_that_is_served(env):
+    """Every page links the SVG icon, served also at /favicon.ico (where browsers and the API docs look)."""
+    client, runs = env
+    page = client.get(f"/runs/{runs['single']['run_id']}").text
+    assert '<link rel="icon" href="/static/favicon.svg"' in page
+    for path in ("/static/favicon.svg", "/favicon.ico"):
+        r = client.get(path)
+        assert r.status_code == 200 and r.headers["content-type"].startswith("image/svg+xml")
+        assert r.text.startswith("<svg")
