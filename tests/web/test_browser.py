@@ -66,6 +66,28 @@ def test_admin_recalibrates_and_the_job_succeeds_without_a_reload(page_as):
     assert "calibration" in page.locator("#job-status").inner_text()
 
 
+def test_calibration_residuals_show_every_feature_of_every_channel(server, page_as):
+    """The residual chart draws each run's residual of every feature the fit weighed (the scan run's bending and
+    torsion features too), at the API's values; results without channel rows fall back to the lateral keys."""
+    cal = httpx.get(f"{server.base}/api/v1/calibrations/1").json()
+    want = {(f"run {r['run']}", name): v for r in cal["residuals"] for ch in r["channels"]
+            for name, v in ch["residuals"].items()}
+    assert any(f.startswith("torsion.") for _, f in want) and any(f.startswith("bending.") for _, f in want)
+    page = page_as("reader")
+    page.goto("/calibrations/1")
+    page.wait_for_selector("#residuals .main-svg")
+    drawn = page.evaluate("""() => document.getElementById("residuals").data
+        .flatMap((t) => t.x.map((x, i) => [x, t.meta, t.name, t.y[i]]))""")
+    got = {(x, meta): y for x, meta, _, y in drawn if y is not None}
+    assert got.keys() == want.keys()
+    assert all(got[k] == pytest.approx(want[k], abs=1e-12) for k in want)
+    assert {name for _, meta, name, _ in drawn if meta == "torsion.amplitude"} == {"A_d torsion"}
+    legacy = page.evaluate("""() => { shimmy.calibration({}, [{run: 7, strut_outer_length: 0.14, speed: 10,
+        frequency: 0.5, amplitude: -1.5, zeta: null}]);
+        return document.getElementById("residuals").data.map((t) => [t.meta, t.y[0]]); }""")
+    assert legacy == [["lateral.frequency", 0.5], ["lateral.amplitude", -1.5]]
+
+
 def test_prediction_at_an_untested_strut_length_equals_the_api(server, page_as):
     page = page_as("reader")
     page.goto("/predictions")

@@ -187,6 +187,28 @@ const shimmy = (() => {
       {...layoutBase, margin: {l: 90, r: 10, t: 10, b: 80}, yaxis: {autorange: "reversed"}, title}, plotCfg);
   }
 
+  // Every feature a calibration can weigh, in the order of calibration.fit.FEATURE_NAMES, and its label.
+  const FEATURE_ORDER = ["lateral.frequency", "lateral.amplitude", "lateral.zeta", "bending.frequency", "bending.amplitude",
+                         "bending.zeta", "torsion.frequency", "torsion.amplitude", "torsion.zeta"];
+  const FEATURE_LABEL = {"lateral.frequency": "f_d", "lateral.amplitude": "A_d", "lateral.zeta": "ζ_d",
+                         "bending.frequency": "f_b", "bending.amplitude": "A_b", "bending.zeta": "ζ_b",
+                         "torsion.frequency": "f_d torsion", "torsion.amplitude": "A_d torsion", "torsion.zeta": "ζ_d torsion"};
+
+  // A run's normalised residuals by feature name: every channel's (the calibration result's ``channels`` rows; a second
+  // channel of the same role is named by its label), or the legacy first-lateral keys of results stored before channels.
+  function featureResiduals(r) {
+    const out = {};
+    if (Array.isArray(r.channels) && r.channels.length) {
+      r.channels.forEach((ch) => Object.entries(ch.residuals || {}).forEach(([name, v]) => {
+        if (typeof v !== "number") return;
+        out[name in out ? `${name} (${ch.channel ?? ch.role})` : name] = v;
+      }));
+      return out;
+    }
+    ["frequency", "amplitude", "zeta"].forEach((k) => { if (typeof r[k] === "number") out[`lateral.${k}`] = r[k]; });
+    return out;
+  }
+
   function calibration(corr, residuals) {
     const names = Object.keys(corr);
     if (names.length) heat(document.getElementById("correlation"), names, names.map((a) => names.map((b) => corr[a][b] ?? null)));
@@ -195,9 +217,11 @@ const shimmy = (() => {
     if (!residuals.length) { el.textContent = "No residuals."; return; }
     const runLabel = (r) => `run ${r.run ?? r.run_id}`;
     const cond = (r) => `L1 ${fmt(r.strut_outer_length, 3)} m, V ${fmt(r.speed, 3)} m/s`;
-    const features = ["frequency", "amplitude", "zeta"].filter((k) => residuals.some((r) => typeof r[k] === "number"));
-    const traces = features.map((k) => ({type: "bar", name: {frequency: "f_d", amplitude: "A_d", zeta: "ζ_d"}[k], x: residuals.map(runLabel),
-                                         y: residuals.map((r) => r[k]), text: residuals.map(cond),
+    const perRun = residuals.map(featureResiduals);
+    const features = FEATURE_ORDER.filter((k) => perRun.some((m) => k in m))
+      .concat([...new Set(perRun.flatMap(Object.keys))].filter((k) => !FEATURE_ORDER.includes(k)));
+    const traces = features.map((k) => ({type: "bar", name: FEATURE_LABEL[k] || k, meta: k, x: residuals.map(runLabel),
+                                         y: perRun.map((m) => m[k] ?? null), text: residuals.map(cond),
                                          hovertemplate: "%{x}: %{text}<br>%{y:.2f} σ<extra>%{fullData.name}</extra>"}));
     Plotly.newPlot(el, traces, {...layoutBase, barmode: "group", yaxis: {title: {text: "(model − measured) / σ"}, zeroline: true}, xaxis: {automargin: true},
       shapes: [-2, 2].map((y) => ({type: "line", xref: "paper", x0: 0, x1: 1, y0: y, y1: y, line: {dash: "dot", color: "#999"}}))}, plotCfg);
