@@ -221,7 +221,7 @@ const shimmy = (() => {
     const features = FEATURE_ORDER.filter((k) => perRun.some((m) => k in m))
       .concat([...new Set(perRun.flatMap(Object.keys))].filter((k) => !FEATURE_ORDER.includes(k)));
     const traces = features.map((k) => ({type: "bar", name: FEATURE_LABEL[k] || k, meta: k, x: residuals.map(runLabel),
-                                         y: perRun.map((m) => m[k] ?? null), text: residuals.map(cond),
+                                         y: perRun.map((m) => m[k] ?? null), text: residuals.map(cond), textposition: "none",
                                          hovertemplate: "%{x}: %{text}<br>%{y:.2f} σ<extra>%{fullData.name}</extra>"}));
     Plotly.newPlot(el, traces, {...layoutBase, barmode: "group", yaxis: {title: {text: "(model − measured) / σ"}, zeroline: true}, xaxis: {automargin: true},
       shapes: [-2, 2].map((y) => ({type: "line", xref: "paper", x0: 0, x1: 1, y0: y, y1: y, line: {dash: "dot", color: "#999"}}))}, plotCfg);
