@@ -20,7 +20,9 @@ Jacobian. Everything is vectorised over the runs and channels of a calibration.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,6 +33,8 @@ from calibration.errors import ConditionError
 from calibration.gear import Gear
 from calibration.model import IDX, ModelParameters, jacobian, model_parameters
 
+#: Threads of :func:`thread_map` at most (independent limit-cycle simulations of a prediction or a Jacobian).
+MAX_THREADS = 4
 #: The coefficients BENCH.md calibrates: Eq. (7) coefficient, total torsional damping C_theta + C_sh
 #: [N m s/rad], lateral-bending damping [N m s/rad], disturbance level [m].
 CALIBRATED = ("k_lambda", "c_theta", "C_phi", "q")
@@ -893,6 +897,18 @@ def tiled_runs(runs: BenchRuns, n: int) -> BenchRuns:
     return BenchRuns(*(np.tile(a, n) for a in (runs.strut_outer_length, runs.speed, runs.load, runs.p_L,
                                                 runs.p_R, runs.z_m, runs.noise_psd)),
                      tuple(runs.ids) * n, tuple(runs.channels) * n)
+
+
+def thread_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int | None = None) -> list[Any]:
+    """``[fn(x) for x in items]`` on up to ``workers`` threads (default: the CPUs, at most :data:`MAX_THREADS`),
+    in order. For independent forward evaluations ``fn`` whose time is in compiled kernels that release the GIL
+    (the limit-cycle simulation :func:`calibration.simulate._etd2_kernel`, the peak model
+    :func:`calibration.spectrum._model_kernel`)."""
+    n = min(len(items), workers or min(os.cpu_count() or 1, MAX_THREADS))
+    if n <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(n) as pool:
+        return list(pool.map(fn, items))
 
 
 def subset_runs(runs: BenchRuns, index: Any) -> BenchRuns:

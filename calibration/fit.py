@@ -55,6 +55,7 @@ from calibration.bench import (
     nominal_coefficients,
     predict_channels,
     subset_runs,
+    thread_map,
     tiled_runs,
 )
 from calibration.errors import ShimmyError
@@ -441,14 +442,17 @@ class _Problem:
             rows = np.flatnonzero(np.isin(run, bad))
             base = _feature_matrix(pred)[rows]
             steps = _forward_steps(x, DIFF_STEP, *(self.bounds if self.bounds is not None else (None, None)))
-            for j in range(p):
-                h = float(steps[j])
+
+            def shifted(j: int) -> PredictedChannels:
                 xj = x.copy()
-                xj[j] += h
-                pj = predict_channels(self.gear, sub, self.theta(xj), self.variant, bending=self.bending,
-                                      linearisation=self.linearisation)
+                xj[j] += steps[j]
+                return predict_channels(self.gear, sub, self.theta(xj), self.variant, bending=self.bending,
+                                        linearisation=self.linearisation)
+
+            # independent evaluations (limit cycles: compiled, GIL released) on threads
+            for j, pj in enumerate(thread_map(shifted, list(range(p)))):
                 self.nfev += 1      # a forward evaluation (of these runs only)
-                d[rows, :, j] = np.nan_to_num((_feature_matrix(pj) - base) / h, nan=0.0)
+                d[rows, :, j] = np.nan_to_num((_feature_matrix(pj) - base) / float(steps[j]), nan=0.0)
         m = self.measured
         with np.errstate(invalid="ignore", divide="ignore"):
             scale = -np.stack([1.0 / m.frequency_std, m.amplitude / m.amplitude_std / pred.amplitude,

@@ -30,6 +30,7 @@ from calibration.bench import (
     calibrated_overrides,
     channel_spectra,
     predict_channels,
+    thread_map,
 )
 from calibration.fit import CalibrationResult
 from calibration.gear import Gear
@@ -305,19 +306,22 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
     fast = _linearised_features(gear, cal, two, names, logs, centre, cov) if cov is not None else None
     if fast is not None:
         v0, std = fast
-    else:
-        v0 = feats(centre)
+    else:   # re-extracted features (limit cycles at unstable conditions): independent evaluations on threads
+        p = len(names)
+        if how == "samples":
+            points = [centre, *X[:50]]
+        elif cov is not None:
+            step = _FD_STEP * np.eye(p)
+            points = [centre, *(centre + step), *(centre - step)]
+        else:
+            points = [centre]
+        vals = np.array(thread_map(feats, points))
+        v0 = vals[0]
         std = np.full(v0.size, np.nan)
         if how == "samples":
-            vals = np.array([feats(x) for x in X[:50]])
-            std = np.std(vals, axis=0, ddof=1)
+            std = np.std(vals[1:], axis=0, ddof=1)
         elif cov is not None:
-            J = np.zeros((v0.size, len(names)))
-            for j in range(len(names)):
-                xp, xm = centre.copy(), centre.copy()
-                xp[j] += _FD_STEP
-                xm[j] -= _FD_STEP
-                J[:, j] = (feats(xp) - feats(xm)) / (2 * _FD_STEP)
+            J = ((vals[1:p + 1] - vals[p + 1:]) / (2 * _FD_STEP)).T
             std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
 
     def num(v: float) -> float | None:

@@ -195,7 +195,7 @@ def _remainder(x: np.ndarray, q: np.ndarray, A: np.ndarray, f: np.ndarray, g: np
         g[i] = s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)   # releases the GIL: independent simulations run on threads in parallel
 def _etd2_kernel(x: np.ndarray, g_prev: np.ndarray, q: np.ndarray, A: np.ndarray, gam: np.ndarray,
                  gam2h: np.ndarray, xi: np.ndarray, noisy: bool, C: np.ndarray, out: np.ndarray,
                  decimate: int, phase: int, n_steps: int, bound: float) -> tuple[int, int]:

@@ -608,7 +608,7 @@ def _sinc_d_scalar(y: float, s: float, c: float) -> tuple[float, float]:
     return v, (c - v) / y
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)   # releases the GIL: peak fits on threads overlap in the kernel
 def _model_kernel(x: np.ndarray, fw: np.ndarray, fc: float, df: float, c0: float, half_width_bins: float,
                   glx: np.ndarray, glw: np.ndarray, jac: bool, M: np.ndarray, J: np.ndarray) -> None:
     """Compiled body of :func:`_model`: fills M (n,) and, if ``jac``, J (n, 5)."""

@@ -80,3 +80,27 @@ def test_prediction_matches_long_synthetic_records(bench_gear):
         assert abs(m.frequency_hz - pf.frequency_hz[k]) < 3.5 * m.frequency_std
         assert abs(np.log(m.amplitude / pf.amplitude[k])) < 3.5 * m.amplitude_std / m.amplitude
         assert abs(m.zeta - pf.zeta[k]) < 3.5 * m.zeta_std
+
+
+def test_limit_cycles_and_peak_fits_on_threads_equal_the_sequential_ones(bench_gear):
+    """The compiled kernels that release the GIL (ETD2 limit cycle, peak model) give bit-identical spectra and
+    features on concurrent threads: the re-extracted prediction and Jacobian rely on it."""
+    from calibration.bench import Channel, channel_spectra, limit_cycle_psds, thread_map
+    from calibration.spectrum import features_from_psd
+
+    runs = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": 12.0, "load": 250.0,
+                                                "channels": [Channel("lateral", 0.08), Channel("torsion", 0.05)]}
+                                               for L in (0.12, 0.13, 0.14, 0.15)])
+    sp = channel_spectra(bench_gear, runs, {"k_lambda": 1.0, "c_theta": 0.3, "C_phi": 3.0, "q": 1e-6})
+    assert (sp.max_real_run > 0).all()                  # every run on the limit-cycle branch
+    out = sp.table.output_matrix()[:2]
+
+    def one(k):
+        f, P = limit_cycle_psds(sp.params.values[k], out, 0.0)
+        return P, [features_from_psd(f, row)[:3] for row in P]
+
+    sequential = [one(k) for k in range(runs.size)]
+    threaded = thread_map(one, list(range(runs.size)), workers=4)
+    for (P1, f1), (P2, f2) in zip(sequential, threaded, strict=True):
+        np.testing.assert_array_equal(P1, P2)
+        assert f1 == f2

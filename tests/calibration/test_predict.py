@@ -80,3 +80,4 @@ def test_each_sample_keeps_its_own_crossing(bench_gear):
         both = np.isfinite(fast) & np.isfinite(slow)
         assert both.sum() >= 10
         np.testing.assert_allclose(fast[both], slow[both], rtol=1e-6)
+
