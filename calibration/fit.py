@@ -1077,7 +1077,8 @@ def _posterior(problem: _Problem, params: lmfit.Parameters, vary: Sequence[str],
     94, 167-183): evaluated at x_hat + C (x - x_hat) with C = L_I L^-1 (L_I L_I^T = covar_independent), so
     that C^T J^T J C = covar^-1: the posterior keeps the shape of the residuals' likelihood and has the
     sandwich's curvature at the optimum. In z that is the residuals at x_hat + L_I z, reported at
-    x_hat + L z.
+    x_hat + L z; the prior box then also requires x_hat + L_I z inside the fit bounds (a further truncation
+    only where the fit bounds are within 4 independent SEs).
 
     By default the likelihood uses a *surrogate* of the residual vector: a full cubic in z fitted to
     ``design_points`` exact forward-model evaluations on a scrambled Sobol design over the box, checked

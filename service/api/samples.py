@@ -50,9 +50,16 @@ def _load_raw(session: Session, run_id: int) -> tuple[tables.Run, tables.RawSamp
     return run, raw
 
 
+def _ascii_unit(unit: str) -> str:
+    """``unit`` in ASCII, as a header carries it the same to every client: micro as ``u`` (``µm/s`` -> ``um/s``, a
+    spelling the readers accept), anything else outside ASCII as ``?``."""
+    return unit.replace("µ", "u").replace("μ", "u").encode("ascii", "replace").decode("ascii")
+
+
 def _unit_token(unit: str) -> str:
-    """``unit`` as a file-name token, e.g. ``mm/s`` -> ``mm_s``."""
-    return re.sub(r"[^A-Za-z0-9µ]+", "_", unit).strip("_") or "unit"
+    """``unit`` as an ASCII file-name token, e.g. ``mm/s`` -> ``mm_s``, ``µm/s`` -> ``um_s`` (a header value is
+    latin-1 at most; ASCII is what every client reads the same)."""
+    return re.sub(r"[^A-Za-z0-9]+", "_", _ascii_unit(unit)).strip("_") or "unit"
 
 
 def csv_chunks(samples: np.ndarray, fs: float, header: str) -> Iterator[bytes]:
@@ -84,7 +91,7 @@ def samples_response(samples: np.ndarray, *, fs: float, quantity: str, unit: str
         return StreamingResponse(npy(), media_type="application/octet-stream",
                                  headers={"Content-Disposition": f'attachment; filename="{stem}.npy"',
                                           "Content-Length": str(len(header) + len(data)),
-                                          "X-Sample-Unit": unit.encode("utf-8").decode("latin-1", "replace")})
+                                          "X-Sample-Unit": _ascii_unit(unit)})
     disposition = f'attachment; filename="{stem}-{_unit_token(unit)}.csv"'
     return StreamingResponse(csv_chunks(samples, fs, f"time [s],{quantity} [{unit}]"),
                              media_type="text/csv; charset=utf-8", headers={"Content-Disposition": disposition})
@@ -111,7 +118,8 @@ def get_channel_samples(run_id: int = RunId, number: int = ChannelNumber, format
     (the same bytes as `GET /runs/{run_id}/samples`)."""
     run = _get_run(session, run_id)
     ch = run_channel(run, number)
-    if ch.data is None and run.samples is None:  # the primary channel's samples are the run's raw_samples
+    # the primary channel's samples are the run's raw_samples; any other channel holds its own
+    if ch.data is None and (not ch.primary or run.samples is None):
         raise _no_samples(run_id)
     return samples_response(ch.array(), fs=run.sampling_rate, quantity=ch.quantity, unit=ch.unit,
                             stem=f"run-{run.id}-channel-{ch.number}-samples", format=format)

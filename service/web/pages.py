@@ -162,7 +162,7 @@ def static_file(name: str) -> Response:
     return FileResponse(str(HERE / "static" / name), media_type=STATIC[name], headers={"Cache-Control": "no-cache"})
 
 
-@router.get("/favicon.ico", include_in_schema=False)
+@router.api_route("/favicon.ico", methods=["GET", "HEAD"], include_in_schema=False)
 def favicon() -> Response:
     """The icon at the address browsers ask for by default (the API docs' pages, a bookmark): the SVG."""
     return FileResponse(str(HERE / "static" / "favicon.svg"), media_type="image/svg+xml",
@@ -256,8 +256,8 @@ def query_runs(session: Session, *, gear: str | None = None, strut_min: float | 
     col = SORTS.get(sort, R.id)
     order = [col.desc().nulls_last() if desc else col.asc().nulls_last(), R.id.desc() if desc else R.id]
     ids = list(session.scalars(joined.where(*conds).order_by(*order).limit(limit).offset(offset)))
-    rows = session.scalars(select(R).where(R.id.in_(ids)).options(selectinload(R.features),
-                                                                  selectinload(R.gear))).all()
+    rows = session.scalars(select(R).where(R.id.in_(ids)).options(selectinload(R.features), selectinload(R.gear),
+                                                                  selectinload(R.channels))).all()
     by_id = {r.id: r for r in rows}
     return total, [run_summary(by_id[i]) for i in ids if i in by_id]
 

@@ -9,6 +9,7 @@ times sqrt((1 + rho') / 2) -- exactly, since the duplicates have the same Jacobi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -21,9 +22,11 @@ TRUTH = {"k_lambda": 0.9, "c_theta": 0.31, "q": 1.1e-6}
 GRID = [(0.17, 6.0), (0.14, 11.0), (0.11, 17.0), (0.155, 14.0)]
 
 
-def _perfect(gear, n_channels: int, rho: float | None) -> tuple[BenchRuns, MeasuredChannels]:
+def _perfect(gear, n_channels: int, rho: float | None, features: tuple[int, ...] = (0, 1, 2)
+             ) -> tuple[BenchRuns, MeasuredChannels]:
     """Runs whose measured main features equal the prediction at TRUTH, u = (0.02 Hz, 2 %, 0.003), with
-    ``n_channels`` identical lateral channels; correlation rho between the duplicates' same features."""
+    ``n_channels`` identical lateral channels; correlation rho between the duplicates' same features (those of
+    ``features``: 0 f_d, 1 A_d, 2 zeta_d; the others independent)."""
     recs = [{"strut_outer_length": L, "speed": V, "load": 70.0, "id": f"{L}-{V}",
              "channels": [Channel("lateral", 0.08)] * n_channels} for L, V in GRID]
     runs = BenchRuns.from_records(gear, recs)
@@ -36,7 +39,7 @@ def _perfect(gear, n_channels: int, rho: float | None) -> tuple[BenchRuns, Measu
         for a in range(n_channels):
             for b in range(n_channels):
                 if a != b:
-                    block[6 * a:6 * a + 3, 6 * b:6 * b + 3] = rho * np.eye(3)
+                    block[6 * a:6 * a + 3, 6 * b:6 * b + 3] = rho * np.diag([float(j in features) for j in range(3)])
         corr = np.full((6 * n, 6 * n), np.nan)
         for k in range(len(GRID)):
             at = 6 * n_channels * k
@@ -74,22 +77,26 @@ def test_partial_correlation_follows_the_same_law(bench_gear):
 
 
 def test_posterior_carries_the_correlation(bench_gear):
-    """The posterior's likelihood is curvature-adjusted to the sandwich (Chandler & Bate 2007): fully
-    correlated duplicates give the posterior width of the sandwich SE, not the independent one (which is
-    1.38x narrower here)."""
-    runs, m = _perfect(bench_gear, 2, 1.0)
+    """The posterior's likelihood is curvature-adjusted to the sandwich (Chandler & Bate 2007). Three duplicated
+    channels whose f_d are fully correlated (their A_d and zeta_d independent) make a sandwich that is not a
+    multiple of the independent covariance (SE ratios 1.52 / 1.11 / 1.48 for k_lambda / c_theta / q): the
+    posterior widths follow the sandwich SE of each coefficient, which no common rescaling of the
+    independent likelihood does."""
+    runs, m = _perfect(bench_gear, 3, 1.0, features=(0,))
     res = calibrate(bench_gear, runs, m, vary=tuple(TRUTH), start=dict(TRUTH), features="main", posterior=True,
                     posterior_steps=300, seed=5)
     post = res.posterior
-    assert "curvature-adjusted" in post["likelihood"] and post["surrogate_max_error"] < 0.1
-    single = _stderrs(bench_gear, *_perfect(bench_gear, 1, None))
+    # the cubic surrogate of 54 residuals is good to a fraction of one u (calibrate warns above 0.1)
+    assert "curvature-adjusted" in post["likelihood"] and post["surrogate_max_error"] < 0.25
+    independent = _stderrs(bench_gear, runs, dataclasses.replace(m, correlation=None))
+    ratios = {}
     for name, est in res.parameters.items():
         samples = np.log(np.asarray(post["samples"][name]))
         half = (np.percentile(samples, 84) - np.percentile(samples, 16)) / 2     # in ln theta
         sandwich = est.stderr / est.value
-        assert sandwich == pytest.approx(single[name] * math.sqrt((1.0 + 0.9) / 2.0), rel=1e-3)
-        assert half == pytest.approx(sandwich, rel=0.15), name
-        assert half > 1.2 * single[name] / math.sqrt(2.0), name      # not the independent width
+        assert half == pytest.approx(sandwich, rel=0.1), name
+        ratios[name] = sandwich / independent[name]
+    assert max(ratios.values()) / min(ratios.values()) > 1.3     # no common scale: 0.1 either side cannot span it
 
 
 def test_direction_standard_errors_carry_the_correlation(bench_gear):

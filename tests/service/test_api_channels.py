@@ -79,8 +79,8 @@ def test_bad_mapping_is_refused_naming_the_field_and_nothing_stored(client, keys
 
 # ------------------------------------------------------------------------------------------- samples
 
-#: A scan file's records: lateral [m/s], torsion [mm/s], other [m/s] (distinct signals, so a mix-up shows).
-SCAN_RECORDS = [(velocity(1), "m/s"), (velocity(2, f0=11.0) * 1e3, "mm/s"), (velocity(3, f0=9.0), "m/s")]
+#: A scan file's records: lateral [m/s], torsion [mm/s], other [µm/s] (distinct signals, so a mix-up shows).
+SCAN_RECORDS = [(velocity(1), "m/s"), (velocity(2, f0=11.0) * 1e3, "mm/s"), (velocity(3, f0=9.0) * 1e6, "µm/s")]
 SCAN3_MAPPING = [*MAPPING, {"record": 3, "role": "other"}]
 
 
@@ -106,7 +106,9 @@ def test_every_channel_downloads_its_own_samples_exactly(client, keys, tmp_path)
         assert ch["unit"] == unit
         csv = _samples(client, reader, rid, n)
         assert csv.headers["content-type"].startswith("text/csv")
-        assert f'filename="run-{rid}-channel-{n}-samples-' in csv.headers["content-disposition"]
+        ascii_unit = unit.replace("µ", "u")     # headers carry ASCII: µm/s as um/s
+        assert f'filename="run-{rid}-channel-{n}-samples-{ascii_unit.replace("/", "_")}.csv"' \
+            in csv.headers["content-disposition"]
         header, _, _ = csv.text.partition("\n")
         assert header == f"time [s],{ch['quantity']} [{unit}]"
         table = np.loadtxt(io.StringIO(csv.text), delimiter=",", skiprows=1)
@@ -115,7 +117,7 @@ def test_every_channel_downloads_its_own_samples_exactly(client, keys, tmp_path)
         npy = _samples(client, reader, rid, n, "npy")
         assert npy.headers["content-type"] == "application/octet-stream"
         assert f'filename="run-{rid}-channel-{n}-samples.npy"' in npy.headers["content-disposition"]
-        assert npy.headers["x-sample-unit"] == unit and int(npy.headers["content-length"]) == len(npy.content)
+        assert npy.headers["x-sample-unit"] == ascii_unit and int(npy.headers["content-length"]) == len(npy.content)
         arr = np.load(io.BytesIO(npy.content), allow_pickle=False)
         assert arr.dtype == np.float64 and np.array_equal(arr, data)
         if ch["primary"]:  # the primary channel's samples are the run's: the same bytes

@@ -56,8 +56,9 @@ def test_manifest_lists_12_synthetic_runs_with_the_truth(manifest):
 #: the nearly singular process-noise covariance Q_d). Both factors come from LAPACK ``eigh``, whose rounding
 #: depends on the CPU (OpenBLAS picks its kernels at run time). Measured between two machines: up to 2.3 % of
 #: the RMS in the first 5 s (the 5 m/s runs, least damped), decaying with the modes' damping to 2e-8-1.2e-4
-#: after; another seed differs by 5-7 RMS.
-START_SECONDS, START_TOL, LATER_TOL = 5.0, 0.05, 1e-3
+#: after; another seed differs by 5-7 RMS, a 0.1 % change of a truth value by 1.6e-3-4.6e-3 after 5 s. The start
+#: tolerance is 4x the one measured pair, the later one what still catches a 0.1 % truth change.
+START_SECONDS, START_TOL, LATER_TOL = 5.0, 0.1, 1e-3
 
 
 def test_bundled_files_read_back_bit_exactly(manifest):

@@ -86,6 +86,14 @@ def test_calibration_residuals_show_every_feature_of_every_channel(server, page_
         frequency: 0.5, amplitude: -1.5, zeta: null}]);
         return document.getElementById("residuals").data.map((t) => [t.meta, t.y[0]]); }""")
     assert legacy == [["lateral.frequency", 0.5], ["lateral.amplitude", -1.5]]
+    # two lateral spots in each of two runs: one trace per spot, the same names in both runs
+    twin = page.evaluate("""() => { const ch = (f1, f2) => [
+            {channel: "a", role: "lateral", residuals: {"lateral.frequency": f1}},
+            {channel: "b", role: "lateral", residuals: {"lateral.frequency": f2}}];
+        shimmy.calibration({}, [{run: 1, strut_outer_length: 0.14, speed: 5, channels: ch(1, 2)},
+                                {run: 2, strut_outer_length: 0.14, speed: 10, channels: ch(3, 4)}]);
+        return document.getElementById("residuals").data.map((t) => [t.meta, t.y]); }""")
+    assert twin == [["lateral.frequency", [1, 3]], ["lateral.frequency (channel 2)", [2, 4]]]
 
 
 def test_prediction_at_an_untested_strut_length_equals_the_api(server, page_as):

@@ -194,14 +194,15 @@ const shimmy = (() => {
                          "bending.frequency": "f_b", "bending.amplitude": "A_b", "bending.zeta": "ζ_b",
                          "torsion.frequency": "f_d torsion", "torsion.amplitude": "A_d torsion", "torsion.zeta": "ζ_d torsion"};
 
-  // A run's normalised residuals by feature name: every channel's (the calibration result's ``channels`` rows; a second
-  // channel of the same role is named by its label), or the legacy first-lateral keys of results stored before channels.
+  // A run's normalised residuals by feature name: every channel's (the calibration result's ``channels`` rows), or the
+  // legacy first-lateral keys of results stored before channels.
   function featureResiduals(r) {
     const out = {};
     if (Array.isArray(r.channels) && r.channels.length) {
-      r.channels.forEach((ch) => Object.entries(ch.residuals || {}).forEach(([name, v]) => {
+      // a second channel of the same role is named by its place in the run (the same across runs)
+      r.channels.forEach((ch, i) => Object.entries(ch.residuals || {}).forEach(([name, v]) => {
         if (typeof v !== "number") return;
-        out[name in out ? `${name} (${ch.channel ?? ch.role})` : name] = v;
+        out[name in out ? `${name} (channel ${i + 1})` : name] = v;
       }));
       return out;
     }
