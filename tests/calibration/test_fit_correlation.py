@@ -76,6 +76,62 @@ def test_partial_correlation_follows_the_same_law(bench_gear):
 
 
 
+def test_posterior_adjustment_gives_the_sandwich_on_a_linear_problem(monkeypatch):
+    """For linear residuals the curvature-adjusted posterior is exactly the Gaussian with the sandwich covariance
+    (Chandler & Bate 2007): a correlation that is no multiple of the identity, three parameters of very
+    different scales, the surrogate path of the calibration's posterior."""
+    import lmfit
+
+    from calibration import fit
+
+    rng = np.random.default_rng(0)
+    n, x0 = 24, np.array([0.0, 0.5, -0.2])
+    # eight residuals inform each parameter (scales 1, 3, 0.3, slightly mixed); the first eight are correlated
+    # (rho 0.9): parameter 0's SE grows by sqrt(1 + 7 rho) = 2.7, the others' hardly
+    J = np.kron(np.eye(3), np.ones((8, 1))) * [1.0, 3.0, 0.3] + 0.05 * rng.normal(size=(n, 3))
+    R = np.eye(n)
+    R[:8, :8] = 0.9 + 0.1 * np.eye(8)
+    independent = np.linalg.inv(J.T @ J)
+    sandwich = independent @ (J.T @ R @ J) @ independent
+
+    class Linear:
+        def residual(self, x):
+            return J @ (np.asarray(x) - x0)
+
+        def mask(self):
+            return np.ones(n, dtype=bool)
+
+    params = lmfit.Parameters()
+    for i, v in enumerate(x0):
+        params.add(f"a{i}", value=v, min=-50, max=50)
+    monkeypatch.setattr(fit, "_pname", lambda name: name)
+    monkeypatch.setattr(fit, "_is_positive", lambda name: False)
+    names = ["a0", "a1", "a2"]
+    out = fit._posterior(Linear(), params, names, sandwich, 500, 32, 3, covar_independent=independent)
+    X = np.array([out["samples"][k] for k in names]).T
+    ratio = np.std(X, axis=0) / np.sqrt(np.diag(sandwich))
+    assert np.all(np.abs(ratio - 1.0) < 0.15), ratio                          # emcee's sampling error: ~5-8 %
+    assert "curvature-adjusted" in out["likelihood"]
+    scale = np.sqrt(np.diag(sandwich) / np.diag(independent))
+    assert scale.max() / scale.min() > 2.0                                   # no common rescale matches both
+
+
+def test_calibrate_hands_the_posterior_both_covariances(bench_gear, monkeypatch):
+    """With correlated features the posterior gets the sandwich and the independent covariance (so that it can
+    adjust); without correlation the two are the same."""
+    from calibration import fit
+
+    seen = []
+    monkeypatch.setattr(fit, "_posterior", lambda *a, covar_independent=None, **k: seen.append(
+        (np.asarray(a[3]), covar_independent)) or {"fraction_near_box_edge": 0.0})
+    for rho in (1.0, None):
+        runs, m = _perfect(bench_gear, 2, rho, features=(0,))
+        calibrate(bench_gear, runs, m, vary=tuple(TRUTH), start=dict(TRUTH), features="main", posterior=True)
+    (sw, ind), (same, ind2) = seen
+    assert not np.allclose(sw, ind) and np.allclose(same, ind2)
+
+
+@pytest.mark.study   # 40-60 s: the surrogate's 144 forward evaluations; python3 tasks.py test -m study
 def test_posterior_carries_the_correlation(bench_gear):
     """The posterior's likelihood is curvature-adjusted to the sandwich (Chandler & Bate 2007). Three duplicated
     channels whose f_d are fully correlated (their A_d and zeta_d independent) make a sandwich that is not a
