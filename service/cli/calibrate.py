@@ -64,8 +64,9 @@ def _format_calibration(s: dict) -> str:
             rel = f" ({100 * se / p['value']:.1f} %)" if se and p["value"] else ""
             lines.append(f"  {name:10s} = {p['value']:.5g} +- {se:.2g}{rel}" if se is not None else
                          f"  {name:10s} = {p['value']:.5g} (no standard error)")
+        jac = f" and {s['njev']} Jacobians" if s.get("njev") else ""
         lines.append(f"  reduced chi-square {s['redchi']:.3f}, AIC {s['aic']:.2f}, BIC {s['bic']:.2f}, "
-                     f"{s['nfev']} evaluations")
+                     f"{s['nfev']} evaluations{jac}")
     if s.get("error"):
         lines.append(f"  error: {s['error']}")
     for w in s["warnings"]:
