@@ -635,7 +635,9 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
     variant : str
         Model variant.
     method : str
-        ``least_squares`` (scipy trust-region reflective) or ``leastsq`` (Levenberg-Marquardt).
+        ``least_squares`` (scipy trust-region reflective) or ``leastsq`` (Levenberg-Marquardt); with the
+        Jacobian linearisation both take the analytic Jacobian of the fits' sensitivities
+        (:meth:`_Problem.jacobian`), otherwise finite differences of forward evaluations.
     use_zeta : bool
         Include the zeta residuals of resolved peaks (BENCH.md section 5.3 recommends it).
     global_start : bool
@@ -730,12 +732,14 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
            else {"epsfcn": 1e-6, "xtol": FIT_XTOL, "ftol": FIT_FTOL})
     if method not in ("least_squares", "leastsq"):
         raise CalibrationError(f"unknown method {method!r}: expected least_squares or leastsq")
-    analytic = method == "least_squares" and problem.analytic
+    analytic = problem.analytic
     if analytic:
         # the Jacobian from the fits' sensitivities (one cold-started forward evaluation per iterate, the
-        # perturbed spectra batched) instead of p + 1 cold-started evaluations (_Problem.jacobian)
-        kws.pop("diff_step")
-        kws["jac"] = lambda p: problem.jacobian([p[_pname(n)].value for n in vary])
+        # perturbed spectra batched) instead of p + 1 cold-started evaluations (_Problem.jacobian); lmfit
+        # applies its bounds transformation's chain rule for leastsq
+        kws.pop("diff_step" if method == "least_squares" else "epsfcn")
+        kws["jac" if method == "least_squares" else "Dfun"] = \
+            lambda p: problem.jacobian([p[_pname(n)].value for n in vary])
     out = lmfit.minimize(fcn, params, method=method, **kws)
     best = [out.params[_pname(n)].value for n in vary]
     final = problem.predict(best)

@@ -74,10 +74,12 @@ def test_analytic_jacobian_equals_the_refitted_central_difference(bench_gear):
     assert np.abs(J[unstable_rows]).max() > 0.1 * np.abs(J_ref).max()
 
 
-def test_calibration_with_the_analytic_jacobian_recovers_perfect_data(bench_gear):
+@pytest.mark.parametrize("method", ["least_squares", "leastsq"])
+def test_calibration_with_the_analytic_jacobian_recovers_perfect_data(bench_gear, method):
     runs, m = _perfect(bench_gear, CONDITIONS[:4])      # the stable runs (limit cycles cost seconds each)
     start = {"k_lambda": 0.7, "c_theta": 0.4, "C_phi": 4.5, "q": 0.8e-6}
-    res = calibrate(bench_gear, runs, m, vary=tuple(TRUTH), start=start, features=["main", "bending", "torsion"])
+    res = calibrate(bench_gear, runs, m, vary=tuple(TRUTH), start=start, features=["main", "bending", "torsion"],
+                    method=method)
     assert res.njev > 0
     assert res.nfev <= 3 * res.njev + 2        # no finite-difference evaluations besides the iterates
     for name, est in res.parameters.items():
