@@ -25,6 +25,9 @@ def serve(
                                         "and make a first calibration (progress on stderr)."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
     log_level: str = typer.Option("info", help="uvicorn log level: critical, error, warning, info, debug."),
+    warm: bool = typer.Option(True, "--warm-up/--no-warm-up",
+                              help="Compile or load the prediction kernels in the background at start, so that the "
+                                   "first prediction answers at once."),
 ) -> None:
     """Serve the REST API: migrations applied, the bundled runs calibrated on a first start, then uvicorn.
 
@@ -37,6 +40,7 @@ def serve(
     from service.bootstrap import bootstrap_data, ensure_admin_key, migrate_database
     from service.db import is_sqlite, make_engine
     from service.settings import get_settings, normalise_database_url
+    from service.warmup import start_warm_up
 
     settings = get_settings()
     if url:
@@ -62,6 +66,8 @@ def serve(
         if not is_sqlite(engine):
             typer.echo("PostgreSQL: jobs run on `shimmylab worker` (start at least one)", err=True)
         sys.stdout.flush()
+        if warm:
+            start_warm_up(lambda line: typer.echo(line, err=True))
         uvicorn.run(create_app(settings, engine=engine), host=host, port=port, log_level=log_level,
                     proxy_headers=True)
     finally:

@@ -114,8 +114,9 @@ def test_health_answers_within_100_ms_after_30_s_of_expensive_requests(tmp_path)
     migrate.upgrade(url)
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    server = Proc(["serve", "--no-bootstrap", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-                  {"SHIMMYLAB_DATABASE_URL": url}, tmp_path, "serve")  # default settings: the limit is on
+    # default settings (the limit is on); no warm-up, whose start-up compile is not the load this test measures
+    server = Proc(["serve", "--no-bootstrap", "--no-warm-up", "--host", "127.0.0.1", "--port", str(port),
+                   "--log-level", "warning"], {"SHIMMYLAB_DATABASE_URL": url}, tmp_path, "serve")
     try:
         wait_http(f"{base}/health", server, timeout=120)
         load = subprocess.Popen([sys.executable, "-c", HAMMER, base, "36", "4"], stdout=subprocess.PIPE, text=True)

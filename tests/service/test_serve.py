@@ -66,6 +66,10 @@ def test_serve_bootstraps_an_empty_database_once(tmp_path):
         r = httpx.put(f"{base}/schedules/bench-uav", json={"cron": "0 3 * * *"}, headers=auth(key.group(1)))
         assert r.status_code == 201, r.text  # the printed key is an admin key
         assert httpx.get(f"http://127.0.0.1:{port}/docs").status_code == 200
+        deadline = time.monotonic() + 120
+        while "warm-up:" not in first.output()[1] and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert re.search(r"warm-up: prediction kernels ready in [\d.]+ s", first.output()[1]), first.output()[1]
     finally:
         assert _stopped(first)
     second = Proc(["serve", "--port", str(port)], env, tmp_path, "serve-2")
