@@ -14,7 +14,7 @@ functions already compiled and the loaded gear and calibration; it only computes
 picklable result, touching no database, lock or socket of the parent. What a child compiles is lost with
 it, so the parent compiles the science layer's numba kernels once (:func:`warm_up`, before the first
 fork; about 1 s from numba's disk cache, much longer on a cold cache) and that time is not counted in
-any budget. A budget of 0 runs the computation in the calling thread (no limit).
+any budget; ``shimmylab serve`` starts it in the background at start (:func:`start_warm_up`). A budget of 0 runs the computation in the calling thread (no limit).
 """
 
 from __future__ import annotations
@@ -69,6 +69,25 @@ def warm_up() -> None:
             runs = BenchRuns.from_records(gear, [{"strut_outer_length": 0.125, "speed": 12.0, "load": load}])
             predict_channels(gear, replace(runs, channels=channels), nominal_coefficients(gear))
         _warm = True
+
+
+def start_warm_up(report: Callable[[str], None]) -> threading.Thread:
+    """:func:`warm_up` on a daemon thread at server start, so that the first request finds the kernels compiled
+    (a fresh install's first prediction otherwise waited 7-11 s for them); ``report`` gets one line when it ends,
+    with its time or why it failed (then the first request warms up, as without this). A request that arrives
+    during the warm-up waits for it on the lock."""
+
+    def run() -> None:
+        t0 = time.perf_counter()
+        try:
+            warm_up()
+            report(f"warm-up: prediction kernels ready in {time.perf_counter() - t0:.1f} s")
+        except Exception as exc:  # noqa: BLE001 -- the server serves either way
+            report(f"warm-up skipped ({type(exc).__name__}: {exc}); the first prediction compiles its kernels")
+
+    thread = threading.Thread(target=run, name="shimmylab-warm-up", daemon=True)
+    thread.start()
+    return thread
 
 
 class CancelledError(Exception):

@@ -36,11 +36,11 @@ def serve(
     """
     import uvicorn
 
+    from service.api.budget import start_warm_up
     from service.app import create_app
     from service.bootstrap import bootstrap_data, ensure_admin_key, migrate_database
     from service.db import is_sqlite, make_engine
     from service.settings import get_settings, normalise_database_url
-    from service.warmup import start_warm_up
 
     settings = get_settings()
     if url:
