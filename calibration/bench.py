@@ -648,6 +648,12 @@ class PredictedChannels:
     stable: np.ndarray
     max_real: np.ndarray
 
+    def feature_matrix(self) -> np.ndarray:
+        """(C, 6) f_d [Hz], A_d [m/s], zeta_d [-], f_b [Hz], A_b [m/s], zeta_b [-] of every channel: the column
+        order of :func:`feature_derivatives` and of the calibration's residual blocks."""
+        return np.stack([self.frequency_hz, self.amplitude, self.zeta, self.bending_frequency_hz,
+                         self.bending_amplitude, self.bending_zeta], axis=1)
+
 
 def strut_length(gear: Gear, strut_outer_length: Any) -> np.ndarray:
     """Length of the strut below the clamp that a lateral spot may sit on: L1 + L2 (outer cylinder plus the
@@ -966,8 +972,7 @@ def feature_derivatives(sp: ChannelSpectra, fits: ChannelFits, perturbed: Channe
         if not perturbed.stable[blocks + c].all():
             continue
         state = fits.main[c]
-        resolved = state is not None and 2.0 * state.zeta * state.natural_frequency >= \
-            spec.RESOLVED_WIDTH_BINS * state.df
+        resolved = state is not None and state.resolved
         if resolved and not (state.converged and spec.fit_inside(state.params, state.centre, state.half_width)):
             continue
         bfit = fits.bending[c] if bending and sp.table.role[c] == "lateral" else None

@@ -340,12 +340,6 @@ def _is_positive(name: str) -> bool:
 _COLUMNS = ("frequency", "amplitude", "zeta")
 
 
-def _feature_matrix(pred: PredictedChannels) -> np.ndarray:
-    """(C, 6) f_d, A_d, zeta_d, f_b, A_b, zeta_b of every channel, the residual blocks' column order."""
-    return np.stack([pred.frequency_hz, pred.amplitude, pred.zeta, pred.bending_frequency_hz,
-                     pred.bending_amplitude, pred.bending_zeta], axis=1)
-
-
 @dataclass
 class _Problem:
     gear: Gear
@@ -440,7 +434,7 @@ class _Problem:
         if bad.size:
             sub = subset_runs(self.runs, bad)
             rows = np.flatnonzero(np.isin(run, bad))
-            base = _feature_matrix(pred)[rows]
+            base = pred.feature_matrix()[rows]
             steps = _forward_steps(x, DIFF_STEP, *(self.bounds if self.bounds is not None else (None, None)))
 
             def shifted(j: int) -> PredictedChannels:
@@ -452,7 +446,7 @@ class _Problem:
             # independent evaluations (limit cycles: compiled, GIL released) on threads
             for j, pj in enumerate(thread_map(shifted, list(range(p)))):
                 self.nfev += 1      # a forward evaluation (of these runs only)
-                d[rows, :, j] = np.nan_to_num((_feature_matrix(pj) - base) / float(steps[j]), nan=0.0)
+                d[rows, :, j] = np.nan_to_num((pj.feature_matrix() - base) / float(steps[j]), nan=0.0)
         m = self.measured
         with np.errstate(invalid="ignore", divide="ignore"):
             scale = -np.stack([1.0 / m.frequency_std, m.amplitude / m.amplitude_std / pred.amplitude,

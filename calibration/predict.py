@@ -28,11 +28,14 @@ from calibration.bench import (
     Channel,
     bench_parameters,
     calibrated_overrides,
+    channel_features,
     channel_spectra,
+    feature_derivatives,
     predict_channels,
     thread_map,
+    tiled_runs,
 )
-from calibration.fit import CalibrationResult
+from calibration.fit import SPECTRUM_STEP, CalibrationResult
 from calibration.gear import Gear
 from calibration.hopf import critical_speeds
 from calibration.stability import modes
@@ -298,9 +301,7 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
                     runs.ids, (ch,))
 
     def feats(x: np.ndarray) -> np.ndarray:
-        pc = predict_channels(gear, two, _theta(cal, names, logs, x), cal.variant)
-        return np.array([pc.frequency_hz[0], pc.amplitude[0], pc.bending_frequency_hz[0], pc.bending_amplitude[0],
-                         pc.bending_zeta[0], pc.frequency_hz[1], pc.amplitude[1], pc.zeta[1]])
+        return _slots(predict_channels(gear, two, _theta(cal, names, logs, x), cal.variant).feature_matrix())
 
     cov = cal.log_covariance() if how != "samples" else None
     fast = _linearised_features(gear, cal, two, names, logs, centre, cov) if cov is not None else None
@@ -343,40 +344,33 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
     }
 
 
+#: The eight predicted features as (channel, column of the feature matrix) of the two-channel run: lateral f_d,
+#: A_d, f_b, A_b, zeta_b; torsion f_d, A_d, zeta_d (the order of :data:`_FEATURE_KEYS`).
+_SLOTS = ((0, 0), (0, 1), (0, 3), (0, 4), (0, 5), (1, 0), (1, 1), (1, 2))
+
+
+def _slots(table: np.ndarray) -> np.ndarray:
+    """The eight predicted features' rows of a (2, 6, ...) channel-by-feature array (values or derivatives)."""
+    return np.array([table[c, k] for c, k in _SLOTS])
+
+
 def _linearised_features(gear: Gear, cal: CalibrationResult, two: BenchRuns, names: list[str], logs: list[bool],
                          centre: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """(values, std) of the eight predicted features at a stable condition by the fit sensitivities
-    (:func:`_feature_prediction`); None where the centre or a perturbed spectrum is unstable."""
-    from calibration import bending as bend
-    from calibration import spectrum as sp
-
+    (:func:`_feature_prediction`; the calibration's Jacobian, :func:`calibration.bench.feature_derivatives`,
+    forward step :data:`calibration.fit.SPECTRUM_STEP`); None where the linearisation does not hold (the
+    centre or a perturbed spectrum unstable, a fit on a bound or not converged)."""
     p = len(names)
-    X = np.vstack([centre, centre + _FD_STEP * np.eye(p), centre - _FD_STEP * np.eye(p)])
-    n = X.shape[0]
-    rep = BenchRuns(*(np.repeat(a, n) for a in (two.strut_outer_length, two.speed, two.load, two.p_L, two.p_R,
-                                                   two.z_m, two.noise_psd)), (), two.channels * n)
-    spec = channel_spectra(gear, rep, _theta_arrays(cal, X), cal.variant)
-    if not spec.stable.all():
+    sp0 = channel_spectra(gear, two, _theta(cal, names, logs, centre), cal.variant)
+    if not sp0.stable.all():
         return None
-    P, Pb = spec.psd.reshape(n, 2, -1), spec.bending_psd.reshape(n, 2, -1)
-    dP = (P[1:p + 1] - P[p + 1:]) / (2.0 * _FD_STEP)           # (p, 2, K) per unit ln theta
-    dPb = (Pb[1:p + 1] - Pb[p + 1:]) / (2.0 * _FD_STEP)
-    values = np.full(8, np.nan)
-    J = np.full((8, p), np.nan)
-    for c, (i_f, i_a, i_z) in enumerate(((0, 1, None), (5, 6, 7))):   # lateral main, torsion main
-        fd, ad, z, resolved, _, state = sp.features_from_psd(spec.bins, P[0, c])
-        if resolved and state is not None and not sp.fit_inside(state.params, state.centre, state.half_width):
-            return None   # a fit on a bound: the implicit-function theorem does not hold there
-        sens = sp.feature_sensitivity(spec.bins, P[0, c], dP[:, c], state, resolved)
-        values[i_f], values[i_a], J[i_f], J[i_a] = fd, ad, sens[0], sens[1]
-        if i_z is not None:
-            values[i_z], J[i_z] = z, sens[2]
-    bfeats, bfit = bend.bending_from_psd(spec.bending_bins, Pb[0, 0])
-    if bfeats.available and bfit is not None and not sp.fit_inside(bfit.params, bfit.centre, bfit.half_width):
+    pred, fits = channel_features(sp0)
+    perturbed = channel_spectra(gear, tiled_runs(two, p), _theta_arrays(cal, centre + SPECTRUM_STEP * np.eye(p)),
+                                cal.variant)
+    d, exact = feature_derivatives(sp0, fits, perturbed, np.full(p, SPECTRUM_STEP))
+    if not exact.all():
         return None
-    if bfeats.available and bfit is not None:
-        values[2:5] = bfeats.frequency_hz, bfeats.amplitude, bfeats.zeta
-        J[2:5] = bend.bending_sensitivity(spec.bending_bins, Pb[0, 0], dPb[:, 0], bfit)
+    values, J = _slots(pred.feature_matrix()), _slots(d)
     std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
-    return values, std
+    return values, np.where(np.isfinite(values), std, np.nan)      # no std for a feature that is absent
 

@@ -578,6 +578,11 @@ class PeakFit:
         """Fitted zeta [-]."""
         return math.exp(self.params[2])
 
+    @property
+    def resolved(self) -> bool:
+        """The fitted peak is resolved: 2 zeta f_n >= :data:`RESOLVED_WIDTH_BINS` bins (BENCH.md 5.2 step 3)."""
+        return 2.0 * self.zeta * self.natural_frequency >= RESOLVED_WIDTH_BINS * self.df
+
     def model(self, f: Any) -> np.ndarray:
         """The fitted model M(f) = [K * S1](f) + exp(b0 + b1 (f - f_c)/f_c) [(m/s)^2/Hz] at ``f`` [Hz]."""
         f = np.asarray(f, dtype=float)
@@ -905,7 +910,7 @@ def features_from_psd(f: Any, P: Any, *, start: PeakFit | None = None
         return fp, _amplitude(f, P, fp), math.nan, False, _order_flags(flags), None
     state = _fit_peak(f, P, lnP, fp, df, start)
     fn, zeta = state.natural_frequency, state.zeta
-    resolved = 2.0 * zeta * fn >= RESOLVED_WIDTH_BINS * df
+    resolved = state.resolved
     if not resolved:
         flags.add("unresolved")
     fd = fn if resolved else fp

@@ -14,7 +14,8 @@ functions already compiled and the loaded gear and calibration; it only computes
 picklable result, touching no database, lock or socket of the parent. What a child compiles is lost with
 it, so the parent compiles the science layer's numba kernels once (:func:`warm_up`, before the first
 fork; about 1 s from numba's disk cache, much longer on a cold cache) and that time is not counted in
-any budget; ``shimmylab serve`` starts it in the background at start (:func:`start_warm_up`). A budget of 0 runs the computation in the calling thread (no limit).
+any budget; ``shimmylab serve`` starts it in the background at start (:func:`start_warm_up`). A budget
+of 0 runs the computation in the calling thread (no limit).
 """
 
 from __future__ import annotations
