@@ -18,9 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from calibration.bending import BendingFeatures, measure_bending
+from calibration import bending, spectrum
+from calibration.bending import BendingFeatures
 from calibration.errors import ShimmyError
-from calibration.spectrum import Features, measure_features
+from calibration.lines import BenchLines, Conditioning, LineError, clean_record
+from calibration.spectrum import Features
 
 #: Channel roles: the two the forward model predicts, and ``other`` (stored only).
 CHANNEL_ROLES = ("lateral", "torsion", "other")
@@ -52,6 +54,8 @@ class ChannelRecord:
         ``velocity``, ``displacement`` or ``acceleration``.
     label : Any
         Bookkeeping (record number, node/direction).
+    reference : array_like or None
+        A once-per-revolution tacho record on the same time base (any unit), or None.
     """
 
     role: str
@@ -60,17 +64,20 @@ class ChannelRecord:
     fs: float
     quantity: str = "velocity"
     label: Any = None
+    reference: Any = None
 
 
 @dataclass(frozen=True)
 class ChannelFeatures:
-    """Measured features of one channel: main (lateral and torsion) and bending (lateral only)."""
+    """Measured features of one channel: main (lateral and torsion) and bending (lateral only), and what
+    :func:`calibration.lines.clean_record` took out of its record before they were read."""
 
     role: str
     position: float | None
     main: Features | None
     bending: BendingFeatures | None
     label: Any = None
+    conditioning: Conditioning | None = None
 
 
 def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None) -> None:
@@ -119,34 +126,51 @@ def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | No
 
 
 def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None,
-                     uncertainty: bool = True) -> list[ChannelFeatures]:
+                     uncertainty: bool = True, bench: BenchLines | None = None) -> list[ChannelFeatures]:
     """Features of every channel of a run (BENCH.md 5 and 9.3) after :func:`check_channels`.
+
+    Each lateral and torsion record is first cleaned by :func:`calibration.lines.clean_record`: drop-outs,
+    drift and deterministic lines (rotation orders, mains, detected lines) out, BENCH.md 11.4; its
+    ``conditioning`` says what was taken out.
 
     Parameters
     ----------
     records : sequence of ChannelRecord
-        The channels (samples in SI units, fs [Hz], positions [m]).
+        The channels (samples in SI units, fs [Hz], positions [m], optional tacho ``reference``).
     strut_length : float, optional
         L1 + L2 [m], for the lateral-position check.
     uncertainty : bool
         Jackknife uncertainties (BENCH.md 5.3).
+    bench : BenchLines, optional
+        Stated speed [m/s], radii [m] and mains frequency [Hz] where lines are looked for; None: only
+        detected lines are taken out.
 
     Returns
     -------
     list of ChannelFeatures
         In the order of ``records``; ``other`` channels carry no features, torsion channels no bending ones.
+
+    Raises
+    ------
+    ChannelError
+        The channels disagree, or a channel's tacho record has no pulses (``field`` names it).
     """
     check_channels(records, strut_length=strut_length)
     out = []
-    for rec in records:
+    for i, rec in enumerate(records):
         if rec.role == "other":
             out.append(ChannelFeatures(rec.role, rec.position, None, None, rec.label))
             continue
-        main = measure_features(rec.samples, rec.fs, rec.quantity, uncertainty=uncertainty)
-        bend = (measure_bending(rec.samples, rec.fs, rec.quantity, uncertainty=uncertainty)
+        try:
+            samples, cond = clean_record(rec.samples, rec.fs, bench, quantity=rec.quantity,
+                                         reference=rec.reference, reference_field=f"channels[{i}].reference")
+        except LineError as exc:
+            raise ChannelError(str(exc), exc.field) from None
+        main = spectrum.measure_features(samples, rec.fs, rec.quantity, uncertainty=uncertainty)
+        bend = (bending.measure_bending(samples, rec.fs, rec.quantity, uncertainty=uncertainty)
                 if rec.role == "lateral" else None)
         out.append(ChannelFeatures(rec.role, None if rec.position is None else float(rec.position), main, bend,
-                                   rec.label))
+                                   rec.label, cond))
     return out
 
 

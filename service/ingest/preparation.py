@@ -16,10 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from calibration import bending, spectrum
+from calibration import spectrum
 from calibration.bench import strut_length
-from calibration.channels import ChannelError, ChannelFeatures, ChannelRecord, check_channels
+from calibration.channels import ChannelError, ChannelFeatures, ChannelRecord, check_channels, measure_channels
 from calibration.gear import Gear
+from calibration.lines import BenchLines
 from service.ingest.channels import (
     GEOMETRY_RULE,
     ChannelRead,
@@ -258,32 +259,41 @@ def compute_features(prepared: PreparedRun) -> spectrum.Features:
         raise InvalidContentError(f"{prepared.filename}: {exc}", code=code) from None
 
 
+def bench_lines(meta: ResolvedMetadata) -> BenchLines:
+    """Where a run's deterministic lines are looked for: its stated speed, the gear's tyre radius R, and the
+    bench's rim radius and mains frequency (run metadata, else the gear's ``[bench]`` section, else the
+    settings' mains frequency)."""
+    bench = meta.gear.bench
+    rim = getattr(meta, "rim_radius", None)
+    rim = rim if rim is not None else bench.get("rim_radius")
+    mains = getattr(meta, "mains_frequency", None)
+    mains = mains if mains is not None else bench.get("mains_frequency", getattr(get_settings(), "mains_frequency",
+                                                                                  50.0))
+    return BenchLines(speed=float(meta.speed), wheel_radius=float(meta.gear.params["R"]),
+                      rim_radius=None if rim is None else float(rim),
+                      mains_frequency=None if mains is None else float(mains))
+
+
 def compute_channel_features(prepared: PreparedRun) -> list[ChannelFeatures]:
-    """Features of every channel (as ``calibration.channels.measure_channels``: main on lateral and torsion,
-    bending on lateral, BENCH.md 5 and 9.3), in the order of ``prepared.channels``.
+    """Features of every channel (``calibration.channels.measure_channels``: drop-outs, drift and lines out
+    of each record, then main features on lateral and torsion, bending on lateral, BENCH.md 5, 9.3 and 11),
+    in the order of ``prepared.channels``.
 
     Raises
     ------
     InvalidContentError
         The analysis refused a channel (``code`` from :class:`calibration.spectrum.SpectrumError`).
     InvalidMetadataError
-        The channels disagree (``code="channels"``, ``field`` naming the channel).
+        The channels disagree, or a tacho record has no pulses (``field`` naming the channel).
     """
     recs = [ChannelRecord(c.spec.role, c.spec.position, c.record.si(), c.record.sampling_rate, c.record.quantity,
-                          c.spec.record) for c in prepared.channels]
+                          c.spec.record, None if getattr(c, "reference", None) is None else c.reference.si())
+            for c in prepared.channels]
     try:
-        # measure_channels' loop, through the modules (so that the one definition of each feature is used, and
-        # a failure injected there is seen here): main features on lateral and torsion, bending on lateral.
-        check_channels(recs)
-        out = []
-        for rec in recs:
-            main = (None if rec.role == "other"
-                    else spectrum.measure_features(rec.samples, rec.fs, rec.quantity))
-            bend = bending.measure_bending(rec.samples, rec.fs, rec.quantity) if rec.role == "lateral" else None
-            out.append(ChannelFeatures(rec.role, rec.position, main, bend, rec.label))
-        return out
+        return measure_channels(recs, bench=bench_lines(prepared.meta))
     except spectrum.SpectrumError as exc:
         code = {"sampling_rate": "fs_below_band"}.get(exc.code, exc.code)
         raise InvalidContentError(f"{prepared.filename}: {exc}", code=code) from None
     except ChannelError as exc:
-        raise InvalidMetadataError(f"{prepared.filename}: {exc}", code="channels", field=exc.field) from None
+        code = "tacho" if exc.field.endswith(".reference") else "channels"
+        raise InvalidMetadataError(f"{prepared.filename}: {exc}", code=code, field=exc.field) from None

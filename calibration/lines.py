@@ -1,0 +1,697 @@
+"""Deterministic lines and measurement artefacts out of a bench record, before its features are read.
+
+A real flywheel bench record carries, besides the model's random response (BENCH.md sections 2-3), the
+rotation orders of the flywheel rim and of the wheels, mains pick-up and its harmonics, a decoder offset
+and drift, and speckle drop-outs (BENCH.md section 11). None of them is part of the model's random
+response, so :func:`clean_record` takes them out of the time record, and the features of BENCH.md 5 and
+9.3 are then read from what is left. Nothing is masked in the spectrum, so the predicted spectra need no
+matching treatment: a line is subtracted from the record, not cut out of the spectrum.
+
+Steps of :func:`clean_record`:
+
+1. **Drop-outs** (BENCH.md 11.2). *Holds*: runs of at least :data:`HOLD_MIN_SAMPLES` equal consecutive
+   samples (the decoder repeats its last value; a continuous, noisy signal never does). *Bursts*: the local
+   energy of the record's top band (above 0.6 of the Nyquist frequency: the vibrometer's white noise, none
+   of the structure's response) over :data:`BURST_WINDOW` s exceeds :data:`BURST_RATIO` times its robust
+   mean (its median over that of a chi-square with its degrees of freedom). A second pass, after the lines
+   are out, also takes runs of nearly equal samples (a hold that pick-up added to after the decoder). The
+   affected samples, padded, are replaced by their least-squares autoregressive interpolation from the good
+   samples either side. Their count goes in the report.
+2. **Drift**: the least-squares straight line through the record is subtracted where its slope is
+   significant (the Welch constant detrend takes each segment's offset; this takes the slow drift that a
+   segment's constant leaves).
+3. **Lines**. Candidates: rim orders k f_fw (f_fw = V/(2 pi R_fw), or the tacho's revolution rate), wheel
+   orders k f_w (f_w = V/(2 pi R)), mains harmonics k f_mains, each searched within its frequency
+   tolerance, and every other narrow peak (*detected*). A candidate is a line if the Hann-windowed
+   periodogram of the whole record, I(f), exceeds the continuous spectrum there by :data:`LINE_RATIO`
+   (:data:`KNOWN_LINE_RATIO` for a known source). The continuous level S(f) is the record's Welch PSD
+   less the line's own expected contribution (a^2/2) K(f_k - f) (K the Welch kernel). For a sinusoid of
+   amplitude a, I(f0) = a^2 T/3, so a line is found where a^2 > 3 LINE_RATIO S/T: one that raises a
+   180 s record's Welch PSD by 20 %. A random mode, even at its peak, is not a line: its periodogram
+   ordinates are exponential about S.
+   All lines are then fitted jointly by linear least squares (cos and sin of each line's phase) and
+   subtracted. With a tacho, rotation orders follow the flywheel's measured angle (order tracking), so a
+   wandering speed does not smear them.
+   An unexplained line that carries more power than the whole continuous spectrum of the 2-50 Hz band is
+   the structure's own tone (a limit cycle, the shimmy itself) and is kept, as are its harmonics.
+
+Units: frequencies [Hz], samples in the record's SI unit, line amplitudes as velocity [m/s].
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.fft
+import scipy.linalg
+import scipy.signal
+
+from calibration.errors import ShimmyError
+
+#: Drop-outs: a hold is a run of at least this many equal consecutive samples.
+HOLD_MIN_SAMPLES = 3
+#: Drop-outs: after the lines are out, NEAR_HOLD_MIN_SAMPLES consecutive samples closer than this fraction
+#: of the robust RMS sample-to-sample difference count as a hold (by chance: 0.008^3, once in ~2e6
+#: samples), so that a hold which pick-up added to after the decoder is found too [-].
+HOLD_TOLERANCE = 1.0e-2
+NEAR_HOLD_MIN_SAMPLES = 4
+#: Drop-outs: window of the top band's local energy [s] (at least 5 samples).
+BURST_WINDOW = 5.0e-3
+#: Drop-outs: the top band starts at this fraction of the Nyquist frequency [-].
+BURST_BAND = 0.6
+#: Drop-outs: a burst's local energy exceeds this multiple of the robust mean local energy [-].
+BURST_RATIO = 8.0
+#: Drop-outs: order of the autoregressive model that interpolates across a drop-out [-].
+AR_ORDER = 40
+#: Drop-outs: samples added either side of a detected drop-out [s].
+DROPOUT_PAD = 1.0e-3
+#: Drift: the straight line is removed where its slope exceeds this many standard errors [-].
+DRIFT_Z = 4.0
+#: Lines: a detected (unexplained) line's periodogram exceeds the continuous spectrum by this factor [-].
+LINE_RATIO = 40.0
+#: Lines: a known source's line (rotation order, mains) is searched within its frequency tolerance; its
+#: threshold is ln(N / FALSE_ALARM) for N ~ 2 half-width T independent ordinates searched, at least
+#: TRACKED_LINE_RATIO (an order that follows a tacho's angle: its frequency is known, not searched) [-].
+FALSE_ALARM = 1.0e-6
+TRACKED_LINE_RATIO = 12.0
+#: Lines: rotation orders are searched up to this frequency [Hz] (the main band and its margin; higher
+#: orders' runout is small, and any that stands out is found by the detector).
+ORDERS_F_TOP = 60.0
+#: Lines: the continuous level about a frequency is the median periodogram 3/T to 15/T either side [-].
+NEIGHBOURHOOD = (3.0, 15.0)
+#: Lines: relative search half width about a rotation order computed from the stated speed [-].
+SPEED_TOLERANCE = 0.015
+#: Lines: relative search half width about a mains harmonic [-] (grid frequency +- 0.5 %).
+MAINS_TOLERANCE = 0.005
+#: Lines: zero-padding factor of the whole-record periodogram [-].
+PAD = 4
+#: Lines: lowest frequency searched [Hz].
+LINE_F_MIN = 0.5
+#: Lines: highest frequency searched, as a fraction of fs [-], and absolutely [Hz] (the bending band's top).
+LINE_F_TOP_REL = 0.45
+LINE_F_TOP = 650.0
+#: Lines: the band whose continuous power decides whether an unexplained tone is the structure's own [Hz].
+TONE_BAND = (2.0, 50.0)
+#: Tacho: a pulse is a crossing of the midpoint between the 1st and 99.9th percentiles; at least this many.
+TACHO_MIN_PULSES = 3
+#: Tacho: a run whose tacho speed differs from the stated one by more than this is flagged [-].
+TACHO_MISMATCH = 0.01
+
+#: Welch segment length of the continuous-level estimate [s] (as BENCH.md 5.1).
+_SEGMENT = 10.0
+
+#: The settings, stored with every feature row (JSON-serialisable).
+CONDITIONING_PARAMS: dict[str, Any] = {
+    "spec": "BENCH.md section 11.4; calibration/lines.py",
+    "dropouts": {"hold_min_samples": HOLD_MIN_SAMPLES, "hold_tolerance": HOLD_TOLERANCE, "burst_window_s": BURST_WINDOW,
+                 "burst_ratio": BURST_RATIO, "pad_s": DROPOUT_PAD,
+                 "fill": f"least-squares AR({AR_ORDER}) interpolation"},
+    "drift": {"fit": "least-squares straight line over the record", "removed_if_z_above": DRIFT_Z},
+    "lines": {"line_ratio": LINE_RATIO, "false_alarm": FALSE_ALARM, "orders_f_top_hz": ORDERS_F_TOP,
+              "tracked_line_ratio": TRACKED_LINE_RATIO, "neighbourhood_over_T": list(NEIGHBOURHOOD),
+              "speed_tolerance": SPEED_TOLERANCE, "mains_tolerance": MAINS_TOLERANCE, "pad": PAD,
+              "band_hz": [LINE_F_MIN, f"min({LINE_F_TOP_REL} fs, {LINE_F_TOP})"],
+              "fit": "joint linear least squares, subtracted", "tone_band_hz": list(TONE_BAND)},
+    "tacho": {"min_pulses": TACHO_MIN_PULSES, "mismatch": TACHO_MISMATCH},
+}
+
+
+class LineError(ShimmyError):
+    """A record or reference channel that cannot be conditioned; ``field`` names the input."""
+
+    def __init__(self, message: str, field: str = "reference", code: str = "reference") -> None:
+        super().__init__(message)
+        self.field = field
+        self.code = code
+
+
+@dataclass(frozen=True)
+class BenchLines:
+    """Where a run's deterministic lines are to be looked for.
+
+    Attributes
+    ----------
+    speed : float
+        Stated flywheel speed V [m/s].
+    wheel_radius : float or None
+        Tyre rolling radius R [m]: wheel orders at k V/(2 pi R); None: none searched.
+    rim_radius : float or None
+        Flywheel rim radius R_fw [m]: rim orders at k V/(2 pi R_fw); None: only with a tacho.
+    mains_frequency : float or None
+        Mains frequency [Hz] (50 or 60); None: no mains harmonics searched.
+    """
+
+    speed: float
+    wheel_radius: float | None = None
+    rim_radius: float | None = None
+    mains_frequency: float | None = 50.0
+
+
+@dataclass(frozen=True)
+class Line:
+    """A line taken out of a record.
+
+    Attributes
+    ----------
+    frequency_hz : float
+        Mean frequency [Hz].
+    amplitude : float
+        Amplitude of the sinusoid as velocity [m/s] (peak, not RMS).
+    source : str
+        ``rim k=3``, ``wheel k=1``, ``mains k=2`` or ``detected``.
+    ratio : float
+        Periodogram over continuous spectrum at the line [-] (its detection statistic).
+    """
+
+    frequency_hz: float
+    amplitude: float
+    source: str
+    ratio: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict."""
+        return {"frequency_hz": float(self.frequency_hz), "amplitude": float(self.amplitude),
+                "source": self.source, "ratio": float(self.ratio)}
+
+
+@dataclass(frozen=True)
+class Tacho:
+    """What a once-per-revolution tacho record says about the flywheel.
+
+    Attributes
+    ----------
+    revolution_hz : float
+        Mean revolution rate f_fw [Hz].
+    speed : float or None
+        2 pi R_fw f_fw [m/s] (None without R_fw).
+    wander : float
+        RMS of the per-revolution speed about its mean, relative [-].
+    pulses : int
+        Pulses found.
+    angle : numpy.ndarray
+        Flywheel angle at every sample [rad], interpolated between pulses (extrapolated at the ends).
+    """
+
+    revolution_hz: float
+    speed: float | None
+    wander: float
+    pulses: int
+    angle: np.ndarray = field(repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict (without the angle)."""
+        return {"revolution_hz": float(self.revolution_hz),
+                "speed": None if self.speed is None else float(self.speed),
+                "wander": float(self.wander), "pulses": int(self.pulses)}
+
+
+@dataclass(frozen=True)
+class Conditioning:
+    """What :func:`clean_record` took out of a record.
+
+    Attributes
+    ----------
+    lines : tuple of Line
+        Lines subtracted, by frequency.
+    kept_tones : tuple of float
+        Frequencies [Hz] of unexplained tones kept as the structure's own (limit cycle) and their harmonics.
+    dropouts : int
+        Drop-outs found (holds and bursts).
+    dropout_samples : int
+        Samples replaced.
+    drift : float
+        Slope of the straight line removed [record SI unit per s].
+    tacho : Tacho or None
+        The tacho reading, if a reference record was given.
+    flags : tuple of str
+        ``dropouts`` (some found), ``speed_mismatch`` (tacho speed and stated speed differ > 1 %).
+    """
+
+    lines: tuple[Line, ...] = ()
+    kept_tones: tuple[float, ...] = ()
+    dropouts: int = 0
+    dropout_samples: int = 0
+    drift: float = 0.0
+    tacho: Tacho | None = None
+    flags: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict."""
+        return {"lines": [ln.to_dict() for ln in self.lines], "kept_tones": [float(f) for f in self.kept_tones],
+                "dropouts": int(self.dropouts), "dropout_samples": int(self.dropout_samples),
+                "drift": float(self.drift), "tacho": None if self.tacho is None else self.tacho.to_dict(),
+                "flags": list(self.flags)}
+
+
+# ===================================================================================== tacho
+
+def read_tacho(samples: Any, fs: float, rim_radius: float | None = None, *, field: str = "reference") -> Tacho:
+    """Flywheel revolution rate, speed and wander from a once-per-revolution tacho record.
+
+    A pulse is a rising crossing of the midpoint between the record's 1st and 99.9th percentiles, its time
+    interpolated linearly between the two samples either side; pulses closer than half the median interval
+    are merged. The angle is 2 pi per pulse, interpolated linearly in time.
+
+    Parameters
+    ----------
+    samples : array_like
+        The tacho record (any unit, e.g. volts), 1-D, on the same time base as the vibration record.
+    fs : float
+        Sampling rate [Hz].
+    rim_radius : float, optional
+        R_fw [m], to turn the revolution rate into a speed.
+    field : str
+        The input's name in errors.
+
+    Raises
+    ------
+    LineError
+        Non-finite samples, or fewer than :data:`TACHO_MIN_PULSES` pulses (a flat or noise-only record).
+    """
+    x = np.asarray(samples, dtype=float).ravel()
+    if x.size < 3 or not np.all(np.isfinite(x)):
+        raise LineError(f"{field}: the tacho record is empty or holds non-finite samples", field, "tacho")
+    lo, hi = np.percentile(x, [1.0, 99.9])
+    if not hi > lo:
+        raise LineError(f"{field}: the tacho record has no pulses (it is flat)", field, "tacho_no_pulses")
+    mid = 0.5 * (lo + hi)
+    up = np.flatnonzero((x[:-1] < mid) & (x[1:] >= mid))
+    times = (up + (mid - x[up]) / (x[up + 1] - x[up])) / fs
+    if times.size >= 2:
+        gap = np.median(np.diff(times))
+        keep = np.concatenate(([True], np.diff(times) > 0.5 * gap))
+        times = times[keep]
+    if times.size < TACHO_MIN_PULSES:
+        raise LineError(f"{field}: the tacho record has {times.size} pulse(s); at least {TACHO_MIN_PULSES} "
+                        "once-per-revolution pulses are needed to read the flywheel speed", field,
+                        "tacho_no_pulses")
+    periods = np.diff(times)
+    rate = (times.size - 1) / float(times[-1] - times[0])
+    inst = 1.0 / periods
+    wander = float(np.std(inst) / np.mean(inst)) if inst.size > 1 else 0.0
+    t = np.arange(x.size) / fs
+    turns = np.arange(times.size, dtype=float)
+    angle = 2.0 * np.pi * np.interp(t, times, turns, left=np.nan, right=np.nan)
+    head, tail = t < times[0], t > times[-1]
+    angle[head] = 2.0 * np.pi * (t[head] - times[0]) / periods[0]
+    angle[tail] = 2.0 * np.pi * (turns[-1] + (t[tail] - times[-1]) / periods[-1])
+    speed = None if rim_radius is None else 2.0 * np.pi * float(rim_radius) * rate
+    return Tacho(float(rate), speed, wander, int(times.size), angle)
+
+
+# ===================================================================================== drop-outs
+
+def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and (exclusive) ends of the True runs of a boolean array."""
+    d = np.diff(np.concatenate(([0], mask.view(np.int8), [0])))
+    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+
+
+def find_dropouts(x: np.ndarray, fs: float, *, hold_tolerance: float = 0.0) -> np.ndarray:
+    """Boolean mask of the drop-out samples of a record (holds and bursts, padded).
+
+    Bursts are found in the record's top band, :data:`BURST_BAND` of the Nyquist frequency and up, which holds
+    the vibrometer's white noise and none of the structure's response (its modes lie below 500 Hz and bench
+    records are sampled at 2-25 kHz), so that a burst of broadband noise stands out there however large
+    the vibration is.
+
+    Parameters
+    ----------
+    x : numpy.ndarray
+        The record [any unit], 1-D.
+    fs : float
+        Sampling rate [Hz].
+    hold_tolerance : float
+        Consecutive samples count as equal where their difference is at most this fraction of the record's
+        robust RMS sample-to-sample difference [-] (0: exactly equal).
+    """
+    n = x.size
+    bad = np.zeros(n, dtype=bool)
+    d1 = np.abs(np.diff(x))
+    tol = hold_tolerance * 1.4826 * float(np.median(d1)) if hold_tolerance > 0 and d1.size else 0.0
+    same = np.concatenate(([False], d1 <= tol))
+    need = HOLD_MIN_SAMPLES - 1 if tol == 0.0 else NEAR_HOLD_MIN_SAMPLES - 1
+    starts, ends = _runs(same)
+    for s, e in zip(starts, ends, strict=True):
+        if e - s >= need:  # e - s repeats: a run of e - s + 1 equal samples
+            bad[s - 1:e] = True
+    w = max(5, int(round(BURST_WINDOW * fs)))
+    if n > 8 * w:
+        sos = scipy.signal.butter(6, BURST_BAND, btype="highpass", output="sos")
+        hp = scipy.signal.sosfiltfilt(sos, x)
+        hp[bad] = 0.0
+        e = np.convolve(hp * hp, np.ones(w) / w, mode="same")
+        live = e[~bad]
+        if live.size:
+            # the window holds nu = 2 B T_w = 2 (1 - BURST_BAND) w/2 degrees of freedom; the median of
+            # chi2_nu / nu over its mean is ~ (1 - 2/(9 nu))^3 (Wilson-Hilferty)
+            nu = max(2.0, (1.0 - BURST_BAND) * w)
+            mean = float(np.median(live)) / (1.0 - 2.0 / (9.0 * nu)) ** 3
+            if mean > 0:
+                bad |= e > BURST_RATIO * mean
+    pad = max(1, int(round(DROPOUT_PAD * fs)))
+    if bad.any():
+        bad = np.convolve(bad.astype(np.int8), np.ones(2 * pad + 1, dtype=np.int8), mode="same") > 0
+    return bad
+
+
+def _ar_coefficients(x: np.ndarray, bad: np.ndarray, order: int) -> np.ndarray:
+    """Prediction-error filter (1, a_1..a_p) of an AR(p) model of the record (Yule-Walker on the good samples)."""
+    y = np.where(bad, 0.0, x - np.mean(x[~bad]))
+    nfft = scipy.fft.next_fast_len(2 * y.size, real=True)
+    Y = scipy.fft.rfft(y, nfft)
+    r = scipy.fft.irfft(Y.real ** 2 + Y.imag ** 2, nfft)[:order + 1]
+    g = scipy.fft.irfft(np.abs(scipy.fft.rfft((~bad).astype(float), nfft)) ** 2, nfft)[:order + 1]
+    r = r / np.maximum(g, 1.0)
+    r[0] *= 1.0 + 1e-9
+    a = scipy.linalg.solve_toeplitz(r[:order], -r[1:order + 1])
+    return np.concatenate(([1.0], a))
+
+
+def _fill(x: np.ndarray, bad: np.ndarray) -> np.ndarray:
+    """Replace the drop-out samples by their least-squares AR interpolation (Janssen, Veldhuis & Vries 1986):
+    the unknown samples minimise the prediction-error energy of an AR(p) model over the gap and p samples
+    either side. Unlike a straight line, it carries a narrowband high-frequency response (the bending mode)
+    across the gap, so that the fill leaks no broadband error into the 2-50 Hz band."""
+    good = np.flatnonzero(~bad)
+    if good.size < 2 * AR_ORDER + 2:
+        raise LineError("the record is drop-outs throughout: no good samples to read", "samples", "dropouts")
+    p = AR_ORDER
+    a = _ar_coefficients(x, bad, p)
+    y = x.copy()
+    # gaps closer than p samples are solved together, each cluster with p good samples either side
+    reach = np.convolve(bad.astype(np.int8), np.ones(2 * p + 1, dtype=np.int8), mode="same") > 0
+    for lo, hi in zip(*_runs(reach), strict=True):
+        seg = y[lo:hi].copy()
+        unk = bad[lo:hi]
+        m = seg.size - p
+        if m <= unk.sum() or unk.all():
+            idx = lo + np.flatnonzero(unk)
+            y[idx] = np.interp(idx, good, x[good])
+            continue
+        # rows: prediction errors e_t = sum_i a_i x_(t-i) over the cluster
+        rows = np.lib.stride_tricks.sliding_window_view(np.arange(seg.size), p + 1)
+        M = np.zeros((m, seg.size))
+        M[np.arange(m)[:, None], rows] = a[::-1]
+        sol = np.linalg.lstsq(M[:, unk], -M[:, ~unk] @ seg[~unk], rcond=None)[0]
+        y[lo:hi][unk] = sol
+    return y
+
+
+# ===================================================================================== lines
+
+@dataclass
+class _Spectra:
+    f: np.ndarray          # whole-record periodogram grid [Hz]
+    I: np.ndarray          # Hann-windowed whole-record periodogram [unit^2/Hz]
+    fw: np.ndarray         # Welch bins [Hz]
+    Pw: np.ndarray         # Welch PSD [unit^2/Hz]
+    T: float               # record length [s]
+    df_welch: float
+
+
+def _spectra(x: np.ndarray, fs: float, f_top: float) -> _Spectra:
+    n = x.size
+    win = scipy.signal.get_window("hann", n)
+    nfft = scipy.fft.next_fast_len(PAD * n, real=True)
+    X = scipy.fft.rfft((x - x.mean()) * win, nfft)
+    f = np.arange(X.size) * fs / nfft
+    top = int(np.searchsorted(f, f_top, side="right"))
+    I = 2.0 * (X.real[:top] ** 2 + X.imag[:top] ** 2) / (fs * float(np.dot(win, win)))
+    nper = int(round(_SEGMENT * fs))
+    fw, Pw = scipy.signal.welch(x, fs, window="hann", nperseg=min(nper, n), noverlap=min(nper, n) // 2,
+                                detrend="constant", scaling="density")
+    return _Spectra(f[:top], I, fw, Pw, n / fs, float(fw[1] - fw[0]))
+
+
+def _local_level(sp: _Spectra, j: np.ndarray) -> np.ndarray:
+    """Continuous level about grid indices j: the median of I over offsets of 3/T to 15/T either side (past a
+    line's Hann main lobe of +- 2/T), over ln 2 (an exponential's median over its mean) [unit^2/Hz]."""
+    step = float(sp.f[1] - sp.f[0])
+    lo, hi = int(round(NEIGHBOURHOOD[0] / (sp.T * step))), int(round(NEIGHBOURHOOD[1] / (sp.T * step)))
+    offs = np.concatenate((-np.arange(lo, hi + 1), np.arange(lo, hi + 1)))
+    out = np.empty(j.size)
+    chunk = max(1, (1 << 20) // offs.size)
+    for s in range(0, j.size, chunk):
+        idx = np.clip(j[s:s + chunk, None] + offs[None, :], 0, sp.I.size - 1)
+        out[s:s + chunk] = np.median(sp.I[idx], axis=1) / math.log(2.0)
+    return np.maximum(out, 1e-300)
+
+
+def _refine(sp: _Spectra, j: int) -> float:
+    """Parabolic refinement of a periodogram maximum at grid index j on ln I [Hz]."""
+    if 0 < j < sp.I.size - 1:
+        lm, l0, lp = np.log(sp.I[j - 1:j + 2] + 1e-300)
+        den = lm - 2.0 * l0 + lp
+        if den < 0:
+            return float(sp.f[j] + (sp.f[1] - sp.f[0]) * 0.5 * (lm - lp) / den)
+    return float(sp.f[j])
+
+
+def _search(sp: _Spectra, centre: float, half: float, source: str, order: float | None = None) -> _Candidate:
+    """The largest periodogram ordinate within centre +- half [Hz], as a candidate line of ``source`` whose
+    threshold is that of the largest of ~2 half T independent exponential ordinates at false-alarm
+    probability :data:`FALSE_ALARM` (at least :data:`TRACKED_LINE_RATIO`)."""
+    step = sp.f[1] - sp.f[0]
+    half = max(half, 1.5 * step)
+    lo = int(np.searchsorted(sp.f, centre - half, side="left"))
+    hi = int(np.searchsorted(sp.f, centre + half, side="right"))
+    threshold = max(TRACKED_LINE_RATIO, math.log(max(2.0 * half * sp.T, 1.0) / FALSE_ALARM))
+    if hi - lo < 1 or centre + half + NEIGHBOURHOOD[1] / sp.T > sp.f[-1]:
+        return _Candidate(centre, source, 0.0, order, threshold, 1.0)
+    j = lo + int(np.argmax(sp.I[lo:hi]))
+    f0 = _refine(sp, j)
+    ratio = float(sp.I[j] / _local_level(sp, np.array([j]))[0])
+    return _Candidate(f0, source, ratio, order, threshold, abs(f0 - centre) / half)
+
+
+@dataclass
+class _Candidate:
+    frequency: float
+    source: str
+    ratio: float
+    angle_order: float | None = None  # with a tacho: phase = angle_order * flywheel angle
+    threshold: float = 0.0
+    offset: float = 0.0  # |found - expected| / search half width [-]
+
+
+def _family(sp: _Spectra, fundamental: float, rel: float, f_top: float, label: str,
+            order_of: float | None) -> list[_Candidate]:
+    """The harmonics k f of one source up to f_top, each searched within rel k f; if some stand out, the
+    fundamental is re-estimated from them (weighted by their ratios) and every harmonic searched again at
+    its now known frequency (threshold :data:`TRACKED_LINE_RATIO`). ``order_of``: angle order per k with a
+    tacho (None: fixed frequency)."""
+    if not fundamental > 0:
+        return []
+    ks = range(1, int(f_top / fundamental) + 1)
+    first = [_search(sp, k * fundamental, rel * k * fundamental, f"{label} k={k}",
+                     None if order_of is None else k * order_of) for k in ks]
+    hits = [(k, c) for k, c in zip(ks, first, strict=True) if c.ratio > c.threshold]
+    if not hits:
+        return first
+    w = np.array([c.ratio for _, c in hits])
+    f1 = float(np.sum(w * np.array([c.frequency / k for k, c in hits])) / np.sum(w))
+    step = float(sp.f[1] - sp.f[0])
+    return [_search(sp, k * f1, 2.0 * step, f"{label} k={k}", None if order_of is None else k * order_of)
+            for k in ks]
+
+
+def _known(sp: _Spectra, bench: BenchLines | None, tacho: Tacho | None) -> list[_Candidate]:
+    out: list[_Candidate] = []
+    if bench is None:
+        return out
+    T = sp.T
+    f_top = min(ORDERS_F_TOP, float(sp.f[-1]))
+    if tacho is not None:
+        out += _family(sp, tacho.revolution_hz, 3.0 * tacho.wander + 1.0 / (T * tacho.revolution_hz), f_top,
+                       "rim", 1.0)
+    elif bench.rim_radius:
+        out += _family(sp, bench.speed / (2.0 * math.pi * bench.rim_radius), SPEED_TOLERANCE, f_top, "rim", None)
+    if bench.wheel_radius:
+        tracked = tacho is not None and bool(bench.rim_radius)
+        speed = tacho.speed if (tacho is not None and tacho.speed is not None) else bench.speed
+        f_w = speed / (2.0 * math.pi * bench.wheel_radius)
+        rel = (3.0 * tacho.wander + 1.0 / (T * f_w)) if (tacho is not None and tracked) else SPEED_TOLERANCE
+        out += _family(sp, f_w, rel, f_top, "wheel", bench.rim_radius / bench.wheel_radius if tracked else None)
+    if bench.mains_frequency:
+        out += _family(sp, float(bench.mains_frequency), MAINS_TOLERANCE, float(sp.f[-1]), "mains", None)
+    return out
+
+
+def _detected(sp: _Spectra) -> list[_Candidate]:
+    I = sp.I
+    j = np.flatnonzero((I[1:-1] > I[:-2]) & (I[1:-1] >= I[2:])) + 1
+    j = j[(sp.f[j] >= LINE_F_MIN) & (sp.f[j] <= sp.f[-1] - NEIGHBOURHOOD[1] / sp.T)]
+    if not j.size:
+        return []
+    # cheap pre-selection against the Welch PSD: a line has I / P_w >= T / T_seg > 2 for T >= 30 s
+    k = np.clip(np.searchsorted(sp.fw, sp.f[j]), 1, sp.fw.size - 1)
+    j = j[I[j] > 2.0 * np.maximum(sp.Pw[k - 1], sp.Pw[k])]
+    if not j.size:
+        return []
+    ratio = I[j] / _local_level(sp, j)
+    return [_Candidate(_refine(sp, int(i)), "detected", float(r), threshold=LINE_RATIO)
+            for i, r in zip(j, ratio, strict=True) if r > LINE_RATIO]
+
+
+def _columns(c: _Candidate, t: np.ndarray, angle: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    tracked = c.angle_order is not None and angle is not None
+    phase = c.angle_order * angle if tracked else 2.0 * np.pi * c.frequency * t
+    return np.cos(phase), np.sin(phase)
+
+
+def _fit_lines(x: np.ndarray, fs: float, lines: Sequence[_Candidate], angle: np.ndarray | None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Joint least-squares fit of cos/sin of every line's phase: (fitted sum [unit], amplitudes [unit])."""
+    n, m = x.size, 2 * len(lines)
+    t = np.arange(n) / fs
+    G = np.zeros((m, m))
+    b = np.zeros(m)
+    chunk = 1 << 16
+    for s in range(0, n, chunk):
+        sl = slice(s, min(n, s + chunk))
+        cols = np.empty((m, sl.stop - s))
+        for i, c in enumerate(lines):
+            cols[2 * i], cols[2 * i + 1] = _columns(c, t[sl], None if angle is None else angle[sl])
+        G += cols @ cols.T
+        b += cols @ x[sl]
+    coef = np.linalg.lstsq(G, b, rcond=1e-12)[0]
+    fitted = np.zeros(n)
+    for s in range(0, n, chunk):
+        sl = slice(s, min(n, s + chunk))
+        for i, c in enumerate(lines):
+            cs, sn = _columns(c, t[sl], None if angle is None else angle[sl])
+            fitted[sl] += coef[2 * i] * cs + coef[2 * i + 1] * sn
+    return fitted, np.hypot(coef[0::2], coef[1::2])
+
+
+def _velocity_amplitude(a: float, f: float, quantity: str) -> float:
+    w = 2.0 * math.pi * f
+    return a * w if quantity == "displacement" else (a / w if quantity == "acceleration" else a)
+
+
+def _select(sp: _Spectra, known: list[_Candidate], detected: list[_Candidate]) -> tuple[list[_Candidate], list[float]]:
+    """The lines to subtract (known ones over their threshold, detected ones not near a known one, not a kept
+    tone), and the tones kept."""
+    step = 2.0 / sp.T
+    chosen = sorted((c for c in known if c.ratio > c.threshold), key=lambda c: c.offset)
+    # one candidate per line: the source whose expected frequency it is nearest (relative to its tolerance)
+    uniq: list[_Candidate] = []
+    for c in chosen:
+        if all(abs(c.frequency - u.frequency) > step for u in uniq):
+            uniq.append(c)
+    rest = [c for c in detected if all(abs(c.frequency - u.frequency) > step for u in uniq)]
+    # the band's continuous power against each unexplained tone's power a^2/2 = 3 I/(2 T)
+    lo, hi = (int(np.searchsorted(sp.fw, b)) for b in TONE_BAND)
+    band_power = float(np.sum(sp.Pw[lo:hi]) * sp.df_welch)
+    kept: list[float] = []
+    for c in sorted(rest, key=lambda c: -c.ratio):
+        j = int(np.argmin(np.abs(sp.f - c.frequency)))
+        power = 1.5 * sp.I[j] / sp.T
+        in_band = TONE_BAND[0] <= c.frequency <= TONE_BAND[1]
+        harmonic = any(abs(c.frequency / f0 - round(c.frequency / f0)) * f0 <= step and round(c.frequency / f0) >= 2
+                       for f0 in kept[:1])
+        if (in_band and not kept and power > band_power) or harmonic:
+            kept.append(c.frequency)
+    lines = uniq + [c for c in rest if all(abs(c.frequency - k) > step for k in kept)]
+    return sorted(lines, key=lambda c: c.frequency), sorted(kept)
+
+
+def _drift(x: np.ndarray, fs: float) -> tuple[float, float]:
+    """(slope [unit/s], intercept [unit]) of the least-squares line through the record where the slope is
+    significant, |slope| > DRIFT_Z se, with se^2 = 6 S_0 / T^3 the variance of a stationary record's slope
+    (S_0 its one-sided PSD at 0.1-0.5 Hz, T its length); else (0, 0): an ideal record is left as it is."""
+    n = x.size
+    t = np.arange(n) / fs
+    slope, icpt = np.polyfit(t, x, 1)
+    nper = min(n, int(round(_SEGMENT * fs)))
+    f, P = scipy.signal.welch(x, fs, window="hann", nperseg=nper, noverlap=nper // 2, detrend="linear")
+    low = (f >= 0.1) & (f <= 0.5)
+    S0 = float(np.mean(P[low])) if low.any() else float(np.mean(P[1:3]))
+    se = math.sqrt(6.0 * S0 / (n / fs) ** 3)
+    return (float(slope), float(icpt)) if abs(slope) > DRIFT_Z * se else (0.0, 0.0)
+
+
+def clean_record(samples: Any, fs: float, bench: BenchLines | None = None, *, quantity: str = "velocity",
+                 reference: Any = None, reference_field: str = "reference") -> tuple[np.ndarray, Conditioning]:
+    """Take drop-outs, drift and deterministic lines out of a record (module docstring, BENCH.md 11.4).
+
+    Parameters
+    ----------
+    samples : array_like
+        The record, 1-D, SI units of ``quantity`` [m/s, m or m/s^2].
+    fs : float
+        Sampling rate [Hz].
+    bench : BenchLines, optional
+        Stated speed, radii and mains frequency; None: only detected lines are taken out.
+    quantity : str
+        ``velocity``, ``displacement`` or ``acceleration`` (for the reported amplitudes in m/s).
+    reference : array_like, optional
+        A once-per-revolution tacho record on the same time base (:func:`read_tacho`).
+    reference_field : str
+        The reference's name in errors.
+
+    Returns
+    -------
+    samples : numpy.ndarray
+        The cleaned record [SI unit of ``quantity``].
+    conditioning : Conditioning
+        What was taken out.
+
+    Raises
+    ------
+    LineError
+        A tacho record without pulses; a record that is drop-outs throughout.
+    """
+    x = np.ascontiguousarray(samples, dtype=float).ravel()
+    fs = float(fs)
+    n = x.size
+    if n < 16 * max(5, int(round(BURST_WINDOW * fs))) or not np.all(np.isfinite(x)) or not fs > 0:
+        return x, Conditioning()  # too short or not finite: the feature code says what is wrong with it
+    tacho = None
+    if reference is not None:
+        ref = np.asarray(reference, dtype=float).ravel()
+        if ref.size != n:
+            raise LineError(f"{reference_field}: the tacho record has {ref.size} samples, the vibration record {n}",
+                            reference_field, "tacho")
+        tacho = read_tacho(ref, fs, None if bench is None else bench.rim_radius, field=reference_field)
+    flags: list[str] = []
+    raw = x
+    t = np.arange(n) / fs
+    # pass 1: exact holds and bursts out, then drift and lines found and fitted
+    bad = find_dropouts(raw, fs)
+    if bad.any():  # a straight line is good enough to find the lines; pass 2 fills properly
+        good = np.flatnonzero(~bad)
+        if good.size < 2:
+            raise LineError("the record is drop-outs throughout: no good samples to read", "samples", "dropouts")
+        x = raw.copy()
+        x[bad] = np.interp(np.flatnonzero(bad), good, raw[good])
+    slope, icpt = _drift(x, fs)
+    x = x - (slope * t + icpt) if slope else x
+    f_top = min(LINE_F_TOP_REL * fs, LINE_F_TOP)
+    sp = _spectra(x, fs, f_top)
+    lines, kept = _select(sp, _known(sp, bench, tacho), _detected(sp))
+    out_lines: list[Line] = []
+    fitted = np.zeros(n)
+    if lines:
+        fitted, amps = _fit_lines(x, fs, lines, None if tacho is None else tacho.angle)
+        out_lines = [Line(c.frequency, _velocity_amplitude(float(a), c.frequency, quantity), c.source, c.ratio)
+                     for c, a in zip(lines, amps, strict=True)]
+    # pass 2: the raw record less drift and lines, where a hold that lines or mains added to after the
+    # decoder (so that its samples were not exactly equal) is now a run of nearly equal samples
+    x = raw - (slope * t + icpt) - fitted if (slope or lines) else raw
+    if lines or bad.any():
+        bad = bad | find_dropouts(x, fs, hold_tolerance=HOLD_TOLERANCE)
+    if bad.any():
+        x = _fill(x, bad)
+        flags.append("dropouts")
+    starts, _ = _runs(bad)
+    if tacho is not None and tacho.speed is not None and bench is not None and bench.speed > 0 \
+            and abs(tacho.speed / bench.speed - 1.0) > TACHO_MISMATCH:
+        flags.append("speed_mismatch")
+    return x, Conditioning(tuple(out_lines), tuple(kept), int(starts.size), int(bad.sum()), float(slope), tacho,
+                           tuple(flags))
