@@ -35,6 +35,7 @@ import scipy.linalg
 import scipy.signal
 
 from calibration import bench
+from calibration.artefacts import Artefacts, apply_artefacts
 from calibration.bench import BenchRuns
 from calibration.errors import ConditionError
 from calibration.gear import Gear, load_gear
@@ -176,11 +177,12 @@ def _rates(fs: float) -> tuple[int, int]:
 
 
 def _simulate_outputs(g: Gear, strut_outer_length: float, speed: float, load: float | None,
-                      p: float | tuple[float, float], rate: float, duration: float, seed: int, th: Truth,
+                      p: float | tuple[float, float], rate: float, duration: float,
+                      seed: int | np.random.SeedSequence, th: Truth,
                       C: np.ndarray) -> tuple[np.ndarray, np.random.Generator, dict[str, Any]]:
     """One noise path of the nonlinear model observed through the rows of C, resampled to ``rate``
     (BENCH.md section 7 steps 1-4); returns (round(T fs), m) outputs, the generator (for the measurement
-    noise) and the run description."""
+    noise) and the run description (with the Jacobian ``A`` at straight rolling)."""
     up, down = _rates(rate)
     params = bench_parameters(g, strut_outer_length, speed, load=load, p=p, truth=th)
     q = params.values[0]
@@ -221,7 +223,7 @@ def _simulate_outputs(g: Gear, strut_outer_length: float, speed: float, load: fl
             raise ConditionError("synth_record: resampled record shorter than expected")  # pragma: no cover
         y[:, j] = yj[i0:i0 + n_out]
     info = {"q": q, "V": V, "stable": stable, "max_re": max_re, "pre": pre, "h": h, "up": up, "down": down,
-            "n_out": n_out}
+            "n_out": n_out, "A": A}
     return y, rng, info
 
 
@@ -244,11 +246,39 @@ def _meta(g: Gear, strut_outer_length: float, info: dict[str, Any], rate: float,
     }
 
 
+def _checked_artefacts(artefacts: Artefacts | None) -> Artefacts | None:
+    """``artefacts`` if it has an effect on, None if it is None or all off; anything else is an error."""
+    if artefacts is None:
+        return None
+    if not isinstance(artefacts, Artefacts):
+        raise ConditionError(f"artefacts = {artefacts!r}: expected calibration.artefacts.Artefacts or None")
+    return artefacts if artefacts.active else None
+
+
+def _add_artefacts(y: np.ndarray, art: Artefacts, info: dict[str, Any], C: np.ndarray, rate: float,
+                   sigma_n: float, seed: int, starts: np.ndarray, separate: bool, meta: dict[str, Any]) -> None:
+    """Apply ``art`` to ``y`` (n, m) in place and store its description (and the tacho) in ``meta``."""
+    q = info["q"]
+    art_seed = int(seed) if art.seed is None else art.seed
+    description, tacho = apply_artefacts(y, art, A=info["A"], C=C, V=info["V"], R=float(q[IDX["R"]]), fs=rate,
+                                         noise_rms=sigma_n, seed=art_seed, starts=starts,
+                                         separate_records=separate)
+    meta["artefacts"] = description
+    if tacho is not None:
+        meta["tacho"] = tacho
+
+
 def synth_record(gear: Gear | str, strut_outer_length: float, speed: float, *, load: float | None = None,
                  p: float | tuple[float, float] = 1.0, z_m: float | None = None, fs: float | None = None,
                  duration: float = 60.0, seed: int = 0, truth: Truth | dict | None = None,
-                 noise_asd: float | None = None, channel: str = "lateral") -> tuple[np.ndarray, dict[str, Any]]:
+                 noise_asd: float | None = None, channel: str = "lateral",
+                 artefacts: Artefacts | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """One synthetic bench record (BENCH.md section 7), in m/s, with its metadata.
+
+    With ``artefacts`` (BENCH.md section 11, :mod:`calibration.artefacts`) the record gets rotation orders,
+    mains, offset, drift and drop-outs on top of the ideal record; the same call without them (the clean
+    twin) has the same noise path and measurement noise, sample for sample. None or all effects off gives
+    exactly the ideal record and metadata.
 
     Parameters
     ----------
@@ -278,13 +308,16 @@ def synth_record(gear: Gear | str, strut_outer_length: float, speed: float, *, l
         ``"lateral"``: v = z_m phi' (BENCH.md section 3). ``"torsion"``: v = r theta' with r =
         :data:`TORSION_RADIUS`, the hypothetical second spot of BENCH.md section 9.3, on the same noise
         path for the same seed.
+    artefacts : Artefacts, optional
+        The bench and vibrometer artefacts to add; default none.
 
     Returns
     -------
     samples : numpy.ndarray
         (round(T fs),) float64 velocity [m/s], sample j at t = j / fs.
     metadata : dict
-        The run and generator description (SI units).
+        The run and generator description (SI units). With artefacts also ``artefacts`` (as
+        :func:`synth_run`, one channel) and, with a tacho, ``tacho``: the (round(T fs),) tacho record [V].
     """
     g = load_gear(gear) if isinstance(gear, str) else gear
     bench = g.bench
@@ -299,6 +332,7 @@ def synth_record(gear: Gear | str, strut_outer_length: float, speed: float, *, l
         raise ConditionError(f"channel = {channel!r}: expected 'lateral' or 'torsion'")
     if not asd >= 0:
         raise ConditionError(f"noise_asd = {asd}: expected >= 0 m/s/sqrt(Hz)")
+    art = _checked_artefacts(artefacts)
     th = _truth(g, truth)
     C = np.zeros((1, 6))
     if channel == "lateral":
@@ -313,6 +347,8 @@ def synth_record(gear: Gear | str, strut_outer_length: float, speed: float, *, l
     meta = _meta(g, strut_outer_length, info, rate, duration, seed, th, asd, sigma_n)
     meta["z_m"] = z if channel == "lateral" else None
     meta["channel"] = channel
+    if art is not None:
+        _add_artefacts(samples[:, None], art, info, C, rate, sigma_n, seed, np.zeros(1), False, meta)
     return samples, meta
 
 
@@ -320,13 +356,26 @@ def synth_run(gear: Gear | str, strut_outer_length: float, speed: float, *,
               channels: Sequence[tuple[str, float]] | None = None, load: float | None = None,
               p: float | tuple[float, float] = 1.0, fs: float | None = None, duration: float = 60.0,
               seed: int = 0, truth: Truth | dict | None = None,
-              noise_asd: float | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-    """One synthetic multi-channel bench run: ONE noise path seen by every channel (BENCH.md 7, 9.3).
+              noise_asd: float | None = None, artefacts: Artefacts | None = None,
+              simultaneous: bool = True) -> tuple[np.ndarray, dict[str, Any]]:
+    """One synthetic multi-channel bench run (BENCH.md 7, 9.3, 11), simultaneous or scanned.
 
-    The nonlinear model is integrated once (steps 1-4 of :func:`synth_record`, same seed -> same path as
+    ``simultaneous=True`` (a multi-channel system): ONE noise path seen by every channel. The nonlinear
+    model is integrated once (steps 1-4 of :func:`synth_record`, same seed -> same path as
     :func:`synth_record`); each channel's output (z phi' for ``lateral``, r theta' for ``torsion``) is
     resampled to fs, and each gets its own, independent vibrometer noise sigma_n N(0, 1), drawn after the
     process noise in channel order.
+
+    ``simultaneous=False`` (a scanning vibrometer, BENCH.md section 11.3): the channels are measured one
+    after another, so each is its own stretch of time with its own noise path: channel j is simulated as
+    :func:`synth_record` would with the generator seed ``numpy.random.SeedSequence(seed).spawn(m)[j]``
+    (process noise, then its measurement noise), and starts at j T in scan time, where the rotation orders'
+    phases, the mains phase and the speed wander continue.
+
+    ``artefacts`` adds the effects of :class:`calibration.artefacts.Artefacts` to every channel, with its
+    own transfer function for the rotation orders and its own drop-outs; the same call without them (the
+    clean twin) has the same noise paths and measurement noise, sample for sample. None, or all effects
+    off, with ``simultaneous=True`` gives exactly the ideal run and metadata.
 
     Parameters
     ----------
@@ -353,6 +402,11 @@ def synth_run(gear: Gear | str, strut_outer_length: float, speed: float, *,
         theta; default :func:`nominal_truth`.
     noise_asd : float, optional
         Vibrometer noise density of every channel [m/s/sqrt(Hz)]; default ``[bench] noise_asd``.
+    artefacts : Artefacts, optional
+        The bench and vibrometer artefacts to add; default none.
+    simultaneous : bool
+        True: one noise path for all channels (default). False: one independent noise path per channel,
+        measured one after another.
 
     Returns
     -------
@@ -360,6 +414,30 @@ def synth_run(gear: Gear | str, strut_outer_length: float, speed: float, *,
         (round(T fs), m) float64 velocities [m/s], one column per channel.
     metadata : dict
         As :func:`synth_record`, with ``channels``: [{"role", "position"}, ...] in column order.
+        ``simultaneous=False`` adds ``simultaneous`` (False), ``channel_seeds`` (how each channel's
+        generator is seeded) and ``channel_start``: each channel's start in scan time [s].
+        With artefacts, ``artefacts`` is a dict:
+
+        - ``lines``: every line added, a dict with ``source`` (``"rim k=3"``, ``"wheel k=1"``,
+          ``"mains k=2"``), ``order`` k, ``wheel`` (``"left"``, ``"right"`` or None), ``frequency`` [Hz]
+          (at the true mean speed), ``amplitude`` (per channel, column order) [m/s] and ``phase`` (per
+          channel, at the channel's t = 0: the line is amplitude cos(2 pi f t + phase) without speed
+          wander) [rad]; rotation orders also ``runout`` e_k [m], ``runout_phase`` phi_k [rad] and
+          ``slip_velocity`` |W| = V_true k e_k / radius [m/s];
+        - ``omitted``: lines at or above fs/2, left out;
+        - ``dropouts``: [{"channel", "start" (sample), "length" (samples), "kind" ("burst" or "hold")}];
+        - ``offset`` [m/s], ``drift`` [m/s per s], ``rim_radius`` [m], ``wheel_radius`` [m],
+          ``mains_frequency`` [Hz], ``seed`` (of the artefacts' generators), ``parameters`` (the
+          :class:`Artefacts` fields), ``record_start`` (per channel, scan time) [s];
+        - ``speed``: ``stated`` V and ``true`` V (1 + bias) [m/s], ``bias`` and ``wander_rms`` [-],
+          ``wander_components`` (frequency [Hz], relative amplitude [-], phase [rad] of each sinusoid) and
+          ``wander_constant`` [-]: w(t) = sum amplitude sin(2 pi frequency t + phase) + constant, t in
+          scan time [s];
+        - ``tacho``: None or ``unit`` ("V"), ``level`` [V], ``pulse_width`` [s], ``noise_rms`` [V],
+          ``revolution_frequency`` V_true / (2 pi R_fw) [Hz], ``revolutions`` (marks passed per record).
+
+        With the tacho, ``tacho`` holds the record [V] at fs: shape (round(T fs),) when simultaneous,
+        (round(T fs), m) (one record per channel, column order) when not.
     """
     g = load_gear(gear) if isinstance(gear, str) else gear
     bench_cfg = g.bench
@@ -389,12 +467,30 @@ def synth_run(gear: Gear | str, strut_outer_length: float, speed: float, *,
             C[i, 1] = pos
         else:
             raise ConditionError(f"channel {i}: role = {role!r}: expected 'lateral' or 'torsion'")
+    art = _checked_artefacts(artefacts)
     th = _truth(g, truth)
-    y, rng, info = _simulate_outputs(g, strut_outer_length, speed, load, p, rate, duration, seed, th, C)
     sigma_n = asd * math.sqrt(rate / 2.0)
-    for i in range(C.shape[0]):
-        y[:, i] += sigma_n * rng.standard_normal(info["n_out"])
+    m = C.shape[0]
+    if simultaneous:
+        y, rng, info = _simulate_outputs(g, strut_outer_length, speed, load, p, rate, duration, seed, th, C)
+        for i in range(m):
+            y[:, i] += sigma_n * rng.standard_normal(info["n_out"])
+    else:
+        columns = []
+        for i, child in enumerate(np.random.SeedSequence(int(seed)).spawn(m)):
+            yi, rng, info = _simulate_outputs(g, strut_outer_length, speed, load, p, rate, duration, child, th,
+                                              C[i:i + 1])
+            columns.append(yi[:, 0] + sigma_n * rng.standard_normal(info["n_out"]))
+        y = np.stack(columns, axis=1)
     meta = _meta(g, strut_outer_length, info, rate, duration, seed, th, asd, sigma_n)
     meta["channels"] = [{"role": r, "position": pos} for r, pos in channels]
     meta["z_m"] = next((pos for r, pos in channels if r == "lateral"), None)
+    starts = np.zeros(m)
+    if not simultaneous:
+        starts = np.arange(m) * (info["n_out"] / rate)
+        meta["simultaneous"] = False
+        meta["channel_seeds"] = "numpy.random.default_rng(numpy.random.SeedSequence(seed).spawn(m)[j])"
+        meta["channel_start"] = [float(x) for x in starts]
+    if art is not None:
+        _add_artefacts(y, art, info, C, rate, sigma_n, seed, starts, not simultaneous, meta)
     return y, meta
