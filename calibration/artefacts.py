@@ -52,6 +52,8 @@ ARTEFACT_SEED_TAG = 0xA57
 SEED_KEYS: dict[str, int] = {"rim": 1, "wheel": 2, "mains": 3, "dropouts": 4, "wander": 5, "tacho": 6}
 #: Number of random sinusoids of the speed wander.
 WANDER_COMPONENTS = 6
+#: Block length of the phasor tables [samples].
+_BLOCK = 1024
 #: Input vectors of the rotation orders: both tyres (rim), left tyre, right tyre.
 _B_RIM = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
 _B_LEFT = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
@@ -213,16 +215,29 @@ def _rng(seed: int, effect: str, *index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), ARTEFACT_SEED_TAG, SEED_KEYS[effect], *index])
 
 
-class _Kinematics:
-    """Rolled distance s(t) [m] and relative speed wander w(t) [-] of the flywheel surface, in scan time.
+def _phasor(omega: float, t0: float, n: int, fs: float) -> np.ndarray:
+    """exp(i omega (t0 + j / fs)) for j = 0..n-1, by a coarse and a fine table (n / 1024 + 1024 exponentials)."""
+    nb = -(-n // _BLOCK)
+    coarse = np.exp(1j * omega * (t0 + np.arange(nb) * (_BLOCK / fs)))
+    fine = np.exp(1j * omega * (np.arange(_BLOCK) / fs))
+    return (coarse[:, None] * fine[None, :]).ravel()[:n]
 
-    s(t) = V_true (t + int_0^t w), w = sigma (u(t) - mu) / rho with u = sum_j a_j sin(2 pi f_j t + b_j);
-    mu and rho are the mean and RMS of u on the samples of the span, so that w has exactly mean 0 and RMS
-    sigma there and the integral is analytic.
+
+def _mean_cos(w: np.ndarray, c: np.ndarray, T: float) -> np.ndarray:
+    """(1/T) int_0^T cos(w t + c) dt, stable for w -> 0."""
+    return np.sinc(w * T / (2.0 * np.pi)) * np.cos(w * T / 2.0 + c)
+
+
+class _Kinematics:
+    """Relative speed wander w(t) [-] and its integral I(t) = int_0^t w [s] of the flywheel, in scan time.
+
+    The flywheel surface rolls s(t) = V_true (t + I(t)). w = sigma (u(t) - mu) / rho with
+    u = sum_j a_j sin(2 pi f_j t + b_j); mu and rho are the mean and RMS of u over the span [0, T_span) in
+    continuous time (closed form), so that w has mean 0 and RMS sigma there (on the samples to the
+    discretisation's order 1/(fs T_span)), and the integral is analytic.
     """
 
-    def __init__(self, art: Artefacts, v_true: float, span_samples: int, fs: float, seed: int) -> None:
-        self.v_true = v_true
+    def __init__(self, art: Artefacts, span: float, seed: int) -> None:
         self.sigma = art.speed_wander
         self.components: list[dict[str, float]] = []
         self.constant = 0.0
@@ -231,31 +246,29 @@ class _Kinematics:
             f = rng.uniform(*art.speed_wander_band, WANDER_COMPONENTS)
             b = rng.uniform(0.0, 2.0 * np.pi, WANDER_COMPONENTS)
             a = rng.standard_normal(WANDER_COMPONENTS)
-            self.f, self.b, self.a = f, b, a
-            u = self._u(np.arange(span_samples) / fs)
-            self.mu = float(u.mean())
-            self.rho = float(np.sqrt(np.mean((u - self.mu) ** 2)))
-            scale = self.sigma / self.rho
-            self.components = [{"frequency": float(fj), "amplitude": float(aj * scale), "phase": float(bj)}
+            w = 2.0 * np.pi * f
+            mu = float(np.sum(a * _mean_cos(w, b - np.pi / 2.0, span)))       # sin x = cos(x - pi/2)
+            dw, sw = w[:, None] - w[None, :], w[:, None] + w[None, :]
+            db, sb = b[:, None] - b[None, :], b[:, None] + b[None, :]
+            m2 = 0.5 * float(a @ (_mean_cos(dw, db, span) - _mean_cos(sw, sb, span)) @ a)
+            rho = math.sqrt(max(m2 - mu * mu, 0.0))
+            self.w, self.b, self.scale = w, b, self.sigma / rho
+            self.a = a
+            self.constant = -mu * self.scale
+            self.components = [{"frequency": float(fj), "amplitude": float(aj * self.scale), "phase": float(bj)}
                                for fj, aj, bj in zip(f, a, b, strict=True)]
-            self.constant = -self.mu * scale
 
-    def _u(self, t: np.ndarray) -> np.ndarray:
-        return np.sin(2.0 * np.pi * np.outer(t, self.f) + self.b) @ self.a
-
-    def wander(self, t: np.ndarray) -> np.ndarray:
-        """w(t) [-]."""
+    def evaluate(self, t0: float, n: int, fs: float) -> tuple[np.ndarray, np.ndarray]:
+        """w and I at t0 + j / fs, j = 0..n-1 ([-], [s]); zeros without wander."""
         if self.sigma == 0:
-            return np.zeros_like(t)
-        return self.sigma * (self._u(t) - self.mu) / self.rho
-
-    def distance(self, t: np.ndarray) -> np.ndarray:
-        """s(t) [m], s(0) = 0."""
-        if self.sigma == 0:
-            return self.v_true * t
-        w2 = 2.0 * np.pi * self.f
-        U = (np.cos(self.b) - np.cos(np.outer(t, w2) + self.b)) @ (self.a / w2)
-        return self.v_true * (t + self.sigma * (U - self.mu * t) / self.rho)
+            return np.zeros(n), np.zeros(n)
+        wander = np.full(n, self.constant)
+        integral = self.constant * (t0 + np.arange(n) / fs)
+        for wj, bj, aj in zip(self.w, self.b, self.a, strict=True):
+            e = _phasor(wj, t0, n, fs) * np.exp(1j * bj)                    # exp(i (w t + b))
+            wander += aj * self.scale * e.imag
+            integral += aj * self.scale / wj * (math.cos(bj) - e.real)
+        return wander, integral
 
 
 def _transfer(A: np.ndarray, C: np.ndarray, B: np.ndarray, omega: float) -> np.ndarray:
@@ -306,15 +319,16 @@ def apply_artefacts(y: np.ndarray, art: Artefacts, *, A: np.ndarray, C: np.ndarr
     starts = np.asarray(starts, dtype=float)
     t = np.arange(n) / fs
     v_true = V * (1.0 + art.tacho_speed_bias)
-    n_span = int(round(float(starts.max()) * fs)) + n
-    kin = _Kinematics(art, v_true, n_span, fs, seed)
-    s = np.stack([kin.distance(t0 + t) for t0 in starts], axis=1)          # (n, m) rolled distance [m]
+    kin = _Kinematics(art, float(starts.max()) + n / fs, seed)
     lines: list[dict[str, Any]] = []
     omitted: list[dict[str, Any]] = []
     R_fw = art.rim_radius
     psi0 = 0.0
     if R_fw is not None:
         psi0 = float(_rng(seed, "rim").uniform(0.0, 2.0 * np.pi))         # flywheel angle at t = 0 from the mark
+
+    # Rotation orders: (entry, angle rate Omega [rad/s], angle at t = 0 [rad], k, complex amplitudes (m,)).
+    orders: list[tuple[dict[str, Any], float, float, int, np.ndarray]] = []
 
     def add_orders(runout: tuple[float, ...], radius: float, B: np.ndarray, angle0: float, phases: np.ndarray,
                    label: str, wheel: str | None) -> None:
@@ -330,10 +344,8 @@ def apply_artefacts(y: np.ndarray, art: Artefacts, *, A: np.ndarray, C: np.ndarr
                 continue
             W = 1j * v_true * (k / radius) * e_k * np.exp(1j * ph)
             HW = _transfer(A, C, B, omega) * W                              # (m,) complex channel amplitudes
-            phase = k * (angle0 + s / radius)                               # (n, m) instantaneous phase
-            y[...] += (HW[None, :] * np.exp(1j * phase)).real
-            start_phase = np.angle(HW * np.exp(1j * phase[0]))
-            entry.update(amplitude=[float(a) for a in np.abs(HW)], phase=[float(p) for p in start_phase])
+            entry.update(amplitude=[float(a) for a in np.abs(HW)], phase=[])
+            orders.append((entry, v_true / radius, angle0, k, HW))
             lines.append(entry)
 
     if R_fw is not None and art.rim_runout:
@@ -343,20 +355,58 @@ def apply_artefacts(y: np.ndarray, art: Artefacts, *, A: np.ndarray, C: np.ndarr
         ph = _rng(seed, "wheel").uniform(0.0, 2.0 * np.pi, (2, len(art.wheel_runout)))
         add_orders(art.wheel_runout, R, _B_LEFT, 0.0, ph[0], "wheel", "left")
         add_orders(art.wheel_runout, R, _B_RIGHT, 0.0, ph[1], "wheel", "right")
+    mains: list[tuple[dict[str, Any], float, float, float]] = []
     if art.mains:
         ph = _rng(seed, "mains").uniform(0.0, 2.0 * np.pi, len(art.mains))
         for h, (a_h, p_h) in enumerate(zip(art.mains, ph, strict=True), start=1):
             f_h = h * art.mains_frequency
-            entry = {"source": f"mains k={h}", "order": h, "wheel": None, "frequency": f_h}
+            entry = {"source": f"mains k={h}", "order": h, "wheel": None, "frequency": f_h, "amplitude": [a_h] * m}
             if a_h == 0:
                 continue
             if f_h >= fs / 2.0:
-                omitted.append(entry | {"amplitude": [a_h] * m})
+                omitted.append(entry)
                 continue
-            phase = 2.0 * np.pi * f_h * (starts[None, :] + t[:, None]) + p_h
-            y += a_h * np.cos(phase)
-            entry.update(amplitude=[a_h] * m, phase=[float(np.angle(np.exp(1j * p))) for p in phase[0]])
+            entry["phase"] = []
+            mains.append((entry, f_h, a_h, float(p_h)))
             lines.append(entry)
+
+    tacho_records = (m if separate_records else 1) if art.tacho else 0
+    tacho = np.empty((n, tacho_records))
+    width = max(art.tacho_pulse_width, 1.0 / fs)
+    revolutions: list[int] = []
+    for j in range(m):                                                    # one channel at a time: O(n) memory
+        if orders or j < tacho_records:
+            wander, integral = kin.evaluate(starts[j], n, fs)
+        unit: dict[tuple[float, float], np.ndarray] = {}                  # exp(i angle(t)) per rotating part
+        powers: dict[tuple[float, float], tuple[int, np.ndarray]] = {}
+        for entry, rate, angle0, k, HW in orders:
+            key = (rate, angle0)
+            if key not in unit:
+                z = np.exp(1j * angle0) * _phasor(rate, starts[j], n, fs)
+                if kin.sigma > 0:
+                    z *= np.exp(1j * rate * integral)
+                unit[key] = z
+                powers[key] = (1, z)
+            kk, zk = powers[key]
+            if kk > k:
+                kk, zk = 1, unit[key]
+            while kk < k:                                                 # exp(i k angle) by multiplication
+                kk, zk = kk + 1, zk * unit[key]
+            powers[key] = (kk, zk)
+            line = HW[j] * zk
+            y[:, j] += line.real
+            entry["phase"].append(float(np.angle(line[0])))
+        for entry, f_h, a_h, p_h in mains:
+            z = a_h * np.exp(1j * p_h) * _phasor(2.0 * np.pi * f_h, starts[j], n, fs)
+            y[:, j] += z.real
+            entry["phase"].append(float(np.angle(z[0])))
+        if j < tacho_records:
+            rate = v_true / R_fw
+            psi = psi0 + rate * (starts[j] + t + integral)
+            since = np.mod(psi, 2.0 * np.pi) / (rate * (1.0 + wander))   # time since the last mark [s]
+            tacho[:, j] = np.where(since < width, art.tacho_level, 0.0)
+            tacho[:, j] += art.tacho_noise * _rng(seed, "tacho", j).standard_normal(n)
+            revolutions.append(int(np.floor(psi[-1] / (2 * np.pi)) - np.floor(psi[0] / (2 * np.pi))))
     if art.offset or art.drift:
         y += (art.offset + art.drift * t)[:, None]
 
@@ -377,24 +427,12 @@ def apply_artefacts(y: np.ndarray, art: Artefacts, *, A: np.ndarray, C: np.ndarr
                     y[i0:i0 + ln, j] = art.dropout_level * noise_rms * rng.standard_normal(ln)
                 dropouts.append({"channel": j, "start": int(i0), "length": ln, "kind": "hold" if hd else "burst"})
 
-    tacho = None
     tacho_info = None
     if art.tacho:
-        records = range(m) if separate_records else range(1)
-        width = max(art.tacho_pulse_width, 1.0 / fs)
-        out = np.empty((n, len(records)))
-        revolutions = []
-        for j in records:
-            psi = psi0 + s[:, j] / R_fw
-            rate = v_true * (1.0 + kin.wander(starts[j] + t)) / R_fw        # d psi / dt [rad/s]
-            since = np.mod(psi, 2.0 * np.pi) / rate                           # time since the last mark [s]
-            out[:, j] = np.where(since < width, art.tacho_level, 0.0)
-            out[:, j] += art.tacho_noise * _rng(seed, "tacho", j).standard_normal(n)
-            revolutions.append(int(np.floor(psi[-1] / (2 * np.pi)) - np.floor(psi[0] / (2 * np.pi))))
-        tacho = out if separate_records else out[:, 0]
         tacho_info = {"unit": "V", "level": art.tacho_level, "pulse_width": width, "noise_rms": art.tacho_noise,
                       "revolution_frequency": v_true / (2.0 * np.pi * R_fw), "revolutions": revolutions,
                       "records": "one per channel (column)" if separate_records else "one"}
+    tacho_out = None if not art.tacho else (tacho if separate_records else tacho[:, 0])
 
     description = {
         "parameters": art.as_dict(), "seed": int(seed),
@@ -407,4 +445,4 @@ def apply_artefacts(y: np.ndarray, art: Artefacts, *, A: np.ndarray, C: np.ndarr
         "record_start": [float(x) for x in starts],
         "tacho": tacho_info,
     }
-    return description, tacho
+    return description, tacho_out
