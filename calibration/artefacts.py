@@ -115,7 +115,8 @@ class Artefacts:
     speed_wander : float
         RMS relative wander of the flywheel speed over the record (or the scan) [-], e.g. 0.002: the sum of
         :data:`WANDER_COMPONENTS` random sinusoids in ``speed_wander_band``, with its mean removed and scaled
-        to exactly this RMS on the samples.
+        to exactly this RMS over the record's (or the scan's) time span in continuous time (on the samples
+        to about 1e-6 relative).
     speed_wander_band : (float, float)
         Frequency range of the wander's sinusoids [Hz]; the default (0.1, 0.5) gives time scales of seconds.
     tacho : bool

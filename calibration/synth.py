@@ -20,6 +20,12 @@ Steps (BENCH.md section 7):
    measurement noise (round(T fs) normals).
 
 The integration has N = round((pre + T + post) / h) steps and N + 1 states x_0 ... x_N (v_0 ... v_N).
+
+7. Artefacts (optional, BENCH.md section 11, :mod:`calibration.artefacts`): rotation orders forced through
+   the linear model, mains, offset, drift and drop-outs are added at fs after step 5, from the artefacts'
+   own generators, so the record without them (the clean twin) is the same noise path, sample for sample.
+   :func:`synth_run` with ``simultaneous=False`` simulates every channel on its own noise path (a scanning
+   vibrometer measures one point after another).
 """
 
 from __future__ import annotations
