@@ -207,14 +207,21 @@ def test_tacho_one_pulse_per_revolution_at_the_true_speed(bench_gear):
 
 def test_tacho_speed_wander_and_phase_continuity_across_scan_points(bench_gear):
     wander = 0.005
-    art = Artefacts(rim_radius=R_FW, tacho=True, speed_wander=wander, seed=4)
-    y, meta = synth_run(bench_gear, L1, V, channels=[("lateral", 0.08), ("torsion", 0.05)], fs=FS, duration=30.0,
-                        seed=3, artefacts=art, simultaneous=False)
+    art = Artefacts(rim_radius=R_FW, rim_runout=(1e-4,), tacho=True, speed_wander=wander, seed=4)
+    kw = dict(channels=[("lateral", 0.08), ("torsion", 0.05)], fs=FS, duration=30.0, seed=3, simultaneous=False)
+    clean, _ = synth_run(bench_gear, L1, V, **kw)
+    y, meta = synth_run(bench_gear, L1, V, artefacts=art, **kw)
     tacho = meta["tacho"]
     assert tacho.shape == y.shape
     speeds = []
     for j in range(2):
-        speeds.append(2 * np.pi * R_FW * FS / np.diff(_edges(tacho[:, j])))
+        edges = _edges(tacho[:, j])
+        speeds.append(2 * np.pi * R_FW * FS / np.diff(edges))
+        # The rim order's phase follows the wandering flywheel: at every mark (psi = 2 pi n, to one sample)
+        # the line has the same value, although its nominal phase drifts by ~0.3 rad over the record.
+        line = (y - clean)[edges, j]
+        amplitude = meta["artefacts"]["lines"][0]["amplitude"][j]
+        assert np.ptp(line) < 0.05 * amplitude
     rel = np.concatenate(speeds) / V - 1
     assert np.sqrt(np.mean(rel ** 2)) == pytest.approx(wander, rel=0.1)
     assert abs(rel.mean()) < 0.3 * wander
