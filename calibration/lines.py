@@ -20,18 +20,17 @@ Steps of :func:`clean_record`:
 2. **Drift**: the least-squares straight line through the record is subtracted where its slope is
    significant (the Welch constant detrend takes each segment's offset; this takes the slow drift that a
    segment's constant leaves).
-3. **Lines**. Candidates: rim orders k f_fw (f_fw = V/(2 pi R_fw), or the tacho's revolution rate), wheel
-   orders k f_w (f_w = V/(2 pi R)), mains harmonics k f_mains, each searched within its frequency
-   tolerance, and every other narrow peak (*detected*). A candidate is a line if the Hann-windowed
-   periodogram of the whole record, I(f), exceeds the continuous spectrum there by :data:`LINE_RATIO`
-   (:data:`KNOWN_LINE_RATIO` for a known source). The continuous level S(f) is the record's Welch PSD
-   less the line's own expected contribution (a^2/2) K(f_k - f) (K the Welch kernel). For a sinusoid of
-   amplitude a, I(f0) = a^2 T/3, so a line is found where a^2 > 3 LINE_RATIO S/T: one that raises a
-   180 s record's Welch PSD by 20 %. A random mode, even at its peak, is not a line: its periodogram
-   ordinates are exponential about S.
-   All lines are then fitted jointly by linear least squares (cos and sin of each line's phase) and
-   subtracted. With a tacho, rotation orders follow the flywheel's measured angle (order tracking), so a
-   wandering speed does not smear them.
+3. **Lines**. Candidates: the harmonic families of the rim (k f_fw, f_fw = V/(2 pi R_fw), or the tacho's
+   revolution rate), of the wheels (k f_w, f_w = V/(2 pi R)) and of the mains (k f_mains), each harmonic
+   searched within its frequency tolerance, then, once some stand out, again at k times the fundamental
+   they give; and every other narrow peak (*detected*). The statistic is the Hann-windowed periodogram of
+   the whole record, I(f), over the continuous level about f: the median of I over 3/T to 15/T either side
+   (past a line's main lobe; a mode of zeta >= 0.005 is flat there), over ln 2. A random spectrum gives
+   exponential ordinates of mean 1; a sinusoid of amplitude a gives a^2 T / (3 S). A known line's
+   threshold is ln(N / :data:`FALSE_ALARM`) for the N ordinates it was searched over (at least
+   :data:`TRACKED_LINE_RATIO`), a detected line's :data:`LINE_RATIO`. All lines are then fitted jointly by
+   linear least squares (cos and sin of each line's phase) and subtracted. With a tacho, rotation orders
+   follow the flywheel's measured angle (order tracking), so a wandering speed does not smear them.
    An unexplained line that carries more power than the whole continuous spectrum of the 2-50 Hz band is
    the structure's own tone (a limit cycle, the shimmy itself) and is kept, as are its harmonics.
 
@@ -500,23 +499,37 @@ def _family(sp: _Spectra, fundamental: float, rel: float, f_top: float, label: s
             for k in ks]
 
 
-def _known(sp: _Spectra, bench: BenchLines | None, tacho: Tacho | None) -> list[_Candidate]:
+def _angle_spectra(x: np.ndarray, fs: float, tacho: Tacho, f_top: float) -> _Spectra:
+    """The spectra of the record resampled uniformly in the flywheel's angle (computed order tracking), on a
+    pseudo-time at the mean revolution rate: a rotation order k sits exactly at k f_fw, however the speed
+    wanders."""
+    angle = tacho.angle
+    span = float(angle[-1] - angle[0])
+    grid = np.linspace(angle[0], angle[-1], x.size)
+    pseudo_fs = 2.0 * np.pi * tacho.revolution_hz * (x.size - 1) / span  # samples per second of pseudo-time
+    return _spectra(np.interp(grid, angle, x), pseudo_fs, f_top)
+
+
+def _known(sp: _Spectra, bench: BenchLines | None, tacho: Tacho | None,
+           sp_angle: _Spectra | None = None) -> list[_Candidate]:
     out: list[_Candidate] = []
     if bench is None:
         return out
     T = sp.T
     f_top = min(ORDERS_F_TOP, float(sp.f[-1]))
-    if tacho is not None:
-        out += _family(sp, tacho.revolution_hz, 3.0 * tacho.wander + 1.0 / (T * tacho.revolution_hz), f_top,
-                       "rim", 1.0)
+    if tacho is not None and sp_angle is not None:
+        out += _family(sp_angle, tacho.revolution_hz, 1.0 / (T * tacho.revolution_hz), f_top, "rim", 1.0)
     elif bench.rim_radius:
         out += _family(sp, bench.speed / (2.0 * math.pi * bench.rim_radius), SPEED_TOLERANCE, f_top, "rim", None)
     if bench.wheel_radius:
-        tracked = tacho is not None and bool(bench.rim_radius)
-        speed = tacho.speed if (tacho is not None and tacho.speed is not None) else bench.speed
-        f_w = speed / (2.0 * math.pi * bench.wheel_radius)
-        rel = (3.0 * tacho.wander + 1.0 / (T * f_w)) if (tacho is not None and tracked) else SPEED_TOLERANCE
-        out += _family(sp, f_w, rel, f_top, "wheel", bench.rim_radius / bench.wheel_radius if tracked else None)
+        tracked = tacho is not None and sp_angle is not None and bool(bench.rim_radius)
+        if tracked:
+            order = bench.rim_radius / bench.wheel_radius
+            f_w = tacho.revolution_hz * order
+            out += _family(sp_angle, f_w, 1.0 / (T * f_w), f_top, "wheel", order)
+        else:
+            speed = tacho.speed if (tacho is not None and tacho.speed is not None) else bench.speed
+            out += _family(sp, speed / (2.0 * math.pi * bench.wheel_radius), SPEED_TOLERANCE, f_top, "wheel", None)
     if bench.mains_frequency:
         out += _family(sp, float(bench.mains_frequency), MAINS_TOLERANCE, float(sp.f[-1]), "mains", None)
     return out
@@ -574,9 +587,10 @@ def _velocity_amplitude(a: float, f: float, quantity: str) -> float:
     return a * w if quantity == "displacement" else (a / w if quantity == "acceleration" else a)
 
 
-def _select(sp: _Spectra, known: list[_Candidate], detected: list[_Candidate]) -> tuple[list[_Candidate], list[float]]:
-    """The lines to subtract (known ones over their threshold, detected ones not near a known one, not a kept
-    tone), and the tones kept."""
+def _select(sp: _Spectra, known: list[_Candidate], detected: list[_Candidate], tacho: Tacho | None = None
+            ) -> tuple[list[_Candidate], list[float]]:
+    """The lines to subtract (known ones over their threshold, detected ones not near a known one -- within
+    2/T, or the band a tracked order wanders over -- nor a kept tone), and the tones kept."""
     step = 2.0 / sp.T
     chosen = sorted((c for c in known if c.ratio > c.threshold), key=lambda c: c.offset)
     # one candidate per line: the source whose expected frequency it is nearest (relative to its tolerance)
@@ -584,7 +598,12 @@ def _select(sp: _Spectra, known: list[_Candidate], detected: list[_Candidate]) -
     for c in chosen:
         if all(abs(c.frequency - u.frequency) > step for u in uniq):
             uniq.append(c)
-    rest = [c for c in detected if all(abs(c.frequency - u.frequency) > step for u in uniq)]
+    wander = 0.0 if tacho is None else 3.0 * tacho.wander
+
+    def near(c: _Candidate, u: _Candidate) -> bool:
+        return abs(c.frequency - u.frequency) <= max(step, wander * u.frequency if u.angle_order else 0.0)
+
+    rest = [c for c in detected if not any(near(c, u) for u in uniq)]
     # the band's continuous power against each unexplained tone's power a^2/2 = 3 I/(2 T)
     lo, hi = (int(np.searchsorted(sp.fw, b)) for b in TONE_BAND)
     band_power = float(np.sum(sp.Pw[lo:hi]) * sp.df_welch)
@@ -664,17 +683,14 @@ def clean_record(samples: Any, fs: float, bench: BenchLines | None = None, *, qu
     t = np.arange(n) / fs
     # pass 1: exact holds and bursts out, then drift and lines found and fitted
     bad = find_dropouts(raw, fs)
-    if bad.any():  # a straight line is good enough to find the lines; pass 2 fills properly
-        good = np.flatnonzero(~bad)
-        if good.size < 2:
-            raise LineError("the record is drop-outs throughout: no good samples to read", "samples", "dropouts")
-        x = raw.copy()
-        x[bad] = np.interp(np.flatnonzero(bad), good, raw[good])
+    if bad.any():  # (a straight-line fill would leak the bending response into the band and hide lines)
+        x = _fill(raw, bad)
     slope, icpt = _drift(x, fs)
     x = x - (slope * t + icpt) if slope else x
     f_top = min(LINE_F_TOP_REL * fs, LINE_F_TOP)
     sp = _spectra(x, fs, f_top)
-    lines, kept = _select(sp, _known(sp, bench, tacho), _detected(sp))
+    sp_angle = None if tacho is None else _angle_spectra(x, fs, tacho, min(ORDERS_F_TOP * 1.2, f_top))
+    lines, kept = _select(sp, _known(sp, bench, tacho, sp_angle), _detected(sp), tacho)
     out_lines: list[Line] = []
     fitted = np.zeros(n)
     if lines:

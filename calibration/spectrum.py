@@ -35,11 +35,12 @@ from numba import njit
 from scipy.optimize import least_squares
 
 from calibration.errors import ShimmyError
+from calibration.lines import CONDITIONING_PARAMS
 from calibration.lm import minimiser_sensitivity
 
 #: Version of the feature algorithm; stored with every feature row. Bump it whenever any number in
 #: :data:`ANALYSIS_PARAMS` or any step of the definition changes.
-ALGORITHM_VERSION = "bench-features/1"
+ALGORITHM_VERSION = "bench-features/2"
 
 # --- BENCH.md section 5.1: Welch estimate -----------------------------------------------------------
 #: Welch segment length [s]; nperseg = round(SEGMENT_DURATION * fs), bin spacing 1/SEGMENT_DURATION [Hz].
@@ -101,7 +102,9 @@ LOW_PEAK_TO_FLOOR = 3.0
 
 #: Quality flags in their canonical order (a feature's ``flags`` tuple follows this order):
 #:
-#: - ``edge``: the coarse peak is the first or last bin of the 2-50 Hz band. There is no valid peak: the
+#: - ``edge``: the coarse peak is the first or last bin of the 2-50 Hz band, and no interior local maximum
+#:   stands out of the floor (P / median >= LOW_PEAK_TO_FLOOR; one that does is taken instead, so that a
+#:   mode inside the band is never passed over for the band edge). There is no valid peak: the
 #:   record must be excluded from a calibration (BENCH.md 5.2 step 1). f_d and A_d are then the coarse values
 #:   for display only, and every uncertainty is NaN, so a weighted residual cannot silently use them.
 #: - ``unresolved``: the fitted half-power width 2 zeta f_n < delta_f / 2 (a tone, i.e. a limit cycle):
@@ -143,7 +146,8 @@ ANALYSIS_PARAMS: dict[str, Any] = {
     },
     "peak": {
         "band_hz": list(PEAK_BAND),
-        "coarse": "first argmax, 3-point parabola on ln P",
+        "coarse": "first argmax (at a band edge: the largest interior local maximum with P/median >= "
+                  f"{LOW_PEAK_TO_FLOOR}), 3-point parabola on ln P",
         "window_half_width_hz": f"max({WINDOW_MIN}, {WINDOW_REL} * f_c)",
         "model": "K * S1 + exp(b0 + b1 (f - f_c)/f_c), S1 = a u^2/((1 - u^2)^2 + (2 zeta u)^2), u = f/f_n",
         "kernel": {"window": "hann", "oversample": KERNEL_OVERSAMPLE, "half_width_bins": KERNEL_HALF_WIDTH_BINS},
@@ -169,6 +173,7 @@ ANALYSIS_PARAMS: dict[str, Any] = {
         "inflation": "sqrt(1 + 2 rho)",
         "floors": {"frequency_hz": FLOOR_FREQUENCY, "amplitude_rel": FLOOR_AMPLITUDE_REL, "zeta": FLOOR_ZETA},
     },
+    "conditioning": CONDITIONING_PARAMS,
     "flags": {
         "clipping": {"min_count": CLIP_MIN_COUNT, "fraction": CLIP_FRACTION},
         "non_stationary": {"groups": NONSTAT_GROUPS, "z": NONSTAT_Z, "max_nfev_per_pass": NONSTAT_MAX_NFEV},
@@ -826,9 +831,23 @@ def _band(f: np.ndarray, df: float) -> tuple[int, int]:
 
 
 def _coarse_peak(f: np.ndarray, lnP: np.ndarray, lo: int, hi: int, df: float) -> tuple[int, float, bool]:
-    """k*, the first argmax over the band, its 3-point log-parabola f_p [Hz], and the edge flag."""
-    k = lo + int(np.argmax(lnP[lo:hi]))
+    """k*, the first argmax over the band, its 3-point log-parabola f_p [Hz], and the edge flag.
+
+    Where the argmax is the band's first or last bin (a spectrum rising into the band edge: drift below
+    2 Hz, a mains or wheel line at 50 Hz), the largest interior local maximum that stands out of the floor
+    (P / median P over the band >= LOW_PEAK_TO_FLOOR) is the peak instead: a resolved mode inside the band
+    is never passed over for the band edge. The edge flag is set only where there is no such maximum.
+    """
+    band = lnP[lo:hi]
+    k = lo + int(np.argmax(band))
     edge = k == lo or k == hi - 1
+    if edge and hi - lo >= 3:
+        inner = np.flatnonzero((band[1:-1] > band[:-2]) & (band[1:-1] >= band[2:])) + 1
+        floor = math.log(LOW_PEAK_TO_FLOOR) + float(np.median(band))
+        inner = inner[band[inner] >= floor]
+        if inner.size:
+            k = lo + int(inner[np.argmax(band[inner])])
+            edge = False
     fp = float(f[k])
     if 0 < k < f.size - 1:
         lm, l0, lp = lnP[k - 1], lnP[k], lnP[k + 1]
