@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 import tempfile
 import threading
 from collections.abc import Mapping, Sequence
@@ -74,9 +75,47 @@ UFF_DT_REL_PRECISION = 5e-6
 _STDOUT_LOCK = threading.Lock()
 
 
+#: Signal kinds of a dataset 58 (:func:`record_kind`) and their names in listings. Only ``response`` records
+#: (a response time record: the vibrometer's velocity, displacement or acceleration) can be a vibration channel.
+RECORD_KINDS: dict[str, str] = {
+    "response": "response time record", "reference": "reference time record", "spectrum": "spectrum",
+    "frf": "FRF", "coherence": "coherence", "other": "other",
+}
+#: UFF abscissa specific data types that are not time (frequency, rpm, order).
+_NON_TIME_ABSCISSA = (18, 19, 20)
+_REFERENCE_NAME = re.compile(r"\s*ref\d*\b", re.IGNORECASE)
+
+
+def record_kind(function_type: int, abscissa_type: int = 0, id1: str = "", response_entity: str = "") -> str:
+    """The signal kind of a dataset 58: a key of :data:`RECORD_KINDS`.
+
+    A time response (function type 1) over a time abscissa is a ``reference`` time record when its ID line 1 or
+    its response entity name starts with ``Ref`` (a PSV export's ``Ref1  Voltage``: the tacho or force channel),
+    else a ``response`` time record (``Vib  Velocity``). Function types 4/5 (FRF, transmissibility) are ``frf``,
+    6/21/26 ``coherence``; auto/cross spectra, PSDs and any record over a frequency, rpm or order abscissa are
+    ``spectrum``.
+    """
+    if function_type == 1 and abscissa_type not in _NON_TIME_ABSCISSA:
+        if _REFERENCE_NAME.match(id1 or "") or _REFERENCE_NAME.match(response_entity or ""):
+            return "reference"
+        return "response"
+    if function_type in (4, 5):
+        return "frf"
+    if function_type in (6, 21, 26):
+        return "coherence"
+    if function_type in (2, 3, 9, 10, 12) or abscissa_type in _NON_TIME_ABSCISSA:
+        return "spectrum"
+    return "other"
+
+
 @dataclass(frozen=True)
 class RecordInfo:
-    """One dataset 58 of a UFF file, as listed for selection (header only)."""
+    """One dataset 58 of a UFF file, as listed for selection (header only).
+
+    ``node`` is the response node (a scan point's number in a PSV export), ``description`` the ID line 1 (the
+    record's label, e.g. ``Vib  Velocity``), ``kind`` its signal kind (:func:`record_kind`), ``dt`` the abscissa
+    increment [s for a time record, Hz for a spectrum].
+    """
 
     number: int
     node: int
@@ -88,25 +127,58 @@ class RecordInfo:
     dt: float
     binary: bool
     description: str = ""
+    kind: str = "response"
+    abscissa_type: int = 0
 
     @property
     def function_name(self) -> str:
         """Name of the UFF function type, e.g. ``time response``."""
         return UFF_FUNCTION_TYPES.get(self.function_type, "unknown")
 
+    @property
+    def label(self) -> str:
+        """The record's label: its UFF ID line 1 (``Vib  Velocity``, ``Ref1  Voltage``, ...)."""
+        return self.description
+
+    @property
+    def kind_name(self) -> str:
+        """Name of the signal kind, e.g. ``reference time record``."""
+        return RECORD_KINDS.get(self.kind, self.kind)
+
+    @property
+    def is_time_record(self) -> bool:
+        """True for a time record (response or reference)."""
+        return self.kind in ("response", "reference")
+
+    @property
+    def step_unit(self) -> str:
+        """Unit of :attr:`dt`: ``s`` for a time abscissa, ``Hz`` for a frequency one (else empty)."""
+        return {18: "Hz", 19: "rpm", 20: "order"}.get(self.abscissa_type, "s")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form: number, point (node), direction, label, kind, kind_name, function type, quantity,
+        unit, n_samples, step [s or Hz] and its unit."""
+        return {"record": self.number, "point": self.node, "direction": self.direction,
+                "direction_label": DIRECTION_LABELS.get(self.direction, str(self.direction)), "label": self.label,
+                "kind": self.kind, "kind_name": self.kind_name, "function_type": self.function_type,
+                "function_name": self.function_name, "quantity": self.quantity, "unit": self.unit,
+                "n_samples": self.n_samples, "step": self.dt, "step_unit": self.step_unit}
+
     def line(self) -> str:
         """One line of the record listing."""
         direction = DIRECTION_LABELS.get(self.direction, str(self.direction))
         quantity = f"{self.quantity} [{self.unit}]" if self.unit else self.quantity
-        return (f"  {self.number:>3}  {self.node:>6}  {direction:>5} ({self.direction:+d})  "
-                f"{self.function_name + f' ({self.function_type})':<28}  {quantity:<28}  {self.n_samples:>9}  "
-                f"{self.dt:.6g}")
+        label = self.label if len(self.label) <= 24 else self.label[:23] + "…"
+        return (f"  {self.number:>3}  {self.node:>6}  {direction:>5} ({self.direction:+d})  {label:<24}  "
+                f"{self.kind_name:<21}  {self.function_name + f' ({self.function_type})':<28}  {quantity:<24}  "
+                f"{self.n_samples:>9}  {self.dt:.6g} {self.step_unit}")
 
 
 def format_listing(records: Sequence[RecordInfo]) -> str:
-    """Table of records: number, node, direction, function type, quantity [unit], samples, dt [s]."""
-    header = (f"  {'#':>3}  {'node':>6}  {'dir':>10}  {'function type':<28}  {'quantity [unit]':<28}  "
-              f"{'samples':>9}  dt [s]")
+    """Table of records: number, point (node), direction, label (ID line 1), signal kind, function type,
+    quantity [unit], samples, abscissa step [s or Hz]."""
+    header = (f"  {'#':>3}  {'point':>6}  {'dir':>10}  {'label':<24}  {'kind':<21}  {'function type':<28}  "
+              f"{'quantity [unit]':<24}  {'samples':>9}  step")
     return "\n".join([header, *(r.line() for r in records)])
 
 
@@ -235,11 +307,16 @@ def _check_uff_complete(path: Path) -> None:
 
 def _info(number: int, dset: Mapping[str, Any]) -> RecordInfo:
     quantity, unit = _describe_uff_quantity(dset)
+    function_type = int(dset.get("func_type") or 0)
+    abscissa_type = int(dset.get("abscissa_spec_data_type") or 0)
+    id1 = str(dset.get("id1") or "").strip()
+    id1 = "" if id1.upper() == "NONE" else id1
+    kind = record_kind(function_type, abscissa_type, id1, str(dset.get("rsp_ent_name") or "").strip())
     return RecordInfo(
         number=number, node=int(dset.get("rsp_node") or 0), direction=int(dset.get("rsp_dir") or 0),
-        function_type=int(dset.get("func_type") or 0), quantity=quantity, unit=unit,
+        function_type=function_type, quantity=quantity, unit=unit,
         n_samples=int(dset.get("num_pts") or 0), dt=float(dset.get("abscissa_inc") or 0.0),
-        binary=bool(dset.get("binary")), description=str(dset.get("id1") or "").strip())
+        binary=bool(dset.get("binary")), description=id1, kind=kind, abscissa_type=abscissa_type)
 
 
 def list_records(path: str | Path) -> list[RecordInfo]:
@@ -323,7 +400,8 @@ def _uff_values(dset: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray | None]
 
 
 def read_uff(path: str | Path, *, record: int | None = None, node: int | None = None,
-             direction: int | str | None = None, fs: float | None = None, unit: str | None = None) -> Record:
+             direction: int | str | None = None, fs: float | None = None, unit: str | None = None,
+             reference: bool = False) -> Record:
     """Read one time response from a UFF dataset 58 / 58b file.
 
     Parameters
@@ -338,6 +416,10 @@ def read_uff(path: str | Path, *, record: int | None = None, node: int | None = 
         Sampling rate [Hz], when known more precisely than the header's 6 digits; must agree with it.
     unit : str, optional
         Unit label for records that state none (must agree with the file's when it states one).
+    reference : bool
+        Read a reference time record (a tacho or force channel, e.g. ``Ref1  Voltage`` [V]): its quantity is
+        taken as the file states it (``voltage``, ...; SI factor 1 unless the unit is a vibration unit), not
+        checked. Without it, a reference time record is refused (``not_vibration``).
 
     Raises
     ------
@@ -359,6 +441,11 @@ def read_uff(path: str | Path, *, record: int | None = None, node: int | None = 
     else:
         infos = [_info(k, uff.read(k, header_only=True)) for k in range(1, len(uff.indices) + 1)]
     chosen = select_record(infos, record=record, node=node, direction=direction, filename=p.name)
+    if chosen.kind == "reference" and not reference:
+        raise InvalidContentError(
+            f"record {chosen.number} of {p.name} is a reference time record ({chosen.label!r}, point {chosen.node}): "
+            "not a vibration record (only the vibrometer's response time records can be a vibration channel)",
+            code="not_vibration")
     if chosen.function_type != 1:
         raise InvalidContentError(
             f"record {chosen.number} of {p.name} is a {chosen.function_name} (UFF function type "
@@ -369,7 +456,14 @@ def read_uff(path: str | Path, *, record: int | None = None, node: int | None = 
         raise InvalidContentError(
             f"record {chosen.number}: the abscissa is {UFF_DATA_TYPE_NAMES[abscissa_type]}, not time: not a time "
             "response", code="not_time_response")
-    quantity, label, scale = _uff_quantity(dset, unit)
+    if reference:
+        quantity, label = _describe_uff_quantity(dset)
+        try:
+            scale = _uff_quantity(dset)[2]
+        except (InvalidContentError, InvalidMetadataError):
+            scale = 1.0
+    else:
+        quantity, label, scale = _uff_quantity(dset, unit)
     samples, x = _uff_values(dset)
     t_unit = str(dset.get("abscissa_axis_units_lab") or "s").strip().lower()
     t_scale = TIME_UNITS.get(t_unit, 1.0)
