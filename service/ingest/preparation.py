@@ -27,11 +27,15 @@ from service.ingest.channels import (
     channel_error,
     check_specs,
     geometry_mapping,
-    read_geometry,
+    head_frame_error,
+    read_geometry_info,
+    reference_record_number,
+    resolve_points,
 )
 from service.ingest.errors import IngestError, InvalidContentError, InvalidMetadataError
 from service.ingest.readers import read_record
 from service.ingest.record import Record, detect_format
+from service.ingest.uff import RecordInfo, list_records, read_uff
 from service.ingest.validate import (
     ResolvedMetadata,
     RunMetadata,
@@ -48,6 +52,10 @@ from service.settings import Settings, get_settings
 #: existing run unchanged (rows are never edited in place).
 IDENTITY_FIELDS = ("gear_sha256", "strut_outer_length", "speed", "load", "p_L", "p_R", "z_m", "record_number",
                    "sampling_rate", "quantity", "unit")
+
+#: Identity fields present only when given: a multi-channel run's mapping, and bench properties stated in the
+#: run's metadata (a gear's default is in ``gear_sha256`` already). Runs without them hash as they always did.
+OPTIONAL_IDENTITY_FIELDS = ("channels", "rim_radius", "mains_frequency")
 
 #: ``progress(stage, fraction)``: stage ``hash``, ``read``, ``validate``, ``features``, ``store`` or ``done``;
 #: fraction of the whole ingestion done, 0..1.
@@ -106,7 +114,7 @@ def metadata_hash(identity: Mapping[str, Any]) -> str:
     if missing:
         raise ValueError(f"identity lacks {missing}")
     # A multi-channel run's mapping is part of its identity; single-record runs hash as they always did.
-    keys = IDENTITY_FIELDS + (("channels",) if "channels" in identity else ())
+    keys = IDENTITY_FIELDS + tuple(k for k in OPTIONAL_IDENTITY_FIELDS if k in identity)
     return hashlib.sha256(canonical_json({k: identity[k] for k in keys}).encode()).hexdigest()
 
 
@@ -158,7 +166,7 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
     meta_in = coerce_metadata(metadata)
     report_progress(progress, "hash", 0.0)
     size = check_file_size(p, settings.max_upload_bytes)
-    meta = validate_metadata(meta_in, gear=gear)
+    meta = validate_metadata(meta_in, gear=gear, settings=settings)
     check_envelope(meta_in, meta)
     sha = file_sha256(p, (lambda f: report_progress(progress, "hash", 0.1 * f)) if progress else None)
     report_progress(progress, "read", 0.1)
@@ -168,15 +176,22 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
     if specs and selector:
         raise InvalidMetadataError("give either a channel mapping (channels) or one record (record, or node and "
                                    "direction), not both", code="channels", field="channels")
-    if specs is None and not selector and detect_format(p) == "uff":
-        specs = _geometry_specs(p, meta.z_m)
+    is_uff = detect_format(p) == "uff"
+    infos = list_records(p) if is_uff and (specs is not None or not selector) else None
+    if specs is not None:
+        specs = check_specs(resolve_points(specs, infos, p.name))
+    if specs is None and not selector and infos is not None:
+        specs = _geometry_specs(p, meta.z_m, infos)
         rule = GEOMETRY_RULE if specs else rule
     if specs is None:
         record = read_record(p, record=meta_in.record, node=meta_in.node, direction=meta_in.direction,
                              fs=meta_in.sampling_rate, unit=meta_in.unit)
-        channels = (ChannelRead(ChannelSpec(record=record.number, role="lateral", position=meta.z_m), record),)
+        spec = ChannelSpec(record=record.number, role="lateral", position=meta.z_m)
+        if infos is None and is_uff and record.n_records > 1:
+            infos = list_records(p)
+        channels = (ChannelRead(spec, record, _read_reference(p, infos, record.number, "reference")),)
     else:
-        channels = _read_channels(p, specs, meta_in.sampling_rate, meta_in.unit)
+        channels = _read_channels(p, specs, meta_in.sampling_rate, meta_in.unit, infos)
         primary = next(c for c in channels if c.spec.role == "lateral")
         record = primary.record
         meta = _lateral_z_m(meta, float(primary.spec.position))
@@ -203,33 +218,59 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
         "sampling_rate": float(record.sampling_rate), "quantity": record.quantity, "unit": record.unit,
     }
     if specs is not None:
-        identity["channels"] = [c.spec.model_dump() | {"unit": c.record.unit} for c in channels]
+        identity["channels"] = [c.spec.identity() | {"unit": c.record.unit} for c in channels]
+    for name in ("rim_radius", "mains_frequency"):
+        if getattr(meta_in, name) is not None:
+            identity[name] = getattr(meta, name)
     flags = {f for c in channels for f in ingest_flags(c.record.samples, c.record.sampling_rate)}
     return PreparedRun(path=p, filename=Path(filename or p.name).name, size=size, sha256=sha, record=record,
                        meta=meta, identity=identity, metadata_sha256=metadata_hash(identity),
                        flags=tuple(sorted(flags)), channels=channels, channel_rule=rule)
 
 
-def _geometry_specs(path: Path, z_m: float) -> tuple[ChannelSpec, ...] | None:
-    """The geometry mapping of a multi-record UFF file (None: one record, or no usable geometry)."""
-    from service.ingest.uff import list_records
+def _geometry_specs(path: Path, z_m: float, infos: list[RecordInfo]) -> tuple[ChannelSpec, ...] | None:
+    """The geometry mapping of a multi-record UFF file's response time records (None: one record, or no usable
+    geometry).
 
-    infos = list_records(path)
+    Raises
+    ------
+    InvalidMetadataError
+        ``code="geometry_frame"``, ``field="channels"``: the geometry is in a scanning head's 2-D frame.
+    """
     if len(infos) < 2:
         return None
-    specs = geometry_mapping([i.node for i in infos], read_geometry(path), z_m)
+    geometry = read_geometry_info(path)
+    if geometry.head_frame:
+        raise head_frame_error(geometry, infos, path.name)
+    responses = [i for i in infos if i.kind == "response"]
+    if not responses:
+        return None
+    specs = geometry_mapping([i.node for i in responses], geometry.points, z_m, [i.number for i in responses])
     return check_specs(specs) if specs else None
 
 
-def _read_channels(path: Path, specs: tuple[ChannelSpec, ...], fs: float | None,
-                   unit: str | None) -> tuple[ChannelRead, ...]:
+def _read_reference(path: Path, infos: list[RecordInfo] | None, record: int, field: str) -> Record | None:
+    """The reference time record at ``record``'s scan point (None when the file has none there)."""
+    number = reference_record_number(infos, record) if infos else None
+    if number is None:
+        return None
+    try:
+        return read_uff(path, record=number, reference=True)
+    except IngestError as exc:
+        raise type(exc)(f"the reference record {number} (at record {record}'s point): {exc}", code=exc.code,
+                        field=field) from None
+
+
+def _read_channels(path: Path, specs: tuple[ChannelSpec, ...], fs: float | None, unit: str | None,
+                   infos: list[RecordInfo] | None = None) -> tuple[ChannelRead, ...]:
     out = []
     for i, spec in enumerate(specs):
         try:
             rec = read_record(path, record=spec.record, fs=fs, unit=unit)
         except IngestError as exc:
             raise channel_error(exc, i, spec) from None
-        out.append(ChannelRead(spec, rec))
+        reference = _read_reference(path, infos, rec.number, f"channels[{i}].reference")
+        out.append(ChannelRead(spec, rec, reference))
     return tuple(out)
 
 
