@@ -104,6 +104,9 @@ BENCH_SCHEMA: dict[str, Key] = {
     "z_m": Key("bench", "m", "default vibrometer spot distance below the clamp", _POS, 50.0),
     "noise_asd": Key("bench", "m/s/sqrt(Hz)", "vibrometer noise density", 0.0, 1.0, lo_inclusive=True),
     "fs": Key("bench", "Hz", "default sampling rate of synthetic records", _POS, 1e7),
+    "rim_radius": Key("bench", "m", "flywheel rim radius R_fw (rotation orders V/(2 pi R_fw))", 0.05, 5.0,
+                      lo_inclusive=True),
+    "mains_frequency": Key("bench", "Hz", "mains frequency of the bench's lab (50 or 60)", _POS, 1000.0),
 }
 
 #: Optional ``[envelope]`` section: the valid range ``[lo, hi]`` of each condition quantity, inclusive (a lower

@@ -119,6 +119,9 @@ class Settings(BaseSettings):
         off (computed in the request's thread, no limit).
     max_speed_samples : int
         Most grid nodes along a stability map's ``speed`` axis [-]; more get 422 naming the limit. Default 2001.
+    mains_frequency : float
+        Mains frequency of the lab [Hz], for runs whose metadata and gear file's ``[bench]`` section do not state
+        one (the mains lines removed before the features are read). Default 50; 60 in the Americas.
     max_posterior_steps : int
         Most emcee steps per walker (``posterior_steps``) a calibration requested over REST may sample [-];
         more get 422 naming the limit. Default 5000.
@@ -141,6 +144,8 @@ class Settings(BaseSettings):
     rate_limit_exempt_role: Literal["reader", "uploader", "admin", "none"] = Field(
         "reader", description="keys of this role or above are not limited on expensive reads")
     upload_rate_limit_per_minute: int = Field(120, ge=0, description="uploads per minute per client; 0 = no limit")
+    mains_frequency: float = Field(50.0, gt=0, lt=1000, description="default mains frequency [Hz] of a run whose "
+                                   "metadata and gear state none")
     cors_origins: str = Field("", description="comma-separated CORS origins, or *; empty = no CORS")
     worker_seen_within_s: float = Field(120.0, gt=0, description="a worker heartbeat this recent is healthy [s]")
     api_key_cache_s: float = Field(5.0, ge=0, description="how long a checked API key is remembered [s]")

@@ -152,6 +152,10 @@ class RunOut(BaseModel):
                                        "one is the primary: the fields above describe it)")
     channel_rule: str = Field("single", description="how records were mapped to roles: `single`, `explicit` or "
                               "the geometry rule in words")
+    rim_radius: float | None = Field(None, description="flywheel rim radius R_fw [m] (run metadata, else the gear's "
+                                     "[bench] rim_radius); null when unknown or stored before it existed")
+    mains_frequency: float | None = Field(None, description="mains frequency [Hz] (run metadata, else the gear's "
+                                          "[bench], else the setting); null for runs stored before it existed")
 
 
 class UploadOut(RunOut):

@@ -149,6 +149,8 @@ def _insert_run(session: Session, prepared: PreparedRun, gear_row: tables.Gear) 
                    "direction": rec.direction, "time_offset": rec.time_offset, "dtype": rec.dtype,
                    **{k: v for k, v in rec.details.items()}},
         "ingest_flags": list(prepared.flags),
+        "bench": {"rim_radius": meta.rim_radius, "mains_frequency": meta.mains_frequency,
+                  "sources": dict(meta.bench_sources)},
     }
     if "channels" in prepared.identity:
         metadata_json["channels"] = {"rule": prepared.channel_rule, "mapping": prepared.identity["channels"]}

@@ -65,6 +65,8 @@ def run_summary(run: tables.Run) -> dict[str, Any]:
                       if run.excluded_at is not None else None),
         "channels": [c.summary() for c in run.channels],
         "channel_rule": ((run.metadata_json or {}).get("channels") or {}).get("rule", "single"),
+        "rim_radius": ((run.metadata_json or {}).get("bench") or {}).get("rim_radius"),
+        "mains_frequency": ((run.metadata_json or {}).get("bench") or {}).get("mains_frequency"),
     }
 
 

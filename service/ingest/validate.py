@@ -23,7 +23,10 @@ Defaults (documented decision): ``load``, ``p_L`` and ``p_R`` default to the gea
 and ``[tyre] p_L``/``p_R``; ``z_m`` defaults to the gear's ``[bench] z_m`` **only if the gear file has a
 ``[bench]`` section with z_m** (the bench gear does; the paper's full-size gear does not, so a run against
 it without z_m is refused). Every defaulted field is recorded in the run's metadata (``defaults``), so a
-stored run never depends on a later edit of the gear file.
+stored run never depends on a later edit of the gear file. The bench properties ``rim_radius`` (flywheel rim
+radius R_fw [m]) and ``mains_frequency`` [Hz] resolve from the run metadata, else the gear's ``[bench]``
+section, else a setting (mains: ``SHIMMYLAB_MAINS_FREQUENCY``, 50 Hz; rim radius: none, unknown); they are
+stored with the run (metadata ``bench``: values and sources).
 
 Suspicious but usable records are stored with the quality flags of ``calibration.spectrum`` (clipping,
 non-stationary dominant frequency, low peak-to-floor ratio, ...) plus ``zero_run`` from
@@ -59,6 +62,7 @@ from calibration.gear import Gear, check_condition, load_gear
 from calibration.parameters import QUANTITIES, canonical_name
 from service.ingest.channels import ChannelSpec
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
+from service.settings import Settings, get_settings
 
 #: Magnitudes at or above this are refused like inf: pyuff writes inf as the largest double [file unit].
 HUGE = 1e300
@@ -228,6 +232,13 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "strut_outer_length": (0.0, 50.0), "speed": (0.0, 1000.0), "load": (0.0, 1e7), "p_L": (0.0, 3.5),
     "p_R": (0.0, 3.5), "z_m": (0.0, 50.0), "sampling_rate": (0.0, 1e7),
 }
+#: Bench properties (run metadata, else the gear's ``[bench]`` section, else a setting): the flywheel rim radius
+#: R_fw [m], in [0.05, 5) m as the gear file's ``[bench] rim_radius`` (flywheel benches: 0.25-0.6 m), and the
+#: mains frequency [Hz], in (0, 1000) Hz as ``[bench] mains_frequency`` (50 or 60 Hz; 400 Hz ground power).
+RIM_RADIUS_BOUNDS = (0.05, 5.0)
+MAINS_FREQUENCY_BOUNDS = (0.0, 1000.0)
+#: The bench properties and where each was resolved from: ``run``, ``gear`` or ``setting`` (None: unknown).
+BENCH_PROPERTIES = ("rim_radius", "mains_frequency")
 
 
 def _positive(field: str, meaning: str, *, required: bool = False) -> Any:
@@ -276,8 +287,17 @@ class RunMetadata(BaseModel):
                               description="short label of the run, e.g. H1-V05")
     channels: list[ChannelSpec] | None = Field(
         None, max_length=10_000, description='channel mapping of a multi-record file, JSON: [{"record": 1, "role": '
-        '"lateral", "position": 0.08}, {"record": 2, "role": "torsion", "position": 0.05}] (position [m]: z_m '
-        'below the clamp, or r from the steering axis); default: one record, or the file\'s geometry')
+        '"lateral", "position": 0.08}, {"record": 2, "role": "torsion", "position": 0.05}], or by scan point: '
+        '[{"point": 7, "role": "lateral", "position": 0.08}] (the point\'s vibrometer time record; position [m]: '
+        'z_m below the clamp, or r from the steering axis); default: one record, or the file\'s geometry')
+    rim_radius: float | None = Field(
+        None, ge=RIM_RADIUS_BOUNDS[0], lt=RIM_RADIUS_BOUNDS[1], allow_inf_nan=False,
+        description="flywheel rim radius R_fw [m], range [0.05, 5); default the gear's [bench] rim_radius, else "
+                    "unknown")
+    mains_frequency: float | None = Field(
+        None, gt=MAINS_FREQUENCY_BOUNDS[0], lt=MAINS_FREQUENCY_BOUNDS[1], allow_inf_nan=False,
+        description="mains frequency [Hz] (50 or 60), range (0, 1000); default the gear's [bench] mains_frequency, "
+                    "else the setting SHIMMYLAB_MAINS_FREQUENCY (50)")
 
     #: The name each field was sent under (``l1``, ``fs``, ...), to name it as sent in later errors.
     _sent: dict[str, str] = PrivateAttr(default_factory=dict)
@@ -378,11 +398,22 @@ class ResolvedMetadata:
     notes: str | None
     label: str | None
     defaults: tuple[str, ...] = field(default_factory=tuple)
+    #: Flywheel rim radius R_fw [m]; None when neither the run nor the gear states it.
+    rim_radius: float | None = None
+    #: Mains frequency [Hz].
+    mains_frequency: float = 50.0
+    #: Where each bench property came from: ``run``, ``gear`` or ``setting`` (None: unknown).
+    bench_sources: dict[str, str | None] = field(default_factory=dict)
 
 
-def validate_metadata(meta: RunMetadata, gear: Gear | None = None) -> ResolvedMetadata:
+def validate_metadata(meta: RunMetadata, gear: Gear | None = None,
+                      settings: Settings | None = None) -> ResolvedMetadata:
     """Check the run metadata, load the gear (unless ``gear``, resolved through the registry, is given) and
     apply the documented defaults.
+
+    The bench properties resolve in the order run metadata, then the gear's ``[bench]`` section (recorded in
+    ``defaults``), then a setting: ``rim_radius`` [m] has no setting (None: unknown), ``mains_frequency`` [Hz]
+    defaults to ``settings.mains_frequency`` (50 Hz unless ``SHIMMYLAB_MAINS_FREQUENCY`` says otherwise).
 
     Raises
     ------
@@ -410,10 +441,27 @@ def validate_metadata(meta: RunMetadata, gear: Gear | None = None) -> ResolvedMe
         raise InvalidMetadataError(
             f"z_m is missing: give the vibrometer spot distance below the clamp z_m [m]; gear {gear.name!r} has no "
             "[bench] z_m default", code="z_m_missing", field="z_m")
+    bench = gear.bench or {}
+    sources: dict[str, str | None] = {}
+    resolved: dict[str, float | None] = {}
+    for name in BENCH_PROPERTIES:
+        given = getattr(meta, name)
+        if given is not None:
+            resolved[name], sources[name] = float(given), "run"
+        elif bench.get(name) is not None:
+            resolved[name], sources[name] = float(bench[name]), "gear"
+            defaults.append(name)
+        else:
+            resolved[name], sources[name] = None, None
+    if resolved["mains_frequency"] is None:
+        resolved["mains_frequency"] = float((settings or get_settings()).mains_frequency)
+        sources["mains_frequency"] = "setting"
     return ResolvedMetadata(
         gear=gear, strut_outer_length=meta.strut_outer_length, speed=meta.speed,
         load=load, p_L=p_L, p_R=p_R, z_m=z_m, start_time=meta.start_time,
-        operator=meta.operator, notes=meta.notes, label=meta.label, defaults=tuple(defaults))
+        operator=meta.operator, notes=meta.notes, label=meta.label, defaults=tuple(defaults),
+        rim_radius=resolved["rim_radius"], mains_frequency=float(resolved["mains_frequency"]),
+        bench_sources=sources)
 
 
 def check_envelope(meta: RunMetadata, resolved: ResolvedMetadata) -> None:
