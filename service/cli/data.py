@@ -182,11 +182,19 @@ def ingest(
     operator: str = typer.Option(None, "--operator", help="Who measured (free text)."),
     notes: str = typer.Option(None, "--notes", help="Notes (free text)."),
     label: str = typer.Option(None, "--label", help="Short label of the run, e.g. H1-V05."),
-    channel: list[str] = typer.Option(None, "--channel", help="RECORD:ROLE:POSITION, repeatable: map a record "
-                                      "(dataset 58, or value column of a CSV) to lateral (position z_m below the "
-                                      "clamp [m]), torsion (r from the steering axis [m]) or other; e.g. "
-                                      "--channel 1:lateral:0.08 --channel 2:torsion:0.05. Default: one record, or "
-                                      "the file's geometry."),
+    channel: list[str] = typer.Option(None, "--channel", help="RECORD:ROLE:POSITION or pPOINT:ROLE:POSITION, "
+                                      "repeatable: map a record (dataset 58 number as --list shows it, or value "
+                                      "column of a CSV), or a scan point's vibrometer time record (p7 = point 7), "
+                                      "to lateral (position z_m below the clamp [m]), torsion (r from the steering "
+                                      "axis [m]) or other; e.g. --channel 1:lateral:0.08 --channel 2:torsion:0.05, "
+                                      "or --channel p7:lateral:0.08. Default: one record, or the file's geometry."),
+    rim_radius: float = typer.Option(None, "--rim-radius", help="Flywheel rim radius R_fw [m], 0.05-5; default the "
+                                     "gear's [bench] rim_radius, else unknown."),
+    mains_frequency: float = typer.Option(None, "--mains-frequency", help="Mains frequency [Hz] (50 or 60); "
+                                          "default the gear's [bench] mains_frequency, else "
+                                          "SHIMMYLAB_MAINS_FREQUENCY (50)."),
+    list_only: bool = typer.Option(False, "--list", help="List the file's records (number, scan point, label, "
+                                   "signal kind, quantity, samples) and stop: nothing is stored."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
     progress: bool = typer.Option(None, "--progress/--no-progress", help="Progress bar on stderr; default for "
                                                                          "files over 8 MiB."),
@@ -198,11 +206,14 @@ def ingest(
 
     if not path.exists():
         fail(f"{path}: no such file or directory")
+    if list_only:
+        _list_records(path, json_out)
+        return
     if path.is_dir():
         given = {"--gear": gear, "--strut-outer-length": l1, "--speed": speed, "--load": load, "--p-l": p_l,
                  "--p-r": p_r, "--z-m": z_m, "--record": record, "--node": node, "--direction": direction,
                  "--sampling-rate": fs, "--unit": unit, "--start-time": start_time, "--label": label,
-                 "--channel": channel or None}
+                 "--channel": channel or None, "--rim-radius": rim_radius, "--mains-frequency": mains_frequency}
         extra = [k for k, v in given.items() if v is not None]
         if extra:
             fail(f"{path} is a directory: its manifest.json gives the metadata; drop {', '.join(extra)}")
@@ -218,7 +229,8 @@ def ingest(
     meta = RunMetadata(gear=gear, strut_outer_length=l1, speed=speed, load=load, p_L=p_l, p_R=p_r, z_m=z_m,
                        record=record, node=node, direction=direction, sampling_rate=fs, unit=unit,
                        start_time=start_time, operator=operator, notes=notes, label=label,
-                       channels=list(specs) if specs else None)
+                       channels=list(specs) if specs else None, rim_radius=rim_radius,
+                       mains_frequency=mains_frequency)
     validate_metadata(meta)  # metadata errors before the database is touched
     engine = open_engine(url)
     bar = _Progress(_show_progress(path, progress), path.name)
@@ -229,6 +241,28 @@ def ingest(
         engine.dispose()
     what = "created" if result.created else "existing (same bytes and metadata ingested before):"
     emit(result.to_dict(), json_out, f"{what} run {result.run_id} -- {_describe(result.summary)}")
+
+
+def _list_records(path: Path, json_out: bool) -> None:
+    """``ingest --list``: the records of a UFF file as a table (or JSON), touching no database."""
+    from service.ingest import IngestError, list_records
+    from service.ingest.record import detect_format
+    from service.ingest.uff import format_listing
+
+    if path.is_dir():
+        fail(f"{path} is a directory: --list takes one record file")
+    try:
+        if detect_format(path) != "uff":
+            fail(f"{path.name} is a text file: its records are its value columns (record 1 = the first after the "
+                 "time column)")
+        infos = list_records(path)
+    except IngestError as exc:
+        fail(str(exc))
+    points = sorted({i.node for i in infos if i.kind == "response"})
+    emit([i.to_dict() for i in infos], json_out,
+         f"{path.name}: {len(infos)} record(s), {len(points)} scan point(s) with a vibrometer time record\n"
+         + format_listing(infos)
+         + "\nmap them with --channel RECORD:ROLE:POSITION or pPOINT:ROLE:POSITION (e.g. p1:lateral:0.08)")
 
 
 def _ingest_directory(path: Path, url: str | None, progress: bool | None, json_out: bool) -> None:
