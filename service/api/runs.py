@@ -208,8 +208,11 @@ def _upload_schema() -> dict[str, Any]:
                      "description": "gear name: a registered gear (`GET /api/v1/gears`); its latest version is used"}
     props["channels"] = {"type": "string", "description": "channel mapping of a multi-record file as JSON: "
                          '[{"record": 1, "role": "lateral", "position": 0.08}, {"record": 2, "role": "torsion", '
-                         '"position": 0.05}] (role lateral / torsion / other; position [m]: z_m below the clamp, or '
-                         "r from the steering axis); default: one record, or the file's geometry (dataset 15/2411)"}
+                         '"position": 0.05}], or by scan point [{"point": 7, "role": "lateral", "position": 0.08}] '
+                         "(the point's vibrometer time record; reference records and spectra are refused); role "
+                         "lateral / torsion / other; position [m]: z_m below the clamp, or r from the steering axis; "
+                         "default: one record, or the file's geometry (dataset 15/2411 in the clamp frame; "
+                         "`POST /runs/inspect` lists the records)"}
     return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
         "type": "object", "required": ["file", *schema["required"]], "properties": props}}}}}
 
@@ -275,6 +278,137 @@ async def upload_run(request: Request, principal: Principal = Depends(require_ro
     body = UploadOut.model_validate({**result.summary, "created": result.created}).model_dump(mode="json")
     headers = {"Location": f"{request.scope.get('root_path', '')}/api/v1/runs/{result.run_id}"}
     return JSONResponse(body, status_code=201 if result.created else 200, headers=headers)
+
+
+# ------------------------------------------------------------------------------------------- inspect
+
+
+class RecordListingOut(BaseModel):
+    """One record of a file, as listed for mapping (header only)."""
+
+    record: int = Field(description="1-based record number (dataset 58, in file order)")
+    point: int = Field(description="scan point number (UFF response node)")
+    direction: int = Field(description="UFF response direction")
+    direction_label: str = Field(description="`+Y`, `-Z`, ...")
+    label: str = Field(description="the record's label (UFF ID line 1), e.g. `Vib  Velocity`")
+    kind: Literal["response", "reference", "spectrum", "frf", "coherence", "other"] = Field(
+        description="signal kind: `response` (a vibrometer time record: the only kind a vibration channel can be), "
+                    "`reference` (a reference time record: tacho or force), `spectrum`, `frf`, `coherence`, `other`")
+    kind_name: str = Field(description="the kind in words")
+    function_type: int = Field(description="UFF function type (1 = time response, 2 = auto spectrum, ...)")
+    function_name: str = Field(description="the function type in words")
+    quantity: str = Field(description="the ordinate's quantity, e.g. `velocity`, `voltage`")
+    unit: str = Field(description="the ordinate's unit label")
+    n_samples: int = Field(description="number of values [-]")
+    step: float = Field(description="abscissa increment [s for a time record, Hz for a spectrum]")
+    step_unit: str = Field(description="`s` or `Hz`")
+    vibration: bool = Field(description="true: can be mapped to a vibration role (a response time record)")
+    reference_record: int | None = Field(description="the reference time record at the same point, if any (carried "
+                                         "with the channel)")
+    role: Literal["lateral", "torsion", "other"] | None = Field(
+        description="the role the clamp-frame geometry rule gives it; null where the rule does not apply")
+    position: float | None = Field(description="its position by the geometry rule [m]: z_m below the clamp "
+                                   "(lateral) or r from the steering axis (torsion); null where the rule does not "
+                                   "apply")
+    coordinates: list[float] | None = Field(description="the point's (x, y, z) in the file's geometry [m], if any")
+
+
+class InspectOut(BaseModel):
+    """A file's records, for choosing the channel mapping of an upload (nothing is stored)."""
+
+    filename: str = Field(description="the uploaded file's name")
+    format: Literal["uff", "text"] = Field(description="`uff` or `text` (a text file's records are its value "
+                                           "columns: not listed)")
+    n_records: int = Field(description="records (datasets 58) in the file [-]")
+    records: list[RecordListingOut]
+    points: list[int] = Field(description="scan points with a vibrometer (response) time record")
+    geometry: Literal["none", "clamp", "scanning_head"] = Field(
+        description="the file's geometry (dataset 15/2411): `clamp` (the geometry rule applies: roles and positions "
+                    "pre-filled), `scanning_head` (a 2-D scanning-head frame: give the mapping), or `none`")
+    rule: str | None = Field(description="the geometry rule in words, when it applies")
+
+
+def _inspect(path: Any, filename: str, z_m: float | None) -> dict[str, Any]:
+    from service.ingest.channels import GEOMETRY_RULE, geometry_mapping, read_geometry_info, reference_record_number
+    from service.ingest.record import detect_format
+    from service.ingest.uff import list_records
+
+    if detect_format(path) != "uff":
+        return {"filename": filename, "format": "text", "n_records": 0, "records": [], "points": [],
+                "geometry": "none", "rule": None}
+    infos = list_records(path)
+    geometry = read_geometry_info(path)
+    frame = "none" if not geometry.points else ("scanning_head" if geometry.head_frame else "clamp")
+    responses = [i for i in infos if i.kind == "response"]
+    suggested: dict[int, Any] = {}
+    if frame == "clamp" and responses:
+        specs = geometry_mapping([i.node for i in responses], geometry.points, z_m if z_m is not None else 0.0,
+                                 [i.number for i in responses])
+        suggested = {s.record: s for s in specs or ()}
+    records = []
+    for i in infos:
+        spec = suggested.get(i.number)
+        xyz = geometry.points.get(i.node)
+        records.append({**i.to_dict(), "vibration": i.kind == "response",
+                        "reference_record": reference_record_number(infos, i.number) if i.kind == "response" else None,
+                        "role": spec.role if spec else None, "position": spec.position if spec else None,
+                        "coordinates": list(xyz) if xyz is not None else None})
+    return {"filename": filename, "format": "uff", "n_records": len(infos), "records": records,
+            "points": sorted({i.node for i in responses}), "geometry": frame,
+            "rule": GEOMETRY_RULE if suggested else None}
+
+
+@router.post(
+    "/runs/inspect", response_model=InspectOut, summary="List a record file's records (nothing stored)",
+    openapi_extra={"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+        "type": "object", "required": ["file"], "properties": {
+            "file": {"type": "string", "format": "binary", "description": "a record file (UFF 58 / 58b, CSV, TXT)"},
+            "z_m": {"type": "number", "exclusiveMinimum": 0, "description": "the lateral spot below the clamp [m], "
+                    "to choose the lateral point when the geometry rule applies"}}}}}}},
+    responses=error_responses(400, 401, 403, 413, 415, 422, 429),
+)
+async def inspect_run_file(request: Request, principal: Principal = Depends(require_role("uploader")),
+                           settings: Settings = Depends(get_settings_dep)) -> Any:
+    """The records of a file as the upload would see them: per record its number, scan point, label (UFF ID
+    line 1), signal kind, quantity, unit and samples; whether it can be a vibration channel (only response time
+    records can), its point's reference record, and, where the file's geometry is in the clamp frame, the role and
+    position the geometry rule gives it. Map the channels of `POST /runs` from it (`channels`, by `point` or
+    `record`). Nothing is stored. Multipart form: `file`, optional `z_m` [m]. Needs role uploader or admin;
+    counts against the upload rate limit."""
+    limiter = request.app.state.upload_limiter
+    wait = limiter.acquire(f"key:{principal.key_id}")
+    if wait > 0:
+        retry = max(1, math.ceil(wait))
+        raise ApiError(429, "rate_limited", f"too many uploads: over {settings.upload_rate_limit_per_minute} per "
+                       f"minute; retry in {retry} s", headers={"Retry-After": str(retry)}, extra={"retry_after": retry})
+    try:
+        upload = await receive_upload(request, file_field="file", max_file_bytes=settings.max_upload_bytes,
+                                      chunk_bytes=settings.upload_chunk_bytes, tmp_dir=settings.upload_tmp_dir)
+    except ClientDisconnect:
+        raise ApiError(400, "client_disconnected", "the client went away during the upload") from None
+    try:
+        if upload.path is None:
+            raise ApiError(422, "missing", "form field 'file' (the record file) is required", field="file")
+        unknown = sorted(set(upload.fields) - {"z_m"})
+        if unknown:
+            raise ApiError(422, "unknown_field", f"unknown form field {unknown[0]!r}; expected file, z_m",
+                           field=unknown[0])
+        z_m = None
+        if upload.fields.get("z_m", "").strip():
+            try:
+                z_m = float(upload.fields["z_m"])
+            except ValueError:
+                z_m = math.nan
+            if not (math.isfinite(z_m) and z_m > 0):
+                raise ApiError(422, "z_m", f"z_m = {upload.fields['z_m'][:40]!r}: expected a number > 0 [m]",
+                               field="z_m")
+        return await run_in_threadpool(_inspect, upload.path, upload.filename or "upload", z_m)
+    except IngestError as exc:
+        if exc.field is None:
+            exc.field = "file"
+        raise
+    finally:
+        upload.cleanup()
 
 
 # ------------------------------------------------------------------------------------------- reads
