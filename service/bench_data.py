@@ -234,6 +234,8 @@ SCAN_SEED = 20261016
 #: Lateral spot below the clamp [m] and torsion spot radius from the steering axis [m] (BENCH.md 3, 9.3).
 SCAN_Z_M = 0.08
 SCAN_RADIUS = 0.05
+#: Default flywheel rim radius of the synthetic tacho of the PSV layout [m] (BENCH.md 11.1: 0.25-0.6 m).
+PSV_RIM_RADIUS = 0.4
 #: UFF nodes of the two spots (dataset 15 point numbers).
 SCAN_NODES = {"lateral": 1, "torsion": 2}
 
@@ -306,7 +308,8 @@ def write_uff_scan(path: str | Path, samples: np.ndarray, fs: float, geometry: d
 
 def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = DEFAULT_FS,
                        duration: float = DEFAULT_DURATION, gear: Gear | str = "bench-uav",
-                       channels: tuple[str, ...] = ("lateral", "torsion"),
+                       channels: tuple[str, ...] = ("lateral", "torsion"), layout: str = "dataset15",
+                       rim_radius: float = PSV_RIM_RADIUS,
                        progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
     """Generate the 12 SYNTHETIC scan runs (one noise path per run, every channel with its own noise,
     :func:`calibration.synth.synth_run`) as one UFF file per run with a geometry dataset 15, and a manifest.
@@ -325,6 +328,12 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
         The bench gear; its calibrated values are the truth.
     channels : tuple of str
         Roles to write, from ``lateral`` (z_m = 0.08 m) and ``torsion`` (r = 0.05 m).
+    layout : str
+        ``dataset15`` (a clamp-frame geometry dataset 15, then one dataset 58 per channel) or ``psv`` (the layout
+        of a PSV-500 export, :func:`write_psv_scan`: scan points 1, 2, ... in the scanning head's frame, each with
+        its velocity record, a tacho reference record and an auto-power spectrum; the mapping is in the manifest).
+    rim_radius : float
+        Flywheel rim radius R_fw [m] of the tacho (one pulse per revolution, V / (2π R_fw)) in the ``psv`` layout.
     progress : callable, optional
         ``progress(done, total, run_id)``.
 
@@ -335,6 +344,8 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
     """
     from calibration.synth import GENERATOR_VERSION, nominal_truth, synth_run
 
+    if layout not in ("dataset15", "psv"):
+        raise ValueError(f"layout {layout!r}: expected dataset15 or psv")
     g = load_gear(gear) if isinstance(gear, str) else gear
     unknown = [c for c in channels if c not in SCAN_NODES]
     if unknown or not channels:
@@ -351,9 +362,15 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
                             duration=duration, seed=run_seed, truth=truth)
         geom = scan_geometry(length)
         name = f"{rid}.uff"
-        write_uff_scan(out / name, y, fs, geom, list(channels),
-                       id1=f"shimmylab SYNTHETIC scan run {rid} (not measured)",
-                       id2=f"SYNTHETIC {rid}: L1={length:g} m V={speed:g} m/s Fz={meta['load']:g} N seed={run_seed}")
+        id2 = f"SYNTHETIC {rid}: L1={length:g} m V={speed:g} m/s Fz={meta['load']:g} N seed={run_seed}"
+        if layout == "psv":
+            tacho = tacho_signal(y.shape[0], fs, speed / (2 * np.pi * rim_radius))
+            write_psv_scan(out / name, [ScanPoint(j + 1, y[:, j], tacho) for j in range(len(channels))], fs,
+                           description=f"shimmylab SYNTHETIC scan run {rid} (not measured)", id2=id2)
+        else:
+            write_uff_scan(out / name, y, fs, geom, list(channels),
+                           id1=f"shimmylab SYNTHETIC scan run {rid} (not measured)", id2=id2)
+        per_point = 3 if layout == "psv" else 1
         runs.append({
             "id": rid, "setting": setting, "strut_outer_length": length, "speed": speed, "load": meta["load"],
             "p_L": meta["p_L"], "p_R": meta["p_R"], "fs": float(fs), "duration": float(duration),
@@ -361,6 +378,9 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
             "noise_rms": meta["noise_rms"], "file": name, "format": "uff58b",
             "channels": [{"record": j + 2, "dataset": 58, "node": SCAN_NODES[c], "direction": UFF_DIRECTION,
                           "role": c, "position": positions[c], "coordinates": list(geom[c])}
+                         for j, c in enumerate(channels)] if layout != "psv" else
+                        [{"point": j + 1, "record": per_point * j + 1, "node": j + 1, "direction": UFF_DIRECTION,
+                          "role": c, "position": positions[c], "reference_record": per_point * j + 2}
                          for j, c in enumerate(channels)],
             "sha256": sha256_file(out / name)})
         if progress is not None:
@@ -368,13 +388,16 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
     manifest: dict[str, Any] = {
         "synthetic": True,
         "warning": WARNING,
-        "kind": "scan: one UFF file per run, a geometry dataset 15 (record 1) and one dataset 58 per channel",
+        "kind": ("scan: one UFF file per run, a geometry dataset 15 (record 1) and one dataset 58 per channel"
+                 if layout != "psv" else "scan in the PSV-500 export layout: 151, 164, 2411 (scanning head's frame), "
+                 "82, then per point Vib  Velocity, Ref1  Voltage (tacho) and Vib  AP Velocity^2; map by point"),
         "generator": {"module": "calibration.synth.synth_run", "version": GENERATOR_VERSION, "seed": int(seed),
                       "run_seeds": "numpy.random.SeedSequence(seed).generate_state(12, dtype=uint32), in run order",
                       "fs": float(fs), "duration": float(duration), "integrator": "ETD2, h = 0.2 ms",
                       "spec": "BENCH.md sections 7 and 9.3 (one noise path, independent noise per channel)",
                       "command": f"shimmylab bench synth --out {out.as_posix()} --seed {seed} --fs {fs} "
-                                 f"--duration {duration:g} --channels {','.join(channels)}"},
+                                 f"--duration {duration:g} --channels {','.join(channels)}"
+                                 + (f" --layout psv --rim-radius {rim_radius:g}" if layout == "psv" else "")},
         "geometry": {"origin": "clamp pivot O on the steering axis", "axes": "x forward, y lateral, z up [m]",
                      "lateral": "on the strut axis at z = -z_m (v = z_m phi')",
                      "torsion": "at radius r forward of the steering axis, z = -L1 (v = r theta')"},

@@ -13,6 +13,7 @@ from service.bench_data import (
     DEFAULT_DURATION,
     DEFAULT_FS,
     DEFAULT_SEED,
+    PSV_RIM_RADIUS,
     SCAN_NODES,
     SCAN_SEED,
     write_bench_dataset,
@@ -41,12 +42,23 @@ def synth(
                                  help="Comma-separated roles: 'lateral' (the single-channel set) or e.g. "
                                       "'lateral,torsion': one noise path per run, every channel with its own "
                                       "noise, one UFF file per run with a geometry dataset 15."),
+    layout: str = typer.Option("dataset15", "--layout", help="File layout of a scan set (--channels with torsion): "
+                               "'dataset15' (a clamp-frame geometry dataset 15, one dataset 58 per channel) or 'psv' "
+                               "(as a PSV-500 exports it: 151, 164, 2411 in the scanning head's frame, 82, then per "
+                               "scan point 'Vib  Velocity', 'Ref1  Voltage' (a tacho) and 'Vib  AP Velocity^2'; "
+                               "map by point, e.g. --channel p1:lateral:0.08)."),
+    rim_radius: float = typer.Option(PSV_RIM_RADIUS, "--rim-radius", help="Flywheel rim radius R_fw [m] of the "
+                                     "psv layout's tacho (one pulse per revolution)."),
 ) -> None:
     """Write the 12 SYNTHETIC bench runs (H1-H3 x 5/10/15/20 m/s) as UFF 58b files with manifest.json."""
     roles = tuple(c.strip() for c in channels.split(",") if c.strip())
     bad = [r for r in roles if r not in SCAN_NODES]
     if bad or not roles or len(set(roles)) != len(roles):
         fail(f"--channels {channels!r}: expected distinct roles from {', '.join(SCAN_NODES)}")
+    if layout not in ("dataset15", "psv"):
+        fail(f"--layout {layout!r}: expected dataset15 or psv")
+    if not (math.isfinite(rim_radius) and 0.05 <= rim_radius < 5.0):
+        fail(f"--rim-radius {rim_radius}: expected a radius in [0.05, 5) m")
     if fs <= 0:
         fail(f"--fs {fs}: expected a positive integer sampling rate [Hz]")
     if not (math.isfinite(duration) and duration >= 1.0):
@@ -64,14 +76,14 @@ def synth(
 
     t0 = time.perf_counter()
     try:
-        if roles == ("lateral",):
+        if roles == ("lateral",) and layout != "psv":
             seed = DEFAULT_SEED if seed is None else seed
             manifest = write_bench_dataset(out, seed=seed, fs=fs, duration=duration, gear=gear,
                                            csv_example=csv_example, progress=step)
         else:
             seed = SCAN_SEED if seed is None else seed
             manifest = write_scan_dataset(out, seed=seed, fs=fs, duration=duration, gear=gear, channels=roles,
-                                          progress=step)
+                                          layout=layout, rim_radius=rim_radius, progress=step)
     finally:
         if bar is not None:
             bar.close()

@@ -101,7 +101,9 @@ def _manifest_channels(path: Path, channels: Any) -> list[dict[str, Any]] | None
         infos = list_records(path)
     except (IngestError, OSError):
         return None
-    by_point = {(i.node, i.direction): i.number for i in infos}
+    # a PSV export has a reference record and spectra at the same node and direction: only its vibrometer
+    # (response) time record is a channel
+    by_point = {(i.node, i.direction): i.number for i in infos if i.kind == "response"}
     out = []
     for c in channels:
         number = by_point.get((c.get("node"), c.get("direction"))) if isinstance(c, dict) else None

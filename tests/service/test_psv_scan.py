@@ -216,3 +216,16 @@ def test_text_file_has_no_points(tmp_path):
     with pytest.raises(IngestError) as exc:
         prepare(path, {**META, "channels": [{"point": 1, "role": "lateral", "position": 0.08}]})
     assert exc.value.field == "channels[0].point"
+
+
+def test_scan_set_in_the_psv_layout_maps_by_point_from_its_manifest(tmp_path):
+    from service.bench_data import write_scan_dataset
+    from service.ingest.manifest import _manifest_channels
+
+    manifest = write_scan_dataset(tmp_path, duration=2.0, fs=500, layout="psv")
+    entry = manifest["runs"][0]
+    infos = list_records(tmp_path / entry["file"])
+    assert [i.kind for i in infos] == ["response", "reference", "spectrum"] * 2
+    assert [c["point"] for c in entry["channels"]] == [1, 2]
+    assert _manifest_channels(tmp_path / entry["file"], entry["channels"]) == [
+        {"record": 1, "role": "lateral", "position": 0.08}, {"record": 4, "role": "torsion", "position": 0.05}]
