@@ -29,7 +29,7 @@ from service import gears as gear_registry
 from service import tables
 from service.api import calibrations as cal_api
 from service.api import schedules as sched_api
-from service.api.deps import get_engine, get_session
+from service.api.deps import get_engine, get_session, get_settings_dep
 from service.api.errors import ApiError
 from service.api.jobs import job_summary
 from service.auth import has_role, verify_key
@@ -37,6 +37,7 @@ from service.common import utcnow
 from service.ingest.queries import run_summary
 from service.ingest.uff import DIRECTION_LABELS
 from service.jobs.schedules import cron_next, schedule_summary
+from service.settings import Settings
 from service.web.session import COOKIE, WebSession, csrf_ok, current_session, signer_of
 
 HERE = Path(__file__).resolve().parent
@@ -345,16 +346,17 @@ def run_page(request: Request, run_id: int, user: WebSession = Depends(web_user(
 
 @router.get("/upload")
 def upload_page(request: Request, user: WebSession = Depends(web_user("uploader")),
-                session: Session = Depends(get_session)) -> Response:
+                session: Session = Depends(get_session), settings: Settings = Depends(get_settings_dep)) -> Response:
     """Drag-and-drop upload with the metadata form; defaults from the chosen gear's file."""
     defaults = {}
     for g in gear_registry.list_gears(session):
         row = gear_registry.resolve(session, g.name)
         gear = gear_registry.load(row)
-        values = {**{k: gear.params.get(k) for k in ("load", "p_L", "p_R", "L1")}, "z_m": gear.bench.get("z_m")}
+        values = {**{k: gear.params.get(k) for k in ("load", "p_L", "p_R", "L1")},
+                  **{k: gear.bench.get(k) for k in ("z_m", "rim_radius", "mains_frequency")}}
         defaults[g.name] = {k: float(v) for k, v in values.items() if isinstance(v, int | float)}
     return render(request, "upload.html", user, active="upload", gears=sorted(defaults),
-                  gear_defaults=json.dumps(defaults))
+                  gear_defaults=json.dumps(defaults), mains_default=settings.mains_frequency)
 
 
 # ------------------------------------------------------------------------------------------- calibrations

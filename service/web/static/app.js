@@ -136,15 +136,109 @@ const shimmy = (() => {
   }
 
   // ------------------------------------------------------------------ upload
+  // A multi-record UFF file (a PSV scan) is listed by POST /api/v1/runs/inspect into #records-table: one row per
+  // record (label, point, signal kind, quantity, samples). Only vibrometer time records ("response") get a role and
+  // a position (pre-filled where the file's clamp-frame geometry rule applies); the upload then sends the mapping as
+  // `channels`, by scan point (by record where a point has several vibrometer records).
+  const ROLES = [["", "not used"], ["lateral", "lateral"], ["torsion", "torsion"], ["other", "other"]];
+
+  function recordRow(rec, onePerPoint) {
+    const tr = document.createElement("tr");
+    tr.dataset.record = rec.record; tr.dataset.point = rec.point; tr.dataset.kind = rec.kind;
+    tr.className = rec.vibration ? "vib" : (rec.kind === "reference" ? "ref" : "spec");
+    const quantity = rec.unit ? `${rec.quantity} [${rec.unit}]` : rec.quantity;
+    tr.innerHTML = `<td class="num">${rec.record}</td><td class="num">${rec.point}</td><td class="label">${esc(rec.label || "–")}</td>` +
+      `<td class="kind">${esc(rec.kind_name)}</td><td>${esc(quantity)}</td><td class="num">${rec.n_samples}</td>`;
+    const roleCell = document.createElement("td"), posCell = document.createElement("td");
+    if (rec.vibration) {
+      const sel = document.createElement("select");
+      sel.className = "role-select"; sel.setAttribute("aria-label", `role of record ${rec.record} (point ${rec.point})`);
+      ROLES.forEach(([v, t]) => sel.insertAdjacentHTML("beforeend", `<option value="${v}">${t}</option>`));
+      sel.value = rec.role || "";
+      const pos = document.createElement("input");
+      pos.className = "position"; pos.inputMode = "decimal"; pos.setAttribute("aria-label", `position of record ${rec.record} [m]`);
+      if (rec.position !== null && rec.position !== undefined) pos.value = String(rec.position);
+      roleCell.append(sel); posCell.append(pos);
+      tr.dataset.by = onePerPoint ? "point" : "record";
+    } else {
+      roleCell.innerHTML = `<span class="muted small">${rec.kind === "reference" ? "reference: goes with point " + rec.point : "not a vibration record"}</span>`;
+    }
+    tr.append(roleCell, posCell);
+    const err = document.createElement("td"); err.className = "err small"; err.colSpan = 8; err.hidden = true;
+    const errRow = document.createElement("tr"); errRow.className = "row-error"; errRow.append(err);
+    return [tr, errRow];
+  }
+
   function upload(defaults) {
     const form = $("#upload-form"), drop = $("#drop"), input = $("#file"), gear = $("#gear");
     const bar = $("#progress"), barText = $("#progress-text"), msg = $("#upload-message");
-    let file = null;
-    const setFile = (f) => { file = f; $("#file-name").textContent = f ? `${f.name} (${(f.size / 1048576).toFixed(2)} MiB)` : ""; };
+    const box = $("#records"), tbody = $("#records-table tbody"), note = $("#records-note"), status = $("#records-status");
+    let file = null, listing = null, token = 0;
+    const zm = () => { const v = form.elements.z_m.value.trim(); return v || String((defaults[gear.value] || {}).z_m ?? ""); };
+
+    async function inspect(f) {
+      listing = null; box.hidden = true; tbody.innerHTML = ""; status.textContent = "";
+      if (!f || /\.(csv|txt)$/i.test(f.name)) return;
+      const mine = ++token, body = new FormData();
+      body.append("file", f, f.name);
+      if (zm()) body.append("z_m", zm());
+      status.textContent = "reading the file's records…";
+      const r = await api("POST", "/api/v1/runs/inspect", body);
+      if (mine !== token) return;
+      status.textContent = "";
+      if (!r.ok) { status.className = "error small"; status.textContent = errorOf(r.data).message; return; }
+      status.className = "muted small";
+      if (r.data.n_records < 2) return;  // one record: nothing to choose
+      listing = r.data;
+      const perPoint = {};
+      listing.records.filter((x) => x.vibration).forEach((x) => { perPoint[x.point] = (perPoint[x.point] || 0) + 1; });
+      listing.records.forEach((rec) => tbody.append(...recordRow(rec, perPoint[rec.point] === 1)));
+      const nVib = listing.records.filter((x) => x.vibration).length;
+      note.textContent = `${listing.n_records} records, ${nVib} vibrometer time record(s) at ${listing.points.length} scan point(s). ` +
+        (listing.geometry === "scanning_head" ? "The file's geometry is in the scanning head's frame, not the clamp frame: give each record you use a role and a position."
+          : listing.geometry === "clamp" ? "Roles and positions are pre-filled from the file's geometry (clamp frame); change them as needed."
+          : "The file has no geometry: give each record you use a role and a position.");
+      box.dataset.geometry = listing.geometry;
+      box.hidden = false;
+    }
+
+    function mapping() {
+      if (!listing) return null;
+      const out = [];
+      tbody.querySelectorAll("tr.vib").forEach((tr) => {
+        const role = tr.querySelector("select.role-select").value;
+        if (!role) return;
+        const pos = tr.querySelector("input.position").value.trim();
+        const spec = tr.dataset.by === "point" ? {point: Number(tr.dataset.point)} : {record: Number(tr.dataset.record)};
+        spec.role = role;
+        if (pos !== "") spec.position = Number(pos);
+        spec._row = tr;
+        out.push(spec);
+      });
+      return out;
+    }
+
+    function channelError(data, specs) {
+      const {message, field} = errorOf(data);
+      const m = /^channels\[(\d+)\]/.exec(field || "");
+      const row = m && specs && specs[Number(m[1])] && specs[Number(m[1])]._row;
+      if (!row) return false;
+      const cell = row.nextElementSibling.querySelector("td.err");
+      cell.textContent = message; cell.hidden = false;
+      return true;
+    }
+
+    const setFile = (f) => { file = f; $("#file-name").textContent = f ? `${f.name} (${(f.size / 1048576).toFixed(2)} MiB)` : ""; inspect(f); };
     const applyDefaults = () => {
       const d = defaults[gear.value] || {};
-      form.querySelectorAll("[data-default]").forEach((el) => { const v = d[el.dataset.default]; el.placeholder = v === undefined ? "" : `${v} (gear default)`; });
+      form.querySelectorAll("[data-default]").forEach((el) => {
+        const v = d[el.dataset.default];
+        if (v !== undefined) el.placeholder = `${v} (gear default)`;
+        else if (!el.dataset.fallback) el.placeholder = "";
+        else el.placeholder = el.dataset.fallback;
+      });
     };
+    form.querySelectorAll("[data-default]").forEach((el) => { if (el.placeholder) el.dataset.fallback = el.placeholder; });
     gear.addEventListener("change", applyDefaults); applyDefaults();
     input.addEventListener("change", () => setFile(input.files[0] || null));
     ["dragenter", "dragover"].forEach((ev) => drop.addEventListener(ev, (e) => { e.preventDefault(); drop.classList.add("over"); }));
@@ -152,11 +246,18 @@ const shimmy = (() => {
     drop.addEventListener("drop", (e) => { if (e.dataTransfer.files.length) setFile(e.dataTransfer.files[0]); });
     form.addEventListener("submit", (e) => {
       e.preventDefault(); clearErrors(form); form.querySelectorAll(".invalid").forEach((el) => el.classList.remove("invalid"));
+      tbody.querySelectorAll("td.err").forEach((td) => { td.textContent = ""; td.hidden = true; });
       msg.textContent = ""; msg.className = "";
       if (!file) { $('[data-error-for="file"]').textContent = "Choose or drop a record file first."; return; }
+      const specs = mapping();
+      if (specs && !specs.length && listing.geometry !== "clamp") {
+        $('[data-error-for="channels"]').textContent = "Give at least one vibrometer record a role (one of them lateral).";
+        return;
+      }
       const body = new FormData();
       body.append("file", file, file.name);
       new FormData(form).forEach((v, k) => { if (k !== "file" && String(v).trim() !== "") body.append(k, v); });
+      if (specs && specs.length) body.append("channels", JSON.stringify(specs.map(({_row, ...s}) => s)));
       const xhr = new XMLHttpRequest();
       xhr.open("POST", "/api/v1/runs");
       xhr.setRequestHeader("X-CSRF-Token", csrf);
@@ -173,7 +274,11 @@ const shimmy = (() => {
           msg.className = "warn";
           msg.innerHTML = `This file was already uploaded with the same metadata: <a id="existing-run" href="/runs/${data.run_id}">run ${data.run_id}</a>.`;
           barText.textContent = "";
-        } else { msg.className = "error"; barText.textContent = ""; showError(form, data, msg); }
+        } else {
+          msg.className = "error"; barText.textContent = "";
+          if (channelError(data, specs)) msg.textContent = "A record's role or position was refused: see the table.";
+          else showError(form, data, msg);
+        }
       });
       xhr.addEventListener("error", () => { msg.className = "error"; msg.textContent = "The upload failed (network)."; });
       xhr.send(body);
