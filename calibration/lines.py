@@ -48,6 +48,7 @@ import numpy as np
 import scipy.fft
 import scipy.linalg
 import scipy.signal
+import scipy.stats
 
 from calibration.errors import ShimmyError
 
@@ -60,6 +61,9 @@ HOLD_TOLERANCE = 1.0e-2
 NEAR_HOLD_MIN_SAMPLES = 4
 #: Drop-outs: window of the top band's local energy [s] (at least 5 samples).
 BURST_WINDOW = 5.0e-3
+#: Drop-outs: chance of a false burst in a whole record; sets the threshold from the window's
+#: chi-square (at least BURST_RATIO) [-].
+BURST_FALSE_ALARM = 1.0e-3
 #: Drop-outs: the top band starts at this fraction of the Nyquist frequency [-].
 BURST_BAND = 0.6
 #: Drop-outs: a burst's local energy exceeds this multiple of the robust mean local energy [-].
@@ -97,6 +101,10 @@ LINE_F_TOP = 650.0
 TONE_BAND = (2.0, 50.0)
 #: Tacho: a pulse is a crossing of the midpoint between the 1st and 99.9th percentiles; at least this many.
 TACHO_MIN_PULSES = 3
+#: Tacho: pulses stand out of the baseline by at least this many baseline noise RMS [-], and their
+#: intervals scatter by at most this fraction (a flywheel's speed wanders by a fraction of a percent) [-].
+TACHO_CONTRAST = 20.0
+TACHO_MAX_SPREAD = 0.2
 #: Tacho: a run whose tacho speed differs from the stated one by more than this is flagged [-].
 TACHO_MISMATCH = 0.01
 
@@ -107,7 +115,8 @@ _SEGMENT = 10.0
 CONDITIONING_PARAMS: dict[str, Any] = {
     "spec": "BENCH.md section 11.4; calibration/lines.py",
     "dropouts": {"hold_min_samples": HOLD_MIN_SAMPLES, "hold_tolerance": HOLD_TOLERANCE, "burst_window_s": BURST_WINDOW,
-                 "burst_ratio": BURST_RATIO, "pad_s": DROPOUT_PAD,
+                 "burst_ratio": BURST_RATIO,
+                 "burst_false_alarm": BURST_FALSE_ALARM, "pad_s": DROPOUT_PAD,
                  "fill": f"least-squares AR({AR_ORDER}) interpolation"},
     "drift": {"fit": "least-squares straight line over the record", "removed_if_z_above": DRIFT_Z},
     "lines": {"line_ratio": LINE_RATIO, "false_alarm": FALSE_ALARM, "orders_f_top_hz": ORDERS_F_TOP,
@@ -115,7 +124,8 @@ CONDITIONING_PARAMS: dict[str, Any] = {
               "speed_tolerance": SPEED_TOLERANCE, "mains_tolerance": MAINS_TOLERANCE, "pad": PAD,
               "band_hz": [LINE_F_MIN, f"min({LINE_F_TOP_REL} fs, {LINE_F_TOP})"],
               "fit": "joint linear least squares, subtracted", "tone_band_hz": list(TONE_BAND)},
-    "tacho": {"min_pulses": TACHO_MIN_PULSES, "mismatch": TACHO_MISMATCH},
+    "tacho": {"min_pulses": TACHO_MIN_PULSES, "mismatch": TACHO_MISMATCH, "contrast": TACHO_CONTRAST,
+              "max_interval_spread": TACHO_MAX_SPREAD},
 }
 
 
@@ -278,6 +288,12 @@ def read_tacho(samples: Any, fs: float, rim_radius: float | None = None, *, fiel
     if not hi > lo:
         raise LineError(f"{field}: the tacho record has no pulses (it is flat)", field, "tacho_no_pulses")
     mid = 0.5 * (lo + hi)
+    base = x[x < mid]
+    spread = 1.4826 * float(np.median(np.abs(base - np.median(base)))) if base.size else 0.0
+    if hi - lo < TACHO_CONTRAST * spread:
+        raise LineError(f"{field}: the tacho record has no pulses: its range ({hi - lo:.3g}) is not "
+                        f"{TACHO_CONTRAST:g} times its baseline's noise ({spread:.3g}), as a once-per-revolution "
+                        "pulse train's would be", field, "tacho_no_pulses")
     up = np.flatnonzero((x[:-1] < mid) & (x[1:] >= mid))
     times = (up + (mid - x[up]) / (x[up + 1] - x[up])) / fs
     if times.size >= 2:
@@ -289,6 +305,10 @@ def read_tacho(samples: Any, fs: float, rim_radius: float | None = None, *, fiel
                         "once-per-revolution pulses are needed to read the flywheel speed", field,
                         "tacho_no_pulses")
     periods = np.diff(times)
+    if float(np.std(periods) / np.mean(periods)) > TACHO_MAX_SPREAD:
+        raise LineError(f"{field}: the tacho record's {times.size} pulses are not once per revolution: their "
+                        f"intervals scatter by {100 * float(np.std(periods) / np.mean(periods)):.0f} %", field,
+                        "tacho_no_pulses")
     rate = (times.size - 1) / float(times[-1] - times[0])
     inst = 1.0 / periods
     wander = float(np.std(inst) / np.mean(inst)) if inst.size > 1 else 0.0
@@ -350,8 +370,10 @@ def find_dropouts(x: np.ndarray, fs: float, *, hold_tolerance: float = 0.0) -> n
             # chi2_nu / nu over its mean is ~ (1 - 2/(9 nu))^3 (Wilson-Hilferty)
             nu = max(2.0, (1.0 - BURST_BAND) * w)
             mean = float(np.median(live)) / (1.0 - 2.0 / (9.0 * nu)) ** 3
+            # threshold: exceeded by chance in BURST_FALSE_ALARM of the records' n/w independent windows
+            ratio = max(BURST_RATIO, float(scipy.stats.chi2.isf(BURST_FALSE_ALARM * w / n, nu)) / nu)
             if mean > 0:
-                bad |= e > BURST_RATIO * mean
+                bad |= e > ratio * mean
     pad = max(1, int(round(DROPOUT_PAD * fs)))
     if bad.any():
         bad = np.convolve(bad.astype(np.int8), np.ones(2 * pad + 1, dtype=np.int8), mode="same") > 0
@@ -607,14 +629,18 @@ def _select(sp: _Spectra, known: list[_Candidate], detected: list[_Candidate], t
     # the band's continuous power against each unexplained tone's power a^2/2 = 3 I/(2 T)
     lo, hi = (int(np.searchsorted(sp.fw, b)) for b in TONE_BAND)
     band_power = float(np.sum(sp.Pw[lo:hi]) * sp.df_welch)
+
+    def power(c: _Candidate) -> float:  # a^2 / 2 = 3 I / (2 T)
+        return 1.5 * float(sp.I[int(np.argmin(np.abs(sp.f - c.frequency)))]) / sp.T
+
+    # the band's continuous power: its Welch power less that of every line in it
+    band_power -= sum(power(c) for c in uniq + rest if TONE_BAND[0] <= c.frequency <= TONE_BAND[1])
     kept: list[float] = []
     for c in sorted(rest, key=lambda c: -c.ratio):
-        j = int(np.argmin(np.abs(sp.f - c.frequency)))
-        power = 1.5 * sp.I[j] / sp.T
         in_band = TONE_BAND[0] <= c.frequency <= TONE_BAND[1]
         harmonic = any(abs(c.frequency / f0 - round(c.frequency / f0)) * f0 <= step and round(c.frequency / f0) >= 2
                        for f0 in kept[:1])
-        if (in_band and not kept and power > band_power) or harmonic:
+        if (in_band and not kept and power(c) > max(band_power, 0.0)) or harmonic:
             kept.append(c.frequency)
     lines = uniq + [c for c in rest if all(abs(c.frequency - k) > step for k in kept)]
     return sorted(lines, key=lambda c: c.frequency), sorted(kept)

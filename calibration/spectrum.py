@@ -103,8 +103,9 @@ LOW_PEAK_TO_FLOOR = 3.0
 #: Quality flags in their canonical order (a feature's ``flags`` tuple follows this order):
 #:
 #: - ``edge``: the coarse peak is the first or last bin of the 2-50 Hz band, and no interior local maximum
-#:   stands out of the floor (P / median >= LOW_PEAK_TO_FLOOR; one that does is taken instead, so that a
-#:   mode inside the band is never passed over for the band edge). There is no valid peak: the
+#:   is a peak (P falling by LOW_PEAK_TO_FLOOR on both sides within the fit window; one that does is taken
+#:   instead, so that a mode inside the band is never passed over for the band edge). There is no valid
+#:   peak: the
 #:   record must be excluded from a calibration (BENCH.md 5.2 step 1). f_d and A_d are then the coarse values
 #:   for display only, and every uncertainty is NaN, so a weighted residual cannot silently use them.
 #: - ``unresolved``: the fitted half-power width 2 zeta f_n < delta_f / 2 (a tone, i.e. a limit cycle):
@@ -146,8 +147,8 @@ ANALYSIS_PARAMS: dict[str, Any] = {
     },
     "peak": {
         "band_hz": list(PEAK_BAND),
-        "coarse": "first argmax (at a band edge: the largest interior local maximum with P/median >= "
-                  f"{LOW_PEAK_TO_FLOOR}), 3-point parabola on ln P",
+        "coarse": "first argmax (at a band edge: the largest interior local maximum that P falls from by "
+                  f"{LOW_PEAK_TO_FLOOR} on both sides within the window half width), 3-point parabola on ln P",
         "window_half_width_hz": f"max({WINDOW_MIN}, {WINDOW_REL} * f_c)",
         "model": "K * S1 + exp(b0 + b1 (f - f_c)/f_c), S1 = a u^2/((1 - u^2)^2 + (2 zeta u)^2), u = f/f_n",
         "kernel": {"window": "hann", "oversample": KERNEL_OVERSAMPLE, "half_width_bins": KERNEL_HALF_WIDTH_BINS},
@@ -834,19 +835,28 @@ def _coarse_peak(f: np.ndarray, lnP: np.ndarray, lo: int, hi: int, df: float) ->
     """k*, the first argmax over the band, its 3-point log-parabola f_p [Hz], and the edge flag.
 
     Where the argmax is the band's first or last bin (a spectrum rising into the band edge: drift below
-    2 Hz, a mains or wheel line at 50 Hz), the largest interior local maximum that stands out of the floor
-    (P / median P over the band >= LOW_PEAK_TO_FLOOR) is the peak instead: a resolved mode inside the band
-    is never passed over for the band edge. The edge flag is set only where there is no such maximum.
+    2 Hz, a mains or wheel line at 50 Hz), the largest interior maximum that is a peak -- ln P smoothed over
+    5 bins falls by ln LOW_PEAK_TO_FLOOR on both sides within the fit window's half width -- is the peak
+    instead: a resolved
+    mode inside the band is never passed over for the band edge. The edge flag is set only where there is
+    no such peak (a spectrum falling from the edge, as 1/f^2 noise, has none).
     """
     band = lnP[lo:hi]
     k = lo + int(np.argmax(band))
     edge = k == lo or k == hi - 1
-    if edge and hi - lo >= 3:
-        inner = np.flatnonzero((band[1:-1] > band[:-2]) & (band[1:-1] >= band[2:])) + 1
-        floor = math.log(LOW_PEAK_TO_FLOOR) + float(np.median(band))
-        inner = inner[band[inner] >= floor]
-        if inner.size:
-            k = lo + int(inner[np.argmax(band[inner])])
+    if edge and hi - lo >= 7:
+        sm = np.convolve(band, np.ones(5) / 5.0, mode="same")  # ln P over 0.5 Hz: a mode survives, scatter not
+        inner = np.flatnonzero((sm[1:-1] > sm[:-2]) & (sm[1:-1] >= sm[2:])) + 1
+        inner = inner[(inner >= 2) & (inner < band.size - 2)]
+        drop = math.log(LOW_PEAK_TO_FLOOR)
+        peaks = []
+        for i in inner:
+            w = max(1, int(round(_half_width(float(f[lo + i])) / df)))
+            left, right = sm[max(2, i - w):i + 1], sm[i:min(band.size - 2, i + w + 1)]
+            if sm[i] - left.min() >= drop and sm[i] - right.min() >= drop:
+                peaks.append(i - 2 + int(np.argmax(band[i - 2:i + 3])))
+        if peaks:
+            k = lo + max(peaks, key=lambda i: band[i])
             edge = False
     fp = float(f[k])
     if 0 < k < f.size - 1:

@@ -216,9 +216,11 @@ def channel_features_json(cf: ChannelFeatures, features_id: int | None = None) -
     """The ``run_channels.features`` JSON of a channel's measured features (see :class:`service.tables.RunChannel`)."""
     main = None if cf.main is None else _main_dict(cf.main, features_id)
     bending = None if cf.bending is None else cf.bending.to_dict()
+    conditioning = None if cf.conditioning is None else cf.conditioning.to_dict()
     flags = list(main["flags"] if main else [])
     flags += [f for f in (bending["flags"] if bending else []) if f not in flags]
-    return {"main": main, "bending": bending, "flags": flags}
+    flags += [f for f in (conditioning["flags"] if conditioning else []) if f not in flags]
+    return {"main": main, "bending": bending, "conditioning": conditioning, "flags": flags}
 
 
 def _insert_channels(session: Session, run: tables.Run, prepared: PreparedRun, feats: list[ChannelFeatures],

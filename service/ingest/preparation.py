@@ -301,18 +301,11 @@ def compute_features(prepared: PreparedRun) -> spectrum.Features:
 
 
 def bench_lines(meta: ResolvedMetadata) -> BenchLines:
-    """Where a run's deterministic lines are looked for: its stated speed, the gear's tyre radius R, and the
-    bench's rim radius and mains frequency (run metadata, else the gear's ``[bench]`` section, else the
-    settings' mains frequency)."""
-    bench = meta.gear.bench
-    rim = getattr(meta, "rim_radius", None)
-    rim = rim if rim is not None else bench.get("rim_radius")
-    mains = getattr(meta, "mains_frequency", None)
-    mains = mains if mains is not None else bench.get("mains_frequency", getattr(get_settings(), "mains_frequency",
-                                                                                  50.0))
+    """Where a run's deterministic lines are looked for: its stated speed [m/s], the gear's tyre radius R [m],
+    and the bench's rim radius [m] and mains frequency [Hz] as the metadata resolved them (run, else the
+    gear's ``[bench]``, else the setting)."""
     return BenchLines(speed=float(meta.speed), wheel_radius=float(meta.gear.params["R"]),
-                      rim_radius=None if rim is None else float(rim),
-                      mains_frequency=None if mains is None else float(mains))
+                      rim_radius=meta.rim_radius, mains_frequency=meta.mains_frequency)
 
 
 def compute_channel_features(prepared: PreparedRun) -> list[ChannelFeatures]:
