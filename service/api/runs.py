@@ -90,11 +90,47 @@ class BendingOut(BaseModel):
     zeta_std: float | None = Field(None, description="standard uncertainty of ζ_b [-]")
 
 
+class LineOut(BaseModel):
+    """A deterministic line taken out of a channel's record before its features were read."""
+
+    frequency_hz: float = Field(description="mean frequency of the line [Hz]")
+    amplitude: float = Field(description="amplitude of the sinusoid as velocity (peak) [m/s]")
+    source: str = Field(description="`rim k=3` (flywheel rim order), `wheel k=1`, `mains k=2` or `detected`")
+    ratio: float = Field(description="whole-record periodogram over the continuous spectrum at the line [-]")
+
+
+class TachoOut(BaseModel):
+    """What the channel's once-per-revolution tacho reference record says of the flywheel."""
+
+    revolution_hz: float = Field(description="mean revolution rate of the flywheel [Hz]")
+    speed: float | None = Field(None, description="2 π R_fw × revolution rate [m/s] (null without R_fw)")
+    wander: float = Field(description="RMS of the per-revolution speed about its mean, relative [-]")
+    pulses: int = Field(description="pulses found [-]")
+
+
+class ConditioningOut(BaseModel):
+    """What was taken out of a channel's record before its features were read (``calibration.lines``)."""
+
+    lines: list[LineOut] = Field(default_factory=list, description="lines subtracted: rotation orders, mains, "
+                                                                   "detected lines")
+    kept_tones: list[float] = Field(default_factory=list, description="unexplained tones kept as the structure's "
+                                                                      "own (a limit cycle) and their harmonics [Hz]")
+    dropouts: int = Field(0, description="speckle drop-outs found (holds and bursts) [-]")
+    dropout_samples: int = Field(0, description="samples replaced by interpolation [-]")
+    drift: float = Field(0.0, description="slope of the drift removed [record unit per s] (0: none significant)")
+    tacho: TachoOut | None = Field(None, description="the tacho reading, when the channel has a reference record")
+    flags: list[str] = Field(default_factory=list, description="`dropouts`, `speed_mismatch` (tacho speed and "
+                                                              "stated speed differ by more than 1 %)")
+
+
 class ChannelFeaturesOut(BaseModel):
-    """A channel's features: main (lateral, torsion), bending (lateral) and all flags."""
+    """A channel's features: main (lateral, torsion), bending (lateral), what was taken out of its record
+    first, and all flags."""
 
     main: FeaturesOut | None = Field(None, description="f_d, A_d, ζ_d (BENCH.md 5); null for `other` channels")
     bending: BendingOut | None = Field(None, description="f_b, A_b, ζ_b (BENCH.md 9.3); lateral channels only")
+    conditioning: ConditioningOut | None = Field(None, description="lines, drift and drop-outs taken out of the "
+                                                 "record before the features were read (null: stored before)")
     flags: list[str] = Field(default_factory=list, description="flags of the channel's features")
 
 
@@ -561,9 +597,11 @@ def get_channel_spectrum(request: Request, run_id: int = RunId,
                          format: Literal["json", "png"] | None = Query(None, description="`json` (default) or `png`"),
                          _principal: Principal = Depends(require_role("reader")),
                          session: Session = Depends(get_session)) -> Any:
-    """The channel's velocity PSD, computed from its stored samples by the feature analysis' own Welch
-    estimate (``calibration.spectrum.welch_psd``, ``calibration.bending.bending_segments``), with its stored
-    features; as a PNG the PSD with the dominant peak f_d and the bending peak f_b marked."""
+    """The channel's velocity PSD as recorded, computed from its stored samples by the feature analysis' own
+    Welch estimate (``calibration.spectrum.welch_psd``, ``calibration.bending.bending_segments``), with its
+    stored features and the lines taken out of the record before they were read
+    (``features.conditioning.lines``); as a PNG the PSD with the dominant peak f_d, the bending peak f_b and
+    the lines taken out marked."""
     from calibration import bending, spectrum
 
     run = _get_run(session, run_id)
@@ -592,7 +630,8 @@ def get_channel_spectrum(request: Request, run_id: int = RunId,
                            + f", channel {ch.number}: {ch.role}{pos}",
                            condition=f"$L_1$ = {run.strut_outer_length:g} m, $V$ = {run.speed:g} m/s, "
                                      f"record {ch.record_number}, {ch.quantity} at {fs:g} Hz",
-                           bending=bend)
+                           bending=bend,
+                           lines=(summary["features"].get("conditioning") or {}).get("lines") or [])
         return Response(png, media_type="image/png", headers={
             "Content-Disposition": f'inline; filename="run-{run.id}-channel-{ch.number}-spectrum.png"'})
     return {"run_id": run.id, "channel": summary,

@@ -48,7 +48,8 @@ def _pm_sci(value: float | None, std: float | None, digits: int = 3) -> str:
 def spectrum_figure(freq: np.ndarray, psd: np.ndarray, *, frequency_hz: float | None, frequency_std: float | None,
                     amplitude: float | None, amplitude_std: float | None, zeta: float | None = None,
                     zeta_std: float | None = None, flags: Sequence[str] = (), gear: str = "", run: str = "",
-                    condition: str = "", bending: Mapping[str, Any] | None = None) -> Figure:
+                    condition: str = "", bending: Mapping[str, Any] | None = None,
+                    lines: Sequence[Mapping[str, Any]] = ()) -> Figure:
     """The PSD figure.
 
     Parameters
@@ -67,6 +68,9 @@ def spectrum_figure(freq: np.ndarray, psd: np.ndarray, *, frequency_hz: float | 
         Quality flags, shown under the title when there are any.
     gear, run, condition : str
         Title parts: gear name, run id/label, test condition (e.g. ``L1 = 0.17 m, V = 10 m/s``).
+    lines : sequence of mapping
+        Lines taken out of the record before its features were read (``calibration.lines.Line.to_dict``:
+        frequency_hz [Hz], amplitude [m/s], source), marked by dotted lines.
     bending : mapping, optional
         Bending-peak features of a lateral channel (``calibration.bending.BendingFeatures.to_dict``: f_b, A_b,
         ζ_b [Hz, m/s, -] with their std; BENCH.md 9.3): the peak is marked too and the frequency axis is
@@ -106,6 +110,12 @@ def spectrum_figure(freq: np.ndarray, psd: np.ndarray, *, frequency_hz: float | 
                                        f"m/s, $\\zeta_b$ = {_pm(bending.get('zeta'), bending.get('zeta_std'), '.4f')}")
         else:
             ax.plot([], [], " ", label=f"bending peak unavailable ({bending.get('reason') or 'no peak'})")
+    shown = [ln for ln in lines if freq.size and freq.min() <= ln["frequency_hz"] <= freq.max()]
+    for i, ln in enumerate(shown):
+        ax.axvline(ln["frequency_hz"], color="#7d3c98", lw=0.8, ls=":",
+                   label=f"lines taken out ({len(shown)}): " + ", ".join(x["source"] for x in shown[:6])
+                   + (" ..." if len(shown) > 6 else "") if i == 0 else None)
+    if bending is not None:
         if freq.size and float(freq.min()) > 0:
             ax.set_xscale("log")
     ax.set_xlabel("frequency $f$ [Hz]")

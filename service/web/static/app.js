@@ -63,6 +63,16 @@ const shimmy = (() => {
       traces.push({x: [peak.f], y: [p[k]], type: "scatter", mode: "markers", name: `${peak.sym} = ${pm(peak.f, peak.std)} Hz`,
                    marker: {color: "#c0392b", size: 10, symbol: "diamond"}, meta: "peak", hovertemplate: `${peak.hover}<extra></extra>`});
     }
+    const lines = (peak.lines || []).filter((ln) => ln.frequency_hz >= lo && ln.frequency_hz <= hi);
+    if (lines.length) {
+      lines.forEach((ln) => shapes.push({type: "line", xref: "x", yref: "paper", x0: ln.frequency_hz, x1: ln.frequency_hz,
+                                          y0: 0, y1: 1, layer: "below", line: {color: "#7d3c98", dash: "dot", width: 1}}));
+      traces.push({x: lines.map((ln) => ln.frequency_hz), y: lines.map((ln) => p[nearest(f, ln.frequency_hz)]),
+                   type: "scatter", mode: "markers", name: `lines taken out (${lines.length})`, meta: "lines",
+                   marker: {color: "#7d3c98", size: 9, symbol: "x-thin-open", line: {width: 2}},
+                   text: lines.map((ln) => `${ln.source}: ${fmt(ln.frequency_hz, 3)} Hz, ${fmt(ln.amplitude, 3)} m/s`),
+                   hovertemplate: "%{text}<extra>taken out</extra>"});
+    }
     const logs = shown.map(Math.log10), range = logs.length ? [Math.min(...logs) - 0.3, Math.max(...logs) + 0.4] : undefined;
     const narrow = el.clientWidth < 440;  // a phone: the legend above the plot, not over the PSD
     return Plotly.newPlot(el, traces, {...layoutBase, shapes, margin: {l: 62, r: 12, t: narrow ? 10 : 34, b: 48}, showlegend: true,
@@ -99,11 +109,12 @@ const shimmy = (() => {
       }
       status.textContent = ""; status.className = "muted small";
       const feats = d.channel.features || {}, m = feats.main, b = feats.bending;
+      const lines = (feats.conditioning || {}).lines || [];
       const peaks = [];
-      const mainPeak = m ? {f: m.frequency_hz, std: m.frequency_std, sym: "f_d", half: num(def.dataset.mainHalfBand),
+      const mainPeak = m ? {f: m.frequency_hz, std: m.frequency_std, sym: "f_d", half: num(def.dataset.mainHalfBand), lines,
         title: `main band ${mainBand[0]}–${mainBand[1]} Hz`,
         hover: `f_d = ${pm(m.frequency_hz, m.frequency_std)} Hz<br>A_d = ${pm(m.amplitude, m.amplitude_std, 3)} m/s<br>ζ_d = ${m.zeta === null ? "unresolved" : pm(m.zeta, m.zeta_std, 3)}`}
-        : {f: null, title: `main band ${mainBand[0]}–${mainBand[1]} Hz (${d.channel.role} channel: not fitted)`};
+        : {f: null, lines, title: `main band ${mainBand[0]}–${mainBand[1]} Hz (${d.channel.role} channel: not fitted)`};
       if (m && m.frequency_hz !== null) peaks.push("f_d");
       const withBending = Boolean(d.bending_psd && b && b.available);
       bendEl.hidden = !withBending;
@@ -111,7 +122,7 @@ const shimmy = (() => {
       const drawn = [bandPlot(mainEl, d.psd, mainBand, mainPeak)];
       if (withBending) {
         peaks.push("f_b");
-        drawn.push(bandPlot(bendEl, d.bending_psd, bendBand, {f: b.frequency_hz, std: b.frequency_std, sym: "f_b",
+        drawn.push(bandPlot(bendEl, d.bending_psd, bendBand, {f: b.frequency_hz, std: b.frequency_std, sym: "f_b", lines,
           half: num(def.dataset.bendingHalfBand), title: `bending band ${bendBand[0]}–${bendBand[1]} Hz`,
           hover: `f_b = ${pm(b.frequency_hz, b.frequency_std)} Hz<br>A_b = ${pm(b.amplitude, b.amplitude_std, 3)} m/s<br>ζ_b = ${pm(b.zeta, b.zeta_std, 3)}`}));
       } else {
