@@ -28,9 +28,11 @@ Steps of :func:`clean_record`:
    (past a line's main lobe; a mode of zeta >= 0.005 is flat there), over ln 2. A random spectrum gives
    exponential ordinates of mean 1; a sinusoid of amplitude a gives a^2 T / (3 S). A known line's
    threshold is ln(N / :data:`FALSE_ALARM`) for the N ordinates it was searched over (at least
-   :data:`TRACKED_LINE_RATIO`), a detected line's :data:`LINE_RATIO`. All lines are then fitted jointly by
-   linear least squares (cos and sin of each line's phase) and subtracted. With a tacho, rotation orders
-   follow the flywheel's measured angle (order tracking), so a wandering speed does not smear them.
+   :data:`TRACKED_LINE_RATIO`), a detected line's :data:`LINE_RATIO`, and a detected line must keep its
+   phase over the record (:data:`COHERENCE_MIN`), as a lightly damped mode's peak does not. All lines are
+   then fitted jointly by linear least squares (cos and sin of each line's phase) and subtracted. With a
+   tacho, rotation orders follow the flywheel's measured angle (order tracking), so a wandering speed does
+   not smear them.
    An unexplained line that carries more power than the whole continuous spectrum of the 2-50 Hz band is
    the structure's own tone (a limit cycle, the shimmy itself) and is kept, as are its harmonics.
 
@@ -84,6 +86,11 @@ TRACKED_LINE_RATIO = 12.0
 #: Lines: rotation orders are searched up to this frequency [Hz] (the main band and its margin; higher
 #: orders' runout is small, and any that stands out is found by the detector).
 ORDERS_F_TOP = 60.0
+#: Lines: an unexplained line must also keep its phase over the record: the coherence of its amplitudes in
+#: COHERENCE_BLOCKS consecutive blocks at least COHERENCE_MIN (random response: 1/K on average, above 0.6
+#: with probability 0.4^(K-1) = 1 %) [-].
+COHERENCE_BLOCKS = 6
+COHERENCE_MIN = 0.6
 #: Lines: the continuous level about a frequency is the median periodogram 3/T to 15/T either side [-].
 NEIGHBOURHOOD = (3.0, 15.0)
 #: Lines: relative search half width about a rotation order computed from the stated speed [-].
@@ -119,7 +126,8 @@ CONDITIONING_PARAMS: dict[str, Any] = {
                  "burst_false_alarm": BURST_FALSE_ALARM, "pad_s": DROPOUT_PAD,
                  "fill": f"least-squares AR({AR_ORDER}) interpolation"},
     "drift": {"fit": "least-squares straight line over the record", "removed_if_z_above": DRIFT_Z},
-    "lines": {"line_ratio": LINE_RATIO, "false_alarm": FALSE_ALARM, "orders_f_top_hz": ORDERS_F_TOP,
+    "lines": {"line_ratio": LINE_RATIO, "coherence": {"blocks": COHERENCE_BLOCKS, "min": COHERENCE_MIN},
+              "false_alarm": FALSE_ALARM, "orders_f_top_hz": ORDERS_F_TOP,
               "tracked_line_ratio": TRACKED_LINE_RATIO, "neighbourhood_over_T": list(NEIGHBOURHOOD),
               "speed_tolerance": SPEED_TOLERANCE, "mains_tolerance": MAINS_TOLERANCE, "pad": PAD,
               "band_hz": [LINE_F_MIN, f"min({LINE_F_TOP_REL} fs, {LINE_F_TOP})"],
@@ -573,6 +581,20 @@ def _detected(sp: _Spectra) -> list[_Candidate]:
             for i, r in zip(j, ratio, strict=True) if r > LINE_RATIO]
 
 
+def _coherence(x: np.ndarray, fs: float, f0: float) -> float:
+    """|sum_b X_b|^2 / (K sum_b |X_b|^2) of the Hann-windowed amplitudes X_b at f0 of K consecutive blocks:
+    about 1 for a line (its phase holds over the record), 1/K on average for random response (a mode's
+    phase is lost within its coherence time 1/(pi zeta f), seconds) [-]."""
+    k = COHERENCE_BLOCKS
+    m = x.size // k
+    win = np.hanning(m)
+    t = np.arange(m) / fs
+    e = win * np.exp(-2j * np.pi * f0 * t)
+    X = np.array([np.dot(x[b * m:(b + 1) * m], e) * np.exp(-2j * np.pi * f0 * b * m / fs) for b in range(k)])
+    den = k * float(np.sum(np.abs(X) ** 2))
+    return float(np.abs(np.sum(X)) ** 2 / den) if den > 0 else 0.0
+
+
 def _columns(c: _Candidate, t: np.ndarray, angle: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     tracked = c.angle_order is not None and angle is not None
     phase = c.angle_order * angle if tracked else 2.0 * np.pi * c.frequency * t
@@ -716,7 +738,8 @@ def clean_record(samples: Any, fs: float, bench: BenchLines | None = None, *, qu
     f_top = min(LINE_F_TOP_REL * fs, LINE_F_TOP)
     sp = _spectra(x, fs, f_top)
     sp_angle = None if tacho is None else _angle_spectra(x, fs, tacho, min(ORDERS_F_TOP * 1.2, f_top))
-    lines, kept = _select(sp, _known(sp, bench, tacho, sp_angle), _detected(sp), tacho)
+    detected = [c for c in _detected(sp) if _coherence(x, fs, c.frequency) >= COHERENCE_MIN]
+    lines, kept = _select(sp, _known(sp, bench, tacho, sp_angle), detected, tacho)
     out_lines: list[Line] = []
     fitted = np.zeros(n)
     if lines:

@@ -20,6 +20,7 @@ File formats (issue 4, item 6):
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -30,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration.artefacts import Artefacts
 from calibration.gear import Gear, load_gear
 
 #: Strut settings of the bench (paper section 4, Figure 11): name -> outer-cylinder length L1 [m].
@@ -306,10 +308,24 @@ def write_uff_scan(path: str | Path, samples: np.ndarray, fs: float, geometry: d
             tmp.unlink()
 
 
+def _jsonable(value: Any) -> Any:
+    """``value`` with numpy scalars and arrays as plain JSON numbers and lists."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
 def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = DEFAULT_FS,
                        duration: float = DEFAULT_DURATION, gear: Gear | str = "bench-uav",
                        channels: tuple[str, ...] = ("lateral", "torsion"), layout: str = "dataset15",
-                       rim_radius: float = PSV_RIM_RADIUS,
+                       rim_radius: float = PSV_RIM_RADIUS, artefacts: Artefacts | None = None,
+                       simultaneous: bool = True,
                        progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
     """Generate the 12 SYNTHETIC scan runs (one noise path per run, every channel with its own noise,
     :func:`calibration.synth.synth_run`) as one UFF file per run with a geometry dataset 15, and a manifest.
@@ -334,6 +350,15 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
         its velocity record, a tacho reference record and an auto-power spectrum; the mapping is in the manifest).
     rim_radius : float
         Flywheel rim radius R_fw [m] of the tacho (one pulse per revolution, V / (2π R_fw)) in the ``psv`` layout.
+    artefacts : Artefacts, optional
+        Bench artefacts (:class:`calibration.artefacts.Artefacts`: rotation orders, mains, offset, drift,
+        drop-outs, speed wander, tacho) added to every run; its ``seed`` None gives each run its own
+        realisation. The same call without them writes the clean twin: the same noise paths, sample for
+        sample. Each run's manifest entry then lists what was added (``artefacts``) and the bench's
+        ``rim_radius`` and ``mains_frequency``.
+    simultaneous : bool
+        True: every channel of a run sees one noise path (a multi-channel system); False: each channel is
+        its own stretch of time, as a scanning vibrometer measures its points one after another.
     progress : callable, optional
         ``progress(done, total, run_id)``.
 
@@ -358,14 +383,21 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
     positions = {"lateral": SCAN_Z_M, "torsion": SCAN_RADIUS}
     runs: list[dict[str, Any]] = []
     for i, ((rid, setting, length, speed), run_seed) in enumerate(zip(table, seeds, strict=True)):
+        art = None
+        if artefacts is not None and artefacts.active:
+            art = dataclasses.replace(artefacts, rim_radius=artefacts.rim_radius or rim_radius,
+                                      tacho=artefacts.tacho or layout == "psv")
         y, meta = synth_run(g, length, speed, channels=[(c, positions[c]) for c in channels], fs=fs,
-                            duration=duration, seed=run_seed, truth=truth)
+                            duration=duration, seed=run_seed, truth=truth, artefacts=art, simultaneous=simultaneous)
         geom = scan_geometry(length)
         name = f"{rid}.uff"
         id2 = f"SYNTHETIC {rid}: L1={length:g} m V={speed:g} m/s Fz={meta['load']:g} N seed={run_seed}"
         if layout == "psv":
-            tacho = tacho_signal(y.shape[0], fs, speed / (2 * np.pi * rim_radius))
-            write_psv_scan(out / name, [ScanPoint(j + 1, y[:, j], tacho) for j in range(len(channels))], fs,
+            tacho = meta.get("tacho")
+            if tacho is None:
+                tacho = tacho_signal(y.shape[0], fs, speed / (2 * np.pi * rim_radius))
+            refs = [tacho if tacho.ndim == 1 else tacho[:, j] for j in range(len(channels))]
+            write_psv_scan(out / name, [ScanPoint(j + 1, y[:, j], refs[j]) for j in range(len(channels))], fs,
                            description=f"shimmylab SYNTHETIC scan run {rid} (not measured)", id2=id2)
         else:
             write_uff_scan(out / name, y, fs, geom, list(channels),
@@ -383,6 +415,9 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
                           "role": c, "position": positions[c], "reference_record": per_point * j + 2}
                          for j, c in enumerate(channels)],
             "sha256": sha256_file(out / name)})
+        if art is not None:
+            runs[-1].update({"rim_radius": art.rim_radius, "mains_frequency": art.mains_frequency,
+                             "artefacts": _jsonable(meta["artefacts"])})
         if progress is not None:
             progress(i + 1, len(table), rid)
     manifest: dict[str, Any] = {
@@ -397,7 +432,9 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
                       "spec": "BENCH.md sections 7 and 9.3 (one noise path, independent noise per channel)",
                       "command": f"shimmylab bench synth --out {out.as_posix()} --seed {seed} --fs {fs} "
                                  f"--duration {duration:g} --channels {','.join(channels)}"
-                                 + (f" --layout psv --rim-radius {rim_radius:g}" if layout == "psv" else "")},
+                                 + (f" --layout psv --rim-radius {rim_radius:g}" if layout == "psv" else "")
+                                 + (" (+ the artefact options; without them: the clean twin)" if artefacts is not None
+                                    and artefacts.active else "")},
         "geometry": {"origin": "clamp pivot O on the steering axis", "axes": "x forward, y lateral, z up [m]",
                      "lateral": "on the strut axis at z = -z_m (v = z_m phi')",
                      "torsion": "at radius r forward of the steering axis, z = -L1 (v = r theta')"},

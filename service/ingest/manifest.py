@@ -40,7 +40,7 @@ class ManifestOutcome:
 
 MANIFEST_NAME = "manifest.json"
 _MANIFEST_RUN_KEYS = {"strut_outer_length", "speed", "load", "p_L", "p_R", "z_m", "node", "direction", "unit",
-                      "quantity"}
+                      "quantity", "rim_radius", "mains_frequency"}
 
 
 def read_manifest(directory: str | Path) -> dict[str, Any]:
