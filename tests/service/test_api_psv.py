@@ -77,3 +77,48 @@ def test_upload_refusals_name_the_field_and_store_nothing(client, keys, engine, 
     assert r.json()["error"]["field"] == field, r.text
     stored = row_counts(engine)  # the bundled gear is registered on first use; no run, sample or feature row
     assert {k: v for k, v in stored.items() if k != "gears"} == dict.fromkeys(stored.keys() - {"gears"}, 0)
+
+
+def test_a_tacho_without_pulses_is_refused_naming_its_channel_and_nothing_is_stored(client, keys, engine, tmp_path):
+    """The flywheel speed is read from a scan point's tacho reference; a reference that holds no
+    once-per-revolution pulses (a disconnected or noise-only channel) is a 422 naming that channel."""
+    import numpy as np
+
+    n = int(35 * FS)
+    noise = 0.01 * np.random.default_rng(3).standard_normal(n)
+    path = tmp_path / "dead-tacho.uff"
+    write_psv_scan(path, [ScanPoint(4, velocity(1, FS, 35.0), tacho_signal(n, FS, 5.3)),
+                          ScanPoint(9, velocity(2, FS, 35.0), noise)], FS, trace_lines=False)
+    mapping = [{"point": 4, "role": "lateral", "position": 0.08}, {"point": 9, "role": "torsion", "position": 0.05}]
+    r = _post(client, RUNS, keys["uploader"], path, {**META, "channels": json.dumps(mapping)})
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["field"] == "channels[1].reference" and "no pulses" in err["message"], err
+    stored = row_counts(engine)
+    assert {k: v for k, v in stored.items() if k != "gears"} == dict.fromkeys(stored.keys() - {"gears"}, 0)
+
+
+def test_the_lines_taken_out_are_stored_and_served_with_the_channel(client, keys, tmp_path):
+    """A rotation order and the mains line in a scan point's record are taken out before its features are
+    read; the channel's features in the API list them (frequency, amplitude, source) and the tacho reading."""
+    import numpy as np
+
+    n = int(35 * FS)
+    t = np.arange(n) / FS
+    rev = 10.0 / (2 * np.pi * 0.3)  # flywheel revolutions per second at 10 m/s on a 0.3 m rim
+    x = velocity(1, FS, 35.0) + 5e-5 * np.cos(2 * np.pi * 3 * rev * t) + 3e-5 * np.cos(2 * np.pi * 50.0 * t)
+    path = tmp_path / "lines.uff"
+    write_psv_scan(path, [ScanPoint(4, x, tacho_signal(n, FS, rev))], FS, trace_lines=False)
+    r = _post(client, RUNS, keys["uploader"], path, {**META, "rim_radius": "0.3",
+                                                     "channels": json.dumps([{"point": 4, "role": "lateral",
+                                                                              "position": 0.08}])})
+    assert r.status_code == 201, r.text
+    got = client.get(f"{RUNS}/{r.json()['run_id']}", headers=auth(keys["reader"])).json()
+    cond = got["channels"][0]["features"]["conditioning"]
+    lines = {ln["source"]: ln for ln in cond["lines"]}
+    assert lines["rim k=3"]["frequency_hz"] == pytest.approx(3 * rev, abs=0.01)
+    assert lines["rim k=3"]["amplitude"] == pytest.approx(5e-5, rel=0.05)
+    assert lines["mains k=1"]["frequency_hz"] == pytest.approx(50.0, abs=0.01)
+    assert cond["tacho"]["speed"] == pytest.approx(10.0, rel=1e-3)
+    spec = client.get(f"{RUNS}/{r.json()['run_id']}/channels/1/spectrum", headers=auth(keys["reader"])).json()
+    assert spec["channel"]["features"]["conditioning"]["lines"] == cond["lines"]
