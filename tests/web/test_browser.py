@@ -269,3 +269,44 @@ def test_uploader_registers_a_gear_file_and_sees_its_validation_error(page_as, t
     page.click("#gear-message a")
     page.wait_for_url("**/gears/bench-stiff**")
     assert "Nominal modes" in page.content() and "torsional" in page.locator("main").inner_text()
+
+
+def test_the_lines_taken_out_are_marked_on_the_channel_spectrum(server, page_as, tmp_path):
+    """A scan point's record with a rim order and the mains line: the run page's spectrum marks exactly the
+    lines the API says were taken out, at their frequencies, with their sources in the hover text."""
+    import json
+
+    import numpy as np
+
+    from service.bench_data import ScanPoint, tacho_signal, write_psv_scan
+    from tests.service.records import velocity
+
+    fs, n = 1000.0, 35_000
+    t = np.arange(n) / fs
+    rev = 10.0 / (2 * np.pi * 0.3)
+    x = velocity(7, fs, 35.0) + 5e-5 * np.cos(2 * np.pi * 3 * rev * t) + 3e-5 * np.cos(2 * np.pi * 50.0 * t)
+    path = tmp_path / "lines.uff"
+    write_psv_scan(path, [ScanPoint(4, x, tacho_signal(n, fs, rev))], fs, trace_lines=False)
+    with open(path, "rb") as fh:
+        r = httpx.post(f"{server.base}/api/v1/runs", files={"file": (path.name, fh)}, timeout=120,
+                       headers={"X-API-Key": server.keys["uploader"]},
+                       data={"gear": "bench-uav", "strut_outer_length": "0.14", "speed": "10", "rim_radius": "0.3",
+                             "channels": json.dumps([{"point": 4, "role": "lateral", "position": 0.08}])})
+    assert r.status_code == 201, r.text
+    run_id = r.json()["run_id"]
+    lines = r.json()["channels"][0]["features"]["conditioning"]["lines"]
+    assert {ln["source"] for ln in lines} >= {"rim k=3", "mains k=1"}
+    page = page_as("reader")
+    page.goto(f"/runs/{run_id}")
+    page.wait_for_selector('#spectra[data-drawn="1"]', state="attached")
+    drawn = page.evaluate("""() => { const t = document.getElementById("spectrum").data.find((d) => d.meta === "lines");
+        return t ? {x: t.x, text: t.text} : null; }""")
+    spec = httpx.get(f"{server.base}/api/v1/runs/{run_id}/channels/1/spectrum",
+                     headers={"X-API-Key": server.keys["reader"]}).json()["psd"]["frequency"]
+    shown = [ln for ln in lines if spec[0] <= ln["frequency_hz"] <= spec[-1]]  # the main band's PSD, 0.1-60 Hz
+    assert len(shown) >= 2
+    assert drawn is not None and drawn["x"] == [ln["frequency_hz"] for ln in shown]
+    assert [s.split(":")[0] for s in drawn["text"]] == [ln["source"] for ln in shown]
+    taken = page.locator("#features .conditioning").inner_text()
+    assert all(f"{ln['source']} at" in taken for ln in lines) and "drop-outs" in taken
+    page.screenshot(path=str(tmp_path / "lines.png"))

@@ -63,7 +63,7 @@ const shimmy = (() => {
       traces.push({x: [peak.f], y: [p[k]], type: "scatter", mode: "markers", name: `${peak.sym} = ${pm(peak.f, peak.std)} Hz`,
                    marker: {color: "#c0392b", size: 10, symbol: "diamond"}, meta: "peak", hovertemplate: `${peak.hover}<extra></extra>`});
     }
-    const lines = (peak.lines || []).filter((ln) => ln.frequency_hz >= lo && ln.frequency_hz <= hi);
+    const lines = (peak.lines || []).filter((ln) => ln.frequency_hz >= f[0] && ln.frequency_hz <= f[f.length - 1]);
     if (lines.length) {
       lines.forEach((ln) => shapes.push({type: "line", xref: "x", yref: "paper", x0: ln.frequency_hz, x1: ln.frequency_hz,
                                           y0: 0, y1: 1, layer: "below", line: {color: "#7d3c98", dash: "dot", width: 1}}));
