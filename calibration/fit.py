@@ -234,6 +234,15 @@ class MeasuredChannels:
         (:func:`calibration.channels.feature_correlation`) on the diagonal blocks, NaN where unknown (other
         runs are independent); the calibration's standard errors carry it (sandwich). None: every feature
         independent.
+    reasons : tuple of dict or None
+        Per channel, why a feature cannot be read: ``{slot: reason}`` with the slots of
+        :data:`calibration.channels.FEATURE_SLOTS` (e.g. ``{"frequency": "edge: no valid peak"}``); only the
+        slots that cannot be read appear. None: no reasons recorded (the calibration then words them from
+        the values: missing value, missing uncertainty, unresolved peak).
+
+    A feature that cannot be read (its value or its u not finite, an ``edge`` main peak, an unresolved
+    peak's zeta, a bending peak that is unavailable) is left out of the fit on its own: the channel's other
+    features and the run's other channels still count (:meth:`readable`).
     """
 
     role: tuple
@@ -252,11 +261,53 @@ class MeasuredChannels:
     bending_zeta_std: np.ndarray
     bending_available: np.ndarray
     correlation: np.ndarray | None = None
+    reasons: tuple | None = None
 
     @property
     def size(self) -> int:
         """Number of channels C."""
         return len(self.role)
+
+    def readable(self) -> np.ndarray:
+        """(C, 6) bool: the feature slot (main f_d, A_d, zeta_d, bending f_b, A_b, zeta_b) has a finite value
+        and a finite, positive uncertainty (amplitudes also > 0; zeta only for a resolved peak; bending only
+        where available)."""
+        def ok(value: np.ndarray, std: np.ndarray) -> np.ndarray:
+            with np.errstate(invalid="ignore"):
+                return np.isfinite(value) & np.isfinite(std) & (std > 0)
+
+        with np.errstate(invalid="ignore"):
+            pos_a = self.amplitude > 0
+            pos_b = self.bending_amplitude > 0
+        b = np.asarray(self.bending_available, dtype=bool)
+        return np.stack([ok(self.frequency_hz, self.frequency_std),
+                         ok(self.amplitude, self.amplitude_std) & pos_a,
+                         ok(self.zeta, self.zeta_std) & np.asarray(self.resolved, dtype=bool),
+                         b & ok(self.bending_frequency_hz, self.bending_frequency_std),
+                         b & ok(self.bending_amplitude, self.bending_amplitude_std) & pos_b,
+                         b & ok(self.bending_zeta, self.bending_zeta_std)], axis=1)
+
+    def reason(self, c: int, slot: int) -> str:
+        """Why feature slot ``slot`` (0-5, :data:`calibration.channels.FEATURE_SLOTS` order) of channel ``c``
+        cannot be read, in words (the recorded reason, else one from the values)."""
+        from calibration.channels import FEATURE_SLOTS
+
+        recorded = (self.reasons[c] or {}).get(FEATURE_SLOTS[slot]) if self.reasons is not None else None
+        if recorded:
+            return str(recorded)
+        if slot >= 3 and not self.bending_available[c]:
+            return "bending peak unavailable"
+        value, std = [(self.frequency_hz, self.frequency_std), (self.amplitude, self.amplitude_std),
+                      (self.zeta, self.zeta_std), (self.bending_frequency_hz, self.bending_frequency_std),
+                      (self.bending_amplitude, self.bending_amplitude_std),
+                      (self.bending_zeta, self.bending_zeta_std)][slot]
+        if slot == 2 and not self.resolved[c]:
+            return _UNRESOLVED
+        if not np.isfinite(value[c]):
+            return "not measured"
+        if slot in (1, 4) and not value[c] > 0:
+            return "amplitude not positive"
+        return "no uncertainty"
 
     @classmethod
     def from_features(cls, roles: Sequence[str], main: Sequence[Any],
@@ -267,17 +318,35 @@ class MeasuredChannels:
         (:class:`calibration.bending.BendingFeatures`, dicts, or None for none) and, optionally,
         ``correlations``: one per run in run order (:func:`calibration.channels.feature_correlation`,
         (6 c, 6 c) [-] for its c channels; None for the whole argument: independent)."""
-        m = MeasuredFeatures.from_features(main)
         n = len(roles)
         if len(main) != n:
             raise CalibrationError(f"{len(main)} main feature sets for {n} channels")
+        reasons: list[dict[str, str]] = [{} for _ in range(n)]
+        items = []
+        for i, it in enumerate(main):
+            if it is None:          # a channel without main features: every main slot missing
+                reasons[i].update({k: "no main features" for k in _COLUMNS})
+                it = _NO_FEATURES
+            flags = (it.get("flags") if isinstance(it, Mapping) else getattr(it, "flags", None)) or ()
+            if "edge" in flags:     # no valid peak (calibration.spectrum.FLAGS): f_d, A_d are display values
+                reasons[i].update({k: "edge: no valid peak" for k in _COLUMNS})
+                it = {**_NO_FEATURES, "frequency_hz": _get(it, "frequency_hz"), "amplitude": _get(it, "amplitude")}
+            elif not (it.get("resolved") if isinstance(it, Mapping) else getattr(it, "resolved", False)):
+                reasons[i].setdefault("zeta", _UNRESOLVED)
+            items.append(it)
+        m = MeasuredFeatures.from_features(items)
         cols = {k: np.full(n, np.nan) for k in ("f", "fs", "a", "as", "z", "zs")}
         ok = np.zeros(n, dtype=bool)
         for i, b in enumerate(bending or [None] * n):
             if b is None:
+                if roles[i] == "lateral":
+                    reasons[i].update({f"bending.{k}": "bending features not computed" for k in _COLUMNS})
                 continue
             get = (lambda key, b=b: b.get(key)) if isinstance(b, Mapping) else (lambda key, b=b: getattr(b, key))
             if not get("available"):
+                why = get("reason")
+                reasons[i].update({f"bending.{k}": f"bending peak unavailable{': ' + str(why) if why else ''}"
+                                   for k in _COLUMNS})
                 continue
             ok[i] = True
             for k, key in (("f", "frequency_hz"), ("fs", "frequency_std"), ("a", "amplitude"),
@@ -302,23 +371,23 @@ class MeasuredChannels:
                 raise CalibrationError(f"the correlations cover {at // 6} channels, not {n}")
         return cls(tuple(roles), m.frequency_hz, m.frequency_std, m.amplitude, m.amplitude_std, m.zeta,
                    m.zeta_std, m.resolved, cols["f"], cols["fs"], cols["a"], cols["as"], cols["z"], cols["zs"], ok,
-                   corr)
+                   corr, tuple(reasons))
 
     def present(self) -> tuple[str, ...]:
-        """The feature names these measurements can contribute (:data:`FEATURE_NAMES` order)."""
-        roles = set(self.role)
+        """The feature names these measurements can contribute: those that some channel can read
+        (:meth:`readable`), in :data:`FEATURE_NAMES` order."""
+        have = self.readable()
         out = []
         for name in FEATURE_NAMES:
             group, feat = name.split(".")
+            j = _COLUMNS.index(feat)
             if group == "bending":
-                if not np.any(self.bending_available & np.isfinite(self.bending_frequency_std)):
-                    continue
-            elif group not in roles:
-                continue
-            if name.endswith("zeta") and group != "bending" and not np.any(
-                    np.array([r == group for r in self.role]) & self.resolved):
-                continue
-            out.append(name)
+                rows = np.array([r == "lateral" for r in self.role], dtype=bool)
+                j += 3
+            else:
+                rows = np.array([r == group for r in self.role], dtype=bool)
+            if np.any(rows & have[:, j]):
+                out.append(name)
         return tuple(out)
 
 
@@ -338,6 +407,15 @@ def _is_positive(name: str) -> bool:
 
 
 _COLUMNS = ("frequency", "amplitude", "zeta")
+#: The reason an unresolved peak (a tone: a limit cycle) has no zeta_d (BENCH.md 5.2 step 3).
+_UNRESOLVED = "unresolved peak (a tone): no zeta_d"
+#: Main features of a channel that has none (every value missing).
+_NO_FEATURES = {"frequency_hz": None, "frequency_std": None, "amplitude": None, "amplitude_std": None,
+                "zeta": None, "zeta_std": None, "resolved": False}
+
+
+def _get(item: Any, key: str) -> Any:
+    return item.get(key) if isinstance(item, Mapping) else getattr(item, key)
 
 
 @dataclass
@@ -474,15 +552,34 @@ class _Problem:
             bz = (m.bending_zeta - pred.bending_zeta) / m.bending_zeta_std
         return np.stack([rf, ra, rz, bf, ba, bz], axis=1)
 
-    def mask(self) -> np.ndarray:
-        m = self.measured
+    def selected(self) -> np.ndarray:
+        """(C, 6) bool: the slot's feature is one the fit uses (``features``, ``use_zeta``)."""
         names = self.column_names()
         sel = np.vectorize(lambda n: n is not None and n in self.features, otypes=[bool])(names)
-        z = self.use_zeta & m.resolved & np.isfinite(m.zeta_std)
-        b = m.bending_available & np.isfinite(m.bending_frequency_std)
-        have = np.stack([np.ones_like(z), np.ones_like(z), z, b, b,
-                         b & self.use_zeta & np.isfinite(m.bending_zeta_std)], axis=1)
-        return sel & have
+        if not self.use_zeta:
+            sel[:, [2, 5]] = False
+        return sel
+
+    def mask(self) -> np.ndarray:
+        """(C, 6) bool: the residual slots of the fit, the selected features that can be read
+        (:meth:`MeasuredChannels.readable`): one unreadable feature leaves out that feature only."""
+        return self.selected() & self.measured.readable()
+
+    def left_out(self) -> list[dict]:
+        """The selected features the fit leaves out because they cannot be read, with the reason (the form
+        of :attr:`CalibrationResult.left_out`)."""
+        table = self.runs.channel_table()
+        names = self.column_names()
+        lost = self.selected() & ~self.measured.readable()
+        out = []
+        for c, j in zip(*np.nonzero(lost), strict=True):
+            k = int(table.run[c])
+            label = table.labels[c]
+            if label is None:   # unlabelled channels: their 1-based place in the run
+                label = int(np.sum(table.run[:c] == k)) + 1
+            out.append({"run": _clean(self.runs.ids[k] if k < len(self.runs.ids) else k), "channel": _clean(label),
+                        "role": table.role[c], "feature": str(names[c, j]), "reason": self.measured.reason(c, j)})
+        return out
 
     def labels(self) -> list[str]:
         """Feature name of every residual, in residual order."""
@@ -569,6 +666,11 @@ class CalibrationResult:
     #: Analytic Jacobian evaluations (fit sensitivities x batched spectra, :meth:`_Problem.jacobian`); 0 when
     #: the Jacobian was a finite difference of forward evaluations (``nfev`` counts those).
     njev: int = 0
+    #: The selected features the fit left out because they could not be read, one dict each:
+    #: ``{"run": run id, "channel": channel label (or its 1-based place in the run), "role": "lateral" or
+    #: "torsion", "feature": a name of FEATURE_NAMES, "reason": in words, e.g. "edge: no valid peak"}``.
+    #: Results stored before this field existed load with an empty list.
+    left_out: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         """JSON-serialisable form (NaN -> None)."""
@@ -687,11 +789,6 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
     fixed = {k: nominal[k] for k in ("k_lambda", "c_theta", "C_phi", "q") if k not in vary}
     if "C_theta" in vary or "C_sh" in vary:
         fixed.pop("c_theta", None)
-    ok = np.isfinite(channels.frequency_hz) & np.isfinite(channels.amplitude) & (channels.amplitude > 0) \
-        & np.isfinite(channels.frequency_std) & np.isfinite(channels.amplitude_std)
-    if not np.all(ok):
-        raise CalibrationError("every run needs finite f_d, A_d and their uncertainties (drop 'edge' runs first)")
-
     params = lmfit.Parameters()
     for name in vary:
         s = starts[name]
@@ -708,6 +805,13 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
     problem = _Problem(gear, runs, channels, vary, fixed, variant, use_zeta, progress, chosen, linearisation)
     problem.bounds = (np.array([params[_pname(n)].min for n in vary], dtype=float),
                       np.array([params[_pname(n)].max for n in vary], dtype=float))
+    left_out = problem.left_out()
+    n_res = int(problem.mask().sum())
+    if n_res < len(vary) + 1:
+        raise CalibrationError(
+            f"{n_res} feature residuals cannot determine {len(vary)} parameters: a calibration needs at least "
+            f"{len(vary) + 1} (one per varied parameter + 1); {len(left_out)} selected features could not be "
+            f"read" + (f" ({_left_out_words(left_out)})" if left_out else ""))
 
     def fcn(p: lmfit.Parameters) -> np.ndarray:
         return problem.residual([p[_pname(n)].value for n in vary])
@@ -778,6 +882,10 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
     residuals = _residual_rows(problem, final)
 
     warnings = _warnings(out, estimates, correlation, ident)
+    if left_out:
+        warnings.append(f"{len(left_out)} of {len(left_out) + n_res} selected features could not be read and were "
+                        f"left out (each alone; the channels' other features were used): "
+                        f"{_left_out_words(left_out)}")
     post = None
     if posterior:
         post = _posterior(problem, out.params, vary, cov, posterior_steps, posterior_walkers, seed, posterior_exact,
@@ -797,7 +905,20 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         posterior=post, run_ids=list(runs.ids),
         covariance=None if cov is None else cov.tolist(), features=list(chosen),
         linearisation=("jacobian" if linearisation is None else linearisation if isinstance(linearisation, str)
-                       else getattr(linearisation, "__name__", "callable")), njev=problem.njev)
+                       else getattr(linearisation, "__name__", "callable")), njev=problem.njev,
+        left_out=left_out)
+
+
+def _left_out_words(left_out: Sequence[Mapping[str, Any]], most: int = 8) -> str:
+    """The left-out features in words, grouped by reason and channel: "lateral.frequency, lateral.amplitude
+    of run 3 channel 1 (edge: no valid peak); ..." (at most ``most`` groups, then a count)."""
+    groups: dict[tuple, list[str]] = {}
+    for e in left_out:
+        groups.setdefault((e["reason"], e["run"], e["channel"]), []).append(e["feature"])
+    words = [f"{', '.join(feats)} of run {run} channel {chan} ({reason})"
+             for (reason, run, chan), feats in groups.items()]
+    more = len(words) - most
+    return "; ".join(words[:most]) + (f"; and {more} more channels" if more > 0 else "")
 
 
 def _residual_rows(problem: _Problem, final: PredictedChannels) -> list[dict]:

@@ -208,10 +208,16 @@ def select_runs(session: Session, req: CalibrationRequest, *, enough: bool = Fal
 
 
 def _usable(run: tables.Run) -> tables.Features | None:
+    """The run's current features row if any of its lateral or torsion channels has a feature the fit can read
+    (main, bending or torsion: :meth:`calibration.fit.MeasuredChannels.readable`), else None. A channel whose
+    main peak is ``edge`` still lends its bending features; the row is the primary channel's, whatever its
+    state (``calibration_runs.features_id``)."""
     feats = current_features(run)
-    if feats is None or "edge" in (feats.flags or []) or feats.frequency_std is None or feats.amplitude_std is None:
+    if feats is None:
         return None
-    return feats
+    _, roles, main, bending = _run_channels(run, feats)
+    measured = MeasuredChannels.from_features(roles, main, bending)
+    return feats if bool(measured.readable().any()) else None
 
 
 def inputs_hash(gear_row: tables.Gear, pairs: Sequence[tuple[int, int]], req: CalibrationRequest) -> str:
@@ -260,15 +266,17 @@ def run_calibration(engine: Engine, req: CalibrationRequest,
     with session_scope(engine) as session:
         gear_row, runs = select_runs(session, req)
         gear = gear_of_row(gear_row)
-        used = [(r, f) for r in runs if (f := _usable(r)) is not None]
-        excluded = [r.id for r in runs if _usable(r) is None]
+        usable = {r.id: _usable(r) for r in runs}
+        used = [(r, usable[r.id]) for r in runs if usable[r.id] is not None]
+        excluded = [r.id for r in runs if usable[r.id] is None]
         pairs = [(r.id, f.id) for r, f in used]
         digest = inputs_hash(gear_row, pairs, req)
         store = functools.partial(_store, engine, req, trigger, gear_row, pairs, digest, started=started, t0=t0)
         if skip_if_unchanged and (why := _skip_reason(session, req, digest)) is not None:
             return store("skipped", None, [why], None)
         runs_in, measured = bench_inputs(gear, used)
-    notes = [f"runs {excluded} excluded: no valid peak (edge) or no uncertainties"] if excluded else []
+    notes = ([f"runs {excluded} excluded: none of their lateral or torsion channels has a feature that can be "
+              "read (main, bending or torsion; edge peaks, no uncertainties)"] if excluded else [])
     try:
         chosen = select_features(req.features)
         present = measured.present()
@@ -285,39 +293,47 @@ def run_calibration(engine: Engine, req: CalibrationRequest,
     return store("succeeded", result, notes + list(result.warnings), None)
 
 
-def _usable_channel(ch: tables.RunChannel) -> bool:
-    """A lateral or torsion channel with main features that carry uncertainties (not ``edge``)."""
-    main = (ch.features or {}).get("main") or {}
-    return (ch.role in ("lateral", "torsion") and "edge" not in (main.get("flags") or [])
-            and main.get("frequency_std") is not None and main.get("amplitude_std") is not None)
+def _fitted_channels(run: tables.Run) -> list[tables.RunChannel]:
+    """The run's channels the fit takes: every lateral and torsion channel (the primary always), whatever
+    the state of its features (a feature that cannot be read is left out alone, by the fit)."""
+    return [c for c in run.channels if c.primary or c.role in ("lateral", "torsion")]
+
+
+def _run_channels(run: tables.Run, feats: tables.Features
+                  ) -> tuple[list[Channel], list[str], list[dict | None], list[dict | None]]:
+    """One run's fitted channels (:func:`_fitted_channels`) as :class:`~calibration.bench.Channel` with their
+    roles, main features (the primary channel's from the run's ``features`` row) and bending features."""
+    chans = _fitted_channels(run)
+    if not chans:   # stored before channels: one lateral channel at z_m without bending features
+        return [Channel("lateral", float(run.z_m), label=f"{run.id}/1")], ["lateral"], [feats.summary()], [None]
+    spec, roles, main, bending = [], [], [], []
+    for c in chans:
+        spec.append(Channel(c.role, float(c.position), label=f"{run.id}/{c.number}"))
+        roles.append(c.role)
+        main.append(feats.summary() if c.primary else (c.features or {}).get("main"))
+        bending.append((c.features or {}).get("bending") if c.role == "lateral" else None)
+    return spec, roles, main, bending
 
 
 def bench_inputs(gear: Gear, used: Sequence[tuple[tables.Run, tables.Features]]
                  ) -> tuple[BenchRuns, MeasuredChannels]:
-    """The fit's inputs from stored runs: :class:`~calibration.bench.BenchRuns` with every usable channel
-    (lateral z_m phi', torsion r theta'; the primary lateral channel always, with the run's ``features`` row)
+    """The fit's inputs from stored runs: :class:`~calibration.bench.BenchRuns` with every lateral and torsion
+    channel (lateral z_m phi', torsion r theta'; the primary lateral channel with the run's ``features`` row)
     and :class:`~calibration.fit.MeasuredChannels` from their stored features (main and bending), in the
-    order of ``BenchRuns.channel_table()``. A run stored before channels (no channel rows) is one lateral
-    channel at z_m without bending features -- exactly today's single-channel calibration.
+    order of ``BenchRuns.channel_table()``. Features that cannot be read (an ``edge`` peak, no uncertainty,
+    an unavailable bending peak) enter as missing, with their reason: the fit leaves each out alone. A run
+    stored before channels (no channel rows) is one lateral channel at z_m without bending features --
+    exactly the single-channel calibration.
     """
     records, roles, main, bending, corrs = [], [], [], [], []
     for run, feats in used:
-        chans = [c for c in run.channels if c.primary or _usable_channel(c)]
-        corrs.append(run_correlation(run, [c.number for c in chans] or [1]))
-        if not chans:
-            chans_spec = [Channel("lateral", float(run.z_m), label=f"{run.id}/1")]
-            roles.append("lateral")
-            main.append(feats.summary())
-            bending.append(None)
-        else:
-            chans_spec = []
-            for c in chans:
-                chans_spec.append(Channel(c.role, float(c.position), label=f"{run.id}/{c.number}"))
-                roles.append(c.role)
-                main.append(feats.summary() if c.primary else c.features["main"])
-                bending.append((c.features or {}).get("bending") if c.role == "lateral" else None)
+        spec, r, m, b = _run_channels(run, feats)
+        corrs.append(run_correlation(run, [c.number for c in _fitted_channels(run)] or [1]))
+        roles += r
+        main += m
+        bending += b
         records.append({"strut_outer_length": run.strut_outer_length, "speed": run.speed, "load": run.load,
-                        "p_L": run.p_L, "p_R": run.p_R, "z_m": run.z_m, "id": run.id, "channels": chans_spec})
+                        "p_L": run.p_L, "p_R": run.p_R, "z_m": run.z_m, "id": run.id, "channels": spec})
     return BenchRuns.from_records(gear, records), MeasuredChannels.from_features(roles, main, bending, corrs)
 
 

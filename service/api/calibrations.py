@@ -128,6 +128,10 @@ class CalibrationDetail(CalibrationSummary):
     identifiability: dict[str, Any] = Field(description="singular values of the weighted sensitivity matrix and, in "
                                             "words, the parameter combinations the data do and do not determine")
     posterior: dict[str, Any] | None = Field(description="posterior summary (without the raw samples), if sampled")
+    left_out: list[dict[str, Any]] = Field(
+        default_factory=list, description="the selected features the fit left out because they could not be read, "
+        "each `{run, channel, role, feature, reason}` (e.g. `lateral.frequency`, `edge: no valid peak`); the "
+        "channel's other features were used. Empty for calibrations stored before this list existed")
     jobs: list[int] = Field(description="ids of the jobs that produced it")
     links: dict[str, str]
 
@@ -212,7 +216,7 @@ def detail(session: Session, row: tables.Calibration) -> dict[str, Any]:
         "correlation": res.get("correlation") or {}, "ndata": res.get("ndata"), "nvarys": res.get("nvarys"),
         "success": res.get("success"), "message": res.get("message"), "fixed": res.get("fixed") or {},
         "residuals": res.get("residuals") or [], "identifiability": res.get("identifiability") or {},
-        "posterior": post,
+        "posterior": post, "left_out": res.get("left_out") or [],
         "jobs": list(session.scalars(select(tables.Job.id).where(tables.Job.calibration_id == row.id)
                                      .order_by(tables.Job.id))),
         "links": {"self": f"/api/v1/calibrations/{row.id}", "plot": f"/api/v1/calibrations/{row.id}/plot.png",

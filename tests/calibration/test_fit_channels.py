@@ -20,7 +20,8 @@ GRID = [(L, V) for L in (0.17, 0.11) for V in (5.0, 10.0, 20.0)]
 
 
 @pytest.fixture(scope="module")
-def scan(bench_gear):
+def scan_items(bench_gear):
+    """The runs and each channel's role, main and bending features (:class:`calibration.spectrum.Features`)."""
     recs, roles, mains, bends = [], [], [], []
     for i, (L, V) in enumerate(GRID):
         y, meta = synth_run(bench_gear, L, V, channels=[("lateral", 0.08), ("torsion", 0.05)], fs=2000,
@@ -32,7 +33,13 @@ def scan(bench_gear):
             bends.append(cf.bending)
         recs.append({"strut_outer_length": L, "speed": V, "id": f"{L}-{V}",
                      "channels": [Channel("lateral", 0.08, label=1), Channel("torsion", 0.05, label=2)]})
-    return BenchRuns.from_records(bench_gear, recs), MeasuredChannels.from_features(roles, mains, bends)
+    return BenchRuns.from_records(bench_gear, recs), roles, mains, bends
+
+
+@pytest.fixture(scope="module")
+def scan(scan_items):
+    runs, roles, mains, bends = scan_items
+    return runs, MeasuredChannels.from_features(roles, mains, bends)
 
 
 @pytest.fixture(scope="module")
@@ -110,3 +117,47 @@ def test_prediction_block_has_bending_and_torsion_features_with_std(bench_gear, 
     assert 0 < b["zeta_std"] < b["zeta"] and b["amplitude_std"] > 0
     assert t["radius"] == 0.05 and 9.5 < t["frequency_hz"] < 11.0 and 0 < t["amplitude_std"] < t["amplitude"]
     json.dumps(p)
+
+
+def _edge(features):
+    """A main feature set as an ``edge`` record stores it: the coarse f_d, A_d, no uncertainties, no zeta."""
+    d = {k: getattr(features, k) for k in ("frequency_hz", "amplitude", "resolved")}
+    return {**d, "frequency_std": None, "amplitude_std": None, "zeta": None, "zeta_std": None, "resolved": False,
+            "flags": ["edge"]}
+
+
+def test_an_edge_main_feature_loses_that_feature_only(bench_gear, scan_items, full_fit):
+    """Run 0's lateral main peak is at the band edge: its bending features and its torsion channel still count,
+    and the report says what was left out and why."""
+    runs, roles, mains, bends = scan_items
+    mains = [_edge(mains[0]), *mains[1:]]
+    measured = MeasuredChannels.from_features(roles, mains, bends)
+    assert measured.readable()[0].tolist() == [False, False, False, True, True, True]
+    res = calibrate(bench_gear, runs, measured, start=TRUTH)
+    assert set(res.parameters) == {"k_lambda", "c_theta", "C_phi", "q"}
+    assert res.ndata == full_fit.ndata - 3              # the three lateral main features of run 0, nothing else
+    chans = res.residuals[0]["channels"]
+    assert set(chans[0]["residuals"]) == {"bending.frequency", "bending.amplitude", "bending.zeta"}
+    assert set(chans[1]["residuals"]) == {"torsion.frequency", "torsion.amplitude", "torsion.zeta"}
+    assert res.residuals[0]["frequency"] is None and res.residuals[1]["frequency"] is not None
+    counted = [k for r in res.residuals for ch in r["channels"] for k in ch["residuals"]]
+    assert len(counted) == res.ndata
+    assert res.left_out == [{"run": runs.ids[0], "channel": 1, "role": "lateral", "feature": f"lateral.{k}",
+                             "reason": "edge: no valid peak"} for k in ("frequency", "amplitude", "zeta")]
+    assert res.to_dict()["left_out"] == res.left_out
+    words = [w for w in res.warnings if "left out" in w]
+    assert len(words) == 1 and "lateral.frequency, lateral.amplitude, lateral.zeta of run 0.17-5.0 channel 1 " \
+        "(edge: no valid peak)" in words[0]
+    for name, est in res.parameters.items():        # still a calibration
+        assert abs(est.value - TRUTH[name]) < 3 * est.stderr, name
+    assert full_fit.left_out == [] and not any("left out" in w for w in full_fit.warnings)
+
+
+def test_a_calibration_needs_one_residual_per_parameter_plus_one(bench_gear, scan_items):
+    runs, roles, mains, bends = scan_items
+    mains = [_edge(m) if i % 2 == 0 and i < 6 else m for i, m in enumerate(mains)]  # lateral of runs 0, 1, 2
+    measured = MeasuredChannels.from_features(roles, mains, bends)
+    # lateral f_d of runs 3-5 only: 3 residuals for k_lambda, c_theta, q
+    with pytest.raises(CalibrationError, match=r"3 feature residuals cannot determine 3 parameters: .* at least 4"
+                                               r".*edge: no valid peak"):
+        calibrate(bench_gear, runs, measured, features="lateral.frequency")

@@ -127,3 +127,59 @@ def test_stored_correlation_maps_to_the_channels_the_fit_uses():
     assert R[1, 7] == R[7, 1] == 0.9                       # 1:amplitude with 3:amplitude
     assert np.nansum(np.abs(R)) == pytest.approx(12 + 2 * 0.9)
     assert np.isnan(run_correlation(SimpleNamespace(feature_correlation=None), [1])).all()
+
+
+def _make_edge(engine, run_id: int, *, bending: bool = False) -> None:
+    """Store run ``run_id``'s primary (lateral) main features as an ``edge`` record does (no valid peak: no
+    uncertainties); with ``bending`` also its bending peak unavailable and its torsion channel edge."""
+    with Session(engine) as session:
+        run = session.get(tables.Run, run_id)
+        feats = current_features(run)
+        feats.flags = ["edge"]
+        feats.frequency_std = feats.amplitude_std = feats.zeta = feats.zeta_std = None
+        feats.resolved = False
+        for ch in run.channels:
+            f = dict(ch.features)
+            if ch.primary:
+                f["main"] = {**f["main"], "flags": ["edge"], "frequency_std": None, "amplitude_std": None,
+                             "zeta": None, "zeta_std": None, "resolved": False}
+                if bending:
+                    f["bending"] = {**f["bending"], "available": False, "reason": "no peak inside the band"}
+            elif bending:
+                f["main"] = {**f["main"], "flags": ["edge"], "frequency_std": None, "amplitude_std": None}
+            ch.features = f
+        session.commit()
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])  # calibration maths: one backend (storage: both, elsewhere)
+def test_a_run_with_an_edge_main_peak_lends_its_other_features(engine):
+    """One bad feature loses one feature: run 1's lateral main peak is at the band edge, so its lateral f_d,
+    A_d, zeta_d are left out, but its bending and torsion features enter the fit; run 3 has nothing readable
+    and is excluded, with a note."""
+    from service.calibrations import _usable
+
+    for name, L, V in (("H1-V05", 0.17, 5.0), ("H2-V10", 0.14, 10.0), ("H3-V20", 0.11, 20.0)):
+        ingest(engine, DATA / "scan" / f"{name}.uff", {"gear": "bench-uav", "strut_outer_length": L, "speed": V})
+    _make_edge(engine, 1)
+    _make_edge(engine, 3, bending=True)
+    with Session(engine) as session:
+        runs = session.scalars(select(tables.Run).order_by(tables.Run.id)).all()
+        assert [_usable(r) is not None for r in runs] == [True, True, False]
+    runs_in, measured = _used(engine)
+    assert measured.readable()[0].tolist() == [False, False, False, True, True, True]   # run 1 lateral
+    assert measured.readable()[1, :3].all()                                           # run 1 torsion
+    cid = run_calibration(engine, CalibrationRequest(gear="bench-uav", vary=["c_theta"]))
+    with Session(engine) as session:
+        row = session.get(tables.Calibration, cid)
+        assert row.status == "succeeded", row.error
+        assert [cr.run_id for cr in row.runs] == [1, 2]
+        chans = row.result["residuals"][0]["channels"]
+        assert set(chans[0]["residuals"]) == {"bending.frequency", "bending.amplitude", "bending.zeta"}
+        assert set(chans[1]["residuals"]) == {"torsion.frequency", "torsion.amplitude", "torsion.zeta"}
+        assert row.result["ndata"] == 6 + 9      # run 1: bending + torsion; run 2: every feature
+        assert [(e["run"], e["channel"], e["feature"], e["reason"]) for e in row.result["left_out"]] == [
+            (1, "1/1", f"lateral.{k}", "edge: no valid peak") for k in ("frequency", "amplitude", "zeta")]
+        notes = " | ".join(row.warnings)
+        assert "runs [3] excluded" in notes
+        assert "lateral.frequency, lateral.amplitude, lateral.zeta of run 1 channel 1/1 (edge: no valid peak)" \
+            in notes

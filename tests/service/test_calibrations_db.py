@@ -66,10 +66,13 @@ def test_calibration_is_persisted_whole(loaded):
         # a result stored by another version loads: without a newer field (njev), with one this version lacks
         older, newer = dict(row.result), {**row.result, "a_later_field": [1, 2]}
         older.pop("njev")
+        older.pop("left_out")
         for stored in (older, newer):
             again = result_of_row(tables.Calibration(status="succeeded", result=stored))
             assert again.parameters["c_theta"].value == cal.parameters["c_theta"].value
         assert result_of_row(tables.Calibration(status="succeeded", result=older)).njev == 0
+        assert result_of_row(tables.Calibration(status="succeeded", result=older)).left_out == []
+        assert cal.left_out == [] and row.result["left_out"] == []      # ideal records: nothing left out
 
 
 def test_latest_is_a_query_and_failures_do_not_replace_it(loaded):
