@@ -1,7 +1,7 @@
 """Coverage of the +-2 SE intervals over seeds (issue 10, "Must show": coverage). LONG: run under nice.
 
     PYTHONPATH=$PWD nice -n 10 .venv/bin/python benchmarks/bench_scan_coverage.py [--seeds 20] [--out FILE]
-        [--statistical] [--no-independent] [--keep DIR]
+        [--statistical] [--no-independent] [--keep DIR] [--sets main,main+bending,...]
 
 Per seed: 12 fresh SYNTHETIC scan runs (the BENCH.md grid, --duration s at 2 kHz, lateral z_m = 0.08 m +
 torsion r = 0.05 m, truth of bench_scan_recovery.py), calibrated three times: features ``main`` (default
@@ -14,7 +14,11 @@ issue 10 item 5) on the same records, as the set ``all (statistical)``; seeds ru
 Every set's standard errors carry the features' correlation within each run (the sandwich of
 calibration.fit with :func:`calibration.channels.feature_correlation`); the set ``all (independent)`` takes
 every feature as independent, as the calibration did before (skip it with ``--no-independent``: its
-estimates are the same, only its standard errors differ).
+estimates are the same, only its standard errors differ). ``--sets`` keeps only the named sets.
+
+Also counts, per set, how often chi^2_red lies inside its 95 % range: of chi^2 with the fit's dof (features
+taken as independent) and, where the result carries it, of the correlated chi^2 of
+:func:`calibration.fit.chi_square_statistics` (the runs' feature correlation: an effective dof).
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 from bench_scan_recovery import TRUTH, scan_set
+from scipy import stats
 
 from calibration.fit import calibrate
 from calibration.gear import load_gear
@@ -49,12 +55,19 @@ def main() -> None:
                     help="directory of each seed's runs and measured features: written, or read where present")
     ap.add_argument("--no-independent", action="store_true",
                     help="skip the fit that treats every feature as independent (the former calibration)")
+    ap.add_argument("--sets", default=None, help="comma-separated set names to fit (default: all of them)")
     args = ap.parse_args()
     sets = dict(SETS)
     if args.statistical:
         sets[STATISTICAL] = "main,bending,torsion"
     if not args.no_independent:
         sets[INDEPENDENT] = "main,bending,torsion"
+    if args.sets:
+        wanted = [x.strip() for x in args.sets.split(",")]
+        unknown = [x for x in wanted if x not in sets]
+        if unknown:
+            raise SystemExit(f"--sets: unknown {unknown}; expected some of {list(sets)}")
+        sets = {k: v for k, v in sets.items() if k in wanted}
     gear = load_gear("bench-uav")
     out = Path(args.out)
     done = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
@@ -85,6 +98,14 @@ def main() -> None:
                        "covered": e.stderr is not None and abs(e.value - TRUTH[name]) <= 2 * e.stderr}
                 for name, e in res.parameters.items()}
             row["sets"][label]["_chisqr"] = res.chisqr
+            row["sets"][label]["_dof"] = res.ndata - res.nvarys
+            row["sets"][label]["_redchi"] = res.redchi
+            row["sets"][label]["_linearisation"] = res.linearisation
+            row["sets"][label]["_fit_statistics"] = res.fit_statistics
+            # every residual (measured - predicted) / u at the optimum, by run and feature name
+            row["sets"][label]["_residuals"] = [
+                {"run": r["run"], "channels": [{"channel": c["channel"], "residuals": c["residuals"]}
+                                               for c in r["channels"]]} for r in res.residuals]
             row["sets"][label]["_C_phi_fixed"] = fixed_cphi
         row["seconds"] = time.perf_counter() - t0
         with out.open("a") as fh:
@@ -102,6 +123,27 @@ def main() -> None:
                 counts[name][0] += int(v["covered"])
                 counts[name][1] += 1
         print(f"  {label:22s} " + "  ".join(f"{n} {c}/{t}" for n, (c, t) in counts.items()))
+        chi = [_chi2_inside(row["sets"][label]) for row in done if label in row["sets"]]
+        indep = [a for a, _ in chi if a is not None]
+        corr = [b for _, b in chi if b is not None]
+        reds = [row["sets"][label]["_redchi"] for row in done if "_redchi" in row["sets"].get(label, {})]
+        if indep:
+            print(f"  {'':22s} chi2_red inside its 95 % range: {sum(indep)}/{len(indep)} (chi2 with the fit's dof)"
+                  + (f", {sum(corr)}/{len(corr)} (with the feature correlation)" if corr else "")
+                  + (f"; chi2_red median {np.median(reds):.2f}, range {min(reds):.2f}-{max(reds):.2f}"
+                     if reds else ""))
+
+
+def _chi2_inside(entry: dict) -> tuple[bool | None, bool | None]:
+    """Whether a set's chi^2_red lies inside its 95 % range: (of chi^2 with the fit's dof, of the correlated
+    chi^2 of calibration.fit.chi_square_statistics; None where the row does not carry it)."""
+    if "_dof" not in entry:
+        return None, None
+    dof, red = entry["_dof"], entry["_redchi"]
+    lo, hi = stats.chi2.ppf(0.025, dof) / dof, stats.chi2.ppf(0.975, dof) / dof
+    fs = entry.get("_fit_statistics") or {}
+    rng = fs.get("redchi_range_correlated")
+    return bool(lo <= red <= hi), (None if rng is None else bool(rng[0] <= red <= rng[1]))
 
 
 if __name__ == "__main__":

@@ -671,6 +671,10 @@ class CalibrationResult:
     #: "torsion", "feature": a name of FEATURE_NAMES, "reason": in words, e.g. "edge: no valid peak"}``.
     #: Results stored before this field existed load with an empty list.
     left_out: list = field(default_factory=list)
+    #: How probable chi^2 is (:func:`chi_square_statistics`): dof, p-values and 95 % ranges of chi^2_red for
+    #: independent features and with the runs' feature correlation, and a sentence; None for results stored
+    #: before it existed.
+    fit_statistics: dict | None = None
 
     def to_dict(self) -> dict:
         """JSON-serialisable form (NaN -> None)."""
@@ -881,7 +885,8 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
 
     residuals = _residual_rows(problem, final)
 
-    warnings = _warnings(out, estimates, correlation, ident)
+    fit_stats = chi_square_statistics(float(out.chisqr), J, R)
+    warnings = _warnings(out, estimates, correlation, ident, fit_stats)
     if left_out:
         warnings.append(f"{len(left_out)} of {len(left_out) + n_res} selected features could not be read and were "
                         f"left out (each alone; the channels' other features were used): "
@@ -906,7 +911,84 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         covariance=None if cov is None else cov.tolist(), features=list(chosen),
         linearisation=("jacobian" if linearisation is None else linearisation if isinstance(linearisation, str)
                        else getattr(linearisation, "__name__", "callable")), njev=problem.njev,
-        left_out=left_out)
+        left_out=left_out, fit_statistics=fit_stats)
+
+
+#: Two-sided probability outside which chi^2 is reported as improbable [-].
+CHI2_RANGE = 0.95
+
+
+def chi_square_statistics(chisqr: float, J: np.ndarray, R: np.ndarray | None = None) -> dict:
+    """How probable a fit's chi^2 is, for independent features and with their correlation.
+
+    With n residuals r = (measured - predicted)/u and p fitted parameters, chi^2 = sum r^2. If every u is
+    right and the features are independent, chi^2 ~ chi^2_(n - p): the fit's dof. The features of one run
+    are correlated (correlation R, :meth:`_Problem.correlation_of`); the fit still weighs each by 1/u, so
+    chi^2 = r^T P r with the residual projector P = I - J (J^T J)^-1 J^T and r ~ N(0, R): a weighted sum of
+    chi^2_1 with the eigenvalues of A = P R P. Its mean is tr A (= n - p when R = I) and its variance
+    2 tr A^2, larger than 2 (n - p) when features move together. It is approximated by c chi^2_nu
+    (Satterthwaite) with c = tr A^2 / tr A and the effective dof nu = (tr A)^2 / tr A^2: the number of
+    independent pieces of information the residuals carry.
+
+    Parameters
+    ----------
+    chisqr : float
+        chi^2 of the fit [-].
+    J : numpy.ndarray
+        (n, p) weighted Jacobian d r / d x at the optimum [-].
+    R : numpy.ndarray, optional
+        (n, n) correlation of the residuals [-]; None: independent.
+
+    Returns
+    -------
+    dict
+        ``chisqr``, ``n``, ``dof`` (n - p), ``redchi`` (chi^2 / dof), ``p_value`` (P(chi^2_dof >= chi^2)),
+        ``redchi_range`` (the central :data:`CHI2_RANGE` range of chi^2_red under chi^2_dof), and with the
+        correlation: ``effective_dof`` (nu), ``scale`` (c), ``p_value_correlated``,
+        ``redchi_range_correlated`` (both equal to the independent ones when R is None or the identity),
+        ``correlated`` (bool), ``improbable`` (``high``, ``low`` or None, from the correlated range) and
+        ``statement`` (in words).
+    """
+    n, p = J.shape
+    dof = n - p
+    tail = (1.0 - CHI2_RANGE) / 2.0
+    out: dict[str, Any] = {"chisqr": float(chisqr), "n": int(n), "dof": int(dof),
+                           "redchi": float(chisqr / dof) if dof > 0 else math.nan}
+    if dof <= 0 or not math.isfinite(chisqr):
+        out.update(p_value=None, redchi_range=None, effective_dof=None, scale=None, p_value_correlated=None,
+                   redchi_range_correlated=None, correlated=R is not None, improbable=None,
+                   statement="chi^2 has no degrees of freedom left: its probability is undefined")
+        return out
+    out["p_value"] = float(stats.chi2.sf(chisqr, dof))
+    out["redchi_range"] = [float(stats.chi2.ppf(tail, dof) / dof), float(stats.chi2.isf(tail, dof) / dof)]
+    correlated = R is not None and not np.allclose(R, np.eye(n))
+    if correlated:
+        Q, _ = np.linalg.qr(J)
+        PR = R - Q @ (Q.T @ R)                     # P R
+        A = PR - (PR @ Q) @ Q.T                    # P R P
+        tr, tr2 = float(np.trace(A)), float(np.sum(A * A))
+        c, nu = tr2 / tr, tr * tr / tr2
+    else:
+        c, nu = 1.0, float(dof)
+    out.update(effective_dof=float(nu), scale=float(c), correlated=bool(correlated),
+               p_value_correlated=float(stats.chi2.sf(chisqr / c, nu)),
+               redchi_range_correlated=[float(c * stats.chi2.ppf(tail, nu) / dof),
+                                        float(c * stats.chi2.isf(tail, nu) / dof)])
+    lo, hi = out["redchi_range_correlated"]
+    red = out["redchi"]
+    out["improbable"] = "high" if red > hi else "low" if red < lo else None
+    pct = f"{100 * CHI2_RANGE:g} %"
+    if correlated:
+        words = (f"reduced chi-square {red:.3g} with {dof} dof ({n} residuals - {p} parameters). The features of "
+                 f"a run are correlated, so chi^2 is distributed about as {c:.2g} chi^2 with {nu:.0f} effective "
+                 f"dof (the independent information in the {n} residuals): its {pct} range is "
+                 f"{lo:.2f}-{hi:.2f}, P(chi^2 this large) = {out['p_value_correlated']:.2g} (taken as independent: "
+                 f"{out['redchi_range'][0]:.2f}-{out['redchi_range'][1]:.2f}, p = {out['p_value']:.2g})")
+    else:
+        words = (f"reduced chi-square {red:.3g} with {dof} dof ({n} residuals - {p} parameters, taken as "
+                 f"independent): its {pct} range is {lo:.2f}-{hi:.2f}, P(chi^2 this large) = {out['p_value']:.2g}")
+    out["statement"] = words
+    return out
 
 
 def _left_out_words(left_out: Sequence[Mapping[str, Any]], most: int = 8) -> str:
@@ -1127,7 +1209,8 @@ def _pinning(J: np.ndarray, labels: Sequence[str], names: Sequence[str], problem
 
 
 def _warnings(out: lmfit.minimizer.MinimizerResult, est: Mapping[str, ParameterEstimate],
-              corr: Mapping[str, Mapping[str, float]], ident: dict) -> list[str]:
+              corr: Mapping[str, Mapping[str, float]], ident: dict, fit_stats: Mapping[str, Any] | None = None
+              ) -> list[str]:
     w: list[str] = []
     if not out.success:
         w.append(f"the optimiser did not report convergence: {out.message}")
@@ -1145,14 +1228,13 @@ def _warnings(out: lmfit.minimizer.MinimizerResult, est: Mapping[str, ParameterE
                 w.append(f"{a} and {b} are strongly correlated ({c:+.3f}): the data determine a combination, "
                          "not each one")
             seen.add((a, b))
-    dof = out.ndata - out.nvarys
-    if dof > 0 and np.isfinite(out.chisqr):
-        p_hi = stats.chi2.sf(out.chisqr, dof)
-        if p_hi < 0.01:
-            w.append(f"reduced chi-square {out.redchi:.2f} is far above 1 (p = {p_hi:.2g}): the model does not "
-                     "explain the data within their uncertainties")
-        elif p_hi > 0.99:
-            w.append(f"reduced chi-square {out.redchi:.2f} is far below 1: the uncertainties look overestimated")
+    if fit_stats is not None and fit_stats.get("improbable") == "high":
+        w.append(f"improbably large chi-square, beyond its {100 * CHI2_RANGE:g} % range: {fit_stats['statement']}. "
+                 "The model does not explain the data within their uncertainties (uncertainties too small, or a "
+                 "model-form bias): the standard errors are too small by about sqrt(reduced chi-square)")
+    elif fit_stats is not None and fit_stats.get("improbable") == "low":
+        w.append(f"improbably small chi-square, beyond its {100 * CHI2_RANGE:g} % range: {fit_stats['statement']}. "
+                 "The uncertainties look overestimated: the standard errors are conservative")
     for sentence, s in zip(ident["summary"], ident["singular_values"], strict=True):
         if s < 1.0:
             w.append(f"not identifiable: {sentence}")

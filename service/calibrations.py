@@ -433,7 +433,8 @@ def summary(row: tables.Calibration) -> dict[str, Any]:
         "method": row.method, "posterior": row.posterior, "seed": row.seed, "runs": [cr.run_id for cr in row.runs],
         "feature_algorithm": row.feature_algorithm,
         "parameters": row.parameters, "redchi": row.redchi, "chisqr": row.chisqr, "aic": row.aic, "bic": row.bic,
-        "nfev": row.nfev, "njev": (row.result or {}).get("njev"), "warnings": row.warnings, "error": row.error,
+        "nfev": row.nfev, "njev": (row.result or {}).get("njev"),
+        "fit_statistics": (row.result or {}).get("fit_statistics"), "warnings": row.warnings, "error": row.error,
         "code_version": row.code_version,
         "wall_time": row.wall_time, "trigger": row.trigger, "created_at": row.created_at.isoformat(),
     }

@@ -96,6 +96,11 @@ class CalibrationSummary(BaseModel):
     nfev: int | None = Field(description="forward-model evaluations [-]")
     njev: int | None = Field(None, description="analytic Jacobians (the peak fits' sensitivities x batched spectra) "
                                                "[-]; 0 or null: the Jacobian was a finite difference")
+    fit_statistics: dict[str, Any] | None = Field(
+        None, description="how probable chi-square is: `dof` (residuals - parameters), `p_value` and `redchi_range` "
+        "(95 %) from chi-square with that dof, and with the runs' feature correlation `effective_dof`, "
+        "`p_value_correlated`, `redchi_range_correlated`; `improbable` (`high`, `low` or null) and a `statement` "
+        "in words; null for calibrations stored before it existed")
     warnings: list[str]
     error: str | None
     code_version: str

@@ -67,6 +67,8 @@ def _format_calibration(s: dict) -> str:
         jac = f" and {s['njev']} Jacobians" if s.get("njev") else ""
         lines.append(f"  reduced chi-square {s['redchi']:.3f}, AIC {s['aic']:.2f}, BIC {s['bic']:.2f}, "
                      f"{s['nfev']} evaluations{jac}")
+        if s.get("fit_statistics"):
+            lines.append(f"  {s['fit_statistics']['statement']}")
     if s.get("error"):
         lines.append(f"  error: {s['error']}")
     for w in s["warnings"]:

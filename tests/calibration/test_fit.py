@@ -143,6 +143,26 @@ def test_statistical_linearisation_is_passed_through_and_recorded(bench_gear, bu
     assert stat.parameters["c_theta"].value < jac.parameters["c_theta"].value
 
 
+def test_report_says_when_chi_square_is_improbable(bench_gear, bundled, bundled_fit):
+    """The bundled fit's chi^2 lies inside its 95 % range; with every u divided by 3 (chi^2 x 9) the report
+    gives its p-value from chi^2 with the fit's dof and says in words that it is improbable."""
+    from scipy import stats
+
+    _, runs, measured = bundled
+    ok = bundled_fit.fit_statistics
+    assert ok["dof"] == bundled_fit.ndata - bundled_fit.nvarys and ok["improbable"] is None
+    assert ok["p_value"] == pytest.approx(stats.chi2.sf(bundled_fit.chisqr, ok["dof"]))
+    assert not any("improbabl" in w for w in bundled_fit.warnings)
+    tight = dataclasses.replace(measured, frequency_std=measured.frequency_std / 3,
+                                amplitude_std=measured.amplitude_std / 3, zeta_std=measured.zeta_std / 3)
+    res = calibrate(bench_gear, runs, tight, vary=("c_theta",), start={"c_theta": 0.3})
+    s = res.to_dict()["fit_statistics"]
+    assert s["chisqr"] == pytest.approx(res.chisqr) and s["dof"] == res.ndata - 1
+    assert s["p_value"] == pytest.approx(stats.chi2.sf(res.chisqr, s["dof"])) and s["p_value"] < 1e-6
+    assert s["improbable"] == "high" and s["redchi"] > s["redchi_range"][1]
+    assert any(w.startswith("improbably large chi-square") and f"{s['dof']} dof" in w for w in res.warnings)
+
+
 def test_calibrated_parameters_feed_the_model(bench_gear, bundled, bundled_fit):
     _, runs, _ = bundled
     theta = bundled_fit.values()
