@@ -96,6 +96,11 @@ class CalibrationSummary(BaseModel):
     nfev: int | None = Field(description="forward-model evaluations [-]")
     njev: int | None = Field(None, description="analytic Jacobians (the peak fits' sensitivities x batched spectra) "
                                                "[-]; 0 or null: the Jacobian was a finite difference")
+    fit_statistics: dict[str, Any] | None = Field(
+        None, description="how probable chi-square is: `dof` (residuals - parameters), `p_value` and `redchi_range` "
+        "(95 %) from chi-square with that dof, and with the runs' feature correlation `effective_dof`, "
+        "`p_value_correlated`, `redchi_range_correlated`; `improbable` (`high`, `low` or null) and a `statement` "
+        "in words; null for calibrations stored before it existed")
     warnings: list[str]
     error: str | None
     code_version: str
@@ -128,6 +133,10 @@ class CalibrationDetail(CalibrationSummary):
     identifiability: dict[str, Any] = Field(description="singular values of the weighted sensitivity matrix and, in "
                                             "words, the parameter combinations the data do and do not determine")
     posterior: dict[str, Any] | None = Field(description="posterior summary (without the raw samples), if sampled")
+    left_out: list[dict[str, Any]] = Field(
+        default_factory=list, description="the selected features the fit left out because they could not be read, "
+        "each `{run, channel, role, feature, reason}` (e.g. `lateral.frequency`, `edge: no valid peak`); the "
+        "channel's other features were used. Empty for calibrations stored before this list existed")
     jobs: list[int] = Field(description="ids of the jobs that produced it")
     links: dict[str, str]
 
@@ -212,7 +221,7 @@ def detail(session: Session, row: tables.Calibration) -> dict[str, Any]:
         "correlation": res.get("correlation") or {}, "ndata": res.get("ndata"), "nvarys": res.get("nvarys"),
         "success": res.get("success"), "message": res.get("message"), "fixed": res.get("fixed") or {},
         "residuals": res.get("residuals") or [], "identifiability": res.get("identifiability") or {},
-        "posterior": post,
+        "posterior": post, "left_out": res.get("left_out") or [],
         "jobs": list(session.scalars(select(tables.Job.id).where(tables.Job.calibration_id == row.id)
                                      .order_by(tables.Job.id))),
         "links": {"self": f"/api/v1/calibrations/{row.id}", "plot": f"/api/v1/calibrations/{row.id}/plot.png",
