@@ -78,6 +78,15 @@ def main() -> None:
     runs, measured = scan_sets(gear, args.seed, args.duration, args.mains, args.rim_radius, args.dropout_rate,
                                not args.no_tacho)
     print(f"simulated and measured 2 x 12 runs in {time.perf_counter() - t0:.0f} s")
+    c, a = measured["clean"], measured["artefacts"]
+    print("features with artefacts against the clean twin, z = (artefacts - clean) / u_clean:")
+    for key, std in (("frequency_hz", "frequency_std"), ("amplitude", "amplitude_std"), ("zeta", "zeta_std"),
+                     ("bending_frequency_hz", "bending_frequency_std"), ("bending_amplitude", "bending_amplitude_std"),
+                     ("bending_zeta", "bending_zeta_std")):
+        z = (getattr(a, key) - getattr(c, key)) / getattr(c, std)
+        z = z[np.isfinite(z)]
+        print(f"  {key:24s} n {z.size:3d}  mean {np.mean(z):+.2f}  rms {np.sqrt(np.mean(z**2)):.2f}  "
+              f"|z| > 2: {int(np.sum(np.abs(z) > 2))}")
     res = {k: calibrate(gear, runs, m) for k, m in measured.items()}
     print(f"\nseed {args.seed}, {args.duration:g} s, mains {args.mains:g} Hz, rim radii {args.rim_radius}, "
           f"drop-outs {args.dropout_rate:g}/s, tacho {not args.no_tacho}")
