@@ -15,6 +15,8 @@ both, and the ratio of the SEs (artefacts / clean).
 from __future__ import annotations
 
 import argparse
+import os
+import pickle
 import time
 
 import numpy as np
@@ -72,21 +74,31 @@ def main() -> None:
     ap.add_argument("--rim-radius", type=float, nargs="*", default=[0.25, 0.4, 0.6])
     ap.add_argument("--dropout-rate", type=float, default=1.0)
     ap.add_argument("--no-tacho", action="store_true")
+    ap.add_argument("--data", help="keep the measured runs in this pickle (written if absent, read if present)")
     args = ap.parse_args()
     gear = load_gear("bench-uav")
     t0 = time.perf_counter()
-    runs, measured = scan_sets(gear, args.seed, args.duration, args.mains, args.rim_radius, args.dropout_rate,
-                               not args.no_tacho)
+    if args.data and os.path.exists(args.data):
+        with open(args.data, "rb") as fh:
+            runs, measured = pickle.load(fh)
+    else:
+        runs, measured = scan_sets(gear, args.seed, args.duration, args.mains, args.rim_radius, args.dropout_rate,
+                                   not args.no_tacho)
+        if args.data:
+            with open(args.data, "wb") as fh:
+                pickle.dump((runs, measured), fh)
     print(f"simulated and measured 2 x 12 runs in {time.perf_counter() - t0:.0f} s")
     c, a = measured["clean"], measured["artefacts"]
     print("features with artefacts against the clean twin, z = (artefacts - clean) / u_clean:")
     for key, std in (("frequency_hz", "frequency_std"), ("amplitude", "amplitude_std"), ("zeta", "zeta_std"),
                      ("bending_frequency_hz", "bending_frequency_std"), ("bending_amplitude", "bending_amplitude_std"),
                      ("bending_zeta", "bending_zeta_std")):
-        z = (getattr(a, key) - getattr(c, key)) / getattr(c, std)
-        z = z[np.isfinite(z)]
+        z_all = (getattr(a, key) - getattr(c, key)) / getattr(c, std)
+        z = z_all[np.isfinite(z_all)]
+        worst = int(np.nanargmax(np.abs(z_all))) if z.size else 0
         print(f"  {key:24s} n {z.size:3d}  mean {np.mean(z):+.2f}  rms {np.sqrt(np.mean(z**2)):.2f}  "
-              f"|z| > 2: {int(np.sum(np.abs(z) > 2))}")
+              f"|z| > 2: {int(np.sum(np.abs(z) > 2))}  worst: channel {worst} "
+              f"(run {worst // 2 + 1}, {c.role[worst]}) z = {z_all[worst]:+.2f}")
     res = {k: calibrate(gear, runs, m) for k, m in measured.items()}
     print(f"\nseed {args.seed}, {args.duration:g} s, mains {args.mains:g} Hz, rim radii {args.rim_radius}, "
           f"drop-outs {args.dropout_rate:g}/s, tacho {not args.no_tacho}")

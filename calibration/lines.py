@@ -72,6 +72,8 @@ BURST_BAND = 0.6
 BURST_RATIO = 8.0
 #: Drop-outs: order of the autoregressive model that interpolates across a drop-out [-].
 AR_ORDER = 40
+#: Drop-outs: a cluster of gaps longer than this many samples is filled by a straight line instead [-].
+AR_MAX_CLUSTER = 4096
 #: Drop-outs: samples added either side of a detected drop-out [s].
 DROPOUT_PAD = 1.0e-3
 #: Drift: the straight line is removed where its slope exceeds this many standard errors [-].
@@ -418,7 +420,7 @@ def _fill(x: np.ndarray, bad: np.ndarray) -> np.ndarray:
         seg = y[lo:hi].copy()
         unk = bad[lo:hi]
         m = seg.size - p
-        if m <= unk.sum() or unk.all():
+        if m <= unk.sum() or unk.all() or seg.size > AR_MAX_CLUSTER:  # (a dense stretch: a straight line)
             idx = lo + np.flatnonzero(unk)
             y[idx] = np.interp(idx, good, x[good])
             continue
