@@ -22,4 +22,14 @@ class GearFileError(ShimmyError):
 
 
 class ConditionError(ShimmyError):
-    """An operating condition outside the model's domain (e.g. speed <= 0)."""
+    """An operating condition outside the model's domain (e.g. speed <= 0).
+
+    Attributes
+    ----------
+    field : str or None
+        The condition at fault (``speed``, ``load``, ``strut_outer_length``, a gear key), when one is known.
+    """
+
+    def __init__(self, message: str, *, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field

@@ -15,7 +15,7 @@ import hashlib
 import math
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -63,7 +63,8 @@ SCHEMA: dict[str, Key] = {
     "R": Key("geometry", "m", "wheel radius", _POS, 5.0, (1e-3, 5.0), "m (0.362, not 362 mm)"),
     "D": Key("geometry", "m", "wheel centre-plane spacing", _POS, 10.0, (1e-3, 10.0), "m"),
     # inertia
-    "I_theta": Key("inertia", "kg m^2", "strut torsional moment of inertia", _POS, 1e6),
+    "I_theta": Key("inertia", "kg m^2", "strut torsional moment of inertia", _POS, 1e6, (1e-7, 1e6),
+                   "kg m^2 (0.02 for a bench gear, 100 for an airliner's)"),
     "I_phi": Key("inertia", "kg m^2", "fixed part of the lateral-bending moment of inertia about the attachment",
                  0.0, 1e6, lo_inclusive=True),
     "m_low": Key("inertia", "kg", "mass lumped at the contact height H(L1), adds m_low H^2 to I_phi", 0.0, 1e6,
@@ -94,8 +95,9 @@ SCHEMA: dict[str, Key] = {
     "E": Key("strut", "Pa", "elastic modulus", _POS, math.inf, (1e8, 1e13), "Pa (210e9 for steel, not 210)"),
     "G": Key("strut", "Pa", "shear modulus", _POS, math.inf, (1e8, 1e13), "Pa (80e9 for steel, not 80)"),
     # operating point
-    "load": Key("operating", "N", "nominal total vertical load on the gear", _POS, math.inf),
-    "speed": Key("operating", "m/s", "nominal speed", _POS, 1e4),
+    "load": Key("operating", "N", "nominal total vertical load on the gear", _POS, math.inf, (1e-2, 1e8),
+                "N (160e3 for 160 kN)"),
+    "speed": Key("operating", "m/s", "nominal speed", _POS, 1e4, (1e-2, 1e4), "m/s (50, not 180 km/h)"),
 }
 
 #: Optional ``[bench]`` section: the flywheel-bench disturbance and measurement (BENCH.md sections 2-3).
@@ -727,14 +729,87 @@ def check_condition(gear: Gear, condition: Any) -> list[Violation]:
                                      f"{gear.name!r}: {key} {rng.text()} ({rng.rule})"))
                 break
     if not any(v.key in ("load", "pressure") for v in out):
-        p = gear.params
-        for side in ("p_L", "p_R"):
-            k_vi = (0.813 * values[side] - 0.024) * p["k_v"]
-            f_zi = values["load"] / 2.0
-            if k_vi <= 0 or 2.25 * f_zi / (k_vi * p["R"]) >= 1.0:
-                out.append(Violation("load", "load", values["load"], None,
-                                     f"load = {values['load']:g} N with {side} = {values[side]:g}: the tyre relaxation "
-                                     "length of Eq. (12) is not positive (F_zi >= k_vi R / 2.25); the model's tyre "
-                                     f"laws do not apply. Envelope of gear {gear.name!r}: {env.text()}"))
+        tyre = _tyre_violation(gear, values)
+        if tyre is not None:
+            out.append(replace(tyre, message=f"{tyre.message}. Envelope of gear {gear.name!r}: {env.text()}"))
+    return out
+
+
+def _tyre_violation(gear: Gear, values: Mapping[str, float]) -> Violation | None:
+    """The ``load`` violation of the tyre law at ``values`` (``load`` [N], ``p_L``, ``p_R`` [-]), or None: the
+    relaxation length of Eq. (12) is positive only for F_zi < k_vi R / 2.25."""
+    p = gear.params
+    for side in ("p_L", "p_R"):
+        k_vi = (0.813 * values[side] - 0.024) * p["k_v"]
+        f_zi = values["load"] / 2.0
+        if k_vi <= 0 or 2.25 * f_zi / (k_vi * p["R"]) >= 1.0:
+            return Violation("load", "load", values["load"], None,
+                             f"load = {values['load']:g} N with {side} = {values[side]:g}: the tyre relaxation length "
+                             "of Eq. (12) is not positive (F_zi >= k_vi R / 2.25); the model's tyre laws do not apply")
+    return None
+
+
+#: Condition field -> the gear-file key whose schema bounds it physically (:func:`physical_range`).
+CONDITION_KEY: dict[str, str] = {"strut_outer_length": "L1", "speed": "speed", "load": "load", "p_L": "p_L",
+                                 "p_R": "p_R"}
+
+
+def physical_range(field_name: str) -> Range:
+    """The physical bounds of a condition field, whatever the envelope: the admissible and plausible range of its
+    gear-file key in :data:`SCHEMA` (``strut_outer_length`` -> ``L1``).
+
+    Parameters
+    ----------
+    field_name : str
+        ``strut_outer_length``, ``speed``, ``load``, ``p_L`` or ``p_R``.
+
+    Returns
+    -------
+    Range
+        ``[lo, hi]`` [the key's unit]; a lower bound of 0 excludes 0.
+    """
+    spec = SCHEMA[CONDITION_KEY[field_name]]
+    lo, hi = spec.lo, spec.hi
+    if spec.scale is not None:
+        lo, hi = max(lo, spec.scale[0]), min(hi, spec.scale[1])
+    return Range(CONDITION_ENVELOPE[field_name], lo, hi, spec.unit, False,
+                 f"physical bounds of {CONDITION_KEY[field_name]} in the gear schema")
+
+
+def check_domain(gear: Gear, condition: Any) -> list[Violation]:
+    """The violations of the model's physical domain by a condition, which no extrapolation may leave: each
+    quantity within :func:`physical_range`, and a positive tyre relaxation length (Eq. 12) at the highest load and
+    the lowest pressures.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    condition : Mapping or object
+        As for :func:`check_condition` (None or absent: the gear's nominal value; arrays: the extreme values).
+
+    Returns
+    -------
+    list[Violation]
+        One per offending field (``range`` the physical range; None for the tyre law); empty inside the domain.
+    """
+    out: list[Violation] = []
+    values: dict[str, float] = {}
+    for name, key in CONDITION_KEY.items():
+        raw = _condition_value(condition, name)
+        a = np.asarray(gear.params[key] if raw is None else raw, dtype=float)
+        if a.size == 0:
+            a = np.asarray(gear.params[key], dtype=float)
+        rng = physical_range(name)
+        lo_v, hi_v = float(np.min(a)), float(np.max(a))
+        values[name] = hi_v if name == "load" else lo_v
+        for v in dict.fromkeys((lo_v, hi_v)):
+            if not math.isfinite(v) or not rng.contains(v):
+                out.append(Violation(name, rng.key, v, rng, f"{name} = {v:g} {rng.unit} is outside the {rng.rule}: "
+                                     f"{rng.text()}; no extrapolation goes that far"))
                 break
+    if not out:
+        tyre = _tyre_violation(gear, values)
+        if tyre is not None:
+            out.append(replace(tyre, message=f"{tyre.message}; no extrapolation goes that far"))
     return out

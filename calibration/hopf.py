@@ -86,7 +86,7 @@ from scipy import optimize
 
 from calibration.errors import ConditionError, GearFileError
 from calibration.gear import Gear
-from calibration.model import IDX, ModelParameters, jacobian, jacobian_point, model_parameters
+from calibration.model import IDX, ModelParameters, check_finite, jacobian, jacobian_point, model_parameters
 from calibration.parameters import (
     PLANE_CONDITIONS,
     ParameterError,
@@ -175,9 +175,11 @@ class ParameterPlane:
             raise HopfError("pressure sets p_L and p_R; do not fix them as well")
         self.fixed = fixed
         self.n_rows = 0
-        # validate the box: every corner (ranges are intervals, the model checks are bounds)
-        corners = np.array(list(itertools.product(*[(0.0, 1.0)] * len(self.names))))
-        self._build_slow(corners)
+        # validate the box: every corner and the centre (ranges are intervals, the model checks are bounds), and
+        # the model's evaluation there (a ConditionError naming the condition where it is not finite)
+        corners = np.array([*itertools.product(*[(0.0, 1.0)] * len(self.names)), [0.5] * len(self.names)])
+        rows = self._build_slow(corners)
+        check_finite(rows, jacobian(ModelParameters(rows, (rows.shape[0],), self.variant, gear.name)))
         self._direct = self._detect_direct()
 
     # physical <-> scaled
@@ -249,8 +251,12 @@ class ParameterPlane:
         return ModelParameters(values, (values.shape[0],), self.variant, self.gear.name)
 
     def jacobians(self, s: np.ndarray) -> np.ndarray:
-        """Analytic Jacobians (n, 6, 6) [1/s] at straight rolling at scaled points ``s`` [-]."""
-        return jacobian(self.params(s))
+        """Analytic Jacobians (n, 6, 6) [1/s] at straight rolling at scaled points ``s`` [-]; a
+        :class:`ConditionError` names a point where one is not finite."""
+        params = self.params(s)
+        J = jacobian(params)
+        check_finite(params.values, J)
+        return J
 
     def pairs(self, s: np.ndarray) -> np.ndarray:
         """Oscillatory eigenvalues [1/s] (Im > 0 members, by frequency, NaN-padded) (n, 3) at scaled points
@@ -1130,6 +1136,8 @@ def _island_seeds(plane: ParameterPlane, P: np.ndarray) -> list[tuple[np.ndarray
             ss = np.clip(s, 0.0, 1.0)
             pr = plane.pairs(ss[None, :])[0]
             pr = pr[np.isfinite(pr)]
+            if pr.size == 0:  # no oscillatory pair here (all eigenvalues real): no crossing of this pair
+                return math.inf
             z = pr[np.argmin(np.abs(pr - ref[0]))]
             ref[0] = z
             return sign * z.real

@@ -200,6 +200,10 @@ def _validate(arrays: Mapping[str, np.ndarray]) -> None:
             if np.any(lo_bad) or np.any(a >= spec.hi):
                 raise GearFileError(key, f"{key} = {a.min():g}..{a.max():g} is not physical: {spec.meaning} "
                                          f"must lie in ({spec.lo:g}, {spec.hi:g}) {spec.unit}")
+            mag = np.abs(a[a != 0.0])
+            if spec.scale is not None and (np.any(mag < spec.scale[0]) or np.any(mag > spec.scale[1])):
+                raise GearFileError(key, f"{key} = {a.min():g}..{a.max():g} is outside the plausible range "
+                                         f"{spec.scale[0]:g}..{spec.scale[1]:g} {spec.unit} of the {spec.meaning}")
         elif key in SWITCH_VALUES:
             if not np.all(np.isin(a, SWITCH_VALUES[key])):
                 raise GearFileError(key, f"switch {key}: expected one of "
@@ -397,6 +401,54 @@ def jacobian(params: ModelParameters) -> np.ndarray:
         ``params.shape + (6, 6)``.
     """
     return _jacobian_kernel(params.values).reshape(*params.shape, 6, 6)
+
+
+#: Columns of the parameter matrix named in the message of a non-finite model evaluation, with their units.
+_CONDITION_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("speed", "V", "m/s"), ("load", "F_z", "N"), ("p_L", "p_L", "-"), ("p_R", "p_R", "-"),
+    ("K_theta", "K_theta", "N m/rad"), ("K_phi", "K_phi", "N m/rad"), ("I_theta", "I_theta", "kg m^2"),
+    ("I_phi", "I_phi", "kg m^2"), ("H", "H", "m"),
+)
+
+
+def check_finite(values: np.ndarray, J: np.ndarray) -> None:
+    """Raise when a Jacobian of the parameter rows ``values`` (N, NP) holds a non-finite number.
+
+    Parameters
+    ----------
+    values : numpy.ndarray
+        ``(N, NP)`` parameter rows [SI units, columns :data:`PARAMS`].
+    J : numpy.ndarray
+        Their Jacobians ``(N, 6, 6)`` [1/s, 1/s^2].
+
+    Raises
+    ------
+    ConditionError
+        Naming the first such condition (speed, load, pressures and the derived stiffnesses and inertias): the
+        model overflows there, far outside any physical condition.
+    """
+    bad = ~np.isfinite(J.reshape(J.shape[0], -1)).all(axis=1)
+    if not bad.any():
+        return
+    row = values[int(np.argmax(bad))]
+    where = ", ".join(f"{name} = {row[IDX[col]]:.6g} {unit}".replace(" -", "") for name, col, unit in
+                      _CONDITION_COLUMNS)
+    raise ConditionError(f"the model is not finite at {where} ({int(bad.sum())} of {len(bad)} conditions "
+                         "evaluated): the condition lies outside the model's numerical domain")
+
+
+def finite_jacobian(params: ModelParameters) -> np.ndarray:
+    """:func:`jacobian`, checked by :func:`check_finite` (a :class:`ConditionError` naming the condition where
+    the model is not finite).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``params.shape + (6, 6)``.
+    """
+    J = _jacobian_kernel(params.values)
+    check_finite(params.values, J)
+    return J.reshape(*params.shape, 6, 6)
 
 
 def jacobian_fd(params: ModelParameters, x: Any = None, rel_step: float = 1e-6) -> np.ndarray:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from calibration.model import IDX, ModelParameters, jacobian
+from calibration.model import IDX, ModelParameters, finite_jacobian
 
 #: Label codes of :attr:`Modes.label`.
 LATERAL, TORSIONAL, NO_MODE = 0, 1, -1
@@ -173,8 +173,13 @@ def modes(params: ModelParameters) -> Modes:
     -------
     Modes
         Arrays of shape ``params.shape (+ trailing)``.
+
+    Raises
+    ------
+    ConditionError
+        When the Jacobian of a condition is not finite (:func:`calibration.model.check_finite`).
     """
-    J = jacobian(params).reshape(-1, 6, 6)
+    J = finite_jacobian(params).reshape(-1, 6, 6)
     lam = np.linalg.eigvals(J)
     inertia = np.ascontiguousarray(params.values[:, [_ITH, _IPH]])
     eig, pair, freq, zeta, frac, label, max_re = _modes_kernel(J, lam, inertia)

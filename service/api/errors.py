@@ -158,7 +158,7 @@ async def _shimmy_error(_request: Request, exc: Exception) -> JSONResponse:
     status, code = error_status(exc)
     if isinstance(exc, IngestError):
         return error_response(status, code, str(exc), exc.field, kind=exc.kind)
-    return error_response(status, code, str(exc))
+    return error_response(status, code, str(exc), getattr(exc, "field", None))
 
 
 async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:

@@ -42,7 +42,8 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 from sqlalchemy import Engine
 
-from calibration.gear import CONDITION_ENVELOPE, SCHEMA, Gear, check_condition, envelope
+from calibration.errors import GearFileError
+from calibration.gear import CONDITION_ENVELOPE, CONDITION_KEY, SCHEMA, Gear, check_condition, check_domain, envelope
 from calibration.map_band import boundary_band, map_overrides
 from calibration.maps import stability_map
 from calibration.parameters import QUANTITIES, parse_axis
@@ -51,7 +52,7 @@ from service.api._cache import CalibrationStore, LoadedCalibration, calibration_
 from service.api.budget import bounded
 from service.api.deps import Principal, get_engine, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
-from service.api.predictions import ID_PATTERN, envelope_error
+from service.api.predictions import ID_PATTERN, domain_error, envelope_error
 from service.plots.calibration import figure_bytes, plot_map_with_band
 
 router = APIRouter(tags=["maps"], dependencies=[Depends(single_query_values)])
@@ -168,15 +169,23 @@ def _condition_ranges(x: Axis, y: Axis, fixed: dict[str, float]) -> tuple[dict[s
 def check_map_envelope(gear: Gear, x: Axis, y: Axis, fixed: dict[str, float], extrapolate: bool) -> bool:
     """True when the map leaves the envelope and ``extrapolate`` allows it; 422 ``outside_envelope`` naming the
     axis or the fixed field when it does not."""
+    for axis, (name, lo, hi) in (("x", x), ("y", y)):
+        if name in SCHEMA and name not in CONDITION_KEY.values():  # a gear-file key: within its schema bounds
+            try:
+                gear.with_overrides(**{name: lo}).with_overrides(**{name: hi})
+            except GearFileError as exc:
+                raise ApiError(422, "invalid_request", f"axis {axis}: {exc}", field=axis) from None
     cond, origin = _condition_ranges(x, y, fixed)
     violations = check_condition(gear, cond)
-    if violations and not extrapolate:
-        first = violations[0]
-        err = envelope_error(gear, violations)
-        err.field = origin.get(first.field, err.field)
-        if err.field in ("x", "y"):
-            err.message = f"axis {err.field}: {err.message}"
-        raise err
+    domain = check_domain(gear, cond)  # the physical bounds: no extrapolation lifts them
+    for failed, error in ((violations and not extrapolate, envelope_error), (domain, domain_error)):
+        if failed:
+            found = violations if error is envelope_error else domain
+            err = error(gear, found)
+            err.field = origin.get(found[0].field, err.field)
+            if err.field in ("x", "y"):
+                err.message = f"axis {err.field}: {err.message}"
+            raise err
     return bool(violations)
 
 

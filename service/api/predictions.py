@@ -40,7 +40,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from calibration.errors import ShimmyError
-from calibration.gear import SCHEMA, Gear, check_condition, envelope
+from calibration.gear import SCHEMA, Gear, check_condition, check_domain, envelope
 from calibration.parameters import QUANTITIES
 from calibration.predict import Condition, predict
 from service import gears
@@ -254,13 +254,31 @@ def envelope_error(gear: Gear, violations: list[Any], prefix: str = "", field_pr
                                           for v in violations], "envelope": env.as_dict()})
 
 
+def domain_error(gear: Gear, violations: list[Any], prefix: str = "", field_prefix: str = "") -> ApiError:
+    """422 ``outside_model_domain``: the first field outside the model's physical domain (the request's name), with
+    every violation; ``extrapolate`` does not lift it."""
+    first = violations[0]
+    field = USER_FIELD.get(first.field, first.field)
+    return ApiError(422, "outside_model_domain", f"{prefix}{first.message} (gear {gear.name!r})",
+                    field=field_prefix + field,
+                    extra={"violations": [{**v.as_dict(), "field": USER_FIELD.get(v.field, v.field)}
+                                          for v in violations]})
+
+
 def check_envelope(gear: Gear, cond: ConditionIn, extrapolate: bool, prefix: str = "",
                    field_prefix: str = "") -> bool:
-    """True when ``cond`` lies outside the envelope and ``extrapolate`` allows it; 422 when it does not."""
-    L1, V, load, p, _vmin, _vmax = cond.key()
-    violations = check_condition(gear, {"strut_outer_length": L1, "speed": V, "load": load, "p_L": p, "p_R": p})
+    """True when ``cond`` lies outside the envelope and ``extrapolate`` allows it; 422 ``outside_envelope`` when
+    it does not, and 422 ``outside_model_domain`` outside the physical bounds (:func:`calibration.gear.check_domain`)
+    whatever ``extrapolate`` says."""
+    L1, V, load, p, vmin, vmax = cond.key()
+    condition = {"strut_outer_length": L1, "speed": V, "load": load, "p_L": p, "p_R": p}
+    violations = check_condition(gear, condition)
     if violations and not extrapolate:
         raise envelope_error(gear, violations, prefix, field_prefix)
+    speeds = [V, *(v for v in (vmin, vmax) if v is not None)]
+    domain = check_domain(gear, {**condition, "speed": speeds})
+    if domain:
+        raise domain_error(gear, domain, prefix, field_prefix)
     return bool(violations)
 
 
