@@ -38,7 +38,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from calibration.errors import GearFileError
+from calibration.errors import GearFileError, ShimmyError
 from calibration.gear import (
     BENCH_SCHEMA,
     ENVELOPE_SCHEMA,
@@ -49,6 +49,7 @@ from calibration.gear import (
     Gear,
     bending_inertia,
     bundled_gears,
+    check_domain,
     contact_height,
     envelope,
     gear_from_dict,
@@ -188,7 +189,61 @@ def parse(text: str | bytes, *, name: str | None = None, default_name: str | Non
     except GearFileError as exc:
         raise InvalidGearError(str(exc), key=exc.key) from None
     check_name(gear.name)
+    check_usable(gear)
     return gear
+
+
+#: Condition field of :func:`calibration.gear.check_domain` -> the gear-file key that sets its nominal value.
+_NOMINAL_KEY = {"strut_outer_length": "L1", "speed": "speed", "load": "load", "p_L": "p_L", "p_R": "p_R"}
+
+
+def _non_finite(value: Any, path: str = "") -> str | None:
+    """The path of the first non-finite float in a JSON-like tree, or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else path
+    if isinstance(value, Mapping):
+        items = value.items()
+    elif isinstance(value, list | tuple):
+        items = enumerate(value)
+    else:
+        return None
+    for k, v in items:
+        found = _non_finite(v, f"{path}.{k}" if path else str(k))
+        if found is not None:
+            return found
+    return None
+
+
+def check_usable(gear: Gear) -> dict[str, Any]:
+    """Evaluate ``gear`` at its own nominal condition, as every later use will: the condition within the model's
+    physical domain (:func:`calibration.gear.check_domain`: bounds and the tyre law F_zi < k_vi R / 2.25), and
+    the :func:`derived` quantities (strut stiffness, nominal modes) finite.
+
+    Returns
+    -------
+    dict
+        The :func:`derived` quantities.
+
+    Raises
+    ------
+    InvalidGearError
+        Naming the key whose value makes the gear unusable (``""`` when no single key is to blame).
+    """
+    violations = check_domain(gear, {})
+    if violations:
+        v = violations[0]
+        raise InvalidGearError(f"{gear.source}: the gear's nominal condition is outside the model's domain: "
+                               f"{v.message}", key=_NOMINAL_KEY.get(v.field, v.field))
+    try:
+        out = derived(gear)
+    except (ShimmyError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        raise InvalidGearError(f"{gear.source}: the model cannot be evaluated at the gear's nominal condition: "
+                               f"{exc}", key=getattr(exc, "field", None) or getattr(exc, "key", None) or "") from None
+    bad = _non_finite(out)
+    if bad is not None:
+        raise InvalidGearError(f"{gear.source}: the derived quantity {bad} is not finite at the gear's nominal "
+                               "condition; check the inertias, stiffnesses and damping of the file", key="")
+    return out
 
 
 def load(row: tables.Gear) -> Gear:

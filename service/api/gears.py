@@ -297,21 +297,23 @@ async def register_gear(
 
     source = f"api:key {principal.key_id}" if principal.key_id is not None else "api"
 
-    def store() -> dict[str, Any]:
+    def store() -> tuple[dict[str, Any], JSONResponse]:
         with session_scope(engine) as session:
             row, created = gears.register(session, data, source=source, name=name, default_name=default_name,
                                           max_bytes=limit)
             session.flush()
-            return {**gears.show(session, row.name, row.version), "created": created}
+            body = {**gears.show(session, row.name, row.version), "created": created}
+            out = GearRegisteredOut.model_validate(body).model_dump(mode="json")
+            # rendered inside the transaction: an answer that cannot be sent stores nothing
+            return out, JSONResponse(out, status_code=201 if created else 200)
 
     try:
-        body = await run_in_threadpool(store)
+        out, response = await run_in_threadpool(store)
     except gears.GearRegistryError as exc:
         raise registry_error(exc) from None
-    out = GearRegisteredOut.model_validate(body).model_dump(mode="json")
-    headers = {"Location": f"{request.scope.get('root_path', '')}/api/v1/gears/{out['name']}/versions/"
-                           f"{out['version']}"}
-    return JSONResponse(out, status_code=201 if out["created"] else 200, headers=headers)
+    response.headers["Location"] = (f"{request.scope.get('root_path', '')}/api/v1/gears/{out['name']}/versions/"
+                                    f"{out['version']}")
+    return response
 
 
 @router.get("/gears", response_model=GearList, summary="List the registered gears",

@@ -44,6 +44,11 @@ BAD_FILES = [
     ("delta = 2 rad", _replace(BENCH, "delta = 0.10", "delta = 2.0"), "delta", "rad"),
     ("unknown key", _replace(BENCH, "[tyre]\n", "[tyre]\nstiffness = 3.0\n"), "stiffness", "unknown key"),
     ("10 MB", BENCH + ("# " + "x" * 98 + "\n") * 100_000, "file", "SHIMMYLAB_MAX_GEAR_BYTES"),
+    # stored but unusable before: every use of the gear failed (non-finite modes, the tyre law broken)
+    ("I_theta = 1e-300", _replace(BENCH, "I_theta = 0.020", "I_theta = 1e-300"), "I_theta", "plausible range"),
+    ("I_theta = 5e-324", _replace(BENCH, "I_theta = 0.020", "I_theta = 5e-324"), "I_theta", "plausible range"),
+    ("load = 1e300", _replace(BENCH, "load = 70.0", "load = 1e300"), "load", "plausible range"),
+    ("load past the tyre law", _replace(BENCH, "load = 70.0", "load = 5000.0"), "load", "tyre relaxation length"),
 ]
 
 
