@@ -103,6 +103,14 @@ class GearTooLargeError(InvalidGearError):
     code = "too_large"
 
 
+class GearBusyError(GearRegistryError):
+    """Concurrent registrations kept taking the version first: the content is valid, retry shortly."""
+
+    status = 503
+    code = "gear_busy"
+    retry_after_s = 1
+
+
 class GearNotFoundError(GearRegistryError, LookupError):
     """No such gear name or version."""
 
@@ -259,6 +267,24 @@ def _by_sha(session: Session, sha256: str) -> tables.Gear | None:
     return session.scalars(select(tables.Gear).where(tables.Gear.sha256 == sha256)).one_or_none()
 
 
+#: Key of the PostgreSQL transaction-level advisory lock that serialises the registry's writers.
+REGISTRY_LOCK = 0x5348_4D59_4745_4152  # "SHMYGEAR"
+#: Attempts of :func:`register` when a concurrent writer takes the version or the content first [-].
+REGISTER_ATTEMPTS = 5
+
+
+def lock_registry(session: Session) -> None:
+    """Serialise the gear registry's writers until the end of the session's transaction.
+
+    PostgreSQL: a transaction-level advisory lock (:data:`REGISTRY_LOCK`), so that concurrent registrations of
+    one name take their versions one after the other instead of colliding on the unique constraints. SQLite:
+    a no-op -- the write sessions of the registry begin with ``BEGIN IMMEDIATE``
+    (``session_scope(engine, write=True)``), which holds the database's write lock from the start.
+    """
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(select(func.pg_advisory_xact_lock(REGISTRY_LOCK)))
+
+
 def register(session: Session, toml_text: str | bytes, *, source: str, name: str | None = None,
              default_name: str | None = None, max_bytes: int = MAX_GEAR_BYTES,
              label: str | None = None) -> tuple[tables.Gear, bool]:
@@ -290,10 +316,20 @@ def register(session: Session, toml_text: str | bytes, *, source: str, name: str
         Invalid content (nothing stored).
     GearConflictError
         The same content is registered under another name.
+    GearBusyError
+        Concurrent writers took the next version :data:`REGISTER_ATTEMPTS` times in a row (503, retry).
+
+    Notes
+    -----
+    On SQLite open the session with ``session_scope(engine, write=True)`` (the write lock up front, so that the
+    busy timeout applies); on PostgreSQL :func:`lock_registry` serialises the writers.
     """
     gear = parse(toml_text, name=name, default_name=default_name, source=label or name or default_name or "<upload>",
                  max_bytes=max_bytes)
-    for _attempt in range(5):
+    row = _by_sha(session, gear.sha256)
+    if row is None:  # a new content: writers of the registry take their turn (an existing one locks nothing)
+        lock_registry(session)
+    for _attempt in range(REGISTER_ATTEMPTS):
         row = _by_sha(session, gear.sha256)
         if row is not None:
             if row.name != gear.name:
@@ -309,7 +345,8 @@ def register(session: Session, toml_text: str | bytes, *, source: str, name: str
         except IntegrityError:  # a concurrent registration took this version or this content: look again
             continue
         return row, True
-    raise GearRegistryError(f"gear {gear.name!r}: could not register after 5 concurrent attempts; try again")
+    raise GearBusyError(f"gear {gear.name!r}: concurrent registrations took the next version {REGISTER_ATTEMPTS} "
+                        f"times; the content is valid, retry in {GearBusyError.retry_after_s} s")
 
 
 def register_bundled(engine: Engine) -> list[tuple[str, int, bool]]:
@@ -320,7 +357,7 @@ def register_bundled(engine: Engine) -> list[tuple[str, int, bool]]:
     from service.db import session_scope
 
     out = []
-    with session_scope(engine) as session:
+    with session_scope(engine, write=True) as session:
         for stem in bundled_gears():
             row, created = register(session, (GEAR_DIR / f"{stem}.toml").read_text(encoding="utf-8"),
                                     source="bundled", name=stem, max_bytes=math.inf)  # type: ignore[arg-type]
@@ -440,6 +477,7 @@ def delete(session: Session, name: str, version: int) -> None:
     GearInUseError
         Runs or calibrations use it (the message names them).
     """
+    lock_registry(session)
     row = resolve(session, name, version)
     used = usage(session, row)
     if used.used:

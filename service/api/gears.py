@@ -178,7 +178,10 @@ class GearList(BaseModel):
 def registry_error(exc: gears.GearRegistryError) -> ApiError:
     """The :class:`ApiError` of a registry error (its status, code and key as ``field``)."""
     field = exc.key if exc.key else ("file" if exc.status == 422 else None)
-    return ApiError(exc.status, exc.code, str(exc), field=field, extra={"key": exc.key})
+    retry = getattr(exc, "retry_after_s", None)
+    headers = {"Retry-After": str(retry)} if retry is not None else None
+    return ApiError(exc.status, exc.code, str(exc), field=field, headers=headers,
+                    extra={"key": exc.key, **({"retry_after": retry} if retry is not None else {})})
 
 
 def _show(session: Session, name: str, version: int | None = None) -> dict[str, Any]:
@@ -298,7 +301,7 @@ async def register_gear(
     source = f"api:key {principal.key_id}" if principal.key_id is not None else "api"
 
     def store() -> tuple[dict[str, Any], JSONResponse]:
-        with session_scope(engine) as session:
+        with session_scope(engine, write=True) as session:
             row, created = gears.register(session, data, source=source, name=name, default_name=default_name,
                                           max_bytes=limit)
             session.flush()
@@ -352,7 +355,7 @@ def delete_gear_version(name: str = GearName, version: int = GearVersion,
                         engine: Engine = Depends(get_engine)) -> Response:
     """Delete a version no run and no calibration uses (409 `gear_in_use`, naming them, otherwise). Role admin."""
     try:
-        with session_scope(engine) as session:
+        with session_scope(engine, write=True) as session:
             gears.delete(session, name, version)
     except gears.GearRegistryError as exc:
         raise registry_error(exc) from None

@@ -31,7 +31,7 @@ def _registry_call(url: str | None, fn):  # noqa: ANN001, ANN202 - a small local
 
     engine = open_engine(url)
     try:
-        with session_scope(engine) as session:
+        with session_scope(engine, write=True) as session:
             return fn(session)
     except gears.GearRegistryError as exc:
         fail(str(exc))
