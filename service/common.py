@@ -14,7 +14,31 @@ from typing import Any
 from sqlalchemy import DateTime
 from sqlalchemy.types import TypeDecorator
 
-__all__ = ["UTCDateTime", "code_version", "finite_or_none", "jsonable", "utcnow"]
+__all__ = ["ID_PATTERN", "MAX_ID", "UTCDateTime", "code_version", "decimal_pattern", "finite_or_none", "jsonable",
+           "utcnow"]
+
+#: Largest id, version or count a request may name [-]: the id columns are 32-bit integers on PostgreSQL (and a
+#: larger integer overflows SQLite's 64-bit ones), so every path, query and body field that holds one is bounded by
+#: this one constant.
+MAX_ID = 2**31 - 1
+
+
+def decimal_pattern(top: int) -> str:
+    """A regular expression (no anchors) of the decimal integers 1..``top`` without leading zeros, for schemas
+    whose field is a string that may hold an id (``latest``, ``nominal`` or an id)."""
+    digits = str(top)
+    parts = [f"[1-9][0-9]{{0,{len(digits) - 2}}}"] if len(digits) > 1 else []
+    for i, d in enumerate(digits):
+        lowest = 1 if i == 0 else 0
+        if int(d) > lowest:
+            rest = len(digits) - i - 1
+            parts.append(digits[:i] + f"[{lowest}-{int(d) - 1}]" + (f"[0-9]{{{rest}}}" if rest else ""))
+    parts.append(digits)
+    return "|".join(parts)
+
+
+#: The ids 1..:data:`MAX_ID` as a pattern.
+ID_PATTERN = decimal_pattern(MAX_ID)
 
 
 def finite_or_none(x: Any) -> float | None:

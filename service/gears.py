@@ -62,8 +62,6 @@ MAX_GEAR_BYTES = 256 * 1024
 #: A gear name: letters, digits, ``_ . -``, starting with a letter or digit, at most 200 characters.
 NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,199}"
 _NAME = re.compile(NAME_PATTERN)
-#: Largest version number (the column is a 32-bit integer).
-MAX_VERSION = 2**31 - 1
 #: Strut lengths at which :func:`derived` tabulates the stiffness over the envelope's L1 range [-].
 STIFFNESS_POINTS = 7
 

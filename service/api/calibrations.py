@@ -16,14 +16,14 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal
 
-from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session, selectinload
 
 from service import gears, tables
-from service.api.deps import Principal, get_engine, get_session, require_role
+from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
 from service.api.errors import ApiError, error_responses
 from service.api.jobs import JobOut, get_dispatcher, job_summary
 from service.calibrations import CalibrationRequest, RunSelectionError, select_runs, summary
@@ -33,7 +33,6 @@ from service.jobs import QueueUnavailableError, get_job, submit_job
 from service.plots.calibration import figure_bytes, plot_calibration_fit
 
 router = APIRouter(tags=["calibrations"])
-MAX_ID = 2**31 - 1
 
 
 # ------------------------------------------------------------------------------------------- checks
@@ -179,7 +178,7 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
 def list_calibrations(gear: str | None = Query(None, max_length=200, description="gear name"),
                       status: Literal["succeeded", "failed", "skipped"] | None = Query(None, description="outcome"),
                       limit: int = Query(50, ge=1, le=500, description="page size [-]"),
-                      offset: int = Query(0, ge=0, le=MAX_ID, description="calibrations to skip [-]"),
+                      offset: int = offset_query("calibrations to skip [-]"),
                       _principal: Principal = Depends(require_role("reader")),
                       session: Session = Depends(get_session)) -> Any:
     """Calibrations matching the filters, newest first, with the total count."""
@@ -191,7 +190,7 @@ def list_calibrations(gear: str | None = Query(None, max_length=200, description
     return {"items": [summary(r) for r in rows], "total": total, "limit": limit, "offset": offset}
 
 
-CalId = Path(..., ge=1, le=MAX_ID, description="calibration id")
+CalId = id_path("calibration id")
 
 
 def _row(session: Session, cal_id: int) -> tables.Calibration:

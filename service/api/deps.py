@@ -18,9 +18,10 @@ from __future__ import annotations
 import threading
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import cachetools
-from fastapi import Depends, Request, Security
+from fastapi import Depends, Path, Query, Request, Security
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import Engine
@@ -28,6 +29,7 @@ from sqlalchemy.orm import Session
 
 from service.api.errors import ApiError
 from service.auth import KeyInfo, api_key_of, has_role, hash_key, role_rank, verify_key
+from service.common import MAX_ID
 from service.settings import Settings
 
 api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="ApiKey",
@@ -164,3 +166,19 @@ def require_role(role: str) -> Callable[..., Awaitable[Principal]]:
 
     dependency.__name__ = f"require_{role}"
     return dependency
+
+
+def id_path(description: str) -> Any:
+    """The path parameter of an id, version or number: an integer 1..:data:`service.common.MAX_ID` (422 beyond,
+    before any query), shared by the API and the dashboard."""
+    return Path(..., ge=1, le=MAX_ID, description=description)
+
+
+def id_query(description: str) -> Any:
+    """An optional query parameter holding an id or version: 1..:data:`service.common.MAX_ID`, default None."""
+    return Query(None, ge=1, le=MAX_ID, description=description)
+
+
+def offset_query(description: str) -> Any:
+    """The ``offset`` query parameter of a list: 0..:data:`service.common.MAX_ID`, default 0."""
+    return Query(0, ge=0, le=MAX_ID, description=description)

@@ -33,7 +33,7 @@ from starlette.requests import ClientDisconnect
 
 from service import gears
 from service.api._multipart import FORM_OVERHEAD, receive_upload
-from service.api.deps import Principal, get_engine, get_session, get_settings_dep, require_role
+from service.api.deps import Principal, get_engine, get_session, get_settings_dep, id_path, require_role
 from service.api.errors import ApiError, error_responses
 from service.db import session_scope
 from service.settings import Settings
@@ -44,7 +44,7 @@ router = APIRouter(tags=["gears"])
 TOML_TYPES = ("application/toml", "text/plain", "text/toml", "application/x-toml")
 
 GearName = Path(..., pattern=f"^{gears.NAME_PATTERN}$", max_length=200, description="gear name, e.g. `bench-uav`")
-GearVersion = Path(..., ge=1, le=gears.MAX_VERSION, description="version of the gear name (1, 2, ...)")
+GearVersion = id_path("version of the gear name (1, 2, ...)")
 
 
 # ------------------------------------------------------------------------------------------- models

@@ -14,18 +14,16 @@ from contextlib import asynccontextmanager
 from datetime import datetime
 from typing import Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
+from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from service.api.deps import Principal, get_engine, get_session, require_role
+from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
 from service.api.errors import ApiError, error_responses
 from service.jobs import Dispatcher, make_dispatcher
 from service.tables import Job
-
-MAX_ID = 2**31 - 1
 
 
 @asynccontextmanager
@@ -109,7 +107,7 @@ def job_summary(job: Job, *, show_worker: bool = True) -> dict[str, Any]:
 
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="One job",
             responses=error_responses(401, 403, 404, 422))
-def get_job(job_id: int = Path(..., ge=1, le=MAX_ID, description="job id"),
+def get_job(job_id: int = id_path("job id"),
             principal: Principal = Depends(require_role("reader")), session: Session = Depends(get_session)) -> Any:
     """Status, progress, the calibration it produced, error, attempts and timestamps of a job. The worker's host
     name and PID (`progress.worker`) are shown to admin keys only."""
@@ -125,7 +123,7 @@ def list_jobs(gear: str | None = Query(None, max_length=200, description="gear n
                   None, description="job state"),
               kind: Literal["calibration", "recalibration"] | None = Query(None, description="job kind"),
               limit: int = Query(50, ge=1, le=500, description="page size [-]"),
-              offset: int = Query(0, ge=0, le=MAX_ID, description="jobs to skip [-]"),
+              offset: int = offset_query("jobs to skip [-]"),
               principal: Principal = Depends(require_role("reader")),
               session: Session = Depends(get_session)) -> Any:
     """Jobs matching the filters, newest first, with the total count (worker host and PID for admins only)."""

@@ -52,7 +52,8 @@ from service.api._cache import CalibrationStore, LoadedCalibration, calibration_
 from service.api.budget import bounded
 from service.api.deps import Principal, get_engine, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
-from service.api.predictions import ID_PATTERN, domain_error, envelope_error
+from service.api.predictions import domain_error, envelope_error
+from service.common import ID_PATTERN
 from service.plots.calibration import figure_bytes, plot_map_with_band
 
 router = APIRouter(tags=["maps"], dependencies=[Depends(single_query_values)])

@@ -48,14 +48,11 @@ from service.api._cache import LoadedCalibration, calibration_store
 from service.api.budget import bounded, run_bounded
 from service.api.deps import Principal, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
-from service.common import jsonable
+from service.common import ID_PATTERN, jsonable
 
 router = APIRouter(tags=["predictions"], dependencies=[Depends(single_query_values)])
 
 Uncertainty = Literal["linearised", "samples"]
-#: A calibration id 1..2**31 - 1 (ids are 32-bit integers), as a pattern so that the schema says what is accepted.
-ID_PATTERN = ("[1-9][0-9]{0,8}|1[0-9]{9}|20[0-9]{8}|21[0-3][0-9]{7}|214[0-6][0-9]{6}|2147[0-3][0-9]{5}"
-              "|21474[0-7][0-9]{4}|214748[0-2][0-9]{3}|2147483[0-5][0-9]{2}|21474836[0-3][0-9]|214748364[0-7]")
 CALIBRATION_REF = f"^(latest|nominal|{ID_PATTERN})$"
 #: The note of a nominal prediction.
 NOMINAL_NOTE = ("nominal: the gear file's own coefficients, no calibration; no uncertainty is available (calibrate "

@@ -10,7 +10,7 @@ import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field
@@ -25,10 +25,12 @@ from service.api.deps import (
     get_engine,
     get_session,
     get_settings_dep,
+    id_path,
     require_role,
     single_query_values,
 )
 from service.api.errors import ApiError, error_responses
+from service.common import MAX_ID
 from service.ingest import IngestError, InvalidMetadataError, RunMetadata, ingest, run_summary
 from service.ingest.queries import current_features
 from service.settings import Settings
@@ -36,7 +38,6 @@ from service.settings import Settings
 router = APIRouter(tags=["runs"], dependencies=[Depends(single_query_values)])
 
 #: Largest id accepted in a path [-] (ids are 32-bit integers).
-MAX_ID = 2**31 - 1
 #: Default tolerance of the ``strut_length`` filter [m].
 STRUT_LENGTH_TOL = 5e-4
 
@@ -338,8 +339,8 @@ def list_runs(q: Annotated[RunFilter, Query()], _principal: Principal = Depends(
     return {"total": total, "limit": q.limit, "offset": q.offset, "items": [run_summary(r) for r in runs]}
 
 
-RunId = Path(..., ge=1, le=MAX_ID, description="run id")
-ChannelNumber = Path(..., ge=1, le=MAX_ID, description="channel number")
+RunId = id_path("run id")
+ChannelNumber = id_path("channel number")
 
 
 def run_channel(run: tables.Run, number: int) -> tables.RunChannel:

@@ -9,6 +9,7 @@ from typing import Any
 import typer
 
 from service.cli.app import app, emit, fail
+from service.common import MAX_ID
 
 db_app = typer.Typer(name="db", help="Database schema: apply, revert or show the Alembic migrations.",
                      no_args_is_help=True)
@@ -335,7 +336,7 @@ def _exclusion(run_id: int, url: str | None, json_out: bool, exclude: bool, reas
 
 @runs_app.command("exclude")
 def runs_exclude(
-    run_id: int = typer.Argument(..., min=1, max=2**31 - 1, help="Run id."),
+    run_id: int = typer.Argument(..., min=1, max=MAX_ID, help="Run id."),
     reason: str = typer.Option(..., "--reason", help="Why the run is excluded (recorded with who and when)."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
@@ -346,7 +347,7 @@ def runs_exclude(
 
 @runs_app.command("include")
 def runs_include(
-    run_id: int = typer.Argument(..., min=1, max=2**31 - 1, help="Run id."),
+    run_id: int = typer.Argument(..., min=1, max=MAX_ID, help="Run id."),
     reason: str = typer.Option(None, "--reason", help="Why (optional; recorded in the exclusion log)."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),

@@ -29,7 +29,7 @@ from service import gears as gear_registry
 from service import tables
 from service.api import calibrations as cal_api
 from service.api import schedules as sched_api
-from service.api.deps import get_engine, get_session
+from service.api.deps import get_engine, get_session, id_path, id_query
 from service.api.errors import ApiError
 from service.api.jobs import job_summary
 from service.auth import has_role, verify_key
@@ -324,7 +324,7 @@ def channel_view(ch: dict[str, Any]) -> dict[str, Any]:
 
 
 @router.get("/runs/{run_id}")
-def run_page(request: Request, run_id: int, user: WebSession = Depends(web_user()),
+def run_page(request: Request, run_id: int = id_path("run id"), user: WebSession = Depends(web_user()),
              session: Session = Depends(get_session)) -> Response:
     """One run: metadata, provenance, features, its channels (a table when there are several) and the
     interactive spectrum of each channel -- main band with f_d and its feature band, bending band with f_b
@@ -371,8 +371,8 @@ def calibrations_page(request: Request, user: WebSession = Depends(web_user()),
 
 
 @router.get("/calibrations/{calibration_id}")
-def calibration_page(request: Request, calibration_id: int, user: WebSession = Depends(web_user()),
-                     session: Session = Depends(get_session)) -> Response:
+def calibration_page(request: Request, calibration_id: int = id_path("calibration id"),
+                     user: WebSession = Depends(web_user()), session: Session = Depends(get_session)) -> Response:
     """A calibration: coefficients ± SE, correlation heat map, identifiability, residuals, warnings."""
     row = session.get(tables.Calibration, calibration_id, options=[selectinload(tables.Calibration.runs)])
     if row is None:
@@ -486,8 +486,8 @@ def gears_page(request: Request, user: WebSession = Depends(web_user()),
 
 
 @router.get("/gears/{name}")
-def gear_page(request: Request, name: str, version: int | None = None, user: WebSession = Depends(web_user()),
-              session: Session = Depends(get_session)) -> Response:
+def gear_page(request: Request, name: str, version: int | None = id_query("gear version"),
+              user: WebSession = Depends(web_user()), session: Session = Depends(get_session)) -> Response:
     """A gear version: versions, envelope, nominal stiffness over L1 and the nominal modes."""
     try:
         shown = gear_registry.show(session, name, version)
