@@ -86,15 +86,21 @@ class JobPage(BaseModel):
     offset: int = Field(description="jobs skipped [-]")
 
 
-def job_summary(job: Job, *, show_worker: bool = True) -> dict[str, Any]:
+#: Progress keys that name a worker as ``<kind>:<host>:<pid>``: the worker running the job, and the one it was
+#: recovered from.
+WORKER_KEYS = ("worker", "recovered_from")
+
+
+def job_summary(job: Job, *, show_worker: bool = False) -> dict[str, Any]:
     """The :class:`JobOut` body of a job row.
 
-    ``show_worker`` false (callers below role admin) cuts ``progress.worker`` (``<kind>:<host>:<pid>``) to its
-    kind, so the host name and PID of the worker are shown to admins only (issue 13 item 7).
+    ``show_worker`` false (the default: callers below role admin) cuts every worker identity of the progress
+    (:data:`WORKER_KEYS`, ``<kind>:<host>:<pid>``) to its kind, so host names and PIDs are shown to admins only.
     """
     progress = dict(job.progress or {})
-    if not show_worker and isinstance(progress.get("worker"), str):
-        progress["worker"] = progress["worker"].split(":", 1)[0]
+    for key in () if show_worker else WORKER_KEYS:
+        if isinstance(progress.get(key), str):
+            progress[key] = progress[key].split(":", 1)[0]
     links = {"self": f"/api/v1/jobs/{job.id}"}
     if job.calibration_id is not None:
         links["calibration"] = f"/api/v1/calibrations/{job.calibration_id}"

@@ -453,7 +453,8 @@ def jobs_page(request: Request, user: WebSession = Depends(web_user()), session:
     """Job history (live status of the unfinished ones) and the recalibration schedules."""
     rows = session.scalars(select(tables.Job).order_by(tables.Job.id.desc()).limit(100)).all()
     gears = [g.name for g in gear_registry.list_gears(session)]
-    return render(request, "jobs.html", user, active="jobs", jobs=[job_summary(j) for j in rows],
+    jobs = [job_summary(j, show_worker=user.key.role == "admin") for j in rows]
+    return render(request, "jobs.html", user, active="jobs", jobs=jobs,
                   schedules=_schedules(session, gears), saved=saved, error=error, error_gear=error_gear)
 
 
