@@ -25,9 +25,13 @@ from sqlalchemy import Engine, inspect
 from service.db import make_engine
 from service.settings import get_settings
 
+#: ``migrations/`` beside this code in a source checkout (it wins, so that a checkout -- or a git worktree sharing
+#: another checkout's editable install -- runs its own scripts).
+_CHECKOUT_MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
 #: The Alembic script directory: ``migrations/`` of the project, installed as the resource package
 #: ``shimmylab_migrations`` (a directory on disk, as Alembic needs).
-MIGRATIONS_DIR = Path(str(resources.files("shimmylab_migrations"))).resolve()
+MIGRATIONS_DIR = (_CHECKOUT_MIGRATIONS if (_CHECKOUT_MIGRATIONS / "env.py").is_file()
+                  else Path(str(resources.files("shimmylab_migrations"))).resolve())
 
 
 def alembic_config(url: str | None = None, *, engine: Engine | None = None) -> Config:

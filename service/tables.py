@@ -458,6 +458,18 @@ class ApiKey(Base):
     revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
+class RevokedSession(Base):
+    """A dashboard session ended by sign-out before its expiry: its cookie's nonce, refused until the cookie
+    would have expired anyway (then the row may be pruned)."""
+
+    __tablename__ = "revoked_sessions"
+
+    nonce: Mapped[str] = mapped_column(String(64), primary_key=True)
+    key_id: Mapped[int] = mapped_column(Integer)
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime(), index=True)
+    revoked_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
 class Job(Base):
     """A durable calibration job (on demand or scheduled) and its state.
 

@@ -205,9 +205,11 @@ def login(request: Request, api_key: str = Form(""), csrf_token: str = Form(""),
 
 
 @router.post("/logout")
-def logout(csrf_token: str = Form(""), session: WebSession = Depends(web_user())) -> Response:
-    """End the session (the cookie is cleared); needs the CSRF token."""
+def logout(request: Request, csrf_token: str = Form(""), session: WebSession = Depends(web_user())) -> Response:
+    """End the session: revoked on the server (a copy of the cookie stops working too) and the cookie cleared;
+    needs the CSRF token."""
     _check_form_csrf(session, csrf_token)
+    signer_of(request).revoke(request.app.state.engine, session)
     response = RedirectResponse("/login", status_code=303)
     response.delete_cookie(COOKIE, path="/")
     return response

@@ -2,7 +2,10 @@
 
 The cookie holds ``<key id>.<expiry [unix s]>.<nonce>.<HMAC-SHA256 signature>``; nothing secret is in it and
 the plain API key is never stored. On every request the key id is looked up again (cached a few seconds), so
-a revoked key ends its sessions too. The CSRF token is bound to the session: ``HMAC(secret, "csrf:" + nonce)``.
+a revoked key ends its sessions too. Sign-out revokes the session on the server: its nonce goes to the table
+``revoked_sessions`` until the cookie's expiry, and a cookie whose nonce is there is refused (at once in the
+process that signed out, within :data:`REVOCATION_CACHE_S` in the others, and after restarts).
+The CSRF token is bound to the session: ``HMAC(secret, "csrf:" + nonce)``.
 Forms carry it as the hidden field ``csrf_token``, the JavaScript layer as the header ``X-CSRF-Token``; a
 state-changing request with the cookie but without the matching token answers 403.
 
@@ -19,15 +22,17 @@ import secrets
 import threading
 import time
 from dataclasses import dataclass
+from datetime import UTC, datetime
 
 import cachetools
 from pydantic_settings import BaseSettings, SettingsConfigDict
-from sqlalchemy import Engine
+from sqlalchemy import Engine, delete
 from starlette.requests import HTTPConnection
 
 from service.auth import KeyInfo, _info
+from service.common import utcnow
 from service.db import session_scope
-from service.tables import ApiKey
+from service.tables import ApiKey, RevokedSession
 
 #: Name of the session cookie.
 COOKIE = "shimmylab_session"
@@ -35,6 +40,8 @@ COOKIE = "shimmylab_session"
 CSRF_HEADER = "x-csrf-token"
 #: Form field of the CSRF token.
 CSRF_FIELD = "csrf_token"
+#: How long a process trusts that a session is not revoked before it looks again [s].
+REVOCATION_CACHE_S = 5.0
 #: Methods that change nothing (no CSRF token needed).
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
@@ -66,6 +73,7 @@ class WebSession:
     key: KeyInfo
     csrf: str
     expires: int
+    nonce: str = ""
 
 
 class SessionSigner:
@@ -76,6 +84,8 @@ class SessionSigner:
         secret = self.settings.session_secret or secrets.token_hex(32)
         self._secret = secret.encode("utf-8")
         self._keys: cachetools.TTLCache[int, KeyInfo | None] = cachetools.TTLCache(10_000, 5.0)
+        self._live: cachetools.TTLCache[str, bool] = cachetools.TTLCache(10_000, REVOCATION_CACHE_S)
+        self._revoked: cachetools.TTLCache[str, bool] = cachetools.TTLCache(10_000, self.settings.session_ttl_s)
         self._lock = threading.Lock()
 
     def _mac(self, message: str) -> str:
@@ -102,6 +112,30 @@ class SessionSigner:
             self._keys[key_id] = info
         return info
 
+    def _is_revoked(self, engine: Engine, nonce: str) -> bool:
+        with self._lock:
+            if nonce in self._revoked:
+                return True
+            if nonce in self._live:
+                return False
+        with session_scope(engine) as s:
+            revoked = s.get(RevokedSession, nonce) is not None
+        with self._lock:
+            (self._revoked if revoked else self._live)[nonce] = True
+        return revoked
+
+    def revoke(self, engine: Engine, session: WebSession) -> None:
+        """End ``session`` on the server: its nonce is refused from now on, by every process sharing the
+        database, until the cookie's expiry; rows of sessions that have expired are pruned."""
+        expires = datetime.fromtimestamp(session.expires, UTC)
+        with session_scope(engine, write=True) as s:
+            s.execute(delete(RevokedSession).where(RevokedSession.expires_at < utcnow()))
+            if s.get(RevokedSession, session.nonce) is None:
+                s.add(RevokedSession(nonce=session.nonce, key_id=session.key.id, expires_at=expires))
+        with self._lock:
+            self._live.pop(session.nonce, None)
+            self._revoked[session.nonce] = True
+
     def forget(self, key_id: int) -> None:
         """Drop a cached key (after a revocation through this process)."""
         with self._lock:
@@ -121,9 +155,9 @@ class SessionSigner:
         if expires < (now or time.time()):
             return None
         info = self._key(engine, int(parts[0]))
-        if info is None:
+        if info is None or self._is_revoked(engine, parts[2]):
             return None
-        return WebSession(key=info, csrf=self.csrf_of(parts[2]), expires=expires)
+        return WebSession(key=info, csrf=self.csrf_of(parts[2]), expires=expires, nonce=parts[2])
 
 
 def signer_of(conn: HTTPConnection) -> SessionSigner:
