@@ -38,7 +38,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from calibration.errors import GearFileError
+from calibration.errors import GearFileError, ShimmyError
 from calibration.gear import (
     BENCH_SCHEMA,
     ENVELOPE_SCHEMA,
@@ -49,6 +49,7 @@ from calibration.gear import (
     Gear,
     bending_inertia,
     bundled_gears,
+    check_domain,
     contact_height,
     envelope,
     gear_from_dict,
@@ -61,8 +62,6 @@ MAX_GEAR_BYTES = 256 * 1024
 #: A gear name: letters, digits, ``_ . -``, starting with a letter or digit, at most 200 characters.
 NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,199}"
 _NAME = re.compile(NAME_PATTERN)
-#: Largest version number (the column is a 32-bit integer).
-MAX_VERSION = 2**31 - 1
 #: Strut lengths at which :func:`derived` tabulates the stiffness over the envelope's L1 range [-].
 STIFFNESS_POINTS = 7
 
@@ -100,6 +99,14 @@ class GearTooLargeError(InvalidGearError):
     """The gear file is over the size limit."""
 
     code = "too_large"
+
+
+class GearBusyError(GearRegistryError):
+    """Concurrent registrations kept taking the version first: the content is valid, retry shortly."""
+
+    status = 503
+    code = "gear_busy"
+    retry_after_s = 1
 
 
 class GearNotFoundError(GearRegistryError, LookupError):
@@ -188,7 +195,61 @@ def parse(text: str | bytes, *, name: str | None = None, default_name: str | Non
     except GearFileError as exc:
         raise InvalidGearError(str(exc), key=exc.key) from None
     check_name(gear.name)
+    check_usable(gear)
     return gear
+
+
+#: Condition field of :func:`calibration.gear.check_domain` -> the gear-file key that sets its nominal value.
+_NOMINAL_KEY = {"strut_outer_length": "L1", "speed": "speed", "load": "load", "p_L": "p_L", "p_R": "p_R"}
+
+
+def _non_finite(value: Any, path: str = "") -> str | None:
+    """The path of the first non-finite float in a JSON-like tree, or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else path
+    if isinstance(value, Mapping):
+        items = value.items()
+    elif isinstance(value, list | tuple):
+        items = enumerate(value)
+    else:
+        return None
+    for k, v in items:
+        found = _non_finite(v, f"{path}.{k}" if path else str(k))
+        if found is not None:
+            return found
+    return None
+
+
+def check_usable(gear: Gear) -> dict[str, Any]:
+    """Evaluate ``gear`` at its own nominal condition, as every later use will: the condition within the model's
+    physical domain (:func:`calibration.gear.check_domain`: bounds and the tyre law F_zi < k_vi R / 2.25), and
+    the :func:`derived` quantities (strut stiffness, nominal modes) finite.
+
+    Returns
+    -------
+    dict
+        The :func:`derived` quantities.
+
+    Raises
+    ------
+    InvalidGearError
+        Naming the key whose value makes the gear unusable (``""`` when no single key is to blame).
+    """
+    violations = check_domain(gear, {})
+    if violations:
+        v = violations[0]
+        raise InvalidGearError(f"{gear.source}: the gear's nominal condition is outside the model's domain: "
+                               f"{v.message}", key=_NOMINAL_KEY.get(v.field, v.field))
+    try:
+        out = derived(gear)
+    except (ShimmyError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        raise InvalidGearError(f"{gear.source}: the model cannot be evaluated at the gear's nominal condition: "
+                               f"{exc}", key=getattr(exc, "field", None) or getattr(exc, "key", None) or "") from None
+    bad = _non_finite(out)
+    if bad is not None:
+        raise InvalidGearError(f"{gear.source}: the derived quantity {bad} is not finite at the gear's nominal "
+                               "condition; check the inertias, stiffnesses and damping of the file", key="")
+    return out
 
 
 def load(row: tables.Gear) -> Gear:
@@ -202,6 +263,24 @@ def load(row: tables.Gear) -> Gear:
 
 def _by_sha(session: Session, sha256: str) -> tables.Gear | None:
     return session.scalars(select(tables.Gear).where(tables.Gear.sha256 == sha256)).one_or_none()
+
+
+#: Key of the PostgreSQL transaction-level advisory lock that serialises the registry's writers.
+REGISTRY_LOCK = 0x5348_4D59_4745_4152  # "SHMYGEAR"
+#: Attempts of :func:`register` when a concurrent writer takes the version or the content first [-].
+REGISTER_ATTEMPTS = 5
+
+
+def lock_registry(session: Session) -> None:
+    """Serialise the gear registry's writers until the end of the session's transaction.
+
+    PostgreSQL: a transaction-level advisory lock (:data:`REGISTRY_LOCK`), so that concurrent registrations of
+    one name take their versions one after the other instead of colliding on the unique constraints. SQLite:
+    a no-op -- the write sessions of the registry begin with ``BEGIN IMMEDIATE``
+    (``session_scope(engine, write=True)``), which holds the database's write lock from the start.
+    """
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(select(func.pg_advisory_xact_lock(REGISTRY_LOCK)))
 
 
 def register(session: Session, toml_text: str | bytes, *, source: str, name: str | None = None,
@@ -235,10 +314,20 @@ def register(session: Session, toml_text: str | bytes, *, source: str, name: str
         Invalid content (nothing stored).
     GearConflictError
         The same content is registered under another name.
+    GearBusyError
+        Concurrent writers took the next version :data:`REGISTER_ATTEMPTS` times in a row (503, retry).
+
+    Notes
+    -----
+    On SQLite open the session with ``session_scope(engine, write=True)`` (the write lock up front, so that the
+    busy timeout applies); on PostgreSQL :func:`lock_registry` serialises the writers.
     """
     gear = parse(toml_text, name=name, default_name=default_name, source=label or name or default_name or "<upload>",
                  max_bytes=max_bytes)
-    for _attempt in range(5):
+    row = _by_sha(session, gear.sha256)
+    if row is None:  # a new content: writers of the registry take their turn (an existing one locks nothing)
+        lock_registry(session)
+    for _attempt in range(REGISTER_ATTEMPTS):
         row = _by_sha(session, gear.sha256)
         if row is not None:
             if row.name != gear.name:
@@ -254,7 +343,8 @@ def register(session: Session, toml_text: str | bytes, *, source: str, name: str
         except IntegrityError:  # a concurrent registration took this version or this content: look again
             continue
         return row, True
-    raise GearRegistryError(f"gear {gear.name!r}: could not register after 5 concurrent attempts; try again")
+    raise GearBusyError(f"gear {gear.name!r}: concurrent registrations took the next version {REGISTER_ATTEMPTS} "
+                        f"times; the content is valid, retry in {GearBusyError.retry_after_s} s")
 
 
 def register_bundled(engine: Engine) -> list[tuple[str, int, bool]]:
@@ -265,7 +355,7 @@ def register_bundled(engine: Engine) -> list[tuple[str, int, bool]]:
     from service.db import session_scope
 
     out = []
-    with session_scope(engine) as session:
+    with session_scope(engine, write=True) as session:
         for stem in bundled_gears():
             row, created = register(session, (GEAR_DIR / f"{stem}.toml").read_text(encoding="utf-8"),
                                     source="bundled", name=stem, max_bytes=math.inf)  # type: ignore[arg-type]
@@ -385,6 +475,7 @@ def delete(session: Session, name: str, version: int) -> None:
     GearInUseError
         Runs or calibrations use it (the message names them).
     """
+    lock_registry(session)
     row = resolve(session, name, version)
     used = usage(session, row)
     if used.used:

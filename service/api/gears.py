@@ -33,7 +33,7 @@ from starlette.requests import ClientDisconnect
 
 from service import gears
 from service.api._multipart import FORM_OVERHEAD, receive_upload
-from service.api.deps import Principal, get_engine, get_session, get_settings_dep, require_role
+from service.api.deps import Principal, get_engine, get_session, get_settings_dep, id_path, require_role
 from service.api.errors import ApiError, error_responses
 from service.db import session_scope
 from service.settings import Settings
@@ -44,7 +44,7 @@ router = APIRouter(tags=["gears"])
 TOML_TYPES = ("application/toml", "text/plain", "text/toml", "application/x-toml")
 
 GearName = Path(..., pattern=f"^{gears.NAME_PATTERN}$", max_length=200, description="gear name, e.g. `bench-uav`")
-GearVersion = Path(..., ge=1, le=gears.MAX_VERSION, description="version of the gear name (1, 2, ...)")
+GearVersion = id_path("version of the gear name (1, 2, ...)")
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -178,7 +178,10 @@ class GearList(BaseModel):
 def registry_error(exc: gears.GearRegistryError) -> ApiError:
     """The :class:`ApiError` of a registry error (its status, code and key as ``field``)."""
     field = exc.key if exc.key else ("file" if exc.status == 422 else None)
-    return ApiError(exc.status, exc.code, str(exc), field=field, extra={"key": exc.key})
+    retry = getattr(exc, "retry_after_s", None)
+    headers = {"Retry-After": str(retry)} if retry is not None else None
+    return ApiError(exc.status, exc.code, str(exc), field=field, headers=headers,
+                    extra={"key": exc.key, **({"retry_after": retry} if retry is not None else {})})
 
 
 def _show(session: Session, name: str, version: int | None = None) -> dict[str, Any]:
@@ -297,21 +300,23 @@ async def register_gear(
 
     source = f"api:key {principal.key_id}" if principal.key_id is not None else "api"
 
-    def store() -> dict[str, Any]:
-        with session_scope(engine) as session:
+    def store() -> tuple[dict[str, Any], JSONResponse]:
+        with session_scope(engine, write=True) as session:
             row, created = gears.register(session, data, source=source, name=name, default_name=default_name,
                                           max_bytes=limit)
             session.flush()
-            return {**gears.show(session, row.name, row.version), "created": created}
+            body = {**gears.show(session, row.name, row.version), "created": created}
+            out = GearRegisteredOut.model_validate(body).model_dump(mode="json")
+            # rendered inside the transaction: an answer that cannot be sent stores nothing
+            return out, JSONResponse(out, status_code=201 if created else 200)
 
     try:
-        body = await run_in_threadpool(store)
+        out, response = await run_in_threadpool(store)
     except gears.GearRegistryError as exc:
         raise registry_error(exc) from None
-    out = GearRegisteredOut.model_validate(body).model_dump(mode="json")
-    headers = {"Location": f"{request.scope.get('root_path', '')}/api/v1/gears/{out['name']}/versions/"
-                           f"{out['version']}"}
-    return JSONResponse(out, status_code=201 if out["created"] else 200, headers=headers)
+    response.headers["Location"] = (f"{request.scope.get('root_path', '')}/api/v1/gears/{out['name']}/versions/"
+                                    f"{out['version']}")
+    return response
 
 
 @router.get("/gears", response_model=GearList, summary="List the registered gears",
@@ -350,7 +355,7 @@ def delete_gear_version(name: str = GearName, version: int = GearVersion,
                         engine: Engine = Depends(get_engine)) -> Response:
     """Delete a version no run and no calibration uses (409 `gear_in_use`, naming them, otherwise). Role admin."""
     try:
-        with session_scope(engine) as session:
+        with session_scope(engine, write=True) as session:
             gears.delete(session, name, version)
     except gears.GearRegistryError as exc:
         raise registry_error(exc) from None

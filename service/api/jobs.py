@@ -14,18 +14,16 @@ from contextlib import asynccontextmanager
 from datetime import datetime
 from typing import Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
+from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from service.api.deps import Principal, get_engine, get_session, require_role
+from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
 from service.api.errors import ApiError, error_responses
 from service.jobs import Dispatcher, make_dispatcher
 from service.tables import Job
-
-MAX_ID = 2**31 - 1
 
 
 @asynccontextmanager
@@ -88,15 +86,21 @@ class JobPage(BaseModel):
     offset: int = Field(description="jobs skipped [-]")
 
 
-def job_summary(job: Job, *, show_worker: bool = True) -> dict[str, Any]:
+#: Progress keys that name a worker as ``<kind>:<host>:<pid>``: the worker running the job, and the one it was
+#: recovered from.
+WORKER_KEYS = ("worker", "recovered_from")
+
+
+def job_summary(job: Job, *, show_worker: bool = False) -> dict[str, Any]:
     """The :class:`JobOut` body of a job row.
 
-    ``show_worker`` false (callers below role admin) cuts ``progress.worker`` (``<kind>:<host>:<pid>``) to its
-    kind, so the host name and PID of the worker are shown to admins only (issue 13 item 7).
+    ``show_worker`` false (the default: callers below role admin) cuts every worker identity of the progress
+    (:data:`WORKER_KEYS`, ``<kind>:<host>:<pid>``) to its kind, so host names and PIDs are shown to admins only.
     """
     progress = dict(job.progress or {})
-    if not show_worker and isinstance(progress.get("worker"), str):
-        progress["worker"] = progress["worker"].split(":", 1)[0]
+    for key in () if show_worker else WORKER_KEYS:
+        if isinstance(progress.get(key), str):
+            progress[key] = progress[key].split(":", 1)[0]
     links = {"self": f"/api/v1/jobs/{job.id}"}
     if job.calibration_id is not None:
         links["calibration"] = f"/api/v1/calibrations/{job.calibration_id}"
@@ -109,7 +113,7 @@ def job_summary(job: Job, *, show_worker: bool = True) -> dict[str, Any]:
 
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="One job",
             responses=error_responses(401, 403, 404, 422))
-def get_job(job_id: int = Path(..., ge=1, le=MAX_ID, description="job id"),
+def get_job(job_id: int = id_path("job id"),
             principal: Principal = Depends(require_role("reader")), session: Session = Depends(get_session)) -> Any:
     """Status, progress, the calibration it produced, error, attempts and timestamps of a job. The worker's host
     name and PID (`progress.worker`) are shown to admin keys only."""
@@ -125,7 +129,7 @@ def list_jobs(gear: str | None = Query(None, max_length=200, description="gear n
                   None, description="job state"),
               kind: Literal["calibration", "recalibration"] | None = Query(None, description="job kind"),
               limit: int = Query(50, ge=1, le=500, description="page size [-]"),
-              offset: int = Query(0, ge=0, le=MAX_ID, description="jobs to skip [-]"),
+              offset: int = offset_query("jobs to skip [-]"),
               principal: Principal = Depends(require_role("reader")),
               session: Session = Depends(get_session)) -> Any:
     """Jobs matching the filters, newest first, with the total count (worker host and PID for admins only)."""

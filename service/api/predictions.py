@@ -40,7 +40,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from calibration.errors import ShimmyError
-from calibration.gear import SCHEMA, Gear, check_condition, envelope
+from calibration.gear import SCHEMA, Gear, check_condition, check_domain, envelope
 from calibration.parameters import QUANTITIES
 from calibration.predict import Condition, predict
 from service import gears
@@ -48,14 +48,11 @@ from service.api._cache import LoadedCalibration, calibration_store
 from service.api.budget import bounded, run_bounded
 from service.api.deps import Principal, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
-from service.common import jsonable
+from service.common import ID_PATTERN, jsonable
 
 router = APIRouter(tags=["predictions"], dependencies=[Depends(single_query_values)])
 
 Uncertainty = Literal["linearised", "samples"]
-#: A calibration id 1..2**31 - 1 (ids are 32-bit integers), as a pattern so that the schema says what is accepted.
-ID_PATTERN = ("[1-9][0-9]{0,8}|1[0-9]{9}|20[0-9]{8}|21[0-3][0-9]{7}|214[0-6][0-9]{6}|2147[0-3][0-9]{5}"
-              "|21474[0-7][0-9]{4}|214748[0-2][0-9]{3}|2147483[0-5][0-9]{2}|21474836[0-3][0-9]|214748364[0-7]")
 CALIBRATION_REF = f"^(latest|nominal|{ID_PATTERN})$"
 #: The note of a nominal prediction.
 NOMINAL_NOTE = ("nominal: the gear file's own coefficients, no calibration; no uncertainty is available (calibrate "
@@ -254,13 +251,31 @@ def envelope_error(gear: Gear, violations: list[Any], prefix: str = "", field_pr
                                           for v in violations], "envelope": env.as_dict()})
 
 
+def domain_error(gear: Gear, violations: list[Any], prefix: str = "", field_prefix: str = "") -> ApiError:
+    """422 ``outside_model_domain``: the first field outside the model's physical domain (the request's name), with
+    every violation; ``extrapolate`` does not lift it."""
+    first = violations[0]
+    field = USER_FIELD.get(first.field, first.field)
+    return ApiError(422, "outside_model_domain", f"{prefix}{first.message} (gear {gear.name!r})",
+                    field=field_prefix + field,
+                    extra={"violations": [{**v.as_dict(), "field": USER_FIELD.get(v.field, v.field)}
+                                          for v in violations]})
+
+
 def check_envelope(gear: Gear, cond: ConditionIn, extrapolate: bool, prefix: str = "",
                    field_prefix: str = "") -> bool:
-    """True when ``cond`` lies outside the envelope and ``extrapolate`` allows it; 422 when it does not."""
-    L1, V, load, p, _vmin, _vmax = cond.key()
-    violations = check_condition(gear, {"strut_outer_length": L1, "speed": V, "load": load, "p_L": p, "p_R": p})
+    """True when ``cond`` lies outside the envelope and ``extrapolate`` allows it; 422 ``outside_envelope`` when
+    it does not, and 422 ``outside_model_domain`` outside the physical bounds (:func:`calibration.gear.check_domain`)
+    whatever ``extrapolate`` says."""
+    L1, V, load, p, vmin, vmax = cond.key()
+    condition = {"strut_outer_length": L1, "speed": V, "load": load, "p_L": p, "p_R": p}
+    violations = check_condition(gear, condition)
     if violations and not extrapolate:
         raise envelope_error(gear, violations, prefix, field_prefix)
+    speeds = [V, *(v for v in (vmin, vmax) if v is not None)]
+    domain = check_domain(gear, {**condition, "speed": speeds})
+    if domain:
+        raise domain_error(gear, domain, prefix, field_prefix)
     return bool(violations)
 
 

@@ -29,7 +29,7 @@ from service import gears as gear_registry
 from service import tables
 from service.api import calibrations as cal_api
 from service.api import schedules as sched_api
-from service.api.deps import get_engine, get_session, get_settings_dep
+from service.api.deps import get_engine, get_session, get_settings_dep, id_path, id_query
 from service.api.errors import ApiError
 from service.api.jobs import job_summary
 from service.auth import has_role, verify_key
@@ -206,9 +206,11 @@ def login(request: Request, api_key: str = Form(""), csrf_token: str = Form(""),
 
 
 @router.post("/logout")
-def logout(csrf_token: str = Form(""), session: WebSession = Depends(web_user())) -> Response:
-    """End the session (the cookie is cleared); needs the CSRF token."""
+def logout(request: Request, csrf_token: str = Form(""), session: WebSession = Depends(web_user())) -> Response:
+    """End the session: revoked on the server (a copy of the cookie stops working too) and the cookie cleared;
+    needs the CSRF token."""
     _check_form_csrf(session, csrf_token)
+    signer_of(request).revoke(request.app.state.engine, session)
     response = RedirectResponse("/login", status_code=303)
     response.delete_cookie(COOKIE, path="/")
     return response
@@ -325,7 +327,7 @@ def channel_view(ch: dict[str, Any]) -> dict[str, Any]:
 
 
 @router.get("/runs/{run_id}")
-def run_page(request: Request, run_id: int, user: WebSession = Depends(web_user()),
+def run_page(request: Request, run_id: int = id_path("run id"), user: WebSession = Depends(web_user()),
              session: Session = Depends(get_session)) -> Response:
     """One run: metadata, provenance, features, its channels (a table when there are several) and the
     interactive spectrum of each channel -- main band with f_d and its feature band, bending band with f_b
@@ -373,8 +375,8 @@ def calibrations_page(request: Request, user: WebSession = Depends(web_user()),
 
 
 @router.get("/calibrations/{calibration_id}")
-def calibration_page(request: Request, calibration_id: int, user: WebSession = Depends(web_user()),
-                     session: Session = Depends(get_session)) -> Response:
+def calibration_page(request: Request, calibration_id: int = id_path("calibration id"),
+                     user: WebSession = Depends(web_user()), session: Session = Depends(get_session)) -> Response:
     """A calibration: coefficients ± SE, correlation heat map, identifiability, residuals, warnings."""
     row = session.get(tables.Calibration, calibration_id, options=[selectinload(tables.Calibration.runs)])
     if row is None:
@@ -455,7 +457,8 @@ def jobs_page(request: Request, user: WebSession = Depends(web_user()), session:
     """Job history (live status of the unfinished ones) and the recalibration schedules."""
     rows = session.scalars(select(tables.Job).order_by(tables.Job.id.desc()).limit(100)).all()
     gears = [g.name for g in gear_registry.list_gears(session)]
-    return render(request, "jobs.html", user, active="jobs", jobs=[job_summary(j) for j in rows],
+    jobs = [job_summary(j, show_worker=user.key.role == "admin") for j in rows]
+    return render(request, "jobs.html", user, active="jobs", jobs=jobs,
                   schedules=_schedules(session, gears), saved=saved, error=error, error_gear=error_gear)
 
 
@@ -488,8 +491,8 @@ def gears_page(request: Request, user: WebSession = Depends(web_user()),
 
 
 @router.get("/gears/{name}")
-def gear_page(request: Request, name: str, version: int | None = None, user: WebSession = Depends(web_user()),
-              session: Session = Depends(get_session)) -> Response:
+def gear_page(request: Request, name: str, version: int | None = id_query("gear version"),
+              user: WebSession = Depends(web_user()), session: Session = Depends(get_session)) -> Response:
     """A gear version: versions, envelope, nominal stiffness over L1 and the nominal modes."""
     try:
         shown = gear_registry.show(session, name, version)
