@@ -49,7 +49,7 @@ from calibration.fit import (
 from calibration.gear import SCHEMA, SWITCHES, Gear
 from calibration.spectrum import ALGORITHM_VERSION
 from service import tables
-from service.common import code_version
+from service.common import MAX_ID, code_version
 from service.db import session_scope
 from service.ingest.queries import current_features
 
@@ -63,8 +63,6 @@ def gear_of_row(row: tables.Gear) -> Gear:
 
 #: Names a calibration may vary besides the gear-file keys and switches (``c_theta`` = C_theta + C_sh).
 EXTRA_VARY = ("c_theta", "q")
-#: Largest id of an integer column [-].
-MAX_ID = 2**31 - 1
 
 
 def _check_vary(names: list[str]) -> list[str]:

@@ -40,6 +40,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from service.common import MAX_ID
 from service.ingest.errors import IngestError, InvalidMetadataError
 from service.ingest.record import Record
 from service.ingest.uff import RecordInfo
@@ -60,9 +61,9 @@ class ChannelSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    record: int | None = Field(None, ge=1, le=2**31 - 1,
+    record: int | None = Field(None, ge=1, le=MAX_ID,
                                description="1-based record number (dataset 58 or value column)")
-    point: int | None = Field(None, ge=1, le=2**31 - 1, description="scan point number (the UFF node of dataset "
+    point: int | None = Field(None, ge=1, le=MAX_ID, description="scan point number (the UFF node of dataset "
                               "2411/15 and 58): the point's vibrometer (response) time record")
     role: Literal["lateral", "torsion", "other"] = Field(description="lateral, torsion or other")
     position: float | None = Field(None, allow_inf_nan=False,

@@ -60,6 +60,7 @@ from calibration import spectrum
 from calibration.errors import GearFileError
 from calibration.gear import Gear, check_condition, load_gear
 from calibration.parameters import QUANTITIES, canonical_name
+from service.common import MAX_ID
 from service.ingest.channels import ChannelSpec
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
 from service.settings import Settings, get_settings
@@ -211,8 +212,6 @@ def ingest_flags(samples: np.ndarray, fs: float) -> list[str]:
 # ------------------------------------------------------------------------------------------ metadata
 
 
-#: Largest record number, node or id [-] (32-bit integers).
-MAX_ID = 2**31 - 1
 #: Form and manifest spellings of non-quantity fields, on top of :data:`calibration.parameters.ALIASES`.
 _FIELD_ALIASES = {"gear": ("gear_id",), "label": ("id", "run_id")}
 
