@@ -33,14 +33,18 @@ Steps of :func:`clean_record`:
    then fitted jointly by linear least squares (cos and sin of each line's phase) and subtracted. With a
    tacho, rotation orders follow the flywheel's measured angle (order tracking), so a wandering speed does
    not smear them.
-   An unexplained line that carries more power than the whole continuous spectrum of the 2-50 Hz band is
-   the structure's own tone (a limit cycle, the shimmy itself) and is kept, as are its harmonics.
+   A line found where a known source's line is expected is that source's. An unexplained line that
+   carries more power than the whole continuous spectrum of the 2-50 Hz band is the structure's own tone
+   (a limit cycle, the shimmy itself) and is kept, as are its harmonics. Without a tacho a limit cycle
+   within the speed tolerance of a rotation order cannot be told from that order; with one, the order's
+   frequency is known to 1/(2T).
 
 Units: frequencies [Hz], samples in the record's SI unit, line amplitudes as velocity [m/s].
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -488,16 +492,16 @@ def _search(sp: _Spectra, centre: float, half: float, source: str, order: float 
     threshold is that of the largest of ~2 half T independent exponential ordinates at false-alarm
     probability :data:`FALSE_ALARM` (at least :data:`TRACKED_LINE_RATIO`)."""
     step = sp.f[1] - sp.f[0]
-    half = max(half, 1.5 * step)
+    half = max(half, 2.0 * step)
     lo = int(np.searchsorted(sp.f, centre - half, side="left"))
     hi = int(np.searchsorted(sp.f, centre + half, side="right"))
     threshold = max(TRACKED_LINE_RATIO, math.log(max(2.0 * half * sp.T, 1.0) / FALSE_ALARM))
     if hi - lo < 1 or centre + half + NEIGHBOURHOOD[1] / sp.T > sp.f[-1]:
-        return _Candidate(centre, source, 0.0, order, threshold, 1.0)
+        return _Candidate(centre, source, 0.0, order, threshold, 1.0, centre, half)
     j = lo + int(np.argmax(sp.I[lo:hi]))
     f0 = _refine(sp, j)
     ratio = float(sp.I[j] / _local_level(sp, np.array([j]))[0])
-    return _Candidate(f0, source, ratio, order, threshold, abs(f0 - centre) / half)
+    return _Candidate(f0, source, ratio, order, threshold, abs(f0 - centre) / half, centre, half)
 
 
 @dataclass
@@ -508,6 +512,8 @@ class _Candidate:
     angle_order: float | None = None  # with a tacho: phase = angle_order * flywheel angle
     threshold: float = 0.0
     offset: float = 0.0  # |found - expected| / search half width [-]
+    centre: float = 0.0  # expected frequency [Hz] and search half width [Hz] of a known source's line
+    half: float = 0.0
 
 
 def _family(sp: _Spectra, fundamental: float, rel: float, f_top: float, label: str,
@@ -524,9 +530,13 @@ def _family(sp: _Spectra, fundamental: float, rel: float, f_top: float, label: s
     hits = [(k, c) for k, c in zip(ks, first, strict=True) if c.ratio > c.threshold]
     if not hits:
         return first
+    # the strongest hit sets the fundamental; hits that disagree with it (another source's line inside a
+    # wide search window) are left out of its estimate
+    step = float(sp.f[1] - sp.f[0])
+    k0, c0 = max(hits, key=lambda kc: kc[1].ratio)
+    hits = [(k, c) for k, c in hits if abs(c.frequency / k - c0.frequency / k0) * k <= 2.0 * step]
     w = np.array([c.ratio for _, c in hits])
     f1 = float(np.sum(w * np.array([c.frequency / k for k, c in hits])) / np.sum(w))
-    step = float(sp.f[1] - sp.f[0])
     return [_search(sp, k * f1, 2.0 * step, f"{label} k={k}", None if order_of is None else k * order_of)
             for k in ks]
 
@@ -547,10 +557,9 @@ def _known(sp: _Spectra, bench: BenchLines | None, tacho: Tacho | None,
     out: list[_Candidate] = []
     if bench is None:
         return out
-    T = sp.T
     f_top = min(ORDERS_F_TOP, float(sp.f[-1]))
-    if tacho is not None and sp_angle is not None:
-        out += _family(sp_angle, tacho.revolution_hz, 1.0 / (T * tacho.revolution_hz), f_top, "rim", 1.0)
+    if tacho is not None and sp_angle is not None:  # in the angle domain order k sits at k f_rev: +- 1/(2T)
+        out += _family(sp_angle, tacho.revolution_hz, 0.0, f_top, "rim", 1.0)
     elif bench.rim_radius:
         out += _family(sp, bench.speed / (2.0 * math.pi * bench.rim_radius), SPEED_TOLERANCE, f_top, "rim", None)
     if bench.wheel_radius:
@@ -558,7 +567,7 @@ def _known(sp: _Spectra, bench: BenchLines | None, tacho: Tacho | None,
         if tracked:
             order = bench.rim_radius / bench.wheel_radius
             f_w = tacho.revolution_hz * order
-            out += _family(sp_angle, f_w, 1.0 / (T * f_w), f_top, "wheel", order)
+            out += _family(sp_angle, f_w, 0.0, f_top, "wheel", order)
         else:
             speed = tacho.speed if (tacho is not None and tacho.speed is not None) else bench.speed
             out += _family(sp, speed / (2.0 * math.pi * bench.wheel_radius), SPEED_TOLERANCE, f_top, "wheel", None)
@@ -649,7 +658,17 @@ def _select(sp: _Spectra, known: list[_Candidate], detected: list[_Candidate], t
     def near(c: _Candidate, u: _Candidate) -> bool:
         return abs(c.frequency - u.frequency) <= max(step, wander * u.frequency if u.angle_order else 0.0)
 
-    rest = [c for c in detected if not any(near(c, u) for u in uniq)]
+    rest = []
+    for c in detected:
+        if any(near(c, u) for u in uniq):
+            continue
+        # a line where a known source's line is expected is that source's, however weak the source's own
+        # search found it (an order amplified at a resonance stands out in the time domain first)
+        owner = next((k for k in known if abs(c.frequency - k.centre) <= k.half + step), None)
+        if owner is not None:
+            uniq.append(dataclasses.replace(c, source=owner.source, angle_order=owner.angle_order))
+        else:
+            rest.append(c)
     # the band's continuous power against each unexplained tone's power a^2/2 = 3 I/(2 T)
     lo, hi = (int(np.searchsorted(sp.fw, b)) for b in TONE_BAND)
     band_power = float(np.sum(sp.Pw[lo:hi]) * sp.df_welch)
