@@ -745,7 +745,10 @@ def channel_spectra(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], varia
                     bending: bool = True, linearisation: Linearisation | None = None) -> ChannelSpectra:
     """The expected Welch PSD of every channel of every stable run (BENCH.md 4.1, 9.3), one batched
     evaluation: S_c(f) = |c (j 2 pi f I - A)^-1 B|^2 q V + N0_c, c = z e_phi' (lateral) or r e_theta'
-    (torsion), A from :func:`linear_system`.
+    (torsion), A from :func:`linear_system`. Channels of one run and role (siblings, :func:`sibling_groups`,
+    e.g. the points of a scan) share one unit-position spectrum: pos^2 E[Welch](S_unit) + N0 E[Welch](1), equal
+    to their own spectra to round-off (1e-14 relative); a channel alone in its run and role is computed from its
+    own transfer function, as before.
 
     Parameters
     ----------
@@ -792,16 +795,98 @@ def channel_spectra(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], varia
     stable = stable_run[table.run]
     rows = np.flatnonzero(stable)
     speed = params.values[:, IDX["V"]]
-    if rows.size:
-        lam, r = channel_response(A, table.output_matrix()[rows], table.run[rows])
-        s_w = q[table.run[rows]] * speed[table.run[rows]]
-        P[rows] = expected_welch(bins, modal_psd(lam, r, expected_welch_grid(bins), s_w, table.noise_psd[rows]))
-        lat = np.array([table.role[c] == "lateral" for c in rows], dtype=bool)
+    unit, shared = sibling_groups(table, rows)
+    alone = rows[~shared]
+    if alone.size:   # a channel alone in its run and role: its own response, as always
+        lam, r = channel_response(A, table.output_matrix()[alone], table.run[alone])
+        s_w = q[table.run[alone]] * speed[table.run[alone]]
+        P[alone] = expected_welch(bins, modal_psd(lam, r, expected_welch_grid(bins), s_w, table.noise_psd[alone]))
+        lat = np.array([table.role[c] == "lateral" for c in alone], dtype=bool)
         if bending and lat.any():
             sel = np.flatnonzero(lat)
-            Pb[rows[sel]] = bend.expected_welch_bending(modal_psd(lam[sel], r[sel], bend.bending_grid(), s_w[sel],
-                                                                  table.noise_psd[rows[sel]]))
+            Pb[alone[sel]] = bend.expected_welch_bending(modal_psd(lam[sel], r[sel], bend.bending_grid(), s_w[sel],
+                                                                   table.noise_psd[alone[sel]]))
+    if unit.size:    # siblings: S_c = pos_c^2 S_unit + N0_c, the unit-position spectrum once per run and role
+        _sibling_spectra(A, table, rows[shared], unit[shared], q * speed, bins, P, Pb if bending else None)
     return ChannelSpectra(table, params, max_real_run, stable, bins, P, fbins, Pb)
+
+
+def sibling_groups(table: ChannelTable, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The channels among ``rows`` that share their run and role with another of ``rows`` (siblings).
+
+    Siblings differ only by their position and noise floor: a lateral channel reads z phi', a torsion channel
+    r theta', so S_c(f) = pos_c^2 |H_unit(f)|^2 q V + N0_c with one unit-position transfer function H_unit
+    per run and role (BENCH.md 4.1, 9.3).
+
+    Parameters
+    ----------
+    table : ChannelTable
+        The channels.
+    rows : numpy.ndarray
+        (R,) channel indices considered (e.g. the stable ones) [-].
+
+    Returns
+    -------
+    (group, shared) : tuple of numpy.ndarray
+        group (R,) int: the index of the row's (run, role) group, numbered in order of first appearance;
+        shared (R,) bool: the group holds more than one of ``rows``.
+    """
+    rows = np.asarray(rows, dtype=int)
+    keys: dict[tuple[int, str], int] = {}
+    group = np.array([keys.setdefault((int(table.run[c]), table.role[c]), len(keys)) for c in rows], dtype=int)
+    shared = np.bincount(group, minlength=len(keys))[group] > 1 if rows.size else np.zeros(0, dtype=bool)
+    return group, shared
+
+
+def _sibling_spectra(A: np.ndarray, table: ChannelTable, rows: np.ndarray, group: np.ndarray, s_w_run: np.ndarray,
+                     bins: np.ndarray, P: np.ndarray, Pb: np.ndarray | None) -> None:
+    """Fill the expected Welch PSDs of sibling channels ``rows`` (:func:`sibling_groups`) into P (and, for
+    lateral ones, Pb when given): E[Welch](pos^2 S_unit + N0) = pos^2 E[Welch](S_unit) + N0 E[Welch](1), the
+    expected Welch estimate being linear; S_unit is the noise-free PSD at position 1 m, one per group.
+
+    Parameters
+    ----------
+    A : numpy.ndarray
+        (N, 6, 6) state matrices of the runs.
+    table : ChannelTable
+        The channels.
+    rows, group : numpy.ndarray
+        (R,) sibling channel indices and their group numbers [-].
+    s_w_run : numpy.ndarray
+        (N,) disturbance PSD q V of each run [(m/s)^2/Hz].
+    bins : numpy.ndarray
+        Main-band Welch bins [Hz].
+    P, Pb : numpy.ndarray
+        (C, K) main and (C, Kb) bending PSDs [(m/s)^2/Hz], filled in place; Pb None: no bending band.
+    """
+    from calibration import bending as bend
+    from calibration.spectrum import expected_welch, expected_welch_grid
+
+    groups, first = np.unique(group, return_index=True)
+    reps = rows[first]
+    unit_out = np.zeros((reps.size, 6))
+    for i, c in enumerate(reps):
+        unit_out[i, _PHI_DOT if table.role[c] == "lateral" else _THETA_DOT] = 1.0
+    run = table.run[reps]
+    lam, r = channel_response(A, unit_out, run)
+    at = np.searchsorted(groups, group)            # each sibling's row in the unit spectra
+    pos2 = table.position[rows] ** 2
+    noise = table.noise_psd[rows]
+    grid = expected_welch_grid(bins)
+    E = expected_welch(bins, modal_psd(lam, r, grid, s_w_run[run], 0.0))
+    P[rows] = pos2[:, None] * E[at] + noise[:, None] * expected_welch(bins, np.ones(grid.size))[None, :]
+    if Pb is None:
+        return
+    lat_rep = np.array([table.role[c] == "lateral" for c in reps], dtype=bool)
+    if not lat_rep.any():
+        return
+    sel = np.flatnonzero(lat_rep)
+    bgrid = bend.bending_grid()
+    Eb = np.zeros((reps.size, bend.bending_bins().size))
+    Eb[sel] = bend.expected_welch_bending(modal_psd(lam[sel], r[sel], bgrid, s_w_run[run[sel]], 0.0))
+    lat = lat_rep[at]
+    one_b = bend.expected_welch_bending(np.ones(bgrid.size))
+    Pb[rows[lat]] = pos2[lat, None] * Eb[at[lat]] + noise[lat, None] * one_b[None, :]
 
 
 def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], variant: str = "paper", *,

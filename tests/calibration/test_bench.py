@@ -104,3 +104,44 @@ def test_limit_cycles_and_peak_fits_on_threads_equal_the_sequential_ones(bench_g
     for (P1, f1), (P2, f2) in zip(sequential, threaded, strict=True):
         np.testing.assert_array_equal(P1, P2)
         assert f1 == f2
+
+
+def test_sibling_channels_share_their_run_and_role_spectrum(bench_gear):
+    """Channels of one run and role (siblings) take pos^2 x the unit-position expected spectrum + N0: the same
+    spectra as each channel predicted alone (its own transfer function) to round-off, the same features to the
+    peak fits' stopping tolerance; a run without siblings keeps the channel-by-channel path bit for bit."""
+    from calibration.bench import Channel, channel_features, channel_spectra, sibling_groups
+
+    theta = {"k_lambda": 0.85, "c_theta": 0.33, "C_phi": 3.6, "q": 1.3e-6}
+    chans = [Channel("lateral", z, n0) for z, n0 in ((0.02, 1e-12), (0.09, 4e-12), (0.16, None))] + \
+        [Channel("torsion", r) for r in (0.02, 0.05, 0.09)]
+    cells = ((0.17, 5.0), (0.11, 20.0))
+    runs = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": V, "channels": chans}
+                                               for L, V in cells])
+    sp = channel_spectra(bench_gear, runs, theta)
+    group, shared = sibling_groups(sp.table, np.arange(sp.table.size))
+    assert shared.all() and np.unique(group).size == 4           # 2 runs x 2 roles
+    pred = channel_features(sp)[0].feature_matrix()
+    for c, ch in enumerate(chans * len(cells)):
+        L, V = cells[c // len(chans)]
+        alone = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": V, "channels": [ch]}])
+        one = channel_spectra(bench_gear, alone, theta)
+        np.testing.assert_allclose(sp.psd[c], one.psd[0], rtol=1e-13, atol=0)
+        if ch.role == "lateral":
+            np.testing.assert_allclose(sp.bending_psd[c], one.bending_psd[0], rtol=1e-13, atol=0)
+        else:
+            assert np.isnan(sp.bending_psd[c]).all()
+        # a 1e-14 change of the spectrum moves a fit's stopping point by up to a few 1e-9 (zeta)
+        np.testing.assert_allclose(pred[c], channel_features(one)[0].feature_matrix()[0], rtol=2e-8)
+
+    pair = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": V,
+                                                "channels": [Channel("lateral", 0.08), Channel("torsion", 0.05)]}
+                                               for L, V in cells])
+    sp2 = channel_spectra(bench_gear, pair, theta)
+    assert not sibling_groups(sp2.table, np.arange(sp2.table.size))[1].any()
+    for c in range(sp2.table.size):
+        alone = BenchRuns.from_records(bench_gear, [{"strut_outer_length": cells[c // 2][0], "speed": cells[c // 2][1],
+                                                     "channels": [pair.channels[c // 2][c % 2]]}])
+        one = channel_spectra(bench_gear, alone, theta)
+        np.testing.assert_array_equal(sp2.psd[c], one.psd[0])
+        np.testing.assert_array_equal(sp2.bending_psd[c], one.bending_psd[0])
