@@ -309,4 +309,4 @@ def test_the_lines_taken_out_are_marked_on_the_channel_spectrum(server, page_as,
     assert [s.split(":")[0] for s in drawn["text"]] == [ln["source"] for ln in shown]
     taken = page.locator("#features .conditioning").inner_text()
     assert all(f"{ln['source']} at" in taken for ln in lines) and "drop-outs" in taken
-    page.screenshot(path=str(tmp_path / "lines.png"))
+    page.screenshot(path=str(tmp_path / "lines.png"), full_page=True)
