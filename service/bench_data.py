@@ -78,6 +78,23 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def write_uff_sets(path: str | Path, sets: Sequence[dict[str, Any]]) -> None:
+    """Write UFF datasets (pyuff dictionaries) as one file, atomically: to a temporary name, then renamed, so
+    that a reader never sees a half-written file."""
+    import pyuff
+
+    dest = Path(path)
+    tmp = dest.with_name(f".{dest.name}.partial")
+    if tmp.exists():
+        tmp.unlink()
+    try:
+        pyuff.UFF(str(tmp)).write_sets(list(sets), mode="add")
+        os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
 def write_uff58b(path: str | Path, samples: np.ndarray, fs: float, *, id1: str = "NONE", id2: str = "NONE",
                  node: int = UFF_NODE, direction: int = UFF_DIRECTION) -> None:
     """Write one velocity record [m/s] as a binary UFF dataset 58 (double precision) to a NEW file.
@@ -98,12 +115,7 @@ def write_uff58b(path: str | Path, samples: np.ndarray, fs: float, *, id1: str =
     node, direction : int
         Response node and direction (record 6).
     """
-    import pyuff
 
-    dest = Path(path)
-    tmp = dest.with_name(f".{dest.name}.partial")
-    if tmp.exists():
-        tmp.unlink()
     data = np.ascontiguousarray(samples, dtype=np.float64)
     dset = {
         "type": 58, "binary": 1, "func_type": 1, "id1": id1[:80], "id2": id2[:80], "id3": "NONE",
@@ -114,12 +126,7 @@ def write_uff58b(path: str | Path, samples: np.ndarray, fs: float, *, id1: str =
         "orddenom_spec_data_type": 0, "z_axis_spec_data_type": 0,
         "data": data, "x": np.arange(data.size) / float(fs),
     }
-    try:
-        pyuff.UFF(str(tmp)).write_sets([dset], mode="add")
-        os.replace(tmp, dest)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    write_uff_sets(path, [dset])
 
 
 def write_csv(path: str | Path, samples: np.ndarray, fs: float) -> None:
@@ -279,12 +286,7 @@ def write_uff_scan(path: str | Path, samples: np.ndarray, fs: float, geometry: d
     id1, id2 : str
         UFF ID lines.
     """
-    import pyuff
 
-    dest = Path(path)
-    tmp = dest.with_name(f".{dest.name}.partial")
-    if tmp.exists():
-        tmp.unlink()
     nodes = [SCAN_NODES[r] for r in roles]
     xyz = np.array([geometry[r] for r in roles], dtype=float)
     sets: list[dict[str, Any]] = [{"type": 15, "node_nums": np.array(nodes, dtype=float),
@@ -300,12 +302,7 @@ def write_uff_scan(path: str | Path, samples: np.ndarray, fs: float, geometry: d
             "ordinate_spec_data_type": 11, "ordinate_axis_lab": "Velocity", "ordinate_axis_units_lab": "m/s",
             "orddenom_spec_data_type": 0, "z_axis_spec_data_type": 0,
             "data": data, "x": np.arange(data.size) / float(fs)})
-    try:
-        pyuff.UFF(str(tmp)).write_sets(sets, mode="add")
-        os.replace(tmp, dest)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    write_uff_sets(path, sets)
 
 
 def _jsonable(value: Any) -> Any:
@@ -554,7 +551,6 @@ def write_psv_scan(path: str | Path, points: Sequence[ScanPoint], fs: float, *, 
     id2 : str
         ID line 2 of every dataset 58.
     """
-    import pyuff
 
     if not points:
         raise ValueError("a scan needs at least one point")
@@ -592,13 +588,4 @@ def write_psv_scan(path: str | Path, points: Sequence[ScanPoint], fs: float, *, 
             sets.append(_psv_58(ap, f, node=p.node, id1=PSV_AP_ID1, id2=id2, entity="Vib", binary=binary,
                                 func_type=UFF_AUTO_SPECTRUM, abscissa=(UFF_ABSCISSA_FREQUENCY, "Frequency", "Hz"),
                                 ordinate=(11, "Velocity^2", "(m/s)^2")))
-    dest = Path(path)
-    tmp = dest.with_name(f".{dest.name}.partial")
-    if tmp.exists():
-        tmp.unlink()
-    try:
-        pyuff.UFF(str(tmp)).write_sets(sets, mode="add")
-        os.replace(tmp, dest)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    write_uff_sets(path, sets)

@@ -268,6 +268,20 @@ def resolve_gear_name(engine: Engine, name: str) -> str:
     return name
 
 
+async def _receive(request: Request, principal: Principal, settings: Settings) -> Any:
+    """The multipart upload of a request, after the uploader's rate limit (429 with Retry-After past it)."""
+    wait = request.app.state.upload_limiter.acquire(f"key:{principal.key_id}")
+    if wait > 0:
+        retry = max(1, math.ceil(wait))
+        raise ApiError(429, "rate_limited", f"too many uploads: over {settings.upload_rate_limit_per_minute} per "
+                       f"minute; retry in {retry} s", headers={"Retry-After": str(retry)}, extra={"retry_after": retry})
+    try:
+        return await receive_upload(request, file_field="file", max_file_bytes=settings.max_upload_bytes,
+                                    chunk_bytes=settings.upload_chunk_bytes, tmp_dir=settings.upload_tmp_dir)
+    except ClientDisconnect:
+        raise ApiError(400, "client_disconnected", "the client went away during the upload") from None
+
+
 @router.post(
     "/runs", response_model=UploadOut, status_code=201, summary="Upload a bench record",
     openapi_extra=_upload_schema(),
@@ -285,17 +299,7 @@ async def upload_run(request: Request, principal: Principal = Depends(require_ro
     size limit; 415 an unknown file format; 422 invalid content or metadata, with the reason and the field.
     Needs an API key of role uploader or admin.
     """
-    limiter = request.app.state.upload_limiter
-    wait = limiter.acquire(f"key:{principal.key_id}")
-    if wait > 0:
-        retry = max(1, math.ceil(wait))
-        raise ApiError(429, "rate_limited", f"too many uploads: over {settings.upload_rate_limit_per_minute} per "
-                       f"minute; retry in {retry} s", headers={"Retry-After": str(retry)}, extra={"retry_after": retry})
-    try:
-        upload = await receive_upload(request, file_field="file", max_file_bytes=settings.max_upload_bytes,
-                                      chunk_bytes=settings.upload_chunk_bytes, tmp_dir=settings.upload_tmp_dir)
-    except ClientDisconnect:
-        raise ApiError(400, "client_disconnected", "the client went away during the upload") from None
+    upload = await _receive(request, principal, settings)
     try:
         if upload.path is None:
             raise ApiError(422, "missing", "form field 'file' (the record file) is required", field="file")
@@ -412,17 +416,7 @@ async def inspect_run_file(request: Request, principal: Principal = Depends(requ
     position the geometry rule gives it. Map the channels of `POST /runs` from it (`channels`, by `point` or
     `record`). Nothing is stored. Multipart form: `file`, optional `z_m` [m]. Needs role uploader or admin;
     counts against the upload rate limit."""
-    limiter = request.app.state.upload_limiter
-    wait = limiter.acquire(f"key:{principal.key_id}")
-    if wait > 0:
-        retry = max(1, math.ceil(wait))
-        raise ApiError(429, "rate_limited", f"too many uploads: over {settings.upload_rate_limit_per_minute} per "
-                       f"minute; retry in {retry} s", headers={"Retry-After": str(retry)}, extra={"retry_after": retry})
-    try:
-        upload = await receive_upload(request, file_field="file", max_file_bytes=settings.max_upload_bytes,
-                                      chunk_bytes=settings.upload_chunk_bytes, tmp_dir=settings.upload_tmp_dir)
-    except ClientDisconnect:
-        raise ApiError(400, "client_disconnected", "the client went away during the upload") from None
+    upload = await _receive(request, principal, settings)
     try:
         if upload.path is None:
             raise ApiError(422, "missing", "form field 'file' (the record file) is required", field="file")
