@@ -85,10 +85,12 @@ DRIFT_Z = 4.0
 #: Lines: a detected (unexplained) line's periodogram exceeds the continuous spectrum by this factor [-].
 LINE_RATIO = 40.0
 #: Lines: a known source's line (rotation order, mains) is searched within its frequency tolerance; its
-#: threshold is ln(N / FALSE_ALARM) for N ~ 2 half-width T independent ordinates searched, at least
-#: TRACKED_LINE_RATIO (an order that follows a tacho's angle: its frequency is known, not searched) [-].
-FALSE_ALARM = 1.0e-6
-TRACKED_LINE_RATIO = 12.0
+#: threshold is ln(N / FALSE_ALARM) for N ~ 2 half-width T independent ordinates searched (the local level is
+#: itself a noisy median, hence the small probability), at least TRACKED_LINE_RATIO, which is the threshold
+#: of a line whose frequency is known to 1/T (an order that follows a tacho's angle; a harmonic of a found
+#: fundamental) [-].
+FALSE_ALARM = 1.0e-8
+TRACKED_LINE_RATIO = 14.0
 #: Lines: rotation orders are searched up to this frequency [Hz] (the main band and its margin; higher
 #: orders' runout is small, and any that stands out is found by the detector).
 ORDERS_F_TOP = 60.0
@@ -495,7 +497,8 @@ def _search(sp: _Spectra, centre: float, half: float, source: str, order: float 
     half = max(half, 2.0 * step)
     lo = int(np.searchsorted(sp.f, centre - half, side="left"))
     hi = int(np.searchsorted(sp.f, centre + half, side="right"))
-    threshold = max(TRACKED_LINE_RATIO, math.log(max(2.0 * half * sp.T, 1.0) / FALSE_ALARM))
+    searched = 2.0 * half * sp.T  # independent ordinates in the window
+    threshold = TRACKED_LINE_RATIO if searched <= 2.0 else max(TRACKED_LINE_RATIO, math.log(searched / FALSE_ALARM))
     if hi - lo < 1 or centre + half + NEIGHBOURHOOD[1] / sp.T > sp.f[-1]:
         return _Candidate(centre, source, 0.0, order, threshold, 1.0, centre, half)
     j = lo + int(np.argmax(sp.I[lo:hi]))

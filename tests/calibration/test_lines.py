@@ -167,3 +167,24 @@ def test_a_tacho_without_pulses_is_refused_naming_the_channel(twins):
     with pytest.raises(ChannelError) as exc:
         measure_channels(recs, bench=BenchLines(10.0, R, 0.4, 50.0))
     assert exc.value.field == "channels[0].reference"
+
+
+def test_the_bundled_ideal_scan_runs_have_nothing_taken_out():
+    """The 24 channels of the bundled synthetic scan runs carry no line, drop-out or drift: nothing may be
+    found in them (a 6th mains harmonic was once reported in one torsion channel)."""
+    import json
+    from pathlib import Path
+
+    import pyuff
+
+    folder = Path(__file__).resolve().parents[2] / "data" / "bench" / "scan"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    found = []
+    for run in manifest["runs"]:
+        sets = [d for d in pyuff.UFF(str(folder / run["file"])).read_sets() if d["type"] == 58]
+        for d in sets:
+            x = np.asarray(d["data"], dtype=float)
+            _, cond = clean_record(x, run["fs"], BenchLines(run["speed"], R, 0.4, 50.0))
+            if cond.lines or cond.dropouts or cond.drift:
+                found.append((run["id"], d["rsp_node"], cond.to_dict()))
+    assert not found, found
