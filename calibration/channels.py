@@ -165,7 +165,8 @@ def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | 
             samples, cond = clean_record(rec.samples, rec.fs, bench, quantity=rec.quantity,
                                          reference=rec.reference, reference_field=f"channels[{i}].reference")
         except LineError as exc:
-            raise ChannelError(str(exc), exc.field) from None
+            field = exc.field if exc.field.startswith("channels[") else f"channels[{i}].{exc.field}"
+            raise ChannelError(f"channels[{i}]: {exc}" if field != exc.field else str(exc), field) from None
         main = spectrum.measure_features(samples, rec.fs, rec.quantity, uncertainty=uncertainty)
         bend = (bending.measure_bending(samples, rec.fs, rec.quantity, uncertainty=uncertainty)
                 if rec.role == "lateral" else None)

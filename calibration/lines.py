@@ -70,6 +70,11 @@ BURST_WINDOW = 5.0e-3
 #: Drop-outs: chance of a false burst in a whole record; sets the threshold from the window's
 #: chi-square (at least BURST_RATIO) [-].
 BURST_FALSE_ALARM = 1.0e-3
+#: Drop-outs: chance of a false hold in a whole record, with the record's own rate of equal neighbours [-].
+HOLD_FALSE_ALARM = 1.0e-3
+#: Drop-outs: bursts are looked for only where the top band starts above this [Hz] (the structure's modes
+#: lie below it; at fs < 1 kHz the band would hold the bending mode).
+BURST_BAND_MIN = 300.0
 #: Drop-outs: the top band starts at this fraction of the Nyquist frequency [-].
 BURST_BAND = 0.6
 #: Drop-outs: a burst's local energy exceeds this multiple of the robust mean local energy [-].
@@ -80,8 +85,9 @@ AR_ORDER = 40
 AR_MAX_CLUSTER = 4096
 #: Drop-outs: samples added either side of a detected drop-out [s].
 DROPOUT_PAD = 1.0e-3
-#: Drift: the straight line is removed where its slope exceeds this many standard errors [-].
-DRIFT_Z = 4.0
+#: Drift: the straight line is removed where its slope exceeds this many standard errors [-] (the standard
+#: error from the PSD at 0.1-0.5 Hz underestimates it for channels whose PSD rises towards DC).
+DRIFT_Z = 8.0
 #: Lines: a detected (unexplained) line's periodogram exceeds the continuous spectrum by this factor [-].
 LINE_RATIO = 40.0
 #: Lines: a known source's line (rotation order, mains) is searched within its frequency tolerance; its
@@ -96,9 +102,15 @@ TRACKED_LINE_RATIO = 14.0
 ORDERS_F_TOP = 60.0
 #: Lines: an unexplained line must also keep its phase over the record: the coherence of its amplitudes in
 #: COHERENCE_BLOCKS consecutive blocks at least COHERENCE_MIN (random response: 1/K on average, above 0.6
-#: with probability 0.4^(K-1) = 1 %) [-].
-COHERENCE_BLOCKS = 6
+#: with probability 0.4^(K-1) = 4e-5 for independent blocks; a lightly damped mode loses its phase within
+#: 1/(pi zeta f), 6 s at zeta = 0.005 and 10 Hz, against blocks of T/12) [-], and be as narrow as the window:
+#: its periodogram at +-1/T at most LINE_SHAPE of its peak (a sinusoid: 0.25 for the Hann window) and at
+#: +-2/T, the window's first null, at most LINE_NULL [-]. A mains line, whose frequency never wanders, must
+#: keep its phase too.
+COHERENCE_BLOCKS = 12
 COHERENCE_MIN = 0.6
+LINE_SHAPE = 0.45
+LINE_NULL = 0.1
 #: Lines: the continuous level about a frequency is the median periodogram 3/T to 15/T either side [-].
 NEIGHBOURHOOD = (3.0, 15.0)
 #: Lines: relative search half width about a rotation order computed from the stated speed [-].
@@ -116,6 +128,8 @@ LINE_F_TOP = 650.0
 TONE_BAND = (2.0, 50.0)
 #: Tacho: a pulse is a crossing of the midpoint between the 1st and 99.9th percentiles; at least this many.
 TACHO_MIN_PULSES = 3
+#: Mains frequencies of the world's grids [Hz]: a line at one of their harmonics is never the structure's tone.
+MAINS_FREQUENCIES = (50.0, 60.0)
 #: Tacho: pulses stand out of the baseline by at least this many baseline noise RMS [-], and their
 #: intervals scatter by at most this fraction (a flywheel's speed wanders by a fraction of a percent) [-].
 TACHO_CONTRAST = 20.0
@@ -129,12 +143,16 @@ _SEGMENT = 10.0
 #: The settings, stored with every feature row (JSON-serialisable).
 CONDITIONING_PARAMS: dict[str, Any] = {
     "spec": "BENCH.md section 11.4; calibration/lines.py",
-    "dropouts": {"hold_min_samples": HOLD_MIN_SAMPLES, "hold_tolerance": HOLD_TOLERANCE, "burst_window_s": BURST_WINDOW,
+    "dropouts": {"hold_min_samples": HOLD_MIN_SAMPLES, "hold_tolerance": HOLD_TOLERANCE,
+                 "near_hold_min_samples": NEAR_HOLD_MIN_SAMPLES, "hold_false_alarm": HOLD_FALSE_ALARM,
+                 "burst_band": BURST_BAND, "burst_band_min_hz": BURST_BAND_MIN, "ar_max_cluster": AR_MAX_CLUSTER,
+                 "burst_window_s": BURST_WINDOW,
                  "burst_ratio": BURST_RATIO,
                  "burst_false_alarm": BURST_FALSE_ALARM, "pad_s": DROPOUT_PAD,
                  "fill": f"least-squares AR({AR_ORDER}) interpolation"},
     "drift": {"fit": "least-squares straight line over the record", "removed_if_z_above": DRIFT_Z},
     "lines": {"line_ratio": LINE_RATIO, "coherence": {"blocks": COHERENCE_BLOCKS, "min": COHERENCE_MIN},
+              "shape": {"at_1_over_T": LINE_SHAPE, "at_2_over_T": LINE_NULL},
               "false_alarm": FALSE_ALARM, "orders_f_top_hz": ORDERS_F_TOP,
               "tracked_line_ratio": TRACKED_LINE_RATIO, "neighbourhood_over_T": list(NEIGHBOURHOOD),
               "speed_tolerance": SPEED_TOLERANCE, "mains_tolerance": MAINS_TOLERANCE, "pad": PAD,
@@ -253,7 +271,9 @@ class Conditioning:
     tacho : Tacho or None
         The tacho reading, if a reference record was given.
     flags : tuple of str
-        ``dropouts`` (some found), ``speed_mismatch`` (tacho speed and stated speed differ > 1 %).
+        ``dropouts`` (some found), ``speed_mismatch`` (tacho speed and stated speed differ > 1 %),
+        ``kept_tone`` (an unexplained tone was kept as the structure's own: a limit cycle, or a rotation
+        order whose radius is unknown).
     """
 
     lines: tuple[Line, ...] = ()
@@ -277,9 +297,12 @@ class Conditioning:
 def read_tacho(samples: Any, fs: float, rim_radius: float | None = None, *, field: str = "reference") -> Tacho:
     """Flywheel revolution rate, speed and wander from a once-per-revolution tacho record.
 
-    A pulse is a rising crossing of the midpoint between the record's 1st and 99.9th percentiles, its time
-    interpolated linearly between the two samples either side; pulses closer than half the median interval
-    are merged. The angle is 2 pi per pulse, interpolated linearly in time.
+    The pulses are on the record's sparse side (either polarity): a pulse is a crossing, away from the
+    baseline (the median), of half the largest excursion, its time interpolated linearly between the two
+    samples either side; pulses closer than half the median interval are merged, and an interval of about
+    n median intervals counts n revolutions (missing pulses). The revolution rate is a least-squares fit of
+    the pulse times against the revolution count; the angle is 2 pi per revolution, interpolated linearly in
+    time.
 
     Parameters
     ----------
@@ -300,18 +323,18 @@ def read_tacho(samples: Any, fs: float, rim_radius: float | None = None, *, fiel
     x = np.asarray(samples, dtype=float).ravel()
     if x.size < 3 or not np.all(np.isfinite(x)):
         raise LineError(f"{field}: the tacho record is empty or holds non-finite samples", field, "tacho")
-    lo, hi = np.percentile(x, [1.0, 99.9])
-    if not hi > lo:
-        raise LineError(f"{field}: the tacho record has no pulses (it is flat)", field, "tacho_no_pulses")
-    mid = 0.5 * (lo + hi)
-    base = x[x < mid]
-    spread = 1.4826 * float(np.median(np.abs(base - np.median(base)))) if base.size else 0.0
-    if hi - lo < TACHO_CONTRAST * spread:
-        raise LineError(f"{field}: the tacho record has no pulses: its range ({hi - lo:.3g}) is not "
+    med = float(np.median(x))
+    sign = 1.0 if x.max() - med >= med - x.min() else -1.0  # the pulses are on the sparse side
+    z = sign * (x - med)
+    peak = float(z.max())
+    spread = 1.4826 * float(np.median(np.abs(z)))
+    if not peak > 0 or peak < TACHO_CONTRAST * spread:
+        raise LineError(f"{field}: the tacho record has no pulses: its largest excursion ({peak:.3g}) is not "
                         f"{TACHO_CONTRAST:g} times its baseline's noise ({spread:.3g}), as a once-per-revolution "
                         "pulse train's would be", field, "tacho_no_pulses")
-    up = np.flatnonzero((x[:-1] < mid) & (x[1:] >= mid))
-    times = (up + (mid - x[up]) / (x[up + 1] - x[up])) / fs
+    mid = 0.5 * peak
+    up = np.flatnonzero((z[:-1] < mid) & (z[1:] >= mid))
+    times = (up + (mid - z[up]) / (z[up + 1] - z[up])) / fs
     if times.size >= 2:
         gap = np.median(np.diff(times))
         keep = np.concatenate(([True], np.diff(times) > 0.5 * gap))
@@ -321,19 +344,22 @@ def read_tacho(samples: Any, fs: float, rim_radius: float | None = None, *, fiel
                         "once-per-revolution pulses are needed to read the flywheel speed", field,
                         "tacho_no_pulses")
     periods = np.diff(times)
-    if float(np.std(periods) / np.mean(periods)) > TACHO_MAX_SPREAD:
+    # a missing pulse makes an interval of about 2 (or 3 ...) revolutions: count them as such
+    turns_per = np.maximum(1.0, np.round(periods / float(np.median(periods))))
+    per_turn = periods / turns_per
+    if float(np.std(per_turn) / np.mean(per_turn)) > TACHO_MAX_SPREAD:
         raise LineError(f"{field}: the tacho record's {times.size} pulses are not once per revolution: their "
-                        f"intervals scatter by {100 * float(np.std(periods) / np.mean(periods)):.0f} %", field,
+                        f"intervals scatter by {100 * float(np.std(per_turn) / np.mean(per_turn)):.0f} %", field,
                         "tacho_no_pulses")
-    rate = (times.size - 1) / float(times[-1] - times[0])
-    inst = 1.0 / periods
+    turns = np.concatenate(([0.0], np.cumsum(turns_per)))
+    rate = 1.0 / float(np.polyfit(turns, times, 1)[0])  # revolutions per second, a fit through every pulse
+    inst = 1.0 / per_turn
     wander = float(np.std(inst) / np.mean(inst)) if inst.size > 1 else 0.0
     t = np.arange(x.size) / fs
-    turns = np.arange(times.size, dtype=float)
-    angle = 2.0 * np.pi * np.interp(t, times, turns, left=np.nan, right=np.nan)
+    angle = 2.0 * np.pi * np.interp(t, times, turns)
     head, tail = t < times[0], t > times[-1]
-    angle[head] = 2.0 * np.pi * (t[head] - times[0]) / periods[0]
-    angle[tail] = 2.0 * np.pi * (turns[-1] + (t[tail] - times[-1]) / periods[-1])
+    angle[head] = 2.0 * np.pi * (t[head] - times[0]) / per_turn[0]
+    angle[tail] = 2.0 * np.pi * (turns[-1] + (t[tail] - times[-1]) / per_turn[-1])
     speed = None if rim_radius is None else 2.0 * np.pi * float(rim_radius) * rate
     return Tacho(float(rate), speed, wander, int(times.size), angle)
 
@@ -370,12 +396,16 @@ def find_dropouts(x: np.ndarray, fs: float, *, hold_tolerance: float = 0.0) -> n
     tol = hold_tolerance * 1.4826 * float(np.median(d1)) if hold_tolerance > 0 and d1.size else 0.0
     same = np.concatenate(([False], d1 <= tol))
     need = HOLD_MIN_SAMPLES - 1 if tol == 0.0 else NEAR_HOLD_MIN_SAMPLES - 1
+    p0 = float(np.mean(same[1:])) if n > 1 else 0.0  # chance that two neighbours are equal (quantised data)
+    if 0.0 < p0 < 1.0:
+        # a run of `need` repeats happens by chance n p0^need times: at most HOLD_FALSE_ALARM in the record
+        need = max(need, math.ceil(math.log(HOLD_FALSE_ALARM / n) / math.log(p0)))
     starts, ends = _runs(same)
     for s, e in zip(starts, ends, strict=True):
         if e - s >= need:  # e - s repeats: a run of e - s + 1 equal samples
             bad[s - 1:e] = True
     w = max(5, int(round(BURST_WINDOW * fs)))
-    if n > 8 * w:
+    if n > 8 * w and BURST_BAND * fs / 2.0 >= BURST_BAND_MIN:
         sos = scipy.signal.butter(6, BURST_BAND, btype="highpass", output="sos")
         hp = scipy.signal.sosfiltfilt(sos, x)
         hp[bad] = 0.0
@@ -413,30 +443,55 @@ def _fill(x: np.ndarray, bad: np.ndarray) -> np.ndarray:
     """Replace the drop-out samples by their least-squares AR interpolation (Janssen, Veldhuis & Vries 1986):
     the unknown samples minimise the prediction-error energy of an AR(p) model over the gap and p samples
     either side. Unlike a straight line, it carries a narrowband high-frequency response (the bending mode)
-    across the gap, so that the fill leaks no broadband error into the 2-50 Hz band."""
+    across the gap, so that the fill leaks little broadband error into the 2-50 Hz band.
+
+    The record's straight line through the good samples (offset and drift) is taken out first and put back
+    after, since the prediction-error filter does not pass a constant. The normal equations of a cluster
+    are banded (bandwidth p): N_ij = r_a(|u_i - u_j|), r_a the autocorrelation of the filter, solved in
+    O(n p^2) by a banded Cholesky factorisation. A cluster that touches the record's ends is solved by dense
+    least squares, and a stretch of gaps longer than :data:`AR_MAX_CLUSTER` samples by a straight line.
+    """
     good = np.flatnonzero(~bad)
     if good.size < 2 * AR_ORDER + 2:
         raise LineError("the record is drop-outs throughout: no good samples to read", "samples", "dropouts")
     p = AR_ORDER
-    a = _ar_coefficients(x, bad, p)
-    y = x.copy()
+    t = np.arange(x.size, dtype=float)
+    slope, icpt = np.polyfit(t[good], x[good], 1)
+    trend = slope * t + icpt
+    y = x - trend
+    a = _ar_coefficients(y, bad, p)
+    ra = np.correlate(a, a, mode="full")[p:]  # r_a(0..p)
     # gaps closer than p samples are solved together, each cluster with p good samples either side
     reach = np.convolve(bad.astype(np.int8), np.ones(2 * p + 1, dtype=np.int8), mode="same") > 0
     for lo, hi in zip(*_runs(reach), strict=True):
         seg = y[lo:hi].copy()
-        unk = bad[lo:hi]
-        m = seg.size - p
-        if m <= unk.sum() or unk.all() or seg.size > AR_MAX_CLUSTER:  # (a dense stretch: a straight line)
+        unk = bad[lo:hi].copy()
+        n_unk = int(unk.sum())
+        if seg.size - p <= n_unk or seg.size > AR_MAX_CLUSTER:  # (a dense stretch: a straight line)
             idx = lo + np.flatnonzero(unk)
-            y[idx] = np.interp(idx, good, x[good])
+            y[idx] = np.interp(idx, good, y[good])
             continue
-        # rows: prediction errors e_t = sum_i a_i x_(t-i) over the cluster
-        rows = np.lib.stride_tricks.sliding_window_view(np.arange(seg.size), p + 1)
-        M = np.zeros((m, seg.size))
-        M[np.arange(m)[:, None], rows] = a[::-1]
-        sol = np.linalg.lstsq(M[:, unk], -M[:, ~unk] @ seg[~unk], rcond=None)[0]
-        y[lo:hi][unk] = sol
-    return y
+        known = np.where(unk, 0.0, seg)
+        e0 = np.convolve(known, a, mode="full")[p:seg.size]  # prediction errors of the known samples, t >= p
+        u = np.flatnonzero(unk)
+        if lo == 0 or hi == x.size or u[0] < p or u[-1] >= seg.size - p:
+            rows = np.lib.stride_tricks.sliding_window_view(np.arange(seg.size), p + 1)
+            M = np.zeros((seg.size - p, seg.size))
+            M[np.arange(seg.size - p)[:, None], rows] = a[::-1]
+            sol = np.linalg.lstsq(M[:, unk], -M[:, ~unk] @ seg[~unk], rcond=None)[0]
+        else:
+            # N x_u = -A_u^T e0, (A_u^T e0)(u) = sum_k a_k e0(u + k) over the prediction rows t = u + k
+            e_full = np.zeros(seg.size + p)
+            e_full[p:seg.size] = e0
+            atb = np.correlate(e_full, a, mode="valid")[u]
+            bands = np.zeros((p + 1, n_unk))  # upper banded storage: bands[p - d, j] = N[j - d, j]
+            for d in range(min(p, n_unk - 1) + 1):
+                gap = u[d:] - u[:n_unk - d]
+                bands[p - d, d:] = np.where(gap <= p, ra[np.minimum(gap, p)], 0.0)
+            sol = scipy.linalg.solveh_banded(bands, -atb, lower=False)
+        seg[unk] = sol
+        y[lo:hi] = seg
+    return y + trend
 
 
 # ===================================================================================== lines
@@ -452,6 +507,10 @@ class _Spectra:
 
 
 def _spectra(x: np.ndarray, fs: float, f_top: float) -> _Spectra:
+    q = int(fs // (2.5 * f_top))  # only f <= f_top is searched: decimate a fast record first (memory, time)
+    if q >= 2:
+        x = scipy.signal.resample_poly(x, 1, q)
+        fs = fs / q
     n = x.size
     win = scipy.signal.get_window("hann", n)
     nfft = scipy.fft.next_fast_len(PAD * n, real=True)
@@ -528,7 +587,9 @@ def _family(sp: _Spectra, fundamental: float, rel: float, f_top: float, label: s
     if not fundamental > 0:
         return []
     ks = range(1, int(f_top / fundamental) + 1)
-    first = [_search(sp, k * fundamental, rel * k * fundamental, f"{label} k={k}",
+    # the stated speed's tolerance grows with k; above k = 3 the window stays the third harmonic's, and a
+    # higher harmonic is found in the second pass at k times the fundamental its lower ones give
+    first = [_search(sp, k * fundamental, rel * min(k, 3) * fundamental, f"{label} k={k}",
                      None if order_of is None else k * order_of) for k in ks]
     hits = [(k, c) for k, c in zip(ks, first, strict=True) if c.ratio > c.threshold]
     if not hits:
@@ -540,7 +601,8 @@ def _family(sp: _Spectra, fundamental: float, rel: float, f_top: float, label: s
     hits = [(k, c) for k, c in hits if abs(c.frequency / k - c0.frequency / k0) * k <= 2.0 * step]
     w = np.array([c.ratio for _, c in hits])
     f1 = float(np.sum(w * np.array([c.frequency / k for k, c in hits])) / np.sum(w))
-    return [_search(sp, k * f1, 2.0 * step, f"{label} k={k}", None if order_of is None else k * order_of)
+    scale = f1 / fundamental  # a tracked order's angle order follows the frequency found (a wheel's radius)
+    return [_search(sp, k * f1, 2.0 * step, f"{label} k={k}", None if order_of is None else k * order_of * scale)
             for k in ks]
 
 
@@ -570,7 +632,7 @@ def _known(sp: _Spectra, bench: BenchLines | None, tacho: Tacho | None,
         if tracked:
             order = bench.rim_radius / bench.wheel_radius
             f_w = tacho.revolution_hz * order
-            out += _family(sp_angle, f_w, 0.0, f_top, "wheel", order)
+            out += _family(sp_angle, f_w, SPEED_TOLERANCE, f_top, "wheel", order)  # R is known to ~1 %
         else:
             speed = tacho.speed if (tacho is not None and tacho.speed is not None) else bench.speed
             out += _family(sp, speed / (2.0 * math.pi * bench.wheel_radius), SPEED_TOLERANCE, f_top, "wheel", None)
@@ -591,8 +653,12 @@ def _detected(sp: _Spectra) -> list[_Candidate]:
     if not j.size:
         return []
     ratio = I[j] / _local_level(sp, j)
+    # as narrow as the window's kernel: I at +-1/T (PAD grid steps) at most LINE_SHAPE of the peak
+    side = np.maximum(I[np.clip(j - PAD, 0, I.size - 1)], I[np.clip(j + PAD, 0, I.size - 1)])
+    null = np.maximum(I[np.clip(j - 2 * PAD, 0, I.size - 1)], I[np.clip(j + 2 * PAD, 0, I.size - 1)])
+    narrow = (side <= LINE_SHAPE * I[j]) & (null <= LINE_NULL * I[j])
     return [_Candidate(_refine(sp, int(i)), "detected", float(r), threshold=LINE_RATIO)
-            for i, r in zip(j, ratio, strict=True) if r > LINE_RATIO]
+            for i, r, ok in zip(j, ratio, narrow, strict=True) if r > LINE_RATIO and ok]
 
 
 def _coherence(x: np.ndarray, fs: float, f0: float) -> float:
@@ -673,7 +739,8 @@ def _select(sp: _Spectra, known: list[_Candidate], detected: list[_Candidate], t
         else:
             rest.append(c)
     # the band's continuous power against each unexplained tone's power a^2/2 = 3 I/(2 T)
-    lo, hi = (int(np.searchsorted(sp.fw, b)) for b in TONE_BAND)
+    lo = int(np.searchsorted(sp.fw, TONE_BAND[0], side="left"))
+    hi = int(np.searchsorted(sp.fw, TONE_BAND[1] + 1e-9, side="right"))
     band_power = float(np.sum(sp.Pw[lo:hi]) * sp.df_welch)
 
     def power(c: _Candidate) -> float:  # a^2 / 2 = 3 I / (2 T)
@@ -686,7 +753,9 @@ def _select(sp: _Spectra, known: list[_Candidate], detected: list[_Candidate], t
         in_band = TONE_BAND[0] <= c.frequency <= TONE_BAND[1]
         harmonic = any(abs(c.frequency / f0 - round(c.frequency / f0)) * f0 <= step and round(c.frequency / f0) >= 2
                        for f0 in kept[:1])
-        if (in_band and not kept and power(c) > max(band_power, 0.0)) or harmonic:
+        mains = any(abs(c.frequency - k * fm) <= MAINS_TOLERANCE * k * fm
+                    for fm in MAINS_FREQUENCIES for k in range(1, int(c.frequency / fm) + 2))
+        if (in_band and not kept and not mains and power(c) > max(band_power, 0.0)) or harmonic:
             kept.append(c.frequency)
     lines = uniq + [c for c in rest if all(abs(c.frequency - k) > step for k in kept)]
     return sorted(lines, key=lambda c: c.frequency), sorted(kept)
@@ -763,7 +832,10 @@ def clean_record(samples: Any, fs: float, bench: BenchLines | None = None, *, qu
     sp = _spectra(x, fs, f_top)
     sp_angle = None if tacho is None else _angle_spectra(x, fs, tacho, min(ORDERS_F_TOP * 1.2, f_top))
     detected = [c for c in _detected(sp) if _coherence(x, fs, c.frequency) >= COHERENCE_MIN]
-    lines, kept = _select(sp, _known(sp, bench, tacho, sp_angle), detected, tacho)
+    known = [c if not (c.source.startswith("mains") and c.ratio > c.threshold
+                       and _coherence(x, fs, c.frequency) < COHERENCE_MIN) else dataclasses.replace(c, ratio=0.0)
+             for c in _known(sp, bench, tacho, sp_angle)]
+    lines, kept = _select(sp, known, detected, tacho)
     out_lines: list[Line] = []
     fitted = np.zeros(n)
     if lines:
@@ -782,5 +854,7 @@ def clean_record(samples: Any, fs: float, bench: BenchLines | None = None, *, qu
     if tacho is not None and tacho.speed is not None and bench is not None and bench.speed > 0 \
             and abs(tacho.speed / bench.speed - 1.0) > TACHO_MISMATCH:
         flags.append("speed_mismatch")
+    if kept:
+        flags.append("kept_tone")
     return x, Conditioning(tuple(out_lines), tuple(kept), int(starts.size), int(bad.sum()), float(slope), tacho,
                            tuple(flags))

@@ -188,3 +188,52 @@ def test_the_bundled_ideal_scan_runs_have_nothing_taken_out():
             if cond.lines or cond.dropouts or cond.drift:
                 found.append((run["id"], d["rsp_node"], cond.to_dict()))
     assert not found, found
+
+
+def test_drop_outs_on_a_record_with_an_offset_are_filled_at_its_level(twins):
+    """The AR fill works about the record's own level: with a 0.01 m/s decoder offset the features of a
+    record with drop-outs still agree with the clean twin's."""
+    y0, m0, _, _ = twins
+    fs, x = m0["fs"], y0[:, 0] + 0.01
+    rng = np.random.default_rng(8)
+    dirty = x.copy()
+    for s in rng.integers(100, x.size - 100, 60):
+        dirty[s:s + 12] = dirty[s - 1]  # holds of 6 ms
+    cleaned, cond = clean_record(dirty, fs, BenchLines(10.0, R, None, 50.0))
+    assert cond.dropouts >= 55
+    assert not _within(measure_features(x, fs), measure_features(cleaned, fs), 1.0)
+
+
+def test_a_lightly_damped_mode_is_not_a_line():
+    """The peak of a random mode with zeta = 0.005 is narrow, but it neither keeps its phase over the
+    record nor is as narrow as the window: nothing is taken out of it."""
+    import scipy.signal
+
+    fs, n = 1000.0, 60_000
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        w = 2 * np.pi * 10.0
+        b, a = scipy.signal.bilinear([1e-4 * w, 0.0], [1.0, 2 * 0.005 * w, w * w], fs)
+        x = scipy.signal.lfilter(b, a, rng.standard_normal(n)) + 1e-6 * rng.standard_normal(n)
+        _, cond = clean_record(x, fs, BenchLines(10.0, R, None, 50.0))
+        assert not cond.lines, (seed, cond.lines)
+
+
+def test_a_tacho_of_either_polarity_with_a_missing_pulse_reads_the_speed():
+    fs, n, rev = 2000.0, 60_000, 10.0 / (2 * np.pi * 0.4)
+    t = np.arange(n) / fs
+    pulses = (np.mod(t * rev, 1.0) < 1e-3 * rev).astype(float) * 5.0
+    k = int(np.flatnonzero(np.diff(pulses) > 0)[40]) + 1
+    pulses[k:k + 4] = 0.0  # one pulse lost
+    for signal in (pulses, 5.0 - pulses):
+        tacho = read_tacho(signal + 0.01 * np.random.default_rng(1).standard_normal(n), fs, 0.4)
+        assert tacho.speed == pytest.approx(10.0, rel=1e-4) and tacho.wander < 0.01
+
+
+def test_a_quantised_record_has_no_false_drop_outs(twins):
+    """16-bit data repeat neighbouring values by chance; a hold is only what is longer than chance allows."""
+    y0, m0, _, _ = twins
+    step = 2.0 / 65536 * 0.5  # a +-0.5 m/s range on 16 bits
+    x = np.round(y0[:, 0] / step) * step
+    _, cond = clean_record(x, m0["fs"], BenchLines(10.0, R, None, 50.0))
+    assert cond.dropouts == 0
