@@ -80,7 +80,13 @@ class ChannelFeatures:
     conditioning: Conditioning | None = None
 
 
-def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None) -> None:
+#: A torsion spot lies at most this many wheel tracks D from the steering axis (the fork, axle and wheels
+#: reach about D/2 + R): a radius beyond it is a unit or typing error, not a spot on the gear [-].
+TORSION_MAX_TRACKS = 2.0
+
+
+def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None,
+                   track: float | None = None) -> None:
     """Check a run's channels (issue 10, bad input): known roles, positions, a common sampling rate and length.
 
     Parameters
@@ -89,6 +95,9 @@ def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | No
         The channels (positions [m], fs [Hz]).
     strut_length : float, optional
         L1 + L2 [m]: a lateral spot must lie at 0 < z_m <= strut_length (only z_m > 0 is checked without it).
+    track : float, optional
+        The gear's wheel track D [m]: a torsion spot must lie at 0 < r <= TORSION_MAX_TRACKS D (only r > 0
+        is checked without it).
 
     Raises
     ------
@@ -117,6 +126,10 @@ def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | No
             if rec.role == "torsion" and pos <= 0.0:
                 raise ChannelError(f"channels[{i}].position = {pos:g} m: a torsion spot on the steering axis "
                                    "(r = 0) sees no r theta'; r must be > 0 m", f"channels[{i}].position")
+            if rec.role == "torsion" and track is not None and pos > TORSION_MAX_TRACKS * track:
+                raise ChannelError(f"channels[{i}].position = {pos:g} m: a torsion spot is on the gear, at most "
+                                   f"{TORSION_MAX_TRACKS:g} wheel tracks ({TORSION_MAX_TRACKS * track:g} m) from "
+                                   "the steering axis; is the radius in metres?", f"channels[{i}].position")
         if float(rec.fs) != fs0:
             raise ChannelError(f"channels[{i}].fs = {float(rec.fs):g} Hz differs from channels[0].fs = {fs0:g} Hz: "
                                "all channels of a run must share the sampling rate", f"channels[{i}].fs")
@@ -126,7 +139,8 @@ def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | No
 
 
 def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None,
-                     uncertainty: bool = True, bench: BenchLines | None = None) -> list[ChannelFeatures]:
+                     uncertainty: bool = True, bench: BenchLines | None = None,
+                     track: float | None = None) -> list[ChannelFeatures]:
     """Features of every channel of a run (BENCH.md 5 and 9.3) after :func:`check_channels`.
 
     Each lateral and torsion record is first cleaned by :func:`calibration.lines.clean_record`: drop-outs,
@@ -139,6 +153,8 @@ def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | 
         The channels (samples in SI units, fs [Hz], positions [m], optional tacho ``reference``).
     strut_length : float, optional
         L1 + L2 [m], for the lateral-position check.
+    track : float, optional
+        The gear's wheel track D [m], for the torsion-position check.
     uncertainty : bool
         Jackknife uncertainties (BENCH.md 5.3).
     bench : BenchLines, optional
@@ -155,7 +171,7 @@ def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | 
     ChannelError
         The channels disagree, or a channel's tacho record has no pulses (``field`` names it).
     """
-    check_channels(records, strut_length=strut_length)
+    check_channels(records, strut_length=strut_length, track=track)
     out = []
     for i, rec in enumerate(records):
         if rec.role == "other":

@@ -199,7 +199,8 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
         try:
             check_channels([ChannelRecord(c.spec.role, c.spec.position, c.record.samples, c.record.sampling_rate,
                                           c.record.quantity) for c in channels],
-                           strut_length=float(strut_length(meta.gear, meta.strut_outer_length)))
+                           strut_length=float(strut_length(meta.gear, meta.strut_outer_length)),
+                           track=float(meta.gear.params["D"]))
         except ChannelError as exc:
             raise InvalidMetadataError(f"{p.name}: {exc}", code="channels", field=exc.field) from None
     report_progress(progress, "validate", 0.4)

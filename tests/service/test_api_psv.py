@@ -122,3 +122,15 @@ def test_the_lines_taken_out_are_stored_and_served_with_the_channel(client, keys
     assert cond["tacho"]["speed"] == pytest.approx(10.0, rel=1e-3)
     spec = client.get(f"{RUNS}/{r.json()['run_id']}/channels/1/spectrum", headers=auth(keys["reader"])).json()
     assert spec["channel"]["features"]["conditioning"]["lines"] == cond["lines"]
+
+
+@pytest.mark.parametrize("radius", [60.0, 1e300])
+def test_a_torsion_spot_off_the_gear_is_refused_and_nothing_is_stored(client, keys, engine, psv, radius):
+    """A torsion radius of 60 m on a gear whose wheel track is 0.15 m (or 1e300 m) is a unit or typing error:
+    once stored it would corrupt every later calibration of the gear, so the upload is refused."""
+    mapping = [{"point": 4, "role": "lateral", "position": 0.08}, {"point": 9, "role": "torsion", "position": radius}]
+    r = _post(client, RUNS, keys["uploader"], psv, {**META, "channels": json.dumps(mapping)})
+    assert r.status_code == 422, r.text
+    assert r.json()["error"]["field"] == "channels[1].position", r.text
+    stored = row_counts(engine)
+    assert {k: v for k, v in stored.items() if k != "gears"} == dict.fromkeys(stored.keys() - {"gears"}, 0)
