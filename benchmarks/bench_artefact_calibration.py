@@ -20,7 +20,7 @@ import pickle
 import time
 
 import numpy as np
-from bench_artefact_features import artefacts
+from bench_artefact_features import add_artefact_arguments, artefacts
 
 from calibration.bench import BenchRuns, Channel
 from calibration.channels import ChannelRecord, feature_correlation, measure_channels
@@ -69,11 +69,7 @@ def scan_sets(gear, seed: int, duration: float, mains: float, radii: list[float]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=424242)
-    ap.add_argument("--duration", type=float, default=180.0)
-    ap.add_argument("--mains", type=float, default=50.0)
-    ap.add_argument("--rim-radius", type=float, nargs="*", default=[0.25, 0.4, 0.6])
-    ap.add_argument("--dropout-rate", type=float, default=1.0)
-    ap.add_argument("--no-tacho", action="store_true")
+    add_artefact_arguments(ap)
     ap.add_argument("--data", help="keep the measured runs in this pickle (written if absent, read if present)")
     args = ap.parse_args()
     gear = load_gear("bench-uav")

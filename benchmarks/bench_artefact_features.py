@@ -44,15 +44,20 @@ def features(y: np.ndarray, meta: dict, tacho: np.ndarray | None, bench: BenchLi
     return measure_channels(recs, bench=bench)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=2)
-    ap.add_argument("--first-seed", type=int, default=9100)
+def add_artefact_arguments(ap: argparse.ArgumentParser) -> None:
+    """The record and artefact options both artefact benchmarks take."""
     ap.add_argument("--duration", type=float, default=180.0)
     ap.add_argument("--rim-radius", type=float, nargs="*", default=[0.25, 0.4, 0.6])
     ap.add_argument("--mains", type=float, default=50.0)
     ap.add_argument("--dropout-rate", type=float, default=1.0)
     ap.add_argument("--no-tacho", action="store_true")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--first-seed", type=int, default=9100)
+    add_artefact_arguments(ap)
     ap.add_argument("--conditions", type=int, default=len(CONDITIONS))
     args = ap.parse_args()
     gear = load_gear("bench-uav")
