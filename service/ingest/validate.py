@@ -40,7 +40,7 @@ import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -64,6 +64,9 @@ from service.common import MAX_ID
 from service.ingest.channels import ChannelSpec
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
 from service.settings import Settings, get_settings
+
+#: The earliest plausible start of a bench record (laser vibrometers of the PSV kind date from the 1990s).
+EARLIEST_START = datetime(1980, 1, 1, tzinfo=UTC)
 
 #: Magnitudes at or above this are refused like inf: pyuff writes inf as the largest double [file unit].
 HUGE = 1e300
@@ -334,15 +337,31 @@ class RunMetadata(BaseModel):
     def _channels_json(cls, value: Any) -> Any:
         if isinstance(value, str | bytes):
             try:
-                return json.loads(value)
+                value = json.loads(value)
             except json.JSONDecodeError as exc:
                 raise ValueError(f"not valid JSON ({exc.msg} at character {exc.pos})") from None
+            except RecursionError:
+                raise ValueError("nested too deeply: expected a flat list of channel objects") from None
+        if isinstance(value, list) and not value:
+            raise ValueError('expected a non-empty list [{"record": 1, "role": "lateral", "position": 0.08}, ...]; '
+                             "leave the field out for a single record")
         return value
 
     @field_validator("start_time")
     @classmethod
     def _utc(cls, value: datetime | None) -> datetime | None:
-        return value.replace(tzinfo=UTC) if value is not None and value.tzinfo is None else value
+        if value is None:
+            return None
+        value = value.replace(tzinfo=UTC) if value.tzinfo is None else value
+        try:
+            utc = value.astimezone(UTC)
+        except (OverflowError, ValueError):
+            raise ValueError("start_time lies outside the representable dates") from None
+        latest = datetime.now(UTC) + timedelta(days=1)
+        if not EARLIEST_START <= utc <= latest:
+            raise ValueError(f"start_time {value.isoformat()} must lie between {EARLIEST_START.date()} and "
+                             "tomorrow: a record's start, as the vibrometer's clock gives it")
+        return value
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> RunMetadata:
