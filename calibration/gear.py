@@ -407,6 +407,8 @@ def load_gear(name_or_path: str | Path) -> Gear:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise GearFileError("", f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise GearFileError("", f"{path}: not valid TOML for a gear file: arrays or tables nested too deeply") from None
     stem = path.stem if path.parent.resolve() == GEAR_DIR else None
     return gear_from_dict(data, name=stem, source=str(path), text=text)
 

@@ -179,6 +179,9 @@ def parse(text: str | bytes, *, name: str | None = None, default_name: str | Non
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InvalidGearError(f"{source}: not valid TOML: {exc}", key="") from None
+    except RecursionError:
+        raise InvalidGearError(f"{source}: not valid TOML for a gear file: arrays or tables nested too deeply",
+                               key="") from None
     meta = data.get("gear", {})
     file_name = meta.get("name") if isinstance(meta, Mapping) else None
     if isinstance(file_name, str) and name is not None and file_name != name:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import re
 import threading
 import time
+import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -80,20 +81,23 @@ class TokenBucketLimiter:
 
 #: Paths of the expensive reads (model computations and rendered plots), below ``/api/v1``.
 _EXPENSIVE_PATH = re.compile(r"^/api/v1/(predictions|stability-map|calibrations/[^/]+/plot\.png)/?$")
-_SPECTRUM_PATH = re.compile(r"^/api/v1/runs/[^/]+/spectrum/?$")
+_SPECTRUM_PATH = re.compile(r"^/api/v1/runs/[^/]+/(channels/[^/]+/)?spectrum/?$")
 
 
 def is_expensive(method: str, path: str, query: str, accept: str) -> bool:
     """True for the requests limited by ``expensive_rate_limit_per_minute``: ``/predictions`` (GET, POST),
-    ``/stability-map``, ``/calibrations/{id}/plot.png`` and a run's spectrum as PNG (``format=png`` or an
-    ``Accept`` of images without JSON). Preflights (OPTIONS) and HEAD are not."""
+    ``/stability-map``, ``/calibrations/{id}/plot.png`` and a run's or a channel's spectrum as PNG
+    (``format=png``, percent-encoded or not, or an ``Accept`` of images without JSON). Preflights (OPTIONS)
+    and HEAD are not."""
     if method not in ("GET", "POST"):
         return False
     if _EXPENSIVE_PATH.match(path):
         return True
     if _SPECTRUM_PATH.match(path):
-        if re.search(r"(^|&)format=png(&|$)", query):
+        # the query as the route parses it (percent-decoded: format=%70ng is format=png)
+        formats = [v.strip().lower() for v in urllib.parse.parse_qs(query, keep_blank_values=True).get("format", [])]
+        if "png" in formats:
             return True
-        return "format=json" not in query and ("image/png" in accept or "image/*" in accept) and \
+        return "json" not in formats and ("image/png" in accept or "image/*" in accept) and \
             "application/json" not in accept
     return False

@@ -36,6 +36,14 @@ def test_security_headers_on_every_kind_of_response(client, keys):
 
 
 @sqlite_only
+def test_the_docs_answer_head_as_they_answer_get(client):
+    """A link checker or a load balancer's health probe sends HEAD: it got 405 on /docs and /redoc."""
+    for page in ("/docs", "/redoc"):
+        head = client.head(page)
+        assert head.status_code == 200 and "text/html" in head.headers["content-type"] and not head.content
+
+
+@sqlite_only
 def test_docs_are_served_offline(client):
     for page in ("/docs", "/redoc"):
         r = client.get(page)

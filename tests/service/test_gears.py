@@ -49,6 +49,8 @@ BAD_FILES = [
     ("I_theta = 5e-324", _replace(BENCH, "I_theta = 0.020", "I_theta = 5e-324"), "I_theta", "plausible range"),
     ("load = 1e300", _replace(BENCH, "load = 70.0", "load = 1e300"), "load", "plausible range"),
     ("load past the tyre law", _replace(BENCH, "load = 70.0", "load = 5000.0"), "load", "tyre relaxation length"),
+    # a TOML parser recursing past Python's limit was a 500
+    ("arrays 2000 deep", BENCH + "deep = " + "[" * 2000 + "]" * 2000 + "\n", "", "nested too deeply"),
 ]
 
 

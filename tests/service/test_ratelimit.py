@@ -138,3 +138,13 @@ def test_health_answers_within_100_ms_after_30_s_of_expensive_requests(tmp_path)
     assert counts.get(429, 0) > 0 and counts.get(500, 0) == 0 and counts.get(-1, 0) == 0, counts
     assert statistics.median(after) < 100.0, after
     assert lifted.status_code == 422  # an uploader key is not limited (422: nx out of range, not 429)
+
+
+def test_a_channel_spectrum_png_and_a_percent_encoded_format_count_as_expensive():
+    """A channel's spectrum as PNG costs as much as the run's, and `format=%70ng` is `format=png` to the route:
+    neither may pass the anonymous limit."""
+    channel, run = "/api/v1/runs/3/channels/2/spectrum", "/api/v1/runs/3/spectrum"
+    for path, query in ((channel, "format=png"), (run, "format=%70ng"), (channel, "format=%50NG"),
+                        (run, "x=1&format=png")):
+        assert is_expensive("GET", path, query, ""), (path, query)
+    assert not is_expensive("GET", "/api/v1/runs/3/channels/2/spectrum", "format=json", "image/png")
