@@ -69,7 +69,8 @@ class MapQuery(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    gear: str = Field(min_length=1, max_length=200, description="gear name, e.g. `bench-uav`")
+    gear: str = Field(min_length=1, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
+                      description="gear name, e.g. `bench-uav`")
     x: str = Field("speed:5:20", max_length=120, description="x axis NAME:LO:HI [SI units]")
     y: str | None = Field(None, max_length=120, description="y axis NAME:LO:HI [SI units]; default the strut length "
                           "over the gear's envelope")

@@ -117,7 +117,8 @@ class ConditionIn(BaseModel):
 class PredictionQuery(ConditionIn):
     """The query of ``GET /predictions``: a condition, the gear, the calibration and what to compute."""
 
-    gear: str = Field(min_length=1, max_length=200, description="gear name, e.g. `bench-uav`")
+    gear: str = Field(min_length=1, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
+                      description="gear name, e.g. `bench-uav`")
     calibration: str = Field("latest", pattern=CALIBRATION_REF, description="`latest` (the gear's newest succeeded "
                              "calibration), a calibration id, or `nominal` (the gear file's own coefficients, no "
                              "uncertainty)")
@@ -179,7 +180,7 @@ class PredictionBatchIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    gear: str = Field(min_length=1, max_length=200, examples=["bench-uav"])
+    gear: str = Field(min_length=1, max_length=200, pattern=f"^{gears.NAME_PATTERN}$", examples=["bench-uav"])
     calibration: str = Field("latest", pattern=CALIBRATION_REF, description="`latest`, a calibration id or `nominal`")
     uncertainty: Uncertainty = Field("linearised", description="`linearised` (covariance) or `samples`")
     features: bool = Field(True, description="also predict the bench features")

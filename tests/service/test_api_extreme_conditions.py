@@ -55,3 +55,12 @@ def test_a_non_finite_model_evaluation_is_a_condition_error(bench_gear):
     params = model_parameters(bench_gear, speed=np.array([10.0, 1e-320]))
     with pytest.raises(ConditionError, match="not finite at speed = 9.99989e-321 m/s"):
         modes(params)
+
+
+@pytest.mark.parametrize("route", ["/api/v1/predictions?strut_outer_length=0.14&speed=10",
+                                   "/api/v1/stability-map?x=speed:5:20&y=strut_outer_length:0.11:0.17"])
+def test_a_gear_name_with_a_nul_byte_is_a_422_on_either_backend(client, route):
+    """PostgreSQL text cannot hold NUL: a gear name that no gear can have must be refused before the lookup."""
+    r = client.get(f"{route}&gear=U%00x")
+    assert r.status_code == 422, r.text
+    assert r.json()["error"]["field"] == "gear"
