@@ -1,0 +1,49 @@
+"""The numbers of predictions, critical speeds and banded maps do not move when their code is made faster.
+
+Each case of :mod:`tests.calibration.prediction_cases` (conditions with none, one and two critical speeds, sample
+uncertainty, another model variant, bench features at a stable condition, the nominal critical-speed search of
+two gears, a banded map with its Hopf curves) is recomputed and compared with the stored output of the code before
+the speed work (``data/prediction_reference.json``): every float to 1e-9 relative, verdicts, labels and counts
+exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from tests.calibration.prediction_cases import CASES, run_case
+
+REFERENCE = json.loads((Path(__file__).parent / "data" / "prediction_reference.json").read_text())
+
+
+def _same(new, old, path: str = "") -> None:
+    if isinstance(old, dict):
+        assert set(new) == set(old), path
+        for k in old:
+            _same(new[k], old[k], f"{path}.{k}")
+    elif isinstance(old, list):
+        assert isinstance(new, list) and len(new) == len(old), path
+        for i, (a, b) in enumerate(zip(new, old, strict=True)):
+            _same(a, b, f"{path}[{i}]")
+    elif isinstance(old, float) and not isinstance(old, bool):
+        assert isinstance(new, float | int) and not isinstance(new, bool), path
+        if math.isnan(old):
+            assert math.isnan(new), path
+        else:
+            assert new == pytest.approx(old, rel=1e-9, abs=1e-300), path
+    else:
+        assert type(new) is type(old) and new == old, path
+
+
+def test_the_reference_covers_crossings_and_a_band():
+    assert {len(REFERENCE[n]["critical_speeds"]) for n in CASES if CASES[n][0] == "predict"} >= {0, 1, 2}
+    assert REFERENCE["banded map 150 N"]["band"]["boundaries"] and REFERENCE["banded map 150 N"]["map"]["curves"]
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_outputs_equal_the_stored_reference(name):
+    _same(run_case(name), REFERENCE[name], name)
