@@ -1,32 +1,41 @@
 """A wall-time budget for the heavy computations of the REST API (predictions, stability maps).
 
-The computation runs in a **forked child process**; the request's thread waits for its answer on a pipe,
+The computation runs in a **worker process**; the request's thread waits for its answer on a socket pair,
 polling every :data:`POLL_S`. When the budget (setting ``compute_time_budget_s``) ends first, or the client
-has gone away (``cancel`` is set by the route, which watches the connection), the child is killed
+has gone away (``cancel`` is set by the route, which watches the connection), the worker is killed
 (SIGKILL), which is what actually stops the CPU work -- a thread cannot be stopped, and the science layer's
 loops (the critical-speed search, the map's grid, numba kernels) have no checkpoints. The answer is then 503
 ``over_budget`` with ``Retry-After`` and the reason (or nothing, for a client that is gone).
 
-Fork (not spawn) keeps the start cheap -- tens of ms (56 ms per call measured on a loaded 2-core machine,
-against seconds to re-import and re-compile in a spawned process), paid by cold computations only (cached
-answers never fork): the child inherits the imported modules, the numba
-functions already compiled and the loaded gear and calibration; it only computes and sends back a
-picklable result, touching no database, lock or socket of the parent. What a child compiles is lost with
-it, so the parent compiles the science layer's numba kernels once (:func:`warm_up`, before the first
-fork; about 1 s from numba's disk cache, much longer on a cold cache) and that time is not counted in
-any budget; ``shimmylab serve`` starts it in the background at start (:func:`start_warm_up`). A budget
-of 0 runs the computation in the calling thread (no limit).
+The workers are **pre-forked and reused**: :data:`POOL_SIZE` idle workers wait for tasks (the function and
+its arguments, pickled: 14 kB and 0.3 ms for a prediction), so a cheap computation pays a pickle round trip
+instead of a fork (tens of ms: 30-60 ms measured on the loaded 2-core machine, the largest part of an uncached
+prediction). A worker that answered goes back to the pool; a killed one is replaced by a fork on a background
+thread, as are the workers missing after a burst of concurrent computations (beyond the idle ones, a
+request forks its own worker, as every request did before the pool). A worker inherits the imported modules and
+the numba functions already compiled: the parent compiles the science layer's kernels once
+(:func:`warm_up`, before the first fork; about 1 s from numba's disk cache, much longer on a cold cache), and
+that time is not counted in any budget; ``shimmylab serve`` starts it, then forks the pool, in the background
+at start (:func:`start_warm_up`). A worker touches no database, lock or socket of the parent; it ends when
+told, when its parent ends, or after :data:`MAX_TASKS` tasks (replaced by a fresh fork). A function or
+argument that does not pickle runs in a child forked for it alone. A budget of 0 runs the computation in the
+calling thread (no limit).
 """
 
 from __future__ import annotations
 
 import asyncio
+import atexit
+import contextlib
 import math
 import multiprocessing
+import os
 import pickle
+import signal
 import threading
 import time
 from collections.abc import Awaitable, Callable
+from multiprocessing.connection import Connection, Pipe
 from typing import Any, TypeVar
 
 from fastapi import Request
@@ -82,7 +91,9 @@ def start_warm_up(report: Callable[[str], None]) -> threading.Thread:
         t0 = time.perf_counter()
         try:
             warm_up()
-            report(f"warm-up: prediction kernels ready in {time.perf_counter() - t0:.1f} s")
+            _refill()
+            report(f"warm-up: prediction kernels ready and {pool_status()['idle']} workers forked in "
+                   f"{time.perf_counter() - t0:.1f} s")
         except Exception as exc:  # noqa: BLE001 -- the server serves either way
             report(f"warm-up skipped ({type(exc).__name__}: {exc}); the first prediction compiles its kernels")
 
@@ -140,11 +151,200 @@ def over_budget(budget_s: float, what: str) -> ApiError:
                     extra={"budget_s": budget_s, "retry_after": retry})
 
 
+class _Worker:
+    """A pre-forked worker process: it waits on its end of a socket pair for pickled ``(fn, args)`` tasks and
+    answers each with a pickled ``("ok", value)`` or ``("error", exception)``."""
+
+    def __init__(self, pid: int, conn: Connection) -> None:
+        self.pid = pid
+        self.conn = conn
+        self.tasks = 0
+
+    def alive(self) -> bool:
+        """The process still runs (a dead one is reaped here)."""
+        try:
+            pid, _ = os.waitpid(self.pid, os.WNOHANG)
+        except ChildProcessError:
+            return False
+        return pid == 0
+
+    def kill(self) -> None:
+        """Stop the process at once (SIGKILL) and reap it."""
+        with contextlib.suppress(OSError):
+            self.conn.close()
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.pid, signal.SIGKILL)
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(self.pid, 0)
+
+    def retire(self) -> None:
+        """Let an idle worker end by itself (the stop message), without waiting for it."""
+        try:
+            self.conn.send_bytes(_STOP)
+            self.conn.close()
+        except OSError:
+            self.kill()
+            return
+        threading.Thread(target=self._reap, name="shimmylab-worker-reap", daemon=True).start()
+
+    def _reap(self) -> None:
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            if not self.alive():
+                return
+            time.sleep(0.05)
+        self.kill()
+
+
+#: The stop message of an idle worker.
+_STOP = b"stop"
+#: Idle pre-forked workers kept ready [-]: one per core of the machine this was tuned on (2 cores); more
+#: concurrent computations fork further workers on demand, kept when one of the idle ones is missing.
+POOL_SIZE = 2
+#: Tasks a worker runs before it is replaced by a fresh fork (which inherits the parent's current modules) [-].
+MAX_TASKS = 500
+_pool_lock = threading.Lock()
+_idle: list[_Worker] = []
+_busy: set[_Worker] = set()
+_pool_pid = os.getpid()
+
+
+def _serve(conn: Connection, parent: int) -> None:
+    """A worker's loop: run each task received on ``conn`` and send its answer back; end on the stop message,
+    when the parent's end closes, or when the parent has gone (re-parented)."""
+    while True:
+        if not conn.poll(1.0):
+            if os.getppid() != parent:
+                return
+            continue
+        try:
+            msg = conn.recv_bytes()
+        except (EOFError, OSError):
+            return
+        if msg == _STOP:
+            return
+        try:
+            fn, args = pickle.loads(msg)
+            out: tuple[str, Any] = ("ok", fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - everything is sent back to the parent
+            out = ("error", _portable(exc))
+        try:
+            data = pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:  # noqa: BLE001 - an unpicklable result
+            data = pickle.dumps(("error", RuntimeError(f"the answer could not be sent back: {exc}")))
+        try:
+            conn.send_bytes(data)
+        except OSError:
+            return
+
+
+def _fork_worker() -> _Worker:
+    """A new worker, forked from this process as it is now (modules imported, kernels compiled)."""
+    ours, theirs = Pipe(duplex=True)
+    with _pool_lock:
+        others = [w.conn for w in (*_idle, *_busy)]
+        pid = os.fork()
+        if pid == 0:  # the child: only this thread survives the fork
+            code = 0
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_DFL)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                ours.close()
+                for c in others:  # the siblings' ends: their EOF must not depend on this process
+                    with contextlib.suppress(OSError):
+                        c.close()
+                _serve(theirs, os.getppid())
+            except BaseException:  # noqa: BLE001 - a worker never returns into the parent's code
+                code = 1
+            finally:
+                os._exit(code)
+    theirs.close()
+    return _Worker(pid, ours)
+
+
+def _acquire() -> _Worker:
+    """An idle worker (forked now when none is ready), marked busy."""
+    global _pool_pid
+    with _pool_lock:
+        if _pool_pid != os.getpid():  # a forked copy of this module: the parent's workers are not ours
+            _idle.clear()
+            _busy.clear()
+            _pool_pid = os.getpid()
+        while _idle:
+            w = _idle.pop()
+            if w.alive():
+                _busy.add(w)
+                return w
+            w.kill()
+    w = _fork_worker()
+    with _pool_lock:
+        _busy.add(w)
+    return w
+
+
+def _release(w: _Worker, healthy: bool) -> None:
+    """Back to the idle workers after an answer (or retired: pool full, too many tasks), or killed."""
+    with _pool_lock:
+        _busy.discard(w)
+        keep = healthy and w.tasks < MAX_TASKS and len(_idle) < POOL_SIZE
+        if keep:
+            _idle.append(w)
+    if not healthy:
+        w.kill()
+        _refill_later()
+    elif not keep:
+        w.retire()
+        _refill_later()
+
+
+def _refill() -> None:
+    """Fork workers until :data:`POOL_SIZE` exist, idle or busy (after the warm-up: they inherit the compiled
+    kernels)."""
+    while True:
+        with _pool_lock:
+            if len(_idle) + len(_busy) >= POOL_SIZE:
+                return
+        w = _fork_worker()
+        with _pool_lock:
+            if len(_idle) + len(_busy) < POOL_SIZE:
+                _idle.append(w)
+                continue
+        w.retire()
+        return
+
+
+def _refill_later() -> None:
+    """:func:`_refill` on a daemon thread (a request never waits for it)."""
+    threading.Thread(target=_refill, name="shimmylab-worker-fork", daemon=True).start()
+
+
+def pool_status() -> dict[str, int]:
+    """Idle and busy pre-forked workers of this process [-] (a busy one is computing a request)."""
+    with _pool_lock:
+        return {"idle": len(_idle), "busy": len(_busy)}
+
+
+def shutdown_pool() -> None:
+    """Stop every worker of this process (at exit; also for tests)."""
+    with _pool_lock:
+        workers = [*_idle, *_busy]
+        _idle.clear()
+        _busy.clear()
+    for w in workers:
+        w.kill()
+
+
+atexit.register(shutdown_pool)
+
+
 def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
                 cancel: threading.Event | None = None) -> T:
-    """``fn(*args)`` in a forked child, killed at the end of ``budget_s`` [s] or when ``cancel`` is set.
+    """``fn(*args)`` in a pre-forked worker process, killed at the end of ``budget_s`` [s] or when ``cancel``
+    is set.
 
-    Blocking: call from a worker thread. An exception of ``fn`` is raised here (pickled across).
+    Blocking: call from a worker thread. An exception of ``fn`` is raised here (pickled across). ``fn`` and
+    ``args`` are pickled to the worker (a module-level function and plain data); what does not pickle runs in a
+    child forked for it alone, as before the pool.
 
     Raises
     ------
@@ -156,10 +356,44 @@ def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
     if budget_s <= 0:
         return fn(*args)
     warm_up()
+    deadline = time.monotonic() + budget_s
+    try:
+        task = pickle.dumps((fn, args), protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception:  # noqa: BLE001 - a closure or an unpicklable argument
+        return _run_forked(fn, args, deadline, budget_s, what, cancel)
+    w = _acquire()
+    healthy = False
+    try:
+        w.conn.send_bytes(task)
+        w.tasks += 1
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise over_budget(budget_s, what)
+            if cancel is not None and cancel.is_set():
+                raise CancelledError(what)
+            if w.conn.poll(min(POLL_S, remaining)):
+                try:
+                    status, value = pickle.loads(w.conn.recv_bytes())
+                except (EOFError, OSError):
+                    raise RuntimeError(f"{what}: the worker process ended without an answer") from None
+                healthy = True
+                if status == "error":
+                    raise value.api_error() if isinstance(value, _RemoteApiError) else value
+                return value
+            if not w.alive():
+                raise RuntimeError(f"{what}: the worker process died")
+    finally:
+        _release(w, healthy)  # over budget, cancelled or failed: killed now, which stops the CPU work
+
+
+def _run_forked(fn: Callable[..., T], args: tuple, deadline: float, budget_s: float, what: str,
+                cancel: threading.Event | None) -> T:
+    """``fn(*args)`` in a child forked for it (it inherits ``fn`` and ``args``: nothing is pickled on the way
+    in), killed at ``deadline`` or on ``cancel``."""
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(send, fn, args), daemon=True)
-    deadline = time.monotonic() + budget_s
     answered = False
     proc.start()
     send.close()
