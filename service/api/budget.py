@@ -91,9 +91,10 @@ def start_warm_up(report: Callable[[str], None]) -> threading.Thread:
         t0 = time.perf_counter()
         try:
             warm_up()
+            ready = time.perf_counter() - t0
             _refill()
-            report(f"warm-up: prediction kernels ready and {pool_status()['idle']} workers forked in "
-                   f"{time.perf_counter() - t0:.1f} s")
+            report(f"warm-up: prediction kernels ready in {ready:.1f} s; {pool_status()['idle']} compute workers "
+                   "forked")
         except Exception as exc:  # noqa: BLE001 -- the server serves either way
             report(f"warm-up skipped ({type(exc).__name__}: {exc}); the first prediction compiles its kernels")
 
