@@ -414,13 +414,14 @@ def track_pairs(pairs_at: Callable[[np.ndarray], np.ndarray], t: np.ndarray, max
         order = np.argsort(t)
         t, P = t[order], P[order]
     best, _, _ = _assignments(P[:-1], P[1:])
-    tracks = np.empty_like(P)
-    tracks[0] = P[0]
-    perm = np.arange(3)             # position in P[k] of track j
-    for k in range(len(t) - 1):
-        p = np.array(_PERMS[best[k]])   # P[k][i] matches P[k+1][p[i]]
-        perm = p[perm]
-        tracks[k + 1] = P[k + 1][perm]
+    # position in P[k] of track j: perm_{k+1} = p_k[perm_k], P[k][i] matching P[k+1][p_k[i]] (integer
+    # composition in plain Python, then one gather: the same tracks as indexing row by row)
+    perms = [(0, 1, 2)]
+    for b in best.tolist():
+        p = _PERMS[b]
+        q = perms[-1]
+        perms.append((p[q[0]], p[q[1]], p[q[2]]))
+    tracks = np.take_along_axis(P, np.array(perms, dtype=np.intp), axis=1)
     return t, tracks
 
 
@@ -533,30 +534,30 @@ def critical_values(gear: Gear, parameter: str, value_range: tuple[float, float]
 def _refine_extrema(plane: ParameterPlane, t: np.ndarray, tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Add samples at extrema of Re lambda near zero so that double crossings between samples show."""
     extra: list[float] = []
-    for j in range(tracks.shape[1]):
-        re = tracks[:, j].real
-        for k in range(1, len(t) - 1):
-            r0, rm, rp = re[k], re[k - 1], re[k + 1]
-            if not (np.isfinite(r0) and np.isfinite(rm) and np.isfinite(rp)):
-                continue
-            is_max = r0 >= rm and r0 >= rp and r0 < 0
-            is_min = r0 <= rm and r0 <= rp and r0 > 0
-            if not (is_max or is_min):
-                continue
-            if abs(r0) > 2.0 * max(abs(r0 - rm), abs(r0 - rp)):
-                continue
-            sign = -1.0 if is_max else 1.0
-            ref = tracks[k, j]
+    re_all = tracks.real
+    # the candidates, all at once: interior samples k of track j with a discrete maximum below zero or
+    # minimum above it, within twice its larger step of zero
+    r0, rm, rp = re_all[1:-1], re_all[:-2], re_all[2:]
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(r0) & np.isfinite(rm) & np.isfinite(rp)
+        is_max_all = finite & (r0 >= rm) & (r0 >= rp) & (r0 < 0)
+        is_min_all = finite & (r0 <= rm) & (r0 <= rp) & (r0 > 0)
+        near = np.abs(r0) <= 2.0 * np.maximum(np.abs(r0 - rm), np.abs(r0 - rp))
+    ks, js = np.nonzero((is_max_all | is_min_all) & near)
+    for k, j in sorted(zip((ks + 1).tolist(), js.tolist(), strict=True), key=lambda kj: (kj[1], kj[0])):
+        is_max = bool(is_max_all[k - 1, j])
+        sign = -1.0 if is_max else 1.0
+        ref = tracks[k, j]
 
-            def g(tt: float, sign: float = sign, ref: complex = ref) -> float:
-                pr = plane.pairs(np.array([[tt]]))[0]
-                pr = pr[np.isfinite(pr)]
-                return sign * pr[np.argmin(np.abs(pr - ref))].real
+        def g(tt: float, sign: float = sign, ref: complex = ref) -> float:
+            pr = plane.pairs(np.array([[tt]]))[0]
+            pr = pr[np.isfinite(pr)]
+            return sign * pr[np.argmin(np.abs(pr - ref))].real
 
-            res = optimize.minimize_scalar(g, bounds=(t[k - 1], t[k + 1]), method="bounded",
-                                           options={"xatol": 1e-12})
-            if res.fun < 0:           # the extremum has the other sign: two crossings
-                extra.append(float(res.x))
+        res = optimize.minimize_scalar(g, bounds=(t[k - 1], t[k + 1]), method="bounded",
+                                       options={"xatol": 1e-12})
+        if res.fun < 0:           # the extremum has the other sign: two crossings
+            extra.append(float(res.x))
     if not extra:
         return t, tracks
     return track_pairs(lambda tt: plane.pairs(tt[:, None]), np.unique(np.concatenate([t, extra])))
