@@ -77,10 +77,13 @@ def eigvals_batched(n: int, repeats: int = 7) -> float:
     return statistics.median(times)
 
 
-def timed(client: httpx.Client, path: str, params: dict) -> tuple[float, dict]:
+def timed(client: httpx.Client, path: str, params: dict, over_budget_ok: bool = False) -> tuple[float, dict | None]:
+    """(wall time [s], JSON answer); None for a 503 over the budget when ``over_budget_ok``."""
     t0 = time.perf_counter()
     r = client.get(path, params=params)
     elapsed = time.perf_counter() - t0
+    if over_budget_ok and r.status_code == 503:
+        return elapsed, None
     if r.status_code != 200:
         raise SystemExit(f"{path} {params}: {r.status_code} {r.text[:400]}")
     return elapsed, r.json()
@@ -150,13 +153,19 @@ def main() -> None:
                 for label, load_n, feats, ls in cases:
                     if not len(ls):
                         continue
-                    times, verdicts = [], set()
+                    times, verdicts, cut = [], set(), 0
                     for L in ls:
                         t, body = timed(c, PRED, {"gear": "bench-uav", "strut_length": f"{L:.6f}", "speed": 12,
-                                                  "load": load_n, "features": str(feats).lower()})
+                                                  "load": load_n, "features": str(feats).lower()},
+                                        over_budget_ok=load_n == 250.0)
                         times.append(t)
-                        verdicts.add(body["stable"])
+                        if body is None:
+                            cut += 1
+                        else:
+                            verdicts.add(body["stable"])
                     results[label] = report(f"{label} {sorted(verdicts)}", times, e1)
+                    if cut:
+                        print(f"    {cut} of {len(ls)} cut off at the time budget (503): their time is the budget's")
                 map_ratio = {}
                 for load_n in (70.0, 150.0):
                     map_times, drawn = [], set()

@@ -177,10 +177,14 @@ class ParameterPlane:
         self.n_rows = 0
         # validate the box: every corner and the centre (ranges are intervals, the model checks are bounds), and
         # the model's evaluation there (a ConditionError naming the condition where it is not finite)
-        corners = np.array([*itertools.product(*[(0.0, 1.0)] * len(self.names)), [0.5] * len(self.names)])
-        rows = self._build_slow(corners)
+        # and, in the same model evaluation, the probes of _detect_direct
+        n = len(self.names)
+        corners = np.array([*itertools.product(*[(0.0, 1.0)] * n), [0.5] * n])
+        probes = self._probes()
+        built = self._build_slow(np.concatenate([corners, *probes]))
+        rows = built[:len(corners)]
         check_finite(rows, jacobian(ModelParameters(rows, (rows.shape[0],), self.variant, gear.name)))
-        self._direct = self._detect_direct()
+        self._direct = self._detect_direct(rows[-1], np.split(built[len(corners):], n))
 
     # physical <-> scaled
     def to_physical(self, s: np.ndarray) -> np.ndarray:
@@ -201,14 +205,23 @@ class ParameterPlane:
         p = self.to_physical(np.atleast_2d(s))
         return model_parameters(self.gear, variant=self.variant, **self._kwargs(p)).values
 
-    def _detect_direct(self) -> list[list[int]] | None:
+    def _probes(self) -> list[np.ndarray]:
+        """Per axis j, two scaled points (0.2 and 0.9 along j, the centre along the others) [-]."""
         mid = np.full((1, len(self.names)), 0.5)
-        base = self._build_slow(mid)[0]
-        cols: list[list[int]] = []
+        out = []
         for j in range(len(self.names)):
             probe = np.repeat(mid, 2, axis=0)
             probe[:, j] = (0.2, 0.9)
-            rows = self._build_slow(probe)
+            out.append(probe)
+        return out
+
+    def _detect_direct(self, base: np.ndarray, probe_rows: list[np.ndarray]) -> list[list[int]] | None:
+        """The model columns each axis sets directly (its value and nothing else), or None when an axis also
+        moves derived columns; ``base`` is the row at the box centre and ``probe_rows`` the rows at
+        :meth:`_probes`."""
+        cols: list[list[int]] = []
+        for j, probe in enumerate(self._probes()):
+            rows = probe_rows[j]
             changed = np.flatnonzero(np.any(rows != base, axis=0))
             values = self.to_physical(probe)[:, j]
             if len(changed) == 0 or not all(np.array_equal(rows[:, c], values) for c in changed):

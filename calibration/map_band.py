@@ -24,7 +24,7 @@ import numpy as np
 from calibration.bench import calibrated_overrides
 from calibration.fit import CalibrationResult
 from calibration.gear import Gear
-from calibration.maps import stability_map
+from calibration.maps import StabilityMap, stability_map
 from calibration.parameters import canonical_parameter
 from calibration.predict import parameter_samples
 
@@ -148,7 +148,7 @@ class BoundaryBand:
 
 def boundary_band(gear: Gear, cal: CalibrationResult, x: tuple[str, float, float], y: tuple[str, float, float], *,
                   nx: int = 61, ny: int = 61, n_samples: int = 24, seed: int = 0,
-                  **conditions: Any) -> BoundaryBand:
+                  estimate: StabilityMap | None = None, **conditions: Any) -> BoundaryBand:
     """Band of the stability boundaries along ``x`` at each ``y`` under the calibration's uncertainty.
 
     Parameters
@@ -165,6 +165,10 @@ def boundary_band(gear: Gear, cal: CalibrationResult, x: tuple[str, float, float
         Parameter samples [-]; 0 gives the estimate only.
     seed : int
         Seed of the sampling (same inputs -> same band).
+    estimate : StabilityMap, optional
+        The map at the calibrated values on this grid (:func:`calibration.maps.stability_map` of the same box,
+        ``nx`` x ``ny``, variant, conditions and :func:`map_overrides` of ``cal.values()``, with or without
+        curves), used instead of computing it again; a map of another grid is ignored.
     **conditions
         Fixed conditions [SI units] (not the calibrated coefficients: they come from ``cal``).
 
@@ -172,8 +176,13 @@ def boundary_band(gear: Gear, cal: CalibrationResult, x: tuple[str, float, float
     -------
     BoundaryBand
     """
-    m0 = stability_map(gear, x, y, nx=nx, ny=ny, curves=False, variant=cal.variant,
-                       **conditions, **map_overrides(cal.values(), x, y))
+    m0 = estimate
+    same_box = m0 is not None and m0.least_damping.shape == (ny, nx) and m0.variant == (cal.variant or gear.variant) \
+        and m0.names == (canonical_parameter(x[0]), canonical_parameter(y[0])) \
+        and (m0.x[0], m0.x[-1], m0.y[0], m0.y[-1]) == (float(x[1]), float(x[2]), float(y[1]), float(y[2]))
+    if not same_box:
+        m0 = stability_map(gear, x, y, nx=nx, ny=ny, curves=False, variant=cal.variant,
+                           **conditions, **map_overrides(cal.values(), x, y))
     est = crossings_along_x(m0.x, m0.least_damping)
     K = max((len(p) for p, _ in est), default=0)
     E = np.full((K, ny), np.nan)

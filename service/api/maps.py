@@ -203,7 +203,7 @@ def _build(gear: Gear, loaded: LoadedCalibration | None, version: int, x: Axis, 
         bnd = None  # a ShimmyError of either is a 422 (service.api.errors)
         if loaded is not None and band:
             bnd = boundary_band(gear, loaded.result, x, y, nx=min(nx, BAND_MAX_NODES), ny=min(ny, BAND_MAX_NODES),
-                                n_samples=n_samples, **fixed)
+                                n_samples=n_samples, estimate=smap, **fixed)  # the same grid: smap reused
         doc = smap.to_dict()
         doc.update({"calibration_id": loaded.id if loaded else None,
                     "calibration": str(loaded.id) if loaded else "nominal", "gear_version": version,

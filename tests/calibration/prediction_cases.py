@@ -89,7 +89,8 @@ def run_case(name: str) -> Any:
 
     smap = stability_map(gear, x, y, nx=a["nx"], ny=a["ny"], curves=True, variant=cal.variant, load=a["load"],
                          **map_overrides(cal.values(), x, y))
-    band = boundary_band(gear, cal, x, y, nx=a["nx"], ny=a["ny"], n_samples=a["samples"], load=a["load"])
+    band = boundary_band(gear, cal, x, y, nx=a["nx"], ny=a["ny"], n_samples=a["samples"], load=a["load"],
+                         estimate=smap)  # as the API: the map at the calibrated values reused
     return _plain({"map": smap.to_dict(), "band": band.to_dict()})
 
 
