@@ -263,15 +263,15 @@ def _fork_worker() -> _Worker:
     return _Worker(pid, ours)
 
 
-def _acquire() -> _Worker:
-    """An idle worker (forked now when none is ready), marked busy."""
+def _acquire(fresh: bool = False) -> _Worker:
+    """An idle worker (forked now when none is ready, or when ``fresh``), marked busy."""
     global _pool_pid
     with _pool_lock:
         if _pool_pid != os.getpid():  # a forked copy of this module: the parent's workers are not ours
             _idle.clear()
             _busy.clear()
             _pool_pid = os.getpid()
-        while _idle:
+        while _idle and not fresh:
             w = _idle.pop()
             if w.alive():
                 _busy.add(w)
@@ -365,7 +365,12 @@ def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
     w = _acquire()
     healthy = False
     try:
-        w.conn.send_bytes(task)
+        try:
+            w.conn.send_bytes(task)
+        except OSError:  # an idle worker that died since its last answer: a fresh one
+            _release(w, healthy=False)
+            w = _acquire(fresh=True)
+            w.conn.send_bytes(task)
         w.tasks += 1
         while True:
             remaining = deadline - time.monotonic()

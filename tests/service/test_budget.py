@@ -74,3 +74,10 @@ def test_a_cancelled_computation_stops_its_worker():
     with pytest.raises(budget.CancelledError):
         budget.run_bounded(_sleep, 30.0, budget_s=10.0, what="the sleeper", cancel=cancel)
     assert budget.pool_status()["busy"] == 0
+
+
+def test_an_idle_worker_that_died_is_replaced():
+    worker = budget.run_bounded(_pid, budget_s=5.0, what="the probe")
+    os.kill(worker, 9)
+    time.sleep(0.1)
+    assert budget.run_bounded(_pid, budget_s=5.0, what="the next") not in (worker, os.getpid())
