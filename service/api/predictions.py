@@ -18,14 +18,16 @@ Envelope (issue 11): the condition is checked against the gear's envelope
 computes anyway and the answer says ``"extrapolated": true``.
 
 Cost: a new computation runs under the wall-time budget ``compute_time_budget_s``
-(:mod:`service.api.budget`: a forked child killed at the deadline, 503 with ``Retry-After``); a batch is at
-most ``max_batch_predictions`` conditions and shares one budget.
+(:mod:`service.api.budget`: in a pre-forked worker process, killed at the deadline, 503 with ``Retry-After``);
+a batch is at most ``max_batch_predictions`` conditions and shares one budget.
 
 Speed: a calibration's result and gear are cached per calibration id (the rows are immutable), ``latest`` is
 resolved from memory for ``latest_calibration_ttl_s``, and every answer is cached as its JSON bytes by
 calibration id and condition -- the condition rounded to 6 significant digits (the values used are echoed
 in ``condition``). A repeated prediction is a dictionary lookup (no database, no model); a new one takes
-0.1-1 s (the critical-speed search and the feature prediction with their finite-difference uncertainty).
+about 10-20 ms without bench features (modes, the probability from 400 samples, the critical-speed search and
+its implicit-function spread), 0.1-0.4 s with them at a stable condition (three peak fits), seconds at an
+unstable one (limit cycles).
 """
 
 from __future__ import annotations
