@@ -82,8 +82,11 @@ def get_session(engine: Engine = Depends(get_engine)) -> Iterator[Session]:
         yield session
 
 
-def single_query_values(request: Request) -> None:
-    """Refuse a query parameter given more than once (422): every parameter of this API is a single value."""
+async def single_query_values(request: Request) -> None:
+    """Refuse a query parameter given more than once (422): every parameter of this API is a single value.
+
+    ``async`` (it reads only the parsed query): FastAPI runs a plain ``def`` dependency on the thread pool, a
+    thread hop that cost each request of these routers about as much as the whole cached prediction."""
     seen: set[str] = set()
     for name, _ in request.query_params.multi_items():
         if name in seen:
