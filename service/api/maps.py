@@ -194,8 +194,8 @@ def check_map_envelope(gear: Gear, x: Axis, y: Axis, fixed: dict[str, float], ex
 def _build(gear: Gear, loaded: LoadedCalibration | None, version: int, x: Axis, y: Axis, nx: int, ny: int,
            fixed: dict[str, float], curves: bool, band: bool, n_samples: int, extrapolated: bool,
            fmt: str, entry: dict[str, Any] | None) -> dict[str, Any]:
-    """The map entry (the map, its band, the JSON document, rendered pictures) with ``fmt`` rendered: a pure
-    computation, run in the budgeted child."""
+    """The map entry (the map, its band, the rendered JSON and pictures) with ``fmt`` rendered: a pure
+    computation, run in the budgeted worker."""
     if entry is None:
         overrides = map_overrides(loaded.result.values(), x, y) if loaded else {}
         variant = loaded.result.variant if loaded else None
@@ -210,18 +210,18 @@ def _build(gear: Gear, loaded: LoadedCalibration | None, version: int, x: Axis, 
                     "extrapolated": extrapolated,
                     "coefficients": ({k: float(v) for k, v in loaded.result.values().items()} if loaded else "nominal"),
                     "band": bnd.to_dict() if bnd is not None else None})
-        entry = {"smap": smap, "band": bnd, "doc": doc, "rendered": {}}
+        # the JSON is rendered at once whatever the format (the document itself is not kept: the entry travels
+        # back from the budgeted worker and into the cache as the map, the band and the rendered bytes)
+        entry = {"smap": smap, "band": bnd,
+                 "rendered": {"json": json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()}}
     rendered = entry["rendered"]
-    if fmt not in rendered:
-        if fmt == "json":
-            rendered[fmt] = json.dumps(entry["doc"], separators=(",", ":"), allow_nan=False).encode()
-        else:
-            cal_text = f"calibration {loaded.id}" if loaded else "nominal coefficients"
-            smap = entry["smap"]
-            title = (f"{smap.gear} v{version} ({smap.variant} variant, {cal_text}): stability of straight rolling"
-                     + (" -- EXTRAPOLATED outside the gear's envelope" if extrapolated else ""))
-            fig = plot_map_with_band(smap, entry["band"], title=title)
-            rendered[fmt] = figure_bytes(fig, fmt)
+    if fmt not in rendered:  # a picture (the JSON is always there)
+        cal_text = f"calibration {loaded.id}" if loaded else "nominal coefficients"
+        smap = entry["smap"]
+        title = (f"{smap.gear} v{version} ({smap.variant} variant, {cal_text}): stability of straight rolling"
+                 + (" -- EXTRAPOLATED outside the gear's envelope" if extrapolated else ""))
+        fig = plot_map_with_band(smap, entry["band"], title=title)
+        rendered[fmt] = figure_bytes(fig, fmt)
     return entry
 
 
