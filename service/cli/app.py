@@ -16,6 +16,7 @@ app = typer.Typer(
     help="Landing-gear shimmy: stability of the 4-DOF dual-wheel model, bench data and calibration. "
          "SI units on the command line (m, N, m/s, Pa, rad).",
     no_args_is_help=True,
+    rich_markup_mode=None,  # plain help text: rich markup would eat the units in brackets ([m], [m/s])
     add_completion=False,
     pretty_exceptions_enable=False,
 )

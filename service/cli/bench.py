@@ -24,7 +24,7 @@ from service.bench_data import (
 from service.cli.app import app, emit, fail
 
 bench_app = typer.Typer(name="bench", help="Flywheel-bench data: the synthetic dataset with a known truth.",
-                        no_args_is_help=True)
+                        no_args_is_help=True, rich_markup_mode=None)
 app.add_typer(bench_app, name="bench")
 
 

@@ -12,7 +12,7 @@ from service.cli.app import app, emit, fail
 from service.common import MAX_ID
 
 db_app = typer.Typer(name="db", help="Database schema: apply, revert or show the Alembic migrations.",
-                     no_args_is_help=True)
+                     no_args_is_help=True, rich_markup_mode=None)
 app.add_typer(db_app, name="db")
 
 URL_HELP = "Database URL; default SHIMMYLAB_DATABASE_URL or sqlite:///./var/shimmylab.db."
@@ -312,7 +312,8 @@ def _ingest_directory(path: Path, url: str | None, progress: bool | None, json_o
 
 
 runs_app = typer.Typer(name="runs", help="The stored runs: list them (`shimmylab runs`), exclude a run from new "
-                       "calibrations or include it again.", invoke_without_command=True)
+                       "calibrations or include it again.", invoke_without_command=True,
+                       rich_markup_mode=None)
 app.add_typer(runs_app, name="runs")
 
 

@@ -18,7 +18,8 @@ import typer
 from service.cli.app import app, emit, fail
 
 gears_app = typer.Typer(name="gears", help="Gear files in the database: add (validated, versioned), list, show; "
-                                           "new writes a commented template.", no_args_is_help=True)
+                                           "new writes a commented template.", no_args_is_help=True,
+                        rich_markup_mode=None)
 app.add_typer(gears_app, name="gears")
 
 URL_HELP = "Database URL; default SHIMMYLAB_DATABASE_URL or sqlite:///./var/shimmylab.db."

@@ -7,7 +7,7 @@ import typer
 from service.cli.app import app, emit, fail
 
 keys_app = typer.Typer(name="keys", help="API keys of the REST API: roles reader < uploader < admin; only the "
-                                         "sha256 of a key is stored.", no_args_is_help=True)
+                                         "sha256 of a key is stored.", no_args_is_help=True, rich_markup_mode=None)
 app.add_typer(keys_app, name="keys")
 
 URL_HELP = "Database URL; default SHIMMYLAB_DATABASE_URL or sqlite:///./var/shimmylab.db."

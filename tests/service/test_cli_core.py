@@ -77,3 +77,15 @@ def test_bad_input_one_clear_line(args):
     assert "Traceback" not in out.stderr
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:"), out.stderr
+
+
+def test_help_keeps_units_in_brackets():
+    """Units in brackets survive the help renderer (rich markup would eat ``[m]`` and ``[m/s]``)."""
+    from typer.testing import CliRunner
+
+    from service.cli import app
+
+    out = CliRunner().invoke(app, ["predict", "--help"], terminal_width=200)
+    assert out.exit_code == 0, out.output
+    assert "Strut outer-cylinder length L1 [m]" in out.output
+    assert "Speed V [m/s]" in out.output
