@@ -1,4 +1,4 @@
-"""Excluding a run from new calibrations, and including it again (issue 13).
+"""Excluding a run from new calibrations, and including it again.
 
 A run is never deleted nor edited: exclusion is an event recorded on the run row -- who (the API key's name, or
 ``cli`` for the command line), when (UTC) and why -- in ``runs.excluded_at`` / ``excluded_by`` /

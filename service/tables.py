@@ -3,7 +3,7 @@
 The schema is created and changed only by the Alembic migrations in ``migrations/`` (``shimmylab db
 upgrade``); the application never calls ``create_all``. Rows that results depend on are never edited in
 place: a run, its samples and its features are written once, in one transaction, and later work
-(calibrations, issue 5) refers to them by id.
+(calibrations) refers to them by id.
 
 Units are SI unless a column says otherwise; the raw samples are kept exactly as the file gave them,
 in the file's unit (``runs.unit``), with ``runs.si_scale`` converting them to SI.
@@ -173,7 +173,7 @@ class Run(Base):
     #: Everything resolved at ingestion: identity fields, which values were defaults, header details.
     metadata_json: Mapped[dict[str, Any]] = mapped_column("metadata", JSONType)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    #: Exclusion (issue 13, :mod:`service.exclusions`): when, by whom (API key name or ``cli``) and why the run
+    #: Exclusion (:mod:`service.exclusions`): when, by whom (API key name or ``cli``) and why the run
     #: was excluded from new calibrations; all NULL while the run is included. The run itself, its features and
     #: the calibrations that used it are never changed. ``exclusion_log`` lists every exclude / include event.
     excluded_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
@@ -201,7 +201,7 @@ class RawSamples(Base):
     ``dtype`` (a numpy dtype string with its byte order: ``<f8`` little-endian float64, ``<f4`` for a
     single-precision 58b file); ``byte_order`` repeats it in words. Decode with :meth:`array`.
 
-    Why one ``bytea``/``BLOB`` and not one row per sample: issue 4 measured a 180 s x 25 kHz float32
+    Why one ``bytea``/``BLOB`` and not one row per sample: we measured a 180 s x 25 kHz float32
     record (4.5 M samples) inserting in ~0.1 s as one bytea against 1.4-5 s as 4.5 M rows; here
     ``benchmarks/bench_ingest.py`` inserts the same record as float64 (36 MB) in one row in 0.17-0.19 s on
     SQLite and ~0.5 s on PostgreSQL. Every consumer (features, the samples download, re-analysis) reads the
@@ -236,7 +236,7 @@ class RawSamples(Base):
 
 
 class RunChannel(Base):
-    """One channel of a run (issue 10): a lateral spot (z_m phi' at ``position`` = z_m below the clamp), a
+    """One channel of a run: a lateral spot (z_m phi' at ``position`` = z_m below the clamp), a
     torsion spot (r theta' at ``position`` = r from the steering axis) or ``other`` (stored, not fitted).
 
     Every run has at least one channel, and exactly one *primary* channel (``primary``): its first lateral
@@ -373,7 +373,7 @@ class Features(Base):
 
 
 class Calibration(Base):
-    """A finished calibration: its inputs, its outputs and its provenance (issue 5).
+    """A finished calibration: its inputs, its outputs and its provenance.
 
     Rows are written once, complete, in one transaction, when the fit has ended (``succeeded``), failed
     (``failed``, with the error) or was not needed (``skipped``: no new runs since the last calibration

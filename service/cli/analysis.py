@@ -1,4 +1,4 @@
-"""Bifurcation-analysis commands: ``critical-speeds``, ``hopf`` and ``map`` (issue 3, item 6).
+"""Bifurcation-analysis commands: ``critical-speeds``, ``hopf`` and ``map``.
 
 SI units on the command line; the plane axes are given as ``NAME:LO:HI`` with NAME one of speed, load,
 strut_outer_length (alias l1), pressure (both tyres) or any gear-file key/switch (C_sh, p_L, k_lambda, K_theta,

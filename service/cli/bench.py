@@ -1,4 +1,4 @@
-"""``shimmylab bench synth``: regenerate the synthetic bench dataset (issue 4, item 6; BENCH.md section 7)."""
+"""``shimmylab bench synth``: regenerate the synthetic bench dataset (BENCH.md section 7)."""
 
 from __future__ import annotations
 

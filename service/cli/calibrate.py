@@ -1,4 +1,4 @@
-"""Calibration commands: calibrate, calibrations, predict, compare-variants (issue 5)."""
+"""Calibration commands: calibrate, calibrations, predict, compare-variants."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``shimmylab simulate``: a nonlinear time history, its outcome, spectra and convergence (issue 3, item 6)."""
+"""``shimmylab simulate``: a nonlinear time history, its outcome, spectra and convergence."""
 
 from __future__ import annotations
 

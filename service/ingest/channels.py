@@ -1,4 +1,4 @@
-"""Channels of a multi-channel run (issue 10 item 2): which file record is which spot, and reading them.
+"""Channels of a multi-channel run: which file record is which spot, and reading them.
 
 A scanning-vibrometer export (PSV-500 UFF) holds one dataset 58 per scan point and direction, and often a
 geometry dataset (15 or 2411) with the points' coordinates. One such file is ONE run; its records are

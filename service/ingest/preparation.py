@@ -78,7 +78,7 @@ class PreparedRun:
     identity: dict[str, Any]
     metadata_sha256: str
     flags: tuple[str, ...]
-    #: Every channel of the run, the primary (first lateral) one's record being ``record`` (issue 10).
+    #: Every channel of the run, the primary (first lateral) one's record being ``record``.
     channels: tuple[ChannelRead, ...] = ()
     #: How the records were mapped to roles: ``single``, ``explicit`` or the geometry rule in words.
     channel_rule: str = "single"

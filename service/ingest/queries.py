@@ -45,7 +45,7 @@ def current_features(run: tables.Run) -> tables.Features | None:
 
 
 def run_summary(run: tables.Run) -> dict[str, Any]:
-    """JSON-serialisable description of a run: condition, record, features, flags, and its channels (issue 10:
+    """JSON-serialisable description of a run: condition, record, features, flags, and its channels (
     role, position, record, features per channel; ``channel_rule`` says how the records were mapped)."""
     feats = current_features(run)
     return {

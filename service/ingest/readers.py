@@ -19,7 +19,7 @@ def read_record(path: str | Path, *, record: int | None = None, node: int | None
 
     Parameters are those of :func:`read_uff` and :func:`read_text`; ``record``/``node``/``direction`` only
     apply to UFF files; for a text file ``record`` is the 1-based value column (a table with a time column and
-several value columns, issue 10).
+several value columns).
     """
     p = Path(path)
     kind = detect_format(p)

@@ -100,7 +100,7 @@ def read_text(path: str | Path, *, fs: float | None = None, unit: str | None = N
         Unit of the values, when the header does not state it (must agree when it does).
     column : int, optional
         1-based value column after the time column, for a table with a time column and several value columns
-        (a multi-channel run, issue 10); a table with more than two columns needs it.
+        (a multi-channel run); a table with more than two columns needs it.
 
     Raises
     ------

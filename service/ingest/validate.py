@@ -1,4 +1,4 @@
-"""Validation of a record and its run metadata before anything is stored (issue 4 item 3).
+"""Validation of a record and its run metadata before anything is stored.
 
 Every check raises a typed :class:`~service.ingest.errors.IngestError` with a specific ``code`` and a
 message that says what is wrong and what is expected:
@@ -225,7 +225,7 @@ def _names(field: str) -> AliasChoices:
 
 
 #: Absolute physical bounds of the numeric upload fields, ``(lo, hi)`` exclusive of 0 and inclusive of ``hi``
-#: [SI unit of the field] (issue 13 item 1). They hold whatever the gear; the gear's own envelope
+#: [SI unit of the field]. They hold whatever the gear; the gear's own envelope
 #: (:func:`calibration.gear.envelope`) narrows them at ingestion (:func:`check_envelope`).
 #: strut length and z_m: no landing gear is 50 m long; speed: 1000 m/s is beyond any take-off or bench
 #: flywheel; load: 1e7 N is about the weight of a 1000 t aircraft; pressures: 3.5 x rated bursts any tyre;
@@ -487,7 +487,7 @@ def check_envelope(meta: RunMetadata, resolved: ResolvedMetadata) -> None:
 
     Only the values the user gave are checked (a default is the gear's nominal value, inside by construction):
     ``strut_outer_length`` [m], ``speed`` [m/s], ``load`` [N], ``p_L``, ``p_R`` [-]. One run far outside,
-    e.g. ``load = 1e300``, would otherwise make every later calibration of the gear diverge (issue 13 item 1).
+    e.g. ``load = 1e300``, would otherwise make every later calibration of the gear diverge.
 
     Raises
     ------

@@ -5,7 +5,7 @@ of every run used (with their standard uncertainties as error bars) against the 
 predicts for the same condition, by speed and one colour per strut length, and the normalised residuals
 (model minus measurement over the measurement's standard uncertainty) of every feature the fit used: the
 main features of lateral spots, the bending peak (f_b, A_b, zeta_b, BENCH.md 9.3) and the torsion spots'
-main features (issue 10), one marker per feature.
+main features, one marker per feature.
 
 :func:`plot_map_with_band` draws a stability map (:func:`service.plots.maps.plot_stability_map`) with the
 uncertainty band of its stability boundaries (:class:`calibration.map_band.BoundaryBand`) shaded on top.

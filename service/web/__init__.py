@@ -1,6 +1,6 @@
 """The lab dashboard: server-rendered pages at ``/`` next to the REST API under ``/api/v1``.
 
-Technology (issue 12): Jinja2 templates rendered by FastAPI, one small hand-written JavaScript file
+Technology: Jinja2 templates rendered by FastAPI, one small hand-written JavaScript file
 (``static/app.js``: ``fetch`` + DOM, ``XMLHttpRequest`` for the upload's progress events) and Plotly.js for the
 interactive plots, served from the file bundled with the installed ``plotly`` Python package
 (``plotly/package_data/plotly.min.js``). Every asset comes from the app itself: no CDN (labs are often
