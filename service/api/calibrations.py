@@ -230,13 +230,32 @@ def detail(session: Session, row: tables.Calibration) -> dict[str, Any]:
     return out
 
 
-@router.get("/calibrations/{calibration_id}", response_model=CalibrationDetail, summary="One calibration",
-            responses=error_responses(401, 403, 404, 422))
-def get_calibration_route(calibration_id: int = CalId, _principal: Principal = Depends(require_role("reader")),
+@router.get("/calibrations/{calibration_id}", response_model=CalibrationDetail,
+            summary="One calibration (JSON; its coefficients, covariance or residuals as CSV or Parquet)",
+            responses={200: {"content": {"text/csv": {}, "application/vnd.apache.parquet": {}},
+                             "description": "The calibration as JSON, or one of its tables"},
+                       **error_responses(401, 403, 404, 422)})
+def get_calibration_route(calibration_id: int = CalId,
+                          format: Literal["json", "csv", "parquet"] = Query("json", description="`json`, or the "
+                                                                            "table `table` as `csv` or `parquet`"),
+                          table: Literal["coefficients", "covariance", "residuals"] = Query(
+                              "coefficients", description="the table of `format=csv`/`parquet`: `coefficients` "
+                              "(fitted ± stderr, and fixed), `covariance` (pairs of fitted ones) or `residuals` "
+                              "(per run, channel and feature)"),
+                          _principal: Principal = Depends(require_role("reader")),
                           session: Session = Depends(get_session)) -> Any:
     """Status, parameters ± standard errors, correlations, fit statistics (χ², reduced χ², AIC, BIC),
-    per-run residuals, warnings and the identifiability report of a calibration."""
-    return detail(session, _row(session, calibration_id))
+    per-run residuals, warnings and the identifiability report of a calibration; with `format=csv` one of its
+    tables, with the columns of the client's `.to_frame(table)`."""
+    body = detail(session, _row(session, calibration_id))
+    if format == "json":
+        return body
+    from service import tables_export as tx
+
+    cols, rows = {"coefficients": (tx.COEFFICIENT_COLUMNS, tx.coefficient_rows),
+                  "covariance": (tx.COVARIANCE_COLUMNS, tx.covariance_rows),
+                  "residuals": (tx.RESIDUAL_COLUMNS, tx.residual_rows)}[table]
+    return tx.table_response(cols, rows(body), format, f"calibration-{calibration_id}-{table}")
 
 
 def plot_data(session: Session, row: tables.Calibration) -> list[dict[str, Any]]:

@@ -91,7 +91,9 @@ class MapQuery(BaseModel):
                                    "not an axis", **_Finite)
     curves: bool = Field(True, description="compute the Hopf curves")
     band: bool = Field(True, description="compute the uncertainty band (with a calibration)")
-    format: Literal["json", "png", "svg"] = Field("json", description="`json`, `png` or `svg`")
+    format: Literal["json", "png", "svg", "csv", "parquet"] = Field(
+        "json", description="`json`, `png`, `svg`, or the grid as a long table (one row per node, the columns of the "
+        "client's `.to_frame()`) as `csv` or `parquet`")
 
     @field_validator("x", "y")
     @classmethod
@@ -230,7 +232,8 @@ MEDIA = {"json": "application/json", "png": "image/png", "svg": "image/svg+xml"}
 
 @router.get("/stability-map", summary="Stability map with Hopf curves and the critical boundary's uncertainty band",
             response_class=Response,
-            responses={200: {"content": {"application/json": {}, "image/png": {}, "image/svg+xml": {}},
+            responses={200: {"content": {"application/json": {}, "image/png": {}, "image/svg+xml": {},
+                                         "text/csv": {}, "application/vnd.apache.parquet": {}},
                              "description": "The map as JSON (grid, classes, curves, band), PNG or SVG"},
                        **error_responses(401, 403, 404, 422, 429)})
 async def get_stability_map(request: Request, query: Annotated[MapQuery, Query()],
@@ -261,9 +264,15 @@ async def get_stability_map(request: Request, query: Annotated[MapQuery, Query()
     key = (ident, q.gear, ax, ay, q.nx, q.ny, tuple(sorted(fixed.items())), q.curves, q.band,
            settings.map_band_samples, extrapolated)
     entry = store.maps.get(key)
-    if entry is None or q.format not in entry["rendered"]:
+    fmt = q.format if q.format in MEDIA else "json"  # a table is made from the JSON document
+    if entry is None or fmt not in entry["rendered"]:
         entry = await bounded(request, _build, gear, loaded, version, ax, ay, q.nx, q.ny, fixed, q.curves, q.band,
-                              settings.map_band_samples, extrapolated, q.format, entry, budget_s=settings.
+                              settings.map_band_samples, extrapolated, fmt, entry, budget_s=settings.
                               compute_time_budget_s, what=f"the {q.nx} x {q.ny} stability map")
         store.maps.put(key, entry)
-    return Response(entry["rendered"][q.format], media_type=MEDIA[q.format])
+    if fmt != q.format:
+        from service import tables_export as tx
+
+        doc = entry["doc"]
+        return tx.table_response(tx.map_columns(doc), tx.map_rows(doc), q.format, f"stability-map-{q.gear}")
+    return Response(entry["rendered"][fmt], media_type=MEDIA[fmt])

@@ -392,10 +392,16 @@ def _batch(request: Request, body: PredictionBatchIn) -> bytes:
     return head.encode() + b',"items":[' + b",".join(items) + b"]}"  # type: ignore[arg-type]
 
 
-@router.post("/predictions", summary="Predict stability at several conditions", response_class=Response,
-             responses={200: {"model": PredictionBatchOut, "description": "The predictions, in order"},
+@router.post("/predictions", summary="Predict stability at several conditions (JSON, CSV or Parquet)",
+             response_class=Response,
+             responses={200: {"model": PredictionBatchOut, "description": "The predictions, in order (`format=csv` "
+                              "or `parquet`: one row each)",
+                              "content": {"text/csv": {}, "application/vnd.apache.parquet": {}}},
                         **error_responses(401, 403, 404, 422, 429)})
 async def post_predictions(body: PredictionBatchIn, request: Request,
+                           format: Literal["json", "csv", "parquet"] = Query(
+                               "json", description="`json`, or one row per prediction as `csv` or `parquet` (the "
+                               "columns of the client's `.to_frame()`)"),
                            _principal: Principal = Depends(require_role("reader"))) -> Response:
     """The predictions of ``GET /predictions`` for each condition, all from one calibration (named once).
 
@@ -407,6 +413,11 @@ async def post_predictions(body: PredictionBatchIn, request: Request,
         raise ApiError(422, "too_many_conditions", f"{len(body.conditions)} conditions: at most {limit} per request",
                        field="conditions")
     out = await run_in_threadpool(_batch, request, body)
+    if format != "json":
+        from service import tables_export as tx
+
+        items = json.loads(out)["items"]
+        return tx.table_response(tx.PREDICTION_COLUMNS, tx.prediction_rows(items), format, f"predictions-{body.gear}")
     return Response(out, media_type="application/json")
 
 

@@ -7,6 +7,7 @@ Units: SI throughout (m, m/s, N, Hz, s).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -31,6 +32,7 @@ from service.api.deps import (
 )
 from service.api.errors import ApiError, error_responses
 from service.common import MAX_ID
+from service.db import session_scope
 from service.ingest import IngestError, InvalidMetadataError, RunMetadata, ingest, run_summary
 from service.ingest.queries import current_features
 from service.settings import Settings
@@ -481,14 +483,41 @@ class RunFilter(BaseModel):
                                                  **_Finite)
     speed_min: float | None = Field(None, description="smallest speed V [m/s]", **_Finite)
     speed_max: float | None = Field(None, description="largest speed V [m/s]", **_Finite)
-    limit: int = Field(100, ge=1, le=1000, description="page size [-]")
+    limit: int = Field(100, ge=1, le=1000, description="page size [-]; with `format=csv`/`parquet` every "
+                       "matching run unless given")
     offset: int = Field(0, ge=0, le=MAX_ID, description="runs to skip [-]")
+    format: Literal["json", "csv", "parquet"] = Field("json", description="`json` (a page), or the table of "
+                                                      "`service.tables_export` as `csv` (streamed) or `parquet`")
+    per: Literal["run", "channel"] = Field("run", description="table rows (csv, parquet): one per `run` or per "
+                                           "`channel`")
 
 
-@router.get("/runs", response_model=RunPage, summary="List runs", responses=error_responses(401, 403, 422, 429))
+@router.get("/runs", response_model=RunPage, summary="List runs (JSON, CSV or Parquet)",
+            responses={200: {"content": {"text/csv": {}, "application/vnd.apache.parquet": {}},
+                             "description": "A page of runs as JSON, or every matching run as a table"},
+                       **error_responses(401, 403, 422, 429)})
 def list_runs(q: Annotated[RunFilter, Query()], _principal: Principal = Depends(require_role("reader")),
-              session: Session = Depends(get_session)) -> Any:
-    """Runs matching the filters, by id, with the total count. Bounds are inclusive."""
+              session: Session = Depends(get_session), engine: Engine = Depends(get_engine)) -> Any:
+    """Runs matching the filters, by id, with the total count. Bounds are inclusive. `format=csv` streams every
+    matching run (from `offset`, at most `limit` when given) as one row per run or per channel (`per`), with the
+    columns of the client's `.to_frame()` (units in the names: `speed_m_s`)."""
+    conds = _run_conditions(q)
+    if q.format != "json":
+        from service import tables_export as tx
+
+        limit = q.limit if "limit" in q.model_fields_set else None
+        runs = _export_runs(engine, conds, q.offset, limit)
+        cols, rows = ((tx.RUN_COLUMNS, tx.run_rows(runs)) if q.per == "run"
+                      else (tx.CHANNEL_COLUMNS, tx.channel_rows(runs)))
+        return tx.table_response(cols, rows, q.format, "runs" if q.per == "run" else "run-channels")
+    R = tables.Run
+    total = session.scalar(select(func.count()).select_from(R).where(*conds)) or 0
+    runs = session.scalars(_run_query().where(*conds).order_by(R.id).limit(q.limit).offset(q.offset)).all()
+    return {"total": total, "limit": q.limit, "offset": q.offset, "items": [run_summary(r) for r in runs]}
+
+
+def _run_conditions(q: RunFilter) -> list[Any]:
+    """The WHERE conditions of the filters of ``q``."""
     length, tol = q.strut_outer_length, q.strut_outer_length_tol
     R = tables.Run
     conds = []
@@ -502,9 +531,35 @@ def list_runs(q: Annotated[RunFilter, Query()], _principal: Principal = Depends(
             conds.append(col >= lo)
         if hi is not None:
             conds.append(col <= hi)
-    total = session.scalar(select(func.count()).select_from(R).where(*conds)) or 0
-    runs = session.scalars(_run_query().where(*conds).order_by(R.id).limit(q.limit).offset(q.offset)).all()
-    return {"total": total, "limit": q.limit, "offset": q.offset, "items": [run_summary(r) for r in runs]}
+    return conds
+
+
+def _export_runs(engine: Engine, conds: list[Any], offset: int, limit: int | None,
+                 chunk: int = 500) -> Iterator[dict[str, Any]]:
+    """The summaries of the matching runs by id, read ``chunk`` runs per query (keyset on the id, a session per
+    chunk, samples and PSD bytes not loaded): a streamed export holds one chunk, whatever the row count."""
+    from sqlalchemy.orm import defer
+
+    R = tables.Run
+    query = select(R).options(selectinload(R.features).defer(tables.Features.psd_freq)
+                              .defer(tables.Features.psd), selectinload(R.gear),
+                              selectinload(R.channels).options(defer(tables.RunChannel.data)))
+    last, left, skip = None, limit, offset
+    while left is None or left > 0:
+        n = chunk if left is None else min(chunk, left)
+        with session_scope(engine) as session:
+            page = query.where(*conds, *(() if last is None else (R.id > last,))).order_by(R.id).limit(n)
+            runs = session.scalars(page.offset(skip) if skip else page).all()
+            summaries = [run_summary(r) for r in runs]
+        skip = 0
+        if not summaries:
+            return
+        yield from summaries
+        last = summaries[-1]["run_id"]
+        if left is not None:
+            left -= len(summaries)
+        if len(summaries) < n:
+            return
 
 
 RunId = id_path("run id")
