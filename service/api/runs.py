@@ -535,7 +535,7 @@ def _run_conditions(q: RunFilter) -> list[Any]:
 
 
 def _export_runs(engine: Engine, conds: list[Any], offset: int, limit: int | None,
-                 chunk: int = 500) -> Iterator[dict[str, Any]]:
+                 chunk: int = 100) -> Iterator[dict[str, Any]]:
     """The summaries of the matching runs by id, read ``chunk`` runs per query (keyset on the id, a session per
     chunk, samples and PSD bytes not loaded): a streamed export holds one chunk, whatever the row count."""
     from sqlalchemy.orm import defer

@@ -554,6 +554,7 @@ const shimmy = (() => {
       const load = $("#m-load").value.trim();
       if (load && ![$("#m-x").value, $("#m-y").value].includes("load")) q.set("load", load);
       if ($("#m-extrapolate").checked) q.set("extrapolate", "true");
+      $("#m-csv").href = `/api/v1/stability-map?${q}&format=csv`;
       const r = await api("GET", `/api/v1/stability-map?${q}`);
       busy.textContent = "";
       if (!r.ok) { err.textContent = errorOf(r.data).message; return; }
