@@ -4,8 +4,10 @@ that it uses the API's own response models."""
 
 from __future__ import annotations
 
+import html
 import io
 import math
+import re
 from pathlib import Path
 
 import httpx
@@ -41,6 +43,7 @@ def lab(tmp_path_factory):
     with LiveServer(create_app(fast_settings(url), engine=engine)) as server:
         with Client(server.url, api_key=key) as client:
             client.calibration_id = client.calibrate("bench-uav", vary=FAST_VARY).wait(timeout=120).id
+            client.key = key
             yield client
     engine.dispose()
 
@@ -224,3 +227,26 @@ def test_upload_reports_progress_and_registers_gear(lab, tmp_path):
     reg = lab.register_gear(tmp_path / "g.toml")
     assert (reg.name, reg.version, reg.created) == ("client-gear", 1, True)
     assert "client-gear" in {g.name for g in lab.gears().items}
+
+
+def test_dashboard_download_buttons_give_the_exports(lab):
+    """Signed in on the dashboard, the runs page's and the calibration page's download links answer the CSV of
+    the frames (the session cookie stands in for the key); the map page has its button."""
+    with httpx.Client(base_url=lab.url, timeout=60) as web:
+        token = re.search(r'name="csrf_token" value="([^"]+)"', web.get("/login").text).group(1)
+        r = web.post("/login", data={"api_key": lab.key, "csrf_token": token, "next": "/runs"})
+        assert r.status_code in (200, 303), r.text
+
+        def link(page: str, ident: str) -> str:
+            m = re.search(rf'id="{ident}" download\s+href="([^"]+)"', web.get(page).text)
+            assert m, f"{ident} not on {page}"
+            return html.unescape(m.group(1))
+
+        href = link("/runs?gear=bench-uav&speed_min=9", "runs-csv-run")
+        assert "gear=bench-uav" in href and "speed_min=9" in href
+        pd.testing.assert_frame_equal(csv_frame(web.get(href)), lab.runs(gear="bench-uav", speed_min=9).to_frame(),
+                                      check_exact=True)
+        href = link(f"/calibrations/{lab.calibration_id}", "cal-csv-residuals")
+        pd.testing.assert_frame_equal(csv_frame(web.get(href)),
+                                      lab.calibration(lab.calibration_id).to_frame("residuals"), check_exact=True)
+        assert 'id="m-csv"' in web.get("/map").text
