@@ -295,7 +295,7 @@ def map_columns(doc: Row) -> tuple[Column, ...]:
     return (
         _col(with_unit(x["name"], x.get("unit")), "float", "x"), _col(with_unit(y["name"], y.get("unit")), "float",
                                                                       "y"),
-        _col("classification", "int"), _col("class", "str"), _col("least_damping_ratio", "float"),
+        _col("classification", "int"), _col("class_name", "str"), _col("least_damping_ratio", "float"),
         _col("least_damped_frequency_Hz", "float", "least_damped_frequency_hz"),
     )
 
@@ -308,7 +308,7 @@ def map_rows(doc: Row) -> Iterator[Row]:
     for j, yv in enumerate(ys):
         for i, xv in enumerate(xs):
             c = cls[j][i]
-            yield {"x": xv, "y": yv, "classification": c, "class": classes.get(str(c)),
+            yield {"x": xv, "y": yv, "classification": c, "class_name": classes.get(str(c)),
                    "least_damping_ratio": zeta[j][i], "least_damped_frequency_hz": freq[j][i]}
 
 

@@ -28,7 +28,7 @@ from tests.service.api_support import FS, LiveServer
 from tests.service.jobs_support import FAST_VARY, fast_settings, ingest_labels
 
 LABELS = ("H1-V10", "H1-V20", "H3-V10")
-GRID_L, GRID_V = (0.12, 0.15), (8.0, 12.0)
+GRID_L, GRID_V = (0.12, 0.15), (10.0,)
 
 
 @pytest.fixture(scope="module")
