@@ -108,3 +108,20 @@ def test_lab_session_runs_against_a_server(env):
     assert ns["FIGURE"].is_file() and ns["FIGURE"].stat().st_size > 5000
     channels = ns["channels"]
     assert set(channels["role"]) == {"lateral", "torsion"}
+
+
+def test_public_api_resolves_and_imports_lazily():
+    """Every public name of ``calibration`` is its module's object; ``import calibration`` loads no numba."""
+    import importlib
+    import subprocess
+    import sys
+
+    import calibration
+
+    for name in calibration.__all__:
+        assert getattr(calibration, name) is getattr(importlib.import_module(calibration._EXPORTS[name]), name)
+    with pytest.raises(AttributeError):
+        calibration.not_a_name  # noqa: B018
+    out = subprocess.run([sys.executable, "-c", "import sys, calibration; print('numba' in sys.modules)"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.stdout.strip() == "False", out.stderr
