@@ -5,7 +5,7 @@
 #   curl http://localhost:8000/health
 #
 # Configuration is by environment (every setting of service/settings.py: SHIMMYLAB_<NAME>). The commands below
-# are exactly the ones tests/service/test_serve.py runs against PostgreSQL (Docker does not run in CI):
+# are exactly the ones tests/service/cli/test_serve.py runs against PostgreSQL (Docker does not run in CI):
 #   api:    shimmylab db upgrade && shimmylab serve --no-bootstrap --host 0.0.0.0
 #   worker: shimmylab worker
 # With --no-bootstrap the database starts empty: upload runs (POST /api/v1/runs) and calibrate

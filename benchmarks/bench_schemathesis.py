@@ -6,9 +6,9 @@ Builds the app (``service.app.create_app``) on a fresh, migrated SQLite file wit
 some generated ids exist) and an admin key, then runs schemathesis (``from_asgi``, in process) over every GET
 operation, ``POST /runs``, ``POST`` / ``DELETE /runs/{run_id}/exclusion`` and ``PUT /schedules/{gear}``: for each,
 ``--examples`` requests that fit the schema (positive) and as many that violate it (negative), with the checks
-of ``tests/service/test_api_schema.py``: no server error (5xx), status code, content type and response body
+of ``tests/service/api/test_schema.py``: no server error (5xx), status code, content type and response body
 conforming to the schema, and negative data refused. ``POST /calibrations`` and ``POST /predictions`` are left
-out (they start jobs / whole batches of model computations; tests/service/test_api_ids.py and the prediction
+out (they start jobs / whole batches of model computations; tests/service/api/test_ids.py and the prediction
 tests cover them).
 
 Prints the cases by operation and status, the total, the server errors and the schema-conformance findings,

@@ -1,5 +1,5 @@
 """Helpers of the REST API tests: test records, keys in headers, a live uvicorn server (imported by the test
-modules; the fixtures are in ``conftest_api.py``)."""
+modules; the fixtures are in ``tests/service/conftest.py``)."""
 
 from __future__ import annotations
 

@@ -1,24 +1,43 @@
-"""Database fixtures for the service tests: every database test runs on SQLite and on PostgreSQL.
+"""Fixtures shared by the service tests; each folder's ``conftest.py`` adds the fixtures only its tests use.
 
-PostgreSQL: ``SHIMMYLAB_TEST_POSTGRES_URL`` (an admin URL; default
-``postgresql+psycopg://postgres@127.0.0.1:5432/postgres``). Each test session (each pytest-xdist worker) creates
-its own uniquely named database and drops it at the end. When the server cannot be reached the PostgreSQL
-variants are skipped with the reason -- except in CI (``CI`` set), where that is a failure.
+Databases: every database test runs on SQLite and on PostgreSQL. PostgreSQL: ``SHIMMYLAB_TEST_POSTGRES_URL`` (an
+admin URL; default ``postgresql+psycopg://postgres@127.0.0.1:5432/postgres``). Each test session (each
+pytest-xdist worker) creates its own uniquely named database and drops it at the end. When the server cannot be
+reached the PostgreSQL variants are skipped with the reason -- except in CI (``CI`` set), where that is a failure.
+
+The app on the test database (``api/``, ``web/`` and the registry, exclusion and rate-limit tests here; helpers in
+``api_support.py``): ``api_settings``, ``make_app``, ``app``, ``client`` (a ``TestClient``), ``keys`` (one API key
+per role), ``live_server`` (the app under a real uvicorn on a free loopback port) and small synthetic bench records
+(``records``).
+
+Databases holding a few of the bundled bench runs (``api/`` and ``jobs/``; helpers in ``jobs_support.py``;
+``RUN_LABELS``: six runs at two strut lengths -- a 2-parameter fit is ~2 s): ``jobs_url`` / ``jobs_engine`` per
+test, on each backend (SQLite: a copy of a session template; PostgreSQL: the session database emptied -- service
+and procrastinate tables too -- and the runs ingested); ``jobs_settings``, ``jobs_app`` / ``jobs_client`` (the app
+with its job runner: in-process on SQLite, procrastinate on PostgreSQL) and ``api_keys``.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
 from sqlalchemy import Engine, create_engine, text
 from sqlalchemy.engine import make_url
 
+from service.app import create_app
+from service.auth import create_key
 from service.db import make_engine
 from service.migrate import upgrade
 from service.settings import Settings
+from tests.service.api_support import DURATION, FS, MAX_UPLOAD, LiveServer, Records
+from tests.service.jobs_support import clear_all, fast_settings, ingest_labels
 
 DEFAULT_PG_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 TABLES = ("features", "raw_samples", "runs", "gears")
@@ -141,3 +160,130 @@ def row_counts(engine: Engine) -> dict[str, int]:
     """Rows per table of the schema."""
     with engine.connect() as conn:
         return {t: conn.execute(text(f"SELECT COUNT(*) FROM {t}")).scalar_one() for t in TABLES}
+
+
+# ----------------------------------------------------------------------------------------- the app on the test database
+
+
+@pytest.fixture(scope="session")
+def records(tmp_path_factory: pytest.TempPathFactory) -> Records:
+    from calibration.gear import load_gear
+    from calibration.synth import synth_record
+
+    samples, _ = synth_record(load_gear("bench-uav"), 0.17, 10.0, fs=FS, duration=DURATION, seed=1)
+    return Records(samples=samples, directory=tmp_path_factory.mktemp("api-records"))
+
+
+def clear_service_tables(engine: Engine) -> None:
+    """Empty the service tables the database fixtures do not truncate (PostgreSQL's shared database)."""
+    if engine.dialect.name == "postgresql":
+        with engine.begin() as conn:
+            conn.execute(text("TRUNCATE api_keys RESTART IDENTITY CASCADE"))
+
+
+@pytest.fixture
+def api_settings(db_url: str) -> Settings:
+    """Test settings: a 2 MiB upload limit, no rate limits, no key cache (revocations act at once)."""
+    return Settings(database_url=db_url, max_upload_bytes=MAX_UPLOAD, upload_rate_limit_per_minute=0,
+                    rate_limit_per_minute=0, expensive_rate_limit_per_minute=0, api_key_cache_s=0.0,
+                    upload_chunk_bytes=64 * 1024)
+
+
+@pytest.fixture
+def make_app(engine: Engine, api_settings: Settings) -> Callable[..., FastAPI]:
+    """``make_app(**setting_overrides)``: an app on the test database."""
+    clear_service_tables(engine)
+
+    def make(**overrides: object) -> FastAPI:
+        settings = api_settings.model_copy(update=overrides) if overrides else api_settings
+        return create_app(settings, engine=engine)
+
+    return make
+
+
+@pytest.fixture
+def app(make_app: Callable[..., FastAPI]) -> FastAPI:
+    return make_app()
+
+
+@pytest.fixture
+def client(app: FastAPI) -> Iterator[TestClient]:
+    with TestClient(app) as c:
+        yield c
+
+
+@pytest.fixture
+def keys(engine: Engine, make_app: Callable[..., FastAPI]) -> dict[str, str]:
+    """One plain API key per role: ``{"reader": "shm_...", "uploader": ..., "admin": ...}``."""
+    return {role: create_key(engine, role=role, name=f"test {role}").key for role in ("reader", "uploader", "admin")}
+
+
+@pytest.fixture
+def live_server(app: FastAPI) -> Iterator[LiveServer]:
+    with LiveServer(app) as server:
+        yield server
+
+
+# -------------------------------------------------------------------------------------------- databases with bench runs
+
+
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A migrated SQLite file with the :data:`RUN_LABELS` runs (copied per test)."""
+    path = tmp_path_factory.mktemp("jobs-template") / "template.db"
+    url = f"sqlite:///{path}"
+    upgrade(url)
+    engine = make_engine(url)
+    try:
+        ingest_labels(engine)
+    finally:
+        engine.dispose()
+    return path
+
+
+@pytest.fixture
+def jobs_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> str:
+    """A database at head with the :data:`RUN_LABELS` runs and nothing else, on each backend."""
+    if backend == "sqlite":
+        path = tmp_path / "jobs.db"
+        shutil.copy(request.getfixturevalue("sqlite_template"), path)
+        return f"sqlite:///{path}"
+    url = request.getfixturevalue("pg_session_url")
+    engine = make_engine(url)
+    try:
+        clear_all(engine)
+        ingest_labels(engine)
+    finally:
+        engine.dispose()
+    return url
+
+
+@pytest.fixture
+def jobs_engine(jobs_url: str) -> Iterator[Engine]:
+    engine = make_engine(jobs_url)
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture
+def jobs_settings(jobs_url: str) -> Settings:
+    """Fast settings, but the in-process schedule timer every 60 s: the tests tick by hand (with made-up times)."""
+    return fast_settings(jobs_url, schedule_tick_s=60)
+
+
+@pytest.fixture
+def jobs_app(jobs_engine: Engine, jobs_settings: Settings) -> FastAPI:
+    return create_app(jobs_settings, engine=jobs_engine)
+
+
+@pytest.fixture
+def jobs_client(jobs_app: FastAPI) -> Iterator[TestClient]:
+    with TestClient(jobs_app) as client:
+        yield client
+
+
+@pytest.fixture
+def api_keys(jobs_engine: Engine) -> dict[str, str]:
+    """``{"reader": ..., "uploader": ..., "admin": ...}`` plain keys."""
+    return {role: create_key(jobs_engine, role=role, name=f"test {role}").key
+            for role in ("reader", "uploader", "admin")}

@@ -1,6 +1,7 @@
 """Helpers of the job, calibration, prediction and serve tests (imported by the test modules; the fixtures are
-in ``conftest_jobs.py``): bench runs to ingest, fast settings, waiting for jobs and URLs, ``shimmylab``
-subprocesses, a real procrastinate worker in this process until the queue is empty."""
+in ``tests/service/conftest.py`` and ``api/`` and ``jobs/conftest.py``): bench runs to ingest, fast settings,
+waiting for jobs and URLs, ``shimmylab`` subprocesses, a real procrastinate worker in this process until the
+queue is empty."""
 
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ from service import tables
 from service.calibrations import CalibrationRequest, bench_inputs, gear_of_row, run_calibration
 from service.ingest import ingest, ingest_manifest
 from service.ingest.queries import current_features
-from tests.service.test_run_channels import _ingest_old_way
+from tests.service.ingest.test_run_channels import _ingest_old_way
 
 DATA = Path(__file__).resolve().parents[2] / "data" / "bench"
 TRUTH = json.loads((DATA / "scan" / "manifest.json").read_text())["truth"]

@@ -15,8 +15,6 @@ from service.exclusions import exclude_run, include_run
 from tests.service.api_support import META, auth
 from tests.service.test_calibrations_db import QUICK, loaded  # noqa: F401 - the fixture
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 RUNS = "/api/v1/runs"
 
 

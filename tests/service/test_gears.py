@@ -19,8 +19,6 @@ from service.db import session_scope
 from service.migrate import upgrade
 from tests.service.api_support import META, auth
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 BENCH = (GEAR_DIR / "bench-uav.toml").read_text()
 TOML = {"Content-Type": "application/toml"}
 

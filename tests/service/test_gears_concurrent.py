@@ -14,8 +14,6 @@ from calibration.gear import GEAR_DIR
 from service import tables
 from tests.service.api_support import auth
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 BENCH = (GEAR_DIR / "bench-uav.toml").read_text()
 
 

@@ -22,8 +22,6 @@ from service.settings import Settings
 from tests.service.api_support import auth
 from tests.service.jobs_support import Proc, free_port, wait_http
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 PREDICTION = "/api/v1/predictions"
 MAP = "/api/v1/stability-map"
 

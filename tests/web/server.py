@@ -2,7 +2,7 @@
 directory with the bundled gears, the bundled bench runs but one (the browser uploads it), one bundled scan
 run (lateral + torsion channels), one fast calibration (2 parameters) and a key of each role;
 ``uvicorn service.app:create_app --factory`` on a free loopback port as a subprocess (as
-``tests/service/test_serve.py`` does)."""
+``tests/service/cli/test_serve.py`` does)."""
 
 from __future__ import annotations
 

@@ -15,8 +15,6 @@ from service.ratelimit import TokenBucketLimiter
 from service.tables import ApiKey
 from tests.service.api_support import META, auth
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 RUNS = "/api/v1/runs"
 
 

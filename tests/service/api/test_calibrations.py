@@ -9,8 +9,6 @@ from sqlalchemy import text
 
 from tests.service.jobs_support import FAST_VARY, auth, drain_queue, wait_job
 
-pytest_plugins = ["tests.service.conftest_jobs"]
-
 FAST = {"gear": "bench-uav", "vary": list(FAST_VARY)}
 
 

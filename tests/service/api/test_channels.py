@@ -14,10 +14,8 @@ from tests.service.api_support import auth
 from tests.service.conftest import row_counts
 from tests.service.records import FS, dataset, velocity, write_uff
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 RUNS = "/api/v1/runs"
-SCAN = Path(__file__).resolve().parents[2] / "data" / "bench" / "scan" / "H1-V05.uff"
+SCAN = Path(__file__).resolve().parents[3] / "data" / "bench" / "scan" / "H1-V05.uff"
 META = {"gear": "bench-uav", "strut_outer_length": "0.17", "speed": "5"}
 MAPPING = [{"record": 1, "role": "lateral", "position": 0.08}, {"record": 2, "role": "torsion", "position": 0.05}]
 

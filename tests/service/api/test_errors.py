@@ -13,8 +13,6 @@ from service.api.deps import get_session
 from service.ingest.errors import FileTooLargeError, InvalidMetadataError, UnsupportedFormatError
 from tests.service.api_support import auth
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 RUNS = "/api/v1/runs"
 
 

@@ -11,8 +11,6 @@ from calibration.gear import check_domain
 from calibration.model import model_parameters
 from calibration.stability import modes
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 EXTREME = [
     ("/api/v1/predictions", {"gear": "bench-uav", "calibration": "nominal", "strut_outer_length": 5e-324,
                              "speed": 5e-324, "features": "true", "extrapolate": "true"}, "strut_outer_length"),

@@ -11,8 +11,6 @@ from fastapi.testclient import TestClient
 
 from tests.service.api_support import auth
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 #: 0, -1, 2^31 (one past the 32-bit columns), 2^63 (one past BIGINT / SQLite's integers), 10^30.
 BAD_IDS = (0, -1, 2**31, 2**63, 10**30)
 #: Valid values of the other (non-ID) parameters a route needs.

@@ -12,8 +12,6 @@ from service import tables
 from tests.service.api_support import auth
 from tests.web.test_session import sign_in
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 PROGRESS = {"stage": "fit", "worker": "serve:lab-host:4242", "recovered_from": "serve:gone-host:1717", "attempt": 2}
 
 

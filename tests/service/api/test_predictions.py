@@ -17,8 +17,6 @@ from service.calibrations import gear_of_row, get_calibration, result_of_row
 from service.db import make_engine, session_scope
 from tests.service.jobs_support import fast_settings
 
-pytest_plugins = ["tests.service.conftest_jobs"]
-
 #: A condition with a critical speed in its search range (V = 30 m/s -> 7.5-120 m/s); outside the bench gear's
 #: envelope (L1 0.11-0.17 m, V 5-20 m/s), so asked for with extrapolate=true.
 SHIMMY = {"strut_outer_length": 0.2, "speed": 30.0, "load": 200.0}

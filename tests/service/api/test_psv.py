@@ -13,8 +13,6 @@ from tests.service.api_support import auth
 from tests.service.conftest import row_counts
 from tests.service.records import velocity
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 RUNS = "/api/v1/runs"
 FS = 1000.0
 META = {"gear": "bench-uav", "strut_outer_length": "0.17", "speed": "10"}

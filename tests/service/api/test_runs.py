@@ -22,8 +22,6 @@ from tests.service.api_support import FS, MAX_UPLOAD, META, LiveServer, auth
 from tests.service.conftest import row_counts
 from tests.service.records import dataset, write_58b_with, write_uff
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 RUNS = "/api/v1/runs"
 
 

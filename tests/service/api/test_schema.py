@@ -20,8 +20,6 @@ from sqlalchemy.orm import Session
 from service import tables
 from tests.service.api_support import META, auth
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 #: Generated requests per operation and generation mode.
 MAX_EXAMPLES = 15  # per operation; benchmarks/bench_schemathesis.py runs the long fuzz
 CHECKS = [schemathesis.checks.not_a_server_error, oa_checks.status_code_conformance,

@@ -14,8 +14,6 @@ from service import tables
 from service.jobs.execute import default_worker_name
 from tests.service.api_support import auth
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 sqlite_only = pytest.mark.parametrize("backend", ["sqlite"])  # headers and docs do not depend on the database
 
 

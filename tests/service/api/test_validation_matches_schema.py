@@ -16,8 +16,6 @@ from service import tables
 from service.common import utcnow
 from tests.service.api_support import META, auth
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 SCHEDULE = "/api/v1/schedules/bench-uav"
 #: RFC 3339 date-time with a mandatory offset (``Z`` or ``+hh:mm``).
 RFC3339 = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?(Z|[+-]\d{2}:\d{2})$")

@@ -102,7 +102,7 @@ def test_ingest_manifest_directory(tmp_path, bench_dir):
 def test_ingest_scan_with_channel_options(tmp_path):
     from pathlib import Path
 
-    scan = Path(__file__).resolve().parents[2] / "data" / "bench" / "scan" / "H1-V05.uff"
+    scan = Path(__file__).resolve().parents[3] / "data" / "bench" / "scan" / "H1-V05.uff"
     base = ["ingest", str(scan), "--gear", "bench-uav", "--strut-outer-length", "0.17", "--speed", "5"]
     code, out, exc = cli(tmp_path, *base, "--channel", "1:lateral:0.08", "--channel", "2:torsion:0.05", "--json")
     assert code == 0, (out, exc)

@@ -30,8 +30,6 @@ from tests.service.jobs_support import (
     worker_env,
 )
 
-pytest_plugins = ["tests.service.conftest_jobs"]
-
 
 def _counts(url: str) -> dict[str, int]:
     engine = make_engine(url)

@@ -16,7 +16,7 @@ from service.ingest import ingest_manifest, read_manifest
 from tests.service.conftest import _truncate, row_counts
 
 #: The bundled dataset; ``SHIMMYLAB_TEST_BENCH_DIR`` points the test at a regenerated copy instead.
-BENCH = Path(os.environ.get("SHIMMYLAB_TEST_BENCH_DIR") or Path(__file__).resolve().parents[2] / "data" / "bench")
+BENCH = Path(os.environ.get("SHIMMYLAB_TEST_BENCH_DIR") or Path(__file__).resolve().parents[3] / "data" / "bench")
 
 pytestmark = pytest.mark.skipif(not (BENCH / "manifest.json").is_file(),
                                 reason="data/bench/manifest.json not there yet (bundled dataset, issue 4 item 6)")

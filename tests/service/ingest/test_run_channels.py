@@ -24,7 +24,7 @@ from service.migrate import upgrade
 from tests.service.conftest import row_counts
 from tests.service.records import dataset, velocity, write_uff
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 BENCH = REPO / "data" / "bench"
 SCAN = BENCH / "scan"
 META = {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 5.0}

@@ -41,8 +41,6 @@ from tests.service.jobs_support import (
     worker_env,
 )
 
-pytest_plugins = ["tests.service.conftest_jobs"]
-
 FAST = {"gear": "bench-uav", "vary": list(FAST_VARY)}
 #: Where the job function looks up the fit (monkeypatched to make it fail).
 RUN = "service.jobs.execute.run_calibration"

@@ -9,8 +9,6 @@ from fastapi.testclient import TestClient
 from service.common import MAX_ID
 from tests.web.test_session import sign_in
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 PAGES = ["/runs/{id}", "/calibrations/{id}", "/gears/bench-uav?version={id}"]
 
 

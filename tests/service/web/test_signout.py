@@ -12,8 +12,6 @@ from service.app import create_app
 from service.web.session import COOKIE, SessionSigner, WebSettings
 from tests.web.test_session import csrf_of, sign_in
 
-pytest_plugins = ["tests.service.conftest_api"]
-
 
 def test_a_copied_cookie_stops_working_after_sign_out(make_app, engine, keys):
     secret = WebSettings(session_secret="x" * 64)
