@@ -1,5 +1,5 @@
 """Benchmark: the prediction endpoint under a bounded loopback load, against a trivial endpoint of the same app
-(issue 6 item 7; goal: >= 1000 req/s with p99 <= 20 ms on a cached calibration).
+(goal: >= 1000 req/s with p99 <= 20 ms on a cached calibration).
 
     .venv/bin/python benchmarks/bench_api_predictions.py [--duration 20] [--connections 16] [--client auto|wrk|httpx]
 

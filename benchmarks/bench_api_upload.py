@@ -1,4 +1,4 @@
-"""Benchmark: upload of a 180 s x 25 kHz UFF 58b record end to end through the real server (issue 6 item 7).
+"""Benchmark: upload of a 180 s x 25 kHz UFF 58b record end to end through the real server.
 
     .venv/bin/python benchmarks/bench_api_upload.py [--backend sqlite|postgresql|all] [--repeat 3]
 

@@ -1,4 +1,4 @@
-"""Benchmark: 12-run calibration, posterior, and one forward-model evaluation per run (issue 5).
+"""Benchmark: 12-run calibration, posterior, and one forward-model evaluation per run.
 
     .venv/bin/python benchmarks/bench_calibration.py [--posterior]
 

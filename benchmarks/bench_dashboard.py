@@ -1,4 +1,4 @@
-"""Dashboard page render time with 1,000 runs in the database (issue 12, goal <= 300 ms), against a trivial route.
+"""Dashboard page render time with 1,000 runs in the database (goal <= 300 ms), against a trivial route.
 
 Builds a SQLite database with the bundled gears, one ingested bundled run and 999 copies of its run and feature
 rows (distinct sha256; no raw samples), signs in through the sign-in form and times each page with Starlette's

@@ -1,5 +1,5 @@
-"""Correlation of the features of one run, from the jackknife replicates (issue 10: why c_theta's +-2 SE
-interval covers the truth 16-17 times in 20, not 19).
+"""Correlation of the features of one run, from the jackknife replicates (BENCH.md 5.3): why c_theta's +-2 SE
+interval covers the truth 16-17 times in 20, not 19.
 
 For each bundled synthetic scan run (data/bench/scan: lateral z_m = 0.08 m and torsion r = 0.05 m on one
 simulated path), the correlation that ingestion stores and the calibration uses
@@ -7,7 +7,7 @@ simulated path), the correlation that ingestion stores and the calibration uses
 the same segments of both channels, floors applied) is printed for the main features of the two channels. A calibration
 that takes every feature as an independent measurement (residual / u) counts the same information more than
 once where the correlations are strong, and its standard errors come out too small; the calibration's
-covariance is therefore the sandwich with these correlations (calibration.fit, issue 10).
+covariance is therefore the sandwich with these correlations (calibration.fit).
 
     PYTHONPATH=$PWD nice .venv/bin/python benchmarks/bench_feature_correlation.py
 """

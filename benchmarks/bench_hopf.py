@@ -1,4 +1,4 @@
-"""The (V, F_z) Hopf diagram of the paper gear: continuation against a dense grid with bisection (issue 3, item 8).
+"""The (V, F_z) Hopf diagram of the paper gear: continuation against a dense grid with bisection.
 
 Run: ``.venv/bin/python benchmarks/bench_hopf.py [--repeat N] [--max-step H]``
 

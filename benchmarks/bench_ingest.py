@@ -1,4 +1,4 @@
-"""Benchmark: end-to-end ingestion of a 180 s x 25 kHz 58b record against its bare parts (issue 4 item 9).
+"""Benchmark: end-to-end ingestion of a 180 s x 25 kHz 58b record against its bare parts.
 
     .venv/bin/python benchmarks/bench_ingest.py [--backend sqlite|postgresql|all] [--repeat 3]
 

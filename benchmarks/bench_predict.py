@@ -1,4 +1,4 @@
-"""Uncached prediction time (issue 12: <= 100 ms at the median), against a bare modal evaluation.
+"""Uncached prediction time (goal: <= 100 ms at the median), against a bare modal evaluation.
 
 Calibrates the bundled bench runs once (in memory, no database), then times :func:`calibration.predict.predict`
 at strut lengths 0.111-0.169 m (each a new condition: nothing is cached) with and without the bench

@@ -1,4 +1,4 @@
-"""Coverage of the +-2 SE intervals over seeds (issue 10, "Must show": coverage). LONG: run under nice.
+"""Coverage of the +-2 SE intervals over seeds. LONG: run under nice.
 
     PYTHONPATH=$PWD nice -n 10 .venv/bin/python benchmarks/bench_scan_coverage.py [--seeds 20] [--out FILE]
         [--statistical] [--no-independent] [--keep DIR] [--sets main,main+bending,...]
@@ -10,7 +10,8 @@ four). Each fit starts at the truth (coverage is a property of the optimum; star
 evaluations). Counts how often |estimate - truth| <= 2 SE per coefficient. Results are appended per seed
 to --out (JSON lines), so an interrupted run still reports the seeds it finished. ``--statistical`` also
 calibrates every feature with the statistically linearised forward model (``linearisation="statistical"``,
-issue 10 item 5) on the same records, as the set ``all (statistical)``; seeds run without it lack that row.
+which removes the linear model's bias of BENCH.md 10.1) on the same records, as the set
+``all (statistical)``; seeds run without it lack that row.
 Every set's standard errors carry the features' correlation within each run (the sandwich of
 calibration.fit with :func:`calibration.channels.feature_correlation`); the set ``all (independent)`` takes
 every feature as independent, as the calibration did before (skip it with ``--no-independent``: its

@@ -1,4 +1,5 @@
-"""Recovery and speed on fresh SYNTHETIC scan runs (issue 10, "Must show": recovery and speed).
+"""Recovery and speed on fresh SYNTHETIC scan runs: the four coefficients against the truth (BENCH.md section 9)
+and the calibration time.
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/bench_scan_recovery.py [--seed S] [--duration T] [--fs FS]
         [--features F] [--linearisation jacobian|statistical] [--data CACHE.pkl]

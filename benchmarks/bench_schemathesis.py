@@ -1,4 +1,4 @@
-"""Benchmark: schemathesis against the app on SQLite with at least 2000 generated requests (issue 13 item 7).
+"""Benchmark: schemathesis against the app on SQLite with at least 2000 generated requests.
 
     .venv/bin/python benchmarks/bench_schemathesis.py [--examples 60] [--min-cases 2000]
 

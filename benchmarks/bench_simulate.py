@@ -1,4 +1,4 @@
-"""Timing of the ETD2 time histories and of the synthetic bench records (issue 3 item 8, BENCH.md section 8.5).
+"""Timing of the ETD2 time histories and of the synthetic bench records (BENCH.md section 8.5).
 
 Run: ``.venv/bin/python benchmarks/bench_simulate.py [--repeat N]``
 

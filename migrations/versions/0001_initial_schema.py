@@ -1,4 +1,4 @@
-"""Initial schema: gears, runs, raw samples, features (issue 4).
+"""Initial schema: tables ``gears``, ``runs``, ``raw_samples`` and ``features``.
 
 Revision ID: 0001
 Revises:

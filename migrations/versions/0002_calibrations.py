@@ -1,4 +1,4 @@
-"""Calibrations and the runs they used (issue 5).
+"""Calibrations and the runs they used: tables ``calibrations`` and ``calibration_runs``.
 
 Revision ID: 0002
 Revises: 0001

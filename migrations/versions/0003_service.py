@@ -1,4 +1,4 @@
-"""Service tables: API keys, jobs, schedules, worker heartbeats (issue 6).
+"""Service tables: API keys, jobs, schedules, worker heartbeats (``api_keys``, ``jobs``, ``schedules``, ``workers``).
 
 Revision ID: 0003
 Revises: 0002

@@ -1,4 +1,4 @@
-"""procrastinate's job-queue schema, on PostgreSQL only (issue 6).
+"""procrastinate's job-queue schema, in a PostgreSQL schema of its own; nothing on SQLite.
 
 procrastinate keeps its queue in PostgreSQL tables, types and functions (``procrastinate_jobs``,
 ``procrastinate_workers``, ...). They are created here, from the installed procrastinate's own schema SQL

@@ -1,4 +1,4 @@
-"""Gear registry: ``gears.version`` (1, 2, ... per name, unique with the name) and ``gears.source`` (issue 11).
+"""Gear registry: ``gears.version`` (1, 2, ... per name, unique with the name) and ``gears.source``.
 
 Existing rows are numbered per name in the order they were stored (by id), so a database that already holds
 edited gear files gets versions 1..N for them.

@@ -1,4 +1,4 @@
-"""Run exclusion (issue 13): ``runs.excluded_at``, ``excluded_by``, ``exclusion_reason`` and ``exclusion_log``.
+"""Run exclusion: ``runs.excluded_at``, ``excluded_by``, ``exclusion_reason`` and ``exclusion_log``.
 
 A run marked excluded is kept (its samples, features and the calibrations that used it are unchanged) but is
 not selected by new calibrations. ``exclusion_log`` holds every exclude / include event (who, when, why) as a

@@ -1,4 +1,4 @@
-"""Runs with channels (issue 10): table ``run_channels``; every existing run becomes a run with one lateral channel.
+"""Runs with channels: table ``run_channels``; every existing run becomes a run with one lateral channel.
 
 Each existing run gets one channel: number 1, role ``lateral``, position ``runs.z_m``, ``primary`` true (its
 samples stay in ``raw_samples``, its main features in ``features``: nothing is moved, so nothing can be lost,

@@ -1,4 +1,4 @@
-"""Correlation of a run's features (issue 10): ``runs.feature_correlation``.
+"""Correlation of a run's features: ``runs.feature_correlation``.
 
 The delete-one-segment replicates of every feature of every channel of a run, taken on the same segments,
 give the correlation of the run's features (``calibration.channels.feature_correlation``); the calibration's

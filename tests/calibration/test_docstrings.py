@@ -11,8 +11,6 @@ method or property defined in such a class:
 3. every quantity parameter -- annotated ``float``, an array (``np.ndarray``, ``ArrayLike``, ``NDArray``) or
    a tuple/sequence of floats, optionally ``| None`` -- carries its unit in brackets, ``[m/s]`` or ``[-]``
    for a pure number: inside its ``Parameters`` entry, or else on a docstring line that names it.
-
-Modules another change is rewriting are skipped (``PENDING``), with the reason shown in the report.
 """
 
 from __future__ import annotations
@@ -27,9 +25,6 @@ import numpy as np  # noqa: F401 -- annotations of the checker's own test functi
 import pytest
 
 import calibration
-
-#: Modules being rewritten elsewhere: skipped (with the reason shown) until that work is merged; empty now.
-PENDING: set[str] = set()
 
 MODULES = sorted(m.name for m in pkgutil.iter_modules(calibration.__path__, "calibration."))
 
@@ -132,9 +127,6 @@ def _checked(module_name: str) -> list[str]:
 @pytest.mark.parametrize("module_name", MODULES)
 def test_public_callables_are_documented_with_units(module_name):
     problems = _checked(module_name)
-    if module_name in PENDING:
-        pytest.skip(f"{module_name} is being rewritten (issue 9), PENDING until merged; {len(problems)} problem(s)"
-                    + "".join(f"\n    {p}" for p in problems))
     assert not problems, "\n".join(problems)
 
 

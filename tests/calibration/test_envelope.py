@@ -1,4 +1,4 @@
-"""Gear envelopes: declared ranges, derived defaults, condition checks (issue 11)."""
+"""Gear envelopes: declared ranges, derived defaults, condition checks."""
 
 from __future__ import annotations
 

@@ -14,8 +14,8 @@ from calibration.synth import synth_run
 
 #: A truth that is not the gear file's, and seeds not used by the bundled data.
 TRUTH = {"k_lambda": 0.85, "c_theta": 0.33, "C_phi": 3.6, "q": 1.3e-6}
-#: Fast form of the issue's recovery check: 6 runs (2 strut lengths x 3 speeds) of 60 s instead of
-#: 12 of 180 s, so the SEs are about 2.5x those of the benchmark (benchmarks/bench_scan_recovery.py).
+#: Fast form of the recovery check of benchmarks/bench_scan_recovery.py: 6 runs (2 strut lengths x 3 speeds) of
+#: 60 s instead of 12 of 180 s, so the SEs are about 2.5x those of the benchmark.
 GRID = [(L, V) for L in (0.17, 0.11) for V in (5.0, 10.0, 20.0)]
 
 

@@ -1,4 +1,4 @@
-"""Correlated features in the calibration (issue 10: coverage): standard errors that carry each run's feature
+"""Correlated features in the calibration: standard errors that carry each run's feature
 correlation (sandwich estimator), against the analytic limit of a duplicated measurement.
 
 Two identical lateral channels on every run carry the information of one if their errors are fully

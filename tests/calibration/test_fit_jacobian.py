@@ -1,4 +1,4 @@
-"""The calibration's analytic Jacobian (issue 10, speed): fit sensitivities x the difference of the expected
+"""The calibration's analytic Jacobian (for speed): fit sensitivities x the difference of the expected
 spectra, against the central difference of re-extracted features, which is what a finite-difference
 optimiser sees.
 

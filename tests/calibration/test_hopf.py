@@ -1,4 +1,4 @@
-"""Hopf analysis: critical speeds, tracking, two-parameter continuation, double-Hopf points (issue 3).
+"""Hopf analysis: critical speeds, tracking, two-parameter continuation, double-Hopf points.
 
 Truths used: the eigenvalues of the analytic Jacobian (numpy), the count of unstable eigenvalues along a
 sweep, a dense-grid sign scan with bisection, and the paper's statements of MODEL.md section 8.

@@ -1,4 +1,4 @@
-"""First Lyapunov coefficient: normal forms with known coefficients and the shimmy model (issue 3, item 3).
+"""First Lyapunov coefficient: normal forms with known coefficients and the shimmy model.
 
 Normalisation of calibration.lyapunov: <q, q> = 1, <p, q> = 1 (MatCont's), so that for the real normal form
 x' = mu x - w y + (x^2 + y^2)(a x - b y), y' = w x + mu y + (x^2 + y^2)(b x + a y) the coefficient is

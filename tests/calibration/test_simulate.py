@@ -308,7 +308,7 @@ def test_bad_inputs_raise_typed_errors(paper_gear, kwargs):
 
 
 def test_ten_seconds_is_fast(paper_gear):
-    """Issue 3 item 5: 10 s of the paper gear in <= 20 ms after compilation (generous bound for CI load)."""
+    """10 s of the paper gear in <= 20 ms after compilation (generous bound for CI load)."""
     simulate(paper_gear, 1.0, speed=50.0, load=50e3)
     best = min(_timed(lambda: simulate(paper_gear, 10.0, speed=50.0, load=50e3)) for _ in range(5))
     assert best < 0.1, best

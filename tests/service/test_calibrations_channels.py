@@ -1,4 +1,4 @@
-"""Calibration from the database over every channel (issue 10 item 4, service side), SQLite and PostgreSQL:
+"""Calibration from the database over every channel (the service side), SQLite and PostgreSQL:
 the fit's inputs built from stored channels, the default vary set by the features present, ``features=``,
 per-feature residuals in the stored result, and single-channel runs calibrated as before."""
 
@@ -84,7 +84,8 @@ def test_scan_runs_calibrate_all_four_coefficients_by_default(engine):
             assert abs(p["value"] - TRUTH[name]) <= 3 * p["stderr"], (name, p, TRUTH[name])
             assert p["stderr"] <= 0.05 * TRUTH[name]  # determined, not merely fitted (60 s runs)
         # c_theta carries the linear model's form bias against nonlinear records (BENCH.md 10.1: +0.5 to 1.4 %
-        # at 180 s; issue 10 item 5, not removed here), several of its small standard errors: checked relatively.
+        # at 180 s; the statistical linearisation is not used here), several of its small standard errors: checked
+        # relatively.
         assert abs(row.parameters["c_theta"]["value"] / TRUTH["c_theta"] - 1.0) <= 0.025
         assert set(row.result["features"]) >= {"bending.zeta", "torsion.frequency", "lateral.amplitude"}
         assert "sandwich" in row.result["identifiability"]["correlation"]

@@ -1,4 +1,4 @@
-"""Persisted calibrations (issue 5 item 4) and the calibrate/predict CLI, on SQLite and PostgreSQL."""
+"""Persisted calibrations and the calibrate/predict CLI, on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
@@ -178,7 +178,7 @@ def test_cli_calibrate_and_predict_json(loaded, db_url):
 @pytest.mark.study   # two full calibrations
 @pytest.mark.parametrize("backend", ["sqlite"])  # calibration maths: one backend (storage: both, elsewhere)
 def test_compare_variants_side_by_side(loaded):
-    """Issue 5 item 6: the same runs under `paper` and `physical`, chi-square / AIC / BIC side by side."""
+    """The same runs under `paper` and `physical`, chi-square / AIC / BIC side by side."""
     from service.calibrations import compare_variants
 
     engine, ids = loaded

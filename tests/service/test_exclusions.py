@@ -1,4 +1,4 @@
-"""Runs can be excluded from new calibrations (issue 13 item 1): kept, listed with their flag, left out of new
+"""Runs can be excluded from new calibrations: kept, listed with their flag, left out of new
 calibrations, still named by earlier ones; through the API, the CLI; on SQLite and PostgreSQL."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The gear registry (issue 11): bad files refused with the key named and nothing stored, versions, delete refused
+"""The gear registry: bad files refused with the key named and nothing stored, versions, delete refused
 when used, the REST routes and the CLI -- on SQLite and PostgreSQL."""
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def _replace(text_: str, old: str, new: str) -> str:
     return text_.replace(old, new, 1)
 
 
-#: The issue's "Bad gear files": (case, TOML text, the key the answer names, a fragment of the message).
+#: Bad gear files: (case, TOML text, the key the answer names, a fragment of the message).
 BAD_FILES = [
     ("not TOML", "[strut\nd1 = ", "", "not valid TOML"),
     ("missing key", _replace(BENCH, "L3 = 0.10 ", "# L3 = 0.10"), "L3", "[strut] L3"),

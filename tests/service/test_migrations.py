@@ -12,7 +12,7 @@ from service.migrate import current, downgrade, ensure_schema, head, upgrade
 from service.tables import Base
 
 SCHEMA_TABLES = set(Base.metadata.tables)
-ISSUE4_TABLES = {"gears", "runs", "raw_samples", "features"}
+INITIAL_TABLES = {"gears", "runs", "raw_samples", "features"}  # revision 0001
 
 
 def _tables(url: str) -> set[str]:
@@ -29,7 +29,7 @@ def test_up_down_up(empty_db_url):
     upgrade(empty_db_url)
     assert current(empty_db_url) == head() and _tables(empty_db_url) == SCHEMA_TABLES
     downgrade(empty_db_url, "0001")
-    assert current(empty_db_url) == "0001" and _tables(empty_db_url) == ISSUE4_TABLES
+    assert current(empty_db_url) == "0001" and _tables(empty_db_url) == INITIAL_TABLES
     downgrade(empty_db_url, "base")
     assert current(empty_db_url) is None and _tables(empty_db_url) == set()
     upgrade(empty_db_url, "head")

@@ -1,6 +1,6 @@
 """The expensive reads (predictions, stability maps, plot PNGs) are rate-limited per client by default, a key of
 role uploader or above lifts the limit, and a real server under 30 s of such requests still answers /health
-within 100 ms (issue 13 item 3)."""
+within 100 ms."""
 
 from __future__ import annotations
 

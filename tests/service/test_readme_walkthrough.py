@@ -4,7 +4,7 @@ The commands are read from the page's ``sh`` blocks, so the page cannot drift: s
 ``sed``, ``shimmylab bench synth``) run as they are in a scratch directory; each ``curl`` is parsed and sent
 as the same request with httpx (method, headers, ``--data-binary @file``, ``-F`` form fields and files,
 ``-G -d`` query, ``-d`` JSON body); ``NAME=$(curl ... | jq -r .field)`` keeps the field, and
-``until [ "$(curl ... | jq -r .field)" = value ]`` polls. Issue 11, "Must show": register my-gear, upload three
+``until [ "$(curl ... | jq -r .field)" = value ]`` polls. The walkthrough: register my-gear, upload three
 runs, calibrate, predict at an untested strut length; then one value changed is version 2 and the first
 calibration still names version 1.
 """

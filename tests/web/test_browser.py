@@ -1,4 +1,4 @@
-"""The dashboard in a real Chromium (issue 12, "Must show"): sign-in, upload, live calibration job, prediction,
+"""The dashboard in a real Chromium: sign-in, upload, live calibration job, prediction,
 stability map, a scan run's channels and their spectra, roles and CSRF. Against a real uvicorn server with a
 SQLite database (``tests/web/server.py``)."""
 

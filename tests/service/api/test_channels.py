@@ -1,4 +1,4 @@
-"""REST API of multi-channel runs (issue 10 item 7), SQLite and PostgreSQL: upload with a ``channels`` mapping,
+"""REST API of multi-channel runs, SQLite and PostgreSQL: upload with a ``channels`` mapping,
 ``GET /runs/{id}`` lists the channels and their features, a spectrum and the raw samples per channel (JSON and PNG;
 CSV and .npy), refusals."""
 

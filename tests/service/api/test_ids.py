@@ -1,4 +1,4 @@
-"""Every ID in a path, query or body is validated to the column range (issue 13 item 2): out-of-range ids
+"""Every ID in a path, query or body is validated to the column range: out-of-range ids
 answer 404 or 422, never 500 -- on SQLite and PostgreSQL. The routes and their ID parameters are read from the
 app's OpenAPI document, so a new route is swept without an edit here."""
 

@@ -226,7 +226,7 @@ def test_stability_map_pictures_and_errors(client):
     assert client.get("/api/v1/ping").json() == {"ok": True}
 
 
-# ------------------------------------------------------------------------------------------- envelope (issue 11)
+# ------------------------------------------------------------------------------------------------------ envelope
 
 
 @pytest.mark.parametrize("params, field", [({"strut_outer_length": 5.0, "speed": 10.0}, "strut_outer_length"),
@@ -254,7 +254,7 @@ def test_map_outside_the_envelope_names_the_axis(client):
     assert r.status_code == 422 and r.json()["error"]["field"] == "load"
 
 
-# ------------------------------------------------------------------------------------------- nominal (issue 11)
+# ------------------------------------------------------------------------------------------------------ nominal
 
 
 def test_nominal_prediction_equals_the_cli_critical_speeds(client, tmp_path):
@@ -298,7 +298,7 @@ def test_paper_figure_planes_over_rest(client):
     assert fig5.status_code == 200 and fig5.json()["fixed"]["strut_outer_length"] == 1.388
 
 
-# ------------------------------------------------------------------------------------------- bounded cost (issue 11)
+# ------------------------------------------------------------------------------------------------------ bounded cost
 
 
 def test_request_over_the_time_budget_answers_503_in_about_the_budget(calibrated):

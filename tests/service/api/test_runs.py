@@ -280,7 +280,7 @@ def test_list_filters_and_pagination(client, three_runs):
 
 
 def test_absurd_load_is_refused_with_field_and_range(client, keys, records):
-    """Issue 13 item 1: ``load=1e300`` answered 201 and then broke every calibration of the gear."""
+    """``load=1e300`` is refused: accepted, it would break every calibration of the gear."""
     r = upload(client, records.uff58b(), keys["uploader"], meta={**META, "load": "1e300"})
     assert r.status_code == 422, r.text
     err = error_of(r)

@@ -1,4 +1,4 @@
-"""Issue 13 item 7 (headers and leaks): security headers on every response, offline docs, JSON CORS refusals,
+"""Headers and leaks: security headers on every response, offline docs, JSON CORS refusals,
 no worker host or PID for non-admin readers of /jobs."""
 
 from __future__ import annotations

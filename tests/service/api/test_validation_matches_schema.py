@@ -1,4 +1,4 @@
-"""Schema equals validation (issue 13 item 6): PUT /schedules refusals are the documented 422 JSON error, a
+"""Schema equals validation: PUT /schedules refusals are the documented 422 JSON error, a
 strict boolean, every field named as sent, and every timestamp in JSON RFC 3339 with an offset."""
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ from tests.service.conftest import _truncate, row_counts
 BENCH = Path(os.environ.get("SHIMMYLAB_TEST_BENCH_DIR") or Path(__file__).resolve().parents[3] / "data" / "bench")
 
 pytestmark = pytest.mark.skipif(not (BENCH / "manifest.json").is_file(),
-                                reason="data/bench/manifest.json not there yet (bundled dataset, issue 4 item 6)")
+                                reason="data/bench/manifest.json not there yet (the bundled dataset)")
 
 
 def _features(engine) -> dict[str, tuple]:

@@ -350,7 +350,7 @@ def test_start_time_from_id_line_3(tmp_path, v):
     assert rec.start_time is not None and rec.start_time.isoformat() == "2025-12-14T10:11:12+00:00"
 
 
-# ------------------------------------------------------------------ fields named as the user sent them (issue 13)
+# ----------------------------------------------------------------------------- fields named as the user sent them
 
 
 def test_refusals_name_the_field_the_user_sent(tmp_path, v, multi):

@@ -1,4 +1,4 @@
-"""Runs with channels (issue 10 items 1-3, service side): migration 0007 on a populated database, scan files
+"""Runs with channels (the service side): migration 0007 on a populated database, scan files
 as one run (explicit mapping, geometry, CSV value columns), idempotency, and bad input refused with nothing
 stored -- on SQLite and PostgreSQL."""
 

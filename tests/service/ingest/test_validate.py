@@ -138,7 +138,7 @@ def _condition(**kw):
     ({"l1": 51.0}, "l1"),
 ])
 def test_absolute_bounds_name_the_field_as_sent_and_the_range(kw, field):
-    """Issue 13 item 1: ``load=1e300`` was accepted (only > 0 was checked); the error names the field and range."""
+    """``load=1e300`` is refused, not only a load <= 0; the error names the field and range."""
     with pytest.raises(InvalidMetadataError) as exc:
         RunMetadata.from_mapping(_condition(**kw))
     assert exc.value.field == field

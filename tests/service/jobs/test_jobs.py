@@ -1,4 +1,4 @@
-"""Durable calibration jobs (issue 6 item 3): the job function, in-process runs (SQLite), schedules, and a real
+"""Durable calibration jobs: the job function, in-process runs (SQLite), schedules, and a real
 procrastinate worker on PostgreSQL -- a job end to end, a scheduled recalibration and its "skipped" successor,
 and a worker killed during a calibration whose job another worker completes with exactly one calibration."""
 
@@ -179,7 +179,7 @@ def _diverging(calls: dict, exc: Exception):
                                    np.linalg.LinAlgError("Singular matrix")])
 def test_a_fit_that_fails_on_its_data_fails_at_once_with_a_failed_calibration(jobs_engine, jobs_settings,
                                                                               monkeypatch, error):
-    """Issue 13 item 1: a data error of the science layer is not transient: no retry, a failed row saying why."""
+    """A data error of the science layer is not transient: no retry, a failed row saying why."""
     calls: dict = {}
     monkeypatch.setattr("service.calibrations.calibrate", _diverging(calls, error))
     job_id = create_job(jobs_engine, FAST)
@@ -221,7 +221,7 @@ def test_data_errors_are_not_retried_by_either_backend(jobs_client, jobs_engine,
 
 
 def test_schedule_skips_unchanged_inputs_after_a_failure(jobs_engine, jobs_settings, monkeypatch):
-    """Issue 13 item 1: a recalibration whose inputs have not changed since a failed one records 'skipped'
+    """A recalibration whose inputs have not changed since a failed one records 'skipped'
     without fitting; a new run changes the inputs and it fits again."""
     calls: dict = {}
     monkeypatch.setattr("service.calibrations.calibrate", _diverging(calls, FloatingPointError("diverged")))
@@ -250,7 +250,7 @@ def _latest_job(engine) -> int:
 
 @pytest.mark.parametrize("backend", ["sqlite"])
 def test_in_process_runner_resumes_a_killed_job_first_once_its_lease_expires(jobs_engine, jobs_url, monkeypatch):
-    """Issue 13 item 4: serve was killed mid-fit and restarted at once (its heartbeat is still fresh), with
+    """Serve was killed mid-fit and restarted at once (its heartbeat is still fresh), with
     another job queued. The killed job is resumed as soon as its lease (heartbeat + worker_stalled_s) expires,
     before the younger job -- not after the queue has emptied."""
     settings = fast_settings(jobs_url, worker_stalled_s=2.0, worker_heartbeat_s=0.25, schedule_tick_s=1)
@@ -385,7 +385,7 @@ def test_real_worker_runs_jobs_and_schedules(fresh_pg, tmp_path):
             assert r.status_code == 202, r.text
             job = wait_job(client.get, r.json()["job_id"])
             assert job["status"] == "succeeded" and job["queue_job_id"] is not None
-            assert job["progress"]["worker"] == "worker"  # host and PID for admins only (issue 13)
+            assert job["progress"]["worker"] == "worker"  # host and PID for admins only
             admin_view = client.get(f"/api/v1/jobs/{job['id']}", headers=auth(key)).json()
             assert admin_view["progress"]["worker"].startswith("worker:")
             ingest_labels(engine, ("H3-V20",))  # a new run: the scheduled recalibration has work to do
