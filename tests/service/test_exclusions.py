@@ -1,4 +1,4 @@
-"""Runs can be excluded from new calibrations (issue 13 item 1): kept, listed with their flag, left out of new
+"""Runs can be excluded from new calibrations: kept, listed with their flag, left out of new
 calibrations, still named by earlier ones; through the API, the CLI; on SQLite and PostgreSQL."""
 
 from __future__ import annotations
@@ -14,8 +14,6 @@ from service.db import session_scope
 from service.exclusions import exclude_run, include_run
 from tests.service.api_support import META, auth
 from tests.service.test_calibrations_db import QUICK, loaded  # noqa: F401 - the fixture
-
-pytest_plugins = ["tests.service.conftest_api"]
 
 RUNS = "/api/v1/runs"
 

@@ -1,6 +1,6 @@
 """The expensive reads (predictions, stability maps, plot PNGs) are rate-limited per client by default, a key of
 role uploader or above lifts the limit, and a real server under 30 s of such requests still answers /health
-within 100 ms (issue 13 item 3)."""
+within 100 ms."""
 
 from __future__ import annotations
 
@@ -21,8 +21,6 @@ from service.ratelimit import is_expensive
 from service.settings import Settings
 from tests.service.api_support import auth
 from tests.service.jobs_support import Proc, free_port, wait_http
-
-pytest_plugins = ["tests.service.conftest_api"]
 
 PREDICTION = "/api/v1/predictions"
 MAP = "/api/v1/stability-map"

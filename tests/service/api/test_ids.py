@@ -1,4 +1,4 @@
-"""Every ID in a path, query or body is validated to the column range (issue 13 item 2): out-of-range ids
+"""Every ID in a path, query or body is validated to the column range: out-of-range ids
 answer 404 or 422, never 500 -- on SQLite and PostgreSQL. The routes and their ID parameters are read from the
 app's OpenAPI document, so a new route is swept without an edit here."""
 
@@ -10,8 +10,6 @@ from typing import Any
 from fastapi.testclient import TestClient
 
 from tests.service.api_support import auth
-
-pytest_plugins = ["tests.service.conftest_api"]
 
 #: 0, -1, 2^31 (one past the 32-bit columns), 2^63 (one past BIGINT / SQLite's integers), 10^30.
 BAD_IDS = (0, -1, 2**31, 2**63, 10**30)

@@ -1,4 +1,4 @@
-"""Schema equals validation (issue 13 item 6): PUT /schedules refusals are the documented 422 JSON error, a
+"""Schema equals validation: PUT /schedules refusals are the documented 422 JSON error, a
 strict boolean, every field named as sent, and every timestamp in JSON RFC 3339 with an offset."""
 
 from __future__ import annotations
@@ -15,8 +15,6 @@ from sqlalchemy.orm import Session
 from service import tables
 from service.common import utcnow
 from tests.service.api_support import META, auth
-
-pytest_plugins = ["tests.service.conftest_api"]
 
 SCHEDULE = "/api/v1/schedules/bench-uav"
 #: RFC 3339 date-time with a mandatory offset (``Z`` or ``+hh:mm``).

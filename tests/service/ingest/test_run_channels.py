@@ -1,4 +1,4 @@
-"""Runs with channels (issue 10 items 1-3, service side): migration 0007 on a populated database, scan files
+"""Runs with channels (the service side): migration 0007 on a populated database, scan files
 as one run (explicit mapping, geometry, CSV value columns), idempotency, and bad input refused with nothing
 stored -- on SQLite and PostgreSQL."""
 
@@ -24,7 +24,7 @@ from service.migrate import upgrade
 from tests.service.conftest import row_counts
 from tests.service.records import dataset, velocity, write_uff
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 BENCH = REPO / "data" / "bench"
 SCAN = BENCH / "scan"
 META = {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 5.0}

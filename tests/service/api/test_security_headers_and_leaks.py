@@ -1,4 +1,4 @@
-"""Issue 13 item 7 (headers and leaks): security headers on every response, offline docs, JSON CORS refusals,
+"""Headers and leaks: security headers on every response, offline docs, JSON CORS refusals,
 no worker host or PID for non-admin readers of /jobs."""
 
 from __future__ import annotations
@@ -13,8 +13,6 @@ from sqlalchemy.orm import Session
 from service import tables
 from service.jobs.execute import default_worker_name
 from tests.service.api_support import auth
-
-pytest_plugins = ["tests.service.conftest_api"]
 
 sqlite_only = pytest.mark.parametrize("backend", ["sqlite"])  # headers and docs do not depend on the database
 
