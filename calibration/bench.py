@@ -954,8 +954,13 @@ def channel_features(sp: ChannelSpectra, *, bending: bool = True) -> tuple[Predi
     reasons: list[str | None] = [None] * C
     main_fits: list[Any] = [None] * C
     bend_fits: list[Any] = [None] * C
+    sibling: dict[tuple[int, str], Any] = {}     # the last main fit of each run and role
     for c in np.flatnonzero(sp.stable):
-        fd[c], ad[c], z, resolved[c], flags[c], main_fits[c] = features_from_psd(sp.bins, sp.psd[c])
+        key = (int(table.run[c]), table.role[c])
+        fd[c], ad[c], z, resolved[c], flags[c], main_fits[c] = features_from_psd(sp.bins, sp.psd[c],
+                                                                                 guess=sibling.get(key))
+        if main_fits[c] is not None and main_fits[c].passes:
+            sibling[key] = main_fits[c]
         zd[c] = z if resolved[c] else np.nan
         if bending and table.role[c] == "lateral":
             feats, bend_fits[c] = bend.bending_from_psd(sp.bending_bins, sp.bending_psd[c])

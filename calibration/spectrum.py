@@ -11,7 +11,9 @@ Pipeline of a record (BENCH.md section 5):
    10 s, 50 % overlap, constant detrend, density scaling, one-sided; bins 0.1-60 Hz. Displacement and
    acceleration records are converted to velocity per periodogram (section 6).
 2. :func:`features_from_psd` on the mean periodogram -- coarse peak, kernel-convolved SDOF peak fit with a
-   log-linear background, resolved test, band-RMS amplitude (section 5.2).
+   log-linear background, resolved test, band-RMS amplitude (section 5.2). Every pass of the fit is
+   polished by Newton's steps to its minimum, so the features do not depend on where the fit starts: a
+   sibling channel's fit (the same run, another spot) may start the next one.
 3. Delete-one-segment jackknife over the segments (section 5.3), with the fits warm-started from the
    full-record fit; inflation sqrt(1 + 2 rho) for the 50 % overlap, and floors.
 4. Quality flags (:data:`FLAGS`) for records that are suspicious but usable.
@@ -29,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import scipy.fft
+import scipy.linalg
 import scipy.signal
 import scipy.sparse
 from numba import njit
@@ -36,11 +39,10 @@ from scipy.optimize import least_squares
 
 from calibration.errors import ShimmyError
 from calibration.lines import CONDITIONING_PARAMS
-from calibration.lm import minimiser_sensitivity
 
 #: Version of the feature algorithm; stored with every feature row. Bump it whenever any number in
 #: :data:`ANALYSIS_PARAMS` or any step of the definition changes.
-ALGORITHM_VERSION = "bench-features/2"
+ALGORITHM_VERSION = "bench-features/3"
 
 # --- BENCH.md section 5.1: Welch estimate -----------------------------------------------------------
 #: Welch segment length [s]; nperseg = round(SEGMENT_DURATION * fs), bin spacing 1/SEGMENT_DURATION [Hz].
@@ -68,6 +70,13 @@ ZETA0 = 0.03
 ZETA_BOUNDS = (1e-4, 0.5)
 X_SCALE = (1.0, 0.1, 1.0, 1.0, 1.0)
 LSQ_TOL = 1e-10
+#: Polish of every pass's minimiser (Newton's steps on the analytic gradient, exact Hessian with its
+#: (f_n, ln zeta) block by a forward difference of step POLISH_HESSIAN_STEP x_scale): converged when a step is
+#: below POLISH_TOL x_scale, at most POLISH_MAX_ITER steps. The features are then the minimum itself,
+#: independent of the start.
+POLISH_TOL = 1e-11
+POLISH_HESSIAN_STEP = 1e-5
+POLISH_MAX_ITER = 20
 #: Re-centring of the fit window: stop when the centre moves less than this [Hz], 2 to 5 passes.
 RECENTRE_TOL = 1e-4
 MIN_PASSES = 2
@@ -157,6 +166,12 @@ ANALYSIS_PARAMS: dict[str, Any] = {
                        "points": QUADRATURE_POINTS},
         "least_squares": {"method": "trf", "x_scale": list(X_SCALE), "xtol": LSQ_TOL, "ftol": LSQ_TOL,
                           "gtol": LSQ_TOL, "residual": "ln P - ln M"},
+        "polish": {"method": "newton, exact hessian ((f_n, ln zeta) block of the convolution by a forward "
+                             "difference of the analytic jacobian), damped where the cost would rise",
+                   "hessian_step_x_scale": POLISH_HESSIAN_STEP, "step_tol_x_scale": POLISH_TOL,
+                   "max_iter": POLISH_MAX_ITER,
+                   "applies": "every pass not ending on a bound; a pass with the previous pass's bins is not "
+                              "refitted; not the non_stationary diagnostic"},
         "zeta0": ZETA0,
         "zeta_bounds": list(ZETA_BOUNDS),
         "recentre_tol_hz": RECENTRE_TOL,
@@ -562,6 +577,9 @@ class PeakFit:
         Bins in the last window.
     df : float
         Bin spacing [Hz].
+    passes : tuple
+        (lo, hi, centre [Hz], params) of each pass fitted, its window the bins ``lo:hi``: what a sibling's fit
+        starts from when this fit is its ``guess`` (:func:`features_from_psd`). Not serialised.
     """
 
     centre: float
@@ -573,6 +591,7 @@ class PeakFit:
     cost: float
     n_bins: int
     df: float
+    passes: tuple = field(default=(), compare=False, repr=False)
 
     @property
     def natural_frequency(self) -> float:
@@ -713,13 +732,116 @@ def _half_width(fc: float) -> float:
     return max(WINDOW_MIN, WINDOW_REL * fc)
 
 
-def _fit_pass(f: np.ndarray, lnP: np.ndarray, fc: float, x0: np.ndarray, df: float, max_nfev: int | None = None
-              ) -> tuple[np.ndarray, float, float, int]:
-    """One least-squares pass on the window about ``fc``; returns (x, W, cost, n_bins)."""
+def _window_bins(f: np.ndarray, fc: float, df: float) -> tuple[int, int, float]:
+    """The fit window about ``fc`` [Hz]: bins ``lo:hi`` of ``f`` within fc +- W, and W [Hz]."""
     W = _half_width(fc)
     tol = 1e-9 * df
     lo = int(np.searchsorted(f, fc - W - tol, side="left"))
     hi = int(np.searchsorted(f, fc + W + tol, side="right"))
+    return lo, hi, W
+
+
+def _cost_hessian(x: np.ndarray, fw: np.ndarray, fc: float, df: float, r: np.ndarray, M: np.ndarray,
+                  JM: np.ndarray, central: bool = False) -> np.ndarray:
+    """The exact Hessian of c = 0.5 sum r^2, r = ln P - ln M, on the window bins ``fw`` [Hz] at ``x``.
+
+    H = sum (dM dM^T / M^2) (1 + r) - sum r d2M / M. The model is a [K * S1](f_n, zeta) + exp(b0 + b1 rel),
+    so every second derivative of M is one of its first derivatives or the background's, except the
+    (f_n, ln zeta) block of the convolution, which is a forward difference of the analytic Jacobian
+    (step :data:`POLISH_HESSIAN_STEP` x_scale; two model evaluations), or with ``central`` a central one
+    (four; truncation error about 1e-10 relative, for the fit's sensitivity).
+    """
+    n = fw.size
+    conv = JM[:, 0]
+    bg = JM[:, 3]
+    rel = (fw - fc) / fc
+    D2 = np.zeros((n, 5, 5))
+    D2[:, 0, 0] = conv
+    D2[:, 0, 1] = D2[:, 1, 0] = JM[:, 1]
+    D2[:, 0, 2] = D2[:, 2, 0] = JM[:, 2]
+    D2[:, 3, 3] = bg
+    D2[:, 3, 4] = D2[:, 4, 3] = bg * rel
+    D2[:, 4, 4] = bg * rel * rel
+    for j in (1, 2):
+        h = POLISH_HESSIAN_STEP * X_SCALE[j]
+        xj = x.copy()
+        xj[j] += h
+        _, Jp = _model(xj, fw, fc, df, True)
+        if central:
+            xj[j] -= 2.0 * h
+            _, Jm = _model(xj, fw, fc, df, True)
+            D2[:, 1:3, j] = (Jp[:, 1:3] - Jm[:, 1:3]) / (2.0 * h)
+        else:
+            D2[:, 1:3, j] = (Jp[:, 1:3] - JM[:, 1:3]) / h
+    D2[:, 1, 2] = D2[:, 2, 1] = 0.5 * (D2[:, 1, 2] + D2[:, 2, 1])
+    G = JM / M[:, None]
+    H = (G * (1.0 + r)[:, None]).T @ G - np.einsum("k,kij->ij", r / M, D2)
+    return 0.5 * (H + H.T)
+
+
+def _newton(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+            hessian: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray], x: np.ndarray,
+            lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """The minimum of c(x) = 0.5 sum r(x)^2 near ``x``: Newton's steps on the analytic gradient with the
+    exact Hessian (:func:`_cost_hessian`), damped (H + mu diag H) where a step would raise the cost.
+
+    ``evaluate(x) -> (r, J_r, M, J_M)``, ``hessian(x, r, M, J_M) -> H``. Returns (x*, c(x*)) once an undamped
+    step is below :data:`POLISH_TOL` in x_scale units, or None (the caller keeps or recomputes its own
+    answer) when a step reaches a bound (a minimum on a bound is not stationary) or :data:`POLISH_MAX_ITER`
+    steps do not converge.
+    """
+    scale = np.array(X_SCALE)
+    r, Jr, M, JM = evaluate(x)
+    cost = 0.5 * float(r @ r)
+    if not (math.isfinite(cost) and np.all(np.isfinite(Jr))):
+        return None
+    g = Jr.T @ r
+    H = hessian(x, r, M, JM)
+    mu = 0.0
+    last = math.inf
+    for _ in range(POLISH_MAX_ITER):
+        A = H + mu * np.diag(np.abs(np.diag(H)))
+        try:
+            dx = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(A), g)
+        except (np.linalg.LinAlgError, ValueError):   # not positive definite: damp
+            mu = max(4.0 * mu, 1e-3)
+            continue
+        step = float(np.max(np.abs(dx) / scale))
+        xn = x + dx
+        if not np.all(np.isfinite(xn)):
+            return None
+        if np.any(xn <= lb) or np.any(xn >= ub):
+            if mu == 0.0 and step < 1e-6:
+                return None
+            mu = max(4.0 * mu, 1e-3)
+            continue
+        rn, Jn, Mn, JMn = evaluate(xn)
+        cn = 0.5 * float(rn @ rn)
+        if not math.isfinite(cn) or cn > cost + 1e-9 * cost + 1e-300:
+            mu = max(4.0 * mu, 1e-3)
+            continue
+        x, cost, r, M, JM, g = xn, cn, rn, Mn, JMn, Jn.T @ rn
+        if mu == 0.0 and step < POLISH_TOL:
+            return x, cost
+        mu = 0.0 if mu < 1e-2 else 0.1 * mu
+        if step > 0.1 * last and step > 1e-7:   # slow contraction: the Hessian here
+            H = hessian(x, r, M, JM)
+        last = step
+    return None
+
+
+def _fit_pass(f: np.ndarray, lnP: np.ndarray, fc: float, x0: np.ndarray, df: float, max_nfev: int | None = None,
+              near: bool = False, newton_only: bool = False) -> Any:
+    """One least-squares pass on the window about ``fc``; returns (x, W, cost, n_bins, polished).
+
+    The minimiser is polished to the stationary point of the cost (:func:`_newton`), so that it does not
+    depend on the start. A ``near`` start (the previous pass's minimum, a warm start) is taken to the minimum
+    by Newton's steps alone; scipy's trust-region reflective fit is run from ``x0`` when that fails, and
+    always from a cold start. A fit that ends on a bound, or whose polish fails, is scipy's answer
+    (``polished`` False). ``max_nfev`` (a diagnostic) caps scipy's fit and skips the polish. With
+    ``newton_only``, None instead of scipy's fit when Newton's steps from ``x0`` fail.
+    """
+    lo, hi, W = _window_bins(f, fc, df)
     fw, lw = f[lo:hi], lnP[lo:hi]
     if fw.size < 6:
         raise SpectrumError(f"the peak-fit window {fc - W:.3g}-{fc + W:.3g} Hz holds only {fw.size} bins")
@@ -728,18 +850,45 @@ def _fit_pass(f: np.ndarray, lnP: np.ndarray, fc: float, x0: np.ndarray, df: flo
     x0 = np.clip(x0, lb, ub)
     cache: dict[str, Any] = {}
 
-    def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         key = x.tobytes()
         if cache.get("key") != key:
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # trf shrinks on inf trial points
                 M, J = _model(x, fw, fc, df, True)
-                cache.update(key=key, r=lw - np.log(M), J=-J / M[:, None])
-        return cache["r"], cache["J"]
+                cache.update(key=key, r=lw - np.log(M), J=-J / M[:, None], M=M, JM=J)
+        return cache["r"], cache["J"], cache["M"], cache["JM"]
 
+    def hessian(x: np.ndarray, r: np.ndarray, M: np.ndarray, JM: np.ndarray) -> np.ndarray:
+        return _cost_hessian(x, fw, fc, df, r, M, JM)
+
+    inner_lb, inner_ub = _inner_bounds(lb, ub)
+    if near and max_nfev is None:
+        done = _newton(evaluate, hessian, x0, inner_lb, inner_ub)
+        if done is not None:
+            return done[0], W, done[1], int(fw.size), True
+        if newton_only:
+            return None
     res = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1], bounds=(lb, ub),
                         method="trf", x_scale=np.array(X_SCALE), xtol=LSQ_TOL, ftol=LSQ_TOL, gtol=LSQ_TOL,
                         max_nfev=max_nfev)
-    return res.x, W, float(res.cost), int(fw.size)
+    if max_nfev is None and np.all(res.x > inner_lb) and np.all(res.x < inner_ub):
+        done = _newton(evaluate, hessian, np.array(res.x), inner_lb, inner_ub)
+        if done is not None:
+            return done[0], W, done[1], int(fw.size), True
+    return res.x, W, float(res.cost), int(fw.size), False
+
+
+def _inner_bounds(lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds shrunk as :func:`fit_inside` reads them: a polished minimum lies strictly inside."""
+    span = ub - lb
+    fin = np.isfinite(span)
+    pad = np.where(fin, 0.5e-6 * np.where(fin, span, 0.0), 0.0)
+    lo = np.where(np.isfinite(lb), lb + pad, -np.inf)
+    hi = np.where(np.isfinite(ub), ub - pad, np.inf)
+    # zeta's bounds in ln zeta: ZETA_BOUNDS (1 +- 1e-6), as fit_inside
+    lo[2] = math.log(ZETA_BOUNDS[0] * (1 + 1e-6))
+    hi[2] = math.log(ZETA_BOUNDS[1] * (1 - 1e-6))
+    return lo, hi
 
 
 def fit_inside(params: Any, centre: float, half_width: float) -> bool:
@@ -763,20 +912,25 @@ def _recentre(x: np.ndarray, fc: float, fc_new: float) -> np.ndarray:
 
 
 def _fit_peak(f: np.ndarray, P: np.ndarray, lnP: np.ndarray, fp: float, df: float,
-              start: PeakFit | None, max_nfev: int | None = None) -> PeakFit:
+              start: PeakFit | None, max_nfev: int | None = None, guess: PeakFit | None = None) -> PeakFit:
     """The peak fit with re-centring passes (BENCH.md section 5.2 step 2).
+
+    Each pass is polished to its minimum (:func:`_fit_pass`), which then depends on the pass's window (its
+    bins) alone: a pass whose window holds the same bins as the previous pass's has that pass's minimum
+    (the background re-expressed about the new centre), so it is not re-fitted. ``guess`` (the fit of a
+    similar spectrum) gives the first pass its starting values (:func:`_guess_start`) in place of the
+    initial values of section 5.2; the windows and, to round-off, the result are those of the cold start.
 
     ``max_nfev`` (per pass) is left at scipy's default (500) for every feature; only the ``non_stationary``
     diagnostic caps it.
     """
+    if guess is not None and (start is not None or max_nfev is not None or not guess.passes
+                              or abs(guess.df - df) > 1e-9 * df):
+        guess = None
+    near = start is not None
     if start is None:
         fc = fp
-        W = _half_width(fc)
-        sel = np.abs(f - fc) <= W + 1e-9 * df
-        b0 = float(lnP[sel].min())
-        p_c = float(np.interp(fc, f, P))
-        a = 4.0 * ZETA0 ** 2 * max(p_c - math.exp(b0), 1e-3 * p_c)
-        x = np.array([math.log(a), fc, math.log(ZETA0), b0, 0.0])
+        x = _cold_start(f, P, lnP, fc, df)
         min_passes = MIN_PASSES
     else:
         # Continue the start's sequence of passes: re-centre on its f_n. The start was already re-centred
@@ -784,16 +938,63 @@ def _fit_peak(f: np.ndarray, P: np.ndarray, lnP: np.ndarray, fp: float, df: floa
         fc = float(start.natural_frequency)
         x = _recentre(np.asarray(start.params, dtype=float), start.centre, fc)
         min_passes = 1
+    passes: list[tuple[int, int, float, tuple[float, ...]]] = []
+    polished = False
     for n in range(1, MAX_PASSES + 1):
-        x, W, cost, nb = _fit_pass(f, lnP, fc, x, df, max_nfev)
-        moved = abs(x[1] - fc)
+        lo, hi, _ = _window_bins(f, fc, df)
+        if polished and passes and (lo, hi) == passes[-1][:2]:
+            W, moved = _half_width(fc), 0.0          # the same bins: the previous pass's minimum
+        else:
+            out = None
+            if guess is not None and n == 1:
+                x_g = _guess_start(f, lnP, fc, lo, hi, guess)
+                if x_g is not None:
+                    out = _fit_pass(f, lnP, fc, x_g, df, near=True, newton_only=True)
+            if out is None:   # no guess, or Newton's steps from it did not reach a minimum
+                out = _fit_pass(f, lnP, fc, x, df, max_nfev, near=near)
+            x, W, cost, nb, polished = out
+            passes.append((lo, hi, fc, tuple(float(v) for v in x)))
+            moved = abs(x[1] - fc)
+        near = True
         converged = moved < RECENTRE_TOL
         if (n >= min_passes and converged) or n == MAX_PASSES:
             break
         x = _recentre(x, fc, float(x[1]))
         fc = float(x[1])
     return PeakFit(float(fc), float(W), tuple(float(v) for v in x), float(fp), n, bool(converged), cost, nb,
-                   float(df))
+                   float(df), tuple(passes))
+
+
+def _guess_start(f: np.ndarray, lnP: np.ndarray, fc: float, lo: int, hi: int, guess: PeakFit) -> np.ndarray | None:
+    """Starting values on the window ``lo:hi`` about ``fc`` [Hz] from a similar spectrum's fit: its minimum on
+    the same bins (else on its first window), re-expressed about ``fc``, with the peak's and the background's
+    levels (a, e^b0) refitted to this spectrum: P ~ a' C + e^b0' B in relative least squares, C and B the
+    guess's peak and background shapes on the window."""
+    same = [p for p in guess.passes if p[:2] == (lo, hi)]
+    _, _, centre, params = same[-1] if same else guess.passes[0]
+    g = _recentre(np.asarray(params, dtype=float), centre, fc)
+    fw, P = f[lo:hi], np.exp(lnP[lo:hi])
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        _, J = _model(g, fw, fc, guess.df, True)
+        A = np.stack([J[:, 0], J[:, 3]], axis=1) / P[:, None]     # peak and background relative to P
+        try:
+            scale = np.linalg.lstsq(A, np.ones(fw.size), rcond=None)[0]
+        except np.linalg.LinAlgError:
+            return None
+    if not (np.all(np.isfinite(g)) and np.all(np.isfinite(scale)) and np.all(scale > 0)):
+        return None
+    g[0] += math.log(scale[0])
+    g[3] += math.log(scale[1])
+    return g
+
+
+def _cold_start(f: np.ndarray, P: np.ndarray, lnP: np.ndarray, fc: float, df: float) -> np.ndarray:
+    """The initial values of BENCH.md section 5.2 step 2 on the window about ``fc`` [Hz]."""
+    lo, hi, _ = _window_bins(f, fc, df)
+    b0 = float(lnP[lo:hi].min())
+    p_c = float(np.interp(fc, f, P))
+    a = 4.0 * ZETA0 ** 2 * max(p_c - math.exp(b0), 1e-3 * p_c)
+    return np.array([math.log(a), fc, math.log(ZETA0), b0, 0.0])
 
 
 # ========================================================================= features (section 5.2)
@@ -887,7 +1088,7 @@ def _order_flags(flags: set[str]) -> tuple[str, ...]:
     return tuple(name for name in FLAGS if name in flags)
 
 
-def features_from_psd(f: Any, P: Any, *, start: PeakFit | None = None
+def features_from_psd(f: Any, P: Any, *, start: PeakFit | None = None, guess: PeakFit | None = None
                       ) -> tuple[float, float, float, bool, tuple[str, ...], PeakFit | None]:
     """The deterministic features of one PSD (BENCH.md section 5.2).
 
@@ -906,6 +1107,12 @@ def features_from_psd(f: Any, P: Any, *, start: PeakFit | None = None
         values of section 5.2, and may stop after one pass. Used for the jackknife replicates of a record
         (section 5.3); a prediction should normally pass ``None`` (cold start, 2-5 passes), so that it is
         extracted exactly like the record's own spectrum.
+    guess : PeakFit, optional
+        The fit of a similar spectrum (a sibling channel of the same run: the same modes, another spot):
+        only the starting values of the first pass (its peak and background scaled to this spectrum's level),
+        found faster by Newton's steps. The passes and their windows are the cold start's and every pass
+        ends at its polished minimum, so the features equal the cold start's to round-off (1e-12
+        relative); where Newton's steps from the guess fail, the cold start is used.
 
     Returns
     -------
@@ -937,7 +1144,7 @@ def features_from_psd(f: Any, P: Any, *, start: PeakFit | None = None
     if edge:
         flags.add("edge")
         return fp, _amplitude(f, P, fp), math.nan, False, _order_flags(flags), None
-    state = _fit_peak(f, P, lnP, fp, df, start)
+    state = _fit_peak(f, P, lnP, fp, df, start, guess=guess if start is None else None)
     fn, zeta = state.natural_frequency, state.zeta
     resolved = state.resolved
     if not resolved:
@@ -961,8 +1168,9 @@ def feature_sensitivity(f: Any, P: Any, dP: Any, state: PeakFit | None, resolved
     """First-order change of the features (f_d, A_d, zeta_d) of :func:`features_from_psd` when the PSD
     moves along each row of ``dP``, without re-fitting: the prediction's uncertainty path.
 
-    Resolved peak: the fit's minimiser moves by dx = -H^-1 J^T d(ln P) on the fit window
-    (:func:`calibration.lm.minimiser_sensitivity`, window held at the fit's), so d f_d = dx_fn and
+    Resolved peak: the fit's minimiser moves by dx = -H^-1 J^T d(ln P) on the fit window (the implicit-function
+    theorem of :func:`calibration.lm.minimiser_sensitivity`, with the exact Hessian of :func:`_cost_hessian`;
+    window held at the fit's), so d f_d = dx_fn and
     d zeta_d = zeta dx_(ln zeta). Unresolved: f_d is the coarse log-parabola peak, differenced. A_d
     (section 5.2 step 3) is differenced along (dP, d f_d). Equal to the difference of re-fitted features
     to first order (``tests/calibration/test_feature_sensitivity.py`` compares them).
@@ -997,11 +1205,11 @@ def feature_sensitivity(f: Any, P: Any, dP: Any, state: PeakFit | None, resolved
         hi = int(np.searchsorted(f, state.centre + state.half_width + tol, side="right"))
         fw, lw = f[lo:hi], lnP[lo:hi]
 
-        def resid_jac(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            M, J = _model(y, fw, state.centre, df, True)
-            return lw - np.log(M), -J / M[:, None]
-
-        dx = minimiser_sensitivity(resid_jac, x, dP[:, lo:hi] / P[lo:hi], 1e-5 * np.array(X_SCALE))
+        M, JM = _model(x, fw, state.centre, df, True)
+        r = lw - np.log(M)
+        H = _cost_hessian(x, fw, state.centre, df, r, M, JM, central=True)
+        # dx = -H^-1 J_r^T dr, J_r = -J_M / M, dr = dP / P (calibration.lm.minimiser_sensitivity)
+        dx = np.linalg.solve(H, (JM / M[:, None]).T @ (dP[:, lo:hi] / P[lo:hi]).T)
         d_fd = dx[1]
         d_zeta = math.exp(x[2]) * dx[2]
     else:
