@@ -74,9 +74,12 @@ LSQ_TOL = 1e-10
 #: (f_n, ln zeta) block by a forward difference of step POLISH_HESSIAN_STEP x_scale): converged when a step is
 #: below POLISH_TOL x_scale, at most POLISH_MAX_ITER steps. The features are then the minimum itself,
 #: independent of the start.
-POLISH_TOL = 1e-11
+POLISH_TOL = 1e-9
 POLISH_HESSIAN_STEP = 1e-5
 POLISH_MAX_ITER = 20
+#: A Newton step longer than this [x_scale units] takes the Hessian anew at its end (so does one that shrank
+#: less than tenfold), a shorter one keeps it (it still contracts the error by about 1e-5 per step).
+POLISH_REFRESH = 1e-2
 #: Re-centring of the fit window: stop when the centre moves less than this [Hz], 2 to 5 passes.
 RECENTRE_TOL = 1e-4
 MIN_PASSES = 2
@@ -169,6 +172,7 @@ ANALYSIS_PARAMS: dict[str, Any] = {
         "polish": {"method": "newton, exact hessian ((f_n, ln zeta) block of the convolution by a forward "
                              "difference of the analytic jacobian), damped where the cost would rise",
                    "hessian_step_x_scale": POLISH_HESSIAN_STEP, "step_tol_x_scale": POLISH_TOL,
+                   "hessian_refresh_step_x_scale": POLISH_REFRESH,
                    "max_iter": POLISH_MAX_ITER,
                    "applies": "every pass not ending on a bound; a pass with the previous pass's bins is not "
                               "refitted; not the non_stationary diagnostic"},
@@ -824,7 +828,7 @@ def _newton(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.nd
         if mu == 0.0 and step < POLISH_TOL:
             return x, cost
         mu = 0.0 if mu < 1e-2 else 0.1 * mu
-        if step > 0.1 * last and step > 1e-7:   # slow contraction: the Hessian here
+        if step > POLISH_REFRESH or (step > 0.1 * last and step > 1e-7):
             H = hessian(x, r, M, JM)
         last = step
     return None
@@ -950,6 +954,10 @@ def _fit_peak(f: np.ndarray, P: np.ndarray, lnP: np.ndarray, fp: float, df: floa
                 x_g = _guess_start(f, lnP, fc, lo, hi, guess)
                 if x_g is not None:
                     out = _fit_pass(f, lnP, fc, x_g, df, near=True, newton_only=True)
+            if out is None and n > 1 and max_nfev is None:   # the previous minimum, levels refitted here
+                x_l = _refit_levels(f, lnP, fc, lo, hi, x, df)
+                if x_l is not None:
+                    out = _fit_pass(f, lnP, fc, x_l, df, near=True, newton_only=True)
             if out is None:   # no guess, or Newton's steps from it did not reach a minimum
                 out = _fit_pass(f, lnP, fc, x, df, max_nfev, near=near)
             x, W, cost, nb, polished = out
@@ -967,24 +975,56 @@ def _fit_peak(f: np.ndarray, P: np.ndarray, lnP: np.ndarray, fp: float, df: floa
 
 def _guess_start(f: np.ndarray, lnP: np.ndarray, fc: float, lo: int, hi: int, guess: PeakFit) -> np.ndarray | None:
     """Starting values on the window ``lo:hi`` about ``fc`` [Hz] from a similar spectrum's fit: its minimum on
-    the same bins (else on its first window), re-expressed about ``fc``, with the peak's and the background's
-    levels (a, e^b0) refitted to this spectrum: P ~ a' C + e^b0' B in relative least squares, C and B the
-    guess's peak and background shapes on the window."""
+    the same bins (else on its first window), re-expressed about ``fc``, with the peak's level and the
+    background refitted to this spectrum (:func:`_refit_levels`)."""
     same = [p for p in guess.passes if p[:2] == (lo, hi)]
     _, _, centre, params = same[-1] if same else guess.passes[0]
-    g = _recentre(np.asarray(params, dtype=float), centre, fc)
-    fw, P = f[lo:hi], np.exp(lnP[lo:hi])
+    return _refit_levels(f, lnP, fc, lo, hi, _recentre(np.asarray(params, dtype=float), centre, fc), guess.df)
+
+
+def _refit_levels(f: np.ndarray, lnP: np.ndarray, fc: float, lo: int, hi: int, g: np.ndarray, df: float
+                  ) -> np.ndarray | None:
+    """``g`` (about ``fc`` [Hz]) with (ln a, b0, b1) refitted on the bins ``lo:hi`` at its f_n and zeta: the
+    peak's shape C from one model evaluation, then damped Gauss-Newton steps on
+    ln P - ln(a C + exp(b0 + b1 rel)), which need no further convolution. None if not finite."""
+    g = np.array(g, dtype=float)
+    fw, lw = f[lo:hi], lnP[lo:hi]
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        _, J = _model(g, fw, fc, guess.df, True)
-        A = np.stack([J[:, 0], J[:, 3]], axis=1) / P[:, None]     # peak and background relative to P
-        try:
-            scale = np.linalg.lstsq(A, np.ones(fw.size), rcond=None)[0]
-        except np.linalg.LinAlgError:
+        _, J = _model(g, fw, fc, df, True)
+        shape = J[:, 0] / math.exp(g[0])                 # the convolved peak at a = 1
+        rel = (fw - fc) / fc
+        if not (np.all(np.isfinite(shape)) and np.all(shape >= 0) and np.all(np.isfinite(g))):
             return None
-    if not (np.all(np.isfinite(g)) and np.all(np.isfinite(scale)) and np.all(scale > 0)):
+        y = np.array([g[0], g[3], g[4]])
+
+        def resid(y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            peak = math.exp(y[0]) * shape
+            bg = np.exp(y[1] + y[2] * rel)
+            M = peak + bg
+            return lw - np.log(M), peak / M, bg / M
+
+        r, dp, db = resid(y)
+        cost = 0.5 * float(r @ r)
+        mu = 1e-3
+        for _ in range(30):
+            A = np.stack([dp, db, db * rel], axis=1)       # -d r / d (ln a, b0, b1)
+            H = A.T @ A
+            step = np.linalg.solve(H + mu * np.diag(np.diag(H)) + 1e-300 * np.eye(3), A.T @ r)
+            yn = y + step
+            rn, dpn, dbn = resid(yn)
+            cn = 0.5 * float(rn @ rn)
+            if math.isfinite(cn) and cn <= cost:
+                y, r, dp, db = yn, rn, dpn, dbn
+                done = cost - cn <= 1e-12 * cost
+                cost = cn
+                mu = max(mu / 4.0, 1e-9)
+                if done:
+                    break
+            else:
+                mu *= 8.0
+    if not (math.isfinite(cost) and np.all(np.isfinite(y))):
         return None
-    g[0] += math.log(scale[0])
-    g[3] += math.log(scale[1])
+    g[0], g[3], g[4] = y
     return g
 
 
