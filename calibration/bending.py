@@ -492,11 +492,8 @@ def bending_sensitivity(f: Any, P: Any, dP: Any, fit: BendingFit) -> np.ndarray:
     d_fb = dx[1] / (1.0 - g[0])
     d_lnz = dx[2] + g[1] * d_fb
 
-    def amp(Q: np.ndarray, fb: float) -> float:
-        B = BENDING_AMPLITUDE_REL * fb
-        return math.sqrt(max(sp._band_integral(f, Q, fb - B, fb + B), 0.0))
-
-    d_amp = sp._directional(f, P, dP, d_fb, amp, fit.natural_frequency)
+    fb = fit.natural_frequency
+    d_amp = sp.amplitude_sensitivity(f, P, dP, fb, d_fb, BENDING_AMPLITUDE_REL * fb, BENDING_AMPLITUDE_REL)
     return np.vstack([d_fb, d_amp, math.exp(x[2]) * d_lnz])
 
 

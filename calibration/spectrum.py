@@ -1119,6 +1119,58 @@ def _band_integral(f: np.ndarray, P: np.ndarray, lo: float, hi: float) -> float:
     return float(np.trapezoid(y, x))
 
 
+def _interp_rows(f: np.ndarray, Q: np.ndarray, x: float) -> np.ndarray:
+    """The linear interpolant of every row of Q (m, K) on the bins ``f`` at ``x`` [Hz] (f[0] <= x <= f[-1])."""
+    j = min(max(int(np.searchsorted(f, x, side="right")) - 1, 0), f.size - 2)
+    t = (x - f[j]) / (f[j + 1] - f[j])
+    return Q[:, j] * (1.0 - t) + Q[:, j + 1] * t
+
+
+def amplitude_sensitivity(f: Any, P: Any, dP: Any, fd: float, d_fd: Any, half_band: float, d_half_band: float
+                          ) -> np.ndarray:
+    """First-order change of a band amplitude A = sqrt(integral of P over fd +- B) (BENCH.md 5.2 step 3,
+    9.3) when P moves along each row of ``dP`` and fd by ``d_fd``: dA = [int dP + P(fd + B) d(fd + B)
+    - P(fd - B) d(fd - B)] / (2 A), the integral that of :func:`_band_integral` (linear in P).
+
+    Parameters
+    ----------
+    f, P : array_like
+        Bins (K,) [Hz] and PSD (K,) [(m/s)^2/Hz].
+    dP : array_like
+        (m, K) directions of change of P [(m/s)^2/Hz per unit].
+    fd : float
+        Band centre [Hz].
+    d_fd : array_like
+        (m,) its change along each direction [Hz per unit].
+    half_band, d_half_band : float
+        B [Hz] and dB / d fd [-].
+
+    Returns
+    -------
+    numpy.ndarray
+        (m,) dA [m/s per unit].
+    """
+    f = np.asarray(f, dtype=float)
+    P = np.asarray(P, dtype=float)
+    dP = np.atleast_2d(np.asarray(dP, dtype=float))
+    d_fd = np.asarray(d_fd, dtype=float)
+    lo, hi = fd - half_band, fd + half_band
+    d_lo, d_hi = d_fd * (1.0 - d_half_band), d_fd * (1.0 + d_half_band)
+    if lo < f[0]:
+        lo, d_lo = float(f[0]), np.zeros_like(d_fd)
+    if hi > f[-1]:
+        hi, d_hi = float(f[-1]), np.zeros_like(d_fd)
+    i0 = int(np.searchsorted(f, lo, side="right"))
+    i1 = int(np.searchsorted(f, hi, side="left"))
+    x = np.concatenate(([lo], f[i0:i1], [hi]))
+    rows = np.concatenate([_interp_rows(f, dP, lo)[:, None], dP[:, i0:i1], _interp_rows(f, dP, hi)[:, None]], axis=1)
+    d_int = np.trapezoid(rows, x, axis=1)
+    ends = _interp_rows(f, P[None, :], lo)[0], _interp_rows(f, P[None, :], hi)[0]
+    d_int = d_int + ends[1] * d_hi - ends[0] * d_lo
+    amp = math.sqrt(max(_band_integral(f, P, lo, hi), 0.0))
+    return d_int / (2.0 * amp) if amp > 0 else np.full(d_fd.shape, np.nan)
+
+
 def _amplitude(f: np.ndarray, P: np.ndarray, fd: float) -> float:
     B = max(AMPLITUDE_BAND_MIN, AMPLITUDE_BAND_REL * fd)
     return math.sqrt(max(_band_integral(f, P, fd - B, fd + B), 0.0))
@@ -1212,7 +1264,7 @@ def feature_sensitivity(f: Any, P: Any, dP: Any, state: PeakFit | None, resolved
     theorem of :func:`calibration.lm.minimiser_sensitivity`, with the exact Hessian of :func:`_cost_hessian`;
     window held at the fit's), so d f_d = dx_fn and
     d zeta_d = zeta dx_(ln zeta). Unresolved: f_d is the coarse log-parabola peak, differenced. A_d
-    (section 5.2 step 3) is differenced along (dP, d f_d). Equal to the difference of re-fitted features
+    (section 5.2 step 3) moves with P and with its band's ends (:func:`amplitude_sensitivity`). Equal to the difference of re-fitted features
     to first order (``tests/calibration/test_feature_sensitivity.py`` compares them).
 
     Parameters
@@ -1260,7 +1312,9 @@ def feature_sensitivity(f: Any, P: Any, dP: Any, state: PeakFit | None, resolved
 
         d_fd = _directional(f, P, dP, np.zeros(m), fp, 0.0)
     fd = state.natural_frequency if (resolved and state is not None) else _coarse_peak(f, lnP, *_band(f, df), df)[1]
-    d_amp = _directional(f, P, dP, d_fd, lambda Q, g: _amplitude(f, Q, g), fd)
+    wide = AMPLITUDE_BAND_REL * fd > AMPLITUDE_BAND_MIN
+    d_amp = amplitude_sensitivity(f, P, dP, fd, d_fd, max(AMPLITUDE_BAND_MIN, AMPLITUDE_BAND_REL * fd),
+                                  AMPLITUDE_BAND_REL if wide else 0.0)
     return np.vstack([d_fd, d_amp, d_zeta])
 
 
