@@ -80,6 +80,10 @@ POLISH_MAX_ITER = 20
 #: A Newton step longer than this [x_scale units] takes the Hessian anew at its end (so does one that shrank
 #: less than tenfold), a shorter one keeps it (it still contracts the error by about 1e-5 per step).
 POLISH_REFRESH = 1e-2
+#: The refit of a start's peak level and background (ln a, b0, b1) on a new window (:func:`_refit_levels`):
+#: stops when the cost falls by less than LEVEL_TOL relative, at most LEVEL_MAX_ITER steps.
+LEVEL_TOL = 1e-12
+LEVEL_MAX_ITER = 30
 #: Re-centring of the fit window: stop when the centre moves less than this [Hz], 2 to 5 passes.
 RECENTRE_TOL = 1e-4
 MIN_PASSES = 2
@@ -806,7 +810,7 @@ def _newton(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.nd
     for _ in range(POLISH_MAX_ITER):
         A = H + mu * np.diag(np.abs(np.diag(H)))
         try:
-            dx = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(A), g)
+            dx = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(A, check_finite=False), g, check_finite=False)
         except (np.linalg.LinAlgError, ValueError):   # not positive definite: damp
             mu = max(4.0 * mu, 1e-3)
             continue
@@ -982,46 +986,75 @@ def _guess_start(f: np.ndarray, lnP: np.ndarray, fc: float, lo: int, hi: int, gu
     return _refit_levels(f, lnP, fc, lo, hi, _recentre(np.asarray(params, dtype=float), centre, fc), guess.df)
 
 
+@njit(cache=True)
+def _levels_kernel(y: np.ndarray, shape: np.ndarray, rel: np.ndarray, lw: np.ndarray, max_iter: int,
+                   tol: float) -> float:
+    """Compiled body of :func:`_refit_levels`: Levenberg-Marquardt (Marquardt scaling) on (ln a, b0, b1) of
+    r = lw - ln(a shape + exp(b0 + b1 rel)), in place on ``y``; returns the cost 0.5 sum r^2."""
+    n = lw.size
+    A = np.empty((n, 3))
+    r = np.empty(n)
+    yt = np.empty(3)
+    rt = np.empty(n)
+    At = np.empty((n, 3))
+
+    def fill(y: np.ndarray, r: np.ndarray, A: np.ndarray) -> float:
+        a = math.exp(y[0])
+        c = 0.0
+        for k in range(n):
+            peak = a * shape[k]
+            bg = math.exp(y[1] + y[2] * rel[k])
+            M = peak + bg
+            r[k] = lw[k] - math.log(M)
+            A[k, 0] = peak / M
+            A[k, 1] = bg / M
+            A[k, 2] = bg / M * rel[k]
+            c += 0.5 * r[k] * r[k]
+        return c
+
+    cost = fill(y, r, A)
+    mu = 1e-3
+    for _ in range(max_iter):
+        H = A.T @ A
+        g = A.T @ r
+        for i in range(3):
+            H[i, i] *= 1.0 + mu
+        step = np.linalg.solve(H, g)
+        for i in range(3):
+            yt[i] = y[i] + step[i]
+        ct = fill(yt, rt, At)
+        if math.isfinite(ct) and ct <= cost:
+            done = cost - ct <= tol * cost
+            y[:] = yt
+            r[:] = rt
+            A[:, :] = At
+            cost = ct
+            mu = max(mu / 4.0, 1e-9)
+            if done:
+                break
+        else:
+            mu *= 8.0
+    return cost
+
+
 def _refit_levels(f: np.ndarray, lnP: np.ndarray, fc: float, lo: int, hi: int, g: np.ndarray, df: float
                   ) -> np.ndarray | None:
     """``g`` (about ``fc`` [Hz]) with (ln a, b0, b1) refitted on the bins ``lo:hi`` at its f_n and zeta: the
-    peak's shape C from one model evaluation, then damped Gauss-Newton steps on
-    ln P - ln(a C + exp(b0 + b1 rel)), which need no further convolution. None if not finite."""
+    peak's shape C from one model evaluation, then Levenberg-Marquardt steps on
+    ln P - ln(a C + exp(b0 + b1 rel)), which need no further convolution (:data:`LEVEL_TOL`). None if not
+    finite."""
     g = np.array(g, dtype=float)
-    fw, lw = f[lo:hi], lnP[lo:hi]
+    fw, lw = f[lo:hi], np.ascontiguousarray(lnP[lo:hi])
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         _, J = _model(g, fw, fc, df, True)
         shape = J[:, 0] / math.exp(g[0])                 # the convolved peak at a = 1
-        rel = (fw - fc) / fc
-        if not (np.all(np.isfinite(shape)) and np.all(shape >= 0) and np.all(np.isfinite(g))):
-            return None
-        y = np.array([g[0], g[3], g[4]])
-
-        def resid(y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            peak = math.exp(y[0]) * shape
-            bg = np.exp(y[1] + y[2] * rel)
-            M = peak + bg
-            return lw - np.log(M), peak / M, bg / M
-
-        r, dp, db = resid(y)
-        cost = 0.5 * float(r @ r)
-        mu = 1e-3
-        for _ in range(30):
-            A = np.stack([dp, db, db * rel], axis=1)       # -d r / d (ln a, b0, b1)
-            H = A.T @ A
-            step = np.linalg.solve(H + mu * np.diag(np.diag(H)) + 1e-300 * np.eye(3), A.T @ r)
-            yn = y + step
-            rn, dpn, dbn = resid(yn)
-            cn = 0.5 * float(rn @ rn)
-            if math.isfinite(cn) and cn <= cost:
-                y, r, dp, db = yn, rn, dpn, dbn
-                done = cost - cn <= 1e-12 * cost
-                cost = cn
-                mu = max(mu / 4.0, 1e-9)
-                if done:
-                    break
-            else:
-                mu *= 8.0
+    if not (np.all(np.isfinite(shape)) and np.all(shape >= 0) and np.all(np.isfinite(g))):
+        return None
+    y = np.array([g[0], g[3], g[4]])
+    try:
+        cost = _levels_kernel(y, shape, (fw - fc) / fc, lw, LEVEL_MAX_ITER, LEVEL_TOL)
+    except (np.linalg.LinAlgError, ZeroDivisionError):
+        return None
     if not (math.isfinite(cost) and np.all(np.isfinite(y))):
         return None
     g[0], g[3], g[4] = y
@@ -1264,8 +1297,8 @@ def feature_sensitivity(f: Any, P: Any, dP: Any, state: PeakFit | None, resolved
     theorem of :func:`calibration.lm.minimiser_sensitivity`, with the exact Hessian of :func:`_cost_hessian`;
     window held at the fit's), so d f_d = dx_fn and
     d zeta_d = zeta dx_(ln zeta). Unresolved: f_d is the coarse log-parabola peak, differenced. A_d
-    (section 5.2 step 3) moves with P and with its band's ends (:func:`amplitude_sensitivity`). Equal to the difference of re-fitted features
-    to first order (``tests/calibration/test_feature_sensitivity.py`` compares them).
+    (section 5.2 step 3) moves with P and with its band's ends (:func:`amplitude_sensitivity`). Equal to the
+    difference of re-fitted features to first order (``tests/calibration/test_feature_sensitivity.py`` compares them).
 
     Parameters
     ----------

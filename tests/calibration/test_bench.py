@@ -106,6 +106,24 @@ def test_limit_cycles_and_peak_fits_on_threads_equal_the_sequential_ones(bench_g
         assert f1 == f2
 
 
+def test_sibling_fits_started_from_each_other_are_the_cold_fits(bench_gear):
+    """Each main peak fit of a run's siblings starts from the previous sibling's fit; every pass ends at its
+    minimum, so the features are those of a cold-started fit of the same spectrum to round-off."""
+    from calibration.bench import Channel, channel_features, channel_spectra
+    from calibration.spectrum import features_from_psd
+
+    theta = {"k_lambda": 0.85, "c_theta": 0.33, "C_phi": 3.6, "q": 1.3e-6}
+    chans = [Channel("lateral", float(z)) for z in np.linspace(0.02, 0.16, 5)] + \
+        [Channel("torsion", float(r)) for r in np.linspace(0.02, 0.09, 4)]
+    runs = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": V, "channels": chans}
+                                               for L, V in ((0.17, 5.0), (0.11, 20.0))])
+    sp = channel_spectra(bench_gear, runs, theta, bending=False)
+    pred, fits = channel_features(sp, bending=False)
+    for c in range(sp.table.size):
+        fd, ad, zd, resolved, flags, state = features_from_psd(sp.bins, sp.psd[c])
+        np.testing.assert_allclose([pred.frequency_hz[c], pred.amplitude[c], pred.zeta[c]], [fd, ad, zd], rtol=1e-11)
+        assert resolved and pred.resolved[c] and fits.main[c].n_passes == state.n_passes
+
 def test_sibling_channels_share_their_run_and_role_spectrum(bench_gear):
     """Channels of one run and role (siblings) take pos^2 x the unit-position expected spectrum + N0: the same
     spectra as each channel predicted alone (its own transfer function) to round-off, the same features to the

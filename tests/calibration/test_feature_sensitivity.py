@@ -89,3 +89,20 @@ def test_prediction_feature_std_equals_the_refitted_difference(bench_gear, monke
             assert a[value] == b[value]                        # the same centre features
             assert a[f"{key}_std"] == pytest.approx(b[f"{key}_std"], rel=0.02), (block, key)
             assert math.isfinite(a[f"{key}_std"]) and a[f"{key}_std"] > 0
+
+
+@pytest.mark.parametrize("fd", [3.7, 10.3])    # half band B = 0.5 Hz (fixed), B = 0.1 f_d (moves with f_d)
+def test_amplitude_sensitivity_is_the_derivative_of_the_band_amplitude(fd):
+    """dA_d along (dP, d f_d) equals the central difference of A_d = sqrt(integral of P over f_d +- B)."""
+    f = 0.1 * np.arange(1, 601)
+    P = _sdof(f, fd, 0.05, 1e-9, 2e-12)
+    rng = np.random.default_rng(7)
+    dP = 0.1 * P * rng.standard_normal((3, f.size))
+    d_fd = np.array([0.0, 0.3, -0.7])
+    wide = 0.1 * fd > 0.5
+    sens = sp.amplitude_sensitivity(f, P, dP, fd, d_fd, max(0.5, 0.1 * fd), 0.1 if wide else 0.0)
+    eps = 1e-5
+    amp = lambda s, i: sp._amplitude(f, P + s * eps * dP[i], fd + s * eps * d_fd[i])  # noqa: E731
+    ref = [(amp(1, i) - amp(-1, i)) / (2 * eps) for i in range(3)]
+    np.testing.assert_allclose(sens, ref, rtol=1e-6)
+    assert abs(sens[2]) > 1e-3 * sp._amplitude(f, P, fd)       # the band's motion does change A_d

@@ -366,6 +366,62 @@ def test_peak_model_convolution_is_accurate_from_tone_to_broad_peak():
         np.testing.assert_allclose(M[use], brute[use], rtol=rtol)
 
 
+def _stationarity(f, P, state):
+    """The Newton step -H^-1 grad from the final pass's parameters to the minimum of its cost, in x_scale units
+    (0 at a minimum)."""
+    lo, hi, _ = sp._window_bins(f, state.centre, state.df)
+    x = np.array(state.params)
+    M, J = sp._model(x, f[lo:hi], state.centre, state.df, True)
+    r = np.log(P[lo:hi]) - np.log(M)
+    H = sp._cost_hessian(x, f[lo:hi], state.centre, state.df, r, M, J, central=True)
+    return float(np.max(np.abs(np.linalg.solve(H, (-J / M[:, None]).T @ r)) / np.array(sp.X_SCALE)))
+
+
+def test_cost_hessian_is_the_difference_of_the_analytic_gradient():
+    f = np.arange(60, 141) * 0.1
+    x = np.array([math.log(2e-3), 10.02, math.log(0.03), math.log(3e-6), 0.4])
+    lnP = np.log(sp._model(x, f, 10.0, 0.1, False)[0]) + 0.05 * np.sin(7.0 * f)    # a residual that does not vanish
+    y = x + np.array([0.05, 0.01, -0.03, 0.1, -0.2])
+
+    def grad(z):
+        M, J = sp._model(z, f, 10.0, 0.1, True)
+        return (-J / M[:, None]).T @ (lnP - np.log(M))
+
+    M, J = sp._model(y, f, 10.0, 0.1, True)
+    H = sp._cost_hessian(y, f, 10.0, 0.1, lnP - np.log(M), M, J, central=True)
+    ref = np.empty((5, 5))
+    for j in range(5):
+        h = 1e-6 * sp.X_SCALE[j]
+        e = np.zeros(5)
+        e[j] = h
+        ref[:, j] = (grad(y + e) - grad(y - e)) / (2 * h)
+    np.testing.assert_allclose(H, ref, rtol=1e-5, atol=1e-7 * np.abs(ref).max())
+
+
+def test_polished_fit_is_the_minimum_whatever_its_start(sdof_record):
+    """Every pass ends at its cost's stationary point: a fit started from a similar spectrum's fit (a sibling
+    channel: another level, another noise floor) or from another peak's gives the cold start's features to
+    round-off (scipy's fit alone stopped up to a few 1e-7 relative short of it, depending on its start)."""
+    f = np.arange(1, 601) * 0.1
+    S0 = sdof_psd_continuous(10.0, 10.0, 0.03)
+
+    def spectrum(fn, zeta, level, floor):
+        return expected_welch(f, lambda g: level * sdof_psd_continuous(g, fn, zeta) + floor * S0)
+
+    P = spectrum(10.0, 0.03, 1.0, 2e-3)
+    cold = features_from_psd(f, P)
+    assert _stationarity(f, P, cold[5]) < 1e-9
+    for other in (spectrum(10.0, 0.03, 9.0, 2e-3), spectrum(10.05, 0.035, 0.2, 1e-2), spectrum(14.0, 0.08, 1.0, 2e-3)):
+        guess = features_from_psd(f, other)[5]
+        warm = features_from_psd(f, P, guess=guess)
+        np.testing.assert_allclose(warm[:3], cold[:3], rtol=1e-11)
+        assert warm[3:5] == cold[3:5] and warm[5].n_passes == cold[5].n_passes
+    # a record's noisy spectrum (the ingestion path) is polished too
+    fr, Pr = sp.welch_psd(sdof_record["y"], sdof_record["fs"])
+    rec = features_from_psd(fr, Pr)
+    assert rec[3] and _stationarity(fr, Pr, rec[5]) < 1e-9
+
+
 def test_warm_start_gives_the_cold_start_result(sdof_record):
     f, segs = welch_segments(sdof_record["y"], sdof_record["fs"])
     total = segs.sum(axis=0)
