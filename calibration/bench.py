@@ -937,8 +937,10 @@ def channel_features(sp: ChannelSpectra, *, bending: bool = True) -> tuple[Predi
     stable channels' peak fits, which :func:`feature_derivatives` linearises.
 
     Stable runs: :func:`calibration.spectrum.features_from_psd` and, with ``bending``, for lateral channels
-    :func:`calibration.bending.bending_from_psd` on ``sp``'s expected spectra. Unstable runs: the main
-    features of each channel's noise-free limit cycle (no fit state kept).
+    :func:`calibration.bending.bending_from_psd` on ``sp``'s expected spectra. The main peak fit of a channel
+    with siblings (:func:`sibling_groups`) starts from the previous sibling's fit (``guess``): the same modes,
+    so fewer steps to the same polished minimum, the features those of a cold start to round-off. Unstable
+    runs: the main features of each channel's noise-free limit cycle (no fit state kept).
     """
     from calibration import bending as bend
     from calibration.spectrum import features_from_psd
