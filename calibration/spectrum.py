@@ -839,7 +839,7 @@ def _newton(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.nd
 
 
 def _fit_pass(f: np.ndarray, lnP: np.ndarray, fc: float, x0: np.ndarray, df: float, max_nfev: int | None = None,
-              near: bool = False, newton_only: bool = False) -> Any:
+              near: bool = False, newton_only: bool = False) -> tuple[np.ndarray, float, float, int, bool] | None:
     """One least-squares pass on the window about ``fc``; returns (x, W, cost, n_bins, polished).
 
     The minimiser is polished to the stationary point of the cost (:func:`_newton`), so that it does not
