@@ -1,0 +1,1173 @@
+"""Periodic orbits past the shimmy boundary: limit-cycle branches, their stability, folds and hysteresis.
+
+Method (as AUTO-07p and MatCont)
+--------------------------------
+A periodic orbit of dx/dt = f(x, p) with period T is written in scaled time tau = t/T in [0, 1],
+u'(tau) = T f(u, p), u(0) = u(1). **Orthogonal collocation**: the mesh 0 = tau_0 < ... < tau_N = 1 (N equal
+intervals) carries on each interval a polynomial of degree m (m = 4) through m + 1 equally spaced nodes
+(neighbouring intervals share their end node, the last node is the first: periodicity); the ODE is imposed
+at the m Gauss-Legendre points of every interval. Unknowns: the N m n node values, T and p. Two scalar
+equations close the system:
+
+* the integral phase condition int_0^1 <u(tau), u_ref'(tau)> dtau = 0 (u_ref the previous orbit), which
+  removes the time shift [Doedel, Keller and Kernevez 1991];
+* the pseudo-arclength condition <y - y_k, t_k>_W = h (y the unknowns, t_k the unit tangent at the
+  previous point, W a diagonal weight that makes the state, the period and the parameter comparable).
+
+Newton's method solves the bordered system with scipy's sparse LU (the collocation Jacobian is block
+sparse; its blocks come from the analytic or finite-difference Jacobian of f at all N m collocation points
+at once). Gauss collocation is superconvergent at the mesh points, O(N^-2m) [de Boor and Swartz 1973], so
+N = 60, m = 4 give orbits to ~1e-10 relative.
+
+Stability. **Floquet multipliers** are the eigenvalues of the monodromy matrix, obtained by condensation
+of the collocation system [Fairgrieve and Jepson 1991; AUTO's method]: with the periodicity removed
+(u(1) a separate unknown), the linearised collocation equations map a perturbation of u(0) to one of u(1),
+du(1) = M du(0), M = -(J_rest^-1 J_0)[last block]. One multiplier is 1 (the flow direction) and is dropped;
+the orbit is stable when every other multiplier lies inside the unit circle.
+
+Start at a Hopf point (critical value p_c, eigenvalue i omega, eigenvector q normalised <q, q> = 1,
+first Lyapunov coefficient l1 of :mod:`calibration.lyapunov`, slope Re lambda'(p_c)). Near it the orbit
+is [Kuznetsov 2004, Sec. 3.5]
+
+    x(t) ~ x_eq + 2 Re(q w e^{i omega t}),    |w|^2 = -Re lambda' (p - p_c) / (omega l1),
+
+so the cycle exists on the side where Re lambda' (p - p_c) / l1 < 0, and the amplitude of component j is
+2 |q_j| |w|. (With time rescaled by omega, as in Kuznetsov's normal form, this is
+sqrt(-beta/l1), beta = Re lambda' (p - p_c)/omega.) The first orbit is corrected from that predictor.
+
+Continuation: tangent predictor, Newton corrector, step control (the step grows by 1.3 after a Newton
+solve in <= 3 iterations, and is halved after a failure, or when the tangent turns by more than
+``max_angle``). **Folds** (the parameter component of the tangent changes sign; a multiplier passes
+through +1) are refined to 1e-9 of the tangent's parameter component by a secant on the step length.
+**Period doubling** (a real multiplier through -1) and **torus** (Neimark-Sacker: a complex pair through
+the unit circle) points are reported between the two points where the count changes, interpolated on
+|mu| - 1, and not continued.
+
+For a subcritical Hopf point (l1 > 0) where the equilibrium gains stability with decreasing parameter,
+the unstable cycle born there grows toward lower p and folds at p_fold into a stable large cycle: shimmy
+once started survives down to p_fold, the **hysteresis speed**; [p_fold, p_c] is the hysteresis interval.
+
+References
+----------
+Doedel, E., Keller, H. B., Kernevez, J. P. (1991). Numerical analysis and control of bifurcation problems
+(II): bifurcation in infinite dimensions. Int. J. Bifurcation and Chaos 1(4):745-772.
+Fairgrieve, T. F., Jepson, A. D. (1991). O.K. Floquet multipliers. SIAM J. Numer. Anal. 28(5):1446-1462.
+Kuznetsov, Y. A. (2004). Elements of Applied Bifurcation Theory, 3rd ed., Springer, Sec. 3.5, 10.3.
+de Boor, C., Swartz, B. (1973). Collocation at Gaussian points. SIAM J. Numer. Anal. 10(4):582-606.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numba import njit
+
+from calibration.errors import ConditionError, ShimmyError
+from calibration.gear import Gear
+from calibration.model import IDX, STATE, jacobian_point, model_parameters, rhs_point
+
+__all__ = [
+    "BranchPoint", "CycleBranch", "CycleError", "CycleEvent", "HopfStart", "LimitCycleDiagram",
+    "ModelSystem", "NoHopfPointError", "OdeSystem", "SingularJacobianError", "continue_cycles",
+    "hopf_start", "limit_cycles", "solve_cycle",
+]
+
+
+class CycleError(ShimmyError):
+    """A limit-cycle computation that cannot proceed (bad settings or a failed start)."""
+
+
+class NoHopfPointError(CycleError):
+    """No Hopf point (shimmy onset) in the requested parameter range: no limit-cycle branch starts there."""
+
+
+class SingularJacobianError(CycleError):
+    """The collocation Jacobian is singular at the start of a branch (degenerate Hopf point, l1 = 0, or a
+    parameter the model does not depend on)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Systems: a vectorised right-hand side f(X, p) over many states at one parameter value
+
+
+class OdeSystem:
+    """dx/dt = f(x, p), vectorised over states; subclass or give the callables.
+
+    Parameters
+    ----------
+    f : callable
+        ``f(X, p) -> F``, X (M, n) states, p a float, F (M, n) [state units per s].
+    n : int
+        State dimension.
+    jac : callable, optional
+        ``jac(X, p) -> (M, n, n)`` [1/s]; default central differences with steps ``1e-6 scales``.
+    dfdp : callable, optional
+        ``dfdp(X, p) -> (M, n)``; default a central difference with step ``1e-6 max(|p|, 1)``.
+    scales : array_like, optional
+        State scales [state units]: finite-difference steps and the arclength weights; default 1.
+    x_eq : array_like, optional
+        The equilibrium the Hopf points are on (same for every p); default 0.
+    names : sequence of str, optional
+        State names.
+    """
+
+    def __init__(self, f: Callable[[np.ndarray, float], np.ndarray], n: int, *,
+                 jac: Callable[[np.ndarray, float], np.ndarray] | None = None,
+                 dfdp: Callable[[np.ndarray, float], np.ndarray] | None = None,
+                 scales: Any = None, x_eq: Any = None, names: Sequence[str] | None = None) -> None:
+        self._f = f
+        self.n = int(n)
+        self._jac = jac
+        self._dfdp = dfdp
+        self.scales = (np.ones(self.n) if scales is None
+                       else np.broadcast_to(np.asarray(scales, float), (self.n,)).copy())
+        self.x_eq = np.zeros(self.n) if x_eq is None else np.asarray(x_eq, float).reshape(self.n)
+        self.names = tuple(names) if names is not None else tuple(f"x{i}" for i in range(self.n))
+
+    def f(self, X: np.ndarray, p: float) -> np.ndarray:
+        """Right-hand side at states ``X`` (M, n) [state units] and parameter ``p`` [unit of p], (M, n)
+        [state units per s]."""
+        return self._f(X, p)
+
+    def jac(self, X: np.ndarray, p: float) -> np.ndarray:
+        """Jacobian df/dx at states ``X`` (M, n) [state units] and parameter ``p`` [unit of p], (M, n, n) [1/s]."""
+        if self._jac is not None:
+            return self._jac(X, p)
+        M = X.shape[0]
+        J = np.empty((M, self.n, self.n))
+        for j in range(self.n):
+            h = 1e-6 * self.scales[j]
+            d = np.zeros(self.n)
+            d[j] = h
+            J[:, :, j] = (self.f(X + d, p) - self.f(X - d, p)) / (2 * h)
+        return J
+
+    def dfdp(self, X: np.ndarray, p: float) -> np.ndarray:
+        """df/dp at states ``X`` (M, n) [state units] and parameter ``p`` [unit of p], (M, n)."""
+        if self._dfdp is not None:
+            return self._dfdp(X, p)
+        h = 1e-6 * max(abs(p), 1.0)
+        return (self.f(X, p + h) - self.f(X, p - h)) / (2 * h)
+
+
+@njit(cache=True)
+def _rhs_states(X: np.ndarray, q: np.ndarray) -> np.ndarray:
+    out = np.empty_like(X)
+    for k in range(X.shape[0]):
+        rhs_point(X[k], q, out[k])
+    return out
+
+
+@njit(cache=True)
+def _jac_states(X: np.ndarray, q: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    M, n = X.shape
+    J = np.empty((M, n, n))
+    fp = np.empty(n)
+    fm = np.empty(n)
+    x = np.empty(n)
+    for k in range(M):
+        for j in range(n):
+            for i in range(n):
+                x[i] = X[k, i]
+            x[j] = X[k, j] + steps[j]
+            rhs_point(x, q, fp)
+            x[j] = X[k, j] - steps[j]
+            rhs_point(x, q, fm)
+            for i in range(n):
+                J[k, i, j] = (fp[i] - fm[i]) / (2.0 * steps[j])
+    return J
+
+
+#: Parameters that set one column of the model's parameter row directly (no derived quantities).
+_DIRECT = {"speed": "V", "load": "F_z", "C_theta": "C_theta"}
+#: Parameter aliases accepted for continuation: name -> model_parameters keyword.
+_PARAMETERS = {"speed": "speed", "V": "speed", "load": "load", "F_z": "load", "strut_outer_length":
+               "strut_outer_length", "L1": "strut_outer_length", "c_theta": "C_theta", "C_theta": "C_theta"}
+#: Units of the continuation parameters.
+UNITS = {"speed": "m/s", "load": "N", "strut_outer_length": "m", "C_theta": "N m s/rad"}
+
+
+class ModelSystem(OdeSystem):
+    """The shimmy model of MODEL.md section 3 as an :class:`OdeSystem` in one parameter.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    parameter : str
+        ``speed`` (V [m/s]), ``load`` (F_z [N]), ``strut_outer_length`` (L1 [m]) or ``C_theta``
+        (c_theta [N m s/rad]); aliases V, F_z, L1, c_theta.
+    variant : str, optional
+        Model variant.
+    **conditions
+        The fixed conditions and overrides (speed, load, strut_outer_length, gear keys) [SI].
+    """
+
+    def __init__(self, gear: Gear, parameter: str = "speed", variant: str | None = None, **conditions: Any) -> None:
+        if parameter not in _PARAMETERS:
+            raise CycleError(f"parameter {parameter!r}: expected one of speed, load, strut_outer_length, C_theta")
+        self.gear = gear
+        self.parameter = _PARAMETERS[parameter]
+        if self.parameter in conditions:
+            raise CycleError(f"{self.parameter} is the continuation parameter; give its range instead")
+        self.variant = variant
+        self.conditions = dict(conditions)
+        base = model_parameters(gear, variant=variant, **conditions).values[0]
+        self._base = base
+        self._rows: dict[float, np.ndarray] = {}
+        super().__init__(self._model_f, 6, scales=np.array([0.05, 1.0, 0.05, 1.0, 0.01, 0.01]), names=STATE)
+        self._steps = 1e-6 * np.array([1.0, 1.0, 1.0, 1.0, 0.1, 0.1])
+
+    def row(self, p: float) -> np.ndarray:
+        """The model's parameter row (:data:`calibration.model.PARAMS`) at ``p`` [m/s, N, m or N m s/rad]."""
+        p = float(p)
+        r = self._rows.get(p)
+        if r is None:
+            col = _DIRECT.get(self.parameter)
+            if col is not None:
+                r = self._base.copy()
+                r[IDX[col]] = p
+            else:
+                r = model_parameters(self.gear, variant=self.variant, **{self.parameter: p},
+                                     **self.conditions).values[0].copy()
+            if len(self._rows) > 64:
+                self._rows.clear()
+            self._rows[p] = r
+        return r
+
+    def _model_f(self, X: np.ndarray, p: float) -> np.ndarray:
+        return _rhs_states(np.ascontiguousarray(X, dtype=float), self.row(p))
+
+    def jac(self, X: np.ndarray, p: float) -> np.ndarray:
+        """Central finite-difference Jacobian [1/s] of the nonlinear right-hand side at states ``X`` (M, 6)
+        [rad, rad/s, rad, rad/s, m, m] and parameter ``p`` [unit of the parameter]."""
+        return _jac_states(np.ascontiguousarray(X, dtype=float), self.row(p), self._steps)
+
+    def dfdp(self, X: np.ndarray, p: float) -> np.ndarray:
+        """df/dp at states ``X`` (M, 6) [rad, rad/s, m] and parameter ``p`` by a central difference (step 1e-6 of
+        |p|) [state units per s per unit of p]."""
+        h = 1e-6 * max(abs(p), 1e-3)
+        return (self.f(X, p + h) - self.f(X, p - h)) / (2 * h)
+
+    def linear(self, p: float) -> np.ndarray:
+        """Analytic Jacobian [1/s] at straight rolling (MODEL.md section 7) at parameter ``p`` [unit of p]."""
+        A = np.empty((6, 6))
+        jacobian_point(self.row(p), A)
+        return A
+
+
+# ---------------------------------------------------------------------------------------------
+# Collocation discretisation
+
+
+def _lagrange(nodes: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Values and derivatives of the Lagrange basis of ``nodes`` at points ``x``: (len(x), len(nodes)) each."""
+    k = len(nodes)
+    L = np.ones((len(x), k))
+    D = np.zeros((len(x), k))
+    for i in range(k):
+        others = [j for j in range(k) if j != i]
+        den = np.prod([nodes[i] - nodes[j] for j in others])
+        for j in others:
+            L[:, i] *= (x - nodes[j])
+        for j in others:
+            term = np.ones(len(x))
+            for m in others:
+                if m != j:
+                    term *= (x - nodes[m])
+            D[:, i] += term
+        L[:, i] /= den
+        D[:, i] /= den
+    return L, D
+
+
+class _Mesh:
+    """Uniform mesh of N intervals, degree m: Lagrange matrices at the Gauss points and the index tables."""
+
+    def __init__(self, n: int, intervals: int, degree: int) -> None:
+        self.n, self.N, self.m = n, intervals, degree
+        g, w = np.polynomial.legendre.leggauss(degree)
+        self.c = 0.5 * (g + 1.0)                  # Gauss points on [0, 1]
+        self.wq = 0.5 * w                         # their weights on [0, 1]
+        nodes = np.linspace(0.0, 1.0, degree + 1)
+        self.Lv, Ld = _lagrange(nodes, self.c)
+        self.Ld = Ld * intervals                  # d/dtau = N d/ds on an interval of width 1/N
+        self.nodes_open = np.arange(intervals)[:, None] * degree + np.arange(degree + 1)[None, :]   # (N, m+1)
+        self.nodes = self.nodes_open % (intervals * degree)
+        self.size = intervals * degree * n        # unknown node values
+        fine = np.linspace(0.0, 1.0, 9)[:-1]
+        self.Lfine, _ = _lagrange(nodes, fine)    # 8 samples per interval for amplitudes
+        self.tau_nodes = np.arange(intervals * degree) / (intervals * degree)
+        # sparsity of the collocation block: rows (j, k, a), columns (node(j, i), b)
+        N, m = intervals, degree
+        j, k, i, a, b = np.meshgrid(np.arange(N), np.arange(m), np.arange(m + 1), np.arange(n), np.arange(n),
+                                    indexing="ij")
+        self.rows = ((j * m + k) * n + a).ravel()
+        self.cols = (self.nodes[j, i] * n + b).ravel()
+        self.cols_open = (self.nodes_open[j, i] * n + b).ravel()
+        self.const = np.broadcast_to((self.Ld[:, :, None, None] * np.eye(n)[None, None])[None],
+                                     (N, m, m + 1, n, n)).ravel().copy()
+        self.Lv5 = self.Lv[None, :, :, None, None]
+
+    def at_gauss(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States and d/dtau at the Gauss points, (N, m, n) each, from node values U (N m, n)."""
+        Uj = U[self.nodes]                                    # (N, m+1, n)
+        return np.einsum("ki,jin->jkn", self.Lv, Uj), np.einsum("ki,jin->jkn", self.Ld, Uj)
+
+    def fine(self, U: np.ndarray) -> np.ndarray:
+        """The orbit at 8 equally spaced points per interval, (8 N, n)."""
+        return np.einsum("ki,jin->jkn", self.Lfine, U[self.nodes]).reshape(-1, self.n)
+
+    def phase_row(self, Uref: np.ndarray) -> np.ndarray:
+        """Gradient of int <u, u_ref'> dtau with respect to the node values, (N m n,)."""
+        _, Dref = self.at_gauss(Uref)                         # (N, m, n)
+        wts = self.wq[None, :, None] * Dref / self.N          # (N, m, n)
+        contrib = np.einsum("ki,jkn->jin", self.Lv, wts)      # (N, m+1, n)
+        row = np.zeros((self.N * self.m, self.n))
+        np.add.at(row, self.nodes, contrib)
+        return row.ravel()
+
+
+@dataclass
+class _Point:
+    """One solution: node values U (N m, n), period T, parameter p; its tangent."""
+
+    U: np.ndarray
+    T: float
+    p: float
+    tangent: np.ndarray | None = None
+    iterations: int = 0
+
+    def vector(self) -> np.ndarray:
+        return np.concatenate([self.U.ravel(), [self.T, self.p]])
+
+
+#: Column orderings of the sparse LU: COLAMD for the bordered Newton matrix (two dense rows and columns; the
+#: natural order fills them in), the natural order for the block-banded matrix of the monodromy condensation.
+PERMC = "COLAMD"
+PERMC_OPEN = "NATURAL"
+
+
+class _Collocation:
+    """The bordered collocation system of one branch and its Newton solver."""
+
+    def __init__(self, system: OdeSystem, mesh: _Mesh, T0: float, pscale: float) -> None:
+        self.sys, self.mesh = system, mesh
+        n = system.n
+        self.weights = np.concatenate([np.tile(1.0 / system.scales ** 2, mesh.N * mesh.m) / (mesh.N * mesh.m),
+                                       [1.0 / T0 ** 2, 1.0 / pscale ** 2]])
+        self.n = n
+        self.evaluations = 0
+
+    def residual_and_jacobian(self, y: np.ndarray, open_: bool = False) -> tuple[np.ndarray, sp.csc_matrix, Any]:
+        mesh, n = self.mesh, self.n
+        U = y[:mesh.size].reshape(-1, n)
+        T, p = y[-2], y[-1]
+        Xc, Dc = mesh.at_gauss(U)
+        X = Xc.reshape(-1, n)
+        F = self.sys.f(X, p)
+        Jf = self.sys.jac(X, p).reshape(mesh.N, mesh.m, n, n)
+        self.evaluations += 1
+        R = (Dc.reshape(-1, n) - T * F).ravel()
+        vals = mesh.const - T * (mesh.Lv5 * Jf[:, :, None, :, :]).ravel()
+        return R, vals, (F, X, U, T, p)
+
+    def newton(self, y0: np.ndarray, phase: np.ndarray, extra_row: np.ndarray, extra_rhs: Callable[[np.ndarray], float],
+               tol: float = 1e-10, max_iter: int = 8) -> tuple[np.ndarray, Any, int]:
+        """Newton on collocation + phase + one extra (arclength or fixed-parameter) equation.
+
+        Returns the solution, the LU of the last matrix (for the tangent) and the iteration count;
+        raises _NoConvergenceError or _SingularError."""
+        mesh = self.mesh
+        y = y0.copy()
+        size = mesh.size
+        w = self.weights
+        for it in range(1, max_iter + 1):
+            R, vals, (F, X, U, T, p) = self.residual_and_jacobian(y)
+            dT = -F.ravel()
+            dP = -T * self.sys.dfdp(X, p).ravel()
+            g_phase = float(phase @ y[:size])
+            g_extra = extra_rhs(y)
+            K = self._matrix(vals, dT, dP, phase, extra_row)
+            rhs = np.concatenate([R, [g_phase, g_extra]])
+            if not np.all(np.isfinite(rhs)) or not np.all(np.isfinite(K.data)):
+                raise _SingularError("the model is not finite along the orbit")
+            try:
+                lu = spla.splu(K, permc_spec=PERMC)
+            except RuntimeError as exc:
+                raise _SingularError(str(exc)) from exc
+            dy = lu.solve(rhs)
+            if not np.all(np.isfinite(dy)):
+                raise _SingularError("the collocation Jacobian is singular")
+            y = y - dy
+            step = math.sqrt(float(np.sum(w * dy * dy)))
+            if step < tol:
+                return y, lu, it
+            if step > 1e3:
+                break
+        raise _NoConvergenceError()
+
+    def _matrix(self, vals: np.ndarray, dT: np.ndarray, dP: np.ndarray, phase: np.ndarray,
+                extra_row: np.ndarray) -> sp.csc_matrix:
+        mesh = self.mesh
+        size = mesh.size
+        ar = np.arange(size)
+        rows = np.concatenate([mesh.rows, ar, ar, np.full(size, size), np.full(size + 2, size + 1)])
+        cols = np.concatenate([mesh.cols, np.full(size, size), np.full(size, size + 1), ar, np.arange(size + 2)])
+        data = np.concatenate([vals, dT, dP, phase, extra_row])
+        return sp.csc_matrix((data, (rows, cols)), shape=(size + 2, size + 2))
+
+    def multipliers(self, y: np.ndarray) -> np.ndarray:
+        """Nontrivial Floquet multipliers (n - 1,), by condensation of the open collocation system."""
+        mesh, n = self.mesh, self.n
+        _, vals, _ = self.residual_and_jacobian(y)
+        size = mesh.size
+        Jo = sp.csc_matrix((vals, (mesh.rows, mesh.cols_open)), shape=(size, size + n))
+        B0 = Jo[:, :n].toarray()
+        Jr = Jo[:, n:].tocsc()
+        try:
+            sol = spla.splu(Jr, permc_spec=PERMC_OPEN).solve(B0)
+        except RuntimeError as exc:
+            raise _SingularError(str(exc)) from exc
+        Mono = -sol[-n:, :]
+        mu = np.linalg.eigvals(Mono)
+        trivial = int(np.argmin(np.abs(mu - 1.0)))
+        mu = np.delete(mu, trivial)
+        return mu[np.argsort(-np.abs(mu))]
+
+
+class _NoConvergenceError(Exception):
+    pass
+
+
+class _SingularError(Exception):
+    pass
+
+
+# ---------------------------------------------------------------------------------------------
+# Results
+
+
+@dataclass(frozen=True)
+class BranchPoint:
+    """One periodic orbit of a branch.
+
+    Attributes
+    ----------
+    parameter : float
+        Continuation parameter value [its unit; m/s for the speed].
+    period : float
+        T [s].
+    amplitudes : dict[str, float]
+        Half peak-to-peak of each output over the orbit [output unit: rad, m, m/s].
+    multipliers : numpy.ndarray
+        Nontrivial Floquet multipliers (n - 1,), largest modulus first [-].
+    stable : bool
+        Every nontrivial multiplier inside the unit circle.
+    """
+
+    parameter: float
+    period: float
+    amplitudes: dict[str, float]
+    multipliers: np.ndarray
+    stable: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON shape; multipliers as [re, im] pairs."""
+        return {"parameter": self.parameter, "period": self.period, "frequency_hz": 1.0 / self.period,
+                "amplitudes": dict(self.amplitudes), "stable": self.stable,
+                "multipliers": [[float(m.real), float(m.imag)] for m in self.multipliers]}
+
+
+@dataclass(frozen=True)
+class CycleEvent:
+    """A bifurcation of cycles on a branch: ``fold`` (refined), ``period_doubling`` or ``torus`` (located
+    between two points, interpolated on |mu| - 1).
+
+    Attributes
+    ----------
+    kind : str
+        ``fold``, ``period_doubling`` or ``torus``.
+    parameter : float
+        Where [unit of the parameter].
+    point : BranchPoint
+        The orbit there (the refined fold, or the branch point just after the crossing).
+    index : int
+        Index of the branch point after which it lies.
+    """
+
+    kind: str
+    parameter: float
+    point: BranchPoint
+    index: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON shape."""
+        return {"kind": self.kind, "parameter": self.parameter, "index": self.index,
+                "amplitudes": dict(self.point.amplitudes), "period": self.point.period}
+
+
+@dataclass(frozen=True)
+class HopfStart:
+    """A Hopf point a branch starts from.
+
+    Attributes
+    ----------
+    parameter : float
+        p_c [unit of the parameter].
+    omega : float
+        Hopf angular frequency [rad/s].
+    q : numpy.ndarray
+        Critical eigenvector, <q, q> = 1 (complex, (n,)).
+    l1 : float
+        First Lyapunov coefficient [1/s per (state unit)^2].
+    slope : float
+        d Re lambda / dp at p_c [1/s per unit of p].
+    label : str
+        Mode label (``torsional``/``lateral`` for the model).
+    """
+
+    parameter: float
+    omega: float
+    q: np.ndarray
+    l1: float
+    slope: float
+    label: str = ""
+
+    @property
+    def criticality(self) -> str:
+        """``supercritical`` (l1 < 0) or ``subcritical``."""
+        return "supercritical" if self.l1 < 0 else "subcritical"
+
+    @property
+    def side(self) -> float:
+        """+1 when the small cycle exists for p > p_c, -1 for p < p_c (sign of -slope l1)."""
+        return 1.0 if -self.slope * self.l1 > 0 else -1.0
+
+    def amplitude_squared(self, p: float) -> float:
+        """|w|^2 = -Re lambda' (p - p_c) / (omega l1) of the normal form (module docstring) at ``p`` [unit of p]
+        [(state unit)^2]."""
+        return -self.slope * (p - self.parameter) / (self.omega * self.l1)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON shape."""
+        return {"parameter": self.parameter, "frequency_hz": self.omega / (2 * math.pi), "first_lyapunov": self.l1,
+                "slope": self.slope, "criticality": self.criticality, "label": self.label}
+
+
+@dataclass(frozen=True)
+class CycleBranch:
+    """A branch of periodic orbits continued from a Hopf point.
+
+    Attributes
+    ----------
+    hopf : HopfStart
+        Where it starts.
+    points : list[BranchPoint]
+        The orbits, in continuation order.
+    events : list[CycleEvent]
+        Folds, period-doubling and torus points.
+    stop_reason : str
+        ``range_end``, ``max_points``, ``time_budget``, ``step_too_small``, ``singular_jacobian``, ``fold``
+        (with ``stop_at_fold``), ``amplitude_zero`` (the branch returned to an equilibrium: another Hopf
+        point) or ``diverged`` (the amplitude passed ``max_amplitude``).
+    stop_message : str
+        The stop in words, with where it happened.
+    parameter_name : str
+        Continuation parameter.
+    outputs : tuple[str, ...]
+        Names of the amplitudes.
+    """
+
+    hopf: HopfStart
+    points: list[BranchPoint]
+    events: list[CycleEvent]
+    stop_reason: str
+    stop_message: str
+    parameter_name: str = "speed"
+    outputs: tuple[str, ...] = ()
+    elapsed_s: float = 0.0
+    newton_iterations: int = 0
+    _orbits: list[np.ndarray] = field(default_factory=list, repr=False)
+
+    @property
+    def parameter(self) -> np.ndarray:
+        """Parameter values of the points."""
+        return np.array([pt.parameter for pt in self.points])
+
+    @property
+    def period(self) -> np.ndarray:
+        """Periods [s]."""
+        return np.array([pt.period for pt in self.points])
+
+    @property
+    def stable(self) -> np.ndarray:
+        """Stability flags."""
+        return np.array([pt.stable for pt in self.points])
+
+    def amplitude(self, name: str) -> np.ndarray:
+        """Amplitude of output ``name`` along the branch."""
+        return np.array([pt.amplitudes[name] for pt in self.points])
+
+    @property
+    def folds(self) -> list[CycleEvent]:
+        """The refined folds of cycles."""
+        return [e for e in self.events if e.kind == "fold"]
+
+    @property
+    def hysteresis(self) -> tuple[float, float] | None:
+        """[p_fold, p_c] (sorted) for a subcritical Hopf point whose branch folds; else None."""
+        if self.hopf.l1 <= 0 or not self.folds:
+            return None
+        pf = self.folds[0].parameter
+        return (min(pf, self.hopf.parameter), max(pf, self.hopf.parameter))
+
+    def orbit(self, k: int) -> np.ndarray:
+        """Node values of orbit ``k`` (N m, n) at tau = i/(N m) [state units]; kept only with ``keep_orbits``."""
+        return self._orbits[k]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON shape."""
+        hyst = self.hysteresis
+        return {"hopf": self.hopf.to_dict(), "parameter": self.parameter_name,
+                "points": [pt.to_dict() for pt in self.points], "events": [e.to_dict() for e in self.events],
+                "folds": [e.parameter for e in self.folds],
+                "hysteresis_interval": list(hyst) if hyst else None,
+                "stop_reason": self.stop_reason, "stop_message": self.stop_message}
+
+
+# ---------------------------------------------------------------------------------------------
+# Continuation
+
+
+def _amplitudes(mesh: _Mesh, U: np.ndarray, outputs: np.ndarray) -> np.ndarray:
+    """Half peak-to-peak of every output row over the orbit, with parabolic refinement of the extremes."""
+    Y = mesh.fine(U) @ outputs.T                   # (K, m)
+    out = np.empty(Y.shape[1])
+    for c in range(Y.shape[1]):
+        y = Y[:, c]
+        ext = []
+        for k in (int(np.argmax(y)), int(np.argmin(y))):
+            a, b, d = y[k - 1], y[k], y[(k + 1) % len(y)]
+            den = a - 2 * b + d
+            ext.append(b - 0.125 * (d - a) ** 2 / den if den != 0 else b)
+        out[c] = 0.5 * (ext[0] - ext[1])
+    return out
+
+
+def hopf_start(system: OdeSystem, parameter: float, *, l1: float, slope: float, omega: float | None = None,
+               label: str = "", A: np.ndarray | None = None) -> HopfStart:
+    """A :class:`HopfStart` from the Jacobian at the equilibrium (default: that of ``system.jac`` at x_eq).
+
+    Parameters
+    ----------
+    system : OdeSystem
+        The ODE.
+    parameter : float
+        p_c [unit of the parameter].
+    l1 : float
+        First Lyapunov coefficient (:mod:`calibration.lyapunov`) [1/s per (state unit)^2].
+    slope : float
+        d Re lambda/dp at p_c [1/s per unit of p].
+    omega : float, optional
+        Hopf frequency [rad/s]; default the pair nearest the imaginary axis.
+    label : str
+        Mode label.
+    A : numpy.ndarray, optional
+        Jacobian at the Hopf point [1/s].
+    """
+    if not (math.isfinite(l1) and l1 != 0.0):
+        raise SingularJacobianError(f"first Lyapunov coefficient l1 = {l1!r} at the Hopf point p = {parameter:g}: "
+                                    "a degenerate (Bautin) point, no normal-form predictor")
+    if not (math.isfinite(slope) and slope != 0.0):
+        raise SingularJacobianError(f"the critical pair does not cross the axis transversally at p = {parameter:g} "
+                                    f"(d Re lambda/dp = {slope!r})")
+    if A is None:
+        A = system.jac(system.x_eq[None, :], parameter)[0]
+    lam, V = np.linalg.eig(A)
+    if omega is None:
+        cand = np.flatnonzero(lam.imag > 0)
+        if len(cand) == 0:
+            raise NoHopfPointError(f"no complex pair at p = {parameter:g}")
+        i = int(cand[np.argmin(np.abs(lam[cand].real))])
+    else:
+        i = int(np.argmin(np.abs(lam - 1j * abs(omega))))
+    q = V[:, i] / np.linalg.norm(V[:, i])
+    return HopfStart(float(parameter), float(abs(lam[i].imag)), q, float(l1), float(slope), label)
+
+
+def _predicted_orbit(mesh: _Mesh, system: OdeSystem, hopf: HopfStart, p: float) -> tuple[np.ndarray, np.ndarray]:
+    """Normal-form orbit at p and its derivative with respect to |w| (node values, (N m, n) each)."""
+    a2 = max(hopf.amplitude_squared(p), 0.0)
+    wabs = math.sqrt(a2)
+    e = np.exp(2j * math.pi * mesh.tau_nodes)[:, None] * hopf.q[None, :]
+    shape = 2.0 * e.real
+    return system.x_eq[None, :] + wabs * shape, shape
+
+
+def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float, float], *,
+                    outputs: np.ndarray | None = None, output_names: Sequence[str] | None = None,
+                    max_points: int = 50, intervals: int = 60, degree: int = 4, step: float = 0.02,
+                    max_step: float = 0.1, min_step: float = 1e-6, first_step: float | None = None,
+                    max_angle: float = 0.35, stop_at_fold: bool = False, max_seconds: float | None = None,
+                    max_amplitude: float = 50.0, check: Callable[[], None] | None = None,
+                    keep_orbits: bool = False) -> CycleBranch:
+    """Continue the branch of periodic orbits born at ``hopf`` through ``value_range`` (module docstring).
+
+    Parameters
+    ----------
+    system : OdeSystem
+        The ODE.
+    hopf : HopfStart
+        The Hopf point (:func:`hopf_start`).
+    value_range : (float, float)
+        Parameter range [unit of the parameter]; the branch stops at its end (the last point solved on it).
+    outputs : numpy.ndarray, optional
+        (m, n) output rows whose amplitudes are reported [output unit per state unit]; default every state
+        component.
+    output_names : sequence of str, optional
+        Names of the outputs.
+    max_points : int
+        Budget of branch points (the first orbit included).
+    intervals, degree : int
+        Collocation mesh: N intervals of degree m (m Gauss points each).
+    step, max_step, min_step : float
+        Initial, largest and smallest arclength step [-], in the weighted norm (state / ``system.scales``
+        as RMS over the orbit, period / T_Hopf, parameter / range width).
+    first_step : float, optional
+        RMS amplitude of the first orbit in the weighted norm [-]; default ``step / 2``.
+    max_angle : float
+        Largest angle between consecutive tangents [rad].
+    stop_at_fold : bool
+        End the branch at its first fold.
+    max_seconds : float, optional
+        Wall-time budget [s].
+    max_amplitude : float
+        Stop when the RMS orbit exceeds this many state scales [-].
+    check : callable, optional
+        Called before each step; may raise to abandon the computation (a service's budget).
+    keep_orbits : bool
+        Keep the node values of every orbit (:meth:`CycleBranch.orbit`).
+
+    Returns
+    -------
+    CycleBranch
+
+    Raises
+    ------
+    CycleError
+        Bad settings or range.
+    SingularJacobianError
+        The first orbit cannot be corrected (singular system or no convergence at the start).
+    """
+    t0 = time.perf_counter()
+    lo, hi = (float(v) for v in value_range)
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        raise CycleError(f"range ({lo:g}, {hi:g}): expected finite lo < hi")
+    if not lo <= hopf.parameter <= hi:
+        raise NoHopfPointError(f"the Hopf point p = {hopf.parameter:g} lies outside the range [{lo:g}, {hi:g}]")
+    if int(max_points) < 2:
+        raise CycleError("max_points must be >= 2")
+    if int(intervals) < 4 or not 1 <= int(degree) <= 7:
+        raise CycleError("intervals must be >= 4 and degree in 1..7")
+    n = system.n
+    C = np.eye(n) if outputs is None else np.atleast_2d(np.asarray(outputs, float))
+    names = tuple(output_names) if output_names is not None else tuple(system.names[: C.shape[0]])
+    mesh = _Mesh(n, int(intervals), int(degree))
+    width = hi - lo
+    T0 = 2 * math.pi / hopf.omega
+    col = _Collocation(system, mesh, T0, width)
+    w = col.weights
+    size = mesh.size
+    total_its = 0
+
+    def point(y: np.ndarray) -> BranchPoint:
+        U = y[:size].reshape(-1, n)
+        mu = col.multipliers(y)
+        amp = _amplitudes(mesh, U, C)
+        return BranchPoint(float(y[-1]), float(y[-2]), {nm: float(a) for nm, a in zip(names, amp, strict=True)},
+                           mu, bool(np.all(np.abs(mu) < 1.0)))
+
+    def tangent(lu: Any, prev: np.ndarray | None) -> np.ndarray:
+        e = np.zeros(size + 2)
+        e[-1] = 1.0
+        t = lu.solve(e)
+        t = t / math.sqrt(float(np.sum(w * t * t)))
+        if prev is not None and float(np.sum(w * t * prev)) < 0:
+            t = -t
+        return t
+
+    # first orbit: normal-form predictor at the RMS amplitude ``first_step`` (weighted norm), corrected along
+    # the predictor's own tangent; halved up to 6 times when Newton fails
+    side = hopf.side
+    frac = (step / 2) if first_step is None else float(first_step)
+    gain = math.sqrt(2.0 * float(np.sum(np.abs(hopf.q) ** 2 / system.scales ** 2)))   # RMS norm per unit |w|
+    failure = ""
+    for _ in range(7):
+        wabs = frac / gain
+        p1 = hopf.parameter + side * min(abs(wabs ** 2 * hopf.omega * hopf.l1 / hopf.slope), 0.5 * width)
+        p1 = min(max(p1, lo), hi)
+        U1, shape = _predicted_orbit(mesh, system, hopf, p1)
+        wabs = math.sqrt(max(hopf.amplitude_squared(p1), 1e-300))
+        y_pred = np.concatenate([U1.ravel(), [T0, p1]])
+        dpdw = 2 * (p1 - hopf.parameter) / wabs
+        t_pred = np.concatenate([shape.ravel(), [0.0, dpdw]])
+        t_pred /= math.sqrt(float(np.sum(w * t_pred * t_pred)))
+        phase = mesh.phase_row(U1)
+        try:
+            y, lu, its = col.newton(y_pred, phase, w * t_pred,
+                                    lambda yy, t_pred=t_pred, y_pred=y_pred: float(np.sum(w * t_pred * (yy - y_pred))),
+                                    max_iter=12)
+            break
+        except _SingularError as exc:
+            failure = f"singular collocation Jacobian at the first orbit near p = {p1:g}: {exc}"
+        except _NoConvergenceError:
+            failure = f"the first orbit near p = {p1:g} did not converge from the normal-form predictor"
+        frac *= 0.5
+    else:
+        raise SingularJacobianError(failure)
+    total_its += its
+    t_cur = tangent(lu, t_pred)
+    pts = [point(y)]
+    orbits = [y[:size].reshape(-1, n).copy()] if keep_orbits else []
+    events: list[CycleEvent] = []
+    h = float(step)
+    reason, message = "max_points", f"reached the budget of {max_points} points"
+
+    def correct(y_from: np.ndarray, t_from: np.ndarray, hh: float) -> tuple[np.ndarray, Any, int]:
+        yp = y_from + hh * t_from
+        ph = mesh.phase_row(y_from[:size].reshape(-1, n))
+        return col.newton(yp, ph, w * t_from, lambda yy: float(np.sum(w * t_from * (yy - y_from))) - hh)
+
+    def land(y_from: np.ndarray, t_from: np.ndarray, target: float) -> tuple[np.ndarray, Any, int]:
+        dp = t_from[-1]
+        hh = (target - y_from[-1]) / dp if dp != 0 else 0.0
+        yp = y_from + hh * t_from
+        yp[-1] = target
+        ph = mesh.phase_row(y_from[:size].reshape(-1, n))
+        e = np.zeros(size + 2)
+        e[-1] = 1.0
+        return col.newton(yp, ph, e, lambda yy: float(yy[-1] - target))
+
+    while len(pts) < max_points:
+        if check is not None:
+            check()
+        if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
+            reason, message = "time_budget", f"stopped by the time budget of {max_seconds:g} s at p = {y[-1]:g}"
+            break
+        try:
+            y_new, lu, its = correct(y, t_cur, h)
+            t_new = tangent(lu, t_cur)
+            cosang = float(np.sum(w * t_new * t_cur))
+            if cosang < math.cos(max_angle) or not (lo - 0.5 * width <= y_new[-1] <= hi + 0.5 * width):
+                raise _NoConvergenceError()
+        except _NoConvergenceError:
+            h *= 0.5
+            if h < min_step:
+                reason, message = "step_too_small", (f"the arclength step fell below {min_step:g} at p = {y[-1]:g} "
+                                                     "(Newton did not converge)")
+                break
+            continue
+        except _SingularError as exc:
+            reason, message = "singular_jacobian", f"singular collocation Jacobian after p = {y[-1]:g}: {exc}"
+            break
+        total_its += its
+        # range end: land on it
+        if y_new[-1] > hi or y_new[-1] < lo:
+            target = hi if y_new[-1] > hi else lo
+            try:
+                y_end, _, its = land(y, t_cur, target)
+                total_its += its
+                pts.append(point(y_end))
+                if keep_orbits:
+                    orbits.append(y_end[:size].reshape(-1, n).copy())
+            except (_NoConvergenceError, _SingularError):
+                pass
+            reason, message = "range_end", f"the branch reached the end of the range at p = {target:g}"
+            break
+        new = point(y_new)
+        prev = pts[-1]
+        # fold: the parameter component of the tangent changes sign
+        if t_cur[-1] * t_new[-1] < 0:
+            ev = _refine_fold(correct, point, y, t_cur, h, len(pts) - 1)
+            events.append(ev)
+            total_its += 0
+            if stop_at_fold:
+                pts.append(new)
+                reason, message = "fold", f"stopped at the fold of cycles at p = {ev.parameter:.10g}"
+                break
+        events.extend(_crossings(prev, new, len(pts) - 1))
+        pts.append(new)
+        if keep_orbits:
+            orbits.append(y_new[:size].reshape(-1, n).copy())
+        y, t_cur = y_new, t_new
+        rms = math.sqrt(float(np.sum(w[:size] * y[:size] ** 2)))
+        if rms > max_amplitude:
+            reason, message = "diverged", f"the orbit exceeded {max_amplitude:g} state scales at p = {y[-1]:g}"
+            break
+        if max(new.amplitudes.values()) < 1e-3 * max(max(pt.amplitudes.values()) for pt in pts):
+            reason, message = "amplitude_zero", f"the orbit shrank to the equilibrium at p = {y[-1]:g} (a Hopf point)"
+            break
+        if its <= 3:
+            h = min(h * 1.3, max_step)
+    return CycleBranch(hopf, pts, events, reason, message, getattr(system, "parameter", "p"), names,
+                       time.perf_counter() - t0, total_its, orbits)
+
+
+def _refine_fold(correct: Callable[..., Any], point: Callable[[np.ndarray], BranchPoint], y: np.ndarray,
+                 t: np.ndarray, h: float, index: int, tol: float = 1e-9) -> CycleEvent:
+    """Secant on the step length s from (y, t) for the zero of the tangent's parameter component."""
+    s0, g0 = 0.0, float(t[-1])
+    s1 = h
+    y1, lu, _ = correct(y, t, s1)
+    g1 = float(_tangent_of(lu, t)[-1])
+    best = (abs(g1), y1)
+    for _ in range(30):
+        if g1 == g0:
+            break
+        s2 = s1 - g1 * (s1 - s0) / (g1 - g0)
+        if not 0.0 < s2 < 2 * h:
+            s2 = 0.5 * (s0 + s1) if g0 * g1 < 0 else 0.5 * h
+        try:
+            y2, lu, _ = correct(y, t, s2)
+        except (_NoConvergenceError, _SingularError):
+            break
+        g2 = float(_tangent_of(lu, t)[-1])
+        if abs(g2) < best[0]:
+            best = (abs(g2), y2)
+        if abs(g2) < tol:
+            break
+        s0, g0, s1, g1 = s1, g1, s2, g2
+    pt = point(best[1])
+    return CycleEvent("fold", pt.parameter, pt, index)
+
+
+def _tangent_of(lu: Any, prev: np.ndarray) -> np.ndarray:
+    e = np.zeros(prev.size)
+    e[-1] = 1.0
+    t = lu.solve(e)
+    return t / np.linalg.norm(t)
+
+
+def _crossings(a: BranchPoint, b: BranchPoint, index: int) -> list[CycleEvent]:
+    """Period-doubling and torus points between two consecutive orbits (counts of multipliers outside)."""
+    out = []
+
+    def count(mu: np.ndarray) -> tuple[int, int]:
+        outside = np.abs(mu) > 1.0
+        real = np.abs(mu.imag) <= 1e-9 * np.maximum(np.abs(mu), 1e-300)
+        return int(np.sum(outside & real & (mu.real < 0))), int(np.sum(outside & ~real))
+
+    (na, ca), (nb, cb) = count(a.multipliers), count(b.multipliers)
+
+    def where(select: Callable[[np.ndarray], np.ndarray]) -> float:
+        ma, mb = select(a.multipliers), select(b.multipliers)
+        if ma.size == 0 or mb.size == 0:
+            return 0.5 * (a.parameter + b.parameter)
+        ga = abs(ma[np.argmin(np.abs(np.abs(ma) - 1))]) - 1
+        gb = abs(mb[np.argmin(np.abs(np.abs(mb) - 1))]) - 1
+        f = ga / (ga - gb) if ga != gb else 0.5
+        return a.parameter + f * (b.parameter - a.parameter)
+
+    if na != nb:
+        out.append(CycleEvent("period_doubling", where(lambda m: m[(np.abs(m.imag) < 1e-9) & (m.real < 0)]), b,
+                              index))
+    if ca != cb:
+        out.append(CycleEvent("torus", where(lambda m: m[np.abs(m.imag) > 1e-9]), b, index))
+    return out
+
+
+def solve_cycle(system: OdeSystem, hopf: HopfStart, parameter: float, *, intervals: int = 60, degree: int = 4,
+                outputs: np.ndarray | None = None, output_names: Sequence[str] | None = None,
+                substeps: int = 4) -> tuple[BranchPoint, np.ndarray]:
+    """The orbit of ``system`` at one ``parameter`` value [unit of the parameter] near the Hopf point ``hopf``.
+
+    The normal form's |w| is used as the start at ``p_c + (p - p_c)/substeps``; each following orbit is
+    corrected at fixed parameter from the previous one, scaled by the square-root law, up to ``parameter``.
+    ``intervals``, ``degree``, ``outputs`` [output unit per state unit] and ``output_names`` as for
+    :func:`continue_cycles`.
+
+    Returns
+    -------
+    (BranchPoint, numpy.ndarray)
+        The orbit and its node values (N m, n).
+    """
+    n = system.n
+    C = np.eye(n) if outputs is None else np.atleast_2d(np.asarray(outputs, float))
+    names = tuple(output_names) if output_names is not None else tuple(system.names[: C.shape[0]])
+    mesh = _Mesh(n, int(intervals), int(degree))
+    T0 = 2 * math.pi / hopf.omega
+    width = max(abs(parameter - hopf.parameter), 1e-12)
+    col = _Collocation(system, mesh, T0, width)
+    if hopf.amplitude_squared(parameter) <= 0:
+        raise CycleError(f"p = {parameter:g} lies on the side of the Hopf point p_c = {hopf.parameter:g} where "
+                         "no small cycle exists")
+    y = None
+    size = mesh.size
+    e = np.zeros(size + 2)
+    e[-1] = 1.0
+    for k in range(1, int(substeps) + 1):
+        pk = hopf.parameter + (parameter - hopf.parameter) * k / substeps
+        if y is None:
+            U, _ = _predicted_orbit(mesh, system, hopf, pk)
+            y = np.concatenate([U.ravel(), [T0, pk]])
+        else:
+            scale = math.sqrt(k / (k - 1))
+            U = system.x_eq + (y[:size].reshape(-1, n) - system.x_eq) * scale
+            y = np.concatenate([U.ravel(), [y[-2], pk]])
+        phase = mesh.phase_row(y[:size].reshape(-1, n))
+        try:
+            y, _, _ = col.newton(y, phase, e, lambda yy, pk=pk: float(yy[-1] - pk), max_iter=15)
+        except _SingularError as exc:
+            raise SingularJacobianError(f"singular collocation Jacobian at p = {pk:g}: {exc}") from exc
+        except _NoConvergenceError as exc:
+            raise SingularJacobianError(f"the orbit at p = {pk:g} did not converge") from exc
+    U = y[:size].reshape(-1, n)
+    mu = col.multipliers(y)
+    amp = _amplitudes(mesh, U, C)
+    return (BranchPoint(float(y[-1]), float(y[-2]), {nm: float(a) for nm, a in zip(names, amp, strict=True)}, mu,
+                        bool(np.all(np.abs(mu) < 1.0))), U.copy())
+
+
+# ---------------------------------------------------------------------------------------------
+# The shimmy model: every branch born in a range
+
+
+@dataclass(frozen=True)
+class LimitCycleDiagram:
+    """Every limit-cycle branch born at a Hopf point in a parameter range (bifurcation diagram).
+
+    Attributes
+    ----------
+    gear : str
+        Gear name.
+    parameter : str
+        Continuation parameter (``speed``, ...).
+    unit : str
+        Its unit.
+    value_range : (float, float)
+        The range.
+    branches : list[CycleBranch]
+        One per Hopf point of the range, sorted by the Hopf value.
+    conditions : dict
+        The fixed conditions.
+    z_m : float or None
+        Vibrometer spot distance of the ``velocity`` output [m].
+    """
+
+    gear: str
+    parameter: str
+    unit: str
+    value_range: tuple[float, float]
+    branches: list[CycleBranch]
+    conditions: dict[str, Any]
+    z_m: float | None
+
+    @property
+    def hysteresis_intervals(self) -> list[tuple[float, float]]:
+        """[p_fold, p_c] of every subcritical Hopf point whose branch folds."""
+        return [b.hysteresis for b in self.branches if b.hysteresis is not None]
+
+    @property
+    def hysteresis_speed(self) -> float | None:
+        """The lowest fold parameter of a subcritical branch (below it no such shimmy survives), or None."""
+        h = self.hysteresis_intervals
+        return min(a for a, _ in h) if h else None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON shape."""
+        return {"gear": self.gear, "parameter": self.parameter, "unit": self.unit,
+                "range": list(self.value_range), "conditions": dict(self.conditions), "z_m": self.z_m,
+                "hysteresis_intervals": [list(h) for h in self.hysteresis_intervals],
+                "hysteresis_speed": self.hysteresis_speed,
+                "branches": [b.to_dict() for b in self.branches]}
+
+
+#: Output rows of the model's amplitudes: theta [rad], phi [rad], and the vibrometer velocity z_m phi' [m/s].
+def model_outputs(z_m: float | None) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Output matrix (m, 6) and names: ``theta`` [rad], ``phi`` [rad], ``velocity`` = z_m phi' [m/s]
+    (BENCH.md section 2) when ``z_m`` [m] is given."""
+    rows = [np.eye(6)[0], np.eye(6)[2]]
+    names = ["theta", "phi"]
+    if z_m is not None:
+        rows.append(z_m * np.eye(6)[3])
+        names.append("velocity")
+    return np.array(rows), tuple(names)
+
+
+def limit_cycles(gear: Gear, value_range: tuple[float, float], *, parameter: str = "speed",
+                 variant: str | None = None, z_m: float | None = None, max_points: int = 50,
+                 max_seconds: float | None = None, check: Callable[[], None] | None = None,
+                 hopf_samples: int = 200, **kwargs: Any) -> LimitCycleDiagram:
+    """Limit-cycle branches of the shimmy model from every Hopf point in ``value_range``.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    value_range : (float, float)
+        Range of the continuation parameter [its unit: m/s for the speed].
+    parameter : str
+        ``speed``, ``load``, ``strut_outer_length`` or ``C_theta`` (:class:`ModelSystem`).
+    variant : str, optional
+        Model variant.
+    z_m : float, optional
+        Vibrometer spot distance [m] for the ``velocity`` amplitude; default the gear's ``[bench]`` z_m if any.
+    max_points : int
+        Points per branch.
+    max_seconds : float, optional
+        Wall-time budget of the whole diagram [s]; a branch cut by it says so (``time_budget``).
+    check : callable, optional
+        Called before every continuation step (may raise).
+    hopf_samples : int
+        Samples of the Hopf-point search (:func:`calibration.hopf.critical_values`).
+    **kwargs
+        Fixed conditions (speed, load, strut_outer_length, gear keys) and the settings of
+        :func:`continue_cycles` (intervals, degree, step, max_step, stop_at_fold).
+
+    Returns
+    -------
+    LimitCycleDiagram
+
+    Raises
+    ------
+    NoHopfPointError
+        No Hopf point in the range.
+    """
+    from calibration.hopf import critical_values
+
+    settings = {k: kwargs.pop(k) for k in ("intervals", "degree", "step", "max_step", "min_step", "stop_at_fold",
+                                           "max_angle", "keep_orbits", "first_step") if k in kwargs}
+    conditions = kwargs
+    system = ModelSystem(gear, parameter, variant, **conditions)
+    lo, hi = (float(v) for v in value_range)
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        raise ConditionError(f"{system.parameter} range ({lo:g}, {hi:g}): expected finite lo < hi",
+                             field=system.parameter)
+    if z_m is None:
+        z_m = gear.bench.get("z_m") if getattr(gear, "bench", None) else None
+    C, names = model_outputs(z_m)
+    hp_name = {"C_theta": "C_theta"}.get(system.parameter, system.parameter)
+    crossings = critical_values(gear, hp_name, (lo, hi), variant=variant, samples=hopf_samples, lyapunov=True,
+                                **conditions)
+    if not crossings:
+        raise NoHopfPointError(f"no Hopf point (shimmy onset) for {system.parameter} in [{lo:g}, {hi:g}] "
+                               f"{UNITS[system.parameter]} at the given conditions: the straight rolling of "
+                               "the gear does not change stability there, so no limit-cycle branch starts")
+    t0 = time.perf_counter()
+    branches = []
+    for c in crossings:
+        left = None if max_seconds is None else max(max_seconds - (time.perf_counter() - t0), 0.0)
+        hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
+                        omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
+        branches.append(continue_cycles(system, hs, (lo, hi), outputs=C, output_names=names, max_points=max_points,
+                                        max_seconds=left, check=check, **settings))
+    return LimitCycleDiagram(gear.name, system.parameter, UNITS[system.parameter], (lo, hi), branches,
+                             dict(conditions), z_m)

@@ -1,0 +1,296 @@
+"""Limit-cycle branches by collocation: a normal form with a known answer, the normal-form law near the model's
+Hopf points, long time simulations, the subcritical hysteresis, and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from calibration.cycles import (
+    CycleError,
+    ModelSystem,
+    NoHopfPointError,
+    OdeSystem,
+    SingularJacobianError,
+    continue_cycles,
+    hopf_start,
+    limit_cycles,
+    solve_cycle,
+)
+from calibration.errors import ShimmyError
+from calibration.gear import load_gear
+from calibration.hopf import critical_speeds
+from calibration.simulate import simulate
+
+# Hopf oscillator with a quintic term (Bautin normal form in polar form):
+#   r' = mu r + a r^3 + c r^5,   theta' = omega + b r^2
+# cycles: mu + a r^2 + c r^4 = 0; period 2 pi/(omega + b r^2); nontrivial multiplier exp(T (mu + 3 a r^2 + 5 c r^4));
+# with a > 0 > c the Hopf point mu = 0 is subcritical (l1 = 2 a / omega) and the branch folds at
+# mu_f = a^2/(4 c), r_f^2 = -a/(2 c).
+OMEGA, A3, B2, C5 = 2.0, 1.0, 0.3, -1.0
+
+
+def _bautin(X: np.ndarray, mu: float) -> np.ndarray:
+    x, y = X[:, 0], X[:, 1]
+    r2 = x * x + y * y
+    g = mu + A3 * r2 + C5 * r2 * r2
+    h = OMEGA + B2 * r2
+    return np.stack([g * x - h * y, h * x + g * y], axis=1)
+
+
+def _bautin_jac(X: np.ndarray, mu: float) -> np.ndarray:
+    x, y = X[:, 0], X[:, 1]
+    r2 = x * x + y * y
+    g = mu + A3 * r2 + C5 * r2 * r2
+    h = OMEGA + B2 * r2
+    gr = A3 + 2 * C5 * r2                  # dg/d(r^2)
+    J = np.empty((X.shape[0], 2, 2))
+    J[:, 0, 0] = g + 2 * x * x * gr - 2 * x * y * B2
+    J[:, 0, 1] = -h + 2 * x * y * gr - 2 * y * y * B2
+    J[:, 1, 0] = h + 2 * x * x * B2 + 2 * x * y * gr
+    J[:, 1, 1] = g + 2 * x * y * B2 + 2 * y * y * gr
+    return J
+
+
+def _bautin_system(analytic: bool = True) -> OdeSystem:
+    return OdeSystem(_bautin, 2, jac=_bautin_jac if analytic else None,
+                     dfdp=lambda X, mu: X.copy(), names=("x", "y"))
+
+
+def _analytic_r(mu: float, r_near: float) -> float:
+    disc = math.sqrt(A3 * A3 - 4 * C5 * mu)
+    roots = [(-A3 + s * disc) / (2 * C5) for s in (1.0, -1.0)]
+    roots = [math.sqrt(r2) for r2 in roots if r2 > 0]
+    return min(roots, key=lambda r: abs(r - r_near))
+
+
+@pytest.fixture(scope="module")
+def bautin_branch():
+    system = _bautin_system()
+    hopf = hopf_start(system, 0.0, l1=2 * A3 / OMEGA, slope=1.0)
+    return continue_cycles(system, hopf, (-1.0, 1.0), max_points=80, step=0.05)
+
+
+def test_normal_form_branch_matches_the_analytic_cycles(bautin_branch):
+    br = bautin_branch
+    assert br.hopf.criticality == "subcritical" and br.hopf.side == -1.0
+    assert br.stop_reason == "range_end" and br.points[-1].parameter == pytest.approx(1.0, abs=1e-12)
+    for pt in br.points:
+        r = _analytic_r(pt.parameter, pt.amplitudes["x"])
+        assert pt.amplitudes["x"] == pytest.approx(r, rel=1e-6)
+        assert pt.amplitudes["y"] == pytest.approx(r, rel=1e-6)
+        T = 2 * math.pi / (OMEGA + B2 * r * r)
+        assert pt.period == pytest.approx(T, rel=1e-6)
+        mu_exact = math.exp(T * (pt.parameter + 3 * A3 * r * r + 5 * C5 * r ** 4))
+        if abs(r * r + A3 / (2 * C5)) > 0.05:             # away from the fold's double multiplier 1
+            assert abs(pt.multipliers[0]) == pytest.approx(mu_exact, rel=1e-6)
+            assert pt.stable == (mu_exact < 1)
+
+
+def test_normal_form_fold_is_located(bautin_branch):
+    folds = bautin_branch.folds
+    assert len(folds) == 1
+    fold = folds[0]
+    assert fold.parameter == pytest.approx(A3 * A3 / (4 * C5), rel=1e-6)
+    assert fold.point.amplitudes["x"] == pytest.approx(math.sqrt(-A3 / (2 * C5)), rel=1e-6)
+    # at the fold the nontrivial multiplier joins the trivial one at +1 (a Jordan block: error ~ sqrt(eps))
+    assert abs(fold.point.multipliers[0] - 1.0) < 1e-4
+    assert bautin_branch.hysteresis == pytest.approx((A3 * A3 / (4 * C5), 0.0), abs=1e-9)
+    # unstable before the fold, stable after it
+    stable = bautin_branch.stable
+    k = fold.index
+    assert not stable[:k].any() and stable[k + 2:].all()
+
+
+def test_finite_difference_jacobian_gives_the_same_branch(bautin_branch):
+    system = _bautin_system(analytic=False)
+    hopf = hopf_start(system, 0.0, l1=2 * A3 / OMEGA, slope=1.0)
+    br = continue_cycles(system, hopf, (-1.0, 1.0), max_points=80, step=0.05, stop_at_fold=True)
+    assert br.stop_reason == "fold"
+    assert br.folds[0].parameter == pytest.approx(-0.25, rel=1e-6)
+
+
+def test_normal_form_decay_inside_growth_beyond_and_ramp_down_hysteresis():
+    """Time simulations of the subcritical normal form: inside the unstable cycle the motion decays, beyond it
+    it grows to the stable one; a slow speed ramp down keeps the large cycle below mu = 0 down to the fold."""
+    system = _bautin_system()
+    hopf = hopf_start(system, 0.0, l1=2 * A3 / OMEGA, slope=1.0)
+    mu = -0.15
+    pt, _ = solve_cycle(system, hopf, mu, substeps=6)
+    r_u = pt.amplitudes["x"]
+    assert r_u == pytest.approx(_analytic_r(mu, 0.4), rel=1e-6) and not pt.stable
+
+    def rhs(t, x, m):
+        return _bautin(x[None, :], m)[0]
+
+    for factor, grows in ((0.9, False), (1.1, True)):
+        sol = solve_ivp(rhs, (0, 80), [factor * r_u, 0.0], args=(mu,), rtol=1e-9, atol=1e-12)
+        r_end = float(np.hypot(*sol.y[:, -1]))
+        assert (r_end > r_u) == grows
+        assert r_end == pytest.approx(_analytic_r(mu, 1.0) if grows else 0.0, abs=1e-3)
+    # ramp mu from 0.1 down at 2e-4 per unit time, starting on the large stable cycle (the radial equation of the
+    # normal form: the phase decouples)
+    rate = 2e-4
+
+    def radial(t, r):
+        m = 0.1 - rate * t
+        return m * r + A3 * r ** 3 + C5 * r ** 5
+
+    sol = solve_ivp(radial, (0, 2250), [_analytic_r(0.1, 1.0)], rtol=1e-10, atol=1e-12, max_step=1.0)
+    mus = 0.1 - rate * sol.t
+    r = sol.y[0]
+    dies = mus[np.argmax(r < 0.3)]             # where the shimmy collapses
+    assert -0.27 < dies < -0.25                # just past the fold mu_f = -0.25 (the ramp's lag)
+    assert np.all(r[mus > -0.25] > 0.69)       # persists through the Hopf point mu = 0 down to the fold
+
+
+# ---------------------------------------------------------------------------------------------
+# The shimmy model
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_gear("paper-nlg")
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return load_gear("bench-uav")
+
+
+def _hopfs(gear, **cond):
+    system = ModelSystem(gear, "speed", **cond)
+    out = []
+    for c in critical_speeds(gear, (1.0, 250.0), **cond):
+        out.append((system, hopf_start(system, c.value, l1=c.first_lyapunov, slope=c.slope,
+                                       omega=2 * math.pi * c.frequency_hz, A=system.linear(c.value))))
+    return out
+
+
+def _normal_form_error(system, hopf, rel):
+    V = hopf.parameter * (1 + rel * hopf.side)
+    pt, _ = solve_cycle(system, hopf, V, intervals=40)
+    w = math.sqrt(hopf.amplitude_squared(V))
+    return max(abs(2 * abs(hopf.q[j]) * w / pt.amplitudes[name] - 1) for j, name in ((0, "theta"), (2, "phi")))
+
+
+@pytest.fixture(scope="module")
+def model_hopfs(paper, bench):
+    return _hopfs(paper) + _hopfs(bench, load=150.0)
+
+
+#: (case, whether the orbit at 1 % past V_c is small enough for the third-order law to hold to 2 %):
+#: paper gear 6.59, 24.4, 91.3 m/s; bench gear at 150 N 1.33, 14.5 m/s.
+_HOPF_CASES = [(0, False), (1, True), (2, False), (3, True), (4, True)]
+
+
+@pytest.mark.parametrize("case,at_one_percent", _HOPF_CASES)
+def test_model_amplitude_follows_the_first_lyapunov_law(model_hopfs, case, at_one_percent):
+    """sqrt(-Re lambda' (V - V_c)/(omega l1)) (l1 of calibration.lyapunov): within 2 % at 1 % past V_c where
+    the orbit there is small, and with an error that vanishes linearly in V - V_c at every Hopf point."""
+    assert len(model_hopfs) == 5
+    system, hopf = model_hopfs[case]
+    e4, e3 = _normal_form_error(system, hopf, 1e-4), _normal_form_error(system, hopf, 1e-3)
+    assert e4 < 3e-3
+    assert 7 < e3 / e4 < 13                     # O(V - V_c): the next order of the normal form
+    if at_one_percent:
+        assert _normal_form_error(system, hopf, 1e-2) < 0.02
+
+
+def _measured(history, dof: int, last: float = 3.0) -> tuple[float, float]:
+    t, s = history.t, history.x[:, dof]
+    keep = t >= t[-1] - last
+    t, s = t[keep], s[keep]
+    s0 = s - 0.5 * (s.max() + s.min())
+    i = np.flatnonzero((s0[:-1] < 0) & (s0[1:] >= 0))
+    tc = t[i] - s0[i] * (t[i + 1] - t[i]) / (s0[i + 1] - s0[i])
+    return 0.5 * (s.max() - s.min()), float(np.mean(np.diff(tc)))
+
+
+def _compare(gear, speed, speed_range, **cond):
+    d = limit_cycles(gear, speed_range, max_points=120, max_step=1.0, intervals=40, **cond)
+    ends = [b for b in d.branches if b.stop_reason == "range_end"
+            and b.points[-1].parameter == pytest.approx(speed, abs=1e-9)]
+    assert ends, [b.stop_message for b in d.branches]
+    pt = ends[0].points[-1]
+    assert pt.stable
+    h = simulate(gear, 60.0, speed=speed, step=2.5e-4, **cond)
+    for dof, name in ((0, "theta"), (2, "phi")):
+        amp, period = _measured(h, dof)
+        assert pt.amplitudes[name] == pytest.approx(amp, rel=5e-3)
+        assert pt.period == pytest.approx(period, rel=5e-3)
+
+
+@pytest.mark.parametrize("speed", [8.0, 10.0, 15.0])
+def test_paper_gear_orbits_match_long_simulations(paper, speed):
+    _compare(paper, speed, (1.0, speed))
+
+
+@pytest.mark.parametrize("speed", [6.0, 9.0, 12.0])
+def test_bench_gear_orbits_match_long_simulations(bench, speed):
+    _compare(bench, speed, (speed, 20.0), load=150.0)
+
+
+def test_model_subcritical_hopf_folds(paper):
+    """The paper gear at 400 kN: a subcritical torsional Hopf point whose unstable cycle folds just below it."""
+    d = limit_cycles(paper, (4.0, 6.0), load=400e3, max_points=60, stop_at_fold=True)
+    (branch,) = d.branches
+    assert branch.hopf.criticality == "subcritical" and branch.hopf.label == "torsional"
+    assert branch.stop_reason == "fold"
+    lo, hi = branch.hysteresis
+    assert hi == pytest.approx(branch.hopf.parameter) and 5.2 < lo < hi
+    assert d.hysteresis_speed == pytest.approx(lo)
+    assert d.to_dict()["hysteresis_intervals"] == [[lo, hi]]
+
+
+def test_model_branch_reports_outputs_and_budget(paper):
+    d = limit_cycles(paper, (20.0, 120.0), max_points=6, z_m=0.5)
+    b = d.branches[0]
+    assert b.stop_reason == "max_points" and len(b.points) == 6
+    pt = b.points[-1]
+    assert set(pt.amplitudes) == {"theta", "phi", "velocity"}
+    # the vibrometer velocity z_m phi' of a near-harmonic orbit is ~ z_m omega phi
+    assert pt.amplitudes["velocity"] == pytest.approx(0.5 * 2 * math.pi / pt.period * pt.amplitudes["phi"], rel=0.02)
+    d = limit_cycles(paper, (20.0, 120.0), max_points=50, max_seconds=0.0)
+    assert {b.stop_reason for b in d.branches} == {"time_budget"}
+    assert "time budget" in d.branches[0].stop_message
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input
+
+
+def test_no_hopf_point_in_the_range(paper):
+    with pytest.raises(NoHopfPointError, match="no Hopf point"):
+        limit_cycles(paper, (30.0, 80.0))
+    assert issubclass(NoHopfPointError, ShimmyError)
+
+
+def test_bad_settings(paper):
+    with pytest.raises(ShimmyError, match="lo < hi"):
+        limit_cycles(paper, (50.0, 10.0))
+    with pytest.raises(CycleError, match="parameter"):
+        ModelSystem(paper, "pressure")
+    with pytest.raises(CycleError, match="continuation parameter"):
+        ModelSystem(paper, "speed", speed=10.0)
+    system = _bautin_system()
+    hopf = hopf_start(system, 0.0, l1=1.0, slope=1.0)
+    with pytest.raises(NoHopfPointError, match="outside the range"):
+        continue_cycles(system, hopf, (0.5, 1.0))
+    with pytest.raises(CycleError, match="max_points"):
+        continue_cycles(system, hopf, (-1.0, 1.0), max_points=1)
+
+
+def test_singular_jacobian_is_a_clear_error():
+    system = _bautin_system()
+    with pytest.raises(SingularJacobianError, match="degenerate"):
+        hopf_start(system, 0.0, l1=0.0, slope=1.0)
+    with pytest.raises(SingularJacobianError, match="transversally"):
+        hopf_start(system, 0.0, l1=1.0, slope=0.0)
+    broken = OdeSystem(lambda X, mu: np.full_like(X, np.nan), 2, jac=_bautin_jac, dfdp=lambda X, mu: X.copy())
+    hopf = hopf_start(system, 0.0, l1=1.0, slope=1.0)
+    with pytest.raises(SingularJacobianError, match="not finite"):
+        continue_cycles(broken, hopf, (-1.0, 1.0))
