@@ -353,6 +353,8 @@ class _Point:
 #: natural order fills them in), the natural order for the block-banded matrix of the monodromy condensation.
 PERMC = "COLAMD"
 PERMC_OPEN = "NATURAL"
+#: A chord solve in at most this many iterations lets the next step grow by 1.3.
+CHORD_EASY = 6
 
 
 class _Collocation:
@@ -414,6 +416,74 @@ class _Collocation:
                 break
         raise _NoConvergenceError()
 
+    def residual(self, y: np.ndarray) -> np.ndarray:
+        """Collocation residual only (no Jacobian), (N m n,)."""
+        mesh, n = self.mesh, self.n
+        U = y[:mesh.size].reshape(-1, n)
+        Xc, Dc = mesh.at_gauss(U)
+        return (Dc.reshape(-1, n) - y[-2] * self.sys.f(Xc.reshape(-1, n), y[-1])).ravel()
+
+    def settle(self, y: np.ndarray, row: np.ndarray) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
+        """At a solution y: the LU of the bordered matrix (phase reference y itself, last row ``row``), the
+        unnormalised tangent K^-1 e_last, the phase row and the collocation values (for the multipliers)."""
+        mesh = self.mesh
+        R, vals, (F, X, U, T, p) = self.residual_and_jacobian(y)
+        phase = mesh.phase_row(U)
+        K = self._matrix(vals, -F.ravel(), -T * self.sys.dfdp(X, p).ravel(), phase, row)
+        if not np.all(np.isfinite(K.data)):
+            raise _SingularError("the model is not finite along the orbit")
+        try:
+            lu = spla.splu(K, permc_spec=PERMC)
+        except RuntimeError as exc:
+            raise _SingularError(str(exc)) from exc
+        e = np.zeros(mesh.size + 2)
+        e[-1] = 1.0
+        t_un = lu.solve(e)
+        if not np.all(np.isfinite(t_un)):
+            raise _SingularError("the collocation Jacobian is singular")
+        return lu, t_un, phase, vals
+
+    def chord(self, y: np.ndarray, t: np.ndarray, hh: float, lu: Any, t_un: np.ndarray, row: np.ndarray,
+              phase: np.ndarray, tol: float = 1e-10, max_iter: int = 12) -> tuple[np.ndarray, int]:
+        """Chord Newton for the point at arclength ``hh`` along the unit tangent ``t`` from the solution ``y``,
+        with the factorisation ``lu`` at y (its last row ``row``, replaced by w t through Sherman-Morrison)."""
+        w = self.weights
+        size = self.mesh.size
+        d = w * t - row
+        denom = 1.0 + float(d @ t_un)
+        if abs(denom) < 1e-12:
+            raise _SingularError("the arclength system is singular")
+        yk = y + hh * t
+        for it in range(1, max_iter + 1):
+            r = np.concatenate([self.residual(yk), [float(phase @ yk[:size]), float(np.sum(w * t * (yk - y))) - hh]])
+            if not np.all(np.isfinite(r)):
+                raise _SingularError("the model is not finite along the orbit")
+            z = lu.solve(r)
+            z -= t_un * (float(d @ z) / denom)
+            yk = yk - z
+            step = math.sqrt(float(np.sum(w * z * z)))
+            if step < tol:
+                return yk, it
+            if step > 1e3:
+                break
+        raise _NoConvergenceError()
+
+    def multipliers_from(self, vals: np.ndarray) -> np.ndarray:
+        """Nontrivial Floquet multipliers (n - 1,) from the collocation values at the orbit (condensation)."""
+        mesh, n = self.mesh, self.n
+        size = mesh.size
+        Jo = sp.csc_matrix((vals, (mesh.rows, mesh.cols_open)), shape=(size, size + n))
+        B0 = Jo[:, :n].toarray()
+        Jr = Jo[:, n:].tocsc()
+        try:
+            sol = spla.splu(Jr, permc_spec=PERMC_OPEN).solve(B0)
+        except RuntimeError as exc:
+            raise _SingularError(str(exc)) from exc
+        mu = np.linalg.eigvals(-sol[-n:, :])
+        trivial = int(np.argmin(np.abs(mu - 1.0)))
+        mu = np.delete(mu, trivial)
+        return mu[np.argsort(-np.abs(mu))]
+
     def _matrix(self, vals: np.ndarray, dT: np.ndarray, dP: np.ndarray, phase: np.ndarray,
                 extra_row: np.ndarray) -> sp.csc_matrix:
         mesh = self.mesh
@@ -425,22 +495,9 @@ class _Collocation:
         return sp.csc_matrix((data, (rows, cols)), shape=(size + 2, size + 2))
 
     def multipliers(self, y: np.ndarray) -> np.ndarray:
-        """Nontrivial Floquet multipliers (n - 1,), by condensation of the open collocation system."""
-        mesh, n = self.mesh, self.n
+        """Nontrivial Floquet multipliers (n - 1,) of the orbit y, by condensation of the open collocation system."""
         _, vals, _ = self.residual_and_jacobian(y)
-        size = mesh.size
-        Jo = sp.csc_matrix((vals, (mesh.rows, mesh.cols_open)), shape=(size, size + n))
-        B0 = Jo[:, :n].toarray()
-        Jr = Jo[:, n:].tocsc()
-        try:
-            sol = spla.splu(Jr, permc_spec=PERMC_OPEN).solve(B0)
-        except RuntimeError as exc:
-            raise _SingularError(str(exc)) from exc
-        Mono = -sol[-n:, :]
-        mu = np.linalg.eigvals(Mono)
-        trivial = int(np.argmin(np.abs(mu - 1.0)))
-        mu = np.delete(mu, trivial)
-        return mu[np.argsort(-np.abs(mu))]
+        return self.multipliers_from(vals)
 
 
 class _NoConvergenceError(Exception):
@@ -788,22 +845,6 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
     size = mesh.size
     total_its = 0
 
-    def point(y: np.ndarray) -> BranchPoint:
-        U = y[:size].reshape(-1, n)
-        mu = col.multipliers(y)
-        amp = _amplitudes(mesh, U, C)
-        return BranchPoint(float(y[-1]), float(y[-2]), {nm: float(a) for nm, a in zip(names, amp, strict=True)},
-                           mu, bool(np.all(np.abs(mu) < 1.0)))
-
-    def tangent(lu: Any, prev: np.ndarray | None) -> np.ndarray:
-        e = np.zeros(size + 2)
-        e[-1] = 1.0
-        t = lu.solve(e)
-        t = t / math.sqrt(float(np.sum(w * t * t)))
-        if prev is not None and float(np.sum(w * t * prev)) < 0:
-            t = -t
-        return t
-
     # first orbit: normal-form predictor at the RMS amplitude ``first_step`` (weighted norm), corrected along
     # the predictor's own tangent; halved up to 6 times when Newton fails
     side = hopf.side
@@ -834,38 +875,59 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
     else:
         raise SingularJacobianError(failure)
     total_its += its
-    t_cur = tangent(lu, t_pred)
-    pts = [point(y)]
-    orbits = [y[:size].reshape(-1, n).copy()] if keep_orbits else []
+    pts: list[BranchPoint] = []
+    orbits: list[np.ndarray] = []
     events: list[CycleEvent] = []
+
+    def make_point(y: np.ndarray, vals: np.ndarray) -> BranchPoint:
+        mu = col.multipliers_from(vals)
+        amp = _amplitudes(mesh, y[:size].reshape(-1, n), C)
+        return BranchPoint(float(y[-1]), float(y[-2]), {nm: float(a) for nm, a in zip(names, amp, strict=True)},
+                           mu, bool(np.all(np.abs(mu) < 1.0)))
+
+    def settle(y: np.ndarray, t_prev: np.ndarray) -> _State:
+        row = w * t_prev
+        lu, t_un, ph, vals = col.settle(y, row)
+        t = t_un / math.sqrt(float(np.sum(w * t_un * t_un)))
+        if float(np.sum(w * t * t_prev)) < 0:
+            t = -t
+        return _State(y, t, lu, t_un, row, ph, vals)
+
+    def advance(st: _State, hh: float) -> tuple[_State, int]:
+        y_new, its = col.chord(st.y, st.t, hh, st.lu, st.t_un, st.row, st.phase)
+        return settle(y_new, st.t), its
+
+    try:
+        state = settle(y, t_pred)
+    except _SingularError as exc:
+        raise SingularJacobianError(f"singular collocation Jacobian at the first orbit near p = {p1:g}: {exc}") from exc
+    pts.append(make_point(state.y, state.vals))
+    if keep_orbits:
+        orbits.append(y[:size].reshape(-1, n).copy())
     h = float(step)
     reason, message = "max_points", f"reached the budget of {max_points} points"
 
-    def correct(y_from: np.ndarray, t_from: np.ndarray, hh: float) -> tuple[np.ndarray, Any, int]:
-        yp = y_from + hh * t_from
-        ph = mesh.phase_row(y_from[:size].reshape(-1, n))
-        return col.newton(yp, ph, w * t_from, lambda yy: float(np.sum(w * t_from * (yy - y_from))) - hh)
-
-    def land(y_from: np.ndarray, t_from: np.ndarray, target: float) -> tuple[np.ndarray, Any, int]:
-        dp = t_from[-1]
-        hh = (target - y_from[-1]) / dp if dp != 0 else 0.0
-        yp = y_from + hh * t_from
+    def land(st: _State, target: float) -> tuple[np.ndarray, int]:
+        dp = st.t[-1]
+        hh = (target - st.y[-1]) / dp if dp != 0 else 0.0
+        yp = st.y + hh * st.t
         yp[-1] = target
-        ph = mesh.phase_row(y_from[:size].reshape(-1, n))
         e = np.zeros(size + 2)
         e[-1] = 1.0
-        return col.newton(yp, ph, e, lambda yy: float(yy[-1] - target))
+        y_end, _, its = col.newton(yp, st.phase, e, lambda yy: float(yy[-1] - target))
+        return y_end, its
 
     while len(pts) < max_points:
         if check is not None:
             check()
+        y = state.y
         if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
             reason, message = "time_budget", f"stopped by the time budget of {max_seconds:g} s at p = {y[-1]:g}"
             break
         try:
-            y_new, lu, its = correct(y, t_cur, h)
-            t_new = tangent(lu, t_cur)
-            cosang = float(np.sum(w * t_new * t_cur))
+            new_state, its = advance(state, h)
+            y_new, t_new = new_state.y, new_state.t
+            cosang = float(np.sum(w * t_new * state.t))
             if cosang < math.cos(max_angle) or not (lo - 0.5 * width <= y_new[-1] <= hi + 0.5 * width):
                 raise _NoConvergenceError()
         except _NoConvergenceError:
@@ -883,22 +945,22 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
         if y_new[-1] > hi or y_new[-1] < lo:
             target = hi if y_new[-1] > hi else lo
             try:
-                y_end, _, its = land(y, t_cur, target)
+                y_end, its = land(state, target)
                 total_its += its
-                pts.append(point(y_end))
+                _, vals, _ = col.residual_and_jacobian(y_end)
+                pts.append(make_point(y_end, vals))
                 if keep_orbits:
                     orbits.append(y_end[:size].reshape(-1, n).copy())
             except (_NoConvergenceError, _SingularError):
                 pass
             reason, message = "range_end", f"the branch reached the end of the range at p = {target:g}"
             break
-        new = point(y_new)
+        new = make_point(y_new, new_state.vals)
         prev = pts[-1]
         # fold: the parameter component of the tangent changes sign
-        if t_cur[-1] * t_new[-1] < 0:
-            ev = _refine_fold(correct, point, y, t_cur, h, len(pts) - 1)
+        if state.t[-1] * t_new[-1] < 0:
+            ev = _refine_fold(advance, make_point, state, h, len(pts) - 1)
             events.append(ev)
-            total_its += 0
             if stop_at_fold:
                 pts.append(new)
                 reason, message = "fold", f"stopped at the fold of cycles at p = {ev.parameter:.10g}"
@@ -907,28 +969,43 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
         pts.append(new)
         if keep_orbits:
             orbits.append(y_new[:size].reshape(-1, n).copy())
-        y, t_cur = y_new, t_new
-        rms = math.sqrt(float(np.sum(w[:size] * y[:size] ** 2)))
+        state = new_state
+        rms = math.sqrt(float(np.sum(w[:size] * y_new[:size] ** 2)))
         if rms > max_amplitude:
-            reason, message = "diverged", f"the orbit exceeded {max_amplitude:g} state scales at p = {y[-1]:g}"
+            reason, message = "diverged", f"the orbit exceeded {max_amplitude:g} state scales at p = {y_new[-1]:g}"
             break
         if max(new.amplitudes.values()) < 1e-3 * max(max(pt.amplitudes.values()) for pt in pts):
-            reason, message = "amplitude_zero", f"the orbit shrank to the equilibrium at p = {y[-1]:g} (a Hopf point)"
+            reason, message = ("amplitude_zero",
+                               f"the orbit shrank to the equilibrium at p = {y_new[-1]:g} (a Hopf point)")
             break
-        if its <= 3:
+        if its <= CHORD_EASY:
             h = min(h * 1.3, max_step)
     return CycleBranch(hopf, pts, events, reason, message, getattr(system, "parameter", "p"), names,
                        time.perf_counter() - t0, total_its, orbits)
 
 
-def _refine_fold(correct: Callable[..., Any], point: Callable[[np.ndarray], BranchPoint], y: np.ndarray,
-                 t: np.ndarray, h: float, index: int, tol: float = 1e-9) -> CycleEvent:
-    """Secant on the step length s from (y, t) for the zero of the tangent's parameter component."""
-    s0, g0 = 0.0, float(t[-1])
+@dataclass
+class _State:
+    """A solved orbit with what the next chord step needs: tangent, factorisation, its last row, phase row."""
+
+    y: np.ndarray
+    t: np.ndarray
+    lu: Any
+    t_un: np.ndarray
+    row: np.ndarray
+    phase: np.ndarray
+    vals: np.ndarray
+
+
+def _refine_fold(advance: Callable[[_State, float], tuple[_State, int]],
+                 make_point: Callable[[np.ndarray, np.ndarray], BranchPoint], state: _State, h: float, index: int,
+                 tol: float = 1e-10) -> CycleEvent:
+    """Secant on the step length s from ``state`` for the zero of the tangent's parameter component."""
+    s0, g0 = 0.0, float(state.t[-1])
     s1 = h
-    y1, lu, _ = correct(y, t, s1)
-    g1 = float(_tangent_of(lu, t)[-1])
-    best = (abs(g1), y1)
+    st1, _ = advance(state, s1)
+    g1 = float(st1.t[-1])
+    best = (abs(g1), st1)
     for _ in range(30):
         if g1 == g0:
             break
@@ -936,24 +1013,17 @@ def _refine_fold(correct: Callable[..., Any], point: Callable[[np.ndarray], Bran
         if not 0.0 < s2 < 2 * h:
             s2 = 0.5 * (s0 + s1) if g0 * g1 < 0 else 0.5 * h
         try:
-            y2, lu, _ = correct(y, t, s2)
+            st2, _ = advance(state, s2)
         except (_NoConvergenceError, _SingularError):
             break
-        g2 = float(_tangent_of(lu, t)[-1])
+        g2 = float(st2.t[-1])
         if abs(g2) < best[0]:
-            best = (abs(g2), y2)
+            best = (abs(g2), st2)
         if abs(g2) < tol:
             break
         s0, g0, s1, g1 = s1, g1, s2, g2
-    pt = point(best[1])
+    pt = make_point(best[1].y, best[1].vals)
     return CycleEvent("fold", pt.parameter, pt, index)
-
-
-def _tangent_of(lu: Any, prev: np.ndarray) -> np.ndarray:
-    e = np.zeros(prev.size)
-    e[-1] = 1.0
-    t = lu.solve(e)
-    return t / np.linalg.norm(t)
 
 
 def _crossings(a: BranchPoint, b: BranchPoint, index: int) -> list[CycleEvent]:

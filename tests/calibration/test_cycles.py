@@ -123,14 +123,13 @@ def test_normal_form_decay_inside_growth_beyond_and_ramp_down_hysteresis():
     r_u = pt.amplitudes["x"]
     assert r_u == pytest.approx(_analytic_r(mu, 0.4), rel=1e-6) and not pt.stable
 
-    def rhs(t, x, m):
-        return _bautin(x[None, :], m)[0]
+    def rhs(t, x):                              # both starts at once: 0.9 and 1.1 times the orbit
+        return _bautin(x.reshape(2, 2), mu).ravel()
 
-    for factor, grows in ((0.9, False), (1.1, True)):
-        sol = solve_ivp(rhs, (0, 80), [factor * r_u, 0.0], args=(mu,), rtol=1e-9, atol=1e-12)
-        r_end = float(np.hypot(*sol.y[:, -1]))
-        assert (r_end > r_u) == grows
-        assert r_end == pytest.approx(_analytic_r(mu, 1.0) if grows else 0.0, abs=1e-3)
+    sol = solve_ivp(rhs, (0, 80), [0.9 * r_u, 0.0, 1.1 * r_u, 0.0], rtol=1e-8, atol=1e-12)
+    r_in, r_out = np.hypot(*sol.y[:, -1].reshape(2, 2).T)
+    assert r_in < 1e-3                          # decays to straight running
+    assert r_out == pytest.approx(_analytic_r(mu, 1.0), rel=1e-4)   # grows to the large stable cycle
     # ramp mu from 0.1 down at 2e-4 per unit time, starting on the large stable cycle (the radial equation of the
     # normal form: the phase decouples)
     rate = 2e-4
@@ -139,7 +138,7 @@ def test_normal_form_decay_inside_growth_beyond_and_ramp_down_hysteresis():
         m = 0.1 - rate * t
         return m * r + A3 * r ** 3 + C5 * r ** 5
 
-    sol = solve_ivp(radial, (0, 2250), [_analytic_r(0.1, 1.0)], rtol=1e-10, atol=1e-12, max_step=1.0)
+    sol = solve_ivp(radial, (0, 2250), [_analytic_r(0.1, 1.0)], rtol=1e-10, atol=1e-12, max_step=2.0)
     mus = 0.1 - rate * sol.t
     r = sol.y[0]
     dies = mus[np.argmax(r < 0.3)]             # where the shimmy collapses
