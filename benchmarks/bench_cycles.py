@@ -40,7 +40,7 @@ def main() -> None:
     system = ModelSystem(gear, "speed")
     c = next(c for c in critical_speeds(gear, (20.0, 250.0)) if c.direction == "destabilising")
     hopf = hopf_start(system, c.value, l1=c.first_lyapunov, slope=c.slope, omega=2 * math.pi * c.frequency_hz,
-                      A=system.linear(c.value))
+                      A=system.linear(c.value), label=c.label)
 
     def branch():
         return continue_cycles(system, hopf, (20.0, 250.0), max_points=args.points, intervals=args.intervals)

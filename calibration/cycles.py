@@ -83,14 +83,20 @@ __all__ = [
 class CycleError(ShimmyError):
     """A limit-cycle computation that cannot proceed (bad settings or a failed start)."""
 
+    code = "invalid_input"
+
 
 class NoHopfPointError(CycleError):
     """No Hopf point (shimmy onset) in the requested parameter range: no limit-cycle branch starts there."""
+
+    code = "no_hopf_point"
 
 
 class SingularJacobianError(CycleError):
     """The collocation Jacobian is singular at the start of a branch (degenerate Hopf point, l1 = 0, or a
     parameter the model does not depend on)."""
+
+    code = "singular_jacobian"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -772,7 +778,7 @@ def _predicted_orbit(mesh: _Mesh, system: OdeSystem, hopf: HopfStart, p: float) 
 def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float, float], *,
                     outputs: np.ndarray | None = None, output_names: Sequence[str] | None = None,
                     max_points: int = 50, intervals: int = 60, degree: int = 4, step: float = 0.02,
-                    max_step: float = 0.1, min_step: float = 1e-6, first_step: float | None = None,
+                    max_step: float = 0.5, min_step: float = 1e-6, first_step: float | None = None,
                     max_angle: float = 0.35, stop_at_fold: bool = False, max_seconds: float | None = None,
                     max_amplitude: float = 50.0, check: Callable[[], None] | None = None,
                     keep_orbits: bool = False) -> CycleBranch:

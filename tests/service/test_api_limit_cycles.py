@@ -1,0 +1,131 @@
+"""Limit-cycle branches over the API, on SQLite and PostgreSQL: the answer equals calibration.cycles called
+directly (nominal and under a stored calibration), the PNG diagram, and every bad input a 4xx with its field."""
+
+from __future__ import annotations
+
+import pytest
+from fastapi.testclient import TestClient
+
+from calibration.bench import calibrated_overrides
+from calibration.cycles import limit_cycles
+from calibration.gear import load_gear
+from calibration.hopf import critical_speeds
+from service import tables
+from service.app import create_app
+from service.calibrations import get_calibration, result_of_row
+from service.db import make_engine, session_scope
+from tests.service.jobs_support import fast_settings
+
+pytest_plugins = ["tests.service.conftest_jobs"]
+
+PAPER = {"gear": "paper-nlg", "calibration": "nominal", "speed_min": 2.0, "speed_max": 120.0, "points": 12}
+#: The bench gear where straight rolling shimmies (150 N: Hopf points at 1.3 and 14.5 m/s).
+BENCH = {"gear": "bench-uav", "speed_min": 5.0, "speed_max": 20.0, "load": 150.0, "points": 8}
+
+
+@pytest.fixture(scope="module")
+def client(calibrated):
+    engine = make_engine(calibrated.url)
+    app = create_app(fast_settings(calibrated.url), engine=engine)
+    with TestClient(app) as c:
+        yield c
+    engine.dispose()
+
+
+def _amplitudes(doc: dict) -> list[float]:
+    """theta amplitudes of every orbit of every branch, in order (with each branch's length)."""
+    return [x for b in doc["branches"] for x in [len(b["points"]), *(pt["amplitudes"]["theta"] for pt in b["points"])]]
+
+
+def test_nominal_branches_equal_the_science_layer(client):
+    r = client.get("/api/v1/limit-cycles", params=PAPER)
+    assert r.status_code == 200, r.text
+    doc = r.json()
+    assert doc["calibration"] == "nominal" and doc["calibration_id"] is None and doc["extrapolated"] is False
+    assert "no uncertainty band" in doc["note"] and doc["band"] is None
+    gear = load_gear("paper-nlg")
+    hopf = [c.value for c in critical_speeds(gear, (2.0, 120.0), strut_outer_length=1.688)]
+    assert [b["hopf"]["parameter"] for b in doc["branches"]] == pytest.approx(hopf, rel=1e-9)
+    assert [b["hopf"]["criticality"] for b in doc["branches"]] == ["supercritical", "supercritical", "subcritical"]
+    direct = limit_cycles(gear, (2.0, 120.0), max_points=12, strut_outer_length=1.688).to_dict()
+    assert _amplitudes(doc) == pytest.approx(_amplitudes(direct), rel=1e-9)
+    first = doc["branches"][0]
+    assert first["stop_reason"] == "max_points" and len(first["points"]) == 12
+    pt = first["points"][-1]
+    assert set(pt) >= {"parameter", "period", "frequency_hz", "amplitudes", "stable", "multipliers"}
+    assert pt["stable"] is True and len(pt["multipliers"]) == 5   # the torsional cycle below 24 m/s is stable
+    assert doc["hysteresis_intervals"] == [] and doc["hysteresis_speed"] is None
+
+
+def test_diagram_png(client):
+    r = client.get("/api/v1/limit-cycles", params={**PAPER, "format": "png", "output": "phi"})
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    assert r.content[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_subcritical_hysteresis_interval_over_rest(client):
+    params = {"gear": "paper-nlg", "calibration": "nominal", "speed_min": 4.0, "speed_max": 6.0, "load": 400e3,
+              "points": 40}
+    doc = client.get("/api/v1/limit-cycles", params=params).json()
+    (branch,) = doc["branches"]
+    assert branch["hopf"]["criticality"] == "subcritical"
+    lo, hi = branch["hysteresis_interval"]
+    assert doc["hysteresis_intervals"] == [[lo, hi]] and doc["hysteresis_speed"] == lo
+    assert lo < hi == pytest.approx(branch["hopf"]["parameter"]) and branch["folds"] == [lo]
+
+
+def test_calibrated_branches_use_the_fitted_coefficients(client, calibrated):
+    r = client.get("/api/v1/limit-cycles", params=BENCH)      # default: the gear's latest calibration
+    assert r.status_code == 200, r.text
+    doc = r.json()
+    assert doc["calibration_id"] == calibrated.calibration_id and doc["calibration"] == str(calibrated.calibration_id)
+    assert set(doc["coefficients"]) >= {"k_lambda", "c_theta"} and doc["z_m"] == 0.08
+    engine = make_engine(calibrated.url)
+    try:
+        with session_scope(engine) as s:
+            row = get_calibration(s, calibrated.calibration_id)
+            cal = result_of_row(row)
+            gear_row = s.get(tables.Gear, row.gear_id)
+            assert gear_row is not None
+    finally:
+        engine.dispose()
+    gear = load_gear("bench-uav")
+    direct = limit_cycles(gear, (5.0, 20.0), variant=cal.variant, max_points=8, strut_outer_length=0.17, load=150.0,
+                          **calibrated_overrides(cal.values())).to_dict()
+    assert _amplitudes(doc) == pytest.approx(_amplitudes(direct), rel=1e-9)
+    assert all(pt["amplitudes"]["velocity"] > 0 for b in doc["branches"] for pt in b["points"])
+
+
+@pytest.mark.parametrize("params,status,code,field", [
+    ({"speed_min": 30.0, "speed_max": 80.0}, 422, "no_hopf_point", "speed_min"),
+    ({"speed_min": 50.0, "speed_max": 10.0}, 422, "invalid_request", "speed_max"),
+    ({"speed_max": 300.0}, 422, "outside_envelope", "speed_max"),
+    ({"strut_outer_length": 2.5}, 422, "outside_envelope", "strut_outer_length"),
+    ({"points": 1}, 422, "invalid_request", "points"),
+    ({"points": 100000}, 422, "invalid_request", "points"),
+    ({"format": "svg"}, 422, "invalid_request", "format"),
+    ({"speed_min": "nan"}, 422, "invalid_request", "speed_min"),
+    ({"gear": "no-such-gear"}, 404, "unknown_gear", "gear"),
+])
+def test_bad_input_is_a_4xx_naming_the_field(client, params, status, code, field):
+    r = client.get("/api/v1/limit-cycles", params={**PAPER, **params})
+    assert r.status_code == status, r.text
+    err = r.json()["error"]
+    assert err["code"] == code and err["field"] == field
+
+
+def test_the_time_budget_cuts_the_branches_or_answers_503(calibrated):
+    engine = make_engine(calibrated.url)
+    app = create_app(fast_settings(calibrated.url, compute_time_budget_s=3.0), engine=engine)
+    try:
+        with TestClient(app) as c:
+            r = c.get("/api/v1/limit-cycles", params={**PAPER, "points": 400, "speed_max": 250.0})
+    finally:
+        engine.dispose()
+    assert r.status_code in (200, 503), r.text
+    if r.status_code == 200:          # each branch stopped by itself, saying where and why
+        reasons = {b["stop_reason"] for b in r.json()["branches"]}
+        assert reasons <= {"time_budget", "range_end", "amplitude_zero", "diverged", "step_too_small"}
+        assert "time_budget" in reasons
+    else:
+        assert r.json()["error"]["code"] == "over_budget" and "Retry-After" in r.headers
