@@ -361,6 +361,8 @@ PERMC = "COLAMD"
 PERMC_OPEN = "NATURAL"
 #: A chord solve in at most this many iterations lets the next step grow by 1.3.
 CHORD_EASY = 6
+#: A chord iteration that shrinks the update by less than this factor triggers a new factorisation.
+CHORD_RATE = 0.3
 
 
 class _Collocation:
@@ -451,8 +453,12 @@ class _Collocation:
 
     def chord(self, y: np.ndarray, t: np.ndarray, hh: float, lu: Any, t_un: np.ndarray, row: np.ndarray,
               phase: np.ndarray, tol: float = 1e-10, max_iter: int = 12) -> tuple[np.ndarray, int]:
-        """Chord Newton for the point at arclength ``hh`` along the unit tangent ``t`` from the solution ``y``,
-        with the factorisation ``lu`` at y (its last row ``row``, replaced by w t through Sherman-Morrison)."""
+        """Newton for the point at arclength ``hh`` along the unit tangent ``t`` from the solution ``y``.
+
+        Chord iterations on the factorisation ``lu`` at y (its last row ``row``, replaced by w t through
+        Sherman-Morrison); when an iteration contracts the update by less than :data:`CHORD_RATE` (near a
+        Hopf point the bordered matrix is nearly singular and changes fast) the matrix is factorised again at
+        the current iterate (at most 3 times). Returns the solution and the iteration count."""
         w = self.weights
         size = self.mesh.size
         d = w * t - row
@@ -460,18 +466,31 @@ class _Collocation:
         if abs(denom) < 1e-12:
             raise _SingularError("the arclength system is singular")
         yk = y + hh * t
+        last = math.inf
+        fresh = 0
         for it in range(1, max_iter + 1):
             r = np.concatenate([self.residual(yk), [float(phase @ yk[:size]), float(np.sum(w * t * (yk - y))) - hh]])
             if not np.all(np.isfinite(r)):
                 raise _SingularError("the model is not finite along the orbit")
             z = lu.solve(r)
-            z -= t_un * (float(d @ z) / denom)
+            if d is not None:
+                z -= t_un * (float(d @ z) / denom)
             yk = yk - z
             step = math.sqrt(float(np.sum(w * z * z)))
             if step < tol:
                 return yk, it
-            if step > 1e3:
+            if step > 1e3 or not math.isfinite(step):
                 break
+            if step > CHORD_RATE * last and fresh < 3:
+                _, vals, (F, X, _, T, p) = self.residual_and_jacobian(yk)
+                K = self._matrix(vals, -F.ravel(), -T * self.sys.dfdp(X, p).ravel(), phase, w * t)
+                try:
+                    lu = spla.splu(K, permc_spec=PERMC)
+                except RuntimeError as exc:
+                    raise _SingularError(str(exc)) from exc
+                d = None
+                fresh += 1
+            last = step
         raise _NoConvergenceError()
 
     def multipliers_from(self, vals: np.ndarray) -> np.ndarray:

@@ -1,0 +1,76 @@
+"""``shimmylab limit-cycles``: the limit-cycle branches of the nominal model past the shimmy boundary.
+
+Every branch of periodic orbits born at a Hopf point in a speed range (:func:`calibration.cycles.limit_cycles`):
+per orbit the speed [m/s], frequency [Hz], amplitudes of theta and phi [mrad] and of the vibrometer velocity
+z_m phi' [mm/s], stability; the folds of cycles and the hysteresis interval of a subcritical Hopf point; where
+and why each branch stopped. ``--png`` writes the bifurcation diagram.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from service.cli.analysis import _conditions, _range
+from service.cli.app import GEAR_HELP, SET_HELP, app, emit, fail, gear_and_overrides
+
+
+@app.command("limit-cycles")
+def limit_cycles_cmd(
+    gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
+    variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
+    load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
+    l1: float = typer.Option(None, "--strut-outer-length", help="Strut outer-cylinder length L1 [m]; default the "
+                             "gear's."),
+    speed_range: str = typer.Option("2:120", "--speed-range", help="Speeds of the branches, LO:HI [m/s], LO > 0."),
+    points: int = typer.Option(100, help="Orbits per branch at most."),
+    z_m: float = typer.Option(None, "--z-m", help="Vibrometer spot below the clamp [m] for the velocity amplitude; "
+                              "default the gear's [bench] z_m."),
+    every: int = typer.Option(10, help="Print every N-th orbit of a branch (the last one always)."),
+    set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
+    png: Path = typer.Option(None, "--png", help="Write the bifurcation diagram (theta amplitude) to this PNG."),
+    json_out: bool = typer.Option(False, "--json", help="Machine-readable output (every orbit)."),
+) -> None:
+    """Limit-cycle branches from every Hopf point in the speed range: amplitude, frequency, stability, folds and
+    the hysteresis speed (orthogonal collocation with pseudo-arclength continuation, Floquet multipliers)."""
+    from calibration.cycles import limit_cycles
+
+    lo, hi = _range(speed_range, "--speed-range")
+    if lo <= 0:
+        fail(f"--speed-range {speed_range!r}: speeds must be > 0 m/s (the model is singular at V = 0)")
+    if not 2 <= points <= 10000:
+        fail(f"--points {points}: expected 2..10000")
+    if every < 1:
+        fail(f"--every {every}: expected >= 1")
+    g, extra = gear_and_overrides(gear, set_, variant)
+    cond = _conditions(None, load, l1, extra, ("speed",), set_)
+    diagram = limit_cycles(g, (lo, hi), variant=variant, z_m=z_m, max_points=points, **cond)
+    lines = [f"{g.name} [{variant or g.variant}]: limit cycles in {lo:g}..{hi:g} m/s"]
+    for b in diagram.branches:
+        h = b.hopf
+        lines.append(f"  branch from the {h.label} Hopf point at {h.parameter:.6f} m/s "
+                     f"({h.omega / 6.283185307179586:.3f} Hz, l1 = {h.l1:+.3e}, {h.criticality}): "
+                     f"{len(b.points)} orbits, stopped: {b.stop_message}")
+        vel = "velocity" in b.outputs
+        lines.append("       V [m/s]    f [Hz]  theta [mrad]  phi [mrad]" + ("  v [mm/s]" if vel else "") + "  stable")
+        for k, pt in enumerate(b.points):
+            if k % every and k != len(b.points) - 1:
+                continue
+            a = pt.amplitudes
+            lines.append(f"    {pt.parameter:10.4f}  {1 / pt.period:8.4f}  {1e3 * a['theta']:12.4f}  "
+                         f"{1e3 * a['phi']:10.4f}" + (f"  {1e3 * a['velocity']:8.3f}" if vel else "")
+                         + f"  {'yes' if pt.stable else 'no'}")
+        for e in b.events:
+            lines.append(f"    {e.kind.replace('_', ' ')} at {e.parameter:.6f} m/s "
+                         f"(theta {1e3 * e.point.amplitudes['theta']:.4f} mrad)")
+        if b.hysteresis is not None:
+            lines.append(f"    hysteresis interval [{b.hysteresis[0]:.6f}, {b.hysteresis[1]:.6f}] m/s: shimmy once "
+                         f"started persists down to the fold")
+    if png is not None:
+        from service.plots.calibration import figure_bytes
+        from service.plots.cycles import plot_limit_cycles
+
+        png.write_bytes(figure_bytes(plot_limit_cycles(diagram, "theta", title=f"{g.name}: limit cycles"), "png"))
+        lines.append(f"diagram written to {png}")
+    emit(diagram.to_dict(), json_out, "\n".join(lines))

@@ -1,0 +1,40 @@
+"""``shimmylab limit-cycles``: the branches of the science layer, as text and JSON, and its bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from calibration.cycles import limit_cycles
+from calibration.gear import load_gear
+from service.cli import app
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(app, list(args))
+
+
+def test_limit_cycles_json_equals_the_science_layer(tmp_path):
+    png = tmp_path / "cycles.png"
+    out = invoke("limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20", "--points", "6",
+                 "--json", "--png", str(png))
+    assert out.exit_code == 0, out.output
+    doc = json.loads(out.output)
+    direct = limit_cycles(load_gear("bench-uav"), (5.0, 20.0), max_points=6, load=150.0).to_dict()
+    assert [b["hopf"]["parameter"] for b in doc["branches"]] == [b["hopf"]["parameter"] for b in direct["branches"]]
+    got = [pt["amplitudes"]["velocity"] for b in doc["branches"] for pt in b["points"]]
+    want = [pt["amplitudes"]["velocity"] for b in direct["branches"] for pt in b["points"]]
+    assert got == pytest.approx(want, rel=1e-12) and len(got) == 6
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_limit_cycles_text_and_errors():
+    out = invoke("limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20", "--points", "4")
+    assert out.exit_code == 0, out.output
+    assert "torsional Hopf point at 14.5" in out.output and "reached the budget of 4 points" in out.output
+    bad = invoke("limit-cycles", "--gear", "bench-uav", "--speed-range", "0:20")
+    assert bad.exit_code != 0
+    none = CliRunner().invoke(app, ["limit-cycles", "--gear", "paper-nlg", "--speed-range", "30:80"])
+    assert none.exit_code != 0 and "no Hopf point" in str(none.exception or none.output)
