@@ -43,9 +43,11 @@ through +1) are refined to 1e-9 of the tangent's parameter component by a secant
 the unit circle) points are reported between the two points where the count changes, interpolated on
 |mu| - 1, and not continued.
 
-For a subcritical Hopf point (l1 > 0) where the equilibrium gains stability with decreasing parameter,
-the unstable cycle born there grows toward lower p and folds at p_fold into a stable large cycle: shimmy
-once started survives down to p_fold, the **hysteresis speed**; [p_fold, p_c] is the hysteresis interval.
+For a subcritical Hopf point (l1 > 0) the unstable cycle born there lies on the side where the equilibrium
+is stable, grows away from p_c and folds at p_fold into a stable large cycle. Between p_c and p_fold (the
+**hysteresis interval**) straight rolling and large shimmy coexist: shimmy once started survives across p_c
+up to p_fold, the **hysteresis speed** (below p_c for a Hopf point destabilising with speed, above it for
+one stabilising with speed).
 
 References
 ----------
@@ -705,7 +707,9 @@ class CycleBranch:
 
     @property
     def hysteresis(self) -> tuple[float, float] | None:
-        """[p_fold, p_c] (sorted) for a subcritical Hopf point whose branch folds; else None."""
+        """The interval between p_c and the first fold (sorted) for a subcritical Hopf point whose branch folds;
+        else None. It lies on the side of p_c where straight rolling is linearly stable: there a large stable
+        cycle coexists with it."""
         if self.hopf.l1 <= 0 or not self.folds:
             return None
         pf = self.folds[0].parameter
@@ -1172,9 +1176,12 @@ class LimitCycleDiagram:
 
     @property
     def hysteresis_speed(self) -> float | None:
-        """The lowest fold parameter of a subcritical branch (below it no such shimmy survives), or None."""
-        h = self.hysteresis_intervals
-        return min(a for a, _ in h) if h else None
+        """The fold of the first subcritical branch that folds: the end of its hysteresis interval away from the
+        Hopf point, beyond which that shimmy, once started, no longer survives; None without one."""
+        for b in self.branches:
+            if b.hysteresis is not None:
+                return b.folds[0].parameter
+        return None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON shape."""

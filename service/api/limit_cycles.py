@@ -5,7 +5,7 @@ The branches come from :func:`calibration.cycles.limit_cycles` (orthogonal collo
 continuation in speed, Floquet multipliers): per orbit the speed [m/s], period [s], amplitudes of theta [rad],
 phi [rad] and of the vibrometer velocity z_m phi' [m/s] (z_m from ``z_m`` or the gear's ``[bench]``), the
 multipliers and the stability; per branch its Hopf point (speed, frequency, first Lyapunov coefficient,
-criticality), its folds, its hysteresis interval [V_fold, V_Hopf] for a subcritical Hopf point, and where and
+criticality), its folds, its hysteresis interval (between V_Hopf and V_fold) for a subcritical Hopf point, and where and
 why it stopped (``stop_reason``: ``range_end``, ``max_points``, ``time_budget``, ``step_too_small``,
 ``singular_jacobian``, ``amplitude_zero``, ``diverged``).
 
@@ -168,7 +168,8 @@ async def get_limit_cycles(request: Request, query: Annotated[LimitCycleQuery, Q
                            engine: Engine = Depends(get_engine)) -> Response:
     """Every limit-cycle branch born at a Hopf point in [speed_min, speed_max]: the orbits (speed, period,
     amplitudes of theta, phi and the vibrometer velocity, Floquet multipliers, stability), the folds of cycles and,
-    for a subcritical Hopf point, the hysteresis interval [V_fold, V_Hopf] (below V_fold no such shimmy survives).
+    for a subcritical Hopf point, the hysteresis interval between V_Hopf and V_fold (straight rolling is stable
+    there, but shimmy once started survives up to V_fold, the hysteresis speed).
 
     422 ``no_hopf_point`` when the range holds no Hopf point, ``singular_jacobian`` when a branch cannot start,
     ``outside_envelope`` outside the gear's envelope (unless ``extrapolate=true``); 404 for an unknown gear or

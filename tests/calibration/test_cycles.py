@@ -234,7 +234,8 @@ def test_bench_gear_orbits_match_long_simulations(bench, speed):
 
 
 def test_model_subcritical_hopf_folds(paper):
-    """The paper gear at 400 kN: a subcritical torsional Hopf point whose unstable cycle folds just below it."""
+    """The paper gear at 400 kN: a subcritical torsional Hopf point whose unstable cycle folds just below it
+    (here the lateral pair is unstable on both sides: a hysteresis of the torsional cycle only)."""
     d = limit_cycles(paper, (4.0, 6.0), load=400e3, max_points=60, stop_at_fold=True)
     (branch,) = d.branches
     assert branch.hopf.criticality == "subcritical" and branch.hopf.label == "torsional"
@@ -243,6 +244,76 @@ def test_model_subcritical_hopf_folds(paper):
     assert hi == pytest.approx(branch.hopf.parameter) and 5.2 < lo < hi
     assert d.hysteresis_speed == pytest.approx(lo)
     assert d.to_dict()["hysteresis_intervals"] == [[lo, hi]]
+
+
+#: A subcritical Hopf point of the paper gear with straight rolling stable on its other side: L1 = 1.545 m,
+#: F_z = 200 kN (within the envelope). The lateral pair restabilises at 142.19 m/s with l1 > 0; straight rolling
+#: is stable up to 142.649 m/s, where another lateral pair goes unstable (supercritical, slow growth).
+SUBCRITICAL = {"strut_outer_length": 1.545, "load": 200e3}
+
+
+@pytest.fixture(scope="module")
+def subcritical(paper):
+    d = limit_cycles(paper, (138.0, 144.0), max_points=60, keep_orbits=True, **SUBCRITICAL)
+    assert [b.hopf.criticality for b in d.branches] == ["subcritical", "supercritical"]
+    return d, d.branches[0]
+
+
+def test_model_hysteresis_interval_on_the_stable_side(subcritical):
+    d, b = subcritical
+    assert b.hopf.criticality == "subcritical" and b.hopf.label == "lateral"
+    assert b.hopf.parameter == pytest.approx(142.19, abs=0.01) and b.hopf.slope < 0   # stable above V_H
+    (fold,) = b.folds
+    assert b.hysteresis == (b.hopf.parameter, fold.parameter)
+    assert fold.parameter == pytest.approx(142.67, abs=0.01) and d.hysteresis_speed == fold.parameter
+    k = fold.index
+    assert not b.stable[:k].any() and b.stable[k + 2:].all()       # unstable small cycle, stable large one
+    assert b.stop_reason == "range_end" and b.points[-1].parameter == 138.0
+
+
+def _amplitude(history, t0: float, t1: float) -> float:
+    th = history.x[(history.t >= t0) & (history.t < t1), 0]
+    return 0.5 * float(th.max() - th.min())
+
+
+def test_model_simulations_decay_inside_the_unstable_cycle_and_grow_beyond(paper, subcritical):
+    _, b = subcritical
+    V = b.parameter
+    k = int(np.argmin(np.where(~b.stable, np.abs(V - 142.45), np.inf)))     # inside the hysteresis interval
+    pt, x_orbit = b.points[k], b.orbit(k)[0]
+    for factor, grows in ((0.9, False), (1.1, True)):
+        h = simulate(paper, 250.0, x0=factor * x_orbit, speed=pt.parameter, step=5e-4, decimate=4, **SUBCRITICAL)
+        start, end = _amplitude(h, 0.0, 2.0), _amplitude(h, 248.0, 250.0)
+        if grows:       # onto the large stable cycle of the same speed
+            big = b.amplitude("theta")[b.stable]
+            assert end > 1.5 * pt.amplitudes["theta"] and end == pytest.approx(
+                np.interp(pt.parameter, V[b.stable][::-1], big[::-1]), rel=0.02)
+        else:
+            assert end < 0.3 * start
+
+
+def test_model_speed_ramp_keeps_the_shimmy_up_to_the_fold(paper, subcritical):
+    """Speed ramped up at 0.05 m/s per s from the large cycle at 140.5 m/s: the shimmy survives past the Hopf
+    point, where straight rolling is already stable, up to the fold, and leaves the large cycle beyond it."""
+    _, b = subcritical
+    system = ModelSystem(paper, "speed", **SUBCRITICAL)
+    V = b.parameter
+    k = int(np.argmin(np.where(b.stable, np.abs(V - 140.5), np.inf)))
+    x, speed = b.orbit(k)[0].copy(), b.points[k].parameter
+    from calibration.simulate import ETD2Integrator
+
+    track = []
+    while speed < 146.0:
+        integ = ETD2Integrator(system.row(speed), x, 5e-4)
+        obs = integ.advance(2000, np.eye(6)[:1])
+        x = integ.x.copy()
+        track.append((speed, 0.5 * float(obs.max() - obs.min())))
+        speed += 0.05
+    track = np.array(track)
+    fold = b.folds[0].parameter
+    assert np.all(track[track[:, 0] < fold - 0.05, 1] > 0.04)        # alive through V_H = 142.19 m/s
+    dead = track[np.argmax(track[:, 1] < 0.01), 0]
+    assert fold < dead < fold + 3.0                                    # collapses past the fold (with the lag)
 
 
 def test_model_branch_reports_outputs_and_budget(paper):
