@@ -78,7 +78,7 @@ from calibration.model import IDX, STATE, jacobian_point, model_parameters, rhs_
 __all__ = [
     "BranchPoint", "CycleBranch", "CycleError", "CycleEvent", "HopfStart", "LimitCycleDiagram",
     "ModelSystem", "NoHopfPointError", "OdeSystem", "SingularJacobianError", "continue_cycles",
-    "hopf_start", "limit_cycles", "solve_cycle",
+    "hopf_start", "limit_cycle_at", "limit_cycles", "model_outputs", "solve_cycle",
 ]
 
 
@@ -1273,3 +1273,75 @@ def limit_cycles(gear: Gear, value_range: tuple[float, float], *, parameter: str
                                         max_seconds=left, check=check, **settings))
     return LimitCycleDiagram(gear.name, system.parameter, UNITS[system.parameter], (lo, hi), branches,
                              dict(conditions), z_m)
+
+
+def limit_cycle_at(gear: Gear, speed: float, speed_range: tuple[float, float], *, variant: str | None = None,
+                   z_m: float | None = None, max_points: int = 200, max_seconds: float | None = None,
+                   **conditions: Any) -> dict[str, Any] | None:
+    """The limit cycle the branches predict at ``speed`` [m/s], for a condition where straight rolling shimmies.
+
+    Every Hopf point in ``speed_range`` [m/s] whose small cycle lies on the side of ``speed`` is continued up to
+    ``speed`` (the branch lands on it, :func:`continue_cycles`); the stable orbit found there is returned, with the
+    branch's Hopf point, or the orbit of the nearest Hopf point when none is stable there.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    speed : float
+        The speed [m/s].
+    speed_range : (float, float)
+        Speeds searched for Hopf points [m/s]; must contain ``speed``.
+    variant : str, optional
+        Model variant.
+    z_m : float, optional
+        Vibrometer spot [m] for the ``velocity`` amplitude; default the gear's ``[bench]`` z_m.
+    max_points : int
+        Orbits per branch at most.
+    max_seconds : float, optional
+        Wall-time budget [s].
+    **conditions
+        Fixed conditions and overrides (load, strut_outer_length, gear keys) [SI].
+
+    Returns
+    -------
+    dict or None
+        ``speed``, ``amplitudes`` (theta [rad], phi [rad], velocity [m/s]), ``frequency_hz`` [Hz], ``period``
+        [s], ``stable``, ``hopf`` (its Hopf point); None when no branch reaches ``speed``.
+    """
+    from calibration.hopf import critical_speeds
+
+    lo, hi = (float(v) for v in speed_range)
+    if not lo <= speed <= hi:
+        raise ConditionError(f"speed {speed:g} m/s lies outside the range [{lo:g}, {hi:g}] m/s", field="speed")
+    system = ModelSystem(gear, "speed", variant, **conditions)
+    if z_m is None:
+        z_m = gear.bench.get("z_m") if gear.bench else None
+    C, names = model_outputs(z_m)
+    found = []
+    t0 = time.perf_counter()
+    for c in sorted(critical_speeds(gear, (lo, hi), variant=variant, **conditions), key=lambda c: abs(c.value - speed)):
+        try:
+            hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
+                            omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
+        except SingularJacobianError:
+            continue
+        if hs.side * (speed - hs.parameter) <= 0:
+            continue
+        left = None if max_seconds is None else max_seconds - (time.perf_counter() - t0)
+        rng = (hs.parameter, speed) if speed > hs.parameter else (speed, hs.parameter)
+        try:
+            b = continue_cycles(system, hs, rng, outputs=C, output_names=names, max_points=max_points,
+                                max_seconds=left)
+        except SingularJacobianError:      # a degenerate Hopf point starts no branch: try the next one
+            continue
+        end = b.points[-1]
+        if b.stop_reason == "range_end" and end.parameter == speed and not b.folds:
+            found.append((b, end))
+            if end.stable:
+                break
+    if not found:
+        return None
+    b, pt = next(((b, p) for b, p in found if p.stable), found[0])
+    return {"speed": pt.parameter, "amplitudes": dict(pt.amplitudes), "frequency_hz": 1.0 / pt.period,
+            "period": pt.period, "stable": pt.stable, "hopf": b.hopf.to_dict()}

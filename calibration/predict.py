@@ -129,7 +129,8 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
     dict
         JSON-ready: ``stable``, ``probability_stable``, ``modes``, ``critical_speeds`` (speed, std, ci95,
         label, direction, frequency_hz), ``predicted`` (frequency_hz, frequency_std, amplitude,
-        amplitude_std), ``uncertainty``.
+        amplitude_std), ``uncertainty``; at an unstable condition ``limit_cycle`` (the orbit of the limit-cycle
+        branch there, :func:`calibration.cycles.limit_cycle_at`, or None when no branch reaches it).
     """
     if uncertainty not in ("linearised", "samples"):
         raise ValueError(f"uncertainty {uncertainty!r}: expected linearised or samples")
@@ -167,6 +168,13 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
     }
     if features:
         out["predicted"] = _feature_prediction(gear, cal, runs, names, logs, centre, X, uncertainty)
+    if not point["stable"]:  # the orbit of the limit-cycle branch through the condition (calibration.cycles)
+        from calibration.cycles import limit_cycle_at
+
+        z = float(runs.z_m[0])
+        out["limit_cycle"] = limit_cycle_at(gear, condition.speed, (lo, hi), variant=cal.variant,
+                                            z_m=z if math.isfinite(z) else None,
+                                            strut_outer_length=condition.strut_outer_length, **fixed_conditions)
     return out
 
 

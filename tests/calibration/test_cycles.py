@@ -17,6 +17,7 @@ from calibration.cycles import (
     SingularJacobianError,
     continue_cycles,
     hopf_start,
+    limit_cycle_at,
     limit_cycles,
     solve_cycle,
 )
@@ -364,3 +365,37 @@ def test_singular_jacobian_is_a_clear_error():
     hopf = hopf_start(system, 0.0, l1=1.0, slope=1.0)
     with pytest.raises(SingularJacobianError, match="not finite"):
         continue_cycles(broken, hopf, (-1.0, 1.0))
+
+
+def test_limit_cycle_at_a_condition_is_the_branch_landing_there(bench):
+    out = limit_cycle_at(bench, 9.0, (2.25, 36.0), load=150.0)
+    assert out["stable"] and out["speed"] == 9.0 and out["hopf"]["parameter"] == pytest.approx(14.5455, abs=1e-3)
+    d = limit_cycles(bench, (9.0, 20.0), max_points=200, load=150.0)
+    end = d.branches[0].points[-1]
+    assert end.parameter == 9.0
+    assert out["amplitudes"]["theta"] == pytest.approx(end.amplitudes["theta"], rel=1e-6)
+    assert out["amplitudes"]["velocity"] == pytest.approx(end.amplitudes["velocity"], rel=1e-6)
+    assert limit_cycle_at(bench, 9.0, (2.25, 36.0), load=50.0) is None    # stable there: no branch
+    with pytest.raises(ShimmyError, match="outside the range"):
+        limit_cycle_at(bench, 40.0, (2.25, 36.0), load=150.0)
+
+
+def test_prediction_at_an_unstable_condition_reports_the_limit_cycle(bench):
+    from calibration.fit import CalibrationResult, ParameterEstimate
+    from calibration.predict import Condition, predict
+
+    est = {"k_lambda": ParameterEstimate(1.0, 0.1, 1.0, 0.1, 10.0, True)}
+    cal = CalibrationResult(parameters=est, correlation={}, chisqr=0.0, redchi=1.0, aic=0.0, bic=0.0, ndata=10,
+                            nvarys=1, nfev=0, success=True, message="", residuals=[], warnings=[],
+                            identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
+                            covariance=[[0.01]])
+    out = predict(bench, cal, Condition(strut_outer_length=0.17, speed=9.0, load=150.0), features=False,
+                  n_samples=20)
+    assert out["stable"] is False
+    lc = out["limit_cycle"]
+    direct = limit_cycle_at(bench, 9.0, (2.25, 36.0), variant="paper", z_m=0.08, strut_outer_length=0.17,
+                            load=150.0, p_L=bench.params["p_L"], p_R=bench.params["p_R"], k_lambda=1.0)
+    assert lc["amplitudes"] == pytest.approx(direct["amplitudes"], rel=1e-9) and lc["stable"]
+    stable = predict(bench, cal, Condition(strut_outer_length=0.17, speed=9.0, load=50.0), features=False,
+                     n_samples=20)
+    assert stable["stable"] is True and "limit_cycle" not in stable
