@@ -102,7 +102,7 @@ def _theta_arrays(cal: CalibrationResult, X: np.ndarray) -> dict[str, Any]:
 
 def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
             speed_range: tuple[float, float] | None = None, uncertainty: str = "linearised",
-            n_samples: int = 400, seed: int = 0, features: bool = True) -> dict:
+            n_samples: int = 400, seed: int = 0, features: bool = True, limit_cycle: bool | None = None) -> dict:
     """Prediction at ``condition`` under calibration ``cal`` (module docstring).
 
     Parameters
@@ -123,6 +123,8 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
         Seed of the sampling (same inputs -> same answer).
     features : bool
         Also predict the bench features (dominant frequency and amplitude) with their uncertainty.
+    limit_cycle : bool, optional
+        At an unstable condition, also give the orbit of the limit-cycle branch there; default as ``features``.
 
     Returns
     -------
@@ -168,7 +170,7 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
     }
     if features:
         out["predicted"] = _feature_prediction(gear, cal, runs, names, logs, centre, X, uncertainty)
-    if not point["stable"]:  # the orbit of the limit-cycle branch through the condition (calibration.cycles)
+    if (features if limit_cycle is None else limit_cycle) and not point["stable"]:  # calibration.cycles
         from calibration.cycles import limit_cycle_at
 
         z = float(runs.z_m[0])

@@ -390,12 +390,15 @@ def test_prediction_at_an_unstable_condition_reports_the_limit_cycle(bench):
                             identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
                             covariance=[[0.01]])
     out = predict(bench, cal, Condition(strut_outer_length=0.17, speed=9.0, load=150.0), features=False,
-                  n_samples=20)
+                  n_samples=20, limit_cycle=True)
     assert out["stable"] is False
     lc = out["limit_cycle"]
     direct = limit_cycle_at(bench, 9.0, (2.25, 36.0), variant="paper", z_m=0.08, strut_outer_length=0.17,
                             load=150.0, p_L=bench.params["p_L"], p_R=bench.params["p_R"], k_lambda=1.0)
     assert lc["amplitudes"] == pytest.approx(direct["amplitudes"], rel=1e-9) and lc["stable"]
     stable = predict(bench, cal, Condition(strut_outer_length=0.17, speed=9.0, load=50.0), features=False,
-                     n_samples=20)
+                     n_samples=20, limit_cycle=True)
     assert stable["stable"] is True and "limit_cycle" not in stable
+    quick = predict(bench, cal, Condition(strut_outer_length=0.17, speed=9.0, load=150.0), features=False,
+                    n_samples=20)
+    assert "limit_cycle" not in quick            # with the features only (the dashboard's quick verdict)
