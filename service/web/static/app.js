@@ -434,6 +434,7 @@ const shimmy = (() => {
       busy.textContent = "";
       if (!r.ok) { showError(form, r.data, err); return; }
       showPrediction(r.data);
+      drawCycles(gears[params.get("gear")], params, r.data, token, () => requestToken);
       const key = `${params.get("gear")}|${params.get("load") || ""}|${params.get("calibration")}`;
       if (key !== curveKey) { curveKey = key; drawCurve(gears[params.get("gear")], params, tested[params.get("gear")] || [], r.data); }
       else markCondition(r.data);
@@ -525,6 +526,52 @@ const shimmy = (() => {
       legend: {orientation: "h", y: -0.3, yanchor: "top"}}, plotCfg);
     el.dataset.points = String(r.data.items.length);
     note.dataset.load = String(r.data.items[0]?.condition.load ?? "");
+  }
+
+  // ------------------------------------------------------------------ limit cycles (bifurcation diagram)
+  async function drawCycles(g, params, p, token, current) {
+    const el = document.getElementById("cycles"), note = $("#cycles-note");
+    if (!el) return;
+    const sp = g.envelope.speed, c = p.condition;
+    const q = new URLSearchParams({gear: params.get("gear"), calibration: p.calibration, strut_outer_length: c.strut_outer_length,
+                                   speed_min: Math.max(sp.lo, sp.hi / 40), speed_max: sp.hi, points: 60});
+    if (params.get("load")) q.set("load", params.get("load"));
+    el.textContent = "computing the limit cycles…";
+    const r = await api("GET", `/api/v1/limit-cycles?${q}`);
+    if (token !== current()) return;
+    el.textContent = "";
+    el.dataset.branches = "0";
+    if (!r.ok) { note.textContent = errorOf(r.data).message; return; }
+    const traces = [], colors = {torsional: "#b2182b", lateral: "#2166ac"};
+    r.data.branches.forEach((b, n) => {
+      const col = colors[b.hopf.label] || "#444";
+      const pts = [{v: b.hopf.parameter, a: 0, s: b.points.length ? b.points[0].stable : false}].concat(
+        b.points.map((pt) => ({v: pt.parameter, a: 1e3 * pt.amplitudes.theta, s: pt.stable})));
+      let start = 0;
+      for (let k = 1; k <= pts.length; k++) {
+        if (k === pts.length || pts[k].s !== pts[k - 1].s) {
+          const seg = pts.slice(start, Math.min(k + 1, pts.length)), stable = pts[Math.min(k, pts.length - 1)].s;
+          traces.push({x: seg.map((q) => q.v), y: seg.map((q) => q.a), mode: "lines", type: "scatter", showlegend: false,
+                       line: {color: col, dash: stable ? "solid" : "dash"},
+                       hovertemplate: `V = %{x:.3f} m/s<br>theta = %{y:.2f} mrad<extra>${esc(b.hopf.label)}, ${stable ? "stable" : "unstable"}</extra>`});
+          start = k;
+        }
+      }
+      traces.push({x: [b.hopf.parameter], y: [0], mode: "markers", type: "scatter", name: `Hopf ${fmt(b.hopf.parameter)} m/s (${esc(b.hopf.criticality)})`,
+                   marker: {symbol: "circle-open", size: 11, color: col}});
+      (b.events || []).filter((e) => e.kind === "fold").forEach((e) => traces.push({x: [e.parameter], y: [1e3 * e.amplitudes.theta],
+        mode: "markers", type: "scatter", name: `fold ${fmt(e.parameter)} m/s`, marker: {symbol: "diamond", size: 10, color: "#222"}}));
+    });
+    const shapes = [{type: "line", xref: "x", yref: "paper", x0: c.speed, x1: c.speed, y0: 0, y1: 1, line: {dash: "dot", color: "#888"}}];
+    (r.data.hysteresis_intervals || []).forEach(([lo, hi]) => shapes.push({type: "rect", xref: "x", yref: "paper", x0: lo, x1: hi, y0: 0, y1: 1,
+      fillcolor: "#fee08b", opacity: 0.5, line: {width: 0}}));
+    Plotly.newPlot(el, traces, {...layoutBase, shapes, margin: {l: 60, r: 20, t: 20, b: 50},
+      xaxis: {title: {text: "speed V [m/s]"}}, yaxis: {title: {text: "theta amplitude [mrad]"}, rangemode: "tozero"},
+      legend: {orientation: "h", y: -0.3, yanchor: "top"}}, plotCfg);
+    el.dataset.branches = String(r.data.branches.length);
+    const hs = r.data.hysteresis_speed;
+    note.textContent = `Limit-cycle branches from every Hopf point in ${fmt(q.get("speed_min"))}–${fmt(q.get("speed_max"))} m/s: stable solid, unstable dashed; dotted: your speed.` +
+      (hs !== null ? ` Hysteresis: shimmy once started survives up to the fold at ${fmt(hs)} m/s (shaded).` : "") + ` ${r.data.note}`;
   }
 
   // ------------------------------------------------------------------ stability map
