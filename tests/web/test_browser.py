@@ -126,14 +126,14 @@ def test_prediction_page_draws_the_limit_cycle_branches_of_the_api(server, page_
     page.fill("#p-load", "150")      # shimmy below about 14.5 m/s: a Hopf point inside the 5-20 m/s envelope
     page.click("#predict-button")
     page.wait_for_selector("#verdict:has-text('L1 = 0.125')")
-    page.wait_for_selector("#cycles-note:not(:empty)", timeout=60_000)
     api = httpx.get(f"{server.base}/api/v1/limit-cycles", params={"gear": "bench-uav", "strut_outer_length": 0.125,
                                                                   "load": 150, "speed_min": 5, "speed_max": 20,
                                                                   "points": 60}, timeout=60).json()
     assert api["branches"], api
-    assert page.locator("#cycles").get_attribute("data-branches") == str(len(api["branches"])), \
-        page.locator("#cycles-note").inner_text()
+    # the page's first (default) condition has no Hopf point: wait for this condition's diagram
+    page.wait_for_selector(f"#cycles[data-branches='{len(api['branches'])}']", state="attached", timeout=60_000)
     assert page.locator("#cycles .scatterlayer .trace").count() >= len(api["branches"])
+    assert "Limit-cycle branches" in page.locator("#cycles-note").inner_text()
 
 
 def test_prediction_form_answers_first_then_fills_the_bench_features(server, page_as):
