@@ -80,13 +80,13 @@ class TokenBucketLimiter:
 
 
 #: Paths of the expensive reads (model computations and rendered plots), below ``/api/v1``.
-_EXPENSIVE_PATH = re.compile(r"^/api/v1/(predictions|stability-map|calibrations/[^/]+/plot\.png)/?$")
+_EXPENSIVE_PATH = re.compile(r"^/api/v1/(predictions|stability-map|limit-cycles|calibrations/[^/]+/plot\.png)/?$")
 _SPECTRUM_PATH = re.compile(r"^/api/v1/runs/[^/]+/(channels/[^/]+/)?spectrum/?$")
 
 
 def is_expensive(method: str, path: str, query: str, accept: str) -> bool:
     """True for the requests limited by ``expensive_rate_limit_per_minute``: ``/predictions`` (GET, POST),
-    ``/stability-map``, ``/calibrations/{id}/plot.png`` and a run's or a channel's spectrum as PNG
+    ``/stability-map``, ``/limit-cycles``, ``/calibrations/{id}/plot.png`` and a run's or a channel's spectrum as PNG
     (``format=png``, percent-encoded or not, or an ``Accept`` of images without JSON). Preflights (OPTIONS)
     and HEAD are not."""
     if method not in ("GET", "POST"):

@@ -129,3 +129,10 @@ def test_the_time_budget_cuts_the_branches_or_answers_503(calibrated):
         assert "time_budget" in reasons
     else:
         assert r.json()["error"]["code"] == "over_budget" and "Retry-After" in r.headers
+
+
+def test_limit_cycles_count_as_expensive_reads():
+    from service.ratelimit import is_expensive
+
+    assert is_expensive("GET", "/api/v1/limit-cycles", "gear=paper-nlg&format=png", "")
+    assert not is_expensive("OPTIONS", "/api/v1/limit-cycles", "", "")
