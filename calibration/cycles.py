@@ -63,7 +63,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -668,6 +668,10 @@ class CycleBranch:
         Continuation parameter.
     outputs : tuple[str, ...]
         Names of the amplitudes.
+    straight_rolling_stable : bool or None
+        Whether straight rolling is linearly stable in the middle of :attr:`hysteresis` (every eigenvalue, not
+        only the critical pair's: another pair may be unstable there); None without a hysteresis interval or
+        when not checked (set by :func:`limit_cycles`).
     """
 
     hopf: HopfStart
@@ -680,6 +684,7 @@ class CycleBranch:
     elapsed_s: float = 0.0
     newton_iterations: int = 0
     _orbits: list[np.ndarray] = field(default_factory=list, repr=False)
+    straight_rolling_stable: bool | None = None
 
     @property
     def parameter(self) -> np.ndarray:
@@ -708,8 +713,8 @@ class CycleBranch:
     @property
     def hysteresis(self) -> tuple[float, float] | None:
         """The interval between p_c and the first fold (sorted) for a subcritical Hopf point whose branch folds;
-        else None. It lies on the side of p_c where straight rolling is linearly stable: there a large stable
-        cycle coexists with it."""
+        else None. It lies on the side of p_c where the critical pair is stable: there straight rolling (when no
+        other pair is unstable, :attr:`straight_rolling_stable`) coexists with a large stable cycle."""
         if self.hopf.l1 <= 0 or not self.folds:
             return None
         pf = self.folds[0].parameter
@@ -726,6 +731,7 @@ class CycleBranch:
                 "points": [pt.to_dict() for pt in self.points], "events": [e.to_dict() for e in self.events],
                 "folds": [e.parameter for e in self.folds],
                 "hysteresis_interval": list(hyst) if hyst else None,
+                "straight_rolling_stable_in_interval": self.straight_rolling_stable,
                 "stop_reason": self.stop_reason, "stop_message": self.stop_message}
 
 
@@ -1269,8 +1275,12 @@ def limit_cycles(gear: Gear, value_range: tuple[float, float], *, parameter: str
         left = None if max_seconds is None else max(max_seconds - (time.perf_counter() - t0), 0.0)
         hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
                         omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
-        branches.append(continue_cycles(system, hs, (lo, hi), outputs=C, output_names=names, max_points=max_points,
-                                        max_seconds=left, check=check, **settings))
+        b = continue_cycles(system, hs, (lo, hi), outputs=C, output_names=names, max_points=max_points,
+                            max_seconds=left, check=check, **settings)
+        if b.hysteresis is not None:
+            lam = np.linalg.eigvals(system.linear(0.5 * sum(b.hysteresis)))
+            b = replace(b, straight_rolling_stable=bool(np.all(lam.real < 0)))
+        branches.append(b)
     return LimitCycleDiagram(gear.name, system.parameter, UNITS[system.parameter], (lo, hi), branches,
                              dict(conditions), z_m)
 

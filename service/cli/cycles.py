@@ -66,7 +66,7 @@ def limit_cycles_cmd(
                          f"(theta {1e3 * e.point.amplitudes['theta']:.4f} mrad)")
         if b.hysteresis is not None:
             lines.append(f"    hysteresis interval [{b.hysteresis[0]:.6f}, {b.hysteresis[1]:.6f}] m/s: shimmy once "
-                         f"started persists down to the fold")
+                         f"started persists across the Hopf point up to the fold")
     if png is not None:
         from service.plots.calibration import figure_bytes
         from service.plots.cycles import plot_limit_cycles

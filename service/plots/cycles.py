@@ -29,7 +29,7 @@ _PARAM = {"speed": ("speed V [m/s]", 1.0), "load": ("load F_z [kN]", 1e-3),
 
 
 def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
-    """Index ranges [a, b] (inclusive, sharing their end points) of equal stability."""
+    """Index ranges [a, b] (inclusive, sharing their end points) over which the flag is ``flags[a]``."""
     out, start = [], 0
     for k in range(1, len(flags)):
         if flags[k] != flags[k - 1]:
@@ -69,7 +69,7 @@ def plot_limit_cycles(diagram: LimitCycleDiagram, output: str = "theta", *, titl
         y = np.concatenate([[0.0], b.amplitude(output)]) * fy
         st = np.concatenate([[b.stable[0] if len(b.points) else False], b.stable])
         for a, c in _runs(st):
-            ax.plot(x[a:c + 1], y[a:c + 1], color=colour, lw=1.8, ls="-" if st[c] else "--")
+            ax.plot(x[a:c + 1], y[a:c + 1], color=colour, lw=1.8, ls="-" if st[a] else "--")
         ax.plot([b.hopf.parameter * fx], [0.0], "o", mfc="white", mec=colour, ms=8, zorder=5)
         for e in b.events:
             marker = {"fold": "D", "period_doubling": "X", "torus": "P"}.get(e.kind, "x")
@@ -84,6 +84,9 @@ def plot_limit_cycles(diagram: LimitCycleDiagram, output: str = "theta", *, titl
                Line2D([], [], color="0.3", ls="--", label="unstable cycle"),
                Line2D([], [], marker="o", mfc="white", mec="0.3", ls="", label="Hopf point"),
                Line2D([], [], marker="D", color="k", ls="", label="fold of cycles")]
+    kinds = {e.kind for b in diagram.branches for e in b.events}
+    marks = (("torus", "P", "torus (Neimark-Sacker)"), ("period_doubling", "X", "period doubling"))
+    handles += [Line2D([], [], marker=m, color="k", ls="", label=text) for kind, m, text in marks if kind in kinds]
     handles += [Line2D([], [], color=c, label=f"{k} mode") for k, c in LABEL_COLOURS.items()
                 if any(b.hopf.label == k for b in diagram.branches)]
     ax.legend(handles=handles, loc="best", fontsize=8)

@@ -402,3 +402,11 @@ def test_prediction_at_an_unstable_condition_reports_the_limit_cycle(bench):
     quick = predict(bench, cal, Condition(strut_outer_length=0.17, speed=9.0, load=150.0), features=False,
                     n_samples=20)
     assert "limit_cycle" not in quick            # with the features only (the dashboard's quick verdict)
+
+
+def test_hysteresis_interval_says_whether_straight_rolling_is_stable_there(subcritical, paper):
+    d, b = subcritical
+    assert b.straight_rolling_stable is True
+    assert d.to_dict()["branches"][0]["straight_rolling_stable_in_interval"] is True
+    d400 = limit_cycles(paper, (4.0, 6.0), load=400e3, max_points=60, stop_at_fold=True)
+    assert d400.branches[0].straight_rolling_stable is False      # the lateral pair is unstable there

@@ -550,7 +550,7 @@ const shimmy = (() => {
       let start = 0;
       for (let k = 1; k <= pts.length; k++) {
         if (k === pts.length || pts[k].s !== pts[k - 1].s) {
-          const seg = pts.slice(start, Math.min(k + 1, pts.length)), stable = pts[Math.min(k, pts.length - 1)].s;
+          const seg = pts.slice(start, Math.min(k + 1, pts.length)), stable = pts[start].s;
           traces.push({x: seg.map((q) => q.v), y: seg.map((q) => q.a), mode: "lines", type: "scatter", showlegend: false,
                        line: {color: col, dash: stable ? "solid" : "dash"},
                        hovertemplate: `V = %{x:.3f} m/s<br>theta = %{y:.2f} mrad<extra>${esc(b.hopf.label)}, ${stable ? "stable" : "unstable"}</extra>`});
