@@ -77,7 +77,7 @@ from calibration.model import IDX, STATE, jacobian_point, model_parameters, rhs_
 
 __all__ = [
     "BranchPoint", "CycleBranch", "CycleError", "CycleEvent", "HopfStart", "LimitCycleDiagram",
-    "ModelSystem", "NoHopfPointError", "OdeSystem", "SingularJacobianError", "continue_cycles",
+    "ModelSystem", "NoHopfPointError", "OdeSystem", "SingularJacobianError", "continue_cycles", "diagram_band",
     "hopf_start", "limit_cycle_at", "limit_cycles", "model_outputs", "solve_cycle",
 ]
 
@@ -1355,3 +1355,97 @@ def limit_cycle_at(gear: Gear, speed: float, speed_range: tuple[float, float], *
     b, pt = next(((b, p) for b, p in found if p.stable), found[0])
     return {"speed": pt.parameter, "amplitudes": dict(pt.amplitudes), "frequency_hz": 1.0 / pt.period,
             "period": pt.period, "stable": pt.stable, "hopf": b.hopf.to_dict()}
+
+
+#: Step in the fitted (logarithmic) coordinates of the band's central differences [-].
+BAND_STEP = 1e-3
+
+
+def diagram_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, z_m: float | None = None,
+                 max_points: int = 200, hopf_samples: int = 200, **conditions: Any) -> list[dict[str, Any]]:
+    """Standard deviations of each branch's Hopf speed and fold speed under a calibration's covariance.
+
+    The linearisation of the critical speed (:mod:`calibration.predict`): sigma = sqrt(g^T Sigma g), with g the
+    derivative with respect to the fitted internal parameters (ln theta for positive ones) by central differences
+    of step :data:`BAND_STEP`, Sigma the calibration's covariance. For each perturbed coefficient set the Hopf
+    point is solved again (:func:`calibration.hopf.critical_values`, the crossing nearest the branch's with the
+    same direction) and, when the branch folds, its branch is continued again to the first fold.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    cal : CalibrationResult
+        The calibration (:class:`calibration.fit.CalibrationResult`): point values and covariance.
+    diagram : LimitCycleDiagram
+        The diagram at the point values (:func:`limit_cycles` with the calibrated overrides).
+    z_m : float, optional
+        Vibrometer spot [m] (as for the diagram).
+    max_points : int
+        Orbits per re-continued branch at most.
+    hopf_samples : int
+        Samples of each Hopf-point search.
+    **conditions
+        The fixed conditions of the diagram (without the calibrated coefficients) [SI].
+
+    Returns
+    -------
+    list of dict
+        Per branch: ``hopf_std`` [m/s] and ``fold_std`` [m/s] (None without a fold), ``method`` ``linearised``;
+        all None when the calibration has no covariance.
+    """
+    from calibration.bench import calibrated_overrides
+    from calibration.hopf import critical_values
+
+    names = list(cal.parameters)
+    cov = cal.log_covariance()
+    empty = [{"hopf_std": None, "fold_std": None, "method": "linearised"} for _ in diagram.branches]
+    if cov is None or not np.all(np.isfinite(cov)) or not names:
+        return empty
+    logs = [cal.parameters[n].log for n in names]
+    centre = np.array([math.log(cal.parameters[n].value) if lg else cal.parameters[n].value
+                       for n, lg in zip(names, logs, strict=True)])
+    lo, hi = diagram.value_range
+    n_br = len(diagram.branches)
+    grads_h = np.full((n_br, len(names)), np.nan)
+    grads_f = np.full((n_br, len(names)), np.nan)
+    for j in range(len(names)):
+        vals: list[list[tuple[float, float | None]]] = []
+        for sign in (1.0, -1.0):
+            x = centre.copy()
+            x[j] += sign * BAND_STEP
+            theta = dict(cal.fixed)
+            theta.update({n: (math.exp(v) if lg else v) for n, lg, v in zip(names, logs, x, strict=True)})
+            over = {**conditions, **calibrated_overrides(theta)}
+            found = critical_values(gear, diagram.parameter, (lo, hi), variant=cal.variant, samples=hopf_samples,
+                                    **over)
+            system = ModelSystem(gear, diagram.parameter, cal.variant, **over)
+            C, out_names = model_outputs(z_m)
+            row = []
+            for b in diagram.branches:
+                same = [c for c in found if (c.slope > 0) == (b.hopf.slope > 0)]
+                if not same:
+                    row.append((math.nan, None))
+                    continue
+                c = min(same, key=lambda c: abs(c.value - b.hopf.parameter))
+                fold = None
+                if b.folds:
+                    hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
+                                    omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
+                    nb = continue_cycles(system, hs, (lo, hi), outputs=C, output_names=out_names,
+                                         max_points=max_points, stop_at_fold=True)
+                    fold = nb.folds[0].parameter if nb.folds else None
+                row.append((c.value, fold))
+            vals.append(row)
+        for k in range(n_br):
+            (hp, fp), (hm, fm) = vals[0][k], vals[1][k]
+            grads_h[k, j] = (hp - hm) / (2 * BAND_STEP)
+            if fp is not None and fm is not None:
+                grads_f[k, j] = (fp - fm) / (2 * BAND_STEP)
+    out = []
+    for k in range(n_br):
+        gh, gf = grads_h[k], grads_f[k]
+        out.append({"hopf_std": float(math.sqrt(max(gh @ cov @ gh, 0.0))) if np.all(np.isfinite(gh)) else None,
+                    "fold_std": float(math.sqrt(max(gf @ cov @ gf, 0.0))) if np.all(np.isfinite(gf)) else None,
+                    "method": "linearised"})
+    return out

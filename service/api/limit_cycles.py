@@ -12,8 +12,10 @@ why it stopped (``stop_reason``: ``range_end``, ``max_points``, ``time_budget``,
 Coefficients as for the stability map (:mod:`service.api.maps`): with a calibration (``latest`` or an id; the
 default is the gear's latest succeeded one when it has any) its fitted values enter as in
 :func:`calibration.bench.calibrated_overrides`, under its model variant; ``calibration=nominal`` uses the gear
-file's coefficients. No uncertainty band is computed for the branches (each band would cost one branch per
-fitted parameter); the answer says so in ``note``.
+file's coefficients. With a calibration (and ``band=true``, the default) ``band`` holds, per branch, the
+standard deviation of its Hopf speed and of its fold speed from the calibration's covariance, by the
+linearisation of the critical speed (:func:`calibration.cycles.diagram_band`); the amplitudes carry no band
+(``note``).
 
 Envelope: the strut length, load, pressure and the speed range are checked against the gear's envelope before
 anything is computed (422 ``outside_envelope`` unless ``extrapolate=true``; 422 ``outside_model_domain`` outside
@@ -38,7 +40,7 @@ from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo,
 from sqlalchemy import Engine
 
 from calibration.bench import calibrated_overrides
-from calibration.cycles import NoHopfPointError, SingularJacobianError, limit_cycles
+from calibration.cycles import NoHopfPointError, SingularJacobianError, diagram_band, limit_cycles
 from calibration.gear import SCHEMA, Gear, check_condition, check_domain, envelope
 from calibration.parameters import QUANTITIES
 from service import gears
@@ -60,8 +62,8 @@ MAX_POINTS = 400
 #: Share of the compute budget the branches may use before they stop by themselves [-].
 BUDGET_SHARE = 0.8
 #: What the answer says about the uncertainty band.
-BAND_NOTE = ("no uncertainty band: the branches are computed at the coefficients' point values (a band would cost "
-             "one branch per fitted parameter); the critical speeds' standard deviations are in /predictions")
+BAND_NOTE = ("the orbits are computed at the coefficients' point values; with a calibration, `band` gives the "
+             "standard deviation of each branch's Hopf and fold speeds (linearised), no band of the amplitudes")
 
 
 class LimitCycleQuery(BaseModel):
@@ -86,6 +88,7 @@ class LimitCycleQuery(BaseModel):
                                     description="`latest`, an id, or `nominal` (the gear file's coefficients); "
                                                 "default the latest succeeded calibration if any, else nominal")
     output: Literal["theta", "phi", "velocity"] = Field("theta", description="amplitude drawn in the PNG")
+    band: bool = Field(True, description="with a calibration: the standard deviations of the Hopf and fold speeds")
     extrapolate: bool = Field(False, description="compute even outside the gear's envelope (the answer says "
                               "`extrapolated: true`)")
     format: Literal["json", "png"] = Field("json", description="`json` or `png`")
@@ -139,12 +142,15 @@ def _build(gear: Gear, loaded: LoadedCalibration | None, version: int, q: LimitC
             raise ApiError(422, "no_hopf_point", str(exc), field="speed_min") from None
         except SingularJacobianError as exc:
             raise ApiError(422, "singular_jacobian", str(exc), field="speed_min") from None
+        band = None
+        if loaded is not None and q.band:
+            band = diagram_band(gear, loaded.result, diagram, z_m=q.z_m, max_points=q.points, **fixed)
         doc = jsonable(diagram.to_dict())
         doc.update({"calibration_id": loaded.id if loaded else None,
                     "calibration": str(loaded.id) if loaded else "nominal", "gear_version": version,
                     "variant": variant or gear.variant, "extrapolated": extrapolated,
                     "coefficients": ({k: float(v) for k, v in loaded.result.values().items()} if loaded
-                                     else "nominal"), "band": None, "note": BAND_NOTE})
+                                     else "nominal"), "band": band, "note": BAND_NOTE})
         entry = {"diagram": diagram, "doc": doc, "rendered": {}}
     key = "json" if q.format == "json" else f"png:{q.output}"
     if key not in entry["rendered"]:
@@ -182,7 +188,7 @@ async def get_limit_cycles(request: Request, query: Annotated[LimitCycleQuery, Q
     extrapolated = check_cycle_envelope(gear, q, fixed)   # before any computation
     ident = loaded.id if loaded else ("nominal", gear.sha256)
     key = ("limit-cycles", ident, q.gear, q.speed_min, q.speed_max, tuple(sorted(fixed.items())), q.z_m, q.points,
-           extrapolated)
+           q.band, extrapolated)
     entry = store.maps.get(key)
     rendered = "json" if q.format == "json" else f"png:{q.output}"
     if entry is None or rendered not in entry["rendered"]:

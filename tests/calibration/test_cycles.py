@@ -410,3 +410,31 @@ def test_hysteresis_interval_says_whether_straight_rolling_is_stable_there(subcr
     assert d.to_dict()["branches"][0]["straight_rolling_stable_in_interval"] is True
     d400 = limit_cycles(paper, (4.0, 6.0), load=400e3, max_points=60, stop_at_fold=True)
     assert d400.branches[0].straight_rolling_stable is False      # the lateral pair is unstable there
+
+
+def test_band_of_the_fold_speed_is_the_linearised_spread(paper):
+    """One fitted coefficient (k_lambda = 0.3, the paper's, sigma 5 % in ln): the band's fold std against folds
+    re-solved at k_lambda e^(+-0.01)."""
+    from calibration.cycles import diagram_band
+    from calibration.fit import CalibrationResult, ParameterEstimate
+
+    sigma = 0.05
+    est = {"k_lambda": ParameterEstimate(0.3, 0.3 * sigma, 0.3, 0.03, 3.0, True)}
+    cal = CalibrationResult(parameters=est, correlation={}, chisqr=0.0, redchi=1.0, aic=0.0, bic=0.0, ndata=10,
+                            nvarys=1, nfev=0, success=True, message="", residuals=[], warnings=[],
+                            identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
+                            covariance=[[sigma ** 2]])
+    kw = {"load": 400e3}
+    d = limit_cycles(paper, (4.0, 6.0), variant="paper", max_points=60, stop_at_fold=True, k_lambda=0.3,
+                     hopf_samples=40, **kw)
+    (band,) = diagram_band(paper, cal, d, max_points=60, hopf_samples=40, **kw)
+
+    def fold(k):
+        b = limit_cycles(paper, (4.0, 6.0), variant="paper", max_points=60, stop_at_fold=True, k_lambda=k,
+                          hopf_samples=40, **kw)
+        return b.branches[0].folds[0].parameter, b.branches[0].hopf.parameter
+
+    (fp, hp), (fm, hm) = fold(0.3 * math.exp(0.01)), fold(0.3 * math.exp(-0.01))
+    assert band["fold_std"] == pytest.approx(abs(fp - fm) / 0.02 * sigma, rel=0.02)
+    assert band["hopf_std"] == pytest.approx(abs(hp - hm) / 0.02 * sigma, rel=0.02)
+    assert band["fold_std"] > 0 and band["method"] == "linearised"

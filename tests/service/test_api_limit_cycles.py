@@ -42,7 +42,7 @@ def test_nominal_branches_equal_the_science_layer(client):
     assert r.status_code == 200, r.text
     doc = r.json()
     assert doc["calibration"] == "nominal" and doc["calibration_id"] is None and doc["extrapolated"] is False
-    assert "no uncertainty band" in doc["note"] and doc["band"] is None
+    assert "no band of the amplitudes" in doc["note"] and doc["band"] is None      # nominal: no covariance
     gear = load_gear("paper-nlg")
     hopf = [c.value for c in critical_speeds(gear, (2.0, 120.0), strut_outer_length=1.688)]
     assert [b["hopf"]["parameter"] for b in doc["branches"]] == pytest.approx(hopf, rel=1e-9)
@@ -94,6 +94,14 @@ def test_calibrated_branches_use_the_fitted_coefficients(client, calibrated):
                           **calibrated_overrides(cal.values())).to_dict()
     assert _amplitudes(doc) == pytest.approx(_amplitudes(direct), rel=1e-9)
     assert all(pt["amplitudes"]["velocity"] > 0 for b in doc["branches"] for pt in b["points"])
+    # the band of the Hopf speed is the critical speed's standard deviation of /predictions (same linearisation)
+    (branch,) = doc["branches"]
+    (band,) = doc["band"]
+    pred = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 10.0,
+                                                     "load": 150.0, "features": "false"}).json()
+    crit = min(pred["critical_speeds"], key=lambda c: abs(c["speed"] - branch["hopf"]["parameter"]))
+    assert crit["speed"] == pytest.approx(branch["hopf"]["parameter"], rel=1e-8)
+    assert band["hopf_std"] == pytest.approx(crit["std"], rel=2e-2) and band["fold_std"] is None
 
 
 @pytest.mark.parametrize("params,status,code,field", [
