@@ -16,8 +16,6 @@ from service.calibrations import get_calibration, result_of_row
 from service.db import make_engine, session_scope
 from tests.service.jobs_support import fast_settings
 
-pytest_plugins = ["tests.service.conftest_jobs"]
-
 PAPER = {"gear": "paper-nlg", "calibration": "nominal", "speed_min": 2.0, "speed_max": 120.0, "points": 12}
 #: The bench gear where straight rolling shimmies (150 N: Hopf points at 1.3 and 14.5 m/s).
 BENCH = {"gear": "bench-uav", "speed_min": 5.0, "speed_max": 20.0, "load": 150.0, "points": 8}
