@@ -17,21 +17,25 @@ add ``to_frame()``: one definition of every field. The tables are those of :mod:
 the same columns as the exports ``format=csv`` (units in the names: ``speed_m_s``).
 
 Every error answer raises :class:`ShimmylabError` with the API's ``code``, ``field`` and ``message``
-(and the HTTP ``status``); a server that cannot be reached raises it too (``code`` ``connection_error``).
+(and the HTTP ``status``); a server that cannot be reached raises it too (``code`` ``connection_error``, or
+``timeout`` past the client's timeout), and so does an answer that is not JSON (``invalid_response``).
 """
 
 from __future__ import annotations
 
 import json
+import numbers
 import os
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from datetime import date, datetime
 from itertools import product
 from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 
 from service import tables_export as tx
 from service.api.calibrations import CalibrationAccepted, CalibrationDetail, CalibrationPage
@@ -243,6 +247,9 @@ class Client:
         """Send a request to ``/api/v1{path}``; :class:`ShimmylabError` for an error answer or none."""
         try:
             r = self.http.request(method, path, **kw)
+        except httpx.TimeoutException as exc:
+            raise ShimmylabError(None, "timeout", f"{method} {self.url}/api/v1{path}: no answer within the client's "
+                                 f"timeout ({exc}); a larger Client(timeout=...) [s] waits longer") from exc
         except httpx.TransportError as exc:
             raise ShimmylabError(None, "connection_error", f"{method} {self.url}/api/v1{path}: {exc}") from exc
         if r.status_code >= 400:
@@ -250,7 +257,15 @@ class Client:
         return r
 
     def _json(self, method: str, path: str, **kw: Any) -> Any:
-        return self.request(method, path, **kw).json()
+        """The JSON document of a success answer; :class:`ShimmylabError` ``invalid_response`` when the body is not
+        JSON (a proxy's login page, a URL that is not a shimmylab server)."""
+        r = self.request(method, path, **kw)
+        try:
+            return r.json()
+        except ValueError as exc:
+            raise ShimmylabError(r.status_code, "invalid_response", f"{method} {self.url}/api/v1{path} answered "
+                                 f"{r.headers.get('content-type', 'no content type')}, not JSON: "
+                                 f"{r.text[:200]!r}") from exc
 
     # ------------------------------------------------------------------------------------------ runs
 
@@ -265,6 +280,8 @@ class Client:
                                      "strut_outer_length_min": strut_outer_length_min,
                                      "strut_outer_length_max": strut_outer_length_max, "speed_min": speed_min,
                                      "speed_max": speed_max}.items() if v is not None}
+        if limit is not None and limit < 0:
+            raise ValueError(f"limit = {limit}: expected a count >= 0, or None for every matching run")
         items: list[Any] = []
         total = 0
         at = offset
@@ -291,10 +308,10 @@ class Client:
         ``progress(bytes_sent, bytes_total)`` is called as the file goes out."""
         fields = {k: _form_value(v) for k, v in metadata.items() if v is not None}
         if channels is not None:
-            fields["channels"] = json.dumps(list(channels))
+            fields["channels"] = json.dumps(list(channels), default=_json_scalar)
         body, length, ctype = _multipart(Path(path), fields, progress)
-        r = self.request("POST", "/runs", content=body, headers={"Content-Type": ctype, "Content-Length": str(length)})
-        return Upload.model_validate(r.json())
+        return Upload.model_validate(self._json("POST", "/runs", content=body, headers={
+            "Content-Type": ctype, "Content-Length": str(length)}))
 
     # -------------------------------------------------------------------------------- calibrations
 
@@ -385,9 +402,8 @@ class Client:
     def register_gear(self, path: str | Path, *, name: str | None = None) -> GearRegisteredOut:
         """Register a gear file (TOML): a new version (``created``), or the existing one with the same content."""
         params = {"name": name} if name else None
-        r = self.request("POST", "/gears", content=Path(path).read_bytes(), params=params,
-                         headers={"Content-Type": "application/toml"})
-        return GearRegisteredOut.model_validate(r.json())
+        return GearRegisteredOut.model_validate(self._json("POST", "/gears", content=Path(path).read_bytes(),
+                                                           params=params, headers={"Content-Type": "application/toml"}))
 
     # ------------------------------------------------------------------------------------- exports
 
@@ -411,7 +427,25 @@ def _flag(value: bool) -> str:
 
 
 def _form_value(value: Any) -> str:
-    return repr(value) if isinstance(value, float) else str(value)
+    """The text of a form field: a number as the shortest text of its double (numpy scalars too: the ``repr`` of
+    ``numpy.float64(0.17)`` is ``np.float64(0.17)``, which the API cannot read), a flag as ``true``/``false``, a
+    time as ISO 8601."""
+    if isinstance(value, bool | np.bool_):
+        return _flag(bool(value))
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        return repr(float(value))
+    if isinstance(value, datetime | date):
+        return value.isoformat()
+    return str(value)
+
+
+def _json_scalar(value: Any) -> Any:
+    """A numpy scalar as the Python number ``json`` writes (a channel's ``point`` from a DataFrame)."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")
 
 
 def _error(r: httpx.Response) -> ShimmylabError:

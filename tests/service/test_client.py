@@ -250,3 +250,81 @@ def test_dashboard_download_buttons_give_the_exports(lab):
         pd.testing.assert_frame_equal(csv_frame(web.get(href)),
                                       lab.calibration(lab.calibration_id).to_frame("residuals"), check_exact=True)
         assert 'id="m-csv"' in web.get("/map").text
+
+
+# ------------------------------------------------------------------ without a server (httpx.MockTransport)
+
+
+def mock_client(handler) -> Client:
+    return Client("http://lab.invalid", api_key="shm_test", transport=httpx.MockTransport(handler))
+
+
+def test_upload_sends_numpy_and_pandas_values_as_numbers(tmp_path):
+    """Metadata read from a test plan in pandas (numpy scalars) goes out as the numbers, not as their repr
+    (``np.float64(0.17)``, which the API refuses); a channel mapping with numpy integers is JSON."""
+    sent: list[bytes] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        sent.append(request.read())
+        return httpx.Response(422, json={"error": {"code": "stop", "message": "seen", "field": None}})
+
+    path = tmp_path / "r.uff"
+    path.write_bytes(b"record bytes")
+    plan = pd.DataFrame({"L1": [0.17], "V": [10.0], "point": [7]})
+    row = plan.iloc[0]
+    with mock_client(handler) as lab, pytest.raises(ShimmylabError):
+        lab.upload(path, {"gear": "bench-uav", "strut_outer_length": row["L1"], "speed": np.float32(12.5),
+                          "record": np.int64(3)},
+                   channels=[{"point": plan["point"][0], "role": "lateral", "position": np.float64(0.08)}])
+    body = sent[0].decode()
+    assert "np." not in body
+    for name, text in (("strut_outer_length", "0.17"), ("speed", "12.5"), ("record", "3")):
+        assert f'name="{name}"\r\n\r\n{text}\r\n' in body
+    assert '[{"point": 7, "role": "lateral", "position": 0.08}]' in body
+
+
+def test_answers_that_are_not_json_or_come_late_raise_the_client_error():
+    html_page = mock_client(lambda r: httpx.Response(200, text="<html>proxy sign-in</html>",
+                                                     headers={"content-type": "text/html"}))
+    with pytest.raises(ShimmylabError) as err:
+        html_page.runs()
+    assert (err.value.status, err.value.code) == (200, "invalid_response") and "text/html" in err.value.message
+
+    def late(request: httpx.Request) -> httpx.Response:
+        raise httpx.ReadTimeout("timed out", request=request)
+
+    with pytest.raises(ShimmylabError) as err:
+        mock_client(late).gears()
+    assert (err.value.status, err.value.code) == (None, "timeout")
+    with pytest.raises(ShimmylabError) as err:
+        mock_client(lambda r: httpx.Response(502, text="<html>Bad gateway</html>")).gears()
+    assert (err.value.status, err.value.code) == (502, "http_502")
+    with pytest.raises(ValueError, match="limit"):
+        html_page.runs(limit=-1)
+
+
+def job_doc(status: str, calibration_id: int | None = None, error: str | None = None) -> dict:
+    return {"id": 7, "kind": "calibration", "gear": "bench-uav", "status": status, "calibration_id": calibration_id,
+            "error": error, "attempts": 1, "progress": {"stage": status}, "message": None, "request": {},
+            "queue_job_id": None, "created_at": None, "started_at": None, "finished_at": None, "links": {}}
+
+
+def test_job_wait_reports_failure_and_timeout():
+    accepted = {"job_id": 7, "status": "queued", "location": "/api/v1/jobs/7", "job": job_doc("queued")}
+
+    def failing(request: httpx.Request) -> httpx.Response:
+        if request.method == "POST":
+            return httpx.Response(202, json=accepted)
+        return httpx.Response(200, json=job_doc("failed", error="the fit did not converge"))
+
+    with mock_client(failing) as lab:
+        seen: list[str] = []
+        with pytest.raises(ShimmylabError) as err:
+            lab.calibrate("bench-uav").wait(poll=0.01, progress=lambda job: seen.append(job.status))
+    assert (err.value.code, err.value.field) == ("job_failed", "job_id") and "did not converge" in err.value.message
+    assert seen == ["failed"]
+    with mock_client(lambda r: httpx.Response(202 if r.method == "POST" else 200,
+                                              json=accepted if r.method == "POST" else job_doc("running"))) as lab:
+        with pytest.raises(ShimmylabError) as err:
+            lab.calibrate("bench-uav").wait(timeout=0.05, poll=0.01)
+    assert err.value.code == "timeout"
