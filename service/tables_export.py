@@ -13,12 +13,19 @@ count or an id, or text. A long table whose values have different units (a calib
 ``unit`` column instead.
 
 Values are the API's numbers unchanged: CSV cells hold ``repr(float)`` (the shortest text that reads back to
-the same double), missing values are empty cells. ``pandas.read_csv(..., float_precision="round_trip")``
-gives back exactly the frame of ``.to_frame()``; pandas' default float parser may differ in the last bit.
-dtypes follow what ``read_csv`` infers: float64 for quantities (NaN when missing), int64 for counts and ids
-(float64 when one is missing), bool for flags (object when one is missing), text as object (NaN when
-missing or empty; a text column that is empty throughout is float64 NaN). Lists (quality flags) are one
-text cell joined with ``;``.
+the same double), missing values are empty cells. Text is unchanged too, but for one thing: a user's text
+(:data:`USER_TEXT`: label, operator, notes, file and gear names) that begins with ``=``, ``+``, ``-``, ``@``, a
+tab or a carriage return (a label ``=HYPERLINK(...)``, notes ``- rerun``) gets a leading ``'`` in the CSV, so
+that a spreadsheet shows it as text instead of running it as a formula (:data:`FORMULA_PREFIXES`); only such a
+cell reads back with that ``'`` (the DataFrames and Parquet keep the text as stored).
+``pandas.read_csv(..., float_precision="round_trip")`` gives back exactly the frame of ``.to_frame()``; pandas'
+default float parser may differ in the last bit. dtypes follow what ``read_csv`` infers: float64 for
+quantities (NaN when missing), int64 for counts and ids (float64 when one is missing), bool for flags (object
+when one is missing), text as object (NaN when missing or empty; a text column that is empty throughout is
+float64 NaN). Lists (quality flags) are one text cell joined with ``;``. Where ``read_csv`` cannot know better
+it differs: a table without rows reads back with every column object (the frame keeps the dtypes above), and a
+user's text that reads as a number or as pandas' missing marks (a label ``007`` or ``NA``) reads back as one;
+``read_csv(..., dtype={"label": str}, keep_default_na=False, na_values=[""])`` keeps such text.
 """
 
 from __future__ import annotations
@@ -29,12 +36,19 @@ import math
 import re
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Literal
 
 Kind = Literal["int", "float", "bool", "str"]
 Row = Mapping[str, Any]
 #: Rows per CSV chunk of a streamed export [-].
 CSV_CHUNK_ROWS = 500
+#: The first characters that make a spreadsheet read a cell as a formula (OWASP, CSV injection); a text cell of
+#: the CSV that starts with one of them is written with a leading ``'``.
+FORMULA_PREFIXES = ("=", "+", "-", "@", "\t", "\r")
+#: The text columns a user writes (upload metadata, file names, gear names); the server's own text (units such as
+#: ``-``, roles, class names) is written as it is.
+USER_TEXT = frozenset({"label", "gear", "operator", "notes", "source_filename"})
 
 
 @dataclass(frozen=True)
@@ -329,15 +343,22 @@ def _cell(kind: Kind, value: Any) -> Any:
     return str(value)
 
 
+def _user_cell(value: Any) -> str:
+    """The CSV cell of a user's text (:data:`USER_TEXT`): a leading ``'`` where a spreadsheet would see a formula."""
+    text = _cell("str", value)
+    return "'" + text if text.startswith(FORMULA_PREFIXES) else text
+
+
 def csv_chunks(columns: Sequence[Column], rows: Iterable[Row], chunk_rows: int = CSV_CHUNK_ROWS) -> Iterator[str]:
     """The CSV text of ``rows`` (header first), in chunks of ``chunk_rows`` rows: a streamed export holds one
     chunk at a time."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow([c.name for c in columns])
+    cells = [_user_cell if c.kind == "str" and c.name in USER_TEXT else partial(_cell, c.kind) for c in columns]
     n = 0
     for row in rows:
-        writer.writerow([_cell(c.kind, c.get(row)) for c in columns])
+        writer.writerow([cell(c.get(row)) for cell, c in zip(cells, columns, strict=True)])
         n += 1
         if n % chunk_rows == 0:
             yield buf.getvalue()

@@ -328,3 +328,19 @@ def test_job_wait_reports_failure_and_timeout():
         with pytest.raises(ShimmylabError) as err:
             lab.calibrate("bench-uav").wait(timeout=0.05, poll=0.01)
     assert err.value.code == "timeout"
+
+
+def test_csv_export_keeps_formulas_out_of_spreadsheets():
+    """A label or note that a spreadsheet would run as a formula is written with a leading quote; the server's
+    own text (the unit ``-``) and negative numbers are written as they are."""
+    runs = [{"run_id": 1, "label": '=HYPERLINK("http://x","y")', "notes": "- rerun", "operator": "@me",
+             "gear": "bench-uav", "speed": -0.0, "unit": "-"}]
+    text = tx.csv_text(tx.RUN_COLUMNS, runs)
+    back = pd.read_csv(io.StringIO(text))
+    assert back.loc[0, "label"] == "'=HYPERLINK(\"http://x\",\"y\")"
+    assert (back.loc[0, "notes"], back.loc[0, "operator"], back.loc[0, "gear"]) == ("'- rerun", "'@me", "bench-uav")
+    assert back.loc[0, "unit"] == "-" and back.loc[0, "speed_m_s"] == 0.0
+    cal = {"id": 1, "parameters": {"k_lambda": {"value": -1.5, "stderr": 0.1}}, "fixed": {}}
+    assert tx.csv_text(tx.COEFFICIENT_COLUMNS, tx.coefficient_rows(cal)).splitlines()[1].split(",")[4:7] == \
+        ["-1.5", "0.1", "-"]
+    assert tx.frame(tx.RUN_COLUMNS, runs).loc[0, "label"] == runs[0]["label"]  # the frame keeps the text
