@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from calibration.errors import ShimmyError
-from calibration.gear import SCHEMA, SWITCH_VALUES, SWITCHES
+from calibration.gear import BENCH_SCHEMA, SCHEMA, SWITCH_VALUES, SWITCHES
 
 __all__ = [
     "ALIASES", "DEPRECATED", "PLANE_CONDITIONS", "QUANTITIES", "ParameterError", "Quantity", "canonical_name",
@@ -89,7 +89,10 @@ DEPRECATED: dict[str, str] = {alias: q.name for q in QUANTITIES.values() for ali
 #: The operating conditions that are keywords of :func:`calibration.model.model_parameters` as they are.
 PLANE_CONDITIONS = ("speed", "load", "strut_outer_length")
 _PLANE = (*PLANE_CONDITIONS, "pressure")
-_UNITS = {"K_theta": "N m/rad", "K_phi": "N/m", "k_lambda": "-"}
+#: Units of the derived stiffnesses and of the calibrated coefficients that are no gear-file key of SCHEMA:
+#: c_theta = C_theta + C_sh (BENCH.md section 1) and the bench's disturbance level q (BENCH.md section 2).
+_UNITS = {"K_theta": "N m/rad", "K_phi": "N/m", "k_lambda": "-", "c_theta": SCHEMA["C_theta"].unit,
+          "q": BENCH_SCHEMA["q"].unit}
 
 
 def canonical_name(name: str) -> str:

@@ -344,3 +344,13 @@ def test_csv_export_keeps_formulas_out_of_spreadsheets():
     assert tx.csv_text(tx.COEFFICIENT_COLUMNS, tx.coefficient_rows(cal)).splitlines()[1].split(",")[4:7] == \
         ["-1.5", "0.1", "-"]
     assert tx.frame(tx.RUN_COLUMNS, runs).loc[0, "label"] == runs[0]["label"]  # the frame keeps the text
+
+
+def test_coefficient_table_states_each_coefficients_unit():
+    """c_theta = C_theta + C_sh is a damping [N m s/rad] and q a length [m] (BENCH.md sections 1-2), k_lambda a
+    ratio [-]: the unit column of the coefficients table (CSV and frame) says so."""
+    cal = {"id": 1, "parameters": {"k_lambda": {"value": 1.0, "stderr": 0.1}, "c_theta": {"value": 0.3,
+                                                                                         "stderr": 0.01}},
+           "fixed": {"C_phi": 3.0, "q": 1e-6}}
+    units = {r["parameter"]: r["unit"] for r in tx.coefficient_rows(cal)}
+    assert units == {"k_lambda": "-", "c_theta": "N m s/rad", "C_phi": "N m s/rad", "q": "m"}
