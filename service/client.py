@@ -409,7 +409,12 @@ class Client:
 
     def export(self, what: str, fmt: str = "csv", **params: Any) -> bytes:
         """The bytes of an export: ``what`` ``runs`` (params: the filters, ``per``), ``calibration`` (``id``,
-        ``table``) or ``stability-map`` (the map's query); ``fmt`` ``csv`` or ``parquet``."""
+        ``table``), ``stability-map`` (the map's query) or ``predictions`` (the body of ``POST /predictions``:
+        ``gear``, ``conditions``, ``calibration``, ...; at most :data:`BATCH_SIZE` conditions); ``fmt`` ``csv`` or
+        ``parquet``."""
+        if what == "predictions":
+            body = {k: v for k, v in params.items() if v is not None}
+            return self.request("POST", "/predictions", params={"format": fmt}, json=body).content
         if what == "runs":
             path = "/runs"
         elif what == "calibration":
@@ -417,7 +422,7 @@ class Client:
         elif what == "stability-map":
             path = "/stability-map"
         else:
-            raise ValueError(f"what = {what!r}: expected 'runs', 'calibration' or 'stability-map'")
+            raise ValueError(f"what = {what!r}: expected 'runs', 'calibration', 'stability-map' or 'predictions'")
         query = {k: (_flag(v) if isinstance(v, bool) else v) for k, v in params.items() if v is not None}
         return self.request("GET", path, params={**query, "format": fmt}).content
 

@@ -160,6 +160,9 @@ def test_csv_exports_read_back_as_the_frames(lab):
     check(lab.predict_batch("bench-uav", conds).to_frame(),
           raw(lab, "POST", "/predictions", params={"format": "csv"}, json={"gear": "bench-uav", "conditions": conds}),
           "predictions-bench-uav.csv")
+    pd.testing.assert_frame_equal(pd.read_csv(io.BytesIO(lab.export("predictions", gear="bench-uav", conditions=conds)),
+                                              float_precision="round_trip"),
+                                  lab.predict_batch("bench-uav", conds).to_frame(), check_exact=True)
     query = {"gear": "bench-uav", "x": "speed:5:20", "y": "strut_outer_length:0.11:0.17", "nx": 4, "ny": 3}
     smap = lab.stability_map(**query)
     frame = smap.to_frame()
