@@ -107,12 +107,8 @@ def _runs_frame(docs: list[dict[str, Any]], per: str) -> Any:
     raise ValueError(f"per = {per!r}: expected 'run' or 'channel'")
 
 
-#: The tables of a calibration.
-CALIBRATION_TABLES: dict[str, tuple[tuple[tx.Column, ...], Callable[[Any], Iterator[Any]]]] = {
-    "coefficients": (tx.COEFFICIENT_COLUMNS, tx.coefficient_rows),
-    "covariance": (tx.COVARIANCE_COLUMNS, tx.covariance_rows),
-    "residuals": (tx.RESIDUAL_COLUMNS, tx.residual_rows),
-}
+#: The tables of a calibration (those of the export ``table=``).
+CALIBRATION_TABLES = tx.CALIBRATION_TABLES
 
 
 class Calibration(CalibrationDetail):
@@ -186,8 +182,9 @@ class CalibrationJob:
 
     def wait(self, timeout: float = 600.0, poll: float = 0.5,
              progress: Callable[[JobOut], None] | None = None) -> Calibration:
-        """Poll until the job has finished (``progress(job)`` after each poll) and return its calibration;
-        :class:`ShimmylabError` (``code`` ``job_failed`` / ``job_skipped`` / ``timeout``) otherwise."""
+        """Poll every ``poll`` [s] until the job has finished (``progress(job)`` after each poll) and return its
+        calibration; :class:`ShimmylabError` (``code`` ``job_failed`` / ``job_skipped``, or ``timeout`` when it is
+        still queued or running after ``timeout`` [s]: the job goes on, :meth:`wait` again) otherwise."""
         end = time.monotonic() + timeout
         while True:
             job = self.refresh()

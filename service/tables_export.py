@@ -241,6 +241,14 @@ def residual_rows(cal: Row) -> Iterator[Row]:
                        "feature": feature, "residual": value}
 
 
+#: The tables of a calibration by name (``table=`` of the export, ``Calibration.to_frame(table)``): columns, rows.
+CALIBRATION_TABLES: dict[str, tuple[tuple[Column, ...], Callable[[Row], Iterator[Row]]]] = {
+    "coefficients": (COEFFICIENT_COLUMNS, coefficient_rows),
+    "covariance": (COVARIANCE_COLUMNS, covariance_rows),
+    "residuals": (RESIDUAL_COLUMNS, residual_rows),
+}
+
+
 # ------------------------------------------------------------------------------------------- predictions
 
 

@@ -252,9 +252,7 @@ def get_calibration_route(calibration_id: int = CalId,
         return body
     from service import tables_export as tx
 
-    cols, rows = {"coefficients": (tx.COEFFICIENT_COLUMNS, tx.coefficient_rows),
-                  "covariance": (tx.COVARIANCE_COLUMNS, tx.covariance_rows),
-                  "residuals": (tx.RESIDUAL_COLUMNS, tx.residual_rows)}[table]
+    cols, rows = tx.CALIBRATION_TABLES[table]
     return tx.table_response(cols, rows(body), format, f"calibration-{calibration_id}-{table}")
 
 
