@@ -24,6 +24,7 @@ Every error answer raises :class:`ShimmylabError` with the API's ``code``, ``fie
 from __future__ import annotations
 
 import json
+import math
 import numbers
 import os
 import time
@@ -216,16 +217,21 @@ class Client:
         ``shm_...``; default the environment variable ``SHIMMYLAB_API_KEY``; none: anonymous reads.
     timeout : float
         Seconds per request (predictions and maps compute: allow for it) [s].
+    rate_limit_wait : float
+        Longest time one call may wait on ``429 rate_limited`` answers, retrying after each one's ``Retry-After``
+        [s] (an anonymous client gets a few predictions or maps a minute: a large ``predict_grid`` waits instead
+        of failing half-way). 0: raise at once. An upload is never sent twice.
     transport : httpx.BaseTransport, optional
         Another transport (tests).
     """
 
     def __init__(self, url: str = "http://127.0.0.1:8000", api_key: str | None = None, *, timeout: float = 120.0,
-                 transport: httpx.BaseTransport | None = None) -> None:
+                 rate_limit_wait: float = 120.0, transport: httpx.BaseTransport | None = None) -> None:
         base = url.rstrip("/").removesuffix("/api/v1")
         key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
         headers = {"X-API-Key": key} if key else {}
         self.url = base
+        self.rate_limit_wait = rate_limit_wait
         self.http = httpx.Client(base_url=f"{base}/api/v1", headers=headers, timeout=timeout, transport=transport)
 
     def __enter__(self) -> Client:
@@ -241,17 +247,27 @@ class Client:
     # -------------------------------------------------------------------------------------- plumbing
 
     def request(self, method: str, path: str, **kw: Any) -> httpx.Response:
-        """Send a request to ``/api/v1{path}``; :class:`ShimmylabError` for an error answer or none."""
-        try:
-            r = self.http.request(method, path, **kw)
-        except httpx.TimeoutException as exc:
-            raise ShimmylabError(None, "timeout", f"{method} {self.url}/api/v1{path}: no answer within the client's "
-                                 f"timeout ({exc}); a larger Client(timeout=...) [s] waits longer") from exc
-        except httpx.TransportError as exc:
-            raise ShimmylabError(None, "connection_error", f"{method} {self.url}/api/v1{path}: {exc}") from exc
-        if r.status_code >= 400:
-            raise _error(r)
-        return r
+        """Send a request to ``/api/v1{path}``; :class:`ShimmylabError` for an error answer or none. A ``429`` is
+        retried after its ``Retry-After`` while :attr:`rate_limit_wait` [s] allows (not a streamed body)."""
+        replayable = not isinstance(kw.get("content"), Iterator)
+        waited = 0.0
+        while True:
+            try:
+                r = self.http.request(method, path, **kw)
+            except httpx.TimeoutException as exc:
+                raise ShimmylabError(None, "timeout", f"{method} {self.url}/api/v1{path}: no answer within the "
+                                     f"client's timeout ({exc}); a larger Client(timeout=...) [s] waits "
+                                     "longer") from exc
+            except httpx.TransportError as exc:
+                raise ShimmylabError(None, "connection_error", f"{method} {self.url}/api/v1{path}: {exc}") from exc
+            if r.status_code < 400:
+                return r
+            err = _error(r)
+            delay = _retry_after(r, err)
+            if r.status_code != 429 or not replayable or delay is None or waited + delay > self.rate_limit_wait:
+                raise err
+            time.sleep(delay)
+            waited += delay
 
     def _json(self, method: str, path: str, **kw: Any) -> Any:
         """The JSON document of a success answer; :class:`ShimmylabError` ``invalid_response`` when the body is not
@@ -441,6 +457,18 @@ def _form_value(value: Any) -> str:
     if isinstance(value, datetime | date):
         return value.isoformat()
     return str(value)
+
+
+def _retry_after(r: httpx.Response, err: ShimmylabError) -> float | None:
+    """The seconds a 429 answer asks to wait (its ``Retry-After`` header, else the error's ``retry_after``)."""
+    for value in (r.headers.get("Retry-After"), err.body.get("retry_after")):
+        try:
+            delay = float(value)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            continue
+        if math.isfinite(delay) and delay >= 0:
+            return delay
+    return None
 
 
 def _json_scalar(value: Any) -> Any:

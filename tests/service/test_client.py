@@ -357,3 +357,32 @@ def test_coefficient_table_states_each_coefficients_unit():
            "fixed": {"C_phi": 3.0, "q": 1e-6}}
     units = {r["parameter"]: r["unit"] for r in tx.coefficient_rows(cal)}
     assert units == {"k_lambda": "-", "c_theta": "N m s/rad", "C_phi": "N m s/rad", "q": "m"}
+
+
+def test_rate_limited_reads_wait_and_retry_uploads_do_not(tmp_path):
+    """An anonymous client over the expensive-read limit waits the answer's Retry-After and asks again (a large
+    grid finishes instead of failing half-way), within ``rate_limit_wait``; an upload is never sent twice."""
+    calls: list[str] = []
+    limited = {"error": {"code": "rate_limited", "message": "too many", "field": None, "retry_after": 0.01}}
+    gears = {"items": [], "total": 0}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request.method)
+        if len(calls) <= 2:
+            return httpx.Response(429, json=limited, headers={"Retry-After": "0.01"})
+        return httpx.Response(200, json=gears)
+
+    with mock_client(handler) as lab:
+        assert lab.gears().items == [] and calls == ["GET"] * 3
+    calls.clear()
+    with Client("http://lab.invalid", transport=httpx.MockTransport(handler), rate_limit_wait=0) as lab:
+        with pytest.raises(ShimmylabError) as err:
+            lab.gears()
+    assert (err.value.status, err.value.code, err.value.body["retry_after"]) == (429, "rate_limited", 0.01)
+    calls.clear()
+    path = tmp_path / "r.uff"
+    path.write_bytes(b"record bytes")
+    with mock_client(lambda r: (calls.append(r.method), httpx.Response(429, json=limited))[1]) as lab:
+        with pytest.raises(ShimmylabError) as err:
+            lab.upload(path, {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 10.0})
+    assert err.value.code == "rate_limited" and calls == ["POST"]
