@@ -447,7 +447,9 @@ def _flag(value: bool) -> str:
 def _form_value(value: Any) -> str:
     """The text of a form field: a number as the shortest text of its double (numpy scalars too: the ``repr`` of
     ``numpy.float64(0.17)`` is ``np.float64(0.17)``, which the API cannot read), a flag as ``true``/``false``, a
-    time as ISO 8601."""
+    time as ISO 8601, a list or mapping (``channels`` given in the metadata) as JSON."""
+    if isinstance(value, list | tuple | Mapping):
+        return json.dumps(value if isinstance(value, Mapping) else list(value), default=_json_scalar)
     if isinstance(value, bool | np.bool_):
         return _flag(bool(value))
     if isinstance(value, numbers.Integral):

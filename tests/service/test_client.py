@@ -284,6 +284,12 @@ def test_upload_sends_numpy_and_pandas_values_as_numbers(tmp_path):
     for name, text in (("strut_outer_length", "0.17"), ("speed", "12.5"), ("record", "3")):
         assert f'name="{name}"\r\n\r\n{text}\r\n' in body
     assert '[{"point": 7, "role": "lateral", "position": 0.08}]' in body
+    with mock_client(handler) as lab, pytest.raises(ShimmylabError):  # the mapping as a field of the metadata
+        lab.upload(path, {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 10.0, "extra": True,
+                          "channels": ({"record": np.int64(1), "role": "lateral", "position": 0.08},)})
+    body = sent[1].decode()
+    assert 'name="channels"\r\n\r\n[{"record": 1, "role": "lateral", "position": 0.08}]\r\n' in body
+    assert 'name="extra"\r\n\r\ntrue\r\n' in body
 
 
 def test_answers_that_are_not_json_or_come_late_raise_the_client_error():
