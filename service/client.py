@@ -17,21 +17,26 @@ add ``to_frame()``: one definition of every field. The tables are those of :mod:
 the same columns as the exports ``format=csv`` (units in the names: ``speed_m_s``).
 
 Every error answer raises :class:`ShimmylabError` with the API's ``code``, ``field`` and ``message``
-(and the HTTP ``status``); a server that cannot be reached raises it too (``code`` ``connection_error``).
+(and the HTTP ``status``); a server that cannot be reached raises it too (``code`` ``connection_error``, or
+``timeout`` past the client's timeout), and so does an answer that is not JSON (``invalid_response``).
 """
 
 from __future__ import annotations
 
 import json
+import math
+import numbers
 import os
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from datetime import date, datetime
 from itertools import product
 from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 
 from service import tables_export as tx
 from service.api.calibrations import CalibrationAccepted, CalibrationDetail, CalibrationPage
@@ -103,12 +108,8 @@ def _runs_frame(docs: list[dict[str, Any]], per: str) -> Any:
     raise ValueError(f"per = {per!r}: expected 'run' or 'channel'")
 
 
-#: The tables of a calibration.
-CALIBRATION_TABLES: dict[str, tuple[tuple[tx.Column, ...], Callable[[Any], Iterator[Any]]]] = {
-    "coefficients": (tx.COEFFICIENT_COLUMNS, tx.coefficient_rows),
-    "covariance": (tx.COVARIANCE_COLUMNS, tx.covariance_rows),
-    "residuals": (tx.RESIDUAL_COLUMNS, tx.residual_rows),
-}
+#: The tables of a calibration (those of the export ``table=``).
+CALIBRATION_TABLES = tx.CALIBRATION_TABLES
 
 
 class Calibration(CalibrationDetail):
@@ -182,8 +183,9 @@ class CalibrationJob:
 
     def wait(self, timeout: float = 600.0, poll: float = 0.5,
              progress: Callable[[JobOut], None] | None = None) -> Calibration:
-        """Poll until the job has finished (``progress(job)`` after each poll) and return its calibration;
-        :class:`ShimmylabError` (``code`` ``job_failed`` / ``job_skipped`` / ``timeout``) otherwise."""
+        """Poll every ``poll`` [s] until the job has finished (``progress(job)`` after each poll) and return its
+        calibration; :class:`ShimmylabError` (``code`` ``job_failed`` / ``job_skipped``, or ``timeout`` when it is
+        still queued or running after ``timeout`` [s]: the job goes on, :meth:`wait` again) otherwise."""
         end = time.monotonic() + timeout
         while True:
             job = self.refresh()
@@ -215,16 +217,21 @@ class Client:
         ``shm_...``; default the environment variable ``SHIMMYLAB_API_KEY``; none: anonymous reads.
     timeout : float
         Seconds per request (predictions and maps compute: allow for it) [s].
+    rate_limit_wait : float
+        Longest time one call may wait on ``429 rate_limited`` answers, retrying after each one's ``Retry-After``
+        [s] (an anonymous client gets a few predictions or maps a minute: a large ``predict_grid`` waits instead
+        of failing half-way). 0: raise at once. An upload is never sent twice.
     transport : httpx.BaseTransport, optional
         Another transport (tests).
     """
 
     def __init__(self, url: str = "http://127.0.0.1:8000", api_key: str | None = None, *, timeout: float = 120.0,
-                 transport: httpx.BaseTransport | None = None) -> None:
+                 rate_limit_wait: float = 120.0, transport: httpx.BaseTransport | None = None) -> None:
         base = url.rstrip("/").removesuffix("/api/v1")
         key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
         headers = {"X-API-Key": key} if key else {}
         self.url = base
+        self.rate_limit_wait = rate_limit_wait
         self.http = httpx.Client(base_url=f"{base}/api/v1", headers=headers, timeout=timeout, transport=transport)
 
     def __enter__(self) -> Client:
@@ -240,17 +247,38 @@ class Client:
     # -------------------------------------------------------------------------------------- plumbing
 
     def request(self, method: str, path: str, **kw: Any) -> httpx.Response:
-        """Send a request to ``/api/v1{path}``; :class:`ShimmylabError` for an error answer or none."""
-        try:
-            r = self.http.request(method, path, **kw)
-        except httpx.TransportError as exc:
-            raise ShimmylabError(None, "connection_error", f"{method} {self.url}/api/v1{path}: {exc}") from exc
-        if r.status_code >= 400:
-            raise _error(r)
-        return r
+        """Send a request to ``/api/v1{path}``; :class:`ShimmylabError` for an error answer or none. A ``429`` is
+        retried after its ``Retry-After`` while :attr:`rate_limit_wait` [s] allows (not a streamed body)."""
+        replayable = not isinstance(kw.get("content"), Iterator)
+        waited = 0.0
+        while True:
+            try:
+                r = self.http.request(method, path, **kw)
+            except httpx.TimeoutException as exc:
+                raise ShimmylabError(None, "timeout", f"{method} {self.url}/api/v1{path}: no answer within the "
+                                     f"client's timeout ({exc}); a larger Client(timeout=...) [s] waits "
+                                     "longer") from exc
+            except httpx.TransportError as exc:
+                raise ShimmylabError(None, "connection_error", f"{method} {self.url}/api/v1{path}: {exc}") from exc
+            if r.status_code < 400:
+                return r
+            err = _error(r)
+            delay = _retry_after(r, err)
+            if r.status_code != 429 or not replayable or delay is None or waited + delay > self.rate_limit_wait:
+                raise err
+            time.sleep(delay)
+            waited += delay
 
     def _json(self, method: str, path: str, **kw: Any) -> Any:
-        return self.request(method, path, **kw).json()
+        """The JSON document of a success answer; :class:`ShimmylabError` ``invalid_response`` when the body is not
+        JSON (a proxy's login page, a URL that is not a shimmylab server)."""
+        r = self.request(method, path, **kw)
+        try:
+            return r.json()
+        except ValueError as exc:
+            raise ShimmylabError(r.status_code, "invalid_response", f"{method} {self.url}/api/v1{path} answered "
+                                 f"{r.headers.get('content-type', 'no content type')}, not JSON: "
+                                 f"{r.text[:200]!r}") from exc
 
     # ------------------------------------------------------------------------------------------ runs
 
@@ -265,6 +293,8 @@ class Client:
                                      "strut_outer_length_min": strut_outer_length_min,
                                      "strut_outer_length_max": strut_outer_length_max, "speed_min": speed_min,
                                      "speed_max": speed_max}.items() if v is not None}
+        if limit is not None and limit < 0:
+            raise ValueError(f"limit = {limit}: expected a count >= 0, or None for every matching run")
         items: list[Any] = []
         total = 0
         at = offset
@@ -291,10 +321,10 @@ class Client:
         ``progress(bytes_sent, bytes_total)`` is called as the file goes out."""
         fields = {k: _form_value(v) for k, v in metadata.items() if v is not None}
         if channels is not None:
-            fields["channels"] = json.dumps(list(channels))
+            fields["channels"] = json.dumps(list(channels), default=_json_scalar)
         body, length, ctype = _multipart(Path(path), fields, progress)
-        r = self.request("POST", "/runs", content=body, headers={"Content-Type": ctype, "Content-Length": str(length)})
-        return Upload.model_validate(r.json())
+        return Upload.model_validate(self._json("POST", "/runs", content=body, headers={
+            "Content-Type": ctype, "Content-Length": str(length)}))
 
     # -------------------------------------------------------------------------------- calibrations
 
@@ -385,15 +415,19 @@ class Client:
     def register_gear(self, path: str | Path, *, name: str | None = None) -> GearRegisteredOut:
         """Register a gear file (TOML): a new version (``created``), or the existing one with the same content."""
         params = {"name": name} if name else None
-        r = self.request("POST", "/gears", content=Path(path).read_bytes(), params=params,
-                         headers={"Content-Type": "application/toml"})
-        return GearRegisteredOut.model_validate(r.json())
+        return GearRegisteredOut.model_validate(self._json("POST", "/gears", content=Path(path).read_bytes(),
+                                                           params=params, headers={"Content-Type": "application/toml"}))
 
     # ------------------------------------------------------------------------------------- exports
 
     def export(self, what: str, fmt: str = "csv", **params: Any) -> bytes:
         """The bytes of an export: ``what`` ``runs`` (params: the filters, ``per``), ``calibration`` (``id``,
-        ``table``) or ``stability-map`` (the map's query); ``fmt`` ``csv`` or ``parquet``."""
+        ``table``), ``stability-map`` (the map's query) or ``predictions`` (the body of ``POST /predictions``:
+        ``gear``, ``conditions``, ``calibration``, ...; at most :data:`BATCH_SIZE` conditions); ``fmt`` ``csv`` or
+        ``parquet``."""
+        if what == "predictions":
+            body = {k: v for k, v in params.items() if v is not None}
+            return self.request("POST", "/predictions", params={"format": fmt}, json=body).content
         if what == "runs":
             path = "/runs"
         elif what == "calibration":
@@ -401,7 +435,7 @@ class Client:
         elif what == "stability-map":
             path = "/stability-map"
         else:
-            raise ValueError(f"what = {what!r}: expected 'runs', 'calibration' or 'stability-map'")
+            raise ValueError(f"what = {what!r}: expected 'runs', 'calibration', 'stability-map' or 'predictions'")
         query = {k: (_flag(v) if isinstance(v, bool) else v) for k, v in params.items() if v is not None}
         return self.request("GET", path, params={**query, "format": fmt}).content
 
@@ -411,7 +445,39 @@ def _flag(value: bool) -> str:
 
 
 def _form_value(value: Any) -> str:
-    return repr(value) if isinstance(value, float) else str(value)
+    """The text of a form field: a number as the shortest text of its double (numpy scalars too: the ``repr`` of
+    ``numpy.float64(0.17)`` is ``np.float64(0.17)``, which the API cannot read), a flag as ``true``/``false``, a
+    time as ISO 8601, a list or mapping (``channels`` given in the metadata) as JSON."""
+    if isinstance(value, list | tuple | Mapping):
+        return json.dumps(value if isinstance(value, Mapping) else list(value), default=_json_scalar)
+    if isinstance(value, bool | np.bool_):
+        return _flag(bool(value))
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        return repr(float(value))
+    if isinstance(value, datetime | date):
+        return value.isoformat()
+    return str(value)
+
+
+def _retry_after(r: httpx.Response, err: ShimmylabError) -> float | None:
+    """The seconds a 429 answer asks to wait (its ``Retry-After`` header, else the error's ``retry_after``)."""
+    for value in (r.headers.get("Retry-After"), err.body.get("retry_after")):
+        try:
+            delay = float(value)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            continue
+        if math.isfinite(delay) and delay >= 0:
+            return delay
+    return None
+
+
+def _json_scalar(value: Any) -> Any:
+    """A numpy scalar as the Python number ``json`` writes (a channel's ``point`` from a DataFrame)."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")
 
 
 def _error(r: httpx.Response) -> ShimmylabError:

@@ -160,6 +160,9 @@ def test_csv_exports_read_back_as_the_frames(lab):
     check(lab.predict_batch("bench-uav", conds).to_frame(),
           raw(lab, "POST", "/predictions", params={"format": "csv"}, json={"gear": "bench-uav", "conditions": conds}),
           "predictions-bench-uav.csv")
+    pd.testing.assert_frame_equal(pd.read_csv(io.BytesIO(lab.export("predictions", gear="bench-uav", conditions=conds)),
+                                              float_precision="round_trip"),
+                                  lab.predict_batch("bench-uav", conds).to_frame(), check_exact=True)
     query = {"gear": "bench-uav", "x": "speed:5:20", "y": "strut_outer_length:0.11:0.17", "nx": 4, "ny": 3}
     smap = lab.stability_map(**query)
     frame = smap.to_frame()
@@ -250,3 +253,142 @@ def test_dashboard_download_buttons_give_the_exports(lab):
         pd.testing.assert_frame_equal(csv_frame(web.get(href)),
                                       lab.calibration(lab.calibration_id).to_frame("residuals"), check_exact=True)
         assert 'id="m-csv"' in web.get("/map").text
+
+
+# ------------------------------------------------------------------ without a server (httpx.MockTransport)
+
+
+def mock_client(handler) -> Client:
+    return Client("http://lab.invalid", api_key="shm_test", transport=httpx.MockTransport(handler))
+
+
+def test_upload_sends_numpy_and_pandas_values_as_numbers(tmp_path):
+    """Metadata read from a test plan in pandas (numpy scalars) goes out as the numbers, not as their repr
+    (``np.float64(0.17)``, which the API refuses); a channel mapping with numpy integers is JSON."""
+    sent: list[bytes] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        sent.append(request.read())
+        return httpx.Response(422, json={"error": {"code": "stop", "message": "seen", "field": None}})
+
+    path = tmp_path / "r.uff"
+    path.write_bytes(b"record bytes")
+    plan = pd.DataFrame({"L1": [0.17], "V": [10.0], "point": [7]})
+    row = plan.iloc[0]
+    with mock_client(handler) as lab, pytest.raises(ShimmylabError):
+        lab.upload(path, {"gear": "bench-uav", "strut_outer_length": row["L1"], "speed": np.float32(12.5),
+                          "record": np.int64(3)},
+                   channels=[{"point": plan["point"][0], "role": "lateral", "position": np.float64(0.08)}])
+    body = sent[0].decode()
+    assert "np." not in body
+    for name, text in (("strut_outer_length", "0.17"), ("speed", "12.5"), ("record", "3")):
+        assert f'name="{name}"\r\n\r\n{text}\r\n' in body
+    assert '[{"point": 7, "role": "lateral", "position": 0.08}]' in body
+    with mock_client(handler) as lab, pytest.raises(ShimmylabError):  # the mapping as a field of the metadata
+        lab.upload(path, {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 10.0, "extra": True,
+                          "channels": ({"record": np.int64(1), "role": "lateral", "position": 0.08},)})
+    body = sent[1].decode()
+    assert 'name="channels"\r\n\r\n[{"record": 1, "role": "lateral", "position": 0.08}]\r\n' in body
+    assert 'name="extra"\r\n\r\ntrue\r\n' in body
+
+
+def test_answers_that_are_not_json_or_come_late_raise_the_client_error():
+    html_page = mock_client(lambda r: httpx.Response(200, text="<html>proxy sign-in</html>",
+                                                     headers={"content-type": "text/html"}))
+    with pytest.raises(ShimmylabError) as err:
+        html_page.runs()
+    assert (err.value.status, err.value.code) == (200, "invalid_response") and "text/html" in err.value.message
+
+    def late(request: httpx.Request) -> httpx.Response:
+        raise httpx.ReadTimeout("timed out", request=request)
+
+    with pytest.raises(ShimmylabError) as err:
+        mock_client(late).gears()
+    assert (err.value.status, err.value.code) == (None, "timeout")
+    with pytest.raises(ShimmylabError) as err:
+        mock_client(lambda r: httpx.Response(502, text="<html>Bad gateway</html>")).gears()
+    assert (err.value.status, err.value.code) == (502, "http_502")
+    with pytest.raises(ValueError, match="limit"):
+        html_page.runs(limit=-1)
+
+
+def job_doc(status: str, calibration_id: int | None = None, error: str | None = None) -> dict:
+    return {"id": 7, "kind": "calibration", "gear": "bench-uav", "status": status, "calibration_id": calibration_id,
+            "error": error, "attempts": 1, "progress": {"stage": status}, "message": None, "request": {},
+            "queue_job_id": None, "created_at": None, "started_at": None, "finished_at": None, "links": {}}
+
+
+def test_job_wait_reports_failure_and_timeout():
+    accepted = {"job_id": 7, "status": "queued", "location": "/api/v1/jobs/7", "job": job_doc("queued")}
+
+    def failing(request: httpx.Request) -> httpx.Response:
+        if request.method == "POST":
+            return httpx.Response(202, json=accepted)
+        return httpx.Response(200, json=job_doc("failed", error="the fit did not converge"))
+
+    with mock_client(failing) as lab:
+        seen: list[str] = []
+        with pytest.raises(ShimmylabError) as err:
+            lab.calibrate("bench-uav").wait(poll=0.01, progress=lambda job: seen.append(job.status))
+    assert (err.value.code, err.value.field) == ("job_failed", "job_id") and "did not converge" in err.value.message
+    assert seen == ["failed"]
+    with mock_client(lambda r: httpx.Response(202 if r.method == "POST" else 200,
+                                              json=accepted if r.method == "POST" else job_doc("running"))) as lab:
+        with pytest.raises(ShimmylabError) as err:
+            lab.calibrate("bench-uav").wait(timeout=0.05, poll=0.01)
+    assert err.value.code == "timeout"
+
+
+def test_csv_export_keeps_formulas_out_of_spreadsheets():
+    """A label or note that a spreadsheet would run as a formula is written with a leading quote; the server's
+    own text (the unit ``-``) and negative numbers are written as they are."""
+    runs = [{"run_id": 1, "label": '=HYPERLINK("http://x","y")', "notes": "- rerun", "operator": "@me",
+             "gear": "bench-uav", "speed": -0.0, "unit": "-"}]
+    text = tx.csv_text(tx.RUN_COLUMNS, runs)
+    back = pd.read_csv(io.StringIO(text))
+    assert back.loc[0, "label"] == "'=HYPERLINK(\"http://x\",\"y\")"
+    assert (back.loc[0, "notes"], back.loc[0, "operator"], back.loc[0, "gear"]) == ("'- rerun", "'@me", "bench-uav")
+    assert back.loc[0, "unit"] == "-" and back.loc[0, "speed_m_s"] == 0.0
+    cal = {"id": 1, "parameters": {"k_lambda": {"value": -1.5, "stderr": 0.1}}, "fixed": {}}
+    assert tx.csv_text(tx.COEFFICIENT_COLUMNS, tx.coefficient_rows(cal)).splitlines()[1].split(",")[4:7] == \
+        ["-1.5", "0.1", "-"]
+    assert tx.frame(tx.RUN_COLUMNS, runs).loc[0, "label"] == runs[0]["label"]  # the frame keeps the text
+
+
+def test_coefficient_table_states_each_coefficients_unit():
+    """c_theta = C_theta + C_sh is a damping [N m s/rad] and q a length [m] (BENCH.md sections 1-2), k_lambda a
+    ratio [-]: the unit column of the coefficients table (CSV and frame) says so."""
+    cal = {"id": 1, "parameters": {"k_lambda": {"value": 1.0, "stderr": 0.1}, "c_theta": {"value": 0.3,
+                                                                                         "stderr": 0.01}},
+           "fixed": {"C_phi": 3.0, "q": 1e-6}}
+    units = {r["parameter"]: r["unit"] for r in tx.coefficient_rows(cal)}
+    assert units == {"k_lambda": "-", "c_theta": "N m s/rad", "C_phi": "N m s/rad", "q": "m"}
+
+
+def test_rate_limited_reads_wait_and_retry_uploads_do_not(tmp_path):
+    """An anonymous client over the expensive-read limit waits the answer's Retry-After and asks again (a large
+    grid finishes instead of failing half-way), within ``rate_limit_wait``; an upload is never sent twice."""
+    calls: list[str] = []
+    limited = {"error": {"code": "rate_limited", "message": "too many", "field": None, "retry_after": 0.01}}
+    gears = {"items": [], "total": 0}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request.method)
+        if len(calls) <= 2:
+            return httpx.Response(429, json=limited, headers={"Retry-After": "0.01"})
+        return httpx.Response(200, json=gears)
+
+    with mock_client(handler) as lab:
+        assert lab.gears().items == [] and calls == ["GET"] * 3
+    calls.clear()
+    with Client("http://lab.invalid", transport=httpx.MockTransport(handler), rate_limit_wait=0) as lab:
+        with pytest.raises(ShimmylabError) as err:
+            lab.gears()
+    assert (err.value.status, err.value.code, err.value.body["retry_after"]) == (429, "rate_limited", 0.01)
+    calls.clear()
+    path = tmp_path / "r.uff"
+    path.write_bytes(b"record bytes")
+    with mock_client(lambda r: (calls.append(r.method), httpx.Response(429, json=limited))[1]) as lab:
+        with pytest.raises(ShimmylabError) as err:
+            lab.upload(path, {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 10.0})
+    assert err.value.code == "rate_limited" and calls == ["POST"]
