@@ -102,7 +102,7 @@ def _theta_arrays(cal: CalibrationResult, X: np.ndarray) -> dict[str, Any]:
 
 def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
             speed_range: tuple[float, float] | None = None, uncertainty: str = "linearised",
-            n_samples: int = 400, seed: int = 0, features: bool = True) -> dict:
+            n_samples: int = 400, seed: int = 0, features: bool = True, limit_cycle: bool | None = None) -> dict:
     """Prediction at ``condition`` under calibration ``cal`` (module docstring).
 
     Parameters
@@ -123,13 +123,16 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
         Seed of the sampling (same inputs -> same answer).
     features : bool
         Also predict the bench features (dominant frequency and amplitude) with their uncertainty.
+    limit_cycle : bool, optional
+        At an unstable condition, also give the orbit of the limit-cycle branch there; default as ``features``.
 
     Returns
     -------
     dict
         JSON-ready: ``stable``, ``probability_stable``, ``modes``, ``critical_speeds`` (speed, std, ci95,
         label, direction, frequency_hz), ``predicted`` (frequency_hz, frequency_std, amplitude,
-        amplitude_std), ``uncertainty``.
+        amplitude_std), ``uncertainty``; at an unstable condition ``limit_cycle`` (the orbit of the limit-cycle
+        branch there, :func:`calibration.cycles.limit_cycle_at`, or None when no branch reaches it).
     """
     if uncertainty not in ("linearised", "samples"):
         raise ValueError(f"uncertainty {uncertainty!r}: expected linearised or samples")
@@ -167,6 +170,13 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
     }
     if features:
         out["predicted"] = _feature_prediction(gear, cal, runs, names, logs, centre, X, uncertainty)
+    if (features if limit_cycle is None else limit_cycle) and not point["stable"]:  # calibration.cycles
+        from calibration.cycles import limit_cycle_at
+
+        z = float(runs.z_m[0])
+        out["limit_cycle"] = limit_cycle_at(gear, condition.speed, (lo, hi), variant=cal.variant,
+                                            z_m=z if math.isfinite(z) else None,
+                                            strut_outer_length=condition.strut_outer_length, **fixed_conditions)
     return out
 
 
