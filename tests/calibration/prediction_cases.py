@@ -1,8 +1,9 @@
 """The cases of the prediction reference (``tests/calibration/data/prediction_reference.json``): predictions,
 critical speeds and a banded map whose numbers must not change when their code is made faster.
 
-The stored values were computed by the code before the speed work (its git history); regenerate them only for a
-deliberate change of results: ``PYTHONPATH=$PWD .venv/bin/python -m tests.calibration.prediction_cases OUT.json``.
+The stored values were computed by the code before the speed work (main at 653f899, after the limit cycles were
+merged); regenerate them only for a deliberate change of results:
+``PYTHONPATH=$PWD .venv/bin/python -m tests.calibration.prediction_cases OUT.json``.
 """
 
 from __future__ import annotations
