@@ -1290,9 +1290,12 @@ def limit_cycle_at(gear: Gear, speed: float, speed_range: tuple[float, float], *
                    **conditions: Any) -> dict[str, Any] | None:
     """The limit cycle the branches predict at ``speed`` [m/s], for a condition where straight rolling shimmies.
 
-    Every Hopf point in ``speed_range`` [m/s] whose small cycle lies on the side of ``speed`` is continued up to
-    ``speed`` (the branch lands on it, :func:`continue_cycles`); the stable orbit found there is returned, with the
-    branch's Hopf point, or the orbit of the nearest Hopf point when none is stable there.
+    The branch of every Hopf point in ``speed_range`` [m/s], nearest first, is continued over ``speed_range`` cut
+    at ``speed`` (the branch lands on it when it gets there, :func:`continue_cycles`): directly when its small
+    cycle lies on the side of ``speed``, after its fold when the Hopf point is subcritical and the small cycle
+    lies on the other side (the large stable cycle past a subcritical Hopf point), or after a fold and a return.
+    The first stable orbit found at ``speed`` is returned, with the branch's Hopf point, or the orbit of the
+    nearest Hopf point when none is stable there.
 
     Parameters
     ----------
@@ -1336,17 +1339,19 @@ def limit_cycle_at(gear: Gear, speed: float, speed_range: tuple[float, float], *
                             omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
         except SingularJacobianError:
             continue
-        if hs.side * (speed - hs.parameter) <= 0:
+        if hs.parameter == speed:
             continue
         left = None if max_seconds is None else max_seconds - (time.perf_counter() - t0)
-        rng = (hs.parameter, speed) if speed > hs.parameter else (speed, hs.parameter)
+        # the range ends at ``speed`` on its side of the Hopf point: the branch lands there when it first gets
+        # there, whichever way it starts and however often it folds before
+        rng = (lo, speed) if speed > hs.parameter else (speed, hi)
         try:
             b = continue_cycles(system, hs, rng, outputs=C, output_names=names, max_points=max_points,
                                 max_seconds=left)
         except SingularJacobianError:      # a degenerate Hopf point starts no branch: try the next one
             continue
         end = b.points[-1]
-        if b.stop_reason == "range_end" and end.parameter == speed and not b.folds:
+        if b.stop_reason == "range_end" and end.parameter == speed:
             found.append((b, end))
             if end.stable:
                 break

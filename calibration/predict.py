@@ -36,12 +36,15 @@ from calibration.bench import (
     tiled_runs,
 )
 from calibration.fit import SPECTRUM_STEP, CalibrationResult
-from calibration.gear import Gear
+from calibration.gear import Gear, envelope
 from calibration.hopf import critical_speeds
 from calibration.stability import modes
 
 Z95 = 1.959963984540054
 _FD_STEP = 1e-3  # step in ln theta for the linearised propagation
+#: Lowest speed searched for the Hopf points of the limit-cycle branches, as a fraction of the condition's speed [-]
+#: (the torsional Hopf points lie at a few m/s and their branches reach far above).
+LIMIT_CYCLE_LOW = 0.05
 
 
 @dataclass(frozen=True)
@@ -132,7 +135,9 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
         JSON-ready: ``stable``, ``probability_stable``, ``modes``, ``critical_speeds`` (speed, std, ci95,
         label, direction, frequency_hz), ``predicted`` (frequency_hz, frequency_std, amplitude,
         amplitude_std), ``uncertainty``; at an unstable condition ``limit_cycle`` (the orbit of the limit-cycle
-        branch there, :func:`calibration.cycles.limit_cycle_at`, or None when no branch reaches it).
+        branch there, :func:`calibration.cycles.limit_cycle_at`, or None when no branch reaches it; its Hopf
+        points are searched from :data:`LIMIT_CYCLE_LOW` times the speed, or the range's start if lower, to the
+        end of the range or of the gear's speed envelope, whichever is higher).
     """
     if uncertainty not in ("linearised", "samples"):
         raise ValueError(f"uncertainty {uncertainty!r}: expected linearised or samples")
@@ -174,7 +179,9 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
         from calibration.cycles import limit_cycle_at
 
         z = float(runs.z_m[0])
-        out["limit_cycle"] = limit_cycle_at(gear, condition.speed, (lo, hi), variant=cal.variant,
+        # a branch reaching the condition may start at a Hopf point outside the critical speeds' range
+        lc_range = (min(lo, LIMIT_CYCLE_LOW * condition.speed), max(hi, envelope(gear)["speed"].hi))
+        out["limit_cycle"] = limit_cycle_at(gear, condition.speed, lc_range, variant=cal.variant,
                                             z_m=z if math.isfinite(z) else None,
                                             strut_outer_length=condition.strut_outer_length, **fixed_conditions)
     return out

@@ -404,6 +404,41 @@ def test_prediction_at_an_unstable_condition_reports_the_limit_cycle(bench):
     assert "limit_cycle" not in quick            # with the features only (the dashboard's quick verdict)
 
 
+def test_limit_cycle_at_below_a_subcritical_hopf_point_is_the_large_stable_cycle(paper, subcritical):
+    """141 m/s, where straight rolling shimmies: the only Hopf points of 138..144 m/s are subcritical with the small
+    cycle above them (142.19) or supercritical above (142.65); the orbit there is the large stable cycle past the
+    fold of the 142.19 m/s branch."""
+    _, b = subcritical
+    out = limit_cycle_at(paper, 141.0, (138.0, 144.0), **SUBCRITICAL)
+    assert out is not None and out["stable"] and out["speed"] == 141.0
+    assert out["hopf"]["criticality"] == "subcritical" and out["hopf"]["parameter"] == pytest.approx(142.19, abs=0.01)
+    V, amp = b.parameter[b.stable], b.amplitude("theta")[b.stable]
+    near = np.argsort(np.abs(V - 141.0))[:3]
+    want = np.polyval(np.polyfit(V[near], amp[near], 2), 141.0)
+    assert out["amplitudes"]["theta"] == pytest.approx(want, rel=2e-3)
+
+
+def test_prediction_finds_the_branch_of_a_hopf_point_below_its_speed_range(bench):
+    """Bench gear at L1 0.15 m, 200 N, 5 m/s: the torsional pair goes unstable at 1.06 m/s, below the critical
+    speeds' range (1.25, 20) m/s; the prediction's limit cycle is that branch's orbit at 5 m/s: theta 0.177840 rad
+    and period 0.107722 s in a 60 s noise-free simulation (ETD2 at 0.25 and 0.125 ms, Richardson-extrapolated)."""
+    from calibration.fit import CalibrationResult, ParameterEstimate
+    from calibration.predict import Condition, predict
+
+    est = {"k_lambda": ParameterEstimate(1.0, 0.1, 1.0, 0.1, 10.0, True)}
+    cal = CalibrationResult(parameters=est, correlation={}, chisqr=0.0, redchi=1.0, aic=0.0, bic=0.0, ndata=10,
+                            nvarys=1, nfev=0, success=True, message="", residuals=[], warnings=[],
+                            identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
+                            covariance=[[0.01]])
+    out = predict(bench, cal, Condition(strut_outer_length=0.15, speed=5.0, load=200.0), features=False,
+                  n_samples=20, limit_cycle=True)
+    assert out["stable"] is False and out["critical_speeds"] == []
+    lc = out["limit_cycle"]
+    assert lc is not None and lc["stable"] and lc["hopf"]["parameter"] == pytest.approx(1.0617, abs=1e-3)
+    assert lc["speed"] == 5.0 and lc["amplitudes"]["theta"] == pytest.approx(0.177840, rel=1e-3)
+    assert lc["period"] == pytest.approx(0.107722, rel=1e-4)
+
+
 def test_hysteresis_interval_says_whether_straight_rolling_is_stable_there(subcritical, paper):
     d, b = subcritical
     assert b.straight_rolling_stable is True
