@@ -124,7 +124,10 @@ def check_cycle_envelope(gear: Gear, q: LimitCycleQuery, fixed: dict[str, float]
         raise err
     domain = check_domain(gear, cond)
     if domain:
-        raise domain_error(gear, domain)
+        err = domain_error(gear, domain)
+        if err.field == "speed":       # the query's name of the end outside the physical bounds
+            err.field = "speed_min" if check_domain(gear, {**fixed, "speed": q.speed_min}) else "speed_max"
+        raise err
     return bool(violations)
 
 
