@@ -1231,7 +1231,8 @@ def limit_cycles(gear: Gear, value_range: tuple[float, float], *, parameter: str
     max_points : int
         Points per branch.
     max_seconds : float, optional
-        Wall-time budget of the whole diagram [s]; a branch cut by it says so (``time_budget``).
+        Wall-time budget of the whole diagram [s], shared equally by the branches still to compute (what one
+        leaves goes to the next); a branch cut by it says so (``time_budget``).
     check : callable, optional
         Called before every continuation step (may raise).
     hopf_samples : int
@@ -1271,8 +1272,10 @@ def limit_cycles(gear: Gear, value_range: tuple[float, float], *, parameter: str
                                "the gear does not change stability there, so no limit-cycle branch starts")
     t0 = time.perf_counter()
     branches = []
-    for c in crossings:
-        left = None if max_seconds is None else max(max_seconds - (time.perf_counter() - t0), 0.0)
+    for i, c in enumerate(crossings):
+        # each branch gets an equal share of what is left, so that a long first branch does not starve the others
+        left = (None if max_seconds is None
+                else max(max_seconds - (time.perf_counter() - t0), 0.0) / (len(crossings) - i))
         hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
                         omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
         b = continue_cycles(system, hs, (lo, hi), outputs=C, output_names=names, max_points=max_points,

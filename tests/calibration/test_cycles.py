@@ -330,6 +330,15 @@ def test_model_branch_reports_outputs_and_budget(paper):
     assert "time budget" in d.branches[0].stop_message
 
 
+def test_time_budget_is_shared_by_the_branches(paper):
+    """Three Hopf points in 2..120 m/s and a budget far below what their 400-point branches need: each branch gets
+    its share and is continued beyond its first orbit, instead of the first one taking it all."""
+    d = limit_cycles(paper, (2.0, 120.0), max_points=400, max_seconds=0.9)
+    assert len(d.branches) == 3
+    assert {b.stop_reason for b in d.branches} == {"time_budget"}
+    assert all(len(b.points) >= 3 for b in d.branches), [len(b.points) for b in d.branches]
+
+
 # ---------------------------------------------------------------------------------------------
 # Bad input
 
