@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 
 from calibration.cycles import LimitCycleDiagram  # noqa: E402
 
@@ -87,6 +88,8 @@ def plot_limit_cycles(diagram: LimitCycleDiagram, output: str = "theta", *, titl
     kinds = {e.kind for b in diagram.branches for e in b.events}
     marks = (("torus", "P", "torus (Neimark-Sacker)"), ("period_doubling", "X", "period doubling"))
     handles += [Line2D([], [], marker=m, color="k", ls="", label=text) for kind, m, text in marks if kind in kinds]
+    if diagram.hysteresis_intervals:
+        handles.append(Patch(color="#fee08b", alpha=0.5, lw=0, label="hysteresis interval"))
     handles += [Line2D([], [], color=c, label=f"{k} mode") for k, c in LABEL_COLOURS.items()
                 if any(b.hopf.label == k for b in diagram.branches)]
     ax.legend(handles=handles, loc="best", fontsize=8)
