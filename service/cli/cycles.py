@@ -8,6 +8,7 @@ and why each branch stopped. ``--png`` writes the bifurcation diagram.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import typer
@@ -43,6 +44,10 @@ def limit_cycles_cmd(
         fail(f"--points {points}: expected 2..10000")
     if every < 1:
         fail(f"--every {every}: expected >= 1")
+    if z_m is not None and not (math.isfinite(z_m) and z_m > 0):
+        fail(f"--z-m {z_m}: expected a finite distance > 0 m")
+    if png is not None and not png.parent.is_dir():     # before the branches are computed
+        fail(f"--png {str(png)!r}: the directory {str(png.parent)!r} does not exist")
     g, extra = gear_and_overrides(gear, set_, variant)
     cond = _conditions(None, load, l1, extra, ("speed",), set_)
     diagram = limit_cycles(g, (lo, hi), variant=variant, z_m=z_m, max_points=points, **cond)
@@ -71,6 +76,9 @@ def limit_cycles_cmd(
         from service.plots.calibration import figure_bytes
         from service.plots.cycles import plot_limit_cycles
 
-        png.write_bytes(figure_bytes(plot_limit_cycles(diagram, "theta", title=f"{g.name}: limit cycles"), "png"))
+        try:
+            png.write_bytes(figure_bytes(plot_limit_cycles(diagram, "theta", title=f"{g.name}: limit cycles"), "png"))
+        except OSError as exc:
+            fail(f"--png {str(png)!r}: cannot write the diagram ({exc.strerror or exc})")
         lines.append(f"diagram written to {png}")
     emit(diagram.to_dict(), json_out, "\n".join(lines))
