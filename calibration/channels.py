@@ -1,4 +1,4 @@
-"""Features of every channel of a multi-channel bench run (issue 10, items 1 and 3).
+"""Features of every channel of a multi-channel bench run.
 
 A run is one test condition measured by one or more channels: ``lateral`` spots (z_m phi' at z_m below the
 clamp, BENCH.md section 3), ``torsion`` spots (r theta' at radius r from the steering axis, BENCH.md 9.3)
@@ -87,7 +87,7 @@ TORSION_MAX_TRACKS = 2.0
 
 def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None,
                    track: float | None = None) -> None:
-    """Check a run's channels (issue 10, bad input): known roles, positions, a common sampling rate and length.
+    """Check a run's channels (bad input is refused): known roles, positions, a common sampling rate and length.
 
     Parameters
     ----------

@@ -7,7 +7,7 @@ Residuals (BENCH.md section 5.3), per run:
 the last one only where both peaks are resolved (and ``use_zeta``). Positive coefficients are fitted in
 log form, so a standard error of a log-parameter is a relative error.
 
-Features (issue 10). A run may carry several channels (:class:`calibration.bench.Channel`); every channel
+Features. A run may carry several channels (:class:`calibration.bench.Channel`); every channel
 contributes its features, named
 
 - ``lateral.frequency``, ``lateral.amplitude``, ``lateral.zeta``: the main features (f_d, A_d, zeta_d) of a
@@ -72,16 +72,16 @@ DIFF_STEP = 1e-3
 #: for the positive coefficients, the value itself for the others) [-]: the spectra are smooth and free of fit
 #: noise, so the truncation error (~1e-6 relative) rules.
 SPECTRUM_STEP = 1e-6
-#: Termination of the local fit (scipy least_squares / MINPACK): relative step in the internal (log)
-#: parameters and relative change of chi^2 [-].
-#: The forward model's linear step of a calibration (issue 10 item 5). The Jacobian stays the default: the
+#: The forward model's linear step of a calibration. The Jacobian stays the default: the
 #: statistical linearisation removes the prediction's 5 m/s feature bias (benchmarks/bench_linearisation_bias.py)
 #: and moved c_theta from +0.19 % to -0.07 % on fresh scan runs, but on the bundled 60 s single-channel runs
 #: it moved c_theta from -1.6 % (z -1.9) to -2.1 % (z -2.3) and made q "identifiable" (SE 68 % -> 15 %)
 #: through the amplitude dependence of A_eq alone; and c_theta's coverage shortfall over seeds is scatter
 #: (SD of z 1.4-1.8, mean near 0), not bias: covered 6/9 with it, 8/9 without, on the same seeds. See
-#: BENCHMARKS.md, issue 10. Pass "statistical" to use it.
+#: BENCHMARKS.md (the statistical linearisation). Pass "statistical" to use it.
 DEFAULT_LINEARISATION = "jacobian"
+#: Termination of the local fit (scipy least_squares / MINPACK): relative step in the internal (log)
+#: parameters and relative change of chi^2 [-].
 FIT_XTOL = 1e-5
 FIT_FTOL = 1e-5
 #: Shrinkage of a run's jackknife feature correlation towards the identity (the sampling noise of a correlation
@@ -661,7 +661,7 @@ class CalibrationResult:
     covariance: list | None = None
     features: list = field(default_factory=lambda: list(FEATURE_NAMES[:3]))
     #: The forward model's linear step (``jacobian`` or ``statistical``; a callable's name); results stored
-    #: before issue 10 item 5 were all ``jacobian``.
+    #: before the setting existed were all ``jacobian``.
     linearisation: str = "jacobian"
     #: Analytic Jacobian evaluations (fit sensitivities x batched spectra, :meth:`_Problem.jacobian`); 0 when
     #: the Jacobian was a finite difference of forward evaluations (``nfev`` counts those).
@@ -757,7 +757,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         The forward model's linear step (:func:`calibration.bench.linear_system`): ``"jacobian"`` (the
         default, :data:`DEFAULT_LINEARISATION`, and None: the exact Jacobian, BENCH.md section 4),
         ``"statistical"`` (the Gaussian-equivalent A_eq at the current q, which removes the linear
-        prediction's model-form bias, issue 10 item 5), or a callable; stable runs only, for every channel.
+        prediction's model-form bias), or a callable; stable runs only, for every channel.
     """
     t0 = time.perf_counter()
     channels = measured.to_channels() if isinstance(measured, MeasuredFeatures) else measured
@@ -867,7 +867,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
     R = problem.correlation_of()
     if cov is not None and R is not None:
         # the sandwich: the estimate weighs every feature by 1/u alone; its covariance carries the features'
-        # correlation within each run, (J^T J)^-1 J^T R J (J^T J)^-1 (BENCH.md 5.3; issue 10, coverage)
+        # correlation within each run, (J^T J)^-1 J^T R J (J^T J)^-1 (BENCH.md 5.3: coverage of the SEs)
         cov = cov @ (J.T @ R @ J) @ cov
     estimates: dict[str, ParameterEstimate] = {}
     for i, name in enumerate(vary):
