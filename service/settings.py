@@ -63,6 +63,12 @@ class Settings(BaseSettings):
     upload_rate_limit_per_minute : int
         Uploads (``POST /api/v1/runs``) per minute per client, on top of the general limit [1/min].
         Default 120; 0 switches it off.
+    forwarded_allow_ips : str
+        The reverse proxies whose ``X-Forwarded-For`` / ``X-Forwarded-Proto`` headers are believed: comma-separated
+        addresses or networks (``10.0.0.5``, ``10.0.0.0/8``), or ``*`` for any peer. Default empty: none, so the
+        client address (which the rate limits key on without an API key) is the connection's own peer and a
+        forged ``X-Forwarded-For`` changes nothing. ``shimmylab serve`` passes it to uvicorn; set it to the
+        proxy's address when the API runs behind one, or every client shares the proxy's bucket.
     cors_origins : str
         Comma-separated origins allowed by CORS (e.g. ``http://localhost:5173``), or ``*`` for any.
         Default empty: no CORS headers (same-origin use, curl, scripts).
@@ -146,6 +152,8 @@ class Settings(BaseSettings):
     upload_rate_limit_per_minute: int = Field(120, ge=0, description="uploads per minute per client; 0 = no limit")
     mains_frequency: float = Field(50.0, gt=0, lt=1000, description="default mains frequency [Hz] of a run whose "
                                    "metadata and gear state none")
+    forwarded_allow_ips: str = Field("", max_length=4000, description="proxies whose X-Forwarded-For is "
+                                     "trusted (addresses, networks or *); empty = none")
     cors_origins: str = Field("", description="comma-separated CORS origins, or *; empty = no CORS")
     worker_seen_within_s: float = Field(120.0, gt=0, description="a worker heartbeat this recent is healthy [s]")
     api_key_cache_s: float = Field(5.0, ge=0, description="how long a checked API key is remembered [s]")
@@ -173,6 +181,22 @@ class Settings(BaseSettings):
     @classmethod
     def _normalise_url(cls, value: str) -> str:
         return normalise_database_url(value)
+
+    @field_validator("forwarded_allow_ips")
+    @classmethod
+    def _proxy_addresses(cls, value: str) -> str:
+        import ipaddress
+
+        items = [v.strip() for v in value.split(",") if v.strip()]
+        for item in items:
+            if item == "*" or item.startswith("unix:"):
+                continue
+            try:
+                ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                raise ValueError(f"forwarded_allow_ips: {item!r} is not an address or network (e.g. 10.0.0.5, "
+                                 "10.0.0.0/8) or *") from None
+        return ",".join(items)
 
     @field_validator("schedule_tick_s")
     @classmethod

@@ -16,6 +16,14 @@ def _shown(url: str) -> str:
     return make_url(url).render_as_string(hide_password=True)
 
 
+def proxy_options(forwarded_allow_ips: str) -> dict[str, object]:
+    """uvicorn's options for the setting ``forwarded_allow_ips``: forwarded headers trusted from those proxies
+    only, and not at all when it is empty (uvicorn's own default trusts them from 127.0.0.1, so every forged
+    ``X-Forwarded-For`` from a local client would be a new client of the rate limits)."""
+    allowed = forwarded_allow_ips.strip()
+    return {"proxy_headers": bool(allowed), "forwarded_allow_ips": allowed or None}
+
+
 @app.command()
 def serve(
     host: str = typer.Option("127.0.0.1", help="Address to listen on (0.0.0.0: every interface)."),
@@ -69,6 +77,6 @@ def serve(
         if warm:
             start_warm_up(lambda line: typer.echo(line, err=True))
         uvicorn.run(create_app(settings, engine=engine), host=host, port=port, log_level=log_level,
-                    proxy_headers=True)
+                    **proxy_options(settings.forwarded_allow_ips))
     finally:
         engine.dispose()
