@@ -271,6 +271,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     # the limiters are built with the app: the middleware takes its limiter when it is added
     app.state.limiter = TokenBucketLimiter(settings.rate_limit_per_minute)
     app.state.upload_limiter = TokenBucketLimiter(settings.upload_rate_limit_per_minute)
+    app.state.gear_limiter = TokenBucketLimiter(settings.gear_rate_limit_per_minute)
     install_error_handlers(app)
 
     for module in api_modules():

@@ -24,6 +24,7 @@ Rules (issue 11):
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -522,15 +523,60 @@ def _description(row: tables.Gear) -> str:
         return ""
 
 
-def list_gears(session: Session) -> list[GearSummary]:
-    """Every registered gear name with its latest version, by name."""
+def _latest_rows(session: Session) -> Any:
+    """The query of each name's latest version, by name."""
     g = tables.Gear
-    counts = dict(session.execute(select(g.name, func.count()).group_by(g.name)).tuples().all())
     latest = select(g.name, func.max(g.version).label("v")).group_by(g.name).subquery()
-    rows = session.scalars(select(g).join(latest, (g.name == latest.c.name) & (g.version == latest.c.v))
-                           .order_by(g.name)).all()
+    return select(g).join(latest, (g.name == latest.c.name) & (g.version == latest.c.v)).order_by(g.name)
+
+
+def count_gears(session: Session) -> int:
+    """Registered gear names [-]."""
+    return int(session.scalar(select(func.count(func.distinct(tables.Gear.name)))) or 0)
+
+
+def gear_names(session: Session) -> list[str]:
+    """Every registered gear name, sorted (one query; nothing parsed)."""
+    return list(session.scalars(select(tables.Gear.name).distinct().order_by(tables.Gear.name)))
+
+
+def list_gears(session: Session, *, limit: int | None = None, offset: int = 0) -> list[GearSummary]:
+    """The registered gear names with their latest version, by name: all of them, or the page ``limit`` names
+    from ``offset``. Nothing is derived from the gear files (their description is read from the TOML)."""
+    g = tables.Gear
+    query = _latest_rows(session)
+    if limit is not None:
+        query = query.limit(limit).offset(offset)
+    elif offset:
+        query = query.offset(offset)
+    rows = session.scalars(query).all()
+    names = [r.name for r in rows]
+    counts = dict(session.execute(select(g.name, func.count()).where(g.name.in_(names)).group_by(g.name))
+                  .tuples().all()) if names else {}
     return [GearSummary(r.name, r.version, int(counts.get(r.name, 1)), r.sha256, _description(r), r.created_at)
             for r in rows]
+
+
+@functools.lru_cache(maxsize=4096)
+def _form_view(sha256: str, name: str, version: int, content: str) -> dict[str, Any]:
+    row = tables.Gear(name=name, version=version, sha256=sha256, content=content)
+    gear = load(row)
+    values = {**{k: gear.params.get(k) for k in ("load", "p_L", "p_R", "L1")},
+              **{k: gear.bench.get(k) for k in ("z_m", "rim_radius", "mains_frequency")}}
+    return {"envelope": envelope(gear).as_dict(),
+            "defaults": {k: float(v) for k, v in values.items() if isinstance(v, int | float)}}
+
+
+def form_views(session: Session) -> dict[str, dict[str, Any]]:
+    """For the dashboard's forms, each gear's latest version: its envelope (:func:`calibration.gear.envelope`,
+    as a dict) and its default condition and bench values (``defaults``: load, p_L, p_R, L1, z_m, rim_radius,
+    mains_frequency, the ones the file states). Parsed once per content and process (a version's content never
+    changes); no model is evaluated."""
+    out = {}
+    for row in session.scalars(_latest_rows(session)):
+        view = _form_view(row.sha256, row.name, row.version, row.content)
+        out[row.name] = {"envelope": view["envelope"], "defaults": dict(view["defaults"])}
+    return out
 
 
 def derived(gear: Gear) -> dict[str, Any]:

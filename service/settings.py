@@ -125,6 +125,10 @@ class Settings(BaseSettings):
         off (computed in the request's thread, no limit).
     max_speed_samples : int
         Most grid nodes along a stability map's ``speed`` axis [-]; more get 422 naming the limit. Default 2001.
+    gear_rate_limit_per_minute : int
+        Gear writes (``POST /api/v1/gears``, ``DELETE /api/v1/gears/{name}/versions/{version}``) per minute per API
+        key, on top of the general limit [1/min]; the burst is the same number. Default 30 (a lab registers a
+        handful of gears; each one registered stays in every gear list); 0 switches it off.
     mains_frequency : float
         Mains frequency of the lab [Hz], for runs whose metadata and gear file's ``[bench]`` section do not state
         one (the mains lines removed before the features are read). Default 50; 60 in the Americas.
@@ -150,6 +154,7 @@ class Settings(BaseSettings):
     rate_limit_exempt_role: Literal["reader", "uploader", "admin", "none"] = Field(
         "reader", description="keys of this role or above are not limited on expensive reads")
     upload_rate_limit_per_minute: int = Field(120, ge=0, description="uploads per minute per client; 0 = no limit")
+    gear_rate_limit_per_minute: int = Field(30, ge=0, description="gear writes per minute per key; 0 = no limit")
     mains_frequency: float = Field(50.0, gt=0, lt=1000, description="default mains frequency [Hz] of a run whose "
                                    "metadata and gear state none")
     forwarded_allow_ips: str = Field("", max_length=4000, description="proxies whose X-Forwarded-For is "

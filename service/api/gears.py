@@ -20,6 +20,7 @@ or calibrations use the version.
 
 from __future__ import annotations
 
+import math
 from pathlib import PurePath
 from typing import Any
 
@@ -33,7 +34,15 @@ from starlette.requests import ClientDisconnect
 
 from service import gears
 from service.api._multipart import FORM_OVERHEAD, receive_upload
-from service.api.deps import Principal, get_engine, get_session, get_settings_dep, id_path, require_role
+from service.api.deps import (
+    Principal,
+    get_engine,
+    get_session,
+    get_settings_dep,
+    id_path,
+    offset_query,
+    require_role,
+)
 from service.api.errors import ApiError, error_responses
 from service.db import session_scope
 from service.settings import Settings
@@ -166,9 +175,11 @@ class GearSummaryOut(BaseModel):
 
 
 class GearList(BaseModel):
-    """Every registered gear name."""
+    """A page of the registered gear names, by name."""
 
-    total: int = Field(description="gear names [-]")
+    total: int = Field(description="gear names registered [-]")
+    limit: int = Field(description="page size [-]")
+    offset: int = Field(description="gear names skipped [-]")
     items: list[GearSummaryOut]
 
 
@@ -182,6 +193,17 @@ def registry_error(exc: gears.GearRegistryError) -> ApiError:
     headers = {"Retry-After": str(retry)} if retry is not None else None
     return ApiError(exc.status, exc.code, str(exc), field=field, headers=headers,
                     extra={"key": exc.key, **({"retry_after": retry} if retry is not None else {})})
+
+
+def limit_gear_writes(request: Request, principal: Principal, settings: Settings) -> None:
+    """429 ``rate_limited`` (with ``Retry-After``) when the key is over ``gear_rate_limit_per_minute`` gear writes."""
+    limiter = getattr(request.app.state, "gear_limiter", None)
+    wait = limiter.acquire(f"key:{principal.key_id}") if limiter is not None else 0.0
+    if wait > 0:
+        retry = max(1, math.ceil(wait))
+        raise ApiError(429, "rate_limited", f"too many gear writes: over {settings.gear_rate_limit_per_minute} per "
+                       f"minute for this API key (setting gear_rate_limit_per_minute); retry in {retry} s",
+                       headers={"Retry-After": str(retry)}, extra={"retry_after": retry})
 
 
 def _show(session: Session, name: str, version: int | None = None) -> dict[str, Any]:
@@ -278,7 +300,9 @@ async def register_gear(
     settings: Settings = Depends(get_settings_dep),
 ) -> Any:
     """Validate and store a gear file (raw TOML body or multipart `file`): 201 new version, 200 the same
-    content as an existing version, 422 naming the key at fault (nothing stored). Role uploader or above."""
+    content as an existing version, 422 naming the key at fault (nothing stored), 429 over the key's
+    `gear_rate_limit_per_minute`. Role uploader or above."""
+    limit_gear_writes(request, principal, settings)
     limit = settings.max_gear_bytes
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     default_name = None
@@ -321,11 +345,14 @@ async def register_gear(
 
 @router.get("/gears", response_model=GearList, summary="List the registered gears",
             responses=error_responses(401, 403, 422, 429))
-def list_gears(_principal: Principal = Depends(require_role("reader")),
+def list_gears(limit: int = Query(100, ge=1, le=1000, description="page size [-]"),
+               offset: int = offset_query("gear names to skip [-]"),
+               _principal: Principal = Depends(require_role("reader")),
                session: Session = Depends(get_session)) -> Any:
-    """Every registered gear name with its latest version, by name."""
-    items = [g.as_dict() for g in gears.list_gears(session)]
-    return {"total": len(items), "items": items}
+    """The registered gear names with their latest version, by name, a page at a time (`limit`, `offset`), with
+    the total count. The summaries hold no derived quantity (`GET /gears/{name}` has them)."""
+    items = [g.as_dict() for g in gears.list_gears(session, limit=limit, offset=offset)]
+    return {"total": gears.count_gears(session), "limit": limit, "offset": offset, "items": items}
 
 
 @router.get("/gears/{name}", response_model=GearOut, summary="A gear: its latest version, every version",
@@ -350,10 +377,13 @@ def get_gear_version(name: str = GearName, version: int = GearVersion,
                responses={409: {"model": error_responses(409)[409]["model"],
                                 "description": "Runs or calibrations use the version"},
                           **error_responses(401, 403, 404, 422, 429)})
-def delete_gear_version(name: str = GearName, version: int = GearVersion,
-                        _principal: Principal = Depends(require_role("admin")),
-                        engine: Engine = Depends(get_engine)) -> Response:
-    """Delete a version no run and no calibration uses (409 `gear_in_use`, naming them, otherwise). Role admin."""
+def delete_gear_version(request: Request, name: str = GearName, version: int = GearVersion,
+                        principal: Principal = Depends(require_role("admin")),
+                        engine: Engine = Depends(get_engine),
+                        settings: Settings = Depends(get_settings_dep)) -> Response:
+    """Delete a version no run and no calibration uses (409 `gear_in_use`, naming them, otherwise); counts
+    against the key's `gear_rate_limit_per_minute`. Role admin."""
+    limit_gear_writes(request, principal, settings)
     try:
         with session_scope(engine, write=True) as session:
             gears.delete(session, name, version)

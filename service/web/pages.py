@@ -292,7 +292,7 @@ def runs_page(request: Request, gear: str | None = None, strut_min: str | None =
     def link(**change: Any) -> str:
         return "/runs?" + urlencode({**kept, "sort": sort, "order": order, "page": page, **change})
 
-    gears = [g.name for g in gear_registry.list_gears(session)]
+    gears = gear_registry.gear_names(session)
     return render(request, "runs.html", user, active="runs", items=items, total=total, page=page, pages=pages,
                   sort=sort, order=order, link=link, f=kept, gears=gears, known_flags=KNOWN_FLAGS)
 
@@ -350,13 +350,7 @@ def run_page(request: Request, run_id: int = id_path("run id"), user: WebSession
 def upload_page(request: Request, user: WebSession = Depends(web_user("uploader")),
                 session: Session = Depends(get_session), settings: Settings = Depends(get_settings_dep)) -> Response:
     """Drag-and-drop upload with the metadata form; defaults from the chosen gear's file."""
-    defaults = {}
-    for g in gear_registry.list_gears(session):
-        row = gear_registry.resolve(session, g.name)
-        gear = gear_registry.load(row)
-        values = {**{k: gear.params.get(k) for k in ("load", "p_L", "p_R", "L1")},
-                  **{k: gear.bench.get(k) for k in ("z_m", "rim_radius", "mains_frequency")}}
-        defaults[g.name] = {k: float(v) for k, v in values.items() if isinstance(v, int | float)}
+    defaults = {name: view["defaults"] for name, view in gear_registry.form_views(session).items()}
     return render(request, "upload.html", user, active="upload", gears=sorted(defaults),
                   gear_defaults=json.dumps(defaults), mains_default=settings.mains_frequency)
 
@@ -369,7 +363,7 @@ def calibrations_page(request: Request, user: WebSession = Depends(web_user()),
                       session: Session = Depends(get_session)) -> Response:
     """Calibrations, newest first; admins can start a recalibration (a job polled live)."""
     page = cal_api.list_calibrations(gear=None, status=None, limit=200, offset=0, _principal=None, session=session)
-    gears = [g.name for g in gear_registry.list_gears(session)]
+    gears = gear_registry.gear_names(session)
     return render(request, "calibrations.html", user, active="calibrations", items=page["items"],
                   total=page["total"], gears=gears)
 
@@ -400,13 +394,13 @@ def _tested_lengths(session: Session) -> dict[str, list[float]]:
 
 
 def _envelopes(session: Session) -> dict[str, dict[str, Any]]:
+    """Each gear's envelope, nominal load and L1 for the prediction and map forms (parsed once per gear content
+    and process: :func:`service.gears.form_views`; nothing derived from the model)."""
     out = {}
-    for g in gear_registry.list_gears(session):
-        shown = gear_registry.show(session, g.name)
-        env = shown.get("envelope") or {}
-        gear = gear_registry.load(gear_registry.resolve(session, g.name))
-        out[g.name] = {"envelope": env, "load": float(gear.params.get("load", 0) or 0),
-                       "L1": float(gear.params.get("L1", 0) or 0)}
+    for name, view in gear_registry.form_views(session).items():
+        d = view["defaults"]
+        out[name] = {"envelope": view["envelope"], "load": float(d.get("load", 0) or 0),
+                     "L1": float(d.get("L1", 0) or 0)}
     return out
 
 
@@ -456,7 +450,7 @@ def jobs_page(request: Request, user: WebSession = Depends(web_user()), session:
               saved: str | None = None, error: str | None = None, error_gear: str | None = None) -> Response:
     """Job history (live status of the unfinished ones) and the recalibration schedules."""
     rows = session.scalars(select(tables.Job).order_by(tables.Job.id.desc()).limit(100)).all()
-    gears = [g.name for g in gear_registry.list_gears(session)]
+    gears = gear_registry.gear_names(session)
     jobs = [job_summary(j, show_worker=user.key.role == "admin") for j in rows]
     return render(request, "jobs.html", user, active="jobs", jobs=jobs,
                   schedules=_schedules(session, gears), saved=saved, error=error, error_gear=error_gear)

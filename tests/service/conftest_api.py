@@ -41,7 +41,8 @@ def clear_service_tables(engine: Engine) -> None:
 def api_settings(db_url: str) -> Settings:
     """Test settings: a 2 MiB upload limit, no rate limits, no key cache (revocations act at once)."""
     return Settings(database_url=db_url, max_upload_bytes=MAX_UPLOAD, upload_rate_limit_per_minute=0,
-                    rate_limit_per_minute=0, expensive_rate_limit_per_minute=0, api_key_cache_s=0.0,
+                    rate_limit_per_minute=0, expensive_rate_limit_per_minute=0, gear_rate_limit_per_minute=0,
+                    api_key_cache_s=0.0,
                     upload_chunk_bytes=64 * 1024)
 
 

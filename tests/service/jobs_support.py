@@ -55,7 +55,8 @@ def fast_settings(url: str, **overrides: object) -> Settings:
     """Fast settings: progress every 0.1 s, 1 s ticks, short heartbeats, no limits, no key cache."""
     base = {"database_url": url, "job_progress_interval_s": 0.1, "schedule_tick_s": 1, "worker_heartbeat_s": 0.5,
             "worker_stalled_s": 2.0, "job_retry_wait_s": 1, "rate_limit_per_minute": 0,
-            "upload_rate_limit_per_minute": 0, "expensive_rate_limit_per_minute": 0, "api_key_cache_s": 0.0,
+            "upload_rate_limit_per_minute": 0, "expensive_rate_limit_per_minute": 0, "gear_rate_limit_per_minute": 0,
+            "api_key_cache_s": 0.0,
             "latest_calibration_ttl_s": 0.0}
     base.update(overrides)
     return Settings(**base)

@@ -211,7 +211,7 @@ def test_api_bad_gear_files_answer_422_naming_the_key(client, keys, engine, case
     r = client.post("/api/v1/gears", files=files, headers=auth(keys["uploader"]))
     assert r.status_code == 422 and r.json()["error"]["field"] == (key or "file"), r.text
     assert _gear_rows(engine) == 0
-    assert client.get("/api/v1/gears").json() == {"total": 0, "items": []}
+    assert client.get("/api/v1/gears").json() == {"total": 0, "limit": 100, "offset": 0, "items": []}
 
 
 def test_api_versions(client, keys):
