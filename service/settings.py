@@ -132,6 +132,13 @@ class Settings(BaseSettings):
     mains_frequency : float
         Mains frequency of the lab [Hz], for runs whose metadata and gear file's ``[bench]`` section do not state
         one (the mains lines removed before the features are read). Default 50; 60 in the Americas.
+    max_active_jobs_per_key : int
+        Calibration jobs one API key may have queued or running at once [-]; a request for one more answers 429
+        ``queue_full``. Default 3; 0 switches the bound off. Scheduled and bootstrap jobs belong to no key.
+    calibration_time_limit_s : float
+        Wall-time limit of one attempt of a calibration job [s]: a fit still running after it is stopped at its
+        next forward-model evaluation and the job fails, saying so (nothing is written). Default 3600; 0 switches
+        the limit off.
     max_posterior_steps : int
         Most emcee steps per walker (``posterior_steps``) a calibration requested over REST may sample [-];
         more get 422 naming the limit. Default 5000.
@@ -180,6 +187,9 @@ class Settings(BaseSettings):
     # ---- bounded cost of heavy requests (issue 11); also max_map_points, map_band_samples, max_batch_predictions
     compute_time_budget_s: float = Field(30.0, ge=0, description="wall-time budget of a prediction or map [s]; 0: none")
     max_speed_samples: int = Field(2001, ge=2, description="most grid nodes along a map's speed axis")
+    max_active_jobs_per_key: int = Field(3, ge=0, description="queued or running jobs per API key; 0 = no bound")
+    calibration_time_limit_s: float = Field(3600.0, ge=0, description="wall-time limit of a calibration job [s]; "
+                                            "0 = none")
     max_posterior_steps: int = Field(5000, ge=20, description="most emcee steps per walker of a REST calibration")
 
     @field_validator("database_url")

@@ -30,6 +30,7 @@ from service.calibrations import CalibrationRequest, RunSelectionError, select_r
 from service.common import finite_or_none
 from service.db import session_scope
 from service.jobs import QueueUnavailableError, get_job, submit_job
+from service.jobs.requests import QueueFullError
 from service.plots.calibration import figure_bytes, plot_calibration_fit
 
 router = APIRouter(tags=["calibrations"])
@@ -162,7 +163,8 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
 
     202 with the job (``Location: /api/v1/jobs/{id}``). 422 (naming the field) for an unknown method,
     variant or parameter, a gear without stored runs, run ids that do not exist or belong to another gear,
-    or fewer runs than parameters + 1, ``posterior_steps`` above ``max_posterior_steps``. 503 when the job
+    or fewer runs than parameters + 1, ``posterior_steps`` above ``max_posterior_steps``. 429 ``queue_full`` when the
+    key already has ``max_active_jobs_per_key`` jobs queued or running. 503 when the job
     queue cannot be reached (the job stays queued and is deferred again later). Needs role uploader or admin.
     """
     limit = request.app.state.settings.max_posterior_steps
@@ -172,7 +174,12 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
     await run_in_threadpool(_prepare, engine, body)
     dispatcher = await run_in_threadpool(get_dispatcher, request)
     try:
-        job_id = await run_in_threadpool(submit_job, engine, dispatcher, body, kind="calibration", source="api")
+        job_id = await run_in_threadpool(lambda: submit_job(
+            engine, dispatcher, body, kind="calibration", source="api", owner=_principal.key_id,
+            max_active=request.app.state.settings.max_active_jobs_per_key))
+    except QueueFullError as exc:
+        raise ApiError(429, "queue_full", str(exc), headers={"Retry-After": "60"},
+                       extra={"active": exc.active, "limit": exc.limit, "retry_after": 60}) from None
     except QueueUnavailableError as exc:
         raise ApiError(503, "queue_unavailable", f"the job queue cannot be reached ({exc.__cause__.__class__.__name__})"
                        "; the job was recorded and will be deferred again", headers={"Retry-After": "60"}) from None

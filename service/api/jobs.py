@@ -1,4 +1,5 @@
-"""Jobs: ``GET /jobs/{id}`` (status, progress, calibration, error, timestamps) and ``GET /jobs``.
+"""Jobs: ``GET /jobs/{id}`` (status, progress, calibration, error, timestamps), ``GET /jobs`` and
+``POST /jobs/{id}/cancel``.
 
 This router also owns the job dispatcher of the API process (its lifespan, merged into the app's):
 :func:`service.jobs.make_dispatcher` -- on SQLite the :class:`~service.jobs.InProcessRunner` (jobs in a
@@ -17,12 +18,14 @@ from typing import Any, Literal
 from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
-from sqlalchemy import func, select
+from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
 from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
 from service.api.errors import ApiError, error_responses
+from service.db import session_scope
 from service.jobs import Dispatcher, make_dispatcher
+from service.jobs.requests import JobFinishedError, cancel_job, is_cancelled, job_owner
 from service.tables import Job
 
 
@@ -66,7 +69,10 @@ class JobOut(BaseModel):
     calibration_id: int | None = Field(description="the calibration the job produced (when finished)")
     error: str | None = Field(description="why it failed (or the last transient error while retrying)")
     attempts: int = Field(description="attempts started so far [-]")
-    progress: dict[str, Any] = Field(description="`stage`, `evaluations` (forward-model evaluations so far), "
+    cancelled: bool = Field(description="true: the job was cancelled (its status is `failed`, `error` says by "
+                                        "whom)")
+    progress: dict[str, Any] = Field(description="`stage` (`queued`, `starting`, `fitting`, `done`, `retrying`, "
+                                     "`cancelled`, `timed_out`), `evaluations` (forward-model evaluations so far), "
                                      "`chisqr`, `worker`, `attempt`, `updated_at`, `message`")
     message: str | None = Field(description="one line on the outcome, e.g. why a recalibration was skipped")
     request: dict[str, Any] = Field(description="the calibration request (gear, runs, vary, variant, method, ...)")
@@ -106,6 +112,7 @@ def job_summary(job: Job, *, show_worker: bool = False) -> dict[str, Any]:
         links["calibration"] = f"/api/v1/calibrations/{job.calibration_id}"
     return {"id": job.id, "kind": job.kind, "gear": job.gear_name, "status": job.status,
             "calibration_id": job.calibration_id, "error": job.error, "attempts": job.attempts,
+            "cancelled": is_cancelled(job),
             "progress": progress, "message": progress.get("message"), "request": job.request,
             "queue_job_id": job.queue_job_id, "created_at": job.created_at, "started_at": job.started_at,
             "finished_at": job.finished_at, "links": links}
@@ -140,3 +147,39 @@ def list_jobs(gear: str | None = Query(None, max_length=200, description="gear n
     admin = principal.role == "admin"
     return {"items": [job_summary(j, show_worker=admin) for j in rows], "total": total, "limit": limit,
             "offset": offset}
+
+
+def may_cancel(job: Job, principal: Principal) -> bool:
+    """An admin may cancel any job, an uploader the jobs its own key asked for."""
+    return principal.role == "admin" or (principal.key_id is not None and job_owner(job) == principal.key_id)
+
+
+def cancel(engine: Engine, job_id: int, principal: Principal) -> dict[str, Any]:
+    """Cancel job ``job_id`` for ``principal`` (the route's rules); the job's body afterwards."""
+    with session_scope(engine) as session:
+        job = session.get(Job, job_id)
+        if job is None:
+            raise ApiError(404, "not_found", f"job {job_id} not found", field="job_id")
+        if not may_cancel(job, principal):
+            raise ApiError(403, "forbidden", f"job {job_id} was not asked for by this API key; only its own key or an "
+                           "admin key may cancel it", field="job_id")
+    try:
+        job = cancel_job(engine, job_id, by=f"key {principal.key_id} ({principal.role})")
+    except LookupError:
+        raise ApiError(404, "not_found", f"job {job_id} not found", field="job_id") from None
+    except JobFinishedError as exc:
+        raise ApiError(409, "job_finished", str(exc), field="job_id") from None
+    return job_summary(job, show_worker=principal.role == "admin")
+
+
+@router.post("/jobs/{job_id}/cancel", response_model=JobOut, summary="Cancel a queued or running job",
+             responses={409: {"model": error_responses(409)[409]["model"],
+                              "description": "The job is already finished (`job_finished`)"},
+                        **error_responses(401, 403, 404, 422, 429)})
+async def cancel_job_route(job_id: int = id_path("job id"), principal: Principal = Depends(require_role("uploader")),
+                           engine: Engine = Depends(get_engine)) -> Any:
+    """Cancel a job: a queued one never runs; a running one stops at its fit's next progress write (within
+    `job_progress_interval_s`) and writes no calibration. The job becomes `failed` with `cancelled` true and
+    `error` saying by whom. 409 `job_finished` for a finished job. An uploader key may cancel the jobs it asked
+    for, an admin key any job."""
+    return await run_in_threadpool(cancel, engine, job_id, principal)

@@ -8,6 +8,12 @@ the worker's name (its lease: the worker's heartbeat), ``attempts`` + 1. **Fit**
 that dies mid-fit leaves none); progress goes to ``jobs.progress`` every ``job_progress_interval_s``.
 **Finish**: the job's status from the calibration row.
 
+Stopping: each progress write updates the job only while it is ``running``; a job cancelled meanwhile
+(:func:`service.jobs.requests.cancel_job`) stops the fit there, at most ``job_progress_interval_s`` after the
+cancel, and writes no calibration. A fit running longer than ``calibration_time_limit_s`` is stopped at its next
+forward-model evaluation and the job fails saying so (no calibration row either). Both are checked between
+forward-model evaluations: a single evaluation is not interrupted.
+
 Errors: a fit that fails on its data is a ``failed`` calibration row, and runs that cannot be selected fail
 the job; neither is retried. Only :data:`TRANSIENT` errors put the job back to ``queued`` and propagate for a
 retry, until the last attempt fails it. Any other exception is a bug: the job fails and the exception
@@ -35,7 +41,7 @@ from calibration.errors import ShimmyError
 from service import tables
 from service.calibrations import run_calibration
 from service.db import is_sqlite, session_scope
-from service.jobs.requests import FINAL, request_of_job
+from service.jobs.requests import CANCELLED, FINAL, request_of_job
 from service.settings import Settings, get_settings
 from service.tables import Job, Worker, utcnow
 
@@ -75,18 +81,34 @@ def worker_alive(session: Session, name: str | None, stalled_s: float) -> bool:
     return row is not None and row.seen_at >= utcnow() - timedelta(seconds=stalled_s)
 
 
+class JobStopped(Exception):  # noqa: N818 - not an error of the fit: the job was stopped from outside
+    """The fit of a job was stopped: the job was cancelled, or it ran past ``calibration_time_limit_s``."""
+
+    def __init__(self, message: str, *, cancelled: bool) -> None:
+        super().__init__(message)
+        self.cancelled = cancelled
+
+
 class _ProgressWriter:
-    """The fit's progress callback: ``jobs.progress`` updated at most every ``interval`` seconds."""
+    """The fit's progress callback: ``jobs.progress`` updated at most every ``interval`` seconds, while the job
+    is still ``running``; raises :class:`JobStopped` when it is not (cancelled) or when the fit has run for
+    ``limit_s`` seconds (0: no limit)."""
 
     def __init__(self, engine: Engine, job_id: int, base: dict[str, Any], interval: float,
-                 echo: Callable[[int, float], None] | None) -> None:
+                 echo: Callable[[int, float], None] | None, limit_s: float = 0.0) -> None:
         self.engine, self.job_id, self.base, self.interval, self.echo = engine, job_id, base, interval, echo
         self.last = -math.inf
+        self.limit_s = limit_s
+        self.started = time.monotonic()
 
     def __call__(self, n: int, chi2: float) -> None:
         if self.echo is not None:
             self.echo(n, chi2)
         now = time.monotonic()
+        if self.limit_s > 0 and now - self.started > self.limit_s:
+            raise JobStopped(f"stopped after {now - self.started:.0f} s: a calibration may run at most "
+                             f"{self.limit_s:g} s (setting calibration_time_limit_s); ask for less (fewer "
+                             "parameters, no posterior or fewer posterior_steps)", cancelled=False)
         if now - self.last < self.interval:
             return
         self.last = now
@@ -94,9 +116,13 @@ class _ProgressWriter:
                          updated_at=utcnow().isoformat())
         try:
             with session_scope(self.engine, write=True) as session:
-                session.execute(update(Job).where(Job.id == self.job_id).values(progress=dict(self.base)))
+                written = session.execute(update(Job).where(Job.id == self.job_id, Job.status == "running")
+                                          .values(progress=dict(self.base))).rowcount
         except TRANSIENT:  # progress is best effort; the fit goes on
             log.warning("job %s: could not write progress", self.job_id, exc_info=True)
+            return
+        if not written:
+            raise JobStopped(f"job {self.job_id} was cancelled", cancelled=True)
 
 
 def _finish_from(job: Job, cal: tables.Calibration, progress: dict[str, Any]) -> str:
@@ -176,16 +202,23 @@ def run_calibration_job(engine: Engine, job_id: int, *, worker: str | None = Non
                     "updated_at": utcnow().isoformat(),
                     **({"recovered_from": holder} if holder and holder != worker else {})}
         job.progress, kind = progress, job.kind
-    writer = _ProgressWriter(engine, int(job_id), dict(progress), settings.job_progress_interval_s, on_progress)
+    writer = _ProgressWriter(engine, int(job_id), dict(progress), settings.job_progress_interval_s, on_progress,
+                             settings.calibration_time_limit_s)
 
     def record(status: str, error: str, stage: str = "done") -> None:
+        """The job's outcome -- unless it is no longer running (cancelled meanwhile: that stays)."""
         values = {"status": status, "error": error, **({"finished_at": utcnow()} if status == "failed" else {})}
         with session_scope(engine, write=True) as session:
-            session.execute(update(Job).where(Job.id == int(job_id)).values(
+            session.execute(update(Job).where(Job.id == int(job_id), Job.status == "running").values(
                 progress={**writer.base, "stage": stage, "message": error}, **values))
 
     try:
         cid = run_calibration(engine, request, writer, trigger=trigger, skip_if_unchanged=kind == "recalibration")
+    except JobStopped as exc:
+        if not exc.cancelled:
+            record("failed", str(exc), "timed_out")
+        log.info("job %s: %s", job_id, exc)
+        return "failed"
     except ShimmyError as exc:  # the runs cannot be selected: a data error, not retried
         record("failed", str(exc))
         return "failed"
@@ -201,4 +234,11 @@ def run_calibration_job(engine: Engine, job_id: int, *, worker: str | None = Non
         record("failed", f"internal error: {type(exc).__name__}: {exc}")
         raise
     with session_scope(engine, write=True) as session:
-        return _finish_from(session.get(Job, int(job_id)), session.get(tables.Calibration, cid), writer.base)
+        job = session.get(Job, int(job_id))
+        cal = session.get(tables.Calibration, cid)
+        if (job.progress or {}).get("stage") == CANCELLED:  # cancelled after the fit's last progress write
+            job.calibration_id = cal.id
+            job.progress = {**job.progress, "message": f"{job.progress.get('message')}; the fit had finished: "
+                                                        f"calibration {cal.id} ({cal.status}) was kept"}
+            return job.status
+        return _finish_from(job, cal, writer.base)

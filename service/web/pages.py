@@ -28,8 +28,9 @@ from calibration import bending, spectrum
 from service import gears as gear_registry
 from service import tables
 from service.api import calibrations as cal_api
+from service.api import jobs as jobs_api
 from service.api import schedules as sched_api
-from service.api.deps import get_engine, get_session, get_settings_dep, id_path, id_query
+from service.api.deps import Principal, get_engine, get_session, get_settings_dep, id_path, id_query
 from service.api.errors import ApiError
 from service.api.jobs import job_summary
 from service.auth import has_role, verify_key
@@ -445,15 +446,40 @@ def next_runs(cron: str, now: datetime, n: int = 3) -> list[datetime]:
     return times
 
 
+def _principal(user: WebSession) -> Principal:
+    return Principal(key_id=user.key.id, name=user.key.name, role=user.key.role)
+
+
 @router.get("/jobs")
 def jobs_page(request: Request, user: WebSession = Depends(web_user()), session: Session = Depends(get_session),
-              saved: str | None = None, error: str | None = None, error_gear: str | None = None) -> Response:
-    """Job history (live status of the unfinished ones) and the recalibration schedules."""
+              saved: str | None = None, error: str | None = None, error_gear: str | None = None,
+              cancelled: int | None = id_query("the job just cancelled"), cancel_error: str | None = None,
+              error_job: int | None = id_query("the job a cancel failed for")) -> Response:
+    """Job history (live status of the unfinished ones), a Cancel button on the active jobs the user may cancel
+    (admin: any; uploader: its key's own), and the recalibration schedules."""
     rows = session.scalars(select(tables.Job).order_by(tables.Job.id.desc()).limit(100)).all()
     gears = gear_registry.gear_names(session)
-    jobs = [job_summary(j, show_worker=user.key.role == "admin") for j in rows]
+    who = _principal(user)
+    jobs = [{**job_summary(j, show_worker=user.key.role == "admin"),
+             "can_cancel": j.status in ("queued", "running") and has_role(user.key.role, "uploader")
+             and jobs_api.may_cancel(j, who)} for j in rows]
     return render(request, "jobs.html", user, active="jobs", jobs=jobs,
-                  schedules=_schedules(session, gears), saved=saved, error=error, error_gear=error_gear)
+                  schedules=_schedules(session, gears), saved=saved, error=error, error_gear=error_gear,
+                  cancelled=cancelled, cancel_error=cancel_error, error_job=error_job)
+
+
+@router.post("/jobs/{job_id}/cancel")
+async def cancel_job_form(job_id: int = id_path("job id"), csrf_token: str = Form(""),
+                          user: WebSession = Depends(web_user("uploader")),
+                          engine: Engine = Depends(get_engine)) -> Response:
+    """Cancel a job from its row's button (CSRF token): the same function as ``POST /api/v1/jobs/{id}/cancel``."""
+    _check_form_csrf(user, csrf_token)
+    try:
+        await run_in_threadpool(jobs_api.cancel, engine, job_id, _principal(user))
+    except ApiError as exc:
+        return RedirectResponse("/jobs?" + urlencode({"cancel_error": exc.message, "error_job": job_id}),
+                                status_code=303)
+    return RedirectResponse("/jobs?" + urlencode({"cancelled": job_id}), status_code=303)
 
 
 @router.post("/jobs/schedules/{gear}")

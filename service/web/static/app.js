@@ -375,7 +375,11 @@ const shimmy = (() => {
   function jobs() {
     document.querySelectorAll('#jobs tr[data-status="queued"], #jobs tr[data-status="running"]').forEach((row) => {
       const cell = row.querySelector("td:nth-child(4)");
-      pollJob(row.dataset.jobId, cell, (j) => { row.dataset.status = j.status; });
+      pollJob(row.dataset.jobId, cell, (j) => {
+        row.dataset.status = j.status;
+        const cancel = row.querySelector("form.cancel-job");  // finished: nothing left to cancel
+        if (cancel) cancel.remove();
+      });
     });
   }
 
