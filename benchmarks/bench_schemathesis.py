@@ -1,38 +1,43 @@
-"""Benchmark: schemathesis against the app on SQLite with at least 2000 generated requests (issue 13 item 7).
+"""Benchmark: schemathesis (its own command line, every check) against a live server, at least 5,000 cases.
 
-    .venv/bin/python benchmarks/bench_schemathesis.py [--examples 60] [--min-cases 2000]
+    .venv/bin/python benchmarks/bench_schemathesis.py [--max-examples 120] [--min-cases 5000] [--backend sqlite]
 
-Builds the app (``service.app.create_app``) on a fresh, migrated SQLite file with one uploaded run (so that
-some generated ids exist) and an admin key, then runs schemathesis (``from_asgi``, in process) over every GET
-operation, ``POST /runs``, ``POST`` / ``DELETE /runs/{run_id}/exclusion`` and ``PUT /schedules/{gear}``: for each,
-``--examples`` requests that fit the schema (positive) and as many that violate it (negative), with the checks
-of ``tests/service/test_api_schema.py``: no server error (5xx), status code, content type and response body
-conforming to the schema, and negative data refused. ``POST /calibrations`` and ``POST /predictions`` are left
-out (they start jobs / whole batches of model computations; tests/service/test_api_ids.py and the prediction
-tests cover them).
+Builds a fresh, migrated database (SQLite, or a scratch PostgreSQL database with ``--backend postgresql``) with
+one uploaded run and one calibration (so that generated ids sometimes exist) and an admin key, serves the app
+under uvicorn on a free loopback port (a real HTTP server, in a thread of this process), then runs
+``schemathesis run http://.../openapi.json --checks all`` over every operation but ``POST /calibrations`` (each
+case starts a fit: the queue bound answers most of them 429, but the fits that start take the machine) with
+the admin key, all phases (examples, coverage, fuzzing, stateful), ``--max-examples`` per operation, a fixed
+seed. Prints the cases, the responses by status class, the server errors (5xx) and the failed checks by code
+(ST2xx: conformance; ST401: an operation that should require a key; ...), and exits 1 when there are fewer than
+``--min-cases`` cases, any 5xx or any failed check.
 
-Prints the cases by operation and status, the total, the server errors and the schema-conformance findings,
-and exits 1 when there are fewer than ``--min-cases`` cases or any finding.
+Server settings: the prediction and map computations keep their default time budget (a 503 ``over_budget``
+is a server error here; a response may take that budget plus 15 s, ``--max-response-time``); no general, upload
+or gear rate limit (the fuzzer would mostly measure 429s); the admin key lifts the expensive-read limit, as
+any key does.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
+import json
+import os
+import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import hypothesis  # noqa: E402
-import schemathesis  # noqa: E402
+import uvicorn  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
-from hypothesis import HealthCheck, Phase, given  # noqa: E402
-from schemathesis.generation.modes import GenerationMode  # noqa: E402
-from schemathesis.specs.openapi import checks as oa_checks  # noqa: E402
 
 from calibration.gear import load_gear  # noqa: E402
 from calibration.synth import synth_record  # noqa: E402
@@ -43,85 +48,158 @@ from service.db import make_engine  # noqa: E402
 from service.migrate import upgrade  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
-CHECKS = [schemathesis.checks.not_a_server_error, oa_checks.status_code_conformance,
-          oa_checks.content_type_conformance, oa_checks.response_schema_conformance,
-          oa_checks.negative_data_rejection]
-EXTRA = {("POST", "/api/v1/runs"), ("POST", "/api/v1/runs/{run_id}/exclusion"),
-         ("DELETE", "/api/v1/runs/{run_id}/exclusion"), ("PUT", "/api/v1/schedules/{gear}")}
+#: Operations left out, with why.
+EXCLUDED = {"POST /api/v1/calibrations": "each accepted case starts a calibration fit (minutes of CPU)"}
+SCHEMATHESIS = str(Path(sys.executable).with_name("schemathesis"))
 
 
-def selected(method: str, path: str) -> bool:
-    """GET operations and :data:`EXTRA`."""
-    return method == "GET" or (method, path) in EXTRA
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
-def fuzz(operation, mode: GenerationMode, headers: dict[str, str], examples: int,
-         statuses: collections.Counter) -> list[str]:
-    """Run one operation in one mode; the findings (failed checks) as text."""
-    findings: list[str] = []
+def seed_data(engine, settings: Settings, tmp: Path) -> str:
+    """One run (bench gear, L1 = 0.14 m) and an admin key; the key."""
+    admin = create_key(engine, role="admin", name="schemathesis").key
+    samples, _ = synth_record(load_gear("bench-uav"), 0.14, 10.0, fs=2000.0, duration=35.0, seed=1)
+    record = tmp / "run.uff"
+    write_uff58b(record, samples, 2000.0)
+    app = create_app(settings, engine=engine)
+    with TestClient(app) as client, open(record, "rb") as fh:
+        r = client.post("/api/v1/runs", files={"file": ("run.uff", fh)},
+                        data={"gear": "bench-uav", "strut_outer_length": "0.14", "speed": "10"},
+                        headers={"X-API-Key": admin})
+        assert r.status_code == 201, r.text
+    return admin
 
-    @given(case=operation.as_strategy(mode))
-    @hypothesis.settings(max_examples=examples, deadline=None, database=None, derandomize=True,
-                         phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
-    def run(case) -> None:
-        response = case.call(headers=headers)
-        statuses[response.status_code] += 1
-        try:
-            case.validate_response(response, checks=CHECKS)
-        except (Exception, BaseExceptionGroup) as exc:  # noqa: BLE001 - every failed check is a finding; go on
-            findings.append(f"{operation.method.upper()} {operation.path} ({mode.value}): {str(exc)[:400]}")
 
-    try:
-        run()
-    except hypothesis.errors.Unsatisfiable:  # nothing to negate (an operation without parameters)
-        pass
-    return findings
+def serve(settings: Settings, engine) -> tuple[uvicorn.Server, threading.Thread, str]:
+    port = free_port()
+    config = uvicorn.Config(create_app(settings, engine=engine), host="127.0.0.1", port=port, log_level="error",
+                            lifespan="on", proxy_headers=False)
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        if time.monotonic() > deadline or not thread.is_alive():
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.05)
+    return server, thread, f"http://127.0.0.1:{port}"
+
+
+def summarise(ndjson: Path) -> tuple[int, collections.Counter, collections.Counter, list[str]]:
+    """(cases, responses by status, failures by code, one line per distinct failure or schemathesis error) from
+    the NDJSON events."""
+    statuses: collections.Counter = collections.Counter()
+    errors: collections.Counter = collections.Counter()
+    codes: collections.Counter = collections.Counter()
+    seen: dict[tuple[str, str, str], str] = {}
+    cases = 0
+    for line in ndjson.read_text().splitlines():
+        event = json.loads(line)
+        (kind, body), = event.items() if len(event) == 1 else (("", {}),)
+        if kind == "NonFatalError":  # an error of schemathesis itself (the client), not a response
+            value = body.get("value") or {}
+            errors[f"{body.get('label')}: {value.get('type')}: {str(value.get('message'))[:120]}"] += 1
+        if kind != "ScenarioFinished":
+            continue
+        recorder = body.get("recorder") or {}
+        cases += len(recorder.get("cases") or {})
+        for interaction in (recorder.get("interactions") or {}).values():
+            response = interaction.get("response") or {}
+            if response.get("status_code") is not None:
+                statuses[int(response["status_code"])] += 1
+        for check_list in (recorder.get("checks") or {}).values():
+            for check in check_list:
+                if str(check.get("status", "")).lower() != "failure":
+                    continue
+                failure = check.get("failure_info") or {}
+                info = failure.get("failure") or {}
+                code = info.get("code") or check.get("name", "?")
+                codes[code] += 1
+                key = (code, info.get("operation", ""), info.get("title", ""))
+                seen.setdefault(key, (info.get("message") or "").splitlines()[0][:160] if info.get("message") else "")
+    lines = [f"{c} {op}: {title} -- {msg}" for (c, op, title), msg in sorted(seen.items())]
+    lines += [f"schemathesis error (client side, x{n}) {text}" for text, n in sorted(errors.items())]
+    return cases, statuses, codes, lines
 
 
 def main() -> int:
-    """Run the benchmark; 0 when there are enough cases and no finding."""
+    """Run the benchmark; 0 when there are enough cases, no 5xx and no failed check."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--examples", type=int, default=60, help="requests per operation and mode")
-    ap.add_argument("--min-cases", type=int, default=2000, help="fewest cases for a valid run")
+    ap.add_argument("--max-examples", type=int, default=120, help="cases per operation and phase")
+    ap.add_argument("--min-cases", type=int, default=5000, help="fewest cases for a valid run")
+    ap.add_argument("--backend", choices=("sqlite", "postgresql"), default="sqlite")
+    ap.add_argument("--workers", default="2", help="schemathesis workers")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--keep", type=Path, default=None, help="keep the NDJSON report here")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        url = f"sqlite:///{Path(tmp) / 'schemathesis.db'}"
+    from _scratch_db import scratch_postgres
+
+    with tempfile.TemporaryDirectory() as tmp_name, \
+            scratch_postgres() if args.backend == "postgresql" else contextlib.nullcontext() as pg_url:
+        tmp = Path(tmp_name)
+        url = pg_url if args.backend == "postgresql" else f"sqlite:///{tmp / 'schemathesis.db'}"
+        if url is None:
+            return 1
         upgrade(url)
         engine = make_engine(url)
         settings = Settings(database_url=url, upload_rate_limit_per_minute=0, rate_limit_per_minute=0,
-                            expensive_rate_limit_per_minute=0, api_key_cache_s=0.0, max_upload_bytes=2 * 1024 * 1024)
-        app = create_app(settings, engine=engine)
-        admin = {"X-API-Key": create_key(engine, role="admin", name="schemathesis").key}
-        samples, _ = synth_record(load_gear("bench-uav"), 0.14, 10.0, fs=2000.0, duration=35.0, seed=1)
-        record = Path(tmp) / "run.uff"
-        write_uff58b(record, samples, 2000.0)
-        with TestClient(app) as client:  # runs the lifespan (engine state, key cache, job dispatcher)
-            with open(record, "rb") as fh:
-                r = client.post("/api/v1/runs", files={"file": ("run.uff", fh)},
-                                data={"gear": "bench-uav", "strut_outer_length": "0.14", "speed": "10"}, headers=admin)
-                assert r.status_code == 201, r.text
-            schema = schemathesis.openapi.from_asgi("/openapi.json", app)
-            tested: dict[str, collections.Counter] = {}
-            findings: list[str] = []
-            t0 = time.perf_counter()
-            for result in schema.get_all_operations():
-                operation = result.ok()
-                if not selected(operation.method.upper(), operation.path):
-                    continue
-                statuses = tested.setdefault(f"{operation.method.upper()} {operation.path}", collections.Counter())
-                for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
-                    findings += fuzz(operation, mode, admin, args.examples, statuses)
-            wall = time.perf_counter() - t0
+                            gear_rate_limit_per_minute=0, api_key_cache_s=5.0, max_upload_bytes=2 * 1024 * 1024)
+        admin = seed_data(engine, settings, tmp)
+        if args.backend == "postgresql":  # /health answers 503 without a worker heartbeat: one beat per 10 s
+            from service.jobs.execute import heartbeat
+
+            beating = threading.Event()
+
+            def beat() -> None:
+                while not beating.wait(10):
+                    heartbeat(engine, "bench-schemathesis")
+            heartbeat(engine, "bench-schemathesis")
+            threading.Thread(target=beat, daemon=True).start()
+        server, thread, base = serve(settings, engine)
+        ndjson = args.keep or tmp / "events.ndjson"
+        command = [SCHEMATHESIS, "--config-file", str(ROOT / "benchmarks" / "schemathesis.toml"), "run",
+                   f"{base}/openapi.json", "--checks", "all", "-H", f"X-API-Key: {admin}",
+                   "--max-examples", str(args.max_examples), "--seed", str(args.seed), "--workers", args.workers,
+                   "--report", "ndjson", "--report-ndjson-path", str(ndjson), "--no-shrink",
+                   "--suppress-health-check", "all", "--request-timeout", "60", "--output-truncate", "true",
+                   "--max-response-time", str(settings.compute_time_budget_s + 15)]
+        for op in EXCLUDED:
+            method, path = op.split(" ", 1)
+            command += ["--exclude-operation-id", _operation_id(base, method, path)]
+        t0 = time.perf_counter()
+        proc = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "NO_COLOR": "1"}, cwd=tmp)
+        wall = time.perf_counter() - t0
+        server.should_exit = True
+        thread.join(30)
         engine.dispose()
-    total = sum(sum(c.values()) for c in tested.values())
-    server_errors = sum(n for c in tested.values() for code, n in c.items() if code >= 500)
-    for op, c in tested.items():
-        print(f"{op}: {sum(c.values())} cases {dict(sorted(c.items()))}")
-    print(f"\n{total} cases over {len(tested)} operations in {wall:.0f} s (SQLite); server errors: {server_errors}; "
-          f"schema-conformance findings: {len(findings)}")
-    for f in findings[:20]:
-        print("  -", f)
-    return 0 if total >= args.min_cases and not findings and not server_errors else 1
+        cases, statuses, codes, lines = summarise(ndjson)
+    tail = "\n".join(proc.stdout.strip().splitlines()[-12:])
+    print(tail)
+    by_class = collections.Counter()
+    for status, n in statuses.items():
+        by_class[f"{status // 100}xx"] += n
+    server_errors = sum(n for s, n in statuses.items() if s >= 500)
+    print(f"\n{cases} cases ({sum(statuses.values())} requests) in {wall:.0f} s on {args.backend}; responses "
+          f"{dict(sorted(by_class.items()))}; by status {dict(sorted(statuses.items()))}")
+    print(f"server errors (5xx): {server_errors}; failed checks by code: {dict(sorted(codes.items())) or 'none'}")
+    print("left out: " + "; ".join(f"{k} ({v})" for k, v in EXCLUDED.items()))
+    for line in lines[:40]:
+        print("  -", line)
+    ok = cases >= args.min_cases and not server_errors and not codes
+    return 0 if ok else 1
+
+
+def _operation_id(base: str, method: str, path: str) -> str:
+    import httpx
+
+    spec = httpx.get(f"{base}/openapi.json", timeout=30).json()
+    return spec["paths"][path][method.lower()]["operationId"]
 
 
 if __name__ == "__main__":

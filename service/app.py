@@ -32,7 +32,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 import service.api
 from service.api._cache import CalibrationStore
 from service.api.deps import KeyCache, single_query_values
-from service.api.errors import error_response, install_error_handlers
+from service.api.errors import error_response, install_error_handlers, route_table
 from service.auth import api_key_of, has_role, hash_key, verify_key
 from service.common import code_version
 from service.db import make_engine
@@ -221,6 +221,39 @@ class ExpensiveReadLimitMiddleware:
         await self.app(scope, receive, send)
 
 
+def _needs_only_reader(dependant: Any) -> bool:
+    """True when a route's authentication is ``require_role("reader")`` (named ``require_reader``)."""
+    stack = list(dependant.dependencies)
+    while stack:
+        dep = stack.pop()
+        if getattr(dep.call, "__name__", "") == "require_reader":
+            return True
+        stack.extend(dep.dependencies)
+    return False
+
+
+def document_open_reads(app: FastAPI, settings: Settings) -> None:
+    """The OpenAPI document says that reads need no key: every operation authenticated as ``reader`` gets the
+    empty requirement ``{}`` beside the key schemes in its ``security`` (an optional key: a key that is sent is
+    checked), unless the setting ``read_requires_key`` is true."""
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = FastAPI.openapi(app)
+            if not settings.read_requires_key:
+                for entry in route_table(app):
+                    dependant = getattr(entry.route, "dependant", None)
+                    if dependant is None or not _needs_only_reader(dependant):
+                        continue
+                    for method in entry.methods:
+                        op = schema.get("paths", {}).get(entry.path, {}).get(method.lower())
+                        if op is not None and {} not in op.setdefault("security", []):
+                            op["security"].append({})
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def client_id(scope: Scope) -> str:
     """Rate-limit identity of a request: ``key:<sha256 prefix>`` of the API key sent, else ``addr:<host>``."""
     key = api_key_of(Headers(scope=scope))
@@ -262,7 +295,9 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         description="Landing-gear shimmy: bench runs and their spectral features, calibrations of the 4-DOF "
                     "nose-gear model, and stability predictions for untested strut heights. SI units "
                     "throughout (m, m/s, N, Hz) unless a field says otherwise. Writes need an API key "
-                    "(`X-API-Key: shm_...` or `Authorization: Bearer shm_...`).",
+                    "(`X-API-Key: shm_...` or `Authorization: Bearer shm_...`); "
+                    + ("reads need one too (setting read_requires_key)." if settings.read_requires_key else
+                       "reads need none (a key that is sent is checked, and lifts the limit on expensive reads)."),
         docs_url=None, redoc_url=None, openapi_url="/openapi.json", lifespan=lifespan,
     )
     add_offline_docs(app)
@@ -284,6 +319,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     from service.web import install as install_dashboard
 
     install_dashboard(app)  # the dashboard's pages at /
+    document_open_reads(app, settings)
 
     app.add_middleware(RateLimitMiddleware, limiter=app.state.limiter)
     app.state.expensive_limiter = TokenBucketLimiter(settings.expensive_rate_limit_per_minute,

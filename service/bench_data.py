@@ -405,7 +405,8 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
             "p_L": meta["p_L"], "p_R": meta["p_R"], "fs": float(fs), "duration": float(duration),
             "n_samples": int(y.shape[0]), "quantity": "velocity", "unit": "m/s", "seed": run_seed,
             "noise_rms": meta["noise_rms"], "file": name, "format": "uff58b",
-            "channels": [{"record": j + 2, "dataset": 58, "node": SCAN_NODES[c], "direction": UFF_DIRECTION,
+            # records numbered as the API numbers them: the datasets 58 only (the geometry dataset 15 is none)
+            "channels": [{"record": j + 1, "dataset": 58, "node": SCAN_NODES[c], "direction": UFF_DIRECTION,
                           "role": c, "position": positions[c], "coordinates": list(geom[c])}
                          for j, c in enumerate(channels)] if layout != "psv" else
                         [{"point": j + 1, "record": per_point * j + 1, "node": j + 1, "direction": UFF_DIRECTION,
@@ -420,7 +421,8 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
     manifest: dict[str, Any] = {
         "synthetic": True,
         "warning": WARNING,
-        "kind": ("scan: one UFF file per run, a geometry dataset 15 (record 1) and one dataset 58 per channel"
+        "kind": ("scan: one UFF file per run, a geometry dataset 15 and one dataset 58 per channel (records 1, 2, "
+                 "...: the datasets 58, numbered as the API numbers them)"
                  if layout != "psv" else "scan in the PSV-500 export layout: 151, 164, 2411 (scanning head's frame), "
                  "82, then per point Vib  Velocity, Ref1  Voltage (tacho) and Vib  AP Velocity^2; map by point"),
         "generator": {"module": "calibration.synth.synth_run", "version": GENERATOR_VERSION, "seed": int(seed),

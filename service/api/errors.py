@@ -17,14 +17,18 @@ table :data:`ERROR_STATUS`), FastAPI's request validation (422) and Starlette's 
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.routing import iter_route_contexts
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import compile_path
 
 from calibration.errors import ConditionError, GearFileError, ShimmyError
 from service.ingest.errors import FileTooLargeError, IngestError, UnsupportedFormatError
@@ -161,14 +165,65 @@ async def _shimmy_error(_request: Request, exc: Exception) -> JSONResponse:
     return error_response(status, code, str(exc), getattr(exc, "field", None))
 
 
-async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
+def _literal_methods(request: Request) -> set[str]:
+    """The methods of the routes whose literal path (no template) the request's path is."""
+    path = request.scope.get("path", "")
+    return {m for e in route_table(request.app) if "{" not in e.path and e.regex.match(path) for m in e.methods}
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
+    literal = _literal_methods(request)
+    if literal and request.method not in literal:
+        # e.g. GET /runs/inspect: a path of its own (POST only), read by the template /runs/{run_id} as an id
+        allow = ", ".join(sorted(literal))
+        return error_response(405, "method_not_allowed", f"method {request.method} is not allowed on this path; "
+                              f"allowed: {allow}", headers={"Allow": allow})
     return JSONResponse(validation_error_body(list(exc.errors())), status_code=422)
 
 
-async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
+@dataclass(frozen=True)
+class RouteEntry:
+    """One route of the app: its path template, the regex of that template, its methods, the route."""
+
+    path: str
+    regex: re.Pattern[str]
+    methods: frozenset[str]
+    route: Any
+
+
+def route_table(app: Any) -> list[RouteEntry]:
+    """Every route of ``app`` with a path and methods, routers included (computed once per app)."""
+    table = getattr(app.state, "route_table", None)
+    if table is None:
+        table = []
+        for rc in iter_route_contexts(app.routes):
+            methods = getattr(rc, "methods", None)
+            path = getattr(rc, "path_format", None) or getattr(rc, "path", None)
+            if methods and path:
+                table.append(RouteEntry(path, compile_path(path)[0], frozenset(methods), rc.route))
+        app.state.route_table = table
+    return table
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """The methods the app answers at the request's path, as the OpenAPI document lists them: those of the
+    routes whose literal path it is, else of every route whose template matches. A path can have several
+    routes (``GET`` and ``POST /predictions``), and Starlette's 405 named only the first one's methods."""
+    path = request.scope.get("path", "")
+    matching = [e for e in route_table(request.app) if e.regex.match(path)]
+    literal = [e for e in matching if "{" not in e.path]
+    return sorted({m for e in (literal or matching) for m in e.methods})
+
+
+async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     detail = exc.detail
+    if exc.status_code == 405:
+        methods = allowed_methods(request)
+        allow = ", ".join(methods) or (exc.headers or {}).get("Allow", "")
+        return error_response(405, "method_not_allowed", f"method {request.method} is not allowed on this path; "
+                              f"allowed: {allow or 'none'}", headers={**(exc.headers or {}), "Allow": allow})
     if isinstance(detail, Mapping) and "code" in detail:
         return error_response(exc.status_code, str(detail["code"]), str(detail.get("message", "")),
                               detail.get("field"), headers=exc.headers)

@@ -88,8 +88,9 @@ def manifest_entries(directory: str | Path) -> list[tuple[Path, RunMetadata, str
 def _manifest_channels(path: Path, channels: Any) -> list[dict[str, Any]] | None:
     """A manifest entry's ``channels`` (role, position, node, direction per dataset 58) as the channel mapping.
 
-    The entries name each record by UFF node and direction (their ``record`` counts every dataset of the file,
-    the geometry dataset included), so they are matched to the record listing by node and direction. None
+    The entries name each record by UFF node and direction and are matched to the record listing by them (their
+    ``record`` is the listing's number, datasets 58 only, in manifests written since; older ones counted the
+    geometry dataset too, which node and direction make harmless). None
     (single record, or the file's geometry) when the entry has no channels or the file cannot be listed here
     (its ingestion then reports the problem).
     """

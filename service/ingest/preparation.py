@@ -225,6 +225,8 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
         if getattr(meta_in, name) is not None:
             identity[name] = getattr(meta, name)
     flags = {f for c in channels for f in ingest_flags(c.record.samples, c.record.sampling_rate)}
+    if any(c.record.details.get("read_leniently") for c in channels):
+        flags.add("read_leniently")  # a record's header disagreed with its data (details["read_leniently"])
     return PreparedRun(path=p, filename=Path(filename or p.name).name, size=size, sha256=sha, record=record,
                        meta=meta, identity=identity, metadata_sha256=metadata_hash(identity),
                        flags=tuple(sorted(flags)), channels=channels, channel_rule=rule)

@@ -11,6 +11,9 @@ skipped). Without a selector a file with several records is refused with a listi
   once after :func:`pyuff.fix_58b` (written to a temporary file, never beside the original);
 - pyuff does not check that a file is complete: a file that does not end with the ``    -1`` delimiter, or
   whose value count differs from the header's, is refused as truncated;
+- pyuff ignores a 58b header's byte count (record 1 field 6): a count that disagrees with the values the
+  header describes (whose count matched the file) is read by the value count, and the record says so
+  (``details["read_leniently"]``, the run's flag ``read_leniently``), as does a file read after ``fix_58b``;
 - pyuff writes NaN as 0 and inf as the largest double (``np.nan_to_num``), so the validation refuses
   magnitudes >= 1e300 like inf; ``fix_58b`` prints to stdout, silenced here under a lock.
 """
@@ -482,7 +485,11 @@ def read_uff(path: str | Path, *, record: int | None = None, node: int | None = 
         fs_value, fs_source = resolve_sampling_rate(dt_header, fs, rel_precision=max(rel, 1e-12),
                                                     what="the file's time column")
         t0 = float(t[0]) if t.size else 0.0
+    lenient = _byte_count_note(dset)
+    if fixed:
+        lenient = "pyuff could not read the binary block as its header describes it; read after pyuff.fix_58b"
     details = {
+        **({"read_leniently": lenient, "header_byte_count": dset.get("n_bytes")} if lenient else {}),
         "function_type": chosen.function_type, "ord_data_type": int(dset.get("ord_data_type") or 0),
         "specific_data_type": int(dset.get("ordinate_spec_data_type") or 0), "header_dt": dt_header,
         "sampling_rate_source": fs_source, "id1": str(dset.get("id1") or "").strip(),
@@ -492,6 +499,22 @@ def read_uff(path: str | Path, *, record: int | None = None, node: int | None = 
                   format="uff58b" if dset.get("binary") else "uff58", number=chosen.number, n_records=len(infos),
                   node=chosen.node, direction=chosen.direction, time_offset=t0,
                   start_time=_parse_uff_date(str(dset.get("id3") or "")), details=details)
+
+
+def _byte_count_note(dset: Mapping[str, Any]) -> str | None:
+    """Why a binary record was read leniently: its header's byte count (``n_bytes``) is not the size of the
+    values the header describes -- ``num_pts`` points of 4 (ordinate data type 2, 5) or 8 bytes, two of them for
+    complex ordinates (5, 6), one more for an uneven abscissa. None when it is (or for ASCII records)."""
+    if not dset.get("binary") or dset.get("n_bytes") is None:
+        return None
+    ord_type = int(dset.get("ord_data_type") or 0)
+    per_point = (2 if ord_type in (5, 6) else 1) + (1 if int(dset.get("abscissa_spacing", 1) or 0) == 0 else 0)
+    expected = int(dset.get("num_pts") or 0) * (4 if ord_type in (2, 5) else 8) * per_point
+    stated = int(dset["n_bytes"])
+    if stated == expected:
+        return None
+    return (f"the 58b header announces {stated} bytes of data, but its {int(dset.get('num_pts') or 0)} values take "
+            f"{expected}: read by the value count (which matches the file)")
 
 
 def _value_count_ok(dset: Mapping[str, Any]) -> bool:

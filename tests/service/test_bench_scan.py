@@ -36,3 +36,22 @@ def test_bundled_scan_set_is_labelled_synthetic_and_complete():
     assert m["truth"] == {"k_lambda": 1.0, "c_theta": 0.3, "C_phi": 3.0, "q": 1e-06}
     assert "SYNTHETIC" in (SCAN / "README.md").read_text()
     assert all((SCAN / r["file"]).exists() for r in m["runs"])
+
+
+def _record_numbers_agree(directory: Path, manifest: dict) -> None:
+    """Each channel's ``record`` is the API's record number (:func:`list_records`: datasets 58 only) of a record at
+    the channel's node and direction."""
+    from service.ingest.uff import list_records
+
+    for run in manifest["runs"]:
+        infos = {i.number: i for i in list_records(directory / run["file"])}
+        for c in run["channels"]:
+            info = infos[c["record"]]
+            assert (info.node, info.direction, info.kind) == (c["node"], c["direction"], "response"), (run["id"], c)
+
+
+def test_manifest_records_are_numbered_as_the_api_numbers_them(tmp_path):
+    _record_numbers_agree(SCAN, json.loads((SCAN / "manifest.json").read_text()))
+    for layout in ("dataset15", "psv"):
+        out = tmp_path / layout
+        _record_numbers_agree(out, write_scan_dataset(out, duration=2.0, layout=layout))
