@@ -1,6 +1,6 @@
 """Benchmark: schemathesis (its own command line, every check) against a live server, at least 5,000 cases.
 
-    .venv/bin/python benchmarks/bench_schemathesis.py [--max-examples 120] [--min-cases 5000] [--backend sqlite]
+    .venv/bin/python benchmarks/bench_schemathesis.py [--max-examples 200] [--min-cases 5000] [--backend sqlite]
 
 Builds a fresh, migrated database (SQLite, or a scratch PostgreSQL database with ``--backend postgresql``) with
 one uploaded run and one calibration (so that generated ids sometimes exist) and an admin key, serves the app
@@ -131,7 +131,7 @@ def summarise(ndjson: Path) -> tuple[int, collections.Counter, collections.Count
 def main() -> int:
     """Run the benchmark; 0 when there are enough cases, no 5xx and no failed check."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--max-examples", type=int, default=120, help="cases per operation and phase")
+    ap.add_argument("--max-examples", type=int, default=200, help="cases per operation and phase")
     ap.add_argument("--min-cases", type=int, default=5000, help="fewest cases for a valid run")
     ap.add_argument("--backend", choices=("sqlite", "postgresql"), default="sqlite")
     ap.add_argument("--workers", default="2", help="schemathesis workers")

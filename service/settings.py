@@ -162,7 +162,7 @@ class Settings(BaseSettings):
         "reader", description="keys of this role or above are not limited on expensive reads")
     upload_rate_limit_per_minute: int = Field(120, ge=0, description="uploads per minute per client; 0 = no limit")
     gear_rate_limit_per_minute: int = Field(30, ge=0, description="gear writes per minute per key; 0 = no limit")
-    mains_frequency: float = Field(50.0, gt=0, lt=1000, description="default mains frequency [Hz] of a run whose "
+    mains_frequency: float = Field(50.0, ge=10, lt=1000, description="default mains frequency [Hz] of a run whose "
                                    "metadata and gear state none")
     forwarded_allow_ips: str = Field("", max_length=4000, description="proxies whose X-Forwarded-For is "
                                      "trusted (addresses, networks or *); empty = none")

@@ -142,7 +142,11 @@ async def receive_upload(request: Request, *, file_field: str, max_file_bytes: i
     try:
         form = await parser.parse()
     except MultiPartException as exc:
-        raise ApiError(400, "bad_request", f"malformed multipart body: {exc.message}") from None
+        part = getattr(getattr(parser, "_current_part", None), "field_name", None) or None
+        if part and "exceeded maximum size" in exc.message:  # a text field over MAX_FIELD_BYTES
+            raise ApiError(413, "too_large", f"form field {part[:60]!r} is over {MAX_FIELD_BYTES // 1024} KiB",
+                           field=part[:60]) from None
+        raise ApiError(400, "bad_request", f"malformed multipart body: {exc.message}", field=part) from None
     upload = Upload()
     try:
         if not parser.ended:

@@ -145,7 +145,9 @@ def validation_error_body(errors: list[Mapping[str, Any]]) -> dict[str, Any]:
     items = []
     for e in errors:
         loc = list(e.get("loc", ()))
-        items.append({"field": _loc_field(loc), "location": str(loc[0]) if loc else None,
+        # a body that is no JSON (loc: body, character position) or not an object (loc: body) is the body's fault
+        whole_body = bool(loc) and loc[0] == "body" and (e.get("type") == "json_invalid" or len(loc) == 1)
+        items.append({"field": "body" if whole_body else _loc_field(loc), "location": str(loc[0]) if loc else None,
                       "message": str(e.get("msg", "invalid")), "type": str(e.get("type", ""))})
     first = items[0] if items else {"field": None, "message": "invalid request"}
     where = f"{first['field']}: " if first.get("field") else ""

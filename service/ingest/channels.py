@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, ValidationError, model_validator
 
 from service.common import MAX_ID
 from service.ingest.errors import IngestError, InvalidMetadataError
@@ -66,7 +66,7 @@ class ChannelSpec(BaseModel):
     point: StrictInt | None = Field(None, ge=1, le=MAX_ID, description="scan point number (the UFF node of dataset "
                               "2411/15 and 58): the point's vibrometer (response) time record")
     role: Literal["lateral", "torsion", "other"] = Field(description="lateral, torsion or other")
-    position: float | None = Field(None, allow_inf_nan=False,
+    position: StrictFloat | None = Field(None, allow_inf_nan=False,
                                    description="z_m below the clamp (lateral) or r from the axis (torsion) [m]")
 
     @model_validator(mode="after")

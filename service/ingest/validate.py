@@ -224,30 +224,33 @@ def _names(field: str) -> AliasChoices:
     return AliasChoices(*(q.names if q else (field, *_FIELD_ALIASES.get(field, ()))))
 
 
-#: Absolute physical bounds of the numeric upload fields, ``(lo, hi)`` exclusive of 0 and inclusive of ``hi``
-#: [SI unit of the field] (issue 13 item 1). They hold whatever the gear; the gear's own envelope
-#: (:func:`calibration.gear.envelope`) narrows them at ingestion (:func:`check_envelope`).
-#: strut length and z_m: no landing gear is 50 m long; speed: 1000 m/s is beyond any take-off or bench
-#: flywheel; load: 1e7 N is about the weight of a 1000 t aircraft; pressures: 3.5 x rated bursts any tyre;
-#: sampling rate: 10 MHz is beyond any vibrometer's output.
+#: Absolute physical bounds of the numeric upload fields, ``(lo, hi)`` inclusive [SI unit of the field]. They
+#: hold whatever the gear; the gear's own envelope (:func:`calibration.gear.envelope`) narrows them at ingestion
+#: (:func:`check_envelope`), but an envelope's lower bound may be 0 (a default load range is (0, 4 x nominal]),
+#: so the lower bounds here keep a number like 5e-324 out: no strut is shorter than 1 mm, and no spot closer to
+#: the clamp; a bench turns at 1 cm/s at least and loads its wheels with 0.1 N; a tyre at 5 % of its rated
+#: pressure is flat. Upper bounds: no landing gear is 50 m long; speed: 1000 m/s is beyond any take-off or
+#: bench flywheel; load: 1e7 N is about the weight of a 1000 t aircraft; pressures: 3.5 x rated bursts any
+#: tyre; sampling rate: between 1 Hz and 10 MHz (beyond any vibrometer's output).
 BOUNDS: dict[str, tuple[float, float]] = {
-    "strut_outer_length": (0.0, 50.0), "speed": (0.0, 1000.0), "load": (0.0, 1e7), "p_L": (0.0, 3.5),
-    "p_R": (0.0, 3.5), "z_m": (0.0, 50.0), "sampling_rate": (0.0, 1e7),
+    "strut_outer_length": (1e-3, 50.0), "speed": (1e-2, 1000.0), "load": (0.1, 1e7), "p_L": (0.05, 3.5),
+    "p_R": (0.05, 3.5), "z_m": (1e-3, 50.0), "sampling_rate": (1.0, 1e7),
 }
 #: Bench properties (run metadata, else the gear's ``[bench]`` section, else a setting): the flywheel rim radius
 #: R_fw [m], in [0.05, 5) m as the gear file's ``[bench] rim_radius`` (flywheel benches: 0.25-0.6 m), and the
-#: mains frequency [Hz], in (0, 1000) Hz as ``[bench] mains_frequency`` (50 or 60 Hz; 400 Hz ground power).
+#: mains frequency [Hz], in [10, 1000) Hz (50 or 60 Hz; 16.7 Hz railway supplies, 400 Hz ground power; a mains
+#: frequency of 1e-300 Hz would put a harmonic on every bin of the spectrum), checked whatever its source.
 RIM_RADIUS_BOUNDS = (0.05, 5.0)
-MAINS_FREQUENCY_BOUNDS = (0.0, 1000.0)
+MAINS_FREQUENCY_BOUNDS = (10.0, 1000.0)
 #: The bench properties and where each was resolved from: ``run``, ``gear`` or ``setting`` (None: unknown).
 BENCH_PROPERTIES = ("rim_radius", "mains_frequency")
 
 
 def _positive(field: str, meaning: str, *, required: bool = False) -> Any:
-    """A finite float in (0, hi] of :data:`BOUNDS` [SI unit of ``field``], optional unless ``required``."""
-    hi = BOUNDS[field][1]
-    return Field(... if required else None, gt=0, le=hi, allow_inf_nan=False, validation_alias=_names(field),
-                 description=f"{meaning}; range (0, {hi:g}]")
+    """A finite float in [lo, hi] of :data:`BOUNDS` [SI unit of ``field``], optional unless ``required``."""
+    lo, hi = BOUNDS[field]
+    return Field(... if required else None, ge=lo, le=hi, allow_inf_nan=False, validation_alias=_names(field),
+                 description=f"{meaning}; range [{lo:g}, {hi:g}]")
 
 
 class RunMetadata(BaseModel):
@@ -297,8 +300,8 @@ class RunMetadata(BaseModel):
         description="flywheel rim radius R_fw [m], range [0.05, 5); default the gear's [bench] rim_radius, else "
                     "unknown")
     mains_frequency: float | None = Field(
-        None, gt=MAINS_FREQUENCY_BOUNDS[0], lt=MAINS_FREQUENCY_BOUNDS[1], allow_inf_nan=False,
-        description="mains frequency [Hz] (50 or 60), range (0, 1000); default the gear's [bench] mains_frequency, "
+        None, ge=MAINS_FREQUENCY_BOUNDS[0], lt=MAINS_FREQUENCY_BOUNDS[1], allow_inf_nan=False,
+        description="mains frequency [Hz] (50 or 60), range [10, 1000); default the gear's [bench] mains_frequency, "
                     "else the setting SHIMMYLAB_MAINS_FREQUENCY (50)")
 
     #: The name each field was sent under (``l1``, ``fs``, ...), to name it as sent in later errors.
@@ -474,6 +477,13 @@ def validate_metadata(meta: RunMetadata, gear: Gear | None = None,
     if resolved["mains_frequency"] is None:
         resolved["mains_frequency"] = float((settings or get_settings()).mains_frequency)
         sources["mains_frequency"] = "setting"
+    lo, hi = MAINS_FREQUENCY_BOUNDS
+    if not lo <= resolved["mains_frequency"] < hi:  # a gear file's or the setting's value (the form's is checked)
+        where = {"gear": f"gear {gear.name!r} [bench] mains_frequency", "setting": "the setting mains_frequency",
+                 "run": "mains_frequency"}[sources["mains_frequency"] or "run"]
+        raise InvalidMetadataError(f"{where} = {resolved['mains_frequency']:g} Hz: expected {lo:g} to {hi:g} Hz "
+                                   "(50 or 60); give the run's mains_frequency", code="mains_frequency",
+                                   field="mains_frequency")
     return ResolvedMetadata(
         gear=gear, strut_outer_length=meta.strut_outer_length, speed=meta.speed,
         load=load, p_L=p_L, p_R=p_R, z_m=z_m, start_time=meta.start_time,

@@ -286,7 +286,7 @@ def test_absurd_load_is_refused_with_field_and_range(client, keys, records):
     r = upload(client, records.uff58b(), keys["uploader"], meta={**META, "load": "1e300"})
     assert r.status_code == 422, r.text
     err = error_of(r)
-    assert err["field"] == "load" and "range (0, 1e+07]" in err["message"]
+    assert err["field"] == "load" and "range [0.1, 1e+07]" in err["message"]
     r = upload(client, records.uff58b(), keys["uploader"], meta={**META, "load": "5e5"})  # over the gear's envelope
     assert r.status_code == 422 and error_of(r)["field"] == "load" and "envelope" in error_of(r)["message"], r.text
     assert client.get(RUNS).json()["total"] == 0

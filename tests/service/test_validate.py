@@ -135,14 +135,15 @@ def _condition(**kw):
 @pytest.mark.parametrize("kw, field", [
     ({"load": 1e300}, "load"), ({"load": 2e7}, "load"), ({"speed": 5e3}, "speed"), ({"z_m": 60.0}, "z_m"),
     ({"p_R": 4.0}, "p_R"), ({"sampling_rate": 1e300}, "sampling_rate"), ({"fs": 1e300}, "fs"),
-    ({"l1": 51.0}, "l1"),
+    ({"l1": 51.0}, "l1"), ({"load": 5e-324}, "load"), ({"z_m": 5e-324}, "z_m"), ({"speed": 1e-300}, "speed"),
+    ({"p_L": 1e-9}, "p_L"),
 ])
 def test_absolute_bounds_name_the_field_as_sent_and_the_range(kw, field):
     """Issue 13 item 1: ``load=1e300`` was accepted (only > 0 was checked); the error names the field and range."""
     with pytest.raises(InvalidMetadataError) as exc:
         RunMetadata.from_mapping(_condition(**kw))
     assert exc.value.field == field
-    assert "range (0, " in str(exc.value)
+    assert "range [" in str(exc.value)
     assert error_status(exc.value)[0] == 422
 
 
