@@ -4,7 +4,11 @@ Builds a SQLite database with the bundled gears, one ingested bundled run and 99
 rows (distinct sha256; no raw samples), signs in through the sign-in form and times each page with Starlette's
 TestClient in this process. Prints the median per page [ms] and its ratio to ``/api/v1/ping``.
 
-    PYTHONPATH=$PWD python benchmarks/bench_dashboard.py [--runs 1000] [--repeat 15]
+    PYTHONPATH=$PWD python benchmarks/bench_dashboard.py [--runs 1000] [--repeat 15] [--gears 0]
+
+``--gears N`` registers N more gears (the bench gear's file under N names; rows inserted directly) and prints,
+besides the pages, what deriving every gear's quantities once costs (``service.gears.show`` per gear: the
+prediction and map pages did that on every load before their forms read the parsed envelopes instead).
 """
 
 from __future__ import annotations
@@ -49,10 +53,27 @@ def _fill(engine, n: int) -> None:
             s.execute(insert(feat_t).values(**{**feat, "run_id": rid}))
 
 
+def _more_gears(engine, n: int) -> None:
+    """``n`` more gear names with the bench gear's file (each its own content: the name differs)."""
+    import hashlib
+
+    from calibration.gear import GEAR_DIR
+
+    text = (GEAR_DIR / "bench-uav.toml").read_text()
+    rows = []
+    for i in range(n):
+        content = text.replace('name = "bench-uav"', f'name = "bench-{i:05d}"', 1)
+        rows.append({"name": f"bench-{i:05d}", "version": 1, "content": content, "source": "bench",
+                     "sha256": hashlib.sha256(content.encode()).hexdigest()})
+    with session_scope(engine, write=True) as s:
+        s.execute(insert(tables.Gear), rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--repeat", type=int, default=15)
+    ap.add_argument("--gears", type=int, default=0, help="more registered gears")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{Path(tmp) / 'bench.db'}"
@@ -60,6 +81,8 @@ def main() -> None:
         engine = make_engine(url)
         register_bundled(engine)
         _fill(engine, args.runs)
+        if args.gears:
+            _more_gears(engine, args.gears)
         key = create_key(engine, role="admin").key
         app = create_app(Settings(database_url=url, rate_limit_per_minute=0), engine=engine)
         with TestClient(app) as client:
@@ -85,6 +108,17 @@ def main() -> None:
                 worst = max(worst, ms)
                 print(f"{path:48s} {ms:8.1f} ms  {ms / base:7.1f} x ping")
             print(f"slowest page {worst:.1f} ms: {'within' if worst <= 300 else 'OVER'} the 300 ms goal")
+            if args.gears:
+                from service import gears as registry
+
+                with session_scope(engine) as s:
+                    names = registry.gear_names(s)
+                    t0 = time.perf_counter()
+                    for name in names:
+                        registry.show(s, name)
+                    derive = 1e3 * (time.perf_counter() - t0)
+                print(f"{len(names)} gears: deriving every gear's quantities once (the former page path) "
+                      f"{derive:.0f} ms, {derive / base:.0f} x ping")
         engine.dispose()
 
 

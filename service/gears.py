@@ -516,8 +516,14 @@ class GearSummary:
 
 
 def _description(row: tables.Gear) -> str:
+    return _description_of(row.sha256, row.content)
+
+
+@functools.lru_cache(maxsize=4096)
+def _description_of(sha256: str, content: str) -> str:
+    """The ``[gear] description`` of a stored content, parsed once per content and process (it never changes)."""
     try:
-        meta = tomllib.loads(row.content).get("gear", {})
+        meta = tomllib.loads(content).get("gear", {})
         return str(meta.get("description", "")) if isinstance(meta, Mapping) else ""
     except tomllib.TOMLDecodeError:  # pragma: no cover - stored rows were validated
         return ""

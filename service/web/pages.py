@@ -502,12 +502,20 @@ async def save_schedule(gear: str, cron: str = Form(""), enabled: str | None = F
 # ------------------------------------------------------------------------------------------- gears
 
 
+#: Gear names per page of the dashboard's gear list.
+GEARS_PER_PAGE = 100
+
+
 @router.get("/gears")
-def gears_page(request: Request, user: WebSession = Depends(web_user()),
-               session: Session = Depends(get_session)) -> Response:
-    """Registered gears; uploaders register a file (validation errors shown)."""
-    return render(request, "gears.html", user, active="gears",
-                  items=[g.as_dict() for g in gear_registry.list_gears(session)])
+def gears_page(request: Request, user: WebSession = Depends(web_user()), session: Session = Depends(get_session),
+               page: int = Query(1, ge=1, le=100_000, description="page of the list")) -> Response:
+    """Registered gears, :data:`GEARS_PER_PAGE` names a page; uploaders register a file (validation errors shown)."""
+    total = gear_registry.count_gears(session)
+    pages = max(1, math.ceil(total / GEARS_PER_PAGE))
+    page = min(page, pages)
+    items = gear_registry.list_gears(session, limit=GEARS_PER_PAGE, offset=(page - 1) * GEARS_PER_PAGE)
+    return render(request, "gears.html", user, active="gears", items=[g.as_dict() for g in items], page=page,
+                  pages=pages, total=total)
 
 
 @router.get("/gears/{name}")

@@ -95,3 +95,16 @@ def test_a_changed_version_is_shown_in_the_forms(make_app, keys):
         r = c.post("/api/v1/gears", content=changed, headers={**TOML, **auth(keys["uploader"])})
         assert r.status_code == 201 and r.json()["version"] == 2, r.text
         assert '"L1": 0.16' in c.get("/map").text
+
+
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
+def test_the_dashboards_gear_list_is_paged(make_app, keys, monkeypatch):
+    monkeypatch.setattr("service.web.pages.GEARS_PER_PAGE", 2)
+    with TestClient(make_app(), base_url="http://testserver") as c:
+        assert [_register(c, keys["uploader"], f"p-{i}") for i in range(3)] == [201] * 3
+        sign_in(c, keys["reader"])
+        first, second = c.get("/gears").text, c.get("/gears?page=2").text
+        assert "page 1 of 2 (3 gears)" in first and 'href="/gears/p-1"' in first and 'href="/gears/p-2"' not in first
+        assert 'href="/gears/p-2"' in second and 'href="/gears/p-0"' not in second
+        assert "page 2 of 2" in c.get("/gears?page=99").text
+        assert c.get("/gears?page=0").status_code == 422

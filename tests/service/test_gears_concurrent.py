@@ -48,3 +48,24 @@ def test_concurrent_registrations_give_one_version_per_content(live_server, keys
     assert {c for _, c in rows} == set(bodies)
     by_content = {c: v for v, c in rows}
     assert all(r.json()["version"] == by_content[b] for r, b in zip(answers, bodies, strict=True))
+
+
+def test_concurrent_registrations_over_the_gear_write_limit(make_app, keys, engine):
+    """The default limit (30 gear writes a minute per key): of 32 concurrent registrations of distinct contents by
+    one key, 30 are stored (one version each) and 2 answer 429 with Retry-After; nothing else, no 5xx."""
+    from tests.service.api_support import LiveServer
+
+    app = make_app(gear_rate_limit_per_minute=30)
+    bodies = [_content(i) for i in range(32)]
+    headers = {"Content-Type": "application/toml", **auth(keys["uploader"])}
+    with LiveServer(app) as server, ThreadPoolExecutor(32) as pool:
+        answers = list(pool.map(lambda b: httpx.post(f"{server.url}/api/v1/gears", content=b.encode(),
+                                                     headers=headers, timeout=60.0), bodies))
+    statuses = sorted(r.status_code for r in answers)
+    assert statuses == [201] * 30 + [429] * 2, [(r.status_code, r.text[:200]) for r in answers]
+    assert all(int(r.headers["Retry-After"]) >= 1 for r in answers if r.status_code == 429)
+    stored = {b for r, b in zip(answers, bodies, strict=True) if r.status_code == 201}
+    with engine.connect() as conn:
+        rows = conn.execute(select(tables.Gear.version, tables.Gear.content).where(
+            tables.Gear.name == "bench-uav").order_by(tables.Gear.version)).all()
+    assert [v for v, _ in rows] == list(range(1, 31)) and {c for _, c in rows} == stored
