@@ -82,8 +82,19 @@ def get_session(engine: Engine = Depends(get_engine)) -> Iterator[Session]:
         yield session
 
 
+def no_nul_query(request: Request) -> None:
+    """Refuse a query parameter holding a NUL character (422 naming it): no name, number or date holds one, and
+    PostgreSQL cannot compare a text with one (it answered a filter such as ``gear=a%00b`` with an error)."""
+    for name, value in request.query_params.multi_items():
+        if "\x00" in name or "\x00" in value:
+            raise ApiError(422, "invalid_request", f"query parameter {name[:60]!r} holds a NUL character",
+                           field=name.replace("\x00", "")[:60] or "query")
+
+
 def single_query_values(request: Request) -> None:
-    """Refuse a query parameter given more than once (422): every parameter of this API is a single value."""
+    """Refuse a query parameter given more than once (422): every parameter of this API is a single value; and
+    one holding a NUL character (:func:`no_nul_query`)."""
+    no_nul_query(request)
     seen: set[str] = set()
     for name, _ in request.query_params.multi_items():
         if name in seen:

@@ -30,7 +30,7 @@ from service import tables
 from service.api import calibrations as cal_api
 from service.api import jobs as jobs_api
 from service.api import schedules as sched_api
-from service.api.deps import Principal, get_engine, get_session, get_settings_dep, id_path, id_query
+from service.api.deps import Principal, get_engine, get_session, get_settings_dep, id_path, id_query, no_nul_query
 from service.api.errors import ApiError
 from service.api.jobs import job_summary
 from service.auth import has_role, verify_key
@@ -43,7 +43,7 @@ from service.web.session import COOKIE, WebSession, csrf_ok, current_session, si
 
 HERE = Path(__file__).resolve().parent
 templates = Jinja2Templates(directory=str(HERE / "templates"))
-router = APIRouter(include_in_schema=False)
+router = APIRouter(include_in_schema=False, dependencies=[Depends(no_nul_query)])  # NUL: 422, not a 500
 
 #: Cookie of the sign-in form's double-submit CSRF token (before there is a session).
 LOGIN_CSRF = "shimmylab_login_csrf"

@@ -1,7 +1,7 @@
 """A corpus of malformed requests (over 300 cases), against the in-process app on SQLite and PostgreSQL: every case
 is a 4xx with the JSON error body naming the field at fault, or a documented acceptance; none is a 5xx.
 
-Families: upload metadata (every condition field, the start time, the gear name, the channel mapping, unknown,
+Families: a NUL character in a filter (API and dashboard), upload metadata (every condition field, the start time, the gear name, the channel mapping, unknown,
 repeated and missing fields), upload files (empty, garbage, truncated, NaN, the wrong content type), gear files
 (not TOML, nested past the parser, every key out of range or of the wrong type, unknown keys, the nominal
 condition breaking the tyre law, too large), predictions and stability maps at extreme or malformed conditions
@@ -270,6 +270,14 @@ def build_cases(uff: bytes) -> list[Case]:
                             ("offset", "-1"), ("offset", "2147483648"), ("offset", "1.5")):
             cases.append(Case("paging", f"{path}?{name}={value}", "GET", path, {"params": {name: value}}, key=None,
                               field=name, status=422))
+
+    # ---- a NUL character in a filter (PostgreSQL cannot compare such a text: it was a 500 there)
+    for path, name in (("/api/v1/jobs", "gear"), ("/api/v1/runs", "gear"), ("/api/v1/calibrations", "gear"),
+                       ("/api/v1/jobs", "status"), ("/api/v1/runs", "label")):
+        cases.append(Case("nul", f"{path}?{name}=a%00b", "GET", f"{path}?{name}=a%00b", key=None, field=name,
+                          status=422))
+    for page in ("/runs?gear=a%00b", "/jobs?error_gear=a%00b", "/calibrations?x=%00"):
+        cases.append(Case("nul", f"dashboard {page}", "GET", page, key="web", status=422, unnamed=True))
 
     # ---- calibration requests (refused before any job is queued)
     fam = "calibration"
