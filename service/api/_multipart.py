@@ -115,7 +115,8 @@ async def receive_upload(request: Request, *, file_field: str, max_file_bytes: i
     Raises
     ------
     ApiError
-        415 not multipart, 413 over the limit, 400 malformed multipart, 422 a bad or repeated file part.
+        415 not multipart, 413 over the limit, 400 malformed multipart, 422 a bad or repeated file part or a text
+        field over :data:`MAX_FIELD_BYTES` (naming it).
     """
     ctype, params = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data":
@@ -143,8 +144,8 @@ async def receive_upload(request: Request, *, file_field: str, max_file_bytes: i
         form = await parser.parse()
     except MultiPartException as exc:
         part = getattr(getattr(parser, "_current_part", None), "field_name", None) or None
-        if part and "exceeded maximum size" in exc.message:  # a text field over MAX_FIELD_BYTES
-            raise ApiError(413, "too_large", f"form field {part[:60]!r} is over {MAX_FIELD_BYTES // 1024} KiB",
+        if part and "exceeded maximum size" in exc.message:  # a text field over MAX_FIELD_BYTES: too long a value
+            raise ApiError(422, "too_long", f"form field {part[:60]!r} is over {MAX_FIELD_BYTES // 1024} KiB",
                            field=part[:60]) from None
         raise ApiError(400, "bad_request", f"malformed multipart body: {exc.message}", field=part) from None
     upload = Upload()

@@ -191,7 +191,8 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
 
 @router.get("/calibrations", response_model=CalibrationPage, summary="List calibrations",
             responses=error_responses(401, 403, 422))
-def list_calibrations(gear: str | None = Query(None, max_length=200, description="gear name"),
+def list_calibrations(gear: str | None = Query(None, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
+                                              description="gear name"),
                       status: Literal["succeeded", "failed", "skipped"] | None = Query(None, description="outcome"),
                       limit: int = Query(50, ge=1, le=500, description="page size [-]"),
                       offset: int = offset_query("calibrations to skip [-]"),

@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session
 from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
 from service.api.errors import ApiError, error_responses
 from service.db import session_scope
+from service.gears import NAME_PATTERN
 from service.jobs import Dispatcher, make_dispatcher
 from service.jobs.requests import JobFinishedError, cancel_job, is_cancelled, job_owner
 from service.tables import Job
@@ -131,7 +132,7 @@ def get_job(job_id: int = id_path("job id"),
 
 
 @router.get("/jobs", response_model=JobPage, summary="List jobs", responses=error_responses(401, 403, 422))
-def list_jobs(gear: str | None = Query(None, max_length=200, description="gear name"),
+def list_jobs(gear: str | None = Query(None, max_length=200, pattern=f"^{NAME_PATTERN}$", description="gear name"),
               status: Literal["queued", "running", "succeeded", "failed", "skipped"] | None = Query(
                   None, description="job state"),
               kind: Literal["calibration", "recalibration"] | None = Query(None, description="job kind"),

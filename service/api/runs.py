@@ -470,7 +470,7 @@ class RunFilter(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    gear: str | None = Field(None, max_length=200, description="gear name")
+    gear: str | None = Field(None, max_length=200, pattern=f"^{gears.NAME_PATTERN}$", description="gear name")
     strut_outer_length: float | None = Field(None, gt=0, validation_alias=_length(""), description="strut outer "
                                              "length L1 [m], within `strut_outer_length_tol`", **_Finite)
     strut_outer_length_tol: float = Field(STRUT_LENGTH_TOL, ge=0, le=10, validation_alias=_length("_tol"),
