@@ -1,4 +1,4 @@
-"""Validation of a record and its run metadata before anything is stored (issue 4 item 3).
+"""Validation of a record and its run metadata before anything is stored.
 
 Every check raises a typed :class:`~service.ingest.errors.IngestError` with a specific ``code`` and a
 message that says what is wrong and what is expected:
@@ -497,7 +497,7 @@ def check_envelope(meta: RunMetadata, resolved: ResolvedMetadata) -> None:
 
     Only the values the user gave are checked (a default is the gear's nominal value, inside by construction):
     ``strut_outer_length`` [m], ``speed`` [m/s], ``load`` [N], ``p_L``, ``p_R`` [-]. One run far outside,
-    e.g. ``load = 1e300``, would otherwise make every later calibration of the gear diverge (issue 13 item 1).
+    e.g. ``load = 1e300``, would otherwise make every later calibration of the gear diverge.
 
     Raises
     ------

@@ -23,7 +23,6 @@ from calibration.gear import GEAR_DIR
 from tests.service.api_support import META
 from tests.web.test_session import sign_in
 
-pytest_plugins = ["tests.service.conftest_api"]
 
 BENCH = (GEAR_DIR / "bench-uav.toml").read_text()
 BAD_IDS = ["0", "-1", "2147483648", "9223372036854775808", "1" + "0" * 30, "abc", "1.5", "1e3"]

@@ -1,4 +1,4 @@
-"""The dashboard in a real Chromium (issue 12, "Must show"): sign-in, upload, live calibration job, prediction,
+"""The dashboard in a real Chromium: sign-in, upload, live calibration job, prediction,
 stability map, a scan run's channels and their spectra, roles and CSRF. Against a real uvicorn server with a
 SQLite database (``tests/web/server.py``)."""
 
@@ -115,6 +115,25 @@ def test_prediction_at_an_untested_strut_length_equals_the_api(server, page_as):
     assert shown == [c["speed"] for c in api["critical_speeds"]]
     assert f"{100 * api['probability_stable']:.1f} %" in page.locator("#p-stable").inner_text()
     page.wait_for_selector("#curve .main-svg")  # the critical speed against strut length
+
+
+def test_prediction_page_draws_the_limit_cycle_branches_of_the_api(server, page_as):
+    page = page_as("reader")
+    page.goto("/predictions")
+    page.wait_for_selector("#verdict-card:not([hidden])")
+    page.fill("#p-length", "0.125")
+    page.fill("#p-speed", "12")
+    page.fill("#p-load", "150")      # shimmy below about 14.5 m/s: a Hopf point inside the 5-20 m/s envelope
+    page.click("#predict-button")
+    page.wait_for_selector("#verdict:has-text('L1 = 0.125')")
+    api = httpx.get(f"{server.base}/api/v1/limit-cycles", params={"gear": "bench-uav", "strut_outer_length": 0.125,
+                                                                  "load": 150, "speed_min": 5, "speed_max": 20,
+                                                                  "points": 60}, timeout=60).json()
+    assert api["branches"], api
+    # the page's first (default) condition has no Hopf point: wait for this condition's diagram
+    page.wait_for_selector(f"#cycles[data-branches='{len(api['branches'])}']", state="attached", timeout=60_000)
+    assert page.locator("#cycles .scatterlayer .trace").count() >= len(api["branches"])
+    assert "Limit-cycle branches" in page.locator("#cycles-note").inner_text()
 
 
 def test_prediction_form_answers_first_then_fills_the_bench_features(server, page_as):
