@@ -1,13 +1,14 @@
 """A corpus of malformed requests (over 300 cases), against the in-process app on SQLite and PostgreSQL: every case
 is a 4xx with the JSON error body naming the field at fault, or a documented acceptance; none is a 5xx.
 
-Families: a NUL character in a filter (API and dashboard), upload metadata (every condition field, the start time, the gear name, the channel mapping, unknown,
-repeated and missing fields), upload files (empty, garbage, truncated, NaN, the wrong content type), gear files
-(not TOML, nested past the parser, every key out of range or of the wrong type, unknown keys, the nominal
-condition breaking the tyre law, too large), predictions and stability maps at extreme or malformed conditions
-(with and without extrapolation), batch predictions, ids past the columns on every id route of the API and the
-dashboard, list paging, calibration requests, schedules, job cancels, keys and roles, undeclared methods; and
-a 58b header whose byte count disagrees with its values (the documented lenient read).
+Families: a NUL character in a filter (API and dashboard), upload metadata (every condition field, the start
+time, the gear name, the channel mapping, unknown, repeated and missing fields), upload files (empty, garbage,
+truncated, NaN, the wrong content type), gear files (not TOML, nested past the parser, every key out of range or
+of the wrong type, unknown keys, the nominal condition breaking the tyre law, too large), predictions and
+stability maps at extreme or malformed conditions (with and without extrapolation), batch predictions, ids past
+the columns on every id route of the API and the dashboard, list paging, calibration requests, schedules, job
+cancels, keys and roles, undeclared methods; and a 58b header whose byte count disagrees with its values (the
+documented lenient read).
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ from fastapi.testclient import TestClient
 from calibration.gear import GEAR_DIR
 from tests.service.api_support import META
 from tests.web.test_session import sign_in
-
 
 BENCH = (GEAR_DIR / "bench-uav.toml").read_text()
 BAD_IDS = ["0", "-1", "2147483648", "9223372036854775808", "1" + "0" * 30, "abc", "1.5", "1e3"]

@@ -11,7 +11,6 @@ from fastapi.testclient import TestClient
 from service.ingest.readers import read_record
 from tests.service.api_support import FS, META, auth
 
-
 SQLITE_ONLY = pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
 
 

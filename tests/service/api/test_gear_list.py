@@ -11,7 +11,6 @@ from calibration.gear import GEAR_DIR
 from tests.service.api_support import auth
 from tests.web.test_session import sign_in
 
-
 BENCH = (GEAR_DIR / "bench-uav.toml").read_text()
 TOML = {"Content-Type": "application/toml"}
 

@@ -25,7 +25,6 @@ from service.jobs.requests import QueueFullError, cancel_job
 from tests.service.jobs_support import FAST_VARY, auth, drain_queue, fast_settings
 from tests.web.test_session import sign_in
 
-
 FAST = {"gear": "bench-uav", "vary": list(FAST_VARY)}
 #: Tests of logic above the database (the routes, the limit's clock): one backend is enough.
 SQLITE_ONLY = pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
