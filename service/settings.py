@@ -63,6 +63,12 @@ class Settings(BaseSettings):
     upload_rate_limit_per_minute : int
         Uploads (``POST /api/v1/runs``) per minute per client, on top of the general limit [1/min].
         Default 120; 0 switches it off.
+    forwarded_allow_ips : str
+        The reverse proxies whose ``X-Forwarded-For`` / ``X-Forwarded-Proto`` headers are believed: comma-separated
+        addresses or networks (``10.0.0.5``, ``10.0.0.0/8``), or ``*`` for any peer. Default empty: none, so the
+        client address (which the rate limits key on without an API key) is the connection's own peer and a
+        forged ``X-Forwarded-For`` changes nothing. ``shimmylab serve`` passes it to uvicorn; set it to the
+        proxy's address when the API runs behind one, or every client shares the proxy's bucket.
     cors_origins : str
         Comma-separated origins allowed by CORS (e.g. ``http://localhost:5173``), or ``*`` for any.
         Default empty: no CORS headers (same-origin use, curl, scripts).
@@ -119,9 +125,20 @@ class Settings(BaseSettings):
         off (computed in the request's thread, no limit).
     max_speed_samples : int
         Most grid nodes along a stability map's ``speed`` axis [-]; more get 422 naming the limit. Default 2001.
+    gear_rate_limit_per_minute : int
+        Gear writes (``POST /api/v1/gears``, ``DELETE /api/v1/gears/{name}/versions/{version}``) per minute per API
+        key, on top of the general limit [1/min]; the burst is the same number. Default 30 (a lab registers a
+        handful of gears; each one registered stays in every gear list); 0 switches it off.
     mains_frequency : float
         Mains frequency of the lab [Hz], for runs whose metadata and gear file's ``[bench]`` section do not state
         one (the mains lines removed before the features are read). Default 50; 60 in the Americas.
+    max_active_jobs_per_key : int
+        Calibration jobs one API key may have queued or running at once [-]; a request for one more answers 429
+        ``queue_full``. Default 3; 0 switches the bound off. Scheduled and bootstrap jobs belong to no key.
+    calibration_time_limit_s : float
+        Wall-time limit of one attempt of a calibration job [s]: a fit still running after it is stopped at its
+        next forward-model evaluation and the job fails, saying so (nothing is written). Default 3600; 0 switches
+        the limit off.
     max_posterior_steps : int
         Most emcee steps per walker (``posterior_steps``) a calibration requested over REST may sample [-];
         more get 422 naming the limit. Default 5000.
@@ -144,8 +161,11 @@ class Settings(BaseSettings):
     rate_limit_exempt_role: Literal["reader", "uploader", "admin", "none"] = Field(
         "reader", description="keys of this role or above are not limited on expensive reads")
     upload_rate_limit_per_minute: int = Field(120, ge=0, description="uploads per minute per client; 0 = no limit")
-    mains_frequency: float = Field(50.0, gt=0, lt=1000, description="default mains frequency [Hz] of a run whose "
+    gear_rate_limit_per_minute: int = Field(30, ge=0, description="gear writes per minute per key; 0 = no limit")
+    mains_frequency: float = Field(50.0, ge=10, lt=1000, description="default mains frequency [Hz] of a run whose "
                                    "metadata and gear state none")
+    forwarded_allow_ips: str = Field("", max_length=4000, description="proxies whose X-Forwarded-For is "
+                                     "trusted (addresses, networks or *); empty = none")
     cors_origins: str = Field("", description="comma-separated CORS origins, or *; empty = no CORS")
     worker_seen_within_s: float = Field(120.0, gt=0, description="a worker heartbeat this recent is healthy [s]")
     api_key_cache_s: float = Field(5.0, ge=0, description="how long a checked API key is remembered [s]")
@@ -167,12 +187,31 @@ class Settings(BaseSettings):
     # ---- bounded cost of heavy requests (issue 11); also max_map_points, map_band_samples, max_batch_predictions
     compute_time_budget_s: float = Field(30.0, ge=0, description="wall-time budget of a prediction or map [s]; 0: none")
     max_speed_samples: int = Field(2001, ge=2, description="most grid nodes along a map's speed axis")
+    max_active_jobs_per_key: int = Field(3, ge=0, description="queued or running jobs per API key; 0 = no bound")
+    calibration_time_limit_s: float = Field(3600.0, ge=0, description="wall-time limit of a calibration job [s]; "
+                                            "0 = none")
     max_posterior_steps: int = Field(5000, ge=20, description="most emcee steps per walker of a REST calibration")
 
     @field_validator("database_url")
     @classmethod
     def _normalise_url(cls, value: str) -> str:
         return normalise_database_url(value)
+
+    @field_validator("forwarded_allow_ips")
+    @classmethod
+    def _proxy_addresses(cls, value: str) -> str:
+        import ipaddress
+
+        items = [v.strip() for v in value.split(",") if v.strip()]
+        for item in items:
+            if item == "*" or item.startswith("unix:"):
+                continue
+            try:
+                ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                raise ValueError(f"forwarded_allow_ips: {item!r} is not an address or network (e.g. 10.0.0.5, "
+                                 "10.0.0.0/8) or *") from None
+        return ",".join(items)
 
     @field_validator("schedule_tick_s")
     @classmethod

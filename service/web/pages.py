@@ -28,8 +28,9 @@ from calibration import bending, spectrum
 from service import gears as gear_registry
 from service import tables
 from service.api import calibrations as cal_api
+from service.api import jobs as jobs_api
 from service.api import schedules as sched_api
-from service.api.deps import get_engine, get_session, get_settings_dep, id_path, id_query
+from service.api.deps import Principal, get_engine, get_session, get_settings_dep, id_path, id_query, no_nul_query
 from service.api.errors import ApiError
 from service.api.jobs import job_summary
 from service.auth import has_role, verify_key
@@ -42,7 +43,7 @@ from service.web.session import COOKIE, WebSession, csrf_ok, current_session, si
 
 HERE = Path(__file__).resolve().parent
 templates = Jinja2Templates(directory=str(HERE / "templates"))
-router = APIRouter(include_in_schema=False)
+router = APIRouter(include_in_schema=False, dependencies=[Depends(no_nul_query)])  # NUL: 422, not a 500
 
 #: Cookie of the sign-in form's double-submit CSRF token (before there is a session).
 LOGIN_CSRF = "shimmylab_login_csrf"
@@ -292,7 +293,7 @@ def runs_page(request: Request, gear: str | None = None, strut_min: str | None =
     def link(**change: Any) -> str:
         return "/runs?" + urlencode({**kept, "sort": sort, "order": order, "page": page, **change})
 
-    gears = [g.name for g in gear_registry.list_gears(session)]
+    gears = gear_registry.gear_names(session)
     return render(request, "runs.html", user, active="runs", items=items, total=total, page=page, pages=pages,
                   sort=sort, order=order, link=link, f=kept, gears=gears, known_flags=KNOWN_FLAGS)
 
@@ -350,13 +351,7 @@ def run_page(request: Request, run_id: int = id_path("run id"), user: WebSession
 def upload_page(request: Request, user: WebSession = Depends(web_user("uploader")),
                 session: Session = Depends(get_session), settings: Settings = Depends(get_settings_dep)) -> Response:
     """Drag-and-drop upload with the metadata form; defaults from the chosen gear's file."""
-    defaults = {}
-    for g in gear_registry.list_gears(session):
-        row = gear_registry.resolve(session, g.name)
-        gear = gear_registry.load(row)
-        values = {**{k: gear.params.get(k) for k in ("load", "p_L", "p_R", "L1")},
-                  **{k: gear.bench.get(k) for k in ("z_m", "rim_radius", "mains_frequency")}}
-        defaults[g.name] = {k: float(v) for k, v in values.items() if isinstance(v, int | float)}
+    defaults = {name: view["defaults"] for name, view in gear_registry.form_views(session).items()}
     return render(request, "upload.html", user, active="upload", gears=sorted(defaults),
                   gear_defaults=json.dumps(defaults), mains_default=settings.mains_frequency)
 
@@ -369,7 +364,7 @@ def calibrations_page(request: Request, user: WebSession = Depends(web_user()),
                       session: Session = Depends(get_session)) -> Response:
     """Calibrations, newest first; admins can start a recalibration (a job polled live)."""
     page = cal_api.list_calibrations(gear=None, status=None, limit=200, offset=0, _principal=None, session=session)
-    gears = [g.name for g in gear_registry.list_gears(session)]
+    gears = gear_registry.gear_names(session)
     return render(request, "calibrations.html", user, active="calibrations", items=page["items"],
                   total=page["total"], gears=gears)
 
@@ -400,13 +395,13 @@ def _tested_lengths(session: Session) -> dict[str, list[float]]:
 
 
 def _envelopes(session: Session) -> dict[str, dict[str, Any]]:
+    """Each gear's envelope, nominal load and L1 for the prediction and map forms (parsed once per gear content
+    and process: :func:`service.gears.form_views`; nothing derived from the model)."""
     out = {}
-    for g in gear_registry.list_gears(session):
-        shown = gear_registry.show(session, g.name)
-        env = shown.get("envelope") or {}
-        gear = gear_registry.load(gear_registry.resolve(session, g.name))
-        out[g.name] = {"envelope": env, "load": float(gear.params.get("load", 0) or 0),
-                       "L1": float(gear.params.get("L1", 0) or 0)}
+    for name, view in gear_registry.form_views(session).items():
+        d = view["defaults"]
+        out[name] = {"envelope": view["envelope"], "load": float(d.get("load", 0) or 0),
+                     "L1": float(d.get("L1", 0) or 0)}
     return out
 
 
@@ -451,15 +446,40 @@ def next_runs(cron: str, now: datetime, n: int = 3) -> list[datetime]:
     return times
 
 
+def _principal(user: WebSession) -> Principal:
+    return Principal(key_id=user.key.id, name=user.key.name, role=user.key.role)
+
+
 @router.get("/jobs")
 def jobs_page(request: Request, user: WebSession = Depends(web_user()), session: Session = Depends(get_session),
-              saved: str | None = None, error: str | None = None, error_gear: str | None = None) -> Response:
-    """Job history (live status of the unfinished ones) and the recalibration schedules."""
+              saved: str | None = None, error: str | None = None, error_gear: str | None = None,
+              cancelled: int | None = id_query("the job just cancelled"), cancel_error: str | None = None,
+              error_job: int | None = id_query("the job a cancel failed for")) -> Response:
+    """Job history (live status of the unfinished ones), a Cancel button on the active jobs the user may cancel
+    (admin: any; uploader: its key's own), and the recalibration schedules."""
     rows = session.scalars(select(tables.Job).order_by(tables.Job.id.desc()).limit(100)).all()
-    gears = [g.name for g in gear_registry.list_gears(session)]
-    jobs = [job_summary(j, show_worker=user.key.role == "admin") for j in rows]
+    gears = gear_registry.gear_names(session)
+    who = _principal(user)
+    jobs = [{**job_summary(j, show_worker=user.key.role == "admin"),
+             "can_cancel": j.status in ("queued", "running") and has_role(user.key.role, "uploader")
+             and jobs_api.may_cancel(j, who)} for j in rows]
     return render(request, "jobs.html", user, active="jobs", jobs=jobs,
-                  schedules=_schedules(session, gears), saved=saved, error=error, error_gear=error_gear)
+                  schedules=_schedules(session, gears), saved=saved, error=error, error_gear=error_gear,
+                  cancelled=cancelled, cancel_error=cancel_error, error_job=error_job)
+
+
+@router.post("/jobs/{job_id}/cancel")
+async def cancel_job_form(job_id: int = id_path("job id"), csrf_token: str = Form(""),
+                          user: WebSession = Depends(web_user("uploader")),
+                          engine: Engine = Depends(get_engine)) -> Response:
+    """Cancel a job from its row's button (CSRF token): the same function as ``POST /api/v1/jobs/{id}/cancel``."""
+    _check_form_csrf(user, csrf_token)
+    try:
+        await run_in_threadpool(jobs_api.cancel, engine, job_id, _principal(user))
+    except ApiError as exc:
+        return RedirectResponse("/jobs?" + urlencode({"cancel_error": exc.message, "error_job": job_id}),
+                                status_code=303)
+    return RedirectResponse("/jobs?" + urlencode({"cancelled": job_id}), status_code=303)
 
 
 @router.post("/jobs/schedules/{gear}")
@@ -482,12 +502,20 @@ async def save_schedule(gear: str, cron: str = Form(""), enabled: str | None = F
 # ------------------------------------------------------------------------------------------- gears
 
 
+#: Gear names per page of the dashboard's gear list.
+GEARS_PER_PAGE = 100
+
+
 @router.get("/gears")
-def gears_page(request: Request, user: WebSession = Depends(web_user()),
-               session: Session = Depends(get_session)) -> Response:
-    """Registered gears; uploaders register a file (validation errors shown)."""
-    return render(request, "gears.html", user, active="gears",
-                  items=[g.as_dict() for g in gear_registry.list_gears(session)])
+def gears_page(request: Request, user: WebSession = Depends(web_user()), session: Session = Depends(get_session),
+               page: int = Query(1, ge=1, le=100_000, description="page of the list")) -> Response:
+    """Registered gears, :data:`GEARS_PER_PAGE` names a page; uploaders register a file (validation errors shown)."""
+    total = gear_registry.count_gears(session)
+    pages = max(1, math.ceil(total / GEARS_PER_PAGE))
+    page = min(page, pages)
+    items = gear_registry.list_gears(session, limit=GEARS_PER_PAGE, offset=(page - 1) * GEARS_PER_PAGE)
+    return render(request, "gears.html", user, active="gears", items=[g.as_dict() for g in items], page=page,
+                  pages=pages, total=total)
 
 
 @router.get("/gears/{name}")
