@@ -44,7 +44,7 @@ API_PREFIX = "/api/v1"
 #: Where the Swagger UI / ReDoc assets are served from (the files ship with the ``fastapi-offline`` package).
 DOCS_STATIC = "/docs-static"
 DOCS_ASSETS = Path(fastapi_offline.__file__).parent / "static"
-#: Headers set on every response (issue 13 item 6). The CSP allows only this origin; inline scripts and styles
+#: Headers set on every response. The CSP allows only this origin; inline scripts and styles
 #: are allowed because the Swagger UI and ReDoc pages need them (their JavaScript comes from this origin too),
 #: ``blob:`` workers for ReDoc, ``data:`` images for Swagger UI's icons.
 SECURITY_HEADERS = {
@@ -163,7 +163,7 @@ class ExpensiveReadLimitMiddleware:
     """HTTP 429 (JSON, ``Retry-After``) when a client exceeds ``expensive_rate_limit_per_minute`` on the expensive
     reads (:func:`service.ratelimit.is_expensive`: predictions, stability maps, plot PNGs).
 
-    On by default (issue 13: one anonymous request could hold a core for half a minute). A valid API key of role
+    On by default (without it, one anonymous request could hold a core for half a minute). A valid API key of role
     ``rate_limit_exempt_role`` or above lifts it, sent as ``X-API-Key`` or held by a signed-in dashboard session;
     an unknown key counts as none (the route answers 401).
     """

@@ -4,7 +4,7 @@ The records come from :func:`calibration.synth.synth_record` (BENCH.md section 7
 ``bench-uav``, variant ``paper``, the paper's 3 x 4 grid H1-H3 (L1 = 0.17 / 0.14 / 0.11 m) x 5 / 10 / 15 /
 20 m/s, with the gear file's calibrated values as the known truth. They are SYNTHETIC, not measured.
 
-File formats (issue 4, item 6):
+File formats:
 
 - one UFF dataset 58b per run (binary, little-endian float64 ordinates, even abscissa; function type 1 =
   time response; ordinate specific data type 11 = velocity, unit label ``m/s``; response node 1,
@@ -234,7 +234,7 @@ def write_bench_dataset(out_dir: str | Path, *, seed: int = DEFAULT_SEED, fs: in
     return manifest
 
 
-# ------------------------------------------------------------------------------- scan runs (issue 10)
+# ------------------------------------------------------------------------------- scan runs ----------
 
 #: Folder of the bundled SYNTHETIC scan set, beside the single-channel set.
 SCAN_DIR = "scan"

@@ -8,7 +8,7 @@
         row = resolve(session, "my-gear", 1)         # exactly version 1
         info = show(session, "my-gear")              # versions, content, envelope, derived quantities
 
-Rules (issue 11):
+Rules:
 
 - A gear file is validated by the schema of :mod:`calibration.gear` (every error names the key and the expected
   unit; a value of the wrong magnitude such as E = 210 is caught) and by the size limit

@@ -52,7 +52,7 @@ class Settings(BaseSettings):
     expensive_rate_limit_per_minute : int
         Expensive reads -- ``/predictions`` (GET and POST), ``/stability-map``, a run's spectrum as PNG, a
         calibration's ``plot.png`` -- per minute per client (token bucket per API key, else per address) [1/min].
-        Default 12, on top of the general limit; 0 switches it off. Issue 13: one anonymous request could hold a
+        Default 12, on top of the general limit; 0 switches it off. Without it, one anonymous request could hold a
         core for half a minute.
     expensive_rate_limit_burst : int
         Expensive reads a client may make at once before the rate applies [requests]. Default 3.
@@ -154,7 +154,7 @@ class Settings(BaseSettings):
     progress_min_bytes: int = Field(8 * MiB, ge=0, description="files this large show progress [bytes]")
     read_requires_key: bool = Field(False, description="reads of the REST API need an API key too")
     rate_limit_per_minute: int = Field(0, ge=0, description="API requests per minute per client; 0 = no limit")
-    # -- expensive reads (issue 13): rate limit by default, lifted by a key of rate_limit_exempt_role or above
+    # -- expensive reads: rate limit by default, lifted by a key of rate_limit_exempt_role or above
     expensive_rate_limit_per_minute: int = Field(12, ge=0, description="expensive reads per minute per client; "
                                                  "0 = no limit")
     expensive_rate_limit_burst: int = Field(3, ge=1, description="expensive reads a client may make at once")
@@ -184,7 +184,7 @@ class Settings(BaseSettings):
     prediction_cache_size: int = Field(8192, ge=0, description="predictions remembered per process")
     calibration_cache_size: int = Field(64, ge=1, description="loaded calibrations remembered per process")
     latest_calibration_ttl_s: float = Field(5.0, ge=0, description="'latest' calibration remembered this long [s]")
-    # ---- bounded cost of heavy requests (issue 11); also max_map_points, map_band_samples, max_batch_predictions
+    # ---- bounded cost of heavy requests; also max_map_points, map_band_samples, max_batch_predictions
     compute_time_budget_s: float = Field(30.0, ge=0, description="wall-time budget of a prediction or map [s]; 0: none")
     max_speed_samples: int = Field(2001, ge=2, description="most grid nodes along a map's speed axis")
     max_active_jobs_per_key: int = Field(3, ge=0, description="queued or running jobs per API key; 0 = no bound")

@@ -1,6 +1,6 @@
 """Per-app caches of the prediction and map routes: loaded calibrations, resolved "latest", results.
 
-Calibration rows are immutable (issue 5), so a calibration loaded once -- its fit result and its gear file --
+Calibration rows are immutable, so a calibration loaded once -- its fit result and its gear file --
 stays valid for the life of the process: an LRU by calibration id is safe. ``latest`` of a gear is a query;
 it is remembered for ``latest_calibration_ttl_s`` so that a hot prediction does not touch the database,
 and a new calibration is picked up within that time. Results (predictions, maps) are cached by calibration

@@ -278,7 +278,7 @@ def plot_data(session: Session, row: tables.Calibration) -> list[dict[str, Any]]
                          for k in ("frequency_hz", "frequency_std", "amplitude", "amplitude_std")},
             "predicted": r.get("predicted") or {},
             "residuals": {k: r.get(k) for k in ("frequency", "amplitude", "zeta")},
-            "channels": r.get("channels") or [],  # every channel's per-feature residuals (issue 10)
+            "channels": r.get("channels") or [],  # every channel's per-feature residuals
         })
     return out
 

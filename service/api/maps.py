@@ -13,7 +13,7 @@ boundary along x (the critical speed when x is the speed) over ``map_band_sample
 ``calibration=nominal`` (deprecated alias ``none``) uses the gear file's own coefficients, without a band; the
 JSON says ``"calibration": "nominal"``.
 
-Envelope (issue 11): the axes' ranges and the fixed conditions are checked against the gear's envelope
+Envelope: the axes' ranges and the fixed conditions are checked against the gear's envelope
 (:func:`calibration.gear.check_condition`) before anything is computed: outside it, 422 ``outside_envelope``
 naming the axis (``x`` / ``y``) or the field, unless ``extrapolate=true`` (then ``"extrapolated": true``).
 The default y axis is the envelope's strut-length range.

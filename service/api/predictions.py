@@ -12,7 +12,7 @@ paper's ``paper-nlg``): stability, modes and the critical speeds of :func:`calib
 (the numbers of ``shimmylab critical-speeds``), without uncertainty (``uncertainty`` null, with a ``note``)
 and without bench features.
 
-Envelope (issue 11): the condition is checked against the gear's envelope
+Envelope: the condition is checked against the gear's envelope
 (:func:`calibration.gear.check_condition`) before anything is computed; outside it the answer is 422
 ``outside_envelope`` naming the field, with the envelope and the ``violations``. ``extrapolate=true``
 computes anyway and the answer says ``"extrapolated": true``.

@@ -138,7 +138,7 @@ class ChannelFeaturesOut(BaseModel):
 
 
 class ChannelOut(BaseModel):
-    """One channel of a run (issue 10): which record, which spot, its features."""
+    """One channel of a run: which record, which spot, its features."""
 
     number: int = Field(description="1-based channel number in the run")
     role: str = Field(description="`lateral` (z_m φ′), `torsion` (r θ′) or `other` (stored, not fitted)")

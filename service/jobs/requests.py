@@ -1,7 +1,7 @@
 """Job rows: a :class:`~service.calibrations.CalibrationRequest` stored as a job's payload, and read back.
 
 The payload (``jobs.request``) is ``CalibrationRequest.model_dump()`` plus ``source`` (who asked). Payloads
-written before issue 9 have the same keys and, besides, ``start``/``bounds`` (always null: nobody could set
+written by earlier versions have the same keys and, besides, ``start``/``bounds`` (always null: nobody could set
 them); they load unchanged.
 """
 
@@ -22,7 +22,7 @@ FINAL = ("succeeded", "failed", "skipped")
 ACTIVE = ("queued", "running")
 #: Who asked for a job (the calibration's ``trigger`` prefix).
 SOURCES = ("api", "schedule", "bootstrap", "cli")
-#: Keys of payloads written before issue 9 that the request no longer has (they were always null).
+#: Keys of payloads written by earlier versions that the request no longer has (they were always null).
 _LEGACY_KEYS = ("start", "bounds")
 #: Payload key of the API key that asked for a job (absent for schedules, the bootstrap, the command line).
 OWNER_KEY = "owner_key"
