@@ -234,7 +234,7 @@ def write_bench_dataset(out_dir: str | Path, *, seed: int = DEFAULT_SEED, fs: in
     return manifest
 
 
-# ------------------------------------------------------------------------------- scan runs ----------
+# ------------------------------------------------------------------------------------------ scan runs
 
 #: Folder of the bundled SYNTHETIC scan set, beside the single-channel set.
 SCAN_DIR = "scan"
