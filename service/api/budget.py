@@ -57,8 +57,8 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels of maps, Hopf curves, critical speeds, modes and the
     bench forward model in this process, once: a tiny map with curves, a critical-speed search, and the
     predicted features of a lateral + torsion run that is stable (expected Welch spectrum, bending peak) and
-    one that is not (limit-cycle simulation), on the bench gear. Without the last two every forked prediction
-    with features compiled them again (2-7 s a request)."""
+    one that is not (limit-cycle simulation), and a short limit-cycle branch (collocation kernels), on the bench
+    gear. Without these every forked prediction with features compiled them again (2-7 s a request)."""
     global _warm
     with _warm_lock:
         if _warm:
@@ -78,6 +78,9 @@ def warm_up() -> None:
         for load in (70.0, 250.0):  # stable and unstable at 12 m/s on the bench gear
             runs = BenchRuns.from_records(gear, [{"strut_outer_length": 0.125, "speed": 12.0, "load": load}])
             predict_channels(gear, replace(runs, channels=channels), nominal_coefficients(gear))
+        from calibration.cycles import limit_cycles
+
+        limit_cycles(gear, (1.0, 20.0), max_points=3, hopf_samples=16, load=150.0)   # two Hopf points there
         _warm = True
 
 
