@@ -526,6 +526,66 @@ def limit_cycle_psds(q_row: np.ndarray, outputs: np.ndarray, noise_psd: Any) -> 
     return f, np.stack(rows)
 
 
+def orbit_psds(orbit: Any, outputs: np.ndarray, noise_psd: Any, phase: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSDs of a periodic orbit's outputs, one per output row, as :func:`limit_cycle_psds` computes them
+    from the simulation (BENCH.md 4, unstable): the orbit's periodic extension sampled at the integrator's
+    5 kHz over the kept 40 s (the collocation polynomials, :meth:`calibration.cycles.Orbit.states`), resampled
+    5 kHz -> 1 kHz, Welch PSD with the section 5.1 settings, plus N0 in every bin.
+
+    The record starts at ``phase`` [-] of the period (tau = phase at the first kept sample). Where the
+    simulation has settled on the stable orbit this is the same record up to that phase; the features move by
+    less than 1e-6 of their value with the phase (the Hann windows' leakage between harmonics).
+
+    Parameters
+    ----------
+    orbit : calibration.cycles.Orbit
+        The orbit (its run's model parameters).
+    outputs : numpy.ndarray
+        (m, 6) output rows [m] (z_m e_phi' or r e_theta').
+    noise_psd : array_like
+        (m,) or scalar N0 [(m/s)^2/Hz].
+    phase : float
+        Phase of the first kept sample [-], in periods.
+
+    Returns
+    -------
+    (f, P) : tuple of numpy.ndarray
+        Bins (K,) [Hz] and PSDs (m, K) [(m/s)^2/Hz].
+    """
+    from scipy.signal import resample_poly
+
+    from calibration.spectrum import welch_psd
+
+    lc = LIMIT_CYCLE
+    h = lc["step"]
+    C = np.atleast_2d(np.asarray(outputs, dtype=float))
+    n = int(round(lc["keep"] / h))
+    v = orbit.states(h * np.arange(n), phase, C)          # the integrator's samples, 5 kHz
+    fs = 1.0 / h / lc["resample_down"]
+    noise = np.broadcast_to(np.asarray(noise_psd, dtype=float), (C.shape[0],))
+    rows = []
+    f = None
+    for i in range(C.shape[0]):
+        f, P = welch_psd(resample_poly(v[:, i], 1, lc["resample_down"]), fs)
+        rows.append(P + noise[i])
+    return f, np.stack(rows)
+
+
+def orbit_feature_matrix(orbit: Any, outputs: np.ndarray, noise_psd: Any, phase: float = 0.0) -> np.ndarray:
+    """(m, 6) features f_d [Hz], A_d [m/s], zeta_d [-] (NaN where unresolved) and NaN bending features of each
+    output row's limit-cycle record from the orbit (:func:`orbit_psds`), the columns of
+    :meth:`PredictedChannels.feature_matrix`; the feature code is that of an unstable run in
+    :func:`channel_features` (BENCH.md 4, 5.2)."""
+    from calibration.spectrum import features_from_psd
+
+    f, P = orbit_psds(orbit, outputs, noise_psd, phase)
+    out = np.full((P.shape[0], 6), np.nan)
+    for i in range(P.shape[0]):
+        fd, ad, z, resolved, _, _ = features_from_psd(f, P[i])
+        out[i, :3] = fd, ad, (z if resolved else np.nan)
+    return out
+
+
 def limit_cycle_psd(q_row: np.ndarray, z_m: float, noise_psd: float) -> tuple[np.ndarray, np.ndarray]:
     """Welch PSD of the noise-free limit cycle of one unstable run, lateral output z_m phi' (BENCH.md section 4).
 

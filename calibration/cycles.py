@@ -78,7 +78,8 @@ from calibration.model import IDX, STATE, jacobian_point, model_parameters, rhs_
 __all__ = [
     "BranchPoint", "CycleBranch", "CycleError", "CycleEvent", "HopfStart", "LimitCycleDiagram",
     "ModelSystem", "NoHopfPointError", "OdeSystem", "SingularJacobianError", "continue_cycles", "diagram_band",
-    "hopf_start", "limit_cycle_at", "limit_cycles", "model_outputs", "solve_cycle",
+    "Orbit", "hopf_start", "limit_cycle_at", "limit_cycles", "model_outputs", "orbit_at", "orbit_summary",
+    "solve_cycle",
 ]
 
 
@@ -1285,6 +1286,156 @@ def limit_cycles(gear: Gear, value_range: tuple[float, float], *, parameter: str
                              dict(conditions), z_m)
 
 
+@dataclass(frozen=True)
+class Orbit:
+    """One periodic orbit of the model at one speed, with its collocation polynomials (module docstring).
+
+    Attributes
+    ----------
+    point : BranchPoint
+        Speed [m/s], period [s], amplitudes, Floquet multipliers, stability.
+    nodes : numpy.ndarray
+        Node values (N m, 6) at tau = i/(N m) [rad, rad/s, rad, rad/s, m, m].
+    intervals, degree : int
+        The collocation mesh (N intervals of degree m).
+    system : ModelSystem
+        The model it solves (speed the parameter).
+    outputs : numpy.ndarray
+        (m, 6) output rows of the amplitudes (:func:`model_outputs`).
+    hopf : HopfStart or None
+        The Hopf point of its branch (None for an orbit corrected from another).
+    """
+
+    point: BranchPoint
+    nodes: np.ndarray
+    intervals: int
+    degree: int
+    system: OdeSystem
+    outputs: np.ndarray
+    hopf: HopfStart | None = None
+
+    @property
+    def period(self) -> float:
+        """T [s]."""
+        return self.point.period
+
+    def states(self, t: np.ndarray, phase: float = 0.0, outputs: np.ndarray | None = None) -> np.ndarray:
+        """The periodic extension of the orbit at times ``t`` [s]: the collocation polynomials at
+        tau = (t / T + ``phase``) mod 1, (len(t), 6) [state units]; with ``outputs`` (k, 6) the outputs
+        instead, (len(t), k) [output units]."""
+        N, m = self.intervals, self.degree
+        Y = self.nodes if outputs is None else self.nodes @ np.atleast_2d(np.asarray(outputs, float)).T
+        tau = np.mod(np.asarray(t, dtype=float) / self.period + phase, 1.0) * N
+        j = np.minimum(tau.astype(np.int64), N - 1)
+        s = tau - j
+        nodes = np.linspace(0.0, 1.0, m + 1)
+        first = j * m
+        out = np.zeros((s.size, Y.shape[1]))
+        for i in range(m + 1):
+            w = np.ones_like(s)
+            for k in range(m + 1):
+                if k != i:
+                    w *= (s - nodes[k]) * (1.0 / (nodes[i] - nodes[k]))
+            out += w[:, None] * Y[(first + i) % (N * m)]
+        return out
+
+    def refined(self, intervals: int) -> Orbit:
+        """This orbit interpolated onto a mesh of ``intervals`` intervals (same degree) and corrected there
+        (:meth:`corrected`), with its Floquet multipliers on that mesh."""
+        m = self.degree
+        tau = np.arange(intervals * m) / (intervals * m)
+        start = replace(self, nodes=self.states(tau * self.period), intervals=int(intervals))
+        return replace(start.corrected(self.system), hopf=self.hopf)
+
+    def corrected(self, system: OdeSystem, multipliers: bool = True) -> Orbit:
+        """The orbit of ``system`` (e.g. the model with perturbed coefficients) at the same speed, by Newton's
+        method at fixed parameter from this orbit (period and node values as the start; phase condition
+        against this orbit). Raises :class:`SingularJacobianError` when Newton fails. ``multipliers=False``
+        skips the Floquet multipliers (reported empty, stability copied from this orbit)."""
+        n = system.n
+        mesh = _Mesh(n, self.intervals, self.degree)
+        p = self.point.parameter
+        col = _Collocation(system, mesh, self.period, max(abs(p), 1.0))
+        e = np.zeros(mesh.size + 2)
+        e[-1] = 1.0
+        y0 = np.concatenate([self.nodes.ravel(), [self.period, p]])
+        try:
+            y, _, _ = col.newton(y0, mesh.phase_row(self.nodes), e, lambda yy: float(yy[-1] - p), max_iter=12)
+        except _SingularError as exc:
+            raise SingularJacobianError(f"singular collocation Jacobian at p = {p:g}: {exc}") from exc
+        except _NoConvergenceError as exc:
+            raise SingularJacobianError(f"the corrected orbit at p = {p:g} did not converge") from exc
+        U = y[:mesh.size].reshape(-1, n)
+        amp = _amplitudes(mesh, U, self.outputs)
+        if multipliers:
+            mu = col.multipliers(y)
+            stable = bool(np.all(np.abs(mu) < 1.0))
+        else:
+            mu, stable = np.zeros(0, dtype=complex), self.point.stable
+        pt = BranchPoint(float(y[-1]), float(y[-2]),
+                         {nm: float(a) for nm, a in zip(self.point.amplitudes, amp, strict=True)}, mu, stable)
+        return Orbit(pt, U.copy(), self.intervals, self.degree, system, self.outputs, None)
+
+
+#: Continuation settings of :func:`orbit_at` with ``fast``: a coarse mesh and long steps to reach the speed,
+#: after which the orbit is corrected on the default mesh (the same orbit as the default settings give, to
+#: Newton's tolerance).
+FAST_CONTINUATION = {"intervals": 20, "step": 0.1, "max_step": 2.0}
+
+
+def orbit_at(gear: Gear, speed: float, speed_range: tuple[float, float], *, variant: str | None = None,
+             z_m: float | None = None, max_points: int = 200, max_seconds: float | None = None,
+             fast: bool = False, **conditions: Any) -> Orbit | None:
+    """The orbit of the limit-cycle branches at ``speed`` [m/s] (:func:`limit_cycle_at`, which gives its JSON
+    shape), with its collocation polynomials; None when no branch reaches ``speed``.
+
+    ``fast``: each branch is continued on the coarse mesh of :data:`FAST_CONTINUATION` and the orbit it lands on
+    is then corrected at ``speed`` on the default mesh (60 intervals of degree 4), with its Floquet multipliers
+    there. The other arguments as for :func:`limit_cycle_at`.
+    """
+    from calibration.hopf import critical_speeds
+
+    lo, hi = (float(v) for v in speed_range)
+    if not lo <= speed <= hi:
+        raise ConditionError(f"speed {speed:g} m/s lies outside the range [{lo:g}, {hi:g}] m/s", field="speed")
+    system = ModelSystem(gear, "speed", variant, **conditions)
+    if z_m is None:
+        z_m = gear.bench.get("z_m") if gear.bench else None
+    C, names = model_outputs(z_m)
+    settings = dict(FAST_CONTINUATION) if fast else {}
+    found = []
+    t0 = time.perf_counter()
+    for c in sorted(critical_speeds(gear, (lo, hi), variant=variant, **conditions), key=lambda c: abs(c.value - speed)):
+        try:
+            hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
+                            omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
+        except SingularJacobianError:
+            continue
+        if hs.side * (speed - hs.parameter) <= 0:
+            continue
+        left = None if max_seconds is None else max_seconds - (time.perf_counter() - t0)
+        rng = (hs.parameter, speed) if speed > hs.parameter else (speed, hs.parameter)
+        try:
+            b = continue_cycles(system, hs, rng, outputs=C, output_names=names, max_points=max_points,
+                                max_seconds=left, keep_orbits=True, **settings)
+        except SingularJacobianError:      # a degenerate Hopf point starts no branch: try the next one
+            continue
+        end = b.points[-1]
+        if b.stop_reason == "range_end" and end.parameter == speed and not b.folds and len(b._orbits) == len(b.points):
+            orbit = Orbit(end, b.orbit(-1), settings.get("intervals", 60), 4, system, C, hs)
+            if fast:
+                try:
+                    orbit = orbit.refined(60)
+                except SingularJacobianError:
+                    continue
+            found.append((b, orbit))
+            if orbit.point.stable:
+                break
+    if not found:
+        return None
+    return next((o for _, o in found if o.point.stable), found[0][1])
+
+
 def limit_cycle_at(gear: Gear, speed: float, speed_range: tuple[float, float], *, variant: str | None = None,
                    z_m: float | None = None, max_points: int = 200, max_seconds: float | None = None,
                    **conditions: Any) -> dict[str, Any] | None:
@@ -1319,42 +1470,16 @@ def limit_cycle_at(gear: Gear, speed: float, speed_range: tuple[float, float], *
         ``speed``, ``amplitudes`` (theta [rad], phi [rad], velocity [m/s]), ``frequency_hz`` [Hz], ``period``
         [s], ``stable``, ``hopf`` (its Hopf point); None when no branch reaches ``speed``.
     """
-    from calibration.hopf import critical_speeds
+    orbit = orbit_at(gear, speed, speed_range, variant=variant, z_m=z_m, max_points=max_points,
+                     max_seconds=max_seconds, **conditions)
+    return None if orbit is None else orbit_summary(orbit)
 
-    lo, hi = (float(v) for v in speed_range)
-    if not lo <= speed <= hi:
-        raise ConditionError(f"speed {speed:g} m/s lies outside the range [{lo:g}, {hi:g}] m/s", field="speed")
-    system = ModelSystem(gear, "speed", variant, **conditions)
-    if z_m is None:
-        z_m = gear.bench.get("z_m") if gear.bench else None
-    C, names = model_outputs(z_m)
-    found = []
-    t0 = time.perf_counter()
-    for c in sorted(critical_speeds(gear, (lo, hi), variant=variant, **conditions), key=lambda c: abs(c.value - speed)):
-        try:
-            hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
-                            omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
-        except SingularJacobianError:
-            continue
-        if hs.side * (speed - hs.parameter) <= 0:
-            continue
-        left = None if max_seconds is None else max_seconds - (time.perf_counter() - t0)
-        rng = (hs.parameter, speed) if speed > hs.parameter else (speed, hs.parameter)
-        try:
-            b = continue_cycles(system, hs, rng, outputs=C, output_names=names, max_points=max_points,
-                                max_seconds=left)
-        except SingularJacobianError:      # a degenerate Hopf point starts no branch: try the next one
-            continue
-        end = b.points[-1]
-        if b.stop_reason == "range_end" and end.parameter == speed and not b.folds:
-            found.append((b, end))
-            if end.stable:
-                break
-    if not found:
-        return None
-    b, pt = next(((b, p) for b, p in found if p.stable), found[0])
+
+def orbit_summary(orbit: Orbit) -> dict[str, Any]:
+    """The JSON shape of :func:`limit_cycle_at` for an :class:`Orbit`."""
+    pt = orbit.point
     return {"speed": pt.parameter, "amplitudes": dict(pt.amplitudes), "frequency_hz": 1.0 / pt.period,
-            "period": pt.period, "stable": pt.stable, "hopf": b.hopf.to_dict()}
+            "period": pt.period, "stable": pt.stable, "hopf": orbit.hopf.to_dict() if orbit.hopf else None}
 
 
 #: Step in the fitted (logarithmic) coordinates of the band's central differences [-].

@@ -102,7 +102,8 @@ def _theta_arrays(cal: CalibrationResult, X: np.ndarray) -> dict[str, Any]:
 
 def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
             speed_range: tuple[float, float] | None = None, uncertainty: str = "linearised",
-            n_samples: int = 400, seed: int = 0, features: bool = True, limit_cycle: bool | None = None) -> dict:
+            n_samples: int = 400, seed: int = 0, features: bool = True, limit_cycle: bool | None = None,
+            orbit_features: bool = True) -> dict:
     """Prediction at ``condition`` under calibration ``cal`` (module docstring).
 
     Parameters
@@ -125,14 +126,19 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
         Also predict the bench features (dominant frequency and amplitude) with their uncertainty.
     limit_cycle : bool, optional
         At an unstable condition, also give the orbit of the limit-cycle branch there; default as ``features``.
+    orbit_features : bool
+        At an unstable condition, predict the features from the branch's periodic orbit
+        (:func:`_orbit_features`; linearised uncertainty only); False: from time simulations of the limit
+        cycle (:func:`calibration.bench.limit_cycle_psds`), as the calibration does.
 
     Returns
     -------
     dict
         JSON-ready: ``stable``, ``probability_stable``, ``modes``, ``critical_speeds`` (speed, std, ci95,
         label, direction, frequency_hz), ``predicted`` (frequency_hz, frequency_std, amplitude,
-        amplitude_std), ``uncertainty``; at an unstable condition ``limit_cycle`` (the orbit of the limit-cycle
-        branch there, :func:`calibration.cycles.limit_cycle_at`, or None when no branch reaches it).
+        amplitude_std, ``source``: ``spectrum`` (linear spectra), ``orbit`` or ``simulation`` (limit
+        cycles)), ``uncertainty``; at an unstable condition ``limit_cycle`` (the orbit of the limit-cycle branch
+        there, :func:`calibration.cycles.limit_cycle_at`, or None when no branch reaches it).
     """
     if uncertainty not in ("linearised", "samples"):
         raise ValueError(f"uncertainty {uncertainty!r}: expected linearised or samples")
@@ -168,15 +174,22 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
         "eigenvalues": point["eigenvalues"], "critical_speeds": crit,
         "speed_range": [lo, hi], "uncertainty": uncertainty, "n_samples": int(X.shape[0]),
     }
-    if features:
-        out["predicted"] = _feature_prediction(gear, cal, runs, names, logs, centre, X, uncertainty)
-    if (features if limit_cycle is None else limit_cycle) and not point["stable"]:  # calibration.cycles
-        from calibration.cycles import limit_cycle_at
+    want_cycle = (features if limit_cycle is None else limit_cycle) and not point["stable"]
+    orbit = None
+    if want_cycle or (features and orbit_features and not point["stable"] and uncertainty == "linearised"):
+        from calibration.cycles import orbit_at  # one branch computation for the limit cycle and the features
 
         z = float(runs.z_m[0])
-        out["limit_cycle"] = limit_cycle_at(gear, condition.speed, (lo, hi), variant=cal.variant,
-                                            z_m=z if math.isfinite(z) else None,
-                                            strut_outer_length=condition.strut_outer_length, **fixed_conditions)
+        orbit = orbit_at(gear, condition.speed, (lo, hi), variant=cal.variant, z_m=z if math.isfinite(z) else None,
+                         strut_outer_length=condition.strut_outer_length, fast=True, **fixed_conditions)
+    if features:
+        use = orbit if orbit_features and uncertainty == "linearised" else None
+        out["predicted"] = _feature_prediction(gear, cal, runs, names, logs, centre, X, uncertainty, orbit=use,
+                                               unstable=not point["stable"])
+    if want_cycle:
+        from calibration.cycles import orbit_summary
+
+        out["limit_cycle"] = None if orbit is None else orbit_summary(orbit)
     return out
 
 
@@ -293,7 +306,8 @@ _FEATURE_KEYS = ("frequency_hz", "amplitude", "bending_frequency_hz", "bending_a
 
 
 def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, names: list[str], logs: list[bool],
-                        centre: np.ndarray, X: np.ndarray, how: str) -> dict[str, Any]:
+                        centre: np.ndarray, X: np.ndarray, how: str, orbit: Any = None,
+                        unstable: bool = False) -> dict[str, Any]:
     """The ``predicted`` block: main features f_d [Hz], A_d [m/s] of the lateral spot at z_m, the bending-peak
     features f_b [Hz], A_b [m/s], zeta_b [-] of that spot (BENCH.md 9.3), and the main features of a torsion
     spot at r = :data:`PREDICTED_TORSION_RADIUS` [m], each with its standard deviation (linearised or from
@@ -303,8 +317,11 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
     centre's peak fits to their spectra (:func:`calibration.spectrum.feature_sensitivity`,
     :func:`calibration.bending.bending_sensitivity`: implicit-function theorem on each fit) times the
     central difference of the expected spectra, all 2p + 1 spectra in one batched evaluation: three peak
-    fits in all instead of 3 (2p + 1). Near the boundary (a perturbed spectrum unstable) and at unstable
-    conditions (limit cycles), the central difference of the re-extracted features.
+    fits in all instead of 3 (2p + 1). At an unstable condition with the branch's stable ``orbit``
+    (:class:`calibration.cycles.Orbit`), the limit-cycle features from the orbit and its Newton-corrected
+    neighbours (:func:`_orbit_features`). Otherwise (near the boundary: a perturbed spectrum unstable; at
+    unstable conditions without a usable orbit) the central difference of the features re-extracted from
+    time simulations of the limit cycle. ``source`` says which.
     """
     ch = (Channel("lateral", float(runs.z_m[0])), Channel("torsion", PREDICTED_TORSION_RADIUS))
     two = BenchRuns(runs.strut_outer_length, runs.speed, runs.load, runs.p_L, runs.p_R, runs.z_m, runs.noise_psd,
@@ -315,6 +332,12 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
 
     cov = cal.log_covariance() if how != "samples" else None
     fast = _linearised_features(gear, cal, two, names, logs, centre, cov) if cov is not None else None
+    source = "spectrum"
+    if fast is None and unstable:
+        source = "simulation"
+    if fast is None and orbit is not None and how != "samples":
+        fast = _orbit_features(gear, cal, runs, two, names, logs, centre, cov, orbit)
+        source = "orbit" if fast is not None else source
     if fast is not None:
         v0, std = fast
     else:   # re-extracted features (limit cycles at unstable conditions): independent evaluations on threads
@@ -341,7 +364,7 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
     val = dict(zip(_FEATURE_KEYS, v0, strict=True))
     sd = dict(zip(_FEATURE_KEYS, std, strict=True))
     return {
-        "frequency_hz": float(val["frequency_hz"]), "amplitude": float(val["amplitude"]),
+        "source": source, "frequency_hz": float(val["frequency_hz"]), "amplitude": float(val["amplitude"]),
         "frequency_std": num(sd["frequency_hz"]), "amplitude_std": num(sd["amplitude"]),
         "bending": {"available": bool(math.isfinite(val["bending_frequency_hz"])),
                     "frequency_hz": num(val["bending_frequency_hz"]), "frequency_std": num(sd["bending_frequency_hz"]),
@@ -384,3 +407,77 @@ def _linearised_features(gear: Gear, cal: CalibrationResult, two: BenchRuns, nam
     std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
     return values, np.where(np.isfinite(values), std, np.nan)      # no std for a feature that is absent
 
+
+
+def _orbit_features(gear: Gear, cal: CalibrationResult, runs: BenchRuns, two: BenchRuns, names: list[str],
+                    logs: list[bool], centre: np.ndarray, cov: np.ndarray | None,
+                    orbit: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(values, std) of the eight predicted features at an unstable condition from the branch's periodic orbit.
+
+    Values: the features of the orbit's limit-cycle record (:func:`calibration.bench.orbit_feature_matrix`:
+    the orbit sampled as the simulation's kept 40 s, the same resampling, Welch estimate, noise floor and
+    feature code). Linearised band: the central difference (step :data:`_FD_STEP` in the internal parameters)
+    of the features of the 2p perturbed orbits, each by Newton's method at the condition's speed from the
+    centre's orbit (:meth:`calibration.cycles.Orbit.corrected`), no time simulation. A channel whose centre
+    peak is unresolved (a tone, as limit cycles are) keeps that branch at the perturbed points
+    (:func:`calibration.spectrum.unresolved_features`, the values :func:`calibration.spectrum.features_from_psd`
+    gives there, without the peak fit). None (the caller simulates instead) when the orbit is unstable (the
+    simulation would settle elsewhere) or a perturbed orbit does not converge.
+    """
+    from calibration.bench import orbit_psds, validate_channels
+    from calibration.cycles import CycleError, ModelSystem
+    from calibration.spectrum import features_from_psd, unresolved_features
+
+    if not orbit.point.stable:
+        return None
+    table = validate_channels(gear, two)
+    C, noise = table.output_matrix(), table.noise_psd
+    f, P = orbit_psds(orbit, C, noise)
+    p = len(names)
+    L1 = float(runs.strut_outer_length[0])
+    speed = orbit.point.parameter
+    row0 = orbit.system.row(speed)
+    unchanged = object()
+
+    def perturbed(x: np.ndarray) -> Any:
+        th = _theta(cal, names, logs, x)
+        system = ModelSystem(gear, "speed", cal.variant, strut_outer_length=L1, **_model_conditions(gear, runs, th))
+        if np.array_equal(system.row(speed), row0):     # a coefficient the orbit does not depend on (q)
+            return unchanged
+        return orbit_psds(orbit.corrected(system, multipliers=False), C, noise)[1]
+
+    # the centre's peak fits and the perturbed orbits' spectra are independent: one pool (the fit kernel and the
+    # sparse LU release the GIL)
+    step = _FD_STEP * np.eye(p)
+    jobs: list[Any] = [("fit", i) for i in range(C.shape[0])]
+    if cov is not None:
+        jobs += [("orbit", x) for x in (*(centre + step), *(centre - step))]
+    try:
+        done = thread_map(lambda job: features_from_psd(f, P[job[1]]) if job[0] == "fit" else perturbed(job[1]), jobs)
+    except CycleError:
+        return None
+    v = np.full((C.shape[0], 6), np.nan)
+    resolved = np.zeros(C.shape[0], dtype=bool)
+    for i in range(C.shape[0]):
+        fd, ad, z, resolved[i], _, _ = done[i]
+        v[i, :3] = fd, ad, (z if resolved[i] else np.nan)
+    values = _slots(v)
+    if cov is None:
+        return values, np.full(values.size, np.nan)
+
+    def feats(Pq: Any) -> np.ndarray:
+        if Pq is unchanged:
+            return values
+        out = np.full((C.shape[0], 6), np.nan)
+        for i in range(C.shape[0]):
+            if resolved[i]:     # a resolved peak: the whole feature code
+                fd, ad, z, ok, _, _ = features_from_psd(f, Pq[i])
+                out[i, :3] = fd, ad, (z if ok else np.nan)
+            else:
+                out[i, :2] = unresolved_features(f, Pq[i])
+        return _slots(out)
+
+    vals = np.array([feats(Pq) for Pq in done[C.shape[0]:]])
+    J = ((vals[:p] - vals[p:]) / (2 * _FD_STEP)).T
+    std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
+    return values, np.where(np.isfinite(values), std, np.nan)

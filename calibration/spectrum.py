@@ -1278,6 +1278,24 @@ def features_from_psd(f: Any, P: Any, *, start: PeakFit | None = None, guess: Pe
     return fd, _amplitude(f, P, fd), (zeta if resolved else math.nan), bool(resolved), _order_flags(flags), state
 
 
+def unresolved_features(f: Any, P: Any) -> tuple[float, float]:
+    """(f_d [Hz], A_d [m/s]) that :func:`features_from_psd` gives for a PSD on its unresolved branch (not at the
+    edge), without the peak fit: the coarse-peak parabola f_p and the band RMS about it (BENCH.md 5.2). Equal to
+    :func:`features_from_psd`'s values wherever its fit finds the peak unresolved (a tone: a limit cycle).
+
+    Parameters
+    ----------
+    f : array_like
+        Uniformly spaced bins [Hz], as for :func:`features_from_psd`.
+    P : array_like
+        One-sided velocity PSD on ``f``, > 0 [(m/s)^2/Hz].
+    """
+    f, P, df = _check_psd(f, P)
+    lo, hi = _band(f, df)
+    _, fp, _ = _coarse_peak(f, np.log(P), lo, hi, df)
+    return fp, _amplitude(f, P, fp)
+
+
 def _directional(f: np.ndarray, P: np.ndarray, dP: np.ndarray, d_fd: np.ndarray,
                  value: Callable[[np.ndarray, float], float], fd: float) -> np.ndarray:
     """d value(P, f_d) along each direction (dP row, d f_d), by a central difference of relative size 1e-4."""

@@ -1,0 +1,121 @@
+"""Limit-cycle features from the periodic orbit (collocation) against the time simulation they replace.
+
+At an unstable condition the bench features are those of the noise-free limit cycle (BENCH.md 4): the
+reference is :func:`calibration.bench.limit_cycle_psds` (ETD2, 30 s discarded, 40 s kept); the orbit path
+samples the branch's orbit over the same 40 s and runs the same resampling, Welch estimate and feature code.
+Tolerance: 0.05 of the features' uncertainty floors (BENCH.md 5.3: 0.01 Hz, 1 % of A_d) and 1e-3 relative.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from calibration.bench import (
+    BenchRuns,
+    Channel,
+    calibrated_overrides,
+    nominal_coefficients,
+    orbit_feature_matrix,
+    predict_channels,
+    validate_channels,
+)
+from calibration.cycles import orbit_at
+from calibration.fit import CalibrationResult, ParameterEstimate
+from calibration.predict import Condition, _feature_prediction, _names_and_centre, predict
+from calibration.spectrum import FLOOR_AMPLITUDE_REL, FLOOR_FREQUENCY
+
+SIGMA = np.diag([0.20, 0.02, 0.30]) ** 2  # ln k_lambda, ln c_theta, ln q
+
+
+def _two_channels(gear, L1: float, speed: float, load: float) -> BenchRuns:
+    runs = BenchRuns.from_records(gear, [{"strut_outer_length": L1, "speed": speed, "load": load}])
+    ch = (Channel("lateral", float(runs.z_m[0])), Channel("torsion", 0.05))
+    return BenchRuns(runs.strut_outer_length, runs.speed, runs.load, runs.p_L, runs.p_R, runs.z_m, runs.noise_psd,
+                     runs.ids, (ch,))
+
+
+def _orbit(gear, two: BenchRuns, theta):
+    kw = {"load": float(two.load[0]), "p_L": float(two.p_L[0]), "p_R": float(two.p_R[0]),
+          **{k: float(v) for k, v in calibrated_overrides(theta).items()}}
+    v = float(two.speed[0])
+    return orbit_at(gear, v, (0.25 * v, 4.0 * v), strut_outer_length=float(two.strut_outer_length[0]), fast=True,
+                    **kw)
+
+
+def _calibration() -> CalibrationResult:
+    est = {n: ParameterEstimate(v, v * math.sqrt(SIGMA[i, i]), v, v / 10, v * 10, True)
+           for i, (n, v) in enumerate((("k_lambda", 1.0), ("c_theta", 0.30), ("q", 1.0e-6)))}
+    return CalibrationResult(parameters=est, correlation={}, chisqr=0.0, redchi=1.0, aic=0.0, bic=0.0, ndata=36,
+                             nvarys=3, nfev=0, success=True, message="", residuals=[], warnings=[],
+                             identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
+                             covariance=SIGMA.tolist())
+
+
+@pytest.mark.parametrize(("L1", "speed"), [(0.131, 12.0), (0.12, 15.0)])
+def test_orbit_features_match_the_simulated_limit_cycle(bench_gear, L1, speed):
+    theta = nominal_coefficients(bench_gear)
+    two = _two_channels(bench_gear, L1, speed, 250.0)
+    sim = predict_channels(bench_gear, two, theta)
+    assert not sim.stable.any()
+    orbit = _orbit(bench_gear, two, theta)
+    assert orbit is not None and orbit.point.stable
+    table = validate_channels(bench_gear, two)
+    got = orbit_feature_matrix(orbit, table.output_matrix(), table.noise_psd)
+    ref = sim.feature_matrix()
+    for c in range(2):
+        fd, ad = got[c, 0], got[c, 1]
+        assert abs(fd - ref[c, 0]) <= min(0.05 * FLOOR_FREQUENCY, 1e-3 * ref[c, 0])
+        assert abs(ad - ref[c, 1]) <= min(0.05 * FLOOR_AMPLITUDE_REL, 1e-3) * ref[c, 1]
+        assert math.isnan(got[c, 2]) and math.isnan(ref[c, 2])       # a tone: unresolved on both paths
+
+
+def test_orbit_features_do_not_depend_on_the_phase(bench_gear):
+    theta = nominal_coefficients(bench_gear)
+    two = _two_channels(bench_gear, 0.15, 10.0, 250.0)
+    orbit = _orbit(bench_gear, two, theta)
+    table = validate_channels(bench_gear, two)
+    a = orbit_feature_matrix(orbit, table.output_matrix(), table.noise_psd)
+    b = orbit_feature_matrix(orbit, table.output_matrix(), table.noise_psd, phase=0.37)
+    np.testing.assert_allclose(b[:, :2], a[:, :2], rtol=1e-8)
+
+
+def test_unstable_prediction_gives_the_branch_amplitude_and_orbit_features(bench_gear):
+    cal = _calibration()
+    out = predict(bench_gear, cal, Condition(0.131, 12.0, 250.0), n_samples=50)
+    assert out["stable"] is False
+    lc = out["limit_cycle"]
+    assert lc["stable"] and lc["amplitudes"]["theta"] > 0.05 and lc["amplitudes"]["velocity"] > 0
+    pred = out["predicted"]
+    assert pred["source"] == "orbit"
+    assert abs(pred["frequency_hz"] - lc["frequency_hz"]) < 0.01     # the tone at 1/T, read off 0.1 Hz bins
+    assert pred["frequency_std"] > 0 and pred["amplitude_std"] > 0 and pred["torsion"]["amplitude_std"] > 0
+    # the same features as the branch's orbit gives directly
+    two = _two_channels(bench_gear, 0.131, 12.0, 250.0)
+    orbit = _orbit(bench_gear, two, cal.values())
+    table = validate_channels(bench_gear, two)
+    direct = orbit_feature_matrix(orbit, table.output_matrix(), table.noise_psd)
+    assert pred["frequency_hz"] == pytest.approx(direct[0, 0], rel=1e-12)
+    assert pred["torsion"]["amplitude"] == pytest.approx(direct[1, 1], rel=1e-12)
+
+
+def test_unstable_orbit_falls_back_to_the_simulation(bench_gear):
+    cal = replace(_calibration(), covariance=None)     # no band: one evaluation of the centre
+    runs = Condition(0.131, 12.0, 250.0).runs(bench_gear)
+    names, centre, logs = _names_and_centre(cal)
+    orbit = _orbit(bench_gear, _two_channels(bench_gear, 0.131, 12.0, 250.0), cal.values())
+    unstable = replace(orbit, point=replace(orbit.point, stable=False))
+    X = centre[None, :]
+    sim = _feature_prediction(bench_gear, cal, runs, names, logs, centre, X, "linearised", orbit=unstable,
+                              unstable=True)
+    assert sim["source"] == "simulation"
+    ref = _feature_prediction(bench_gear, cal, runs, names, logs, centre, X, "linearised", orbit=None,
+                              unstable=True)
+    assert sim["frequency_hz"] == ref["frequency_hz"] and ref["source"] == "simulation"
+    via = _feature_prediction(bench_gear, cal, runs, names, logs, centre, X, "linearised", orbit=orbit,
+                              unstable=True)
+    assert via["source"] == "orbit"
+    assert abs(via["frequency_hz"] - sim["frequency_hz"]) <= 0.05 * FLOOR_FREQUENCY
