@@ -575,7 +575,19 @@ def orbit_feature_matrix(orbit: Any, outputs: np.ndarray, noise_psd: Any, phase:
     """(m, 6) features f_d [Hz], A_d [m/s], zeta_d [-] (NaN where unresolved) and NaN bending features of each
     output row's limit-cycle record from the orbit (:func:`orbit_psds`), the columns of
     :meth:`PredictedChannels.feature_matrix`; the feature code is that of an unstable run in
-    :func:`channel_features` (BENCH.md 4, 5.2)."""
+    :func:`channel_features` (BENCH.md 4, 5.2).
+
+    Parameters
+    ----------
+    orbit : calibration.cycles.Orbit
+        The orbit (its run's model parameters).
+    outputs : numpy.ndarray
+        (m, 6) output rows [m] (z_m e_phi' or r e_theta').
+    noise_psd : array_like
+        (m,) or scalar N0 [(m/s)^2/Hz].
+    phase : float
+        Phase of the record's first sample [-], in periods (:func:`orbit_psds`).
+    """
     from calibration.spectrum import features_from_psd
 
     f, P = orbit_psds(orbit, outputs, noise_psd, phase)

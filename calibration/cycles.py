@@ -1391,7 +1391,28 @@ def orbit_at(gear: Gear, speed: float, speed_range: tuple[float, float], *, vari
 
     ``fast``: each branch is continued on the coarse mesh of :data:`FAST_CONTINUATION` and the orbit it lands on
     is then corrected at ``speed`` on the default mesh (60 intervals of degree 4), with its Floquet multipliers
-    there. The other arguments as for :func:`limit_cycle_at`.
+    there: the same orbit as without (up to a time shift), several times faster.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    speed : float
+        The speed [m/s].
+    speed_range : (float, float)
+        Speeds searched for Hopf points [m/s]; must contain ``speed``.
+    variant : str, optional
+        Model variant.
+    z_m : float, optional
+        Vibrometer spot [m] for the ``velocity`` amplitude; default the gear's ``[bench]`` z_m.
+    max_points : int
+        Orbits per branch at most.
+    max_seconds : float, optional
+        Wall-time budget [s].
+    fast : bool
+        Coarse continuation, then the correction on the default mesh.
+    **conditions
+        Fixed conditions and overrides (load, strut_outer_length, gear keys) [SI].
     """
     from calibration.hopf import critical_speeds
 
@@ -1476,7 +1497,8 @@ def limit_cycle_at(gear: Gear, speed: float, speed_range: tuple[float, float], *
 
 
 def orbit_summary(orbit: Orbit) -> dict[str, Any]:
-    """The JSON shape of :func:`limit_cycle_at` for an :class:`Orbit`."""
+    """The JSON shape of :func:`limit_cycle_at` for an :class:`Orbit` ``orbit``: speed [m/s], amplitudes
+    (theta [rad], phi [rad], velocity [m/s]), frequency [Hz], period [s], stability, its Hopf point."""
     pt = orbit.point
     return {"speed": pt.parameter, "amplitudes": dict(pt.amplitudes), "frequency_hz": 1.0 / pt.period,
             "period": pt.period, "stable": pt.stable, "hopf": orbit.hopf.to_dict() if orbit.hopf else None}

@@ -395,7 +395,10 @@ def test_prediction_at_an_unstable_condition_reports_the_limit_cycle(bench):
     lc = out["limit_cycle"]
     direct = limit_cycle_at(bench, 9.0, (2.25, 36.0), variant="paper", z_m=0.08, strut_outer_length=0.17,
                             load=150.0, p_L=bench.params["p_L"], p_R=bench.params["p_R"], k_lambda=1.0)
-    assert lc["amplitudes"] == pytest.approx(direct["amplitudes"], rel=1e-9) and lc["stable"]
+    # the prediction reaches the orbit on a coarse mesh and corrects it on the default one: the same orbit, shifted
+    # in time, whose sampled half peak-to-peak (parabolic refinement of the extremes) agrees to ~1e-9
+    assert lc["amplitudes"] == pytest.approx(direct["amplitudes"], rel=1e-8) and lc["stable"]
+    assert lc["period"] == pytest.approx(direct["period"], rel=1e-10)
     stable = predict(bench, cal, Condition(strut_outer_length=0.17, speed=9.0, load=50.0), features=False,
                      n_samples=20, limit_cycle=True)
     assert stable["stable"] is True and "limit_cycle" not in stable
