@@ -60,20 +60,22 @@ def main() -> None:
     gear, cal = load_gear("bench-uav"), _calibration()
     predict(gear, cal, Condition(0.13, 12.0, 250.0), n_samples=400)                      # compile, warm caches
     predict(gear, cal, Condition(0.13, 12.0, 250.0), orbit_features=False, limit_cycle=False)
-    before, after, d_u, d_rel = [], [], 0.0, 0.0
+    before, after, cpu_b, cpu_a, d_u, d_rel = [], [], [], [], 0.0, 0.0
     worst = ""
     for L in np.linspace(0.12, 0.16, args.repeats):
         cond = Condition(float(L), 12.0, 250.0)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         old = predict(gear, cal, cond, orbit_features=False, limit_cycle=False)
         runs = cond.runs(gear)
         lc_old = limit_cycle_at(gear, cond.speed, old["speed_range"], variant=cal.variant, z_m=float(runs.z_m[0]),
                                 strut_outer_length=cond.strut_outer_length,
                                 **_model_conditions(gear, runs, cal.values()))
         before.append(time.perf_counter() - t)
-        t = time.perf_counter()
+        cpu_b.append(time.process_time() - c)
+        t, c = time.perf_counter(), time.process_time()
         new = predict(gear, cal, cond)
         after.append(time.perf_counter() - t)
+        cpu_a.append(time.process_time() - c)
         assert new["stable"] == old["stable"] is False and new["predicted"]["source"] == "orbit"
         amp_rel = abs(new["limit_cycle"]["amplitudes"]["theta"] / lc_old["amplitudes"]["theta"] - 1.0)
         a, b = _flat(new["predicted"]), _flat(old["predicted"])
@@ -86,10 +88,12 @@ def main() -> None:
             if dr > d_rel:
                 worst = f"{k} at L1 = {L:.3f} m"
             d_u, d_rel = max(d_u, du), max(d_rel, dr)
-        print(f"L1 = {L:.3f} m: before {before[-1]:.3f} s, after {after[-1]:.3f} s; limit-cycle theta amplitude "
+        print(f"L1 = {L:.3f} m: before {before[-1]:.3f} s (CPU {cpu_b[-1]:.3f} s), after {after[-1]:.3f} s "
+              f"(CPU {cpu_a[-1]:.3f} s); limit-cycle theta amplitude "
               f"differs by {amp_rel:.1e} relative")
     mb, ma = statistics.median(before), statistics.median(after)
-    print(f"median before {mb:.3f} s, after {ma:.3f} s: ratio before/after {mb / ma:.1f}x")
+    print(f"median before {mb:.3f} s, after {ma:.3f} s: ratio before/after {mb / ma:.1f}x; CPU median before "
+          f"{statistics.median(cpu_b):.3f} s, after {statistics.median(cpu_a):.3f} s")
     print(f"largest feature difference: {d_u:.3f} u, {d_rel:.1e} relative ({worst}; u the feature floors "
           f"{FLOOR_FREQUENCY} Hz, {FLOOR_AMPLITUDE_REL:.0%} of A_d; for a std, u = that std)")
 

@@ -1380,7 +1380,7 @@ class Orbit:
 #: Continuation settings of :func:`orbit_at` with ``fast``: a coarse mesh and long steps to reach the speed,
 #: after which the orbit is corrected on the default mesh (the same orbit as the default settings give, to
 #: Newton's tolerance).
-FAST_CONTINUATION = {"intervals": 20, "step": 0.1, "max_step": 2.0}
+FAST_CONTINUATION = {"intervals": 12, "step": 0.3, "max_step": 8.0}
 
 
 def orbit_at(gear: Gear, speed: float, speed_range: tuple[float, float], *, variant: str | None = None,
