@@ -177,10 +177,14 @@ class ParameterPlane:
         self.n_rows = 0
         # validate the box: every corner and the centre (ranges are intervals, the model checks are bounds), and
         # the model's evaluation there (a ConditionError naming the condition where it is not finite)
-        corners = np.array([*itertools.product(*[(0.0, 1.0)] * len(self.names)), [0.5] * len(self.names)])
-        rows = self._build_slow(corners)
+        # and, in the same model evaluation, the probes of _detect_direct
+        n = len(self.names)
+        corners = np.array([*itertools.product(*[(0.0, 1.0)] * n), [0.5] * n])
+        probes = self._probes()
+        built = self._build_slow(np.concatenate([corners, *probes]))
+        rows = built[:len(corners)]
         check_finite(rows, jacobian(ModelParameters(rows, (rows.shape[0],), self.variant, gear.name)))
-        self._direct = self._detect_direct()
+        self._direct = self._detect_direct(rows[-1], np.split(built[len(corners):], n))
 
     # physical <-> scaled
     def to_physical(self, s: np.ndarray) -> np.ndarray:
@@ -201,14 +205,23 @@ class ParameterPlane:
         p = self.to_physical(np.atleast_2d(s))
         return model_parameters(self.gear, variant=self.variant, **self._kwargs(p)).values
 
-    def _detect_direct(self) -> list[list[int]] | None:
+    def _probes(self) -> list[np.ndarray]:
+        """Per axis j, two scaled points (0.2 and 0.9 along j, the centre along the others) [-]."""
         mid = np.full((1, len(self.names)), 0.5)
-        base = self._build_slow(mid)[0]
-        cols: list[list[int]] = []
+        out = []
         for j in range(len(self.names)):
             probe = np.repeat(mid, 2, axis=0)
             probe[:, j] = (0.2, 0.9)
-            rows = self._build_slow(probe)
+            out.append(probe)
+        return out
+
+    def _detect_direct(self, base: np.ndarray, probe_rows: list[np.ndarray]) -> list[list[int]] | None:
+        """The model columns each axis sets directly (its value and nothing else), or None when an axis also
+        moves derived columns; ``base`` is the row at the box centre and ``probe_rows`` the rows at
+        :meth:`_probes`."""
+        cols: list[list[int]] = []
+        for j, probe in enumerate(self._probes()):
+            rows = probe_rows[j]
             changed = np.flatnonzero(np.any(rows != base, axis=0))
             values = self.to_physical(probe)[:, j]
             if len(changed) == 0 or not all(np.array_equal(rows[:, c], values) for c in changed):
@@ -414,13 +427,14 @@ def track_pairs(pairs_at: Callable[[np.ndarray], np.ndarray], t: np.ndarray, max
         order = np.argsort(t)
         t, P = t[order], P[order]
     best, _, _ = _assignments(P[:-1], P[1:])
-    tracks = np.empty_like(P)
-    tracks[0] = P[0]
-    perm = np.arange(3)             # position in P[k] of track j
-    for k in range(len(t) - 1):
-        p = np.array(_PERMS[best[k]])   # P[k][i] matches P[k+1][p[i]]
-        perm = p[perm]
-        tracks[k + 1] = P[k + 1][perm]
+    # position in P[k] of track j: perm_{k+1} = p_k[perm_k], P[k][i] matching P[k+1][p_k[i]] (integer
+    # composition in plain Python, then one gather: the same tracks as indexing row by row)
+    perms = [(0, 1, 2)]
+    for b in best.tolist():
+        p = _PERMS[b]
+        q = perms[-1]
+        perms.append((p[q[0]], p[q[1]], p[q[2]]))
+    tracks = np.take_along_axis(P, np.array(perms, dtype=np.intp), axis=1)
     return t, tracks
 
 
@@ -533,30 +547,30 @@ def critical_values(gear: Gear, parameter: str, value_range: tuple[float, float]
 def _refine_extrema(plane: ParameterPlane, t: np.ndarray, tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Add samples at extrema of Re lambda near zero so that double crossings between samples show."""
     extra: list[float] = []
-    for j in range(tracks.shape[1]):
-        re = tracks[:, j].real
-        for k in range(1, len(t) - 1):
-            r0, rm, rp = re[k], re[k - 1], re[k + 1]
-            if not (np.isfinite(r0) and np.isfinite(rm) and np.isfinite(rp)):
-                continue
-            is_max = r0 >= rm and r0 >= rp and r0 < 0
-            is_min = r0 <= rm and r0 <= rp and r0 > 0
-            if not (is_max or is_min):
-                continue
-            if abs(r0) > 2.0 * max(abs(r0 - rm), abs(r0 - rp)):
-                continue
-            sign = -1.0 if is_max else 1.0
-            ref = tracks[k, j]
+    re_all = tracks.real
+    # the candidates, all at once: interior samples k of track j with a discrete maximum below zero or
+    # minimum above it, within twice its larger step of zero
+    r0, rm, rp = re_all[1:-1], re_all[:-2], re_all[2:]
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(r0) & np.isfinite(rm) & np.isfinite(rp)
+        is_max_all = finite & (r0 >= rm) & (r0 >= rp) & (r0 < 0)
+        is_min_all = finite & (r0 <= rm) & (r0 <= rp) & (r0 > 0)
+        near = np.abs(r0) <= 2.0 * np.maximum(np.abs(r0 - rm), np.abs(r0 - rp))
+    ks, js = np.nonzero((is_max_all | is_min_all) & near)
+    for k, j in sorted(zip((ks + 1).tolist(), js.tolist(), strict=True), key=lambda kj: (kj[1], kj[0])):
+        is_max = bool(is_max_all[k - 1, j])
+        sign = -1.0 if is_max else 1.0
+        ref = tracks[k, j]
 
-            def g(tt: float, sign: float = sign, ref: complex = ref) -> float:
-                pr = plane.pairs(np.array([[tt]]))[0]
-                pr = pr[np.isfinite(pr)]
-                return sign * pr[np.argmin(np.abs(pr - ref))].real
+        def g(tt: float, sign: float = sign, ref: complex = ref) -> float:
+            pr = plane.pairs(np.array([[tt]]))[0]
+            pr = pr[np.isfinite(pr)]
+            return sign * pr[np.argmin(np.abs(pr - ref))].real
 
-            res = optimize.minimize_scalar(g, bounds=(t[k - 1], t[k + 1]), method="bounded",
-                                           options={"xatol": 1e-12})
-            if res.fun < 0:           # the extremum has the other sign: two crossings
-                extra.append(float(res.x))
+        res = optimize.minimize_scalar(g, bounds=(t[k - 1], t[k + 1]), method="bounded",
+                                       options={"xatol": 1e-12})
+        if res.fun < 0:           # the extremum has the other sign: two crossings
+            extra.append(float(res.x))
     if not extra:
         return t, tracks
     return track_pairs(lambda tt: plane.pairs(tt[:, None]), np.unique(np.concatenate([t, extra])))
