@@ -18,11 +18,14 @@ import pytest
 from tests.calibration.prediction_cases import CASES, run_case
 
 REFERENCE = json.loads((Path(__file__).parent / "data" / "prediction_reference.json").read_text())
+#: Keys the outputs gained after the reference was stored (no number of the reference moves with them): the
+#: predicted features' ``source``.
+ADDED = {"source"}
 
 
 def _same(new, old, path: str = "") -> None:
     if isinstance(old, dict):
-        assert set(new) == set(old), path
+        assert set(new) - (ADDED - set(old)) == set(old), path
         for k in old:
             _same(new[k], old[k], f"{path}.{k}")
     elif isinstance(old, list):
