@@ -7,7 +7,8 @@ prediction's). Each condition new (nothing cached).
 
 - before: the features by central differences of features re-extracted from 2p + 1 = 7 limit-cycle time
   simulations (``orbit_features=False``), and the ``limit_cycle`` block from the branch continued on the default
-  mesh (:func:`calibration.cycles.limit_cycle_at`), as the prediction did before the orbit path;
+  mesh (:func:`calibration.cycles.limit_cycle_at`, over the prediction's range of Hopf points), as the prediction
+  did before the orbit path;
 - after: :func:`calibration.predict.predict` as it is (one branch computation, the features from the orbit and
   its Newton-corrected neighbours).
 
@@ -28,8 +29,8 @@ import numpy as np
 
 from calibration.cycles import limit_cycle_at
 from calibration.fit import CalibrationResult, ParameterEstimate
-from calibration.gear import load_gear
-from calibration.predict import Condition, _model_conditions, predict
+from calibration.gear import envelope, load_gear
+from calibration.predict import LIMIT_CYCLE_LOW, Condition, _model_conditions, predict
 from calibration.spectrum import FLOOR_AMPLITUDE_REL, FLOOR_FREQUENCY
 
 SIGMA = np.diag([0.20, 0.02, 0.30]) ** 2  # ln k_lambda, ln c_theta, ln q
@@ -67,7 +68,9 @@ def main() -> None:
         t, c = time.perf_counter(), time.process_time()
         old = predict(gear, cal, cond, orbit_features=False, limit_cycle=False)
         runs = cond.runs(gear)
-        lc_old = limit_cycle_at(gear, cond.speed, old["speed_range"], variant=cal.variant, z_m=float(runs.z_m[0]),
+        lo, hi = old["speed_range"]
+        lc_range = (min(lo, LIMIT_CYCLE_LOW * cond.speed), max(hi, envelope(gear)["speed"].hi))
+        lc_old = limit_cycle_at(gear, cond.speed, lc_range, variant=cal.variant, z_m=float(runs.z_m[0]),
                                 strut_outer_length=cond.strut_outer_length,
                                 **_model_conditions(gear, runs, cal.values()))
         before.append(time.perf_counter() - t)
