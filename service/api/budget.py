@@ -78,9 +78,10 @@ def warm_up() -> None:
         for load in (70.0, 250.0):  # stable and unstable at 12 m/s on the bench gear
             runs = BenchRuns.from_records(gear, [{"strut_outer_length": 0.125, "speed": 12.0, "load": load}])
             predict_channels(gear, replace(runs, channels=channels), nominal_coefficients(gear))
-        from calibration.cycles import limit_cycles
+        from calibration.cycles import orbit_at
 
-        limit_cycles(gear, (1.0, 20.0), max_points=3, hopf_samples=16, load=150.0)   # two Hopf points there
+        # the collocation kernels (and the point kernels of the model and of l1) a limit-cycle prediction uses
+        orbit_at(gear, 12.0, (0.6, 48.0), strut_outer_length=0.125, load=250.0, fast=True)
         _warm = True
 
 

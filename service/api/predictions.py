@@ -148,6 +148,10 @@ class PredictedFeaturesOut(BaseModel):
     frequency_std: float | None = Field(description="its standard deviation [Hz]")
     amplitude: float | None = Field(description="band-RMS velocity amplitude A_d [m/s]")
     amplitude_std: float | None = Field(description="its standard deviation [m/s]")
+    source: str | None = Field(None, description="where the predicted spectrum comes from: `spectrum` (the expected "
+                               "Welch spectrum of the linear response, a stable condition), `orbit` (the limit "
+                               "cycle's periodic orbit by collocation) or `simulation` (a noise-free time simulation, "
+                               "where no stable orbit reaches the condition)")
 
 
 class PredictionOut(BaseModel):
