@@ -1,0 +1,26 @@
+"""shimmylab's application: database, ingestion, calibration jobs, REST API, dashboard and command line.
+
+It holds no physics: every model evaluation, feature and fit is :mod:`calibration`'s. What lives where:
+
+- ``settings.py`` configuration (``SHIMMYLAB_*``); ``db.py`` engines and sessions; ``tables.py`` the ORM tables;
+  ``migrate.py`` Alembic in code; ``common.py`` JSON numbers, version, UTC timestamps, the id bound.
+- ``ingest/``: ``units.py`` unit labels, ``record.py`` the record type and format rules, ``uff.py`` UFF 58/58b,
+  ``text.py`` CSV/TXT, ``readers.py`` the dispatcher, ``channels.py`` record-to-role mapping and geometry,
+  ``validate.py`` the upload-metadata model and checks, ``preparation.py`` everything before the write,
+  ``persistence.py`` the one write transaction, ``manifest.py`` bench directories, ``queries.py`` reading runs.
+- ``gears.py`` the gear registry; ``exclusions.py`` excluding runs; ``calibrations.py`` the calibration request
+  model, run selection, stored calibrations; ``bench_data.py`` writing synthetic datasets; ``bootstrap.py`` the
+  first start; ``client.py`` the typed Python client of the REST API; ``tables_export.py`` the table columns
+  shared by the client's DataFrames and the CSV/Parquet exports.
+- ``jobs/``: ``requests.py`` job rows and payloads, ``execute.py`` the job function and what is retried,
+  ``schedules.py`` cron, ``runner.py`` the SQLite runner, ``queue.py`` procrastinate (PostgreSQL).
+- ``app.py`` the FastAPI app (lifespan, middleware, offline docs); ``auth.py`` API keys; ``ratelimit.py`` token
+  buckets.
+- ``api/``: one router per resource (``runs.py``, ``samples.py``, ``gears.py``, ``calibrations.py``,
+  ``predictions.py``, ``maps.py``, ``limit_cycles.py``, ``jobs.py``, ``schedules.py``, ``health.py``) with its
+  models; ``deps.py`` shared dependencies; ``errors.py`` the error table and JSON bodies; ``budget.py`` the
+  wall-time limit of heavy requests (a pool of pre-forked workers) and the kernels' warm-up; ``_cache.py``
+  caches; ``_multipart.py`` upload reception.
+- ``web/``: the dashboard (``pages.py`` routes, ``session.py`` sign-in and CSRF, ``templates/``, ``static/``).
+- ``plots/`` the PNG/SVG pictures; ``cli/`` the ``shimmylab`` commands, one module per group.
+"""

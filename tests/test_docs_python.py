@@ -125,3 +125,16 @@ def test_public_api_resolves_and_imports_lazily():
     out = subprocess.run([sys.executable, "-c", "import sys, calibration; print('numba' in sys.modules)"],
                          capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.stdout.strip() == "False", out.stderr
+
+
+def test_readme_python_example_runs_and_says_what_it_prints(capsys):
+    """The README's Python example (no server) runs, and its comments state what it prints."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    assert len(blocks) == 1
+    exec(compile(blocks[0], "README.md", "exec"), {})
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "False"
+    assert out[1].startswith("torsional destabilising 1.34 m/s") and out[2].startswith("torsional stabilising 14.38")
+    theta, stable = out[3].split()
+    assert round(float(theta), 3) == 0.063 and stable == "True"
