@@ -6,7 +6,7 @@ of one-sided PSD N0 (section 3). For a stable run the predicted features are tho
 Welch estimate of the linear model's velocity PSD (section 4); for an unstable run, those of the
 noise-free limit cycle.
 
-A run can carry several channels (issue 10): ``lateral`` spots read z_m phi' at z_m below the clamp
+A run can carry several channels: ``lateral`` spots read z_m phi' at z_m below the clamp
 (BENCH.md section 3), ``torsion`` spots read r theta' at radius r from the steering axis (BENCH.md 9.3).
 :func:`predict_channels` predicts, for every channel present, the main features (f_d, A_d, zeta_d,
 BENCH.md 5.2) and, for lateral channels, the bending-peak features (f_b, A_b, zeta_b,
@@ -54,7 +54,7 @@ LINEARISATIONS = ("jacobian", "statistical")
 
 @dataclass(frozen=True)
 class Channel:
-    """One measurement channel of a run (issue 10, item 1).
+    """One measurement channel of a run.
 
     Attributes
     ----------
@@ -134,7 +134,7 @@ class BenchRuns:
         Run identifiers (bookkeeping only).
     channels : tuple
         Per run a tuple of :class:`Channel`; empty (the default) means one lateral channel per run at
-        ``z_m`` with ``noise_psd`` (the single-channel runs of issue 4). The service fills it from its
+        ``z_m`` with ``noise_psd`` (single-channel runs). The service fills it from its
         channels table: one Channel(role, position, noise_psd, label) per stored channel.
     """
 
@@ -267,8 +267,8 @@ def linear_system(params: ModelParameters, linearisation: Linearisation | None =
 
     Default (None or ``"jacobian"``): the exact analytic Jacobian J at straight rolling (MODEL.md section 7).
     ``"statistical"``: the Gaussian-equivalent matrix A_eq = E[df/dx] of
-    :func:`calibration.linearise.statistical_linearisation` at the disturbance level ``q`` (issue 10 item 5;
-    Roberts & Spanos ch. 5-6), which removes the linear prediction's model-form bias of BENCH.md 8.3/10.1;
+    :func:`calibration.linearise.statistical_linearisation` at the disturbance level ``q``
+    (Roberts & Spanos ch. 5-6), which removes the linear prediction's model-form bias of BENCH.md 8.3/10.1;
     it is J where J is unstable (the forward model then uses its limit-cycle branch) or where the iteration
     did not converge. A callable substitutes any other matrix. Every expected PSD and transfer function of
     this module comes from the A returned here; stability is always decided from J
@@ -483,6 +483,25 @@ def _welch_bins() -> np.ndarray:
     return df * np.arange(1, int(round(F_MAX / df)) + 1)
 
 
+def _kept_welch(v: np.ndarray, noise_psd: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSDs of the kept limit-cycle samples ``v`` ((n, m) at the integrator's 5 kHz, [m/s]): resampled
+    5 kHz -> 1 kHz, Welch with the section 5.1 settings, plus N0 ``noise_psd`` ((m,) or scalar
+    [(m/s)^2/Hz]) in every bin (BENCH.md 4, unstable runs). Returns bins (K,) [Hz] and PSDs (m, K)."""
+    from scipy.signal import resample_poly
+
+    from calibration.spectrum import welch_psd
+
+    lc = LIMIT_CYCLE
+    fs = 1.0 / lc["step"] / lc["resample_down"]
+    noise = np.broadcast_to(np.asarray(noise_psd, dtype=float), (v.shape[1],))
+    rows = []
+    f = None
+    for i in range(v.shape[1]):
+        f, P = welch_psd(resample_poly(v[:, i], 1, lc["resample_down"]), fs)
+        rows.append(P + noise[i])
+    return f, np.stack(rows)
+
+
 def limit_cycle_psds(q_row: np.ndarray, outputs: np.ndarray, noise_psd: Any) -> tuple[np.ndarray, np.ndarray]:
     """Welch PSDs of the noise-free limit cycle of one unstable run, one per output row (BENCH.md 4, unstable).
 
@@ -503,10 +522,7 @@ def limit_cycle_psds(q_row: np.ndarray, outputs: np.ndarray, noise_psd: Any) -> 
     (f, P) : tuple of numpy.ndarray
         Bins (K,) [Hz] and PSDs (m, K) [(m/s)^2/Hz].
     """
-    from scipy.signal import resample_poly
-
     from calibration.simulate import ETD2Integrator
-    from calibration.spectrum import welch_psd
 
     lc = LIMIT_CYCLE
     h = lc["step"]
@@ -516,14 +532,7 @@ def limit_cycle_psds(q_row: np.ndarray, outputs: np.ndarray, noise_psd: Any) -> 
     v = integ.advance(int(round(lc["keep"] / h)), C)
     if integ.stopped:
         raise FloatingPointError("the limit-cycle simulation diverged (no bounded limit cycle)")
-    fs = 1.0 / h / lc["resample_down"]
-    noise = np.broadcast_to(np.asarray(noise_psd, dtype=float), (C.shape[0],))
-    rows = []
-    f = None
-    for i in range(C.shape[0]):
-        f, P = welch_psd(resample_poly(v[:, i], 1, lc["resample_down"]), fs)
-        rows.append(P + noise[i])
-    return f, np.stack(rows)
+    return _kept_welch(v, noise_psd)
 
 
 def orbit_psds(orbit: Any, outputs: np.ndarray, noise_psd: Any, phase: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -552,23 +561,12 @@ def orbit_psds(orbit: Any, outputs: np.ndarray, noise_psd: Any, phase: float = 0
     (f, P) : tuple of numpy.ndarray
         Bins (K,) [Hz] and PSDs (m, K) [(m/s)^2/Hz].
     """
-    from scipy.signal import resample_poly
-
-    from calibration.spectrum import welch_psd
-
     lc = LIMIT_CYCLE
     h = lc["step"]
     C = np.atleast_2d(np.asarray(outputs, dtype=float))
     n = int(round(lc["keep"] / h))
     v = orbit.states(h * np.arange(n), phase, C)          # the integrator's samples, 5 kHz
-    fs = 1.0 / h / lc["resample_down"]
-    noise = np.broadcast_to(np.asarray(noise_psd, dtype=float), (C.shape[0],))
-    rows = []
-    f = None
-    for i in range(C.shape[0]):
-        f, P = welch_psd(resample_poly(v[:, i], 1, lc["resample_down"]), fs)
-        rows.append(P + noise[i])
-    return f, np.stack(rows)
+    return _kept_welch(v, noise_psd)
 
 
 def orbit_feature_matrix(orbit: Any, outputs: np.ndarray, noise_psd: Any, phase: float = 0.0) -> np.ndarray:
@@ -676,7 +674,7 @@ def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
 
 
 # ---------------------------------------------------------------------------------------------
-# Per-channel predictions (issue 10)
+# Per-channel predictions
 
 @dataclass(frozen=True)
 class PredictedChannels:
@@ -986,7 +984,7 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
         Predict the bending features of lateral channels (BENCH.md 9.3).
     linearisation : str or callable, optional
         The linear step (:func:`linear_system`): None/``"jacobian"`` (exact Jacobian), ``"statistical"``
-        (Gaussian-equivalent A_eq at q, issue 10 item 5) or a callable; applied to the stable runs only,
+        (Gaussian-equivalent A_eq at q) or a callable; applied to the stable runs only,
         stability being decided from the Jacobian. Every channel (lateral main and bending, torsion) uses
         the same A.
     """
