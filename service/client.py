@@ -156,6 +156,22 @@ class StabilityMap:
         return tx.frame(tx.map_columns(self.data), tx.map_rows(self.data))
 
 
+class LimitCycles:
+    """Limit-cycle branches (``GET /limit-cycles`` JSON, kept as the document in :attr:`data`) with their long
+    table."""
+
+    def __init__(self, data: dict[str, Any]) -> None:
+        self.data = data
+
+    def __getitem__(self, key: str) -> Any:
+        return self.data[key]
+
+    def to_frame(self) -> Any:
+        """One row per orbit: branch, mode, speed [m/s], period [s], frequency [Hz], the amplitudes of theta and
+        phi [rad] and of the vibrometer velocity [m/s], stable."""
+        return tx.frame(tx.cycle_columns(self.data), tx.cycle_rows(self.data))
+
+
 class CalibrationJob:
     """The job of a calibration: :meth:`refresh` its state, :meth:`wait` for the calibration."""
 
@@ -401,6 +417,17 @@ class Client:
                                   "calibration": None if calibration is None else str(calibration)}
         return StabilityMap(self._json("GET", "/stability-map",
                                        params={k: v for k, v in params.items() if v is not None}))
+
+    def limit_cycles(self, gear: str, *, speed_min: float = 2.0, speed_max: float = 120.0,
+                     calibration: str | int | None = None, extrapolate: bool = False, **options: Any) -> LimitCycles:
+        """The limit-cycle branches from every Hopf point in [speed_min, speed_max] [m/s]; further query
+        parameters of ``GET /limit-cycles`` as keywords (``strut_outer_length`` [m], ``load`` [N], ``points``,
+        ``z_m`` [m], ...)."""
+        params: dict[str, Any] = {"gear": gear, "speed_min": speed_min, "speed_max": speed_max,
+                                  "extrapolate": _flag(extrapolate),
+                                  "calibration": None if calibration is None else str(calibration), **options}
+        return LimitCycles(self._json("GET", "/limit-cycles", params={k: v for k, v in params.items()
+                                                                      if v is not None}))
 
     # --------------------------------------------------------------------------------------- gears
 

@@ -334,6 +334,28 @@ def map_rows(doc: Row) -> Iterator[Row]:
                    "least_damping_ratio": zeta[j][i], "least_damped_frequency_hz": freq[j][i]}
 
 
+def cycle_columns(doc: Row) -> tuple[Column, ...]:
+    """The long table of limit-cycle branches (``GET /limit-cycles`` JSON): one row per orbit, its branch (the
+    index and the Hopf point's mode label), the continuation parameter with its unit, period, frequency, the
+    amplitudes of theta [rad], phi [rad] and the vibrometer velocity [m/s], and the Floquet stability."""
+    return (
+        _col("branch", "int"), _col("mode", "str"),
+        _col(with_unit(str(doc.get("parameter") or "speed"), doc.get("unit")), "float", "parameter"),
+        _col("period_s", "float", "period"), _col("frequency_Hz", "float", "frequency_hz"),
+        _col("theta_amplitude_rad", "float", "amplitudes", "theta"),
+        _col("phi_amplitude_rad", "float", "amplitudes", "phi"),
+        _col("velocity_amplitude_m_s", "float", "amplitudes", "velocity"), _col("stable", "bool"),
+    )
+
+
+def cycle_rows(doc: Row) -> Iterator[Row]:
+    """Rows of :func:`cycle_columns`, branch by branch in the order of the JSON."""
+    for k, branch in enumerate(doc.get("branches") or []):
+        mode = (branch.get("hopf") or {}).get("label")
+        for point in branch.get("points") or []:
+            yield {**point, "branch": k, "mode": mode}
+
+
 # --------------------------------------------------------------------------------------------- writers
 
 

@@ -138,6 +138,22 @@ def test_prediction_grid_frame_is_the_json(lab):
     pd.testing.assert_frame_equal(one, df.iloc[:1], check_exact=True)
 
 
+def test_limit_cycle_frame_is_the_json(lab):
+    """Every orbit of every branch is one row, with the JSON's numbers and the speed's unit in its name."""
+    q = {"gear": "bench-uav", "calibration": "nominal", "speed_min": 5.0, "speed_max": 20.0, "load": 150.0,
+         "points": 6}
+    body = raw(lab, "GET", "/limit-cycles", params=q).json()
+    df = lab.limit_cycles("bench-uav", calibration="nominal", speed_min=5.0, speed_max=20.0, load=150.0,
+                          points=6).to_frame()
+    points = [(k, p) for k, b in enumerate(body["branches"]) for p in b["points"]]
+    assert len(points) >= 2 and df.shape == (len(points), 9)
+    assert df["speed_m_s"].dtype == np.float64 and df["stable"].dtype == bool
+    for row, (k, p) in zip(df.to_dict("records"), points, strict=True):
+        assert row["branch"] == k and row["speed_m_s"] == p["parameter"]
+        assert row["theta_amplitude_rad"] == p["amplitudes"]["theta"] and row["period_s"] == p["period"]
+        assert row["stable"] == p["stable"]
+
+
 def test_csv_exports_read_back_as_the_frames(lab):
     def check(frame: pd.DataFrame, r: httpx.Response, name: str) -> None:
         assert r.headers["content-type"].startswith("text/csv")
