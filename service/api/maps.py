@@ -273,6 +273,6 @@ async def get_stability_map(request: Request, query: Annotated[MapQuery, Query()
     if fmt != q.format:
         from service import tables_export as tx
 
-        doc = entry["doc"]
+        doc = json.loads(entry["rendered"]["json"])   # the entry keeps the rendered JSON, not the document
         return tx.table_response(tx.map_columns(doc), tx.map_rows(doc), q.format, f"stability-map-{q.gear}")
     return Response(entry["rendered"][fmt], media_type=MEDIA[fmt])
