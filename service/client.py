@@ -431,9 +431,11 @@ class Client:
 
     # --------------------------------------------------------------------------------------- gears
 
-    def gears(self) -> GearList:
-        """The registered gears."""
-        return GearList.model_validate(self._json("GET", "/gears"))
+    def gears(self, *, limit: int = 100, offset: int = 0) -> GearList:
+        """A page of the registered gears, by name (``limit`` at most 1000; ``total`` says how many there are)."""
+        if limit < 1 or offset < 0:
+            raise ValueError(f"limit must be >= 1 and offset >= 0, not {limit} and {offset}")
+        return GearList.model_validate(self._json("GET", "/gears", params={"limit": limit, "offset": offset}))
 
     def gear(self, name: str) -> GearOut:
         """A gear's latest version, its envelope, derived quantities and versions."""

@@ -331,7 +331,8 @@ def test_answers_that_are_not_json_or_come_late_raise_the_client_error():
 def job_doc(status: str, calibration_id: int | None = None, error: str | None = None) -> dict:
     return {"id": 7, "kind": "calibration", "gear": "bench-uav", "status": status, "calibration_id": calibration_id,
             "error": error, "attempts": 1, "progress": {"stage": status}, "message": None, "request": {},
-            "queue_job_id": None, "created_at": None, "started_at": None, "finished_at": None, "links": {}}
+            "queue_job_id": None, "created_at": None, "started_at": None, "finished_at": None, "links": {},
+            "cancelled": False}
 
 
 def test_job_wait_reports_failure_and_timeout():
@@ -386,7 +387,7 @@ def test_rate_limited_reads_wait_and_retry_uploads_do_not(tmp_path):
     grid finishes instead of failing half-way), within ``rate_limit_wait``; an upload is never sent twice."""
     calls: list[str] = []
     limited = {"error": {"code": "rate_limited", "message": "too many", "field": None, "retry_after": 0.01}}
-    gears = {"items": [], "total": 0}
+    gears = {"items": [], "total": 0, "limit": 100, "offset": 0}
 
     def handler(request: httpx.Request) -> httpx.Response:
         calls.append(request.method)
