@@ -126,11 +126,15 @@ def test_prediction_page_draws_the_limit_cycle_branches_of_the_api(server, page_
     page.fill("#p-load", "150")      # shimmy below about 14.5 m/s: a Hopf point inside the 5-20 m/s envelope
     page.click("#predict-button")
     page.wait_for_selector("#verdict:has-text('L1 = 0.125')")
-    api = httpx.get(f"{server.base}/api/v1/limit-cycles", params={"gear": "bench-uav", "strut_outer_length": 0.125,
-                                                                  "load": 150, "speed_min": 5, "speed_max": 20,
-                                                                  "points": 60}, timeout=60).json()
+    # the diagram spans the envelope's speeds widened to the condition's critical speeds (drawn once this
+    # condition's diagram is there: the page's first, default condition may have drawn another)
+    page.wait_for_selector("#cycles[data-load='150']", state="attached", timeout=60_000)
+    lo, hi = (float(v) for v in page.locator("#cycles").get_attribute("data-range").split(":"))
+    assert lo <= 5.0 and hi >= 20.0           # the envelope at least, the 14.4 m/s Hopf point inside
+    api = httpx.get(f"{server.base}/api/v1/limit-cycles", params={
+        "gear": "bench-uav", "strut_outer_length": 0.125, "load": 150, "speed_min": lo, "speed_max": hi, "points": 60,
+        "extrapolate": "true"}, timeout=60).json()
     assert api["branches"], api
-    # the page's first (default) condition has no Hopf point: wait for this condition's diagram
     page.wait_for_selector(f"#cycles[data-branches='{len(api['branches'])}']", state="attached", timeout=60_000)
     assert page.locator("#cycles .scatterlayer .trace").count() >= len(api["branches"])
     assert "Limit-cycle branches" in page.locator("#cycles-note").inner_text()

@@ -537,15 +537,22 @@ const shimmy = (() => {
     const el = document.getElementById("cycles"), note = $("#cycles-note");
     if (!el) return;
     const sp = g.envelope.speed, c = p.condition;
+    // the envelope's speeds, widened to the condition's critical speeds (a Hopf point past the envelope's end
+    // still starts the branch through the condition: then the diagram is marked extrapolated)
+    const vc = (p.critical_speeds || []).map((s) => s.speed).filter((v) => Number.isFinite(v));
+    const lo = Math.min(Math.max(sp.lo, sp.hi / 40), ...vc.map((v) => 0.8 * v), 0.9 * c.speed);
+    const hi = Math.max(sp.hi, ...vc.map((v) => 1.25 * v), 1.1 * c.speed);
     const q = new URLSearchParams({gear: params.get("gear"), calibration: p.calibration, strut_outer_length: c.strut_outer_length,
-                                   speed_min: Math.max(sp.lo, sp.hi / 40), speed_max: sp.hi, points: 60});
+                                   speed_min: Number(lo.toPrecision(4)), speed_max: Number(hi.toPrecision(4)), points: 60});
+    if (lo < sp.lo || hi > sp.hi) q.set("extrapolate", "true");
     if (params.get("load")) q.set("load", params.get("load"));
+    el.style.display = "";
     el.textContent = "computing the limit cycles…";
     const r = await api("GET", `/api/v1/limit-cycles?${q}`);
     if (token !== current()) return;
     el.textContent = "";
     el.dataset.branches = "0";
-    if (!r.ok) { note.textContent = errorOf(r.data).message; return; }
+    if (!r.ok) { el.style.display = "none"; note.textContent = errorOf(r.data).message; return; }
     const traces = [], colors = {torsional: "#b2182b", lateral: "#2166ac"};
     r.data.branches.forEach((b, n) => {
       const col = colors[b.hopf.label] || "#444";
@@ -572,10 +579,13 @@ const shimmy = (() => {
     Plotly.newPlot(el, traces, {...layoutBase, shapes, margin: {l: 60, r: 20, t: 20, b: 50},
       xaxis: {title: {text: "speed V [m/s]"}}, yaxis: {title: {text: "theta amplitude [mrad]"}, rangemode: "tozero"},
       legend: {orientation: "h", y: -0.3, yanchor: "top"}}, plotCfg);
+    el.dataset.range = `${q.get("speed_min")}:${q.get("speed_max")}`;
+    el.dataset.load = String(c.load);
     el.dataset.branches = String(r.data.branches.length);
     const hs = r.data.hysteresis_speed;
     note.textContent = `Limit-cycle branches from every Hopf point in ${fmt(q.get("speed_min"))}–${fmt(q.get("speed_max"))} m/s: stable solid, unstable dashed; dotted: your speed.` +
-      (hs !== null ? ` Hysteresis: shimmy once started survives up to the fold at ${fmt(hs)} m/s (shaded).` : "") + ` ${r.data.note}`;
+      (hs !== null ? ` Hysteresis: shimmy once started survives up to the fold at ${fmt(hs)} m/s (shaded).` : "") +
+      (r.data.note ? ` ${r.data.note.charAt(0).toUpperCase()}${r.data.note.slice(1)}` : "");
   }
 
   // ------------------------------------------------------------------ stability map
