@@ -31,6 +31,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 
 from calibration.errors import ConditionError, GearFileError, ShimmyError
+from service.errors import BusyError, ConflictError, NotAcceptableError, NotFoundError, ServiceError, TooManyError
 from service.ingest.errors import FileTooLargeError, IngestError, UnsupportedFormatError
 
 log = logging.getLogger("shimmylab.api")
@@ -47,6 +48,12 @@ STATUS_CODES: dict[int, str] = {
 #: attribute of its own (ingestion errors, :class:`calibration.spectrum.SpectrumError`) answers with it;
 #: ingestion errors add their ``kind`` and ``field``.
 ERROR_STATUS: tuple[tuple[type[ShimmyError], int, str], ...] = (
+    (NotFoundError, 404, "not_found"),
+    (ConflictError, 409, "conflict"),
+    (NotAcceptableError, 406, "not_acceptable"),
+    (TooManyError, 429, "rate_limited"),
+    (BusyError, 503, "unavailable"),
+    (ServiceError, 422, "invalid_request"),
     (FileTooLargeError, 413, "too_large"),
     (UnsupportedFormatError, 415, "unsupported_format"),
     (IngestError, 422, "invalid_content"),
@@ -164,6 +171,11 @@ async def _shimmy_error(_request: Request, exc: Exception) -> JSONResponse:
     status, code = error_status(exc)
     if isinstance(exc, IngestError):
         return error_response(status, code, str(exc), exc.field, kind=exc.kind)
+    if isinstance(exc, ServiceError):
+        retry = exc.retry_after_s
+        extra = {**exc.extra, **({"retry_after": retry} if retry is not None else {})}
+        headers = {"Retry-After": str(retry)} if retry is not None else None
+        return error_response(status, code, str(exc), exc.field, headers=headers, **extra)
     return error_response(status, code, str(exc), getattr(exc, "field", None))
 
 
