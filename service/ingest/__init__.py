@@ -17,7 +17,9 @@ Modules, by responsibility:
 - :mod:`~service.ingest.errors`: the typed errors (kind, code, field);
 - :mod:`~service.ingest.units`: unit labels -> quantity and SI factor;
 - :mod:`~service.ingest.record`: the :class:`Record` every reader returns, format detection, sampling rate;
-- :mod:`~service.ingest.uff`: UFF 58/58b records (pyuff): listing, selection, reading;
+- :mod:`~service.ingest.uff_listing`: what a UFF dataset 58 header says (code tables, signal kind), the record
+  listing and the selection of one record;
+- :mod:`~service.ingest.uff`: UFF 58/58b files (pyuff): their records listed, one record read;
 - :mod:`~service.ingest.text`: CSV/TXT records;
 - :mod:`~service.ingest.readers`: :func:`read_record`, the dispatcher over the two readers;
 - :mod:`~service.ingest.validate`: metadata and sample checks;

@@ -43,7 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, Valid
 from service.common import MAX_ID
 from service.ingest.errors import IngestError, InvalidMetadataError
 from service.ingest.record import Record
-from service.ingest.uff import RecordInfo
+from service.ingest.uff_listing import RecordInfo
 
 #: A geometry point this close to the strut axis [m] lies on it.
 AXIS_TOLERANCE = 1e-3
