@@ -1,12 +1,8 @@
-"""Database tables (SQLAlchemy 2 typed ORM): gears, runs, raw samples, features.
+"""Tables of the measured data: gears (``gears``), runs (``runs``), their raw samples (``raw_samples``),
+channels (``run_channels``) and spectral features (``features``).
 
-The schema is created and changed only by the Alembic migrations in ``migrations/`` (``shimmylab db
-upgrade``); the application never calls ``create_all``. Rows that results depend on are never edited in
-place: a run, its samples and its features are written once, in one transaction, and later work
-(calibrations) refers to them by id.
-
-Units are SI unless a column says otherwise; the raw samples are kept exactly as the file gave them,
-in the file's unit (``runs.unit``), with ``runs.si_scale`` converting them to SI.
+A gear file is stored verbatim and versioned; a run, its samples, channels and features are written once, in
+one transaction (:mod:`service.ingest.persistence`), and never edited.
 """
 
 from __future__ import annotations
@@ -17,7 +13,6 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import (
-    JSON,
     BigInteger,
     Boolean,
     CheckConstraint,
@@ -26,34 +21,15 @@ from sqlalchemy import (
     Index,
     Integer,
     LargeBinary,
-    MetaData,
     String,
     Text,
     UniqueConstraint,
     event,
 )
-from sqlalchemy.dialects.postgresql import JSONB
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from service.common import UTCDateTime, utcnow
-
-#: Constraint names are explicit so that later migrations (batch mode on SQLite) can address them.
-NAMING_CONVENTION = {
-    "ix": "ix_%(table_name)s_%(column_0_N_name)s",
-    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
-    "ck": "ck_%(table_name)s_%(constraint_name)s",
-    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
-    "pk": "pk_%(table_name)s",
-}
-
-#: JSON on SQLite, JSONB on PostgreSQL.
-JSONType = JSON().with_variant(JSONB(), "postgresql")
-
-
-class Base(DeclarativeBase):
-    """Declarative base with the project's constraint naming convention."""
-
-    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+from service.tables.base import Base, JSONType
 
 
 class Gear(Base):
@@ -370,155 +346,3 @@ class Features(Base):
             "zeta": num(self.zeta), "zeta_std": num(self.zeta_std),
             "resolved": bool(self.resolved), "flags": list(self.flags or []), "n_segments": int(self.n_segments),
         }
-
-
-class Calibration(Base):
-    """A finished calibration: its inputs, its outputs and its provenance.
-
-    Rows are written once, complete, in one transaction, when the fit has ended (``succeeded``), failed
-    (``failed``, with the error) or was not needed (``skipped``: no new runs since the last calibration
-    of the gear). Nothing is ever updated: the "latest" calibration of a gear is a query (the newest
-    succeeded row), not a flag. A job that dies leaves no row at all.
-    """
-
-    __tablename__ = "calibrations"
-    __table_args__ = (
-        CheckConstraint("status IN ('succeeded', 'failed', 'skipped')", name="status"),
-        Index("ix_calibrations_gear_status", "gear_name", "status", "id"),
-    )
-
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    gear_id: Mapped[int] = mapped_column(ForeignKey("gears.id", ondelete="RESTRICT"), index=True)
-    #: Gear name and the sha256 of the gear file the runs were measured against.
-    gear_name: Mapped[str] = mapped_column(String(200))
-    gear_sha256: Mapped[str] = mapped_column(String(64))
-    status: Mapped[str] = mapped_column(String(20))
-    #: Model variant, varied parameter names (JSON list), method (``least_squares``, ``leastsq``, with
-    #: ``differential_evolution +`` for a global start), posterior sampled or not, seed.
-    variant: Mapped[str] = mapped_column(String(20))
-    varied: Mapped[list[str]] = mapped_column(JSONType)
-    method: Mapped[str] = mapped_column(String(80))
-    posterior: Mapped[bool] = mapped_column(Boolean)
-    seed: Mapped[int] = mapped_column(Integer)
-    #: Feature-algorithm version of the features used (``calibration.spectrum.ALGORITHM_VERSION``).
-    feature_algorithm: Mapped[str] = mapped_column(String(50))
-    #: Other options (start values, bounds, use_zeta) as given.
-    options: Mapped[dict[str, Any]] = mapped_column(JSONType)
-    #: sha256 of the canonical JSON of all inputs (gear hash, run and feature ids, options) [hex].
-    inputs_sha256: Mapped[str] = mapped_column(String(64), index=True)
-    #: Fitted values {name: {"value", "stderr"}} [SI units] (empty unless succeeded).
-    parameters: Mapped[dict[str, Any]] = mapped_column(JSONType)
-    chisqr: Mapped[float | None] = mapped_column(Double)
-    redchi: Mapped[float | None] = mapped_column(Double)
-    aic: Mapped[float | None] = mapped_column(Double)
-    bic: Mapped[float | None] = mapped_column(Double)
-    nfev: Mapped[int | None] = mapped_column(Integer)
-    #: The complete :class:`calibration.fit.CalibrationResult` as JSON (empty unless succeeded).
-    result: Mapped[dict[str, Any]] = mapped_column(JSONType)
-    #: Warnings of the fit, or the reason for ``failed`` / ``skipped``.
-    warnings: Mapped[list[str]] = mapped_column(JSONType)
-    error: Mapped[str | None] = mapped_column(Text)
-    #: shimmylab version and wall time [s].
-    code_version: Mapped[str] = mapped_column(String(40))
-    wall_time: Mapped[float] = mapped_column(Double)
-    #: Who asked: ``cli``, ``api``, ``schedule`` (with the job id in ``options`` when a job ran it).
-    trigger: Mapped[str] = mapped_column(String(40))
-    started_at: Mapped[datetime] = mapped_column(UTCDateTime())
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-
-    runs: Mapped[list[CalibrationRun]] = relationship(back_populates="calibration", cascade="all, delete-orphan",
-                                                      order_by="CalibrationRun.run_id")
-
-
-class CalibrationRun(Base):
-    """Which run (and which of its feature rows) a calibration used."""
-
-    __tablename__ = "calibration_runs"
-
-    calibration_id: Mapped[int] = mapped_column(ForeignKey("calibrations.id", ondelete="CASCADE"),
-                                                primary_key=True)
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="RESTRICT"), primary_key=True)
-    features_id: Mapped[int] = mapped_column(ForeignKey("features.id", ondelete="RESTRICT"))
-
-    calibration: Mapped[Calibration] = relationship(back_populates="runs")
-
-
-class ApiKey(Base):
-    """An API key: only its sha256 is stored; ``prefix`` (the first characters) identifies it to people."""
-
-    __tablename__ = "api_keys"
-    __table_args__ = (CheckConstraint("role IN ('reader', 'uploader', 'admin')", name="role"),)
-
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    name: Mapped[str] = mapped_column(String(200))
-    role: Mapped[str] = mapped_column(String(20))
-    prefix: Mapped[str] = mapped_column(String(16), index=True)
-    key_sha256: Mapped[str] = mapped_column(String(64), unique=True)
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-
-
-class RevokedSession(Base):
-    """A dashboard session ended by sign-out before its expiry: its cookie's nonce, refused until the cookie
-    would have expired anyway (then the row may be pruned)."""
-
-    __tablename__ = "revoked_sessions"
-
-    nonce: Mapped[str] = mapped_column(String(64), primary_key=True)
-    key_id: Mapped[int] = mapped_column(Integer)
-    expires_at: Mapped[datetime] = mapped_column(UTCDateTime(), index=True)
-    revoked_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-
-
-class Job(Base):
-    """A durable calibration job (on demand or scheduled) and its state.
-
-    Unlike results, job rows change state: ``queued`` -> ``running`` -> ``succeeded`` / ``failed`` /
-    ``skipped``. The calibration a job produced is ``calibration_id`` (a finished, immutable row).
-    """
-
-    __tablename__ = "jobs"
-    __table_args__ = (
-        CheckConstraint("status IN ('queued', 'running', 'succeeded', 'failed', 'skipped')", name="status"),
-    )
-
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    #: ``calibration`` (on demand) or ``recalibration`` (scheduled: skipped when there are no new runs).
-    kind: Mapped[str] = mapped_column(String(20))
-    gear_name: Mapped[str] = mapped_column(String(200), index=True)
-    status: Mapped[str] = mapped_column(String(20), index=True)
-    #: The calibration request as JSON (:class:`service.calibrations.CalibrationRequest` fields).
-    request: Mapped[dict[str, Any]] = mapped_column(JSONType)
-    calibration_id: Mapped[int | None] = mapped_column(ForeignKey("calibrations.id", ondelete="SET NULL"))
-    error: Mapped[str | None] = mapped_column(Text)
-    attempts: Mapped[int] = mapped_column(Integer, default=0)
-    #: Progress of a running job: forward-model evaluations so far.
-    progress: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
-    #: The procrastinate job id when the job runs on a worker (PostgreSQL), else NULL (in-process).
-    queue_job_id: Mapped[int | None] = mapped_column(BigInteger)
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-
-
-class Schedule(Base):
-    """A recalibration schedule of one gear: a cron expression (UTC)."""
-
-    __tablename__ = "schedules"
-
-    gear_name: Mapped[str] = mapped_column(String(200), primary_key=True)
-    cron: Mapped[str] = mapped_column(String(100))
-    enabled: Mapped[bool] = mapped_column(Boolean, default=True)
-    #: The calibration request the schedule runs, as JSON (default: the default request of the gear).
-    request: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
-    updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
-    last_enqueued_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-
-
-class Worker(Base):
-    """Heartbeats of job workers (for ``/health``: worker seen recently)."""
-
-    __tablename__ = "workers"
-
-    name: Mapped[str] = mapped_column(String(200), primary_key=True)
-    seen_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
