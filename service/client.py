@@ -19,31 +19,56 @@ the same columns as the exports ``format=csv`` (units in the names: ``speed_m_s`
 Every error answer raises :class:`ShimmylabError` with the API's ``code``, ``field`` and ``message``
 (and the HTTP ``status``); a server that cannot be reached raises it too (``code`` ``connection_error``, or
 ``timeout`` past the client's timeout), and so does an answer that is not JSON (``invalid_response``).
+
+Here: :class:`Client` and :class:`CalibrationJob`; the answer types are :mod:`service.client_answers`, the error
+and what goes over the wire (form fields, the upload body, ``Retry-After``) :mod:`service.client_http`. Every
+public name is importable from here.
 """
 
 from __future__ import annotations
 
 import json
-import math
-import numbers
 import os
 import time
-import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from datetime import date, datetime
 from itertools import product
 from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
 
-from service import tables_export as tx
-from service.api.calibrations import CalibrationAccepted, CalibrationDetail, CalibrationPage
+from service.api.calibrations import CalibrationAccepted, CalibrationPage
 from service.api.gears import GearList, GearOut, GearRegisteredOut
 from service.api.jobs import JobOut
-from service.api.predictions import PredictionBatchOut, PredictionOut
-from service.api.runs import RunOut, RunPage, UploadOut
+from service.api.predictions import PredictionBatchOut
+from service.api.runs import RunPage
+from service.client_answers import (
+    CALIBRATION_TABLES,
+    Calibration,
+    LimitCycles,
+    Prediction,
+    Predictions,
+    Run,
+    Runs,
+    StabilityMap,
+    Upload,
+)
+from service.client_http import (
+    UPLOAD_CHUNK,
+    ShimmylabError,
+    error_of,
+    flag,
+    form_value,
+    json_scalar,
+    multipart_body,
+    retry_after,
+)
+
+__all__ = [
+    "API_KEY_ENV", "BATCH_SIZE", "CALIBRATION_TABLES", "FINISHED", "PAGE_SIZE", "UPLOAD_CHUNK", "Calibration",
+    "CalibrationJob", "Client", "LimitCycles", "Prediction", "Predictions", "Run", "Runs", "ShimmylabError",
+    "StabilityMap", "Upload",
+]
 
 #: Environment variable of the API key.
 API_KEY_ENV = "SHIMMYLAB_API_KEY"
@@ -51,125 +76,7 @@ API_KEY_ENV = "SHIMMYLAB_API_KEY"
 BATCH_SIZE = 200
 #: Runs per ``GET /runs`` page (the API's largest) [-].
 PAGE_SIZE = 1000
-#: Bytes per chunk of an upload (progress is reported per chunk).
-UPLOAD_CHUNK = 256 * 1024
 FINISHED = ("succeeded", "failed", "skipped")
-
-
-class ShimmylabError(Exception):
-    """An error answer of the API (or no answer): ``status`` (HTTP, None without an answer), ``code`` (the API's
-    stable code, e.g. ``outside_envelope``), ``field`` (the request field at fault, or None), ``message``, and
-    ``body`` (the whole ``error`` object: ``violations``, ``envelope``, ``retry_after``, ...)."""
-
-    def __init__(self, status: int | None, code: str, message: str, field: str | None = None,
-                 body: Mapping[str, Any] | None = None) -> None:
-        super().__init__(f"{status or '-'} {code}" + (f" ({field})" if field else "") + f": {message}")
-        self.status = status
-        self.code = code
-        self.message = message
-        self.field = field
-        self.body = dict(body or {})
-
-
-# ------------------------------------------------------------------------------------------ answers
-
-
-class Runs(RunPage):
-    """Runs (``GET /runs``, every page) with their table."""
-
-    def to_frame(self, per: str = "run") -> Any:
-        """One row per run (``per="run"``: condition, record, primary-channel features) or per channel
-        (``per="channel"``), the columns of ``GET /runs?format=csv&per=...``."""
-        docs = [r.model_dump(mode="json") for r in self.items]
-        return _runs_frame(docs, per)
-
-
-class Run(RunOut):
-    """One run with its table."""
-
-    def to_frame(self, per: str = "channel") -> Any:
-        """The run's channels, one row each (``per="run"``: the run as one row)."""
-        return _runs_frame([self.model_dump(mode="json")], per)
-
-
-class Upload(UploadOut):
-    """The run an upload stored (``created`` false: the same bytes and metadata were stored before)."""
-
-    def to_frame(self, per: str = "channel") -> Any:
-        """The run's channels, one row each (``per="run"``: the run as one row)."""
-        return _runs_frame([self.model_dump(mode="json")], per)
-
-
-def _runs_frame(docs: list[dict[str, Any]], per: str) -> Any:
-    if per == "run":
-        return tx.frame(tx.RUN_COLUMNS, tx.run_rows(docs))
-    if per == "channel":
-        return tx.frame(tx.CHANNEL_COLUMNS, tx.channel_rows(docs))
-    raise ValueError(f"per = {per!r}: expected 'run' or 'channel'")
-
-
-#: The tables of a calibration (those of the export ``table=``).
-CALIBRATION_TABLES = tx.CALIBRATION_TABLES
-
-
-class Calibration(CalibrationDetail):
-    """A calibration (``GET /calibrations/{id}``) with its tables."""
-
-    def to_frame(self, table: str = "coefficients") -> Any:
-        """``coefficients`` (fitted value ± stderr, and the fixed ones, with their unit), ``covariance`` (every
-        pair of fitted ones: correlation and covariance) or ``residuals`` (normalised, per run, channel and
-        feature): the columns of ``GET /calibrations/{id}?format=csv&table=...``."""
-        if table not in CALIBRATION_TABLES:
-            raise ValueError(f"table = {table!r}: expected one of {', '.join(CALIBRATION_TABLES)}")
-        cols, rows = CALIBRATION_TABLES[table]
-        return tx.frame(cols, rows(self.model_dump(mode="json")))
-
-
-class Prediction(PredictionOut):
-    """A prediction at one condition, with its table (one row)."""
-
-    def to_frame(self) -> Any:
-        """One row: the columns of ``POST /predictions?format=csv``."""
-        return tx.frame(tx.PREDICTION_COLUMNS, [self.model_dump(mode="json")])
-
-
-class Predictions(PredictionBatchOut):
-    """Predictions at several conditions, in order, with their table."""
-
-    def to_frame(self) -> Any:
-        """One row per prediction: the columns of ``POST /predictions?format=csv``."""
-        return tx.frame(tx.PREDICTION_COLUMNS, [p.model_dump(mode="json") for p in self.items])
-
-
-class StabilityMap:
-    """A stability map (``GET /stability-map`` JSON, kept as the document in :attr:`data`) with its long table."""
-
-    def __init__(self, data: dict[str, Any]) -> None:
-        self.data = data
-
-    def __getitem__(self, key: str) -> Any:
-        return self.data[key]
-
-    def to_frame(self) -> Any:
-        """One row per grid node: the two axes (named with their units), the class and the least damping, the
-        columns of ``GET /stability-map?format=csv``."""
-        return tx.frame(tx.map_columns(self.data), tx.map_rows(self.data))
-
-
-class LimitCycles:
-    """Limit-cycle branches (``GET /limit-cycles`` JSON, kept as the document in :attr:`data`) with their long
-    table."""
-
-    def __init__(self, data: dict[str, Any]) -> None:
-        self.data = data
-
-    def __getitem__(self, key: str) -> Any:
-        return self.data[key]
-
-    def to_frame(self) -> Any:
-        """One row per orbit: branch, mode, speed [m/s], period [s], frequency [Hz], the amplitudes of theta and
-        phi [rad] and of the vibrometer velocity [m/s], stable."""
-        return tx.frame(tx.cycle_columns(self.data), tx.cycle_rows(self.data))
 
 
 class CalibrationJob:
@@ -278,8 +185,8 @@ class Client:
                 raise ShimmylabError(None, "connection_error", f"{method} {self.url}/api/v1{path}: {exc}") from exc
             if r.status_code < 400:
                 return r
-            err = _error(r)
-            delay = _retry_after(r, err)
+            err = error_of(r)
+            delay = retry_after(r, err)
             if r.status_code != 429 or not replayable or delay is None or waited + delay > self.rate_limit_wait:
                 raise err
             time.sleep(delay)
@@ -335,10 +242,10 @@ class Client:
         [m], ``speed`` [m/s], optional ``load`` [N], ...; the fields of ``POST /runs``) and, for a multi-record
         file, its channel mapping (``[{"record": 1, "role": "lateral", "position": 0.08}, ...]``).
         ``progress(bytes_sent, bytes_total)`` is called as the file goes out."""
-        fields = {k: _form_value(v) for k, v in metadata.items() if v is not None}
+        fields = {k: form_value(v) for k, v in metadata.items() if v is not None}
         if channels is not None:
-            fields["channels"] = json.dumps(list(channels), default=_json_scalar)
-        body, length, ctype = _multipart(Path(path), fields, progress)
+            fields["channels"] = json.dumps(list(channels), default=json_scalar)
+        body, length, ctype = multipart_body(Path(path), fields, progress)
         return Upload.model_validate(self._json("POST", "/runs", content=body, headers={
             "Content-Type": ctype, "Content-Length": str(length)}))
 
@@ -380,8 +287,8 @@ class Client:
         """Stability, modes, critical speeds and predicted bench features at one condition [SI units]."""
         params = {"gear": gear, "strut_outer_length": strut_outer_length, "speed": speed, "load": load,
                   "pressure": pressure, "speed_min": speed_min, "speed_max": speed_max,
-                  "calibration": str(calibration), "uncertainty": uncertainty, "features": _flag(features),
-                  "extrapolate": _flag(extrapolate)}
+                  "calibration": str(calibration), "uncertainty": uncertainty, "features": flag(features),
+                  "extrapolate": flag(extrapolate)}
         r = self._json("GET", "/predictions", params={k: v for k, v in params.items() if v is not None})
         return Prediction.model_validate(r)
 
@@ -412,8 +319,8 @@ class Client:
                       band: bool = True, **fixed: float) -> StabilityMap:
         """The stability map of two parameters (axes ``NAME:LO:HI`` [SI units]; fixed conditions ``speed``,
         ``strut_outer_length``, ``load``, ``pressure`` as keywords)."""
-        params: dict[str, Any] = {"gear": gear, "x": x, "y": y, "nx": nx, "ny": ny, "extrapolate": _flag(extrapolate),
-                                  "curves": _flag(curves), "band": _flag(band), **fixed,
+        params: dict[str, Any] = {"gear": gear, "x": x, "y": y, "nx": nx, "ny": ny, "extrapolate": flag(extrapolate),
+                                  "curves": flag(curves), "band": flag(band), **fixed,
                                   "calibration": None if calibration is None else str(calibration)}
         return StabilityMap(self._json("GET", "/stability-map",
                                        params={k: v for k, v in params.items() if v is not None}))
@@ -424,7 +331,7 @@ class Client:
         parameters of ``GET /limit-cycles`` as keywords (``strut_outer_length`` [m], ``load`` [N], ``points``,
         ``z_m`` [m], ...)."""
         params: dict[str, Any] = {"gear": gear, "speed_min": speed_min, "speed_max": speed_max,
-                                  "extrapolate": _flag(extrapolate),
+                                  "extrapolate": flag(extrapolate),
                                   "calibration": None if calibration is None else str(calibration), **options}
         return LimitCycles(self._json("GET", "/limit-cycles", params={k: v for k, v in params.items()
                                                                       if v is not None}))
@@ -465,83 +372,5 @@ class Client:
             path = "/stability-map"
         else:
             raise ValueError(f"what = {what!r}: expected 'runs', 'calibration', 'stability-map' or 'predictions'")
-        query = {k: (_flag(v) if isinstance(v, bool) else v) for k, v in params.items() if v is not None}
+        query = {k: (flag(v) if isinstance(v, bool) else v) for k, v in params.items() if v is not None}
         return self.request("GET", path, params={**query, "format": fmt}).content
-
-
-def _flag(value: bool) -> str:
-    return "true" if value else "false"
-
-
-def _form_value(value: Any) -> str:
-    """The text of a form field: a number as the shortest text of its double (numpy scalars too: the ``repr`` of
-    ``numpy.float64(0.17)`` is ``np.float64(0.17)``, which the API cannot read), a flag as ``true``/``false``, a
-    time as ISO 8601, a list or mapping (``channels`` given in the metadata) as JSON."""
-    if isinstance(value, list | tuple | Mapping):
-        return json.dumps(value if isinstance(value, Mapping) else list(value), default=_json_scalar)
-    if isinstance(value, bool | np.bool_):
-        return _flag(bool(value))
-    if isinstance(value, numbers.Integral):
-        return str(int(value))
-    if isinstance(value, numbers.Real):
-        return repr(float(value))
-    if isinstance(value, datetime | date):
-        return value.isoformat()
-    return str(value)
-
-
-def _retry_after(r: httpx.Response, err: ShimmylabError) -> float | None:
-    """The seconds a 429 answer asks to wait (its ``Retry-After`` header, else the error's ``retry_after``)."""
-    for value in (r.headers.get("Retry-After"), err.body.get("retry_after")):
-        try:
-            delay = float(value)  # type: ignore[arg-type]
-        except (TypeError, ValueError):
-            continue
-        if math.isfinite(delay) and delay >= 0:
-            return delay
-    return None
-
-
-def _json_scalar(value: Any) -> Any:
-    """A numpy scalar as the Python number ``json`` writes (a channel's ``point`` from a DataFrame)."""
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"{type(value).__name__} is not JSON serializable")
-
-
-def _error(r: httpx.Response) -> ShimmylabError:
-    """The :class:`ShimmylabError` of an error answer (the API's ``{"error": {...}}`` body, or its status)."""
-    try:
-        err = r.json()["error"]
-        return ShimmylabError(r.status_code, str(err["code"]), str(err.get("message", "")), err.get("field"), err)
-    except (ValueError, KeyError, TypeError):
-        return ShimmylabError(r.status_code, f"http_{r.status_code}", r.text[:500])
-
-
-def _multipart(path: Path, fields: Mapping[str, str], progress: Callable[[int, int], None] | None
-               ) -> tuple[Iterator[bytes], int, str]:
-    """A multipart/form-data body of ``fields`` and the file ``path`` as ``file``, streamed from the disk in
-    :data:`UPLOAD_CHUNK` pieces (``progress(sent, total)`` after each); its length and Content-Type."""
-    boundary = f"shimmylab-{uuid.uuid4().hex}"
-    head = b"".join(f'--{boundary}\r\nContent-Disposition: form-data; name="{k}"\r\n\r\n{v}\r\n'.encode()
-                    for k, v in fields.items())
-    name = path.name.replace('"', "%22")
-    head += (f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="{name}"\r\n'
-             "Content-Type: application/octet-stream\r\n\r\n").encode()
-    tail = f"\r\n--{boundary}--\r\n".encode()
-    size = path.stat().st_size
-
-    def body() -> Iterator[bytes]:
-        yield head
-        sent = 0
-        with path.open("rb") as fh:
-            while chunk := fh.read(UPLOAD_CHUNK):
-                sent += len(chunk)
-                yield chunk
-                if progress is not None:
-                    progress(sent, size)
-        if progress is not None and size == 0:
-            progress(0, 0)
-        yield tail
-
-    return body(), len(head) + size + len(tail), f"multipart/form-data; boundary={boundary}"
