@@ -2,16 +2,18 @@
 
 It holds no physics: every model evaluation, feature and fit is :mod:`calibration`'s. What lives where:
 
-- ``settings.py`` configuration (``SHIMMYLAB_*``); ``db.py`` engines and sessions; ``tables.py`` the ORM tables;
+- ``settings.py`` configuration (``SHIMMYLAB_*``); ``db.py`` engines and sessions; ``tables/`` the ORM tables;
   ``migrate.py`` Alembic in code; ``common.py`` JSON numbers, version, UTC timestamps, the id bound.
-- ``ingest/``: ``units.py`` unit labels, ``record.py`` the record type and format rules, ``uff.py`` UFF 58/58b,
-  ``text.py`` CSV/TXT, ``readers.py`` the dispatcher, ``channels.py`` record-to-role mapping and geometry,
+- ``ingest/``: ``units.py`` unit labels, ``record.py`` the record type and format rules, ``uff_listing.py`` UFF
+  headers, listing and selection, ``uff.py`` UFF 58/58b files, ``text.py`` CSV/TXT,
+  ``readers.py`` the dispatcher, ``channels.py`` record-to-role mapping and geometry,
   ``validate.py`` the upload-metadata model and checks, ``preparation.py`` everything before the write,
   ``persistence.py`` the one write transaction, ``manifest.py`` bench directories, ``queries.py`` reading runs.
 - ``gears.py`` the gear registry; ``exclusions.py`` excluding runs; ``calibrations.py`` the calibration request
-  model, run selection, stored calibrations; ``bench_data.py`` writing synthetic datasets; ``bootstrap.py`` the
-  first start; ``client.py`` the typed Python client of the REST API; ``tables_export.py`` the table columns
-  shared by the client's DataFrames and the CSV/Parquet exports.
+  model, run selection, stored calibrations; ``bench_data/`` writing synthetic datasets; ``bootstrap.py`` the
+  first start; ``client.py`` the typed Python client of the REST API (its answers ``client_answers.py``, its wire
+  format ``client_http.py``); ``tables_export.py`` the table columns shared by the client's DataFrames and the
+  CSV/Parquet exports, ``table_formats.py`` their writers.
 - ``jobs/``: ``requests.py`` job rows and payloads, ``execute.py`` the job function and what is retried,
   ``schedules.py`` cron, ``runner.py`` the SQLite runner, ``queue.py`` procrastinate (PostgreSQL).
 - ``app.py`` the FastAPI app (lifespan, middleware, offline docs); ``auth.py`` API keys; ``ratelimit.py`` token
