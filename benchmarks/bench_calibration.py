@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pyuff
 
-from calibration.bench import BenchRuns, _welch_bins, bench_parameters, predict_features, velocity_psd
+from calibration.bench import BenchRuns, _welch_bins, bench_parameters, predict_channels, velocity_psd
 from calibration.fit import MeasuredFeatures, calibrate
 from calibration.gear import load_gear
 from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd, measure_features
@@ -53,11 +53,11 @@ def main() -> None:
              for r in recs]
     measured = MeasuredFeatures.from_features(feats)
 
-    predict_features(gear, runs, TRUTH)  # warm up (numba)
+    predict_channels(gear, runs, TRUTH, bending=False)  # warm up (numba)
     bins = _welch_bins()
     P = expected_welch(bins, velocity_psd(bench_parameters(gear, runs, TRUTH), runs.z_m, TRUTH["q"],
                                           expected_welch_grid(bins), runs.noise_psd))
-    t_fwd = best(lambda: predict_features(gear, runs, TRUTH), 5)
+    t_fwd = best(lambda: predict_channels(gear, runs, TRUTH, bending=False), 5)
     t_fits = best(lambda: [features_from_psd(bins, P[k]) for k in range(runs.size)], 5)
     print(f"forward model, 12 runs:      {t_fwd * 1e3:7.1f} ms  ({t_fwd / 12 * 1e3:.1f} ms per run)")
     print(f"    baseline, the 12 bare peak fits: {t_fits * 1e3:7.1f} ms   ratio {t_fwd / t_fits:.2f}")

@@ -7,8 +7,9 @@ For each of the 12 conditions of BENCH.md section 8.3 (L1 = 0.17/0.14/0.11 m x V
 truth), ``--seeds`` nonlinear records (calibration.synth, seeded, ``--duration`` s at 2 kHz) are measured with
 calibration.spectrum.measure_features, and their mean features compared with
 
-(a) the linear prediction, calibration.bench.predict_features (Jacobian at straight rolling), and
-(b) the prediction with A_eq of calibration.linearise (Gaussian statistical linearisation at q).
+(a) the linear prediction, calibration.bench.predict_channels (Jacobian at straight rolling), and
+(b) the prediction with A_eq of calibration.linearise (Gaussian statistical linearisation at q),
+    ``predict_channels(..., linearisation="statistical")``.
 
 Two estimators of the bias E[feature] - prediction are printed:
 
@@ -58,6 +59,23 @@ def _one(args):
             lin.frequency_hz, lin.amplitude, lin.zeta)
 
 
+def velocity_psd_matrix(A, speed, z_m, q, f, noise_psd=0.0):
+    """S_v(f) = |C (j 2 pi f I - A)^-1 B|^2 q V + N0 [(m/s)^2/Hz] of given (N, 6, 6) system matrices ``A``
+    (BENCH.md section 4 step 1): the lateral spot C = z_m e_phi' [m] at speed V [m/s], disturbance level
+    q [m], frequencies f [Hz]; (N, K)."""
+    from calibration.model import DISTURBANCE_INPUT, STATE_INDEX
+
+    A = np.asarray(A, dtype=float).reshape(-1, 6, 6)
+    lam, vec = np.linalg.eig(A)
+    vinv = np.linalg.inv(vec)
+    cv = np.asarray(z_m, dtype=float).reshape(-1, 1) * vec[:, STATE_INDEX["phi_dot"], :]
+    r = cv * (vinv @ DISTURBANCE_INPUT.astype(complex))
+    s = 2j * math.pi * np.asarray(f, dtype=float)
+    h = np.einsum("nk,nkf->nf", r, 1.0 / (s[None, None, :] - lam[:, :, None]))
+    s_w = (np.asarray(q, dtype=float).reshape(-1, 1) * np.asarray(speed, dtype=float).reshape(-1, 1))
+    return np.abs(h) ** 2 * s_w + np.asarray(noise_psd, dtype=float).reshape(-1, 1)
+
+
 def _stats(a):
     a = np.asarray(a, dtype=float)
     return float(np.mean(a)), float(np.std(a, ddof=1) / math.sqrt(a.size)) if a.size > 1 else math.nan
@@ -74,7 +92,7 @@ def main():
 
     from calibration import bench
     from calibration.gear import load_gear
-    from calibration.linearise import predict_features_linearised, statistical_linearisation, velocity_psd_matrix
+    from calibration.linearise import statistical_linearisation
     from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd
 
     g = load_gear("bench-uav")
@@ -84,10 +102,11 @@ def main():
     runs = bench.BenchRuns.from_records(g, [{"strut_outer_length": L1, "speed": V} for L1, V in conds])
 
     t0 = time.perf_counter()
-    lin_pred = bench.predict_features(g, runs, theta)
+    lin_pred = bench.predict_channels(g, runs, theta, bending=False)
     t1 = time.perf_counter()
-    eq_pred, lin = predict_features_linearised(g, runs, theta)
+    eq_pred = bench.predict_channels(g, runs, theta, bending=False, linearisation="statistical")
     t2 = time.perf_counter()
+    lin = statistical_linearisation(bench.bench_parameters(g, runs, theta), theta["q"])
     print(f"predictions: linear {t1 - t0:.2f} s, statistical linearisation {t2 - t1:.2f} s for {len(conds)} "
           f"conditions; iterations {lin.iterations.tolist()}, all converged: {bool(lin.converged.all())}")
 
@@ -142,8 +161,8 @@ def main():
         reJ = float(np.max(np.linalg.eigvals(li.jacobian[0]).real))
         reA = float(np.max(np.linalg.eigvals(li.matrix[0]).real))
         if li.converged[0]:
-            fl = bench.predict_features(g, r1, th).frequency_hz[0]
-            fe = predict_features_linearised(g, r1, th)[0].frequency_hz[0]
+            fl = bench.predict_channels(g, r1, th, bending=False).frequency_hz[0]
+            fe = bench.predict_channels(g, r1, th, bending=False, linearisation="statistical").frequency_hz[0]
             extra = (f"{1e3 * math.sqrt(li.covariance[0][0, 0]):.2f} | "
                      f"{100 * (li.matrix[0][1, 4] / li.jacobian[0][1, 4] - 1):+.3f} % | {fl:.4f} -> {fe:.4f}")
         else:

@@ -28,19 +28,19 @@ from typing import Any
 
 import numpy as np
 from numba import njit
+from scipy.signal import resample_poly
 
 from calibration.errors import ConditionError
 from calibration.gear import Gear
-from calibration.model import IDX, ModelParameters, jacobian, model_parameters
+from calibration.linearise import statistical_linearisation
+from calibration.model import DISTURBANCE_INPUT, IDX, STATE_INDEX, ModelParameters, jacobian, model_parameters
+from calibration.simulate import ETD2Integrator
 
 #: Threads of :func:`thread_map` at most (independent limit-cycle simulations of a prediction or a Jacobian).
 MAX_THREADS = 4
 #: The coefficients BENCH.md calibrates: Eq. (7) coefficient, total torsional damping C_theta + C_sh
 #: [N m s/rad], lateral-bending damping [N m s/rad], disturbance level [m].
 CALIBRATED = ("k_lambda", "c_theta", "C_phi", "q")
-_THETA_DOT = 1
-_PHI_DOT = 3
-_TYRES = (4, 5)
 #: Channel roles the forward model predicts: lateral (z_m phi') and torsion (r theta').
 ROLES = ("lateral", "torsion")
 #: A linearisation: ModelParameters of N runs -> (N, 6, 6) state matrices [1/s and mixed].
@@ -108,7 +108,7 @@ class ChannelTable:
         """(C, 6) output rows: z e_phi' (lateral) or r e_theta' (torsion) [m]."""
         out = np.zeros((self.size, 6))
         for i, (role, pos) in enumerate(zip(self.role, self.position, strict=True)):
-            out[i, _PHI_DOT if role == "lateral" else _THETA_DOT] = pos
+            out[i, STATE_INDEX["phi_dot" if role == "lateral" else "theta_dot"]] = pos
         return out
 
 
@@ -292,8 +292,6 @@ def linear_system(params: ModelParameters, linearisation: Linearisation | None =
     if linearisation is None or linearisation == "jacobian":
         A = jacobian(params)
     elif linearisation == "statistical":
-        from calibration.linearise import statistical_linearisation
-
         if q is None:
             raise ConditionError("the statistical linearisation needs the disturbance level q [m]")
         A = statistical_linearisation(params, q).matrix
@@ -329,7 +327,7 @@ def channel_response(A: np.ndarray, outputs: np.ndarray, run: Any | None = None)
     """
     lam, vec = np.linalg.eig(A)
     vinv = np.linalg.inv(vec)
-    vb = vinv[:, :, _TYRES[0]] + vinv[:, :, _TYRES[1]]
+    vb = vinv @ DISTURBANCE_INPUT
     idx = np.arange(A.shape[0]) if run is None else np.asarray(run, dtype=int)
     cv = np.einsum("cs,csk->ck", np.asarray(outputs, dtype=float), vec[idx])
     return lam[idx], cv * vb[idx]
@@ -399,8 +397,8 @@ def velocity_response(params: ModelParameters, z_m: Any,
     A = linear_system(params, linearisation)
     lam, vec = np.linalg.eig(A)
     vinv = np.linalg.inv(vec)
-    cv = np.asarray(z_m, dtype=float).reshape(-1, 1) * vec[:, _PHI_DOT, :]
-    vb = vinv[:, :, _TYRES[0]] + vinv[:, :, _TYRES[1]]
+    cv = np.asarray(z_m, dtype=float).reshape(-1, 1) * vec[:, STATE_INDEX["phi_dot"], :]
+    vb = vinv @ DISTURBANCE_INPUT
     return lam, cv * vb
 
 
@@ -441,41 +439,6 @@ LIMIT_CYCLE = {"step": 2e-4, "x0": (0.0, 0.0, 0.0, 0.0, 1e-3, 1e-3), "discard": 
                "resample_down": 5}
 
 
-@dataclass(frozen=True)
-class PredictedFeatures:
-    """Predicted features of N runs (BENCH.md sections 4-5), arrays of shape (N,).
-
-    Attributes
-    ----------
-    frequency_hz : numpy.ndarray
-        f_d [Hz].
-    amplitude : numpy.ndarray
-        A_d [m/s] (band RMS).
-    zeta : numpy.ndarray
-        zeta_d [-], NaN where unresolved.
-    resolved : numpy.ndarray
-        bool, the predicted peak is resolved.
-    stable : numpy.ndarray
-        bool, the linearisation is stable (the expected-Welch branch was used).
-    max_real : numpy.ndarray
-        Largest real part of the eigenvalues [1/s].
-    flags : tuple
-        Feature flags per run.
-    fit_states : tuple
-        The peak fit of each run (:class:`calibration.spectrum.PeakFit` or None), to warm-start the next
-        evaluation of a nearby parameter set.
-    """
-
-    frequency_hz: np.ndarray
-    amplitude: np.ndarray
-    zeta: np.ndarray
-    resolved: np.ndarray
-    stable: np.ndarray
-    max_real: np.ndarray
-    flags: tuple
-    fit_states: tuple = ()
-
-
 def _welch_bins() -> np.ndarray:
     from calibration.spectrum import F_MAX, SEGMENT_DURATION
 
@@ -487,8 +450,6 @@ def _kept_welch(v: np.ndarray, noise_psd: Any) -> tuple[np.ndarray, np.ndarray]:
     """Welch PSDs of the kept limit-cycle samples ``v`` ((n, m) at the integrator's 5 kHz, [m/s]): resampled
     5 kHz -> 1 kHz, Welch with the section 5.1 settings, plus N0 ``noise_psd`` ((m,) or scalar
     [(m/s)^2/Hz]) in every bin (BENCH.md 4, unstable runs). Returns bins (K,) [Hz] and PSDs (m, K)."""
-    from scipy.signal import resample_poly
-
     from calibration.spectrum import welch_psd
 
     lc = LIMIT_CYCLE
@@ -522,8 +483,6 @@ def limit_cycle_psds(q_row: np.ndarray, outputs: np.ndarray, noise_psd: Any) -> 
     (f, P) : tuple of numpy.ndarray
         Bins (K,) [Hz] and PSDs (m, K) [(m/s)^2/Hz].
     """
-    from calibration.simulate import ETD2Integrator
-
     lc = LIMIT_CYCLE
     h = lc["step"]
     integ = ETD2Integrator(q_row, lc["x0"], h)
@@ -594,83 +553,6 @@ def orbit_feature_matrix(orbit: Any, outputs: np.ndarray, noise_psd: Any, phase:
         fd, ad, z, resolved, _, _ = features_from_psd(f, P[i])
         out[i, :3] = fd, ad, (z if resolved else np.nan)
     return out
-
-
-def limit_cycle_psd(q_row: np.ndarray, z_m: float, noise_psd: float) -> tuple[np.ndarray, np.ndarray]:
-    """Welch PSD of the noise-free limit cycle of one unstable run, lateral output z_m phi' (BENCH.md section 4).
-
-    Parameters
-    ----------
-    q_row : numpy.ndarray
-        One run's model-parameter row (:data:`calibration.model.PARAMS` order, SI units [m, kg, N, s, rad]).
-    z_m : float
-        Spot distance below the clamp [m].
-    noise_psd : float
-        N0 [(m/s)^2/Hz].
-
-    Returns
-    -------
-    (f, P) : tuple of numpy.ndarray
-        Bins [Hz] and PSD [(m/s)^2/Hz].
-    """
-    C = np.zeros((1, 6))
-    C[0, _PHI_DOT] = z_m
-    f, P = limit_cycle_psds(q_row, C, noise_psd)
-    return f, P[0]
-
-
-def predict_features(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], variant: str = "paper",
-                     starts: Sequence[Any] | None = None) -> PredictedFeatures:
-    """Predicted features of every run under coefficients ``theta`` (BENCH.md section 4).
-
-    Stable runs: features of the expected Welch estimate of S_v (one batched linear evaluation for all
-    stable runs). Unstable runs: features of the noise-free limit cycle. The feature code is
-    :func:`calibration.spectrum.features_from_psd`, the same that measures records.
-
-    Parameters
-    ----------
-    gear : Gear
-        The bench gear.
-    runs : BenchRuns
-        N run conditions.
-    theta : Mapping[str, Any]
-        ``k_lambda``, ``c_theta`` [N m s/rad], ``C_phi`` [N m s/rad], ``q`` [m] and any other gear key;
-        missing ones take the gear's nominal values.
-    variant : str
-        Model variant (BENCH.md uses ``paper``).
-    starts : sequence, optional
-        Per-run peak fits to warm-start the stable runs' feature extraction from (``fit_states`` of an
-        evaluation at nearby parameters): about 3x faster, but the features can differ from the cold
-        start's (the definition) by a few hundredths of their uncertainty, so the calibration does not
-        use it.
-    """
-    from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd
-    from calibration.stability import modes
-
-    q = float(theta["q"]) if "q" in theta else gear.bench["q"]
-    params = bench_parameters(gear, runs, theta, variant)
-    max_real = modes(params).max_real.reshape(-1)
-    stable = max_real < 0.0
-    n = runs.size
-    fd, ad, zd = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
-    resolved = np.zeros(n, dtype=bool)
-    flags: list[tuple[str, ...]] = [()] * n
-    states: list[Any] = [None] * n
-    bins = _welch_bins()
-    idx = np.flatnonzero(stable)
-    if idx.size:
-        sub = ModelParameters(params.values[idx], (idx.size,), params.variant, params.gear)
-        grid = expected_welch_grid(bins)
-        S = velocity_psd(sub, runs.z_m[idx], q, grid, runs.noise_psd[idx])
-        P = expected_welch(bins, S)
-        for row, k in enumerate(idx):
-            start = starts[k] if starts is not None else None
-            fd[k], ad[k], zd[k], resolved[k], flags[k], states[k] = features_from_psd(bins, P[row], start=start)
-    for k in np.flatnonzero(~stable):
-        f, P = limit_cycle_psd(params.values[k], float(runs.z_m[k]), float(runs.noise_psd[k]))
-        fd[k], ad[k], zd[k], resolved[k], flags[k], _ = features_from_psd(f, P)
-    return PredictedFeatures(fd, ad, np.where(resolved, zd, np.nan), resolved, stable, max_real, tuple(flags),
-                             tuple(states))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -936,7 +818,7 @@ def _sibling_spectra(A: np.ndarray, table: ChannelTable, rows: np.ndarray, group
     reps = rows[first]
     unit_out = np.zeros((reps.size, 6))
     for i, c in enumerate(reps):
-        unit_out[i, _PHI_DOT if table.role[c] == "lateral" else _THETA_DOT] = 1.0
+        unit_out[i, STATE_INDEX["phi_dot" if table.role[c] == "lateral" else "theta_dot"]] = 1.0
     run = table.run[reps]
     lam, r = channel_response(A, unit_out, run)
     at = np.searchsorted(groups, group)            # each sibling's row in the unit spectra

@@ -26,6 +26,9 @@ the nodes of a tensor Gauss-Hermite rule (probabilists', ``nodes`` points per di
 non-degenerate principal directions of the correlation matrix D^-1 P D^-1 = U Lambda U^T. For the
 symmetric bench (p_L = p_R) the antisymmetric tyre mode Delta_L - Delta_R is not excited, so P has rank 5.
 
+The bench forward model takes A_eq in place of J with ``linearisation="statistical"``
+(:func:`calibration.bench.predict_channels`, :func:`calibration.bench.linear_system`).
+
 Assumptions and limits:
 
 - Zero mean. Straight rolling is an exact equilibrium and variant ``paper`` with p_L = p_R is symmetric
@@ -44,17 +47,15 @@ Assumptions and limits:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.linalg
 
-from calibration.model import IDX, ModelParameters, jacobian, jacobian_fd
+from calibration.model import DISTURBANCE_INPUT, IDX, ModelParameters, jacobian, jacobian_fd
 
-#: Input vector of the rim disturbance: the same lateral slip velocity on both tyres (BENCH.md section 2).
-NOISE_INPUT = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
 #: Gauss-Hermite points per principal direction (3: E[df/dx] exact for polynomial f up to degree 6 in each direction).
 DEFAULT_NODES = 3
 #: Convergence tolerance on the relative change of A_eq between iterations [-].
@@ -65,7 +66,6 @@ CHANGE_FLOOR = 1e-6
 DEFAULT_MAX_ITER = 200
 #: Principal directions with a correlation eigenvalue below this fraction of the largest are dropped [-].
 RANK_TOL = 1e-12
-_PHI_DOT = 3
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,7 @@ class Linearisation:
     change: np.ndarray
 
 
-def lyapunov_covariance(A: np.ndarray, intensity: Any, noise_input: np.ndarray = NOISE_INPUT) -> np.ndarray:
+def lyapunov_covariance(A: np.ndarray, intensity: Any, noise_input: np.ndarray = DISTURBANCE_INPUT) -> np.ndarray:
     """Stationary covariance P solving A P + P A^T + W B B^T = 0 (R&S section 5.3; BENCH.md section 7 step 2).
 
     Parameters
@@ -112,7 +112,7 @@ def lyapunov_covariance(A: np.ndarray, intensity: Any, noise_input: np.ndarray =
         Two-sided white-noise intensity W, E[w(t) w(t+tau)] = W delta(tau), broadcast over the leading
         dimensions [(m/s)^2 s]; BENCH.md section 2: W = q V / 2.
     noise_input : numpy.ndarray
-        B, ``(n,)`` [-].
+        B, ``(n,)`` [-]; default the rim disturbance's :data:`calibration.model.DISTURBANCE_INPUT`.
 
     Returns
     -------
@@ -179,7 +179,7 @@ def gauss_hermite_nodes(P: np.ndarray, nodes: int = DEFAULT_NODES, rank_tol: flo
 
 
 def equivalent_linear_iteration(J: np.ndarray, jacobian_at: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                                intensity: Any, noise_input: np.ndarray = NOISE_INPUT, *,
+                                intensity: Any, noise_input: np.ndarray = DISTURBANCE_INPUT, *,
                                 nodes: int = DEFAULT_NODES, tol: float = DEFAULT_TOL,
                                 max_iter: int = DEFAULT_MAX_ITER) -> Linearisation:
     """Self-consistent Gaussian statistical linearisation of x' = f(x) + B w (R&S sections 6.3-6.4).
@@ -340,122 +340,9 @@ def statistical_linearisation(params: ModelParameters, q: Any, *, nodes: int = D
     flat = ModelParameters(params.values, (params.size,), params.variant, params.gear)
     W = disturbance_intensity(flat, np.broadcast_to(np.asarray(q, dtype=float), params.shape).reshape(-1))
     J = jacobian(flat)
-    res = equivalent_linear_iteration(J, model_jacobian_at(flat), W, NOISE_INPUT, nodes=nodes, tol=tol,
+    res = equivalent_linear_iteration(J, model_jacobian_at(flat), W, DISTURBANCE_INPUT, nodes=nodes, tol=tol,
                                       max_iter=max_iter)
     shp = params.shape
     return Linearisation(res.matrix.reshape(*shp, 6, 6), res.covariance.reshape(*shp, 6, 6),
                          res.jacobian.reshape(*shp, 6, 6), res.iterations.reshape(shp),
                          res.converged.reshape(shp), res.linear_stable.reshape(shp), res.change.reshape(shp))
-
-
-# ---------------------------------------------------------------------------------------------
-# Forward model with A_eq (the same steps as calibration.bench for the linear Jacobian)
-
-def velocity_psd_matrix(A: np.ndarray, speed: Any, z_m: Any, q: Any, f: Any, noise_psd: Any = 0.0) -> np.ndarray:
-    """S_v(f) = |C (j 2 pi f I - A)^-1 B|^2 q V + N0 for given system matrices (BENCH.md section 4 step 1).
-
-    The modal evaluation of :func:`calibration.bench.velocity_psd`, with A supplied instead of the Jacobian.
-
-    Parameters
-    ----------
-    A : numpy.ndarray
-        ``(N, 6, 6)`` system matrices (A_eq or the Jacobian) [1/s and mixed].
-    speed : array_like
-        V [m/s], ``(N,)``.
-    z_m : array_like
-        Spot distance below the clamp [m], ``(N,)`` or scalar; C = z_m e_phi_dot.
-    q : array_like
-        Disturbance level [m], ``(N,)`` or scalar.
-    f : array_like
-        Frequencies [Hz], ``(K,)``.
-    noise_psd : array_like
-        N0 [(m/s)^2/Hz], ``(N,)`` or scalar.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(N, K)`` one-sided PSD [(m/s)^2/Hz].
-    """
-    A = np.asarray(A, dtype=float).reshape(-1, 6, 6)
-    lam, vec = np.linalg.eig(A)
-    vinv = np.linalg.inv(vec)
-    cv = np.asarray(z_m, dtype=float).reshape(-1, 1) * vec[:, _PHI_DOT, :]
-    r = cv * (vinv @ NOISE_INPUT.astype(complex))
-    s = 2j * math.pi * np.asarray(f, dtype=float)
-    h = np.einsum("nk,nkf->nf", r, 1.0 / (s[None, None, :] - lam[:, :, None]))
-    s_w = (np.asarray(q, dtype=float).reshape(-1, 1) * np.asarray(speed, dtype=float).reshape(-1, 1))
-    return np.abs(h) ** 2 * s_w + np.asarray(noise_psd, dtype=float).reshape(-1, 1)
-
-
-def predict_features_linearised(gear: Any, runs: Any, theta: Mapping[str, Any], variant: str = "paper", *,
-                                nodes: int = DEFAULT_NODES, max_iter: int = DEFAULT_MAX_ITER
-                                ) -> tuple[Any, Linearisation]:
-    """Predicted features with A_eq in place of the Jacobian (BENCH.md section 4, stable branch).
-
-    Identical to :func:`calibration.bench.predict_features` except that the stable runs' S_v is that of
-    :func:`statistical_linearisation` at q; runs whose Jacobian is unstable, or whose iteration did not
-    converge, are predicted by ``bench.predict_features`` unchanged (limit cycle / linear).
-
-    Parameters
-    ----------
-    gear : calibration.gear.Gear
-        The bench gear.
-    runs : calibration.bench.BenchRuns
-        N conditions.
-    theta : Mapping[str, Any]
-        ``k_lambda``, ``c_theta`` [N m s/rad], ``C_phi`` [N m s/rad], ``q`` [m] (missing: the gear's).
-    variant : str
-        Model variant.
-    nodes : int
-        Gauss-Hermite points per direction.
-    max_iter : int
-        Iteration limit of :func:`statistical_linearisation`.
-
-    Returns
-    -------
-    (PredictedFeatures, Linearisation)
-    """
-    from calibration import bench
-    from calibration.spectrum import F_MAX, SEGMENT_DURATION, expected_welch, expected_welch_grid, features_from_psd
-
-    q = float(theta["q"]) if "q" in theta else float(gear.bench["q"])
-    params = bench.bench_parameters(gear, runs, theta, variant)
-    lin = statistical_linearisation(params, q, nodes=nodes, max_iter=max_iter)
-    n = runs.size
-    use = np.asarray(lin.converged).reshape(-1)
-    fd, ad, zd = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
-    resolved = np.zeros(n, dtype=bool)
-    flags: list[tuple[str, ...]] = [()] * n
-    states: list[Any] = [None] * n
-    max_real = np.max(np.linalg.eigvals(lin.matrix.reshape(-1, 6, 6)).real, axis=1)
-    idx = np.flatnonzero(use)
-    if idx.size:
-        df = 1.0 / SEGMENT_DURATION
-        bins = df * np.arange(1, int(round(F_MAX / df)) + 1)
-        grid = expected_welch_grid(bins)
-        S = velocity_psd_matrix(lin.matrix.reshape(-1, 6, 6)[idx], params.values[idx, IDX["V"]], runs.z_m[idx], q,
-                                grid, runs.noise_psd[idx])
-        P = expected_welch(bins, S)
-        for row, k in enumerate(idx):
-            fd[k], ad[k], zd[k], resolved[k], flags[k], states[k] = features_from_psd(bins, P[row])
-    rest = np.flatnonzero(~use)
-    if rest.size:
-        sub = _subset(runs, rest)
-        other = bench.predict_features(gear, sub, theta, variant)
-        for row, k in enumerate(rest):
-            fd[k], ad[k], zd[k] = other.frequency_hz[row], other.amplitude[row], other.zeta[row]
-            resolved[k], flags[k] = other.resolved[row], other.flags[row]
-            max_real[k] = other.max_real[row]
-    stable = max_real < 0.0
-    pred = bench.PredictedFeatures(fd, ad, np.where(resolved, zd, np.nan), resolved, stable, max_real,
-                                   tuple(flags), tuple(states))
-    return pred, lin
-
-
-def _subset(runs: Any, idx: Sequence[int] | np.ndarray) -> Any:
-    from calibration.bench import BenchRuns
-
-    idx = np.asarray(idx)
-    ids = tuple(runs.ids[i] for i in idx) if runs.ids else ()
-    return BenchRuns(runs.strut_outer_length[idx], runs.speed[idx], runs.load[idx], runs.p_L[idx], runs.p_R[idx],
-                     runs.z_m[idx], runs.noise_psd[idx], ids)

@@ -39,6 +39,13 @@ PARAMS: tuple[str, ...] = (
 IDX: dict[str, int] = {name: i for i, name in enumerate(PARAMS)}
 NP = len(PARAMS)
 STATE: tuple[str, ...] = ("theta", "theta_dot", "phi", "phi_dot", "Delta_L", "Delta_R")
+#: Column of each state in x: ``STATE_INDEX["phi_dot"] == 3`` (MODEL.md section 1).
+STATE_INDEX: dict[str, int] = {name: i for i, name in enumerate(STATE)}
+#: Input vector B of the rim disturbance w(t) (BENCH.md section 2): the same lateral slip velocity enters both tyre
+#: equations, x' = f(x) + B w(t) with B = e_Delta_L + e_Delta_R [-]. Read-only.
+DISTURBANCE_INPUT: np.ndarray = np.zeros(len(STATE))
+DISTURBANCE_INPUT[[STATE_INDEX["Delta_L"], STATE_INDEX["Delta_R"]]] = 1.0
+DISTURBANCE_INPUT.setflags(write=False)
 
 (_V, _FZ, _KTH, _KPH, _E, _DELTA, _H, _R, _D, _ITH, _IPH, _IW, _CTH, _CPH, _CSH, _KV, _W, _ETAM,
  _PL, _PR, _SW_CSH, _SW_G, _SW_SH, _SW_SL, _SW_CASTER, _KLAM, _SW_SQRT) = range(NP)

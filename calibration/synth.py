@@ -37,7 +37,6 @@ from fractions import Fraction
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 import scipy.signal
 
 from calibration import bench
@@ -45,7 +44,8 @@ from calibration.artefacts import Artefacts, apply_artefacts
 from calibration.bench import BenchRuns
 from calibration.errors import ConditionError
 from calibration.gear import Gear, load_gear
-from calibration.model import IDX, ModelParameters, jacobian_point
+from calibration.linearise import lyapunov_covariance
+from calibration.model import DISTURBANCE_INPUT, IDX, ModelParameters, jacobian_point
 from calibration.simulate import ETD2Integrator, process_noise_covariance, psd_factor
 
 #: Generator version, written to every record's metadata and to the bundled manifest.
@@ -64,8 +64,6 @@ POST_ROLL = 0.5
 NOISE_CHUNK = 100_000
 #: Deterministic start of an unstable condition [rad, rad/s, rad, rad/s, m, m] (BENCH.md section 4).
 UNSTABLE_X0: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 1.0e-3, 1.0e-3)
-#: Input vector of the rim disturbance: the same lateral slip velocity on both tyres (BENCH.md section 2).
-NOISE_INPUT = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
 #: Distance of the hypothetical torsion-channel spot from the steering axis [m] (BENCH.md section 9.3).
 TORSION_RADIUS = 0.05
 
@@ -126,8 +124,8 @@ def _truth(gear: Gear, truth: Truth | dict | None) -> Truth:
     return Truth(**merged)
 
 
-def bench_parameters(gear: Gear, strut_outer_length: float, speed: float, *, load: float | None = None,
-                     p: float | tuple[float, float] = 1.0, truth: Truth | dict | None = None) -> ModelParameters:
+def condition_parameters(gear: Gear, strut_outer_length: float, speed: float, *, load: float | None = None,
+                         p: float | tuple[float, float] = 1.0, truth: Truth | dict | None = None) -> ModelParameters:
     """Model parameters of one bench condition (BENCH.md section 4), variant ``paper``.
 
     Parameters
@@ -153,28 +151,6 @@ def bench_parameters(gear: Gear, strut_outer_length: float, speed: float, *, loa
     return ModelParameters(one.values, (), one.variant, one.gear)
 
 
-def stationary_covariance(A: np.ndarray, intensity: float, noise_input: np.ndarray = NOISE_INPUT) -> np.ndarray:
-    """Sigma_inf solving A Sigma + Sigma A^T + W B B^T = 0 (BENCH.md section 7 step 2).
-
-    Parameters
-    ----------
-    A : numpy.ndarray
-        (6, 6) stable linear part [1/s and mixed].
-    intensity : float
-        Two-sided noise intensity W = S_w / 2 [(m/s)^2 s].
-    noise_input : numpy.ndarray
-        B (6,), the input vector of the disturbance (lateral slip velocity of both tyres) [-].
-
-    Returns
-    -------
-    numpy.ndarray
-        (6, 6) stationary state covariance [state units squared].
-    """
-    b = np.asarray(noise_input, dtype=float).reshape(-1, 1)
-    S = scipy.linalg.solve_continuous_lyapunov(np.asarray(A, dtype=float), -intensity * (b @ b.T))
-    return 0.5 * (S + S.T)
-
-
 def _rates(fs: float) -> tuple[int, int]:
     if not (math.isfinite(fs) and fs > 0 and float(fs).is_integer()):
         raise ConditionError(f"fs = {fs}: expected a positive integer sampling rate [Hz] (BENCH.md section 6)")
@@ -190,7 +166,7 @@ def _simulate_outputs(g: Gear, strut_outer_length: float, speed: float, load: fl
     (BENCH.md section 7 steps 1-4); returns (round(T fs), m) outputs, the generator (for the measurement
     noise) and the run description (with the Jacobian ``A`` at straight rolling)."""
     up, down = _rates(rate)
-    params = bench_parameters(g, strut_outer_length, speed, load=load, p=p, truth=th)
+    params = condition_parameters(g, strut_outer_length, speed, load=load, p=p, truth=th)
     q = params.values[0]
     A = np.empty((6, 6))
     jacobian_point(q, A)
@@ -200,14 +176,14 @@ def _simulate_outputs(g: Gear, strut_outer_length: float, speed: float, load: fl
     intensity = 0.5 * th.q * V                      # two-sided, S_w / 2
     rng = np.random.default_rng(seed)
     if stable:
-        x0 = psd_factor(stationary_covariance(A, intensity)) @ rng.standard_normal(6)
+        x0 = psd_factor(lyapunov_covariance(A, intensity)) @ rng.standard_normal(6)
         pre = PRE_ROLL_STABLE
     else:
         x0 = np.array(UNSTABLE_X0)
         pre = PRE_ROLL_UNSTABLE
     h = GENERATOR_STEP
     n_steps = int(round((pre + duration + POST_ROLL) / h))
-    L = psd_factor(process_noise_covariance(A, NOISE_INPUT, intensity, h))
+    L = psd_factor(process_noise_covariance(A, DISTURBANCE_INPUT, intensity, h))
     m = C.shape[0]
     integ = ETD2Integrator(q, x0, h)
     v = np.empty((n_steps + 1, m))

@@ -16,7 +16,7 @@ from calibration.artefacts import Artefacts
 from calibration.errors import ConditionError
 from calibration.model import jacobian
 from calibration.spectrum import welch_psd
-from calibration.synth import bench_parameters, synth_record, synth_run
+from calibration.synth import condition_parameters, synth_record, synth_run
 
 FS = 2000
 L1, V = 0.17, 10.0
@@ -104,7 +104,7 @@ def test_rim_order_line_sits_at_its_frequency_with_the_forced_amplitude(bench_ge
     clean, _ = synth_run(bench_gear, L1, V, **kw)
     y, meta = synth_run(bench_gear, L1, V, artefacts=art, **kw)
     f_k = k * V / (2 * np.pi * R_FW)
-    A = jacobian(bench_parameters(bench_gear, L1, V))
+    A = jacobian(condition_parameters(bench_gear, L1, V))
     c = np.array([0.0, r, 0.0, 0.0, 0.0, 0.0])
     amplitude = abs(c @ np.linalg.solve(2j * np.pi * f_k * np.eye(6) - A, B_BOTH)) * V * (k / R_FW) * e_k
     (line,) = meta["artefacts"]["lines"]
@@ -127,8 +127,8 @@ def test_rim_order_line_sits_at_its_frequency_with_the_forced_amplitude(bench_ge
 def test_wheel_orders_at_the_tyre_radius_on_one_tyre_each(bench_gear):
     art = Artefacts(wheel_runout=(1e-4,), seed=3)
     _, meta = synth_run(bench_gear, L1, V, channels=[("torsion", 0.05)], fs=FS, duration=1.0, artefacts=art)
-    R = bench_parameters(bench_gear, L1, V)["R"]
-    A = jacobian(bench_parameters(bench_gear, L1, V))
+    R = condition_parameters(bench_gear, L1, V)["R"]
+    A = jacobian(condition_parameters(bench_gear, L1, V))
     c = np.array([0.0, 0.05, 0.0, 0.0, 0.0, 0.0])
     lines = {line["wheel"]: line for line in meta["artefacts"]["lines"]}
     omega = V / R

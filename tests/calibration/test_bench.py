@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from calibration.bench import BenchRuns, bench_parameters, predict_features, velocity_psd
+from calibration.bench import BenchRuns, bench_parameters, predict_channels, velocity_psd
 from calibration.model import jacobian
 from calibration.spectrum import measure_features
 from calibration.synth import synth_record
@@ -30,7 +30,7 @@ def grid_runs(gear, cells):
 
 def test_predicted_features_match_spec_table(bench_gear):
     runs = grid_runs(bench_gear, TABLE_1_3)
-    pf = predict_features(bench_gear, runs, TRUTH)
+    pf = predict_channels(bench_gear, runs, TRUTH, bending=False)
     expected = np.array(list(TABLE_1_3.values()))
     assert np.all(pf.stable) and np.all(pf.resolved)
     np.testing.assert_allclose(pf.frequency_hz, expected[:, 0], atol=6e-4)
@@ -41,14 +41,14 @@ def test_predicted_features_match_spec_table(bench_gear):
 def test_amplitude_falls_as_strut_shortens(bench_gear):
     """The paper's bench claim (Figure 12b), reproduced through 1/K_phi(L1): A(11 cm)/A(17 cm) = 0.47-0.49."""
     runs = grid_runs(bench_gear, [(L, V) for V in (5, 10, 15, 20) for L in (0.17, 0.11)])
-    a = predict_features(bench_gear, runs, TRUTH).amplitude.reshape(4, 2)
+    a = predict_channels(bench_gear, runs, TRUTH, bending=False).amplitude.reshape(4, 2)
     np.testing.assert_allclose(a[:, 1] / a[:, 0], [0.47, 0.48, 0.49, 0.49], atol=0.006)
 
 
 def test_limit_cycle_branch_matches_spec(bench_gear):
     """BENCH.md section 8.4: c_theta = 0.20, V = 5 m/s is unstable; predicted features of the limit cycle."""
     runs = grid_runs(bench_gear, [(0.17, 5), (0.11, 5)])
-    pf = predict_features(bench_gear, runs, dict(TRUTH, c_theta=0.20))
+    pf = predict_channels(bench_gear, runs, dict(TRUTH, c_theta=0.20), bending=False)
     assert not np.any(pf.stable) and not np.any(pf.resolved)
     np.testing.assert_allclose(pf.max_real, [1.280, 1.250], atol=6e-4)
     np.testing.assert_allclose(pf.frequency_hz, [8.8401, 8.8629], atol=3e-3)
@@ -73,7 +73,7 @@ def test_velocity_psd_integrates_to_stationary_variance(bench_gear):
 def test_prediction_matches_long_synthetic_records(bench_gear):
     """The forward model's features agree with those measured on 180 s synthetic records (BENCH.md 8.2)."""
     cells = [(0.17, 10), (0.14, 20), (0.11, 15)]
-    pf = predict_features(bench_gear, grid_runs(bench_gear, cells), TRUTH)
+    pf = predict_channels(bench_gear, grid_runs(bench_gear, cells), TRUTH, bending=False)
     for k, (L, V) in enumerate(cells):
         v, meta = synth_record(bench_gear, L, V, fs=2000.0, duration=180.0, seed=100 + k, truth=TRUTH)
         m = measure_features(v, meta["fs"])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calibration.bench import BenchRuns, Channel, predict_channels, predict_features
+from calibration.bench import BenchRuns, Channel, predict_channels
 from calibration.channels import ChannelError, ChannelRecord, check_channels, measure_channels
 from calibration.errors import ConditionError
 from calibration.model import jacobian
@@ -22,7 +22,7 @@ def _runs(gear, channels, noise=None):
 
 def test_lateral_channel_predicts_exactly_what_single_channel_runs_did(bench_gear):
     single = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": V} for L, V in GRID])
-    pf = predict_features(bench_gear, single, TRUTH)
+    pf = predict_channels(bench_gear, single, TRUTH)
     pc = predict_channels(bench_gear, _runs(bench_gear, [Channel("lateral", 0.08), Channel("torsion", 0.05)]), TRUTH)
     lat = np.array([r == "lateral" for r in pc.table.role])
     np.testing.assert_allclose(pc.frequency_hz[lat], pf.frequency_hz, rtol=1e-12)
@@ -62,15 +62,13 @@ def test_statistical_linear_step_is_the_studied_equivalent_linearisation_on_ever
     """linearisation="statistical" gives, on the lateral channel, exactly the A_eq prediction whose Monte
     Carlo study (benchmarks/bench_linearisation_bias.py) removed the 5 m/s bias; torsion and bending move
     the same way (softening: lower f, lower A), and "jacobian" is the default."""
-    from calibration.linearise import predict_features_linearised
-
     runs = _runs(bench_gear, [Channel("lateral", 0.08), Channel("torsion", 0.05)])
     base = predict_channels(bench_gear, runs, TRUTH)
     jac = predict_channels(bench_gear, runs, TRUTH, linearisation="jacobian")
     np.testing.assert_array_equal(jac.amplitude, base.amplitude)
     stat = predict_channels(bench_gear, runs, TRUTH, linearisation="statistical")
     single = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": V} for L, V in GRID])
-    study, _ = predict_features_linearised(bench_gear, single, TRUTH)
+    study = predict_channels(bench_gear, single, TRUTH, linearisation="statistical")
     lat = np.array([r == "lateral" for r in stat.table.role])
     np.testing.assert_allclose(stat.frequency_hz[lat], study.frequency_hz, rtol=1e-12)
     np.testing.assert_allclose(stat.amplitude[lat], study.amplitude, rtol=1e-12)

@@ -12,7 +12,7 @@ import scipy.optimize
 from calibration import bench
 from calibration import linearise as lz
 from calibration.gear import load_gear
-from calibration.model import ModelParameters
+from calibration.model import DISTURBANCE_INPUT, ModelParameters
 from calibration.simulate import process_noise_covariance, psd_factor
 
 
@@ -53,8 +53,8 @@ def test_nominal_correction_is_softening_and_proportional_to_q(gear):
         assert d2[i, 4] / d1[i, 4] == pytest.approx(2.0, rel=0.05)
     # the response covariance is that of A_eq
     P = one.covariance
-    resid = one.matrix @ P + P @ one.matrix.T + float(lz.disturbance_intensity(params, q)[0]) * np.outer(lz.NOISE_INPUT,
-                                                                                                lz.NOISE_INPUT)
+    resid = one.matrix @ P + P @ one.matrix.T + float(lz.disturbance_intensity(params, q)[0]) * np.outer(
+        DISTURBANCE_INPUT, DISTURBANCE_INPUT)
     assert np.abs(resid).max() <= 1e-9 * np.abs(one.matrix @ P).max()
 
 
@@ -138,7 +138,7 @@ def test_lyapunov_covariance_matches_a_long_linear_simulation(gear):
     P = lz.lyapunov_covariance(A, W)
     h, n_steps, n_paths = 0.01, 1000, 4000                     # 10 s >> 1/(zeta omega) = 0.2 s
     F = scipy.linalg.expm(A * h)
-    Lq = psd_factor(process_noise_covariance(A, lz.NOISE_INPUT, W, h))
+    Lq = psd_factor(process_noise_covariance(A, DISTURBANCE_INPUT, W, h))
     rng = np.random.default_rng(11)
     x = np.zeros((n_paths, 6))
     for _ in range(n_steps):
@@ -150,13 +150,14 @@ def test_lyapunov_covariance_matches_a_long_linear_simulation(gear):
     np.testing.assert_allclose(S / np.outer(sd, sd), P / np.outer(sd, sd), atol=0.07)
 
 
-def test_wrapper_reproduces_the_bench_forward_model_at_small_amplitude(gear):
-    """With A_eq -> J (q -> 0) the wrapper's expected-Welch features are bench.predict_features's."""
+def test_statistical_forward_model_reproduces_the_jacobian_one_at_small_amplitude(gear):
+    """With A_eq -> J (q -> 0) the expected-Welch features of linearisation="statistical" are the Jacobian's."""
     runs = bench.BenchRuns.from_records(gear, [{"strut_outer_length": 0.14, "speed": 10.0, "noise_psd": 0.0}])
     th = bench.nominal_coefficients(gear, "paper")
     th["q"] = 1e-13
-    ref = bench.predict_features(gear, runs, th)
-    got, lin = lz.predict_features_linearised(gear, runs, th)
+    ref = bench.predict_channels(gear, runs, th, bending=False)
+    got = bench.predict_channels(gear, runs, th, bending=False, linearisation="statistical")
+    lin = lz.statistical_linearisation(bench.bench_parameters(gear, runs, th), th["q"])
     assert lin.converged.all() and got.stable.all()
     assert got.frequency_hz[0] == pytest.approx(ref.frequency_hz[0], abs=1e-7)
     assert got.amplitude[0] == pytest.approx(ref.amplitude[0], rel=1e-6)

@@ -13,15 +13,14 @@ import pytest
 import scipy.linalg
 
 from calibration.errors import ConditionError
-from calibration.model import jacobian
+from calibration.linearise import lyapunov_covariance
+from calibration.model import DISTURBANCE_INPUT, jacobian
 from calibration.simulate import dominant_frequency, etd2_coefficients, process_noise_covariance
 from calibration.synth import (
     GENERATOR_STEP,
-    NOISE_INPUT,
     Truth,
-    bench_parameters,
+    condition_parameters,
     nominal_truth,
-    stationary_covariance,
     synth_record,
 )
 
@@ -33,7 +32,7 @@ def test_nominal_truth_is_the_spec_values(bench_gear):
 
 
 def test_condition_mapping_c_theta_enters_as_C_theta(bench_gear):
-    p = bench_parameters(bench_gear, 0.14, 10.0, truth={"c_theta": 0.25, "k_lambda": 0.8})
+    p = condition_parameters(bench_gear, 0.14, 10.0, truth={"c_theta": 0.25, "k_lambda": 0.8})
     assert p["C_theta"] == pytest.approx(0.25) and p["C_sh"] == 0.0
     assert p["k_lambda"] == pytest.approx(0.8) and p["C_phi"] == pytest.approx(3.0)
     assert p.variant == "paper"
@@ -41,13 +40,13 @@ def test_condition_mapping_c_theta_enters_as_C_theta(bench_gear):
 
 def test_exact_discretisation_keeps_the_stationary_covariance(bench_gear):
     """Sigma_inf = e^{Ah} Sigma_inf e^{A^T h} + Q_d: the linear part of the generator is stationary from the start."""
-    A = jacobian(bench_parameters(bench_gear, 0.17, 20.0))
+    A = jacobian(condition_parameters(bench_gear, 0.17, 20.0))
     W = 0.5 * 1e-6 * 20.0
-    S = stationary_covariance(A, W)
-    np.testing.assert_allclose(A @ S + S @ A.T + W * np.outer(NOISE_INPUT, NOISE_INPUT), 0.0,
+    S = lyapunov_covariance(A, W)
+    np.testing.assert_allclose(A @ S + S @ A.T + W * np.outer(DISTURBANCE_INPUT, DISTURBANCE_INPUT), 0.0,
                                atol=1e-9 * np.abs(A @ S).max())
     E = etd2_coefficients(A, GENERATOR_STEP).expA
-    Q = process_noise_covariance(A, NOISE_INPUT, W, GENERATOR_STEP)
+    Q = process_noise_covariance(A, DISTURBANCE_INPUT, W, GENERATOR_STEP)
     np.testing.assert_allclose(E @ S @ E.T + Q, S, rtol=1e-6, atol=1e-9 * np.abs(S).max())
 
 
@@ -57,7 +56,7 @@ def _predicted_variance(A: np.ndarray, q: float, V: float, z_m: float, noise_rms
     Var(s^2) ~ (2/T) int R(tau)^2 dtau (Gaussian process); int_0^inf R^2 = c X c^T with
     A X + X A^T + (Sigma c^T)(c Sigma) = 0. White measurement noise adds sigma_n^2 and 2 sigma_n^4 / n.
     """
-    S = stationary_covariance(A, 0.5 * q * V)
+    S = lyapunov_covariance(A, 0.5 * q * V)
     c = np.zeros(6)
     c[3] = z_m
     var = float(c @ S @ c)
@@ -70,7 +69,7 @@ def _predicted_variance(A: np.ndarray, q: float, V: float, z_m: float, noise_rms
 def test_stable_record_variance_matches_lyapunov(bench_gear, L1, V):
     y, meta = synth_record(bench_gear, L1, V, duration=60.0, seed=11)
     assert meta["linearly_stable"] and meta["start"] == "stationary" and meta["pre_roll"] == 2.0
-    A = jacobian(bench_parameters(bench_gear, L1, V))
+    A = jacobian(condition_parameters(bench_gear, L1, V))
     var, sd = _predicted_variance(A, 1e-6, V, 0.08, meta["noise_rms"], 60.0, y.size)
     z = (y.var() - var) / sd
     assert abs(z) < 3.5, (y.var(), var, sd)
