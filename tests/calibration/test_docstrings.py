@@ -26,7 +26,7 @@ import pytest
 
 import calibration
 
-MODULES = sorted(m.name for m in pkgutil.iter_modules(calibration.__path__, "calibration."))
+MODULES = sorted(m.name for m in pkgutil.walk_packages(calibration.__path__, "calibration."))
 
 _QUANTITY = re.compile(
     r"(float|(np\.|numpy\.)?ndarray|(npt\.)?ArrayLike|(npt\.)?NDArray\[.*\]"

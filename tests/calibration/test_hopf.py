@@ -313,9 +313,9 @@ def test_bad_requests(paper_gear):
 
 
 def test_compiled_and_python_correctors_agree(paper_gear, monkeypatch, vf_diagram):
-    import calibration.hopf as hopf
+    import calibration.hopf.defining as defining
 
-    monkeypatch.setattr(hopf, "_COMPILED_CORRECTOR", False)
+    monkeypatch.setattr(defining, "_COMPILED_CORRECTOR", False)
     slow = hopf_curves(paper_gear, *VF_BOX, strut_outer_length=1.688)
     assert [(c.closed, len(c.points)) for c in slow.curves] == [(c.closed, len(c.points)) for c in vf_diagram.curves]
     for a, b in zip(slow.curves, vf_diagram.curves, strict=True):
