@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration._numbers import finite_or_none
 from calibration.bench import (
     BenchRuns,
     Channel,
@@ -365,22 +366,23 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
             J = ((vals[1:p + 1] - vals[p + 1:]) / (2 * _FD_STEP)).T
             std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
 
-    def num(v: float) -> float | None:
-        return float(v) if math.isfinite(v) else None
-
     val = dict(zip(_FEATURE_KEYS, v0, strict=True))
     sd = dict(zip(_FEATURE_KEYS, std, strict=True))
     return {
         "source": source, "frequency_hz": float(val["frequency_hz"]), "amplitude": float(val["amplitude"]),
-        "frequency_std": num(sd["frequency_hz"]), "amplitude_std": num(sd["amplitude"]),
+        "frequency_std": finite_or_none(sd["frequency_hz"]), "amplitude_std": finite_or_none(sd["amplitude"]),
         "bending": {"available": bool(math.isfinite(val["bending_frequency_hz"])),
-                    "frequency_hz": num(val["bending_frequency_hz"]), "frequency_std": num(sd["bending_frequency_hz"]),
-                    "amplitude": num(val["bending_amplitude"]), "amplitude_std": num(sd["bending_amplitude"]),
-                    "zeta": num(val["bending_zeta"]), "zeta_std": num(sd["bending_zeta"])},
+                    "frequency_hz": finite_or_none(val["bending_frequency_hz"]),
+                    "frequency_std": finite_or_none(sd["bending_frequency_hz"]),
+                    "amplitude": finite_or_none(val["bending_amplitude"]),
+                    "amplitude_std": finite_or_none(sd["bending_amplitude"]),
+                    "zeta": finite_or_none(val["bending_zeta"]), "zeta_std": finite_or_none(sd["bending_zeta"])},
         "torsion": {"radius": PREDICTED_TORSION_RADIUS,
-                    "frequency_hz": num(val["torsion_frequency_hz"]), "frequency_std": num(sd["torsion_frequency_hz"]),
-                    "amplitude": num(val["torsion_amplitude"]), "amplitude_std": num(sd["torsion_amplitude"]),
-                    "zeta": num(val["torsion_zeta"]), "zeta_std": num(sd["torsion_zeta"])},
+                    "frequency_hz": finite_or_none(val["torsion_frequency_hz"]),
+                    "frequency_std": finite_or_none(sd["torsion_frequency_hz"]),
+                    "amplitude": finite_or_none(val["torsion_amplitude"]),
+                    "amplitude_std": finite_or_none(sd["torsion_amplitude"]),
+                    "zeta": finite_or_none(val["torsion_zeta"]), "zeta_std": finite_or_none(sd["torsion_zeta"])},
     }
 
 

@@ -35,6 +35,7 @@ import scipy.linalg
 import scipy.signal
 from numba import njit
 
+from calibration._numbers import finite_or_none
 from calibration.errors import ConditionError
 from calibration.gear import Gear, load_gear
 from calibration.model import IDX, STATE, ModelParameters, jacobian_point, model_parameters, rhs_point
@@ -607,15 +608,14 @@ class Oscillation:
 
     def to_dict(self) -> dict:
         """Plain-Python form (JSON-ready; NaN becomes None)."""
-        def num(v: float) -> float | None:
-            return None if v is None or not math.isfinite(v) else float(v)
-
         return {
             "outcome": self.outcome, "reason": self.reason, "reference": self.reference,
-            "window": [num(self.window[0]), num(self.window[1])], "n_cycles": int(self.n_cycles),
-            "growth_rate": num(self.growth_rate), "growth_per_cycle": num(self.growth_per_cycle),
-            "amplitude_spread": num(self.amplitude_spread), "frequency_hz": num(self.frequency_hz),
-            "dofs": {k: {"amplitude": num(v.amplitude), "frequency_hz": num(v.frequency_hz), "mean": num(v.mean)}
+            "window": [finite_or_none(self.window[0]), finite_or_none(self.window[1])], "n_cycles": int(self.n_cycles),
+            "growth_rate": finite_or_none(self.growth_rate), "growth_per_cycle": finite_or_none(self.growth_per_cycle),
+            "amplitude_spread": finite_or_none(self.amplitude_spread),
+            "frequency_hz": finite_or_none(self.frequency_hz),
+            "dofs": {k: {"amplitude": finite_or_none(v.amplitude), "frequency_hz": finite_or_none(v.frequency_hz),
+                         "mean": finite_or_none(v.mean)}
                      for k, v in self.dofs.items()},
         }
 
@@ -944,11 +944,9 @@ class Convergence:
 
     def to_dict(self) -> dict:
         """Plain-Python form (NaN -> None)."""
-        def num(v: float) -> float | None:
-            return None if not math.isfinite(v) else float(v)
-
-        return {"dof": self.dof, "peak_time": num(self.peak_time), "peak": num(self.peak),
-                "decay_rate": num(self.decay_rate), "convergence_time": num(self.convergence_time),
+        return {"dof": self.dof, "peak_time": finite_or_none(self.peak_time), "peak": finite_or_none(self.peak),
+                "decay_rate": finite_or_none(self.decay_rate),
+                "convergence_time": finite_or_none(self.convergence_time),
                 "fraction": self.fraction, "converged": self.converged}
 
 

@@ -14,6 +14,8 @@ from typing import Any
 from sqlalchemy import DateTime
 from sqlalchemy.types import TypeDecorator
 
+from calibration._numbers import finite_or_none
+
 __all__ = ["ID_PATTERN", "MAX_ID", "UTCDateTime", "code_version", "decimal_pattern", "finite_or_none", "jsonable",
            "utcnow"]
 
@@ -39,17 +41,6 @@ def decimal_pattern(top: int) -> str:
 
 #: The ids 1..:data:`MAX_ID` as a pattern.
 ID_PATTERN = decimal_pattern(MAX_ID)
-
-
-def finite_or_none(x: Any) -> float | None:
-    """``x`` as a float, or None when it is None, NaN or infinite (JSON has no NaN)."""
-    if x is None:
-        return None
-    try:
-        f = float(x)
-    except (TypeError, ValueError):
-        return None
-    return f if math.isfinite(f) else None
 
 
 def jsonable(x: Any) -> Any:

@@ -11,6 +11,7 @@ import typer
 from calibration.model import STATE, model_parameters
 from calibration.stability import modes as compute_modes
 from service.cli.app import GEAR_HELP, SET_HELP, app, emit, fail, gear_and_overrides
+from service.common import finite_or_none
 
 _UNITS = ("rad", "rad/s", "rad", "rad/s", "m", "m")
 
@@ -29,10 +30,6 @@ def _parse_x0(text: str | None) -> tuple[float, ...]:
         fail(f"--x0 {text!r}: expected six finite numbers (theta, theta_dot, phi, phi_dot, Delta_L, Delta_R), "
              f"got {len(values)}")
     return values
-
-
-def _num(v: float | None) -> float | None:
-    return None if v is None or not math.isfinite(v) else float(v)
 
 
 def write_history_csv(path: Path, t: np.ndarray, x: np.ndarray) -> None:
@@ -113,13 +110,13 @@ def simulate(
         d = osc.dofs[name]
         unit = "rad" if name in ("theta", "phi") else "m"
         peaks = ", ".join(f"{p.frequency_hz:.3f}" for p in spec.peaks[name]) if spec is not None else ""
-        amp = f"{d.amplitude:.4e} {unit}" if _num(d.amplitude) is not None else "-"
-        fq = f"{d.frequency_hz:9.4f}" if _num(d.frequency_hz) is not None else "        -"
+        amp = f"{d.amplitude:.4e} {unit}" if finite_or_none(d.amplitude) is not None else "-"
+        fq = f"{d.frequency_hz:9.4f}" if finite_or_none(d.frequency_hz) is not None else "        -"
         lines.append(f"  {name:8s} {amp:>16s}   {fq}        {peaks}")
     if conv.converged:
         lines.append(f"  theta envelope below {conv.fraction:.0%} of its maximum after {conv.convergence_time:.3f} s; "
                      f"envelope decay rate {conv.decay_rate:.4f} 1/s")
-    elif _num(conv.decay_rate) is not None:
+    elif finite_or_none(conv.decay_rate) is not None:
         lines.append(f"  theta envelope not below {conv.fraction:.0%} of its maximum within the record; "
                      f"envelope decay rate {conv.decay_rate:+.4f} 1/s")
     for label, path in (("csv", csv), ("png", png), ("svg", svg)):

@@ -7,7 +7,6 @@ one transaction (:mod:`service.ingest.persistence`), and never edited.
 
 from __future__ import annotations
 
-import math
 from datetime import datetime
 from typing import Any
 
@@ -28,7 +27,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
-from service.common import UTCDateTime, utcnow
+from service.common import UTCDateTime, finite_or_none, utcnow
 from service.tables.base import Base, JSONType
 
 
@@ -336,13 +335,10 @@ class Features(Base):
 
     def summary(self) -> dict[str, Any]:
         """The scalar features as a JSON-serialisable dict (NaN for an unresolved zeta becomes None)."""
-        def num(x: float | None) -> float | None:
-            return None if x is None or not math.isfinite(x) else float(x)
-
         return {
             "algorithm_version": self.algorithm_version,
-            "frequency_hz": num(self.frequency_hz), "frequency_std": num(self.frequency_std),
-            "amplitude": num(self.amplitude), "amplitude_std": num(self.amplitude_std),
-            "zeta": num(self.zeta), "zeta_std": num(self.zeta_std),
+            "frequency_hz": finite_or_none(self.frequency_hz), "frequency_std": finite_or_none(self.frequency_std),
+            "amplitude": finite_or_none(self.amplitude), "amplitude_std": finite_or_none(self.amplitude_std),
+            "zeta": finite_or_none(self.zeta), "zeta_std": finite_or_none(self.zeta_std),
             "resolved": bool(self.resolved), "flags": list(self.flags or []), "n_segments": int(self.n_segments),
         }
