@@ -41,8 +41,8 @@ from typing import Any
 
 import lmfit
 import numpy as np
-from scipy import stats
 
+from calibration._numbers import finite_or_none
 from calibration.bench import (
     BenchRuns,
     ChannelFits,
@@ -58,7 +58,29 @@ from calibration.bench import (
     thread_map,
     tiled_runs,
 )
-from calibration.errors import ShimmyError
+from calibration.fit_features import (  # noqa: F401 -- the feature vocabulary and measurements, re-exported
+    _COLUMNS,
+    CORRELATION_SHRINKAGE,
+    FEATURE_GROUPS,
+    FEATURE_NAMES,
+    FEATURES,
+    CalibrationError,
+    MeasuredChannels,
+    MeasuredFeatures,
+    default_vary,
+    select_features,
+)
+from calibration.fit_report import (  # noqa: F401 -- the report's public names, re-exported
+    CHI2_RANGE,
+    FEATURE_ROLE,
+    PIN_FACTOR,
+    chi_square_statistics,
+    correlation_note,
+    fit_warnings,
+    identifiability_summary,
+    left_out_words,
+    residual_rows,
+)
 from calibration.gear import SCHEMA, SWITCHES, Gear
 
 DEFAULT_VARY = ("k_lambda", "c_theta", "q")
@@ -84,311 +106,6 @@ DEFAULT_LINEARISATION = "jacobian"
 #: parameters and relative change of chi^2 [-].
 FIT_XTOL = 1e-5
 FIT_FTOL = 1e-5
-#: Shrinkage of a run's jackknife feature correlation towards the identity (the sampling noise of a correlation
-#: from M = 11-35 replicates is about 1/sqrt(M), 0.17-0.3) [-].
-CORRELATION_SHRINKAGE = 0.1
-FEATURES = ("frequency", "amplitude", "zeta")
-#: Every feature a channel can contribute, in residual order within a channel.
-FEATURE_NAMES = ("lateral.frequency", "lateral.amplitude", "lateral.zeta",
-                 "bending.frequency", "bending.amplitude", "bending.zeta",
-                 "torsion.frequency", "torsion.amplitude", "torsion.zeta")
-#: Feature groups accepted by ``features=``.
-FEATURE_GROUPS = {"main": FEATURE_NAMES[0:3], "lateral": FEATURE_NAMES[0:3], "bending": FEATURE_NAMES[3:6],
-                  "torsion": FEATURE_NAMES[6:9]}
-#: In words: what each feature mainly pins (BENCH.md 9.2-9.3); used in the identifiability report.
-FEATURE_ROLE = {
-    "lateral.frequency": "f_d of the lateral spot (shimmy-mode frequency, weakly k_lambda)",
-    "lateral.amplitude": "A_d of the lateral spot (~ sqrt(q) k_lambda^0.8 over c_theta)",
-    "lateral.zeta": "zeta_d of the lateral spot (shimmy-mode damping: c_theta)",
-    "bending.frequency": "f_b of the lateral spot (bending mode K_phi/I_phi)",
-    "bending.amplitude": "A_b of the lateral spot (~ sqrt(q) k_lambda over C_phi)",
-    "bending.zeta": "zeta_b of the lateral spot (~ C_phi / 2 sqrt(K_phi I_phi))",
-    "torsion.frequency": "f_d of the torsion spot",
-    "torsion.amplitude": "A_d of the torsion spot (~ sqrt(q), free of k_lambda)",
-    "torsion.zeta": "zeta_d of the torsion spot (c_theta)",
-}
-_CALIBRATED_ORDER = ("k_lambda", "c_theta", "C_phi", "q")
-
-
-def select_features(features: Sequence[str] | str | None) -> tuple[str, ...] | None:
-    """Expand a feature selection ``features``: group names (``main``/``lateral``, ``bending``, ``torsion``) and single
-    names of :data:`FEATURE_NAMES`, comma-separated or as a sequence; None means every feature present.
-
-    Raises
-    ------
-    CalibrationError
-        For an unknown name.
-    """
-    if features is None:
-        return None
-    items = [x.strip() for x in features.split(",")] if isinstance(features, str) else list(features)
-    out: list[str] = []
-    for item in items:
-        if not item:
-            continue
-        if item in FEATURE_GROUPS:
-            out.extend(FEATURE_GROUPS[item])
-        elif item in FEATURE_NAMES:
-            out.append(item)
-        else:
-            raise CalibrationError(f"features: unknown feature {item!r}; expected a group "
-                                   f"({', '.join(FEATURE_GROUPS)}) or one of {', '.join(FEATURE_NAMES)}")
-    if not out:
-        raise CalibrationError("features: the selection is empty")
-    return tuple(dict.fromkeys(out))
-
-
-def default_vary(features: Sequence[str]) -> tuple[str, ...]:
-    """The coefficients the given features identify (module docstring, BENCH.md 9.2-9.3).
-
-    Any main feature (``lateral.*`` or ``torsion.*``) -> k_lambda, c_theta, q; any ``bending.*`` feature ->
-    additionally C_phi (and k_lambda, q).
-
-    Parameters
-    ----------
-    features : sequence of str
-        Feature names of :data:`FEATURE_NAMES` that enter the fit.
-    """
-    names: set[str] = set()
-    for feat in features:
-        group = feat.split(".")[0]
-        if group in ("lateral", "torsion"):
-            names.update(("k_lambda", "c_theta", "q"))
-        elif group == "bending":
-            names.update(("k_lambda", "C_phi", "q"))
-    return tuple(n for n in _CALIBRATED_ORDER if n in names)
-
-
-class CalibrationError(ShimmyError):
-    """A calibration that cannot be set up (unknown parameter, no usable runs, bad bounds)."""
-
-
-@dataclass(frozen=True)
-class MeasuredFeatures:
-    """Measured features of N runs with their standard uncertainties (BENCH.md section 5.3), arrays (N,).
-
-    ``zeta``/``zeta_std`` are NaN where the measured peak is unresolved.
-    """
-
-    frequency_hz: np.ndarray
-    frequency_std: np.ndarray
-    amplitude: np.ndarray
-    amplitude_std: np.ndarray
-    zeta: np.ndarray
-    zeta_std: np.ndarray
-    resolved: np.ndarray
-
-    @classmethod
-    def from_features(cls, items: Sequence[Any]) -> MeasuredFeatures:
-        """From ``items``, one per run: :class:`calibration.spectrum.Features` objects (or dicts with the same
-        keys)."""
-        def col(name: str) -> np.ndarray:
-            out = []
-            for it in items:
-                v = it[name] if isinstance(it, Mapping) else getattr(it, name)
-                out.append(np.nan if v is None else float(v))
-            return np.asarray(out)
-
-        resolved = np.asarray([bool(it["resolved"] if isinstance(it, Mapping) else it.resolved) for it in items])
-        return cls(col("frequency_hz"), col("frequency_std"), col("amplitude"), col("amplitude_std"),
-                   col("zeta"), col("zeta_std"), resolved)
-
-
-    def to_channels(self) -> MeasuredChannels:
-        """As one lateral channel per run without bending features."""
-        n = self.frequency_hz.size
-        nan = np.full(n, np.nan)
-        return MeasuredChannels(("lateral",) * n, self.frequency_hz, self.frequency_std, self.amplitude,
-                                self.amplitude_std, self.zeta, self.zeta_std, self.resolved,
-                                nan, nan, nan, nan, nan, nan, np.zeros(n, dtype=bool))
-
-
-@dataclass(frozen=True)
-class MeasuredChannels:
-    """Measured features of every channel of N runs, arrays (C,) in the order of
-    :meth:`calibration.bench.BenchRuns.channel_table` (run order, then channel order).
-
-    Attributes
-    ----------
-    role : tuple[str, ...]
-        ``lateral`` or ``torsion`` per channel (must match the runs' channel table).
-    frequency_hz, frequency_std : numpy.ndarray
-        Main f_d and its uncertainty [Hz].
-    amplitude, amplitude_std : numpy.ndarray
-        Main A_d and its uncertainty [m/s].
-    zeta, zeta_std : numpy.ndarray
-        Main zeta_d and its uncertainty [-], NaN where unresolved.
-    resolved : numpy.ndarray
-        bool, the main peak is resolved.
-    bending_frequency_hz, bending_frequency_std : numpy.ndarray
-        f_b and u(f_b) [Hz]; NaN where unavailable (torsion channels, ``bending_unavailable``).
-    bending_amplitude, bending_amplitude_std : numpy.ndarray
-        A_b and u(A_b) [m/s].
-    bending_zeta, bending_zeta_std : numpy.ndarray
-        zeta_b and u(zeta_b) [-].
-    bending_available : numpy.ndarray
-        bool, the channel has bending features.
-    correlation : numpy.ndarray or None
-        (6 C, 6 C) correlation of the features' errors [-], slots in channel order then
-        :data:`calibration.channels.FEATURE_SLOTS` order: the runs' jackknife correlations
-        (:func:`calibration.channels.feature_correlation`) on the diagonal blocks, NaN where unknown (other
-        runs are independent); the calibration's standard errors carry it (sandwich). None: every feature
-        independent.
-    reasons : tuple of dict or None
-        Per channel, why a feature cannot be read: ``{slot: reason}`` with the slots of
-        :data:`calibration.channels.FEATURE_SLOTS` (e.g. ``{"frequency": "edge: no valid peak"}``); only the
-        slots that cannot be read appear. None: no reasons recorded (the calibration then words them from
-        the values: missing value, missing uncertainty, unresolved peak).
-
-    A feature that cannot be read (its value or its u not finite, an ``edge`` main peak, an unresolved
-    peak's zeta, a bending peak that is unavailable) is left out of the fit on its own: the channel's other
-    features and the run's other channels still count (:meth:`readable`).
-    """
-
-    role: tuple
-    frequency_hz: np.ndarray
-    frequency_std: np.ndarray
-    amplitude: np.ndarray
-    amplitude_std: np.ndarray
-    zeta: np.ndarray
-    zeta_std: np.ndarray
-    resolved: np.ndarray
-    bending_frequency_hz: np.ndarray
-    bending_frequency_std: np.ndarray
-    bending_amplitude: np.ndarray
-    bending_amplitude_std: np.ndarray
-    bending_zeta: np.ndarray
-    bending_zeta_std: np.ndarray
-    bending_available: np.ndarray
-    correlation: np.ndarray | None = None
-    reasons: tuple | None = None
-
-    @property
-    def size(self) -> int:
-        """Number of channels C."""
-        return len(self.role)
-
-    def readable(self) -> np.ndarray:
-        """(C, 6) bool: the feature slot (main f_d, A_d, zeta_d, bending f_b, A_b, zeta_b) has a finite value
-        and a finite, positive uncertainty (amplitudes also > 0; zeta only for a resolved peak; bending only
-        where available)."""
-        def ok(value: np.ndarray, std: np.ndarray) -> np.ndarray:
-            with np.errstate(invalid="ignore"):
-                return np.isfinite(value) & np.isfinite(std) & (std > 0)
-
-        with np.errstate(invalid="ignore"):
-            pos_a = self.amplitude > 0
-            pos_b = self.bending_amplitude > 0
-        b = np.asarray(self.bending_available, dtype=bool)
-        return np.stack([ok(self.frequency_hz, self.frequency_std),
-                         ok(self.amplitude, self.amplitude_std) & pos_a,
-                         ok(self.zeta, self.zeta_std) & np.asarray(self.resolved, dtype=bool),
-                         b & ok(self.bending_frequency_hz, self.bending_frequency_std),
-                         b & ok(self.bending_amplitude, self.bending_amplitude_std) & pos_b,
-                         b & ok(self.bending_zeta, self.bending_zeta_std)], axis=1)
-
-    def reason(self, c: int, slot: int) -> str:
-        """Why feature slot ``slot`` (0-5, :data:`calibration.channels.FEATURE_SLOTS` order) of channel ``c``
-        cannot be read, in words (the recorded reason, else one from the values)."""
-        from calibration.channels import FEATURE_SLOTS
-
-        recorded = (self.reasons[c] or {}).get(FEATURE_SLOTS[slot]) if self.reasons is not None else None
-        if recorded:
-            return str(recorded)
-        if slot >= 3 and not self.bending_available[c]:
-            return "bending peak unavailable"
-        value, std = [(self.frequency_hz, self.frequency_std), (self.amplitude, self.amplitude_std),
-                      (self.zeta, self.zeta_std), (self.bending_frequency_hz, self.bending_frequency_std),
-                      (self.bending_amplitude, self.bending_amplitude_std),
-                      (self.bending_zeta, self.bending_zeta_std)][slot]
-        if slot == 2 and not self.resolved[c]:
-            return _UNRESOLVED
-        if not np.isfinite(value[c]):
-            return "not measured"
-        if slot in (1, 4) and not value[c] > 0:
-            return "amplitude not positive"
-        return "no uncertainty"
-
-    @classmethod
-    def from_features(cls, roles: Sequence[str], main: Sequence[Any],
-                      bending: Sequence[Any | None] | None = None,
-                      correlations: Sequence[Any | None] | None = None) -> MeasuredChannels:
-        """From the channels' ``roles`` (``lateral``/``torsion``), their ``main`` features
-        (:class:`calibration.spectrum.Features` or dicts), optionally their ``bending`` features
-        (:class:`calibration.bending.BendingFeatures`, dicts, or None for none) and, optionally,
-        ``correlations``: one per run in run order (:func:`calibration.channels.feature_correlation`,
-        (6 c, 6 c) [-] for its c channels; None for the whole argument: independent)."""
-        n = len(roles)
-        if len(main) != n:
-            raise CalibrationError(f"{len(main)} main feature sets for {n} channels")
-        reasons: list[dict[str, str]] = [{} for _ in range(n)]
-        items = []
-        for i, it in enumerate(main):
-            if it is None:          # a channel without main features: every main slot missing
-                reasons[i].update({k: "no main features" for k in _COLUMNS})
-                it = _NO_FEATURES
-            flags = (it.get("flags") if isinstance(it, Mapping) else getattr(it, "flags", None)) or ()
-            if "edge" in flags:     # no valid peak (calibration.spectrum.FLAGS): f_d, A_d are display values
-                reasons[i].update({k: "edge: no valid peak" for k in _COLUMNS})
-                it = {**_NO_FEATURES, "frequency_hz": _get(it, "frequency_hz"), "amplitude": _get(it, "amplitude")}
-            elif not (it.get("resolved") if isinstance(it, Mapping) else getattr(it, "resolved", False)):
-                reasons[i].setdefault("zeta", _UNRESOLVED)
-            items.append(it)
-        m = MeasuredFeatures.from_features(items)
-        cols = {k: np.full(n, np.nan) for k in ("f", "fs", "a", "as", "z", "zs")}
-        ok = np.zeros(n, dtype=bool)
-        for i, b in enumerate(bending or [None] * n):
-            if b is None:
-                if roles[i] == "lateral":
-                    reasons[i].update({f"bending.{k}": "bending features not computed" for k in _COLUMNS})
-                continue
-            get = (lambda key, b=b: b.get(key)) if isinstance(b, Mapping) else (lambda key, b=b: getattr(b, key))
-            if not get("available"):
-                why = get("reason")
-                reasons[i].update({f"bending.{k}": f"bending peak unavailable{': ' + str(why) if why else ''}"
-                                   for k in _COLUMNS})
-                continue
-            ok[i] = True
-            for k, key in (("f", "frequency_hz"), ("fs", "frequency_std"), ("a", "amplitude"),
-                           ("as", "amplitude_std"), ("z", "zeta"), ("zs", "zeta_std")):
-                v = get(key)
-                cols[k][i] = np.nan if v is None else float(v)
-        corr = None
-        if correlations is not None:
-            corr = np.full((6 * n, 6 * n), np.nan)
-            at = 0
-            for R in correlations:
-                if R is None:
-                    raise CalibrationError("a correlation of None inside correlations: give None for all runs, "
-                                           "or a (6 c, 6 c) matrix (NaN where unknown) for every run")
-                R = np.asarray(R, dtype=float)
-                k = R.shape[0]
-                if R.shape != (k, k) or k % 6 or at + k > 6 * n:
-                    raise CalibrationError(f"correlation of shape {R.shape} does not fit the {n} channels")
-                corr[at:at + k, at:at + k] = R
-                at += k
-            if at != 6 * n:
-                raise CalibrationError(f"the correlations cover {at // 6} channels, not {n}")
-        return cls(tuple(roles), m.frequency_hz, m.frequency_std, m.amplitude, m.amplitude_std, m.zeta,
-                   m.zeta_std, m.resolved, cols["f"], cols["fs"], cols["a"], cols["as"], cols["z"], cols["zs"], ok,
-                   corr, tuple(reasons))
-
-    def present(self) -> tuple[str, ...]:
-        """The feature names these measurements can contribute: those that some channel can read
-        (:meth:`readable`), in :data:`FEATURE_NAMES` order."""
-        have = self.readable()
-        out = []
-        for name in FEATURE_NAMES:
-            group, feat = name.split(".")
-            j = _COLUMNS.index(feat)
-            if group == "bending":
-                rows = np.array([r == "lateral" for r in self.role], dtype=bool)
-                j += 3
-            else:
-                rows = np.array([r == group for r in self.role], dtype=bool)
-            if np.any(rows & have[:, j]):
-                out.append(name)
-        return tuple(out)
 
 
 def start_values(gear: Gear, variant: str | None = None) -> dict[str, float]:
@@ -404,18 +121,6 @@ def _is_positive(name: str) -> bool:
         return True
     spec = SCHEMA.get(name)
     return spec is not None and spec.lo >= 0.0
-
-
-_COLUMNS = ("frequency", "amplitude", "zeta")
-#: The reason an unresolved peak (a tone: a limit cycle) has no zeta_d (BENCH.md 5.2 step 3).
-_UNRESOLVED = "unresolved peak (a tone): no zeta_d"
-#: Main features of a channel that has none (every value missing).
-_NO_FEATURES = {"frequency_hz": None, "frequency_std": None, "amplitude": None, "amplitude_std": None,
-                "zeta": None, "zeta_std": None, "resolved": False}
-
-
-def _get(item: Any, key: str) -> Any:
-    return item.get(key) if isinstance(item, Mapping) else getattr(item, key)
 
 
 @dataclass
@@ -699,8 +404,8 @@ def _clean(x: Any) -> Any:
         return [_clean(v) for v in x]
     if isinstance(x, np.generic):
         x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
+    if isinstance(x, float):
+        return finite_or_none(x)
     return x
 
 
@@ -815,7 +520,7 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         raise CalibrationError(
             f"{n_res} feature residuals cannot determine {len(vary)} parameters: a calibration needs at least "
             f"{len(vary) + 1} (one per varied parameter + 1); {len(left_out)} selected features could not be "
-            f"read" + (f" ({_left_out_words(left_out)})" if left_out else ""))
+            f"read" + (f" ({left_out_words(left_out)})" if left_out else ""))
 
     def fcn(p: lmfit.Parameters) -> np.ndarray:
         return problem.residual([p[_pname(n)].value for n in vary])
@@ -860,7 +565,8 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
                                    bounds=(lower, upper))
     else:
         ident, J = identifiability(problem, best, return_jacobian=True)
-    ident["correlation"] = _correlation_note(problem)
+    ident["correlation"] = correlation_note(problem.correlation_of(), problem.mask(), runs.channel_table().run,
+                                            runs.size)
     jtj = J.T @ J
     cov = np.linalg.inv(jtj) if np.linalg.cond(jtj) < 1e14 else None
     cov_independent = cov
@@ -883,14 +589,14 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         corr = cov / np.outer(d, d)
         correlation = {a: {b: float(corr[i, j]) for j, b in enumerate(vary)} for i, a in enumerate(vary)}
 
-    residuals = _residual_rows(problem, final)
+    residuals = residual_rows(runs, final, problem.residual_blocks(final), problem.mask(), problem.column_names())
 
     fit_stats = chi_square_statistics(float(out.chisqr), J, R)
-    warnings = _warnings(out, estimates, correlation, ident, fit_stats)
+    warnings = fit_warnings(out, estimates, correlation, ident, fit_stats)
     if left_out:
         warnings.append(f"{len(left_out)} of {len(left_out) + n_res} selected features could not be read and were "
                         f"left out (each alone; the channels' other features were used): "
-                        f"{_left_out_words(left_out)}")
+                        f"{left_out_words(left_out)}")
     post = None
     if posterior:
         post = _posterior(problem, out.params, vary, cov, posterior_steps, posterior_walkers, seed, posterior_exact,
@@ -912,149 +618,6 @@ def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | Measured
         linearisation=("jacobian" if linearisation is None else linearisation if isinstance(linearisation, str)
                        else getattr(linearisation, "__name__", "callable")), njev=problem.njev,
         left_out=left_out, fit_statistics=fit_stats)
-
-
-#: Two-sided probability outside which chi^2 is reported as improbable [-].
-CHI2_RANGE = 0.95
-
-
-def chi_square_statistics(chisqr: float, J: np.ndarray, R: np.ndarray | None = None) -> dict:
-    """How probable a fit's chi^2 is, for independent features and with their correlation.
-
-    With n residuals r = (measured - predicted)/u and p fitted parameters, chi^2 = sum r^2. If every u is
-    right and the features are independent, chi^2 ~ chi^2_(n - p): the fit's dof. The features of one run
-    are correlated (correlation R, :meth:`_Problem.correlation_of`); the fit still weighs each by 1/u, so
-    chi^2 = r^T P r with the residual projector P = I - J (J^T J)^-1 J^T and r ~ N(0, R): a weighted sum of
-    chi^2_1 with the eigenvalues of A = P R P. Its mean is tr A (= n - p when R = I) and its variance
-    2 tr A^2, larger than 2 (n - p) when features move together. It is approximated by c chi^2_nu
-    (Satterthwaite) with c = tr A^2 / tr A and the effective dof nu = (tr A)^2 / tr A^2: the number of
-    independent pieces of information the residuals carry.
-
-    Parameters
-    ----------
-    chisqr : float
-        chi^2 of the fit [-].
-    J : numpy.ndarray
-        (n, p) weighted Jacobian d r / d x at the optimum [-].
-    R : numpy.ndarray, optional
-        (n, n) correlation of the residuals [-]; None: independent.
-
-    Returns
-    -------
-    dict
-        ``chisqr``, ``n``, ``dof`` (n - p), ``redchi`` (chi^2 / dof), ``p_value`` (P(chi^2_dof >= chi^2)),
-        ``redchi_range`` (the central :data:`CHI2_RANGE` range of chi^2_red under chi^2_dof), and with the
-        correlation: ``effective_dof`` (nu), ``scale`` (c), ``p_value_correlated``,
-        ``redchi_range_correlated`` (both equal to the independent ones when R is None or the identity),
-        ``correlated`` (bool), ``improbable`` (``high``, ``low`` or None, from the correlated range) and
-        ``statement`` (in words).
-    """
-    n, p = J.shape
-    dof = n - p
-    tail = (1.0 - CHI2_RANGE) / 2.0
-    out: dict[str, Any] = {"chisqr": float(chisqr), "n": int(n), "dof": int(dof),
-                           "redchi": float(chisqr / dof) if dof > 0 else math.nan}
-    if dof <= 0 or not math.isfinite(chisqr):
-        out.update(p_value=None, redchi_range=None, effective_dof=None, scale=None, p_value_correlated=None,
-                   redchi_range_correlated=None, correlated=R is not None, improbable=None,
-                   statement="chi^2 has no degrees of freedom left: its probability is undefined")
-        return out
-    out["p_value"] = float(stats.chi2.sf(chisqr, dof))
-    out["redchi_range"] = [float(stats.chi2.ppf(tail, dof) / dof), float(stats.chi2.isf(tail, dof) / dof)]
-    correlated = R is not None and not np.allclose(R, np.eye(n))
-    if correlated:
-        Q, _ = np.linalg.qr(J)
-        PR = R - Q @ (Q.T @ R)                     # P R
-        A = PR - (PR @ Q) @ Q.T                    # P R P
-        tr, tr2 = float(np.trace(A)), float(np.sum(A * A))
-        c, nu = tr2 / tr, tr * tr / tr2
-    else:
-        c, nu = 1.0, float(dof)
-    out.update(effective_dof=float(nu), scale=float(c), correlated=bool(correlated),
-               p_value_correlated=float(stats.chi2.sf(chisqr / c, nu)),
-               redchi_range_correlated=[float(c * stats.chi2.ppf(tail, nu) / dof),
-                                        float(c * stats.chi2.isf(tail, nu) / dof)])
-    lo, hi = out["redchi_range_correlated"]
-    red = out["redchi"]
-    out["improbable"] = "high" if red > hi else "low" if red < lo else None
-    pct = f"{100 * CHI2_RANGE:g} %"
-    if correlated:
-        words = (f"reduced chi-square {red:.3g} with {dof} dof ({n} residuals - {p} parameters). The features of "
-                 f"a run are correlated, so chi^2 is distributed about as {c:.2g} chi^2 with {nu:.0f} effective "
-                 f"dof (the independent information in the {n} residuals): its {pct} range is "
-                 f"{lo:.2f}-{hi:.2f}, P(chi^2 this large) = {out['p_value_correlated']:.2g} (taken as independent: "
-                 f"{out['redchi_range'][0]:.2f}-{out['redchi_range'][1]:.2f}, p = {out['p_value']:.2g})")
-    else:
-        words = (f"reduced chi-square {red:.3g} with {dof} dof ({n} residuals - {p} parameters, taken as "
-                 f"independent): its {pct} range is {lo:.2f}-{hi:.2f}, P(chi^2 this large) = {out['p_value']:.2g}")
-    out["statement"] = words
-    return out
-
-
-def _left_out_words(left_out: Sequence[Mapping[str, Any]], most: int = 8) -> str:
-    """The left-out features in words, grouped by reason and channel: "lateral.frequency, lateral.amplitude
-    of run 3 channel 1 (edge: no valid peak); ..." (at most ``most`` groups, then a count)."""
-    groups: dict[tuple, list[str]] = {}
-    for e in left_out:
-        groups.setdefault((e["reason"], e["run"], e["channel"]), []).append(e["feature"])
-    words = [f"{', '.join(feats)} of run {run} channel {chan} ({reason})"
-             for (reason, run, chan), feats in groups.items()]
-    more = len(words) - most
-    return "; ".join(words[:most]) + (f"; and {more} more channels" if more > 0 else "")
-
-
-def _residual_rows(problem: _Problem, final: PredictedChannels) -> list[dict]:
-    """Per run: the first lateral channel's main residuals under the legacy keys (``frequency``,
-    ``amplitude``, ``zeta``, ``predicted``), and ``channels``: every channel's per-feature residuals and
-    predictions."""
-    runs = problem.runs
-    blocks = problem.residual_blocks(final)
-    mask = problem.mask()
-    names = problem.column_names()
-    table = final.table
-    rows = []
-    for k in range(runs.size):
-        cs = np.flatnonzero(table.run == k)
-        row: dict[str, Any] = {"run": runs.ids[k] if k < len(runs.ids) else k,
-                               "strut_outer_length": float(runs.strut_outer_length[k]),
-                               "speed": float(runs.speed[k]), "stable": bool(final.stable[cs[0]]) if cs.size else None}
-        lateral = [c for c in cs if table.role[c] == "lateral"]
-        first = lateral[0] if lateral else None
-        for j, feat in enumerate(FEATURES):
-            row[feat] = float(blocks[first, j]) if first is not None and mask[first, j] else None
-        if first is not None:
-            row["predicted"] = {"frequency_hz": float(final.frequency_hz[first]),
-                                "amplitude": float(final.amplitude[first]), "zeta": float(final.zeta[first])}
-        chans = []
-        for c in cs:
-            res = {str(names[c, j]): float(blocks[c, j]) for j in range(6) if mask[c, j]}
-            pred = {"frequency_hz": float(final.frequency_hz[c]), "amplitude": float(final.amplitude[c]),
-                    "zeta": float(final.zeta[c])}
-            if table.role[c] == "lateral":
-                pred.update({"bending_frequency_hz": float(final.bending_frequency_hz[c]),
-                             "bending_amplitude": float(final.bending_amplitude[c]),
-                             "bending_zeta": float(final.bending_zeta[c])})
-            chans.append({"channel": table.labels[c], "role": table.role[c], "position": float(table.position[c]),
-                          "residuals": res, "predicted": pred})
-        row["channels"] = chans
-        rows.append(row)
-    return rows
-
-
-def _correlation_note(problem: _Problem) -> str:
-    """How the standard errors treat the features: with their runs' correlation (sandwich), or independent."""
-    R = problem.correlation_of()
-    if R is None or np.allclose(R, np.eye(R.shape[0])):
-        return ("every feature weighed by 1/u and taken as independent: the runs carry no feature correlation "
-                "(stored before it was measured, or measured without uncertainties)")
-    keep = problem.mask()
-    runs = problem.runs.channel_table().run
-    slot_run = np.repeat(runs, 6).reshape(keep.shape)[keep]
-    off = np.abs(R - np.diag(np.diag(R))) > 0
-    with_corr = len({int(slot_run[i]) for i, j in zip(*np.nonzero(off), strict=True)})
-    return (f"each feature weighed by 1/u; the standard errors carry the features' correlation within each run "
-            f"(sandwich estimator; jackknife correlation of {with_corr} of {problem.runs.size} runs, shrunk by "
-            f"{CORRELATION_SHRINKAGE:g} towards independence; the other runs independent)")
 
 
 def _pname(name: str) -> str:
@@ -1109,136 +672,9 @@ def identifiability(problem: _Problem, x: Sequence[float], rel_step: float = 1e-
     else:
         raise CalibrationError(f"identifiability: scheme {scheme!r}: expected central, forward or analytic")
     J = np.stack(cols, axis=1)
-    _, s, vt = np.linalg.svd(J, full_matrices=False)
-    names = list(problem.names)
-    # the SE along each direction v_i: 1/s_i, or with the features' correlation R the sandwich's
-    # sqrt(v_i^T (J^T J)^-1 J^T R J (J^T J)^-1 v_i) = sqrt(u_i^T R u_i) / s_i (u_i the left singular vector)
-    R = problem.correlation_of()
-    if R is not None and np.all(s > 0):
-        U = J @ vt.T / s
-        dir_se = np.sqrt(np.maximum(np.einsum("ki,kl,li->i", U, R, U), 0.0)) / s
-    else:
-        dir_se = np.array([1.0 / si if si > 0 else math.inf for si in s])
-    words = []
-    for i in range(s.size):
-        v = vt[i] * np.sign(vt[i][np.argmax(np.abs(vt[i]))])
-        terms = [f"{n}^{c:+.2f}" if _is_positive(n) else f"{c:+.2f} {n}" for n, c in zip(names, v, strict=True)
-                 if abs(c) >= 0.05]
-        se = float(dir_se[i])
-        combo = " * ".join(terms) if terms else "(none)"
-        if se < 0.1:
-            verdict = f"well determined (about {100 * se:.2g} % in this direction)"
-        elif se < 1.0:
-            verdict = f"weakly determined (about {100 * se:.0f} % in this direction)"
-        else:
-            verdict = "NOT determined by these features"
-        words.append(f"{combo}: {verdict}")
-    pinned, pin_words = _pinning(J, problem.labels(), names, problem)
-    out = {"parameters": names, "singular_values": s.tolist(), "vectors": vt.tolist(),
-           "direction_stderr": [float(v) if math.isfinite(v) else None for v in dir_se], "summary": words,
-           "features": sorted(set(problem.labels()), key=FEATURE_NAMES.index), "pinned_by": pinned,
-           "pinning": pin_words}
+    out = identifiability_summary(J, problem.names, problem.labels(), problem.correlation_of(),
+                                  [_is_positive(n) for n in problem.names])
     return (out, J) if return_jacobian else out
-
-
-#: A feature "pins" a coefficient if leaving it out raises the coefficient's standard error by this factor.
-PIN_FACTOR = 1.25
-
-
-def _stderrs(J: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
-    """Linearised SEs sqrt(diag((J^T J)^-1)) [internal units], inf where the curvature is singular; with the
-    residuals' correlation ``R``, of the sandwich (J^T J)^-1 J^T R J (J^T J)^-1."""
-    p = J.shape[1]
-    if J.shape[0] == 0:
-        return np.full(p, np.inf)
-    jtj = J.T @ J
-    if R is not None and np.linalg.cond(jtj) <= 1e14:
-        inv = np.linalg.inv(jtj)
-        return np.sqrt(np.maximum(np.diag(inv @ (J.T @ R @ J) @ inv), 0.0))
-    if np.linalg.cond(jtj) > 1e14:
-        # per-parameter: a direction the data do not see makes every parameter in it undetermined
-        w, V = np.linalg.eigh(jtj)
-        big = w > w.max() * 1e-14
-        inv = (V[:, big] / w[big]) @ V[:, big].T
-        se = np.sqrt(np.maximum(np.diag(inv), 0.0))
-        null = np.abs(V[:, ~big]).max(axis=1) if (~big).any() else np.zeros(p)
-        return np.where(null > 1e-3, np.inf, se)
-    return np.sqrt(np.maximum(np.diag(np.linalg.inv(jtj)), 0.0))
-
-
-def _pinning(J: np.ndarray, labels: Sequence[str], names: Sequence[str], problem: _Problem | None = None
-             ) -> tuple[dict, list[str]]:
-    """Which feature pins which coefficient: for each feature kind, the SEs without its residuals (with the
-    problem's feature correlation, sandwich SEs).
-
-    Returns ``pinned_by`` {coefficient: [{feature, stderr_without}, ...]} (features whose removal raises the
-    SE by >= :data:`PIN_FACTOR`, strongest first) and one sentence per coefficient.
-    """
-    labels = np.asarray(list(labels), dtype=object)
-    kinds = [f for f in FEATURE_NAMES if f in set(labels)]
-    R = problem.correlation_of() if problem is not None else None
-    full = _stderrs(J, R)
-    without = {k: _stderrs(J[labels != k], None if R is None else R[np.ix_(labels != k, labels != k)])
-               for k in kinds}
-    pinned: dict[str, list[dict]] = {}
-    words: list[str] = []
-
-    def pct(v: float) -> str:
-        return "not determined" if not math.isfinite(v) or v >= 1.0 else f"{100 * v:.2g} %"
-
-    for i, name in enumerate(names):
-        rows = []
-        for k in kinds:
-            se = float(without[k][i])
-            if not math.isfinite(full[i]) or se >= PIN_FACTOR * full[i]:
-                rows.append({"feature": k, "stderr_without": se if math.isfinite(se) else None})
-        rows.sort(key=lambda r: -(r["stderr_without"] if r["stderr_without"] is not None else math.inf))
-        pinned[name] = rows
-        unit = "relative" if _is_positive(name) else "absolute"
-        if not math.isfinite(full[i]) or full[i] >= 1.0:
-            words.append(f"{name}: NOT determined by the features used ({', '.join(kinds)})")
-        elif not rows:
-            words.append(f"{name}: SE {pct(full[i])} ({unit}), shared by several features (no single one is "
-                         "indispensable)")
-        else:
-            parts = [f"{r['feature']} [{FEATURE_ROLE[r['feature']]}] (without it: "
-                     f"{pct(r['stderr_without'] if r['stderr_without'] is not None else math.inf)})"
-                     for r in rows[:3]]
-            words.append(f"{name}: SE {pct(full[i])} ({unit}), pinned by " + "; ".join(parts))
-    return pinned, words
-
-
-def _warnings(out: lmfit.minimizer.MinimizerResult, est: Mapping[str, ParameterEstimate],
-              corr: Mapping[str, Mapping[str, float]], ident: dict, fit_stats: Mapping[str, Any] | None = None
-              ) -> list[str]:
-    w: list[str] = []
-    if not out.success:
-        w.append(f"the optimiser did not report convergence: {out.message}")
-    for name, e in est.items():
-        span = math.log(e.upper / e.lower) if e.log else (e.upper - e.lower)
-        pos = math.log(e.value / e.lower) if e.log else e.value - e.lower
-        if span > 0 and (pos < 1e-3 * span or pos > (1 - 1e-3) * span):
-            w.append(f"{name} = {e.value:.4g} is at its bound ({e.lower:.4g}, {e.upper:.4g}): the data push it out")
-        if e.stderr is None:
-            w.append(f"{name}: standard error unavailable (singular or ill-conditioned curvature)")
-    seen = set()
-    for a, row in corr.items():
-        for b, c in row.items():
-            if a != b and (b, a) not in seen and np.isfinite(c) and abs(c) > 0.95:
-                w.append(f"{a} and {b} are strongly correlated ({c:+.3f}): the data determine a combination, "
-                         "not each one")
-            seen.add((a, b))
-    if fit_stats is not None and fit_stats.get("improbable") == "high":
-        w.append(f"improbably large chi-square, beyond its {100 * CHI2_RANGE:g} % range: {fit_stats['statement']}. "
-                 "The model does not explain the data within their uncertainties (uncertainties too small, or a "
-                 "model-form bias): the standard errors are too small by about sqrt(reduced chi-square)")
-    elif fit_stats is not None and fit_stats.get("improbable") == "low":
-        w.append(f"improbably small chi-square, beyond its {100 * CHI2_RANGE:g} % range: {fit_stats['statement']}. "
-                 "The uncertainties look overestimated: the standard errors are conservative")
-    for sentence, s in zip(ident["summary"], ident["singular_values"], strict=True):
-        if s < 1.0:
-            w.append(f"not identifiable: {sentence}")
-    return w
 
 
 def _poly_terms(Z: np.ndarray, degree: int = 3) -> np.ndarray:
