@@ -25,14 +25,20 @@ Errors
 Modules (what each owns)
     ``parameters`` public names, units, aliases; ``errors`` typed exceptions; ``gear`` gear files, envelope,
     strut stiffness (Eqs. 19-20); ``tyre`` tyre relations (Eqs. 5, 7, 8, 11-18); ``model`` right-hand side,
-    equilibrium, analytic Jacobian; ``stability`` modes; ``hopf`` critical speeds, Hopf curves, double-Hopf
-    points; ``lyapunov`` first Lyapunov coefficient; ``cycles`` limit-cycle branches by collocation, Floquet
+    equilibrium, analytic Jacobian, the state layout and the disturbance input; ``stability`` modes; ``hopf``
+    (a package: ``plane`` the parameter box, ``sweep`` critical values and speeds, ``defining`` the bordered
+    Hopf system, ``curves`` continuation and double-Hopf points, ``grid`` the dense-grid reference) critical
+    speeds, Hopf curves, double-Hopf points; ``lyapunov`` first Lyapunov coefficient; ``cycles`` limit-cycle
+    branches by collocation, Floquet
     multipliers, folds; ``maps`` and ``map_band`` stability maps and the boundary's band; ``simulate``
     nonlinear time histories (ETD2); ``synth`` and ``artefacts`` synthetic bench records (BENCH.md sections 7
     and 11); ``spectrum``, ``bending``, ``channels`` the features of a record (BENCH.md section 5, 9.3);
     ``lines`` rotation orders, mains lines, drift and drop-outs out of a record; ``bench`` the bench forward
     model; ``linearise`` statistical linearisation; ``fit`` calibration; ``lm`` a fit's sensitivity to its
     data; ``predict`` predictions with uncertainty.
+    ``fit_features`` the features a calibration fits (names, selection, the measurements) and ``fit_report``
+    what it reports beside its estimates (residual rows, chi^2, identifiability, warnings), both re-exported by
+    ``fit``; ``_numbers`` the NaN -> None rule of every JSON form.
 
 The names are re-exports of the modules that define them (``calibration.gear``, ``calibration.stability``,
 ...), imported on first use: ``import calibration`` stays cheap (no numba compilation) until a name is used.
