@@ -362,6 +362,10 @@ class _Point:
 #: natural order fills them in), the natural order for the block-banded matrix of the monodromy condensation.
 PERMC = "COLAMD"
 PERMC_OPEN = "NATURAL"
+#: Smallest parameter scale of the arclength norm relative to |p_c| [-]: the parameter enters the norm as
+#: (p - p_k) / max(range width, this |p_c|), so that Newton's tolerance (1e-10 in that norm) stays above the
+#: rounding of p (2e-16 |p|) on ranges narrower than 0.1 % of p_c.
+MIN_PARAMETER_SCALE = 1e-3
 #: A chord solve in at most this many iterations lets the next step grow by 1.3.
 CHORD_EASY = 6
 #: A chord iteration that shrinks the update by less than this factor triggers a new factorisation.
@@ -833,7 +837,8 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
         Collocation mesh: N intervals of degree m (m Gauss points each).
     step, max_step, min_step : float
         Initial, largest and smallest arclength step [-], in the weighted norm (state / ``system.scales``
-        as RMS over the orbit, period / T_Hopf, parameter / range width).
+        as RMS over the orbit, period / T_Hopf, parameter / range width, or / (:data:`MIN_PARAMETER_SCALE`
+        |p_c|) on a narrower range).
     first_step : float, optional
         RMS amplitude of the first orbit in the weighted norm [-]; default ``step / 2``.
     max_angle : float
@@ -876,7 +881,7 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
     mesh = _Mesh(n, int(intervals), int(degree))
     width = hi - lo
     T0 = 2 * math.pi / hopf.omega
-    col = _Collocation(system, mesh, T0, width)
+    col = _Collocation(system, mesh, T0, max(width, MIN_PARAMETER_SCALE * abs(hopf.parameter)))
     w = col.weights
     size = mesh.size
     total_its = 0
@@ -988,7 +993,13 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
                 if keep_orbits:
                     orbits.append(y_end[:size].reshape(-1, n).copy())
             except (_NoConvergenceError, _SingularError):
-                pass
+                # the landing's predictor was too far: retry the step shorter, which lands from closer
+                h *= 0.5
+                if h >= min_step:
+                    continue
+                reason, message = "step_too_small", (f"the orbit at the end of the range p = {target:g} did not "
+                                                     f"converge (last orbit at p = {y[-1]:g})")
+                break
             reason, message = "range_end", f"the branch reached the end of the range at p = {target:g}"
             break
         new = make_point(y_new, new_state.vals)
@@ -1110,7 +1121,7 @@ def solve_cycle(system: OdeSystem, hopf: HopfStart, parameter: float, *, interva
     names = tuple(output_names) if output_names is not None else tuple(system.names[: C.shape[0]])
     mesh = _Mesh(n, int(intervals), int(degree))
     T0 = 2 * math.pi / hopf.omega
-    width = max(abs(parameter - hopf.parameter), 1e-12)
+    width = max(abs(parameter - hopf.parameter), MIN_PARAMETER_SCALE * abs(hopf.parameter), 1e-12)
     col = _Collocation(system, mesh, T0, width)
     if hopf.amplitude_squared(parameter) <= 0:
         raise CycleError(f"p = {parameter:g} lies on the side of the Hopf point p_c = {hopf.parameter:g} where "
