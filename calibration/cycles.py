@@ -49,6 +49,53 @@ is stable, grows away from p_c and folds at p_fold into a stable large cycle. Be
 up to p_fold, the **hysteresis speed** (below p_c for a Hopf point destabilising with speed, above it for
 one stabilising with speed).
 
+How far the first-Lyapunov law holds (measured on both gears)
+--------------------------------------------------------------
+The law's amplitude error is O(eps), eps = |V - V_c|/V_c: e(eps) = c1 eps + O(eps^2), c1 the next order of the
+normal form (the quintic term l2, the parameter dependence of Re lambda, omega, l1 and q, the centre-manifold
+terms). It reaches 2 % at eps* ~ 0.02/|c1|, which is 1 % or more only where |c1| < 2. Where a fold of cycles lies
+at eps_f the Bautin normal form rho' = rho (beta + l1 rho^2 + l2 rho^4), l2 = l1^2/(4 beta_f), gives c1 = 1/(8 eps_f)
+and eps* = :data:`BAUTIN_LIMIT` eps_f = 0.149 eps_f. At every Hopf point of the paper gear (160 kN; 400 kN; L1 1.545
+m, 200 kN) and of the bench gear (150 N, 250 N), from orbits at eps = 1e-5 and 2e-5 (theta, phi):
+
+=================  ===========  =============  =============  ==========  =========================
+Hopf point [m/s]   l1           c1             error at 1 %   eps*        why
+=================  ===========  =============  =============  ==========  =========================
+paper 6.586 tors   -1.66e-5     -3.9, -4.4     -3.6, -4.0 %   0.47 %      large orbit (0.10 rad)
+paper 24.39 lat    -4.63e-4     -0.67, -0.65   -0.66 %        > 1 %       holds
+paper 91.32 lat    +6.45e-6     -21, -24       -16, -19 %     0.087 %     next order, not the fold
+400 kN 0.585 tors  -1.88e-4     -3.1, -3.3     -2.7, -2.9 %   0.67 %      next order
+400 kN 5.265 tors  +5.67e-7     +5350          no orbit       3.5e-6      fold at eps_f = 2.3e-5
+400 kN 43.53 lat   -8.25e-7     +37            no orbit       0.050 %     fold at eps_f = 0.30 %
+200 kN 142.19 lat  +3.30e-5     +6.3, -28      no orbit       0.075 %     double Hopf, fold 0.34 %
+200 kN 142.65 lat  -2.48e-4     +3.1, +7.2     +3.3, +7.7 %   0.27 %      double Hopf
+bench 150 N 1.327  -4.22e-4     -0.67, -1.64   -0.67, -1.62 % > 1 %       holds
+bench 150 N 14.55  -1.43e-3     +0.23, -0.50   +0.23, -0.49 % > 1 %       holds
+bench 250 N 0.898  -1.61e-4     -0.11, -1.88   -0.12, -1.87 % > 1 %       holds
+bench 250 N 27.52  -7.87e-4     +0.23, -0.61   +0.23, -0.61 % > 1 %       holds
+=================  ===========  =============  =============  ==========  =========================
+
+("no orbit": the small cycle folds before 1 %.) None of it is a defect of the computation: extrapolated to eps = 0
+(2 e(eps) - e(2 eps)) the error vanishes, to <= 2e-7 where |c1| < 25 and <= 2e-6 at 43.53 and 142.19 m/s (the
+O(eps^2) remainder), so Re lambda'/l1 is right to ~4e-7 (the amplitude goes as its square root); l1 of
+:mod:`calibration.lyapunov` agrees with a fit of A^2 against V - V_c at 0.01-0.1 % past V_c within that fit's own
+O(eps) bias (1e-6 to 7e-5 where |c1| < 5), the crossing's slope with a finite difference of the eigenvalue to 2e-7,
+and 60 and 120 collocation intervals give the same amplitudes to 1e-9 at 1 % past V_c (or at eps*). The fold
+explains c1 where l1 is small (5.265 and 43.53 m/s: 8 c1 eps_f = 1.00 and 0.88). At 91.32 m/s the fold at 2.7 %
+would make the amplitude *larger* than the law (+1/(8 eps_f) = +4.6), yet it is 16-19 % smaller: the large
+next-order term goes with the other shimmy pair, unstable and 6 % away in frequency (|i omega - lambda_2|/omega =
+0.058), whose share of the orbit's first harmonic of theta grows from 0.6 % at 0.1 % to 6.8 % at 1 %; at 142.19 and
+142.65 m/s the two lateral pairs cross the axis 0.32 % apart (a double Hopf point nearby). The tests assert the
+limit (``tests/calibration/test_cycles_limits.py``): e/eps bounded as eps -> 0, the error at 0.9 eps* below 2 % and
+above 1.2 % (eps* is the limit, not a loose bound), within 2 % at 1 % where |c1| < 2.
+
+Hysteresis speed. The hysteresis speed of a subcritical Hopf point is the lowest speed (for one stabilising with
+speed: the highest) at which a *stable* cycle of its branch exists: a fold where a stable part of the branch turns
+back towards V_c, normally the first fold, where the unstable small cycle becomes the large stable one. When the
+cycle past the fold is unstable (another mode of straight rolling unstable there, as for the paper gear at 400 kN)
+and no later fold bounds a stable part, there is none (:attr:`CycleBranch.hysteresis_speed` None, with
+:attr:`CycleBranch.hysteresis_reason`).
+
 References
 ----------
 Doedel, E., Keller, H. B., Kernevez, J. P. (1991). Numerical analysis and control of bifurcation problems
@@ -76,8 +123,9 @@ from calibration.gear import Gear
 from calibration.model import IDX, STATE, jacobian_point, model_parameters, rhs_point
 
 __all__ = [
-    "BranchPoint", "CycleBranch", "CycleError", "CycleEvent", "HopfStart", "LimitCycleDiagram",
-    "ModelSystem", "NoHopfPointError", "OdeSystem", "SingularJacobianError", "continue_cycles", "diagram_band",
+    "BAUTIN_LIMIT", "BranchPoint", "CycleBranch", "CycleError", "CycleEvent", "HopfStart", "LimitCycleDiagram",
+    "ModelSystem", "NoHopfPointError", "OdeSystem", "SingularJacobianError", "amplitude_band", "continue_cycles",
+    "diagram_band",
     "Orbit", "hopf_start", "limit_cycle_at", "limit_cycles", "model_outputs", "orbit_at", "orbit_summary",
     "solve_cycle",
 ]
@@ -362,6 +410,11 @@ class _Point:
 #: natural order fills them in), the natural order for the block-banded matrix of the monodromy condensation.
 PERMC = "COLAMD"
 PERMC_OPEN = "NATURAL"
+#: Largest beta/beta_f at which the first-Lyapunov amplitude is within 2 % of that of the Bautin normal form
+#: rho' = rho (beta + l1 rho^2 + l2 rho^4) (fold at beta_f = l1^2/(4 l2)): the root x of
+#: sqrt(2 / (1 + sqrt(1 - x))) = 1.02, x = 0.1493 [-]. With a fold of cycles at eps_f = |V_f/V_c - 1| the law
+#: holds to 2 % up to eps = BAUTIN_LIMIT eps_f (module docstring).
+BAUTIN_LIMIT = 1.0 - (2.0 / 1.02 ** 2 - 1.0) ** 2
 #: Smallest parameter scale of the arclength norm relative to |p_c| [-]: the parameter enters the norm as
 #: (p - p_k) / max(range width, this |p_c|), so that Newton's tolerance (1e-10 in that norm) stays above the
 #: rounding of p (2e-16 |p|) on ranges narrower than 0.1 % of p_c.
@@ -590,12 +643,16 @@ class CycleEvent:
         The orbit there (the refined fold, or the branch point just after the crossing).
     index : int
         Index of the branch point after which it lies.
+    orbit : Orbit or None
+        For a fold, the refined fold orbit with its collocation polynomials (:meth:`Orbit.fold_shifts` gives the
+        fold's sensitivity to the coefficients); None otherwise.
     """
 
     kind: str
     parameter: float
     point: BranchPoint
     index: int
+    orbit: Orbit | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON shape."""
@@ -632,7 +689,10 @@ class HopfStart:
 
     @property
     def criticality(self) -> str:
-        """``supercritical`` (l1 < 0) or ``subcritical``."""
+        """``supercritical`` (l1 < 0), ``subcritical`` (l1 > 0) or ``degenerate`` (l1 = 0 or not finite: a Bautin
+        point, or l1 not computed)."""
+        if not math.isfinite(self.l1) or self.l1 == 0.0:
+            return "degenerate"
         return "supercritical" if self.l1 < 0 else "subcritical"
 
     @property
@@ -666,7 +726,9 @@ class CycleBranch:
     stop_reason : str
         ``range_end``, ``max_points``, ``time_budget``, ``step_too_small``, ``singular_jacobian``, ``fold``
         (with ``stop_at_fold``), ``amplitude_zero`` (the branch returned to an equilibrium: another Hopf
-        point) or ``diverged`` (the amplitude passed ``max_amplitude``).
+        point) or ``diverged`` (the amplitude passed ``max_amplitude``). A branch of :func:`limit_cycles` that
+        could not start (a degenerate Hopf point, l1 = 0, or a first orbit that does not converge) has no points
+        and the reason ``singular_jacobian``.
     stop_message : str
         The stop in words, with where it happened.
     parameter_name : str
@@ -717,13 +779,66 @@ class CycleBranch:
 
     @property
     def hysteresis(self) -> tuple[float, float] | None:
-        """The interval between p_c and the first fold (sorted) for a subcritical Hopf point whose branch folds;
-        else None. It lies on the side of p_c where the critical pair is stable: there straight rolling (when no
-        other pair is unstable, :attr:`straight_rolling_stable`) coexists with a large stable cycle."""
-        if self.hopf.l1 <= 0 or not self.folds:
+        """The interval between p_c and the fold of :attr:`hysteresis_speed` (sorted), or the first fold when the
+        branch has no hysteresis speed, for a subcritical Hopf point whose branch folds; else None. It lies on the
+        side of p_c where the critical pair is stable: there straight rolling (when no other pair is unstable,
+        :attr:`straight_rolling_stable`) coexists with a large stable cycle when :attr:`hysteresis_speed` is
+        given; without it (the cycle past the fold unstable) no stable shimmy coexists there."""
+        if not self.hopf.l1 > 0 or not self.folds:
             return None
-        pf = self.folds[0].parameter
+        fold, _ = self._hysteresis()
+        pf = (fold or self.folds[0]).parameter
         return (min(pf, self.hopf.parameter), max(pf, self.hopf.parameter))
+
+    def _hysteresis(self) -> tuple[CycleEvent | None, str | None]:
+        """The fold of :attr:`hysteresis_speed` and the reason when there is none."""
+        h = self.hopf
+        unit = UNITS.get(self.parameter_name, "")
+        if not self.points:
+            return None, "the branch did not start"
+        if not h.l1 > 0:
+            return None, f"{h.criticality} Hopf point: the cycle is born small, no hysteresis"
+        if not self.folds:
+            return None, (f"the branch of the subcritical Hopf point does not fold before it stops "
+                          f"({self.stop_reason}): no hysteresis speed in the range")
+        side, pc = h.side, h.parameter
+
+        def stable(k: int) -> bool:
+            return 0 <= k < len(self.points) and self.points[k].stable
+
+        turning = [f for f in self.folds if side * (f.parameter - pc) > 0 and (stable(f.index) or stable(f.index + 1))]
+        if turning:
+            return max(turning, key=lambda f: side * f.parameter), None
+        f0 = self.folds[0]
+        if f0.index + 1 >= len(self.points):
+            return None, (f"the branch stops at the fold at {f0.parameter:.10g} {unit}: the stability of the cycle "
+                          "past it is unknown")
+        past = self.points[f0.index + 1]
+        mu = abs(complex(past.multipliers[0])) if len(past.multipliers) else math.nan
+        return None, (f"the cycle past the fold at {f0.parameter:.10g} {unit} is unstable (largest Floquet multiplier "
+                      f"|mu| = {mu:.4g}) and no fold bounds a stable part of the branch: no stable shimmy turns at a "
+                      "fold, no hysteresis speed")
+
+    @property
+    def hysteresis_speed(self) -> float | None:
+        """The hysteresis speed of a subcritical Hopf point [unit of the parameter]: the fold where a stable
+        large-amplitude part of the branch turns, i.e. the end of the stable cycles farthest from p_c on the side
+        of the small cycle (below p_c for a Hopf point destabilising with speed, above it for one stabilising with
+        speed); beyond it no shimmy of this branch survives. Usually the first fold, where the unstable small cycle
+        turns into the large stable one. None when no fold bounds a stable part of the branch (for example when
+        another unstable mode makes the cycle past the fold unstable): :attr:`hysteresis_reason` says why."""
+        fold, _ = self._hysteresis()
+        return None if fold is None else fold.parameter
+
+    @property
+    def hysteresis_reason(self) -> str | None:
+        """Why :attr:`hysteresis_speed` is None (None when it is given)."""
+        return self._hysteresis()[1]
+
+    @property
+    def hysteresis_fold(self) -> CycleEvent | None:
+        """The fold of :attr:`hysteresis_speed` (with its orbit), or None."""
+        return self._hysteresis()[0]
 
     def orbit(self, k: int) -> np.ndarray:
         """Node values of orbit ``k`` (N m, n) at tau = i/(N m) [state units]; kept only with ``keep_orbits``."""
@@ -736,6 +851,7 @@ class CycleBranch:
                 "points": [pt.to_dict() for pt in self.points], "events": [e.to_dict() for e in self.events],
                 "folds": [e.parameter for e in self.folds],
                 "hysteresis_interval": list(hyst) if hyst else None,
+                "hysteresis_speed": self.hysteresis_speed, "hysteresis_reason": self.hysteresis_reason,
                 "straight_rolling_stable_in_interval": self.straight_rolling_stable,
                 "stop_reason": self.stop_reason, "stop_message": self.stop_message}
 
@@ -1006,7 +1122,9 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
         prev = pts[-1]
         # fold: the parameter component of the tangent changes sign
         if state.t[-1] * t_new[-1] < 0:
-            ev = _refine_fold(advance, make_point, state, h, len(pts) - 1)
+            ev = _refine_fold(advance, make_point, state, h, len(pts) - 1,
+                              lambda yy, pt: Orbit(pt, yy[:size].reshape(-1, n).copy(), mesh.N, mesh.m, system, C,
+                                                   hopf))
             events.append(ev)
             if stop_at_fold:
                 pts.append(new)
@@ -1046,31 +1164,50 @@ class _State:
 
 def _refine_fold(advance: Callable[[_State, float], tuple[_State, int]],
                  make_point: Callable[[np.ndarray, np.ndarray], BranchPoint], state: _State, h: float, index: int,
+                 make_orbit: Callable[[np.ndarray, BranchPoint], Orbit] | None = None,
                  tol: float = 1e-10) -> CycleEvent:
-    """Secant on the step length s from ``state`` for the zero of the tangent's parameter component."""
+    """Secant on the step length s from ``state`` for the zero of the tangent's parameter component; where the
+    corrector fails at a secant's step, points inside the bracket of the sign change are tried instead (its
+    middle, then its quarters). The event keeps the fold orbit (``make_orbit`` of the solution vector and its
+    point)."""
     s0, g0 = 0.0, float(state.t[-1])
     s1 = h
     st1, _ = advance(state, s1)
     g1 = float(st1.t[-1])
     best = (abs(g1), st1)
-    for _ in range(30):
-        if g1 == g0:
-            break
-        s2 = s1 - g1 * (s1 - s0) / (g1 - g0)
-        if not 0.0 < s2 < 2 * h:
-            s2 = 0.5 * (s0 + s1) if g0 * g1 < 0 else 0.5 * h
+    lo, hi = (s0, g0), (s1, g1)                  # bracket of the sign change, in s
+    retries = (0.5, 0.25, 0.75, 0.125, 0.875)
+    failed = 0
+    s2: float | None = None
+    for _ in range(40):
+        if s2 is None:
+            if g1 == g0:
+                break
+            s2 = s1 - g1 * (s1 - s0) / (g1 - g0)
+            if not 0.0 < s2 < 2 * h:
+                s2 = 0.5 * (s0 + s1) if g0 * g1 < 0 else 0.5 * h
         try:
             st2, _ = advance(state, s2)
         except (_NoConvergenceError, _SingularError):
-            break
+            if failed == len(retries) or lo[1] * hi[1] >= 0:
+                break
+            s2 = lo[0] + (hi[0] - lo[0]) * retries[failed]
+            failed += 1
+            continue
         g2 = float(st2.t[-1])
         if abs(g2) < best[0]:
             best = (abs(g2), st2)
         if abs(g2) < tol:
             break
+        if min(lo[0], hi[0]) < s2 < max(lo[0], hi[0]):
+            if g2 * lo[1] < 0:
+                hi = (s2, g2)
+            else:
+                lo = (s2, g2)
         s0, g0, s1, g1 = s1, g1, s2, g2
+        s2 = None
     pt = make_point(best[1].y, best[1].vals)
-    return CycleEvent("fold", pt.parameter, pt, index)
+    return CycleEvent("fold", pt.parameter, pt, index, None if make_orbit is None else make_orbit(best[1].y, pt))
 
 
 def _crossings(a: BranchPoint, b: BranchPoint, index: int) -> list[CycleEvent]:
@@ -1194,19 +1331,32 @@ class LimitCycleDiagram:
 
     @property
     def hysteresis_speed(self) -> float | None:
-        """The fold of the first subcritical branch that folds: the end of its hysteresis interval away from the
-        Hopf point, beyond which that shimmy, once started, no longer survives; None without one."""
+        """The :attr:`CycleBranch.hysteresis_speed` of the first branch that has one: the fold where the stable
+        large cycle of a subcritical Hopf point turns, beyond which that shimmy, once started, no longer survives;
+        None without one (:attr:`hysteresis_reason`)."""
         for b in self.branches:
-            if b.hysteresis is not None:
-                return b.folds[0].parameter
+            if b.hysteresis_speed is not None:
+                return b.hysteresis_speed
         return None
+
+    @property
+    def hysteresis_reason(self) -> str | None:
+        """Why :attr:`hysteresis_speed` is None: the reason of every subcritical branch, or that there is none
+        (None when there is a hysteresis speed)."""
+        if self.hysteresis_speed is not None:
+            return None
+        sub = [b for b in self.branches if b.hopf.l1 > 0]
+        if not sub:
+            return "no subcritical Hopf point in the range: no hysteresis"
+        return "; ".join(f"{b.hopf.label} Hopf point at {b.hopf.parameter:.10g} {self.unit}: {b.hysteresis_reason}"
+                         for b in sub)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON shape."""
         return {"gear": self.gear, "parameter": self.parameter, "unit": self.unit,
                 "range": list(self.value_range), "conditions": dict(self.conditions), "z_m": self.z_m,
                 "hysteresis_intervals": [list(h) for h in self.hysteresis_intervals],
-                "hysteresis_speed": self.hysteresis_speed,
+                "hysteresis_speed": self.hysteresis_speed, "hysteresis_reason": self.hysteresis_reason,
                 "branches": [b.to_dict() for b in self.branches]}
 
 
@@ -1256,11 +1406,15 @@ def limit_cycles(gear: Gear, value_range: tuple[float, float], *, parameter: str
     Returns
     -------
     LimitCycleDiagram
+        A branch that cannot start (a degenerate Hopf point, l1 = 0, or a first orbit that does not converge) is
+        in it without points, with the stop reason ``singular_jacobian`` and the start's error as its message.
 
     Raises
     ------
     NoHopfPointError
         No Hopf point in the range.
+    SingularJacobianError
+        No branch of the range could start.
     """
     from calibration.hopf import critical_values
 
@@ -1284,20 +1438,45 @@ def limit_cycles(gear: Gear, value_range: tuple[float, float], *, parameter: str
                                "the gear does not change stability there, so no limit-cycle branch starts")
     t0 = time.perf_counter()
     branches = []
+    failures = []
     for i, c in enumerate(crossings):
         # each branch gets an equal share of what is left, so that a long first branch does not starve the others
         left = (None if max_seconds is None
                 else max(max_seconds - (time.perf_counter() - t0), 0.0) / (len(crossings) - i))
-        hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
-                        omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
-        b = continue_cycles(system, hs, (lo, hi), outputs=C, output_names=names, max_points=max_points,
-                            max_seconds=left, check=check, **settings)
+        l1 = math.nan if c.first_lyapunov is None else float(c.first_lyapunov)
+        A = system.linear(c.value)
+        try:
+            hs = hopf_start(system, c.value, l1=l1, slope=c.slope, omega=2 * math.pi * c.frequency_hz,
+                            label=c.label, A=A)
+            b = continue_cycles(system, hs, (lo, hi), outputs=C, output_names=names, max_points=max_points,
+                                max_seconds=left, check=check, **settings)
+        except SingularJacobianError as exc:
+            # a degenerate Hopf point (l1 = 0) or a first orbit that does not converge: this branch reports why,
+            # the others are still computed
+            failures.append(str(exc))
+            branches.append(_failed_branch(system, c, l1, A, names, str(exc)))
+            continue
         if b.hysteresis is not None:
             lam = np.linalg.eigvals(system.linear(0.5 * sum(b.hysteresis)))
             b = replace(b, straight_rolling_stable=bool(np.all(lam.real < 0)))
         branches.append(b)
+    if len(failures) == len(branches):
+        raise SingularJacobianError("no limit-cycle branch could start: " + "; ".join(failures))
     return LimitCycleDiagram(gear.name, system.parameter, UNITS[system.parameter], (lo, hi), branches,
                              dict(conditions), z_m)
+
+
+def _failed_branch(system: ModelSystem, c: Any, l1: float, A: np.ndarray, names: tuple[str, ...],
+                   message: str) -> CycleBranch:
+    """The empty branch of a Hopf point ``c`` (:class:`calibration.hopf.Crossing`) whose branch could not start:
+    no points, stop reason ``singular_jacobian`` and the start's error ``message``."""
+    omega = 2 * math.pi * c.frequency_hz
+    lam, V = np.linalg.eig(A)
+    i = int(np.argmin(np.abs(lam - 1j * omega)))
+    hs = HopfStart(float(c.value), float(abs(lam[i].imag)), V[:, i] / np.linalg.norm(V[:, i]), float(l1),
+                   float(c.slope), c.label)
+    return CycleBranch(hs, [], [], "singular_jacobian", f"the branch did not start: {message}", system.parameter,
+                       names)
 
 
 @dataclass(frozen=True)
@@ -1389,6 +1568,47 @@ class Orbit:
         pt = BranchPoint(float(y[-1]), float(y[-2]),
                          {nm: float(a) for nm, a in zip(self.point.amplitudes, amp, strict=True)}, mu, stable)
         return Orbit(pt, U.copy(), self.intervals, self.degree, system, self.outputs, None)
+
+    def fold_shifts(self, systems: Sequence[OdeSystem]) -> np.ndarray:
+        """First-order change of the parameter of this orbit, a fold of cycles, when the right-hand side changes
+        from :attr:`system` to each of ``systems`` (e.g. the model with perturbed coefficients) [unit of p].
+
+        At a fold the Jacobian of the collocation equations F(u, T, p) = 0 and the phase condition with respect
+        to (u, T) is singular, with a left null vector psi; a change dF of the equations moves the fold by
+        dp = -<psi, dF> / <psi, F_p> to first order (the implicit-function theorem on the fold's defining system,
+        whose other terms are annihilated by psi). psi comes from one transposed solve with the bordered matrix
+        of the continuation (last row the fold's tangent), dF = -T (f_k - f) at the Gauss points. Linear in the
+        change: the central difference of two perturbed systems is the derivative of the fold.
+
+        Raises :class:`SingularJacobianError` when the bordered matrix is singular (not a regular fold)."""
+        n = self.system.n
+        mesh = _Mesh(n, self.intervals, self.degree)
+        size = mesh.size
+        p, T = self.point.parameter, self.period
+        col = _Collocation(self.system, mesh, T, max(abs(p), 1.0))
+        y = np.concatenate([self.nodes.ravel(), [T, p]])
+        w = col.weights
+        # the fold's tangent (t_p ~ 0): first from a border along the orbit's own displacement (which the branch's
+        # growth direction is not orthogonal to), then that tangent as the border, for a well-conditioned solve
+        row = np.concatenate([(self.nodes - self.system.x_eq[None, :]).ravel(), [0.0, 0.0]]) * w
+        try:
+            for _ in range(2):
+                lu, t_un, _, _ = col.settle(y, row)
+                t = t_un / math.sqrt(float(np.sum(w * t_un * t_un)))
+                row = w * t
+            e = np.zeros(size + 2)
+            e[-1] = 1.0
+            psi = lu.solve(e, trans="T")[:size]
+        except _SingularError as exc:
+            raise SingularJacobianError(f"singular collocation Jacobian at the fold p = {p:g}: {exc}") from exc
+        Xc, _ = mesh.at_gauss(self.nodes)
+        X = Xc.reshape(-1, n)
+        f0 = self.system.f(X, p)
+        Fp = -T * self.system.dfdp(X, p).ravel()
+        den = float(psi @ Fp)
+        if not (math.isfinite(den) and den != 0.0):
+            raise SingularJacobianError(f"the fold at p = {p:g} does not move with the parameter (<psi, F_p> = 0)")
+        return np.array([float(psi @ (-T * (s.f(X, p) - f0).ravel())) / -den for s in systems])
 
 
 #: Continuation settings of :func:`orbit_at` with ``fast``: a coarse mesh and long steps to reach the speed,
@@ -1596,11 +1816,14 @@ def diagram_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, z_m: float
                 c = min(same, key=lambda c: abs(c.value - b.hopf.parameter))
                 fold = None
                 if b.folds:
-                    hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
-                                    omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
-                    nb = continue_cycles(system, hs, (lo, hi), outputs=C, output_names=out_names,
-                                         max_points=max_points, stop_at_fold=True)
-                    fold = nb.folds[0].parameter if nb.folds else None
+                    try:
+                        hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
+                                        omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
+                        nb = continue_cycles(system, hs, (lo, hi), outputs=C, output_names=out_names,
+                                             max_points=max_points, stop_at_fold=True)
+                        fold = nb.folds[0].parameter if nb.folds else None
+                    except SingularJacobianError:     # a perturbed branch that does not start: no fold band
+                        fold = None
                 row.append((c.value, fold))
             vals.append(row)
         for k in range(n_br):
@@ -1614,4 +1837,132 @@ def diagram_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, z_m: float
         out.append({"hopf_std": float(math.sqrt(max(gh @ cov @ gh, 0.0))) if np.all(np.isfinite(gh)) else None,
                     "fold_std": float(math.sqrt(max(gf @ cov @ gf, 0.0))) if np.all(np.isfinite(gf)) else None,
                     "method": "linearised"})
+    return out
+
+
+def amplitude_band(gear: Gear, cal: Any, speed: float, speed_range: tuple[float, float], *,
+                   z_m: float | None = None, orbit: Orbit | None = None, diagram: LimitCycleDiagram | None = None,
+                   hysteresis: bool = True, max_points: int = 200, hopf_samples: int = 200,
+                   **conditions: Any) -> dict[str, Any] | None:
+    """The limit cycle at ``speed`` [m/s] under a calibration: its amplitudes, period and the hysteresis speed, each
+    with its standard deviation from the calibration's covariance, by linearisation.
+
+    Linearisation as for the critical speed (:mod:`calibration.predict`) and :func:`diagram_band`: sigma =
+    sqrt(g^T Sigma g), g the derivative with respect to the fitted internal parameters (ln theta for positive ones)
+    by central differences of step :data:`BAND_STEP`, Sigma the calibration's covariance. For each perturbed
+    coefficient set the orbit at ``speed`` is corrected by Newton's method from the point values' orbit
+    (:meth:`Orbit.corrected`, no continuation), which gives the derivatives of the amplitudes of theta [rad], phi
+    [rad] and the vibrometer velocity [m/s] and of the period [s]; the hysteresis speed's derivative is that of
+    its fold (:meth:`Orbit.fold_shifts`: one adjoint solve at the fold, no continuation either). The linearisation
+    holds while the perturbed orbit stays on the same smooth piece of the branch: close to a fold the amplitude
+    varies as the square root of the distance to it and its derivative grows without bound.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    cal : CalibrationResult
+        The calibration (:class:`calibration.fit.CalibrationResult`): point values, covariance, variant.
+    speed : float
+        The speed [m/s].
+    speed_range : (float, float)
+        Speeds of the branches [m/s] (Hopf points searched there, :func:`orbit_at`); must contain ``speed``.
+    z_m : float, optional
+        Vibrometer spot [m] for the ``velocity`` amplitude; default the gear's ``[bench]`` z_m.
+    orbit : Orbit, optional
+        The orbit at ``speed`` at the point values (:func:`orbit_at` with the calibrated overrides); default
+        computed.
+    diagram : LimitCycleDiagram, optional
+        The diagram over ``speed_range`` at the point values (:func:`limit_cycles` with the calibrated overrides),
+        whose hysteresis speed is banded; default computed when ``hysteresis``.
+    hysteresis : bool
+        Band the hysteresis speed too.
+    max_points : int
+        Orbits per branch at most.
+    hopf_samples : int
+        Samples of the diagram's Hopf-point search.
+    **conditions
+        The fixed conditions (load, strut_outer_length, pressures, gear keys) without the calibrated coefficients
+        [SI].
+
+    Returns
+    -------
+    dict or None
+        ``speed`` [m/s], ``amplitudes`` and ``amplitude_std`` (theta [rad], phi [rad], velocity [m/s]), ``period``
+        and ``period_std`` [s], ``frequency_hz`` and ``frequency_std`` [Hz], ``stable``, ``hopf`` (the branch's
+        Hopf point), ``hysteresis_speed`` and ``hysteresis_speed_std`` [m/s] (None without one),
+        ``hysteresis_reason``, ``method`` (``linearised``) and ``note`` (why a std is None); None when no branch
+        reaches ``speed``. Every std is None when the calibration has no covariance.
+    """
+    from calibration.bench import calibrated_overrides
+
+    over = {**conditions, **calibrated_overrides(cal.values())}
+    if orbit is None:
+        orbit = orbit_at(gear, speed, speed_range, variant=cal.variant, z_m=z_m, max_points=max_points, fast=True,
+                         **over)
+    if orbit is None:
+        return None
+    pt = orbit.point
+    out: dict[str, Any] = {
+        "speed": pt.parameter, "amplitudes": dict(pt.amplitudes), "amplitude_std": dict.fromkeys(pt.amplitudes),
+        "period": pt.period, "period_std": None, "frequency_hz": 1.0 / pt.period, "frequency_std": None,
+        "stable": pt.stable, "hopf": orbit.hopf.to_dict() if orbit.hopf else None, "hysteresis_speed": None,
+        "hysteresis_speed_std": None, "hysteresis_reason": None, "method": "linearised", "note": None}
+    fold = None
+    if hysteresis:
+        if diagram is None:
+            try:
+                diagram = limit_cycles(gear, speed_range, variant=cal.variant, z_m=z_m, max_points=max_points,
+                                       hopf_samples=hopf_samples, **over)
+            except CycleError as exc:
+                diagram = None
+                out["hysteresis_reason"] = str(exc)
+        if diagram is not None:
+            out["hysteresis_speed"] = diagram.hysteresis_speed
+            out["hysteresis_reason"] = diagram.hysteresis_reason
+            fold = next((b.hysteresis_fold for b in diagram.branches if b.hysteresis_speed is not None), None)
+    names = list(cal.parameters)
+    cov = cal.log_covariance()
+    if cov is None or not np.all(np.isfinite(cov)) or not names:
+        out["note"] = "the calibration has no covariance: no standard deviations"
+        return out
+    logs = [cal.parameters[n].log for n in names]
+    centre = np.array([math.log(cal.parameters[n].value) if lg else cal.parameters[n].value
+                       for n, lg in zip(names, logs, strict=True)])
+    systems = []
+    for j in range(len(names)):
+        for sign in (1.0, -1.0):
+            x = centre.copy()
+            x[j] += sign * BAND_STEP
+            theta = dict(cal.fixed)
+            theta.update({n: (math.exp(v) if lg else v) for n, lg, v in zip(names, logs, x, strict=True)})
+            systems.append(ModelSystem(gear, "speed", cal.variant, **{**conditions, **calibrated_overrides(theta)}))
+    keys = list(pt.amplitudes)
+    row0 = orbit.system.row(pt.parameter)
+    vals = np.empty((len(systems), len(keys) + 1))
+    notes = []
+    try:
+        for k, system in enumerate(systems):
+            if np.array_equal(system.row(pt.parameter), row0):     # a coefficient the model does not use (q)
+                vals[k] = [pt.amplitudes[n] for n in keys] + [pt.period]
+                continue
+            o = orbit.corrected(system, multipliers=False)
+            vals[k] = [o.point.amplitudes[n] for n in keys] + [o.point.period]
+    except SingularJacobianError as exc:
+        vals[:] = np.nan
+        notes.append(f"a perturbed orbit did not converge ({exc}): no amplitude band")
+    J = (vals[0::2] - vals[1::2]) / (2 * BAND_STEP)              # (p, outputs + 1)
+    if np.all(np.isfinite(J)):
+        sd = np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", J, cov, J), 0.0))
+        out["amplitude_std"] = {n: float(v) for n, v in zip(keys, sd[:-1], strict=True)}
+        out["period_std"] = float(sd[-1])
+        out["frequency_std"] = float(sd[-1] / pt.period ** 2)
+    if fold is not None and fold.orbit is not None:
+        try:
+            shifts = fold.orbit.fold_shifts(systems)
+            g = (shifts[0::2] - shifts[1::2]) / (2 * BAND_STEP)
+            out["hysteresis_speed_std"] = float(math.sqrt(max(g @ cov @ g, 0.0)))
+        except SingularJacobianError as exc:
+            notes.append(f"the hysteresis fold is not regular ({exc}): no band of the hysteresis speed")
+    out["note"] = "; ".join(notes) or None
     return out

@@ -236,14 +236,15 @@ def test_bench_gear_orbits_match_long_simulations(bench, speed):
 
 def test_model_subcritical_hopf_folds(paper):
     """The paper gear at 400 kN: a subcritical torsional Hopf point whose unstable cycle folds just below it
-    (here the lateral pair is unstable on both sides: a hysteresis of the torsional cycle only)."""
+    (here the lateral pair is unstable on both sides: the cycle past the fold is unstable too, so the fold is no
+    hysteresis speed)."""
     d = limit_cycles(paper, (4.0, 6.0), load=400e3, max_points=60, stop_at_fold=True)
     (branch,) = d.branches
     assert branch.hopf.criticality == "subcritical" and branch.hopf.label == "torsional"
     assert branch.stop_reason == "fold"
     lo, hi = branch.hysteresis
     assert hi == pytest.approx(branch.hopf.parameter) and 5.2 < lo < hi
-    assert d.hysteresis_speed == pytest.approx(lo)
+    assert d.hysteresis_speed is None and "unstable" in d.hysteresis_reason
     assert d.to_dict()["hysteresis_intervals"] == [[lo, hi]]
 
 

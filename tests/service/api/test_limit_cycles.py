@@ -68,7 +68,9 @@ def test_subcritical_hysteresis_interval_over_rest(client):
     (branch,) = doc["branches"]
     assert branch["hopf"]["criticality"] == "subcritical"
     lo, hi = branch["hysteresis_interval"]
-    assert doc["hysteresis_intervals"] == [[lo, hi]] and doc["hysteresis_speed"] == lo
+    assert doc["hysteresis_intervals"] == [[lo, hi]]
+    # the cycle past the fold is unstable (the lateral pair is unstable there): no hysteresis speed, and why
+    assert doc["hysteresis_speed"] is None and "unstable" in doc["hysteresis_reason"]
     assert lo < hi == pytest.approx(branch["hopf"]["parameter"]) and branch["folds"] == [lo]
 
 
