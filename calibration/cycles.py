@@ -803,10 +803,13 @@ class CycleBranch:
                           f"({self.stop_reason}): no hysteresis speed in the range")
         side, pc = h.side, h.parameter
 
-        def stable(k: int) -> bool:
-            return 0 <= k < len(self.points) and self.points[k].stable
+        def turns(f: CycleEvent, k: int) -> bool:
+            """Orbit k next to fold f is stable and lies between f and p_c: the stable cycles end at f."""
+            return (0 <= k < len(self.points) and self.points[k].stable
+                    and side * (self.points[k].parameter - f.parameter) < 0)
 
-        turning = [f for f in self.folds if side * (f.parameter - pc) > 0 and (stable(f.index) or stable(f.index + 1))]
+        turning = [f for f in self.folds
+                   if side * (f.parameter - pc) > 0 and (turns(f, f.index) or turns(f, f.index + 1))]
         if turning:
             return max(turning, key=lambda f: side * f.parameter), None
         f0 = self.folds[0]
@@ -816,8 +819,8 @@ class CycleBranch:
         past = self.points[f0.index + 1]
         mu = abs(complex(past.multipliers[0])) if len(past.multipliers) else math.nan
         return None, (f"the cycle past the fold at {f0.parameter:.10g} {unit} is unstable (largest Floquet multiplier "
-                      f"|mu| = {mu:.4g}) and no fold bounds a stable part of the branch: no stable shimmy turns at a "
-                      "fold, no hysteresis speed")
+                      f"|mu| = {mu:.4g}) and no stable part of the branch turns back at a fold: no hysteresis "
+                      "speed")
 
     @property
     def hysteresis_speed(self) -> float | None:

@@ -251,6 +251,17 @@ def test_hysteresis_speed_is_the_fold_of_the_stable_part():
     assert br.hysteresis_speed is None and "unstable" in br.hysteresis_reason
 
 
+def test_a_fold_at_the_upper_end_of_the_stable_cycles_is_no_hysteresis_speed():
+    """The three-fold branch up to mu = -0.5 (before its third fold), the third mode stable only above s = 1.5: the
+    stable cycles (1.5 < s < 2) start at the third mode's threshold, not at a fold, and end at the second fold,
+    above which they do not exist. Ramping the speed down, the shimmy does not stop at a fold: no hysteresis
+    speed."""
+    br = _radial_branch(_radial_system(_THREE_FOLDS, transverse=lambda s: 0.5 * (1.5 - s)), value_range=(-0.5, 0.5))
+    assert [f.parameter for f in br.folds] == pytest.approx([-0.385417, -1 / 3], abs=1e-6)
+    assert br.stable.any() and br.stop_reason == "range_end"
+    assert br.hysteresis_speed is None and "turns back at a fold" in br.hysteresis_reason
+
+
 def test_model_hysteresis_speed_needs_a_stable_cycle_past_the_fold():
     """Paper gear at 400 kN: the subcritical torsional cycle folds 1.2e-4 m/s below V_c, and past the fold it is
     unstable (the lateral pair of straight rolling is unstable there): no hysteresis speed. At L1 1.545 m, 200 kN
@@ -379,8 +390,8 @@ def test_fold_shift_of_the_bautin_normal_form_is_analytic():
 PAPER200 = {"strut_outer_length": 1.545, "load": 200e3}
 
 
-def _hysteresis_speed(paper, k_lambda: float) -> float:
-    d = limit_cycles(paper, (138.0, 144.0), variant="paper", max_points=30, stop_at_fold=True, hopf_samples=40,
+def _hysteresis_speed(paper, k_lambda: float, speed_range: tuple[float, float] = (138.0, 144.0)) -> float:
+    d = limit_cycles(paper, speed_range, variant="paper", max_points=30, stop_at_fold=True, hopf_samples=40,
                      k_lambda=k_lambda, **PAPER200)
     return d.hysteresis_speed
 
@@ -407,13 +418,15 @@ def test_band_of_the_hysteresis_speed_is_its_derivative():
 
 @pytest.mark.study
 def test_band_of_the_hysteresis_speed_matches_sampling():
-    """30 values of k_lambda drawn from N(ln 0.3, 0.05^2): the standard deviation of their hysteresis speeds
-    (each from its own diagram) against the linearised one, to 20 %."""
+    """32 values of k_lambda drawn from N(ln 0.3, 0.05^2) (scrambled Sobol points through the normal quantile): the
+    standard deviation of their hysteresis speeds (each from its own diagram over 136-148 m/s, wide enough for the
+    fold at every draw) against the linearised one, to 20 %. Across the draws the two lateral Hopf points near
+    142 m/s exchange their criticality (a double Hopf point nearby), yet the fold moves smoothly."""
     paper = load_gear("paper-nlg")
     cal = _calibration({"k_lambda": (0.3, 0.05)})
     d = limit_cycles(paper, (138.0, 144.0), variant="paper", max_points=30, stop_at_fold=True, hopf_samples=40,
                      k_lambda=0.3, **PAPER200)
     band = amplitude_band(paper, cal, 141.0, (138.0, 144.0), diagram=d, **PAPER200)
     ks = 0.3 * np.exp(0.05 * norm.ppf(qmc.Sobol(1, scramble=True, seed=5).random(32)[:, 0]))
-    speeds = [_hysteresis_speed(paper, float(k)) for k in ks]
+    speeds = [_hysteresis_speed(paper, float(k), (136.0, 148.0)) for k in ks]
     assert band["hysteresis_speed_std"] == pytest.approx(np.std(speeds, ddof=1), rel=0.2)
