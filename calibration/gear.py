@@ -5,8 +5,10 @@ unique across sections so that any of them can be overridden by its bare name. S
 ``data/gears/paper-nlg.toml`` for a commented example.
 
 The optional ``[envelope]`` section declares the range of conditions the gear description is valid for
-(strut length, speed, load, tyre pressure); :func:`envelope` completes it with defaults derived from the
-geometry and :func:`check_condition` lists the violations of a condition.
+(strut outer-cylinder length L1, speed, load, tyre pressure); :func:`envelope` completes it with defaults derived
+from the geometry and :func:`check_condition` lists the violations of a condition. The operating conditions'
+nominal values, ``[envelope]`` ranges and ``[bench]`` properties are bounded by the one table of physical bounds,
+:data:`calibration.parameters.BOUNDS`.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from calibration.errors import GearFileError
+from calibration.parameters import BOUNDS, QUANTITIES
 
 #: Directory of the bundled gear files: ``data/gears`` of the project, installed as package data of the
 #: resource package ``shimmylab_data`` (an installed package is a directory on disk: no zip imports).
@@ -49,6 +52,17 @@ class Key:
 
 
 _POS = 0.0
+
+
+def _bounded(section: str, quantity: str, meaning: str, hint: str, *, lo_inclusive: bool = False) -> Key:
+    """The key of a quantity with physical bounds (:data:`calibration.parameters.BOUNDS`): a value <= 0 (< 0 with
+    ``lo_inclusive``, where 0 means an open lower bound) is not physical, and one outside the bounds is refused as
+    implausible (the wrong unit, or no such gear)."""
+    bounds = BOUNDS[quantity]
+    return Key(section, QUANTITIES[quantity].unit, meaning, 0.0, math.inf, (bounds.lo, bounds.hi), hint,
+               lo_inclusive=lo_inclusive)
+
+
 #: Keys that a gear file may leave out, with the value that reproduces the paper's assumption 3
 #: (geometry and inertia independent of L1).
 OPTIONAL: dict[str, float] = {"dH_dL1": 0.0, "m_low": 0.0, "m_tube": 0.0}
@@ -81,47 +95,54 @@ SCHEMA: dict[str, Key] = {
     "w": Key("tyre", "m", "tyre width", _POS, 5.0, (1e-3, 5.0), "m (0.245, not 245 mm)"),
     "eta_m": Key("tyre", "rad", "limit slip angle of the aligning moment", _POS, math.pi / 2, None,
                  "rad in (0, pi/2), e.g. 0.1745 for 10 deg"),
-    "p_L": Key("tyre", "-", "left tyre pressure / rated pressure", _POS, 3.5, None, "ratio, 1 = rated"),
-    "p_R": Key("tyre", "-", "right tyre pressure / rated pressure", _POS, 3.5, None, "ratio, 1 = rated"),
+    "p_L": _bounded("tyre", "p_L", "left tyre pressure / rated pressure", "ratio, 1 = rated"),
+    "p_R": _bounded("tyre", "p_R", "right tyre pressure / rated pressure", "ratio, 1 = rated"),
     # strut (Eqs. 19-20)
     "d1": Key("strut", "m", "outer diameter of the strut outer cylinder", _POS, 5.0, (1e-4, 5.0), "m"),
     "d2": Key("strut", "m", "inner diameter of the strut outer cylinder", 0.0, 5.0, (0.0, 5.0), "m",
               lo_inclusive=True),
     "d3": Key("strut", "m", "diameter of the strut inner cylinder", _POS, 5.0, (1e-4, 5.0), "m"),
     "d4": Key("strut", "m", "equivalent diameter of the wheel rod", _POS, 5.0, (1e-5, 5.0), "m"),
-    "L1": Key("strut", "m", "nominal length of the strut outer cylinder", _POS, 50.0, (1e-3, 50.0), "m"),
+    "L1": _bounded("strut", "strut_outer_length", "nominal length of the strut outer cylinder",
+                   "m (1.688, not 1688 mm)"),
     "L2": Key("strut", "m", "length of the strut inner cylinder", 0.0, 50.0, (0.0, 50.0), "m", lo_inclusive=True),
     "L3": Key("strut", "m", "equivalent length of the wheel rod", 0.0, 50.0, (0.0, 50.0), "m", lo_inclusive=True),
     "E": Key("strut", "Pa", "elastic modulus", _POS, math.inf, (1e8, 1e13), "Pa (210e9 for steel, not 210)"),
     "G": Key("strut", "Pa", "shear modulus", _POS, math.inf, (1e8, 1e13), "Pa (80e9 for steel, not 80)"),
     # operating point
-    "load": Key("operating", "N", "nominal total vertical load on the gear", _POS, math.inf, (1e-2, 1e8),
-                "N (160e3 for 160 kN)"),
-    "speed": Key("operating", "m/s", "nominal speed", _POS, 1e4, (1e-2, 1e4), "m/s (50, not 180 km/h)"),
+    "load": _bounded("operating", "load", "nominal total vertical load on the gear", "N (160e3 for 160 kN)"),
+    "speed": _bounded("operating", "speed", "nominal speed", "m/s (50, not 180 km/h)"),
 }
 
 #: Optional ``[bench]`` section: the flywheel-bench disturbance and measurement (BENCH.md sections 2-3).
 BENCH_SCHEMA: dict[str, Key] = {
     "q": Key("bench", "m", "disturbance level, S_w = q V (BENCH.md section 2)", _POS, 1.0),
-    "z_m": Key("bench", "m", "default vibrometer spot distance below the clamp", _POS, 50.0),
+    "z_m": _bounded("bench", "z_m", "default vibrometer spot distance below the clamp", "m (0.08 for 8 cm)"),
     "noise_asd": Key("bench", "m/s/sqrt(Hz)", "vibrometer noise density", 0.0, 1.0, lo_inclusive=True),
-    "fs": Key("bench", "Hz", "default sampling rate of synthetic records", _POS, 1e7),
-    "rim_radius": Key("bench", "m", "flywheel rim radius R_fw (rotation orders V/(2 pi R_fw))", 0.05, 5.0,
-                      lo_inclusive=True),
-    "mains_frequency": Key("bench", "Hz", "mains frequency of the bench's lab (50 or 60)", _POS, 1000.0),
+    "fs": _bounded("bench", "sampling_rate", "default sampling rate of synthetic records", "Hz (2000)"),
+    "rim_radius": _bounded("bench", "rim_radius", "flywheel rim radius R_fw (rotation orders V/(2 pi R_fw))",
+                           "m (0.3, not 300 mm)"),
+    "mains_frequency": _bounded("bench", "mains_frequency", "mains frequency of the bench's lab (50 or 60)",
+                                "Hz (50 or 60)"),
 }
 
 #: Optional ``[envelope]`` section: the valid range ``[lo, hi]`` of each condition quantity, inclusive (a lower
-#: bound of 0 excludes 0: every one of them must be > 0 in the model). Where a key is not given,
-#: :func:`envelope` derives a default (its docstring states the rules).
+#: bound of 0 excludes 0: every one of them must be > 0 in the model), within the physical bounds
+#: (:data:`calibration.parameters.BOUNDS`). Where a key is not given, :func:`envelope` derives a default (its
+#: docstring states the rules).
 ENVELOPE_SCHEMA: dict[str, Key] = {
-    "strut_length": Key("envelope", "m", "strut outer-cylinder length L1", 0.0, 50.0, lo_inclusive=True),
-    "speed": Key("envelope", "m/s", "rolling speed V", 0.0, 1e4, lo_inclusive=True),
-    "load": Key("envelope", "N", "total vertical load on the gear F_z", 0.0, math.inf, lo_inclusive=True),
-    "pressure": Key("envelope", "-", "tyre pressure / rated pressure (p_L and p_R)", 0.0, 3.5, lo_inclusive=True),
+    "strut_outer_length": _bounded("envelope", "strut_outer_length", "strut outer-cylinder length L1", "m",
+                                   lo_inclusive=True),
+    "speed": _bounded("envelope", "speed", "rolling speed V", "m/s", lo_inclusive=True),
+    "load": _bounded("envelope", "load", "total vertical load on the gear F_z", "N", lo_inclusive=True),
+    "pressure": _bounded("envelope", "pressure", "tyre pressure / rated pressure (p_L and p_R)", "ratio, 1 = rated",
+                         lo_inclusive=True),
 }
+#: Envelope keys renamed before the first release -> their name now. A gear file with the old key is refused,
+#: naming the new one; a stored file (read again by the gear registry) is read with :func:`renamed_keys_read`.
+RENAMED_ENVELOPE_KEYS: dict[str, str] = {"strut_length": "strut_outer_length"}
 #: Condition field -> the envelope key that bounds it.
-CONDITION_ENVELOPE: dict[str, str] = {"strut_outer_length": "strut_length", "speed": "speed", "load": "load",
+CONDITION_ENVELOPE: dict[str, str] = {"strut_outer_length": "strut_outer_length", "speed": "speed", "load": "load",
                                       "p_L": "pressure", "p_R": "pressure"}
 #: Keys of the ``[gear]`` section (all text).
 GEAR_META: dict[str, str] = {"name": "gear name", "description": "free text",
@@ -356,7 +377,7 @@ def gear_from_dict(data: Mapping[str, Any], *, name: str | None = None, source: 
 
 
 #: The nominal value(s) of the gear file that each envelope range must contain.
-_NOMINAL_OF = {"strut_length": ("L1",), "speed": ("speed",), "load": ("load",), "pressure": ("p_L", "p_R")}
+_NOMINAL_OF = {"strut_outer_length": ("L1",), "speed": ("speed",), "load": ("load",), "pressure": ("p_L", "p_R")}
 
 
 def _check_envelope(table: Mapping[str, Any], params: Mapping[str, float],
@@ -366,6 +387,10 @@ def _check_envelope(table: Mapping[str, Any], params: Mapping[str, float],
     out: dict[str, tuple[float, float]] = {}
     for key, value in table.items():
         spec = ENVELOPE_SCHEMA.get(key)
+        if key in RENAMED_ENVELOPE_KEYS and spec is None:
+            new = RENAMED_ENVELOPE_KEYS[key]
+            raise GearFileError(key, f"{source}: [envelope] {key} is now called {new} ({ENVELOPE_SCHEMA[new].meaning} "
+                                     f"[{ENVELOPE_SCHEMA[new].unit}]); rename the key to {new}")
         if spec is None:
             raise GearFileError(key, f"{source}: unknown key {key!r} in [envelope]; expected one of "
                                      f"{', '.join(ENVELOPE_SCHEMA)}")
@@ -382,6 +407,17 @@ def _check_envelope(table: Mapping[str, Any], params: Mapping[str, float],
                                          f"{nominal} = {v:g} {spec.unit}")
         out[key] = (lo, hi)
     return out
+
+
+def renamed_keys_read(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    """A parsed gear file with the renamed ``[envelope]`` keys (:data:`RENAMED_ENVELOPE_KEYS`) under their name now,
+    for reading a file stored before the rename (the gear registry's rows keep their exact text and hash); a new
+    file with an old key is refused by :func:`gear_from_dict`. ``data`` itself is not changed."""
+    table = data.get("envelope") if isinstance(data, Mapping) else None
+    if not isinstance(table, Mapping) or not any(k in table for k in RENAMED_ENVELOPE_KEYS):
+        return data
+    renamed = {RENAMED_ENVELOPE_KEYS.get(k, k): v for k, v in table.items()}
+    return {**data, "envelope": renamed}
 
 
 def resolve_gear_path(name_or_path: str | Path) -> Path:
@@ -594,7 +630,7 @@ class Envelope:
         return self.ranges[key]
 
     def text(self) -> str:
-        """All ranges in words: ``strut_length 0.11..0.17 m, speed 5..20 m/s, ...``."""
+        """All ranges in words: ``strut_outer_length 0.11..0.17 m, speed 5..20 m/s, ...``."""
         return ", ".join(f"{k} {r.text()}" for k, r in self.ranges.items())
 
     def as_dict(self) -> dict[str, dict[str, Any]]:
@@ -611,7 +647,7 @@ class Violation:
     field : str
         The condition field at fault (``strut_outer_length``, ``speed``, ``load``, ``p_L``, ``p_R``).
     key : str
-        The envelope key that bounds it (``strut_length``, ``speed``, ``load``, ``pressure``).
+        The envelope key that bounds it (``strut_outer_length``, ``speed``, ``load``, ``pressure``).
     value : float
         The offending value (the extreme one of an array) [unit of the key].
     range : Range | None
@@ -637,7 +673,7 @@ def envelope(gear: Gear) -> Envelope:
 
     Default rules, for a key the gear file does not declare (nominal values are the file's own):
 
-    - ``strut_length`` [m]: 0.5 to 1.5 x the nominal L1, narrowed so that the contact height
+    - ``strut_outer_length`` [m]: 0.5 to 1.5 x the nominal L1, narrowed so that the contact height
       H(L1) = H + dH_dL1 (L1 - L1_nominal) (BENCH.md section 1.2) stays at least the wheel radius R: the
       strut cannot be shortened or extended past the point where the attachment would sit below the axle.
     - ``speed`` [m/s]: (0, 4 x the nominal speed] (the paper's gear: 50 m/s nominal, 0-200 m/s in Table 1).
@@ -664,6 +700,9 @@ def envelope(gear: Gear) -> Envelope:
             dlo, dhi = gear.declared_envelope[key]
             ranges[key] = Range(key, dlo, dhi, units[key], True, "declared in the gear file's [envelope]")
         else:
+            top = BOUNDS[key].hi  # an envelope key is the quantity's public name
+            if hi > top:
+                hi, rule = max(top, lo), f"{rule}, at most the physical bound {top:g} {units[key]}"
             ranges[key] = Range(key, float(lo), float(hi), units[key], False, rule)
 
     L1n = p["L1"]
@@ -673,8 +712,9 @@ def envelope(gear: Gear) -> Envelope:
         lo = max(lo, L1n + (p["R"] - p["H"]) / slope)
     elif slope < 0:
         hi = min(hi, L1n + (p["R"] - p["H"]) / slope)
-    put("strut_length", lo, max(hi, lo), f"default: {DEFAULT_STRUT_FRACTION[0]:g}..{DEFAULT_STRUT_FRACTION[1]:g} x "
-        f"the nominal L1 = {L1n:g} m, with the contact height H(L1) >= R = {p['R']:g} m")
+    put("strut_outer_length", lo, max(hi, lo),
+        f"default: {DEFAULT_STRUT_FRACTION[0]:g}..{DEFAULT_STRUT_FRACTION[1]:g} x the nominal L1 = {L1n:g} m, with "
+        f"the contact height H(L1) >= R = {p['R']:g} m")
     put("speed", 0.0, DEFAULT_SPEED_FACTOR * p["speed"],
         f"default: (0, {DEFAULT_SPEED_FACTOR:g} x the nominal speed {p['speed']:g} m/s]")
     put("pressure", min(DEFAULT_PRESSURE[0], p["p_L"], p["p_R"]), max(DEFAULT_PRESSURE[1], p["p_L"], p["p_R"]),
@@ -754,14 +794,14 @@ def _tyre_violation(gear: Gear, values: Mapping[str, float]) -> Violation | None
     return None
 
 
-#: Condition field -> the gear-file key whose schema bounds it physically (:func:`physical_range`).
+#: Condition field -> the gear-file key that holds its nominal value.
 CONDITION_KEY: dict[str, str] = {"strut_outer_length": "L1", "speed": "speed", "load": "load", "p_L": "p_L",
                                  "p_R": "p_R"}
 
 
 def physical_range(field_name: str) -> Range:
-    """The physical bounds of a condition field, whatever the envelope: the admissible and plausible range of its
-    gear-file key in :data:`SCHEMA` (``strut_outer_length`` -> ``L1``).
+    """The physical bounds of a condition field, whatever the envelope: its row of the one bounds table,
+    :data:`calibration.parameters.BOUNDS` (the gear file's nominal value obeys the same bounds).
 
     Parameters
     ----------
@@ -771,14 +811,11 @@ def physical_range(field_name: str) -> Range:
     Returns
     -------
     Range
-        ``[lo, hi]`` [the key's unit]; a lower bound of 0 excludes 0.
+        ``[lo, hi]``, inclusive [the quantity's unit], keyed by the envelope key that bounds the field.
     """
-    spec = SCHEMA[CONDITION_KEY[field_name]]
-    lo, hi = spec.lo, spec.hi
-    if spec.scale is not None:
-        lo, hi = max(lo, spec.scale[0]), min(hi, spec.scale[1])
-    return Range(CONDITION_ENVELOPE[field_name], lo, hi, spec.unit, False,
-                 f"physical bounds of {CONDITION_KEY[field_name]} in the gear schema")
+    bounds = BOUNDS[field_name]
+    return Range(CONDITION_ENVELOPE[field_name], bounds.lo, bounds.hi, QUANTITIES[field_name].unit, False,
+                 f"physical bounds of {field_name}")
 
 
 def check_domain(gear: Gear, condition: Any) -> list[Violation]:

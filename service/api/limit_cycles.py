@@ -41,11 +41,12 @@ from sqlalchemy import Engine
 
 from calibration.bench import calibrated_overrides
 from calibration.cycles import NoHopfPointError, SingularJacobianError, diagram_band, limit_cycles
-from calibration.gear import SCHEMA, Gear, check_condition, check_domain, envelope
+from calibration.gear import Gear, check_condition, check_domain, envelope
 from calibration.parameters import QUANTITIES
 from service import gears
 from service.api._cache import LoadedCalibration, calibration_store
 from service.api.budget import bounded
+from service.api.conditions import Load, Pressure, Speed, SpotDistance, StrutOuterLength, describe
 from service.api.deps import Principal, get_engine, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
 from service.api.maps import _source
@@ -56,7 +57,6 @@ from service.plots.cycles import plot_limit_cycles
 
 router = APIRouter(tags=["limit-cycles"], dependencies=[Depends(single_query_values)])
 
-_Finite = {"allow_inf_nan": False}
 #: Largest number of orbits per branch a request may ask for [-].
 MAX_POINTS = 400
 #: Share of the compute budget the branches may use before they stop by themselves [-].
@@ -73,18 +73,16 @@ class LimitCycleQuery(BaseModel):
 
     gear: str = Field(min_length=1, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
                       description="gear name, e.g. `paper-nlg`")
-    speed_min: float = Field(2.0, gt=0, le=1000, description="lowest speed of the branches [m/s]", **_Finite)
-    speed_max: float = Field(120.0, gt=0, le=1000, description="highest speed of the branches [m/s]", **_Finite)
-    strut_outer_length: float | None = Field(None, gt=0, lt=SCHEMA["L1"].hi, validation_alias=AliasChoices(
-        *QUANTITIES["strut_outer_length"].names), description="strut length L1 [m]; default the gear's", **_Finite)
-    load: float | None = Field(None, gt=0, le=1e8, description="total vertical load F_z [N]; default the gear's",
-                               **_Finite)
-    pressure: float | None = Field(None, gt=0, lt=SCHEMA["p_L"].hi, description="tyre pressure ratio, both tyres "
-                                   "[-]; default the gear's", **_Finite)
-    z_m: float | None = Field(None, gt=0, le=50, description="vibrometer spot below the clamp [m] for the velocity "
-                              "amplitude; default the gear's [bench] z_m", **_Finite)
+    speed_min: Speed = Field(2.0, description="lowest speed of the branches [m/s]")
+    speed_max: Speed = Field(120.0, description="highest speed of the branches [m/s]")
+    strut_outer_length: StrutOuterLength | None = Field(None, validation_alias=AliasChoices(
+        *QUANTITIES["strut_outer_length"].names), description=describe("strut_outer_length", "default the gear's"))
+    load: Load | None = Field(None, description=describe("load", "default the gear's"))
+    pressure: Pressure | None = Field(None, description=describe("pressure", "default the gear's"))
+    z_m: SpotDistance | None = Field(None, description=describe("z_m", "for the velocity amplitude; default the "
+                                                                "gear's [bench] z_m"))
     points: int = Field(100, ge=2, le=MAX_POINTS, description="orbits per branch at most [-]")
-    calibration: str | None = Field(None, pattern=f"^(latest|nominal|none|{ID_PATTERN})$",
+    calibration: str | None = Field(None, pattern=f"^(latest|nominal|{ID_PATTERN})$",
                                     description="`latest`, an id, or `nominal` (the gear file's coefficients); "
                                                 "default the latest succeeded calibration if any, else nominal")
     output: Literal["theta", "phi", "velocity"] = Field("theta", description="amplitude drawn in the PNG")

@@ -1,8 +1,8 @@
 """Stability maps: ``GET /stability-map`` -- the classified grid of two parameters with its Hopf curves, as JSON,
 PNG or SVG, and, where a calibration is used, the uncertainty band of its stability boundaries.
 
-Axes are ``NAME:LO:HI`` [SI units], NAME one of ``speed``, ``strut_outer_length`` (aliases ``l1``, deprecated
-``strut_length``), ``load``, ``pressure`` or a gear-file key (``C_sh``, ``p_L``, ...). Conditions that are not axes
+Axes are ``NAME:LO:HI`` [SI units], NAME one of ``speed``, ``strut_outer_length`` (alias ``l1``), ``load``,
+``pressure`` or a gear-file key (``C_sh``, ``p_L``, ...). Conditions that are not axes
 come from ``speed`` / ``strut_outer_length`` / ``load`` / ``pressure`` or the gear's defaults.
 
 Coefficients: with a calibration (``calibration=latest`` or an id; the default is the gear's latest succeeded
@@ -10,7 +10,7 @@ one when it has any) the fitted values enter as in :func:`calibration.bench.benc
 as C_theta with C_sh = 0, ``k_lambda`` and ``C_phi`` as they are -- under the calibration's model variant, and
 the band (:func:`calibration.map_band.boundary_band`) is the 2.5-97.5 % envelope (and mean ± 1 σ) of the
 boundary along x (the critical speed when x is the speed) over ``map_band_samples`` parameter samples.
-``calibration=nominal`` (deprecated alias ``none``) uses the gear file's own coefficients, without a band; the
+``calibration=nominal`` uses the gear file's own coefficients, without a band; the
 JSON says ``"calibration": "nominal"``.
 
 Envelope: the axes' ranges and the fixed conditions are checked against the gear's envelope
@@ -50,6 +50,7 @@ from calibration.parameters import QUANTITIES, parse_axis
 from service import gears
 from service.api._cache import CalibrationStore, LoadedCalibration, calibration_store
 from service.api.budget import bounded
+from service.api.conditions import Load, Pressure, Speed, StrutOuterLength, describe
 from service.api.deps import Principal, get_engine, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
 from service.api.predictions import domain_error, envelope_error
@@ -60,7 +61,6 @@ router = APIRouter(tags=["maps"], dependencies=[Depends(single_query_values)])
 
 #: Largest grid of the band computation per axis [-] (the band is n_samples maps).
 BAND_MAX_NODES = 81
-_Finite = {"allow_inf_nan": False}
 Axis = tuple[str, float, float]
 
 
@@ -72,23 +72,21 @@ class MapQuery(BaseModel):
     gear: str = Field(min_length=1, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
                       description="gear name, e.g. `bench-uav`")
     x: str = Field("speed:5:20", max_length=120, description="x axis NAME:LO:HI [SI units]")
-    y: str | None = Field(None, max_length=120, description="y axis NAME:LO:HI [SI units]; default the strut length "
-                          "over the gear's envelope")
+    y: str | None = Field(None, max_length=120, description="y axis NAME:LO:HI [SI units]; default "
+                          "strut_outer_length over the gear's envelope")
     nx: int = Field(61, ge=2, le=2001, description="grid nodes along x [-]")
     ny: int = Field(61, ge=2, le=2001, description="grid nodes along y [-]")
-    calibration: str | None = Field(None, pattern=f"^(latest|nominal|none|{ID_PATTERN})$",
-                                    description="`latest`, an id, or `nominal` (the gear file's own coefficients; "
-                                                "`none` is a deprecated alias); default the latest succeeded "
-                                                "calibration if the gear has one, else nominal")
+    calibration: str | None = Field(None, pattern=f"^(latest|nominal|{ID_PATTERN})$",
+                                    description="`latest`, an id, or `nominal` (the gear file's own coefficients); "
+                                                "default the latest succeeded calibration if the gear has one, else "
+                                                "nominal")
     extrapolate: bool = Field(False, description="compute even where the axes or conditions leave the gear's "
                               "envelope (the answer says `extrapolated: true`); default: 422 `outside_envelope`")
-    speed: float | None = Field(None, gt=0, le=1000, description="fixed speed [m/s] when not an axis", **_Finite)
-    strut_outer_length: float | None = Field(None, gt=0, lt=SCHEMA["L1"].hi, validation_alias=AliasChoices(
-        *QUANTITIES["strut_outer_length"].names), description="fixed L1 [m] when not an axis (deprecated alias "
-        "`strut_length`)", **_Finite)
-    load: float | None = Field(None, gt=0, le=1e8, description="fixed load F_z [N] when not an axis", **_Finite)
-    pressure: float | None = Field(None, gt=0, lt=SCHEMA["p_L"].hi, description="fixed tyre pressure ratio [-] when "
-                                   "not an axis", **_Finite)
+    speed: Speed | None = Field(None, description=describe("speed", "fixed when not an axis"))
+    strut_outer_length: StrutOuterLength | None = Field(None, validation_alias=AliasChoices(
+        *QUANTITIES["strut_outer_length"].names), description=describe("strut_outer_length", "fixed when not an axis"))
+    load: Load | None = Field(None, description=describe("load", "fixed when not an axis"))
+    pressure: Pressure | None = Field(None, description=describe("pressure", "fixed when not an axis"))
     curves: bool = Field(True, description="compute the Hopf curves")
     band: bool = Field(True, description="compute the uncertainty band (with a calibration)")
     format: Literal["json", "png", "svg", "csv", "parquet"] = Field(
@@ -114,7 +112,7 @@ class MapQuery(BaseModel):
         if self.y is not None:
             return parse_axis(self.x), parse_axis(self.y)
         x = parse_axis(self.x)
-        rng = envelope(gear)["strut_length"]
+        rng = envelope(gear)["strut_outer_length"]
         if x[0] == "strut_outer_length":
             raise ApiError(422, "invalid_request", "x is strut_outer_length: give y too (its default is "
                            "strut_outer_length)", field="y")

@@ -42,12 +42,13 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from calibration.errors import ShimmyError
-from calibration.gear import SCHEMA, Gear, check_condition, check_domain, envelope
+from calibration.gear import Gear, check_condition, check_domain, envelope
 from calibration.parameters import QUANTITIES
 from calibration.predict import Condition, predict
 from service import gears
 from service.api._cache import LoadedCalibration, calibration_store
 from service.api.budget import bounded, run_bounded
+from service.api.conditions import Load, Pressure, Speed, StrutOuterLength, describe
 from service.api.deps import Principal, require_role, single_query_values
 from service.api.errors import ApiError, error_responses
 from service.common import ID_PATTERN, jsonable
@@ -63,11 +64,6 @@ NOMINAL_NOTE = ("nominal: the gear file's own coefficients, no calibration; no u
 NOMINAL_SPEED_SAMPLES = 400
 #: Condition fields (calibration.gear.check_condition) -> the request's names.
 USER_FIELD = {"p_L": "pressure", "p_R": "pressure"}
-_Finite = {"allow_inf_nan": False}
-#: Upper bound of the tyre pressure ratio [-], the gear file's (calibration.gear.SCHEMA["p_L"]).
-PRESSURE_MAX = SCHEMA["p_L"].hi
-#: Upper bound of L1 [m], the gear file's (calibration.gear.SCHEMA["L1"]).
-LENGTH_MAX = SCHEMA["L1"].hi
 
 
 def _sig(x: float | None, digits: int = 6) -> float | None:
@@ -80,23 +76,19 @@ def _names(name: str) -> AliasChoices:
 
 
 class ConditionIn(BaseModel):
-    """One condition to predict [SI units]; names as in :mod:`calibration.parameters` (deprecated alias of
-    ``strut_outer_length``: ``strut_length``)."""
+    """One condition to predict [SI units]; names as in :mod:`calibration.parameters`, bounds of
+    :data:`calibration.parameters.BOUNDS`."""
 
     model_config = ConfigDict(extra="forbid")
 
-    strut_outer_length: float = Field(gt=0, lt=LENGTH_MAX, validation_alias=_names("strut_outer_length"),
-                                      description="strut outer-cylinder free length L1 [m] (deprecated alias "
-                                      "`strut_length`)", **_Finite)
-    speed: float = Field(gt=0, le=1000, description="speed V [m/s]", **_Finite)
-    load: float | None = Field(None, gt=0, le=1e8, description="total vertical load F_z [N]; default the gear's",
-                               **_Finite)
-    pressure: float | None = Field(None, gt=0, lt=PRESSURE_MAX, description="tyre pressure ratio, both tyres [-]; "
-                                   "default the gear's", **_Finite)
-    speed_max: float | None = Field(None, gt=0, le=4000, description="highest speed searched [m/s]; default "
-                                    "4 x speed", **_Finite)
-    speed_min: float | None = Field(None, gt=0, le=1000, validate_default=True, description="lowest speed searched "
-                                    "for critical speeds [m/s]; default 0.25 x speed", **_Finite)
+    strut_outer_length: StrutOuterLength = Field(validation_alias=_names("strut_outer_length"))
+    speed: Speed
+    load: Load | None = Field(None, description=describe("load", "default the gear's"))
+    pressure: Pressure | None = Field(None, description=describe("pressure", "default the gear's"))
+    speed_max: Speed | None = Field(None, description="highest speed searched for critical speeds [m/s]; default "
+                                    "4 x speed")
+    speed_min: Speed | None = Field(None, validate_default=True, description="lowest speed searched for critical "
+                                    "speeds [m/s]; default 0.25 x speed")
 
     @field_validator("speed_min")
     @classmethod

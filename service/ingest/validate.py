@@ -15,7 +15,7 @@ message that says what is wrong and what is expected:
 | too short for the analysis (< 30 s: 5 Welch segments of 10 s) | InvalidContentError ``too_short`` |
 | sampling rate below the band (fs <= 120 Hz) | InvalidContentError ``fs_below_band`` |
 | a constant record | InvalidContentError ``constant`` |
-| speed <= 0, strut length <= 0, load/pressures <= 0 | InvalidMetadataError ``speed``, ``strut_outer_length``, ... |
+| a condition outside its bounds (``parameters.BOUNDS``) | InvalidMetadataError ``speed``, ``strut_outer_length``, ... |
 | unknown gear | InvalidMetadataError ``unknown_gear`` |
 | z_m missing | InvalidMetadataError ``z_m_missing`` |
 
@@ -59,7 +59,7 @@ from pydantic import (
 from calibration import spectrum
 from calibration.errors import GearFileError
 from calibration.gear import Gear, check_condition, load_gear
-from calibration.parameters import QUANTITIES, canonical_name
+from calibration.parameters import BOUNDS, QUANTITIES, REMOVED_NAMES, canonical_name
 from service.common import MAX_ID
 from service.ingest.channels import ChannelSpec
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
@@ -224,33 +224,23 @@ def _names(field: str) -> AliasChoices:
     return AliasChoices(*(q.names if q else (field, *_FIELD_ALIASES.get(field, ()))))
 
 
-#: Absolute physical bounds of the numeric upload fields, ``(lo, hi)`` inclusive [SI unit of the field]. They
-#: hold whatever the gear; the gear's own envelope (:func:`calibration.gear.envelope`) narrows them at ingestion
-#: (:func:`check_envelope`), but an envelope's lower bound may be 0 (a default load range is (0, 4 x nominal]),
-#: so the lower bounds here keep a number like 5e-324 out: no strut is shorter than 1 mm, and no spot closer to
-#: the clamp; a bench turns at 1 cm/s at least and loads its wheels with 0.1 N; a tyre at 5 % of its rated
-#: pressure is flat. Upper bounds: no landing gear is 50 m long; speed: 1000 m/s is beyond any take-off or
-#: bench flywheel; load: 1e7 N is about the weight of a 1000 t aircraft; pressures: 3.5 x rated bursts any
-#: tyre; sampling rate: between 1 Hz and 10 MHz (beyond any vibrometer's output).
-BOUNDS: dict[str, tuple[float, float]] = {
-    "strut_outer_length": (1e-3, 50.0), "speed": (1e-2, 1000.0), "load": (0.1, 1e7), "p_L": (0.05, 3.5),
-    "p_R": (0.05, 3.5), "z_m": (1e-3, 50.0), "sampling_rate": (1.0, 1e7),
-}
-#: Bench properties (run metadata, else the gear's ``[bench]`` section, else a setting): the flywheel rim radius
-#: R_fw [m], in [0.05, 5) m as the gear file's ``[bench] rim_radius`` (flywheel benches: 0.25-0.6 m), and the
-#: mains frequency [Hz], in [10, 1000) Hz (50 or 60 Hz; 16.7 Hz railway supplies, 400 Hz ground power; a mains
-#: frequency of 1e-300 Hz would put a harmonic on every bin of the spectrum), checked whatever its source.
-RIM_RADIUS_BOUNDS = (0.05, 5.0)
-MAINS_FREQUENCY_BOUNDS = (10.0, 1000.0)
-#: The bench properties and where each was resolved from: ``run``, ``gear`` or ``setting`` (None: unknown).
+#: The bench properties, resolved from the run metadata, else the gear's ``[bench]`` section, else a setting: the
+#: flywheel rim radius R_fw [m] and the mains frequency [Hz], within :data:`calibration.parameters.BOUNDS`
+#: whatever their source. Where each came from is stored: ``run``, ``gear`` or ``setting`` (None: unknown).
 BENCH_PROPERTIES = ("rim_radius", "mains_frequency")
 
 
-def _positive(field: str, meaning: str, *, required: bool = False) -> Any:
-    """A finite float in [lo, hi] of :data:`BOUNDS` [SI unit of ``field``], optional unless ``required``."""
-    lo, hi = BOUNDS[field]
-    return Field(... if required else None, ge=lo, le=hi, allow_inf_nan=False, validation_alias=_names(field),
-                 description=f"{meaning}; range [{lo:g}, {hi:g}]")
+def _positive(field: str, note: str = "", *, required: bool = False) -> Any:
+    """A finite float within the physical bounds of ``field`` (:data:`calibration.parameters.BOUNDS`, inclusive)
+    [SI unit of ``field``], optional unless ``required``, described by the glossary and ``note``.
+
+    The bounds hold whatever the gear; the gear's own envelope (:func:`calibration.gear.envelope`) narrows them at
+    ingestion (:func:`check_envelope`). An envelope's lower bound may be 0 (a default load range is
+    (0, 4 x nominal]), so the lower bounds of the table keep a number like 5e-324 out."""
+    bounds = BOUNDS[field]
+    return Field(... if required else None, ge=bounds.lo, le=bounds.hi, allow_inf_nan=False,
+                 validation_alias=_names(field),
+                 description=f"{QUANTITIES[field].describe(note)}; range {bounds.text()}")
 
 
 class RunMetadata(BaseModel):
@@ -267,20 +257,18 @@ class RunMetadata(BaseModel):
 
     gear: str = Field(min_length=1, max_length=400, validation_alias=_names("gear"),
                       description="gear name (a bundled gear, e.g. `bench-uav`; the CLI also takes a path)")
-    strut_outer_length: float = _positive("strut_outer_length", "strut outer-cylinder free length L1 [m], e.g. 0.17",
-                                          required=True)
-    speed: float = _positive("speed", "flywheel surface speed V [m/s]", required=True)
-    load: float | None = _positive("load", "total vertical load on both wheels F_z [N]; default the gear's")
-    p_L: float | None = _positive("p_L", "left tyre pressure / rated pressure [-]; default the gear's")
-    p_R: float | None = _positive("p_R", "right tyre pressure / rated pressure [-]; default the gear's")
-    z_m: float | None = _positive("z_m", "vibrometer spot distance below the clamp [m]; default the gear's "
-                                  "[bench] z_m")
+    strut_outer_length: float = _positive("strut_outer_length", "e.g. 0.17", required=True)
+    speed: float = _positive("speed", required=True)
+    load: float | None = _positive("load", "default the gear's")
+    p_L: float | None = _positive("p_L", "default the gear's")
+    p_R: float | None = _positive("p_R", "default the gear's")
+    z_m: float | None = _positive("z_m", "default the gear's [bench] z_m")
     record: int | None = Field(None, ge=0, le=MAX_ID, description="1-based record number in a multi-record UFF file")
     node: int | None = Field(None, ge=0, le=MAX_ID, description="UFF response node of the record (with `direction`)")
     direction: int | Annotated[str, Field(max_length=8)] | None = Field(
         None, description="UFF response direction: -6..6 or +X, -Y, ...")
-    sampling_rate: float | None = _positive("sampling_rate", "sampling rate fs [Hz]: needed for a one-column "
-                                            "text file; else checked against the file")
+    sampling_rate: float | None = _positive("sampling_rate", "needed for a one-column text file; else checked "
+                                            "against the file")
     unit: str | None = Field(None, max_length=40, description="unit of the values when the file does not say "
                              "(m/s, mm/s, µm, g, ...)")
     quantity: str | None = Field(None, max_length=40, description="the quantity expected (`velocity`, ...); refused "
@@ -295,14 +283,9 @@ class RunMetadata(BaseModel):
         '"lateral", "position": 0.08}, {"record": 2, "role": "torsion", "position": 0.05}], or by scan point: '
         '[{"point": 7, "role": "lateral", "position": 0.08}] (the point\'s vibrometer time record; position [m]: '
         'z_m below the clamp, or r from the steering axis); default: one record, or the file\'s geometry')
-    rim_radius: float | None = Field(
-        None, ge=RIM_RADIUS_BOUNDS[0], lt=RIM_RADIUS_BOUNDS[1], allow_inf_nan=False,
-        description="flywheel rim radius R_fw [m], range [0.05, 5); default the gear's [bench] rim_radius, else "
-                    "unknown")
-    mains_frequency: float | None = Field(
-        None, ge=MAINS_FREQUENCY_BOUNDS[0], lt=MAINS_FREQUENCY_BOUNDS[1], allow_inf_nan=False,
-        description="mains frequency [Hz] (50 or 60), range [10, 1000); default the gear's [bench] mains_frequency, "
-                    "else the setting SHIMMYLAB_MAINS_FREQUENCY (50)")
+    rim_radius: float | None = _positive("rim_radius", "default the gear's [bench] rim_radius, else unknown")
+    mains_frequency: float | None = _positive("mains_frequency", "default the gear's [bench] mains_frequency, else "
+                                              "the setting SHIMMYLAB_MAINS_FREQUENCY (50)")
 
     #: The name each field was sent under (``l1``, ``fs``, ...), to name it as sent in later errors.
     _sent: dict[str, str] = PrivateAttr(default_factory=dict)
@@ -377,7 +360,14 @@ class RunMetadata(BaseModel):
 
 
 def metadata_error(exc: ValidationError) -> InvalidMetadataError:
-    """The :class:`InvalidMetadataError` of a failed :class:`RunMetadata`: the first failed field, named as sent."""
+    """The :class:`InvalidMetadataError` of a failed :class:`RunMetadata`: the first failed field, named as sent (a
+    removed spelling such as ``strut_length`` first, with its public name now)."""
+    for e in exc.errors():
+        old = str(e["loc"][0]) if e["type"] == "extra_forbidden" and e["loc"] else None
+        if old in REMOVED_NAMES:
+            return InvalidMetadataError(f"metadata field {old!r} is now called {REMOVED_NAMES[old]!r}; send the run's "
+                                        f"{QUANTITIES[REMOVED_NAMES[old]].describe()} as {REMOVED_NAMES[old]}",
+                                        code="unknown_field", field=old)
     err = exc.errors()[0]
     sent = str(err["loc"][0])[:60] if err["loc"] else None
     if sent == "channels" and len(err["loc"]) > 1:  # name the channel and its key: channels[1].role
@@ -477,13 +467,13 @@ def validate_metadata(meta: RunMetadata, gear: Gear | None = None,
     if resolved["mains_frequency"] is None:
         resolved["mains_frequency"] = float((settings or get_settings()).mains_frequency)
         sources["mains_frequency"] = "setting"
-    lo, hi = MAINS_FREQUENCY_BOUNDS
-    if not lo <= resolved["mains_frequency"] < hi:  # a gear file's or the setting's value (the form's is checked)
+    mains = BOUNDS["mains_frequency"]
+    if not mains.contains(resolved["mains_frequency"]):  # a gear file's or the setting's value (the form's is checked)
         where = {"gear": f"gear {gear.name!r} [bench] mains_frequency", "setting": "the setting mains_frequency",
                  "run": "mains_frequency"}[sources["mains_frequency"] or "run"]
-        raise InvalidMetadataError(f"{where} = {resolved['mains_frequency']:g} Hz: expected {lo:g} to {hi:g} Hz "
-                                   "(50 or 60); give the run's mains_frequency", code="mains_frequency",
-                                   field="mains_frequency")
+        raise InvalidMetadataError(f"{where} = {resolved['mains_frequency']:g} Hz: expected {mains.lo:g} to "
+                                   f"{mains.hi:g} Hz (50 or 60); give the run's mains_frequency",
+                                   code="mains_frequency", field="mains_frequency")
     return ResolvedMetadata(
         gear=gear, strut_outer_length=meta.strut_outer_length, speed=meta.speed,
         load=load, p_L=p_L, p_R=p_R, z_m=z_m, start_time=meta.start_time,

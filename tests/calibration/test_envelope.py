@@ -18,9 +18,9 @@ def _data(name: str) -> dict:
 
 def test_bench_envelope_is_the_bench_grid(bench_gear):
     env = envelope(bench_gear)
-    assert (env["strut_length"].lo, env["strut_length"].hi) == (0.11, 0.17)   # BENCH.md: H3..H1
+    assert (env["strut_outer_length"].lo, env["strut_outer_length"].hi) == (0.11, 0.17)   # BENCH.md: H3..H1
     assert (env["speed"].lo, env["speed"].hi) == (5.0, 20.0)
-    assert env["strut_length"].declared and not env["load"].declared
+    assert env["strut_outer_length"].declared and not env["load"].declared
 
 
 @pytest.mark.parametrize("condition, field", [({"strut_outer_length": 5.0}, "strut_outer_length"),
@@ -56,7 +56,7 @@ def test_defaults_follow_the_stated_rules(paper_gear):
     env = envelope(g)
     p = g.params
     assert not any(r.declared for r in env.ranges.values())
-    assert env["strut_length"].lo == pytest.approx(0.5 * p["L1"]) and env["strut_length"].hi == pytest.approx(
+    assert env["strut_outer_length"].lo == pytest.approx(0.5 * p["L1"]) and env["strut_outer_length"].hi == pytest.approx(
         1.5 * p["L1"])                                              # dH_dL1 = 0: H does not limit L1
     assert env["speed"].hi == 4 * p["speed"] == 200.0                # Table 1: 0-200 m/s
     assert env["load"].hi == 4 * p["load"]                           # below the Eq. (12) limit of ~1 MN
@@ -68,11 +68,11 @@ def test_default_strut_range_keeps_the_contact_above_the_axle(bench_gear):
     del data["envelope"]
     data["geometry"]["H"] = 0.17                      # contact 0 m below the strut end at nominal L1 = 0.17
     g = gear_from_dict(data)
-    lo = envelope(g)["strut_length"].lo
+    lo = envelope(g)["strut_outer_length"].lo
     # H(L1) = 0.17 + (L1 - 0.17) >= R = 0.065 needs L1 >= 0.065
     assert lo == pytest.approx(max(0.5 * 0.17, 0.065))
     data["geometry"]["H"] = 0.10                     # now H(L1) >= R needs L1 >= 0.135 > 0.085
-    assert envelope(gear_from_dict(data))["strut_length"].lo == pytest.approx(0.135)
+    assert envelope(gear_from_dict(data))["strut_outer_length"].lo == pytest.approx(0.135)
 
 
 def test_default_load_is_capped_where_the_relaxation_length_vanishes():
@@ -92,7 +92,8 @@ def test_default_load_is_capped_where_the_relaxation_length_vanishes():
     ({"speed": [20.0, 30.0]}, "speed", "does not contain"),
     ({"load": [0.0, 50.0]}, "load", "does not contain"),
     ({"pressure": [-1.0, 2.0]}, "pressure", "not physical"),
-    ({"strut_length": ["a", 0.2]}, "strut_length", "expected a number in m"),
+    ({"strut_outer_length": ["a", 0.2]}, "strut_outer_length", "expected a number in m"),
+    ({"strut_length": [0.11, 0.17]}, "strut_length", "now called strut_outer_length"),  # renamed before 0.1.0
 ])
 def test_bad_envelope_names_the_key(envelope_table, key, fragment):
     data = _data("bench-uav")

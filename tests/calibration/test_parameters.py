@@ -6,7 +6,10 @@ import pytest
 
 from calibration.hopf import HopfError
 from calibration.parameters import (
-    DEPRECATED,
+    ALIASES,
+    BOUNDS,
+    QUANTITIES,
+    REMOVED_NAMES,
     ParameterError,
     canonical_parameter,
     condition_kwargs,
@@ -16,13 +19,25 @@ from calibration.parameters import (
 )
 
 
-@pytest.mark.parametrize("alias", ["strut_outer_length", "l1", "L1", "strut_length"])
+@pytest.mark.parametrize("alias", ["strut_outer_length", "l1", "L1"])
 def test_every_spelling_of_l1_is_strut_outer_length(alias):
     assert canonical_parameter(alias) == "strut_outer_length"
 
 
-def test_deprecated_names_are_listed():
-    assert DEPRECATED == {"strut_length": "strut_outer_length"}
+def test_the_removed_spelling_strut_length_is_refused():
+    assert REMOVED_NAMES == {"strut_length": "strut_outer_length"} and "strut_length" not in ALIASES
+    with pytest.raises(ParameterError, match="unknown parameter 'strut_length'"):
+        canonical_parameter("strut_length")
+
+
+def test_the_bounds_table_is_the_glossary_s():
+    assert BOUNDS == {name: q.bounds for name, q in QUANTITIES.items() if q.bounds is not None}
+    assert {"strut_outer_length", "speed", "load", "pressure", "p_L", "p_R", "z_m", "sampling_rate"} <= set(BOUNDS)
+    for name, b in BOUNDS.items():
+        assert 0 < b.lo < b.hi, name
+        assert b.contains(b.lo) and b.contains(b.hi) and not b.contains(float("nan")), name
+    assert BOUNDS["pressure"] == BOUNDS["p_L"] == BOUNDS["p_R"]
+    assert QUANTITIES["load"].describe("default the gear's") == "total vertical load on both wheels F_z [N]; default the gear's"
 
 
 def test_axis_parsing_and_units():

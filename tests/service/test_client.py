@@ -207,7 +207,7 @@ def test_errors_carry_the_api_code_and_field(lab, tmp_path):
     with pytest.raises(ShimmylabError) as err:
         lab.predict("bench-uav", strut_outer_length=0.3, speed=10)
     assert (err.value.status, err.value.code, err.value.field) == (422, "outside_envelope", "strut_outer_length")
-    assert err.value.body["envelope"]["strut_length"]["hi"] == 0.17
+    assert err.value.body["envelope"]["strut_outer_length"]["hi"] == 0.17
     with pytest.raises(ShimmylabError) as err:
         lab.predict_batch("bench-uav", [{"strut_outer_length": 0.14, "speed": 10}, {"strut_outer_length": 0.3,
                                                                                     "speed": 10}])

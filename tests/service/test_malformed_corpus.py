@@ -161,8 +161,8 @@ def build_cases(uff: bytes) -> list[Case]:
     gear("unknown key", BENCH.replace("[geometry]\n", "[geometry]\ncolour = 3\n", 1).encode(), "colour")
     gear("unknown section", (BENCH + "\n[extras]\nx = 1\n").encode(), "extras")
     gear("variant unknown", BENCH.replace('variant = "paper"', 'variant = "magic"', 1).encode(), "variant")
-    gear("envelope reversed", BENCH.replace("strut_length = [0.11, 0.17]", "strut_length = [0.17, 0.11]",
-                                            1).encode(), "strut_length")
+    gear("envelope reversed", BENCH.replace("strut_outer_length = [0.11, 0.17]", "strut_outer_length = [0.17, 0.11]",
+                                            1).encode(), "strut_outer_length")
     gear("name with a slash", BENCH.replace('name = "bench-uav"', 'name = "../x"', 1).encode(), "name")
     gear("too large", b"# " + b"x" * (256 * 1024 + 10), "file")
     cases.append(Case(fam, "wrong content type", "POST", "/api/v1/gears",

@@ -147,7 +147,7 @@ def test_gear_walkthrough_against_a_real_server(tmp_path):
         prediction = next(r.json() for c, r in answers if "/predictions" in c)
         # 1. registered: version 1 of my-gear, with the envelope of the file
         assert [(p["name"], p["version"], p["created"]) for p in posts] == [("my-gear", 1, True), ("my-gear", 2, True)]
-        assert posts[0]["envelope"]["strut_length"]["lo"] == 0.11
+        assert posts[0]["envelope"]["strut_outer_length"]["lo"] == 0.11
         # 2. three runs against version 1
         assert len(uploads) == 3 and {(u["gear"], u["gear_version"]) for u in uploads} == {("my-gear", 1)}
         # 3. the calibration names its gear version

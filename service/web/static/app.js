@@ -417,7 +417,7 @@ const shimmy = (() => {
     if (qs.get("calibration")) $("#p-cal").value = qs.get("calibration");
     const init = () => {
       const g = gears[gear.value], env = g.envelope;
-      const mid = (env.strut_length.lo + env.strut_length.hi) / 2;
+      const mid = (env.strut_outer_length.lo + env.strut_outer_length.hi) / 2;
       if (!$("#p-length").value) $("#p-length").value = Number(mid.toFixed(4));
       if (!$("#p-speed").value) $("#p-speed").value = Number(((env.speed.lo + env.speed.hi) / 2).toFixed(3));
       $("#p-load").placeholder = `${g.load} (gear default)`;
@@ -495,7 +495,7 @@ const shimmy = (() => {
 
   async function drawCurve(g, params, tested, first) {
     const el = document.getElementById("curve"), note = $("#curve-note");
-    const env = g.envelope.strut_length, lengths = linspace(env.lo, env.hi, 9);
+    const env = g.envelope.strut_outer_length, lengths = linspace(env.lo, env.hi, 9);
     const conditions = lengths.map((L) => { const c = {strut_outer_length: Number(L.toFixed(5)), speed: Number(params.get("speed"))};
                                             if (params.get("load")) c.load = Number(params.get("load")); return c; });
     el.textContent = "computing the curve…";
@@ -594,8 +594,7 @@ const shimmy = (() => {
     fillGears(gear, gears);
     const ranges = (name) => {
       const env = gears[gear.value].envelope;
-      const key = {strut_outer_length: "strut_length", speed: "speed", load: "load", pressure: "pressure"}[name];
-      const r = env[key];
+      const r = env[name];  // the envelope's keys are the conditions' names
       if (name === "strut_outer_length") return [r.lo, r.hi];  // the envelope (tick "extrapolate" to go past it)
       if (name === "speed") return [Math.max(r.lo, r.hi / 40), r.hi];
       if (name === "load") return [Math.max(r.lo, r.hi / 40), r.hi];

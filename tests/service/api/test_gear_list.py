@@ -79,7 +79,7 @@ def test_lists_and_forms_derive_nothing_from_the_gears(make_app, keys, monkeypat
             assert page in ("/jobs", "/calibrations", "/runs") or "f-2" in r.text, page
         # the forms still carry each gear's envelope and nominal values
         r = c.get("/predictions")
-        assert '"f-0": {"envelope": {"strut_length"' in r.text and '"L1": 0.17' in r.text
+        assert '"f-0": {"envelope": {"strut_outer_length"' in r.text and '"L1": 0.17' in r.text
 
 
 @pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
