@@ -380,10 +380,10 @@ def latest_calibration(session: Session, gear: str, variant: str | None = None) 
     """
     c = tables.Calibration
     if variant is None:
-        from service.gears import GearNotFoundError, load, resolve
+        from service.gears import GearNotFoundError, find_version, load
 
         try:
-            variant = load(resolve(session, gear)).variant
+            variant = load(find_version(session, gear)).variant
         except GearNotFoundError:
             variant = "paper"
     q = (select(c).where(c.gear_name == gear, c.status == "succeeded", c.variant == variant)

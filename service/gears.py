@@ -1,12 +1,13 @@
 """The gear registry: gear files stored in the database, validated, immutable, addressed by name and version.
 
-    from service.gears import register, resolve, show
+    from service.gears import find_version, load_or_register_bundled, register, show
 
     with session_scope(engine) as session:
         row, created = register(session, Path("my-gear.toml").read_text(), source="cli")
-        row = resolve(session, "my-gear")            # the latest version
-        row = resolve(session, "my-gear", 1)         # exactly version 1
+        row = find_version(session, "my-gear")       # the latest version (registered rows only)
+        row = find_version(session, "my-gear", 1)    # exactly version 1
         info = show(session, "my-gear")              # versions, content, envelope, derived quantities
+    row, gear = load_or_register_bundled(engine, "bench-uav")  # its own sessions; a bundled file registered
 
 Rules:
 
@@ -17,6 +18,13 @@ Rules:
   false); new content under an existing name becomes version N+1. Rows are never edited.
 - The name is ``[gear] name`` of the file, else the name given with the upload (the file stem for the CLI and
   a multipart upload).
+- Three look-ups, which differ in what they may do: :func:`find_version` reads the registered rows of an open
+  session; :func:`find_or_register_bundled` also registers a bundled gear file (``data/gears/NAME.toml``) on
+  first use, in a session that may write; :func:`load_or_register_bundled` does the same with its own sessions
+  and returns the row with its parsed :class:`~calibration.gear.Gear`.
+- A stored file keeps its exact text and hash. One written before the ``[envelope]`` key ``strut_length`` was
+  renamed ``strut_outer_length`` is read under the new name (:func:`load`); a new registration with the old key
+  is refused, naming the new one.
 - A version that a run (``runs.gear_id``) or a calibration (``calibrations.gear_id``) uses cannot be deleted.
   Deleting an unused version removes the row; if it was the newest, the next registration of that name
   takes its number again (no run or calibration can have referred to it).
@@ -32,7 +40,7 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from sqlalchemy import Engine, func, select
@@ -54,15 +62,18 @@ from calibration.gear import (
     contact_height,
     envelope,
     gear_from_dict,
+    renamed_keys_read,
     strut_stiffness,
 )
 from service import tables
+from service.errors import BusyError, ConflictError, NotFoundError, ServiceError
 
 #: Default size limit of a gear file [bytes] (the setting ``max_gear_bytes``).
 MAX_GEAR_BYTES = 256 * 1024
 #: A gear name: letters, digits, ``_ . -``, starting with a letter or digit, at most 200 characters.
 NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,199}"
-_NAME = re.compile(NAME_PATTERN)
+#: :data:`NAME_PATTERN` compiled: ``NAME.fullmatch(name)`` says whether ``name`` can be a gear's name.
+NAME = re.compile(NAME_PATTERN)
 #: Strut lengths at which :func:`derived` tabulates the stiffness over the envelope's L1 range [-].
 STIFFNESS_POINTS = 7
 
@@ -70,25 +81,28 @@ STIFFNESS_POINTS = 7
 # --------------------------------------------------------------------------------------------- errors
 
 
-class GearRegistryError(Exception):
-    """A refused registry operation. ``status`` is the HTTP status the REST API answers with.
+class GearRegistryError(ServiceError):
+    """A refused registry operation, with a stable ``code`` (the REST API maps the class to its HTTP status in
+    :data:`service.api.errors.ERROR_STATUS`: this module knows none).
 
     Attributes
     ----------
-    status : int
-        404 not found, 409 in use or conflict, 422 invalid content.
     code : str
         Stable error code (``gear_not_found``, ``gear_in_use``, ``gear_conflict``, ``invalid_gear``,
-        ``too_large``).
+        ``too_large``, ``gear_busy``).
     key : str | None
-        The gear-file key at fault (invalid content), or the request field.
+        The gear-file key at fault (invalid content), or the request field; also the error body's ``key``.
+    field : str | None
+        The error body's ``field``: ``key``, else ``file`` for invalid content and None otherwise.
     """
 
-    status = 422
-    code = "invalid_gear"
+    code: ClassVar[str] = "invalid_gear"
+    #: The ``field`` of an error without a ``key``: the file, for invalid content.
+    field_without_key: ClassVar[str | None] = "file"
 
-    def __init__(self, message: str, *, key: str | None = None) -> None:
-        super().__init__(message)
+    def __init__(self, message: str, *, key: str | None = None, retry_after_s: int | None = None) -> None:
+        super().__init__(message, field=key or self.field_without_key, retry_after_s=retry_after_s,
+                         extra={"key": key})
         self.key = key
 
 
@@ -99,36 +113,40 @@ class InvalidGearError(GearRegistryError):
 class GearTooLargeError(InvalidGearError):
     """The gear file is over the size limit."""
 
-    code = "too_large"
+    code: ClassVar[str] = "too_large"
 
 
-class GearBusyError(GearRegistryError):
+class GearBusyError(GearRegistryError, BusyError):
     """Concurrent registrations kept taking the version first: the content is valid, retry shortly."""
 
-    status = 503
-    code = "gear_busy"
-    retry_after_s = 1
+    code: ClassVar[str] = "gear_busy"
+    field_without_key: ClassVar[str | None] = None
+    #: When to retry [s].
+    RETRY_AFTER_S: ClassVar[int] = 1
+
+    def __init__(self, message: str, *, key: str | None = None) -> None:
+        super().__init__(message, key=key, retry_after_s=self.RETRY_AFTER_S)
 
 
-class GearNotFoundError(GearRegistryError, LookupError):
+class GearNotFoundError(GearRegistryError, NotFoundError, LookupError):
     """No such gear name or version."""
 
-    status = 404
-    code = "gear_not_found"
+    code: ClassVar[str] = "gear_not_found"
+    field_without_key: ClassVar[str | None] = None
 
 
-class GearInUseError(GearRegistryError):
+class GearInUseError(GearRegistryError, ConflictError):
     """The version is used by runs or calibrations."""
 
-    status = 409
-    code = "gear_in_use"
+    code: ClassVar[str] = "gear_in_use"
+    field_without_key: ClassVar[str | None] = None
 
 
-class GearConflictError(GearRegistryError):
+class GearConflictError(GearRegistryError, ConflictError):
     """The same content is registered under another name."""
 
-    status = 409
-    code = "gear_conflict"
+    code: ClassVar[str] = "gear_conflict"
+    field_without_key: ClassVar[str | None] = None
 
 
 # --------------------------------------------------------------------------------------------- parsing
@@ -136,7 +154,7 @@ class GearConflictError(GearRegistryError):
 
 def check_name(name: str) -> str:
     """``name`` if it is a valid gear name (:data:`NAME_PATTERN`), else :class:`InvalidGearError` (key ``name``)."""
-    if not isinstance(name, str) or not _NAME.fullmatch(name):
+    if not isinstance(name, str) or not NAME.fullmatch(name):
         raise InvalidGearError(f"gear name {str(name)[:200]!r}: expected 1-200 letters, digits, '_', '.' or '-', "
                                "starting with a letter or digit", key="name")
     return name
@@ -257,9 +275,11 @@ def check_usable(gear: Gear) -> dict[str, Any]:
 
 
 def load(row: tables.Gear) -> Gear:
-    """The :class:`~calibration.gear.Gear` of a stored row (its exact text; source ``db:gear/NAME@vN``)."""
-    return gear_from_dict(tomllib.loads(row.content), name=row.name, source=f"db:gear/{row.name}@v{row.version}",
-                          text=row.content)
+    """The :class:`~calibration.gear.Gear` of a stored row (its exact text; source ``db:gear/NAME@vN``); a file
+    stored before an ``[envelope]`` key was renamed is read under the new name
+    (:func:`calibration.gear.renamed_keys_read`), its text and hash unchanged."""
+    return gear_from_dict(renamed_keys_read(tomllib.loads(row.content)), name=row.name,
+                          source=f"db:gear/{row.name}@v{row.version}", text=row.content)
 
 
 # --------------------------------------------------------------------------------------------- registry
@@ -319,7 +339,7 @@ def register(session: Session, toml_text: str | bytes, *, source: str, name: str
     GearConflictError
         The same content is registered under another name.
     GearBusyError
-        Concurrent writers took the next version :data:`REGISTER_ATTEMPTS` times in a row (503, retry).
+        Concurrent writers took the next version :data:`REGISTER_ATTEMPTS` times in a row (retry shortly).
 
     Notes
     -----
@@ -348,7 +368,7 @@ def register(session: Session, toml_text: str | bytes, *, source: str, name: str
             continue
         return row, True
     raise GearBusyError(f"gear {gear.name!r}: concurrent registrations took the next version {REGISTER_ATTEMPTS} "
-                        f"times; the content is valid, retry in {GearBusyError.retry_after_s} s")
+                        f"times; the content is valid, retry in {GearBusyError.RETRY_AFTER_S} s")
 
 
 def register_bundled(engine: Engine) -> list[tuple[str, int, bool]]:
@@ -376,8 +396,9 @@ def _names(session: Session) -> list[str]:
     return list(session.scalars(select(tables.Gear.name).distinct().order_by(tables.Gear.name)))
 
 
-def resolve(session: Session, name: str, version: int | None = None) -> tables.Gear:
-    """The row of gear ``name``: its latest version, or exactly ``version``.
+def find_version(session: Session, name: str, version: int | None = None) -> tables.Gear:
+    """The registered row of gear ``name``: its latest version, or exactly ``version``. Reads only: a bundled
+    gear file that is not registered yet is not found (:func:`find_or_register_bundled` registers it).
 
     Raises
     ------
@@ -400,9 +421,9 @@ def resolve(session: Session, name: str, version: int | None = None) -> tables.G
                             "(register one with POST /api/v1/gears or `shimmylab gears add FILE`)", key="name")
 
 
-def resolve_or_bundled(session: Session, name: str, version: int | None = None) -> tables.Gear:
-    """:func:`resolve`, registering a bundled gear file (``data/gears/NAME.toml``, source ``bundled``) on first
-    use when the registry does not hold that name yet (a database that was not bootstrapped); the caller
+def find_or_register_bundled(session: Session, name: str, version: int | None = None) -> tables.Gear:
+    """:func:`find_version`, registering a bundled gear file (``data/gears/NAME.toml``, source ``bundled``) on
+    first use when the registry does not hold that name yet (a database that was not bootstrapped); the caller
     commits. Needs a session that may write.
 
     Raises
@@ -411,7 +432,7 @@ def resolve_or_bundled(session: Session, name: str, version: int | None = None) 
         Neither registered nor bundled (or no such version).
     """
     try:
-        return resolve(session, name, version)
+        return find_version(session, name, version)
     except GearNotFoundError:
         if version is not None or name not in bundled_gears():
             raise
@@ -420,10 +441,11 @@ def resolve_or_bundled(session: Session, name: str, version: int | None = None) 
     return row
 
 
-def resolve_gear(engine: Engine, name: str, version: int | None = None) -> tuple[tables.Gear, Gear]:
-    """The row (detached, loaded) and the :class:`~calibration.gear.Gear` of gear ``name`` (latest version, or
-    exactly ``version``) through the registry; a bundled gear not yet registered is registered first
-    (:func:`resolve_or_bundled`).
+def load_or_register_bundled(engine: Engine, name: str,
+                              version: int | None = None) -> tuple[tables.Gear, Gear]:
+    """The row (detached, loaded) and the parsed :class:`~calibration.gear.Gear` of gear ``name`` (latest version,
+    or exactly ``version``) through the registry, in sessions of its own: a read session, and a write session
+    only when a bundled gear not yet registered must be registered first (:func:`find_or_register_bundled`).
 
     Raises
     ------
@@ -434,13 +456,19 @@ def resolve_gear(engine: Engine, name: str, version: int | None = None) -> tuple
 
     try:
         with session_scope(engine) as session:
-            row = resolve(session, name, version)
+            row = find_version(session, name, version)
     except GearNotFoundError:
         if version is not None or name not in bundled_gears():
             raise
         with session_scope(engine, write=True) as session:
-            row = resolve_or_bundled(session, name)
+            row = find_or_register_bundled(session, name)
     return row, load(row)
+
+
+#: The former name of :func:`load_or_register_bundled`, for the route modules that still call it
+#: (api/predictions.py, api/maps.py, api/runs.py, api/calibrations.py, being moved into use-case modules): remove
+#: it with its last caller.
+resolve_gear = load_or_register_bundled
 
 
 @dataclass(frozen=True)
@@ -480,7 +508,7 @@ def delete(session: Session, name: str, version: int) -> None:
         Runs or calibrations use it (the message names them).
     """
     lock_registry(session)
-    row = resolve(session, name, version)
+    row = find_version(session, name, version)
     used = usage(session, row)
     if used.used:
         parts = []
@@ -590,7 +618,7 @@ def derived(gear: Gear) -> dict[str, Any]:
 
     - ``strut``: K_phi [N/m, used as N m/rad] and K_theta [N m/rad] by Eqs. (19)-(20), the contact height
       H(L1) [m] and the bending inertia I_phi(L1) [kg m^2] (BENCH.md section 1.2) at :data:`STIFFNESS_POINTS`
-      strut lengths evenly spaced over the envelope's ``strut_length`` range, and at the nominal L1.
+      strut lengths evenly spaced over the envelope's ``strut_outer_length`` range, and at the nominal L1.
     - ``nominal_modes``: eigenvalues [1/s] and shimmy modes (frequency [Hz], damping ratio [-], torsional
       fraction [-]) of the linearisation at straight rolling (MODEL.md section 7) at the gear's default
       condition (nominal L1, speed, load, pressures) and default variant.
@@ -600,7 +628,7 @@ def derived(gear: Gear) -> dict[str, Any]:
 
     p = gear.params
     env = envelope(gear)
-    rng = env["strut_length"]
+    rng = env["strut_outer_length"]
     lengths = np.unique(np.append(np.linspace(rng.lo, rng.hi, STIFFNESS_POINTS), p["L1"]))
     k_phi, k_theta = strut_stiffness(gear, lengths)
     H = contact_height(p["H"], p["dH_dL1"], p["L1"], lengths)
@@ -635,7 +663,7 @@ def show(session: Session, name: str, version: int | None = None) -> dict[str, A
     GearNotFoundError
         Unknown name or version.
     """
-    row = resolve(session, name, version)
+    row = find_version(session, name, version)
     gear = load(row)
     return {
         "name": row.name,

@@ -1,10 +1,14 @@
-"""Dependencies shared by the routers: settings, engine, sessions, API-key authentication.
+"""Dependencies shared by the routers: settings, engine, sessions, API-key authentication, and their ``Annotated``
+aliases.
 
-    from service.api.deps import Principal, get_session, require_role
+    from service.api.deps import Id32, SessionDep, Uploader
 
-    @router.post("/things", status_code=201)
-    def create_thing(principal: Principal = Depends(require_role("uploader")),
-                     session: Session = Depends(get_session)) -> ...: ...
+    @router.post("/things/{thing_id}", status_code=201)
+    def create_thing(thing_id: Id32, principal: Uploader, session: SessionDep) -> ...: ...
+
+The aliases: :data:`SessionDep` (a read session), :data:`EngineDep`, :data:`SettingsDep`; :data:`Reader`,
+:data:`Uploader`, :data:`Admin` (the caller's :class:`Principal`, of at least that role); :data:`Id32` (a path
+id 1..:data:`service.common.MAX_ID`; add a description with ``Annotated[Id32, Path(description=...)]``).
 
 Authentication: the key comes in the header ``X-API-Key: shm_...`` or ``Authorization: Bearer shm_...``.
 ``require_role(role)`` answers 401 without a key or with an unknown or revoked one, 403 when the key's
@@ -18,7 +22,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import cachetools
 from fastapi import Depends, Path, Query, Request, Security
@@ -180,6 +184,23 @@ def require_role(role: str) -> Callable[..., Awaitable[Principal]]:
 
     dependency.__name__ = f"require_{role}"
     return dependency
+
+
+#: A read session for one request (:func:`get_session`).
+SessionDep = Annotated[Session, Depends(get_session)]
+#: The app's engine (:func:`get_engine`).
+EngineDep = Annotated[Engine, Depends(get_engine)]
+#: The app's settings (:func:`get_settings_dep`).
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+#: The caller, with a key of role reader or above (or anonymous when reads are open).
+Reader = Annotated[Principal, Depends(require_role("reader"))]
+#: The caller, with a key of role uploader or above.
+Uploader = Annotated[Principal, Depends(require_role("uploader"))]
+#: The caller, with a key of role admin.
+Admin = Annotated[Principal, Depends(require_role("admin"))]
+#: A path parameter holding an id, version or number: an integer 1..:data:`service.common.MAX_ID` (422 beyond,
+#: before any query).
+Id32 = Annotated[int, Path(ge=1, le=MAX_ID)]
 
 
 def id_path(description: str) -> Any:

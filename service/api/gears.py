@@ -16,32 +16,37 @@ A gear file is the TOML of ``data/gears/paper-nlg.toml`` (SI units). ``POST /gea
 The name is the file's ``[gear] name``; for a file without one, the ``name`` query parameter or the multipart
 file name's stem. ``DELETE /gears/{name}/versions/{version}`` (role admin) answers 409 ``gear_in_use`` when runs
 or calibrations use the version.
+
+The registry's errors (:mod:`service.gears`: ``gear_not_found``, ``gear_in_use``, ``gear_conflict``,
+``invalid_gear``, ``too_large``, ``gear_busy``) are :mod:`service.errors` errors: the app's error handler gives
+them their status (:data:`service.api.errors.ERROR_STATUS`), their ``field`` and ``key`` and, for ``gear_busy``,
+``Retry-After``.
 """
 
 from __future__ import annotations
 
 import math
 from pathlib import PurePath
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
-from sqlalchemy import Engine
-from sqlalchemy.orm import Session
 from starlette.requests import ClientDisconnect
 
 from service import gears
 from service.api._multipart import FORM_OVERHEAD, receive_upload
 from service.api.deps import (
+    Admin,
+    EngineDep,
+    Id32,
     Principal,
-    get_engine,
-    get_session,
-    get_settings_dep,
-    id_path,
+    Reader,
+    SessionDep,
+    SettingsDep,
+    Uploader,
     offset_query,
-    require_role,
 )
 from service.api.errors import ApiError, error_responses
 from service.db import session_scope
@@ -52,8 +57,9 @@ router = APIRouter(tags=["gears"])
 #: Content types of a raw gear-file body.
 TOML_TYPES = ("application/toml", "text/plain", "text/toml", "application/x-toml")
 
-GearName = Path(..., pattern=f"^{gears.NAME_PATTERN}$", max_length=200, description="gear name, e.g. `bench-uav`")
-GearVersion = id_path("version of the gear name (1, 2, ...)")
+GearName = Annotated[str, Path(pattern=f"^{gears.NAME_PATTERN}$", max_length=200,
+                               description="gear name, e.g. `bench-uav`")]
+GearVersion = Annotated[Id32, Path(description="version of the gear name (1, 2, ...)")]
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -83,7 +89,7 @@ class RangeOut(BaseModel):
 class EnvelopeOut(BaseModel):
     """The envelope: the conditions the gear description is valid for."""
 
-    strut_length: RangeOut = Field(description="strut outer-cylinder length L1 [m]")
+    strut_outer_length: RangeOut = Field(description="strut outer-cylinder length L1 [m]")
     speed: RangeOut = Field(description="rolling speed V [m/s]")
     load: RangeOut = Field(description="total vertical load on the gear F_z [N]")
     pressure: RangeOut = Field(description="tyre pressure / rated pressure p_L, p_R [-]")
@@ -186,15 +192,6 @@ class GearList(BaseModel):
 # ------------------------------------------------------------------------------------------- helpers
 
 
-def registry_error(exc: gears.GearRegistryError) -> ApiError:
-    """The :class:`ApiError` of a registry error (its status, code and key as ``field``)."""
-    field = exc.key if exc.key else ("file" if exc.status == 422 else None)
-    retry = getattr(exc, "retry_after_s", None)
-    headers = {"Retry-After": str(retry)} if retry is not None else None
-    return ApiError(exc.status, exc.code, str(exc), field=field, headers=headers,
-                    extra={"key": exc.key, **({"retry_after": retry} if retry is not None else {})})
-
-
 def limit_gear_writes(request: Request, principal: Principal, settings: Settings) -> None:
     """429 ``rate_limited`` (with ``Retry-After``) when the key is over ``gear_rate_limit_per_minute`` gear writes."""
     limiter = getattr(request.app.state, "gear_limiter", None)
@@ -206,27 +203,19 @@ def limit_gear_writes(request: Request, principal: Principal, settings: Settings
                        headers={"Retry-After": str(retry)}, extra={"retry_after": retry})
 
 
-def _show(session: Session, name: str, version: int | None = None) -> dict[str, Any]:
-    try:
-        return gears.show(session, name, version)
-    except gears.GearRegistryError as exc:
-        raise registry_error(exc) from None
-
-
 async def _read_raw(request: Request, limit: int) -> bytes:
     length = request.headers.get("content-length")
     if length is not None and length.isdigit() and int(length) > limit:
-        raise registry_error(gears.GearTooLargeError(
-            f"the gear file is {int(length):,} bytes; the limit is {limit:,} bytes (setting "
-            "SHIMMYLAB_MAX_GEAR_BYTES; a commented gear file is about 5 kB)", key="file"))
+        raise gears.GearTooLargeError(f"the gear file is {int(length):,} bytes; the limit is {limit:,} bytes (setting "
+                                      "SHIMMYLAB_MAX_GEAR_BYTES; a commented gear file is about 5 kB)", key="file")
     body = bytearray()
     try:
         async for chunk in request.stream():
             body.extend(chunk)
             if len(body) > limit:
-                raise registry_error(gears.GearTooLargeError(
-                    f"the gear file is over the limit of {limit:,} bytes (setting SHIMMYLAB_MAX_GEAR_BYTES; a "
-                    "commented gear file is about 5 kB)", key="file"))
+                raise gears.GearTooLargeError(f"the gear file is over the limit of {limit:,} bytes (setting "
+                                              "SHIMMYLAB_MAX_GEAR_BYTES; a commented gear file is about 5 kB)",
+                                              key="file")
     except ClientDisconnect:
         raise ApiError(400, "client_disconnected", "the client went away during the upload") from None
     return bytes(body)
@@ -237,9 +226,8 @@ async def _read_multipart(request: Request, limit: int,
     """(file bytes, the form field ``name`` or None, the file name's stem or None)."""
     length = request.headers.get("content-length")
     if length is not None and length.isdigit() and int(length) > limit + FORM_OVERHEAD:
-        raise registry_error(gears.GearTooLargeError(
-            f"the request is {int(length):,} bytes; the limit of a gear file is {limit:,} bytes (setting "
-            "SHIMMYLAB_MAX_GEAR_BYTES)", key="file"))
+        raise gears.GearTooLargeError(f"the request is {int(length):,} bytes; the limit of a gear file is {limit:,} "
+                                      "bytes (setting SHIMMYLAB_MAX_GEAR_BYTES)", key="file")
     try:
         upload = await receive_upload(request, file_field="file", max_file_bytes=limit,
                                       chunk_bytes=settings.upload_chunk_bytes, tmp_dir=settings.upload_tmp_dir)
@@ -247,9 +235,8 @@ async def _read_multipart(request: Request, limit: int,
         raise ApiError(400, "client_disconnected", "the client went away during the upload") from None
     except ApiError as exc:
         if exc.status == 413:
-            raise registry_error(gears.GearTooLargeError(
-                f"the gear file is over the limit of {limit:,} bytes (setting SHIMMYLAB_MAX_GEAR_BYTES)",
-                key="file")) from None
+            raise gears.GearTooLargeError(f"the gear file is over the limit of {limit:,} bytes (setting "
+                                          "SHIMMYLAB_MAX_GEAR_BYTES)", key="file") from None
         raise
     try:
         if upload.path is None:
@@ -293,11 +280,11 @@ def _toml_body_schema() -> dict[str, Any]:
 )
 async def register_gear(
     request: Request,
+    principal: Uploader,
+    engine: EngineDep,
+    settings: SettingsDep,
     name: str | None = Query(None, pattern=f"^{gears.NAME_PATTERN}$", max_length=200,
                              description="the gear's name, for a file without `[gear] name`"),
-    principal: Principal = Depends(require_role("uploader")),
-    engine: Engine = Depends(get_engine),
-    settings: Settings = Depends(get_settings_dep),
 ) -> Any:
     """Validate and store a gear file (raw TOML body or multipart `file`): 201 new version, 200 the same
     content as an existing version, 422 naming the key at fault (nothing stored), 429 over the key's
@@ -312,10 +299,7 @@ async def register_gear(
             if name is not None and form_name != name:
                 raise ApiError(422, "invalid_request", f"name given twice, as {name!r} (query) and {form_name!r} "
                                "(form field)", field="name")
-            try:
-                name = gears.check_name(form_name)
-            except gears.GearRegistryError as exc:
-                raise registry_error(exc) from None
+            name = gears.check_name(form_name)
     elif ctype in TOML_TYPES:
         data = await _read_raw(request, limit)
     else:
@@ -334,10 +318,7 @@ async def register_gear(
             # rendered inside the transaction: an answer that cannot be sent stores nothing
             return out, JSONResponse(out, status_code=201 if created else 200)
 
-    try:
-        out, response = await run_in_threadpool(store)
-    except gears.GearRegistryError as exc:
-        raise registry_error(exc) from None
+    out, response = await run_in_threadpool(store)
     response.headers["Location"] = (f"{request.scope.get('root_path', '')}/api/v1/gears/{out['name']}/versions/"
                                     f"{out['version']}")
     return response
@@ -345,10 +326,9 @@ async def register_gear(
 
 @router.get("/gears", response_model=GearList, summary="List the registered gears",
             responses=error_responses(401, 403, 422, 429))
-def list_gears(limit: int = Query(100, ge=1, le=1000, description="page size [-]"),
-               offset: int = offset_query("gear names to skip [-]"),
-               _principal: Principal = Depends(require_role("reader")),
-               session: Session = Depends(get_session)) -> Any:
+def list_gears(_principal: Reader, session: SessionDep,
+               limit: int = Query(100, ge=1, le=1000, description="page size [-]"),
+               offset: int = offset_query("gear names to skip [-]")) -> Any:
     """The registered gear names with their latest version, by name, a page at a time (`limit`, `offset`), with
     the total count. The summaries hold no derived quantity (`GET /gears/{name}` has them)."""
     items = [g.as_dict() for g in gears.list_gears(session, limit=limit, offset=offset)]
@@ -357,36 +337,28 @@ def list_gears(limit: int = Query(100, ge=1, le=1000, description="page size [-]
 
 @router.get("/gears/{name}", response_model=GearOut, summary="A gear: its latest version, every version",
             responses=error_responses(401, 403, 404, 422, 429))
-def get_gear(name: str = GearName, _principal: Principal = Depends(require_role("reader")),
-             session: Session = Depends(get_session)) -> Any:
+def get_gear(name: GearName, _principal: Reader, session: SessionDep) -> Any:
     """The latest version's content, envelope and derived quantities (K_φ and K_θ over the envelope's L1 range,
     the nominal modes at the gear's default condition), and the list of versions."""
-    return _show(session, name)
+    return gears.show(session, name)
 
 
 @router.get("/gears/{name}/versions/{version}", response_model=GearOut, summary="One version of a gear",
             responses=error_responses(401, 403, 404, 422, 429))
-def get_gear_version(name: str = GearName, version: int = GearVersion,
-                     _principal: Principal = Depends(require_role("reader")),
-                     session: Session = Depends(get_session)) -> Any:
+def get_gear_version(name: GearName, version: GearVersion, _principal: Reader, session: SessionDep) -> Any:
     """Exactly this version: its content, envelope and derived quantities."""
-    return _show(session, name, version)
+    return gears.show(session, name, version)
 
 
 @router.delete("/gears/{name}/versions/{version}", status_code=204, summary="Delete an unused gear version",
                responses={409: {"model": error_responses(409)[409]["model"],
                                 "description": "Runs or calibrations use the version"},
                           **error_responses(401, 403, 404, 422, 429)})
-def delete_gear_version(request: Request, name: str = GearName, version: int = GearVersion,
-                        principal: Principal = Depends(require_role("admin")),
-                        engine: Engine = Depends(get_engine),
-                        settings: Settings = Depends(get_settings_dep)) -> Response:
+def delete_gear_version(request: Request, name: GearName, version: GearVersion, principal: Admin, engine: EngineDep,
+                        settings: SettingsDep) -> Response:
     """Delete a version no run and no calibration uses (409 `gear_in_use`, naming them, otherwise); counts
     against the key's `gear_rate_limit_per_minute`. Role admin."""
     limit_gear_writes(request, principal, settings)
-    try:
-        with session_scope(engine, write=True) as session:
-            gears.delete(session, name, version)
-    except gears.GearRegistryError as exc:
-        raise registry_error(exc) from None
+    with session_scope(engine, write=True) as session:
+        gears.delete(session, name, version)
     return Response(status_code=204)

@@ -6,14 +6,14 @@ import time
 from datetime import timedelta
 from typing import Any, Literal
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 from sqlalchemy import Engine, func, select, text
 
 from service import migrate
-from service.api.deps import get_engine, get_settings_dep
+from service.api.deps import EngineDep, SettingsDep
 from service.db import is_sqlite
 from service.settings import Settings
 from service.tables import Worker, utcnow
@@ -88,7 +88,7 @@ def check_health(engine: Engine, settings: Settings) -> Health:
 
 @router.get("/health", response_model=Health, responses={503: {"model": Health, "description": "A check failed"}},
             summary="Service health")
-async def health(engine: Engine = Depends(get_engine), settings: Settings = Depends(get_settings_dep)) -> Any:
+async def health(engine: EngineDep, settings: SettingsDep) -> Any:
     """Database reachable, migrations at head, job worker seen recently (PostgreSQL) — 200 when all pass, else 503."""
     result = await run_in_threadpool(check_health, engine, settings)
     return JSONResponse(result.model_dump(), status_code=200 if result.status == "ok" else 503)

@@ -260,7 +260,7 @@ def resolve_gear_name(engine: Engine, name: str) -> str:
     """``name`` if it names a registered gear (or a bundled one, registered on first use:
     :func:`service.gears.resolve_gear`); 422 (``unknown_gear``) for anything else, paths included. The run is
     stored against the gear's latest version."""
-    if not gears._NAME.fullmatch(name):
+    if not gears.NAME.fullmatch(name):
         raise InvalidMetadataError(f"gear {name[:200]!r}: expected a gear name (letters, digits, '_', '.', '-')",
                                    code="unknown_gear", field="gear")
     try:

@@ -116,25 +116,25 @@ def get_or_create_gear(session: Session, gear: Gear) -> tables.Gear:
 
 
 def registry_gear(target: Engine | Session, name: str) -> Gear | None:
-    """The gear a run's ``gear`` names, through the registry (:func:`service.gears.resolve`: the latest version
+    """The gear a run's ``gear`` names, through the registry (:func:`service.gears.find_version`: the latest version
     of a registered name); None when the name is not registered (then a bundled file of that name, or a
     path on the command line, is read by :func:`~service.ingest.validate.validate_metadata` and registered
     with the run)."""
     from service import gears
     from service.db import session_scope
 
-    if not gears._NAME.fullmatch(name):
+    if not gears.NAME.fullmatch(name):
         return None
     try:
         if isinstance(target, Session):
             opened = not target.in_transaction()
             try:
-                return gears.load(gears.resolve(target, name))
+                return gears.load(gears.find_version(target, name))
             finally:
                 if opened:  # leave a session without a transaction as it was (the ingestion commits its own)
                     target.rollback()
         with session_scope(target) as session:
-            return gears.load(gears.resolve(session, name))
+            return gears.load(gears.find_version(session, name))
     except gears.GearNotFoundError:
         return None
 

@@ -71,13 +71,13 @@ def test_versions_same_content_and_changed_value(engine):
         r2, c2 = gears.register(s, changed, source="test")
         assert (r1.version, c1, again.id, c_again, r2.version, c2) == (1, True, r1.id, False, 2, True)
     with session_scope(engine) as s:
-        assert gears.resolve(s, "bench-uav").version == 2
-        assert gears.resolve(s, "bench-uav", 1).content == BENCH
-        assert gears.load(gears.resolve(s, "bench-uav", 2)).params["m_low"] == 1.6
+        assert gears.find_version(s, "bench-uav").version == 2
+        assert gears.find_version(s, "bench-uav", 1).content == BENCH
+        assert gears.load(gears.find_version(s, "bench-uav", 2)).params["m_low"] == 1.6
         with pytest.raises(gears.GearNotFoundError, match="stored versions: 1, 2"):
-            gears.resolve(s, "bench-uav", 3)
+            gears.find_version(s, "bench-uav", 3)
         with pytest.raises(gears.GearNotFoundError, match="registered gears: bench-uav"):
-            gears.resolve(s, "no-such-gear")
+            gears.find_version(s, "no-such-gear")
         (summary,) = gears.list_gears(s)
         assert (summary.name, summary.latest_version, summary.n_versions) == ("bench-uav", 2, 2)
 
@@ -122,7 +122,7 @@ def test_register_bundled_once(engine):
     assert sorted(n for n, _, created in first if created) == ["bench-uav", "paper-nlg"]
     assert all(not created for _, _, created in gears.register_bundled(engine))
     with Session(engine) as s:
-        assert gears.resolve(s, "paper-nlg").sha256 == load_gear("paper-nlg").sha256
+        assert gears.find_version(s, "paper-nlg").sha256 == load_gear("paper-nlg").sha256
 
 
 def _calibration(gear_row: tables.Gear) -> tables.Calibration:
@@ -162,7 +162,7 @@ def test_show_derives_from_the_gear_file(engine):
         float(k_theta))
     assert nominal[0]["K_phi"] == pytest.approx(3.1225e6, rel=5e-4)         # the paper's section 2.3
     lengths = [p["strut_outer_length"] for p in info["derived"]["strut"]]
-    env = envelope(gear)["strut_length"]
+    env = envelope(gear)["strut_outer_length"]
     assert min(lengths) == env.lo and max(lengths) == env.hi
     assert info["derived"]["nominal_modes"] == modes(model_parameters(gear)).point()
     assert info["envelope"]["speed"]["hi"] == 250.0 and info["envelope"]["pressure"]["declared"] is False
@@ -219,7 +219,7 @@ def test_api_versions(client, keys):
     first = r.json()
     assert (first["name"], first["version"], first["created"]) == ("bench-uav", 1, True)
     assert r.headers["location"].endswith("/api/v1/gears/bench-uav/versions/1")
-    assert first["envelope"]["strut_length"]["lo"] == 0.11 and first["derived"]["nominal_modes"]["modes"]
+    assert first["envelope"]["strut_outer_length"]["lo"] == 0.11 and first["derived"]["nominal_modes"]["modes"]
     r = client.post("/api/v1/gears", content=BENCH, headers={**up, "Content-Type": "text/plain; charset=utf-8"})
     assert r.status_code == 200 and r.json()["version"] == 1 and r.json()["created"] is False
     files = {"file": ("whatever.toml", BENCH.encode(), "application/octet-stream")}
@@ -312,7 +312,7 @@ def test_cli_round_trip(tmp_path):
     r = runner.invoke(app, ["gears", "show", "my-gear", "--content", *url])
     assert r.stdout == path.read_text()
     r = runner.invoke(app, ["gears", "show", "my-gear", *url])
-    assert r.exit_code == 0 and "nominal modes" in r.stdout and "strut_length" in r.stdout
+    assert r.exit_code == 0 and "nominal modes" in r.stdout and "strut_outer_length" in r.stdout
     bad = tmp_path / "bad.toml"
     bad.write_text(_replace(path.read_text(), "E = 71700000000", "E = 210"))
     r = runner.invoke(app, ["gears", "add", str(bad), *url])
