@@ -38,9 +38,9 @@ def _axis(text: str, option: str) -> tuple[str, float, float]:
         raise
 
 
-def _conditions(speed: float | None, load: float | None, l1: float | None, extra: dict,
+def _conditions(speed: float | None, load: float | None, strut_outer_length: float | None, extra: dict,
                 axes: tuple[str, ...], sets: list[str] | None) -> dict:
-    given = {"speed": speed, "load": load, "strut_outer_length": l1}
+    given = {"speed": speed, "load": load, "strut_outer_length": strut_outer_length}
     for name, value in given.items():
         if value is not None and name in axes:
             flag = {"speed": "--speed", "load": "--load", "strut_outer_length": "--strut-outer-length"}[name]
@@ -68,8 +68,8 @@ def critical_speeds_cmd(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
     variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
     load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
-    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
-        help="Strut outer-cylinder length L1 [m]; default the gear's. (--l1: deprecated alias)"),
+    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
+        help="Strut outer-cylinder length L1 [m]; default the gear's."),
     speed_range: str = typer.Option("1:250", "--speed-range", help="Speeds to search, LO:HI [m/s], LO > 0."),
     samples: int = typer.Option(400, help="Initial samples of the speed range (refined where needed)."),
     set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
@@ -88,7 +88,7 @@ def critical_speeds_cmd(
     if samples < 8:
         fail(f"--samples {samples}: expected at least 8")
     g, extra = gear_and_overrides(gear, set_, variant)
-    cond = _conditions(None, load, l1, extra, ("speed",), set_)
+    cond = _conditions(None, load, strut_outer_length, extra, ("speed",), set_)
     found = critical_speeds(g, (lo, hi), variant=variant, samples=samples, **cond)
     payload = {"gear": g.name, "variant": variant or g.variant, "speed_range": [lo, hi],
                "crossings": [c.to_dict() for c in found]}
@@ -133,8 +133,8 @@ def hopf(
     y: str = typer.Option("load:10000:600000", "--y", help="y axis, " + AXIS_HELP),
     speed: float = typer.Option(None, help="Fixed speed V [m/s] when it is not an axis."),
     load: float = typer.Option(None, help="Fixed load F_z [N] when it is not an axis."),
-    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
-        help="Fixed strut outer-cylinder length L1 [m] when it is not an axis. (--l1: deprecated alias)"),
+    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
+        help="Fixed strut outer-cylinder length L1 [m] when it is not an axis."),
     max_step: float = typer.Option(0.01, "--max-step", help="Resolution: largest chord between curve points, "
                                                             "as a fraction of the box."),
     scan: int = typer.Option(31, help="Nodes per axis of the seeding scan."),
@@ -155,7 +155,7 @@ def hopf(
     if scan < 3:
         fail(f"--scan {scan}: expected at least 3")
     g, extra = gear_and_overrides(gear, set_, variant)
-    cond = _conditions(speed, load, l1, extra, (ax[0], ay[0]), set_)
+    cond = _conditions(speed, load, strut_outer_length, extra, (ax[0], ay[0]), set_)
     diagram = hopf_curves(g, ax, ay, variant=variant, max_step=max_step, scan=scan, **cond)
     if png is not None or svg is not None:
         from service.plots.maps import plot_stability_map
@@ -180,8 +180,8 @@ def map_cmd(
     ny: int = typer.Option(121, "--ny", help="Grid nodes along y."),
     speed: float = typer.Option(None, help="Fixed speed V [m/s] when it is not an axis."),
     load: float = typer.Option(None, help="Fixed load F_z [N] when it is not an axis."),
-    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
-        help="Fixed strut outer-cylinder length L1 [m] when it is not an axis. (--l1: deprecated alias)"),
+    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
+        help="Fixed strut outer-cylinder length L1 [m] when it is not an axis."),
     curves: bool = typer.Option(True, "--curves/--no-curves", help="Also compute the Hopf curves."),
     set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
@@ -197,7 +197,7 @@ def map_cmd(
     if nx < 2 or ny < 2 or nx * ny > 4_000_000:
         fail(f"--nx {nx} --ny {ny}: expected at least 2 nodes per axis and at most 4,000,000 in all")
     g, extra = gear_and_overrides(gear, set_, variant)
-    cond = _conditions(speed, load, l1, extra, (ax[0], ay[0]), set_)
+    cond = _conditions(speed, load, strut_outer_length, extra, (ax[0], ay[0]), set_)
     smap = stability_map(g, ax, ay, nx=nx, ny=ny, curves=curves, variant=variant, **cond)
     if png is not None or svg is not None:
         from service.plots.maps import plot_stability_map

@@ -155,8 +155,7 @@ def calibrations(
 @app.command()
 def predict(
     gear: str = typer.Option("bench-uav", help=GEAR_HELP),
-    l1: float = typer.Option(..., "--strut-outer-length", "--l1",
-        help="Strut outer-cylinder length L1 [m]. (--l1: deprecated alias)"),
+    strut_outer_length: float = typer.Option(..., "--strut-outer-length", help="Strut outer-cylinder length L1 [m]."),
     speed: float = typer.Option(..., help="Speed V [m/s], > 0."),
     load: float = typer.Option(None, help="Total vertical load F_z [N]; default the gear's."),
     pressure: float = typer.Option(None, help="Tyre pressure ratio, both tyres [-]; default the gear's."),
@@ -174,7 +173,7 @@ def predict(
     from service.calibrations import gear_of_row, get_calibration, result_of_row
     from service.db import session_scope
 
-    if not speed > 0 or not l1 > 0:
+    if not speed > 0 or not strut_outer_length > 0:
         fail("--speed and --strut-outer-length must be > 0")
     rng = None
     if speed_range:
@@ -194,14 +193,14 @@ def predict(
             fail(str(exc))
         g = gear_of_row(session.get(tables.Gear, row.gear_id))
         cid = row.id
-    out = run_predict(g, cal, Condition(l1, speed, load, pressure, pressure), speed_range=rng,
+    out = run_predict(g, cal, Condition(strut_outer_length, speed, load, pressure, pressure), speed_range=rng,
                       uncertainty=uncertainty)
     out = {"calibration_id": cid, **out}
-    emit(out, json_out, _format_prediction(g.name, l1, speed, out))
+    emit(out, json_out, _format_prediction(g.name, strut_outer_length, speed, out))
 
 
-def _format_prediction(gear: str, l1: float, speed: float, out: dict) -> str:
-    lines = [f"{gear}, L1 = {l1:g} m, V = {speed:g} m/s (calibration {out['calibration_id']}):",
+def _format_prediction(gear: str, strut_outer_length: float, speed: float, out: dict) -> str:
+    lines = [f"{gear}, L1 = {strut_outer_length:g} m, V = {speed:g} m/s (calibration {out['calibration_id']}):",
              f"  {'STABLE' if out['stable'] else 'UNSTABLE'}; probability of stability "
              f"{100 * out['probability_stable']:.1f} % ({out['n_samples']} samples)"]
     for m in out["modes"]:

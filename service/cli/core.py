@@ -13,20 +13,19 @@ from service.cli.app import GEAR_HELP, SET_HELP, app, emit, gear_and_overrides
 @app.command()
 def stiffness(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
-        help="Strut outer-cylinder length L1 [m]; default the gear's. (--l1: deprecated alias)"),
+    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
+        help="Strut outer-cylinder length L1 [m]; default the gear's."),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """Strut stiffness K_phi, K_theta at an outer-cylinder length (Eqs. 19-20)."""
     g, _ = gear_and_overrides(gear, None, None)
-    length = g.params["L1"] if l1 is None else l1
+    length = g.params["L1"] if strut_outer_length is None else strut_outer_length
     if not length > 0:
         from service.cli.app import fail
 
         fail(f"--strut-outer-length {length}: expected a length > 0 m")
     k_phi, k_theta = strut_stiffness(g, length)
-    payload = {"strut_outer_length": length, "l1": length,  # l1: deprecated key, one release
-               "k_phi": float(k_phi), "k_theta": float(k_theta)}
+    payload = {"strut_outer_length": length, "k_phi": float(k_phi), "k_theta": float(k_theta)}
     emit(payload, json_out, f"{g.name}: L1 = {length:g} m\n"
                             f"  K_phi   = {float(k_phi):,.1f} N/m (used as N m/rad)   Eq. (19)\n"
                             f"  K_theta = {float(k_theta):,.1f} N m/rad              Eq. (20)")
@@ -49,27 +48,29 @@ def modes(
     variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
     speed: float = typer.Option(None, help="Rolling speed V [m/s], > 0; default the gear's nominal."),
     load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
-    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
-        help="Strut outer-cylinder length L1 [m]; default the gear's. (--l1: deprecated alias)"),
+    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
+        help="Strut outer-cylinder length L1 [m]; default the gear's."),
     set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
     """Eigenvalues, shimmy modes and the stability verdict at straight rolling (MODEL.md section 7)."""
     g, extra = gear_and_overrides(gear, set_, variant)
-    params = model_parameters(g, speed=speed, load=load, strut_outer_length=l1, variant=variant, **extra)
+    params = model_parameters(g, speed=speed, load=load, strut_outer_length=strut_outer_length, variant=variant,
+                              **extra)
     result = compute_modes(params).point()
     v = params["V"].item()
     fz = params["F_z"].item()
-    length = g.params["L1"] if l1 is None else l1
+    length = g.params["L1"] if strut_outer_length is None else strut_outer_length
     title = (f"{g.name} [{variant or g.variant}]: V = {v:g} m/s, F_z = {fz:g} N, L1 = {length:g} m")
     emit(result, json_out, _format_modes(title, result))
 
 
-@app.command("main")
-def main_job(
+@app.command("paper-check")
+def paper_check(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
 ) -> None:
-    """The main job: stability summary of a bundled gear at the paper's check points."""
+    """Stability summary of a bundled gear at the paper's check points (V [m/s], F_z [N], L1 [m]): the verdict and
+    the least-damped mode at each."""
     from calibration.gear import bundled_gears
 
     g, _ = gear_and_overrides(gear, None, None)

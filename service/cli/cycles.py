@@ -22,8 +22,8 @@ def limit_cycles_cmd(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
     variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
     load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
-    l1: float = typer.Option(None, "--strut-outer-length", help="Strut outer-cylinder length L1 [m]; default the "
-                             "gear's."),
+    strut_outer_length: float = typer.Option(None, "--strut-outer-length", help="Strut outer-cylinder length L1 "
+                                             "[m]; default the gear's."),
     speed_range: str = typer.Option("2:120", "--speed-range", help="Speeds of the branches, LO:HI [m/s], LO > 0."),
     points: int = typer.Option(100, help="Orbits per branch at most."),
     z_m: float = typer.Option(None, "--z-m", help="Vibrometer spot below the clamp [m] for the velocity amplitude; "
@@ -49,7 +49,7 @@ def limit_cycles_cmd(
     if png is not None and not png.parent.is_dir():     # before the branches are computed
         fail(f"--png {str(png)!r}: the directory {str(png.parent)!r} does not exist")
     g, extra = gear_and_overrides(gear, set_, variant)
-    cond = _conditions(None, load, l1, extra, ("speed",), set_)
+    cond = _conditions(None, load, strut_outer_length, extra, ("speed",), set_)
     diagram = limit_cycles(g, (lo, hi), variant=variant, z_m=z_m, max_points=points, **cond)
     lines = [f"{g.name} [{variant or g.variant}]: limit cycles in {lo:g}..{hi:g} m/s"]
     for b in diagram.branches:

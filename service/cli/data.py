@@ -163,8 +163,8 @@ def ingest(
     path: Path = typer.Argument(..., help="A record file (UFF 58/58b, CSV, TXT), or a directory with a "
                                           "manifest.json (e.g. data/bench) to ingest all its runs."),
     gear: str = typer.Option(None, help="Gear: a name under data/gears/ (e.g. bench-uav) or a TOML path."),
-    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
-        help="Strut outer-cylinder free length L1 [m], > 0 (e.g. 0.17). (--l1: deprecated alias)"),
+    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
+        help="Strut outer-cylinder free length L1 [m], > 0 (e.g. 0.17)."),
     speed: float = typer.Option(None, help="Flywheel surface speed V [m/s], > 0."),
     load: float = typer.Option(None, help="Total vertical load on both wheels F_z [N]; default the gear's."),
     p_l: float = typer.Option(None, "--p-l", help="Left tyre pressure / rated [-]; default the gear's."),
@@ -174,9 +174,8 @@ def ingest(
     record: int = typer.Option(None, "--record", help="Record number (1-based) in a multi-record UFF file."),
     node: int = typer.Option(None, "--node", help="Select the UFF record by response node (with --direction)."),
     direction: str = typer.Option(None, "--direction", help="UFF response direction: -6..6 or +X, -Y, ..."),
-    fs: float = typer.Option(None, "--sampling-rate", "--fs", help="(--fs: deprecated alias)\n"
-                             "Sampling rate [Hz]: needed for a one-column text file; for UFF "
-                                                "it replaces the header's 6-digit value when consistent."),
+    sampling_rate: float = typer.Option(None, "--sampling-rate", help="Sampling rate [Hz]: needed for a one-column "
+                                        "text file; for UFF it replaces the header's 6-digit value when consistent."),
     unit: str = typer.Option(None, "--unit", help="Unit of the values if the file does not say (m/s, mm/s, µm, "
                                                   "m/s2, g, ...)."),
     start_time: str = typer.Option(None, "--start-time", help="Start of the record, ISO 8601."),
@@ -211,24 +210,24 @@ def ingest(
         _list_records(path, json_out)
         return
     if path.is_dir():
-        given = {"--gear": gear, "--strut-outer-length": l1, "--speed": speed, "--load": load, "--p-l": p_l,
-                 "--p-r": p_r, "--z-m": z_m, "--record": record, "--node": node, "--direction": direction,
-                 "--sampling-rate": fs, "--unit": unit, "--start-time": start_time, "--label": label,
+        given = {"--gear": gear, "--strut-outer-length": strut_outer_length, "--speed": speed, "--load": load,
+                 "--p-l": p_l, "--p-r": p_r, "--z-m": z_m, "--record": record, "--node": node, "--direction": direction,
+                 "--sampling-rate": sampling_rate, "--unit": unit, "--start-time": start_time, "--label": label,
                  "--channel": channel or None, "--rim-radius": rim_radius, "--mains-frequency": mains_frequency}
         extra = [k for k, v in given.items() if v is not None]
         if extra:
             fail(f"{path} is a directory: its manifest.json gives the metadata; drop {', '.join(extra)}")
         _ingest_directory(path, url, progress, json_out)
         return
-    required = (("--gear", gear), ("--strut-outer-length", l1), ("--speed", speed))
+    required = (("--gear", gear), ("--strut-outer-length", strut_outer_length), ("--speed", speed))
     missing = [name for name, value in required if value is None]
     if missing:
         fail(f"{path.name}: give {', '.join(missing)} (the run's gear, strut length L1 [m] and speed [m/s])")
     from service.ingest.channels import parse_channel_option, parse_channels
 
     specs = parse_channels([parse_channel_option(c, i) for i, c in enumerate(channel)]) if channel else None
-    meta = RunMetadata(gear=gear, strut_outer_length=l1, speed=speed, load=load, p_L=p_l, p_R=p_r, z_m=z_m,
-                       record=record, node=node, direction=direction, sampling_rate=fs, unit=unit,
+    meta = RunMetadata(gear=gear, strut_outer_length=strut_outer_length, speed=speed, load=load, p_L=p_l, p_R=p_r,
+                       z_m=z_m, record=record, node=node, direction=direction, sampling_rate=sampling_rate, unit=unit,
                        start_time=start_time, operator=operator, notes=notes, label=label,
                        channels=list(specs) if specs else None, rim_radius=rim_radius,
                        mains_frequency=mains_frequency)

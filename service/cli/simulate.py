@@ -48,8 +48,8 @@ def simulate(
     variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
     speed: float = typer.Option(None, help="Rolling speed V [m/s], > 0; default the gear's nominal."),
     load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
-    l1: float = typer.Option(None, "--strut-outer-length", "--l1",
-        help="Strut outer-cylinder length L1 [m]; default the gear's. (--l1: deprecated alias)"),
+    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
+        help="Strut outer-cylinder length L1 [m]; default the gear's."),
     duration: float = typer.Option(10.0, help="Simulated time [s]."),
     x0: str = typer.Option(None, "--x0", help="Initial state a,b,c,d,e,f = theta [rad], theta_dot [rad/s], "
                                               "phi [rad], phi_dot [rad/s], Delta_L [m], Delta_R [m]; default "
@@ -77,13 +77,13 @@ def simulate(
         fail(f"--transient {transient}: expected 0 <= transient < duration = {duration} s")
     initial = _parse_x0(x0)
     g, extra = gear_and_overrides(gear, set_, variant)
-    history = run_simulation(g, duration, initial, step, speed=speed, load=load, strut_outer_length=l1,
-                             variant=variant, **extra)
+    history = run_simulation(g, duration, initial, step, speed=speed, load=load,
+                             strut_outer_length=strut_outer_length, variant=variant, **extra)
     osc = classify(history, transient=transient)
     spec = spectra(history) if history.t.size >= 16 else None
     conv = convergence(history, "theta")
-    lin = compute_modes(model_parameters(g, speed=speed, load=load, strut_outer_length=l1, variant=variant,
-                                         **extra)).point()
+    lin = compute_modes(model_parameters(g, speed=speed, load=load, strut_outer_length=strut_outer_length,
+                                         variant=variant, **extra)).point()
     cond = history.condition
     payload = {
         "gear": history.gear, "variant": history.variant,

@@ -140,7 +140,7 @@ def test_cli_bench_synth(tmp_path):
 
 def test_cli_simulate_json_csv_png(tmp_path):
     csv, png = tmp_path / "th.csv", tmp_path / "th.png"
-    res = runner.invoke(app, ["simulate", "--gear", "paper-nlg", "--speed", "50", "--load", "100000", "--l1", "1.688",
+    res = runner.invoke(app, ["simulate", "--gear", "paper-nlg", "--speed", "50", "--load", "100000", "--strut-outer-length", "1.688",
                               "--duration", "30", "--csv", str(csv), "--png", str(png), "--json"])
     assert res.exit_code == 0, res.output
     d = json.loads(res.stdout)
@@ -155,7 +155,7 @@ def test_cli_simulate_json_csv_png(tmp_path):
 
 
 def test_cli_simulate_human_and_x0(tmp_path):
-    res = runner.invoke(app, ["simulate", "--speed", "50", "--load", "50000", "--l1", "1.388",
+    res = runner.invoke(app, ["simulate", "--speed", "50", "--load", "50000", "--strut-outer-length", "1.388",
                               "--x0", "0,0,0,0,0.005,0.005", "--svg", str(tmp_path / "th.svg")])
     assert res.exit_code == 0, res.output
     assert "CONVERGING" in res.stdout and (tmp_path / "th.svg").read_text().lstrip().startswith("<?xml")

@@ -20,16 +20,16 @@ def test_stiffness_json():
     out = run("stiffness", "--gear", "paper-nlg", "--strut-outer-length", "1.688", "--json")
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
-    assert set(d) == {"strut_outer_length", "l1", "k_phi", "k_theta"}  # l1: deprecated key, one release
+    assert set(d) == {"strut_outer_length", "k_phi", "k_theta"}
     k_phi, k_theta = strut_stiffness(load_gear("paper-nlg"), 1.688)
-    assert d["l1"] == 1.688
+    assert d["strut_outer_length"] == 1.688
     assert d["k_phi"] == pytest.approx(float(k_phi)) and d["k_theta"] == pytest.approx(float(k_theta))
 
 
 @pytest.mark.parametrize("variant", ["paper", "printed", "physical"])
 def test_modes_json_all_variants(variant):
     out = run("modes", "--gear", "paper-nlg", "--variant", variant, "--speed", "50", "--load", "50000",
-              "--l1", "1.688", "--json")
+              "--strut-outer-length", "1.688", "--json")
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
     assert isinstance(d["stable"], bool)
@@ -69,7 +69,6 @@ def test_human_readable_default():
     ("modes", "--set", "E=210"),
     ("modes", "--variant", "other"),
     ("stiffness", "--strut-outer-length", "0"),
-    ("stiffness", "--l1", "0"),
 ])
 def test_bad_input_one_clear_line(args):
     out = run(*args)
@@ -89,3 +88,20 @@ def test_help_keeps_units_in_brackets():
     assert out.exit_code == 0, out.output
     assert "Strut outer-cylinder length L1 [m]" in out.output
     assert "Speed V [m/s]" in out.output
+
+
+@pytest.mark.parametrize("args", [("stiffness", "--l1", "1.688"), ("modes", "--l1", "1.688"),
+                                  ("ingest", "x.uff", "--fs", "2000")])
+def test_the_removed_aliases_are_unknown_options(args):
+    out = run(*args)
+    removed = next(a for a in args if a.startswith("--"))
+    assert out.returncode == 2 and f"No such option: {removed}" in out.stderr, out.stderr
+
+
+def test_paper_check_prints_the_papers_check_points():
+    out = run("paper-check")
+    assert out.returncode == 0, out.stderr
+    assert "V [m/s]   F_z [kN]   L1 [m]   verdict" in out.stdout
+    rows = [ln for ln in out.stdout.splitlines() if "zeta =" in ln]
+    assert len(rows) == 8 and rows[0].split()[:3] == ["50.0", "50.0", "1.688"]
+    assert run("main").returncode == 2  # the command's former name

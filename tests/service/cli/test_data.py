@@ -65,7 +65,7 @@ def test_db_commands(tmp_path):
 
 def test_ingest_file_and_runs(tmp_path):
     path = write_uff(tmp_path / "r.uff", [dataset(velocity(seed=5))])
-    args = ["ingest", str(path), "--gear", "bench-uav", "--l1", "0.17", "--speed", "5"]
+    args = ["ingest", str(path), "--gear", "bench-uav", "--strut-outer-length", "0.17", "--speed", "5"]
     code, out, exc = cli(tmp_path, *args, "--json")
     assert code == 0, exc
     d = json.loads(out)
@@ -82,7 +82,7 @@ def test_ingest_file_and_runs(tmp_path):
 
 def test_errors_are_one_line_exit_2(tmp_path):
     path = write_uff(tmp_path / "r.uff", [dataset(velocity(seed=5))])
-    bad = run(tmp_path, "ingest", str(path), "--gear", "bench-uav", "--l1", "0.17", "--speed", "-5")
+    bad = run(tmp_path, "ingest", str(path), "--gear", "bench-uav", "--strut-outer-length", "0.17", "--speed", "-5")
     assert bad.returncode == 2 and bad.stderr.startswith("error: speed = -5") and bad.stderr.count("\n") == 1
     assert "initialised the empty database" not in bad.stderr  # metadata is checked before the database
 
