@@ -9,7 +9,7 @@ the real server -- ``shimmylab serve --no-bootstrap`` (uvicorn, one worker proce
 free 127.0.0.1 port, makes the prediction once (the uncached computation, timed), then loads, in the same
 run, one after the other:
 
-- ``GET /api/v1/predictions?gear=bench-uav&strut_length=0.125&speed=12`` (calibration ``latest``; cached
+- ``GET /api/v1/predictions?gear=bench-uav&strut_outer_length=0.125&speed=12`` (calibration ``latest``; cached
   calibration and condition: the route's fast path);
 - ``GET /api/v1/ping`` (same app, same middleware and auth dependency chain minus the prediction: the
   baseline),
@@ -44,7 +44,7 @@ from service.bootstrap import bootstrap_data, migrate_database  # noqa: E402
 from service.db import make_engine  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
-PREDICTION = "/api/v1/predictions?gear=bench-uav&strut_length=0.125&speed=12"
+PREDICTION = "/api/v1/predictions?gear=bench-uav&strut_outer_length=0.125&speed=12"
 PING = "/api/v1/ping"
 MAX_REQUESTS = 400_000  # per phase, httpx client
 

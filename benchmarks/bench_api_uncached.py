@@ -48,7 +48,7 @@ from bench_api_predictions import PING, free_port, load, prepare, start_server  
 
 PRED = "/api/v1/predictions"
 MAP = "/api/v1/stability-map"
-CACHED = "/api/v1/predictions?gear=bench-uav&strut_length=0.125&speed=12&features=false"
+CACHED = "/api/v1/predictions?gear=bench-uav&strut_outer_length=0.125&speed=12&features=false"
 BAND_SAMPLES = 24  # the default of the setting map_band_samples
 GRID = 60
 
@@ -155,7 +155,7 @@ def main() -> None:
                         continue
                     times, verdicts, cut = [], set(), 0
                     for L in ls:
-                        t, body = timed(c, PRED, {"gear": "bench-uav", "strut_length": f"{L:.6f}", "speed": 12,
+                        t, body = timed(c, PRED, {"gear": "bench-uav", "strut_outer_length": f"{L:.6f}", "speed": 12,
                                                   "load": load_n, "features": str(feats).lower()},
                                         over_budget_ok=load_n == 250.0)
                         times.append(t)

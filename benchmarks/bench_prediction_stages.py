@@ -51,7 +51,7 @@ def run(url: str) -> None:
     src = predictions.Source(loaded.gear, loaded.gear_version, str(loaded.id), loaded)
 
     def q(L: float) -> predictions.PredictionQuery:
-        return predictions.PredictionQuery(gear="bench-uav", strut_length=L, speed=12, load=70, features=False)
+        return predictions.PredictionQuery(gear="bench-uav", strut_outer_length=L, speed=12, load=70, features=False)
 
     body = predictions._compute(src, "bench-uav", q(0.13), "linearised", False, False)
     mats = np.random.default_rng(0).standard_normal((100, 6, 6))
@@ -61,7 +61,7 @@ def run(url: str) -> None:
             np.linalg.eigvals(a)
 
     base = median_ms(eig, 50) / 100
-    raw = {"gear": "bench-uav", "strut_length": "0.125", "speed": "12", "features": "false"}
+    raw = {"gear": "bench-uav", "strut_outer_length": "0.125", "speed": "12", "features": "false"}
     rows = {
         "query model (pydantic)": median_ms(lambda i: predictions.PredictionQuery.model_validate(raw), 300),
         "envelope + domain check": median_ms(lambda i: predictions.check_envelope(loaded.gear, q(0.13), False), 300),
@@ -71,14 +71,14 @@ def run(url: str) -> None:
             src, "bench-uav", q(0.111 + 0.001 * (i % 50) + 1e-6 * i), "linearised", False, False), 30),
     }
     app = create_app(settings, engine=engine)
-    cached = {"gear": "bench-uav", "strut_length": 0.1301, "speed": 12, "features": "false"}
+    cached = {"gear": "bench-uav", "strut_outer_length": 0.1301, "speed": 12, "features": "false"}
     with TestClient(app) as c:
         c.get("/api/v1/predictions", params=cached).raise_for_status()
         rows["GET /ping (TestClient)"] = median_ms(lambda i: c.get("/api/v1/ping"), 100)
         rows["GET /predictions cached (TestClient)"] = median_ms(lambda i: c.get("/api/v1/predictions",
                                                                                  params=cached), 100)
         rows["GET /predictions uncached (TestClient)"] = median_ms(lambda i: c.get("/api/v1/predictions", params={
-            "gear": "bench-uav", "strut_length": f"{0.1111 + 0.0011 * i:.6f}", "speed": 12, "load": 70,
+            "gear": "bench-uav", "strut_outer_length": f"{0.1111 + 0.0011 * i:.6f}", "speed": 12, "load": 70,
             "features": "false"}).raise_for_status(), 30)
     engine.dispose()
     print(f"baseline: one bare 6x6 eigvals {base * 1e3:.1f} us")

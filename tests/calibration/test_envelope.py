@@ -56,8 +56,9 @@ def test_defaults_follow_the_stated_rules(paper_gear):
     env = envelope(g)
     p = g.params
     assert not any(r.declared for r in env.ranges.values())
-    assert env["strut_outer_length"].lo == pytest.approx(0.5 * p["L1"]) and env["strut_outer_length"].hi == pytest.approx(
-        1.5 * p["L1"])                                              # dH_dL1 = 0: H does not limit L1
+    strut = env["strut_outer_length"]
+    assert strut.lo == pytest.approx(0.5 * p["L1"]) and strut.hi == pytest.approx(1.5 * p["L1"])  # dH_dL1 = 0: H does
+    # not limit L1
     assert env["speed"].hi == 4 * p["speed"] == 200.0                # Table 1: 0-200 m/s
     assert env["load"].hi == 4 * p["load"]                           # below the Eq. (12) limit of ~1 MN
     assert "4 x the nominal speed" in env["speed"].rule and "Eq. (12)" in env["load"].rule

@@ -37,7 +37,8 @@ def test_the_bounds_table_is_the_glossary_s():
         assert 0 < b.lo < b.hi, name
         assert b.contains(b.lo) and b.contains(b.hi) and not b.contains(float("nan")), name
     assert BOUNDS["pressure"] == BOUNDS["p_L"] == BOUNDS["p_R"]
-    assert QUANTITIES["load"].describe("default the gear's") == "total vertical load on both wheels F_z [N]; default the gear's"
+    assert QUANTITIES["load"].describe("default the gear's") == ("total vertical load on both wheels F_z [N]; "
+                                                                 "default the gear's")
 
 
 def test_axis_parsing_and_units():

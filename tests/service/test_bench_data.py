@@ -140,8 +140,9 @@ def test_cli_bench_synth(tmp_path):
 
 def test_cli_simulate_json_csv_png(tmp_path):
     csv, png = tmp_path / "th.csv", tmp_path / "th.png"
-    res = runner.invoke(app, ["simulate", "--gear", "paper-nlg", "--speed", "50", "--load", "100000", "--strut-outer-length", "1.688",
-                              "--duration", "30", "--csv", str(csv), "--png", str(png), "--json"])
+    res = runner.invoke(app, ["simulate", "--gear", "paper-nlg", "--speed", "50", "--load", "100000",
+                              "--strut-outer-length", "1.688", "--duration", "30", "--csv", str(csv), "--png", str(png),
+                              "--json"])
     assert res.exit_code == 0, res.output
     d = json.loads(res.stdout)
     assert d["outcome"] == "limit-cycle" and d["linear"]["stable"] is False

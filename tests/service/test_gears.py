@@ -3,6 +3,7 @@ when used, the REST routes and the CLI -- on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import tomllib
 from datetime import UTC, datetime
@@ -123,6 +124,24 @@ def test_register_bundled_once(engine):
     assert all(not created for _, _, created in gears.register_bundled(engine))
     with Session(engine) as s:
         assert gears.find_version(s, "paper-nlg").sha256 == load_gear("paper-nlg").sha256
+
+
+def test_the_former_envelope_key_is_refused_and_a_stored_file_with_it_still_read(engine):
+    old = _replace(BENCH, "strut_outer_length = [0.11, 0.17]", "strut_length = [0.11, 0.17]")
+    with pytest.raises(gears.InvalidGearError) as err, session_scope(engine) as s:
+        gears.register(s, old, source="test")
+    assert err.value.key == "strut_length" and "rename the key to strut_outer_length" in str(err.value)
+    assert _gear_rows(engine) == 0
+    sha = hashlib.sha256(old.encode()).hexdigest()
+    with session_scope(engine, write=True) as s:  # a row registered before the rename: its text and hash stay
+        s.add(tables.Gear(name="bench-uav", version=1, content=old, sha256=sha, source="test"))
+    with Session(engine) as s:
+        gear = gears.load(gears.find_version(s, "bench-uav"))
+        assert gear.declared_envelope["strut_outer_length"] == (0.11, 0.17) and gear.text == old and gear.sha256 == sha
+        shown = gears.show(s, "bench-uav")
+        assert shown["envelope"]["strut_outer_length"] == {**shown["envelope"]["strut_outer_length"], "lo": 0.11,
+                                                           "hi": 0.17, "declared": True}
+        assert "strut_length" not in shown["envelope"]
 
 
 def _calibration(gear_row: tables.Gear) -> tables.Calibration:

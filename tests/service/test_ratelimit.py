@@ -85,7 +85,7 @@ def run():
     with httpx.Client(base_url=base, timeout=60) as c:
         while time.monotonic() < end:
             try:
-                code = c.get("/api/v1/stability-map", params={"gear": "bench-uav", "calibration": "none",
+                code = c.get("/api/v1/stability-map", params={"gear": "bench-uav", "calibration": "nominal",
                                                             "nx": 41, "ny": 41}).status_code
             except httpx.HTTPError:
                 code = -1

@@ -21,7 +21,7 @@ EXTREME = [
     ("/api/v1/stability-map", {"gear": "paper-nlg", "calibration": "nominal", "x": "speed:0.001:1000",
                                "y": "load:1:1e8", "strut_outer_length": 1.688, "nx": 21, "ny": 21,
                                "extrapolate": "true"}, "x"),
-    ("/api/v1/stability-map", {"gear": "paper-nlg", "calibration": "nominal", "x": "speed:0.01:1000",
+    ("/api/v1/stability-map", {"gear": "paper-nlg", "calibration": "nominal", "x": "speed:0.01:300",
                                "y": "load:1:1e8", "strut_outer_length": 1.688, "nx": 21, "ny": 21,
                                "extrapolate": "true"}, "y"),
 ]
@@ -34,7 +34,9 @@ def test_extreme_extrapolation_is_422_naming_the_field(client, path, params, fie
     assert r.status_code == 422, r.text
     err = r.json()["error"]
     assert err["field"] == field, err
-    assert "no extrapolation" in err["message"] or "plausible range" in err["message"], err
+    # the request's bounds (calibration.parameters.BOUNDS) refuse a condition before the model's domain does
+    refused_by = ("no extrapolation", "plausible range", "Input should be greater than or equal to")
+    assert any(why in err["message"] for why in refused_by), err
 
 
 def test_extrapolation_within_the_physical_bounds_still_computes(client):

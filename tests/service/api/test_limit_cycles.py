@@ -111,7 +111,8 @@ def test_calibrated_branches_use_the_fitted_coefficients(client, calibrated):
     ({"points": 100000}, 422, "invalid_request", "points"),
     ({"format": "svg"}, 422, "invalid_request", "format"),
     ({"speed_min": "nan"}, 422, "invalid_request", "speed_min"),
-    ({"speed_min": 1e-9, "extrapolate": "true"}, 422, "outside_model_domain", "speed_min"),
+    ({"speed_min": 1e-9, "extrapolate": "true"}, 422, "invalid_request", "speed_min"),  # under BOUNDS["speed"]
+    ({"load": 1e7, "extrapolate": "true"}, 422, "outside_model_domain", "load"),  # past the tyre law
     ({"gear": "no-such-gear"}, 404, "unknown_gear", "gear"),
 ])
 def test_bad_input_is_a_4xx_naming_the_field(client, params, status, code, field):

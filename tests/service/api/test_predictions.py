@@ -136,8 +136,8 @@ def test_prediction_errors(client, calibrated):
                     json={"gear": "nope", "conditions": [{"strut_outer_length": 0.1, "speed": 5}]})
     assert r.status_code == 404
     for params, field in (({"strut_outer_length": 0, "speed": 5}, "strut_outer_length"),
-                          ({"strut_length": 0, "speed": 5}, "strut_length"),  # the deprecated alias, named as sent
-                          ({"strut_outer_length": 0.1, "speed": 5, "pressure": 3.5}, "pressure"),
+                          ({"l1": 0, "speed": 5}, "l1"),  # an alias, named as sent
+                          ({"strut_outer_length": 0.1, "speed": 5, "pressure": 3.6}, "pressure"),  # over 3.5 x rated
                           ({"strut_outer_length": 0.1}, "speed"),
                           ({"strut_outer_length": 0.1, "speed": 5, "speed_min": 3}, "speed_min"),
                           ({"strut_outer_length": 0.1, "speed": 5, "calibration": "newest"}, "calibration"),
@@ -149,19 +149,25 @@ def test_prediction_errors(client, calibrated):
     assert r.status_code == 422 and r.json()["error"]["field"] == "strut_outer_length", r.text
 
 
-def test_deprecated_strut_length_alias_still_predicts(client, calibrated):
+def test_the_alias_l1_predicts_and_the_removed_strut_length_is_refused(client, calibrated):
     new = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.12, "speed": 5})
+    alias = client.get("/api/v1/predictions", params={"gear": "bench-uav", "l1": 0.12, "speed": 5})
+    assert new.status_code == alias.status_code == 200 and new.json() == alias.json()
     old = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_length": 0.12, "speed": 5})
-    assert new.status_code == old.status_code == 200 and new.json() == old.json()
+    assert old.status_code == 422 and old.json()["error"]["field"] in ("strut_outer_length", "strut_length")
 
 
 def test_schema_bounds_are_the_validation_bounds(client):
     params = {p["name"]: p["schema"] for p in client.get("/openapi.json").json()["paths"]["/api/v1/predictions"]
               ["get"]["parameters"]}
-    top = params["pressure"]["anyOf"][0]["exclusiveMaximum"]
-    ok = client.get("/api/v1/predictions", params={"gear": "bench-uav", "strut_outer_length": 0.1, "speed": 5,
-                                                   "pressure": top})
-    assert ok.status_code == 422 and ok.json()["error"]["field"] == "pressure"
+    top = params["pressure"]["anyOf"][0]["maximum"]  # inclusive: calibration.parameters.BOUNDS
+    query = {"gear": "bench-uav", "calibration": "nominal", "strut_outer_length": 0.14, "speed": 10}
+    over = client.get("/api/v1/predictions", params={**query, "pressure": top * (1 + 1e-9)})
+    assert over.status_code == 422 and over.json()["error"]["field"] == "pressure"
+    assert over.json()["error"]["code"] == "invalid_request"
+    at = client.get("/api/v1/predictions", params={**query, "pressure": top})  # valid, outside the gear's envelope
+    assert at.status_code == 422 and at.json()["error"]["code"] == "outside_envelope"
+    assert at.json()["error"]["field"] == "pressure"
 
 
 def test_prediction_needs_a_succeeded_calibration(client, calibrated):
@@ -201,8 +207,8 @@ def test_stability_map_json_with_band(client, calibrated):
     nominal = client.get("/api/v1/stability-map", params={**params, "calibration": "nominal"}).json()
     assert nominal["calibration_id"] is None and nominal["band"] is None and nominal["coefficients"] == "nominal"
     assert nominal["calibration"] == "nominal"
-    alias = client.get("/api/v1/stability-map", params={**params, "calibration": "none"}).json()  # deprecated
-    assert alias == nominal
+    removed = client.get("/api/v1/stability-map", params={**params, "calibration": "none"})  # removed before 0.1.0
+    assert removed.status_code == 422 and removed.json()["error"]["field"] == "calibration"
 
 
 def test_stability_map_pictures_and_errors(client):

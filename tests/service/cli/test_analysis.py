@@ -41,16 +41,16 @@ def test_critical_speeds_json(paper_gear):
 def test_critical_speeds_human_and_set_override():
     base = invoke("critical-speeds", "--strut-outer-length", "1.4", "--load", "160000").stdout
     assert "m/s" in base and "torsional" in base and "destabilising" in base
-    damped = json.loads(invoke("critical-speeds", "--strut-outer-length", "1.4", "--load", "160000", "--set", "C_sh=3000",
-                               "--json").stdout)
+    damped = json.loads(invoke("critical-speeds", "--strut-outer-length", "1.4", "--load", "160000", "--set",
+                               "C_sh=3000", "--json").stdout)
     plain = json.loads(invoke("critical-speeds", "--strut-outer-length", "1.4", "--load", "160000", "--json").stdout)
     assert damped["crossings"] != plain["crossings"]
 
 
 def test_hopf_json_and_pictures(tmp_path):
     png, svg = tmp_path / "h.png", tmp_path / "h.svg"
-    out = invoke("hopf", "--gear", "paper-nlg", "--strut-outer-length", "1.688", "--x", "speed:2:200", "--y", "load:10000:600000",
-                 "--json", "--png", str(png), "--svg", str(svg))
+    out = invoke("hopf", "--gear", "paper-nlg", "--strut-outer-length", "1.688", "--x", "speed:2:200", "--y",
+                 "load:10000:600000", "--json", "--png", str(png), "--svg", str(svg))
     d = json.loads(out.stdout)
     assert set(d) >= {"curves", "double_hopf"}
     assert any(c["closed"] for c in d["curves"]) and any(not c["closed"] for c in d["curves"])
@@ -73,8 +73,8 @@ def test_hopf_other_axes_and_human_output():
 
 def test_map_json_and_picture(tmp_path):
     png = tmp_path / "m.png"
-    d = json.loads(invoke("map", "--x", "speed:2:200", "--y", "load:10000:600000", "--strut-outer-length", "1.688", "--nx", "25",
-                          "--ny", "15", "--json", "--png", str(png)).stdout)
+    d = json.loads(invoke("map", "--x", "speed:2:200", "--y", "load:10000:600000", "--strut-outer-length", "1.688",
+                          "--nx", "25", "--ny", "15", "--json", "--png", str(png)).stdout)
     assert len(d["classification"]) == 15 and len(d["classification"][0]) == 25
     assert set(v for row in d["classification"] for v in row) <= {0, 1, 2, 3}
     assert set(d) >= {"curves", "double_hopf", "least_damping_ratio", "classes"}
