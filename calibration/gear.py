@@ -683,6 +683,9 @@ def envelope(gear: Gear) -> Envelope:
       of Eq. (12), (2.8 - 0.8 p)(1 - 2.25 F_zi / (k_vi R)) w, vanishes at rated pressure
       (k_vi = (0.813 - 0.024) k_v, Eq. 14), and never below the nominal load.
 
+    A default's upper bound is at most the quantity's physical bound (:data:`calibration.parameters.BOUNDS`; the
+    rule says so where it applies), so that the envelope lies within the model's domain.
+
     Returns
     -------
     Envelope

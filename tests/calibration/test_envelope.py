@@ -117,3 +117,15 @@ def test_malformed_sections_name_the_key(mutate, key):
     with pytest.raises(GearFileError) as err:
         gear_from_dict(data)
     assert err.value.key == key
+
+
+def test_a_default_envelope_stops_at_the_physical_bounds():
+    from calibration.parameters import BOUNDS
+
+    data = _data("paper-nlg")
+    data.pop("envelope")
+    data["operating"]["speed"] = 250.0  # 4 x nominal would be 1000 m/s
+    env = envelope(gear_from_dict(data))
+    assert env["speed"].hi == BOUNDS["speed"].hi and not env["speed"].declared
+    assert env["speed"].rule.endswith("at most the physical bound 300 m/s")
+    assert env["load"].hi == 4 * 160e3 and "physical bound" not in env["load"].rule  # inside: as before
