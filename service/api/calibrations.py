@@ -26,6 +26,7 @@ from service import gears, tables
 from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
 from service.api.errors import ApiError, error_responses
 from service.api.jobs import JobOut, get_dispatcher, job_summary
+from service.api.types import Page
 from service.calibrations import CalibrationRequest, RunSelectionError, select_runs, summary
 from service.common import finite_or_none
 from service.db import session_scope
@@ -109,12 +110,11 @@ class CalibrationSummary(BaseModel):
     created_at: datetime
 
 
-class CalibrationPage(BaseModel):
+class CalibrationPage(Page[CalibrationSummary]):
     """A page of calibrations, newest first."""
 
-    items: list[CalibrationSummary]
     total: int = Field(description="calibrations matching the filters [-]")
-    limit: int
+    limit: int  # no description: as the schema has always had it
     offset: int
 
 

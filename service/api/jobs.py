@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session
 
 from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
 from service.api.errors import ApiError, error_responses
+from service.api.types import Page
 from service.db import session_scope
 from service.gears import NAME_PATTERN
 from service.jobs import Dispatcher, make_dispatcher
@@ -84,12 +85,10 @@ class JobOut(BaseModel):
     links: dict[str, str] = Field(description="`self`, and `calibration` once there is one")
 
 
-class JobPage(BaseModel):
+class JobPage(Page[JobOut]):
     """A page of jobs, newest first."""
 
-    items: list[JobOut]
     total: int = Field(description="jobs matching the filters [-]")
-    limit: int = Field(description="page size [-]")
     offset: int = Field(description="jobs skipped [-]")
 
 

@@ -31,6 +31,7 @@ from service.api.deps import (
     single_query_values,
 )
 from service.api.errors import ApiError, error_responses
+from service.api.types import CountsFirst, Page
 from service.common import MAX_ID
 from service.db import session_scope
 from service.ingest import IngestError, InvalidMetadataError, RunMetadata, ingest, run_summary
@@ -203,13 +204,11 @@ class UploadOut(RunOut):
     created: bool = Field(description="true: stored by this request (201); false: an existing run (200)")
 
 
-class RunPage(BaseModel):
+class RunPage(Page[RunOut], CountsFirst):
     """A page of runs."""
 
     total: int = Field(description="runs matching the filters [-]")
-    limit: int = Field(description="page size [-]")
     offset: int = Field(description="runs skipped [-]")
-    items: list[RunOut]
 
 
 class PsdOut(BaseModel):
