@@ -51,6 +51,7 @@ from calibration.spectrum import ALGORITHM_VERSION
 from service import tables
 from service.common import MAX_ID, code_version
 from service.db import session_scope
+from service.errors import ServiceError
 from service.ingest.queries import current_features
 
 
@@ -157,13 +158,12 @@ class CalibrationRequest(FitSettings):
         return out
 
 
-class RunSelectionError(CalibrationError):
-    """The runs of a request cannot be selected (``field`` names the request field, ``code`` the error)."""
+class RunSelectionError(ServiceError, CalibrationError):
+    """The runs of a request cannot be selected (``field`` names the request field, ``code`` the error): a refused
+    request, and a :class:`~calibration.fit.CalibrationError` as it always was."""
 
     def __init__(self, message: str, field: str = "runs", code: str = "invalid_request") -> None:
-        super().__init__(message)
-        self.field = field
-        self.code = code
+        super().__init__(message, code=code, field=field)
 
 
 def select_runs(session: Session, req: CalibrationRequest, *, enough: bool = False

@@ -15,22 +15,27 @@ from typing import Any
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import selectinload
 
-from calibration.errors import ShimmyError
 from service import tables
 from service.db import session_scope
-from service.ingest.queries import run_summary
+from service.errors import ConflictError, ServiceError
+from service.ingest.queries import RunNotFoundError, run_summary
 from service.tables import utcnow
 
 #: Longest exclusion reason [characters].
 MAX_REASON = 2000
 
 
-class ExclusionError(ShimmyError):
-    """A run that does not exist, or is already in the requested state (``code`` ``not_found`` / ``conflict``)."""
+class ExclusionError(ServiceError):
+    """A run that does not exist (:class:`ExcludedRunNotFoundError`, ``code`` ``not_found``), or is already in the
+    requested state (:class:`ExclusionConflictError`, ``conflict``); ``field`` is ``run_id``."""
 
-    def __init__(self, message: str, *, code: str) -> None:
-        super().__init__(message)
-        self.code = code
+
+class ExcludedRunNotFoundError(ExclusionError, RunNotFoundError):
+    """The run to exclude or include does not exist."""
+
+
+class ExclusionConflictError(ExclusionError, ConflictError):
+    """The run is already excluded (to exclude), or not excluded (to include)."""
 
 
 def _set(engine: Engine, run_id: int, *, exclude: bool, by: str, reason: str | None) -> dict[str, Any]:
@@ -39,11 +44,11 @@ def _set(engine: Engine, run_id: int, *, exclude: bool, by: str, reason: str | N
                               .options(selectinload(tables.Run.features), selectinload(tables.Run.gear))
                               ).one_or_none()
         if run is None:
-            raise ExclusionError(f"run {run_id} not found", code="not_found")
+            raise ExcludedRunNotFoundError(f"run {run_id} not found", field="run_id")
         if exclude == (run.excluded_at is not None):
             state = (f"excluded since {run.excluded_at.isoformat()} by {run.excluded_by}: {run.exclusion_reason}"
                      if exclude else "included")
-            raise ExclusionError(f"run {run_id} is already {state}", code="conflict")
+            raise ExclusionConflictError(f"run {run_id} is already {state}", field="run_id")
         now = utcnow()
         event = {"action": "exclude" if exclude else "include", "at": now.isoformat(), "by": by, "reason": reason}
         run.exclusion_log = [*(run.exclusion_log or []), event]

@@ -27,11 +27,10 @@ from service.api.deps import Principal, get_engine, get_session, id_path, offset
 from service.api.errors import ApiError, error_responses
 from service.api.jobs import JobOut, get_dispatcher, job_summary
 from service.api.types import Page
-from service.calibrations import CalibrationRequest, RunSelectionError, select_runs, summary
+from service.calibrations import CalibrationRequest, select_runs, summary
 from service.common import finite_or_none
 from service.db import session_scope
 from service.jobs import QueueUnavailableError, get_job, submit_job
-from service.jobs.requests import QueueFullError
 from service.plots.calibration import figure_bytes, plot_calibration_fit
 
 router = APIRouter(tags=["calibrations"])
@@ -147,10 +146,7 @@ class CalibrationDetail(CalibrationSummary):
 def _prepare(engine: Engine, body: CalibrationRequest) -> None:
     """422 naming the field unless the runs of ``body`` exist, belong to its gear and can determine the fit."""
     with session_scope(engine) as session:
-        try:
-            select_runs(session, body, enough=True)
-        except RunSelectionError as exc:
-            raise ApiError(422, exc.code, str(exc), field=exc.field) from None
+        select_runs(session, body, enough=True)
 
 
 @router.post("/calibrations", status_code=202, response_model=CalibrationAccepted,
@@ -177,9 +173,6 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
         job_id = await run_in_threadpool(lambda: submit_job(
             engine, dispatcher, body, kind="calibration", source="api", owner=_principal.key_id,
             max_active=request.app.state.settings.max_active_jobs_per_key))
-    except QueueFullError as exc:
-        raise ApiError(429, "queue_full", str(exc), headers={"Retry-After": "60"},
-                       extra={"active": exc.active, "limit": exc.limit, "retry_after": 60}) from None
     except QueueUnavailableError as exc:
         raise ApiError(503, "queue_unavailable", f"the job queue cannot be reached ({exc.__cause__.__class__.__name__})"
                        "; the job was recorded and will be deferred again", headers={"Retry-After": "60"}) from None

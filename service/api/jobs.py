@@ -27,7 +27,7 @@ from service.api.types import Page
 from service.db import session_scope
 from service.gears import NAME_PATTERN
 from service.jobs import Dispatcher, make_dispatcher
-from service.jobs.requests import JobFinishedError, cancel_job, is_cancelled, job_owner
+from service.jobs.requests import cancel_job, is_cancelled, job_owner
 from service.tables import Job
 
 
@@ -163,12 +163,7 @@ def cancel(engine: Engine, job_id: int, principal: Principal) -> dict[str, Any]:
         if not may_cancel(job, principal):
             raise ApiError(403, "forbidden", f"job {job_id} was not asked for by this API key; only its own key or an "
                            "admin key may cancel it", field="job_id")
-    try:
-        job = cancel_job(engine, job_id, by=f"key {principal.key_id} ({principal.role})")
-    except LookupError:
-        raise ApiError(404, "not_found", f"job {job_id} not found", field="job_id") from None
-    except JobFinishedError as exc:
-        raise ApiError(409, "job_finished", str(exc), field="job_id") from None
+    job = cancel_job(engine, job_id, by=f"key {principal.key_id} ({principal.role})")
     return job_summary(job, show_worker=principal.role == "admin")
 
 

@@ -691,15 +691,6 @@ def get_channel_spectrum(request: Request, run_id: int = RunId,
 # ---------------------------------------------------------------------------------------------- exclusion
 
 
-def _exclusion_call(fn: Any, *args: Any, **kw: Any) -> Any:
-    from service.exclusions import ExclusionError
-
-    try:
-        return fn(*args, **kw)
-    except ExclusionError as exc:
-        raise ApiError(404 if exc.code == "not_found" else 409, exc.code, str(exc), field="run_id") from None
-
-
 @router.post("/runs/{run_id}/exclusion", response_model=RunOut, summary="Exclude a run from new calibrations",
              responses=error_responses(401, 403, 404, 409, 422))
 async def exclude_run(body: ExclusionIn, run_id: int = RunId,
@@ -710,7 +701,7 @@ async def exclude_run(body: ExclusionIn, run_id: int = RunId,
     excluded already. Needs role uploader or admin."""
     from service.exclusions import exclude_run as exclude
 
-    return await run_in_threadpool(_exclusion_call, exclude, engine, run_id, body.reason, by=principal.name)
+    return await run_in_threadpool(exclude, engine, run_id, body.reason, by=principal.name)
 
 
 @router.delete("/runs/{run_id}/exclusion", response_model=RunOut, summary="Include an excluded run again",
@@ -721,4 +712,4 @@ async def include_run(run_id: int = RunId, principal: Principal = Depends(requir
     excluded. Needs role uploader or admin."""
     from service.exclusions import include_run as include
 
-    return await run_in_threadpool(_exclusion_call, include, engine, run_id, by=principal.name)
+    return await run_in_threadpool(include, engine, run_id, by=principal.name)

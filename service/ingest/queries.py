@@ -12,15 +12,20 @@ from sqlalchemy.orm import Session, selectinload
 
 from calibration import spectrum
 from service import tables
+from service.errors import NotFoundError
+
+
+class RunNotFoundError(NotFoundError, LookupError):
+    """No run has that id (``field`` ``run_id``); a :class:`LookupError` too, as it always was."""
 
 
 def load_run(session: Session, run_id: int) -> tables.Run:
-    """A run with its gear and features loaded (not its samples)."""
+    """A run with its gear, features and channels loaded (not its samples); :class:`RunNotFoundError` if none."""
     run = session.scalars(select(tables.Run).where(tables.Run.id == run_id)
                           .options(selectinload(tables.Run.features), selectinload(tables.Run.gear),
                                    selectinload(tables.Run.channels))).one_or_none()
     if run is None:
-        raise LookupError(f"run {run_id} not found")
+        raise RunNotFoundError(f"run {run_id} not found", field="run_id")
     return run
 
 

@@ -8,12 +8,13 @@ them); they load unchanged.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 from sqlalchemy import Engine, select, text
 
 from service.calibrations import CalibrationRequest
 from service.db import is_sqlite, session_scope
+from service.errors import ConflictError, NotFoundError, TooManyError
 from service.tables import Job, utcnow
 
 #: Job kinds, final and active states.
@@ -30,18 +31,33 @@ OWNER_KEY = "owner_key"
 CANCELLED = "cancelled"
 
 
-class QueueFullError(Exception):
-    """An API key already has ``limit`` active (queued or running) jobs: no new one is queued."""
+#: When to ask again after :class:`QueueFullError` [s].
+QUEUE_FULL_RETRY_S = 60
+
+
+class QueueFullError(TooManyError):
+    """An API key already has ``limit`` active (queued or running) jobs: no new one is queued (``code``
+    ``queue_full``; ``active`` and ``limit`` also in ``extra``; retry after :data:`QUEUE_FULL_RETRY_S`)."""
+
+    code: ClassVar[str] = "queue_full"
 
     def __init__(self, active: int, limit: int) -> None:
         super().__init__(f"this API key already has {active} queued or running calibration jobs; at most {limit} "
                          "at once (setting max_active_jobs_per_key): wait for one to finish, or cancel one "
-                         "(POST /api/v1/jobs/{id}/cancel)")
+                         "(POST /api/v1/jobs/{id}/cancel)", retry_after_s=QUEUE_FULL_RETRY_S,
+                         extra={"active": active, "limit": limit})
         self.active, self.limit = active, limit
 
 
-class JobFinishedError(Exception):
-    """The job is already finished (succeeded, failed, skipped or cancelled): there is nothing to cancel."""
+class JobFinishedError(ConflictError):
+    """The job is already finished (succeeded, failed, skipped or cancelled): there is nothing to cancel
+    (``code`` ``job_finished``)."""
+
+    code: ClassVar[str] = "job_finished"
+
+
+class JobNotFoundError(NotFoundError, LookupError):
+    """No job has that id (``field`` ``job_id``); a :class:`LookupError` too, as it always was."""
 
 
 def job_owner(job: Job) -> int | None:
@@ -157,7 +173,7 @@ def cancel_job(engine: Engine, job_id: int, *, by: str) -> Job:
 
     Raises
     ------
-    LookupError
+    JobNotFoundError
         No such job.
     JobFinishedError
         The job is already finished.
@@ -166,10 +182,10 @@ def cancel_job(engine: Engine, job_id: int, *, by: str) -> Job:
         q = select(Job).where(Job.id == int(job_id))
         job = session.scalars(q if is_sqlite(engine) else q.with_for_update()).first()
         if job is None:
-            raise LookupError(f"job {job_id} not found")
+            raise JobNotFoundError(f"job {job_id} not found", field="job_id")
         if job.status in FINAL:
             raise JobFinishedError(f"job {job_id} is already {'cancelled' if is_cancelled(job) else job.status}: "
-                                   "nothing to cancel")
+                                   "nothing to cancel", field="job_id")
         was = job.status
         message = f"cancelled by {by} while {was}"
         job.status, job.error, job.finished_at = "failed", message, utcnow()
@@ -179,9 +195,9 @@ def cancel_job(engine: Engine, job_id: int, *, by: str) -> Job:
 
 
 def get_job(engine: Engine, job_id: int) -> Job:
-    """The job row ``job_id`` (detached); LookupError when there is none."""
+    """The job row ``job_id`` (detached); :class:`JobNotFoundError` when there is none."""
     with session_scope(engine) as session:
         job = session.get(Job, int(job_id))
         if job is None:
-            raise LookupError(f"job {job_id} not found")
+            raise JobNotFoundError(f"job {job_id} not found", field="job_id")
         return job
