@@ -27,12 +27,12 @@ import httpx
 from sqlalchemy import insert, select
 
 from service import tables, tables_export
-from service.api.runs import _export_runs
 from service.app import create_app
 from service.bootstrap import BENCH_DIR
 from service.db import make_engine, session_scope
 from service.ingest import RunMetadata, ingest
 from service.migrate import upgrade
+from service.runs import RunFilter, export_runs
 from tests.service.api_support import LiveServer
 from tests.service.jobs_support import fast_settings
 
@@ -93,7 +93,7 @@ def json_pages(url: str, n: int) -> int:
 
 def in_memory(engine, n: int) -> int:
     """Bytes of the same CSV built at once: the export's query in one chunk of every run, then one text."""
-    summaries = list(_export_runs(engine, [], 0, None, chunk=n))
+    summaries = list(export_runs(engine, RunFilter(), chunk=n))
     return len(tables_export.csv_text(tables_export.RUN_COLUMNS, summaries).encode())
 
 

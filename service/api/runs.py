@@ -7,19 +7,18 @@ Units: SI throughout (m, m/s, N, Hz, s).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from typing import Annotated, Any, Literal
 
-import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field
-from sqlalchemy import Engine, Select, func, select
-from sqlalchemy.orm import Session, selectinload
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session
 from starlette.requests import ClientDisconnect
 
-from service import gears, tables
+from service import gears
+from service import runs as domain
 from service.api._multipart import receive_upload
 from service.api.deps import (
     Principal,
@@ -33,16 +32,13 @@ from service.api.deps import (
 from service.api.errors import ApiError, error_responses
 from service.api.types import CountsFirst, Page
 from service.common import MAX_ID
-from service.db import session_scope
-from service.ingest import IngestError, InvalidMetadataError, RunMetadata, ingest, run_summary
-from service.ingest.queries import current_features
+from service.exclusions import exclude_run as exclude
+from service.exclusions import include_run as include
+from service.ingest import IngestError, RunMetadata, ingest
+from service.runs import STRUT_LENGTH_TOL, RunFilter
 from service.settings import Settings
 
 router = APIRouter(tags=["runs"], dependencies=[Depends(single_query_values)])
-
-#: Largest id accepted in a path [-] (ids are 32-bit integers).
-#: Default tolerance of the ``strut_length`` filter [m].
-STRUT_LENGTH_TOL = 5e-4
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -233,7 +229,7 @@ class SpectrumOut(BaseModel):
 
 def _upload_schema() -> dict[str, Any]:
     """The multipart request body of ``POST /runs``: the file and the fields of :class:`RunMetadata` (the model
-    that validates them), ``gear`` a registered gear's name (:func:`resolve_gear_name`)."""
+    that validates them), ``gear`` a registered gear's name (:func:`service.runs.resolve_gear_name`)."""
     schema = RunMetadata.model_json_schema()
     props: dict[str, Any] = {"file": {"type": "string", "format": "binary", "description": "the record: UFF 58 / 58b, "
                                       "or CSV / TXT (time,value or one value column with `sampling_rate`)"}}
@@ -253,20 +249,6 @@ def _upload_schema() -> dict[str, Any]:
                          "`POST /runs/inspect` lists the records)"}
     return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
         "type": "object", "required": ["file", *schema["required"]], "properties": props}}}}}
-
-
-def resolve_gear_name(engine: Engine, name: str) -> str:
-    """``name`` if it names a registered gear (or a bundled one, registered on first use:
-    :func:`service.gears.resolve_gear`); 422 (``unknown_gear``) for anything else, paths included. The run is
-    stored against the gear's latest version."""
-    if not gears._NAME.fullmatch(name):
-        raise InvalidMetadataError(f"gear {name[:200]!r}: expected a gear name (letters, digits, '_', '.', '-')",
-                                   code="unknown_gear", field="gear")
-    try:
-        gears.resolve_gear(engine, name)
-    except gears.GearNotFoundError as exc:
-        raise InvalidMetadataError(str(exc), code="unknown_gear", field="gear") from None
-    return name
 
 
 async def _receive(request: Request, principal: Principal, settings: Settings) -> Any:
@@ -308,7 +290,7 @@ async def upload_run(request: Request, principal: Principal = Depends(require_ro
             raise ApiError(422, "repeated_field", f"form field {upload.repeated[0]!r} given more than once",
                            field=upload.repeated[0])
         meta = RunMetadata.from_mapping(upload.fields)
-        meta = meta.model_copy(update={"gear": await run_in_threadpool(resolve_gear_name, engine, meta.gear)})
+        meta = meta.model_copy(update={"gear": await run_in_threadpool(domain.resolve_gear_name, engine, meta.gear)})
         filename = upload.filename or "upload"
         result = await run_in_threadpool(ingest, engine, upload.path, meta, settings=settings, filename=filename)
     except IngestError as exc:
@@ -370,36 +352,6 @@ class InspectOut(BaseModel):
     rule: str | None = Field(description="the geometry rule in words, when it applies")
 
 
-def _inspect(path: Any, filename: str, z_m: float | None) -> dict[str, Any]:
-    from service.ingest.channels import GEOMETRY_RULE, geometry_mapping, read_geometry_info, reference_record_number
-    from service.ingest.record import detect_format
-    from service.ingest.uff import list_records
-
-    if detect_format(path) != "uff":
-        return {"filename": filename, "format": "text", "n_records": 0, "records": [], "points": [],
-                "geometry": "none", "rule": None}
-    infos = list_records(path)
-    geometry = read_geometry_info(path)
-    frame = "none" if not geometry.points else ("scanning_head" if geometry.head_frame else "clamp")
-    responses = [i for i in infos if i.kind == "response"]
-    suggested: dict[int, Any] = {}
-    if frame == "clamp" and responses:
-        specs = geometry_mapping([i.node for i in responses], geometry.points, z_m if z_m is not None else 0.0,
-                                 [i.number for i in responses])
-        suggested = {s.record: s for s in specs or ()}
-    records = []
-    for i in infos:
-        spec = suggested.get(i.number)
-        xyz = geometry.points.get(i.node)
-        records.append({**i.to_dict(), "vibration": i.kind == "response",
-                        "reference_record": reference_record_number(infos, i.number) if i.kind == "response" else None,
-                        "role": spec.role if spec else None, "position": spec.position if spec else None,
-                        "coordinates": list(xyz) if xyz is not None else None})
-    return {"filename": filename, "format": "uff", "n_records": len(infos), "records": records,
-            "points": sorted({i.node for i in responses}), "geometry": frame,
-            "rule": GEOMETRY_RULE if suggested else None}
-
-
 @router.post(
     "/runs/inspect", response_model=InspectOut, summary="List a record file's records (nothing stored)",
     openapi_extra={"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
@@ -434,7 +386,7 @@ async def inspect_run_file(request: Request, principal: Principal = Depends(requ
             if not (math.isfinite(z_m) and z_m > 0):
                 raise ApiError(422, "z_m", f"z_m = {upload.fields['z_m'][:40]!r}: expected a number > 0 [m]",
                                field="z_m")
-        return await run_in_threadpool(_inspect, upload.path, upload.filename or "upload", z_m)
+        return await run_in_threadpool(domain.inspect_file, upload.path, upload.filename or "upload", z_m)
     except IngestError as exc:
         if exc.field is None:
             exc.field = "file"
@@ -446,18 +398,6 @@ async def inspect_run_file(request: Request, principal: Principal = Depends(requ
 # ------------------------------------------------------------------------------------------- reads
 
 
-def _run_query() -> Select[tuple[tables.Run]]:
-    return select(tables.Run).options(selectinload(tables.Run.features), selectinload(tables.Run.gear),
-                                      selectinload(tables.Run.channels))
-
-
-def _get_run(session: Session, run_id: int) -> tables.Run:
-    run = session.scalars(_run_query().where(tables.Run.id == run_id)).one_or_none()
-    if run is None:
-        raise ApiError(404, "not_found", f"run {run_id} not found", field="run_id")
-    return run
-
-
 _Finite = dict(allow_inf_nan=False)
 
 
@@ -466,8 +406,9 @@ def _length(suffix: str) -> AliasChoices:
     return AliasChoices(f"strut_outer_length{suffix}", f"strut_length{suffix}")
 
 
-class RunFilter(BaseModel):
-    """The query of ``GET /runs`` [SI units]; bounds are inclusive (deprecated aliases ``strut_length...``)."""
+class RunQuery(BaseModel):
+    """The query of ``GET /runs`` [SI units]; bounds are inclusive (deprecated aliases ``strut_length...``): a
+    :class:`service.runs.RunFilter` (:meth:`to_filter`) and the answer's ``format`` and table rows ``per``."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -490,95 +431,43 @@ class RunFilter(BaseModel):
     per: Literal["run", "channel"] = Field("run", description="table rows (csv, parquet): one per `run` or per "
                                            "`channel`")
 
+    def to_filter(self) -> RunFilter:
+        """The run filter of the query (ordered by id)."""
+        return RunFilter(**self.model_dump(exclude={"format", "per"}))
+
 
 @router.get("/runs", response_model=RunPage, summary="List runs (JSON, CSV or Parquet)",
             responses={200: {"content": {"text/csv": {}, "application/vnd.apache.parquet": {}},
                              "description": "A page of runs as JSON, or every matching run as a table"},
                        **error_responses(401, 403, 422, 429)})
-def list_runs(q: Annotated[RunFilter, Query()], _principal: Principal = Depends(require_role("reader")),
+def list_runs(q: Annotated[RunQuery, Query()], _principal: Principal = Depends(require_role("reader")),
               session: Session = Depends(get_session), engine: Engine = Depends(get_engine)) -> Any:
     """Runs matching the filters, by id, with the total count. Bounds are inclusive. `format=csv` streams every
     matching run (from `offset`, at most `limit` when given) as one row per run or per channel (`per`), with the
     columns of the client's `.to_frame()` (units in the names: `speed_m_s`)."""
-    conds = _run_conditions(q)
-    if q.format != "json":
-        from service import tables_export as tx
+    if q.format == "json":
+        return domain.list_runs(session, q.to_filter())
+    from service import tables_export as tx
 
-        limit = q.limit if "limit" in q.model_fields_set else None
-        runs = _export_runs(engine, conds, q.offset, limit)
-        cols, rows = ((tx.RUN_COLUMNS, tx.run_rows(runs)) if q.per == "run"
-                      else (tx.CHANNEL_COLUMNS, tx.channel_rows(runs)))
-        return tx.table_response(cols, rows, q.format, "runs" if q.per == "run" else "run-channels")
-    R = tables.Run
-    total = session.scalar(select(func.count()).select_from(R).where(*conds)) or 0
-    runs = session.scalars(_run_query().where(*conds).order_by(R.id).limit(q.limit).offset(q.offset)).all()
-    return {"total": total, "limit": q.limit, "offset": q.offset, "items": [run_summary(r) for r in runs]}
-
-
-def _run_conditions(q: RunFilter) -> list[Any]:
-    """The WHERE conditions of the filters of ``q``."""
-    length, tol = q.strut_outer_length, q.strut_outer_length_tol
-    R = tables.Run
-    conds = []
-    if q.gear is not None:
-        conds.append(R.gear_id.in_(select(tables.Gear.id).where(tables.Gear.name == q.gear)))
-    if length is not None:
-        conds += [R.strut_outer_length >= length - tol, R.strut_outer_length <= length + tol]
-    for col, lo, hi in ((R.strut_outer_length, q.strut_outer_length_min, q.strut_outer_length_max),
-                        (R.speed, q.speed_min, q.speed_max)):
-        if lo is not None:
-            conds.append(col >= lo)
-        if hi is not None:
-            conds.append(col <= hi)
-    return conds
-
-
-def _export_runs(engine: Engine, conds: list[Any], offset: int, limit: int | None,
-                 chunk: int = 100) -> Iterator[dict[str, Any]]:
-    """The summaries of the matching runs by id, read ``chunk`` runs per query (keyset on the id, a session per
-    chunk, samples and PSD bytes not loaded): a streamed export holds one chunk, whatever the row count."""
-    from sqlalchemy.orm import defer
-
-    R = tables.Run
-    query = select(R).options(selectinload(R.features).defer(tables.Features.psd_freq)
-                              .defer(tables.Features.psd), selectinload(R.gear),
-                              selectinload(R.channels).options(defer(tables.RunChannel.data)))
-    last, left, skip = None, limit, offset
-    while left is None or left > 0:
-        n = chunk if left is None else min(chunk, left)
-        with session_scope(engine) as session:
-            page = query.where(*conds, *(() if last is None else (R.id > last,))).order_by(R.id).limit(n)
-            runs = session.scalars(page.offset(skip) if skip else page).all()
-            summaries = [run_summary(r) for r in runs]
-        skip = 0
-        if not summaries:
-            return
-        yield from summaries
-        last = summaries[-1]["run_id"]
-        if left is not None:
-            left -= len(summaries)
-        if len(summaries) < n:
-            return
+    runs = domain.export_runs(engine, q.to_filter(), limit=q.limit if "limit" in q.model_fields_set else None)
+    cols, rows = ((tx.RUN_COLUMNS, tx.run_rows(runs)) if q.per == "run"
+                  else (tx.CHANNEL_COLUMNS, tx.channel_rows(runs)))
+    return tx.table_response(cols, rows, q.format, "runs" if q.per == "run" else "run-channels")
 
 
 RunId = id_path("run id")
 ChannelNumber = id_path("channel number")
 
 
-def run_channel(run: tables.Run, number: int) -> tables.RunChannel:
-    """The run's channel ``number``; 404 (field ``number``) naming how many channels the run has."""
-    ch = next((c for c in run.channels if c.number == number), None)
-    if ch is None:
-        raise ApiError(404, "not_found", f"run {run.id} has no channel {number} (it has {len(run.channels)})",
-                       field="number")
-    return ch
-
-
 @router.get("/runs/{run_id}", response_model=RunOut, summary="One run", responses=error_responses(401, 403, 404, 422))
 def get_run(run_id: int = RunId, _principal: Principal = Depends(require_role("reader")),
             session: Session = Depends(get_session)) -> Any:
     """The run: condition, record facts, features and flags."""
-    return run_summary(_get_run(session, run_id))
+    return domain.run_detail(session, run_id)
+
+
+def _png(png: bytes, filename: str) -> Response:
+    return Response(png, media_type="image/png", headers={"Content-Disposition": f'inline; filename="{filename}"'})
 
 
 def _wants_png(request: Request, format: str | None) -> bool:
@@ -600,28 +489,10 @@ def get_spectrum(request: Request, run_id: int = RunId,
                  session: Session = Depends(get_session)) -> Any:
     """The reduced velocity PSD of the analysis band and the features detected in it; as a PNG the PSD with
     the dominant peak marked and f_d ± u, A_d ± u in the legend."""
-    run = _get_run(session, run_id)
-    feats = current_features(run)
-    if feats is None:
-        raise ApiError(404, "not_found", f"run {run_id} has no features", field="run_id")
-    freq, psd = feats.psd_arrays()
-    summary = feats.summary()
+    spec = domain.run_spectrum(session, run_id)
     if _wants_png(request, format):
-        from service.plots.spectrum import spectrum_png
-
-        name = run.gear.name if run.gear else ""
-        condition = (f"$L_1$ = {run.strut_outer_length:g} m, $V$ = {run.speed:g} m/s, $F_z$ = {run.load:g} N, "
-                     f"$p_L$/$p_R$ = {run.p_L:g}/{run.p_R:g}, {run.quantity} record at {run.sampling_rate:g} Hz, "
-                     f"{run.duration:.4g} s")
-        png = spectrum_png(freq, psd, frequency_hz=summary["frequency_hz"], frequency_std=summary["frequency_std"],
-                           amplitude=summary["amplitude"], amplitude_std=summary["amplitude_std"],
-                           zeta=summary["zeta"], zeta_std=summary["zeta_std"], flags=summary["flags"], gear=name,
-                           run=f"run {run.id}" + (f" ({run.label})" if run.label else ""), condition=condition)
-        return Response(png, media_type="image/png",
-                        headers={"Content-Disposition": f'inline; filename="run-{run.id}-spectrum.png"'})
-    return {"run_id": run.id, "gear": run.gear.name if run.gear else None,
-            "strut_outer_length": run.strut_outer_length, "speed": run.speed, "features": summary,
-            "psd": {"frequency": [float(x) for x in freq], "psd": [float(x) for x in psd]}}
+        return _png(spec.png(), f"run-{run_id}-spectrum.png")
+    return spec.body()
 
 
 class ChannelSpectrumOut(BaseModel):
@@ -651,41 +522,10 @@ def get_channel_spectrum(request: Request, run_id: int = RunId,
     stored features and the lines taken out of the record before they were read
     (``features.conditioning.lines``); as a PNG the PSD with the dominant peak f_d, the bending peak f_b and
     the lines taken out marked."""
-    from calibration import bending, spectrum
-
-    run = _get_run(session, run_id)
-    ch = run_channel(run, number)
-    x = np.asarray(ch.array(), dtype=np.float64) * ch.si_scale
-    fs = run.sampling_rate
-    f_main, p_main = spectrum.welch_psd(x, fs, ch.quantity)
-    bend = (ch.features or {}).get("bending") or None
-    bending_psd = None
-    if bend and bend.get("available"):
-        f_b, segs = bending.bending_segments(x, fs, ch.quantity)
-        bending_psd = {"frequency": [float(v) for v in f_b], "psd": [float(v) for v in segs.mean(axis=0)]}
-    summary = ch.summary()
+    spec = domain.channel_spectrum(session, run_id, number)
     if _wants_png(request, format):
-        from service.plots.spectrum import spectrum_png
-
-        main = summary["features"].get("main") or {}
-        freq = np.concatenate([f_main, np.asarray(bending_psd["frequency"])]) if bending_psd else f_main
-        psd = np.concatenate([p_main, np.asarray(bending_psd["psd"])]) if bending_psd else p_main
-        pos = "" if ch.position is None else f" at {ch.position:g} m"
-        png = spectrum_png(freq, psd, frequency_hz=main.get("frequency_hz"), frequency_std=main.get("frequency_std"),
-                           amplitude=main.get("amplitude"), amplitude_std=main.get("amplitude_std"),
-                           zeta=main.get("zeta"), zeta_std=main.get("zeta_std"),
-                           flags=summary["features"].get("flags", []), gear=run.gear.name if run.gear else "",
-                           run=f"run {run.id}" + (f" ({run.label})" if run.label else "")
-                           + f", channel {ch.number}: {ch.role}{pos}",
-                           condition=f"$L_1$ = {run.strut_outer_length:g} m, $V$ = {run.speed:g} m/s, "
-                                     f"record {ch.record_number}, {ch.quantity} at {fs:g} Hz",
-                           bending=bend,
-                           lines=(summary["features"].get("conditioning") or {}).get("lines") or [])
-        return Response(png, media_type="image/png", headers={
-            "Content-Disposition": f'inline; filename="run-{run.id}-channel-{ch.number}-spectrum.png"'})
-    return {"run_id": run.id, "channel": summary,
-            "psd": {"frequency": [float(v) for v in f_main], "psd": [float(v) for v in p_main]},
-            "bending_psd": bending_psd}
+        return _png(spec.png(), f"run-{run_id}-channel-{number}-spectrum.png")
+    return spec.body()
 
 
 # ---------------------------------------------------------------------------------------------- exclusion
@@ -699,8 +539,6 @@ async def exclude_run(body: ExclusionIn, run_id: int = RunId,
     """Mark the run excluded, with a reason: it is kept and listed (`excluded: true`) but new calibrations
     leave it out; earlier calibrations still name it. Who, when and why are recorded. 409 when it is
     excluded already. Needs role uploader or admin."""
-    from service.exclusions import exclude_run as exclude
-
     return await run_in_threadpool(exclude, engine, run_id, body.reason, by=principal.name)
 
 
@@ -710,6 +548,4 @@ async def include_run(run_id: int = RunId, principal: Principal = Depends(requir
                       engine: Engine = Depends(get_engine)) -> Any:
     """End the run's exclusion (the event is recorded); new calibrations use it again. 409 when it is not
     excluded. Needs role uploader or admin."""
-    from service.exclusions import include_run as include
-
     return await run_in_threadpool(include, engine, run_id, by=principal.name)

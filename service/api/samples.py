@@ -18,10 +18,11 @@ from fastapi import APIRouter, Depends, Query, Response
 from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session
 
-from service import tables
+from service import runs as domain
 from service.api.deps import Principal, get_session, require_role, single_query_values
-from service.api.errors import ApiError, error_responses
-from service.api.runs import ChannelNumber, RunId, _get_run, run_channel
+from service.api.errors import error_responses
+from service.api.runs import ChannelNumber, RunId
+from service.runs import Samples
 
 router = APIRouter(tags=["runs"], dependencies=[Depends(single_query_values)])
 
@@ -35,19 +36,6 @@ _RESPONSES: dict[int | str, dict[str, Any]] = {
           "description": "CSV `time,value` (header names the quantity and unit) or an .npy array"},
     **error_responses(401, 403, 404, 422)}
 _FORMAT = Query("csv", description="`csv` (time [s], value [unit]) or `npy`")
-
-
-def _no_samples(run_id: int) -> ApiError:
-    return ApiError(404, "not_found", f"run {run_id} has no stored samples", field="run_id")
-
-
-def _load_raw(session: Session, run_id: int) -> tuple[tables.Run, tables.RawSamples]:
-    """The run and its stored samples; 404 (field ``run_id``) when either is missing."""
-    run = _get_run(session, run_id)
-    raw = session.get(tables.RawSamples, run_id)
-    if raw is None:
-        raise _no_samples(run_id)
-    return run, raw
 
 
 def _ascii_unit(unit: str) -> str:
@@ -72,11 +60,11 @@ def csv_chunks(samples: np.ndarray, fs: float, header: str) -> Iterator[bytes]:
         yield "".join([f"{a!r},{b!r}\n" for a, b in zip(t, block.tolist(), strict=True)]).encode("ascii")
 
 
-def samples_response(samples: np.ndarray, *, fs: float, quantity: str, unit: str, stem: str,
-                     format: Literal["csv", "npy"]) -> StreamingResponse:
-    """Stream ``samples`` (as stored, in ``unit``) sampled at ``fs`` [Hz]: an .npy file of their dtype and bytes
+def samples_response(stored: Samples, *, format: Literal["csv", "npy"]) -> StreamingResponse:
+    """Stream the samples (as stored, in ``unit``) sampled at ``fs`` [Hz]: an .npy file of their dtype and bytes
     (``Content-Length``, ``X-Sample-Unit``), or a CSV ``time [s],<quantity> [<unit>]`` (:func:`csv_chunks`);
     the file is named ``<stem>.npy`` or ``<stem>-<unit>.csv``."""
+    samples, fs, quantity, unit, stem = stored.samples, stored.fs, stored.quantity, stored.unit, stored.stem
     if format == "npy":
         head = io.BytesIO()
         np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(samples))
@@ -103,9 +91,7 @@ def get_samples(run_id: int = RunId, format: Literal["csv", "npy"] = _FORMAT,
                 session: Session = Depends(get_session)) -> Response:
     """The samples exactly as stored, in the run's unit (`si_scale` converts to SI): a CSV of time [s] and
     value, or a NumPy .npy array of the stored dtype."""
-    run, raw = _load_raw(session, run_id)
-    return samples_response(raw.array(), fs=run.sampling_rate, quantity=run.quantity, unit=run.unit,
-                            stem=f"run-{run.id}-samples", format=format)
+    return samples_response(domain.run_samples(session, run_id), format=format)
 
 
 @router.get("/runs/{run_id}/channels/{number}/samples", summary="A channel's raw samples (CSV or .npy)",
@@ -116,10 +102,4 @@ def get_channel_samples(run_id: int = RunId, number: int = ChannelNumber, format
     """The channel's samples exactly as stored, in the channel's unit (its `si_scale` converts to SI): a CSV of
     time [s] and value, or a NumPy .npy array of the stored dtype. The primary channel's are the run's samples
     (the same bytes as `GET /runs/{run_id}/samples`)."""
-    run = _get_run(session, run_id)
-    ch = run_channel(run, number)
-    # the primary channel's samples are the run's raw_samples; any other channel holds its own
-    if ch.data is None and (not ch.primary or run.samples is None):
-        raise _no_samples(run_id)
-    return samples_response(ch.array(), fs=run.sampling_rate, quantity=ch.quantity, unit=ch.unit,
-                            stem=f"run-{run.id}-channel-{ch.number}-samples", format=format)
+    return samples_response(domain.channel_samples(session, run_id, number), format=format)

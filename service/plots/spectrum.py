@@ -3,8 +3,8 @@
 :func:`spectrum_png` draws the PSD of the analysis band ([(m/s)^2/Hz] on a log axis against frequency
 [Hz]), a marker and a vertical line at the dominant frequency f_d with its ±u band shaded, and states
 f_d ± u [Hz], A_d ± u [m/s] (band-RMS velocity amplitude) and ζ_d in the legend; the title names the gear,
-the run and its test condition. Pure matplotlib ``Figure`` objects (no pyplot state), so pictures can be
-drawn from several threads at once.
+the run and its test condition (:func:`spectrum_title`, for a run or one of its channels). Pure matplotlib
+``Figure`` objects (no pyplot state), so pictures can be drawn from several threads at once.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from __future__ import annotations
 import io
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -21,6 +21,27 @@ matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+
+if TYPE_CHECKING:
+    from service import tables
+
+
+def spectrum_title(run: tables.Run, channel: tables.RunChannel | None = None) -> dict[str, str]:
+    """The title parts of a spectrum picture (the ``gear``, ``run`` and ``condition`` arguments of
+    :func:`spectrum_figure`): of the run -- its condition L1 [m], V [m/s], F_z [N], p_L/p_R [-] and its record
+    (quantity, fs [Hz], duration [s]) -- or of its ``channel`` (number, role and position [m]; L1, V, the record
+    number, quantity and fs)."""
+    gear = run.gear.name if run.gear else ""
+    who = f"run {run.id}" + (f" ({run.label})" if run.label else "")
+    if channel is None:
+        condition = (f"$L_1$ = {run.strut_outer_length:g} m, $V$ = {run.speed:g} m/s, $F_z$ = {run.load:g} N, "
+                     f"$p_L$/$p_R$ = {run.p_L:g}/{run.p_R:g}, {run.quantity} record at {run.sampling_rate:g} Hz, "
+                     f"{run.duration:.4g} s")
+        return {"gear": gear, "run": who, "condition": condition}
+    pos = "" if channel.position is None else f" at {channel.position:g} m"
+    return {"gear": gear, "run": f"{who}, channel {channel.number}: {channel.role}{pos}",
+            "condition": f"$L_1$ = {run.strut_outer_length:g} m, $V$ = {run.speed:g} m/s, "
+                         f"record {channel.record_number}, {channel.quantity} at {run.sampling_rate:g} Hz"}
 
 
 def _pm(value: float | None, std: float | None, fmt: str) -> str:
