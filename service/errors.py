@@ -21,7 +21,8 @@ from typing import Any, ClassVar
 
 from calibration.errors import ShimmyError
 
-__all__ = ["BusyError", "ConflictError", "NotAcceptableError", "NotFoundError", "ServiceError", "TooManyError"]
+__all__ = ["BusyError", "ConflictError", "ForbiddenError", "NotAcceptableError", "NotFoundError", "ServiceError",
+           "TooManyError"]
 
 
 class ServiceError(ShimmyError):
@@ -57,6 +58,12 @@ class NotFoundError(ServiceError):
     """The run, calibration, job, schedule or gear named does not exist."""
 
     code: ClassVar[str] = "not_found"
+
+
+class ForbiddenError(ServiceError):
+    """The caller may not do this to this resource, whatever its role (e.g. cancel a job another key asked for)."""
+
+    code: ClassVar[str] = "forbidden"
 
 
 class ConflictError(ServiceError):

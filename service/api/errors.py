@@ -31,7 +31,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 
 from calibration.errors import ConditionError, GearFileError, ShimmyError
-from service.errors import BusyError, ConflictError, NotAcceptableError, NotFoundError, ServiceError, TooManyError
+from service.errors import (
+    BusyError,
+    ConflictError,
+    ForbiddenError,
+    NotAcceptableError,
+    NotFoundError,
+    ServiceError,
+    TooManyError,
+)
 from service.ingest.errors import FileTooLargeError, IngestError, UnsupportedFormatError
 
 log = logging.getLogger("shimmylab.api")
@@ -49,6 +57,7 @@ STATUS_CODES: dict[int, str] = {
 #: ingestion errors add their ``kind`` and ``field``.
 ERROR_STATUS: tuple[tuple[type[ShimmyError], int, str], ...] = (
     (NotFoundError, 404, "not_found"),
+    (ForbiddenError, 403, "forbidden"),
     (ConflictError, 409, "conflict"),
     (NotAcceptableError, 406, "not_acceptable"),
     (TooManyError, 429, "rate_limited"),
