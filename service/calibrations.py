@@ -1,5 +1,6 @@
 """Calibrations in the database: the request (:class:`CalibrationRequest`, the one model of what to fit), run
-one on stored runs, persist it whole, find the latest, predict from it.
+one on stored runs, persist it whole. Reading them back (one, the latest, a page, the detail, the picture of a
+fit) is :mod:`service.calibration_queries`; its lookups are re-exported here.
 
 The physics is :mod:`calibration.fit` / :mod:`calibration.predict`; this module only gathers the stored
 runs and features, and writes one immutable ``calibrations`` row (with its ``calibration_runs``) in one
@@ -9,7 +10,6 @@ mid-fit leaves no trace.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import hashlib
 import json
@@ -31,7 +31,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 from sqlalchemy import Engine, select
-from sqlalchemy.orm import Session, object_session, selectinload
+from sqlalchemy.orm import Session, selectinload
 
 from calibration.bench import BenchRuns, Channel
 from calibration.channels import FEATURE_SLOTS
@@ -41,7 +41,6 @@ from calibration.fit import (
     CalibrationError,
     CalibrationResult,
     MeasuredChannels,
-    ParameterEstimate,
     calibrate,
     default_vary,
     select_features,
@@ -49,6 +48,8 @@ from calibration.fit import (
 from calibration.gear import SCHEMA, SWITCHES, Gear
 from calibration.spectrum import ALGORITHM_VERSION
 from service import tables
+from service.calibration_queries import get_calibration, latest_calibration, summary
+from service.calibration_queries import result_of_row as result_of_row  # re-exported: the lookups' old home
 from service.common import MAX_ID, code_version
 from service.db import session_scope
 from service.errors import ServiceError
@@ -370,72 +371,6 @@ def _store(engine: Engine, req: CalibrationRequest, trigger: str, gear_row: tabl
         session.add(row)
         session.flush()
         return int(row.id)
-
-
-def latest_calibration(session: Session, gear: str, variant: str | None = None) -> tables.Calibration | None:
-    """The newest succeeded calibration of ``gear`` (by id) under ``variant``, or None.
-
-    ``variant`` None means the default variant of the gear's newest stored file, so that the fits of
-    other readings (e.g. from :func:`compare_variants`) do not silently become "latest".
-    """
-    c = tables.Calibration
-    if variant is None:
-        from service.gears import GearNotFoundError, load, resolve
-
-        try:
-            variant = load(resolve(session, gear)).variant
-        except GearNotFoundError:
-            variant = "paper"
-    q = (select(c).where(c.gear_name == gear, c.status == "succeeded", c.variant == variant)
-         .order_by(tables.Calibration.id.desc()).limit(1).options(selectinload(tables.Calibration.runs)))
-    return session.scalars(q).first()
-
-
-def get_calibration(session: Session, ident: int | str, gear: str | None = None) -> tables.Calibration:
-    """A calibration by id, or ``latest`` (newest succeeded) of ``gear``; LookupError if there is none."""
-    if str(ident) == "latest":
-        if gear is None:
-            raise LookupError("'latest' needs a gear")
-        row = latest_calibration(session, gear)
-        if row is None:
-            raise LookupError(f"gear {gear!r} has no succeeded calibration yet")
-        return row
-    row = session.get(tables.Calibration, int(ident), options=[selectinload(tables.Calibration.runs)])
-    if row is None:
-        raise LookupError(f"calibration {ident} not found")
-    if gear is not None and row.gear_name != gear:
-        raise LookupError(f"calibration {ident} belongs to gear {row.gear_name!r}, not {gear!r}")
-    return row
-
-
-def result_of_row(row: tables.Calibration) -> CalibrationResult:
-    """The stored :class:`~calibration.fit.CalibrationResult` of a succeeded calibration."""
-    if row.status != "succeeded":
-        raise LookupError(f"calibration {row.id} is {row.status}; predictions need a succeeded calibration")
-    d = dict(row.result)
-    d["parameters"] = {k: ParameterEstimate(**{**v, "stderr": v["stderr"]}) for k, v in d["parameters"].items()}
-    for key in ("chisqr", "redchi", "aic", "bic"):
-        d[key] = float("nan") if d.get(key) is None else d[key]
-    # keys this version does not know (a result stored by a newer one, after a rollback) are ignored
-    known = {f.name for f in dataclasses.fields(CalibrationResult)}
-    return CalibrationResult(**{k: v for k, v in d.items() if k in known})
-
-
-def summary(row: tables.Calibration) -> dict[str, Any]:
-    """JSON description of a calibration row (what ``calibrations`` lists and the API returns)."""
-    session = object_session(row)
-    gear_row = session.get(tables.Gear, row.gear_id) if session is not None and row.gear_id is not None else None
-    return {
-        "id": row.id, "gear": row.gear_name, "gear_version": gear_row.version if gear_row is not None else None,
-        "gear_sha256": row.gear_sha256, "status": row.status, "variant": row.variant, "varied": row.varied,
-        "method": row.method, "posterior": row.posterior, "seed": row.seed, "runs": [cr.run_id for cr in row.runs],
-        "feature_algorithm": row.feature_algorithm,
-        "parameters": row.parameters, "redchi": row.redchi, "chisqr": row.chisqr, "aic": row.aic, "bic": row.bic,
-        "nfev": row.nfev, "njev": (row.result or {}).get("njev"),
-        "fit_statistics": (row.result or {}).get("fit_statistics"), "warnings": row.warnings, "error": row.error,
-        "code_version": row.code_version,
-        "wall_time": row.wall_time, "trigger": row.trigger, "created_at": row.created_at.isoformat(),
-    }
 
 
 def compare_variants(engine: Engine, req: CalibrationRequest, variants: Sequence[str] = ("paper", "physical"),
