@@ -1,4 +1,6 @@
-"""Job rows: a :class:`~service.calibrations.CalibrationRequest` stored as a job's payload, and read back.
+"""Job rows: a :class:`~service.calibrations.CalibrationRequest` stored as a job's payload, and read back; the
+use cases of jobs (start a calibration, one job, a page of them, cancel one) that the REST API and the dashboard
+adapt.
 
 The payload (``jobs.request``) is ``CalibrationRequest.model_dump()`` plus ``source`` (who asked). Payloads
 written by earlier versions have the same keys and, besides, ``start``/``bounds`` (always null: nobody could set
@@ -7,14 +9,15 @@ them); they load unchanged.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar, Protocol
 
-from sqlalchemy import Engine, select, text
+from sqlalchemy import Engine, func, select, text
+from sqlalchemy.orm import Session
 
-from service.calibrations import CalibrationRequest
+from service.calibrations import CalibrationRequest, select_runs
 from service.db import is_sqlite, session_scope
-from service.errors import ConflictError, NotFoundError, TooManyError
+from service.errors import ConflictError, ForbiddenError, NotFoundError, ServiceError, TooManyError
 from service.tables import Job, utcnow
 
 #: Job kinds, final and active states.
@@ -60,10 +63,21 @@ class JobNotFoundError(NotFoundError, LookupError):
     """No job has that id (``field`` ``job_id``); a :class:`LookupError` too, as it always was."""
 
 
-def job_owner(job: Job) -> int | None:
-    """The id of the API key that asked for ``job``, or None (a schedule, the bootstrap, the command line)."""
-    owner = (job.request or {}).get(OWNER_KEY)
+class NotJobOwnerError(ForbiddenError):
+    """The API key did not ask for the job, and is no admin key: it may not cancel it (``field`` ``job_id``)."""
+
+
+def job_owner(job: Job | Mapping[str, Any]) -> int | None:
+    """The id of the API key that asked for ``job`` (a row, or its :func:`job_summary`), or None (a schedule, the
+    bootstrap, the command line)."""
+    payload = job.get("request") if isinstance(job, Mapping) else job.request
+    owner = (payload or {}).get(OWNER_KEY)
     return owner if isinstance(owner, int) and not isinstance(owner, bool) else None
+
+
+def may_cancel(job: Job | Mapping[str, Any], *, key_id: int | None, role: str) -> bool:
+    """An admin key may cancel any job, another key the jobs it asked for (``job``: a row or its summary)."""
+    return role == "admin" or (key_id is not None and job_owner(job) == key_id)
 
 
 def is_cancelled(job: Job) -> bool:
@@ -163,9 +177,10 @@ def submit_job(engine: Engine, dispatcher: Dispatcher, request: CalibrationReque
     return job_id
 
 
-def cancel_job(engine: Engine, job_id: int, *, by: str) -> Job:
+def cancel_job(engine: Engine, job_id: int, *, by: str, allowed: Callable[[Job], bool] | None = None) -> Job:
     """Cancel job ``job_id``: status ``failed``, ``progress.stage`` :data:`CANCELLED`, the error saying ``by``
-    whom; returns the row (detached).
+    whom; returns the row (detached). With ``allowed``, only a job it is true of (:class:`NotJobOwnerError` else,
+    before the job's state is looked at).
 
     A queued job is never run (every runner claims only active jobs). A running one stops at its fit's next
     progress write (at most ``job_progress_interval_s`` later; :mod:`service.jobs.execute`) and writes no
@@ -175,6 +190,8 @@ def cancel_job(engine: Engine, job_id: int, *, by: str) -> Job:
     ------
     JobNotFoundError
         No such job.
+    NotJobOwnerError
+        ``allowed`` is false of it.
     JobFinishedError
         The job is already finished.
     """
@@ -183,6 +200,9 @@ def cancel_job(engine: Engine, job_id: int, *, by: str) -> Job:
         job = session.scalars(q if is_sqlite(engine) else q.with_for_update()).first()
         if job is None:
             raise JobNotFoundError(f"job {job_id} not found", field="job_id")
+        if allowed is not None and not allowed(job):
+            raise NotJobOwnerError(f"job {job_id} was not asked for by this API key; only its own key or an admin "
+                                   "key may cancel it", field="job_id")
         if job.status in FINAL:
             raise JobFinishedError(f"job {job_id} is already {'cancelled' if is_cancelled(job) else job.status}: "
                                    "nothing to cancel", field="job_id")
@@ -201,3 +221,80 @@ def get_job(engine: Engine, job_id: int) -> Job:
         if job is None:
             raise JobNotFoundError(f"job {job_id} not found", field="job_id")
         return job
+
+
+# ------------------------------------------------------------------------------------------- use cases
+
+#: Progress keys that name a worker as ``<kind>:<host>:<pid>``: the worker running the job, and the one it was
+#: recovered from.
+WORKER_KEYS = ("worker", "recovered_from")
+
+
+def job_summary(job: Job, *, show_worker: bool = False) -> dict[str, Any]:
+    """The JSON description of a job row (the API's ``JobOut``).
+
+    ``show_worker`` false (the default: callers below role admin) cuts every worker identity of the progress
+    (:data:`WORKER_KEYS`, ``<kind>:<host>:<pid>``) to its kind, so host names and PIDs are shown to admins only.
+    """
+    progress = dict(job.progress or {})
+    for key in () if show_worker else WORKER_KEYS:
+        if isinstance(progress.get(key), str):
+            progress[key] = progress[key].split(":", 1)[0]
+    links = {"self": f"/api/v1/jobs/{job.id}"}
+    if job.calibration_id is not None:
+        links["calibration"] = f"/api/v1/calibrations/{job.calibration_id}"
+    return {"id": job.id, "kind": job.kind, "gear": job.gear_name, "status": job.status,
+            "calibration_id": job.calibration_id, "error": job.error, "attempts": job.attempts,
+            "cancelled": is_cancelled(job),
+            "progress": progress, "message": progress.get("message"), "request": job.request,
+            "queue_job_id": job.queue_job_id, "created_at": job.created_at, "started_at": job.started_at,
+            "finished_at": job.finished_at, "links": links}
+
+
+def job_detail(session: Session, job_id: int, *, show_worker: bool = False) -> dict[str, Any]:
+    """The :func:`job_summary` of job ``job_id``; :class:`JobNotFoundError` if none."""
+    job = session.get(Job, job_id)
+    if job is None:
+        raise JobNotFoundError(f"job {job_id} not found", field="job_id")
+    return job_summary(job, show_worker=show_worker)
+
+
+def job_page(session: Session, *, gear: str | None = None, status: str | None = None, kind: str | None = None,
+             limit: int = 50, offset: int = 0, show_worker: bool = False) -> dict[str, Any]:
+    """A page of the jobs of ``gear`` with ``status`` and ``kind`` (None: any), newest first: ``{"items",
+    "total", "limit", "offset"}`` with the :func:`job_summary` of each and the number matching."""
+    conds = [col == value for col, value in ((Job.gear_name, gear), (Job.status, status), (Job.kind, kind))
+             if value is not None]
+    total = session.scalar(select(func.count()).select_from(Job).where(*conds)) or 0
+    rows = session.scalars(select(Job).where(*conds).order_by(Job.id.desc()).limit(limit).offset(offset)).all()
+    return {"items": [job_summary(j, show_worker=show_worker) for j in rows], "total": total, "limit": limit,
+            "offset": offset}
+
+
+def cancel_job_for(engine: Engine, job_id: int, *, key_id: int | None, role: str) -> dict[str, Any]:
+    """Cancel job ``job_id`` for an API key (:func:`may_cancel`: an admin key any job, another its own):
+    :func:`cancel_job`, by ``key <id> (<role>)``; the job's summary afterwards (the worker shown to admins)."""
+    job = cancel_job(engine, job_id, by=f"key {key_id} ({role})",
+                     allowed=lambda j: may_cancel(j, key_id=key_id, role=role))
+    return job_summary(job, show_worker=role == "admin")
+
+
+def start_calibration(engine: Engine, dispatcher: Callable[[], Dispatcher], req: CalibrationRequest, *,
+                      owner: int | None, max_active: int, max_posterior_steps: int) -> dict[str, Any]:
+    """Start a calibration job for ``req`` asked by API key ``owner``; the new job's :func:`job_summary`.
+
+    The request is checked first, so a bad one is refused naming its field rather than a failed job:
+    ``posterior_steps`` at most ``max_posterior_steps`` (``too_many_posterior_steps``), and runs that exist,
+    belong to its gear and can determine the fit (:func:`service.calibrations.select_runs`,
+    :class:`~service.calibrations.RunSelectionError`). Then the job is created and handed to ``dispatcher()``
+    (:func:`submit_job`: :class:`QueueFullError` past ``max_active`` active jobs of the key;
+    :class:`~service.jobs.queue.QueueUnavailableError` when the queue cannot be reached, the job left queued).
+    """
+    if req.posterior and req.posterior_steps > max_posterior_steps:
+        raise ServiceError(f"posterior_steps = {req.posterior_steps}: at most {max_posterior_steps} (setting "
+                           "max_posterior_steps)", code="too_many_posterior_steps", field="posterior_steps")
+    with session_scope(engine) as session:
+        select_runs(session, req, enough=True)
+    job_id = submit_job(engine, dispatcher(), req, kind="calibration", source="api", owner=owner,
+                        max_active=max_active)
+    return job_summary(get_job(engine, job_id))

@@ -1,14 +1,20 @@
-"""Recalibration schedules: cron expressions (UTC, croniter) and the tick that defers due recalibrations."""
+"""Recalibration schedules: cron expressions (UTC, croniter), the tick that defers due recalibrations, and the
+use cases of schedules (list, one, set; the dashboard's table) that the REST API and the dashboard adapt."""
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
+from pydantic import BaseModel, ConfigDict, Field, StrictBool
 from sqlalchemy import Engine, func, select
+from sqlalchemy.orm import Session
 
+from service.calibrations import FitSettings
 from service.db import is_sqlite, session_scope
+from service.errors import NotFoundError, ServiceError
 from service.jobs.execute import TRANSIENT
 from service.jobs.requests import ACTIVE, Dispatcher, job_payload
 from service.tables import Job, Schedule, utcnow
@@ -111,3 +117,100 @@ def schedule_tick(engine: Engine, dispatcher: Dispatcher | None, now: datetime |
             except TRANSIENT:  # the orphan sweep defers it later
                 log.warning("job %s: could not be handed over; it stays queued", job_id, exc_info=True)
     return [j for j, _ in created]
+
+
+# ------------------------------------------------------------------------------------------- use cases
+
+
+class ScheduleRequest(FitSettings):
+    """What a scheduled recalibration fits (every stored run of the gear)."""
+
+
+class ScheduleIn(BaseModel):
+    """A recalibration schedule."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    cron: str = Field(min_length=1, max_length=100, examples=["0 3 * * *"],
+                      description="cron expression in UTC: minute hour day-of-month month day-of-week "
+                                  "(a sixth field, seconds, is allowed), or an alias such as `@daily`")
+    enabled: StrictBool = Field(True, description="false pauses the schedule (JSON true or false only: 0, 1 or "
+                                "\"yes\" are refused)")
+    request: ScheduleRequest | None = Field(None, description="what to fit; default the default calibration")
+
+
+class ScheduleNotFoundError(NotFoundError):
+    """The gear has no schedule (``field`` ``gear``)."""
+
+
+def list_schedules(session: Session, now: datetime | None = None) -> list[dict[str, Any]]:
+    """Every schedule by gear (:func:`schedule_summary`, with its next fire time after ``now``, UTC)."""
+    now = now or utcnow()
+    return [schedule_summary(s, now) for s in session.scalars(select(Schedule).order_by(Schedule.gear_name))]
+
+
+def get_schedule(session: Session, gear: str) -> dict[str, Any]:
+    """The :func:`schedule_summary` of ``gear``'s schedule; :class:`ScheduleNotFoundError` when it has none."""
+    row = session.get(Schedule, gear)
+    if row is None:
+        raise ScheduleNotFoundError(f"gear {gear!r} has no schedule; PUT /api/v1/schedules/{gear} makes one",
+                                    field="gear")
+    return schedule_summary(row)
+
+
+def put_schedule(engine: Engine, gear: str, body: ScheduleIn) -> tuple[dict[str, Any], bool]:
+    """Create or replace ``gear``'s schedule; (its :func:`schedule_summary`, whether it was created).
+
+    Raises
+    ------
+    ServiceError
+        ``invalid_cron`` (field ``cron``) for an invalid cron expression (:func:`validate_cron`).
+    NotFoundError
+        ``unknown_gear`` (field ``gear``) for a gear the service does not know (a bundled gear not yet registered
+        is registered on first use: :func:`service.gears.resolve_gear`); the message lists the registered gears.
+    """
+    from service import gears
+
+    try:
+        cron = validate_cron(body.cron)
+    except CronError as exc:
+        raise ServiceError(f"cron: {exc}", code="invalid_cron", field="cron") from None
+    req = (body.request or ScheduleRequest()).model_dump()
+    try:
+        gears.resolve_gear(engine, gear)
+    except gears.GearNotFoundError as exc:
+        raise NotFoundError(str(exc), code="unknown_gear", field="gear") from None
+    with session_scope(engine, write=True) as session:
+        row = session.get(Schedule, gear)
+        created = row is None
+        if created:
+            row = Schedule(gear_name=gear, cron=cron, enabled=body.enabled, request=req, updated_at=utcnow())
+            session.add(row)
+        else:
+            row.cron, row.enabled, row.request, row.updated_at = cron, body.enabled, req, utcnow()
+        session.flush()
+        return schedule_summary(row), created
+
+
+def next_runs(cron: str, now: datetime, n: int = 3) -> list[datetime]:
+    """The next ``n`` fire times of a cron expression after ``now`` (UTC)."""
+    times, t = [], now
+    for _ in range(n):
+        t = cron_next(cron, t)
+        times.append(t)
+    return times
+
+
+def schedule_table(session: Session, gears: Sequence[str], now: datetime | None = None) -> list[dict[str, Any]]:
+    """One row per gear name of ``gears``: its :func:`schedule_summary` (or an empty, disabled one) and, when it
+    is enabled, its next 3 fire times after ``now`` (``next_runs``, UTC)."""
+    now = now or utcnow()
+    rows = {s.gear_name: s for s in session.scalars(select(Schedule))}
+    out = []
+    for name in gears:
+        row = rows.get(name)
+        item = schedule_summary(row, now) if row is not None else {"gear": name, "cron": "", "enabled": False,
+                                                                   "next_run_at": None}
+        item["next_runs"] = next_runs(item["cron"], now) if item.get("cron") and item.get("enabled") else []
+        out.append(item)
+    return out
