@@ -34,8 +34,9 @@ from service.ingest.manifest import manifest_entries
 from service.migrate import upgrade
 from service.settings import Settings
 
-PAGES = ("/runs", "/runs?sort=fd&order=asc&page=7", "/runs?strut_min=0.1&strut_max=0.2&flag=none", "/runs/1",
-         "/calibrations", "/jobs", "/gears", "/gears/bench-uav", "/predictions", "/map", "/upload")
+PAGES = ("/runs", "/runs?sort=fd&order=asc&page=7",
+         "/runs?strut_outer_length_min=0.1&strut_outer_length_max=0.2&flag=none", "/runs/1", "/calibrations",
+         "/jobs", "/gears", "/gears/bench-uav", "/predictions", "/map", "/upload")
 
 
 def _fill(engine, n: int) -> None:

@@ -19,33 +19,19 @@ from typing import Any, Literal
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import Engine, func, select
-from sqlalchemy.orm import Session, selectinload
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session
 
-from service import gears, tables
+from service import calibration_queries, gears
 from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
 from service.api.errors import ApiError, error_responses
-from service.api.jobs import JobOut, get_dispatcher, job_summary
+from service.api.jobs import JobOut, get_dispatcher
 from service.api.types import Page
-from service.calibrations import CalibrationRequest, select_runs, summary
-from service.common import finite_or_none
-from service.db import session_scope
-from service.jobs import QueueUnavailableError, get_job, submit_job
-from service.plots.calibration import figure_bytes, plot_calibration_fit
+from service.calibrations import CalibrationRequest
+from service.jobs import QueueUnavailableError
+from service.jobs.requests import start_calibration
 
 router = APIRouter(tags=["calibrations"])
-
-
-# ------------------------------------------------------------------------------------------- checks
-
-
-def check_gear_known(engine: Engine, gear: str, *, field: str = "gear", status: int = 404) -> None:
-    """``status`` (404) unless ``gear`` is registered (:func:`service.gears.resolve_gear`; a bundled gear not yet
-    registered is registered on first use); the message lists the registered gears."""
-    try:
-        gears.resolve_gear(engine, gear)
-    except gears.GearNotFoundError as exc:
-        raise ApiError(status, "unknown_gear", str(exc), field=field) from None
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -143,12 +129,6 @@ class CalibrationDetail(CalibrationSummary):
 # ------------------------------------------------------------------------------------------- routes
 
 
-def _prepare(engine: Engine, body: CalibrationRequest) -> None:
-    """422 naming the field unless the runs of ``body`` exist, belong to its gear and can determine the fit."""
-    with session_scope(engine) as session:
-        select_runs(session, body, enough=True)
-
-
 @router.post("/calibrations", status_code=202, response_model=CalibrationAccepted,
              summary="Start a calibration (a job; role uploader)",
              responses=error_responses(401, 403, 422, 429, 503))
@@ -163,23 +143,17 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
     key already has ``max_active_jobs_per_key`` jobs queued or running. 503 when the job
     queue cannot be reached (the job stays queued and is deferred again later). Needs role uploader or admin.
     """
-    limit = request.app.state.settings.max_posterior_steps
-    if body.posterior and body.posterior_steps > limit:
-        raise ApiError(422, "too_many_posterior_steps", f"posterior_steps = {body.posterior_steps}: at most {limit} "
-                       "(setting max_posterior_steps)", field="posterior_steps")
-    await run_in_threadpool(_prepare, engine, body)
-    dispatcher = await run_in_threadpool(get_dispatcher, request)
+    settings = request.app.state.settings
     try:
-        job_id = await run_in_threadpool(lambda: submit_job(
-            engine, dispatcher, body, kind="calibration", source="api", owner=_principal.key_id,
-            max_active=request.app.state.settings.max_active_jobs_per_key))
-    except QueueUnavailableError as exc:
+        job = await run_in_threadpool(lambda: start_calibration(
+            engine, lambda: get_dispatcher(request), body, owner=_principal.key_id,
+            max_active=settings.max_active_jobs_per_key, max_posterior_steps=settings.max_posterior_steps))
+    except QueueUnavailableError as exc:  # infrastructure, not the request: 503 with Retry-After, no retry_after key
         raise ApiError(503, "queue_unavailable", f"the job queue cannot be reached ({exc.__cause__.__class__.__name__})"
                        "; the job was recorded and will be deferred again", headers={"Retry-After": "60"}) from None
-    job = await run_in_threadpool(get_job, engine, job_id)
-    location = f"/api/v1/jobs/{job_id}"
+    location = f"/api/v1/jobs/{job['id']}"
     response.headers["Location"] = location
-    return {"job_id": job_id, "status": job.status, "location": location, "job": job_summary(job)}
+    return {"job_id": job["id"], "status": job["status"], "location": location, "job": job}
 
 
 @router.get("/calibrations", response_model=CalibrationPage, summary="List calibrations",
@@ -192,43 +166,10 @@ def list_calibrations(gear: str | None = Query(None, max_length=200, pattern=f"^
                       _principal: Principal = Depends(require_role("reader")),
                       session: Session = Depends(get_session)) -> Any:
     """Calibrations matching the filters, newest first, with the total count."""
-    C = tables.Calibration
-    conds = [col == value for col, value in ((C.gear_name, gear), (C.status, status)) if value is not None]
-    total = session.scalar(select(func.count()).select_from(C).where(*conds)) or 0
-    rows = session.scalars(select(C).where(*conds).options(selectinload(C.runs)).order_by(C.id.desc())
-                           .limit(limit).offset(offset)).all()
-    return {"items": [summary(r) for r in rows], "total": total, "limit": limit, "offset": offset}
+    return calibration_queries.list_page(session, gear=gear, status=status, limit=limit, offset=offset)
 
 
 CalId = id_path("calibration id")
-
-
-def _row(session: Session, cal_id: int) -> tables.Calibration:
-    row = session.get(tables.Calibration, cal_id, options=[selectinload(tables.Calibration.runs)])
-    if row is None:
-        raise ApiError(404, "not_found", f"calibration {cal_id} not found", field="calibration_id")
-    return row
-
-
-def detail(session: Session, row: tables.Calibration) -> dict[str, Any]:
-    """The :class:`CalibrationDetail` body of a calibration row."""
-    out = summary(row)
-    res = dict(row.result or {})
-    post = res.get("posterior")
-    if isinstance(post, dict):
-        post = {k: v for k, v in post.items() if k != "samples"}
-    out.update({
-        "correlation": res.get("correlation") or {}, "ndata": res.get("ndata"), "nvarys": res.get("nvarys"),
-        "success": res.get("success"), "message": res.get("message"), "fixed": res.get("fixed") or {},
-        "residuals": res.get("residuals") or [], "identifiability": res.get("identifiability") or {},
-        "posterior": post, "left_out": res.get("left_out") or [],
-        "jobs": list(session.scalars(select(tables.Job.id).where(tables.Job.calibration_id == row.id)
-                                     .order_by(tables.Job.id))),
-        "links": {"self": f"/api/v1/calibrations/{row.id}", "plot": f"/api/v1/calibrations/{row.id}/plot.png",
-                  **({"predictions": f"/api/v1/predictions?gear={row.gear_name}&calibration={row.id}"
-                      "&strut_outer_length=...&speed=..."} if row.status == "succeeded" else {})},
-    })
-    return out
 
 
 @router.get("/calibrations/{calibration_id}", response_model=CalibrationDetail,
@@ -248,45 +189,13 @@ def get_calibration_route(calibration_id: int = CalId,
     """Status, parameters ± standard errors, correlations, fit statistics (χ², reduced χ², AIC, BIC),
     per-run residuals, warnings and the identifiability report of a calibration; with `format=csv` one of its
     tables, with the columns of the client's `.to_frame(table)`."""
-    body = detail(session, _row(session, calibration_id))
+    body = calibration_queries.detail(session, calibration_id)
     if format == "json":
         return body
     from service import tables_export as tx
 
     cols, rows = tx.CALIBRATION_TABLES[table]
     return tx.table_response(cols, rows(body), format, f"calibration-{calibration_id}-{table}")
-
-
-def plot_data(session: Session, row: tables.Calibration) -> list[dict[str, Any]]:
-    """Per run of a calibration: condition, measured features (the feature rows it used), prediction, residuals."""
-    res = {int(r["run"]): r for r in (row.result or {}).get("residuals", []) if r.get("run") is not None}
-    out = []
-    for cr in row.runs:
-        run = session.get(tables.Run, cr.run_id)
-        feats = session.get(tables.Features, cr.features_id)
-        r = res.get(int(cr.run_id), {})
-        out.append({
-            "run": cr.run_id, "strut_outer_length": run.strut_outer_length, "speed": run.speed,
-            "measured": {k: finite_or_none(getattr(feats, k))
-                         for k in ("frequency_hz", "frequency_std", "amplitude", "amplitude_std")},
-            "predicted": r.get("predicted") or {},
-            "residuals": {k: r.get(k) for k in ("frequency", "amplitude", "zeta")},
-            "channels": r.get("channels") or [],  # every channel's per-feature residuals
-        })
-    return out
-
-
-def _plot(engine: Engine, cal_id: int) -> bytes:
-    with session_scope(engine) as session:
-        row = _row(session, cal_id)
-        if row.status != "succeeded":
-            raise ApiError(409, "calibration_not_succeeded", f"calibration {cal_id} is {row.status}: it has no fit "
-                           "to draw", field="calibration_id")
-        data = plot_data(session, row)
-        title = (f"calibration {row.id} of {row.gear_name} ({row.variant} variant, {len(data)} runs): "
-                 f"reduced χ² = {row.redchi:.3g}")
-        fig = plot_calibration_fit(data, title=title, parameters=row.parameters)
-    return figure_bytes(fig, "png")
 
 
 @router.get("/calibrations/{calibration_id}/plot.png", summary="Measured vs predicted features (PNG)",
@@ -304,6 +213,6 @@ async def calibration_plot(request: Request, calibration_id: int = CalId,
     store = calibration_store(request)
     png = store.maps.get(("calibration-plot", calibration_id))
     if png is None:
-        png = await run_in_threadpool(_plot, engine, calibration_id)
+        png = await run_in_threadpool(calibration_queries.plot_png, engine, calibration_id)
         store.maps.put(("calibration-plot", calibration_id), png)
     return Response(png, media_type="image/png", headers={"Cache-Control": "public, max-age=3600"})

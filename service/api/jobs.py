@@ -18,17 +18,15 @@ from typing import Any, Literal
 from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
 from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
-from service.api.errors import ApiError, error_responses
+from service.api.errors import error_responses
 from service.api.types import Page
-from service.db import session_scope
 from service.gears import NAME_PATTERN
 from service.jobs import Dispatcher, make_dispatcher
-from service.jobs.requests import cancel_job, is_cancelled, job_owner
-from service.tables import Job
+from service.jobs.requests import cancel_job_for, job_detail, job_page
 
 
 @asynccontextmanager
@@ -92,42 +90,13 @@ class JobPage(Page[JobOut]):
     offset: int = Field(description="jobs skipped [-]")
 
 
-#: Progress keys that name a worker as ``<kind>:<host>:<pid>``: the worker running the job, and the one it was
-#: recovered from.
-WORKER_KEYS = ("worker", "recovered_from")
-
-
-def job_summary(job: Job, *, show_worker: bool = False) -> dict[str, Any]:
-    """The :class:`JobOut` body of a job row.
-
-    ``show_worker`` false (the default: callers below role admin) cuts every worker identity of the progress
-    (:data:`WORKER_KEYS`, ``<kind>:<host>:<pid>``) to its kind, so host names and PIDs are shown to admins only.
-    """
-    progress = dict(job.progress or {})
-    for key in () if show_worker else WORKER_KEYS:
-        if isinstance(progress.get(key), str):
-            progress[key] = progress[key].split(":", 1)[0]
-    links = {"self": f"/api/v1/jobs/{job.id}"}
-    if job.calibration_id is not None:
-        links["calibration"] = f"/api/v1/calibrations/{job.calibration_id}"
-    return {"id": job.id, "kind": job.kind, "gear": job.gear_name, "status": job.status,
-            "calibration_id": job.calibration_id, "error": job.error, "attempts": job.attempts,
-            "cancelled": is_cancelled(job),
-            "progress": progress, "message": progress.get("message"), "request": job.request,
-            "queue_job_id": job.queue_job_id, "created_at": job.created_at, "started_at": job.started_at,
-            "finished_at": job.finished_at, "links": links}
-
-
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="One job",
             responses=error_responses(401, 403, 404, 422))
 def get_job(job_id: int = id_path("job id"),
             principal: Principal = Depends(require_role("reader")), session: Session = Depends(get_session)) -> Any:
     """Status, progress, the calibration it produced, error, attempts and timestamps of a job. The worker's host
     name and PID (`progress.worker`) are shown to admin keys only."""
-    job = session.get(Job, job_id)
-    if job is None:
-        raise ApiError(404, "not_found", f"job {job_id} not found", field="job_id")
-    return job_summary(job, show_worker=principal.role == "admin")
+    return job_detail(session, job_id, show_worker=principal.role == "admin")
 
 
 @router.get("/jobs", response_model=JobPage, summary="List jobs", responses=error_responses(401, 403, 422))
@@ -140,31 +109,8 @@ def list_jobs(gear: str | None = Query(None, max_length=200, pattern=f"^{NAME_PA
               principal: Principal = Depends(require_role("reader")),
               session: Session = Depends(get_session)) -> Any:
     """Jobs matching the filters, newest first, with the total count (worker host and PID for admins only)."""
-    conds = [col == value for col, value in ((Job.gear_name, gear), (Job.status, status), (Job.kind, kind))
-             if value is not None]
-    total = session.scalar(select(func.count()).select_from(Job).where(*conds)) or 0
-    rows = session.scalars(select(Job).where(*conds).order_by(Job.id.desc()).limit(limit).offset(offset)).all()
-    admin = principal.role == "admin"
-    return {"items": [job_summary(j, show_worker=admin) for j in rows], "total": total, "limit": limit,
-            "offset": offset}
-
-
-def may_cancel(job: Job, principal: Principal) -> bool:
-    """An admin may cancel any job, an uploader the jobs its own key asked for."""
-    return principal.role == "admin" or (principal.key_id is not None and job_owner(job) == principal.key_id)
-
-
-def cancel(engine: Engine, job_id: int, principal: Principal) -> dict[str, Any]:
-    """Cancel job ``job_id`` for ``principal`` (the route's rules); the job's body afterwards."""
-    with session_scope(engine) as session:
-        job = session.get(Job, job_id)
-        if job is None:
-            raise ApiError(404, "not_found", f"job {job_id} not found", field="job_id")
-        if not may_cancel(job, principal):
-            raise ApiError(403, "forbidden", f"job {job_id} was not asked for by this API key; only its own key or an "
-                           "admin key may cancel it", field="job_id")
-    job = cancel_job(engine, job_id, by=f"key {principal.key_id} ({principal.role})")
-    return job_summary(job, show_worker=principal.role == "admin")
+    return job_page(session, gear=gear, status=status, kind=kind, limit=limit, offset=offset,
+                    show_worker=principal.role == "admin")
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobOut, summary="Cancel a queued or running job",
@@ -177,4 +123,4 @@ async def cancel_job_route(job_id: int = id_path("job id"), principal: Principal
     `job_progress_interval_s`) and writes no calibration. The job becomes `failed` with `cancelled` true and
     `error` saying by whom. 409 `job_finished` for a finished job. An uploader key may cancel the jobs it asked
     for, an admin key any job."""
-    return await run_in_threadpool(cancel, engine, job_id, principal)
+    return await run_in_threadpool(cancel_job_for, engine, job_id, key_id=principal.key_id, role=principal.role)

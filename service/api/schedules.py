@@ -14,38 +14,20 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, Path, Response
 from fastapi.concurrency import run_in_threadpool
-from pydantic import BaseModel, ConfigDict, Field, StrictBool
-from sqlalchemy import Engine, select
+from pydantic import BaseModel, Field
+from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from service.api.calibrations import check_gear_known
 from service.api.deps import Principal, get_engine, get_session, require_role
-from service.api.errors import ApiError, error_responses
-from service.calibrations import FitSettings
-from service.db import session_scope
-from service.jobs.schedules import CronError, schedule_summary, validate_cron
-from service.tables import Schedule, utcnow
+from service.api.errors import error_responses
+from service.jobs import schedules
+from service.jobs.schedules import ScheduleIn, ScheduleRequest
+
+__all__ = ["ScheduleIn", "ScheduleOut", "ScheduleRequest", "router"]
 
 router = APIRouter(tags=["schedules"])
 
 GearName = Path(..., min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="gear name")
-
-
-class ScheduleRequest(FitSettings):
-    """What a scheduled recalibration fits (every stored run of the gear)."""
-
-
-class ScheduleIn(BaseModel):
-    """A recalibration schedule."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    cron: str = Field(min_length=1, max_length=100, examples=["0 3 * * *"],
-                      description="cron expression in UTC: minute hour day-of-month month day-of-week "
-                                  "(a sixth field, seconds, is allowed), or an alias such as `@daily`")
-    enabled: StrictBool = Field(True, description="false pauses the schedule (JSON true or false only: 0, 1 or "
-                                "\"yes\" are refused)")
-    request: ScheduleRequest | None = Field(None, description="what to fit; default the default calibration")
 
 
 class ScheduleOut(BaseModel):
@@ -65,8 +47,7 @@ class ScheduleOut(BaseModel):
 def list_schedules(_principal: Principal = Depends(require_role("reader")),
                    session: Session = Depends(get_session)) -> Any:
     """Every schedule, by gear, with its next fire time."""
-    now = utcnow()
-    return [schedule_summary(s, now) for s in session.scalars(select(Schedule).order_by(Schedule.gear_name))]
+    return schedules.list_schedules(session)
 
 
 @router.get("/schedules/{gear}", response_model=ScheduleOut, summary="One gear's schedule",
@@ -74,30 +55,7 @@ def list_schedules(_principal: Principal = Depends(require_role("reader")),
 def get_schedule(gear: str = GearName, _principal: Principal = Depends(require_role("reader")),
                  session: Session = Depends(get_session)) -> Any:
     """The gear's schedule; 404 when it has none."""
-    row = session.get(Schedule, gear)
-    if row is None:
-        raise ApiError(404, "not_found", f"gear {gear!r} has no schedule; PUT /api/v1/schedules/{gear} makes one",
-                       field="gear")
-    return schedule_summary(row)
-
-
-def _put(engine: Engine, gear: str, body: ScheduleIn) -> tuple[dict[str, Any], bool]:
-    try:
-        cron = validate_cron(body.cron)
-    except CronError as exc:
-        raise ApiError(422, "invalid_cron", f"cron: {exc}", field="cron") from None
-    req = (body.request or ScheduleRequest()).model_dump()
-    check_gear_known(engine, gear, field="gear")
-    with session_scope(engine, write=True) as session:
-        row = session.get(Schedule, gear)
-        created = row is None
-        if created:
-            row = Schedule(gear_name=gear, cron=cron, enabled=body.enabled, request=req, updated_at=utcnow())
-            session.add(row)
-        else:
-            row.cron, row.enabled, row.request, row.updated_at = cron, body.enabled, req, utcnow()
-        session.flush()
-        return schedule_summary(row), created
+    return schedules.get_schedule(session, gear)
 
 
 @router.put("/schedules/{gear}", response_model=ScheduleOut, summary="Set a gear's recalibration schedule (admin)",
@@ -111,6 +69,6 @@ async def put_schedule(body: ScheduleIn, response: Response, gear: str = GearNam
 
     A new or changed schedule fires first at its next fire time after the change.
     """
-    out, created = await run_in_threadpool(_put, engine, gear, body)
+    out, created = await run_in_threadpool(schedules.put_schedule, engine, gear, body)
     response.status_code = 201 if created else 200
     return out

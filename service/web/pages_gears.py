@@ -1,0 +1,42 @@
+"""The dashboard's gear pages: the registered gears, a page of names at a time, and one gear version."""
+
+from __future__ import annotations
+
+import math
+
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import Response
+from sqlalchemy.orm import Session
+
+from service import gears as gear_registry
+from service.api.deps import get_session, id_query
+from service.web.render import PageError, render, web_user
+from service.web.session import WebSession
+
+router = APIRouter()
+
+#: Gear names per page of the dashboard's gear list.
+GEARS_PER_PAGE = 100
+
+
+@router.get("/gears")
+def gears_page(request: Request, user: WebSession = Depends(web_user()), session: Session = Depends(get_session),
+               page: int = Query(1, ge=1, le=100_000, description="page of the list")) -> Response:
+    """Registered gears, :data:`GEARS_PER_PAGE` names a page; uploaders register a file (validation errors shown)."""
+    total = gear_registry.count_gears(session)
+    pages = max(1, math.ceil(total / GEARS_PER_PAGE))
+    page = min(page, pages)
+    items = gear_registry.list_gears(session, limit=GEARS_PER_PAGE, offset=(page - 1) * GEARS_PER_PAGE)
+    return render(request, "gears.html", user, active="gears", items=[g.as_dict() for g in items], page=page,
+                  pages=pages, total=total)
+
+
+@router.get("/gears/{name}")
+def gear_page(request: Request, name: str, version: int | None = id_query("gear version"),
+              user: WebSession = Depends(web_user()), session: Session = Depends(get_session)) -> Response:
+    """A gear version: versions, envelope, nominal stiffness over L1 and the nominal modes."""
+    try:
+        shown = gear_registry.show(session, name, version)
+    except gear_registry.GearRegistryError as exc:
+        raise PageError(exc.status, str(exc)) from None
+    return render(request, "gear.html", user, active="gears", gear=shown)
