@@ -186,12 +186,13 @@ def csrf_ok(session: WebSession, token: str | None) -> bool:
 async def session_key_info(request: HTTPConnection, method: str) -> KeyInfo | None:
     """The API's alternative to ``X-API-Key``: the key of a valid dashboard session, or None without one.
 
-    A state-changing ``method`` needs the session's CSRF token in ``X-CSRF-Token`` (403 ``csrf_failed``
-    otherwise), so that another site cannot make a signed-in browser write.
+    A state-changing ``method`` needs the session's CSRF token in ``X-CSRF-Token`` (a
+    :class:`~service.errors.ForbiddenError` ``csrf_failed`` otherwise: 403), so that another site cannot make a
+    signed-in browser write.
     """
     from fastapi.concurrency import run_in_threadpool
 
-    from service.api.errors import ApiError
+    from service.errors import ForbiddenError
 
     if COOKIE not in request.cookies:
         return None
@@ -199,6 +200,6 @@ async def session_key_info(request: HTTPConnection, method: str) -> KeyInfo | No
     if web is None:
         return None
     if method.upper() not in SAFE_METHODS and not csrf_ok(web, request.headers.get(CSRF_HEADER)):
-        raise ApiError(403, "csrf_failed", "a request with the dashboard's session cookie must carry its CSRF token "
-                       "in the X-CSRF-Token header", field="X-CSRF-Token")
+        raise ForbiddenError("a request with the dashboard's session cookie must carry its CSRF token in the "
+                             "X-CSRF-Token header", code="csrf_failed", field="X-CSRF-Token")
     return web.key
