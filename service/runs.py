@@ -4,7 +4,8 @@ gear and records of an upload.
 The REST API (:mod:`service.api.runs`, :mod:`service.api.samples`) and the dashboard (:mod:`service.web`) are
 adapters of these functions: they parse the request, make one call here and shape the answer. Nothing here knows
 HTTP: a missing run or channel is a :class:`~service.errors.NotFoundError` (:class:`RunNotFoundError`,
-:class:`ChannelNotFoundError`), which the API answers with 404 and the dashboard with its 404 page.
+:class:`ChannelNotFoundError`), which the API maps to its status in one table and the dashboard shows as its
+"not found" page.
 
 Units: SI throughout (m, m/s, N, Hz, s); samples in the unit they were stored in (``si_scale`` converts them).
 """

@@ -37,6 +37,6 @@ def gear_page(request: Request, name: str, version: int | None = id_query("gear 
     """A gear version: versions, envelope, nominal stiffness over L1 and the nominal modes."""
     try:
         shown = gear_registry.show(session, name, version)
-    except gear_registry.GearRegistryError as exc:
-        raise PageError(exc.status, str(exc)) from None
+    except gear_registry.GearNotFoundError as exc:  # the only refusal of show: an unknown name or version
+        raise PageError(404, str(exc)) from None
     return render(request, "gear.html", user, active="gears", gear=shown)

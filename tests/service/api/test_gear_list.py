@@ -97,7 +97,7 @@ def test_a_changed_version_is_shown_in_the_forms(make_app, keys):
 
 @pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
 def test_the_dashboards_gear_list_is_paged(make_app, keys, monkeypatch):
-    monkeypatch.setattr("service.web.pages.GEARS_PER_PAGE", 2)
+    monkeypatch.setattr("service.web.pages_gears.GEARS_PER_PAGE", 2)
     with TestClient(make_app(), base_url="http://testserver") as c:
         assert [_register(c, keys["uploader"], f"p-{i}") for i in range(3)] == [201] * 3
         sign_in(c, keys["reader"])
