@@ -22,6 +22,7 @@ from service.common import finite_or_none
 from service.db import session_scope
 from service.errors import ConflictError, NotFoundError
 
+
 class CalibrationNotFoundError(NotFoundError, LookupError):
     """No calibration has that id (``field`` ``calibration_id``)."""
 
