@@ -32,10 +32,12 @@ Modules (what each owns)
     branches by collocation, Floquet
     multipliers, folds; ``maps`` and ``map_band`` stability maps and the boundary's band; ``simulate``
     nonlinear time histories (ETD2); ``synth`` and ``artefacts`` synthetic bench records (BENCH.md sections 7
-    and 11); ``spectrum``, ``bending``, ``channels`` the features of a record (BENCH.md section 5, 9.3);
-    ``lines`` rotation orders, mains lines, drift and drop-outs out of a record; ``bench`` the bench forward
-    model; ``linearise`` statistical linearisation; ``fit`` calibration; ``lm`` a fit's sensitivity to its
-    data; ``predict`` predictions with uncertainty.
+    and 11); ``features`` the model-free features of a record (BENCH.md sections 4, 5, 9.3, 11): the
+    sub-package of ``welch`` (Welch estimate, expected Welch PSD), ``peak`` (the peak fit), ``main_peak``
+    (f_d, A_d, zeta_d), ``bending`` (f_b, A_b, zeta_b), ``lines`` (rotation orders, mains lines, drift and
+    drop-outs out of a record), ``channels`` (every channel of a run) and ``sensitivity`` (a fit's
+    sensitivity to its data); ``bench`` the bench forward model; ``linearise`` statistical linearisation;
+    ``fit`` calibration; ``predict`` predictions with uncertainty.
     ``fit_features`` the features a calibration fits (names, selection, the measurements) and ``fit_report``
     what it reports beside its estimates (residual rows, chi^2, identifiability, warnings), both re-exported by
     ``fit``; ``_numbers`` the NaN -> None rule of every JSON form.
@@ -58,7 +60,7 @@ _EXPORTS: dict[str, str] = {
     "Crossing": "calibration.hopf", "critical_speeds": "calibration.hopf", "HopfDiagram": "calibration.hopf",
     "hopf_curves": "calibration.hopf",
     "StabilityMap": "calibration.maps", "stability_map": "calibration.maps",
-    "Features": "calibration.spectrum", "measure_features": "calibration.spectrum",
+    "Features": "calibration.features.main_peak", "measure_features": "calibration.features.main_peak",
     "synth_record": "calibration.synth",
     "BenchRuns": "calibration.bench",
     "MeasuredFeatures": "calibration.fit", "CalibrationResult": "calibration.fit", "calibrate": "calibration.fit",

@@ -440,7 +440,7 @@ LIMIT_CYCLE = {"step": 2e-4, "x0": (0.0, 0.0, 0.0, 0.0, 1e-3, 1e-3), "discard": 
 
 
 def _welch_bins() -> np.ndarray:
-    from calibration.spectrum import F_MAX, SEGMENT_DURATION
+    from calibration.features import F_MAX, SEGMENT_DURATION
 
     df = 1.0 / SEGMENT_DURATION
     return df * np.arange(1, int(round(F_MAX / df)) + 1)
@@ -450,7 +450,7 @@ def _kept_welch(v: np.ndarray, noise_psd: Any) -> tuple[np.ndarray, np.ndarray]:
     """Welch PSDs of the kept limit-cycle samples ``v`` ((n, m) at the integrator's 5 kHz, [m/s]): resampled
     5 kHz -> 1 kHz, Welch with the section 5.1 settings, plus N0 ``noise_psd`` ((m,) or scalar
     [(m/s)^2/Hz]) in every bin (BENCH.md 4, unstable runs). Returns bins (K,) [Hz] and PSDs (m, K)."""
-    from calibration.spectrum import welch_psd
+    from calibration.features import welch_psd
 
     lc = LIMIT_CYCLE
     fs = 1.0 / lc["step"] / lc["resample_down"]
@@ -545,7 +545,7 @@ def orbit_feature_matrix(orbit: Any, outputs: np.ndarray, noise_psd: Any, phase:
     phase : float
         Phase of the record's first sample [-], in periods (:func:`orbit_psds`).
     """
-    from calibration.spectrum import features_from_psd
+    from calibration.features import features_from_psd
 
     f, P = orbit_psds(orbit, outputs, noise_psd, phase)
     out = np.full((P.shape[0], 6), np.nan)
@@ -607,7 +607,7 @@ class PredictedChannels:
                          self.bending_amplitude, self.bending_zeta], axis=1)
 
 
-def strut_length(gear: Gear, strut_outer_length: Any) -> np.ndarray:
+def strut_below_clamp(gear: Gear, strut_outer_length: Any) -> np.ndarray:
     """Length of the strut below the clamp that a lateral spot may sit on: L1 + L2 (outer cylinder plus the
     inner rod below it) [m].
 
@@ -638,7 +638,7 @@ def validate_channels(gear: Gear, runs: BenchRuns) -> ChannelTable:
         Naming the run, the channel and the field.
     """
     table = runs.channel_table()
-    top = strut_length(gear, runs.strut_outer_length)
+    top = strut_below_clamp(gear, runs.strut_outer_length)
     for c in range(table.size):
         k = int(table.run[c])
         rid = runs.ids[k] if k < len(runs.ids) and runs.ids[k] is not None else k
@@ -718,8 +718,8 @@ def channel_spectra(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], varia
     linearisation : str or callable, optional
         As :func:`predict_channels`.
     """
-    from calibration import bending as bend
-    from calibration.spectrum import expected_welch, expected_welch_grid
+    from calibration.features import bending as bend
+    from calibration.features import expected_welch, expected_welch_grid
 
     table = validate_channels(gear, runs)
     q = np.broadcast_to(np.asarray(theta["q"] if "q" in theta else gear.bench["q"], dtype=float), (runs.size,))
@@ -811,8 +811,8 @@ def _sibling_spectra(A: np.ndarray, table: ChannelTable, rows: np.ndarray, group
     P, Pb : numpy.ndarray
         (C, K) main and (C, Kb) bending PSDs [(m/s)^2/Hz], filled in place; Pb None: no bending band.
     """
-    from calibration import bending as bend
-    from calibration.spectrum import expected_welch, expected_welch_grid
+    from calibration.features import bending as bend
+    from calibration.features import expected_welch, expected_welch_grid
 
     groups, first = np.unique(group, return_index=True)
     reps = rows[first]
@@ -894,8 +894,8 @@ def channel_features(sp: ChannelSpectra, *, bending: bool = True) -> tuple[Predi
     so fewer steps to the same polished minimum, the features those of a cold start to round-off. Unstable
     runs: the main features of each channel's noise-free limit cycle (no fit state kept).
     """
-    from calibration import bending as bend
-    from calibration.spectrum import features_from_psd
+    from calibration.features import bending as bend
+    from calibration.features import features_from_psd
 
     table, params = sp.table, sp.params
     C = table.size
@@ -1001,8 +1001,8 @@ def feature_derivatives(sp: ChannelSpectra, fits: ChannelFits, perturbed: Channe
         unstable run, a run whose stability changes within a step, a fit on a bound or stopped before its
         re-centring converged), to be differenced by re-extraction instead.
     """
-    from calibration import bending as bend
-    from calibration import spectrum as spec
+    from calibration import features as spec
+    from calibration.features import bending as bend
 
     steps = np.asarray(steps, dtype=float)
     p = steps.size

@@ -113,7 +113,7 @@ class MeasuredFeatures:
 
     @classmethod
     def from_features(cls, items: Sequence[Any]) -> MeasuredFeatures:
-        """From ``items``, one per run: :class:`calibration.spectrum.Features` objects (or dicts with the same
+        """From ``items``, one per run: :class:`calibration.features.Features` objects (or dicts with the same
         keys)."""
         def col(name: str) -> np.ndarray:
             out = []
@@ -163,13 +163,13 @@ class MeasuredChannels:
         bool, the channel has bending features.
     correlation : numpy.ndarray or None
         (6 C, 6 C) correlation of the features' errors [-], slots in channel order then
-        :data:`calibration.channels.FEATURE_SLOTS` order: the runs' jackknife correlations
-        (:func:`calibration.channels.feature_correlation`) on the diagonal blocks, NaN where unknown (other
+        :data:`calibration.features.FEATURE_SLOTS` order: the runs' jackknife correlations
+        (:func:`calibration.features.feature_correlation`) on the diagonal blocks, NaN where unknown (other
         runs are independent); the calibration's standard errors carry it (sandwich). None: every feature
         independent.
     reasons : tuple of dict or None
         Per channel, why a feature cannot be read: ``{slot: reason}`` with the slots of
-        :data:`calibration.channels.FEATURE_SLOTS` (e.g. ``{"frequency": "edge: no valid peak"}``); only the
+        :data:`calibration.features.FEATURE_SLOTS` (e.g. ``{"frequency": "edge: no valid peak"}``); only the
         slots that cannot be read appear. None: no reasons recorded (the calibration then words them from
         the values: missing value, missing uncertainty, unresolved peak).
 
@@ -221,9 +221,9 @@ class MeasuredChannels:
                          b & ok(self.bending_zeta, self.bending_zeta_std)], axis=1)
 
     def reason(self, c: int, slot: int) -> str:
-        """Why feature slot ``slot`` (0-5, :data:`calibration.channels.FEATURE_SLOTS` order) of channel ``c``
+        """Why feature slot ``slot`` (0-5, :data:`calibration.features.FEATURE_SLOTS` order) of channel ``c``
         cannot be read, in words (the recorded reason, else one from the values)."""
-        from calibration.channels import FEATURE_SLOTS
+        from calibration.features import FEATURE_SLOTS
 
         recorded = (self.reasons[c] or {}).get(FEATURE_SLOTS[slot]) if self.reasons is not None else None
         if recorded:
@@ -247,9 +247,9 @@ class MeasuredChannels:
                       bending: Sequence[Any | None] | None = None,
                       correlations: Sequence[Any | None] | None = None) -> MeasuredChannels:
         """From the channels' ``roles`` (``lateral``/``torsion``), their ``main`` features
-        (:class:`calibration.spectrum.Features` or dicts), optionally their ``bending`` features
-        (:class:`calibration.bending.BendingFeatures`, dicts, or None for none) and, optionally,
-        ``correlations``: one per run in run order (:func:`calibration.channels.feature_correlation`,
+        (:class:`calibration.features.Features` or dicts), optionally their ``bending`` features
+        (:class:`calibration.features.BendingFeatures`, dicts, or None for none) and, optionally,
+        ``correlations``: one per run in run order (:func:`calibration.features.feature_correlation`,
         (6 c, 6 c) [-] for its c channels; None for the whole argument: independent)."""
         n = len(roles)
         if len(main) != n:
@@ -261,7 +261,7 @@ class MeasuredChannels:
                 reasons[i].update({k: "no main features" for k in _COLUMNS})
                 it = _NO_FEATURES
             flags = (it.get("flags") if isinstance(it, Mapping) else getattr(it, "flags", None)) or ()
-            if "edge" in flags:     # no valid peak (calibration.spectrum.FLAGS): f_d, A_d are display values
+            if "edge" in flags:     # no valid peak (calibration.features.FLAGS): f_d, A_d are display values
                 reasons[i].update({k: "edge: no valid peak" for k in _COLUMNS})
                 it = {**_NO_FEATURES, "frequency_hz": _get(it, "frequency_hz"), "amplitude": _get(it, "amplitude")}
             elif not (it.get("resolved") if isinstance(it, Mapping) else getattr(it, "resolved", False)):

@@ -322,8 +322,8 @@ def _feature_prediction(gear: Gear, cal: CalibrationResult, runs: BenchRuns, nam
     samples, as the rest of the prediction).
 
     Linearised, at a stable condition: the Jacobian of the features in ln theta is the sensitivity of the
-    centre's peak fits to their spectra (:func:`calibration.spectrum.feature_sensitivity`,
-    :func:`calibration.bending.bending_sensitivity`: implicit-function theorem on each fit) times the
+    centre's peak fits to their spectra (:func:`calibration.features.feature_sensitivity`,
+    :func:`calibration.features.bending_sensitivity`: implicit-function theorem on each fit) times the
     central difference of the expected spectra, all 2p + 1 spectra in one batched evaluation: three peak
     fits in all instead of 3 (2p + 1). At an unstable condition with the branch's stable ``orbit``
     (:class:`calibration.cycles.Orbit`), the limit-cycle features from the orbit and its Newton-corrected
@@ -429,13 +429,13 @@ def _orbit_features(gear: Gear, cal: CalibrationResult, runs: BenchRuns, two: Be
     of the features of the 2p perturbed orbits, each by Newton's method at the condition's speed from the
     centre's orbit (:meth:`calibration.cycles.Orbit.corrected`), no time simulation. A channel whose centre
     peak is unresolved (a tone, as limit cycles are) keeps that branch at the perturbed points
-    (:func:`calibration.spectrum.unresolved_features`, the values :func:`calibration.spectrum.features_from_psd`
+    (:func:`calibration.features.unresolved_features`, the values :func:`calibration.features.features_from_psd`
     gives there, without the peak fit). None (the caller simulates instead) when the orbit is unstable (the
     simulation would settle elsewhere) or a perturbed orbit does not converge.
     """
     from calibration.bench import orbit_psds, validate_channels
     from calibration.cycles import CycleError, ModelSystem
-    from calibration.spectrum import features_from_psd, unresolved_features
+    from calibration.features import features_from_psd, unresolved_features
 
     if not orbit.point.stable:
         return None

@@ -34,8 +34,8 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, object_session, selectinload
 
 from calibration.bench import BenchRuns, Channel
-from calibration.channels import FEATURE_SLOTS
 from calibration.errors import ShimmyError
+from calibration.features import ALGORITHM_VERSION, FEATURE_SLOTS
 from calibration.fit import (
     DEFAULT_VARY,
     CalibrationError,
@@ -47,7 +47,6 @@ from calibration.fit import (
     select_features,
 )
 from calibration.gear import SCHEMA, SWITCHES, Gear
-from calibration.spectrum import ALGORITHM_VERSION
 from service import tables
 from service.common import MAX_ID, code_version
 from service.db import session_scope
@@ -337,7 +336,7 @@ def bench_inputs(gear: Gear, used: Sequence[tuple[tables.Run, tables.Features]]
 
 def run_correlation(run: tables.Run, numbers: Sequence[int]) -> np.ndarray:
     """The stored feature correlation of ``run`` (``runs.feature_correlation``) for its channels ``numbers``
-    in that order: (6 c, 6 c), slots :data:`calibration.channels.FEATURE_SLOTS` per channel, NaN where
+    in that order: (6 c, 6 c), slots :data:`calibration.features.FEATURE_SLOTS` per channel, NaN where
     unknown (all NaN for a run stored before migration 0008: its features are weighed as independent)."""
     n = 6 * len(numbers)
     out = np.full((n, n), np.nan)

@@ -45,7 +45,7 @@ STATUS_CODES: dict[int, str] = {
 
 #: HTTP status and ``code`` of the errors of the lower layers (a bad input, worded for the user): the first
 #: row whose type the error is an instance of wins, so subclasses come first. An error with a ``code``
-#: attribute of its own (ingestion errors, :class:`calibration.spectrum.SpectrumError`) answers with it;
+#: attribute of its own (ingestion errors, :class:`calibration.features.SpectrumError`) answers with it;
 #: ingestion errors add their ``kind`` and ``field``.
 ERROR_STATUS: tuple[tuple[type[ShimmyError], int, str], ...] = (
     (NotFoundError, 404, "not_found"),

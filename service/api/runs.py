@@ -112,7 +112,7 @@ class TachoOut(BaseModel):
 
 
 class ConditioningOut(BaseModel):
-    """What was taken out of a channel's record before its features were read (``calibration.lines``)."""
+    """What was taken out of a channel's record before its features were read (``calibration.features.lines``)."""
 
     lines: list[LineOut] = Field(default_factory=list, description="lines subtracted: rotation orders, mains, "
                                                                    "detected lines")
@@ -648,17 +648,17 @@ def get_channel_spectrum(request: Request, run_id: int = RunId,
                          _principal: Principal = Depends(require_role("reader")),
                          session: Session = Depends(get_session)) -> Any:
     """The channel's velocity PSD as recorded, computed from its stored samples by the feature analysis' own
-    Welch estimate (``calibration.spectrum.welch_psd``, ``calibration.bending.bending_segments``), with its
+    Welch estimate (``calibration.features.welch_psd``, ``calibration.features.bending_segments``), with its
     stored features and the lines taken out of the record before they were read
     (``features.conditioning.lines``); as a PNG the PSD with the dominant peak f_d, the bending peak f_b and
     the lines taken out marked."""
-    from calibration import bending, spectrum
+    from calibration.features import bending, welch_psd
 
     run = _get_run(session, run_id)
     ch = run_channel(run, number)
     x = np.asarray(ch.array(), dtype=np.float64) * ch.si_scale
     fs = run.sampling_rate
-    f_main, p_main = spectrum.welch_psd(x, fs, ch.quantity)
+    f_main, p_main = welch_psd(x, fs, ch.quantity)
     bend = (ch.features or {}).get("bending") or None
     bending_psd = None
     if bend and bend.get("available"):

@@ -10,7 +10,7 @@ and its features -- atomic and idempotent.
     (1, True)
 
 Order of work: :func:`~service.ingest.preparation.prepare` (every check); then -- unless the run already
-exists -- the features (``calibration.spectrum.measure_features``, on velocity); last the write transaction.
+exists -- the features (``calibration.features.measure_features``, on velocity); last the write transaction.
 Nothing is written before every check has passed, and any failure inside the transaction rolls all of it back.
 
 Idempotency: the pair (sha256 of the bytes, sha256 of the identity fields,
@@ -35,8 +35,8 @@ from sqlalchemy import Engine, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from calibration import spectrum
-from calibration.channels import FEATURE_SLOTS, ChannelFeatures, feature_correlation
+from calibration import features
+from calibration.features import FEATURE_SLOTS, ChannelFeatures, feature_correlation
 from calibration.gear import Gear
 from service import tables
 from service.common import finite_or_none
@@ -186,9 +186,9 @@ def _insert_samples(session: Session, run: tables.Run, record: Record) -> tables
     return row
 
 
-def _insert_features(session: Session, run: tables.Run, feats: spectrum.Features,
+def _insert_features(session: Session, run: tables.Run, feats: features.Features,
                      extra_flags: tuple[str, ...]) -> tables.Features:
-    params = json.loads(canonical_json(spectrum.ANALYSIS_PARAMS))
+    params = json.loads(canonical_json(features.ANALYSIS_PARAMS))
     flags = list(feats.flags) + [f for f in extra_flags if f not in feats.flags]
     row = tables.Features(
         run_id=run.id, algorithm_version=feats.algorithm_version, params=params, params_sha256=params_hash(params),
@@ -203,7 +203,7 @@ def _insert_features(session: Session, run: tables.Run, feats: spectrum.Features
     return row
 
 
-def _main_dict(feats: spectrum.Features, features_id: int | None = None) -> dict[str, Any]:
+def _main_dict(feats: features.Features, features_id: int | None = None) -> dict[str, Any]:
     out = {"algorithm_version": feats.algorithm_version, "frequency_hz": finite_or_none(feats.frequency_hz),
            "frequency_std": finite_or_none(feats.frequency_std), "amplitude": finite_or_none(feats.amplitude),
            "amplitude_std": finite_or_none(feats.amplitude_std), "zeta": finite_or_none(feats.zeta),
@@ -240,7 +240,7 @@ def _insert_channels(session: Session, run: tables.Run, prepared: PreparedRun, f
 
 
 def correlation_json(feats: list[ChannelFeatures]) -> dict[str, Any] | None:
-    """The ``runs.feature_correlation`` JSON of a run's channels (:func:`calibration.channels.feature_correlation`):
+    """The ``runs.feature_correlation`` JSON of a run's channels (:func:`calibration.features.feature_correlation`):
     slots ``"<channel number>:<feature>"`` and the matrix (null where unknown); None if no slot has one."""
     R = feature_correlation(feats)
     if not np.isfinite(R).any():

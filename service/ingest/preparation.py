@@ -16,11 +16,17 @@ from typing import Any
 
 import numpy as np
 
-from calibration import spectrum
-from calibration.bench import strut_length
-from calibration.channels import ChannelError, ChannelFeatures, ChannelRecord, check_channels, measure_channels
+from calibration import features
+from calibration.bench import strut_below_clamp
+from calibration.features import (
+    BenchLines,
+    ChannelError,
+    ChannelFeatures,
+    ChannelRecord,
+    check_channels,
+    measure_channels,
+)
 from calibration.gear import Gear
-from calibration.lines import BenchLines
 from service.ingest.channels import (
     GEOMETRY_RULE,
     ChannelRead,
@@ -199,7 +205,7 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
         try:
             check_channels([ChannelRecord(c.spec.role, c.spec.position, c.record.samples, c.record.sampling_rate,
                                           c.record.quantity) for c in channels],
-                           strut_length=float(strut_length(meta.gear, meta.strut_outer_length)),
+                           strut_below_clamp=float(strut_below_clamp(meta.gear, meta.strut_outer_length)),
                            track=float(meta.gear.params["D"]))
         except ChannelError as exc:
             raise InvalidMetadataError(f"{p.name}: {exc}", code="channels", field=exc.field) from None
@@ -287,18 +293,18 @@ def _lateral_z_m(meta: ResolvedMetadata, position: float) -> ResolvedMetadata:
     return replace(meta, z_m=position, defaults=tuple(d for d in meta.defaults if d != "z_m"))
 
 
-def compute_features(prepared: PreparedRun) -> spectrum.Features:
-    """Features of the prepared record on velocity (``calibration.spectrum.measure_features``).
+def compute_features(prepared: PreparedRun) -> features.Features:
+    """Features of the prepared record on velocity (``calibration.features.measure_features``).
 
     Raises
     ------
     InvalidContentError
-        The analysis refused the record (``code`` from :class:`calibration.spectrum.SpectrumError`).
+        The analysis refused the record (``code`` from :class:`calibration.features.SpectrumError`).
     """
     rec = prepared.record
     try:
-        return spectrum.measure_features(rec.si(), rec.sampling_rate, rec.quantity)
-    except spectrum.SpectrumError as exc:
+        return features.measure_features(rec.si(), rec.sampling_rate, rec.quantity)
+    except features.SpectrumError as exc:
         code = {"sampling_rate": "fs_below_band"}.get(exc.code, exc.code)
         raise InvalidContentError(f"{prepared.filename}: {exc}", code=code) from None
 
@@ -312,14 +318,14 @@ def bench_lines(meta: ResolvedMetadata) -> BenchLines:
 
 
 def compute_channel_features(prepared: PreparedRun) -> list[ChannelFeatures]:
-    """Features of every channel (``calibration.channels.measure_channels``: drop-outs, drift and lines out
+    """Features of every channel (``calibration.features.measure_channels``: drop-outs, drift and lines out
     of each record, then main features on lateral and torsion, bending on lateral, BENCH.md 5, 9.3 and 11),
     in the order of ``prepared.channels``.
 
     Raises
     ------
     InvalidContentError
-        The analysis refused a channel (``code`` from :class:`calibration.spectrum.SpectrumError`).
+        The analysis refused a channel (``code`` from :class:`calibration.features.SpectrumError`).
     InvalidMetadataError
         The channels disagree, or a tacho record has no pulses (``field`` naming the channel).
     """
@@ -328,7 +334,7 @@ def compute_channel_features(prepared: PreparedRun) -> list[ChannelFeatures]:
             for c in prepared.channels]
     try:
         return measure_channels(recs, bench=bench_lines(prepared.meta))
-    except spectrum.SpectrumError as exc:
+    except features.SpectrumError as exc:
         code = {"sampling_rate": "fs_below_band"}.get(exc.code, exc.code)
         raise InvalidContentError(f"{prepared.filename}: {exc}", code=code) from None
     except ChannelError as exc:

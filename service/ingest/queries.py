@@ -10,7 +10,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session, selectinload
 
-from calibration import spectrum
+from calibration import features
 from service import tables
 
 
@@ -39,7 +39,7 @@ def current_features(run: tables.Run) -> tables.Features | None:
     """The run's features of the current algorithm version, else its newest features row."""
     rows = list(run.features)
     for row in reversed(rows):
-        if row.algorithm_version == spectrum.ALGORITHM_VERSION:
+        if row.algorithm_version == features.ALGORITHM_VERSION:
             return row
     return rows[-1] if rows else None
 

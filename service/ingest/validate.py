@@ -28,7 +28,7 @@ radius R_fw [m]) and ``mains_frequency`` [Hz] resolve from the run metadata, els
 section, else a setting (mains: ``SHIMMYLAB_MAINS_FREQUENCY``, 50 Hz; rim radius: none, unknown); they are
 stored with the run (metadata ``bench``: values and sources).
 
-Suspicious but usable records are stored with the quality flags of ``calibration.spectrum`` (clipping,
+Suspicious but usable records are stored with the quality flags of ``calibration.features`` (clipping,
 non-stationary dominant frequency, low peak-to-floor ratio, ...) plus ``zero_run`` from
 :func:`ingest_flags` (a run of exact zeros: pyuff writes NaN as 0, so a writer's NaN gap looks like this).
 """
@@ -56,7 +56,7 @@ from pydantic import (
     model_validator,
 )
 
-from calibration import spectrum
+from calibration import features
 from calibration.errors import GearFileError
 from calibration.gear import Gear, check_condition, load_gear
 from calibration.parameters import QUANTITIES, canonical_name
@@ -141,14 +141,14 @@ def check_even_spacing(t: np.ndarray, *, abs_tol: float = 0.0, rel_tol: float = 
 
 def min_samples(fs: float) -> int:
     """Fewest samples the feature analysis accepts at ``fs`` [Hz]: 5 Welch segments of 10 s, 50 % overlap."""
-    nperseg = int(round(spectrum.SEGMENT_DURATION * fs))
+    nperseg = int(round(features.SEGMENT_DURATION * fs))
     step = nperseg - nperseg // 2
-    return nperseg + (spectrum.MIN_SEGMENTS - 1) * step
+    return nperseg + (features.MIN_SEGMENTS - 1) * step
 
 
 def min_sampling_rate() -> float:
     """Lowest sampling rate of the analysis band [Hz] (exclusive): twice the top bin, 2 x 60 Hz."""
-    return 2.0 * spectrum.F_MAX
+    return 2.0 * features.F_MAX
 
 
 def check_samples(samples: np.ndarray, fs: float) -> None:
@@ -184,13 +184,13 @@ def check_samples(samples: np.ndarray, fs: float) -> None:
     f_min = min_sampling_rate()
     if not fs > f_min:
         raise InvalidContentError(
-            f"sampling rate {fs:g} Hz is below the analysis band: the features use 0.1-{spectrum.F_MAX:g} Hz, so fs "
+            f"sampling rate {fs:g} Hz is below the analysis band: the features use 0.1-{features.F_MAX:g} Hz, so fs "
             f"must be > {f_min:g} Hz (bench records: 2-25 kHz)", code="fs_below_band")
     need = min_samples(fs)
     if x.size < need:
         raise InvalidContentError(
             f"the record is too short: {x.size / fs:.4g} s ({x.size} samples at {fs:g} Hz); the analysis needs at "
-            f"least {need / fs:.4g} s ({spectrum.MIN_SEGMENTS} Welch segments of {spectrum.SEGMENT_DURATION:g} s with "
+            f"least {need / fs:.4g} s ({features.MIN_SEGMENTS} Welch segments of {features.SEGMENT_DURATION:g} s with "
             "50 % overlap), 180 s recommended (BENCH.md section 5.1)", code="too_short")
     if x[0] == x[-1] and bool(np.all(x == x[0])):
         raise InvalidContentError(f"the record is constant (every sample is {x[0]:g}): nothing to analyse",

@@ -69,10 +69,10 @@ def spectrum_figure(freq: np.ndarray, psd: np.ndarray, *, frequency_hz: float | 
     gear, run, condition : str
         Title parts: gear name, run id/label, test condition (e.g. ``L1 = 0.17 m, V = 10 m/s``).
     lines : sequence of mapping
-        Lines taken out of the record before its features were read (``calibration.lines.Line.to_dict``:
+        Lines taken out of the record before its features were read (``calibration.features.Line.to_dict``:
         frequency_hz [Hz], amplitude [m/s], source), marked by dotted lines.
     bending : mapping, optional
-        Bending-peak features of a lateral channel (``calibration.bending.BendingFeatures.to_dict``: f_b, A_b,
+        Bending-peak features of a lateral channel (``calibration.features.BendingFeatures.to_dict``: f_b, A_b,
         ζ_b [Hz, m/s, -] with their std; BENCH.md 9.3): the peak is marked too and the frequency axis is
         logarithmic (0.1-525 Hz); unavailable ones are stated with their reason.
     """

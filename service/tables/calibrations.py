@@ -44,7 +44,7 @@ class Calibration(Base):
     method: Mapped[str] = mapped_column(String(80))
     posterior: Mapped[bool] = mapped_column(Boolean)
     seed: Mapped[int] = mapped_column(Integer)
-    #: Feature-algorithm version of the features used (``calibration.spectrum.ALGORITHM_VERSION``).
+    #: Feature-algorithm version of the features used (``calibration.features.ALGORITHM_VERSION``).
     feature_algorithm: Mapped[str] = mapped_column(String(50))
     #: Other options (start values, bounds, use_zeta) as given.
     options: Mapped[dict[str, Any]] = mapped_column(JSONType)

@@ -156,7 +156,7 @@ class Run(Base):
     exclusion_reason: Mapped[str | None] = mapped_column(Text)
     exclusion_log: Mapped[list[dict[str, Any]] | None] = mapped_column(JSONType)
     #: Correlation of the run's features from their joint jackknife replicates (migration 0008,
-    #: :func:`calibration.channels.feature_correlation`): ``{"slots": ["1:frequency", ...], "matrix": [[...]]}``
+    #: :func:`calibration.features.feature_correlation`): ``{"slots": ["1:frequency", ...], "matrix": [[...]]}``
     #: (channel number : feature slot; null where unknown). NULL for runs stored before it: independent.
     feature_correlation: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
 
@@ -222,7 +222,7 @@ class RunChannel(Base):
     samples are ``run.samples``; ``sha256`` repeats their hash); every other channel holds its samples here,
     exactly as the file gave them (``dtype``, little-endian, in ``unit``; ``si_scale`` to SI).
 
-    ``features`` (JSON) holds this channel's features as computed by :func:`calibration.channels.measure_channels`
+    ``features`` (JSON) holds this channel's features as computed by :func:`calibration.features.measure_channels`
     (one definition): ``main`` (f_d, A_d, zeta_d with their std, BENCH.md 5; lateral and torsion channels),
     ``bending`` (f_b, A_b, zeta_b, BENCH.md 9.3; lateral only, ``available: false`` with the ``reason``
     when fs is too low), and ``flags`` (``bending_unavailable``, the main-feature flags, ...). Runs stored
@@ -288,7 +288,7 @@ class RunChannel(Base):
 
 
 class Features(Base):
-    """Spectral features of a run (BENCH.md section 5), computed on velocity by ``calibration.spectrum``.
+    """Spectral features of a run (BENCH.md section 5), computed on velocity by ``calibration.features``.
 
     One row per (run, algorithm version, parameters): a new feature algorithm adds rows, it never edits
     old ones. ``zeta`` and ``zeta_std`` are NULL when the peak is unresolved (a tone; BENCH.md 5.2 step 3);
@@ -303,7 +303,7 @@ class Features(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
-    #: ``calibration.spectrum.ALGORITHM_VERSION`` and ``ANALYSIS_PARAMS`` used.
+    #: ``calibration.features.ALGORITHM_VERSION`` and ``ANALYSIS_PARAMS`` used.
     algorithm_version: Mapped[str] = mapped_column(String(50))
     params: Mapped[dict[str, Any]] = mapped_column(JSONType)
     params_sha256: Mapped[str] = mapped_column(String(64))

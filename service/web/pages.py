@@ -24,7 +24,8 @@ from fastapi.templating import Jinja2Templates
 from sqlalchemy import Engine, String, and_, cast, func, select
 from sqlalchemy.orm import Session, selectinload
 
-from calibration import bending, spectrum
+from calibration import features
+from calibration.features import bending
 from service import gears as gear_registry
 from service import tables
 from service.api import calibrations as cal_api
@@ -54,7 +55,7 @@ SORTS = {"id": tables.Run.id, "label": tables.Run.label, "strut": tables.Run.str
          "speed": tables.Run.speed, "load": tables.Run.load, "fd": tables.Features.frequency_hz,
          "ad": tables.Features.amplitude}
 #: Quality flags offered by the runs filter.
-KNOWN_FLAGS = spectrum.FLAGS
+KNOWN_FLAGS = features.FLAGS
 NAV = (("runs", "/runs", "Runs", "reader"), ("upload", "/upload", "Upload", "uploader"),
        ("calibrations", "/calibrations", "Calibrations", "reader"), ("predictions", "/predictions", "Predictions",
                                                                       "reader"),
@@ -240,7 +241,7 @@ def query_runs(session: Session, *, gear: str | None = None, strut_min: float | 
     """One page of runs (``run_summary`` of each) and the number matching: filters [m, m/s], a quality flag
     (``none``: no flag, ``any``: some flag, else that flag), sorted by a column of :data:`SORTS`."""
     R, F = tables.Run, tables.Features
-    joined = select(R.id).outerjoin(F, and_(F.run_id == R.id, F.algorithm_version == spectrum.ALGORITHM_VERSION))
+    joined = select(R.id).outerjoin(F, and_(F.run_id == R.id, F.algorithm_version == features.ALGORITHM_VERSION))
     conds = []
     if gear:
         conds.append(R.gear_id.in_(select(tables.Gear.id).where(tables.Gear.name == gear)))
@@ -304,7 +305,7 @@ POSITION_MEANING = {"lateral": ("z_m", "below the clamp"), "torsion": ("r", "fro
 
 def main_half_band(fd: float | None) -> float | None:
     """Half width B of the main feature band f_d ± B where A_d is integrated [Hz] (BENCH.md section 5.2)."""
-    return max(spectrum.AMPLITUDE_BAND_MIN, spectrum.AMPLITUDE_BAND_REL * fd) if fd is not None else None
+    return max(features.AMPLITUDE_BAND_MIN, features.AMPLITUDE_BAND_REL * fd) if fd is not None else None
 
 
 def bending_half_band(fb: float | None) -> float | None:
@@ -342,8 +343,8 @@ def run_page(request: Request, run_id: int = id_path("run id"), user: WebSession
     channels = [channel_view(c) for c in summary["channels"]]
     primary = next((c for c in channels if c["primary"]), channels[0] if channels else None)
     return render(request, "run.html", user, active="runs", run=summary, channels=channels, primary=primary,
-                  main_band=spectrum.PEAK_BAND, bending_band=bending.BENDING_BAND,
-                  band_min=spectrum.AMPLITUDE_BAND_MIN, band_rel=spectrum.AMPLITUDE_BAND_REL,
+                  main_band=features.PEAK_BAND, bending_band=bending.BENDING_BAND,
+                  band_min=features.AMPLITUDE_BAND_MIN, band_rel=features.AMPLITUDE_BAND_REL,
                   bending_rel=bending.BENDING_AMPLITUDE_REL)
 
 

@@ -1,10 +1,11 @@
 """The sensitivity of a least-squares minimiser to its data: the implicit-function theorem on a fit.
 
 The feature definitions fit five parameters (ln a, f_n, ln zeta, b0, b1) to a few dozen log-PSD bins: the
-main peak of BENCH.md section 5.2 step 2 (:mod:`calibration.spectrum`) and the bending peak of section 9.3
-(:mod:`calibration.bending`). A prediction's uncertainty needs the features' derivatives with respect to
-the coefficients; re-fitting 2p perturbed spectra costs 2p fits, while the minimiser's own sensitivity to
-its data costs one Hessian (:func:`minimiser_sensitivity`) and gives the same first-order change.
+main peak of BENCH.md section 5.2 step 2 (:mod:`calibration.features.peak`) and the bending peak of section
+9.3 (:mod:`calibration.features.bending`). A prediction's uncertainty needs the features' derivatives with
+respect to the coefficients; re-fitting 2p perturbed spectra costs 2p fits, while the minimiser's own
+sensitivity to its data costs one Hessian (:func:`minimiser_sensitivity`) and gives the same first-order
+change.
 """
 
 from __future__ import annotations

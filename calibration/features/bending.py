@@ -53,8 +53,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from calibration import spectrum as sp
-from calibration.lm import minimiser_sensitivity
+from calibration.features import main_peak, peak, welch
+from calibration.features.sensitivity import minimiser_sensitivity
 
 #: Peak search band [Hz] (BENCH.md 9.3).
 BENDING_BAND = (100.0, 500.0)
@@ -175,7 +175,7 @@ def unavailable(reason: str) -> BendingFeatures:
     return BendingFeatures(False, reason, flags=("bending_unavailable",))
 
 
-def bending_bins(df: float = 1.0 / sp.SEGMENT_DURATION) -> np.ndarray:
+def bending_bins(df: float = 1.0 / welch.SEGMENT_DURATION) -> np.ndarray:
     """The Welch bins of the bending spectrum, k df over 95-525 Hz [Hz].
 
     Parameters
@@ -338,10 +338,10 @@ def _pass(f: np.ndarray, lnP: np.ndarray, fc: float, x0: np.ndarray) -> tuple[np
     lo, hi, W = _window(f, fc)
     fw, lw = np.ascontiguousarray(f[lo:hi]), np.ascontiguousarray(lnP[lo:hi])
     if fw.size < 8:
-        raise sp.SpectrumError(f"the bending-fit window {fc - W:.4g}-{fc + W:.4g} Hz holds only {fw.size} bins")
+        raise welch.SpectrumError(f"the bending-fit window {fc - W:.4g}-{fc + W:.4g} Hz holds only {fw.size} bins")
     sw = np.sqrt(_taper(fw, fc, W))
-    lb = np.array([-1e300, fc - W, math.log(sp.ZETA_BOUNDS[0]), -1e300, -1e300])
-    ub = np.array([1e300, fc + W, math.log(sp.ZETA_BOUNDS[1]), float(lw.max()), 1e300])
+    lb = np.array([-1e300, fc - W, math.log(peak.ZETA_BOUNDS[0]), -1e300, -1e300])
+    ub = np.array([1e300, fc + W, math.log(peak.ZETA_BOUNDS[1]), float(lw.max()), 1e300])
     x0 = np.clip(np.asarray(x0, dtype=float), lb, ub)
     x, cost, _ = _lm(x0, fw, lw, sw, float(fc), lb, ub, BENDING_LM_TOL, BENDING_LM_MAX_ITER)
     return x, W, float(cost)
@@ -371,7 +371,7 @@ def _fit(f: np.ndarray, P: np.ndarray, lnP: np.ndarray, fp: float, start: Bendin
             return _fit(f, P, lnP, fc, None)
     n = 1
     while n < BENDING_MAX_PASSES and abs(x[1] - fc) >= BENDING_RECENTRE_TOL:
-        x = sp._recentre(x, fc, float(x[1]))
+        x = peak._recentre(x, fc, float(x[1]))
         fc = float(x[1])
         x, W, cost = _pass(f, lnP, fc, x)
         n += 1
@@ -391,7 +391,7 @@ def _features(f: np.ndarray, P: np.ndarray, start: BendingFit | None
     if hi - lo < 3:
         return math.nan, math.nan, math.nan, None, "the spectrum does not cover the bending band 100-500 Hz"
     if start is None:
-        k, fp, edge = sp._coarse_peak(f, lnP, lo, hi, float(f[1] - f[0]))
+        k, fp, edge = main_peak._coarse_peak(f, lnP, lo, hi, float(f[1] - f[0]))
         if edge:
             return (math.nan, math.nan, math.nan, None,
                     f"no bending peak inside {BENDING_BAND[0]:g}-{BENDING_BAND[1]:g} Hz: the spectrum's maximum "
@@ -401,7 +401,7 @@ def _features(f: np.ndarray, P: np.ndarray, start: BendingFit | None
     fit = _fit(f, P, lnP, fp, start)
     fb = fit.natural_frequency
     B = BENDING_AMPLITUDE_REL * fb
-    amp = math.sqrt(max(sp._band_integral(f, P, fb - B, fb + B), 0.0))
+    amp = math.sqrt(max(main_peak._band_integral(f, P, fb - B, fb + B), 0.0))
     return fb, amp, fit.zeta, fit, None
 
 
@@ -423,9 +423,9 @@ def bending_from_psd(f: Any, P: Any) -> tuple[BendingFeatures, BendingFit | None
     f = np.asarray(f, dtype=float)
     P = np.asarray(P, dtype=float)
     if f.ndim != 1 or P.shape != f.shape or f.size < 3:
-        raise sp.SpectrumError(f"bending_from_psd: f and P must be 1-D of equal length; got {f.shape}, {P.shape}")
+        raise welch.SpectrumError(f"bending_from_psd: f and P must be 1-D of equal length; got {f.shape}, {P.shape}")
     if not (np.all(np.isfinite(P)) and np.all(P > 0)):
-        raise sp.SpectrumError("bending_from_psd: the PSD must be finite and > 0 in every bin", "non_finite")
+        raise welch.SpectrumError("bending_from_psd: the PSD must be finite and > 0 in every bin", "non_finite")
     fb, amp, zeta, fit, reason = _features(f, P, None)
     if reason is not None:
         return unavailable(reason), None
@@ -438,7 +438,7 @@ def sensitivity_applies(f: Any, P: Any, fit: BendingFit) -> bool:
     inside every bound (f_n in the window, zeta in ZETA_BOUNDS, b0 below the window's largest ln P)."""
     if abs(fit.params[1] - fit.centre) >= BENDING_RECENTRE_TOL:
         return False
-    if not sp.fit_inside(fit.params, fit.centre, fit.half_width):
+    if not peak.fit_inside(fit.params, fit.centre, fit.half_width):
         return False
     lo, hi, _ = _window(np.asarray(f, dtype=float), fit.centre)
     top = float(np.log(np.asarray(P, dtype=float)[lo:hi]).max())
@@ -448,7 +448,7 @@ def sensitivity_applies(f: Any, P: Any, fit: BendingFit) -> bool:
 def bending_sensitivity(f: Any, P: Any, dP: Any, fit: BendingFit) -> np.ndarray:
     """First-order change of (f_b, A_b, zeta_b) of :func:`bending_from_psd` when the PSD moves along each
     row of ``dP``, without re-fitting (the prediction's uncertainty path; as
-    :func:`calibration.spectrum.feature_sensitivity`, on the tapered residuals of the fit's window, plus
+    :func:`calibration.features.main_peak.feature_sensitivity`, on the tapered residuals of the fit's window, plus
     the motion of the window with the peak).
 
     Parameters
@@ -481,24 +481,24 @@ def bending_sensitivity(f: Any, P: Any, dP: Any, fit: BendingFit) -> np.ndarray:
         return r, J
 
     x = np.asarray(fit.params, dtype=float)
-    dx = minimiser_sensitivity(resid_jac, x, sw * dP[:, lo:hi] / P[lo:hi], 1e-5 * np.array(sp.X_SCALE))
+    dx = minimiser_sensitivity(resid_jac, x, sw * dP[:, lo:hi] / P[lo:hi], 1e-5 * np.array(peak.X_SCALE))
     # The window follows the peak (re-centring to f_c = f_n) and its taper makes that a smooth first-order
     # effect: with g = d(f_n, ln zeta)/d f_c at a fixed spectrum (two warm passes at f_c +- eps), the fixed
     # point f_c = f_n gives d f_n = dx_fn / (1 - g_fn) and d ln zeta = dx_lnz + g_lnz d f_n.
     eps = 1e-4 * fit.centre
-    ends = [_pass(f, lnP, fit.centre + s * eps, sp._recentre(x, fit.centre, fit.centre + s * eps))[0]
+    ends = [_pass(f, lnP, fit.centre + s * eps, peak._recentre(x, fit.centre, fit.centre + s * eps))[0]
             for s in (1.0, -1.0)]
     g = (ends[0][1:3] - ends[1][1:3]) / (2.0 * eps)
     d_fb = dx[1] / (1.0 - g[0])
     d_lnz = dx[2] + g[1] * d_fb
 
     fb = fit.natural_frequency
-    d_amp = sp.amplitude_sensitivity(f, P, dP, fb, d_fb, BENDING_AMPLITUDE_REL * fb, BENDING_AMPLITUDE_REL)
+    d_amp = main_peak.amplitude_sensitivity(f, P, dP, fb, d_fb, BENDING_AMPLITUDE_REL * fb, BENDING_AMPLITUDE_REL)
     return np.vstack([d_fb, d_amp, math.exp(x[2]) * d_lnz])
 
 
 def _zflags(zeta: float) -> tuple[str, ...]:
-    lo, hi = sp.ZETA_BOUNDS
+    lo, hi = peak.ZETA_BOUNDS
     return ("zeta_at_bound",) if (zeta <= lo * (1 + 1e-6) or zeta >= hi * (1 - 1e-6)) else ()
 
 
@@ -519,18 +519,18 @@ def bending_segments(samples: Any, fs: float, quantity: str = "velocity") -> tup
     (f, periodograms) : tuple of numpy.ndarray
         Bins (K,) [Hz] and periodograms (M, K) [(m/s)^2/Hz].
     """
-    fs = sp._check_fs(fs)
-    quantity = sp._check_quantity(quantity)
+    fs = welch._check_fs(fs)
+    quantity = welch._check_quantity(quantity)
     reason = availability(fs)
     if reason is not None:
-        raise sp.SpectrumError(reason, "sampling_rate")
-    x = sp._check_samples(samples, fs)
-    lay = sp._layout(x.size, fs)
+        raise welch.SpectrumError(reason, "sampling_rate")
+    x = welch._check_samples(samples, fs)
+    lay = welch._layout(x.size, fs)
     df = lay.df
     k0 = int(math.ceil(BENDING_BINS[0] / df - 1e-9))
     k1 = int(math.floor(BENDING_BINS[1] / df + 1e-9))
-    wide = sp._Layout(lay.nperseg, lay.step, lay.n_segments, df, k1)
-    f, segs = sp._periodograms(x, fs, wide)
+    wide = welch._Layout(lay.nperseg, lay.step, lay.n_segments, df, k1)
+    f, segs = welch._periodograms(x, fs, wide)
     f, segs = f[k0 - 1:], np.ascontiguousarray(segs[:, k0 - 1:])
     if quantity != "velocity":
         w2 = (2.0 * np.pi * f) ** 2
@@ -562,10 +562,10 @@ def measure_bending(samples: Any, fs: float, quantity: str = "velocity", *,
     SpectrumError
         The record itself is unusable (empty, non-finite, constant, too short, unknown quantity).
     """
-    fs = sp._check_fs(fs)
+    fs = welch._check_fs(fs)
     reason = availability(fs)
     if reason is not None:
-        sp._check_samples(samples, fs)
+        welch._check_samples(samples, fs)
         return unavailable(reason)
     f, segs = bending_segments(samples, fs, quantity)
     M = segs.shape[0]
@@ -577,16 +577,16 @@ def measure_bending(samples: Any, fs: float, quantity: str = "velocity", *,
     if not feats.available or not uncertainty:
         return feats
     reps = np.array([_features(f, (total - segs[i]) / (M - 1), fit)[:3] for i in range(M)])
-    u_f = max(sp._jackknife_u(reps[:, 0]), BENDING_FLOOR_FREQUENCY)
-    u_a = max(sp._jackknife_u(reps[:, 1]), BENDING_FLOOR_AMPLITUDE_REL * feats.amplitude)
-    u_z = max(sp._jackknife_u(reps[:, 2]), BENDING_FLOOR_ZETA)
+    u_f = max(main_peak._jackknife_u(reps[:, 0]), BENDING_FLOOR_FREQUENCY)
+    u_a = max(main_peak._jackknife_u(reps[:, 1]), BENDING_FLOOR_AMPLITUDE_REL * feats.amplitude)
+    u_z = max(main_peak._jackknife_u(reps[:, 2]), BENDING_FLOOR_ZETA)
     return BendingFeatures(True, None, feats.frequency_hz, u_f, feats.amplitude, u_a, feats.zeta, u_z, feats.flags,
                            replicates=reps)
 
 
 # --------------------------------------------------------------------- expected Welch on the bending bins
 
-def bending_grid(df: float = 1.0 / sp.SEGMENT_DURATION) -> np.ndarray:
+def bending_grid(df: float = 1.0 / welch.SEGMENT_DURATION) -> np.ndarray:
     """Frequencies at which the model PSD is needed for :func:`expected_welch_bending` [Hz].
 
     The lattice j delta, delta = df/16, j = 16 k0 - 128 ... 16 k1 + 128, where k0..k1 are the bending bins:
@@ -599,15 +599,15 @@ def bending_grid(df: float = 1.0 / sp.SEGMENT_DURATION) -> np.ndarray:
     """
     f = bending_bins(df)
     k0 = int(round(f[0] / df))
-    r = sp.KERNEL_OVERSAMPLE * sp.KERNEL_HALF_WIDTH_BINS
-    n = sp.KERNEL_OVERSAMPLE * (f.size - 1) + 2 * r + 1
-    return (sp.KERNEL_OVERSAMPLE * k0 - r + np.arange(n)) * (df / sp.KERNEL_OVERSAMPLE)
+    r = welch.KERNEL_OVERSAMPLE * welch.KERNEL_HALF_WIDTH_BINS
+    n = welch.KERNEL_OVERSAMPLE * (f.size - 1) + 2 * r + 1
+    return (welch.KERNEL_OVERSAMPLE * k0 - r + np.arange(n)) * (df / welch.KERNEL_OVERSAMPLE)
 
 
-def expected_welch_bending(S: Any, df: float = 1.0 / sp.SEGMENT_DURATION) -> np.ndarray:
+def expected_welch_bending(S: Any, df: float = 1.0 / welch.SEGMENT_DURATION) -> np.ndarray:
     """Expected Welch PSD on the bending bins from the model PSD on :func:`bending_grid` (BENCH.md 4 step 2).
 
-    The same sum as :func:`calibration.spectrum.expected_welch`, P(f_k) = sum_m S(f_k - m delta) K_m delta,
+    The same sum as :func:`calibration.features.welch.expected_welch`, P(f_k) = sum_m S(f_k - m delta) K_m delta,
     evaluated as 17 polyphase products (the lattice starts far from 0 Hz, so no |.| folding occurs).
 
     Parameters
@@ -624,17 +624,17 @@ def expected_welch_bending(S: Any, df: float = 1.0 / sp.SEGMENT_DURATION) -> np.
     """
     S = np.asarray(S, dtype=float)
     K = bending_bins(df).size
-    o = sp.KERNEL_OVERSAMPLE
-    G = o * (K - 1) + 2 * o * sp.KERNEL_HALF_WIDTH_BINS + 1
+    o = welch.KERNEL_OVERSAMPLE
+    G = o * (K - 1) + 2 * o * welch.KERNEL_HALF_WIDTH_BINS + 1
     if S.shape[-1] != G:
-        raise sp.SpectrumError(f"expected_welch_bending: the model PSD has {S.shape[-1]} points; expected {G}")
+        raise welch.SpectrumError(f"expected_welch_bending: the model PSD has {S.shape[-1]} points; expected {G}")
     lead = S.shape[:-1]
     S2 = S.reshape(-1, G)
-    pad = np.zeros((S2.shape[0], o * (K + 2 * sp.KERNEL_HALF_WIDTH_BINS)))
+    pad = np.zeros((S2.shape[0], o * (K + 2 * welch.KERNEL_HALF_WIDTH_BINS)))
     pad[:, :G] = S2
-    R = pad.reshape(S2.shape[0], K + 2 * sp.KERNEL_HALF_WIDTH_BINS, o)
-    _, w = sp.hann_kernel_weights(df)
-    Wt = np.zeros((2 * sp.KERNEL_HALF_WIDTH_BINS + 1) * o)
+    R = pad.reshape(S2.shape[0], K + 2 * welch.KERNEL_HALF_WIDTH_BINS, o)
+    _, w = welch.hann_kernel_weights(df)
+    Wt = np.zeros((2 * welch.KERNEL_HALF_WIDTH_BINS + 1) * o)
     Wt[:w.size] = w[::-1]                       # symmetric; t = m + 128
     Wt = Wt.reshape(-1, o)
     out = np.zeros((S2.shape[0], K))

@@ -4,7 +4,7 @@ A run is one test condition measured by one or more channels: ``lateral`` spots 
 clamp, BENCH.md section 3), ``torsion`` spots (r theta' at radius r from the steering axis, BENCH.md 9.3)
 and ``other`` channels (kept, not used by the fit). :func:`measure_channels` checks the channels against
 each other and the strut, then measures the main features (BENCH.md 5) of every lateral and torsion channel
-and the bending-peak features (BENCH.md 9.3, :mod:`calibration.bending`) of every lateral one.
+and the bending-peak features (BENCH.md 9.3, :mod:`calibration.features.bending`) of every lateral one.
 
 Pure functions: the service maps file records to :class:`ChannelRecord` and stores the results.
 """
@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from calibration import bending, spectrum
-from calibration.bending import BendingFeatures
 from calibration.errors import ShimmyError
-from calibration.lines import BenchLines, Conditioning, LineError, clean_record
-from calibration.spectrum import Features
+from calibration.features import bending, main_peak
+from calibration.features.bending import BendingFeatures
+from calibration.features.lines import BenchLines, Conditioning, LineError, clean_record
+from calibration.features.main_peak import Features
 
 #: Channel roles: the two the forward model predicts, and ``other`` (stored only).
 CHANNEL_ROLES = ("lateral", "torsion", "other")
@@ -70,7 +70,7 @@ class ChannelRecord:
 @dataclass(frozen=True)
 class ChannelFeatures:
     """Measured features of one channel: main (lateral and torsion) and bending (lateral only), and what
-    :func:`calibration.lines.clean_record` took out of its record before they were read."""
+    :func:`calibration.features.lines.clean_record` took out of its record before they were read."""
 
     role: str
     position: float | None
@@ -85,7 +85,7 @@ class ChannelFeatures:
 TORSION_MAX_TRACKS = 2.0
 
 
-def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None,
+def check_channels(records: Sequence[ChannelRecord], *, strut_below_clamp: float | None = None,
                    track: float | None = None) -> None:
     """Check a run's channels (bad input is refused): known roles, positions, a common sampling rate and length.
 
@@ -93,8 +93,8 @@ def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | No
     ----------
     records : sequence of ChannelRecord
         The channels (positions [m], fs [Hz]).
-    strut_length : float, optional
-        L1 + L2 [m]: a lateral spot must lie at 0 < z_m <= strut_length (only z_m > 0 is checked without it).
+    strut_below_clamp : float, optional
+        L1 + L2 [m]: a lateral spot must lie at 0 < z_m <= strut_below_clamp (only z_m > 0 is checked without it).
     track : float, optional
         The gear's wheel track D [m]: a torsion spot must lie at 0 < r <= TORSION_MAX_TRACKS D (only r > 0
         is checked without it).
@@ -119,8 +119,9 @@ def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | No
                 raise ChannelError(f"channels[{i}].position: a {rec.role} channel needs its position [m]",
                                    f"channels[{i}].position")
             pos = float(pos)
-            if rec.role == "lateral" and (pos <= 0.0 or (strut_length is not None and pos > strut_length + 1e-12)):
-                top = f"{strut_length:g} m" if strut_length is not None else "the strut length"
+            if rec.role == "lateral" and (pos <= 0.0 or (strut_below_clamp is not None
+                                                        and pos > strut_below_clamp + 1e-12)):
+                top = f"{strut_below_clamp:g} m" if strut_below_clamp is not None else "the strut length"
                 raise ChannelError(f"channels[{i}].position = {pos:g} m lies outside the strut: a lateral spot "
                                    f"must be 0 < z_m <= L1 + L2 = {top} below the clamp", f"channels[{i}].position")
             if rec.role == "torsion" and pos <= 0.0:
@@ -138,12 +139,12 @@ def check_channels(records: Sequence[ChannelRecord], *, strut_length: float | No
                                f"{n0}: all channels of a run must have the same length", f"channels[{i}].samples")
 
 
-def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | None = None,
+def measure_channels(records: Sequence[ChannelRecord], *, strut_below_clamp: float | None = None,
                      uncertainty: bool = True, bench: BenchLines | None = None,
                      track: float | None = None) -> list[ChannelFeatures]:
     """Features of every channel of a run (BENCH.md 5 and 9.3) after :func:`check_channels`.
 
-    Each lateral and torsion record is first cleaned by :func:`calibration.lines.clean_record`: drop-outs,
+    Each lateral and torsion record is first cleaned by :func:`calibration.features.lines.clean_record`: drop-outs,
     drift and deterministic lines (rotation orders, mains, detected lines) out, BENCH.md 11.4; its
     ``conditioning`` says what was taken out.
 
@@ -151,7 +152,7 @@ def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | 
     ----------
     records : sequence of ChannelRecord
         The channels (samples in SI units, fs [Hz], positions [m], optional tacho ``reference``).
-    strut_length : float, optional
+    strut_below_clamp : float, optional
         L1 + L2 [m], for the lateral-position check.
     track : float, optional
         The gear's wheel track D [m], for the torsion-position check.
@@ -171,7 +172,7 @@ def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | 
     ChannelError
         The channels disagree, or a channel's tacho record has no pulses (``field`` names it).
     """
-    check_channels(records, strut_length=strut_length, track=track)
+    check_channels(records, strut_below_clamp=strut_below_clamp, track=track)
     out = []
     for i, rec in enumerate(records):
         if rec.role == "other":
@@ -183,7 +184,7 @@ def measure_channels(records: Sequence[ChannelRecord], *, strut_length: float | 
         except LineError as exc:
             field = exc.field if exc.field.startswith("channels[") else f"channels[{i}].{exc.field}"
             raise ChannelError(f"channels[{i}]: {exc}" if field != exc.field else str(exc), field) from None
-        main = spectrum.measure_features(samples, rec.fs, rec.quantity, uncertainty=uncertainty)
+        main = main_peak.measure_features(samples, rec.fs, rec.quantity, uncertainty=uncertainty)
         bend = (bending.measure_bending(samples, rec.fs, rec.quantity, uncertainty=uncertainty)
                 if rec.role == "lateral" else None)
         out.append(ChannelFeatures(rec.role, None if rec.position is None else float(rec.position), main, bend,
@@ -222,7 +223,7 @@ def feature_correlation(channels: Sequence[ChannelFeatures]) -> np.ndarray:
         columns where a slot has no replicates (``other`` channels, torsion bending slots, unresolved zeta,
         features measured without uncertainty, replicates that do not vary).
     """
-    from calibration.spectrum import _jackknife_u
+    from calibration.features.main_peak import _jackknife_u
 
     cols, stds = [], []
     m = None
