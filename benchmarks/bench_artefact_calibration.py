@@ -7,7 +7,7 @@ The 12 runs of the BENCH.md grid, lateral (z_m = 0.08 m) + torsion (r = 0.05 m),
 the bundled one, are simulated twice on the same noise paths: clean, and with the artefacts of
 ``bench_artefact_features.artefacts`` (rim orders of the rim radii given in turn, wheel orders, mains and
 two harmonics, offset, drift, drop-outs, speed wander and a tacho). Both sets go through
-:func:`calibration.channels.measure_channels` with the bench's lines and are calibrated (all four
+:func:`calibration.features.measure_channels` with the bench's lines and are calibrated (all four
 coefficients, the default start). Printed: each coefficient's estimate, SE and z against the truth for
 both, and the ratio of the SEs (artefacts / clean).
 """
@@ -23,10 +23,9 @@ import numpy as np
 from bench_artefact_features import add_artefact_arguments, artefacts
 
 from calibration.bench import BenchRuns, Channel
-from calibration.channels import ChannelRecord, feature_correlation, measure_channels
+from calibration.features import BenchLines, ChannelRecord, feature_correlation, measure_channels
 from calibration.fit import MeasuredChannels, calibrate
 from calibration.gear import load_gear
-from calibration.lines import BenchLines
 from calibration.synth import synth_run
 
 TRUTH = {"k_lambda": 0.88, "c_theta": 0.31, "C_phi": 3.4, "q": 1.15e-6}
@@ -50,7 +49,7 @@ def scan_sets(gear, seed: int, duration: float, mains: float, radii: list[float]
             ref = meta.get("tacho")
             chans = [ChannelRecord("lateral", Z_M, y[:, 0], meta["fs"], reference=ref),
                      ChannelRecord("torsion", R_T, y[:, 1], meta["fs"], reference=ref)]
-            feats = measure_channels(chans, strut_length=L + gear.params["L2"], bench=bench)
+            feats = measure_channels(chans, strut_below_clamp=L + gear.params["L2"], bench=bench)
             roles, mains_f, bends, corrs, _ = out[kind]
             corrs.append(feature_correlation(feats))
             for cf in feats:

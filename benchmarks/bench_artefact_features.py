@@ -2,7 +2,7 @@
 
 For every seed and condition, :func:`calibration.synth.synth_run` makes a lateral + torsion run twice,
 with and without :class:`calibration.artefacts.Artefacts` (rim and wheel orders, mains and harmonics,
-offset, drift, drop-outs, speed wander, tacho); both go through :func:`calibration.channels.measure_channels`
+offset, drift, drop-outs, speed wander, tacho); both go through :func:`calibration.features.measure_channels`
 with the bench's lines. Printed: per feature, the share of channels within 2 u of the twin, and the
 channels that are not, with the lines taken out.
 
@@ -18,9 +18,8 @@ import time
 import numpy as np
 
 from calibration.artefacts import Artefacts
-from calibration.channels import ChannelRecord, measure_channels
+from calibration.features import BenchLines, ChannelRecord, measure_channels
 from calibration.gear import load_gear
-from calibration.lines import BenchLines
 from calibration.synth import synth_run
 
 CONDITIONS = [(L1, V) for L1 in (0.17, 0.14, 0.11) for V in (5.0, 10.0, 15.0, 20.0)]

@@ -22,9 +22,9 @@ import numpy as np
 import pyuff
 
 from calibration.bench import BenchRuns, _welch_bins, bench_parameters, predict_channels, velocity_psd
+from calibration.features import expected_welch, expected_welch_grid, features_from_psd, measure_features
 from calibration.fit import MeasuredFeatures, calibrate
 from calibration.gear import load_gear
-from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd, measure_features
 
 BENCH = Path(__file__).resolve().parents[1] / "data" / "bench"
 TRUTH = {"k_lambda": 1.0, "c_theta": 0.30, "C_phi": 3.0, "q": 1.0e-6}

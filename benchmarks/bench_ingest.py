@@ -6,7 +6,7 @@ Makes a 180 s x 25 kHz double-precision 58b file (4.5 M samples, 36 MB; syntheti
 by white noise plus a 10 Hz tone and white measurement noise), then measures in the same run:
 
 - **ingest**: ``service.ingest.ingest`` end to end -- size check, sha256 of the bytes, pyuff parse, validation,
-  ``calibration.spectrum.measure_features`` (Welch, peak fit, jackknife, flags), and the one transaction that
+  ``calibration.features.measure_features`` (Welch, peak fit, jackknife, flags), and the one transaction that
   stores the run, its raw samples (one bytea/BLOB) and its features; each repeat stores a new run (the speed
   differs, so the run is new and nothing is skipped by idempotency);
 - **baseline**: the sum of ``pyuff.UFF(path).read_sets(0)``, ``scipy.signal.welch`` with the BENCH.md 5.1

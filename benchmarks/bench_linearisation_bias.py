@@ -5,7 +5,7 @@ Run: ``PYTHONPATH=$PWD nice -n 10 .venv/bin/python benchmarks/bench_linearisatio
 
 For each of the 12 conditions of BENCH.md section 8.3 (L1 = 0.17/0.14/0.11 m x V = 5/10/15/20 m/s, nominal
 truth), ``--seeds`` nonlinear records (calibration.synth, seeded, ``--duration`` s at 2 kHz) are measured with
-calibration.spectrum.measure_features, and their mean features compared with
+calibration.features.measure_features, and their mean features compared with
 
 (a) the linear prediction, calibration.bench.predict_channels (Jacobian at straight rolling), and
 (b) the prediction with A_eq of calibration.linearise (Gaussian statistical linearisation at q),
@@ -42,8 +42,8 @@ L1S = (0.17, 0.14, 0.11)
 def _one(args):
     """Features of one nonlinear record and of its linear twin (same seed)."""
     L1, V, duration, seed = args
+    from calibration.features import measure_features
     from calibration.gear import load_gear
-    from calibration.spectrum import measure_features
     from calibration.synth import nominal_truth, synth_record
 
     g = load_gear("bench-uav")
@@ -91,9 +91,9 @@ def main():
     args = parser.parse_args()
 
     from calibration import bench
+    from calibration.features import expected_welch, expected_welch_grid, features_from_psd
     from calibration.gear import load_gear
     from calibration.linearise import statistical_linearisation
-    from calibration.spectrum import expected_welch, expected_welch_grid, features_from_psd
 
     g = load_gear("bench-uav")
     theta = bench.nominal_coefficients(g, "paper")

@@ -21,10 +21,10 @@ import numpy as np
 import pyuff
 
 from calibration.bench import BenchRuns, bench_parameters
+from calibration.features import measure_features
 from calibration.fit import MeasuredFeatures, calibrate
 from calibration.gear import load_gear
 from calibration.predict import Condition, predict
-from calibration.spectrum import measure_features
 from calibration.stability import modes
 from service.bootstrap import BENCH_DIR
 

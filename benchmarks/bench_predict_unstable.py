@@ -28,10 +28,10 @@ import time
 import numpy as np
 
 from calibration.cycles import limit_cycle_at
+from calibration.features.main_peak import FLOOR_AMPLITUDE_REL, FLOOR_FREQUENCY
 from calibration.fit import CalibrationResult, ParameterEstimate
 from calibration.gear import envelope, load_gear
 from calibration.predict import LIMIT_CYCLE_LOW, Condition, _model_conditions, predict
-from calibration.spectrum import FLOOR_AMPLITUDE_REL, FLOOR_FREQUENCY
 
 SIGMA = np.diag([0.20, 0.02, 0.30]) ** 2  # ln k_lambda, ln c_theta, ln q
 

@@ -13,7 +13,7 @@ calibrates every feature with the statistically linearised forward model (``line
 which removes the linear model's bias of BENCH.md 10.1) on the same records, as the set
 ``all (statistical)``; seeds run without it lack that row.
 Every set's standard errors carry the features' correlation within each run (the sandwich of
-calibration.fit with :func:`calibration.channels.feature_correlation`); the set ``all (independent)`` takes
+calibration.fit with :func:`calibration.features.feature_correlation`); the set ``all (independent)`` takes
 every feature as independent, as the calibration did before (skip it with ``--no-independent``: its
 estimates are the same, only its standard errors differ). ``--sets`` keeps only the named sets.
 

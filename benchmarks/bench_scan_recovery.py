@@ -27,7 +27,7 @@ import numpy as np
 
 import calibration.fit as fit
 from calibration.bench import BenchRuns, Channel, channel_features, predict_channels
-from calibration.channels import ChannelRecord, feature_correlation, measure_channels
+from calibration.features import ChannelRecord, feature_correlation, measure_channels
 from calibration.fit import MeasuredChannels, calibrate
 from calibration.gear import load_gear
 from calibration.synth import synth_run
@@ -47,7 +47,7 @@ def scan_set(gear, truth, seed: int, duration: float, fs: int):
         y, meta = synth_run(gear, L, V, channels=[("lateral", Z_M), ("torsion", R_T)], fs=fs, duration=duration,
                             seed=int(s), truth=truth)
         chans = [ChannelRecord("lateral", Z_M, y[:, 0], fs), ChannelRecord("torsion", R_T, y[:, 1], fs)]
-        feats = measure_channels(chans, strut_length=L + gear.params["L2"])
+        feats = measure_channels(chans, strut_below_clamp=L + gear.params["L2"])
         corrs.append(feature_correlation(feats))
         for cf in feats:
             roles.append(cf.role)

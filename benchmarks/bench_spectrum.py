@@ -1,4 +1,4 @@
-"""Timing of :func:`calibration.spectrum.measure_features` on bench-like records (BENCH.md section 8.5).
+"""Timing of :func:`calibration.features.measure_features` on bench-like records (BENCH.md section 8.5).
 
 Run: ``.venv/bin/python benchmarks/bench_spectrum.py [--repeat N] [--profile]``
 
@@ -16,7 +16,7 @@ import time
 import numpy as np
 import scipy.signal
 
-from calibration.spectrum import measure_features
+from calibration.features import measure_features
 
 
 def bench_psd(f):

@@ -30,7 +30,7 @@ Definition (BENCH.md section 9.3; the choices that section leaves open are fixed
    f_n = f_c), the lowest cost kept. Then re-centre f_c <- f_n, re-express the background and refit
    warm-started until the centre moves < 1e-6 Hz (at most 8 passes): the window is then a smooth
    function of the spectrum, and so are the features (BENCH.md 9.3 warns of jumps between local minima
-   without the taper and the multistart; ``tests/calibration/test_bending.py`` scans 1e-3 steps).
+   without the taper and the multistart; ``tests/calibration/features/test_bending.py`` scans 1e-3 steps).
 4. **Features.** f_b = f_n, zeta_b = zeta, A_b = sqrt(integral of P over f_b +- B), B = 0.02 f_b
    (BENCH.md writes B = 0.02 f_d, the peak's own frequency), trapezoid of the linear interpolant.
 5. **Uncertainties** (BENCH.md 5.3): delete-one-segment jackknife, replicate fits warm-started from the

@@ -441,7 +441,8 @@ def feature_sensitivity(f: Any, P: Any, dP: Any, state: PeakFit | None, resolved
     :func:`calibration.features.peak._cost_hessian`; window held at the fit's), so d f_d = dx_fn and
     d zeta_d = zeta dx_(ln zeta). Unresolved: f_d is the coarse log-parabola peak, differenced. A_d
     (section 5.2 step 3) moves with P and with its band's ends (:func:`amplitude_sensitivity`). Equal to the
-    difference of re-fitted features to first order (``tests/calibration/test_feature_sensitivity.py`` compares them).
+    difference of re-fitted features to first order (``tests/calibration/features/test_feature_sensitivity.py``
+    compares them).
 
     Parameters
     ----------

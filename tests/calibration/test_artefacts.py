@@ -14,8 +14,8 @@ import scipy.signal
 
 from calibration.artefacts import Artefacts
 from calibration.errors import ConditionError
+from calibration.features import welch_psd
 from calibration.model import jacobian
-from calibration.spectrum import welch_psd
 from calibration.synth import condition_parameters, synth_record, synth_run
 
 FS = 2000

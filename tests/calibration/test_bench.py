@@ -7,8 +7,8 @@ import pytest
 import scipy.linalg
 
 from calibration.bench import BenchRuns, bench_parameters, predict_channels, velocity_psd
+from calibration.features import measure_features
 from calibration.model import jacobian
-from calibration.spectrum import measure_features
 from calibration.synth import synth_record
 
 TRUTH = {"k_lambda": 1.0, "c_theta": 0.30, "C_phi": 3.0, "q": 1.0e-6}
@@ -86,7 +86,7 @@ def test_limit_cycles_and_peak_fits_on_threads_equal_the_sequential_ones(bench_g
     """The compiled kernels that release the GIL (ETD2 limit cycle, peak model) give bit-identical spectra and
     features on concurrent threads: the re-extracted prediction and Jacobian rely on it."""
     from calibration.bench import Channel, channel_spectra, limit_cycle_psds, thread_map
-    from calibration.spectrum import features_from_psd
+    from calibration.features import features_from_psd
 
     runs = BenchRuns.from_records(bench_gear, [{"strut_outer_length": L, "speed": 12.0, "load": 250.0,
                                                 "channels": [Channel("lateral", 0.08), Channel("torsion", 0.05)]}
@@ -110,7 +110,7 @@ def test_sibling_fits_started_from_each_other_are_the_cold_fits(bench_gear):
     """Each main peak fit of a run's siblings starts from the previous sibling's fit; every pass ends at its
     minimum, so the features are those of a cold-started fit of the same spectrum to round-off."""
     from calibration.bench import Channel, channel_features, channel_spectra
-    from calibration.spectrum import features_from_psd
+    from calibration.features import features_from_psd
 
     theta = {"k_lambda": 0.85, "c_theta": 0.33, "C_phi": 3.6, "q": 1.3e-6}
     chans = [Channel("lateral", float(z)) for z in np.linspace(0.02, 0.16, 5)] + \

@@ -12,8 +12,8 @@ import pyuff
 
 from calibration.bench import BenchRuns, bench_parameters
 from calibration.errors import ShimmyError
+from calibration.features import measure_features
 from calibration.fit import MeasuredFeatures, calibrate
-from calibration.spectrum import measure_features
 from calibration.stability import modes
 from calibration.synth import synth_record
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from calibration.bench import BenchRuns, Channel
-from calibration.channels import ChannelRecord, measure_channels
+from calibration.features import ChannelRecord, measure_channels
 from calibration.fit import CalibrationError, MeasuredChannels, calibrate, default_vary, select_features
 from calibration.synth import synth_run
 
@@ -21,13 +21,13 @@ GRID = [(L, V) for L in (0.17, 0.11) for V in (5.0, 10.0, 20.0)]
 
 @pytest.fixture(scope="module")
 def scan_items(bench_gear):
-    """The runs and each channel's role, main and bending features (:class:`calibration.spectrum.Features`)."""
+    """The runs and each channel's role, main and bending features (:class:`calibration.features.Features`)."""
     recs, roles, mains, bends = [], [], [], []
     for i, (L, V) in enumerate(GRID):
         y, meta = synth_run(bench_gear, L, V, channels=[("lateral", 0.08), ("torsion", 0.05)], fs=2000,
                             duration=60.0, seed=31337 + i, truth=TRUTH)
         for cf in measure_channels([ChannelRecord("lateral", 0.08, y[:, 0], 2000.0),
-                                    ChannelRecord("torsion", 0.05, y[:, 1], 2000.0)], strut_length=L + 0.08):
+                                    ChannelRecord("torsion", 0.05, y[:, 1], 2000.0)], strut_below_clamp=L + 0.08):
             roles.append(cf.role)
             mains.append(cf.main)
             bends.append(cf.bending)

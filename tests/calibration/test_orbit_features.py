@@ -24,9 +24,9 @@ from calibration.bench import (
     validate_channels,
 )
 from calibration.cycles import orbit_at
+from calibration.features.main_peak import FLOOR_AMPLITUDE_REL, FLOOR_FREQUENCY
 from calibration.fit import CalibrationResult, ParameterEstimate
 from calibration.predict import Condition, _feature_prediction, _names_and_centre, predict
-from calibration.spectrum import FLOOR_AMPLITUDE_REL, FLOOR_FREQUENCY
 
 SIGMA = np.diag([0.20, 0.02, 0.30]) ** 2  # ln k_lambda, ln c_theta, ln q
 

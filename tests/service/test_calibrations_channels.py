@@ -112,7 +112,7 @@ def test_stored_correlation_maps_to_the_channels_the_fit_uses():
     """A run whose channel 2 is `other` (not fitted): the fit's channels 1 and 3 get their own slots."""
     from types import SimpleNamespace
 
-    from calibration.channels import FEATURE_SLOTS
+    from calibration.features import FEATURE_SLOTS
     from service.calibrations import run_correlation
 
     slots = [f"{c}:{f}" for c in (1, 2, 3) for f in FEATURE_SLOTS]

@@ -11,7 +11,7 @@ import re
 import pytest
 from fastapi.testclient import TestClient
 
-from calibration import bending, spectrum
+from calibration import features
 from service.app import create_app
 from service.auth import create_key
 from service.db import make_engine
@@ -83,7 +83,7 @@ def test_multi_channel_run_page_lists_every_channel_with_its_features(env):
         assert _cell(row, "fd") == f"{main['frequency_hz']:.4g} ± {main['frequency_std']:.2g}"
         assert _cell(row, "ad") == f"{main['amplitude']:.3g} ± {main['amplitude_std']:.2g}"
         assert _cell(row, "zd") == f"{main['zeta']:.3g} ± {main['zeta_std']:.2g}"
-        half = max(spectrum.AMPLITUDE_BAND_MIN, spectrum.AMPLITUDE_BAND_REL * main["frequency_hz"])
+        half = max(features.AMPLITUDE_BAND_MIN, features.AMPLITUDE_BAND_REL * main["frequency_hz"])
         assert float(re.search(r'data-main-half-band="([^"]+)"', row).group(1)) == pytest.approx(half)
     assert _cell(rows[1], "position") == "z_m = 0.08 below the clamp"
     assert _cell(rows[2], "position") == "r = 0.05 from the steering axis"
@@ -109,7 +109,7 @@ def test_multi_channel_run_page_lists_every_channel_with_its_features(env):
     # one spectrum view, wired by data attributes (no inline script: the CSP allows none)
     assert page.text.count('data-widget="channel-spectra"') == 1
     assert f'data-run="{run["run_id"]}"' in page.text
-    assert f'data-bending-band="{bending.BENDING_BAND[0]},{bending.BENDING_BAND[1]}"' in page.text
+    assert f'data-bending-band="{features.BENDING_BAND[0]},{features.BENDING_BAND[1]}"' in page.text
     assert not re.search(r"<script(?![^>]*\bsrc=)[^>]*>", page.text)
 
 

@@ -8,7 +8,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from calibration.errors import ConditionError, GearFileError, ShimmyError
-from calibration.spectrum import SpectrumError
+from calibration.features import SpectrumError
 from service.api.deps import get_session
 from service.ingest.errors import FileTooLargeError, InvalidMetadataError, UnsupportedFormatError
 from tests.service.api_support import auth

@@ -12,7 +12,8 @@ import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from calibration import spectrum
+from calibration import features
+from calibration.features import main_peak
 from service import tables
 from service.ingest import (
     FileTooLargeError,
@@ -212,11 +213,11 @@ def test_ingest_stores_run_samples_and_features(engine, good, v, settings):
         assert run.start_time.isoformat().startswith("2025-03-01T09:15:00")
         assert (run.sampling_rate, run.quantity, run.unit, run.source_format) == (FS, "velocity", "m/s", "uff58b")
         feats = run.features[0]
-        assert feats.algorithm_version == spectrum.ALGORITHM_VERSION
-        assert feats.params == json.loads(persistence.canonical_json(spectrum.ANALYSIS_PARAMS))
+        assert feats.algorithm_version == features.ALGORITHM_VERSION
+        assert feats.params == json.loads(persistence.canonical_json(features.ANALYSIS_PARAMS))
         f, p = feats.psd_arrays()
         assert f.size == p.size == feats.psd_n and f[0] == pytest.approx(0.1) and f[-1] == pytest.approx(60.0)
-    direct = spectrum.measure_features(v, FS)
+    direct = features.measure_features(v, FS)
     got = result.summary["features"]
     assert got["frequency_hz"] == direct.frequency_hz and got["amplitude"] == direct.amplitude
     assert abs(got["frequency_hz"] - 10.0) < 0.3
@@ -284,9 +285,9 @@ def test_failure_after_run_insert_leaves_nothing(engine, good, settings, monkeyp
 
 def test_failure_of_the_features_leaves_nothing(engine, good, settings, monkeypatch):
     def bad(*args, **kwargs):
-        raise spectrum.SpectrumError("analysis failed (injected)", "spectrum")
+        raise features.SpectrumError("analysis failed (injected)", "spectrum")
 
-    monkeypatch.setattr(spectrum, "measure_features", bad)
+    monkeypatch.setattr(main_peak, "measure_features", bad)
     with pytest.raises(InvalidContentError, match="injected"):
         ingest(engine, good, META, settings=settings)
     assert row_counts(engine)["runs"] == 0
@@ -356,7 +357,7 @@ def test_other_quantities_converted(engine, tmp_path, v, settings, kind):
     with Session(engine) as session:
         stored, _ = load_samples(session, result.run_id)
     assert np.array_equal(stored, data)  # stored as given, in the file's unit
-    f_vel = spectrum.measure_features(v, FS)
+    f_vel = features.measure_features(v, FS)
     f = s["features"]
     assert abs(f["frequency_hz"] - f_vel.frequency_hz) < 3 * f_vel.frequency_std
     assert f["amplitude"] == pytest.approx(f_vel.amplitude, rel=0.1)

@@ -235,7 +235,7 @@ def test_multi_record_file_without_mapping_or_geometry_is_refused_with_the_listi
 
 
 def test_a_failing_channel_feature_rolls_back_the_whole_run(engine, scan_file, monkeypatch):
-    from calibration import bending
+    from calibration.features import bending
 
     def bad(*args, **kwargs):
         raise RuntimeError("bending failed (injected)")

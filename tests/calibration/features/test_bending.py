@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 
 from calibration.bench import BenchRuns, predict_channels
-from calibration.bending import (
+from calibration.features import (
     BendingFeatures,
     bending_bins,
     bending_from_psd,
     bending_grid,
+    expected_welch,
     expected_welch_bending,
     measure_bending,
 )
-from calibration.spectrum import expected_welch
 from calibration.synth import synth_record
 
 TRUTH = {"k_lambda": 1.0, "c_theta": 0.30, "C_phi": 3.0, "q": 1.0e-6}

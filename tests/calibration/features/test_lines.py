@@ -1,4 +1,5 @@
-"""Lines, drift and drop-outs out of a bench record before its features are read (calibration/lines.py).
+"""Lines, drift and drop-outs out of a bench record before its features are read
+(calibration/features/lines.py).
 
 Records come from the project's generator with bench artefacts (calibration/artefacts.py) and their clean
 twins (the same noise path without them): the features read after cleaning must agree with the twin's
@@ -13,10 +14,17 @@ import numpy as np
 import pytest
 
 from calibration.artefacts import Artefacts
-from calibration.channels import ChannelError, ChannelRecord, measure_channels
+from calibration.features import (
+    BenchLines,
+    ChannelError,
+    ChannelRecord,
+    LineError,
+    clean_record,
+    measure_channels,
+    measure_features,
+    read_tacho,
+)
 from calibration.gear import load_gear
-from calibration.lines import BenchLines, LineError, clean_record, read_tacho
-from calibration.spectrum import measure_features
 from calibration.synth import synth_run
 
 GEAR = load_gear("bench-uav")
@@ -177,7 +185,7 @@ def test_the_bundled_ideal_scan_runs_have_nothing_taken_out():
 
     import pyuff
 
-    folder = Path(__file__).resolve().parents[2] / "data" / "bench" / "scan"
+    folder = Path(__file__).resolve().parents[3] / "data" / "bench" / "scan"
     manifest = json.loads((folder / "manifest.json").read_text())
     found = []
     for run in manifest["runs"]:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from calibration.bench import BenchRuns, Channel, predict_channels
-from calibration.channels import ChannelError, ChannelRecord, check_channels, measure_channels
 from calibration.errors import ConditionError
+from calibration.features import ChannelError, ChannelRecord, check_channels, measure_channels
 from calibration.model import jacobian
 from calibration.synth import synth_record, synth_run
 
@@ -126,10 +126,10 @@ def _rec(role, pos, n=80000, fs=2000.0, seed=0):
 ])
 def test_bad_channels_are_refused_naming_the_field(records, field, words):
     with pytest.raises(ChannelError) as exc:
-        check_channels(records, strut_length=0.17 + 0.08)
+        check_channels(records, strut_below_clamp=0.17 + 0.08)
     assert exc.value.field == field and words in str(exc.value)
     with pytest.raises(ChannelError):
-        measure_channels(records, strut_length=0.17 + 0.08)
+        measure_channels(records, strut_below_clamp=0.17 + 0.08)
 
 
 @pytest.mark.parametrize("channel, words", [
@@ -147,7 +147,7 @@ def test_measure_channels_features_per_role(bench_gear):
     y, _ = synth_run(bench_gear, 0.17, 10.0, fs=2000, duration=40.0, seed=3)
     recs = [ChannelRecord("lateral", 0.08, y[:, 0], 2000.0), ChannelRecord("torsion", 0.05, y[:, 1], 2000.0),
             ChannelRecord("other", None, y[:, 1], 2000.0)]
-    out = measure_channels(recs, strut_length=0.25)
+    out = measure_channels(recs, strut_below_clamp=0.25)
     assert out[0].bending.available and out[0].main.amplitude > 0
     assert out[1].bending is None and out[1].main.amplitude > 100 * out[0].main.amplitude
     assert out[2].main is None and out[2].bending is None

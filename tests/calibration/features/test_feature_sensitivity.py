@@ -1,6 +1,6 @@
 """The prediction's feature uncertainty without re-fitting: fit sensitivities against re-fitted features.
 
-:func:`calibration.spectrum.feature_sensitivity` and :func:`calibration.bending.bending_sensitivity` give the
+:func:`calibration.features.feature_sensitivity` and :func:`calibration.features.bending_sensitivity` give the
 first-order change of the features of a PSD along a direction dP by the implicit-function theorem on the
 peak fit. The reference is the definition itself: the features of P +- eps dP, each fitted from cold, with
 eps large enough that the change dwarfs the fit's re-centring tolerance (1e-4 Hz) yet small enough that
@@ -14,8 +14,9 @@ import math
 import numpy as np
 import pytest
 
-from calibration import bending as bend
-from calibration import spectrum as sp
+from calibration import features
+from calibration.features import bending as bend
+from calibration.features import main_peak
 from calibration.predict import Condition, predict
 from tests.calibration.test_predict import _calibration
 
@@ -26,20 +27,20 @@ def _sdof(f: np.ndarray, fn: float, zeta: float, a: float, floor: float) -> np.n
 
 
 def _main_features(f, P):
-    fd, ad, z, resolved, _, state = sp.features_from_psd(f, P)
+    fd, ad, z, resolved, _, state = features.features_from_psd(f, P)
     return np.array([fd, ad, z]), resolved, state
 
 
 @pytest.mark.parametrize("fn, zeta", [(10.3, 0.03), (14.0, 0.08)])
 def test_main_sensitivity_equals_refitted_difference(fn, zeta):
     f = 0.1 * np.arange(1, 601)
-    base = lambda g, z: sp.expected_welch(f, lambda x: _sdof(x, g, z, 1e-9, 2e-12))  # noqa: E731
+    base = lambda g, z: features.expected_welch(f, lambda x: _sdof(x, g, z, 1e-9, 2e-12))  # noqa: E731
     P = base(fn, zeta)
     # direction: the peak moves up in frequency and widens (what a change of c_theta does)
     dP = (base(fn * 1.001, zeta * 1.01) - base(fn / 1.001, zeta / 1.01)) / 2.0
     v0, resolved, state = _main_features(f, P)
     assert resolved
-    sens = sp.feature_sensitivity(f, P, dP[None, :], state, resolved)[:, 0]
+    sens = features.feature_sensitivity(f, P, dP[None, :], state, resolved)[:, 0]
     eps = 2.0
     ref = (_main_features(f, P + eps * dP)[0] - _main_features(f, P - eps * dP)[0]) / (2 * eps)
     assert sens[0] == pytest.approx(ref[0], rel=0.01)      # d f_d: about 0.01 Hz per unit
@@ -100,9 +101,9 @@ def test_amplitude_sensitivity_is_the_derivative_of_the_band_amplitude(fd):
     dP = 0.1 * P * rng.standard_normal((3, f.size))
     d_fd = np.array([0.0, 0.3, -0.7])
     wide = 0.1 * fd > 0.5
-    sens = sp.amplitude_sensitivity(f, P, dP, fd, d_fd, max(0.5, 0.1 * fd), 0.1 if wide else 0.0)
+    sens = features.amplitude_sensitivity(f, P, dP, fd, d_fd, max(0.5, 0.1 * fd), 0.1 if wide else 0.0)
     eps = 1e-5
-    amp = lambda s, i: sp._amplitude(f, P + s * eps * dP[i], fd + s * eps * d_fd[i])  # noqa: E731
+    amp = lambda s, i: main_peak._amplitude(f, P + s * eps * dP[i], fd + s * eps * d_fd[i])  # noqa: E731
     ref = [(amp(1, i) - amp(-1, i)) / (2 * eps) for i in range(3)]
     np.testing.assert_allclose(sens, ref, rtol=1e-6)
-    assert abs(sens[2]) > 1e-3 * sp._amplitude(f, P, fd)       # the band's motion does change A_d
+    assert abs(sens[2]) > 1e-3 * main_peak._amplitude(f, P, fd)       # the band's motion does change A_d
