@@ -112,7 +112,7 @@ class TachoOut(BaseModel):
 
 
 class ConditioningOut(BaseModel):
-    """What was taken out of a channel's record before its features were read (``calibration.features.lines``)."""
+    """What was taken out of a channel's record before its features were read (``calibration.lines``)."""
 
     lines: list[LineOut] = Field(default_factory=list, description="lines subtracted: rotation orders, mains, "
                                                                    "detected lines")
@@ -648,7 +648,7 @@ def get_channel_spectrum(request: Request, run_id: int = RunId,
                          _principal: Principal = Depends(require_role("reader")),
                          session: Session = Depends(get_session)) -> Any:
     """The channel's velocity PSD as recorded, computed from its stored samples by the feature analysis' own
-    Welch estimate (``calibration.features.welch_psd``, ``calibration.features.bending_segments``), with its
+    Welch estimate (``calibration.spectrum.welch_psd``, ``calibration.bending.bending_segments``), with its
     stored features and the lines taken out of the record before they were read
     (``features.conditioning.lines``); as a PNG the PSD with the dominant peak f_d, the bending peak f_b and
     the lines taken out marked."""
