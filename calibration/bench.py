@@ -10,7 +10,7 @@ A run can carry several channels: ``lateral`` spots read z_m phi' at z_m below t
 (BENCH.md section 3), ``torsion`` spots read r theta' at radius r from the steering axis (BENCH.md 9.3).
 :func:`predict_channels` predicts, for every channel present, the main features (f_d, A_d, zeta_d,
 BENCH.md 5.2) and, for lateral channels, the bending-peak features (f_b, A_b, zeta_b,
-:mod:`calibration.bending`), with the same feature code that measures records.
+:mod:`calibration.features.bending`), with the same feature code that measures records.
 
 The linear step (the state matrix A whose transfer function gives the expected PSD) is one function,
 :func:`linear_system`; its ``linearisation`` argument substitutes another (e.g. an equivalent-linear)
@@ -847,8 +847,8 @@ def predict_channels(gear: Gear, runs: BenchRuns, theta: Mapping[str, Any], vari
 
     Stable runs: the features of the expected Welch estimate of each channel's linear PSD
     (:func:`channel_spectra`, one batched evaluation for all channels). Main features by
-    :func:`calibration.spectrum.features_from_psd`, bending features (lateral channels) by
-    :func:`calibration.bending.bending_from_psd`: the code that measures records. Unstable runs: the main
+    :func:`calibration.features.features_from_psd`, bending features (lateral channels) by
+    :func:`calibration.features.bending_from_psd`: the code that measures records. Unstable runs: the main
     features of the noise-free limit cycle of each channel; no bending features (the limit-cycle record is
     sampled at 1 kHz).
 
@@ -888,8 +888,8 @@ def channel_features(sp: ChannelSpectra, *, bending: bool = True) -> tuple[Predi
     """The features of every channel from its spectra (the second half of :func:`predict_channels`), and the
     stable channels' peak fits, which :func:`feature_derivatives` linearises.
 
-    Stable runs: :func:`calibration.spectrum.features_from_psd` and, with ``bending``, for lateral channels
-    :func:`calibration.bending.bending_from_psd` on ``sp``'s expected spectra. The main peak fit of a channel
+    Stable runs: :func:`calibration.features.features_from_psd` and, with ``bending``, for lateral channels
+    :func:`calibration.features.bending_from_psd` on ``sp``'s expected spectra. The main peak fit of a channel
     with siblings (:func:`sibling_groups`) starts from the previous sibling's fit (``guess``): the same modes,
     so fewer steps to the same polished minimum, the features those of a cold start to round-off. Unstable
     runs: the main features of each channel's noise-free limit cycle (no fit state kept).
@@ -953,7 +953,7 @@ def thread_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int | No
     """``[fn(x) for x in items]`` on up to ``workers`` threads (default: the CPUs, at most :data:`MAX_THREADS`),
     in order. For independent forward evaluations ``fn`` whose time is in compiled kernels that release the GIL
     (the limit-cycle simulation :func:`calibration.simulate._etd2_kernel`, the peak model
-    :func:`calibration.spectrum._model_kernel`)."""
+    :func:`calibration.features.peak._model_kernel`)."""
     n = min(len(items), workers or min(os.cpu_count() or 1, MAX_THREADS))
     if n <= 1:
         return [fn(x) for x in items]
@@ -976,8 +976,8 @@ def feature_derivatives(sp: ChannelSpectra, fits: ChannelFits, perturbed: Channe
 
     The expected spectra are smooth in theta, the features are minimisers of peak fits to them: each
     stable channel's d feature = (fit sensitivity to its spectrum) x (d spectrum), the fit sensitivity by
-    the implicit-function theorem on the centre's fit (:func:`calibration.spectrum.feature_sensitivity`,
-    :func:`calibration.bending.bending_sensitivity`), d spectrum by a forward difference of the expected
+    the implicit-function theorem on the centre's fit (:func:`calibration.features.feature_sensitivity`,
+    :func:`calibration.features.bending_sensitivity`), d spectrum by a forward difference of the expected
     spectra (exact to the step's truncation; no fit noise). The same linearisation as the prediction's
     feature uncertainty (:func:`calibration.predict._linearised_features`).
 
