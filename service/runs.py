@@ -22,7 +22,7 @@ import numpy as np
 from sqlalchemy import Engine, String, and_, cast, func, select
 from sqlalchemy.orm import Session, defer, selectinload
 
-from calibration import spectrum
+from calibration import features
 from service import gears, tables
 from service.db import session_scope
 from service.errors import NotFoundError
@@ -129,7 +129,7 @@ class RunFilter:
         if self.needs_features:
             R, F = tables.Run, tables.Features
             query = query.select_from(R).outerjoin(
-                F, and_(F.run_id == R.id, F.algorithm_version == spectrum.ALGORITHM_VERSION))
+                F, and_(F.run_id == R.id, F.algorithm_version == features.ALGORITHM_VERSION))
         return query
 
 
@@ -291,15 +291,15 @@ class ChannelSpectrum:
 
 def channel_spectrum(session: Session, run_id: int, number: int) -> ChannelSpectrum:
     """Channel ``number`` of run ``run_id`` as recorded: its velocity PSD computed from its stored samples by the
-    feature analysis' own Welch estimate (:func:`calibration.spectrum.welch_psd`; the bending band by
-    :func:`calibration.bending.bending_segments`, averaged, when its bending peak is available)."""
-    from calibration import bending
+    feature analysis' own Welch estimate (:func:`calibration.features.welch_psd`; the bending band by
+    :func:`calibration.features.bending.bending_segments`, averaged, when its bending peak is available)."""
+    from calibration.features import bending
 
     run = load_run(session, run_id)
     ch = run_channel(run, number)
     x = np.asarray(ch.array(), dtype=np.float64) * ch.si_scale
     fs = run.sampling_rate
-    f_main, p_main = spectrum.welch_psd(x, fs, ch.quantity)
+    f_main, p_main = features.welch_psd(x, fs, ch.quantity)
     bend = (ch.features or {}).get("bending") or None
     f_b = p_b = None
     if bend and bend.get("available"):

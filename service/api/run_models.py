@@ -16,7 +16,7 @@ from service.api.types import CountsFirst, Page
 class FeaturesOut(BaseModel):
     """Spectral features of a run (BENCH.md section 5), on velocity."""
 
-    algorithm_version: str = Field(description="feature algorithm (`calibration.spectrum.ALGORITHM_VERSION`)")
+    algorithm_version: str = Field(description="feature algorithm (`calibration.features.ALGORITHM_VERSION`)")
     frequency_hz: float | None = Field(description="dominant frequency f_d [Hz]")
     frequency_std: float | None = Field(description="standard uncertainty of f_d [Hz]; null for an `edge` record")
     amplitude: float | None = Field(description="band-RMS velocity amplitude A_d [m/s]")
@@ -78,7 +78,7 @@ class TachoOut(BaseModel):
 
 
 class ConditioningOut(BaseModel):
-    """What was taken out of a channel's record before its features were read (``calibration.lines``)."""
+    """What was taken out of a channel's record before its features were read (``calibration.features.lines``)."""
 
     lines: list[LineOut] = Field(default_factory=list, description="lines subtracted: rotation orders, mains, "
                                                                    "detected lines")

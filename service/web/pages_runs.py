@@ -12,7 +12,8 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 from sqlalchemy.orm import Session
 
-from calibration import bending, spectrum
+from calibration import features
+from calibration.features import bending
 from service import gears as gear_registry
 from service import runs as run_cases
 from service.api.deps import get_session, get_settings_dep, id_path
@@ -27,7 +28,7 @@ router = APIRouter()
 #: Runs per page of the runs table.
 PAGE_SIZE = 25
 #: Quality flags offered by the runs filter.
-KNOWN_FLAGS = spectrum.FLAGS
+KNOWN_FLAGS = features.FLAGS
 #: The runs table's filters, as its query parameters name them (SI units: m, m/s).
 FILTERS = ("gear", "strut_outer_length_min", "strut_outer_length_max", "speed_min", "speed_max", "flag")
 
@@ -73,7 +74,7 @@ POSITION_MEANING = {"lateral": ("z_m", "below the clamp"), "torsion": ("r", "fro
 
 def main_half_band(fd: float | None) -> float | None:
     """Half width B of the main feature band f_d ± B where A_d is integrated [Hz] (BENCH.md section 5.2)."""
-    return max(spectrum.AMPLITUDE_BAND_MIN, spectrum.AMPLITUDE_BAND_REL * fd) if fd is not None else None
+    return max(features.AMPLITUDE_BAND_MIN, features.AMPLITUDE_BAND_REL * fd) if fd is not None else None
 
 
 def bending_half_band(fb: float | None) -> float | None:
@@ -109,8 +110,8 @@ def run_page(request: Request, run_id: int = id_path("run id"), user: WebSession
     channels = [channel_view(c) for c in summary["channels"]]
     primary = next((c for c in channels if c["primary"]), channels[0] if channels else None)
     return render(request, "run.html", user, active="runs", run=summary, channels=channels, primary=primary,
-                  main_band=spectrum.PEAK_BAND, bending_band=bending.BENDING_BAND,
-                  band_min=spectrum.AMPLITUDE_BAND_MIN, band_rel=spectrum.AMPLITUDE_BAND_REL,
+                  main_band=features.PEAK_BAND, bending_band=bending.BENDING_BAND,
+                  band_min=features.AMPLITUDE_BAND_MIN, band_rel=features.AMPLITUDE_BAND_REL,
                   bending_rel=bending.BENDING_AMPLITUDE_REL)
 
 
