@@ -8,7 +8,7 @@ The optional ``[envelope]`` section declares the range of conditions the gear de
 (strut outer-cylinder length L1, speed, load, tyre pressure); :func:`envelope` completes it with defaults derived
 from the geometry and :func:`check_condition` lists the violations of a condition. The operating conditions'
 nominal values, ``[envelope]`` ranges and ``[bench]`` properties are bounded by the one table of physical bounds,
-:data:`calibration.parameters.BOUNDS`.
+:data:`calibration.quantities.BOUNDS`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from calibration.errors import GearFileError
-from calibration.parameters import BOUNDS, QUANTITIES
+from calibration.quantities import BOUNDS, QUANTITIES
 
 #: Directory of the bundled gear files: ``data/gears`` of the project, installed as package data of the
 #: resource package ``shimmylab_data`` (an installed package is a directory on disk: no zip imports).
@@ -55,7 +55,7 @@ _POS = 0.0
 
 
 def _bounded(section: str, quantity: str, meaning: str, hint: str, *, lo_inclusive: bool = False) -> Key:
-    """The key of a quantity with physical bounds (:data:`calibration.parameters.BOUNDS`): a value <= 0 (< 0 with
+    """The key of a quantity with physical bounds (:data:`calibration.quantities.BOUNDS`): a value <= 0 (< 0 with
     ``lo_inclusive``, where 0 means an open lower bound) is not physical, and one outside the bounds is refused as
     implausible (the wrong unit, or no such gear)."""
     bounds = BOUNDS[quantity]
@@ -128,7 +128,7 @@ BENCH_SCHEMA: dict[str, Key] = {
 
 #: Optional ``[envelope]`` section: the valid range ``[lo, hi]`` of each condition quantity, inclusive (a lower
 #: bound of 0 excludes 0: every one of them must be > 0 in the model), within the physical bounds
-#: (:data:`calibration.parameters.BOUNDS`). Where a key is not given, :func:`envelope` derives a default (its
+#: (:data:`calibration.quantities.BOUNDS`). Where a key is not given, :func:`envelope` derives a default (its
 #: docstring states the rules).
 ENVELOPE_SCHEMA: dict[str, Key] = {
     "strut_outer_length": _bounded("envelope", "strut_outer_length", "strut outer-cylinder length L1", "m",
@@ -683,7 +683,7 @@ def envelope(gear: Gear) -> Envelope:
       of Eq. (12), (2.8 - 0.8 p)(1 - 2.25 F_zi / (k_vi R)) w, vanishes at rated pressure
       (k_vi = (0.813 - 0.024) k_v, Eq. 14), and never below the nominal load.
 
-    A default's upper bound is at most the quantity's physical bound (:data:`calibration.parameters.BOUNDS`; the
+    A default's upper bound is at most the quantity's physical bound (:data:`calibration.quantities.BOUNDS`; the
     rule says so where it applies), so that the envelope lies within the model's domain.
 
     Returns
@@ -804,7 +804,7 @@ CONDITION_KEY: dict[str, str] = {"strut_outer_length": "L1", "speed": "speed", "
 
 def physical_range(field_name: str) -> Range:
     """The physical bounds of a condition field, whatever the envelope: its row of the one bounds table,
-    :data:`calibration.parameters.BOUNDS` (the gear file's nominal value obeys the same bounds).
+    :data:`calibration.quantities.BOUNDS` (the gear file's nominal value obeys the same bounds).
 
     Parameters
     ----------
