@@ -19,7 +19,7 @@ from scipy import optimize
 from calibration.errors import ConditionError, GearFileError
 from calibration.gear import Gear
 from calibration.hopf.defining import G_TOL, _eig_distance, _hopf_eval, _newton, _tangent, _unit
-from calibration.hopf.plane import HopfError, ParameterPlane, _torsional_fraction
+from calibration.hopf.plane import HopfError, ParameterPlane, _torsional_fraction, sign_change_edges
 from calibration.parameters import parameter_unit
 from calibration.stability import LABELS, LATERAL, TORSIONAL
 
@@ -187,42 +187,23 @@ def _edge_seeds(plane: ParameterPlane, nx: int, ny: int) -> tuple[np.ndarray, ..
     (m,)), the interpolated eigenvalues (m,), the pairs on the grid (ny, nx, 3) and the two scan cells
     (m, 2) each edge belongs to (-1 outside).
     """
-    sx = np.linspace(0.0, 1.0, nx)
-    sy = np.linspace(0.0, 1.0, ny)
-    SX, SY = np.meshgrid(sx, sy)
-    pts = np.column_stack([SX.ravel(), SY.ravel()])
-    P = plane.pairs(pts).reshape(ny, nx, 3)
+    sx, sy, P = plane.grid_pairs(nx, ny)
     guesses = []
     cells = []
     normals = []
     cvals = []
     refs = []
-    for axis in (1, 0):      # edges along x (axis 1 of the grid), then along y
-        a = P[:, :-1] if axis == 1 else P[:-1, :]
-        b = P[:, 1:] if axis == 1 else P[1:, :]
-        A = a.reshape(-1, 3)
-        B = b.reshape(-1, 3)
-        dist = np.abs(A[:, :, None] - B[:, None, :])
-        dist = np.where(np.isnan(dist), np.inf, dist)
-        k = np.argmin(dist, axis=2)
-        Bm = np.take_along_axis(B, k, axis=1)
+    for axis, A, Bm, e_idx, j_idx, iy, ix in sign_change_edges(P):   # edges along x, then along y
         ra, rb = A.real, Bm.real
-        hit = np.isfinite(ra) & np.isfinite(rb) & ((ra < 0) != (rb < 0))
-        e_idx, j_idx = np.nonzero(hit)
-        if axis == 1:
-            iy, ix = np.unravel_index(e_idx, (ny, nx - 1))
-            p0 = np.column_stack([sx[ix], sy[iy]])
+        p0 = np.column_stack([sx[ix], sy[iy]])
+        if axis == 1:       # edge (iy, ix)-(iy, ix+1): cells (iy-1, ix) and (iy, ix)
             d = np.array([sx[1] - sx[0], 0.0])
             nrm = np.array([0.0, 1.0, 0.0])
-        else:
-            iy, ix = np.unravel_index(e_idx, (ny - 1, nx))
-            p0 = np.column_stack([sx[ix], sy[iy]])
-            d = np.array([0.0, sy[1] - sy[0]])
-            nrm = np.array([1.0, 0.0, 0.0])
-        if axis == 1:       # edge (iy, ix)-(iy, ix+1): cells (iy-1, ix) and (iy, ix)
             cell_a = np.where(iy >= 1, (iy - 1) * (nx - 1) + ix, -1)
             cell_b = np.where(iy <= ny - 2, iy * (nx - 1) + ix, -1)
         else:               # edge (iy, ix)-(iy+1, ix): cells (iy, ix-1) and (iy, ix)
+            d = np.array([0.0, sy[1] - sy[0]])
+            nrm = np.array([1.0, 0.0, 0.0])
             cell_a = np.where(ix >= 1, iy * (nx - 1) + ix - 1, -1)
             cell_b = np.where(ix <= nx - 2, iy * (nx - 1) + ix, -1)
         cells.append(np.column_stack([cell_a, cell_b]))

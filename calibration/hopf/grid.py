@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from calibration.gear import Gear
-from calibration.hopf.plane import ParameterPlane
+from calibration.hopf.plane import ParameterPlane, sign_change_edges
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,29 +64,13 @@ def hopf_points_grid(gear: Gear, x: tuple[str, float, float], y: tuple[str, floa
     t0 = time.perf_counter()
     plane = ParameterPlane(gear, [x, y], variant, conditions)
     nx, ny = (n, n) if isinstance(n, int) else n
-    sx = np.linspace(0.0, 1.0, nx)
-    sy = np.linspace(0.0, 1.0, ny)
-    SX, SY = np.meshgrid(sx, sy)
-    P = plane.pairs(np.column_stack([SX.ravel(), SY.ravel()])).reshape(ny, nx, 3)
+    sx, sy, P = plane.grid_pairs(nx, ny)
     a_list, b_list, la_list = [], [], []
-    for axis in (1, 0):
-        a = P[:, :-1] if axis == 1 else P[:-1, :]
-        b = P[:, 1:] if axis == 1 else P[1:, :]
-        A = a.reshape(-1, 3)
-        B = b.reshape(-1, 3)
-        dist = np.abs(A[:, :, None] - B[:, None, :])
-        dist = np.where(np.isnan(dist), np.inf, dist)
-        k = np.argmin(dist, axis=2)
-        Bm = np.take_along_axis(B, k, axis=1)
-        hit = np.isfinite(A.real) & np.isfinite(Bm.real) & ((A.real < 0) != (Bm.real < 0))
-        e_idx, j_idx = np.nonzero(hit)
+    for axis, A, _, e_idx, j_idx, iy, ix in sign_change_edges(P):
+        p0 = np.column_stack([sx[ix], sy[iy]])
         if axis == 1:
-            iy, ix = np.unravel_index(e_idx, (ny, nx - 1))
-            p0 = np.column_stack([sx[ix], sy[iy]])
             p1 = np.column_stack([sx[ix + 1], sy[iy]])
         else:
-            iy, ix = np.unravel_index(e_idx, (ny - 1, nx))
-            p0 = np.column_stack([sx[ix], sy[iy]])
             p1 = np.column_stack([sx[ix], sy[iy + 1]])
         a_list.append(p0)
         b_list.append(p1)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -178,6 +178,40 @@ class ParameterPlane:
         """Oscillatory eigenvalues [1/s] (Im > 0 members, by frequency, NaN-padded) (n, 3) at scaled points
         ``s`` [-]."""
         return _pairs_of(np.linalg.eigvals(self.jacobians(s)))
+
+    def grid_pairs(self, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pairs (:meth:`pairs`) on the ``nx`` by ``ny`` grid of the box: the grid's scaled coordinates
+        ``sx`` (nx,) and ``sy`` (ny,) [-] and the pairs (ny, nx, 3) [1/s]."""
+        sx = np.linspace(0.0, 1.0, nx)
+        sy = np.linspace(0.0, 1.0, ny)
+        SX, SY = np.meshgrid(sx, sy)
+        return sx, sy, self.pairs(np.column_stack([SX.ravel(), SY.ravel()])).reshape(ny, nx, 3)
+
+
+def sign_change_edges(P: np.ndarray) -> Iterator[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                       np.ndarray, np.ndarray]]:
+    """The grid edges on which a matched pair's real part changes sign: the edges along x (axis 1 of the
+    grid), then those along y (axis 0).
+
+    ``P`` holds the pairs (ny, nx, 3) [1/s] of :meth:`ParameterPlane.grid_pairs`; those at an edge's two ends
+    are matched by nearest eigenvalue. Yields per axis ``(axis, A, Bm, e_idx, j_idx, iy, ix)``: the pairs at the edges' first
+    ends A (E, 3), the matched pairs at their second ends Bm (E, 3), the sign changes as edge indices
+    ``e_idx`` and pair indices ``j_idx``, and the grid node (``iy``, ``ix``) of each change's first end.
+    """
+    ny, nx, _ = P.shape
+    for axis in (1, 0):
+        a = P[:, :-1] if axis == 1 else P[:-1, :]
+        b = P[:, 1:] if axis == 1 else P[1:, :]
+        A = a.reshape(-1, 3)
+        B = b.reshape(-1, 3)
+        dist = np.abs(A[:, :, None] - B[:, None, :])
+        dist = np.where(np.isnan(dist), np.inf, dist)
+        k = np.argmin(dist, axis=2)
+        Bm = np.take_along_axis(B, k, axis=1)
+        hit = np.isfinite(A.real) & np.isfinite(Bm.real) & ((A.real < 0) != (Bm.real < 0))
+        e_idx, j_idx = np.nonzero(hit)
+        iy, ix = np.unravel_index(e_idx, (ny, nx - 1) if axis == 1 else (ny - 1, nx))
+        yield axis, A, Bm, e_idx, j_idx, iy, ix
 
 
 def _pairs_of(eig: np.ndarray) -> np.ndarray:
