@@ -13,6 +13,8 @@ tables too.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from importlib import resources
 from pathlib import Path
 
@@ -52,41 +54,35 @@ def alembic_config(url: str | None = None, *, engine: Engine | None = None) -> C
     return cfg
 
 
-def _engine_for(url: str | None, engine: Engine | None) -> tuple[Engine, bool]:
+@contextmanager
+def _engine_of(url: str | None, engine: Engine | None) -> Iterator[Engine]:
+    """``engine``, or a new engine of ``url`` that is disposed of afterwards."""
     if engine is not None:
-        return engine, False
-    return make_engine(url), True
+        yield engine
+        return
+    eng = make_engine(url)
+    try:
+        yield eng
+    finally:
+        eng.dispose()
 
 
 def upgrade(url: str | None = None, revision: str = "head", *, engine: Engine | None = None) -> None:
     """Apply migrations up to ``revision`` (default the newest)."""
-    eng, owned = _engine_for(url, engine)
-    try:
+    with _engine_of(url, engine) as eng:
         command.upgrade(alembic_config(engine=eng), revision)
-    finally:
-        if owned:
-            eng.dispose()
 
 
 def downgrade(url: str | None = None, revision: str = "-1", *, engine: Engine | None = None) -> None:
     """Revert migrations down to ``revision`` (``base`` removes every table of the schema)."""
-    eng, owned = _engine_for(url, engine)
-    try:
+    with _engine_of(url, engine) as eng:
         command.downgrade(alembic_config(engine=eng), revision)
-    finally:
-        if owned:
-            eng.dispose()
 
 
 def current(url: str | None = None, *, engine: Engine | None = None) -> str | None:
     """The database's current revision, or None for a database without migrations applied."""
-    eng, owned = _engine_for(url, engine)
-    try:
-        with eng.connect() as conn:
-            return MigrationContext.configure(conn).get_current_revision()
-    finally:
-        if owned:
-            eng.dispose()
+    with _engine_of(url, engine) as eng, eng.connect() as conn:
+        return MigrationContext.configure(conn).get_current_revision()
 
 
 def head() -> str:
