@@ -83,6 +83,17 @@ def _number(name: str, value: Any, lo: float | None = None, hi: float | None = N
     return v
 
 
+
+def _interval(name: str, value: Any, unit: str) -> tuple[float, float]:
+    """``value`` as a finite interval (min, max) with 0 < min <= max [``unit``]; otherwise ConditionError."""
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConditionError(f"artefacts {name} = {value!r}: expected (min, max) [{unit}]") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo <= hi):
+        raise ConditionError(f"artefacts {name} = {value!r}: expected 0 < min <= max")
+    return lo, hi
+
 @dataclass(frozen=True)
 class Artefacts:
     """The artefacts of a real bench record (BENCH.md section 11), every one off by default.
@@ -169,25 +180,11 @@ class Artefacts:
         s(self, "offset", _number("offset", self.offset))
         s(self, "drift", _number("drift", self.drift))
         s(self, "dropout_rate", _number("dropout_rate", self.dropout_rate, 0.0))
-        try:
-            lo, hi = (float(v) for v in self.dropout_duration)
-        except (TypeError, ValueError):
-            raise ConditionError(f"artefacts dropout_duration = {self.dropout_duration!r}: expected "
-                                 "(min, max) [s]") from None
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo <= hi):
-            raise ConditionError(f"artefacts dropout_duration = {self.dropout_duration!r}: expected 0 < min <= max")
-        s(self, "dropout_duration", (lo, hi))
+        s(self, "dropout_duration", _interval("dropout_duration", self.dropout_duration, "s"))
         s(self, "dropout_level", _number("dropout_level", self.dropout_level, 0.0))
         s(self, "dropout_hold_fraction", _number("dropout_hold_fraction", self.dropout_hold_fraction, 0.0, 1.0))
         s(self, "speed_wander", _number("speed_wander", self.speed_wander, 0.0, 0.1))
-        try:
-            flo, fhi = (float(v) for v in self.speed_wander_band)
-        except (TypeError, ValueError):
-            raise ConditionError(f"artefacts speed_wander_band = {self.speed_wander_band!r}: expected "
-                                 "(min, max) [Hz]") from None
-        if not (math.isfinite(flo) and math.isfinite(fhi) and 0.0 < flo <= fhi):
-            raise ConditionError(f"artefacts speed_wander_band = {self.speed_wander_band!r}: expected 0 < min <= max")
-        s(self, "speed_wander_band", (flo, fhi))
+        s(self, "speed_wander_band", _interval("speed_wander_band", self.speed_wander_band, "Hz"))
         s(self, "tacho", bool(self.tacho))
         s(self, "tacho_speed_bias", _number("tacho_speed_bias", self.tacho_speed_bias, -0.5, 0.5))
         s(self, "tacho_level", _number("tacho_level", self.tacho_level))
