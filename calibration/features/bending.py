@@ -94,7 +94,7 @@ BENDING_PARAMS: dict[str, Any] = {
 
 
 @dataclass(frozen=True)
-class BendingFit:
+class BendingFit(peak.PeakParameters):
     """State of a bending-peak fit: window centre f_c [Hz], half width W [Hz], parameters
     (ln a, f_n [Hz], ln zeta, b0, b1) about f_c, passes done, final cost."""
 
@@ -103,16 +103,6 @@ class BendingFit:
     params: tuple[float, ...]
     n_passes: int
     cost: float
-
-    @property
-    def natural_frequency(self) -> float:
-        """f_n [Hz]."""
-        return self.params[1]
-
-    @property
-    def zeta(self) -> float:
-        """zeta [-]."""
-        return math.exp(self.params[2])
 
     def model(self, f: Any) -> np.ndarray:
         """The fitted M(f) [(m/s)^2/Hz] at frequencies ``f`` [Hz]."""

@@ -66,8 +66,25 @@ RESOLVED_WIDTH_BINS = 0.5
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(QUADRATURE_POINTS)
 
 
+class PeakParameters:
+    """f_n and zeta of a fit whose ``params`` are (ln a, f_n [Hz], ln zeta, b0, b1): the main peak's
+    (:class:`PeakFit`) and the bending peak's (:class:`calibration.features.bending.BendingFit`)."""
+
+    params: tuple[float, ...]
+
+    @property
+    def natural_frequency(self) -> float:
+        """Fitted f_n [Hz]."""
+        return self.params[1]
+
+    @property
+    def zeta(self) -> float:
+        """Fitted zeta [-]."""
+        return math.exp(self.params[2])
+
+
 @dataclass(frozen=True)
-class PeakFit:
+class PeakFit(PeakParameters):
     """State of a peak fit (BENCH.md section 5.2 step 2); the ``start`` of a warm-started fit.
 
     Attributes
@@ -106,16 +123,6 @@ class PeakFit:
     n_bins: int
     df: float
     passes: tuple = field(default=(), compare=False, repr=False)
-
-    @property
-    def natural_frequency(self) -> float:
-        """Fitted f_n [Hz]."""
-        return self.params[1]
-
-    @property
-    def zeta(self) -> float:
-        """Fitted zeta [-]."""
-        return math.exp(self.params[2])
 
     @property
     def resolved(self) -> bool:
