@@ -42,7 +42,7 @@ from typing import Any
 import lmfit
 import numpy as np
 
-from calibration._numbers import finite_or_none
+from calibration._numbers import plain
 from calibration.bench import (
     BenchRuns,
     ChannelFits,
@@ -282,7 +282,8 @@ class _Problem:
             label = table.labels[c]
             if label is None:   # unlabelled channels: their 1-based place in the run
                 label = int(np.sum(table.run[:c] == k)) + 1
-            out.append({"run": _clean(self.runs.ids[k] if k < len(self.runs.ids) else k), "channel": _clean(label),
+            out.append({"run": plain(self.runs.ids[k] if k < len(self.runs.ids) else k, finite=True),
+                        "channel": plain(label, finite=True),
                         "role": table.role[c], "feature": str(names[c, j]), "reason": self.measured.reason(c, j)})
         return out
 
@@ -384,7 +385,7 @@ class CalibrationResult:
     def to_dict(self) -> dict:
         """JSON-serialisable form (NaN -> None)."""
         d = asdict(self)
-        return _clean(d)
+        return plain(d, finite=True)
 
     def log_covariance(self) -> np.ndarray | None:
         """Covariance of the fitted internal parameters (ln theta for positive ones), order of :attr:`parameters`."""
@@ -395,18 +396,6 @@ class CalibrationResult:
         out = dict(self.fixed)
         out.update({k: v.value for k, v in self.parameters.items()})
         return out
-
-
-def _clean(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float):
-        return finite_or_none(x)
-    return x
 
 
 def calibrate(gear: Gear, runs: BenchRuns, measured: MeasuredFeatures | MeasuredChannels, *,

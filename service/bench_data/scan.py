@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration._numbers import plain
 from calibration.artefacts import Artefacts
 from calibration.gear import Gear, load_gear
 from service.bench_data.files import UFF_DIRECTION, sha256_file, write_json, write_uff_sets
@@ -85,19 +86,6 @@ def write_uff_scan(path: str | Path, samples: np.ndarray, fs: float, geometry: d
             "orddenom_spec_data_type": 0, "z_axis_spec_data_type": 0,
             "data": data, "x": np.arange(data.size) / float(fs)})
     write_uff_sets(path, sets)
-
-
-def _jsonable(value: Any) -> Any:
-    """``value`` with numpy scalars and arrays as plain JSON numbers and lists."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = DEFAULT_FS,
@@ -197,7 +185,7 @@ def write_scan_dataset(out_dir: str | Path, *, seed: int = SCAN_SEED, fs: int = 
             "sha256": sha256_file(out / name)})
         if art is not None:
             runs[-1].update({"rim_radius": art.rim_radius, "mains_frequency": art.mains_frequency,
-                             "artefacts": _jsonable(meta["artefacts"])})
+                             "artefacts": plain(meta["artefacts"])})
         if progress is not None:
             progress(i + 1, len(table), rid)
     manifest: dict[str, Any] = {

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration._numbers import plain
 from calibration.fit import CalibrationResult, ParameterEstimate
 from calibration.gear import load_gear
 from calibration.hopf import critical_speeds
@@ -57,33 +58,18 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 
-def _plain(x: Any) -> Any:
-    """JSON-ready (numpy scalars and arrays to Python, NaN kept as NaN)."""
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, complex):
-        return [x.real, x.imag]
-    return x
-
-
 def run_case(name: str) -> Any:
     """The outputs of case ``name`` as plain JSON values."""
     kind, a = CASES[name]
     if kind == "predict":
         L1, V, load = a["cond"]
         cal = calibration(a.get("variant", "paper"))
-        return _plain(predict(load_gear("bench-uav"), cal, Condition(L1, V, load), features=a["features"],
+        return plain(predict(load_gear("bench-uav"), cal, Condition(L1, V, load), features=a["features"],
                               uncertainty=a.get("uncertainty", "linearised")))
     if kind == "critical":
         found = critical_speeds(load_gear(a["gear"]), a["range"], samples=a["samples"], lyapunov=False,
                                 strut_outer_length=a["strut_outer_length"], load=a["load"])
-        return _plain([c.to_dict() for c in found])
+        return plain([c.to_dict() for c in found])
     gear, cal = load_gear("bench-uav"), calibration()
     x, y = ("speed", 5.0, 20.0), ("strut_outer_length", 0.11, 0.17)
     from calibration.map_band import map_overrides
@@ -92,7 +78,7 @@ def run_case(name: str) -> Any:
                          **map_overrides(cal.values(), x, y))
     band = boundary_band(gear, cal, x, y, nx=a["nx"], ny=a["ny"], n_samples=a["samples"], load=a["load"],
                          estimate=smap)  # as the API: the map at the calibrated values reused
-    return _plain({"map": smap.to_dict(), "band": band.to_dict()})
+    return plain({"map": smap.to_dict(), "band": band.to_dict()})
 
 
 if __name__ == "__main__":
