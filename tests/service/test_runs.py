@@ -7,13 +7,11 @@ from __future__ import annotations
 import pytest
 
 from service import runs
-from service.db import make_engine, session_scope
+from service.db import session_scope
 from service.errors import NotFoundError
-from service.gears import register_bundled
-from service.ingest import ingest
-from service.migrate import upgrade
 from service.plots.spectrum import spectrum_title
 from service.runs import ChannelNotFoundError, RunFilter, RunNotFoundError
+from tests.service.db_support import bundled_sqlite, ingest_conditions
 from tests.service.records import dataset, velocity, write_uff
 
 #: (label, L1 [m], V [m/s]) of the stored runs, in id order.
@@ -23,14 +21,8 @@ CONDITIONS = [("A", 0.12, 5.0), ("B", 0.15, 5.0), ("C", 0.15, 10.0), ("D", 0.17,
 @pytest.fixture(scope="module")
 def stored(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("runs")
-    url = f"sqlite:///{tmp / 'runs.db'}"
-    upgrade(url)
-    engine = make_engine(url)
-    register_bundled(engine)
-    record = write_uff(tmp / "run.uff", [dataset(velocity(4))])
-    ids = {label: ingest(engine, record, {"gear": "bench-uav", "label": label, "strut_outer_length": length,
-                                          "speed": speed}).run_id
-           for label, length, speed in CONDITIONS}
+    _, engine = bundled_sqlite(tmp, "runs.db")
+    ids = ingest_conditions(engine, write_uff(tmp / "run.uff", [dataset(velocity(4))]), CONDITIONS)
     yield engine, ids
     engine.dispose()
 

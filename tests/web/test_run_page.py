@@ -9,18 +9,12 @@ import html
 import re
 
 import pytest
-from fastapi.testclient import TestClient
 
 from calibration import features
-from service.app import create_app
-from service.auth import create_key
-from service.db import make_engine
-from service.gears import register_bundled
 from service.ingest import ingest
-from service.migrate import upgrade
-from service.settings import Settings
+from tests.service.db_support import bundled_sqlite
 from tests.service.records import dataset, velocity, write_uff
-from tests.web.test_session import sign_in
+from tests.web.web_support import signed_in_client
 
 META = {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 5.0}
 #: Three records at 1000 Hz: too slow a rate for the bending band (the lateral channel says why).
@@ -31,19 +25,13 @@ MAPPING = [{"record": 1, "role": "lateral", "position": 0.08}, {"record": 2, "ro
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("runpage")
-    url = f"sqlite:///{tmp / 'web.db'}"
-    upgrade(url)
-    engine = make_engine(url)
-    register_bundled(engine)
+    url, engine = bundled_sqlite(tmp)
     scan = write_uff(tmp / "scan.uff", [dataset(velocity(1), node=1), dataset(velocity(2, f0=11.0), node=2),
                                         dataset(velocity(3), node=3)])
     single = write_uff(tmp / "single.uff", [dataset(velocity(4))])
     runs = {"scan": ingest(engine, scan, {**META, "channels": MAPPING}).summary,
             "single": ingest(engine, single, META).summary}
-    key = create_key(engine, role="reader").key
-    app = create_app(Settings(database_url=url, rate_limit_per_minute=0, api_key_cache_s=0.0), engine=engine)
-    with TestClient(app, base_url="http://testserver") as client:
-        sign_in(client, key)
+    with signed_in_client(engine, url) as client:
         yield client, runs
     engine.dispose()
 

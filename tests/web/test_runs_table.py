@@ -8,17 +8,10 @@ from __future__ import annotations
 import re
 
 import pytest
-from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.auth import create_key
-from service.db import make_engine
-from service.gears import register_bundled
-from service.ingest import ingest
-from service.migrate import upgrade
-from service.settings import Settings
+from tests.service.db_support import bundled_sqlite, ingest_conditions
 from tests.service.records import dataset, velocity, write_uff
-from tests.web.test_session import sign_in
+from tests.web.web_support import signed_in_client
 
 #: (label, L1 [m], V [m/s]) of the stored runs, in id order.
 CONDITIONS = [("A", 0.12, 5.0), ("B", 0.15, 9.0), ("C", 0.17, 7.0)]
@@ -27,17 +20,9 @@ CONDITIONS = [("A", 0.12, 5.0), ("B", 0.15, 9.0), ("C", 0.17, 7.0)]
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("runstable")
-    url = f"sqlite:///{tmp / 'web.db'}"
-    upgrade(url)
-    engine = make_engine(url)
-    register_bundled(engine)
-    record = write_uff(tmp / "run.uff", [dataset(velocity(5))])
-    for label, length, speed in CONDITIONS:
-        ingest(engine, record, {"gear": "bench-uav", "label": label, "strut_outer_length": length, "speed": speed})
-    key = create_key(engine, role="reader").key
-    app = create_app(Settings(database_url=url, rate_limit_per_minute=0, api_key_cache_s=0.0), engine=engine)
-    with TestClient(app, base_url="http://testserver") as c:
-        sign_in(c, key)
+    url, engine = bundled_sqlite(tmp)
+    ingest_conditions(engine, write_uff(tmp / "run.uff", [dataset(velocity(5))]), CONDITIONS)
+    with signed_in_client(engine, url) as c:
         yield c
     engine.dispose()
 
