@@ -25,10 +25,8 @@ from calibration.bench import (
 )
 from calibration.cycles import orbit_at
 from calibration.features.main_peak import FLOOR_AMPLITUDE_REL, FLOOR_FREQUENCY
-from calibration.fit import CalibrationResult, ParameterEstimate
 from calibration.predict import Condition, _feature_prediction, _names_and_centre, predict
-
-SIGMA = np.diag([0.20, 0.02, 0.30]) ** 2  # ln k_lambda, ln c_theta, ln q
+from tests.calibration.prediction_cases import calibration as _calibration
 
 
 def _two_channels(gear, L1: float, speed: float, load: float) -> BenchRuns:
@@ -44,15 +42,6 @@ def _orbit(gear, two: BenchRuns, theta):
     v = float(two.speed[0])
     return orbit_at(gear, v, (0.25 * v, 4.0 * v), strut_outer_length=float(two.strut_outer_length[0]), fast=True,
                     **kw)
-
-
-def _calibration() -> CalibrationResult:
-    est = {n: ParameterEstimate(v, v * math.sqrt(SIGMA[i, i]), v, v / 10, v * 10, True)
-           for i, (n, v) in enumerate((("k_lambda", 1.0), ("c_theta", 0.30), ("q", 1.0e-6)))}
-    return CalibrationResult(parameters=est, correlation={}, chisqr=0.0, redchi=1.0, aic=0.0, bic=0.0, ndata=36,
-                             nvarys=3, nfev=0, success=True, message="", residuals=[], warnings=[],
-                             identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
-                             covariance=SIGMA.tolist())
 
 
 @pytest.mark.parametrize(("L1", "speed"), [(0.131, 12.0), (0.12, 15.0)])

@@ -14,22 +14,13 @@ import numpy as np
 import pytest
 
 from calibration.bench import calibrated_overrides
-from calibration.fit import CalibrationResult, ParameterEstimate
 from calibration.hopf import critical_speeds
 from calibration.predict import Condition, _names_and_centre, _theta, crossing_samples, parameter_samples, predict
+from tests.calibration.prediction_cases import SIGMA  # ln k_lambda, ln c_theta, ln q
+from tests.calibration.prediction_cases import calibration as _calibration
 
 # A condition of the bench gear with two shimmy crossings in 0.75-12 m/s (load 120 N, L1 0.125 m).
 COND = Condition(strut_outer_length=0.125, speed=3.0, load=120.0)
-SIGMA = np.diag([0.20, 0.02, 0.30]) ** 2  # ln k_lambda, ln c_theta, ln q
-
-
-def _calibration() -> CalibrationResult:
-    est = {n: ParameterEstimate(v, v * math.sqrt(SIGMA[i, i]), v, v / 10, v * 10, True)
-           for i, (n, v) in enumerate((("k_lambda", 1.0), ("c_theta", 0.30), ("q", 1.0e-6)))}
-    return CalibrationResult(parameters=est, correlation={}, chisqr=0.0, redchi=1.0, aic=0.0, bic=0.0, ndata=36,
-                             nvarys=3, nfev=0, success=True, message="", residuals=[], warnings=[],
-                             identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
-                             covariance=SIGMA.tolist())
 
 
 def _resolved(gear, cal, x, target, window):
