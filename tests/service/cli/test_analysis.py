@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from calibration.hopf import critical_speeds
 from service.cli import app
+from tests.service.cli.cli_support import assert_one_clear_error
 
 
 def invoke(*args: str):
@@ -94,8 +95,4 @@ def test_map_json_and_picture(tmp_path):
     ("map", "--nx", "1"),
 ])
 def test_bad_input_one_clear_line(args):
-    out = run(*args)
-    assert out.returncode != 0
-    assert "Traceback" not in out.stderr
-    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), out.stderr
+    assert_one_clear_error(run(*args))

@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from calibration.gear import load_gear, strut_stiffness
+from tests.service.cli.cli_support import assert_one_clear_error
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
@@ -71,11 +72,7 @@ def test_human_readable_default():
     ("stiffness", "--strut-outer-length", "0"),
 ])
 def test_bad_input_one_clear_line(args):
-    out = run(*args)
-    assert out.returncode != 0
-    assert "Traceback" not in out.stderr
-    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), out.stderr
+    assert_one_clear_error(run(*args))
 
 
 def test_help_keeps_units_in_brackets():

@@ -288,11 +288,16 @@ def test_corrupt_header(tmp_path, v):
     assert exc.value.code == "corrupt"
 
 
-def test_not_uff_named_uff(tmp_path):
-    (tmp_path / "x.uff").write_text("hello\n")
+@pytest.mark.parametrize(("name", "text", "code", "named"), [
+    pytest.param("x.uff", "hello\n", "corrupt", "", id="not-uff-named-uff"),
+    pytest.param("x.csv", "t,v\n0,1\n0.001,abc\n", "corrupt", "", id="text-not-numbers"),
+    pytest.param("x.csv", "t,vx,vy\n0,1,2\n0.001,1,2\n", "columns", "vx", id="text-too-many-columns"),
+])
+def test_unreadable_text(tmp_path, name, text, code, named):
+    (tmp_path / name).write_text(text)
     with pytest.raises(InvalidContentError) as exc:
-        read_record(tmp_path / "x.uff")
-    assert exc.value.code == "corrupt"
+        read_record(tmp_path / name)
+    assert exc.value.code == code and named in str(exc.value)
 
 
 def test_binary_non_uff_is_unsupported(tmp_path):
@@ -300,20 +305,6 @@ def test_binary_non_uff_is_unsupported(tmp_path):
     with pytest.raises(UnsupportedFormatError) as exc:
         read_record(tmp_path / "x.wav")
     assert exc.value.kind == "unsupported_format" and error_status(exc.value) == (415, "unsupported_format")
-
-
-def test_text_not_numbers(tmp_path):
-    (tmp_path / "x.csv").write_text("t,v\n0,1\n0.001,abc\n")
-    with pytest.raises(InvalidContentError) as exc:
-        read_record(tmp_path / "x.csv")
-    assert exc.value.code == "corrupt"
-
-
-def test_text_too_many_columns(tmp_path):
-    (tmp_path / "x.csv").write_text("t,vx,vy\n0,1,2\n0.001,1,2\n")
-    with pytest.raises(InvalidContentError) as exc:
-        read_record(tmp_path / "x.csv")
-    assert exc.value.code == "columns" and "vx" in str(exc.value)
 
 
 def test_binary_retried_through_fix_58b(tmp_path, v, monkeypatch):

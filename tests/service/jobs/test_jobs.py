@@ -124,22 +124,27 @@ def test_job_that_died_after_its_calibration_is_finished_not_refitted(jobs_engin
     assert len(_calibrations(jobs_engine)) == 1
 
 
-def test_data_errors_fail_at_once_transient_errors_retry(jobs_engine, jobs_settings, monkeypatch):
-    bad = create_job(jobs_engine, {"gear": "bench-uav", "runs": [1], "vary": list(FAST_VARY)})
-    assert run_calibration_job(jobs_engine, bad, settings=jobs_settings) == "failed"
-    job = get_job(jobs_engine, bad)
-    assert "cannot determine" in job.error and job.calibration_id is not None  # a failed calibration row
-
+def _fail_the_first_run(monkeypatch, message: str) -> None:
+    """The job's first calibration run raises ConnectionError(``message``), a transient error; the later ones run."""
     calls = {"n": 0}
     real = run_calibration
 
     def flaky(*args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 1:
-            raise ConnectionError("database went away")
+            raise ConnectionError(message)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(RUN, flaky)
+
+
+def test_data_errors_fail_at_once_transient_errors_retry(jobs_engine, jobs_settings, monkeypatch):
+    bad = create_job(jobs_engine, {"gear": "bench-uav", "runs": [1], "vary": list(FAST_VARY)})
+    assert run_calibration_job(jobs_engine, bad, settings=jobs_settings) == "failed"
+    job = get_job(jobs_engine, bad)
+    assert "cannot determine" in job.error and job.calibration_id is not None  # a failed calibration row
+
+    _fail_the_first_run(monkeypatch, "database went away")
     job_id = create_job(jobs_engine, FAST)
     with pytest.raises(ConnectionError):
         run_calibration_job(jobs_engine, job_id, settings=jobs_settings, final_attempt=False)
@@ -283,16 +288,7 @@ def test_in_process_runner_resumes_a_killed_job_first_once_its_lease_expires(job
 @pytest.mark.parametrize("backend", ["sqlite"])
 def test_in_process_runner_end_to_end_with_retry(jobs_engine, jobs_url, monkeypatch):
     settings = fast_settings(jobs_url, job_retries=1)
-    real = run_calibration
-    calls = {"n": 0}
-
-    def flaky(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 1:
-            raise ConnectionError("transient")
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(RUN, flaky)
+    _fail_the_first_run(monkeypatch, "transient")
     runner = InProcessRunner(jobs_engine, settings).start()
     try:
         job_id = submit_job(jobs_engine, runner, FAST)
