@@ -22,7 +22,6 @@ from calibration.cycles import (
     solve_cycle,
 )
 from calibration.errors import ShimmyError
-from calibration.gear import load_gear
 from calibration.hopf import critical_speeds
 from calibration.simulate import simulate
 
@@ -152,13 +151,15 @@ def test_normal_form_decay_inside_growth_beyond_and_ramp_down_hysteresis():
 
 
 @pytest.fixture(scope="module")
-def paper():
-    return load_gear("paper-nlg")
+def paper(paper_gear):
+    """The session's paper gear (``tests/conftest.py``) under this module's short name."""
+    return paper_gear
 
 
 @pytest.fixture(scope="module")
-def bench():
-    return load_gear("bench-uav")
+def bench(bench_gear):
+    """The session's bench gear (``tests/conftest.py``) under this module's short name."""
+    return bench_gear
 
 
 def _hopfs(gear, **cond):
@@ -390,15 +391,21 @@ def test_limit_cycle_at_a_condition_is_the_branch_landing_there(bench):
         limit_cycle_at(bench, 40.0, (2.25, 36.0), load=150.0)
 
 
-def test_prediction_at_an_unstable_condition_reports_the_limit_cycle(bench):
+def _k_lambda_calibration():
+    """A calibration of k_lambda alone: 1.0 with a variance 0.01 of its logarithm."""
     from calibration.fit import CalibrationResult, ParameterEstimate
-    from calibration.predict import Condition, predict
 
     est = {"k_lambda": ParameterEstimate(1.0, 0.1, 1.0, 0.1, 10.0, True)}
-    cal = CalibrationResult(parameters=est, correlation={}, chisqr=0.0, redchi=1.0, aic=0.0, bic=0.0, ndata=10,
-                            nvarys=1, nfev=0, success=True, message="", residuals=[], warnings=[],
-                            identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
-                            covariance=[[0.01]])
+    return CalibrationResult(parameters=est, correlation={}, chisqr=0.0, redchi=1.0, aic=0.0, bic=0.0, ndata=10,
+                             nvarys=1, nfev=0, success=True, message="", residuals=[], warnings=[],
+                             identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
+                             covariance=[[0.01]])
+
+
+def test_prediction_at_an_unstable_condition_reports_the_limit_cycle(bench):
+    from calibration.predict import Condition, predict
+
+    cal = _k_lambda_calibration()
     out = predict(bench, cal, Condition(strut_outer_length=0.17, speed=9.0, load=150.0), features=False,
                   n_samples=20, limit_cycle=True)
     assert out["stable"] is False
@@ -435,14 +442,9 @@ def test_prediction_finds_the_branch_of_a_hopf_point_below_its_speed_range(bench
     """Bench gear at L1 0.15 m, 200 N, 5 m/s: the torsional pair goes unstable at 1.06 m/s, below the critical
     speeds' range (1.25, 20) m/s; the prediction's limit cycle is that branch's orbit at 5 m/s: theta 0.177840 rad
     and period 0.107722 s in a 60 s noise-free simulation (ETD2 at 0.25 and 0.125 ms, Richardson-extrapolated)."""
-    from calibration.fit import CalibrationResult, ParameterEstimate
     from calibration.predict import Condition, predict
 
-    est = {"k_lambda": ParameterEstimate(1.0, 0.1, 1.0, 0.1, 10.0, True)}
-    cal = CalibrationResult(parameters=est, correlation={}, chisqr=0.0, redchi=1.0, aic=0.0, bic=0.0, ndata=10,
-                            nvarys=1, nfev=0, success=True, message="", residuals=[], warnings=[],
-                            identifiability={}, method="least_squares", variant="paper", fixed={}, wall_time=0.0,
-                            covariance=[[0.01]])
+    cal = _k_lambda_calibration()
     out = predict(bench, cal, Condition(strut_outer_length=0.15, speed=5.0, load=200.0), features=False,
                   n_samples=20, limit_cycle=True)
     assert out["stable"] is False and out["critical_speeds"] == []
