@@ -194,9 +194,9 @@ def sign_change_edges(P: np.ndarray) -> Iterator[tuple[int, np.ndarray, np.ndarr
     grid), then those along y (axis 0).
 
     ``P`` holds the pairs (ny, nx, 3) [1/s] of :meth:`ParameterPlane.grid_pairs`; those at an edge's two ends
-    are matched by nearest eigenvalue. Yields per axis ``(axis, A, Bm, e_idx, j_idx, iy, ix)``: the pairs at the edges' first
-    ends A (E, 3), the matched pairs at their second ends Bm (E, 3), the sign changes as edge indices
-    ``e_idx`` and pair indices ``j_idx``, and the grid node (``iy``, ``ix``) of each change's first end.
+    are matched by nearest eigenvalue. Yields per axis ``(axis, A, Bm, e_idx, j_idx, iy, ix)``: the pairs at
+    the edges' first ends A (E, 3), the matched pairs at their second ends Bm (E, 3), the sign changes as edge
+    indices ``e_idx`` and pair indices ``j_idx``, and the grid node (``iy``, ``ix``) of each change's first end.
     """
     ny, nx, _ = P.shape
     for axis in (1, 0):
