@@ -67,7 +67,7 @@ def test_lists_and_forms_derive_nothing_from_the_gears(make_app, keys, monkeypat
         def refuse(*_a: object, **_k: object) -> None:
             raise AssertionError("a list derived a gear's quantities")
 
-        monkeypatch.setattr("service.gears.derived", refuse)
+        monkeypatch.setattr("service.gears.describe.derived", refuse)
         monkeypatch.setattr("calibration.stability.modes", refuse)
         r = c.get("/api/v1/gears")
         assert r.status_code == 200 and r.json()["total"] == 3, r.text
