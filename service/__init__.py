@@ -9,7 +9,7 @@ It holds no physics: every model evaluation, feature and fit is :mod:`calibratio
   ``readers.py`` the dispatcher, ``channels.py`` record-to-role mapping and geometry,
   ``validate.py`` the upload-metadata model and checks, ``preparation.py`` everything before the write,
   ``persistence.py`` the one write transaction, ``manifest.py`` bench directories, ``queries.py`` reading runs.
-- ``gears.py`` the gear registry; ``exclusions.py`` excluding runs; ``calibrations.py`` the calibration request
+- ``gears/`` the gear registry; ``exclusions.py`` excluding runs; ``calibrations.py`` the calibration request
   model, run selection, stored calibrations; ``bench_data/`` writing synthetic datasets; ``bootstrap.py`` the
   first start; ``client.py`` the typed Python client of the REST API (its answers ``client_answers.py``, its wire
   format ``client_http.py``); ``tables_export.py`` the table columns shared by the client's DataFrames and the
