@@ -30,6 +30,7 @@ from service.api.types import Page
 from service.calibrations import CalibrationRequest
 from service.jobs import QueueUnavailableError
 from service.jobs.requests import start_calibration
+from service.tables import CalibrationStatus
 
 router = APIRouter(tags=["calibrations"])
 
@@ -66,7 +67,7 @@ class CalibrationSummary(BaseModel):
     gear: str
     gear_version: int | None = Field(None, description="the version of the gear file the runs were measured against")
     gear_sha256: str | None = Field(None, description="sha256 of that gear file [hex]")
-    status: Literal["succeeded", "failed", "skipped"] = Field(description="outcome of the fit")
+    status: CalibrationStatus = Field(description="outcome of the fit")
     variant: str
     varied: list[str] = Field(description="fitted parameter names")
     method: str
@@ -160,7 +161,7 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
             responses=error_responses(401, 403, 422))
 def list_calibrations(gear: str | None = Query(None, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
                                               description="gear name"),
-                      status: Literal["succeeded", "failed", "skipped"] | None = Query(None, description="outcome"),
+                      status: CalibrationStatus | None = Query(None, description="outcome"),
                       limit: int = Query(50, ge=1, le=500, description="page size [-]"),
                       offset: int = offset_query("calibrations to skip [-]"),
                       _principal: Principal = Depends(require_role("reader")),

@@ -27,6 +27,7 @@ from service.api.types import Page
 from service.gears import NAME_PATTERN
 from service.jobs import Dispatcher, make_dispatcher
 from service.jobs.requests import cancel_job_for, job_detail, job_page
+from service.tables import JobStatus
 
 
 @asynccontextmanager
@@ -65,7 +66,7 @@ class JobOut(BaseModel):
     kind: Literal["calibration", "recalibration"] = Field(
         description="`calibration` (on demand) or `recalibration` (scheduled; `skipped` without new runs)")
     gear: str = Field(description="gear name")
-    status: Literal["queued", "running", "succeeded", "failed", "skipped"] = Field(description="job state")
+    status: JobStatus = Field(description="job state")
     calibration_id: int | None = Field(description="the calibration the job produced (when finished)")
     error: str | None = Field(description="why it failed (or the last transient error while retrying)")
     attempts: int = Field(description="attempts started so far [-]")
@@ -101,7 +102,7 @@ def get_job(job_id: int = id_path("job id"),
 
 @router.get("/jobs", response_model=JobPage, summary="List jobs", responses=error_responses(401, 403, 422))
 def list_jobs(gear: str | None = Query(None, max_length=200, pattern=f"^{NAME_PATTERN}$", description="gear name"),
-              status: Literal["queued", "running", "succeeded", "failed", "skipped"] | None = Query(
+              status: JobStatus | None = Query(
                   None, description="job state"),
               kind: Literal["calibration", "recalibration"] | None = Query(None, description="job kind"),
               limit: int = Query(50, ge=1, le=500, description="page size [-]"),

@@ -18,12 +18,12 @@ from sqlalchemy.orm import Session
 from service.calibrations import CalibrationRequest, select_runs
 from service.db import is_sqlite, session_scope
 from service.errors import ConflictError, ForbiddenError, NotFoundError, ServiceError, TooManyError
-from service.tables import Job, utcnow
+from service.tables import JOB_STATUSES, Job, utcnow
 
 #: Job kinds, final and active states.
 KINDS = ("calibration", "recalibration")
-FINAL = ("succeeded", "failed", "skipped")
-ACTIVE = ("queued", "running")
+ACTIVE = JOB_STATUSES[:2]
+FINAL = JOB_STATUSES[2:]
 #: Who asked for a job (the calibration's ``trigger`` prefix).
 SOURCES = ("api", "schedule", "bootstrap", "cli")
 #: Keys of payloads written by earlier versions that the request no longer has (they were always null).

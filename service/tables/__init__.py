@@ -20,11 +20,12 @@ Modules, one per group of tables (every class is importable from here, e.g. ``ta
 from service.common import UTCDateTime, utcnow
 from service.tables.access import ApiKey, RevokedSession
 from service.tables.base import NAMING_CONVENTION, Base, JSONType
-from service.tables.calibrations import Calibration, CalibrationRun
-from service.tables.jobs import Job, Schedule, Worker
+from service.tables.calibrations import CALIBRATION_STATUSES, Calibration, CalibrationRun, CalibrationStatus
+from service.tables.jobs import JOB_STATUSES, Job, JobStatus, Schedule, Worker
 from service.tables.runs import Features, Gear, RawSamples, Run, RunChannel
 
 __all__ = [
-    "NAMING_CONVENTION", "ApiKey", "Base", "Calibration", "CalibrationRun", "Features", "Gear", "JSONType", "Job",
-    "RawSamples", "RevokedSession", "Run", "RunChannel", "Schedule", "UTCDateTime", "Worker", "utcnow",
+    "CALIBRATION_STATUSES", "JOB_STATUSES", "NAMING_CONVENTION", "ApiKey", "Base", "Calibration", "CalibrationRun",
+    "CalibrationStatus", "Features", "Gear", "JSONType", "Job", "JobStatus", "RawSamples", "RevokedSession", "Run",
+    "RunChannel", "Schedule", "UTCDateTime", "Worker", "utcnow",
 ]

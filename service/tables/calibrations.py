@@ -7,13 +7,17 @@ with the feature row each contributed.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal, get_args
 
 from sqlalchemy import Boolean, CheckConstraint, Double, ForeignKey, Index, Integer, String, Text
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from service.common import UTCDateTime, utcnow
 from service.tables.base import Base, JSONType
+
+#: The outcomes of a calibration, the one spelling (the table's CHECK and the API's models).
+CalibrationStatus = Literal["succeeded", "failed", "skipped"]
+CALIBRATION_STATUSES: tuple[str, ...] = get_args(CalibrationStatus)
 
 
 class Calibration(Base):
@@ -27,7 +31,7 @@ class Calibration(Base):
 
     __tablename__ = "calibrations"
     __table_args__ = (
-        CheckConstraint("status IN ('succeeded', 'failed', 'skipped')", name="status"),
+        CheckConstraint(f"status IN ({', '.join(map(repr, CALIBRATION_STATUSES))})", name="status"),
         Index("ix_calibrations_gear_status", "gear_name", "status", "id"),
     )
 

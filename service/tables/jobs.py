@@ -8,13 +8,17 @@ is edited, a worker's heartbeat is refreshed.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal, get_args
 
 from sqlalchemy import BigInteger, Boolean, CheckConstraint, ForeignKey, Integer, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.common import UTCDateTime, utcnow
 from service.tables.base import Base, JSONType
+
+#: The states of a job, the one spelling (the table's CHECK, the API's models, the job queue's ACTIVE/FINAL).
+JobStatus = Literal["queued", "running", "succeeded", "failed", "skipped"]
+JOB_STATUSES: tuple[str, ...] = get_args(JobStatus)
 
 
 class Job(Base):
@@ -26,7 +30,7 @@ class Job(Base):
 
     __tablename__ = "jobs"
     __table_args__ = (
-        CheckConstraint("status IN ('queued', 'running', 'succeeded', 'failed', 'skipped')", name="status"),
+        CheckConstraint(f"status IN ({', '.join(map(repr, JOB_STATUSES))})", name="status"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
