@@ -26,11 +26,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_api_predictions import prepare  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
 
-from service.api import predictions  # noqa: E402
-from service.api._cache import CalibrationStore  # noqa: E402
-from service.api.budget import run_bounded, warm_up  # noqa: E402
+from service import predictions  # noqa: E402
+from service.api.predictions import PredictionQuery  # noqa: E402
 from service.app import create_app  # noqa: E402
+from service.compute_limit import run_bounded, warm_up  # noqa: E402
 from service.db import make_engine  # noqa: E402
+from service.prediction_cache import CalibrationStore  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
 
@@ -50,10 +51,10 @@ def run(url: str) -> None:
     loaded = CalibrationStore(engine, settings).resolve("bench-uav", "latest")
     src = predictions.Source(loaded.gear, loaded.gear_version, str(loaded.id), loaded)
 
-    def q(L: float) -> predictions.PredictionQuery:
-        return predictions.PredictionQuery(gear="bench-uav", strut_outer_length=L, speed=12, load=70, features=False)
+    def q(L: float) -> predictions.Point:
+        return PredictionQuery(gear="bench-uav", strut_outer_length=L, speed=12, load=70, features=False).point()
 
-    body = predictions._compute(src, "bench-uav", q(0.13), "linearised", False, False)
+    body = predictions.compute(src, "bench-uav", q(0.13), "linearised", False, False)
     mats = np.random.default_rng(0).standard_normal((100, 6, 6))
 
     def eig(_: int) -> None:
@@ -63,11 +64,11 @@ def run(url: str) -> None:
     base = median_ms(eig, 50) / 100
     raw = {"gear": "bench-uav", "strut_outer_length": "0.125", "speed": "12", "features": "false"}
     rows = {
-        "query model (pydantic)": median_ms(lambda i: predictions.PredictionQuery.model_validate(raw), 300),
-        "envelope + domain check": median_ms(lambda i: predictions.check_envelope(loaded.gear, q(0.13), False), 300),
+        "query model (pydantic)": median_ms(lambda i: PredictionQuery.model_validate(raw), 300),
+        "envelope + domain check": median_ms(lambda i: predictions.check_point(loaded.gear, q(0.13), False), 300),
         "budget dispatch (a no-op task returning the answer's bytes)":
             median_ms(lambda i: run_bounded(bytes, len(body), budget_s=30, what="x"), 30),
-        "computation in-process (_compute)": median_ms(lambda i: predictions._compute(
+        "computation in-process (compute)": median_ms(lambda i: predictions.compute(
             src, "bench-uav", q(0.111 + 0.001 * (i % 50) + 1e-6 * i), "linearised", False, False), 30),
     }
     app = create_app(settings, engine=engine)

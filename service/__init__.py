@@ -10,19 +10,21 @@ It holds no physics: every model evaluation, feature and fit is :mod:`calibratio
   ``validate.py`` the upload-metadata model and checks, ``preparation.py`` everything before the write,
   ``persistence.py`` the one write transaction, ``manifest.py`` bench directories, ``queries.py`` reading runs.
 - ``gears.py`` the gear registry; ``exclusions.py`` excluding runs; ``calibrations.py`` the calibration request
-  model, run selection, stored calibrations; ``bench_data/`` writing synthetic datasets; ``bootstrap.py`` the
-  first start; ``client.py`` the typed Python client of the REST API (its answers ``client_answers.py``, its wire
-  format ``client_http.py``); ``tables_export.py`` the table columns shared by the client's DataFrames and the
-  CSV/Parquet exports, ``table_formats.py`` their writers.
+  model, run selection, stored calibrations; ``predictions.py``, ``maps.py`` and ``limit_cycles.py`` the use
+  cases of predictions, stability maps and limit cycles, ``conditions.py`` their one envelope and domain check,
+  ``prediction_cache.py`` their caches, ``compute_limit.py`` the wall-time limit of heavy computations (a pool
+  of pre-forked workers) and the kernels' warm-up; ``errors.py`` the use cases' errors; ``bench_data/``
+  writing synthetic datasets; ``bootstrap.py`` the first start; ``client.py`` the typed Python client of the REST
+  API (its answers ``client_answers.py``, its wire format ``client_http.py``); ``tables_export.py`` the table
+  columns shared by the client's DataFrames and the CSV/Parquet exports, ``table_formats.py`` their writers.
 - ``jobs/``: ``requests.py`` job rows and payloads, ``execute.py`` the job function and what is retried,
   ``schedules.py`` cron, ``runner.py`` the SQLite runner, ``queue.py`` procrastinate (PostgreSQL).
 - ``app.py`` the FastAPI app (lifespan, middleware, offline docs); ``auth.py`` API keys; ``ratelimit.py`` token
   buckets.
 - ``api/``: one router per resource (``runs.py``, ``samples.py``, ``gears.py``, ``calibrations.py``,
   ``predictions.py``, ``maps.py``, ``limit_cycles.py``, ``jobs.py``, ``schedules.py``, ``health.py``) with its
-  models; ``deps.py`` shared dependencies; ``errors.py`` the error table and JSON bodies; ``budget.py`` the
-  wall-time limit of heavy requests (a pool of pre-forked workers) and the kernels' warm-up; ``_cache.py``
-  caches; ``_multipart.py`` upload reception.
+  models; ``deps.py`` shared dependencies; ``errors.py`` the error table and JSON bodies; ``_compute.py`` the
+  compute routes' store and cancellation; ``_multipart.py`` upload reception.
 - ``web/``: the dashboard (``pages.py`` routes, ``session.py`` sign-in and CSRF, ``templates/``, ``static/``).
 - ``plots/`` the PNG/SVG pictures; ``cli/`` the ``shimmylab`` commands, one module per group.
 """

@@ -30,12 +30,12 @@ from starlette.responses import HTMLResponse, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import service.api
-from service.api._cache import CalibrationStore
 from service.api.deps import KeyCache, single_query_values
 from service.api.errors import error_response, install_error_handlers, route_table
 from service.auth import api_key_of, has_role, hash_key, verify_key
 from service.common import code_version
 from service.db import make_engine
+from service.prediction_cache import CalibrationStore
 from service.ratelimit import TokenBucketLimiter, is_expensive
 from service.settings import Settings, get_settings
 

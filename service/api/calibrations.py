@@ -208,7 +208,7 @@ async def calibration_plot(request: Request, calibration_id: int = CalId,
     """Per run used: the measured dominant frequency and amplitude with ± 1 σ error bars against the calibrated
     model's prediction (by speed, one colour per strut length), and the normalised residuals of every feature.
     409 for a calibration that did not succeed."""
-    from service.api._cache import calibration_store
+    from service.api._compute import calibration_store
 
     store = calibration_store(request)
     png = store.maps.get(("calibration-plot", calibration_id))

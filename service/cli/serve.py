@@ -44,9 +44,9 @@ def serve(
     """
     import uvicorn
 
-    from service.api.budget import start_warm_up
     from service.app import create_app
     from service.bootstrap import bootstrap_data, ensure_admin_key, migrate_database
+    from service.compute_limit import start_warm_up
     from service.db import is_sqlite, make_engine
     from service.settings import get_settings, normalise_database_url
 

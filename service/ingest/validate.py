@@ -58,9 +58,10 @@ from pydantic import (
 
 from calibration import features
 from calibration.errors import GearFileError
-from calibration.gear import Gear, check_condition, load_gear
+from calibration.gear import Gear, load_gear
 from calibration.parameters import BOUNDS, QUANTITIES, REMOVED_NAMES, canonical_name
 from service.common import MAX_ID
+from service.conditions import OutsideEnvelopeError, check_condition
 from service.ingest.channels import ChannelSpec
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
 from service.settings import Settings, get_settings
@@ -483,7 +484,7 @@ def validate_metadata(meta: RunMetadata, gear: Gear | None = None,
 
 
 def check_envelope(meta: RunMetadata, resolved: ResolvedMetadata) -> None:
-    """Refuse a stated condition outside the gear's envelope (:func:`calibration.gear.check_condition`).
+    """Refuse a stated condition outside the gear's envelope (:func:`service.conditions.check_condition`).
 
     Only the values the user gave are checked (a default is the gear's nominal value, inside by construction):
     ``strut_outer_length`` [m], ``speed`` [m/s], ``load`` [N], ``p_L``, ``p_R`` [-]. One run far outside,
@@ -496,9 +497,10 @@ def check_envelope(meta: RunMetadata, resolved: ResolvedMetadata) -> None:
     """
     given = {name: getattr(resolved, name) for name in ("strut_outer_length", "speed", "load", "p_L", "p_R")
              if getattr(meta, name) is not None}
-    violations = check_condition(resolved.gear, given)
-    if violations:
-        v = violations[0]
+    try:
+        check_condition(resolved.gear, given, physical=False)
+    except OutsideEnvelopeError as exc:
+        v = exc.violations[0]
         sent = meta.sent_name(v.field)
         message = v.message if sent == v.field else f"{sent} ({v.field}): {v.message}"
-        raise InvalidMetadataError(message, code=v.field, field=sent)
+        raise InvalidMetadataError(message, code=v.field, field=sent) from None

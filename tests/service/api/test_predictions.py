@@ -313,9 +313,9 @@ def test_request_over_the_time_budget_answers_503_in_about_the_budget(calibrated
     app = create_app(fast_settings(calibrated.url, compute_time_budget_s=0.02), engine=engine)
     try:
         with TestClient(app) as c:
-            from service.api.budget import warm_up
+            from service.compute_limit import warm_up
 
-            warm_up()  # the once-per-process compilation is not part of any budget (service.api.budget)
+            warm_up()  # the once-per-process compilation is not part of any budget (service.compute_limit)
             t0 = time.perf_counter()
             r = c.get("/api/v1/stability-map", params={"gear": "paper-nlg", "calibration": "nominal",
                                                        "x": "speed:2:250", "y": "strut_outer_length:1.2:1.8",

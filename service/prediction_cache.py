@@ -1,13 +1,15 @@
-"""Per-app caches of the prediction and map routes: loaded calibrations, resolved "latest", results.
+"""Per-app caches of predictions, stability maps and limit cycles: loaded calibrations, resolved "latest",
+nominal gears, results.
 
 Calibration rows are immutable, so a calibration loaded once -- its fit result and its gear file --
 stays valid for the life of the process: an LRU by calibration id is safe. ``latest`` of a gear is a query;
 it is remembered for ``latest_calibration_ttl_s`` so that a hot prediction does not touch the database,
-and a new calibration is picked up within that time. Results (predictions, maps) are cached by calibration
+and a new calibration is picked up within that time; so is the latest version of a gear asked for its nominal
+coefficients (``calibration=nominal``). Results (predictions, maps) are cached by calibration
 id and the (rounded) inputs; a computation that several requests need at once runs once (per-key lock).
 
-Everything lives on ``app.state.calibration_store`` (one :class:`CalibrationStore` per app, built in its
-lifespan), so apps on different databases never share entries. The caches are :mod:`cachetools`' LRU and TTL
+The REST app keeps one :class:`CalibrationStore` on ``app.state.calibration_store`` (built in its lifespan), so
+apps on different databases never share entries. The caches are :mod:`cachetools`' LRU and TTL
 caches; only the compute-once lock (:class:`ComputeOnce`) is written here.
 """
 
@@ -19,15 +21,14 @@ from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import cachetools
-from fastapi import Request
 from sqlalchemy import Engine
 
 from calibration.fit import CalibrationResult
 from calibration.gear import Gear
-from service import tables
-from service.api.errors import ApiError
+from service import gears, tables
 from service.calibrations import gear_of_row, get_calibration, latest_calibration, result_of_row
 from service.db import session_scope
+from service.errors import NotFoundError, ServiceError
 from service.settings import Settings
 
 V = TypeVar("V")
@@ -114,7 +115,8 @@ class LoadedCalibration:
 
 
 class CalibrationStore:
-    """Loaded calibrations by id (LRU), ``latest`` per gear (TTL), and result caches, for one app."""
+    """Loaded calibrations by id (LRU), ``latest`` and the nominal gear per gear name (TTL), and result caches,
+    for one app."""
 
     def __init__(self, engine: Engine, settings: Settings) -> None:
         self.engine = engine
@@ -124,6 +126,8 @@ class CalibrationStore:
         self.maps: ComputeOnce[Any] = ComputeOnce(32)
         ttl = settings.latest_calibration_ttl_s
         self._latest: cachetools.TTLCache[str, int] | None = cachetools.TTLCache(1024, ttl) if ttl > 0 else None
+        self._nominal: cachetools.TTLCache[str, tuple[Gear, int]] | None = (
+            cachetools.TTLCache(256, ttl) if ttl > 0 else None)
         self._lock = threading.Lock()
 
     # ---- lookups that never touch the database
@@ -144,9 +148,12 @@ class CalibrationStore:
 
         Raises
         ------
-        ApiError
-            404 when the gear has no succeeded calibration or the id does not exist; 422 when the id belongs
-            to another gear or did not succeed (``failed``, ``skipped``).
+        NotFoundError
+            ``no_calibration`` when the gear has no succeeded calibration, ``not_found`` when the id does not
+            exist.
+        ServiceError
+            ``wrong_gear`` when the id belongs to another gear, ``calibration_not_succeeded`` when it did not
+            succeed (``failed``, ``skipped``).
         """
         if str(ident) == "latest":
             cal_id = self.latest_cached(gear)
@@ -154,9 +161,9 @@ class CalibrationStore:
                 with session_scope(self.engine) as session:
                     row = latest_calibration(session, gear)
                     if row is None:
-                        raise ApiError(404, "no_calibration",
-                                       f"gear {gear!r} has no succeeded calibration yet: calibrate it first "
-                                       "(POST /api/v1/calibrations, or `shimmylab calibrate`)", field="gear")
+                        raise NotFoundError(f"gear {gear!r} has no succeeded calibration yet: calibrate it first "
+                                            "(POST /api/v1/calibrations, or `shimmylab calibrate`)",
+                                            code="no_calibration", field="gear")
                     cal_id = int(row.id)
                 if self._latest is not None:
                     with self._lock:
@@ -165,8 +172,8 @@ class CalibrationStore:
         else:
             loaded = self.load(int(ident))
             if loaded.gear_name != gear:
-                raise ApiError(422, "wrong_gear", f"calibration {loaded.id} belongs to gear {loaded.gear_name!r}, "
-                               f"not {gear!r}", field="calibration")
+                raise ServiceError(f"calibration {loaded.id} belongs to gear {loaded.gear_name!r}, not {gear!r}",
+                                   code="wrong_gear", field="calibration")
         return loaded
 
     def load(self, cal_id: int) -> LoadedCalibration:
@@ -176,18 +183,37 @@ class CalibrationStore:
                 try:
                     row = get_calibration(session, int(cal_id))
                 except LookupError as exc:
-                    raise ApiError(404, "not_found", str(exc), field="calibration") from None
+                    raise NotFoundError(str(exc), field="calibration") from None
                 if row.status != "succeeded":
-                    raise ApiError(422, "calibration_not_succeeded",
-                                   f"calibration {row.id} is {row.status}; predictions need a succeeded calibration "
-                                   f"(use calibration=latest)", field="calibration")
+                    raise ServiceError(f"calibration {row.id} is {row.status}; predictions need a succeeded "
+                                       "calibration (use calibration=latest)", code="calibration_not_succeeded",
+                                       field="calibration")
                 gear_row = session.get(tables.Gear, row.gear_id)
                 return LoadedCalibration(int(row.id), row.gear_name, result_of_row(row), gear_of_row(gear_row),
                                          row.created_at.isoformat(), int(gear_row.version))
 
         return self.calibrations.get_or_compute(int(cal_id), read)
 
+    def nominal_gear(self, name: str, remembered: bool = True) -> tuple[Gear, int]:
+        """The gear ``name`` (latest version) and that version, for nominal coefficients; with ``remembered``,
+        kept ``latest_calibration_ttl_s`` (else the registry is asked every time).
 
-def calibration_store(request: Request) -> CalibrationStore:
-    """The app's :class:`CalibrationStore` (``app.state.calibration_store``, built in the app's lifespan)."""
-    return request.app.state.calibration_store
+        Raises
+        ------
+        NotFoundError
+            ``unknown_gear``: no gear of that name.
+        """
+        if self._nominal is not None and remembered:
+            with self._lock:
+                hit = self._nominal.get(name)
+            if hit is not None:
+                return hit
+        try:
+            row, gear = gears.resolve_gear(self.engine, name)
+        except gears.GearNotFoundError as exc:
+            raise NotFoundError(str(exc), code="unknown_gear", field="gear") from None
+        out = (gear, int(row.version))
+        if self._nominal is not None and remembered:
+            with self._lock:
+                self._nominal[name] = out
+        return out

@@ -1,32 +1,37 @@
-"""A wall-time budget for the heavy computations of the REST API (predictions, stability maps).
+"""A wall-time limit for the heavy computations (predictions, stability maps, limit cycles), the pool of worker
+processes that runs them, and the warm-up of their numba kernels.
 
-The computation runs in a **worker process**; the request's thread waits for its answer on a socket pair,
-polling every :data:`POLL_S`. When the budget (setting ``compute_time_budget_s``) ends first, or the client
-has gone away (``cancel`` is set by the route, which watches the connection), the worker is killed
-(SIGKILL), which is what actually stops the CPU work -- a thread cannot be stopped, and the science layer's
-loops (the critical-speed search, the map's grid, numba kernels) have no checkpoints. The answer is then 503
-``over_budget`` with ``Retry-After`` and the reason (or nothing, for a client that is gone).
+The computation runs in a **worker process**; the calling thread waits for its answer on a socket pair,
+polling every :data:`POLL_S`. When the limit (setting ``compute_time_budget_s``) ends first, or the caller
+cancels (``cancel`` is set, e.g. by a REST route whose client has gone away), the worker is killed (SIGKILL),
+which is what actually stops the CPU work -- a thread cannot be stopped, and the science layer's loops (the
+critical-speed search, the map's grid, numba kernels) have no checkpoints. The caller then gets a
+:class:`service.errors.BusyError` ``over_budget`` with ``retry_after_s`` (the REST API's 503 with
+``Retry-After``), or :class:`CancelledError`.
 
 The workers are **pre-forked and reused**: :data:`POOL_SIZE` idle workers wait for tasks (the function and
 its arguments, pickled: 14 kB and 0.3 ms for a prediction), so a cheap computation pays a pickle round trip
-instead of a fork (tens of ms: 30-60 ms measured on the loaded 2-core machine, the largest part of an uncached
+instead of a fork (30-60 ms measured on the loaded 2-core machine, the largest part of an uncached
 prediction). A worker that answered goes back to the pool; a killed one is replaced by a fork on a background
 thread, as are the workers missing after a burst of concurrent computations (beyond the idle ones, a
-request forks its own worker, as every request did before the pool). A worker inherits the imported modules and
-the numba functions already compiled: the parent compiles the science layer's kernels once
-(:func:`warm_up`, before the first fork; about 1 s from numba's disk cache, much longer on a cold cache), and
-that time is not counted in any budget; ``shimmylab serve`` starts it, then forks the pool, in the background
-at start (:func:`start_warm_up`). A worker touches no database, lock or socket of the parent; it ends when
-told, when its parent ends, or after :data:`MAX_TASKS` tasks (replaced by a fresh fork). A function or
-argument that does not pickle runs in a child forked for it alone. A budget of 0 runs the computation in the
-calling thread (no limit).
+computation forks its own worker). A worker inherits the imported modules and the numba functions already
+compiled: the parent compiles the science layer's kernels once (:func:`warm_up`, before the first fork; about
+1 s from numba's disk cache, much longer on a cold cache), and that time is not counted in any limit;
+``shimmylab serve`` starts it, then forks the pool, in the background at start (:func:`start_warm_up`). A
+worker touches no database, lock or socket of the parent; it ends when told, when its parent ends, or after
+:data:`MAX_TASKS` tasks (replaced by a fresh fork). A function or argument that does not pickle runs in a
+child forked for it alone. A limit of 0 runs the computation in the calling thread (no limit).
+
+An exception of the computation is raised in the caller as it was raised: pickled across, or, for a
+:class:`calibration.errors.ShimmyError` whose constructor does not take its ``args`` back, rebuilt as the same
+class with its attributes (a domain error keeps its ``code``, ``field`` and ``extra``).
 """
 
 from __future__ import annotations
 
-import asyncio
 import atexit
 import contextlib
+import importlib
 import math
 import multiprocessing
 import os
@@ -34,15 +39,12 @@ import pickle
 import signal
 import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable
 from multiprocessing.connection import Connection, Pipe
 from typing import Any, TypeVar
 
-from fastapi import Request
-from fastapi.concurrency import run_in_threadpool
-
 from calibration.errors import ShimmyError
-from service.api.errors import ApiError, error_status
+from service.errors import BusyError
 
 T = TypeVar("T")
 #: How often the waiting thread looks at the pipe, the deadline and the cancel flag [s].
@@ -63,6 +65,10 @@ def warm_up() -> None:
     with _warm_lock:
         if _warm:
             return
+        from dataclasses import replace
+
+        from calibration.bench import BenchRuns, Channel, nominal_coefficients, predict_channels
+        from calibration.cycles import orbit_at
         from calibration.gear import load_gear
         from calibration.hopf import critical_speeds
         from calibration.maps import stability_map
@@ -70,16 +76,11 @@ def warm_up() -> None:
         gear = load_gear("bench-uav")
         stability_map(gear, ("speed", 5.0, 60.0), ("load", 10.0, 400.0), nx=5, ny=5, curves=True)
         critical_speeds(gear, (2.0, 60.0), samples=16, strut_outer_length=0.2)
-        from dataclasses import replace
-
-        from calibration.bench import BenchRuns, Channel, nominal_coefficients, predict_channels
 
         channels = ((Channel("lateral", 0.08), Channel("torsion", 0.05)),)
         for load in (70.0, 250.0):  # stable and unstable at 12 m/s on the bench gear
             runs = BenchRuns.from_records(gear, [{"strut_outer_length": 0.125, "speed": 12.0, "load": load}])
             predict_channels(gear, replace(runs, channels=channels), nominal_coefficients(gear))
-        from calibration.cycles import orbit_at
-
         # the collocation kernels (and the point kernels of the model and of l1) a limit-cycle prediction uses
         orbit_at(gear, 12.0, (0.6, 48.0), strut_outer_length=0.125, load=250.0, fast=True)
         _warm = True
@@ -108,30 +109,43 @@ def start_warm_up(report: Callable[[str], None]) -> threading.Thread:
 
 
 class CancelledError(Exception):
-    """The client went away: the computation was stopped."""
+    """The caller cancelled (a REST client went away): the computation was stopped."""
 
 
 def _portable(exc: BaseException) -> BaseException:
-    """``exc``, or an equivalent that survives pickling (an :class:`ApiError` or a lower-layer error keeps its
-    status and code)."""
-    if isinstance(exc, ApiError):
-        return _RemoteApiError(exc.status, exc.code, exc.message, exc.field, exc.headers, exc.extra)
+    """``exc``, or a stand-in that survives pickling: a :class:`calibration.errors.ShimmyError` travels as a
+    :class:`_RemoteError` (rebuilt as its own class in the parent), anything else as a RuntimeError."""
     try:
         pickle.loads(pickle.dumps(exc))
         return exc
-    except Exception:  # noqa: BLE001 - a custom __init__: rebuilt from its text and code
+    except Exception:  # noqa: BLE001 - a constructor that does not take its own args back
         if isinstance(exc, ShimmyError):
-            status, code = error_status(exc)
-            return _RemoteApiError(status, code, str(exc), getattr(exc, "field", None), {}, {})
+            return _RemoteError(type(exc).__module__, type(exc).__qualname__, exc.args, dict(vars(exc)), str(exc))
         return RuntimeError(f"{type(exc).__name__}: {exc}")
 
 
-class _RemoteApiError(Exception):
-    """An :class:`ApiError` in transit from the child (plain arguments, so it pickles)."""
+class _RemoteError(Exception):
+    """A domain error in transit from a worker: its class (module and name), args and attributes, so that the
+    parent raises the same class without calling its constructor."""
 
-    def api_error(self) -> ApiError:
-        status, code, message, field, headers, extra = self.args
-        return ApiError(status, code, message, field=field, headers=headers, extra=extra)
+    def rebuilt(self) -> BaseException:
+        """The error as it was raised in the worker (a RuntimeError with its text if its class is not found)."""
+        module, name, args, state, text = self.args
+        try:
+            cls: Any = importlib.import_module(module)
+            for part in name.split("."):
+                cls = getattr(cls, part)
+            exc = cls.__new__(cls)
+            exc.args = args
+            exc.__dict__.update(state)
+            return exc
+        except Exception:  # noqa: BLE001 - the class is gone: its text survives
+            return RuntimeError(f"{name}: {text}")
+
+
+def _raised(value: BaseException) -> BaseException:
+    """The exception to raise for an error answer of a worker."""
+    return value.rebuilt() if isinstance(value, _RemoteError) else value
 
 
 def _child(send: Any, fn: Callable[..., Any], args: tuple) -> None:
@@ -147,13 +161,14 @@ def _child(send: Any, fn: Callable[..., Any], args: tuple) -> None:
         send.close()
 
 
-def over_budget(budget_s: float, what: str) -> ApiError:
-    """The 503 of a computation that did not end within ``budget_s`` [s]."""
+def over_budget(budget_s: float, what: str) -> BusyError:
+    """The error of a computation that did not end within ``budget_s`` [s]: ``over_budget``, retry after the
+    limit rounded up [s] (the REST API's 503 with ``Retry-After``)."""
     retry = max(1, math.ceil(budget_s))
-    return ApiError(503, "over_budget", f"{what} did not finish within the time budget of {budget_s:g} s (setting "
-                    "compute_time_budget_s) and was stopped; ask for less (a coarser grid, fewer conditions, a "
-                    f"narrower speed range) or retry in {retry} s", headers={"Retry-After": str(retry)},
-                    extra={"budget_s": budget_s, "retry_after": retry})
+    return BusyError(f"{what} did not finish within the time budget of {budget_s:g} s (setting "
+                     "compute_time_budget_s) and was stopped; ask for less (a coarser grid, fewer conditions, a "
+                     f"narrower speed range) or retry in {retry} s", code="over_budget", retry_after_s=retry,
+                     extra={"budget_s": budget_s})
 
 
 class _Worker:
@@ -353,10 +368,10 @@ def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
 
     Raises
     ------
-    ApiError
-        503 ``over_budget`` (with ``Retry-After``) when the budget ends first.
+    BusyError
+        ``over_budget`` (with ``retry_after_s``) when the budget ends first.
     CancelledError
-        ``cancel`` was set (the client disconnected).
+        ``cancel`` was set (the caller cancelled).
     """
     if budget_s <= 0:
         return fn(*args)
@@ -389,7 +404,7 @@ def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
                     raise RuntimeError(f"{what}: the worker process ended without an answer") from None
                 healthy = True
                 if status == "error":
-                    raise value.api_error() if isinstance(value, _RemoteApiError) else value
+                    raise _raised(value)
                 return value
             if not w.alive():
                 raise RuntimeError(f"{what}: the worker process died")
@@ -422,7 +437,7 @@ def _run_forked(fn: Callable[..., T], args: tuple, deadline: float, budget_s: fl
                                        f"(exit code {proc.exitcode})") from None
                 answered = True
                 if status == "error":
-                    raise value.api_error() if isinstance(value, _RemoteApiError) else value
+                    raise _raised(value)
                 return value
             if not proc.is_alive() and not recv.poll(0):
                 raise RuntimeError(f"{what}: the worker process died (exit code {proc.exitcode})")
@@ -432,30 +447,3 @@ def _run_forked(fn: Callable[..., T], args: tuple, deadline: float, budget_s: fl
             proc.kill()
             proc.join(1.0)
         # an answered child exits by itself; multiprocessing reaps it at the next start (no wait here)
-
-
-async def bounded(request: Request, fn: Callable[..., T], *args: Any, budget_s: float, what: str,
-                  once: tuple[Any, Any] | None = None) -> T:
-    """:func:`run_bounded` from a route: waits in the thread pool and stops the child when the client goes away.
-
-    ``once = (cache, key)``: the result is ``cache.get_or_compute(key, ...)`` (a
-    :class:`service.api._cache.ComputeOnce`), so that concurrent requests of the same key compute once.
-    """
-    cancel = threading.Event()
-
-    def call() -> T:
-        return run_bounded(fn, *args, budget_s=budget_s, what=what, cancel=cancel)
-
-    target = call if once is None else (lambda: once[0].get_or_compute(once[1], call))
-    task: Awaitable[T] = asyncio.ensure_future(run_in_threadpool(target))
-    try:
-        while True:
-            done, _ = await asyncio.wait({task}, timeout=0.25)  # type: ignore[arg-type]
-            if done:
-                return task.result()  # type: ignore[union-attr]
-            if await request.is_disconnected():
-                cancel.set()
-    except CancelledError:
-        raise ApiError(400, "client_disconnected", f"the client went away: {what} was stopped") from None
-    finally:
-        cancel.set()
