@@ -163,14 +163,20 @@ def predict(
     speed_range: str = typer.Option(None, help="LO:HI speeds searched for critical speeds [m/s]; "
                                     "default 0.25x to 4x --speed."),
     uncertainty: str = typer.Option("linearised", help="linearised or samples."),
+    extrapolate: bool = typer.Option(False, "--extrapolate", help="Predict even outside the gear's envelope (the "
+                                     "answer is marked extrapolated); default: refused, as the REST API does."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
 ) -> None:
-    """Stability, modes, critical speeds and bench features at a (new) strut length, with uncertainty."""
+    """Stability, modes, critical speeds and bench features at a (new) strut length, with uncertainty.
+
+    The condition is checked against the gear's envelope and the model's physical domain first, as by the REST
+    API (outside the envelope only with --extrapolate)."""
     from calibration.predict import Condition
     from calibration.predict import predict as run_predict
     from service import tables
     from service.calibrations import gear_of_row, get_calibration, result_of_row
+    from service.conditions import check_condition
     from service.db import session_scope
 
     if not speed > 0 or not strut_outer_length > 0:
@@ -193,14 +199,19 @@ def predict(
             fail(str(exc))
         g = gear_of_row(session.get(tables.Gear, row.gear_id))
         cid = row.id
+    extrapolated = check_condition(g, {"strut_outer_length": strut_outer_length, "speed": speed, "load": load,
+                                       "p_L": pressure, "p_R": pressure}, extrapolate=extrapolate,
+                                   searched=rng or (), option="--extrapolate")
     out = run_predict(g, cal, Condition(strut_outer_length, speed, load, pressure, pressure), speed_range=rng,
                       uncertainty=uncertainty)
-    out = {"calibration_id": cid, **out}
+    out = {"calibration_id": cid, "extrapolated": extrapolated, **out}
     emit(out, json_out, _format_prediction(g.name, strut_outer_length, speed, out))
 
 
 def _format_prediction(gear: str, strut_outer_length: float, speed: float, out: dict) -> str:
-    lines = [f"{gear}, L1 = {strut_outer_length:g} m, V = {speed:g} m/s (calibration {out['calibration_id']}):",
+    outside = " -- EXTRAPOLATED outside the gear's envelope" if out.get("extrapolated") else ""
+    lines = [f"{gear}, L1 = {strut_outer_length:g} m, V = {speed:g} m/s (calibration {out['calibration_id']})"
+             f"{outside}:",
              f"  {'STABLE' if out['stable'] else 'UNSTABLE'}; probability of stability "
              f"{100 * out['probability_stable']:.1f} % ({out['n_samples']} samples)"]
     for m in out["modes"]:

@@ -30,12 +30,18 @@ def limit_cycles_cmd(
                               "default the gear's [bench] z_m."),
     every: int = typer.Option(10, help="Print every N-th orbit of a branch (the last one always)."),
     set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
+    extrapolate: bool = typer.Option(False, "--extrapolate", help="Compute even outside the gear's envelope (the "
+                                     "answer is marked extrapolated); default: refused, as the REST API does."),
     png: Path = typer.Option(None, "--png", help="Write the bifurcation diagram (theta amplitude) to this PNG."),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output (every orbit)."),
 ) -> None:
     """Limit-cycle branches from every Hopf point in the speed range: amplitude, frequency, stability, folds and
-    the hysteresis speed (orthogonal collocation with pseudo-arclength continuation, Floquet multipliers)."""
+    the hysteresis speed (orthogonal collocation with pseudo-arclength continuation, Floquet multipliers).
+
+    The speed range and the conditions are checked against the gear's envelope and the model's physical domain
+    first, as by the REST API (outside the envelope only with --extrapolate)."""
     from calibration.cycles import limit_cycles
+    from service.conditions import check_condition
 
     lo, hi = _range(speed_range, "--speed-range")
     if lo <= 0:
@@ -50,8 +56,10 @@ def limit_cycles_cmd(
         fail(f"--png {str(png)!r}: the directory {str(png.parent)!r} does not exist")
     g, extra = gear_and_overrides(gear, set_, variant)
     cond = _conditions(None, load, strut_outer_length, extra, ("speed",), set_)
+    extrapolated = check_condition(g, {**cond, "speed": [lo, hi]}, extrapolate=extrapolate, option="--extrapolate")
     diagram = limit_cycles(g, (lo, hi), variant=variant, z_m=z_m, max_points=points, **cond)
-    lines = [f"{g.name} [{variant or g.variant}]: limit cycles in {lo:g}..{hi:g} m/s"]
+    lines = [f"{g.name} [{variant or g.variant}]: limit cycles in {lo:g}..{hi:g} m/s"
+             + (" -- EXTRAPOLATED outside the gear's envelope" if extrapolated else "")]
     for b in diagram.branches:
         h = b.hopf
         lines.append(f"  branch from the {h.label} Hopf point at {h.parameter:.6f} m/s "
@@ -81,4 +89,4 @@ def limit_cycles_cmd(
         except OSError as exc:
             fail(f"--png {str(png)!r}: cannot write the diagram ({exc.strerror or exc})")
         lines.append(f"diagram written to {png}")
-    emit(diagram.to_dict(), json_out, "\n".join(lines))
+    emit({**diagram.to_dict(), "extrapolated": extrapolated}, json_out, "\n".join(lines))

@@ -161,16 +161,20 @@ def test_cli_calibrate_and_predict_json(loaded, db_url):
     assert set(d["parameters"]) == {"c_theta", "q"} and all({"value", "stderr"} <= set(v)
                                                              for v in d["parameters"].values())
     assert "evaluations" in out.stderr  # progress on stderr
-    for length in ("0.125", "0.20"):  # between and outside the tested 0.11-0.17 m
+    for length, outside in (("0.125", ()), ("0.20", ("--extrapolate",))):  # between and outside the tested 0.11-0.17 m
         pr = _cli("predict", "--gear", "bench-uav", "--strut-outer-length", length, "--speed", "12", "--calibration",
-                  "latest", "--json", url=db_url)
+                  "latest", "--json", *outside, url=db_url)
         assert pr.returncode == 0, pr.stderr
         p = json.loads(pr.stdout)
+        assert p["extrapolated"] is bool(outside)
         assert p["calibration_id"] == d["id"]
         assert {"stable", "probability_stable", "modes", "critical_speeds", "predicted"} <= set(p)
         assert {"frequency_hz", "frequency_std", "amplitude", "amplitude_std"} <= set(p["predicted"])
         assert p["predicted"]["frequency_std"] > 0 and p["predicted"]["amplitude_std"] > 0
         assert np.isfinite(p["predicted"]["frequency_hz"])
+    refused = _cli("predict", "--gear", "bench-uav", "--strut-outer-length", "0.20", "--speed", "12",
+                   url=db_url)  # without --extrapolate
+    assert refused.returncode == 2 and "outside the envelope" in refused.stderr, refused.stderr
     bad = _cli("predict", "--gear", "bench-uav", "--strut-outer-length", "0.1", "--speed", "12", "--calibration", "999",
                url=db_url)
     assert bad.returncode != 0 and "not found" in bad.stderr and "Traceback" not in bad.stderr

@@ -58,3 +58,22 @@ def test_limit_cycles_bad_spot_and_png_path_are_one_line_errors(tmp_path, capsys
             sys.argv = argv
         err = capsys.readouterr().err
         assert exit_.value.code == 2 and text in err and "Traceback" not in err, err
+
+
+def test_limit_cycles_outside_the_envelope_are_refused_unless_extrapolated():
+    """As the REST API: a speed range past the bench gear's envelope (5-20 m/s) is refused with the envelope in the
+    message, and computed, marked extrapolated, with --extrapolate."""
+    from service.conditions import OutsideEnvelopeError
+
+    args = ["limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:30", "--points", "4", "--json"]
+    out = CliRunner().invoke(app, args)
+    assert isinstance(out.exception, OutsideEnvelopeError), (out.output, out.exception)
+    assert "speed = 30 m/s is outside the envelope of gear 'bench-uav'" in str(out.exception)
+    assert "pass --extrapolate to compute anyway" in str(out.exception)
+    ok = invoke(*args, "--extrapolate")
+    assert ok.exit_code == 0, ok.output
+    doc = json.loads(ok.output)
+    assert doc["extrapolated"] is True and doc["branches"]
+    inside = json.loads(invoke("limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20",
+                               "--points", "4", "--json").output)
+    assert inside["extrapolated"] is False
