@@ -484,13 +484,15 @@ const shimmy = (() => {
       `<tr><td>${esc(m.label || "")}</td><td class="num">${fmt(m.frequency_hz)}</td><td class="num ${m.damping_ratio < 0 ? "bad" : ""}">${fmt(m.damping_ratio, 3)}</td></tr>`));
   }
 
-  let curveCondition = null;
+  // the condition the curve's diamond marks, and the newest curve request: an older curve that answers late is
+  // dropped, so the curve, its diamond and its note always come from the same request
+  let curveCondition = null, curveToken = 0;
   function markCondition(p) {
     const el = document.getElementById("curve");
+    curveCondition = p.condition;
     if (!el.data) return;
     const c = p.condition, i = el.data.findIndex((t) => t.name === "your condition");
     if (i >= 0) Plotly.restyle(el, {x: [[c.strut_outer_length]], y: [[c.speed]]}, [i]);
-    curveCondition = c;
   }
 
   async function drawCurve(g, params, tested, first) {
@@ -498,9 +500,15 @@ const shimmy = (() => {
     const env = g.envelope.strut_outer_length, lengths = linspace(env.lo, env.hi, 9);
     const conditions = lengths.map((L) => { const c = {strut_outer_length: Number(L.toFixed(5)), speed: Number(params.get("speed"))};
                                             if (params.get("load")) c.load = Number(params.get("load")); return c; });
+    const token = ++curveToken;
+    curveCondition = first.condition;
+    if (el.data) Plotly.purge(el);
+    delete el.dataset.points;
     el.textContent = "computing the curve…";
     note.textContent = note.dataset.text || (note.dataset.text = note.textContent);
+    delete note.dataset.load;
     const r = await api("POST", "/api/v1/predictions", {gear: params.get("gear"), calibration: params.get("calibration") || "latest", features: false, conditions});
+    if (token !== curveToken) return;  // a newer curve owns the box and its note
     el.textContent = "";
     if (!r.ok) { el.textContent = errorOf(r.data).message; return; }
     const byLabel = {};
@@ -519,7 +527,7 @@ const shimmy = (() => {
       traces.push({x: pts.map((q) => q.L), y: pts.map((q) => q.v), mode: "lines+markers", name: label, line: {color: col}, type: "scatter",
         hovertemplate: "L1 = %{x:.4f} m<br>V_crit = %{y:.2f} m/s<extra>" + label + "</extra>"});
     });
-    const c = first.condition;
+    const c = curveCondition;
     traces.push({x: [c.strut_outer_length], y: [c.speed], mode: "markers", name: "your condition", type: "scatter",
                  marker: {symbol: "diamond", size: 12, color: "#222"}});
     const sp = g.envelope.speed;
