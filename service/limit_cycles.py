@@ -21,7 +21,7 @@ from typing import Any
 
 from calibration.bench import calibrated_overrides
 from calibration.cycles import NoHopfPointError, SingularJacobianError, diagram_band, limit_cycles
-from calibration.gear import Gear
+from calibration.gear import Gear, Violation
 from service.common import jsonable
 from service.compute_limit import run_bounded
 from service.conditions import USER_FIELD, check_condition
@@ -78,7 +78,7 @@ def check_cycles(gear: Gear, req: CycleRequest, fixed: dict[str, float]) -> bool
     :func:`service.conditions.check_condition`, a speed named as the end of the range at fault (``speed_min``
     or ``speed_max``)."""
 
-    def locate(v: Any) -> tuple[str, str]:
+    def locate(v: Violation) -> tuple[str, str]:
         if v.field == "speed":
             return ("speed_min" if v.value == req.speed_min else "speed_max"), ""
         return USER_FIELD.get(v.field, v.field), ""

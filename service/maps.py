@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from calibration.errors import GearFileError
-from calibration.gear import CONDITION_ENVELOPE, CONDITION_KEY, SCHEMA, Gear, envelope
+from calibration.gear import CONDITION_ENVELOPE, CONDITION_KEY, SCHEMA, Gear, Violation, envelope
 from calibration.map_band import boundary_band, map_overrides
 from calibration.maps import stability_map as grid_map
 from calibration.parameters import parse_axis
@@ -131,7 +131,7 @@ def check_map(gear: Gear, x: Axis, y: Axis, fixed: dict[str, float], extrapolate
                 raise ServiceError(f"axis {axis}: {exc}", field=axis) from None
     cond, origin = condition_ranges(x, y, fixed)
 
-    def locate(v: Any) -> tuple[str, str]:
+    def locate(v: Violation) -> tuple[str, str]:
         field = origin.get(v.field, USER_FIELD.get(v.field, v.field))
         return field, (f"axis {field}: " if field in ("x", "y") else "")
 

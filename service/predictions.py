@@ -22,12 +22,12 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from calibration.errors import ShimmyError
-from calibration.gear import Gear
+from calibration.gear import Gear, Violation
 from calibration.predict import Condition
 from calibration.predict import predict as predict_condition
 from service.common import jsonable
 from service.compute_limit import run_bounded
-from service.conditions import USER_FIELD, Locate, check_condition
+from service.conditions import USER_FIELD, check_condition
 from service.errors import NotFoundError, ServiceError
 from service.prediction_cache import CalibrationStore, LoadedCalibration
 
@@ -122,10 +122,10 @@ def check_point(gear: Gear, pt: Point, extrapolate: bool, index: int | None = No
     """:func:`service.conditions.check_condition` for one condition to predict (the searched speeds against the
     physical domain too); ``index``: its place in a batch, which names the field ``conditions.3.speed``.
     True when it lies outside the envelope and ``extrapolate`` allows it."""
-    locate: Locate | None = None
-    if index is not None:
-        def locate(v: Any) -> tuple[str, str]:
-            return f"conditions.{index}.{USER_FIELD.get(v.field, v.field)}", f"conditions[{index}]: "
+    def locate(v: Violation) -> tuple[str, str]:
+        field = USER_FIELD.get(v.field, v.field)
+        return (field, "") if index is None else (f"conditions.{index}.{field}", f"conditions[{index}]: ")
+
     condition = {"strut_outer_length": pt.strut_outer_length, "speed": pt.speed, "load": pt.load,
                  "p_L": pt.pressure, "p_R": pt.pressure}
     return check_condition(gear, condition, extrapolate=extrapolate, searched=(pt.speed_min, pt.speed_max),
