@@ -209,7 +209,7 @@ class CalibrationStore:
             if hit is not None:
                 return hit
         try:
-            row, gear = gears.resolve_gear(self.engine, name)
+            row, gear = gears.load_or_register_bundled(self.engine, name)
         except gears.GearNotFoundError as exc:
             raise NotFoundError(str(exc), code="unknown_gear", field="gear") from None
         out = (gear, int(row.version))
