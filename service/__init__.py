@@ -6,8 +6,9 @@ It holds no physics: every model evaluation, feature and fit is :mod:`calibratio
   ``migrate.py`` Alembic in code; ``common.py`` JSON numbers, version, UTC timestamps, the id bound.
 - ``ingest/``: ``units.py`` unit labels, ``record.py`` the record type and format rules, ``uff_listing.py`` UFF
   headers, listing and selection, ``uff.py`` UFF 58/58b files, ``text.py`` CSV/TXT,
-  ``readers.py`` the dispatcher, ``channels.py`` record-to-role mapping and geometry,
-  ``validate.py`` the upload-metadata model and checks, ``preparation.py`` everything before the write,
+  ``readers.py`` the dispatcher, ``channels.py`` record-to-role mapping and geometry, ``validate.py`` the file
+  and sample checks, ``metadata.py`` the upload-metadata model and checks, ``preparation.py`` everything before
+  the write,
   ``persistence.py`` the one write transaction, ``manifest.py`` bench directories, ``queries.py`` reading runs.
 - ``gears/`` the gear registry; ``exclusions.py`` excluding runs; ``calibrations.py`` the calibration request
   model, run selection, stored calibrations (``calibration_queries.py`` reading them); ``runs.py`` the run

@@ -11,7 +11,7 @@ from the glossary and its bounds from the one bounds table (:data:`calibration.p
 
 A value outside the bounds, or not finite, is a 422 naming the field, before any gear is read; the gear's envelope
 narrows the bounds afterwards (:func:`calibration.gear.check_condition`). The run upload
-(:class:`service.ingest.validate.RunMetadata`) and the gear file (:data:`calibration.gear.SCHEMA`) read the same
+(:class:`service.ingest.metadata.RunMetadata`) and the gear file (:data:`calibration.gear.SCHEMA`) read the same
 table, so that a condition is accepted or refused alike everywhere.
 """
 

@@ -22,7 +22,7 @@ Modules, by responsibility:
 - :mod:`~service.ingest.uff`: UFF 58/58b files (pyuff): their records listed, one record read;
 - :mod:`~service.ingest.text`: CSV/TXT records;
 - :mod:`~service.ingest.readers`: :func:`read_record`, the dispatcher over the two readers;
-- :mod:`~service.ingest.validate`: metadata and sample checks;
+- :mod:`~service.ingest.validate`: file and sample checks; :mod:`~service.ingest.metadata`: the run metadata;
 - :mod:`~service.ingest.preparation`: a file and its metadata checked, read and hashed (no database);
 - :mod:`~service.ingest.persistence`: the atomic, idempotent write of a prepared run (:func:`ingest`);
 - :mod:`~service.ingest.manifest`: bench-data directories (``manifest.json``) ingested run by run;
@@ -38,6 +38,7 @@ from service.ingest.errors import (
     UnsupportedFormatError,
 )
 from service.ingest.manifest import ManifestOutcome, ingest_manifest, read_manifest
+from service.ingest.metadata import ResolvedMetadata, RunMetadata, validate_metadata
 from service.ingest.persistence import IngestResult, ingest
 from service.ingest.preparation import IDENTITY_FIELDS, prepare
 from service.ingest.queries import list_runs, load_run, load_samples, run_summary
@@ -45,7 +46,6 @@ from service.ingest.readers import read_record
 from service.ingest.record import Record
 from service.ingest.uff import RecordInfo, list_records
 from service.ingest.units import parse_unit
-from service.ingest.validate import ResolvedMetadata, RunMetadata, validate_metadata
 
 __all__ = [
     "IDENTITY_FIELDS", "FileTooLargeError", "IngestError", "IngestResult", "InvalidContentError",

@@ -13,9 +13,9 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
 from service.ingest.errors import IngestError, InvalidContentError
+from service.ingest.metadata import RunMetadata
 from service.ingest.persistence import IngestResult, ingest
 from service.ingest.preparation import file_sha256
-from service.ingest.validate import RunMetadata
 from service.settings import Settings
 
 

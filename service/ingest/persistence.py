@@ -42,6 +42,7 @@ from service import tables
 from service.common import finite_or_none
 from service.db import writer
 from service.ingest.errors import InvalidMetadataError
+from service.ingest.metadata import RunMetadata
 from service.ingest.preparation import (
     PreparedRun,
     ProgressCallback,
@@ -54,7 +55,6 @@ from service.ingest.preparation import (
 )
 from service.ingest.queries import load_run, run_summary
 from service.ingest.record import Record
-from service.ingest.validate import RunMetadata
 from service.settings import Settings
 
 T = TypeVar("T")
@@ -118,7 +118,7 @@ def get_or_create_gear(session: Session, gear: Gear) -> tables.Gear:
 def registry_gear(target: Engine | Session, name: str) -> Gear | None:
     """The gear a run's ``gear`` names, through the registry (:func:`service.gears.find_version`: the latest version
     of a registered name); None when the name is not registered (then a bundled file of that name, or a
-    path on the command line, is read by :func:`~service.ingest.validate.validate_metadata` and registered
+    path on the command line, is read by :func:`~service.ingest.metadata.validate_metadata` and registered
     with the run)."""
     from service import gears
     from service.db import session_scope

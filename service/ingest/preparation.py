@@ -40,18 +40,11 @@ from service.ingest.channels import (
     resolve_points,
 )
 from service.ingest.errors import IngestError, InvalidContentError, InvalidMetadataError
+from service.ingest.metadata import ResolvedMetadata, RunMetadata, check_envelope, validate_metadata
 from service.ingest.readers import read_record
 from service.ingest.record import Record, detect_format
 from service.ingest.uff import RecordInfo, list_records, read_uff
-from service.ingest.validate import (
-    ResolvedMetadata,
-    RunMetadata,
-    check_envelope,
-    check_file_size,
-    check_samples,
-    ingest_flags,
-    validate_metadata,
-)
+from service.ingest.validate import check_file_size, check_samples, ingest_flags
 from service.settings import Settings, get_settings
 
 #: Fields whose values make a run's identity (with the file's sha256). Descriptive fields -- start time,
@@ -154,7 +147,7 @@ def prepare(path: str | Path, metadata: RunMetadata | Mapping[str, Any], *, sett
     path : str or Path
         The record file (UFF 58/58b, CSV, TXT).
     metadata : RunMetadata or mapping
-        The run's condition (see :class:`~service.ingest.validate.RunMetadata`).
+        The run's condition (see :class:`~service.ingest.metadata.RunMetadata`).
     settings : Settings, optional
         For the size limit; default :func:`~service.settings.get_settings`.
     filename : str, optional

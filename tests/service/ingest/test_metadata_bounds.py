@@ -6,7 +6,7 @@ import pytest
 
 from service.ingest.channels import parse_channels
 from service.ingest.errors import InvalidMetadataError
-from service.ingest.validate import RunMetadata
+from service.ingest.metadata import RunMetadata
 
 BASE = {"gear": "bench-uav", "strut_outer_length": 0.14, "speed": 10}
 

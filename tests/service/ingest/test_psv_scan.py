@@ -20,8 +20,8 @@ from calibration.gear import load_gear
 from service.bench_data import PSV_AP_ID1, PSV_REF_ID1, PSV_VIB_ID1, ScanPoint, tacho_signal, write_psv_scan
 from service.ingest import IngestError, InvalidMetadataError, RunMetadata, ingest, list_records, prepare
 from service.ingest.channels import parse_channel_option
+from service.ingest.metadata import validate_metadata
 from service.ingest.uff import format_listing
-from service.ingest.validate import validate_metadata
 from service.settings import Settings
 from tests.service.conftest import row_counts
 from tests.service.records import velocity

@@ -9,14 +9,13 @@ import pytest
 
 from service.api.errors import error_status
 from service.ingest.errors import FileTooLargeError, InvalidContentError, InvalidMetadataError
+from service.ingest.metadata import RunMetadata, validate_metadata
 from service.ingest.validate import (
-    RunMetadata,
     check_even_spacing,
     check_file_size,
     check_samples,
     ingest_flags,
     min_samples,
-    validate_metadata,
 )
 from tests.service.records import FS, velocity
 
@@ -153,7 +152,7 @@ def test_absolute_bounds_name_the_field_as_sent_and_the_range(kw, field):
 ])
 def test_envelope_bounds_at_ingestion(kw, field, sent):
     """Within the absolute bounds but outside bench-uav's envelope: refused naming the field as sent and the range."""
-    from service.ingest.validate import check_envelope
+    from service.ingest.metadata import check_envelope
 
     meta = RunMetadata.from_mapping(_condition(**kw))
     with pytest.raises(InvalidMetadataError) as exc:
