@@ -357,6 +357,24 @@ def shutdown_pool() -> None:
 atexit.register(shutdown_pool)
 
 
+def _await_answer(conn: Any, deadline: float, budget_s: float, what: str, cancel: threading.Event | None,
+                  gone: Callable[[], str | None]) -> None:
+    """Wait until ``conn`` holds the worker's answer; raise the over-budget error at ``deadline``
+    [``time.monotonic`` s], :class:`CancelledError` on ``cancel``, and a RuntimeError with the message of ``gone``
+    (None while the worker lives) when the worker died without answering."""
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise over_budget(budget_s, what)
+        if cancel is not None and cancel.is_set():
+            raise CancelledError(what)
+        if conn.poll(min(POLL_S, remaining)):
+            return
+        message = gone()
+        if message is not None:
+            raise RuntimeError(f"{what}: {message}")
+
+
 def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
                 cancel: threading.Event | None = None) -> T:
     """``fn(*args)`` in a pre-forked worker process, killed at the end of ``budget_s`` [s] or when ``cancel``
@@ -391,23 +409,16 @@ def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,
             w = _acquire(fresh=True)
             w.conn.send_bytes(task)
         w.tasks += 1
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise over_budget(budget_s, what)
-            if cancel is not None and cancel.is_set():
-                raise CancelledError(what)
-            if w.conn.poll(min(POLL_S, remaining)):
-                try:
-                    status, value = pickle.loads(w.conn.recv_bytes())
-                except (EOFError, OSError):
-                    raise RuntimeError(f"{what}: the worker process ended without an answer") from None
-                healthy = True
-                if status == "error":
-                    raise _raised(value)
-                return value
-            if not w.alive():
-                raise RuntimeError(f"{what}: the worker process died")
+        _await_answer(w.conn, deadline, budget_s, what, cancel,
+                      lambda: None if w.alive() else "the worker process died")
+        try:
+            status, value = pickle.loads(w.conn.recv_bytes())
+        except (EOFError, OSError):
+            raise RuntimeError(f"{what}: the worker process ended without an answer") from None
+        healthy = True
+        if status == "error":
+            raise _raised(value)
+        return value
     finally:
         _release(w, healthy)  # over budget, cancelled or failed: killed now, which stops the CPU work
 
@@ -423,24 +434,17 @@ def _run_forked(fn: Callable[..., T], args: tuple, deadline: float, budget_s: fl
     proc.start()
     send.close()
     try:
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise over_budget(budget_s, what)
-            if cancel is not None and cancel.is_set():
-                raise CancelledError(what)
-            if recv.poll(min(POLL_S, remaining)):
-                try:
-                    status, value = pickle.loads(recv.recv_bytes())
-                except EOFError:
-                    raise RuntimeError(f"{what}: the worker process ended without an answer "
-                                       f"(exit code {proc.exitcode})") from None
-                answered = True
-                if status == "error":
-                    raise _raised(value)
-                return value
-            if not proc.is_alive() and not recv.poll(0):
-                raise RuntimeError(f"{what}: the worker process died (exit code {proc.exitcode})")
+        _await_answer(recv, deadline, budget_s, what, cancel, lambda: None if proc.is_alive() or recv.poll(0) else
+                      f"the worker process died (exit code {proc.exitcode})")
+        try:
+            status, value = pickle.loads(recv.recv_bytes())
+        except EOFError:
+            raise RuntimeError(f"{what}: the worker process ended without an answer "
+                               f"(exit code {proc.exitcode})") from None
+        answered = True
+        if status == "error":
+            raise _raised(value)
+        return value
     finally:
         recv.close()
         if not answered:  # over budget, cancelled or failed: stop the CPU work now

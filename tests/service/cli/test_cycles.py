@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 from calibration.cycles import limit_cycles
 from calibration.gear import load_gear
 from service.cli import app
+from tests.service.cli.cli_support import run_main
 
 
 def invoke(*args: str):
@@ -43,21 +44,11 @@ def test_limit_cycles_text_and_errors():
 def test_limit_cycles_bad_spot_and_png_path_are_one_line_errors(tmp_path, capsys):
     """A vibrometer spot that is not a positive distance, and a PNG in a directory that does not exist, are refused
     before any branch is computed, as one-line errors (exit code 2), not tracebacks or NaN amplitudes."""
-    import sys
-
-    from service.cli import main
-
     for args, text in ((["--z-m", "-1"], "--z-m -1.0"), (["--z-m", "nan", "--json"], "--z-m nan"),
                        (["--png", str(tmp_path / "missing" / "x.png")], "does not exist")):
-        argv = sys.argv
-        sys.argv = ["shimmylab", "limit-cycles", "--gear", "paper-nlg", "--speed-range", "2:10", "--points", "3", *args]
-        try:
-            with pytest.raises(SystemExit) as exit_:
-                main()
-        finally:
-            sys.argv = argv
-        err = capsys.readouterr().err
-        assert exit_.value.code == 2 and text in err and "Traceback" not in err, err
+        code, err = run_main(["limit-cycles", "--gear", "paper-nlg", "--speed-range", "2:10", "--points", "3", *args],
+                             capsys)
+        assert code == 2 and text in err and "Traceback" not in err, err
 
 
 def test_limit_cycles_outside_the_envelope_are_refused_unless_extrapolated():

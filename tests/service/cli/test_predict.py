@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 
 import pytest
 from fastapi.testclient import TestClient
@@ -14,9 +13,10 @@ from typer.testing import CliRunner
 
 from service.app import create_app
 from service.calibrations import CalibrationRequest, run_calibration
-from service.cli import app, main
+from service.cli import app
 from service.conditions import OutsideEnvelopeError
 from service.db import make_engine
+from tests.service.cli.cli_support import run_main
 from tests.service.jobs_support import FAST_VARY, fast_settings
 
 #: Below the bench gear's tested strut lengths (envelope 0.11-0.17 m), at a speed inside its envelope.
@@ -59,16 +59,9 @@ def test_predict_outside_the_envelope_is_refused_with_the_api_message(calibrated
     # the same message, with the command line's way to ask for extrapolation
     assert str(out.exception) == rest.json()["error"]["message"].replace("extrapolate=true", "--extrapolate")
     assert "strut_outer_length = 0.09 m is outside the envelope of gear 'bench-uav'" in str(out.exception)
-    argv = sys.argv
-    sys.argv = ["shimmylab", "predict", "--gear", "bench-uav", "--strut-outer-length", "0.09", "--speed", "12",
-                "--url", calibrated_url]
-    try:
-        with pytest.raises(SystemExit) as exit_:
-            main()
-    finally:
-        sys.argv = argv
-    err = capsys.readouterr().err
-    assert exit_.value.code == 2 and err.startswith("error: strut_outer_length = 0.09 m is outside") and \
+    code, err = run_main(["predict", "--gear", "bench-uav", "--strut-outer-length", "0.09", "--speed", "12",
+                          "--url", calibrated_url], capsys)
+    assert code == 2 and err.startswith("error: strut_outer_length = 0.09 m is outside") and \
         "--extrapolate" in err and "Traceback" not in err, err
 
 
