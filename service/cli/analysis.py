@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from service.cli.app import GEAR_HELP, SET_HELP, app, emit, fail, gear_and_overrides
+from service.cli.app import GEAR_HELP, SET_HELP, LoadOption, VariantOption, app, emit, fail, gear_and_overrides
 
 AXIS_HELP = ("NAME:LO:HI, NAME one of speed [m/s], load [N], strut_outer_length or l1 [m], pressure [-] "
              "(both tyres) or a gear-file key/switch (C_sh, p_L, k_lambda, K_theta, ...).")
@@ -66,8 +66,8 @@ def _fmt_value(name: str, v: float) -> str:
 @app.command("critical-speeds")
 def critical_speeds_cmd(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
-    load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
+    variant: VariantOption = None,
+    load: LoadOption = None,
     strut_outer_length: float = typer.Option(None, "--strut-outer-length",
         help="Strut outer-cylinder length L1 [m]; default the gear's."),
     speed_range: str = typer.Option("1:250", "--speed-range", help="Speeds to search, LO:HI [m/s], LO > 0."),
@@ -128,7 +128,7 @@ def _diagram_text(title: str, curves: list, double: list, names: tuple[str, str]
 @app.command()
 def hopf(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
+    variant: VariantOption = None,
     x: str = typer.Option("speed:2:200", "--x", help="x axis, " + AXIS_HELP),
     y: str = typer.Option("load:10000:600000", "--y", help="y axis, " + AXIS_HELP),
     speed: float = typer.Option(None, help="Fixed speed V [m/s] when it is not an axis."),
@@ -173,7 +173,7 @@ def hopf(
 @app.command("map")
 def map_cmd(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
+    variant: VariantOption = None,
     x: str = typer.Option("speed:2:200", "--x", help="x axis, " + AXIS_HELP),
     y: str = typer.Option("load:10000:600000", "--y", help="y axis, " + AXIS_HELP),
     nx: int = typer.Option(121, "--nx", help="Grid nodes along x."),

@@ -7,7 +7,7 @@ import typer
 from calibration.gear import strut_stiffness
 from calibration.model import model_parameters
 from calibration.stability import modes as compute_modes
-from service.cli.app import GEAR_HELP, SET_HELP, app, emit, gear_and_overrides
+from service.cli.app import GEAR_HELP, SET_HELP, LoadOption, SpeedOption, VariantOption, app, emit, gear_and_overrides
 
 
 @app.command()
@@ -45,9 +45,9 @@ def _format_modes(title: str, result: dict) -> str:
 @app.command()
 def modes(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
-    speed: float = typer.Option(None, help="Rolling speed V [m/s], > 0; default the gear's nominal."),
-    load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
+    variant: VariantOption = None,
+    speed: SpeedOption = None,
+    load: LoadOption = None,
     strut_outer_length: float = typer.Option(None, "--strut-outer-length",
         help="Strut outer-cylinder length L1 [m]; default the gear's."),
     set_: list[str] = typer.Option(None, "--set", help=SET_HELP),

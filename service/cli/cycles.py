@@ -14,14 +14,14 @@ from pathlib import Path
 import typer
 
 from service.cli.analysis import _conditions, _range
-from service.cli.app import GEAR_HELP, SET_HELP, app, emit, fail, gear_and_overrides
+from service.cli.app import GEAR_HELP, SET_HELP, LoadOption, VariantOption, app, emit, fail, gear_and_overrides
 
 
 @app.command("limit-cycles")
 def limit_cycles_cmd(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
-    load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
+    variant: VariantOption = None,
+    load: LoadOption = None,
     strut_outer_length: float = typer.Option(None, "--strut-outer-length", help="Strut outer-cylinder length L1 "
                                              "[m]; default the gear's."),
     speed_range: str = typer.Option("2:120", "--speed-range", help="Speeds of the branches, LO:HI [m/s], LO > 0."),

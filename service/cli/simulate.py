@@ -10,7 +10,17 @@ import typer
 
 from calibration.model import STATE, model_parameters
 from calibration.stability import modes as compute_modes
-from service.cli.app import GEAR_HELP, SET_HELP, app, emit, fail, gear_and_overrides
+from service.cli.app import (
+    GEAR_HELP,
+    SET_HELP,
+    LoadOption,
+    SpeedOption,
+    VariantOption,
+    app,
+    emit,
+    fail,
+    gear_and_overrides,
+)
 from service.common import finite_or_none
 
 _UNITS = ("rad", "rad/s", "rad", "rad/s", "m", "m")
@@ -42,9 +52,9 @@ def write_history_csv(path: Path, t: np.ndarray, x: np.ndarray) -> None:
 @app.command()
 def simulate(
     gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: str = typer.Option(None, help="Model variant: paper, printed or physical; default the gear's."),
-    speed: float = typer.Option(None, help="Rolling speed V [m/s], > 0; default the gear's nominal."),
-    load: float = typer.Option(None, help="Total vertical load on the gear F_z [N]; default the gear's."),
+    variant: VariantOption = None,
+    speed: SpeedOption = None,
+    load: LoadOption = None,
     strut_outer_length: float = typer.Option(None, "--strut-outer-length",
         help="Strut outer-cylinder length L1 [m]; default the gear's."),
     duration: float = typer.Option(10.0, help="Simulated time [s]."),
