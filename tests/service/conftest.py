@@ -12,15 +12,22 @@ per role), ``live_server`` (the app under a real uvicorn on a free loopback port
 
 Databases holding a few of the bundled bench runs (``api/`` and ``jobs/``; helpers in ``jobs_support.py``;
 ``RUN_LABELS``: six runs at two strut lengths -- a 2-parameter fit is ~2 s): ``jobs_url`` / ``jobs_engine`` per
-test, on each backend (SQLite: a copy of a session template; PostgreSQL: the session database emptied -- service
-and procrastinate tables too -- and the runs ingested); ``jobs_settings``, ``jobs_app`` / ``jobs_client`` (the app
-with its job runner: in-process on SQLite, procrastinate on PostgreSQL) and ``api_keys``.
+test, on each backend (SQLite: a copy of a session template; PostgreSQL: a new database cloned from a session
+template, ``CREATE DATABASE ... TEMPLATE``); ``jobs_settings``, ``jobs_app`` / ``jobs_client`` (the app with its
+job runner: in-process on SQLite, procrastinate on PostgreSQL) and ``api_keys``. ``bench_db_url``: the same with
+every bundled bench run (the manifest, 12 runs).
+
+The templates are built once per session (the runs ingested, or the migrations applied, once); each test gets a
+copy, so it sees exactly what a fresh ingest or upgrade would give. The cloned PostgreSQL databases are dropped at
+the end of the session (a ``DROP DATABASE`` forces a checkpoint: one per test would cost more than the clone).
 """
 
 from __future__ import annotations
 
 import os
+import queue
 import shutil
+import threading
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -34,12 +41,15 @@ from sqlalchemy.engine import make_url
 from service.app import create_app
 from service.auth import create_key
 from service.db import make_engine
+from service.ingest import ingest_manifest
 from service.migrate import upgrade
 from service.settings import Settings
 from tests.service.api_support import DURATION, FS, MAX_UPLOAD, LiveServer, Records
-from tests.service.jobs_support import clear_all, fast_settings, ingest_labels
+from tests.service.jobs_support import fast_settings, ingest_labels
 
 DEFAULT_PG_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
+#: The bundled bench runs of this checkout, with their manifest.
+BENCH = Path(__file__).resolve().parents[2] / "data" / "bench"
 TABLES = ("features", "raw_samples", "runs", "gears")
 
 
@@ -48,32 +58,68 @@ def _admin_url() -> str:
 
 
 class PostgresServer:
-    """Creates and drops uniquely named databases on the test server."""
+    """Creates and drops uniquely named databases on the test server.
+
+    A ``DROP DATABASE`` waits for a checkpoint of the whole server (seconds when other sessions wrote much):
+    :meth:`release` drops in a background thread, off the tests' path; :meth:`close` waits for those drops and
+    drops whatever is left.
+    """
 
     def __init__(self, admin_url: str) -> None:
         self.admin_url = make_url(admin_url).set(drivername="postgresql+psycopg")
         self.admin = create_engine(self.admin_url, isolation_level="AUTOCOMMIT", pool_pre_ping=True)
         self.created: list[str] = []
+        self._lock = threading.Lock()
+        self._released: queue.Queue[str | None] = queue.Queue()
+        self._dropper: threading.Thread | None = None
 
-    def create(self, tag: str) -> str:
+    def _new(self, tag: str, template: str | None = None) -> str:
         worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
         name = f"shimmylab_test_{tag}_{worker}_{uuid.uuid4().hex[:8]}"
         with self.admin.connect() as conn:
-            conn.execute(text(f'CREATE DATABASE "{name}"'))
-        self.created.append(name)
+            conn.execute(text(f'CREATE DATABASE "{name}"' + (f' TEMPLATE "{template}"' if template else "")))
+        with self._lock:
+            self.created.append(name)
         return self.admin_url.set(database=name).render_as_string(hide_password=False)
 
-    def drop(self, url: str) -> None:
-        name = make_url(url).database
+    def create(self, tag: str) -> str:
+        return self._new(tag)
+
+    def clone(self, template_url: str, tag: str) -> str:
+        """A new database, a copy of ``template_url``'s (which must have no open connection)."""
+        return self._new(tag, make_url(template_url).database)
+
+    def _drop(self, name: str) -> None:
         with self.admin.connect() as conn:
             conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        if name in self.created:
-            self.created.remove(name)
+        with self._lock:
+            if name in self.created:
+                self.created.remove(name)
+
+    def drop(self, url: str) -> None:
+        self._drop(make_url(url).database)
+
+    def release(self, url: str) -> None:
+        """Drop the database in the background (its connections are closed by force)."""
+        with self._lock:
+            if self._dropper is None:
+                self._dropper = threading.Thread(target=self._drop_released, name="pg-drop", daemon=True)
+                self._dropper.start()
+        self._released.put(make_url(url).database)
+
+    def _drop_released(self) -> None:
+        while (name := self._released.get()) is not None:
+            try:
+                self._drop(name)
+            except Exception:  # noqa: BLE001 -- close() drops it
+                pass
 
     def close(self) -> None:
+        if self._dropper is not None:
+            self._released.put(None)
+            self._dropper.join()
         for name in list(self.created):
-            with self.admin.connect() as conn:
-                conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+            self._drop(name)
         self.admin.dispose()
 
 
@@ -116,13 +162,26 @@ def backend(request: pytest.FixtureRequest) -> str:
     return request.param
 
 
+def copy_sqlite(template: Path, path: Path) -> str:
+    """Copy the SQLite file ``template`` (closed: no write-ahead log left beside it) to ``path``; its URL."""
+    assert not template.with_name(template.name + "-wal").exists(), f"{template} is still open"
+    shutil.copy(template, path)
+    return f"sqlite:///{path}"
+
+
+@pytest.fixture(scope="session")
+def sqlite_head_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An empty SQLite file at the head revision (copied per test: the migrations run once per session)."""
+    path = tmp_path_factory.mktemp("head-template") / "head.db"
+    upgrade(f"sqlite:///{path}")
+    return path
+
+
 @pytest.fixture
 def db_url(backend: str, tmp_path, request: pytest.FixtureRequest) -> str:
     """URL of an empty database at the head revision, on each backend."""
     if backend == "sqlite":
-        url = f"sqlite:///{tmp_path / 'shimmylab.db'}"
-        upgrade(url)
-        return url
+        return copy_sqlite(request.getfixturevalue("sqlite_head_template"), tmp_path / "shimmylab.db")
     url = request.getfixturevalue("pg_session_url")
     engine = make_engine(url)
     try:
@@ -148,7 +207,7 @@ def empty_db_url(backend: str, tmp_path, request: pytest.FixtureRequest) -> Iter
     server: PostgresServer = request.getfixturevalue("pg_server")
     url = server.create("m")
     yield url
-    server.drop(url)
+    server.release(url)
 
 
 @pytest.fixture
@@ -227,35 +286,80 @@ def live_server(app: FastAPI) -> Iterator[LiveServer]:
 # -------------------------------------------------------------------------------------------- databases with bench runs
 
 
+def _ingest_into(url: str, load: Callable[[Engine], object]) -> None:
+    engine = make_engine(url)
+    try:
+        load(engine)
+    finally:
+        engine.dispose()
+
+
+def _ingest_manifest(engine: Engine) -> None:
+    outcomes = ingest_manifest(engine, BENCH)
+    assert all(o.error is None for o in outcomes), [o.error for o in outcomes if o.error]
+
+
 @pytest.fixture(scope="session")
 def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A migrated SQLite file with the :data:`RUN_LABELS` runs (copied per test)."""
     path = tmp_path_factory.mktemp("jobs-template") / "template.db"
     url = f"sqlite:///{path}"
     upgrade(url)
-    engine = make_engine(url)
-    try:
-        ingest_labels(engine)
-    finally:
-        engine.dispose()
+    _ingest_into(url, ingest_labels)
     return path
 
 
+@pytest.fixture(scope="session")
+def pg_jobs_template(pg_server: PostgresServer) -> str:
+    """A PostgreSQL database at head with the :data:`RUN_LABELS` runs (cloned per test)."""
+    url = pg_server.create("tj")
+    upgrade(url)
+    _ingest_into(url, ingest_labels)
+    return url
+
+
 @pytest.fixture
-def jobs_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> str:
+def jobs_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[str]:
     """A database at head with the :data:`RUN_LABELS` runs and nothing else, on each backend."""
     if backend == "sqlite":
-        path = tmp_path / "jobs.db"
-        shutil.copy(request.getfixturevalue("sqlite_template"), path)
-        return f"sqlite:///{path}"
-    url = request.getfixturevalue("pg_session_url")
-    engine = make_engine(url)
-    try:
-        clear_all(engine)
-        ingest_labels(engine)
-    finally:
-        engine.dispose()
+        yield copy_sqlite(request.getfixturevalue("sqlite_template"), tmp_path / "jobs.db")
+        return
+    server: PostgresServer = request.getfixturevalue("pg_server")
+    url = server.clone(request.getfixturevalue("pg_jobs_template"), "j")
+    yield url
+    server.release(url)
+
+
+@pytest.fixture(scope="session")
+def sqlite_bench_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A migrated SQLite file with every bundled bench run, ingested from the manifest (copied per test)."""
+    path = tmp_path_factory.mktemp("bench-template") / "bench.db"
+    url = f"sqlite:///{path}"
+    upgrade(url)
+    _ingest_into(url, _ingest_manifest)
+    return path
+
+
+@pytest.fixture(scope="session")
+def pg_bench_template(pg_server: PostgresServer) -> str:
+    """A PostgreSQL database at head with every bundled bench run (cloned per test)."""
+    url = pg_server.create("tb")
+    upgrade(url)
+    _ingest_into(url, _ingest_manifest)
     return url
+
+
+@pytest.fixture
+def bench_db_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[str]:
+    """A database at head with every bundled bench run (``data/bench/manifest.json``) and nothing else, on each
+    backend."""
+    if backend == "sqlite":
+        yield copy_sqlite(request.getfixturevalue("sqlite_bench_template"), tmp_path / "bench.db")
+        return
+    server: PostgresServer = request.getfixturevalue("pg_server")
+    url = server.clone(request.getfixturevalue("pg_bench_template"), "b")
+    yield url
+    server.release(url)
 
 
 @pytest.fixture

@@ -25,8 +25,7 @@ from service.calibrations import (
     run_calibration,
     summary,
 )
-from service.db import session_scope
-from service.ingest import ingest_manifest
+from service.db import make_engine, session_scope
 
 BENCH = Path(__file__).resolve().parents[2] / "data" / "bench"
 #: A quick calibration: 6 runs, two parameters (the fit itself is tested in tests/calibration/test_fit.py)
@@ -34,12 +33,20 @@ QUICK = {"vary": ("c_theta", "q")}
 
 
 @pytest.fixture
-def loaded(engine):
-    outcomes = ingest_manifest(engine, BENCH)
-    assert all(o.error is None for o in outcomes)
+def db_url(bench_db_url):
+    """This module's database (the CLI's ``--url``): every bundled bench run, as ``loaded``."""
+    return bench_db_url
+
+
+@pytest.fixture
+def loaded(bench_db_url):
+    """(engine, run ids) of a database holding every bundled bench run (``bench_db_url``: a copy of a database
+    the manifest was ingested into once per session, with no ingest error)."""
+    engine = make_engine(bench_db_url)
     with session_scope(engine) as s:
         ids = list(s.scalars(select(tables.Run.id).order_by(tables.Run.id)))
-    return engine, ids
+    yield engine, ids
+    engine.dispose()
 
 
 def _count(engine, table) -> int:

@@ -74,16 +74,18 @@ def test_expensive_reads_are_limited_per_client_and_a_key_lifts_it(make_app, key
 
 
 #: The load: ``threads`` clients in a separate process (so that the probe below does not compete with them for
-#: the GIL), each sending stability-map requests back to back on loopback, for a bounded ``seconds``.
+#: the GIL), each sending stability-map requests back to back on loopback, for a bounded ``seconds`` or until a
+#: line (or the end) on its standard input.
 HAMMER = """
 import sys, threading, time, json
 import httpx
 base, seconds, threads = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
-counts, lock = {}, threading.Lock()
+counts, lock, stop = {}, threading.Lock(), threading.Event()
+threading.Thread(target=lambda: (sys.stdin.readline(), stop.set()), daemon=True).start()
 def run():
     end = time.monotonic() + seconds
     with httpx.Client(base_url=base, timeout=60) as c:
-        while time.monotonic() < end:
+        while time.monotonic() < end and not stop.is_set():
             try:
                 code = c.get("/api/v1/stability-map", params={"gear": "bench-uav", "calibration": "nominal",
                                                             "nx": 41, "ny": 41}).status_code
@@ -117,7 +119,8 @@ def test_health_answers_within_100_ms_after_30_s_of_expensive_requests(tmp_path)
                    "--log-level", "warning"], {"SHIMMYLAB_DATABASE_URL": url}, tmp_path, "serve")
     try:
         wait_http(f"{base}/health", server, timeout=120)
-        load = subprocess.Popen([sys.executable, "-c", HAMMER, base, "36", "4"], stdout=subprocess.PIPE, text=True)
+        load = subprocess.Popen([sys.executable, "-c", HAMMER, base, "36", "4"], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
         with httpx.Client(base_url=base, timeout=5) as client:
             t0 = time.monotonic()
             during = []
@@ -125,7 +128,7 @@ def test_health_answers_within_100_ms_after_30_s_of_expensive_requests(tmp_path)
                 time.sleep(1.0)
                 during.append(_health_ms(client))
             after = [_health_ms(client) for _ in range(5)]  # after 30 s, the load still on
-        out, _ = load.communicate(timeout=120)
+        out, _ = load.communicate("stop\n", timeout=120)  # then the load stops (at the latest after 36 s)
         counts = {int(k): v for k, v in json.loads(out).items()}
         key = create_key(make_engine(url), role="uploader", name="t").key
         lifted = httpx.get(f"{base}{MAP}", params={"gear": "bench-uav", "nx": 0}, headers=auth(key), timeout=30)

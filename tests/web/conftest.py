@@ -1,7 +1,10 @@
-"""Fixtures of the browser tests: one real dashboard server for the module, and Chromium driven by Playwright.
+"""Fixtures of the browser tests: one real dashboard server for the session, and Chromium driven by Playwright.
 
 Chromium is Debian's ``/usr/bin/chromium`` (no browser download). Without it the tests skip with a plain
 message, except when ``CI=true``: then they fail, so CI cannot pass without running them.
+
+The tests that use the server or the browser form one pytest-xdist group (``--dist loadgroup``): one worker
+runs them all, so the server (database, calibration, uvicorn) and Chromium start once, not once per worker.
 """
 
 from __future__ import annotations
@@ -14,6 +17,16 @@ import pytest
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+BROWSER_FIXTURES = {"server", "browser", "page_as"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    here = Path(__file__).parent
+    for item in items:
+        if here in item.path.parents and BROWSER_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group("browser"))
 
 
 def _require_browser() -> None:

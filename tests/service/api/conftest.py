@@ -13,8 +13,7 @@ import pytest
 
 from service.calibrations import CalibrationRequest, run_calibration
 from service.db import make_engine
-from service.migrate import upgrade
-from tests.service.jobs_support import FAST_VARY, Calibrated, ingest_labels
+from tests.service.jobs_support import FAST_VARY, Calibrated
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
@@ -26,15 +25,12 @@ def calibrated(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPath
         url, server = f"sqlite:///{path}", None
     else:
         server = request.getfixturevalue("pg_server")
-        url = server.create("cal")
-        upgrade(url)
+        url = server.clone(request.getfixturevalue("pg_jobs_template"), "cal")
     engine = make_engine(url)
     try:
-        if server is not None:
-            ingest_labels(engine)
         cid = run_calibration(engine, CalibrationRequest(gear="bench-uav", vary=FAST_VARY))
     finally:
         engine.dispose()
     yield Calibrated(url, request.param, cid)
     if server is not None:
-        server.drop(url)
+        server.release(url)

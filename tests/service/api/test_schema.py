@@ -21,7 +21,7 @@ from service import tables
 from tests.service.api_support import META, auth
 
 #: Generated requests per operation and generation mode.
-MAX_EXAMPLES = 15  # per operation; benchmarks/bench_schemathesis.py runs the long fuzz
+MAX_EXAMPLES = 5  # per operation; benchmarks/bench_schemathesis.py runs the long fuzz
 CHECKS = [schemathesis.checks.not_a_server_error, oa_checks.status_code_conformance,
           oa_checks.content_type_conformance, oa_checks.response_schema_conformance,
           oa_checks.negative_data_rejection]

@@ -150,7 +150,7 @@ def test_compose_commands_against_postgresql(pg_server, tmp_path):
     finally:
         engine.dispose()
         worker_code, api_ok = worker.stop(), _stopped(api)
-        pg_server.drop(url)
+        pg_server.release(url)
         assert worker_code == 0 and api_ok, (worker.output()[1][-2000:], api.output()[1][-2000:])
 
 

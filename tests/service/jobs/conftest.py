@@ -18,4 +18,4 @@ def fresh_pg(pg_server: object) -> Iterator[str]:
     url = pg_server.create("w")  # type: ignore[attr-defined]
     upgrade(url)
     yield url
-    pg_server.drop(url)  # type: ignore[attr-defined]
+    pg_server.release(url)  # type: ignore[attr-defined]
