@@ -299,67 +299,71 @@ def _ingest_manifest(engine: Engine) -> None:
     assert all(o.error is None for o in outcomes), [o.error for o in outcomes if o.error]
 
 
-@pytest.fixture(scope="session")
-def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A migrated SQLite file with the :data:`RUN_LABELS` runs (copied per test)."""
-    path = tmp_path_factory.mktemp("jobs-template") / "template.db"
+def _sqlite_template(tmp_path_factory: pytest.TempPathFactory, name: str, fill: Callable[[Engine], object]) -> Path:
+    """A migrated SQLite file filled by ``fill``, made once per session."""
+    path = tmp_path_factory.mktemp(f"{name}-template") / f"{name}.db"
     url = f"sqlite:///{path}"
     upgrade(url)
-    _ingest_into(url, ingest_labels)
+    _ingest_into(url, fill)
     return path
 
 
-@pytest.fixture(scope="session")
-def pg_jobs_template(pg_server: PostgresServer) -> str:
-    """A PostgreSQL database at head with the :data:`RUN_LABELS` runs (cloned per test)."""
-    url = pg_server.create("tj")
+def _pg_template(server: PostgresServer, prefix: str, fill: Callable[[Engine], object]) -> str:
+    """A PostgreSQL database at head filled by ``fill``, made once per session."""
+    url = server.create(prefix)
     upgrade(url)
-    _ingest_into(url, ingest_labels)
+    _ingest_into(url, fill)
     return url
 
 
-@pytest.fixture
-def jobs_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[str]:
-    """A database at head with the :data:`RUN_LABELS` runs and nothing else, on each backend."""
+def _database_copy(backend: str, tmp_path: Path, request: pytest.FixtureRequest, templates: tuple[str, str],
+                   prefix: str) -> Iterator[str]:
+    """A fresh copy of a session's template database: the SQLite file of the fixture ``templates[0]`` is copied,
+    the PostgreSQL database of the fixture ``templates[1]`` cloned (and dropped afterwards)."""
     if backend == "sqlite":
-        yield copy_sqlite(request.getfixturevalue("sqlite_template"), tmp_path / "jobs.db")
+        yield copy_sqlite(request.getfixturevalue(templates[0]), tmp_path / f"{prefix}.db")
         return
     server: PostgresServer = request.getfixturevalue("pg_server")
-    url = server.clone(request.getfixturevalue("pg_jobs_template"), "j")
+    url = server.clone(request.getfixturevalue(templates[1]), prefix)
     yield url
     server.release(url)
 
 
 @pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A migrated SQLite file with the :data:`RUN_LABELS` runs (copied per test)."""
+    return _sqlite_template(tmp_path_factory, "jobs", ingest_labels)
+
+
+@pytest.fixture(scope="session")
+def pg_jobs_template(pg_server: PostgresServer) -> str:
+    """A PostgreSQL database at head with the :data:`RUN_LABELS` runs (cloned per test)."""
+    return _pg_template(pg_server, "tj", ingest_labels)
+
+
+@pytest.fixture
+def jobs_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[str]:
+    """A database at head with the :data:`RUN_LABELS` runs and nothing else, on each backend."""
+    yield from _database_copy(backend, tmp_path, request, ("sqlite_template", "pg_jobs_template"), "j")
+
+
+@pytest.fixture(scope="session")
 def sqlite_bench_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A migrated SQLite file with every bundled bench run, ingested from the manifest (copied per test)."""
-    path = tmp_path_factory.mktemp("bench-template") / "bench.db"
-    url = f"sqlite:///{path}"
-    upgrade(url)
-    _ingest_into(url, _ingest_manifest)
-    return path
+    return _sqlite_template(tmp_path_factory, "bench", _ingest_manifest)
 
 
 @pytest.fixture(scope="session")
 def pg_bench_template(pg_server: PostgresServer) -> str:
     """A PostgreSQL database at head with every bundled bench run (cloned per test)."""
-    url = pg_server.create("tb")
-    upgrade(url)
-    _ingest_into(url, _ingest_manifest)
-    return url
+    return _pg_template(pg_server, "tb", _ingest_manifest)
 
 
 @pytest.fixture
 def bench_db_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[str]:
     """A database at head with every bundled bench run (``data/bench/manifest.json``) and nothing else, on each
     backend."""
-    if backend == "sqlite":
-        yield copy_sqlite(request.getfixturevalue("sqlite_bench_template"), tmp_path / "bench.db")
-        return
-    server: PostgresServer = request.getfixturevalue("pg_server")
-    url = server.clone(request.getfixturevalue("pg_bench_template"), "b")
-    yield url
-    server.release(url)
+    yield from _database_copy(backend, tmp_path, request, ("sqlite_bench_template", "pg_bench_template"), "b")
 
 
 @pytest.fixture
