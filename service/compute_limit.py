@@ -359,20 +359,16 @@ atexit.register(shutdown_pool)
 
 def _await_answer(conn: Any, deadline: float, budget_s: float, what: str, cancel: threading.Event | None,
                   gone: Callable[[], str | None]) -> None:
-    """Wait until ``conn`` holds the worker's answer; raise the over-budget error at ``deadline``
-    [``time.monotonic`` s], :class:`CancelledError` on ``cancel``, and a RuntimeError with the message of ``gone``
-    (None while the worker lives) when the worker died without answering."""
-    while True:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            raise over_budget(budget_s, what)
+    """Wait until ``conn`` holds the worker's answer; raise the over-budget error at ``deadline`` [monotonic s],
+    :class:`CancelledError` on ``cancel``, a RuntimeError with ``gone()`` once the worker died (None: alive)."""
+    while (remaining := deadline - time.monotonic()) > 0:
         if cancel is not None and cancel.is_set():
             raise CancelledError(what)
         if conn.poll(min(POLL_S, remaining)):
             return
-        message = gone()
-        if message is not None:
+        if (message := gone()) is not None:
             raise RuntimeError(f"{what}: {message}")
+    raise over_budget(budget_s, what)
 
 
 def run_bounded(fn: Callable[..., T], *args: Any, budget_s: float, what: str,

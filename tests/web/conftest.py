@@ -62,10 +62,10 @@ def browser():
     with sync_playwright() as pw:
         b = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
         yield b
-        # The computation workers forked from this process since (service.api.budget, by in-process apps of
+        # The computation workers forked from this process since (service.compute_limit, by in-process apps of
         # other tests) hold copies of the Playwright driver's pipes: stopped first, or the driver never sees
         # the end of its input and the exit below waits for it forever.
-        from service.api.budget import shutdown_pool
+        from service.compute_limit import shutdown_pool
 
         shutdown_pool()
         b.close()

@@ -94,7 +94,14 @@ def prepare_database(directory: Path, *, labels: tuple[str, ...] = PREPARED_LABE
 
 
 def start_server(directory: Path, timeout: float = 60.0) -> Server:
-    """Prepare the database and start uvicorn on a free port; wait until ``/health`` answers."""
+    """Prepare the database and start uvicorn on a free port; wait until ``/health`` answers.
+
+    The model's kernels are compiled here first (numba's on-disk cache, which the server then loads), as
+    ``shimmylab serve`` does at its start: on a fresh checkout the server's first prediction would otherwise
+    compile them inside a page's wait."""
+    from service.compute_limit import warm_up
+
+    warm_up()
     url, keys, scan_run_id = prepare_database(directory)
     port = free_port()
     log = directory / "uvicorn.log"
