@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -95,10 +96,23 @@ def test_a_cancelled_computation_stops_its_worker():
     assert compute_limit.pool_status()["busy"] == 0
 
 
+def _wait_until_dead(pid: int, timeout_s: float = 10.0) -> None:
+    """Until the killed process ``pid`` has ended (a zombie or gone): a SIGKILL takes effect later on a loaded
+    machine, and until then the pool rightly sees a live worker."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                return
+        except (FileNotFoundError, ProcessLookupError):
+            return
+        time.sleep(0.02)
+
+
 def test_an_idle_worker_that_died_is_replaced():
     worker = compute_limit.run_bounded(_pid, budget_s=5.0, what="the probe")
     os.kill(worker, 9)
-    time.sleep(0.1)
+    _wait_until_dead(worker)
     assert compute_limit.run_bounded(_pid, budget_s=5.0, what="the next") not in (worker, os.getpid())
 
 

@@ -15,7 +15,7 @@ def test_the_curve_note_describes_the_curve_drawn_when_an_older_curve_answers_la
     held = []
     page.route(lambda url: url.endswith(CURVES), lambda route: held.append(route))
     page.goto("/predictions")
-    page.wait_for_selector("#verdict-card:not([hidden])")
+    page.wait_for_selector("#verdict-card:not([hidden])", timeout=180_000)  # the shared server may be busy
     while not held:                         # the first curve's request, held
         page.wait_for_timeout(50)
     page.fill("#p-length", "0.125")
