@@ -420,7 +420,7 @@ def _linearised_features(gear: Gear, cal: CalibrationResult, two: BenchRuns, nam
 
 def _orbit_features(gear: Gear, cal: CalibrationResult, runs: BenchRuns, two: BenchRuns, names: list[str],
                     logs: list[bool], centre: np.ndarray, cov: np.ndarray | None,
-                    orbit: Any) -> tuple[np.ndarray, np.ndarray] | None:
+                    orbit: Any, fit_centre: bool = False) -> tuple[np.ndarray, np.ndarray] | None:
     """(values, std) of the eight predicted features at an unstable condition from the branch's periodic orbit.
 
     Values: the features of the orbit's limit-cycle record (:func:`calibration.bench.orbit_feature_matrix`:
@@ -432,6 +432,15 @@ def _orbit_features(gear: Gear, cal: CalibrationResult, runs: BenchRuns, two: Be
     (:func:`calibration.features.unresolved_features`, the values :func:`calibration.features.features_from_psd`
     gives there, without the peak fit). None (the caller simulates instead) when the orbit is unstable (the
     simulation would settle elsewhere) or a perturbed orbit does not converge.
+
+    The centre's peaks: a periodic orbit's spectrum is lines (the Hann kernel's leakage about each harmonic on
+    the flat floor N0), so its peak has no width and is unresolved (2 zeta f_n < delta_f / 2, BENCH.md 5.2);
+    its features are :func:`calibration.features.unresolved_features` directly, the values the peak fit's
+    unresolved branch gives, without the fit (a capped trust-region run of 500-1000 model evaluations per
+    channel that cannot end resolved on a tone: 0.25-0.5 s, two thirds of this path). ``fit_centre``: the
+    reference path, the whole feature code (:func:`calibration.features.features_from_psd`) on the centre's
+    spectra, as the simulation path runs it; it gives the same numbers wherever it finds the tone unresolved
+    (``tests/calibration/test_orbit_features.py`` compares the two).
     """
     from calibration.bench import orbit_psds, validate_channels
     from calibration.cycles import CycleError, ModelSystem
@@ -441,7 +450,6 @@ def _orbit_features(gear: Gear, cal: CalibrationResult, runs: BenchRuns, two: Be
         return None
     table = validate_channels(gear, two)
     C, noise = table.output_matrix(), table.noise_psd
-    f, P = orbit_psds(orbit, C, noise)
     p = len(names)
     L1 = float(runs.strut_outer_length[0])
     speed = orbit.point.parameter
@@ -455,20 +463,27 @@ def _orbit_features(gear: Gear, cal: CalibrationResult, runs: BenchRuns, two: Be
             return unchanged
         return orbit_psds(orbit.corrected(system, multipliers=False), C, noise)[1]
 
-    # the centre's peak fits and the perturbed orbits' spectra are independent: one pool (the fit kernel and the
-    # sparse LU release the GIL)
+    def centre_features(_: Any) -> tuple[np.ndarray, np.ndarray, list[Any]]:
+        f, P = orbit_psds(orbit, C, noise)
+        if fit_centre:
+            return f, P, thread_map(lambda i: features_from_psd(f, P[i]), range(C.shape[0]))
+        return f, P, [(*unresolved_features(f, P[i]), math.nan, False) for i in range(C.shape[0])]
+
+    # the centre's spectra (and fits) and the perturbed orbits' spectra are independent: one pool (the sparse LU,
+    # the Welch FFTs and the fit kernel release the GIL)
     step = _FD_STEP * np.eye(p)
-    jobs: list[Any] = [("fit", i) for i in range(C.shape[0])]
+    jobs: list[Any] = [None]
     if cov is not None:
-        jobs += [("orbit", x) for x in (*(centre + step), *(centre - step))]
+        jobs += [x for x in (*(centre + step), *(centre - step))]
     try:
-        done = thread_map(lambda job: features_from_psd(f, P[job[1]]) if job[0] == "fit" else perturbed(job[1]), jobs)
+        done = thread_map(lambda x: centre_features(x) if x is None else perturbed(x), jobs)
     except CycleError:
         return None
+    f, P, fits = done[0]
     v = np.full((C.shape[0], 6), np.nan)
     resolved = np.zeros(C.shape[0], dtype=bool)
     for i in range(C.shape[0]):
-        fd, ad, z, resolved[i], _, _ = done[i]
+        fd, ad, z, resolved[i] = fits[i][:4]
         v[i, :3] = fd, ad, (z if resolved[i] else np.nan)
     values = _slots(v)
     if cov is None:
@@ -486,7 +501,7 @@ def _orbit_features(gear: Gear, cal: CalibrationResult, runs: BenchRuns, two: Be
                 out[i, :2] = unresolved_features(f, Pq[i])
         return _slots(out)
 
-    vals = np.array([feats(Pq) for Pq in done[C.shape[0]:]])
+    vals = np.array([feats(Pq) for Pq in done[1:]])
     J = ((vals[:p] - vals[p:]) / (2 * _FD_STEP)).T
     std = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
     return values, np.where(np.isfinite(values), std, np.nan)
