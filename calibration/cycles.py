@@ -1482,6 +1482,27 @@ def _failed_branch(system: ModelSystem, c: Any, l1: float, A: np.ndarray, names:
                        names)
 
 
+@njit(cache=True, nogil=True)
+def _lagrange_eval(tau: np.ndarray, Y: np.ndarray, N: int, m: int, nodes: np.ndarray, out: np.ndarray) -> None:
+    """Compiled body of :meth:`Orbit.states`: the degree-``m`` Lagrange polynomial of interval j = floor(tau)
+    (at most N - 1) through the node rows ``Y[(j m + i) mod N m]`` at s = tau - j, into ``out`` (len(tau), k).
+    The weights are multiplied in the same order as the array form had them (the same values to the bit)."""
+    nm = N * m
+    for q in range(tau.size):
+        j = min(int(tau[q]), N - 1)
+        s = tau[q] - j
+        for c in range(Y.shape[1]):
+            out[q, c] = 0.0
+        for i in range(m + 1):
+            w = 1.0
+            for k in range(m + 1):
+                if k != i:
+                    w *= (s - nodes[k]) * (1.0 / (nodes[i] - nodes[k]))
+            row = (j * m + i) % nm
+            for c in range(Y.shape[1]):
+                out[q, c] += w * Y[row, c]
+
+
 @dataclass(frozen=True)
 class Orbit:
     """One periodic orbit of the model at one speed, with its collocation polynomials (module docstring).
@@ -1521,18 +1542,9 @@ class Orbit:
         instead, (len(t), k) [output units]."""
         N, m = self.intervals, self.degree
         Y = self.nodes if outputs is None else self.nodes @ np.atleast_2d(np.asarray(outputs, float)).T
-        tau = np.mod(np.asarray(t, dtype=float) / self.period + phase, 1.0) * N
-        j = np.minimum(tau.astype(np.int64), N - 1)
-        s = tau - j
-        nodes = np.linspace(0.0, 1.0, m + 1)
-        first = j * m
-        out = np.zeros((s.size, Y.shape[1]))
-        for i in range(m + 1):
-            w = np.ones_like(s)
-            for k in range(m + 1):
-                if k != i:
-                    w *= (s - nodes[k]) * (1.0 / (nodes[i] - nodes[k]))
-            out += w[:, None] * Y[(first + i) % (N * m)]
+        tau = np.mod(np.asarray(t, dtype=float).ravel() / self.period + phase, 1.0) * N
+        out = np.empty((tau.size, Y.shape[1]))
+        _lagrange_eval(tau, np.ascontiguousarray(Y, dtype=float), N, m, np.linspace(0.0, 1.0, m + 1), out)
         return out
 
     def refined(self, intervals: int) -> Orbit:
