@@ -25,7 +25,7 @@ from calibration.bench import (
 )
 from calibration.cycles import orbit_at
 from calibration.features.main_peak import FLOOR_AMPLITUDE_REL, FLOOR_FREQUENCY
-from calibration.predict import Condition, _feature_prediction, _names_and_centre, predict
+from calibration.predict import Condition, _feature_prediction, _names_and_centre, _orbit_features, predict
 from tests.calibration.prediction_cases import calibration as _calibration
 
 
@@ -108,3 +108,22 @@ def test_unstable_orbit_falls_back_to_the_simulation(bench_gear):
                               unstable=True)
     assert via["source"] == "orbit"
     assert abs(via["frequency_hz"] - sim["frequency_hz"]) <= 0.05 * FLOOR_FREQUENCY
+
+
+@pytest.mark.parametrize(("L1", "speed", "load"), [(0.131, 12.0, 250.0), (0.17, 9.0, 150.0)])
+def test_orbit_features_without_the_centre_fit_equal_the_whole_feature_code(bench_gear, L1, speed, load):
+    # the fast path reads the centre's tone as unresolved without the peak fit; the reference runs the fit
+    # (features_from_psd) on the centre's spectra. Same values and standard deviations to 1e-12 relative.
+    cal = _calibration()
+    runs = Condition(L1, speed, load).runs(bench_gear)
+    names, centre, logs = _names_and_centre(cal)
+    two = _two_channels(bench_gear, L1, speed, load)
+    orbit = _orbit(bench_gear, two, cal.values())
+    assert orbit is not None and orbit.point.stable
+    cov = cal.log_covariance()
+    fast = _orbit_features(bench_gear, cal, runs, two, names, logs, centre, cov, orbit)
+    ref = _orbit_features(bench_gear, cal, runs, two, names, logs, centre, cov, orbit, fit_centre=True)
+    assert fast is not None and ref is not None
+    for got, want in zip(fast, ref, strict=True):
+        assert np.isfinite(want[[0, 1, 5, 6]]).all()       # lateral and torsion f_d, A_d
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0, equal_nan=True)
