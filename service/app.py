@@ -25,13 +25,14 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
-from starlette.datastructures import Headers, MutableHeaders
+from starlette.datastructures import Headers
 from starlette.responses import HTMLResponse, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import service.api
 from service.api.deps import KeyCache, single_query_values
 from service.api.errors import error_response, install_error_handlers, route_table
+from service.api.predictions import remembered_answer
 from service.auth import api_key_of, has_role, hash_key, verify_key
 from service.common import code_version
 from service.db import make_engine
@@ -55,6 +56,8 @@ SECURITY_HEADERS = {
                                "'unsafe-inline'; img-src 'self' data:; worker-src 'self' blob:; "
                                "frame-ancestors 'none'; base-uri 'self'; form-action 'self'",
 }
+
+_SECURITY_RAW = tuple((k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in SECURITY_HEADERS.items())
 
 
 def api_modules() -> list[Any]:
@@ -97,6 +100,51 @@ class RateLimitMiddleware:
         await self.app(scope, receive, send)
 
 
+class CachedPredictionMiddleware:
+    """``GET /api/v1/predictions`` answered from the cache before routing, when the same raw query string has been
+    answered before and its answer is still cached (:func:`service.api.predictions.remembered_answer`): the bytes
+    the route would send, without its query parsing and dependencies (two thirds of a cached request's time).
+
+    Only for a request the route would let through unchanged: no key and reads open, or a key found in the key
+    cache (checked within ``api_key_cache_s``, as the route's authentication reads it); no session cookie (the
+    dashboard's requests take the route). Inside the rate limiters and the security headers (added first).
+    """
+
+    PATH = f"{API_PREFIX}/predictions"
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    def _answer(self, scope: Scope) -> bytes | None:
+        state = scope["app"].state
+        store = getattr(state, "calibration_store", None)
+        if store is None:
+            return None
+        headers = Headers(scope=scope)
+        if "cookie" in headers:
+            return None
+        key = api_key_of(headers)
+        if key is None:
+            if state.settings.read_requires_key:
+                return None
+        else:
+            cache: KeyCache | None = getattr(state, "key_cache", None)
+            if cache is None or cache.get(hash_key(key)) is None:
+                return None
+        return remembered_answer(store, scope.get("query_string", b""))
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "GET" and scope["path"] == self.PATH:
+            body = self._answer(scope)
+            if body is not None:
+                await send({"type": "http.response.start", "status": 200,
+                            "headers": [(b"content-length", str(len(body)).encode()),
+                                        (b"content-type", b"application/json")]})
+                await send({"type": "http.response.body", "body": body})
+                return
+        await self.app(scope, receive, send)
+
+
 class SecurityHeadersMiddleware:
     """Adds :data:`SECURITY_HEADERS` to every HTTP response (errors, 429s and CORS refusals included)."""
 
@@ -110,10 +158,10 @@ class SecurityHeadersMiddleware:
 
         async def send_with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
-                headers = MutableHeaders(scope=message)
-                for name, value in SECURITY_HEADERS.items():
-                    if name not in headers:
-                        headers[name] = value
+                raw = list(message.get("headers", ()))
+                have = {name.lower() for name, _ in raw}
+                raw.extend(h for h in _SECURITY_RAW if h[0] not in have)
+                message["headers"] = raw
             await send(message)
 
         await self.app(scope, receive, send_with_headers)
@@ -321,6 +369,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     install_dashboard(app)  # the dashboard's pages at /
     document_open_reads(app, settings)
 
+    app.add_middleware(CachedPredictionMiddleware)  # innermost: inside the limiters and the headers
     app.add_middleware(RateLimitMiddleware, limiter=app.state.limiter)
     app.state.expensive_limiter = TokenBucketLimiter(settings.expensive_rate_limit_per_minute,
                                                      settings.expensive_rate_limit_burst)

@@ -123,6 +123,9 @@ class CalibrationStore:
         self.settings = settings
         self.calibrations: ComputeOnce[LoadedCalibration] = ComputeOnce(settings.calibration_cache_size)
         self.predictions: ComputeOnce[bytes] = ComputeOnce(settings.prediction_cache_size)
+        #: The parsed request (what to predict, the rounded condition) of each raw query string that has been
+        #: answered: a repeated query finds its cached answer without parsing (``service.app``'s fast path).
+        self.queries: ComputeOnce[Any] = ComputeOnce(settings.prediction_cache_size)
         self.maps: ComputeOnce[Any] = ComputeOnce(32)
         ttl = settings.latest_calibration_ttl_s
         self._latest: cachetools.TTLCache[str, int] | None = cachetools.TTLCache(1024, ttl) if ttl > 0 else None

@@ -205,7 +205,17 @@ async def get_prediction(request: Request, query: Annotated[PredictionQuery, Que
     body = predictions.cached(store, ask, pt)  # no database, no model
     if body is None:
         body = await computed(request, predictions.predict, store, ask, pt)
+    store.queries.put(bytes(request.scope.get("query_string", b"")), (ask, pt))
     return Response(body, media_type="application/json")
+
+
+def remembered_answer(store: Any, query_string: bytes) -> bytes | None:
+    """The cached answer of a ``GET /predictions`` whose raw query string ``query_string`` has been answered
+    before (:attr:`service.prediction_cache.CalibrationStore.queries`: the same bytes parse to the same request),
+    found as :func:`service.predictions.cached` finds it (``latest`` as remembered, the answer still in the
+    cache), or None: then the route answers (parsing, checks, computation)."""
+    parsed = store.queries.get(bytes(query_string))
+    return None if parsed is None else predictions.cached(store, *parsed)
 
 
 @router.post("/predictions", summary="Predict stability at several conditions (JSON, CSV or Parquet)",
