@@ -474,7 +474,7 @@ def _orbit_features(gear: Gear, cal: CalibrationResult, runs: BenchRuns, two: Be
     step = _FD_STEP * np.eye(p)
     jobs: list[Any] = [None]
     if cov is not None:
-        jobs += [x for x in (*(centre + step), *(centre - step))]
+        jobs += [*(centre + step), *(centre - step)]
     try:
         done = thread_map(lambda x: centre_features(x) if x is None else perturbed(x), jobs)
     except CycleError:
