@@ -11,6 +11,7 @@ migrations before the app starts, tests call :func:`service.migrate.upgrade`.
 
 from __future__ import annotations
 
+import gc
 import importlib
 import pkgutil
 from collections.abc import AsyncIterator
@@ -302,6 +303,19 @@ def document_open_reads(app: FastAPI, settings: Settings) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
+_frozen = False
+
+
+def _freeze_start_up_objects() -> None:
+    """Once per process, at the first app's start: the objects that exist then (modules, compiled kernels, the
+    app: ~300,000) moved out of the garbage collector's reach (:func:`gc.freeze`). A full collection over them took
+    160-240 ms, a pause of every request in flight: the cached predictions' p99 (BENCHMARKS.md)."""
+    global _frozen
+    if not _frozen:
+        _frozen = True
+        gc.freeze()
+
+
 def client_id(scope: Scope) -> str:
     """Rate-limit identity of a request: ``key:<sha256 prefix>`` of the API key sent, else ``addr:<host>``."""
     key = api_key_of(Headers(scope=scope))
@@ -331,6 +345,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         app.state.engine = engine or owned
         app.state.calibration_store = CalibrationStore(app.state.engine, settings)
         app.state.key_cache = KeyCache(settings.api_key_cache_s)
+        _freeze_start_up_objects()
         try:
             yield
         finally:
