@@ -1,9 +1,30 @@
-"""The prediction page in Chromium: what it says beside the critical-speed curve belongs to that curve, however the
-curve requests of two predictions in a row come back."""
+"""The prediction page in Chromium: it opens on a gear it can predict for, and what it says beside the
+critical-speed curve belongs to that curve, however the curve requests of two predictions in a row come back."""
 
 from __future__ import annotations
 
+import httpx
+
 CURVES = "/api/v1/predictions"   # the curve's batch request (POST, no query string)
+
+
+def test_the_page_opens_on_a_calibrated_gear_when_an_uncalibrated_one_sorts_first(server, page_as):
+    """A gear registered but never calibrated (named to sort before the bench gear) is offered in the form, but
+    the page opens on the calibrated gear and answers with a verdict, not "no succeeded calibration"."""
+    from calibration.gear import GEAR_DIR
+
+    text = (GEAR_DIR / "bench-uav.toml").read_text().replace('name = "bench-uav"', 'name = "aa-uncalibrated"')
+    r = httpx.post(f"{server.base}/api/v1/gears", content=text, timeout=60,
+                   headers={"X-API-Key": server.keys["uploader"], "Content-Type": "application/toml"})
+    assert r.status_code in (200, 201), r.text
+    page = page_as("reader")
+    page.goto("/predictions")
+    assert "aa-uncalibrated" in page.locator("#p-gear option").all_inner_texts()
+    page.wait_for_selector("#verdict-card:not([hidden])")
+    assert page.locator("#p-gear").input_value() == "bench-uav"
+    assert page.locator("#p-error").inner_text() == ""
+    page.goto("/predictions?gear=aa-uncalibrated")        # asked for by name: the page says why it cannot
+    page.wait_for_selector("#p-error:has-text('no succeeded calibration')")
 
 
 def test_the_curve_note_describes_the_curve_drawn_when_an_older_curve_answers_late(page_as):

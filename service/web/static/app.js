@@ -404,8 +404,11 @@ const shimmy = (() => {
   // ------------------------------------------------------------------ predictions
   function fillGears(select, gears) {
     Object.keys(gears).forEach((g) => { const o = document.createElement("option"); o.textContent = g; select.appendChild(o); });
+    // the gear asked for in the address, else the first calibrated gear (its "latest" calibration exists)
     const want = new URLSearchParams(location.search).get("gear");
+    const calibrated = Object.keys(gears).find((g) => gears[g].calibrated);
     if (want && gears[want]) select.value = want;
+    else if (calibrated) select.value = calibrated;
   }
 
   function linspace(lo, hi, n) { return Array.from({length: n}, (_, i) => lo + (hi - lo) * i / (n - 1)); }
