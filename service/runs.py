@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, String, and_, cast, func, select
-from sqlalchemy.orm import Session, defer, selectinload
+from sqlalchemy import Engine, String, cast, func, select
+from sqlalchemy.orm import Session, aliased, defer, selectinload
 
 from calibration import features
 from service import gears, tables
@@ -124,12 +124,17 @@ class RunFilter:
         return conds
 
     def joined(self, what: Any) -> Any:
-        """``select(what)`` of runs, joined to their features of the current algorithm when needed."""
+        """``select(what)`` of runs, joined when needed to their current features row: the one
+        :func:`~service.ingest.queries.current_features` shows (the newest row of the current algorithm
+        version, else the newest row), so a run with several rows is listed once."""
         query = select(what)
         if self.needs_features:
             R, F = tables.Run, tables.Features
+            other = aliased(F)
+            newest = select(func.max(other.id)).where(other.run_id == R.id)
+            current = newest.where(other.algorithm_version == features.ALGORITHM_VERSION)
             query = query.select_from(R).outerjoin(
-                F, and_(F.run_id == R.id, F.algorithm_version == features.ALGORITHM_VERSION))
+                F, F.id == func.coalesce(current.scalar_subquery(), newest.scalar_subquery()))
         return query
 
 

@@ -84,6 +84,32 @@ def test_the_flag_filter_splits_the_runs(stored):
             assert [r["run_id"] for r in named] == [r["run_id"] for r in every if name in r["flags"]]
 
 
+def test_a_run_with_two_features_rows_is_listed_once_by_its_current_row(tmp_path):
+    """Features re-extracted with other analysis parameters add a row of the same algorithm version: the filter
+    and the order read the newest row (the one the run's summary shows), and the run is listed, counted and
+    paged once."""
+    from service import tables
+
+    _, engine = bundled_sqlite(tmp_path, "two.db")
+    ids = ingest_conditions(engine, write_uff(tmp_path / "run.uff", [dataset(velocity(4))]), CONDITIONS[:3])
+    with session_scope(engine) as session:
+        old = session.execute(tables.Features.__table__.select().where(
+            tables.Features.run_id == ids["B"])).mappings().one()
+        row = {c: v for c, v in old.items() if c not in ("id", "created_at")}
+        session.execute(tables.Features.__table__.insert().values(
+            {**row, "params_sha256": "f" * 64, "flags": ["clipping"], "frequency_hz": 99.0}))
+    with session_scope(engine) as session:
+        flagged = runs.list_runs(session, RunFilter(flag="any", sort="fd", descending=True))
+        clean = runs.list_runs(session, RunFilter(flag="none", sort="fd"))
+        by_fd = runs.list_runs(session, RunFilter(sort="fd", descending=True, limit=2))
+    assert [r["label"] for r in flagged["items"]] == ["B"] and flagged["total"] == 1
+    assert flagged["items"][0]["flags"] == ["clipping"]
+    assert sorted(r["label"] for r in clean["items"]) == ["A", "C"] and clean["total"] == 2
+    assert by_fd["total"] == 3 and [r["label"] for r in by_fd["items"]][0] == "B"   # read at 99 Hz, once
+    assert len({r["run_id"] for r in by_fd["items"]}) == 2
+    engine.dispose()
+
+
 def test_the_export_streams_the_same_runs_in_chunks(stored):
     engine, _ = stored
     f = RunFilter(speed_max=8.0, offset=1)
