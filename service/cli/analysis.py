@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
-from service.cli.app import GEAR_HELP, SET_HELP, LoadOption, VariantOption, app, emit, fail, gear_and_overrides
+from service.cli import options as opt
+from service.cli.app import app, emit, fail, gear_and_overrides
 
 AXIS_HELP = ("NAME:LO:HI, NAME one of speed [m/s], load [N], strut_outer_length or l1 [m], pressure [-] "
              "(both tyres) or a gear-file key/switch (C_sh, p_L, k_lambda, K_theta, ...).")
@@ -36,6 +38,14 @@ def _axis(text: str, option: str) -> tuple[str, float, float]:
     except ParameterError as exc:
         fail(f"{option} {exc}")
         raise
+
+
+def _plane_axes(x: str, y: str) -> tuple[tuple[str, float, float], tuple[str, float, float]]:
+    """The axes ``--x`` and ``--y`` of a parameter plane: two different parameters."""
+    ax, ay = _axis(x, "--x"), _axis(y, "--y")
+    if ax[0] == ay[0]:
+        fail(f"--x and --y: expected two different parameters, got {ax[0]} twice")
+    return ax, ay
 
 
 def _conditions(speed: float | None, load: float | None, strut_outer_length: float | None, extra: dict,
@@ -63,17 +73,25 @@ def _fmt_value(name: str, v: float) -> str:
     return f"{v:.6g} {parameter_unit(name)}".rstrip(" -")
 
 
+#: The axes of a parameter plane (``hopf``, ``map``) and the conditions held fixed when they are not an axis.
+XAxisOption = Annotated[str, typer.Option("--x", help="x axis, " + AXIS_HELP)]
+YAxisOption = Annotated[str, typer.Option("--y", help="y axis, " + AXIS_HELP)]
+FixedSpeedOption = Annotated[float | None, typer.Option(help="Fixed speed V [m/s] when it is not an axis.")]
+FixedLoadOption = Annotated[float | None, typer.Option(help="Fixed load F_z [N] when it is not an axis.")]
+FixedStrutOuterLengthOption = Annotated[float | None, typer.Option(
+    "--strut-outer-length", help="Fixed strut outer-cylinder length L1 [m] when it is not an axis.")]
+
+
 @app.command("critical-speeds")
 def critical_speeds_cmd(
-    gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: VariantOption = None,
-    load: LoadOption = None,
-    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
-        help="Strut outer-cylinder length L1 [m]; default the gear's."),
+    gear: opt.Gear = "paper-nlg",
+    variant: opt.Variant = None,
+    load: opt.Load = None,
+    strut_outer_length: opt.StrutOuterLength = None,
     speed_range: str = typer.Option("1:250", "--speed-range", help="Speeds to search, LO:HI [m/s], LO > 0."),
     samples: int = typer.Option(400, help="Initial samples of the speed range (refined where needed)."),
-    set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    set_: opt.Set = None,
+    json_out: opt.Json = False,
 ) -> None:
     """Critical shimmy speeds: every speed where a shimmy mode crosses the imaginary axis (Hopf points).
 
@@ -127,19 +145,18 @@ def _diagram_text(title: str, curves: list, double: list, names: tuple[str, str]
 
 @app.command()
 def hopf(
-    gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: VariantOption = None,
-    x: str = typer.Option("speed:2:200", "--x", help="x axis, " + AXIS_HELP),
-    y: str = typer.Option("load:10000:600000", "--y", help="y axis, " + AXIS_HELP),
-    speed: float = typer.Option(None, help="Fixed speed V [m/s] when it is not an axis."),
-    load: float = typer.Option(None, help="Fixed load F_z [N] when it is not an axis."),
-    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
-        help="Fixed strut outer-cylinder length L1 [m] when it is not an axis."),
+    gear: opt.Gear = "paper-nlg",
+    variant: opt.Variant = None,
+    x: XAxisOption = "speed:2:200",
+    y: YAxisOption = "load:10000:600000",
+    speed: FixedSpeedOption = None,
+    load: FixedLoadOption = None,
+    strut_outer_length: FixedStrutOuterLengthOption = None,
     max_step: float = typer.Option(0.01, "--max-step", help="Resolution: largest chord between curve points, "
                                                             "as a fraction of the box."),
     scan: int = typer.Option(31, help="Nodes per axis of the seeding scan."),
-    set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    set_: opt.Set = None,
+    json_out: opt.Json = False,
     png: Path = typer.Option(None, "--png", help="Write the picture (curves on the stability map) as PNG."),
     svg: Path = typer.Option(None, "--svg", help="Write the picture as SVG."),
 ) -> None:
@@ -147,9 +164,7 @@ def hopf(
     from calibration.hopf import hopf_curves
     from calibration.maps import stability_map
 
-    ax, ay = _axis(x, "--x"), _axis(y, "--y")
-    if ax[0] == ay[0]:
-        fail(f"--x and --y: expected two different parameters, got {ax[0]} twice")
+    ax, ay = _plane_axes(x, y)
     if not 0 < max_step <= 0.25:
         fail(f"--max-step {max_step:g}: expected a box fraction in (0, 0.25]")
     if scan < 3:
@@ -172,28 +187,25 @@ def hopf(
 
 @app.command("map")
 def map_cmd(
-    gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: VariantOption = None,
-    x: str = typer.Option("speed:2:200", "--x", help="x axis, " + AXIS_HELP),
-    y: str = typer.Option("load:10000:600000", "--y", help="y axis, " + AXIS_HELP),
+    gear: opt.Gear = "paper-nlg",
+    variant: opt.Variant = None,
+    x: XAxisOption = "speed:2:200",
+    y: YAxisOption = "load:10000:600000",
     nx: int = typer.Option(121, "--nx", help="Grid nodes along x."),
     ny: int = typer.Option(121, "--ny", help="Grid nodes along y."),
-    speed: float = typer.Option(None, help="Fixed speed V [m/s] when it is not an axis."),
-    load: float = typer.Option(None, help="Fixed load F_z [N] when it is not an axis."),
-    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
-        help="Fixed strut outer-cylinder length L1 [m] when it is not an axis."),
+    speed: FixedSpeedOption = None,
+    load: FixedLoadOption = None,
+    strut_outer_length: FixedStrutOuterLengthOption = None,
     curves: bool = typer.Option(True, "--curves/--no-curves", help="Also compute the Hopf curves."),
-    set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    set_: opt.Set = None,
+    json_out: opt.Json = False,
     png: Path = typer.Option(None, "--png", help="Write the map picture as PNG."),
     svg: Path = typer.Option(None, "--svg", help="Write the map picture as SVG."),
 ) -> None:
     """Stability map: stable / torsional / lateral / both on a grid, with Hopf curves and double-Hopf points."""
     from calibration.maps import CLASSES, stability_map
 
-    ax, ay = _axis(x, "--x"), _axis(y, "--y")
-    if ax[0] == ay[0]:
-        fail(f"--x and --y: expected two different parameters, got {ax[0]} twice")
+    ax, ay = _plane_axes(x, y)
     if nx < 2 or ny < 2 or nx * ny > 4_000_000:
         fail(f"--nx {nx} --ny {ny}: expected at least 2 nodes per axis and at most 4,000,000 in all")
     g, extra = gear_and_overrides(gear, set_, variant)

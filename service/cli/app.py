@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
-from typing import Annotated, Any
+from typing import Any
 
 import typer
 
@@ -20,15 +20,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-GEAR_HELP = "Gear: a name under data/gears/ (e.g. paper-nlg, bench-uav) or a path to a TOML file."
-SET_HELP = "Override any gear-file key or switch, KEY=VALUE (repeatable), e.g. --set p_L=0.9 --set k_lambda=0.5."
-#: The options of the model's operating condition, declared once for every command that takes them.
-VariantOption = Annotated[str | None, typer.Option(
-    help="Model variant: paper, printed or physical; default the gear's.")]
-SpeedOption = Annotated[float | None, typer.Option(help="Rolling speed V [m/s], > 0; default the gear's nominal.")]
-LoadOption = Annotated[float | None, typer.Option(help="Total vertical load on the gear F_z [N]; default the gear's.")]
-
 
 class CliError(Exception):
     """A user error: printed as one line, exit code 2."""

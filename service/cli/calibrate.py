@@ -7,7 +7,8 @@ from typing import Any
 
 import typer
 
-from service.cli.app import GEAR_HELP, app, emit, fail
+from service.cli import options as opt
+from service.cli.app import app, emit, fail
 from service.cli.data import URL_HELP, open_engine
 
 
@@ -78,7 +79,7 @@ def _format_calibration(s: dict) -> str:
 
 @app.command()
 def calibrate(
-    gear: str = typer.Option("bench-uav", help=GEAR_HELP),
+    gear: opt.Gear = "bench-uav",
     runs: str = typer.Option("all", help="'all' (every stored run of the gear) or run ids, e.g. 1,2,5."),
     vary: str = typer.Option("", help="Parameters to fit: k_lambda, c_theta, C_phi, q or any gear-file key, "
                              "comma-separated; default every coefficient the features used identify (k_lambda, "
@@ -93,7 +94,7 @@ def calibrate(
     seed: int = typer.Option(0, help="Seed of the global start and the sampler."),
     no_zeta: bool = typer.Option(False, "--no-zeta", help="Fit f_d and A_d only (leave out zeta_d)."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Fit tyre and damping coefficients to the stored bench features; persist the calibration."""
     from service.calibrations import get_calibration, run_calibration, summary
@@ -121,7 +122,7 @@ def calibrate(
 def calibrations(
     gear: str = typer.Option(None, help="Only this gear."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """List the stored calibrations, newest first."""
     from sqlalchemy import select
@@ -154,7 +155,7 @@ def calibrations(
 
 @app.command()
 def predict(
-    gear: str = typer.Option("bench-uav", help=GEAR_HELP),
+    gear: opt.Gear = "bench-uav",
     strut_outer_length: float = typer.Option(..., "--strut-outer-length", help="Strut outer-cylinder length L1 [m]."),
     speed: float = typer.Option(..., help="Speed V [m/s], > 0."),
     load: float = typer.Option(None, help="Total vertical load F_z [N]; default the gear's."),
@@ -166,7 +167,7 @@ def predict(
     extrapolate: bool = typer.Option(False, "--extrapolate", help="Predict even outside the gear's envelope (the "
                                      "answer is marked extrapolated); default: refused, as the REST API does."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Stability, modes, critical speeds and bench features at a (new) strut length, with uncertainty.
 
@@ -235,12 +236,12 @@ def _format_prediction(gear: str, strut_outer_length: float, speed: float, out: 
 
 @app.command("compare-variants")
 def compare_variants_cmd(
-    gear: str = typer.Option("bench-uav", help=GEAR_HELP),
+    gear: opt.Gear = "bench-uav",
     variants: str = typer.Option("paper,physical", help="Variants to compare, comma-separated."),
     runs: str = typer.Option("all", help="'all' or run ids."),
     vary: str = typer.Option("k_lambda,c_theta,q", help="Parameters to fit."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Which reading of the paper do the data support? The same runs calibrated under each variant."""
     from service.calibrations import compare_variants

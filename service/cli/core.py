@@ -7,15 +7,15 @@ import typer
 from calibration.gear import strut_stiffness
 from calibration.model import model_parameters
 from calibration.stability import modes as compute_modes
-from service.cli.app import GEAR_HELP, SET_HELP, LoadOption, SpeedOption, VariantOption, app, emit, gear_and_overrides
+from service.cli import options as opt
+from service.cli.app import app, emit, gear_and_overrides
 
 
 @app.command()
 def stiffness(
-    gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
-        help="Strut outer-cylinder length L1 [m]; default the gear's."),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    gear: opt.Gear = "paper-nlg",
+    strut_outer_length: opt.StrutOuterLength = None,
+    json_out: opt.Json = False,
 ) -> None:
     """Strut stiffness K_phi, K_theta at an outer-cylinder length (Eqs. 19-20)."""
     g, _ = gear_and_overrides(gear, None, None)
@@ -44,14 +44,13 @@ def _format_modes(title: str, result: dict) -> str:
 
 @app.command()
 def modes(
-    gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: VariantOption = None,
-    speed: SpeedOption = None,
-    load: LoadOption = None,
-    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
-        help="Strut outer-cylinder length L1 [m]; default the gear's."),
-    set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    gear: opt.Gear = "paper-nlg",
+    variant: opt.Variant = None,
+    speed: opt.Speed = None,
+    load: opt.Load = None,
+    strut_outer_length: opt.StrutOuterLength = None,
+    set_: opt.Set = None,
+    json_out: opt.Json = False,
 ) -> None:
     """Eigenvalues, shimmy modes and the stability verdict at straight rolling (MODEL.md section 7)."""
     g, extra = gear_and_overrides(gear, set_, variant)
@@ -67,7 +66,7 @@ def modes(
 
 @app.command("paper-check")
 def paper_check(
-    gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
+    gear: opt.Gear = "paper-nlg",
 ) -> None:
     """Stability summary of a bundled gear at the paper's check points (V [m/s], F_z [N], L1 [m]): the verdict and
     the least-damped mode at each."""

@@ -13,23 +13,23 @@ from pathlib import Path
 
 import typer
 
+from service.cli import options as opt
 from service.cli.analysis import _conditions, _range
-from service.cli.app import GEAR_HELP, SET_HELP, LoadOption, VariantOption, app, emit, fail, gear_and_overrides
+from service.cli.app import app, emit, fail, gear_and_overrides
 
 
 @app.command("limit-cycles")
 def limit_cycles_cmd(
-    gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: VariantOption = None,
-    load: LoadOption = None,
-    strut_outer_length: float = typer.Option(None, "--strut-outer-length", help="Strut outer-cylinder length L1 "
-                                             "[m]; default the gear's."),
+    gear: opt.Gear = "paper-nlg",
+    variant: opt.Variant = None,
+    load: opt.Load = None,
+    strut_outer_length: opt.StrutOuterLength = None,
     speed_range: str = typer.Option("2:120", "--speed-range", help="Speeds of the branches, LO:HI [m/s], LO > 0."),
     points: int = typer.Option(100, help="Orbits per branch at most."),
     z_m: float = typer.Option(None, "--z-m", help="Vibrometer spot below the clamp [m] for the velocity amplitude; "
                               "default the gear's [bench] z_m."),
     every: int = typer.Option(10, help="Print every N-th orbit of a branch (the last one always)."),
-    set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
+    set_: opt.Set = None,
     extrapolate: bool = typer.Option(False, "--extrapolate", help="Compute even outside the gear's envelope (the "
                                      "answer is marked extrapolated); default: refused, as the REST API does."),
     png: Path = typer.Option(None, "--png", help="Write the bifurcation diagram (theta amplitude) to this PNG."),

@@ -8,6 +8,7 @@ from typing import Any
 
 import typer
 
+from service.cli import options as opt
 from service.cli.app import app, emit, fail
 from service.common import MAX_ID
 
@@ -63,7 +64,7 @@ def db_downgrade(
 @db_app.command("current")
 def db_current(
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Show the database's revision and the newest one."""
     from service import migrate
@@ -198,7 +199,7 @@ def ingest(
     url: str = typer.Option(None, "--url", help=URL_HELP),
     progress: bool = typer.Option(None, "--progress/--no-progress", help="Progress bar on stderr; default for "
                                                                          "files over 8 MiB."),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Ingest a bench record (or a directory's manifest): validate, compute features, store the run."""
     from service.ingest import RunMetadata, validate_metadata
@@ -321,7 +322,7 @@ def runs(
     ctx: typer.Context,
     gear: str = typer.Option(None, help="Only runs of this gear name."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """The stored runs: id, gear, L1, V, f_d ± u, A_d ± u, flags (``EXCLUDED`` for an excluded run)."""
     if ctx.invoked_subcommand is not None:
@@ -373,7 +374,7 @@ def runs_exclude(
     run_id: int = typer.Argument(..., min=1, max=MAX_ID, help="Run id."),
     reason: str = typer.Option(..., "--reason", help="Why the run is excluded (recorded with who and when)."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Exclude a run from new calibrations (it is kept; earlier calibrations still name it)."""
     _exclusion(run_id, url, json_out, True, reason)
@@ -384,7 +385,7 @@ def runs_include(
     run_id: int = typer.Argument(..., min=1, max=MAX_ID, help="Run id."),
     reason: str = typer.Option(None, "--reason", help="Why (optional; recorded in the exclusion log)."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Include an excluded run again in new calibrations."""
     _exclusion(run_id, url, json_out, False, reason)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import typer
 
+from service.cli import options as opt
 from service.cli.app import app, emit, fail
 
 gears_app = typer.Typer(name="gears", help="Gear files in the database: add (validated, versioned), list, show; "
@@ -46,7 +47,7 @@ def gears_add(
     name: str = typer.Option(None, "--name", help="The gear's name when the file has no [gear] name "
                                                   "(default the file's stem)."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Validate and store a gear file: a new version, or the existing one when the content is the same."""
     from service import gears
@@ -69,7 +70,7 @@ def gears_add(
 @gears_app.command("list")
 def gears_list(
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """List the registered gears: name, latest version, number of versions, description."""
     from service import gears
@@ -86,7 +87,7 @@ def gears_show(
     version: int = typer.Option(None, "--version", min=1, help="A version (default the latest)."),
     content: bool = typer.Option(False, "--content", help="Print the TOML file itself."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """A gear: its versions, envelope, strut stiffness over the envelope's L1 range and nominal modes."""
     from service import gears

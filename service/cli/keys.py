@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import typer
 
+from service.cli import options as opt
 from service.cli.app import app, emit, fail
 
 keys_app = typer.Typer(name="keys", help="API keys of the REST API: roles reader < uploader < admin; only the "
@@ -19,7 +20,7 @@ def keys_create(
                                                  "admin (everything)."),
     name: str = typer.Option(None, "--name", help="Who or what uses the key, e.g. 'bench PC 2'."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Create a key and print it ONCE (it cannot be shown again; only its hash is stored)."""
     from service.auth import ROLES, create_key
@@ -42,7 +43,7 @@ def keys_create(
 def keys_list(
     url: str = typer.Option(None, "--url", help=URL_HELP),
     active: bool = typer.Option(False, "--active", help="Only keys that are not revoked."),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """List the keys (id, role, name, prefix, created, revoked); never the keys themselves."""
     from service.auth import list_keys
@@ -65,7 +66,7 @@ def keys_list(
 def keys_revoke(
     key_id: int = typer.Argument(..., help="The key's id (see `shimmylab keys list`)."),
     url: str = typer.Option(None, "--url", help=URL_HELP),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Revoke a key: requests with it get 401 (within the API's key cache time, 5 s by default)."""
     from service.auth import revoke_key

@@ -10,17 +10,8 @@ import typer
 
 from calibration.model import STATE, model_parameters
 from calibration.stability import modes as compute_modes
-from service.cli.app import (
-    GEAR_HELP,
-    SET_HELP,
-    LoadOption,
-    SpeedOption,
-    VariantOption,
-    app,
-    emit,
-    fail,
-    gear_and_overrides,
-)
+from service.cli import options as opt
+from service.cli.app import app, emit, fail, gear_and_overrides
 from service.common import finite_or_none
 
 _UNITS = ("rad", "rad/s", "rad", "rad/s", "m", "m")
@@ -51,12 +42,11 @@ def write_history_csv(path: Path, t: np.ndarray, x: np.ndarray) -> None:
 
 @app.command()
 def simulate(
-    gear: str = typer.Option("paper-nlg", help=GEAR_HELP),
-    variant: VariantOption = None,
-    speed: SpeedOption = None,
-    load: LoadOption = None,
-    strut_outer_length: float = typer.Option(None, "--strut-outer-length",
-        help="Strut outer-cylinder length L1 [m]; default the gear's."),
+    gear: opt.Gear = "paper-nlg",
+    variant: opt.Variant = None,
+    speed: opt.Speed = None,
+    load: opt.Load = None,
+    strut_outer_length: opt.StrutOuterLength = None,
     duration: float = typer.Option(10.0, help="Simulated time [s]."),
     x0: str = typer.Option(None, "--x0", help="Initial state a,b,c,d,e,f = theta [rad], theta_dot [rad/s], "
                                               "phi [rad], phi_dot [rad/s], Delta_L [m], Delta_R [m]; default "
@@ -65,11 +55,11 @@ def simulate(
                                           "to divide the duration."),
     transient: float = typer.Option(None, help="Time discarded before classifying the motion [s]; default half "
                                                "the duration."),
-    set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
+    set_: opt.Set = None,
     csv: Path = typer.Option(None, "--csv", help="Write the time history (t and the six states, SI) as CSV."),
     png: Path = typer.Option(None, "--png", help="Write the time-history picture (with spectra) as PNG."),
     svg: Path = typer.Option(None, "--svg", help="Write the time-history picture (with spectra) as SVG."),
-    json_out: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    json_out: opt.Json = False,
 ) -> None:
     """Nonlinear time history (ETD2): converging / diverging / limit cycle, per-DOF amplitude and frequency,
     spectral peaks of each DOF and the convergence time of theta."""
