@@ -316,54 +316,41 @@ def _pg_template(server: PostgresServer, prefix: str, fill: Callable[[Engine], o
     return url
 
 
-def _database_copy(backend: str, tmp_path: Path, request: pytest.FixtureRequest, templates: tuple[str, str],
-                   prefix: str) -> Iterator[str]:
-    """A fresh copy of a session's template database: the SQLite file of the fixture ``templates[0]`` is copied,
-    the PostgreSQL database of the fixture ``templates[1]`` cloned (and dropped afterwards)."""
-    if backend == "sqlite":
-        yield copy_sqlite(request.getfixturevalue(templates[0]), tmp_path / f"{prefix}.db")
-        return
-    server: PostgresServer = request.getfixturevalue("pg_server")
-    url = server.clone(request.getfixturevalue(templates[1]), prefix)
-    yield url
-    server.release(url)
+def _template_fixtures(name: str, prefix: str, fill: Callable[[Engine], object], holding: str, url_name: str) -> tuple[
+        Callable[..., Path], Callable[..., str], Callable[..., Iterator[str]]]:
+    """The fixtures of one kind of filled database: the session's SQLite template file, the session's PostgreSQL
+    template database, and a per-test copy on each backend (the file copied, the database cloned and dropped
+    afterwards), named ``sqlite_<name>_template``, ``pg_<name>_template`` and ``url_name``. ``holding`` words what
+    they hold, for their docstrings."""
+    sqlite_name, pg_name = f"sqlite_{name}_template", f"pg_{name}_template"
+
+    def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+        return _sqlite_template(tmp_path_factory, name, fill)
+
+    def pg_template(pg_server: PostgresServer) -> str:
+        return _pg_template(pg_server, f"t{prefix}", fill)
+
+    def database_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[str]:
+        if backend == "sqlite":
+            yield copy_sqlite(request.getfixturevalue(sqlite_name), tmp_path / f"{prefix}.db")
+            return
+        server: PostgresServer = request.getfixturevalue("pg_server")
+        url = server.clone(request.getfixturevalue(pg_name), prefix)
+        yield url
+        server.release(url)
+
+    sqlite_template.__doc__ = f"A migrated SQLite file with {holding} (copied per test)."
+    pg_template.__doc__ = f"A PostgreSQL database at head with {holding} (cloned per test)."
+    database_url.__doc__ = f"A database at head with {holding} and nothing else, on each backend."
+    return (pytest.fixture(scope="session", name=sqlite_name)(sqlite_template),
+            pytest.fixture(scope="session", name=pg_name)(pg_template),
+            pytest.fixture(name=url_name)(database_url))
 
 
-@pytest.fixture(scope="session")
-def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A migrated SQLite file with the :data:`RUN_LABELS` runs (copied per test)."""
-    return _sqlite_template(tmp_path_factory, "jobs", ingest_labels)
-
-
-@pytest.fixture(scope="session")
-def pg_jobs_template(pg_server: PostgresServer) -> str:
-    """A PostgreSQL database at head with the :data:`RUN_LABELS` runs (cloned per test)."""
-    return _pg_template(pg_server, "tj", ingest_labels)
-
-
-@pytest.fixture
-def jobs_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[str]:
-    """A database at head with the :data:`RUN_LABELS` runs and nothing else, on each backend."""
-    yield from _database_copy(backend, tmp_path, request, ("sqlite_template", "pg_jobs_template"), "j")
-
-
-@pytest.fixture(scope="session")
-def sqlite_bench_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A migrated SQLite file with every bundled bench run, ingested from the manifest (copied per test)."""
-    return _sqlite_template(tmp_path_factory, "bench", _ingest_manifest)
-
-
-@pytest.fixture(scope="session")
-def pg_bench_template(pg_server: PostgresServer) -> str:
-    """A PostgreSQL database at head with every bundled bench run (cloned per test)."""
-    return _pg_template(pg_server, "tb", _ingest_manifest)
-
-
-@pytest.fixture
-def bench_db_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[str]:
-    """A database at head with every bundled bench run (``data/bench/manifest.json``) and nothing else, on each
-    backend."""
-    yield from _database_copy(backend, tmp_path, request, ("sqlite_bench_template", "pg_bench_template"), "b")
+sqlite_jobs_template, pg_jobs_template, jobs_url = _template_fixtures(
+    "jobs", "j", ingest_labels, "the :data:`RUN_LABELS` runs", "jobs_url")
+sqlite_bench_template, pg_bench_template, bench_db_url = _template_fixtures(
+    "bench", "b", _ingest_manifest, "every bundled bench run (``data/bench/manifest.json``)", "bench_db_url")
 
 
 @pytest.fixture

@@ -21,7 +21,7 @@ def calibrated(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPath
     """Per module and backend: the runs and one 2-parameter calibration (read-only tests)."""
     if request.param == "sqlite":
         path = tmp_path_factory.mktemp("calibrated") / "cal.db"
-        shutil.copy(request.getfixturevalue("sqlite_template"), path)
+        shutil.copy(request.getfixturevalue("sqlite_jobs_template"), path)
         url, server = f"sqlite:///{path}", None
     else:
         server = request.getfixturevalue("pg_server")

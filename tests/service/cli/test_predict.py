@@ -24,9 +24,9 @@ OUTSIDE = {"strut_outer_length": 0.09, "speed": 12.0}
 
 
 @pytest.fixture(scope="module")
-def calibrated_url(sqlite_template, tmp_path_factory) -> str:
+def calibrated_url(sqlite_jobs_template, tmp_path_factory) -> str:
     path = tmp_path_factory.mktemp("cli-predict") / "cal.db"
-    shutil.copy(sqlite_template, path)
+    shutil.copy(sqlite_jobs_template, path)
     url = f"sqlite:///{path}"
     engine = make_engine(url)
     try:
