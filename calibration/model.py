@@ -229,6 +229,15 @@ def effective_caster(e: float, delta: float, R: float) -> float:
 
 
 @njit(cache=True)
+def _geometry(q: np.ndarray) -> tuple[float, float, float, float, float, float, float]:
+    """The geometry of one parameter row: V [m/s], cos and sin of the rake angle delta [-], R, D, H [m] and the
+    effective caster e_eff [m], Eq. (9)."""
+    delta = q[_DELTA]
+    R = q[_R]
+    return q[_V], math.cos(delta), math.sin(delta), R, q[_D], q[_H], effective_caster(q[_E], delta, R)
+
+
+@njit(cache=True)
 def rhs_point(x: np.ndarray, q: np.ndarray, out: np.ndarray) -> None:
     """Nonlinear right-hand side dx/dt of MODEL.md section 3 (Eqs. 1-18), into ``out``.
 
@@ -242,14 +251,7 @@ def rhs_point(x: np.ndarray, q: np.ndarray, out: np.ndarray) -> None:
         (6,) output [rad/s, rad/s^2, rad/s, rad/s^2, m/s, m/s].
     """
     th, thd, ph, phd, dl, dr = x[0], x[1], x[2], x[3], x[4], x[5]
-    V = q[_V]
-    delta = q[_DELTA]
-    cd = math.cos(delta)
-    sd = math.sin(delta)
-    R = q[_R]
-    D = q[_D]
-    H = q[_H]
-    e_eff = effective_caster(q[_E], delta, R)
+    V, cd, sd, R, D, H, e_eff = _geometry(q)
     psi = th * cd                       # wheel yaw
     gam = th * sd                       # axle roll from torsion
     pL = q[_PL]
@@ -312,14 +314,7 @@ def jacobian_point(q: np.ndarray, A: np.ndarray) -> None:
     A : numpy.ndarray
         (6, 6) output [1/s and mixed SI units of dx/dt per x].
     """
-    V = q[_V]
-    delta = q[_DELTA]
-    cd = math.cos(delta)
-    sd = math.sin(delta)
-    R = q[_R]
-    D = q[_D]
-    H = q[_H]
-    e_eff = effective_caster(q[_E], delta, R)
+    V, cd, sd, R, D, H, e_eff = _geometry(q)
     F0 = 0.5 * q[_FZ]
     kv0 = tyre.vertical_stiffness(0.5 * (q[_PL] + q[_PR]), q[_KV])
     klam = q[_KLAM]
