@@ -149,6 +149,13 @@ def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return {s: {"model": ErrorResponse, "description": _DESCRIPTIONS.get(s, "Error")} for s in statuses}
 
 
+def stored_responses(model: type, existing: str, created: str, *statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses=`` of an idempotent create: 200 with ``model`` when the same content was stored before
+    (``existing`` describes it), 201 when it is stored now (``created``), and the error bodies of ``statuses``."""
+    return {200: {"model": model, "description": existing}, 201: {"description": created},
+            **error_responses(*statuses)}
+
+
 def _loc_field(loc: Iterable[Any]) -> str | None:
     parts = [str(p) for p in loc]
     if parts and parts[0] in ("body", "query", "path", "header", "cookie", "form"):

@@ -48,7 +48,7 @@ from service.api.deps import (
     Uploader,
     offset_query,
 )
-from service.api.errors import ApiError, error_responses
+from service.api.errors import ApiError, error_responses, stored_responses
 from service.db import session_scope
 from service.settings import Settings
 
@@ -271,12 +271,10 @@ def _toml_body_schema() -> dict[str, Any]:
 @router.post(
     "/gears", response_model=GearRegisteredOut, status_code=201, summary="Register a gear file",
     openapi_extra=_toml_body_schema(),
-    responses={200: {"model": GearRegisteredOut, "description": "The same content was registered before: the "
-                                                                "existing version"},
-               201: {"description": "Stored as a new version (Location header)"},
+    responses={**stored_responses(GearRegisteredOut, "The same content was registered before: the existing version",
+                                  "Stored as a new version (Location header)", 400, 401, 403, 415, 422, 429),
                409: {"model": error_responses(409)[409]["model"],
-                     "description": "The same content is registered under another name"},
-               **error_responses(400, 401, 403, 415, 422, 429)},
+                     "description": "The same content is registered under another name"}},
 )
 async def register_gear(
     request: Request,

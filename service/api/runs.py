@@ -30,7 +30,7 @@ from service.api.deps import (
     require_role,
     single_query_values,
 )
-from service.api.errors import ApiError, error_responses
+from service.api.errors import ApiError, error_responses, stored_responses
 from service.api.run_models import (
     ChannelSpectrumOut,
     ExclusionIn,
@@ -93,10 +93,8 @@ async def _receive(request: Request, principal: Principal, settings: Settings) -
 @router.post(
     "/runs", response_model=UploadOut, status_code=201, summary="Upload a bench record",
     openapi_extra=_upload_schema(),
-    responses={200: {"model": UploadOut, "description": "The same bytes and metadata were uploaded before: "
-                                                         "the existing run"},
-               201: {"description": "Stored: the new run (Location header)"},
-               **error_responses(400, 401, 403, 413, 415, 422, 429)},
+    responses=stored_responses(UploadOut, "The same bytes and metadata were uploaded before: the existing run",
+                               "Stored: the new run (Location header)", 400, 401, 403, 413, 415, 422, 429),
 )
 async def upload_run(request: Request, principal: Principal = Depends(require_role("uploader")),
                      engine: Engine = Depends(get_engine), settings: Settings = Depends(get_settings_dep)) -> Any:

@@ -191,11 +191,18 @@ def db_url(backend: str, tmp_path, request: pytest.FixtureRequest) -> str:
     return url
 
 
+def _engine_on(url: str) -> Iterator[Engine]:
+    """An engine on ``url`` for a fixture to yield from, disposed when the fixture ends."""
+    engine = make_engine(url)
+    try:
+        yield engine
+    finally:
+        engine.dispose()
+
+
 @pytest.fixture
 def engine(db_url: str) -> Iterator[Engine]:
-    eng = make_engine(db_url)
-    yield eng
-    eng.dispose()
+    yield from _engine_on(db_url)
 
 
 @pytest.fixture
@@ -355,9 +362,7 @@ sqlite_bench_template, pg_bench_template, bench_db_url = _template_fixtures(
 
 @pytest.fixture
 def jobs_engine(jobs_url: str) -> Iterator[Engine]:
-    engine = make_engine(jobs_url)
-    yield engine
-    engine.dispose()
+    yield from _engine_on(jobs_url)
 
 
 @pytest.fixture

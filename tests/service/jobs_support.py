@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,6 +23,8 @@ from service.bootstrap import BENCH_DIR
 from service.ingest import ingest
 from service.ingest.manifest import manifest_entries
 from service.settings import Settings
+from tests.service.api_support import auth as auth  # re-exported: the job tests' key headers
+from tests.service.api_support import free_port as free_port  # re-exported: the serve tests' port
 
 #: Bundled bench runs the test databases hold (L1 = 0.17 m and 0.11 m).
 RUN_LABELS = ("H1-V05", "H1-V10", "H1-V15", "H1-V20", "H3-V10", "H3-V20")
@@ -61,10 +62,6 @@ def fast_settings(url: str, **overrides: object) -> Settings:
             "latest_calibration_ttl_s": 0.0}
     base.update(overrides)
     return Settings(**base)
-
-
-def auth(key: str) -> dict[str, str]:
-    return {"X-API-Key": key}
 
 
 @dataclass(frozen=True)
@@ -152,13 +149,6 @@ class Proc:
         """SIGKILL, no clean-up (a crashed worker)."""
         self.proc.send_signal(signal.SIGKILL)
         self.proc.wait(10)
-
-
-def free_port() -> int:
-    """A free TCP port on 127.0.0.1."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_http(url: str, proc: Proc, timeout: float = 90.0, status: int = 200) -> httpx.Response:
