@@ -14,16 +14,21 @@ A calibration row is written once, when its fit has ended: ``status`` here is ``
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import Engine
-from sqlalchemy.orm import Session
 
 from service import calibration_queries, gears
-from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
+from service.api.deps import (
+    EngineDep,
+    Id32,
+    Reader,
+    SessionDep,
+    Uploader,
+    offset_query,
+)
 from service.api.errors import ApiError, error_responses
 from service.api.jobs import JobOut, get_dispatcher
 from service.api.types import Page
@@ -134,8 +139,8 @@ class CalibrationDetail(CalibrationSummary):
              summary="Start a calibration (a job; role uploader)",
              responses=error_responses(401, 403, 422, 429, 503))
 async def create_calibration(body: CalibrationIn, request: Request, response: Response,
-                             _principal: Principal = Depends(require_role("uploader")),
-                             engine: Engine = Depends(get_engine)) -> Any:
+                             _principal: Uploader,
+                             engine: EngineDep) -> Any:
     """Fit the chosen coefficients to the stored runs' features, as a durable job.
 
     202 with the job (``Location: /api/v1/jobs/{id}``). 422 (naming the field) for an unknown method,
@@ -159,18 +164,18 @@ async def create_calibration(body: CalibrationIn, request: Request, response: Re
 
 @router.get("/calibrations", response_model=CalibrationPage, summary="List calibrations",
             responses=error_responses(401, 403, 422))
-def list_calibrations(gear: str | None = Query(None, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
+def list_calibrations(*, gear: str | None = Query(None, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
                                               description="gear name"),
                       status: CalibrationStatus | None = Query(None, description="outcome"),
                       limit: int = Query(50, ge=1, le=500, description="page size [-]"),
                       offset: int = offset_query("calibrations to skip [-]"),
-                      _principal: Principal = Depends(require_role("reader")),
-                      session: Session = Depends(get_session)) -> Any:
+                      _principal: Reader,
+                      session: SessionDep) -> Any:
     """Calibrations matching the filters, newest first, with the total count."""
     return calibration_queries.list_page(session, gear=gear, status=status, limit=limit, offset=offset)
 
 
-CalId = id_path("calibration id")
+CalId = Annotated[Id32, Path(description="calibration id")]
 
 
 @router.get("/calibrations/{calibration_id}", response_model=CalibrationDetail,
@@ -178,15 +183,15 @@ CalId = id_path("calibration id")
             responses={200: {"content": {"text/csv": {}, "application/vnd.apache.parquet": {}},
                              "description": "The calibration as JSON, or one of its tables"},
                        **error_responses(401, 403, 404, 422)})
-def get_calibration_route(calibration_id: int = CalId,
+def get_calibration_route(*, calibration_id: CalId,
                           format: Literal["json", "csv", "parquet"] = Query("json", description="`json`, or the "
                                                                             "table `table` as `csv` or `parquet`"),
                           table: Literal["coefficients", "covariance", "residuals"] = Query(
                               "coefficients", description="the table of `format=csv`/`parquet`: `coefficients` "
                               "(fitted ± stderr, and fixed), `covariance` (pairs of fitted ones) or `residuals` "
                               "(per run, channel and feature)"),
-                          _principal: Principal = Depends(require_role("reader")),
-                          session: Session = Depends(get_session)) -> Any:
+                          _principal: Reader,
+                          session: SessionDep) -> Any:
     """Status, parameters ± standard errors, correlations, fit statistics (χ², reduced χ², AIC, BIC),
     per-run residuals, warnings and the identifiability report of a calibration; with `format=csv` one of its
     tables, with the columns of the client's `.to_frame(table)`."""
@@ -203,9 +208,9 @@ def get_calibration_route(calibration_id: int = CalId,
             response_class=Response,
             responses={200: {"content": {"image/png": {}}, "description": "PNG picture"},
                        **error_responses(401, 403, 404, 409, 422)})
-async def calibration_plot(request: Request, calibration_id: int = CalId,
-                           _principal: Principal = Depends(require_role("reader")),
-                           engine: Engine = Depends(get_engine)) -> Response:
+async def calibration_plot(request: Request, calibration_id: CalId,
+                           _principal: Reader,
+                           engine: EngineDep) -> Response:
     """Per run used: the measured dominant frequency and amplitude with ± 1 σ error bars against the calibrated
     model's prediction (by speed, one colour per strut length), and the normalised residuals of every feature.
     409 for a calibration that did not succeed."""

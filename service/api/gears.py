@@ -49,6 +49,7 @@ from service.api.deps import (
     offset_query,
 )
 from service.api.errors import ApiError, error_responses, stored_responses
+from service.api.types import CountsFirst, Page
 from service.db import session_scope
 from service.settings import Settings
 
@@ -180,13 +181,11 @@ class GearSummaryOut(BaseModel):
     created_at: str | None = Field(description="when the latest version was stored, ISO 8601 UTC")
 
 
-class GearList(BaseModel):
+class GearList(Page[GearSummaryOut], CountsFirst):
     """A page of the registered gear names, by name."""
 
     total: int = Field(description="gear names registered [-]")
-    limit: int = Field(description="page size [-]")
     offset: int = Field(description="gear names skipped [-]")
-    items: list[GearSummaryOut]
 
 
 # ------------------------------------------------------------------------------------------- helpers

@@ -13,15 +13,21 @@ import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, Query, Request
+from fastapi import APIRouter, FastAPI, Path, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
-from sqlalchemy import Engine
-from sqlalchemy.orm import Session
 
-from service.api.deps import Principal, get_engine, get_session, id_path, offset_query, require_role
+from service.api.deps import (
+    EngineDep,
+    Id32,
+    Reader,
+    SessionDep,
+    Uploader,
+    get_engine,
+    offset_query,
+)
 from service.api.errors import error_responses
 from service.api.types import Page
 from service.gears import NAME_PATTERN
@@ -45,6 +51,8 @@ async def job_lifespan(app: FastAPI) -> AsyncIterator[None]:
             state.job_dispatcher = None
             await run_in_threadpool(dispatcher.stop)
 
+
+JobId = Annotated[Id32, Path(description="job id")]
 
 router = APIRouter(tags=["jobs"], lifespan=job_lifespan)
 _dispatcher_lock = threading.Lock()
@@ -93,22 +101,22 @@ class JobPage(Page[JobOut]):
 
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="One job",
             responses=error_responses(401, 403, 404, 422))
-def get_job(job_id: int = id_path("job id"),
-            principal: Principal = Depends(require_role("reader")), session: Session = Depends(get_session)) -> Any:
+def get_job(job_id: JobId,
+            principal: Reader, session: SessionDep) -> Any:
     """Status, progress, the calibration it produced, error, attempts and timestamps of a job. The worker's host
     name and PID (`progress.worker`) are shown to admin keys only."""
     return job_detail(session, job_id, show_worker=principal.role == "admin")
 
 
 @router.get("/jobs", response_model=JobPage, summary="List jobs", responses=error_responses(401, 403, 422))
-def list_jobs(gear: str | None = Query(None, max_length=200, pattern=f"^{NAME_PATTERN}$", description="gear name"),
+def list_jobs(*, gear: str | None = Query(None, max_length=200, pattern=f"^{NAME_PATTERN}$", description="gear name"),
               status: JobStatus | None = Query(
                   None, description="job state"),
               kind: Literal["calibration", "recalibration"] | None = Query(None, description="job kind"),
               limit: int = Query(50, ge=1, le=500, description="page size [-]"),
               offset: int = offset_query("jobs to skip [-]"),
-              principal: Principal = Depends(require_role("reader")),
-              session: Session = Depends(get_session)) -> Any:
+              principal: Reader,
+              session: SessionDep) -> Any:
     """Jobs matching the filters, newest first, with the total count (worker host and PID for admins only)."""
     return job_page(session, gear=gear, status=status, kind=kind, limit=limit, offset=offset,
                     show_worker=principal.role == "admin")
@@ -118,8 +126,8 @@ def list_jobs(gear: str | None = Query(None, max_length=200, pattern=f"^{NAME_PA
              responses={409: {"model": error_responses(409)[409]["model"],
                               "description": "The job is already finished (`job_finished`)"},
                         **error_responses(401, 403, 404, 422, 429)})
-async def cancel_job_route(job_id: int = id_path("job id"), principal: Principal = Depends(require_role("uploader")),
-                           engine: Engine = Depends(get_engine)) -> Any:
+async def cancel_job_route(job_id: JobId, principal: Uploader,
+                           engine: EngineDep) -> Any:
     """Cancel a job: a queued one never runs; a running one stops at its fit's next progress write (within
     `job_progress_interval_s`) and writes no calibration. The job becomes `failed` with `cancelled` true and
     `error` saying by whom. 409 `job_finished` for a finished job. An uploader key may cancel the jobs it asked

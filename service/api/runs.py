@@ -10,24 +10,23 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field
-from sqlalchemy import Engine
-from sqlalchemy.orm import Session
 from starlette.requests import ClientDisconnect
 
 from service import gears
 from service import runs as domain
 from service.api._multipart import receive_upload
 from service.api.deps import (
+    EngineDep,
+    Id32,
     Principal,
-    get_engine,
-    get_session,
-    get_settings_dep,
-    id_path,
-    require_role,
+    Reader,
+    SessionDep,
+    SettingsDep,
+    Uploader,
     single_query_values,
 )
 from service.api.errors import ApiError, error_responses, stored_responses
@@ -96,8 +95,8 @@ async def _receive(request: Request, principal: Principal, settings: Settings) -
     responses=stored_responses(UploadOut, "The same bytes and metadata were uploaded before: the existing run",
                                "Stored: the new run (Location header)", 400, 401, 403, 413, 415, 422, 429),
 )
-async def upload_run(request: Request, principal: Principal = Depends(require_role("uploader")),
-                     engine: Engine = Depends(get_engine), settings: Settings = Depends(get_settings_dep)) -> Any:
+async def upload_run(request: Request, principal: Uploader,
+                     engine: EngineDep, settings: SettingsDep) -> Any:
     """Upload a record file with its test condition: validated, features computed, stored in one transaction.
 
     Multipart form: `file` plus the metadata fields (SI units). 201 with the new run and a `Location`
@@ -139,8 +138,8 @@ async def upload_run(request: Request, principal: Principal = Depends(require_ro
                     "to choose the lateral point when the geometry rule applies"}}}}}}},
     responses=error_responses(400, 401, 403, 413, 415, 422, 429),
 )
-async def inspect_run_file(request: Request, principal: Principal = Depends(require_role("uploader")),
-                           settings: Settings = Depends(get_settings_dep)) -> Any:
+async def inspect_run_file(request: Request, principal: Uploader,
+                           settings: SettingsDep) -> Any:
     """The records of a file as the upload would see them: per record its number, scan point, label (UFF ID
     line 1), signal kind, quantity, unit and samples; whether it can be a vibration channel (only response time
     records can), its point's reference record, and, where the file's geometry is in the clamp frame, the role and
@@ -218,8 +217,8 @@ class RunQuery(BaseModel):
             responses={200: {"content": {"text/csv": {}, "application/vnd.apache.parquet": {}},
                              "description": "A page of runs as JSON, or every matching run as a table"},
                        **error_responses(401, 403, 422, 429)})
-def list_runs(q: Annotated[RunQuery, Query()], _principal: Principal = Depends(require_role("reader")),
-              session: Session = Depends(get_session), engine: Engine = Depends(get_engine)) -> Any:
+def list_runs(q: Annotated[RunQuery, Query()], _principal: Reader,
+              session: SessionDep, engine: EngineDep) -> Any:
     """Runs matching the filters, by id, with the total count. Bounds are inclusive. `format=csv` streams every
     matching run (from `offset`, at most `limit` when given) as one row per run or per channel (`per`), with the
     columns of the client's `.to_frame()` (units in the names: `speed_m_s`)."""
@@ -233,13 +232,13 @@ def list_runs(q: Annotated[RunQuery, Query()], _principal: Principal = Depends(r
     return tx.table_response(cols, rows, q.format, "runs" if q.per == "run" else "run-channels")
 
 
-RunId = id_path("run id")
-ChannelNumber = id_path("channel number")
+RunId = Annotated[Id32, Path(description="run id")]
+ChannelNumber = Annotated[Id32, Path(description="channel number")]
 
 
 @router.get("/runs/{run_id}", response_model=RunOut, summary="One run", responses=error_responses(401, 403, 404, 422))
-def get_run(run_id: int = RunId, _principal: Principal = Depends(require_role("reader")),
-            session: Session = Depends(get_session)) -> Any:
+def get_run(run_id: RunId, _principal: Reader,
+            session: SessionDep) -> Any:
     """The run: condition, record facts, features and flags."""
     return domain.run_detail(session, run_id)
 
@@ -261,10 +260,10 @@ def _wants_png(request: Request, format: str | None) -> bool:
                                                                 "`Accept: image/png`"},
                **error_responses(401, 403, 404, 422)},
 )
-def get_spectrum(request: Request, run_id: int = RunId,
+def get_spectrum(*, request: Request, run_id: RunId,
                  format: Literal["json", "png"] | None = Query(None, description="`json` (default) or `png`"),
-                 _principal: Principal = Depends(require_role("reader")),
-                 session: Session = Depends(get_session)) -> Any:
+                 _principal: Reader,
+                 session: SessionDep) -> Any:
     """The reduced velocity PSD of the analysis band and the features detected in it; as a PNG the PSD with
     the dominant peak marked and f_d ± u, A_d ± u in the legend."""
     spec = domain.run_spectrum(session, run_id)
@@ -280,11 +279,11 @@ def get_spectrum(request: Request, run_id: int = RunId,
                                                                 "`Accept: image/png`"},
                **error_responses(401, 403, 404, 422)},
 )
-def get_channel_spectrum(request: Request, run_id: int = RunId,
-                         number: int = ChannelNumber,
+def get_channel_spectrum(*, request: Request, run_id: RunId,
+                         number: ChannelNumber,
                          format: Literal["json", "png"] | None = Query(None, description="`json` (default) or `png`"),
-                         _principal: Principal = Depends(require_role("reader")),
-                         session: Session = Depends(get_session)) -> Any:
+                         _principal: Reader,
+                         session: SessionDep) -> Any:
     """The channel's velocity PSD as recorded, computed from its stored samples by the feature analysis' own
     Welch estimate (``calibration.features.welch_psd``, ``calibration.features.bending.bending_segments``), with its
     stored features and the lines taken out of the record before they were read
@@ -301,9 +300,9 @@ def get_channel_spectrum(request: Request, run_id: int = RunId,
 
 @router.post("/runs/{run_id}/exclusion", response_model=RunOut, summary="Exclude a run from new calibrations",
              responses=error_responses(401, 403, 404, 409, 422))
-async def exclude_run(body: ExclusionIn, run_id: int = RunId,
-                      principal: Principal = Depends(require_role("uploader")),
-                      engine: Engine = Depends(get_engine)) -> Any:
+async def exclude_run(body: ExclusionIn, run_id: RunId,
+                      principal: Uploader,
+                      engine: EngineDep) -> Any:
     """Mark the run excluded, with a reason: it is kept and listed (`excluded: true`) but new calibrations
     leave it out; earlier calibrations still name it. Who, when and why are recorded. 409 when it is
     excluded already. Needs role uploader or admin."""
@@ -312,8 +311,8 @@ async def exclude_run(body: ExclusionIn, run_id: int = RunId,
 
 @router.delete("/runs/{run_id}/exclusion", response_model=RunOut, summary="Include an excluded run again",
                responses=error_responses(401, 403, 404, 409, 422))
-async def include_run(run_id: int = RunId, principal: Principal = Depends(require_role("uploader")),
-                      engine: Engine = Depends(get_engine)) -> Any:
+async def include_run(run_id: RunId, principal: Uploader,
+                      engine: EngineDep) -> Any:
     """End the run's exclusion (the event is recorded); new calibrations use it again. 409 when it is not
     excluded. Needs role uploader or admin."""
     return await run_in_threadpool(include, engine, run_id, by=principal.name)

@@ -16,10 +16,9 @@ from typing import Any, Literal
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Response
 from fastapi.responses import StreamingResponse
-from sqlalchemy.orm import Session
 
 from service import runs as domain
-from service.api.deps import Principal, get_session, require_role, single_query_values
+from service.api.deps import Reader, SessionDep, single_query_values
 from service.api.errors import error_responses
 from service.api.runs import ChannelNumber, RunId
 from service.runs import Samples
@@ -86,9 +85,9 @@ def samples_response(stored: Samples, *, format: Literal["csv", "npy"]) -> Strea
 
 
 @router.get("/runs/{run_id}/samples", summary="A run's raw samples (CSV or .npy)", responses=_RESPONSES)
-def get_samples(run_id: int = RunId, format: Literal["csv", "npy"] = _FORMAT,
-                _principal: Principal = Depends(require_role("reader")),
-                session: Session = Depends(get_session)) -> Response:
+def get_samples(*, run_id: RunId, format: Literal["csv", "npy"] = _FORMAT,
+                _principal: Reader,
+                session: SessionDep) -> Response:
     """The samples exactly as stored, in the run's unit (`si_scale` converts to SI): a CSV of time [s] and
     value, or a NumPy .npy array of the stored dtype."""
     return samples_response(domain.run_samples(session, run_id), format=format)
@@ -96,9 +95,9 @@ def get_samples(run_id: int = RunId, format: Literal["csv", "npy"] = _FORMAT,
 
 @router.get("/runs/{run_id}/channels/{number}/samples", summary="A channel's raw samples (CSV or .npy)",
             responses=_RESPONSES)
-def get_channel_samples(run_id: int = RunId, number: int = ChannelNumber, format: Literal["csv", "npy"] = _FORMAT,
-                        _principal: Principal = Depends(require_role("reader")),
-                        session: Session = Depends(get_session)) -> Response:
+def get_channel_samples(*, run_id: RunId, number: ChannelNumber, format: Literal["csv", "npy"] = _FORMAT,
+                        _principal: Reader,
+                        session: SessionDep) -> Response:
     """The channel's samples exactly as stored, in the channel's unit (its `si_scale` converts to SI): a CSV of
     time [s] and value, or a NumPy .npy array of the stored dtype. The primary channel's are the run's samples
     (the same bytes as `GET /runs/{run_id}/samples`)."""

@@ -10,15 +10,13 @@ in the ``serve`` process on SQLite), so a cron is honoured to within that time.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Path, Response
+from fastapi import APIRouter, Path, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
-from sqlalchemy import Engine
-from sqlalchemy.orm import Session
 
-from service.api.deps import Principal, get_engine, get_session, require_role
+from service.api.deps import Admin, EngineDep, Reader, SessionDep
 from service.api.errors import error_responses
 from service.jobs import schedules
 from service.jobs.schedules import ScheduleIn, ScheduleRequest
@@ -27,7 +25,8 @@ __all__ = ["ScheduleIn", "ScheduleOut", "ScheduleRequest", "router"]
 
 router = APIRouter(tags=["schedules"])
 
-GearName = Path(..., min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="gear name")
+GearName = Annotated[str, Path(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$",
+                               description="gear name")]
 
 
 class ScheduleOut(BaseModel):
@@ -44,16 +43,16 @@ class ScheduleOut(BaseModel):
 
 @router.get("/schedules", response_model=list[ScheduleOut], summary="List recalibration schedules",
             responses=error_responses(401, 403))
-def list_schedules(_principal: Principal = Depends(require_role("reader")),
-                   session: Session = Depends(get_session)) -> Any:
+def list_schedules(_principal: Reader,
+                   session: SessionDep) -> Any:
     """Every schedule, by gear, with its next fire time."""
     return schedules.list_schedules(session)
 
 
 @router.get("/schedules/{gear}", response_model=ScheduleOut, summary="One gear's schedule",
             responses=error_responses(401, 403, 404, 422))
-def get_schedule(gear: str = GearName, _principal: Principal = Depends(require_role("reader")),
-                 session: Session = Depends(get_session)) -> Any:
+def get_schedule(gear: GearName, _principal: Reader,
+                 session: SessionDep) -> Any:
     """The gear's schedule; 404 when it has none."""
     return schedules.get_schedule(session, gear)
 
@@ -61,9 +60,9 @@ def get_schedule(gear: str = GearName, _principal: Principal = Depends(require_r
 @router.put("/schedules/{gear}", response_model=ScheduleOut, summary="Set a gear's recalibration schedule (admin)",
             responses={201: {"model": ScheduleOut, "description": "Schedule created"},
                        **error_responses(401, 403, 404, 422)})
-async def put_schedule(body: ScheduleIn, response: Response, gear: str = GearName,
-                       _principal: Principal = Depends(require_role("admin")),
-                       engine: Engine = Depends(get_engine)) -> Any:
+async def put_schedule(body: ScheduleIn, response: Response, gear: GearName,
+                       _principal: Admin,
+                       engine: EngineDep) -> Any:
     """Create (201) or replace (200) the gear's schedule. 422 with the reason for an invalid cron expression
     (``field: cron``) or request; 404 for a gear the service does not know. Needs role admin.
 
