@@ -48,7 +48,8 @@ from service.api.deps import (
     Uploader,
     offset_query,
 )
-from service.api.errors import ApiError, error_responses
+from service.api.errors import ApiError, error_responses, stored_responses
+from service.api.types import CountsFirst, Page
 from service.db import session_scope
 from service.settings import Settings
 
@@ -180,13 +181,11 @@ class GearSummaryOut(BaseModel):
     created_at: str | None = Field(description="when the latest version was stored, ISO 8601 UTC")
 
 
-class GearList(BaseModel):
+class GearList(Page[GearSummaryOut], CountsFirst):
     """A page of the registered gear names, by name."""
 
     total: int = Field(description="gear names registered [-]")
-    limit: int = Field(description="page size [-]")
     offset: int = Field(description="gear names skipped [-]")
-    items: list[GearSummaryOut]
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -271,12 +270,10 @@ def _toml_body_schema() -> dict[str, Any]:
 @router.post(
     "/gears", response_model=GearRegisteredOut, status_code=201, summary="Register a gear file",
     openapi_extra=_toml_body_schema(),
-    responses={200: {"model": GearRegisteredOut, "description": "The same content was registered before: the "
-                                                                "existing version"},
-               201: {"description": "Stored as a new version (Location header)"},
+    responses={**stored_responses(GearRegisteredOut, "The same content was registered before: the existing version",
+                                  "Stored as a new version (Location header)", 400, 401, 403, 415, 422, 429),
                409: {"model": error_responses(409)[409]["model"],
-                     "description": "The same content is registered under another name"},
-               **error_responses(400, 401, 403, 415, 422, 429)},
+                     "description": "The same content is registered under another name"}},
 )
 async def register_gear(
     request: Request,
