@@ -125,7 +125,7 @@ from calibration.model import IDX, STATE, jacobian_point, model_parameters, rhs_
 __all__ = [
     "BAUTIN_LIMIT", "BranchPoint", "CycleBranch", "CycleError", "CycleEvent", "HopfStart", "LimitCycleDiagram",
     "ModelSystem", "NoHopfPointError", "OdeSystem", "SingularJacobianError", "amplitude_band", "continue_cycles",
-    "diagram_band",
+    "branch_band", "diagram_band",
     "Orbit", "hopf_start", "limit_cycle_at", "limit_cycles", "model_outputs", "orbit_at", "orbit_summary",
     "solve_cycle",
 ]
@@ -1131,6 +1131,8 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
             events.append(ev)
             if stop_at_fold:
                 pts.append(new)
+                if keep_orbits:
+                    orbits.append(y_new[:size].reshape(-1, n).copy())
                 reason, message = "fold", f"stopped at the fold of cycles at p = {ev.parameter:.10g}"
                 break
         events.extend(_crossings(prev, new, len(pts) - 1))
@@ -1572,6 +1574,50 @@ class Orbit:
                          {nm: float(a) for nm, a in zip(self.point.amplitudes, amp, strict=True)}, mu, stable)
         return Orbit(pt, U.copy(), self.intervals, self.degree, system, self.outputs, None)
 
+    def newton_step(self, systems: Sequence[OdeSystem]) -> np.ndarray:
+        """The amplitudes and period of the orbit of each of ``systems`` (e.g. the model with perturbed coefficients)
+        at the same parameter after one Newton step from this orbit: the first iterate of :meth:`corrected`,
+        y_k = y - K^-1 (R_k(y), g_phase, 0), K the bordered collocation Jacobian at this orbit with the phase row
+        and the fixed-parameter row, R_k the collocation residual of system k. One factorisation serves every
+        system. For a small change of the equations it agrees with :meth:`corrected` to second order in the
+        change, so central differences of two opposite changes give the derivatives of :meth:`corrected`'s
+        amplitudes and period (the linearisation of :func:`amplitude_band`).
+
+        Returns
+        -------
+        numpy.ndarray
+            (len(systems), outputs + 1): the amplitudes (order of ``point.amplitudes``) [output units] and the
+            period [s] of each.
+
+        Raises :class:`SingularJacobianError` when the bordered matrix is singular."""
+        n = self.system.n
+        mesh = _Mesh(n, self.intervals, self.degree)
+        size = mesh.size
+        p, T = self.point.parameter, self.period
+        col = _Collocation(self.system, mesh, T, max(abs(p), 1.0))
+        y = np.concatenate([self.nodes.ravel(), [T, p]])
+        e = np.zeros(size + 2)
+        e[-1] = 1.0
+        try:
+            lu, _, phase, _ = col.settle(y, e)
+        except _SingularError as exc:
+            raise SingularJacobianError(f"singular collocation Jacobian at p = {p:g}: {exc}") from exc
+        Xc, Dc = mesh.at_gauss(self.nodes)
+        X, D = Xc.reshape(-1, n), Dc.reshape(-1, n)
+        rhs = np.zeros((size + 2, len(systems)))
+        rhs[size] = float(phase @ y[:size])
+        for k, s in enumerate(systems):
+            rhs[:size, k] = (D - T * s.f(X, p)).ravel()
+        dy = lu.solve(rhs)
+        if not np.all(np.isfinite(dy)):
+            raise SingularJacobianError(f"singular collocation Jacobian at p = {p:g}")
+        out = np.empty((len(systems), self.outputs.shape[0] + 1))
+        for k in range(len(systems)):
+            U = self.nodes - dy[:size, k].reshape(-1, n)
+            out[k, :-1] = _amplitudes(mesh, U, self.outputs)
+            out[k, -1] = T - dy[size, k]
+        return out
+
     def fold_shifts(self, systems: Sequence[OdeSystem]) -> np.ndarray:
         """First-order change of the parameter of this orbit, a fold of cycles, when the right-hand side changes
         from :attr:`system` to each of ``systems`` (e.g. the model with perturbed coefficients) [unit of p].
@@ -1924,22 +1970,11 @@ def amplitude_band(gear: Gear, cal: Any, speed: float, speed_range: tuple[float,
             out["hysteresis_speed"] = diagram.hysteresis_speed
             out["hysteresis_reason"] = diagram.hysteresis_reason
             fold = next((b.hysteresis_fold for b in diagram.branches if b.hysteresis_speed is not None), None)
-    names = list(cal.parameters)
-    cov = cal.log_covariance()
-    if cov is None or not np.all(np.isfinite(cov)) or not names:
-        out["note"] = "the calibration has no covariance: no standard deviations"
+    perturbed = _perturbed_systems(gear, cal, "speed", conditions)
+    if perturbed is None:
+        out["note"] = NO_COVARIANCE
         return out
-    logs = [cal.parameters[n].log for n in names]
-    centre = np.array([math.log(cal.parameters[n].value) if lg else cal.parameters[n].value
-                       for n, lg in zip(names, logs, strict=True)])
-    systems = []
-    for j in range(len(names)):
-        for sign in (1.0, -1.0):
-            x = centre.copy()
-            x[j] += sign * BAND_STEP
-            theta = dict(cal.fixed)
-            theta.update({n: (math.exp(v) if lg else v) for n, lg, v in zip(names, logs, x, strict=True)})
-            systems.append(ModelSystem(gear, "speed", cal.variant, **{**conditions, **calibrated_overrides(theta)}))
+    systems, cov = perturbed
     keys = list(pt.amplitudes)
     row0 = orbit.system.row(pt.parameter)
     vals = np.empty((len(systems), len(keys) + 1))
@@ -1968,4 +2003,114 @@ def amplitude_band(gear: Gear, cal: Any, speed: float, speed_range: tuple[float,
         except SingularJacobianError as exc:
             notes.append(f"the hysteresis fold is not regular ({exc}): no band of the hysteresis speed")
     out["note"] = "; ".join(notes) or None
+    return out
+
+
+#: The note of a band without standard deviations: the calibration has no covariance.
+NO_COVARIANCE = "the calibration has no covariance: no standard deviations"
+
+
+def _perturbed_systems(gear: Gear, cal: Any, parameter: str, conditions: dict[str, Any]
+                       ) -> tuple[list[ModelSystem], np.ndarray] | None:
+    """The 2p models of the band's central differences, +:data:`BAND_STEP` then -:data:`BAND_STEP` in each fitted
+    internal coefficient (ln theta for positive ones) in turn, and the calibration's covariance of those
+    coefficients; None without a (finite) covariance."""
+    from calibration.bench import calibrated_overrides
+
+    names = list(cal.parameters)
+    cov = cal.log_covariance()
+    if cov is None or not np.all(np.isfinite(cov)) or not names:
+        return None
+    logs = [cal.parameters[n].log for n in names]
+    centre = np.array([math.log(cal.parameters[n].value) if lg else cal.parameters[n].value
+                       for n, lg in zip(names, logs, strict=True)])
+    systems = []
+    for j in range(len(names)):
+        for sign in (1.0, -1.0):
+            x = centre.copy()
+            x[j] += sign * BAND_STEP
+            theta = dict(cal.fixed)
+            theta.update({n: (math.exp(v) if lg else v) for n, lg, v in zip(names, logs, x, strict=True)})
+            systems.append(ModelSystem(gear, parameter, cal.variant, **{**conditions, **calibrated_overrides(theta)}))
+    return systems, cov
+
+
+def branch_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, degree: int = 4,
+                max_seconds: float | None = None, **conditions: Any) -> list[dict[str, Any]]:
+    """The standard deviations of the amplitudes and the period of every orbit of every branch of ``diagram``
+    under a calibration's covariance, by the linearisation of :func:`amplitude_band`.
+
+    sigma = sqrt(g^T Sigma g) with g the central difference (step :data:`BAND_STEP` in the fitted internal
+    coefficients) of the orbit's amplitudes and period and Sigma the calibration's covariance, as in
+    :func:`amplitude_band`; each perturbed orbit is one Newton step from the branch's orbit at its speed
+    (:meth:`Orbit.newton_step`: one factorisation per orbit for all 2p perturbed models, instead of a Newton
+    solve per model), which gives the same derivatives to second order in the step. The linearisation holds
+    while the perturbed orbit stays on the same smooth piece of the branch: within about one standard deviation
+    of the Hopf speed or of a fold the amplitude varies as the square root of the distance to it, and there the
+    standard deviation is large and only indicative.
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear.
+    cal : CalibrationResult
+        The calibration (:class:`calibration.fit.CalibrationResult`): point values, covariance, variant.
+    diagram : LimitCycleDiagram
+        The diagram at the point values (:func:`limit_cycles` with the calibrated overrides and
+        ``keep_orbits=True``).
+    degree : int
+        Collocation degree of the diagram's orbits (its default 4).
+    max_seconds : float, optional
+        Wall-time budget [s]: the orbits not reached when it runs out get no band (``note`` says where).
+    **conditions
+        The fixed conditions of the diagram without the calibrated coefficients [SI].
+
+    Returns
+    -------
+    list of dict
+        Per branch: ``points``, per orbit ``amplitude_std`` (theta [rad], phi [rad], velocity [m/s]),
+        ``period_std`` [s] and ``frequency_std`` [Hz], or None where not computed; ``method`` ``linearised``;
+        ``note`` (why some or all are None, else None).
+
+    Raises
+    ------
+    CycleError
+        A branch with points but without its orbits (the diagram was computed without ``keep_orbits``).
+    """
+    from calibration.bench import calibrated_overrides
+
+    t0 = time.perf_counter()
+    perturbed = _perturbed_systems(gear, cal, diagram.parameter, conditions)
+    out = [{"points": [None] * len(b.points), "method": "linearised", "note": None} for b in diagram.branches]
+    if perturbed is None:
+        for o in out:
+            o["note"] = NO_COVARIANCE
+        return out
+    systems, cov = perturbed
+    centre = ModelSystem(gear, diagram.parameter, cal.variant, **{**conditions, **calibrated_overrides(cal.values())})
+    C, _ = model_outputs(diagram.z_m)
+    for b, o in zip(diagram.branches, out, strict=True):
+        if len(b._orbits) != len(b.points):
+            raise CycleError("the branch band needs the branch's orbits: compute the diagram with keep_orbits=True")
+        failed = []
+        for k, pt in enumerate(b.points):
+            if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
+                o["note"] = (f"the time budget of {max_seconds:g} s ran out at the orbit at {pt.parameter:.6g} "
+                             f"{diagram.unit}: no band from there on")
+                break
+            nodes = b.orbit(k)
+            orbit = Orbit(pt, nodes, nodes.shape[0] // degree, degree, centre, C, b.hopf)
+            try:
+                vals = orbit.newton_step(systems)
+            except SingularJacobianError:
+                failed.append(pt.parameter)
+                continue
+            J = (vals[0::2] - vals[1::2]) / (2 * BAND_STEP)              # (p, outputs + 1)
+            sd = np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", J, cov, J), 0.0))
+            o["points"][k] = {"amplitude_std": {n: float(v) for n, v in zip(pt.amplitudes, sd[:-1], strict=True)},
+                              "period_std": float(sd[-1]), "frequency_std": float(sd[-1] / pt.period ** 2)}
+        if failed:
+            note = (f"singular collocation Jacobian at {len(failed)} orbit(s) (first at {failed[0]:.6g} "
+                    f"{diagram.unit}): no band there")
+            o["note"] = f"{o['note']}; {note}" if o["note"] else note
     return out

@@ -142,9 +142,9 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
         label, direction, frequency_hz), ``predicted`` (frequency_hz, frequency_std, amplitude,
         amplitude_std, ``source``: ``spectrum`` (linear spectra), ``orbit`` or ``simulation`` (limit
         cycles)), ``uncertainty``; at an unstable condition ``limit_cycle`` (the orbit of the limit-cycle branch
-        there, :func:`calibration.cycles.limit_cycle_at`, or None when no branch reaches it; its Hopf points are
-        searched from :data:`LIMIT_CYCLE_LOW` times the speed, or the range's start if lower, to the end of the
-        range or of the gear's speed envelope, whichever is higher).
+        there, :func:`calibration.cycles.limit_cycle_at`, with the standard deviations of its amplitudes, period
+        and frequency, :func:`limit_cycle_band`; None when no branch reaches it; its Hopf points are searched
+        over :func:`limit_cycle_range`).
     """
     if uncertainty not in ("linearised", "samples"):
         raise ValueError(f"uncertainty {uncertainty!r}: expected linearised or samples")
@@ -187,7 +187,7 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
 
         z = float(runs.z_m[0])
         # a branch reaching the condition may start at a Hopf point outside the critical speeds' range
-        lc_range = (min(lo, LIMIT_CYCLE_LOW * condition.speed), max(hi, envelope(gear)["speed"].hi))
+        lc_range = limit_cycle_range(gear, condition.speed, (lo, hi))
         orbit = orbit_at(gear, condition.speed, lc_range, variant=cal.variant, z_m=z if math.isfinite(z) else None,
                          strut_outer_length=condition.strut_outer_length, fast=True, **fixed_conditions)
     if features:
@@ -195,9 +195,38 @@ def predict(gear: Gear, cal: CalibrationResult, condition: Condition, *,
         out["predicted"] = _feature_prediction(gear, cal, runs, names, logs, centre, X, uncertainty, orbit=use,
                                                unstable=not point["stable"])
     if want_cycle:
-        from calibration.cycles import orbit_summary
+        out["limit_cycle"] = None if orbit is None else limit_cycle_band(
+            gear, cal, orbit, lc_range, strut_outer_length=condition.strut_outer_length, **fixed_conditions)
+    return out
 
-        out["limit_cycle"] = None if orbit is None else orbit_summary(orbit)
+
+def limit_cycle_range(gear: Gear, speed: float, speed_range: tuple[float, float]) -> tuple[float, float]:
+    """Speeds searched for the Hopf points of the limit-cycle branch through a condition at ``speed`` [m/s]: from
+    :data:`LIMIT_CYCLE_LOW` times the speed, or the start of ``speed_range`` if lower, to the end of
+    ``speed_range`` or of the gear's speed envelope, whichever is higher [m/s] (a branch reaching the condition
+    may start at a Hopf point outside the critical speeds' range)."""
+    lo, hi = speed_range
+    return (min(lo, LIMIT_CYCLE_LOW * speed), max(hi, envelope(gear)["speed"].hi))
+
+
+def limit_cycle_band(gear: Gear, cal: CalibrationResult, orbit: Any, speed_range: tuple[float, float],
+                     **conditions: Any) -> dict[str, Any]:
+    """The ``limit_cycle`` of a prediction: the branch's orbit at the condition
+    (:func:`calibration.cycles.orbit_summary`: speed [m/s], amplitudes of theta [rad], phi [rad] and the
+    vibrometer velocity [m/s], frequency [Hz], period [s], stability, Hopf point) with the standard deviations
+    of the amplitudes (``amplitude_std``), period (``period_std``) and frequency (``frequency_std``) from the
+    calibration's covariance (:func:`calibration.cycles.amplitude_band`: each perturbed orbit corrected by
+    Newton's method from ``orbit``, linearised), ``band_method`` and ``band_note`` (why a std is None).
+    ``conditions``: the fixed conditions (the calibrated coefficients among them are replaced by the perturbed
+    ones)."""
+    from calibration.cycles import amplitude_band, orbit_summary
+
+    out = orbit_summary(orbit)
+    band = amplitude_band(gear, cal, orbit.point.parameter, speed_range, orbit=orbit, hysteresis=False,
+                          **conditions)
+    assert band is not None     # the orbit is given
+    out.update(amplitude_std=band["amplitude_std"], period_std=band["period_std"],
+               frequency_std=band["frequency_std"], band_method=band["method"], band_note=band["note"])
     return out
 
 

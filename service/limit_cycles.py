@@ -1,26 +1,29 @@
-"""Limit cycles past the shimmy boundary: the use case behind ``GET /limit-cycles`` -- every branch of periodic
-orbits born at a Hopf point in a speed range (:func:`calibration.cycles.limit_cycles`), as JSON or a PNG
-bifurcation diagram.
+"""Limit cycles past the shimmy boundary: the use case behind ``GET /limit-cycles`` -- every branch of periodic orbits
+born at a Hopf point in a speed range (:func:`calibration.cycles.limit_cycles`), as JSON or a PNG bifurcation
+diagram.
 
 Coefficients as for the stability map (:mod:`service.maps`): a calibration's fitted values enter as in
-:func:`calibration.bench.calibrated_overrides`, under its model variant, and give each branch the standard
-deviation of its Hopf and fold speeds (:func:`calibration.cycles.diagram_band`); nominal coefficients have no
-band. Before anything is computed, the strut length, load, pressure and the speed range are checked against the
-gear's envelope and the physical domain (:func:`service.conditions.check_condition`). The whole diagram runs
-under ``compute_time_budget_s`` (:mod:`service.compute_limit`): each branch stops by itself at
-:data:`BUDGET_SHARE` of it, so that the answer carries what was computed. Answers are cached per calibration and
-request.
+:func:`calibration.bench.calibrated_overrides`, under its model variant, and give each branch the standard deviation
+of its Hopf and fold speeds (:func:`calibration.cycles.diagram_band`) and every orbit the standard deviations of its
+amplitudes and period (:func:`calibration.cycles.branch_band`, the linearisation of
+:func:`calibration.cycles.amplitude_band`), shaded in the PNG; nominal coefficients have no band. Before anything is
+computed, the strut length, load, pressure and the speed range are checked against the gear's envelope and the
+physical domain (:func:`service.conditions.check_condition`). The whole diagram runs under ``compute_time_budget_s``
+(:mod:`service.compute_limit`): each branch stops by itself at :data:`BUDGET_SHARE` of it, so that the answer
+carries what was computed, and the orbits' band stops at :data:`BAND_SHARE` of it (the orbits past that point carry
+no band, and the branch's ``band`` entry says so). Answers are cached per calibration and request.
 """
 
 from __future__ import annotations
 
 import json
 import threading
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, replace
 from typing import Any
 
 from calibration.bench import calibrated_overrides
-from calibration.cycles import NoHopfPointError, SingularJacobianError, diagram_band, limit_cycles
+from calibration.cycles import NoHopfPointError, SingularJacobianError, branch_band, diagram_band, limit_cycles
 from calibration.gear import Gear, Violation
 from service.common import jsonable
 from service.compute_limit import run_bounded
@@ -35,9 +38,17 @@ from service.predictions import resolve_source
 MAX_POINTS = 400
 #: Share of the compute budget the branches may use before they stop by themselves [-].
 BUDGET_SHARE = 0.8
+#: Share of the compute budget by which the orbits' band must be done; later orbits get none [-].
+BAND_SHARE = 0.9
 #: What the answer says about the uncertainty band.
-BAND_NOTE = ("the orbits are computed at the coefficients' point values; with a calibration, `band` gives the "
-             "standard deviation of each branch's Hopf and fold speeds (linearised), no band of the amplitudes")
+BAND_NOTE = ("the orbits are computed at the coefficients' point values; with a calibration, each orbit's "
+             "`amplitude_std`, `period_std` and `frequency_std` give the standard deviations of its amplitudes, "
+             "period and frequency and `band` those of each branch's Hopf and fold speeds, from the calibration's "
+             "covariance (linearised; within about one `hopf_std` of a Hopf point or one `fold_std` of a fold the "
+             "amplitude varies as a square root and its standard deviation is only indicative)")
+#: The answer's ``band_note`` without a band: why.
+NO_BAND = {"nominal": "nominal coefficients: no covariance, no band",
+           "off": "band=false: no band asked for"}
 
 
 @dataclass(frozen=True)
@@ -95,30 +106,42 @@ def build_cycles(gear: Gear, loaded: LoadedCalibration | None, version: int, req
     Raises
     ------
     ServiceError
-        ``no_hopf_point`` when no branch starts in the range, ``singular_jacobian`` when a branch cannot start
-        (field ``speed_min``).
+        ``no_hopf_point`` when the range holds no Hopf point, ``singular_jacobian`` when no branch of the range
+        can start (field ``speed_min``); a branch that cannot start while another does is an empty branch of the
+        answer (stop reason ``singular_jacobian``).
     """
     if entry is None:
+        t0 = time.perf_counter()
         overrides = calibrated_overrides(loaded.result.values()) if loaded else {}
         variant = loaded.result.variant if loaded else None
         seconds = BUDGET_SHARE * budget_s if budget_s > 0 else None
+        banded = loaded is not None and req.band
         try:
             diagram = limit_cycles(gear, (req.speed_min, req.speed_max), variant=variant, z_m=req.z_m,
-                                   max_points=req.points, max_seconds=seconds, **fixed, **overrides)
+                                   max_points=req.points, max_seconds=seconds, keep_orbits=banded, **fixed,
+                                   **overrides)
         except NoHopfPointError as exc:
             raise ServiceError(str(exc), code="no_hopf_point", field="speed_min") from None
         except SingularJacobianError as exc:
             raise ServiceError(str(exc), code="singular_jacobian", field="speed_min") from None
-        band = None
-        if loaded is not None and req.band:
+        band = orbit_bands = None
+        if banded:
             band = diagram_band(gear, loaded.result, diagram, z_m=req.z_m, max_points=req.points, **fixed)
+            left = None if budget_s <= 0 else max(BAND_SHARE * budget_s - (time.perf_counter() - t0), 0.0)
+            orbit_bands = branch_band(gear, loaded.result, diagram, max_seconds=left, **fixed)
+            for entry_band, ob in zip(band, orbit_bands, strict=True):
+                entry_band["amplitude_note"] = ob["note"]
+            # the orbits' node values served their purpose: not cached, not sent back from the worker
+            diagram = replace(diagram, branches=[replace(b, _orbits=[]) for b in diagram.branches])
         doc = jsonable(diagram.to_dict())
+        _add_orbit_bands(doc, orbit_bands)
+        doc["band_note"] = None if banded else NO_BAND["nominal" if loaded is None else "off"]
         doc.update({"calibration_id": loaded.id if loaded else None,
                     "calibration": str(loaded.id) if loaded else "nominal", "gear_version": version,
                     "variant": variant or gear.variant, "extrapolated": extrapolated,
                     "coefficients": ({k: float(v) for k, v in loaded.result.values().items()} if loaded
                                      else "nominal"), "band": band, "note": BAND_NOTE})
-        entry = {"diagram": diagram, "doc": doc, "rendered": {}}
+        entry = {"diagram": diagram, "doc": doc, "orbit_bands": orbit_bands, "rendered": {}}
     key = _rendering(req)
     if key not in entry["rendered"]:
         if req.format == "json":
@@ -127,8 +150,18 @@ def build_cycles(gear: Gear, loaded: LoadedCalibration | None, version: int, req
             cal_text = f"calibration {loaded.id}" if loaded else "nominal coefficients"
             title = (f"{gear.name} v{version} ({cal_text}): limit cycles, L1 = {fixed['strut_outer_length']:g} m"
                      + (" -- EXTRAPOLATED outside the gear's envelope" if extrapolated else ""))
-            entry["rendered"][key] = figure_bytes(plot_limit_cycles(entry["diagram"], req.output, title=title), "png")
+            fig = plot_limit_cycles(entry["diagram"], req.output, title=title, band=entry["orbit_bands"])
+            entry["rendered"][key] = figure_bytes(fig, "png")
     return entry
+
+
+def _add_orbit_bands(doc: dict[str, Any], bands: list[dict[str, Any]] | None) -> None:
+    """Every orbit of ``doc`` with its ``amplitude_std`` (per output), ``period_std`` and ``frequency_std`` from
+    ``bands`` (:func:`calibration.cycles.branch_band`), or None each where it has no band."""
+    for k, b in enumerate(doc["branches"]):
+        for j, pt in enumerate(b["points"]):
+            q = bands[k]["points"][j] if bands is not None else None
+            pt.update(q if q is not None else {"amplitude_std": None, "period_std": None, "frequency_std": None})
 
 
 def _rendering(req: CycleRequest) -> str:

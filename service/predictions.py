@@ -4,7 +4,8 @@ A prediction comes from :func:`calibration.predict.predict` under a **succeeded*
 gear, or an id) and names it: stability and the probability of stability, the modes, the critical speeds with
 a standard deviation and a 95 % interval each, and the predicted bench features with their standard deviations.
 ``calibration=nominal`` predicts from the gear file's own coefficients instead (:func:`nominal_prediction`:
-the critical speeds of :func:`calibration.hopf.critical_speeds`, without uncertainty and bench features).
+the critical speeds of :func:`calibration.hopf.critical_speeds` and, at an unstable condition, the limit cycle,
+without uncertainty and bench features).
 
 Before anything is computed the condition is checked against the gear's envelope and the model's physical
 domain (:func:`service.conditions.check_condition`). A new computation runs under the time limit
@@ -34,6 +35,9 @@ from service.prediction_cache import CalibrationStore, LoadedCalibration
 #: The note of a nominal prediction.
 NOMINAL_NOTE = ("nominal: the gear file's own coefficients, no calibration; no uncertainty is available (calibrate "
                 "the gear on bench runs for standard deviations and intervals)")
+#: The ``band_note`` of a nominal prediction's limit cycle.
+NOMINAL_BAND_NOTE = ("nominal coefficients: no covariance, so no standard deviations of the limit cycle (a "
+                     "calibrated prediction carries them)")
 #: Initial samples of the speed range in the nominal critical-speed search [-] (as `shimmylab critical-speeds`).
 NOMINAL_SPEED_SAMPLES = 400
 
@@ -132,9 +136,10 @@ def check_point(gear: Gear, pt: Point, extrapolate: bool, index: int | None = No
                            locate=locate)
 
 
-def nominal_prediction(gear: Gear, pt: Point) -> dict[str, Any]:
+def nominal_prediction(gear: Gear, pt: Point, limit_cycle: bool = True) -> dict[str, Any]:
     """Stability, modes and critical speeds from the gear file's coefficients (MODEL.md section 7; the search
-    of :func:`calibration.hopf.critical_speeds`, as ``shimmylab critical-speeds``), no uncertainty."""
+    of :func:`calibration.hopf.critical_speeds`, as ``shimmylab critical-speeds``), no uncertainty; with
+    ``limit_cycle``, at an unstable condition the limit cycle there (:func:`nominal_limit_cycle`)."""
     from calibration.hopf import critical_speeds
     from calibration.model import model_parameters
     from calibration.stability import modes
@@ -150,9 +155,30 @@ def nominal_prediction(gear: Gear, pt: Point) -> dict[str, Any]:
     found = critical_speeds(gear, (lo, hi), samples=NOMINAL_SPEED_SAMPLES, lyapunov=False, **fixed)
     crit = [{"speed": c.value, "std": None, "ci95": None, "label": c.label, "direction": c.direction,
              "frequency_hz": c.frequency_hz} for c in found]
-    return {"stable": at["stable"], "probability_stable": None, "modes": at["modes"],
-            "eigenvalues": at["eigenvalues"], "critical_speeds": crit, "predicted": None, "speed_range": [lo, hi],
-            "uncertainty": None, "n_samples": 0, "note": NOMINAL_NOTE}
+    out = {"stable": at["stable"], "probability_stable": None, "modes": at["modes"],
+           "eigenvalues": at["eigenvalues"], "critical_speeds": crit, "predicted": None, "speed_range": [lo, hi],
+           "uncertainty": None, "n_samples": 0, "note": NOMINAL_NOTE}
+    if limit_cycle and not at["stable"]:
+        out["limit_cycle"] = nominal_limit_cycle(gear, V, (lo, hi), fixed)
+    return out
+
+
+def nominal_limit_cycle(gear: Gear, speed: float, speed_range: tuple[float, float], fixed: dict[str, float]
+                        ) -> dict[str, Any] | None:
+    """The limit cycle of the gear file's coefficients at ``speed`` [m/s], as a calibrated prediction's
+    ``limit_cycle`` (:func:`calibration.predict.limit_cycle_band`): the orbit of the branch reaching it
+    (:func:`calibration.cycles.orbit_at`, Hopf points searched over
+    :func:`calibration.predict.limit_cycle_range` of ``speed_range`` [m/s]; the vibrometer velocity at the gear's
+    ``[bench]`` z_m), with ``amplitude_std``, ``period_std`` and ``frequency_std`` None and ``band_note`` saying
+    why (no covariance); None when no branch reaches the speed."""
+    from calibration.cycles import orbit_at, orbit_summary
+    from calibration.predict import limit_cycle_range
+
+    orbit = orbit_at(gear, speed, limit_cycle_range(gear, speed, speed_range), fast=True, **fixed)
+    if orbit is None:
+        return None
+    return {**orbit_summary(orbit), "amplitude_std": None, "period_std": None, "frequency_std": None,
+            "band_method": None, "band_note": NOMINAL_BAND_NOTE}
 
 
 def compute(src: Source, gear_name: str, pt: Point, uncertainty: str, features: bool, extrapolated: bool) -> bytes:
@@ -161,7 +187,7 @@ def compute(src: Source, gear_name: str, pt: Point, uncertainty: str, features: 
     L1, V, load, p, vmin, vmax = pt
     gear = src.gear
     if src.loaded is None:
-        out = nominal_prediction(gear, pt)
+        out = nominal_prediction(gear, pt, limit_cycle=features)
         variant = gear.variant
     else:
         out = predict_condition(gear, src.loaded.result, Condition(L1, V, load, p, p),

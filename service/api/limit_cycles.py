@@ -12,16 +12,22 @@ why it stopped (``stop_reason``: ``range_end``, ``max_points``, ``time_budget``,
 Coefficients as for the stability map (:mod:`service.api.maps`): with a calibration (``latest`` or an id; the
 default is the gear's latest succeeded one when it has any) its fitted values enter as in
 :func:`calibration.bench.calibrated_overrides`, under its model variant; ``calibration=nominal`` uses the gear
-file's coefficients. With a calibration (and ``band=true``, the default) ``band`` holds, per branch, the
-standard deviation of its Hopf speed and of its fold speed from the calibration's covariance, by the
-linearisation of the critical speed (:func:`calibration.cycles.diagram_band`); the amplitudes carry no band
-(``note``).
+file's coefficients. With a calibration (and ``band=true``, the default) every orbit carries the standard
+deviations of its amplitudes (``amplitude_std``: theta [rad], phi [rad], velocity [m/s]), period
+(``period_std`` [s]) and frequency (``frequency_std`` [Hz]) from the calibration's covariance
+(:func:`calibration.cycles.branch_band`, the linearisation of :func:`calibration.cycles.amplitude_band`), shaded
+as amplitude +- one standard deviation in the PNG, and ``band`` holds, per branch, the standard deviation of its
+Hopf speed and of its fold speed, by the linearisation of the critical speed
+(:func:`calibration.cycles.diagram_band`), and ``amplitude_note`` (why some orbits have no band). Without a band
+(nominal coefficients, ``band=false``) those fields are null and ``band_note`` says why.
 
 Envelope: the strut length, load, pressure and the speed range are checked against the gear's envelope before
 anything is computed (422 ``outside_envelope`` unless ``extrapolate=true``; 422 ``outside_model_domain`` outside
-the physical bounds). Errors: 422 ``no_hopf_point`` (field ``speed_min``) when no branch starts in the range,
-422 ``singular_jacobian`` when a branch cannot start; a branch cut by the point budget or the time budget is
-an answer (its ``stop_reason``), not an error. Cost: ``points`` per branch (at most 400), the whole diagram
+the physical bounds). Errors: 422 ``no_hopf_point`` (field ``speed_min``) when the range holds no Hopf point,
+422 ``singular_jacobian`` when no branch of the range can start; a branch that cannot start (a degenerate Hopf
+point, a first orbit that does not converge) while another does is an empty branch of the answer (stop reason
+``singular_jacobian``, its ``stop_message`` says why), and a branch cut by the point budget or the time budget
+is an answer (its ``stop_reason``), not an error. Cost: ``points`` per branch (at most 400), the whole diagram
 under ``compute_time_budget_s`` (:mod:`service.compute_limit`): each branch stops by itself at 80 % of it, so
 that the answer carries what was computed. Answers are cached per calibration and query.
 
@@ -70,7 +76,8 @@ class LimitCycleQuery(BaseModel):
                                     description="`latest`, an id, or `nominal` (the gear file's coefficients); "
                                                 "default the latest succeeded calibration if any, else nominal")
     output: Literal["theta", "phi", "velocity"] = Field("theta", description="amplitude drawn in the PNG")
-    band: bool = Field(True, description="with a calibration: the standard deviations of the Hopf and fold speeds")
+    band: bool = Field(True, description="with a calibration: the standard deviations of every orbit's amplitudes "
+                       "and period and of the Hopf and fold speeds")
     extrapolate: bool = Field(False, description="compute even outside the gear's envelope (the answer says "
                               "`extrapolated: true`)")
     format: Literal["json", "png"] = Field("json", description="`json` or `png`")
@@ -100,8 +107,13 @@ async def get_limit_cycles(request: Request, query: Annotated[LimitCycleQuery, Q
     for a subcritical Hopf point, the hysteresis interval between V_Hopf and V_fold (straight rolling is stable
     there, but shimmy once started survives up to V_fold, the hysteresis speed).
 
-    422 ``no_hopf_point`` when the range holds no Hopf point, ``singular_jacobian`` when a branch cannot start,
-    ``outside_envelope`` outside the gear's envelope (unless ``extrapolate=true``); 404 for an unknown gear or
-    calibration; 503 (``Retry-After``) over the time budget."""
+    With a calibration each orbit carries the standard deviations of its amplitudes, period and frequency
+    (``amplitude_std``, ``period_std``, ``frequency_std``; shaded in the PNG) and ``band`` those of each branch's
+    Hopf and fold speeds.
+
+    422 ``no_hopf_point`` when the range holds no Hopf point, ``singular_jacobian`` only when no branch of the
+    range can start (a branch that cannot start beside one that does is an empty branch with stop reason
+    ``singular_jacobian``), ``outside_envelope`` outside the gear's envelope (unless ``extrapolate=true``); 404 for
+    an unknown gear or calibration; 503 (``Retry-After``) over the time budget."""
     body = await computed(request, limit_cycles.limit_cycle_diagram, calibration_store(request), query.request())
     return Response(body, media_type="application/json" if query.format == "json" else "image/png")

@@ -9,8 +9,10 @@ of the bench features with their standard deviations. 404 when the gear has no s
 
 ``calibration=nominal`` predicts from the gear file's own coefficients instead (no calibration needed, e.g. the
 paper's ``paper-nlg``): stability, modes and the critical speeds of :func:`calibration.hopf.critical_speeds`
-(the numbers of ``shimmylab critical-speeds``), without uncertainty (``uncertainty`` null, with a ``note``)
-and without bench features.
+(the numbers of ``shimmylab critical-speeds``) and, at an unstable condition, the limit cycle (``limit_cycle``,
+without a band: ``band_note``), without uncertainty (``uncertainty`` null, with a ``note``) and without bench
+features. A calibrated prediction's ``limit_cycle`` carries the standard deviations of the amplitudes, period and
+frequency from the calibration's covariance (:func:`calibration.predict.limit_cycle_band`).
 
 Envelope: the condition is checked against the gear's envelope
 (:func:`calibration.gear.check_condition`) before anything is computed; outside it the answer is 422
@@ -135,6 +137,27 @@ class PredictedFeaturesOut(BaseModel):
                                "where no stable orbit reaches the condition)")
 
 
+class LimitCycleOut(BaseModel):
+    """The limit cycle at an unstable condition: the orbit of the limit-cycle branch reaching it."""
+
+    model_config = ConfigDict(extra="allow")
+
+    speed: float = Field(description="speed of the orbit [m/s]")
+    amplitudes: dict[str, float] = Field(description="half peak-to-peak amplitudes: theta [rad], phi [rad], the "
+                                         "vibrometer velocity [m/s] (when the gear has a vibrometer spot)")
+    frequency_hz: float = Field(description="frequency of the cycle [Hz]")
+    period: float = Field(description="period [s]")
+    stable: bool = Field(description="the orbit is stable (Floquet multipliers inside the unit circle)")
+    hopf: dict[str, Any] | None = Field(None, description="the Hopf point of its branch")
+    amplitude_std: dict[str, float | None] | None = Field(None, description="standard deviations of the "
+                                                          "amplitudes from the calibration's covariance "
+                                                          "(linearised); null for nominal (`band_note`)")
+    period_std: float | None = Field(None, description="standard deviation of the period [s]")
+    frequency_std: float | None = Field(None, description="standard deviation of the frequency [Hz]")
+    band_method: str | None = Field(None, description="`linearised`; null without a band")
+    band_note: str | None = Field(None, description="why a standard deviation is null")
+
+
 class PredictionOut(BaseModel):
     """A prediction at one condition, from one succeeded calibration."""
 
@@ -160,6 +183,9 @@ class PredictionOut(BaseModel):
     uncertainty: str | None = Field(description="`linearised` (covariance) or `samples`; null for nominal")
     n_samples: int = Field(description="parameter samples behind probability_stable [-]")
     note: str | None = Field(None, description="what a nominal prediction leaves out")
+    limit_cycle: LimitCycleOut | None = Field(None, description="at an unstable condition (with `features`): the "
+                                              "limit cycle of the branch there, with its band under a calibration; "
+                                              "null when no branch reaches the condition")
 
 
 class PredictionBatchIn(BaseModel):

@@ -1,9 +1,11 @@
-"""``shimmylab limit-cycles``: the limit-cycle branches of the nominal model past the shimmy boundary.
+"""``shimmylab limit-cycles``: the limit-cycle branches of the model past the shimmy boundary.
 
 Every branch of periodic orbits born at a Hopf point in a speed range (:func:`calibration.cycles.limit_cycles`):
 per orbit the speed [m/s], frequency [Hz], amplitudes of theta and phi [mrad] and of the vibrometer velocity
 z_m phi' [mm/s], stability; the folds of cycles and the hysteresis interval of a subcritical Hopf point; where
-and why each branch stopped. ``--png`` writes the bifurcation diagram.
+and why each branch stopped. ``--png`` writes the bifurcation diagram. The gear file's (nominal) coefficients, or
+with ``--calibration`` a stored calibration's, whose covariance gives every orbit the standard deviation of its
+amplitudes (:func:`calibration.cycles.branch_band`), printed beside them and shaded in the PNG.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import typer
 
 from service.cli.analysis import _conditions, _range
 from service.cli.app import GEAR_HELP, SET_HELP, LoadOption, VariantOption, app, emit, fail, gear_and_overrides
+from service.cli.data import URL_HELP, open_engine
 
 
 @app.command("limit-cycles")
@@ -33,6 +36,10 @@ def limit_cycles_cmd(
     extrapolate: bool = typer.Option(False, "--extrapolate", help="Compute even outside the gear's envelope (the "
                                      "answer is marked extrapolated); default: refused, as the REST API does."),
     png: Path = typer.Option(None, "--png", help="Write the bifurcation diagram (theta amplitude) to this PNG."),
+    calibration: str = typer.Option(None, "--calibration", help="'latest' or a calibration id of the gear: its "
+                                    "fitted coefficients and variant, and the band of every orbit's amplitudes from "
+                                    "its covariance; default the gear file's coefficients, no band."),
+    url: str = typer.Option(None, "--url", help=URL_HELP),
     json_out: bool = typer.Option(False, "--json", help="Machine-readable output (every orbit)."),
 ) -> None:
     """Limit-cycle branches from every Hopf point in the speed range: amplitude, frequency, stability, folds and
@@ -57,23 +64,49 @@ def limit_cycles_cmd(
     g, extra = gear_and_overrides(gear, set_, variant)
     cond = _conditions(None, load, strut_outer_length, extra, ("speed",), set_)
     extrapolated = check_condition(g, {**cond, "speed": [lo, hi]}, extrapolate=extrapolate, option="--extrapolate")
-    diagram = limit_cycles(g, (lo, hi), variant=variant, z_m=z_m, max_points=points, **cond)
-    lines = [f"{g.name} [{variant or g.variant}]: limit cycles in {lo:g}..{hi:g} m/s"
+    cal = None
+    if calibration is not None:
+        cal, g = _calibration(calibration, gear, url)
+        variant = variant or cal.variant
+    from calibration.bench import calibrated_overrides
+
+    over = calibrated_overrides(cal.values()) if cal is not None else {}
+    diagram = limit_cycles(g, (lo, hi), variant=variant, z_m=z_m, max_points=points, keep_orbits=cal is not None,
+                           **cond, **over)
+    bands = None
+    if cal is not None:
+        from dataclasses import replace
+
+        from calibration.cycles import branch_band
+
+        bands = branch_band(g, cal, diagram, **cond)
+        diagram = replace(diagram, branches=[replace(b, _orbits=[]) for b in diagram.branches])
+    source = f"calibration {calibration}" if cal is not None else "nominal coefficients"
+    lines = [f"{g.name} [{variant or g.variant}] ({source}): limit cycles in {lo:g}..{hi:g} m/s"
              + (" -- EXTRAPOLATED outside the gear's envelope" if extrapolated else "")]
-    for b in diagram.branches:
+    for i, b in enumerate(diagram.branches):
         h = b.hopf
         lines.append(f"  branch from the {h.label} Hopf point at {h.parameter:.6f} m/s "
                      f"({h.omega / 6.283185307179586:.3f} Hz, l1 = {h.l1:+.3e}, {h.criticality}): "
                      f"{len(b.points)} orbits, stopped: {b.stop_message}")
         vel = "velocity" in b.outputs
-        lines.append("       V [m/s]    f [Hz]  theta [mrad]  phi [mrad]" + ("  v [mm/s]" if vel else "") + "  stable")
+        band = bands[i] if bands is not None else None
+        lines.append("       V [m/s]    f [Hz]  theta [mrad]  phi [mrad]" + ("  v [mm/s]" if vel else "") + "  stable"
+                     + ("  std theta [mrad]  std phi [mrad]" + ("  std v [mm/s]" if vel else "") if band else ""))
         for k, pt in enumerate(b.points):
             if k % every and k != len(b.points) - 1:
                 continue
             a = pt.amplitudes
-            lines.append(f"    {pt.parameter:10.4f}  {1 / pt.period:8.4f}  {1e3 * a['theta']:12.4f}  "
-                         f"{1e3 * a['phi']:10.4f}" + (f"  {1e3 * a['velocity']:8.3f}" if vel else "")
-                         + f"  {'yes' if pt.stable else 'no'}")
+            line = (f"    {pt.parameter:10.4f}  {1 / pt.period:8.4f}  {1e3 * a['theta']:12.4f}  "
+                    f"{1e3 * a['phi']:10.4f}" + (f"  {1e3 * a['velocity']:8.3f}" if vel else "")
+                    + f"  {'yes' if pt.stable else 'no':>6s}")
+            if band:
+                sd = (band["points"][k] or {}).get("amplitude_std")
+                line += (f"  {1e3 * sd['theta']:16.4f}  {1e3 * sd['phi']:14.4f}"
+                         + (f"  {1e3 * sd['velocity']:12.3f}" if vel else "")) if sd else "  (no band)"
+            lines.append(line)
+        if band and band["note"]:
+            lines.append(f"    band: {band['note']}")
         for e in b.events:
             lines.append(f"    {e.kind.replace('_', ' ')} at {e.parameter:.6f} m/s "
                          f"(theta {1e3 * e.point.amplitudes['theta']:.4f} mrad)")
@@ -85,8 +118,33 @@ def limit_cycles_cmd(
         from service.plots.cycles import plot_limit_cycles
 
         try:
-            png.write_bytes(figure_bytes(plot_limit_cycles(diagram, "theta", title=f"{g.name}: limit cycles"), "png"))
+            fig = plot_limit_cycles(diagram, "theta", title=f"{g.name} ({source}): limit cycles", band=bands)
+            png.write_bytes(figure_bytes(fig, "png"))
         except OSError as exc:
             fail(f"--png {str(png)!r}: cannot write the diagram ({exc.strerror or exc})")
         lines.append(f"diagram written to {png}")
-    emit({**diagram.to_dict(), "extrapolated": extrapolated}, json_out, "\n".join(lines))
+    doc = diagram.to_dict()
+    for k, b in enumerate(doc["branches"]):
+        for j, pt in enumerate(b["points"]):
+            q = bands[k]["points"][j] if bands is not None else None
+            pt.update(q or {"amplitude_std": None, "period_std": None, "frequency_std": None})
+    doc.update(extrapolated=extrapolated, calibration=calibration or "nominal",
+               band_notes=[bd["note"] for bd in bands] if bands is not None else None)
+    emit(doc, json_out, "\n".join(lines))
+
+
+def _calibration(calibration: str, gear: str, url: str | None) -> tuple:
+    """The calibration result and its stored gear (``latest`` of ``gear`` or an id); a one-line error when missing."""
+    from service import tables
+    from service.calibrations import gear_of_row, get_calibration, result_of_row
+    from service.db import session_scope
+
+    engine = open_engine(url)
+    with session_scope(engine) as session:
+        try:
+            row = get_calibration(session, calibration, gear)
+            cal = result_of_row(row)
+        except (LookupError, ValueError) as exc:
+            fail(str(exc))
+        g = gear_of_row(session.get(tables.Gear, row.gear_id))
+    return cal, g

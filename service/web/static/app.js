@@ -561,9 +561,21 @@ const shimmy = (() => {
     el.textContent = "";
     el.dataset.branches = "0";
     if (!r.ok) { el.style.display = "none"; note.textContent = errorOf(r.data).message; return; }
-    const traces = [], colors = {torsional: "#b2182b", lateral: "#2166ac"};
+    const traces = [], colors = {torsional: "#b2182b", lateral: "#2166ac"}, fills = {torsional: "rgba(178,24,43,0.15)", lateral: "rgba(33,102,172,0.15)"};
+    let banded = 0;
     r.data.branches.forEach((b, n) => {
       const col = colors[b.hopf.label] || "#444";
+      // a calibration's band: theta amplitude +- one standard deviation (clipped at zero), where the orbits have one
+      const withStd = b.points.filter((pt) => pt.amplitude_std && Number.isFinite(pt.amplitude_std.theta));
+      if (withStd.length > 1) {
+        const up = withStd.map((pt) => 1e3 * (pt.amplitudes.theta + pt.amplitude_std.theta));
+        const down = withStd.map((pt) => 1e3 * Math.max(pt.amplitudes.theta - pt.amplitude_std.theta, 0)).reverse();
+        const xs = withStd.map((pt) => pt.parameter);
+        traces.push({x: xs.concat(xs.slice().reverse()), y: up.concat(down), mode: "lines", type: "scatter", fill: "toself",
+                     fillcolor: fills[b.hopf.label] || "rgba(68,68,68,0.15)", line: {width: 0}, hoverinfo: "skip",
+                     name: `±1 std (${esc(b.hopf.label)})`, showlegend: banded === 0});
+        banded += 1;
+      }
       const pts = [{v: b.hopf.parameter, a: 0, s: b.points.length ? b.points[0].stable : false}].concat(
         b.points.map((pt) => ({v: pt.parameter, a: 1e3 * pt.amplitudes.theta, s: pt.stable})));
       let start = 0;
@@ -582,17 +594,26 @@ const shimmy = (() => {
         mode: "markers", type: "scatter", name: `fold ${fmt(e.parameter)} m/s`, marker: {symbol: "diamond", size: 10, color: "#222"}}));
     });
     const shapes = [{type: "line", xref: "x", yref: "paper", x0: c.speed, x1: c.speed, y0: 0, y1: 1, line: {dash: "dot", color: "#888"}}];
-    (r.data.hysteresis_intervals || []).forEach(([lo, hi]) => shapes.push({type: "rect", xref: "x", yref: "paper", x0: lo, x1: hi, y0: 0, y1: 1,
-      fillcolor: "#fee08b", opacity: 0.5, line: {width: 0}}));
+    // shaded: the hysteresis interval of a branch that has a hysteresis speed (a stable large cycle coexists with
+    // straight rolling there); a subcritical branch without one (the cycle past its fold unstable) is not shaded
+    const hyst = r.data.branches.filter((b) => b.hysteresis_speed !== null && b.hysteresis_interval);
+    hyst.forEach((b) => shapes.push({type: "rect", xref: "x", yref: "paper", x0: b.hysteresis_interval[0], x1: b.hysteresis_interval[1],
+      y0: 0, y1: 1, fillcolor: "#fee08b", opacity: 0.5, line: {width: 0}}));
     Plotly.newPlot(el, traces, {...layoutBase, shapes, margin: {l: 60, r: 20, t: 20, b: 50},
       xaxis: {title: {text: "speed V [m/s]"}}, yaxis: {title: {text: "theta amplitude [mrad]"}, rangemode: "tozero"},
       legend: {orientation: "h", y: -0.3, yanchor: "top"}}, plotCfg);
     el.dataset.range = `${q.get("speed_min")}:${q.get("speed_max")}`;
     el.dataset.load = String(c.load);
+    el.dataset.shaded = String(hyst.length);
+    el.dataset.banded = String(banded);
     el.dataset.branches = String(r.data.branches.length);
-    const hs = r.data.hysteresis_speed;
+    // each branch's hysteresis: its speed (shaded), or the reason why it has none
+    const why = r.data.branches.map((b) => `${b.hopf.label} Hopf point at ${fmt(b.hopf.parameter)} m/s: ` +
+      (b.hysteresis_speed !== null ? `shimmy once started survives up to the fold at ${fmt(b.hysteresis_speed)} m/s (hysteresis, shaded)`
+                                   : (b.hysteresis_reason || "no hysteresis")) + ".");
     note.textContent = `Limit-cycle branches from every Hopf point in ${fmt(q.get("speed_min"))}–${fmt(q.get("speed_max"))} m/s: stable solid, unstable dashed; dotted: your speed.` +
-      (hs !== null ? ` Hysteresis: shimmy once started survives up to the fold at ${fmt(hs)} m/s (shaded).` : "") +
+      (banded ? " Shaded along a branch: theta amplitude ± 1 standard deviation from the calibration (linearised)." : "") +
+      (why.length ? ` ${why.join(" ")}` : "") +
       (r.data.note ? ` ${r.data.note.charAt(0).toUpperCase()}${r.data.note.slice(1)}` : "");
   }
 

@@ -40,7 +40,7 @@ def test_nominal_branches_equal_the_science_layer(client):
     assert r.status_code == 200, r.text
     doc = r.json()
     assert doc["calibration"] == "nominal" and doc["calibration_id"] is None and doc["extrapolated"] is False
-    assert "no band of the amplitudes" in doc["note"] and doc["band"] is None      # nominal: no covariance
+    assert doc["band"] is None and "no covariance" in doc["band_note"]      # nominal: no band
     gear = load_gear("paper-nlg")
     hopf = [c.value for c in critical_speeds(gear, (2.0, 120.0), strut_outer_length=1.688)]
     assert [b["hopf"]["parameter"] for b in doc["branches"]] == pytest.approx(hopf, rel=1e-9)
@@ -146,3 +146,75 @@ def test_limit_cycles_count_as_expensive_reads():
 
     assert is_expensive("GET", "/api/v1/limit-cycles", "gear=paper-nlg&format=png", "")
     assert not is_expensive("OPTIONS", "/api/v1/limit-cycles", "", "")
+
+
+def test_every_calibrated_orbit_carries_its_amplitude_band(client, calibrated):
+    """Under the stored calibration each orbit's amplitude_std, period_std and frequency_std are those of
+    calibration.cycles.branch_band (the linearisation of amplitude_band); nominal orbits have none, and say why."""
+    from calibration.cycles import branch_band
+
+    doc = client.get("/api/v1/limit-cycles", params=BENCH).json()
+    engine = make_engine(calibrated.url)
+    try:
+        with session_scope(engine) as s:
+            cal = result_of_row(get_calibration(s, calibrated.calibration_id))
+    finally:
+        engine.dispose()
+    gear = load_gear("bench-uav")
+    fixed = {"strut_outer_length": 0.17, "load": 150.0}
+    d = limit_cycles(gear, (5.0, 20.0), variant=cal.variant, max_points=8, keep_orbits=True, **fixed,
+                     **calibrated_overrides(cal.values()))
+    (want,) = branch_band(gear, cal, d, **fixed)
+    (branch,) = doc["branches"]
+    assert doc["band_note"] is None and doc["band"][0]["amplitude_note"] == want["note"]
+    for pt, q in zip(branch["points"], want["points"], strict=True):
+        assert pt["amplitude_std"] == pytest.approx(q["amplitude_std"], rel=1e-9)
+        assert pt["period_std"] == pytest.approx(q["period_std"], rel=1e-9)
+        assert pt["frequency_std"] == pytest.approx(q["frequency_std"], rel=1e-9)
+    assert all(pt["amplitude_std"]["theta"] > 0 for pt in branch["points"])
+    off = client.get("/api/v1/limit-cycles", params={**BENCH, "band": "false"}).json()
+    assert off["band"] is None and "band=false" in off["band_note"]
+    assert all(pt["amplitude_std"] is None for b in off["branches"] for pt in b["points"])
+    nominal = client.get("/api/v1/limit-cycles", params={**BENCH, "calibration": "nominal"}).json()
+    assert "no covariance" in nominal["band_note"]
+    assert all(pt["amplitude_std"] is None and pt["period_std"] is None for b in nominal["branches"]
+               for pt in b["points"])
+    # the PNG shades the band: the calibrated picture is not the one without a band
+    png = client.get("/api/v1/limit-cycles", params={**BENCH, "format": "png"}).content
+    plain = client.get("/api/v1/limit-cycles", params={**BENCH, "format": "png", "band": "false"}).content
+    assert png[:8] == plain[:8] == b"\x89PNG\r\n\x1a\n" and png != plain
+
+
+def test_a_branch_that_cannot_start_is_an_answer_unless_none_starts(calibrated, monkeypatch):
+    """The paper gear's 2-120 m/s range with its middle Hopf point made degenerate (l1 = 0): 200 with that branch
+    empty (stop reason singular_jacobian, its message), the other two computed; all three degenerate: 422
+    singular_jacobian. In-process (budget 0), so that the patched Hopf search is the one used."""
+    import dataclasses
+
+    import calibration.hopf as hopf
+
+    real = hopf.critical_values
+    which: set[int] = {1}
+
+    def degenerate(*args, **kwargs):
+        return [dataclasses.replace(c, first_lyapunov=0.0) if k in which else c
+                for k, c in enumerate(real(*args, **kwargs))]
+
+    monkeypatch.setattr(hopf, "critical_values", degenerate)
+    engine = make_engine(calibrated.url)
+    app = create_app(fast_settings(calibrated.url, compute_time_budget_s=0.0), engine=engine)
+    try:
+        with TestClient(app) as c:
+            r = c.get("/api/v1/limit-cycles", params={**PAPER, "points": 4})
+            assert r.status_code == 200, r.text
+            branches = r.json()["branches"]
+            assert [len(b["points"]) for b in branches] == [4, 0, 4]
+            assert branches[1]["stop_reason"] == "singular_jacobian" and "did not start" in branches[1]["stop_message"]
+            which.update({0, 2})
+            r = c.get("/api/v1/limit-cycles", params={**PAPER, "points": 5})
+    finally:
+        engine.dispose()
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "singular_jacobian" and err["field"] == "speed_min"
+    assert "no limit-cycle branch could start" in err["message"]
