@@ -334,3 +334,42 @@ def test_request_over_the_time_budget_answers_503_in_about_the_budget(calibrated
             assert r.status_code == 422 and r.json()["error"]["field"] == "nx"
     finally:
         engine.dispose()
+
+
+def test_limit_cycle_of_a_prediction_carries_its_band_or_says_why_not(client, calibrated):
+    """At an unstable condition (bench gear, 150 N, 9 m/s: the stable cycle of the 14.5 m/s Hopf point) the
+    calibrated prediction's limit_cycle has the standard deviations of calibration.cycles.amplitude_band; the
+    nominal one the same orbit shape with null standard deviations and a band_note."""
+    from calibration.cycles import amplitude_band, orbit_at
+    from calibration.predict import limit_cycle_range
+
+    cond = {"gear": "bench-uav", "strut_outer_length": 0.17, "speed": 9.0, "load": 150.0}
+    out = client.get("/api/v1/predictions", params=cond).json()
+    assert out["stable"] is False
+    lc = out["limit_cycle"]
+    engine = make_engine(calibrated.url)
+    try:
+        with session_scope(engine) as s:
+            row = get_calibration(s, calibrated.calibration_id)
+            cal, gear = result_of_row(row), gear_of_row(s.get(tables.Gear, row.gear_id))
+    finally:
+        engine.dispose()
+    from calibration.bench import calibrated_overrides
+
+    fixed = {"strut_outer_length": 0.17, "load": 150.0, "p_L": float(gear.params["p_L"]),
+             "p_R": float(gear.params["p_R"])}
+    rng = limit_cycle_range(gear, 9.0, tuple(out["speed_range"]))
+    orbit = orbit_at(gear, 9.0, rng, variant=cal.variant, fast=True, **fixed, **calibrated_overrides(cal.values()))
+    band = amplitude_band(gear, cal, 9.0, rng, orbit=orbit, hysteresis=False, **fixed)
+    assert lc["amplitudes"] == pytest.approx(band["amplitudes"], rel=1e-6)
+    assert lc["amplitude_std"] == pytest.approx(band["amplitude_std"], rel=1e-6) and lc["amplitude_std"]["theta"] > 0
+    assert lc["period_std"] == pytest.approx(band["period_std"], rel=1e-6) and lc["band_method"] == "linearised"
+    nominal = client.get("/api/v1/predictions", params={**cond, "calibration": "nominal"}).json()
+    nlc = nominal["limit_cycle"]
+    assert nominal["stable"] is False and nlc["amplitudes"]["theta"] > 0 and nlc["stable"] is True
+    assert nlc["amplitude_std"] is None and nlc["period_std"] is None and "no covariance" in nlc["band_note"]
+    assert set(nlc) == set(lc)
+    without = client.get("/api/v1/predictions", params={**cond, "calibration": "nominal", "features": "false"}).json()
+    assert "limit_cycle" not in without            # as a calibrated prediction: with the features only
+    stable = client.get("/api/v1/predictions", params={**cond, "calibration": "nominal", "load": 70.0}).json()
+    assert stable["stable"] is True and "limit_cycle" not in stable

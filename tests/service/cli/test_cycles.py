@@ -68,3 +68,40 @@ def test_limit_cycles_outside_the_envelope_are_refused_unless_extrapolated():
     inside = json.loads(invoke("limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20",
                                "--points", "4", "--json").output)
     assert inside["extrapolated"] is False
+
+
+@pytest.fixture(scope="module")
+def calibrated_url(sqlite_template, tmp_path_factory) -> str:
+    import shutil
+
+    from service.calibrations import CalibrationRequest, run_calibration
+    from service.db import make_engine
+    from tests.service.jobs_support import FAST_VARY
+
+    path = tmp_path_factory.mktemp("cli-cycles") / "cal.db"
+    shutil.copy(sqlite_template, path)
+    url = f"sqlite:///{path}"
+    engine = make_engine(url)
+    try:
+        run_calibration(engine, CalibrationRequest(gear="bench-uav", vary=FAST_VARY))
+    finally:
+        engine.dispose()
+    return url
+
+
+def test_limit_cycles_under_a_calibration_print_the_band(calibrated_url):
+    """With --calibration the orbits are those of the calibrated coefficients and each carries the standard
+    deviations of its amplitudes (as the REST API's), printed beside them; without it no band is printed."""
+    args = ["limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20", "--points", "5",
+            "--calibration", "latest", "--url", calibrated_url]
+    doc = json.loads(invoke(*args, "--json").output)
+    (branch,) = doc["branches"]
+    assert doc["calibration"] == "latest" and all(pt["amplitude_std"]["theta"] > 0 for pt in branch["points"])
+    text = invoke(*args, "--every", "1").output
+    assert "std theta [mrad]" in text and "(calibration latest)" in text
+    last = branch["points"][-1]
+    assert f"{1e3 * last['amplitude_std']['theta']:.4f}" in text
+    plain = invoke("limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20", "--points", "5")
+    assert plain.exit_code == 0 and "std theta" not in plain.output and "(nominal coefficients)" in plain.output
+    bad = invoke(*args[:-4], "--calibration", "999999", "--url", calibrated_url)
+    assert bad.exit_code != 0

@@ -20,3 +20,24 @@ def test_the_legend_names_the_shaded_hysteresis_interval():
     assert {"stable cycle", "unstable cycle", "Hopf point", "fold of cycles"} <= set(_legend(fig))
     plain = limit_cycles(gear, (5.0, 8.0), max_points=5)
     assert not plain.hysteresis_intervals and "hysteresis interval" not in _legend(plot_limit_cycles(plain))
+
+
+def test_the_band_is_shaded_and_a_fold_without_hysteresis_speed_is_not():
+    """A calibration's band is drawn and named; the paper gear at 400 kN has a hysteresis interval but no hysteresis
+    speed (the cycle past its fold is unstable): nothing is shaded as a hysteresis interval."""
+    from calibration.bench import calibrated_overrides
+    from calibration.cycles import branch_band
+    from tests.calibration.test_cycles_limits import BENCH150, _calibration
+
+    bench = load_gear("bench-uav")
+    cal = _calibration({"k_lambda": (1.0, 0.03), "c_theta": (0.3, 0.05)})
+    d = limit_cycles(bench, (5.0, 20.0), variant="paper", max_points=8, keep_orbits=True, **BENCH150,
+                     **calibrated_overrides(cal.values()))
+    fig = plot_limit_cycles(d, band=branch_band(bench, cal, d, **BENCH150))
+    assert "amplitude +- 1 std (calibration)" in _legend(fig) and fig.axes[0].patches
+    assert "amplitude +- 1 std (calibration)" not in _legend(plot_limit_cycles(d))
+    paper = load_gear("paper-nlg")
+    d400 = limit_cycles(paper, (4.0, 6.0), load=400e3, max_points=40)
+    assert d400.hysteresis_intervals and d400.hysteresis_speed is None
+    fig = plot_limit_cycles(d400)
+    assert "hysteresis interval" not in _legend(fig) and not fig.axes[0].patches

@@ -1,0 +1,59 @@
+"""The prediction page's limit-cycle diagram in Chromium: the note gives each branch's hysteresis speed or the
+API's reason why it has none, and shades no hysteresis interval where there is no hysteresis speed."""
+
+from __future__ import annotations
+
+import httpx
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def test_the_note_gives_the_hysteresis_reason_and_nothing_is_shaded_without_a_hysteresis_speed(server, page_as,
+                                                                                               tmp_path):
+    """Paper gear, nominal, 400 kN, 5 m/s: a subcritical torsional Hopf point at 5.27 m/s whose branch folds, the
+    cycle past the fold unstable (the lateral pair is unstable there): no hysteresis speed, and the note says why
+    (it used to shade the interval all the same)."""
+    page = page_as("reader")
+    page.goto("/predictions")
+    page.wait_for_selector("#verdict-card:not([hidden])", timeout=180_000)   # the shared server may be busy
+    page.select_option("#p-gear", "paper-nlg")
+    page.fill("#p-length", "1.688")
+    page.fill("#p-speed", "5")
+    page.fill("#p-load", "400000")
+    page.fill("#p-cal", "nominal")
+    page.click("#predict-button")
+    page.wait_for_selector("#verdict:has-text('L1 = 1.688')")
+    page.wait_for_selector("#cycles[data-load='400000']", state="attached", timeout=120_000)
+    lo, hi = page.locator("#cycles").get_attribute("data-range").split(":")
+    api = httpx.get(f"{server.base}/api/v1/limit-cycles", params={
+        "gear": "paper-nlg", "calibration": "nominal", "strut_outer_length": 1.688, "load": 400000,
+        "speed_min": lo, "speed_max": hi, "points": 60}, timeout=120).json()
+    sub = [b for b in api["branches"] if b["hopf"]["criticality"] == "subcritical"]
+    assert sub and sub[0]["hysteresis_interval"] and sub[0]["hysteresis_speed"] is None, api
+    note = page.locator("#cycles-note").inner_text()
+    for b in api["branches"]:
+        assert b["hysteresis_reason"] in note, (b["hysteresis_reason"], note)
+    assert "shaded" not in note and "survives up to the fold" not in note
+    assert page.locator("#cycles").get_attribute("data-shaded") == "0"
+    assert page.locator("#cycles").get_attribute("data-banded") == "0"      # nominal: no band
+    page.locator("#cycles").screenshot(path=str(tmp_path / "cycles-400kN.png"))
+
+
+def test_the_calibrated_diagram_shades_the_amplitude_band(server, page_as, tmp_path):
+    """Bench gear under the server's calibration, 150 N: every branch with a band is shaded around it, and the note
+    says what the shading is."""
+    page = page_as("reader")
+    page.goto("/predictions")
+    page.wait_for_selector("#verdict-card:not([hidden])", timeout=180_000)
+    page.fill("#p-length", "0.125")
+    page.fill("#p-speed", "12")
+    page.fill("#p-load", "150")
+    page.click("#predict-button")
+    page.wait_for_selector("#verdict:has-text('L1 = 0.125')")
+    page.wait_for_selector("#cycles[data-load='150']", state="attached", timeout=120_000)
+    page.wait_for_selector("#cycles:not([data-banded='0'])", state="attached", timeout=60_000)
+    note = page.locator("#cycles-note").inner_text()
+    assert "standard deviation from the calibration" in note
+    assert "supercritical Hopf point: the cycle is born small, no hysteresis" in note
+    page.locator("#cycles").screenshot(path=str(tmp_path / "cycles-bench.png"))
