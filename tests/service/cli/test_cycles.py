@@ -71,7 +71,7 @@ def test_limit_cycles_outside_the_envelope_are_refused_unless_extrapolated():
 
 
 @pytest.fixture(scope="module")
-def calibrated_url(sqlite_template, tmp_path_factory) -> str:
+def calibrated_url(sqlite_jobs_template, tmp_path_factory) -> str:
     import shutil
 
     from service.calibrations import CalibrationRequest, run_calibration
@@ -79,7 +79,7 @@ def calibrated_url(sqlite_template, tmp_path_factory) -> str:
     from tests.service.jobs_support import FAST_VARY
 
     path = tmp_path_factory.mktemp("cli-cycles") / "cal.db"
-    shutil.copy(sqlite_template, path)
+    shutil.copy(sqlite_jobs_template, path)
     url = f"sqlite:///{path}"
     engine = make_engine(url)
     try:
