@@ -928,6 +928,29 @@ def _predicted_orbit(mesh: _Mesh, system: OdeSystem, hopf: HopfStart, p: float) 
     return system.x_eq[None, :] + wabs * shape, shape
 
 
+def _land_by_arclength(advance: Callable, state: Any, h: float, p_over: float, target: float,
+                       max_iter: int = 12) -> Any | None:
+    """The orbit at parameter ``target`` reached by pseudo-arclength steps from ``state`` (a secant on the step
+    length between 0, at ``state``'s parameter, and ``h``, at ``p_over`` past the target), or None. The accepted
+    orbit's parameter is within 1e-13 (relative) of ``target`` and is then set to it exactly."""
+    tol = 1e-13 * max(1.0, abs(target))
+    h0, p0, h1, p1 = 0.0, float(state.y[-1]), float(h), float(p_over)
+    for _ in range(max_iter):
+        if p1 == p0:
+            return None
+        hh = h0 + (target - p0) * (h1 - h0) / (p1 - p0)
+        try:
+            st, _ = advance(state, hh)
+        except (_NoConvergenceError, _SingularError):
+            return None
+        p = float(st.y[-1])
+        if abs(p - target) <= tol:
+            st.y[-1] = target
+            return st
+        h0, p0, h1, p1 = h1, p1, hh, p
+    return None
+
+
 def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float, float], *,
                     outputs: np.ndarray | None = None, output_names: Sequence[str] | None = None,
                     max_points: int = 50, intervals: int = 60, degree: int = 4, step: float = 0.02,
@@ -1112,6 +1135,15 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
                 if keep_orbits:
                     orbits.append(y_end[:size].reshape(-1, n).copy())
             except (_NoConvergenceError, _SingularError):
+                # fixed-parameter Newton can fail where the orbit changes fast with the parameter (next to a Hopf
+                # point whose l1 is small): land by arclength steps instead, a secant on the step length
+                landed = _land_by_arclength(advance, state, h, y_new[-1], target)
+                if landed is not None:
+                    pts.append(make_point(landed.y, landed.vals))
+                    if keep_orbits:
+                        orbits.append(landed.y[:size].reshape(-1, n).copy())
+                    reason, message = "range_end", f"the branch reached the end of the range at p = {target:g}"
+                    break
                 # the landing's predictor was too far: retry the step shorter, which lands from closer
                 h *= 0.5
                 if h >= min_step:
