@@ -4,7 +4,10 @@ Each case of :mod:`tests.calibration.prediction_cases` (conditions with none, on
 uncertainty, another model variant, bench features at a stable condition, the nominal critical-speed search of
 two gears, a banded map with its Hopf curves) is recomputed and compared with the stored output of the code before
 the speed work (``data/prediction_reference.json``): every float to 1e-9 relative, verdicts, labels and counts
-exactly.
+exactly, but for two kinds of number that rounding moves from one CPU to another (the reference was stored on
+another machine): a root search's ``residual`` (Re lambda at the root [1/s], rounding level, 1e-14 here and 7e-14
+there) to 1e-12 absolute, and the predicted bench features' standard uncertainties, whose peak-fit sensitivities
+are finite differences that magnify rounding (3e-6 relative apart between two machines), to 1e-5 relative.
 """
 
 from __future__ import annotations
@@ -36,6 +39,10 @@ def _same(new, old, path: str = "") -> None:
         assert isinstance(new, float | int) and not isinstance(new, bool), path
         if math.isnan(old):
             assert math.isnan(new), path
+        elif path.endswith(".residual"):
+            assert abs(new - old) <= 1e-12, path
+        elif ".predicted." in path and path.endswith("_std"):
+            assert new == pytest.approx(old, rel=1e-5), path
         else:
             assert new == pytest.approx(old, rel=1e-9, abs=1e-300), path
     else:
