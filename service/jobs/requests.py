@@ -230,12 +230,16 @@ def get_job(engine: Engine, job_id: int) -> Job:
 WORKER_KEYS = ("worker", "recovered_from")
 
 
-def job_summary(job: Job, *, show_worker: bool = False) -> dict[str, Any]:
+def job_summary(job: Job, *, show_worker: bool = False, show_owner: bool | None = None) -> dict[str, Any]:
     """The JSON description of a job row (the API's ``JobOut``).
 
     ``show_worker`` false (the default: callers below role admin) cuts every worker identity of the progress
-    (:data:`WORKER_KEYS`, ``<kind>:<host>:<pid>``) to its kind, so host names and PIDs are shown to admins only.
+    (:data:`WORKER_KEYS`, ``<kind>:<host>:<pid>``) to its kind and leaves the asking key's id
+    (:data:`OWNER_KEY`) out of the request, so host names, PIDs and key ids are shown to admins only.
+    ``show_owner`` (default: as ``show_worker``) keeps the key's id, for a caller that decides :func:`may_cancel`
+    and does not show the request.
     """
+    owner = show_worker if show_owner is None else show_owner
     progress = dict(job.progress or {})
     for key in () if show_worker else WORKER_KEYS:
         if isinstance(progress.get(key), str):
@@ -246,7 +250,8 @@ def job_summary(job: Job, *, show_worker: bool = False) -> dict[str, Any]:
     return {"id": job.id, "kind": job.kind, "gear": job.gear_name, "status": job.status,
             "calibration_id": job.calibration_id, "error": job.error, "attempts": job.attempts,
             "cancelled": is_cancelled(job),
-            "progress": progress, "message": progress.get("message"), "request": job.request,
+            "progress": progress, "message": progress.get("message"),
+            "request": {k: v for k, v in (job.request or {}).items() if owner or k != OWNER_KEY},
             "queue_job_id": job.queue_job_id, "created_at": job.created_at, "started_at": job.started_at,
             "finished_at": job.finished_at, "links": links}
 
@@ -260,14 +265,16 @@ def job_detail(session: Session, job_id: int, *, show_worker: bool = False) -> d
 
 
 def job_page(session: Session, *, gear: str | None = None, status: str | None = None, kind: str | None = None,
-             limit: int = 50, offset: int = 0, show_worker: bool = False) -> dict[str, Any]:
+             limit: int = 50, offset: int = 0, show_worker: bool = False, show_owner: bool | None = None
+             ) -> dict[str, Any]:
     """A page of the jobs of ``gear`` with ``status`` and ``kind`` (None: any), newest first: ``{"items",
     "total", "limit", "offset"}`` with the :func:`job_summary` of each and the number matching."""
     conds = [col == value for col, value in ((Job.gear_name, gear), (Job.status, status), (Job.kind, kind))
              if value is not None]
     total = session.scalar(select(func.count()).select_from(Job).where(*conds)) or 0
     rows = session.scalars(select(Job).where(*conds).order_by(Job.id.desc()).limit(limit).offset(offset)).all()
-    return {"items": [job_summary(j, show_worker=show_worker) for j in rows], "total": total, "limit": limit,
+    return {"items": [job_summary(j, show_worker=show_worker, show_owner=show_owner) for j in rows],
+            "total": total, "limit": limit,
             "offset": offset}
 
 

@@ -37,7 +37,7 @@ def jobs_page(request: Request, user: WebSession = Depends(web_user()), session:
     key = user.key
     uploader = has_role(key.role, "uploader")
     jobs = [{**j, "can_cancel": j["status"] in ACTIVE and uploader and may_cancel(j, key_id=key.id, role=key.role)}
-            for j in job_page(session, limit=JOBS_SHOWN, show_worker=key.role == "admin")["items"]]
+            for j in job_page(session, limit=JOBS_SHOWN, show_worker=key.role == "admin", show_owner=True)["items"]]
     table = schedules.schedule_table(session, gear_registry.gear_names(session))
     return render(request, "jobs.html", user, active="jobs", jobs=jobs, schedules=table, saved=saved,
                   error=error, error_gear=error_gear, cancelled=cancelled, cancel_error=cancel_error,

@@ -75,11 +75,11 @@ def test_disallowed_cors_preflight_is_a_json_error(make_app):
         _assert_security_headers(r)
 
 
-def test_job_worker_host_and_pid_for_admins_only(client, keys, engine):
+def test_job_worker_host_and_pid_and_the_owner_key_for_admins_only(client, keys, engine):
     worker = default_worker_name("serve")
     with Session(engine) as session:
-        job = tables.Job(kind="calibration", gear_name="bench-uav", status="running", request={"gear": "bench-uav"},
-                         progress={"stage": "fit", "worker": worker})
+        job = tables.Job(kind="calibration", gear_name="bench-uav", status="running",
+                         request={"gear": "bench-uav", "owner_key": 4321}, progress={"stage": "fit", "worker": worker})
         session.add(job)
         session.commit()
         job_id = job.id
@@ -87,10 +87,10 @@ def test_job_worker_host_and_pid_for_admins_only(client, keys, engine):
     for headers in ({}, auth(keys["reader"]), auth(keys["uploader"])):
         for r in (client.get(f"/api/v1/jobs/{job_id}", headers=headers), client.get("/api/v1/jobs", headers=headers)):
             assert r.status_code == 200
-            assert host not in r.text and worker not in r.text, r.text
+            assert host not in r.text and worker not in r.text and "4321" not in r.text, r.text
     one = client.get(f"/api/v1/jobs/{job_id}").json()
-    assert one["progress"]["worker"] == "serve"
+    assert one["progress"]["worker"] == "serve" and one["request"] == {"gear": "bench-uav"}
     admin = client.get(f"/api/v1/jobs/{job_id}", headers=auth(keys["admin"])).json()
-    assert admin["progress"]["worker"] == worker
+    assert admin["progress"]["worker"] == worker and admin["request"]["owner_key"] == 4321
     health = client.get("/health")
     assert host not in health.text and f":{__import__('os').getpid()}" not in health.text
