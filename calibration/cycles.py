@@ -1564,6 +1564,9 @@ class Orbit:
     system: OdeSystem
     outputs: np.ndarray
     hopf: HopfStart | None = None
+    #: The orbits :meth:`corrected` gave, by the system's parameter row at this orbit's speed (not copied by
+    #: :func:`dataclasses.replace`: a new orbit starts empty).
+    _corrections: dict[Any, Orbit] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def period(self) -> float:
@@ -1593,7 +1596,24 @@ class Orbit:
         """The orbit of ``system`` (e.g. the model with perturbed coefficients) at the same speed, by Newton's
         method at fixed parameter from this orbit (period and node values as the start; phase condition
         against this orbit). Raises :class:`SingularJacobianError` when Newton fails. ``multipliers=False``
-        skips the Floquet multipliers (reported empty, stability copied from this orbit)."""
+        skips the Floquet multipliers (reported empty, stability copied from this orbit).
+
+        Remembered per system: a model (:class:`ModelSystem`, continued in speed, load or C_theta) whose parameter
+        row at this speed equals one corrected before gets that orbit again (its right-hand side is the same
+        function), so the predicted features and the limit cycle's band of one prediction share their 2p
+        perturbed orbits."""
+        key = None
+        if isinstance(system, ModelSystem) and system.parameter in _DIRECT:
+            key = (system.parameter, system.row(self.point.parameter).tobytes(), bool(multipliers))
+            done = self._corrections.get(key)
+            if done is not None:
+                return done
+        out = self._corrected(system, multipliers)
+        if key is not None:
+            self._corrections[key] = out
+        return out
+
+    def _corrected(self, system: OdeSystem, multipliers: bool) -> Orbit:
         n = system.n
         mesh = _Mesh(n, self.intervals, self.degree)
         p = self.point.parameter
