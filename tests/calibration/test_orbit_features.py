@@ -127,3 +127,25 @@ def test_orbit_features_without_the_centre_fit_equal_the_whole_feature_code(benc
     for got, want in zip(fast, ref, strict=True):
         assert np.isfinite(want[[0, 1, 5, 6]]).all()       # lateral and torsion f_d, A_d
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0, equal_nan=True)
+
+
+def test_a_perturbed_orbit_is_corrected_once_per_system(bench_gear):
+    # the predicted features and the limit cycle's band ask for the same perturbed orbits: the second asks get the
+    # first's orbit, which equals a fresh correction; another system gets its own
+    from calibration.cycles import ModelSystem
+
+    theta = nominal_coefficients(bench_gear)
+    two = _two_channels(bench_gear, 0.131, 12.0, 250.0)
+    orbit = _orbit(bench_gear, two, theta)
+    kw = {"strut_outer_length": 0.131, "load": 250.0, **{k: float(v) for k, v in calibrated_overrides(theta).items()}}
+
+    def system(scale: float) -> ModelSystem:
+        return ModelSystem(bench_gear, "speed", None, **{**kw, "C_theta": kw["C_theta"] * scale})
+
+    first = orbit.corrected(system(1.001), multipliers=False)
+    assert orbit.corrected(system(1.001), multipliers=False) is first
+    fresh = orbit._corrected(system(1.001), multipliers=False)
+    np.testing.assert_array_equal(first.nodes, fresh.nodes)
+    other = orbit.corrected(system(0.999), multipliers=False)
+    assert other is not first and not np.array_equal(other.nodes, first.nodes)
+    assert orbit.corrected(system(1.001), multipliers=True) is not first       # multipliers asked: computed
