@@ -10,7 +10,7 @@ Physical bounds
 :data:`BOUNDS` is the one table of the absolute bounds of the operating conditions and the bench properties,
 closed intervals [lo, hi] in the quantity's unit. Whatever the gear, no value outside them is physical: the run
 upload (:class:`service.ingest.metadata.RunMetadata`), the prediction, map and limit-cycle requests (the field
-types of :mod:`service.api.conditions`), the gear file's nominal values, ``[envelope]`` and ``[bench]``
+types of :mod:`service.api.condition_fields`), the gear file's nominal values, ``[envelope]`` and ``[bench]``
 (:data:`calibration.gear.SCHEMA`) and the model's domain (:func:`calibration.gear.physical_range`, which no
 extrapolation leaves) all read it. A gear's envelope (:func:`calibration.gear.envelope`) narrows them per gear.
 The choice, for a nose-gear shimmy bench and full-size aircraft gears:

@@ -45,7 +45,7 @@ from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo,
 from calibration.parameters import QUANTITIES, parse_axis
 from service import gears, maps
 from service.api._compute import calibration_store, computed
-from service.api.conditions import Load, Pressure, Speed, StrutOuterLength, describe
+from service.api.condition_fields import Load, Pressure, Speed, StrutOuterLength, describe
 from service.api.deps import Principal, require_role, single_query_values
 from service.api.errors import error_responses
 from service.common import ID_PATTERN

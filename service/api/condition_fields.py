@@ -3,7 +3,7 @@ from the glossary and its bounds from the one bounds table (:data:`calibration.p
 :data:`calibration.parameters.BOUNDS`).
 
     from pydantic import BaseModel, Field
-    from service.api.conditions import Load, Speed, describe
+    from service.api.condition_fields import Load, Speed, describe
 
     class SomeQuery(BaseModel):
         speed: Speed                                                  # required, within the bounds, finite
