@@ -1,9 +1,8 @@
 """The FastAPI application: ``create_app()`` builds it, ``uvicorn service.app:create_app --factory`` serves it.
 
-Routes live in the modules of :mod:`service.api`; every module there that defines a module-level
-``router`` is included under ``/api/v1`` (found with :mod:`pkgutil`, so a new resource needs no edit
-here), and a module's ``root_router`` also at the root (``/health``). OpenAPI is at ``/openapi.json``,
-the interactive docs at ``/docs`` (Swagger UI) and ``/redoc``, their assets served by the app itself.
+Routes live in the modules of :mod:`service.api` named in :data:`ROUTE_MODULES`: each one's ``router`` is
+included under ``/api/v1``, and a module's ``root_router`` also at the root (``/health``). OpenAPI is at
+``/openapi.json``, the interactive docs at ``/docs`` (Swagger UI) and ``/redoc``, their assets served by the app itself.
 
 The database schema is not created here: ``shimmylab serve`` / ``shimmylab db upgrade`` apply the
 migrations before the app starts, tests call :func:`service.migrate.upgrade`.
@@ -12,7 +11,6 @@ migrations before the app starts, tests call :func:`service.migrate.upgrade`.
 from __future__ import annotations
 
 import importlib
-import pkgutil
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -29,7 +27,6 @@ from starlette.datastructures import Headers, MutableHeaders
 from starlette.responses import HTMLResponse, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-import service.api
 from service.api.deps import KeyCache, single_query_values
 from service.api.errors import error_response, install_error_handlers, route_table
 from service.auth import api_key_of, has_role, hash_key, verify_key
@@ -57,16 +54,15 @@ SECURITY_HEADERS = {
 }
 
 
+#: The route modules of :mod:`service.api`, in the order of their paths in the OpenAPI document (a new resource's
+#: module is added here; tests/service/api/test_route_modules.py checks that none with a ``router`` is left out).
+ROUTE_MODULES = ("calibrations", "gears", "health", "jobs", "limit_cycles", "maps", "predictions", "runs", "samples",
+                 "schedules")
+
+
 def api_modules() -> list[Any]:
-    """The modules of :mod:`service.api` that define a ``router``, by name."""
-    found = []
-    for info in sorted(pkgutil.iter_modules(service.api.__path__), key=lambda m: m.name):
-        if info.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"{service.api.__name__}.{info.name}")
-        if isinstance(getattr(module, "router", None), APIRouter):
-            found.append(module)
-    return found
+    """The modules of :data:`ROUTE_MODULES`, in that order."""
+    return [importlib.import_module(f"service.api.{name}") for name in ROUTE_MODULES]
 
 
 class RateLimitMiddleware:
