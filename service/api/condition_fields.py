@@ -2,12 +2,12 @@
 from the glossary and its bounds from the one bounds table (:data:`calibration.parameters.QUANTITIES`,
 :data:`calibration.parameters.BOUNDS`).
 
-    from pydantic import BaseModel, Field
-    from service.api.condition_fields import Load, Speed, describe
+    from pydantic import BaseModel
+    from service.api.condition_fields import Load, Speed, optional
 
     class SomeQuery(BaseModel):
-        speed: Speed                                                  # required, within the bounds, finite
-        load: Load | None = Field(None, description=describe("load", "default the gear's"))
+        speed: Speed                                        # required, within the bounds, finite
+        load: Load | None = optional("load", "default the gear's")    # or None
 
 A value outside the bounds, or not finite, is a 422 naming the field, before any gear is read; the gear's envelope
 narrows the bounds afterwards (:func:`calibration.gear.check_condition`). The run upload
@@ -19,17 +19,26 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import Field
+from pydantic import AliasChoices, Field
 
 from calibration.parameters import QUANTITIES
 
-__all__ = ["Load", "Pressure", "Speed", "SpotDistance", "StrutOuterLength", "condition_type", "describe"]
+__all__ = ["Load", "Pressure", "Speed", "SpotDistance", "StrutOuterLength", "condition_type", "describe", "optional"]
 
 
 def describe(name: str, note: str = "") -> str:
     """The description of the quantity ``name`` in the glossary (:meth:`calibration.parameters.Quantity.describe`),
     with its symbol and unit, e.g. ``total vertical load on both wheels F_z [N]``, and ``note`` after a semicolon."""
     return QUANTITIES[name].describe(note)
+
+
+def optional(name: str, note: str, *, other_names: bool = False) -> Any:
+    """The field of the quantity ``name`` where a request may leave it out: default None, described by
+    :func:`describe` with ``note``; with ``other_names`` it is also read under the glossary's other names of the
+    quantity (``l1``, ``L1`` for ``strut_outer_length``)."""
+    if other_names:
+        return Field(None, validation_alias=AliasChoices(*QUANTITIES[name].names), description=describe(name, note))
+    return Field(None, description=describe(name, note))
 
 
 def condition_type(name: str) -> Any:

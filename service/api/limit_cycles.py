@@ -42,15 +42,14 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
-from calibration.parameters import QUANTITIES
-from service import gears, limit_cycles
+from service import limit_cycles
 from service.api._compute import calibration_store, computed
-from service.api.condition_fields import Load, Pressure, Speed, SpotDistance, StrutOuterLength, describe
+from service.api.condition_fields import Load, Pressure, Speed, SpotDistance, StrutOuterLength, optional
 from service.api.deps import Principal, require_role, single_query_values
 from service.api.errors import error_responses
-from service.common import ID_PATTERN
+from service.api.types import CalibrationRef, GearRef
 from service.limit_cycles import MAX_POINTS
 
 router = APIRouter(tags=["limit-cycles"], dependencies=[Depends(single_query_values)])
@@ -61,20 +60,18 @@ class LimitCycleQuery(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    gear: str = Field(min_length=1, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
-                      description="gear name, e.g. `paper-nlg`")
+    gear: GearRef = Field(description="gear name, e.g. `paper-nlg`")
     speed_min: Speed = Field(2.0, description="lowest speed of the branches [m/s]")
     speed_max: Speed = Field(120.0, description="highest speed of the branches [m/s]")
-    strut_outer_length: StrutOuterLength | None = Field(None, validation_alias=AliasChoices(
-        *QUANTITIES["strut_outer_length"].names), description=describe("strut_outer_length", "default the gear's"))
-    load: Load | None = Field(None, description=describe("load", "default the gear's"))
-    pressure: Pressure | None = Field(None, description=describe("pressure", "default the gear's"))
-    z_m: SpotDistance | None = Field(None, description=describe("z_m", "for the velocity amplitude; default the "
-                                                                "gear's [bench] z_m"))
+    strut_outer_length: StrutOuterLength | None = optional("strut_outer_length", "default the gear's",
+                                                           other_names=True)
+    load: Load | None = optional("load", "default the gear's")
+    pressure: Pressure | None = optional("pressure", "default the gear's")
+    z_m: SpotDistance | None = optional("z_m", "for the velocity amplitude; default the gear's [bench] z_m")
     points: int = Field(100, ge=2, le=MAX_POINTS, description="orbits per branch at most [-]")
-    calibration: str | None = Field(None, pattern=f"^(latest|nominal|{ID_PATTERN})$",
-                                    description="`latest`, an id, or `nominal` (the gear file's coefficients); "
-                                                "default the latest succeeded calibration if any, else nominal")
+    calibration: CalibrationRef | None = Field(None, description="`latest`, an id, or `nominal` (the gear file's "
+                                               "coefficients); default the latest succeeded calibration if any, "
+                                               "else nominal")
     output: Literal["theta", "phi", "velocity"] = Field("theta", description="amplitude drawn in the PNG")
     band: bool = Field(True, description="with a calibration: the standard deviations of every orbit's amplitudes "
                        "and period and of the Hopf and fold speeds")

@@ -40,15 +40,15 @@ import json
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
-from calibration.parameters import QUANTITIES, parse_axis
-from service import gears, maps
+from calibration.parameters import parse_axis
+from service import maps
 from service.api._compute import calibration_store, computed
-from service.api.condition_fields import Load, Pressure, Speed, StrutOuterLength, describe
+from service.api.condition_fields import Load, Pressure, Speed, StrutOuterLength, optional
 from service.api.deps import Principal, require_role, single_query_values
 from service.api.errors import error_responses
-from service.common import ID_PATTERN
+from service.api.types import CalibrationRef, GearRef
 
 router = APIRouter(tags=["maps"], dependencies=[Depends(single_query_values)])
 
@@ -58,24 +58,22 @@ class MapQuery(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    gear: str = Field(min_length=1, max_length=200, pattern=f"^{gears.NAME_PATTERN}$",
-                      description="gear name, e.g. `bench-uav`")
+    gear: GearRef = Field(description="gear name, e.g. `bench-uav`")
     x: str = Field("speed:5:20", max_length=120, description="x axis NAME:LO:HI [SI units]")
     y: str | None = Field(None, max_length=120, description="y axis NAME:LO:HI [SI units]; default "
                           "strut_outer_length over the gear's envelope")
     nx: int = Field(61, ge=2, le=2001, description="grid nodes along x [-]")
     ny: int = Field(61, ge=2, le=2001, description="grid nodes along y [-]")
-    calibration: str | None = Field(None, pattern=f"^(latest|nominal|{ID_PATTERN})$",
-                                    description="`latest`, an id, or `nominal` (the gear file's own coefficients); "
-                                                "default the latest succeeded calibration if the gear has one, else "
-                                                "nominal")
+    calibration: CalibrationRef | None = Field(None, description="`latest`, an id, or `nominal` (the gear file's own "
+                                               "coefficients); default the latest succeeded calibration if the gear "
+                                               "has one, else nominal")
     extrapolate: bool = Field(False, description="compute even where the axes or conditions leave the gear's "
                               "envelope (the answer says `extrapolated: true`); default: 422 `outside_envelope`")
-    speed: Speed | None = Field(None, description=describe("speed", "fixed when not an axis"))
-    strut_outer_length: StrutOuterLength | None = Field(None, validation_alias=AliasChoices(
-        *QUANTITIES["strut_outer_length"].names), description=describe("strut_outer_length", "fixed when not an axis"))
-    load: Load | None = Field(None, description=describe("load", "fixed when not an axis"))
-    pressure: Pressure | None = Field(None, description=describe("pressure", "fixed when not an axis"))
+    speed: Speed | None = optional("speed", "fixed when not an axis")
+    strut_outer_length: StrutOuterLength | None = optional("strut_outer_length", "fixed when not an axis",
+                                                           other_names=True)
+    load: Load | None = optional("load", "fixed when not an axis")
+    pressure: Pressure | None = optional("pressure", "fixed when not an axis")
     curves: bool = Field(True, description="compute the Hopf curves")
     band: bool = Field(True, description="compute the uncertainty band (with a calibration)")
     format: Literal["json", "png", "svg", "csv", "parquet"] = Field(
