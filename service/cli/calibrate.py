@@ -9,7 +9,7 @@ import typer
 
 from service.cli import options as opt
 from service.cli.app import app, emit, fail
-from service.cli.data import URL_HELP, open_engine
+from service.cli.data import URL_HELP, open_engine, stored_calibration
 
 
 def _request(gear: str, runs: str, vary: str, variant: str, method: str, global_start: bool, posterior: bool,
@@ -175,10 +175,7 @@ def predict(
     API (outside the envelope only with --extrapolate)."""
     from calibration.predict import Condition
     from calibration.predict import predict as run_predict
-    from service import tables
-    from service.calibrations import gear_of_row, get_calibration, result_of_row
     from service.conditions import check_condition
-    from service.db import session_scope
 
     if not speed > 0 or not strut_outer_length > 0:
         fail("--speed and --strut-outer-length must be > 0")
@@ -191,15 +188,7 @@ def predict(
         if not 0 < lo < hi:
             fail("--speed-range: expected 0 < LO < HI")
         rng = (lo, hi)
-    engine = open_engine(url)
-    with session_scope(engine) as session:
-        try:
-            row = get_calibration(session, calibration, gear)
-            cal = result_of_row(row)
-        except (LookupError, ValueError) as exc:
-            fail(str(exc))
-        g = gear_of_row(session.get(tables.Gear, row.gear_id))
-        cid = row.id
+    cal, g, cid = stored_calibration(calibration, gear, url)
     extrapolated = check_condition(g, {"strut_outer_length": strut_outer_length, "speed": speed, "load": load,
                                        "p_L": pressure, "p_R": pressure}, extrapolate=extrapolate,
                                    searched=rng or (), option="--extrapolate")

@@ -18,7 +18,7 @@ import typer
 from service.cli import options as opt
 from service.cli.analysis import _conditions, _range
 from service.cli.app import app, emit, fail, gear_and_overrides
-from service.cli.data import URL_HELP, open_engine
+from service.cli.data import URL_HELP, stored_calibration
 
 
 @app.command("limit-cycles")
@@ -66,7 +66,7 @@ def limit_cycles_cmd(
     extrapolated = check_condition(g, {**cond, "speed": [lo, hi]}, extrapolate=extrapolate, option="--extrapolate")
     cal = None
     if calibration is not None:
-        cal, g = _calibration(calibration, gear, url)
+        cal, g, _ = stored_calibration(calibration, gear, url)
         variant = variant or cal.variant
     from calibration.bench import calibrated_overrides
 
@@ -131,20 +131,3 @@ def limit_cycles_cmd(
     doc.update(extrapolated=extrapolated, calibration=calibration or "nominal",
                band_notes=[bd["note"] for bd in bands] if bands is not None else None)
     emit(doc, json_out, "\n".join(lines))
-
-
-def _calibration(calibration: str, gear: str, url: str | None) -> tuple:
-    """The calibration result and its stored gear (``latest`` of ``gear`` or an id); a one-line error when missing."""
-    from service import tables
-    from service.calibrations import gear_of_row, get_calibration, result_of_row
-    from service.db import session_scope
-
-    engine = open_engine(url)
-    with session_scope(engine) as session:
-        try:
-            row = get_calibration(session, calibration, gear)
-            cal = result_of_row(row)
-        except (LookupError, ValueError) as exc:
-            fail(str(exc))
-        g = gear_of_row(session.get(tables.Gear, row.gear_id))
-    return cal, g

@@ -91,6 +91,24 @@ def open_engine(url: str | None) -> Any:
     return engine
 
 
+def stored_calibration(calibration: str, gear: str, url: str | None) -> tuple[Any, Any, int]:
+    """The calibration ``latest`` of ``gear``, or the one of that id: its result
+    (:class:`calibration.fit.CalibrationResult`), its stored gear (:class:`calibration.gear.Gear`) and its id; a
+    one-line error when there is none."""
+    from service import tables
+    from service.calibrations import gear_of_row, get_calibration, result_of_row
+    from service.db import session_scope
+
+    engine = open_engine(url)
+    with session_scope(engine) as session:
+        try:
+            row = get_calibration(session, calibration, gear)
+            cal = result_of_row(row)
+        except (LookupError, ValueError) as exc:
+            fail(str(exc))
+        return cal, gear_of_row(session.get(tables.Gear, row.gear_id)), row.id
+
+
 class _Progress:
     """tqdm bar on stderr for one file (0-100 %), shown only for long files or when asked."""
 
