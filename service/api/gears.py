@@ -37,17 +37,7 @@ from starlette.requests import ClientDisconnect
 
 from service import gears
 from service.api._multipart import FORM_OVERHEAD, receive_upload
-from service.api.deps import (
-    Admin,
-    EngineDep,
-    Id32,
-    Principal,
-    Reader,
-    SessionDep,
-    SettingsDep,
-    Uploader,
-    offset_query,
-)
+from service.api.deps import Admin, EngineDep, Id32, Principal, Reader, SessionDep, SettingsDep, Uploader, offset_query
 from service.api.errors import ApiError, error_responses, stored_responses
 from service.api.types import CountsFirst, Page
 from service.db import session_scope

@@ -19,26 +19,9 @@ from starlette.requests import ClientDisconnect
 from service import gears
 from service import runs as domain
 from service.api._multipart import receive_upload
-from service.api.deps import (
-    EngineDep,
-    Id32,
-    Principal,
-    Reader,
-    SessionDep,
-    SettingsDep,
-    Uploader,
-    single_query_values,
-)
+from service.api.deps import EngineDep, Id32, Principal, Reader, SessionDep, SettingsDep, Uploader, single_query_values
 from service.api.errors import ApiError, error_responses, stored_responses
-from service.api.run_models import (
-    ChannelSpectrumOut,
-    ExclusionIn,
-    InspectOut,
-    RunOut,
-    RunPage,
-    SpectrumOut,
-    UploadOut,
-)
+from service.api.run_models import ChannelSpectrumOut, ExclusionIn, InspectOut, RunOut, RunPage, SpectrumOut, UploadOut
 from service.common import MAX_ID
 from service.exclusions import exclude_run as exclude
 from service.exclusions import include_run as include
