@@ -70,25 +70,6 @@ def test_limit_cycles_outside_the_envelope_are_refused_unless_extrapolated():
     assert inside["extrapolated"] is False
 
 
-@pytest.fixture(scope="module")
-def calibrated_url(sqlite_jobs_template, tmp_path_factory) -> str:
-    import shutil
-
-    from service.calibrations import CalibrationRequest, run_calibration
-    from service.db import make_engine
-    from tests.service.jobs_support import FAST_VARY
-
-    path = tmp_path_factory.mktemp("cli-cycles") / "cal.db"
-    shutil.copy(sqlite_jobs_template, path)
-    url = f"sqlite:///{path}"
-    engine = make_engine(url)
-    try:
-        run_calibration(engine, CalibrationRequest(gear="bench-uav", vary=FAST_VARY))
-    finally:
-        engine.dispose()
-    return url
-
-
 def test_limit_cycles_under_a_calibration_print_the_band(calibrated_url):
     """With --calibration the orbits are those of the calibrated coefficients and each carries the standard
     deviations of its amplitudes (as the REST API's), printed beside them; without it no band is printed."""

@@ -5,35 +5,20 @@ marked extrapolated and equals the API's."""
 from __future__ import annotations
 
 import json
-import shutil
 
 import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
 from service.app import create_app
-from service.calibrations import CalibrationRequest, run_calibration
 from service.cli import app
 from service.conditions import OutsideEnvelopeError
 from service.db import make_engine
 from tests.service.cli.cli_support import run_main
-from tests.service.jobs_support import FAST_VARY, fast_settings
+from tests.service.jobs_support import fast_settings
 
 #: Below the bench gear's tested strut lengths (envelope 0.11-0.17 m), at a speed inside its envelope.
 OUTSIDE = {"strut_outer_length": 0.09, "speed": 12.0}
-
-
-@pytest.fixture(scope="module")
-def calibrated_url(sqlite_jobs_template, tmp_path_factory) -> str:
-    path = tmp_path_factory.mktemp("cli-predict") / "cal.db"
-    shutil.copy(sqlite_jobs_template, path)
-    url = f"sqlite:///{path}"
-    engine = make_engine(url)
-    try:
-        run_calibration(engine, CalibrationRequest(gear="bench-uav", vary=FAST_VARY))
-    finally:
-        engine.dispose()
-    return url
 
 
 def _predict(url: str, *extra: str):
