@@ -7,7 +7,7 @@ from __future__ import annotations
 import functools
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from datetime import datetime
 from typing import Any
 
@@ -33,10 +33,8 @@ class GearSummary:
     created_at: datetime | None
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON shape."""
-        return {"name": self.name, "latest_version": self.latest_version, "n_versions": self.n_versions,
-                "sha256": self.sha256, "description": self.description,
-                "created_at": self.created_at.isoformat() if self.created_at else None}
+        """JSON shape: the fields in their order, ``created_at`` as ISO 8601."""
+        return {**asdict(self), "created_at": self.created_at.isoformat() if self.created_at else None}
 
 
 def _description(row: tables.Gear) -> str:
