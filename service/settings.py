@@ -19,129 +19,52 @@ MiB = 1024 * 1024
 
 
 class Settings(BaseSettings):
-    """Configuration of the shimmylab service (database, ingestion limits, REST API access and limits).
+    """Configuration of the shimmylab service (database, ingestion limits, REST API access and limits, jobs).
 
-    Attributes
-    ----------
-    database_url : str
-        SQLAlchemy URL of the database. Default ``sqlite:///./var/shimmylab.db`` (relative to the
-        working directory; the directory is created as needed). PostgreSQL:
-        ``postgresql+psycopg://user@host:5432/dbname`` (psycopg 3); ``postgresql://`` and
-        ``postgres://`` are accepted and mapped to the psycopg 3 driver.
-    database_echo : bool
-        Log every SQL statement (debugging). Default off.
-    sqlite_busy_timeout_ms : int
-        How long a SQLite connection waits for a concurrent writer's lock before failing [ms].
-        Default 30 000: concurrent uploads queue instead of failing with "database is locked".
-    max_upload_bytes : int
-        Largest record file accepted for ingestion [bytes]. Default 512 MiB; a 180 s x 25 kHz record
-        is ~36 MB as double-precision 58b and ~90 MB as ASCII 58. Larger files are refused
-        (``IngestError`` kind ``too_large``, HTTP 413 at the API).
-    max_gear_bytes : int
-        Largest gear file (TOML text) the gear registry accepts [bytes]. Default 256 KiB (a commented gear file
-        is ~5 kB); larger ones are refused with 422 and the limit.
-    progress_min_bytes : int
-        Files at least this large show a progress bar on the command line [bytes]. Default 8 MiB.
-    read_requires_key : bool
-        When true, every read route of the REST API needs an API key (role reader or above); default
-        false: reads are open and only writes need a key.
-    rate_limit_per_minute : int
-        Requests per minute one client may make to the REST API (token bucket per API key, else per client
-        address; the burst is the same number) [1/min]. 0, the default, switches the limit off (a lab
-        network behind a proxy that limits already; the prediction benchmark runs unthrottled).
-    expensive_rate_limit_per_minute : int
-        Expensive reads -- ``/predictions`` (GET and POST), ``/stability-map``, a run's spectrum as PNG, a
-        calibration's ``plot.png`` -- per minute per client (token bucket per API key, else per address) [1/min].
-        Default 12, on top of the general limit; 0 switches it off. Without it, one anonymous request could hold a
-        core for half a minute.
-    expensive_rate_limit_burst : int
-        Expensive reads a client may make at once before the rate applies [requests]. Default 3.
-    rate_limit_exempt_role : str
-        API keys of this role or above are not subject to ``expensive_rate_limit_per_minute`` (a key lifts the
-        limit; a signed-in dashboard session counts as its key): ``reader`` (default: any valid key, so only
-        anonymous clients are limited), ``uploader`` or ``admin``; ``none`` exempts no key.
-    upload_rate_limit_per_minute : int
-        Uploads (``POST /api/v1/runs``) per minute per client, on top of the general limit [1/min].
-        Default 120; 0 switches it off.
-    forwarded_allow_ips : str
-        The reverse proxies whose ``X-Forwarded-For`` / ``X-Forwarded-Proto`` headers are believed: comma-separated
-        addresses or networks (``10.0.0.5``, ``10.0.0.0/8``), or ``*`` for any peer. Default empty: none, so the
-        client address (which the rate limits key on without an API key) is the connection's own peer and a
-        forged ``X-Forwarded-For`` changes nothing. ``shimmylab serve`` passes it to uvicorn; set it to the
-        proxy's address when the API runs behind one, or every client shares the proxy's bucket.
-    cors_origins : str
-        Comma-separated origins allowed by CORS (e.g. ``http://localhost:5173``), or ``*`` for any.
-        Default empty: no CORS headers (same-origin use, curl, scripts).
-    worker_seen_within_s : float
-        ``/health`` counts the job worker healthy when a heartbeat (``workers.seen_at``) is at most this
-        old [s]. Default 120. On SQLite jobs run in-process and this check does not apply.
-    api_key_cache_s : float
-        How long the API remembers a checked API key before looking it up again [s]. Default 5: a key
-        revoked from the command line stops working within this time (at once when revoked through the
-        same process). 0 looks the key up on every request.
-    upload_chunk_bytes : int
-        Size of the chunks an upload is copied to its named temporary file in [bytes]. Default 1 MiB.
-    upload_tmp_dir : str | None
-        Directory of the temporary upload files; default the system's temporary directory.
-    job_retries : int
-        How often a calibration job that failed on a transient error (database outage, a killed process is
-        not one: see ``worker_stalled_s``) is retried, with exponential backoff [-]. Default 2. A calibration
-        that fails for a reason in the data (too few runs, a fit error) is recorded ``failed`` at once.
-    job_retry_wait_s : int
-        Base of the exponential backoff between retries: the n-th retry waits ``job_retry_wait_s ** n`` [s].
-        Default 5 (5 s, 25 s).
-    job_progress_interval_s : float
-        A running job writes its progress (forward-model evaluations, chi-square) to ``jobs.progress`` at
-        most this often [s]. Default 1.
-    schedule_tick_s : int
-        How often the recalibration schedules are checked, and stalled jobs looked for [s]; must divide 60.
-        Default 15. A cron expression is therefore honoured to within this time.
-    worker_heartbeat_s : float
-        Interval of the job workers' heartbeats (procrastinate's and ``workers.seen_at``) [s]. Default 10.
-    worker_stalled_s : float
-        A job whose worker sent no heartbeat for this long is taken as stalled (its worker was killed) and
-        retried [s]. Default 30; keep it several times ``worker_heartbeat_s``.
-    worker_concurrency : int
-        Jobs one ``shimmylab worker`` runs at the same time [-]. Default 2 (a calibration and the periodic
-        schedule check can run side by side).
-    max_map_points : int
-        Largest stability-map grid ``nx * ny`` the API computes [-]; larger requests get 422. Default 40 401
-        (201 x 201).
-    map_band_samples : int
-        Parameter samples behind the uncertainty band of a stability map's critical boundary [-]. Default 24.
-    max_batch_predictions : int
-        Most conditions in one ``POST /predictions`` [-]; more get 422. Default 200.
-    prediction_cache_size : int
-        Predictions remembered per process, by calibration and rounded condition [-]. Default 8192.
-    calibration_cache_size : int
-        Loaded calibrations (fit result and gear) remembered per process [-]. Default 64 (immutable rows).
-    latest_calibration_ttl_s : float
-        How long ``calibration=latest`` is resolved from memory before the database is asked again [s].
-        Default 5: a new calibration is used by predictions within this time.
-    compute_time_budget_s : float
-        Wall-time budget of one heavy request (a prediction, a batch of predictions, a stability map) [s].
-        Default 30. The computation runs in a forked child process that is killed when the budget ends (or the
-        client goes away); the answer is then 503 ``over_budget`` with ``Retry-After``. 0 switches the budget
-        off (computed in the request's thread, no limit).
-    max_speed_samples : int
-        Most grid nodes along a stability map's ``speed`` axis [-]; more get 422 naming the limit. Default 2001.
-    gear_rate_limit_per_minute : int
-        Gear writes (``POST /api/v1/gears``, ``DELETE /api/v1/gears/{name}/versions/{version}``) per minute per API
-        key, on top of the general limit [1/min]; the burst is the same number. Default 30 (a lab registers a
-        handful of gears; each one registered stays in every gear list); 0 switches it off.
-    mains_frequency : float
-        Mains frequency of the lab [Hz], for runs whose metadata and gear file's ``[bench]`` section do not state
-        one (the mains lines removed before the features are read). Default 50; 60 in the Americas.
-    max_active_jobs_per_key : int
-        Calibration jobs one API key may have queued or running at once [-]; a request for one more answers 429
-        ``queue_full``. Default 3; 0 switches the bound off. Scheduled and bootstrap jobs belong to no key.
-    calibration_time_limit_s : float
-        Wall-time limit of one attempt of a calibration job [s]: a fit still running after it is stopped at its
-        next forward-model evaluation and the job fails, saying so (nothing is written). Default 3600; 0 switches
-        the limit off.
-    max_posterior_steps : int
-        Most emcee steps per walker (``posterior_steps``) a calibration requested over REST may sample [-];
-        more get 422 naming the limit. Default 5000.
+    Each field's description says what it is and its unit; these notes say what it does not: how a value is read,
+    and why the defaults are what they are.
+
+    Database. ``database_url`` is relative to the working directory for SQLite (its directory is created as
+    needed). PostgreSQL: ``postgresql+psycopg://user@host:5432/dbname`` (psycopg 3); ``postgresql://`` and
+    ``postgres://`` are accepted and mapped to that driver (:func:`normalise_database_url`).
+    ``sqlite_busy_timeout_ms`` is 30 000 so that concurrent uploads queue instead of failing with "database is
+    locked".
+
+    Files. ``max_upload_bytes`` (512 MiB): a 180 s x 25 kHz record is ~36 MB as double-precision 58b and ~90 MB
+    as ASCII 58; a larger file is refused (``IngestError`` kind ``too_large``, HTTP 413). ``max_gear_bytes``
+    (256 KiB): a commented gear file is ~5 kB; a larger one is refused with 422 and the limit.
+
+    Access and rate limits. Reads are open unless ``read_requires_key``. The limits are token buckets per API
+    key, else per client address, with a burst of the same number (``expensive_rate_limit_burst`` for the
+    expensive reads); the upload, gear and expensive-read limits apply on top of the general one.
+    ``rate_limit_per_minute`` is off by default: a lab network behind a proxy limits already,
+    and the prediction benchmark runs unthrottled. The expensive reads (``/predictions`` GET and POST,
+    ``/stability-map``, a run's spectrum as PNG, a calibration's ``plot.png``) are limited by default (12 per
+    minute), because one anonymous request can hold a core for half a minute; a key of
+    ``rate_limit_exempt_role`` or above lifts that limit (a signed-in dashboard session counts as its key;
+    ``none`` exempts no key). ``gear_rate_limit_per_minute`` (30): a lab registers a handful of gears, and each
+    one registered stays in every gear list. ``forwarded_allow_ips`` is empty by default, so the client address
+    the limits key on is the connection's own peer and a forged ``X-Forwarded-For`` changes nothing; behind a
+    reverse proxy set it to the proxy's address (``shimmylab serve`` passes it to uvicorn), or every client
+    shares the proxy's bucket. ``cors_origins`` empty: no CORS headers (same-origin use, curl, scripts).
+    ``api_key_cache_s`` (5 s): a key revoked from the command line stops working within this time (at once when
+    revoked through the same process); 0 looks the key up on every request.
+
+    Jobs. A job that failed on a transient error (a database outage; a killed process is not one, see
+    ``worker_stalled_s``) is retried ``job_retries`` times, the n-th retry after ``job_retry_wait_s ** n`` s
+    (5 s, 25 s); a calibration that fails for a reason in the data is recorded ``failed`` at once.
+    ``schedule_tick_s`` must divide 60; a cron expression is honoured to within it. Keep ``worker_stalled_s``
+    several times ``worker_heartbeat_s``. ``worker_concurrency`` is 2 so that a calibration and the periodic
+    schedule check run side by side. ``worker_seen_within_s`` does not apply on SQLite (jobs run in-process).
+    ``max_active_jobs_per_key`` bounds the jobs of a key (429 ``queue_full`` over it); scheduled and bootstrap
+    jobs belong to no key. A calibration still running after ``calibration_time_limit_s`` stops at its next
+    forward-model evaluation and fails, saying so (nothing is written).
+
+    Heavy requests. A prediction, a batch or a map runs in a forked child process that is killed when
+    ``compute_time_budget_s`` ends or the client goes away: 503 ``over_budget`` with ``Retry-After``; 0 computes
+    in the request's thread without a limit. ``max_map_points`` is 40 401 (201 x 201). A new calibration is used
+    by ``calibration=latest`` within ``latest_calibration_ttl_s``; loaded calibrations are cached by id (rows are
+    immutable). ``mains_frequency`` is 50 Hz; 60 in the Americas.
     """
 
     model_config = SettingsConfigDict(env_prefix="SHIMMYLAB_", extra="ignore")
