@@ -18,13 +18,22 @@ from importlib import resources
 from fastapi import APIRouter, Depends, Form, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, RedirectResponse, Response
-from sqlalchemy import Engine
 
-from service.api.deps import get_engine, no_nul_query
+from service.api.deps import EngineDep, no_nul_query
 from service.auth import verify_key
 from service.web import pages_calibrations, pages_gears, pages_jobs, pages_runs
-from service.web.render import HERE, NAV, PageError, SignInRequiredError, check_form_csrf, render, templates, web_user
-from service.web.session import COOKIE, WebSession, current_session, signer_of
+from service.web.render import (
+    HERE,
+    NAV,
+    PageError,
+    PageUser,
+    SignInRequiredError,
+    check_form_csrf,
+    render,
+    templates,
+    web_user,
+)
+from service.web.session import COOKIE, current_session, signer_of
 
 __all__ = ["HERE", "NAV", "PageError", "SignInRequiredError", "page_error", "render", "router", "templates",
            "web_user"]
@@ -81,8 +90,8 @@ def login_form(request: Request, next: str | None = None, error: str | None = No
 
 
 @router.post("/login")
-def login(request: Request, api_key: str = Form(""), csrf_token: str = Form(""), next: str = Form("/runs"),
-          engine: Engine = Depends(get_engine)) -> Response:
+def login(request: Request, engine: EngineDep, api_key: str = Form(""), csrf_token: str = Form(""),
+          next: str = Form("/runs")) -> Response:
     """Check the key; on success set the session cookie (HttpOnly, SameSite=Strict) and go to ``next``."""
     expected = request.cookies.get(LOGIN_CSRF)
     if not expected or not csrf_token or not secrets.compare_digest(expected, csrf_token):
@@ -100,7 +109,7 @@ def login(request: Request, api_key: str = Form(""), csrf_token: str = Form(""),
 
 
 @router.post("/logout")
-def logout(request: Request, csrf_token: str = Form(""), session: WebSession = Depends(web_user())) -> Response:
+def logout(request: Request, session: PageUser, csrf_token: str = Form("")) -> Response:
     """End the session: revoked on the server (a copy of the cookie stops working too) and the cookie cleared;
     needs the CSRF token."""
     check_form_csrf(session, csrf_token)

@@ -5,17 +5,15 @@ from __future__ import annotations
 
 import json
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import Response
-from sqlalchemy.orm import Session
 
 from service import calibration_queries
 from service import gears as gear_registry
-from service.api.deps import get_session, id_path
+from service.api.deps import Id32, SessionDep
 from service.calibration_queries import CalibrationNotFoundError
 from service.forms import condition_forms
-from service.web.render import PageError, render, web_user
-from service.web.session import WebSession
+from service.web.render import PageError, PageUser, render
 
 router = APIRouter()
 
@@ -24,8 +22,7 @@ CALIBRATIONS_SHOWN = 200
 
 
 @router.get("/calibrations")
-def calibrations_page(request: Request, user: WebSession = Depends(web_user()),
-                      session: Session = Depends(get_session)) -> Response:
+def calibrations_page(request: Request, user: PageUser, session: SessionDep) -> Response:
     """Calibrations, newest first; admins can start a recalibration (a job polled live)."""
     page = calibration_queries.list_page(session, limit=CALIBRATIONS_SHOWN)
     gears = gear_registry.gear_names(session)
@@ -34,8 +31,7 @@ def calibrations_page(request: Request, user: WebSession = Depends(web_user()),
 
 
 @router.get("/calibrations/{calibration_id}")
-def calibration_page(request: Request, calibration_id: int = id_path("calibration id"),
-                     user: WebSession = Depends(web_user()), session: Session = Depends(get_session)) -> Response:
+def calibration_page(request: Request, calibration_id: Id32, user: PageUser, session: SessionDep) -> Response:
     """A calibration: coefficients ± SE, correlation heat map, identifiability, residuals, warnings."""
     try:
         cal = calibration_queries.detail(session, calibration_id)
@@ -47,8 +43,7 @@ def calibration_page(request: Request, calibration_id: int = id_path("calibratio
 
 
 @router.get("/predictions")
-def predictions_page(request: Request, user: WebSession = Depends(web_user()),
-                     session: Session = Depends(get_session)) -> Response:
+def predictions_page(request: Request, user: PageUser, session: SessionDep) -> Response:
     """The prediction form and the critical speed against strut length (computed by the API's prediction)."""
     forms = condition_forms(session)
     return render(request, "predictions.html", user, active="predictions",
@@ -56,8 +51,7 @@ def predictions_page(request: Request, user: WebSession = Depends(web_user()),
 
 
 @router.get("/map")
-def map_page(request: Request, user: WebSession = Depends(web_user()),
-             session: Session = Depends(get_session)) -> Response:
+def map_page(request: Request, user: PageUser, session: SessionDep) -> Response:
     """The stability map (the API's ``/stability-map`` JSON drawn with Plotly)."""
     forms = condition_forms(session)
     return render(request, "map.html", user, active="map", gears=json.dumps(forms["gears"]),

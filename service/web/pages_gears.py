@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import math
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
-from sqlalchemy.orm import Session
 
 from service import gears as gear_registry
-from service.api.deps import get_session, id_query
-from service.web.render import PageError, render, web_user
-from service.web.session import WebSession
+from service.api.deps import SessionDep, id_query
+from service.web.render import PageError, PageUser, render
 
 router = APIRouter()
 
@@ -20,7 +18,7 @@ GEARS_PER_PAGE = 100
 
 
 @router.get("/gears")
-def gears_page(request: Request, user: WebSession = Depends(web_user()), session: Session = Depends(get_session),
+def gears_page(request: Request, user: PageUser, session: SessionDep,
                page: int = Query(1, ge=1, le=100_000, description="page of the list")) -> Response:
     """Registered gears, :data:`GEARS_PER_PAGE` names a page; uploaders register a file (validation errors shown)."""
     total = gear_registry.count_gears(session)
@@ -32,8 +30,8 @@ def gears_page(request: Request, user: WebSession = Depends(web_user()), session
 
 
 @router.get("/gears/{name}")
-def gear_page(request: Request, name: str, version: int | None = id_query("gear version"),
-              user: WebSession = Depends(web_user()), session: Session = Depends(get_session)) -> Response:
+def gear_page(request: Request, name: str, user: PageUser, session: SessionDep,
+              version: int | None = id_query("gear version")) -> Response:
     """A gear version: versions, envelope, nominal stiffness over L1 and the nominal modes."""
     try:
         shown = gear_registry.show(session, name, version)

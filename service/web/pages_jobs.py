@@ -6,20 +6,17 @@ from __future__ import annotations
 
 from urllib.parse import urlencode
 
-from fastapi import APIRouter, Depends, Form, Request
+from fastapi import APIRouter, Form, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import RedirectResponse, Response
-from sqlalchemy import Engine
-from sqlalchemy.orm import Session
 
 from service import gears as gear_registry
-from service.api.deps import get_engine, get_session, id_path, id_query
+from service.api.deps import EngineDep, Id32, SessionDep, id_query
 from service.auth import has_role
 from service.errors import ServiceError
 from service.jobs import schedules
 from service.jobs.requests import ACTIVE, cancel_job_for, job_page, may_cancel
-from service.web.render import check_form_csrf, render, web_user
-from service.web.session import WebSession
+from service.web.render import PageAdmin, PageUploader, PageUser, check_form_csrf, render
 
 router = APIRouter()
 
@@ -28,7 +25,7 @@ JOBS_SHOWN = 100
 
 
 @router.get("/jobs")
-def jobs_page(request: Request, user: WebSession = Depends(web_user()), session: Session = Depends(get_session),
+def jobs_page(request: Request, user: PageUser, session: SessionDep,
               saved: str | None = None, error: str | None = None, error_gear: str | None = None,
               cancelled: int | None = id_query("the job just cancelled"), cancel_error: str | None = None,
               error_job: int | None = id_query("the job a cancel failed for")) -> Response:
@@ -45,9 +42,8 @@ def jobs_page(request: Request, user: WebSession = Depends(web_user()), session:
 
 
 @router.post("/jobs/{job_id}/cancel")
-async def cancel_job_form(job_id: int = id_path("job id"), csrf_token: str = Form(""),
-                          user: WebSession = Depends(web_user("uploader")),
-                          engine: Engine = Depends(get_engine)) -> Response:
+async def cancel_job_form(job_id: Id32, user: PageUploader, engine: EngineDep,
+                          csrf_token: str = Form("")) -> Response:
     """Cancel a job from its row's button (CSRF token): the same function as ``POST /api/v1/jobs/{id}/cancel``."""
     check_form_csrf(user, csrf_token)
     try:
@@ -59,9 +55,8 @@ async def cancel_job_form(job_id: int = id_path("job id"), csrf_token: str = For
 
 
 @router.post("/jobs/schedules/{gear}")
-async def save_schedule(gear: str, cron: str = Form(""), enabled: str | None = Form(None),
-                        csrf_token: str = Form(""), user: WebSession = Depends(web_user("admin")),
-                        engine: Engine = Depends(get_engine)) -> Response:
+async def save_schedule(gear: str, user: PageAdmin, engine: EngineDep, cron: str = Form(""),
+                        enabled: str | None = Form(None), csrf_token: str = Form("")) -> Response:
     """Set a gear's schedule from the form (admin, CSRF token): the same function as ``PUT /schedules/{gear}``."""
     check_form_csrf(user, csrf_token)
     try:

@@ -8,20 +8,17 @@ import math
 from typing import Any
 from urllib.parse import urlencode
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
-from sqlalchemy.orm import Session
 
 from calibration import features
 from calibration.features import bending
 from service import gears as gear_registry
 from service import runs as run_cases
-from service.api.deps import get_session, get_settings_dep, id_path
+from service.api.deps import Id32, SessionDep, SettingsDep
 from service.ingest.uff import DIRECTION_LABELS
 from service.runs import SORTS, RunFilter, RunNotFoundError
-from service.settings import Settings
-from service.web.render import PageError, render, web_user
-from service.web.session import WebSession
+from service.web.render import PageError, PageUploader, PageUser, render
 
 router = APIRouter()
 
@@ -42,10 +39,10 @@ def _float(value: str | None) -> float | None:
 
 
 @router.get("/runs")
-def runs_page(request: Request, gear: str | None = None, strut_outer_length_min: str | None = None,
-              strut_outer_length_max: str | None = None, speed_min: str | None = None, speed_max: str | None = None,
-              flag: str | None = None, sort: str = "id", order: str = "desc", page: int = Query(1, ge=1, le=10**6),
-              user: WebSession = Depends(web_user()), session: Session = Depends(get_session)) -> Response:
+def runs_page(request: Request, user: PageUser, session: SessionDep, gear: str | None = None,
+              strut_outer_length_min: str | None = None, strut_outer_length_max: str | None = None,
+              speed_min: str | None = None, speed_max: str | None = None, flag: str | None = None, sort: str = "id",
+              order: str = "desc", page: int = Query(1, ge=1, le=10**6)) -> Response:
     """The runs table: server-side paging, sorting (a key of :data:`service.runs.SORTS`) and filters (a number
     that does not read is no bound)."""
     sort = sort if sort in SORTS else "id"
@@ -98,8 +95,7 @@ def channel_view(ch: dict[str, Any]) -> dict[str, Any]:
 
 
 @router.get("/runs/{run_id}")
-def run_page(request: Request, run_id: int = id_path("run id"), user: WebSession = Depends(web_user()),
-             session: Session = Depends(get_session)) -> Response:
+def run_page(request: Request, run_id: Id32, user: PageUser, session: SessionDep) -> Response:
     """One run: metadata, provenance, features, its channels (a table when there are several) and the
     interactive spectrum of each channel -- main band with f_d and its feature band, bending band with f_b
     for a lateral channel -- drawn in the browser from ``GET /api/v1/runs/{id}/channels/{n}/spectrum``."""
@@ -116,8 +112,7 @@ def run_page(request: Request, run_id: int = id_path("run id"), user: WebSession
 
 
 @router.get("/upload")
-def upload_page(request: Request, user: WebSession = Depends(web_user("uploader")),
-                session: Session = Depends(get_session), settings: Settings = Depends(get_settings_dep)) -> Response:
+def upload_page(request: Request, user: PageUploader, session: SessionDep, settings: SettingsDep) -> Response:
     """Drag-and-drop upload with the metadata form; defaults from the chosen gear's file."""
     defaults = {name: view["defaults"] for name, view in gear_registry.form_views(session).items()}
     return render(request, "upload.html", user, active="upload", gears=sorted(defaults),

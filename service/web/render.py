@@ -1,5 +1,6 @@
 """What every dashboard page shares: the templates and their filters, the navigation, the signed-in user
-dependency, :func:`render`, the CSRF check of a form, and the two exceptions the app turns into a redirect to the
+dependency (:func:`web_user`, and its aliases :data:`PageUser`, :data:`PageUploader`, :data:`PageAdmin`),
+:func:`render`, the CSRF check of a form, and the two exceptions the app turns into a redirect to the
 sign-in page (:class:`SignInRequiredError`) or an HTML error page (:class:`PageError`)."""
 
 from __future__ import annotations
@@ -7,9 +8,9 @@ from __future__ import annotations
 import math
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import Request
+from fastapi import Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse
 from fastapi.templating import Jinja2Templates
@@ -88,6 +89,14 @@ def web_user(role: str = "reader"):  # noqa: ANN201 - a dependency factory
         return session
 
     return dependency
+
+
+#: The signed-in dashboard user, of role reader or above (:func:`web_user`).
+PageUser = Annotated[WebSession, Depends(web_user())]
+#: The signed-in dashboard user, of role uploader or above.
+PageUploader = Annotated[WebSession, Depends(web_user("uploader"))]
+#: The signed-in dashboard user, of role admin.
+PageAdmin = Annotated[WebSession, Depends(web_user("admin"))]
 
 
 def render(request: Request, template: str, session: WebSession | None, *, status: int = 200,
