@@ -203,12 +203,6 @@ Admin = Annotated[Principal, Depends(require_role("admin"))]
 Id32 = Annotated[int, Path(ge=1, le=MAX_ID)]
 
 
-def id_path(description: str) -> Any:
-    """The path parameter of an id, version or number: an integer 1..:data:`service.common.MAX_ID` (422 beyond,
-    before any query), shared by the API and the dashboard."""
-    return Path(..., ge=1, le=MAX_ID, description=description)
-
-
 def id_query(description: str) -> Any:
     """An optional query parameter holding an id or version: 1..:data:`service.common.MAX_ID`, default None."""
     return Query(None, ge=1, le=MAX_ID, description=description)
