@@ -5,7 +5,9 @@ per orbit the speed [m/s], frequency [Hz], amplitudes of theta and phi [mrad] an
 z_m phi' [mm/s], stability; the folds of cycles and the hysteresis interval of a subcritical Hopf point; where
 and why each branch stopped. ``--png`` writes the bifurcation diagram. The gear file's (nominal) coefficients, or
 with ``--calibration`` a stored calibration's, whose covariance gives every orbit the standard deviation of its
-amplitudes (:func:`calibration.cycles.branch_band`), printed beside them and shaded in the PNG.
+amplitudes (:func:`calibration.cycles.branch_band`), printed beside them and shaded in the PNG (not near a Hopf
+point or a fold, where the linearised band does not hold); ``--calibration`` takes the calibration's stored gear,
+coefficients and variant as they are, so it refuses ``--set`` and a differing ``--variant``.
 """
 
 from __future__ import annotations
@@ -61,13 +63,20 @@ def limit_cycles_cmd(
         fail(f"--z-m {z_m}: expected a finite distance > 0 m")
     if png is not None and not png.parent.is_dir():     # before the branches are computed
         fail(f"--png {str(png)!r}: the directory {str(png.parent)!r} does not exist")
+    if calibration is not None and set_:
+        fail("--set cannot be combined with --calibration: the calibration's stored gear and fitted coefficients "
+             "are used as they are, and the band belongs to them (drop --set, or drop --calibration for the gear "
+             "file's coefficients)")
     g, extra = gear_and_overrides(gear, set_, variant)
     cond = _conditions(None, load, strut_outer_length, extra, ("speed",), set_)
     extrapolated = check_condition(g, {**cond, "speed": [lo, hi]}, extrapolate=extrapolate, option="--extrapolate")
     cal = None
     if calibration is not None:
         cal, g = _calibration(calibration, gear, url)
-        variant = variant or cal.variant
+        if variant is not None and variant != cal.variant:
+            fail(f"--variant {variant} differs from the variant {cal.variant} of calibration {calibration}: its "
+                 "coefficients and band belong to that model (drop --variant)")
+        variant = cal.variant
     from calibration.bench import calibrated_overrides
 
     over = calibrated_overrides(cal.values()) if cal is not None else {}

@@ -91,17 +91,42 @@ def calibrated_url(sqlite_jobs_template, tmp_path_factory) -> str:
 
 def test_limit_cycles_under_a_calibration_print_the_band(calibrated_url):
     """With --calibration the orbits are those of the calibrated coefficients and each carries the standard
-    deviations of its amplitudes (as the REST API's), printed beside them; without it no band is printed."""
-    args = ["limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20", "--points", "5",
+    deviations of its amplitudes (as the REST API's), printed beside them, or none with the reason (near the Hopf
+    point); without it no band is printed."""
+    args = ["limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20", "--points", "20",
             "--calibration", "latest", "--url", calibrated_url]
     doc = json.loads(invoke(*args, "--json").output)
     (branch,) = doc["branches"]
-    assert doc["calibration"] == "latest" and all(pt["amplitude_std"]["theta"] > 0 for pt in branch["points"])
+    assert doc["calibration"] == "latest"
+    banded = [pt for pt in branch["points"] if pt["amplitude_std"] is not None]
+    assert banded and all(pt["amplitude_std"]["theta"] > 0 and pt["amplitude_note"] is None for pt in banded)
+    assert all("Hopf point" in pt["amplitude_note"] for pt in branch["points"][:3])     # the first orbits: no band
     text = invoke(*args, "--every", "1").output
-    assert "std theta [mrad]" in text and "(calibration latest)" in text
+    assert "std theta [mrad]" in text and "(calibration latest)" in text and "(no band)" in text
     last = branch["points"][-1]
     assert f"{1e3 * last['amplitude_std']['theta']:.4f}" in text
     plain = invoke("limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20", "--points", "5")
     assert plain.exit_code == 0 and "std theta" not in plain.output and "(nominal coefficients)" in plain.output
     bad = invoke(*args[:-4], "--calibration", "999999", "--url", calibrated_url)
     assert bad.exit_code != 0
+
+
+def test_limit_cycles_calibration_refuses_set_and_another_variant(calibrated_url, capsys):
+    """The calibration's stored gear, coefficients and variant are used as they are: --set beside --calibration,
+    and a --variant other than the calibration's, are one-line errors, not a band of another model."""
+    args = ["limit-cycles", "--gear", "bench-uav", "--load", "150", "--speed-range", "5:20", "--points", "3",
+            "--calibration", "latest", "--url", calibrated_url]
+    code, err = run_main([*args, "--set", "k_lambda=2.0"], capsys)
+    assert code == 2 and "--set cannot be combined with --calibration" in err, err
+    mine = _variant(args)
+    other = next(v for v in ("paper", "printed", "physical") if v != mine)
+    code, err = run_main([*args, "--variant", other], capsys)
+    assert code == 2 and f"--variant {other} differs from the variant" in err, err
+    same = invoke(*args, "--variant", mine, "--json")
+    assert same.exit_code == 0, same.output
+
+
+def _variant(args: list[str]) -> str:
+    """The variant the command reports for ``args`` (its first line names it in brackets)."""
+    first = invoke(*args).output.splitlines()[0]
+    return first.split("[", 1)[1].split("]", 1)[0]
