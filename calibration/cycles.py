@@ -739,6 +739,8 @@ class CycleBranch:
         Whether straight rolling is linearly stable in the middle of :attr:`hysteresis` (every eigenvalue, not
         only the critical pair's: another pair may be unstable there); None without a hysteresis interval or
         when not checked (set by :func:`limit_cycles`).
+    degree : int
+        Collocation degree m of the kept orbits (:meth:`orbit`: N m node values, N = rows / m intervals).
     """
 
     hopf: HopfStart
@@ -752,6 +754,7 @@ class CycleBranch:
     newton_iterations: int = 0
     _orbits: list[np.ndarray] = field(default_factory=list, repr=False)
     straight_rolling_stable: bool | None = None
+    degree: int = 4
 
     @property
     def parameter(self) -> np.ndarray:
@@ -1183,7 +1186,7 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
         if its <= CHORD_EASY:
             h = min(h * 1.3, max_step)
     return CycleBranch(hopf, pts, events, reason, message, getattr(system, "parameter", "p"), names,
-                       time.perf_counter() - t0, total_its, orbits)
+                       time.perf_counter() - t0, total_its, orbits, degree=mesh.m)
 
 
 @dataclass
@@ -1534,6 +1537,8 @@ class Orbit:
         (m, 6) output rows of the amplitudes (:func:`model_outputs`).
     hopf : HopfStart or None
         The Hopf point of its branch (None for an orbit corrected from another).
+    folds : tuple of CycleEvent
+        The folds its branch passed on the way from the Hopf point to it (:func:`orbit_at`; empty otherwise).
     """
 
     point: BranchPoint
@@ -1543,6 +1548,7 @@ class Orbit:
     system: OdeSystem
     outputs: np.ndarray
     hopf: HopfStart | None = None
+    folds: tuple[CycleEvent, ...] = field(default=(), repr=False, compare=False)
 
     @property
     def period(self) -> float:
@@ -1766,7 +1772,7 @@ def orbit_at(gear: Gear, speed: float, speed_range: tuple[float, float], *, vari
                     orbit = orbit.refined(60)
                 except SingularJacobianError:
                     continue
-            found.append((b, orbit))
+            found.append((b, replace(orbit, folds=tuple(b.folds))))
             if orbit.point.stable:
                 break
     if not found:
@@ -1826,17 +1832,27 @@ def orbit_summary(orbit: Orbit) -> dict[str, Any]:
 
 #: Step in the fitted (logarithmic) coordinates of the band's central differences [-].
 BAND_STEP = 1e-3
+#: An orbit closer to its branch's Hopf point or to one of its folds than this many standard deviations of that
+#: point's speed gets no band [-].
+BAND_EXCLUSION = 2.0
+#: Largest relative difference between the standard deviations at :data:`BAND_STEP` and at a tenth of it for an
+#: orbit's band to be served [-].
+BAND_STEP_AGREEMENT = 0.1
 
 
 def diagram_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, z_m: float | None = None,
-                 max_points: int = 200, hopf_samples: int = 200, **conditions: Any) -> list[dict[str, Any]]:
+                 max_points: int = 200, hopf_samples: int = 200, max_seconds: float | None = None,
+                 **conditions: Any) -> list[dict[str, Any]]:
     """Standard deviations of each branch's Hopf speed and fold speed under a calibration's covariance.
 
     The linearisation of the critical speed (:mod:`calibration.predict`): sigma = sqrt(g^T Sigma g), with g the
     derivative with respect to the fitted internal parameters (ln theta for positive ones) by central differences
     of step :data:`BAND_STEP`, Sigma the calibration's covariance. For each perturbed coefficient set the Hopf
     point is solved again (:func:`calibration.hopf.critical_values`, the crossing nearest the branch's with the
-    same direction) and, when the branch folds, its branch is continued again to the first fold.
+    same direction; one search serves every branch) and, when the branch folds, its branch is continued again to
+    the first fold. Within ``max_seconds`` the Hopf searches come first, then the branches that fold share the
+    time left equally (time a branch leaves unused passes to the next); what is not reached has no standard
+    deviation and ``note`` says "the band's share of the budget (... s) ran out".
 
     Parameters
     ----------
@@ -1852,33 +1868,47 @@ def diagram_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, z_m: float
         Orbits per re-continued branch at most.
     hopf_samples : int
         Samples of each Hopf-point search.
+    max_seconds : float, optional
+        Wall-time budget [s] of the whole band.
     **conditions
         The fixed conditions of the diagram (without the calibrated coefficients) [SI].
 
     Returns
     -------
     list of dict
-        Per branch: ``hopf_std`` [m/s] and ``fold_std`` [m/s] (None without a fold), ``method`` ``linearised``;
-        all None when the calibration has no covariance.
+        Per branch: ``hopf_std`` [m/s] and ``fold_std`` [m/s] (None without a fold), ``method`` ``linearised``,
+        ``note`` (why a std is None, else None); the stds None when the calibration has no covariance.
     """
     from calibration.bench import calibrated_overrides
     from calibration.hopf import critical_values
 
+    t0 = time.perf_counter()
     names = list(cal.parameters)
     cov = cal.log_covariance()
-    empty = [{"hopf_std": None, "fold_std": None, "method": "linearised"} for _ in diagram.branches]
+    out: list[dict[str, Any]] = [{"hopf_std": None, "fold_std": None, "method": "linearised", "note": None}
+                                 for _ in diagram.branches]
     if cov is None or not np.all(np.isfinite(cov)) or not names:
-        return empty
+        for o in out:
+            o["note"] = NO_COVARIANCE
+        return out
+    ran_out = f"the band's share of the budget ({max_seconds:.3g} s) ran out" if max_seconds is not None else ""
+
+    def late(deadline: float | None) -> bool:
+        return deadline is not None and time.perf_counter() > deadline
+
     logs = [cal.parameters[n].log for n in names]
     centre = np.array([math.log(cal.parameters[n].value) if lg else cal.parameters[n].value
                        for n, lg in zip(names, logs, strict=True)])
     lo, hi = diagram.value_range
-    n_br = len(diagram.branches)
-    grads_h = np.full((n_br, len(names)), np.nan)
-    grads_f = np.full((n_br, len(names)), np.nan)
+    end = None if max_seconds is None else t0 + max_seconds
+    # 1. the perturbed Hopf points, +step then -step in each coefficient: one search for every branch
+    models = []
     for j in range(len(names)):
-        vals: list[list[tuple[float, float | None]]] = []
         for sign in (1.0, -1.0):
+            if late(end):
+                for o in out:
+                    o["note"] = f"{ran_out} in the Hopf points' search: no band of the Hopf and fold speeds"
+                return out
             x = centre.copy()
             x[j] += sign * BAND_STEP
             theta = dict(cal.fixed)
@@ -1886,39 +1916,126 @@ def diagram_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, z_m: float
             over = {**conditions, **calibrated_overrides(theta)}
             found = critical_values(gear, diagram.parameter, (lo, hi), variant=cal.variant, samples=hopf_samples,
                                     **over)
-            system = ModelSystem(gear, diagram.parameter, cal.variant, **over)
-            C, out_names = model_outputs(z_m)
-            row = []
-            for b in diagram.branches:
-                same = [c for c in found if (c.slope > 0) == (b.hopf.slope > 0)]
-                if not same:
-                    row.append((math.nan, None))
-                    continue
-                c = min(same, key=lambda c: abs(c.value - b.hopf.parameter))
-                fold = None
-                if b.folds:
-                    try:
-                        hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
-                                        omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
-                        nb = continue_cycles(system, hs, (lo, hi), outputs=C, output_names=out_names,
-                                             max_points=max_points, stop_at_fold=True)
-                        fold = nb.folds[0].parameter if nb.folds else None
-                    except SingularJacobianError:     # a perturbed branch that does not start: no fold band
-                        fold = None
-                row.append((c.value, fold))
-            vals.append(row)
-        for k in range(n_br):
-            (hp, fp), (hm, fm) = vals[0][k], vals[1][k]
-            grads_h[k, j] = (hp - hm) / (2 * BAND_STEP)
-            if fp is not None and fm is not None:
-                grads_f[k, j] = (fp - fm) / (2 * BAND_STEP)
-    out = []
-    for k in range(n_br):
-        gh, gf = grads_h[k], grads_f[k]
-        out.append({"hopf_std": float(math.sqrt(max(gh @ cov @ gh, 0.0))) if np.all(np.isfinite(gh)) else None,
-                    "fold_std": float(math.sqrt(max(gf @ cov @ gf, 0.0))) if np.all(np.isfinite(gf)) else None,
-                    "method": "linearised"})
+            models.append((ModelSystem(gear, diagram.parameter, cal.variant, **over), found))
+    C, out_names = model_outputs(z_m)
+    folding = [k for k, b in enumerate(diagram.branches) if b.folds]
+    for k, b in enumerate(diagram.branches):
+        hopfs = []
+        for _, found in models:
+            same = [c for c in found if (c.slope > 0) == (b.hopf.slope > 0)]
+            hopfs.append(min(same, key=lambda c: abs(c.value - b.hopf.parameter)) if same else None)
+        gh = np.array([math.nan if hp is None or hm is None else (hp.value - hm.value) / (2 * BAND_STEP)
+                       for hp, hm in zip(hopfs[0::2], hopfs[1::2], strict=True)])
+        if np.all(np.isfinite(gh)):
+            out[k]["hopf_std"] = float(math.sqrt(max(gh @ cov @ gh, 0.0)))
+        if k not in folding:
+            continue
+        # 2. the perturbed folds: this branch's share of the time left
+        i = folding.index(k)
+        deadline = None if end is None else time.perf_counter() + (end - time.perf_counter()) / (len(folding) - i)
+        folds: list[float | None] = []
+        for (system, _), c in zip(models, hopfs, strict=True):
+            if late(deadline):
+                break
+            fold = None
+            if c is not None:
+                try:
+                    hs = hopf_start(system, c.value, l1=float(c.first_lyapunov), slope=c.slope,
+                                    omega=2 * math.pi * c.frequency_hz, label=c.label, A=system.linear(c.value))
+                    nb = continue_cycles(system, hs, (lo, hi), outputs=C, output_names=out_names,
+                                         max_points=max_points, stop_at_fold=True,
+                                         max_seconds=None if deadline is None else deadline - time.perf_counter())
+                    fold = nb.folds[0].parameter if nb.folds else None
+                except SingularJacobianError:     # a perturbed branch that does not start: no fold band
+                    fold = None
+            folds.append(fold)
+        if len(folds) < len(models) or late(deadline):
+            out[k]["note"] = f"{ran_out} in the perturbed branches: no band of the fold speed"
+            continue
+        if any(f is None for f in folds):
+            out[k]["note"] = "a perturbed branch did not reach its fold: no band of the fold speed"
+            continue
+        gf = np.array([(fp - fm) / (2 * BAND_STEP) for fp, fm in zip(folds[0::2], folds[1::2], strict=True)])
+        out[k]["fold_std"] = float(math.sqrt(max(gf @ cov @ gf, 0.0)))
     return out
+
+
+def _sigma(values: np.ndarray, step: float, cov: np.ndarray) -> np.ndarray:
+    """sqrt(g^T Sigma g) of every column of ``values`` (2p rows: +step then -step in each coefficient in turn),
+    g the central difference of step ``step`` [column units]."""
+    J = (values[0::2] - values[1::2]) / (2 * step)
+    return np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", J, cov, J), 0.0))
+
+
+def _step_disagreement(sd: np.ndarray, sd_small: np.ndarray, names: Sequence[str], values: np.ndarray
+                       ) -> str | None:
+    """Why the band of an orbit is refused when its standard deviations at :data:`BAND_STEP` (``sd``) and a tenth
+    of it (``sd_small``) differ by more than :data:`BAND_STEP_AGREEMENT` (relative) for an output of ``names``
+    (amplitudes then the period, ``values``); None when they agree."""
+    for name, a, b, v in zip(names, sd, sd_small, values, strict=True):
+        if not (math.isfinite(a) and math.isfinite(b)) or abs(a - b) > BAND_STEP_AGREEMENT * max(a, b) + 1e-12 * abs(v):
+            return (f"the standard deviation depends on the difference step ({name} {a:.3g} at step {BAND_STEP:g}, "
+                    f"{b:.3g} at {BAND_STEP / 10:g}): the linearised band does not hold")
+    return None
+
+
+def _hopf_std(hopf: HopfStart, centre: Any, systems: Sequence[Any], cov: np.ndarray) -> float | None:
+    """Standard deviation of the speed of the Hopf point ``hopf`` of ``centre`` [unit of p] under the models
+    ``systems`` (:func:`_perturbed_systems`, step :data:`BAND_STEP`), to first order without a new search:
+    d lambda = w^H dA q / (w^H q) (eigenvalue perturbation, q and w the right and left critical eigenvectors of
+    the straight-rolling Jacobian A at p_c, dA = A_k - A), dp_c = -Re d lambda / (d Re lambda / dp); sigma =
+    sqrt(g^T Sigma g) with g the central difference of dp_c. None when it is not defined (no Jacobian, a
+    defective pair, zero slope)."""
+    p = hopf.parameter
+    if not (hasattr(centre, "linear") and math.isfinite(hopf.slope) and hopf.slope != 0.0):
+        return None
+    A = centre.linear(p)
+    q = np.asarray(hopf.q, dtype=complex)
+    lam = complex(np.vdot(q, A @ q) / np.vdot(q, q))
+    mu, V = np.linalg.eig(A.T)                        # A^T w = conj(lambda) w: w^H A = lambda w^H
+    w = V[:, int(np.argmin(np.abs(mu - lam.conjugate())))]
+    den = complex(np.vdot(w, q))
+    if abs(den) < 1e-12 * np.linalg.norm(w) * np.linalg.norm(q):
+        return None
+    dp = np.array([-(complex(np.vdot(w, (s.linear(p) - A) @ q)) / den).real / hopf.slope for s in systems])
+    sd = _sigma(dp[:, None], BAND_STEP, cov)[0]
+    return float(sd) if math.isfinite(sd) else None
+
+
+def _exclusions(hopf: HopfStart | None, folds: Sequence[CycleEvent], centre: Any, systems: Sequence[Any],
+                cov: np.ndarray, unit: str) -> tuple[list[tuple[str, float, float]], list[str]]:
+    """The points near which an orbit gets no band: (what, speed, standard deviation of its speed) of the Hopf
+    point (:func:`_hopf_std`) and of every fold (:meth:`Orbit.fold_shifts`), and notes on those whose standard
+    deviation is unknown (orbits near them are not excluded)."""
+    out, notes = [], []
+    if hopf is not None:
+        sd = _hopf_std(hopf, centre, systems, cov)
+        if sd is None:
+            notes.append(f"the Hopf speed's standard deviation is not known: orbits near {hopf.parameter:.6g} {unit} "
+                         "are checked by the difference step only")
+        else:
+            out.append(("the Hopf point", hopf.parameter, sd))
+    for f in folds:
+        try:
+            if f.orbit is None:
+                raise SingularJacobianError("no fold orbit")
+            shifts = f.orbit.fold_shifts(systems)
+            sd = float(_sigma(shifts[:, None], BAND_STEP, cov)[0])
+            out.append(("the fold", f.parameter, sd))
+        except SingularJacobianError:
+            notes.append(f"the fold at {f.parameter:.6g} {unit} is not regular: orbits near it are checked by the "
+                         "difference step only")
+    return out, notes
+
+
+def _excluded(p: float, exclusions: Sequence[tuple[str, float, float]], unit: str) -> str | None:
+    """Why the orbit at ``p`` gets no band (within :data:`BAND_EXCLUSION` std of one of ``exclusions``), else
+    None."""
+    for what, at, sd in exclusions:
+        if abs(p - at) < BAND_EXCLUSION * sd:
+            return (f"within {BAND_EXCLUSION:g} std of {what} ({at:.6g} +- {sd:.3g} {unit}): the linearised band "
+                    "does not hold")
+    return None
 
 
 def amplitude_band(gear: Gear, cal: Any, speed: float, speed_range: tuple[float, float], *,
@@ -1934,9 +2051,15 @@ def amplitude_band(gear: Gear, cal: Any, speed: float, speed_range: tuple[float,
     coefficient set the orbit at ``speed`` is corrected by Newton's method from the point values' orbit
     (:meth:`Orbit.corrected`, no continuation), which gives the derivatives of the amplitudes of theta [rad], phi
     [rad] and the vibrometer velocity [m/s] and of the period [s]; the hysteresis speed's derivative is that of
-    its fold (:meth:`Orbit.fold_shifts`: one adjoint solve at the fold, no continuation either). The linearisation
-    holds while the perturbed orbit stays on the same smooth piece of the branch: close to a fold the amplitude
-    varies as the square root of the distance to it and its derivative grows without bound.
+    its fold (:meth:`Orbit.fold_shifts`: one adjoint solve at the fold, no continuation either).
+
+    The linearisation holds while the perturbed orbit stays on the same smooth piece of the branch: near the Hopf
+    point and a fold the amplitude varies as the square root of the distance to it and its derivative grows without
+    bound. So the amplitude band is refused (stds None, ``note`` says why), as in :func:`branch_band`, within
+    :data:`BAND_EXCLUSION` standard deviations of the Hopf speed (:func:`_hopf_std`) or of a fold the branch passed
+    (``orbit.folds``, and the hysteresis fold; :meth:`Orbit.fold_shifts`), and when the standard deviations at
+    :data:`BAND_STEP` and at a tenth of it (one Newton step, :meth:`Orbit.newton_step`, which agrees with the
+    corrected orbit to second order in that step) differ by more than :data:`BAND_STEP_AGREEMENT`.
 
     Parameters
     ----------
@@ -2008,30 +2131,36 @@ def amplitude_band(gear: Gear, cal: Any, speed: float, speed_range: tuple[float,
         return out
     systems, cov = perturbed
     keys = list(pt.amplitudes)
-    row0 = orbit.system.row(pt.parameter)
-    vals = np.empty((len(systems), len(keys) + 1))
-    notes = []
-    try:
-        for k, system in enumerate(systems):
-            if np.array_equal(system.row(pt.parameter), row0):     # a coefficient the model does not use (q)
-                vals[k] = [pt.amplitudes[n] for n in keys] + [pt.period]
-                continue
-            o = orbit.corrected(system, multipliers=False)
-            vals[k] = [o.point.amplitudes[n] for n in keys] + [o.point.period]
-    except SingularJacobianError as exc:
-        vals[:] = np.nan
-        notes.append(f"a perturbed orbit did not converge ({exc}): no amplitude band")
-    J = (vals[0::2] - vals[1::2]) / (2 * BAND_STEP)              # (p, outputs + 1)
-    if np.all(np.isfinite(J)):
-        sd = np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", J, cov, J), 0.0))
+    folds = list(orbit.folds) + ([fold] if fold is not None and fold.orbit is not None
+                                 and all(f.parameter != fold.parameter for f in orbit.folds) else [])
+    exclusions, notes = _exclusions(orbit.hopf, folds, orbit.system, systems, cov, "m/s")
+    refused = _excluded(pt.parameter, exclusions, "m/s")
+    if refused is None:
+        row0 = orbit.system.row(pt.parameter)
+        vals = np.empty((len(systems), len(keys) + 1))
+        try:
+            for k, system in enumerate(systems):
+                if np.array_equal(system.row(pt.parameter), row0):     # a coefficient the model does not use (q)
+                    vals[k] = [pt.amplitudes[n] for n in keys] + [pt.period]
+                    continue
+                o = orbit.corrected(system, multipliers=False)
+                vals[k] = [o.point.amplitudes[n] for n in keys] + [o.point.period]
+            small, _ = _perturbed_systems(gear, cal, "speed", conditions, step=BAND_STEP / 10)
+            sd = _sigma(vals, BAND_STEP, cov)
+            refused = _step_disagreement(sd, _sigma(orbit.newton_step(small), BAND_STEP / 10, cov),
+                                         [*keys, "period"], vals[0])
+        except SingularJacobianError as exc:
+            refused = f"a perturbed orbit did not converge ({exc}): no amplitude band"
+    if refused is None:
         out["amplitude_std"] = {n: float(v) for n, v in zip(keys, sd[:-1], strict=True)}
         out["period_std"] = float(sd[-1])
         out["frequency_std"] = float(sd[-1] / pt.period ** 2)
+    else:
+        notes.insert(0, refused)
     if fold is not None and fold.orbit is not None:
         try:
             shifts = fold.orbit.fold_shifts(systems)
-            g = (shifts[0::2] - shifts[1::2]) / (2 * BAND_STEP)
-            out["hysteresis_speed_std"] = float(math.sqrt(max(g @ cov @ g, 0.0)))
+            out["hysteresis_speed_std"] = float(_sigma(shifts[:, None], BAND_STEP, cov)[0])
         except SingularJacobianError as exc:
             notes.append(f"the hysteresis fold is not regular ({exc}): no band of the hysteresis speed")
     out["note"] = "; ".join(notes) or None
@@ -2042,11 +2171,11 @@ def amplitude_band(gear: Gear, cal: Any, speed: float, speed_range: tuple[float,
 NO_COVARIANCE = "the calibration has no covariance: no standard deviations"
 
 
-def _perturbed_systems(gear: Gear, cal: Any, parameter: str, conditions: dict[str, Any]
+def _perturbed_systems(gear: Gear, cal: Any, parameter: str, conditions: dict[str, Any], step: float = BAND_STEP
                        ) -> tuple[list[ModelSystem], np.ndarray] | None:
-    """The 2p models of the band's central differences, +:data:`BAND_STEP` then -:data:`BAND_STEP` in each fitted
-    internal coefficient (ln theta for positive ones) in turn, and the calibration's covariance of those
-    coefficients; None without a (finite) covariance."""
+    """The 2p models of the band's central differences, +``step`` then -``step`` in each fitted internal
+    coefficient (ln theta for positive ones) in turn, and the calibration's covariance of those coefficients; None
+    without a (finite) covariance."""
     from calibration.bench import calibrated_overrides
 
     names = list(cal.parameters)
@@ -2060,15 +2189,20 @@ def _perturbed_systems(gear: Gear, cal: Any, parameter: str, conditions: dict[st
     for j in range(len(names)):
         for sign in (1.0, -1.0):
             x = centre.copy()
-            x[j] += sign * BAND_STEP
+            x[j] += sign * step
             theta = dict(cal.fixed)
             theta.update({n: (math.exp(v) if lg else v) for n, lg, v in zip(names, logs, x, strict=True)})
             systems.append(ModelSystem(gear, parameter, cal.variant, **{**conditions, **calibrated_overrides(theta)}))
     return systems, cov
 
 
-def branch_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, degree: int = 4,
-                max_seconds: float | None = None, **conditions: Any) -> list[dict[str, Any]]:
+def _no_band(note: str | None) -> dict[str, Any]:
+    """An orbit's entry of :func:`branch_band` without a band, and why."""
+    return {"amplitude_std": None, "period_std": None, "frequency_std": None, "amplitude_note": note}
+
+
+def branch_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, max_seconds: float | None = None,
+                **conditions: Any) -> list[dict[str, Any]]:
     """The standard deviations of the amplitudes and the period of every orbit of every branch of ``diagram``
     under a calibration's covariance, by the linearisation of :func:`amplitude_band`.
 
@@ -2076,10 +2210,26 @@ def branch_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, degree: int
     coefficients) of the orbit's amplitudes and period and Sigma the calibration's covariance, as in
     :func:`amplitude_band`; each perturbed orbit is one Newton step from the branch's orbit at its speed
     (:meth:`Orbit.newton_step`: one factorisation per orbit for all 2p perturbed models, instead of a Newton
-    solve per model), which gives the same derivatives to second order in the step. The linearisation holds
-    while the perturbed orbit stays on the same smooth piece of the branch: within about one standard deviation
-    of the Hopf speed or of a fold the amplitude varies as the square root of the distance to it, and there the
-    standard deviation is large and only indicative.
+    solve per model), which gives the same derivatives to second order in the step.
+
+    Where it does not hold, an orbit gets no band (its stds None, ``amplitude_note`` says why):
+
+    - within :data:`BAND_EXCLUSION` standard deviations of the branch's Hopf speed (:func:`_hopf_std`, the
+      eigenvalue perturbation at the Hopf point) or of one of its folds (:meth:`Orbit.fold_shifts`): there the
+      amplitude varies as the square root of the distance to that point, which the coefficients' spread moves by
+      more than the distance, so no linearisation over that spread holds (and, ever closer to the point, the
+      perturbed orbit moves by more than its own size and the central difference collapses: the std depends on the
+      step);
+    - when the standard deviations at :data:`BAND_STEP` and at a tenth of it differ by more than
+      :data:`BAND_STEP_AGREEMENT` (relative, any amplitude or the period). This is the cheap, direct test of the
+      central difference: the Newton step is linear in the change of the equations but the amplitude is not, so
+      a difference that depends on its step is not a derivative. It costs 2p more right-hand sides on the same
+      factorisation (a check of the amplitude change alone against the amplitude would cost nothing but would
+      not catch a difference dominated by curvature at small amplitude change).
+
+    The orbits of a branch share the wall time equally with the branches after it (what a branch leaves unused
+    passes on); the orbits not reached get no band (``amplitude_note``, and the branch's ``note``: "the band's
+    share of the budget (... s) ran out").
 
     Parameters
     ----------
@@ -2090,19 +2240,18 @@ def branch_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, degree: int
     diagram : LimitCycleDiagram
         The diagram at the point values (:func:`limit_cycles` with the calibrated overrides and
         ``keep_orbits=True``).
-    degree : int
-        Collocation degree of the diagram's orbits (its default 4).
     max_seconds : float, optional
-        Wall-time budget [s]: the orbits not reached when it runs out get no band (``note`` says where).
+        Wall-time budget [s] of the whole band.
     **conditions
         The fixed conditions of the diagram without the calibrated coefficients [SI].
 
     Returns
     -------
     list of dict
-        Per branch: ``points``, per orbit ``amplitude_std`` (theta [rad], phi [rad], velocity [m/s]),
-        ``period_std`` [s] and ``frequency_std`` [Hz], or None where not computed; ``method`` ``linearised``;
-        ``note`` (why some or all are None, else None).
+        Per branch: ``points``, per orbit ``amplitude_std`` (theta [rad], phi [rad], velocity [m/s]) or None,
+        ``period_std`` [s] and ``frequency_std`` [Hz] or None, ``amplitude_note`` (why they are None, else None);
+        ``exclusions`` ([what, speed, std] of the Hopf point and the folds [unit of the parameter]); ``method``
+        ``linearised``; ``note`` (why some or all orbits have no band, else None).
 
     Raises
     ------
@@ -2113,36 +2262,63 @@ def branch_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, degree: int
 
     t0 = time.perf_counter()
     perturbed = _perturbed_systems(gear, cal, diagram.parameter, conditions)
-    out = [{"points": [None] * len(b.points), "method": "linearised", "note": None} for b in diagram.branches]
+    out = [{"points": [_no_band(None)] * len(b.points), "exclusions": [], "method": "linearised", "note": None}
+           for b in diagram.branches]
     if perturbed is None:
-        for o in out:
+        for o, b in zip(out, diagram.branches, strict=True):
             o["note"] = NO_COVARIANCE
+            o["points"] = [_no_band(NO_COVARIANCE) for _ in b.points]
         return out
     systems, cov = perturbed
+    small, _ = _perturbed_systems(gear, cal, diagram.parameter, conditions, step=BAND_STEP / 10)
     centre = ModelSystem(gear, diagram.parameter, cal.variant, **{**conditions, **calibrated_overrides(cal.values())})
     C, _ = model_outputs(diagram.z_m)
-    for b, o in zip(diagram.branches, out, strict=True):
+    unit = diagram.unit
+    ran_out = f"the band's share of the budget ({max_seconds:.3g} s) ran out" if max_seconds is not None else ""
+    end = None if max_seconds is None else t0 + max_seconds
+    for i, (b, o) in enumerate(zip(diagram.branches, out, strict=True)):
         if len(b._orbits) != len(b.points):
             raise CycleError("the branch band needs the branch's orbits: compute the diagram with keep_orbits=True")
-        failed = []
+        deadline = None if end is None else time.perf_counter() + (end - time.perf_counter()) / (len(out) - i)
+        notes: list[str] = []
+        exclusions, notes = _exclusions(b.hopf, b.folds, centre, systems, cov, unit) if b.points else ([], [])
+        o["exclusions"] = [list(e) for e in exclusions]
+        failed, near, stepped = [], 0, 0
         for k, pt in enumerate(b.points):
-            if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
-                o["note"] = (f"the time budget of {max_seconds:g} s ran out at the orbit at {pt.parameter:.6g} "
-                             f"{diagram.unit}: no band from there on")
+            if deadline is not None and time.perf_counter() > deadline:
+                o["points"][k:] = [_no_band(f"{ran_out} before this orbit")] * (len(b.points) - k)
+                notes.insert(0, f"{ran_out} at the orbit at {pt.parameter:.6g} {unit}: no band from there on")
                 break
+            why = _excluded(pt.parameter, exclusions, unit)
+            if why is not None:
+                o["points"][k] = _no_band(why)
+                near += 1
+                continue
             nodes = b.orbit(k)
-            orbit = Orbit(pt, nodes, nodes.shape[0] // degree, degree, centre, C, b.hopf)
+            orbit = Orbit(pt, nodes, nodes.shape[0] // b.degree, b.degree, centre, C, b.hopf)
             try:
-                vals = orbit.newton_step(systems)
+                vals = orbit.newton_step(systems + small)
             except SingularJacobianError:
                 failed.append(pt.parameter)
+                o["points"][k] = _no_band("singular collocation Jacobian: no band")
                 continue
-            J = (vals[0::2] - vals[1::2]) / (2 * BAND_STEP)              # (p, outputs + 1)
-            sd = np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", J, cov, J), 0.0))
+            sd = _sigma(vals[:len(systems)], BAND_STEP, cov)
+            why = _step_disagreement(sd, _sigma(vals[len(systems):], BAND_STEP / 10, cov), [*pt.amplitudes, "period"],
+                                     vals[0])
+            if why is not None:
+                o["points"][k] = _no_band(why)
+                stepped += 1
+                continue
             o["points"][k] = {"amplitude_std": {n: float(v) for n, v in zip(pt.amplitudes, sd[:-1], strict=True)},
-                              "period_std": float(sd[-1]), "frequency_std": float(sd[-1] / pt.period ** 2)}
+                              "period_std": float(sd[-1]), "frequency_std": float(sd[-1] / pt.period ** 2),
+                              "amplitude_note": None}
+        if near:
+            notes.append(f"{near} orbit(s) within {BAND_EXCLUSION:g} std of the Hopf point or a fold: no band there "
+                         "(the linearised band does not hold)")
+        if stepped:
+            notes.append(f"{stepped} orbit(s) whose standard deviation depends on the difference step: no band there")
         if failed:
-            note = (f"singular collocation Jacobian at {len(failed)} orbit(s) (first at {failed[0]:.6g} "
-                    f"{diagram.unit}): no band there")
-            o["note"] = f"{o['note']}; {note}" if o["note"] else note
+            notes.append(f"singular collocation Jacobian at {len(failed)} orbit(s) (first at {failed[0]:.6g} "
+                         f"{unit}): no band there")
+        o["note"] = "; ".join(notes) or None
     return out

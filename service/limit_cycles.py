@@ -10,8 +10,10 @@ amplitudes and period (:func:`calibration.cycles.branch_band`, the linearisation
 computed, the strut length, load, pressure and the speed range are checked against the gear's envelope and the
 physical domain (:func:`service.conditions.check_condition`). The whole diagram runs under ``compute_time_budget_s``
 (:mod:`service.compute_limit`): each branch stops by itself at :data:`BUDGET_SHARE` of it, so that the answer
-carries what was computed, and the orbits' band stops at :data:`BAND_SHARE` of it (the orbits past that point carry
-no band, and the branch's ``band`` entry says so). Answers are cached per calibration and request.
+carries what was computed, and the band stops at :data:`BAND_SHARE` of it: of the time left to that point the Hopf
+and fold speeds' band (:func:`calibration.cycles.diagram_band`) may use :data:`SPEEDS_BAND_SHARE` and the orbits'
+band the rest, each shared among the branches; what is not reached has no band, and the branch's ``band`` entry says
+"the band's share of the budget (... s) ran out". Answers are cached per calibration and request.
 """
 
 from __future__ import annotations
@@ -38,14 +40,17 @@ from service.predictions import resolve_source
 MAX_POINTS = 400
 #: Share of the compute budget the branches may use before they stop by themselves [-].
 BUDGET_SHARE = 0.8
-#: Share of the compute budget by which the orbits' band must be done; later orbits get none [-].
+#: Share of the compute budget by which the band must be done; later orbits get none [-].
 BAND_SHARE = 0.9
+#: Share of the band's time (to :data:`BAND_SHARE` of the budget) the Hopf and fold speeds' band may use [-].
+SPEEDS_BAND_SHARE = 0.5
 #: What the answer says about the uncertainty band.
 BAND_NOTE = ("the orbits are computed at the coefficients' point values; with a calibration, each orbit's "
              "`amplitude_std`, `period_std` and `frequency_std` give the standard deviations of its amplitudes, "
              "period and frequency and `band` those of each branch's Hopf and fold speeds, from the calibration's "
-             "covariance (linearised; within about one `hopf_std` of a Hopf point or one `fold_std` of a fold the "
-             "amplitude varies as a square root and its standard deviation is only indicative)")
+             "covariance (linearised); within 2 `hopf_std` of a Hopf point or 2 `fold_std` of a fold, or where the "
+             "standard deviation depends on the difference step, the linearised band does not hold: those orbits' "
+             "stds are null and their `amplitude_note` says why")
 #: The answer's ``band_note`` without a band: why.
 NO_BAND = {"nominal": "nominal coefficients: no covariance, no band",
            "off": "band=false: no band asked for"}
@@ -126,7 +131,9 @@ def build_cycles(gear: Gear, loaded: LoadedCalibration | None, version: int, req
             raise ServiceError(str(exc), code="singular_jacobian", field="speed_min") from None
         band = orbit_bands = None
         if banded:
-            band = diagram_band(gear, loaded.result, diagram, z_m=req.z_m, max_points=req.points, **fixed)
+            left = None if budget_s <= 0 else max(BAND_SHARE * budget_s - (time.perf_counter() - t0), 0.0)
+            band = diagram_band(gear, loaded.result, diagram, z_m=req.z_m, max_points=req.points,
+                                max_seconds=None if left is None else SPEEDS_BAND_SHARE * left, **fixed)
             left = None if budget_s <= 0 else max(BAND_SHARE * budget_s - (time.perf_counter() - t0), 0.0)
             orbit_bands = branch_band(gear, loaded.result, diagram, max_seconds=left, **fixed)
             for entry_band, ob in zip(band, orbit_bands, strict=True):
@@ -156,12 +163,13 @@ def build_cycles(gear: Gear, loaded: LoadedCalibration | None, version: int, req
 
 
 def _add_orbit_bands(doc: dict[str, Any], bands: list[dict[str, Any]] | None) -> None:
-    """Every orbit of ``doc`` with its ``amplitude_std`` (per output), ``period_std`` and ``frequency_std`` from
-    ``bands`` (:func:`calibration.cycles.branch_band`), or None each where it has no band."""
+    """Every orbit of ``doc`` with its ``amplitude_std`` (per output), ``period_std``, ``frequency_std`` and
+    ``amplitude_note`` from ``bands`` (:func:`calibration.cycles.branch_band`), or None each without a band."""
     for k, b in enumerate(doc["branches"]):
         for j, pt in enumerate(b["points"]):
             q = bands[k]["points"][j] if bands is not None else None
-            pt.update(q if q is not None else {"amplitude_std": None, "period_std": None, "frequency_std": None})
+            pt.update(q if q is not None else {"amplitude_std": None, "period_std": None, "frequency_std": None,
+                                               "amplitude_note": None})
 
 
 def _rendering(req: CycleRequest) -> str:

@@ -6,7 +6,8 @@ orbits solid and unstable ones dashed, Hopf points as open circles on the axis (
 cycles as filled diamonds, period-doubling and torus points as crosses, and the hysteresis interval shaded where the
 branch has a hysteresis speed (a stable large cycle coexists with straight rolling there). With a calibration's
 band (:func:`calibration.cycles.branch_band`) each branch's amplitude +- one standard deviation is shaded in its
-colour (clipped at zero).
+colour (clipped at zero) where its orbits have one (not near the Hopf point or a fold, where the linearised band does
+not hold).
 """
 
 from __future__ import annotations
@@ -101,7 +102,8 @@ def plot_limit_cycles(diagram: LimitCycleDiagram, output: str = "theta", *, titl
             ax.plot(x[a:c + 1], y[a:c + 1], color=colour, lw=1.8, ls="-" if st[a] else "--")
         ax.plot([b.hopf.parameter * fx], [0.0], "o", mfc="white", mec=colour, ms=8, zorder=5)
         if band is not None and i < len(band):
-            sd = [None if q is None else q["amplitude_std"].get(output) for q in band[i]["points"]]
+            sd = [None if q is None or q["amplitude_std"] is None else q["amplitude_std"].get(output)
+                  for q in band[i]["points"]]
             for poly in _band_pieces(b.parameter * fx, b.amplitude(output) * fy, [None if v is None else v * fy
                                                                                   for v in sd]):
                 ax.fill(poly[:, 0], poly[:, 1], color=colour, alpha=0.18, lw=0, zorder=1)

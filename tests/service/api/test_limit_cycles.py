@@ -141,6 +141,47 @@ def test_the_time_budget_cuts_the_branches_or_answers_503(calibrated):
         assert r.json()["error"]["code"] == "over_budget" and "Retry-After" in r.headers
 
 
+def test_a_tight_budget_answers_the_diagram_with_a_band_note(calibrated, monkeypatch):
+    """With the Hopf and fold speeds' band made slower than the budget (each Hopf search 0.5 s longer), the answer is
+    still 200 with every branch and orbit within the budget, the band of what did not fit null and its note saying
+    that the band's share of the budget ran out (before, the band ran past the budget: 503 over_budget).
+    The use case called in-process, so that the slowed search is the one used."""
+    import time
+
+    import calibration.hopf as hopf
+    import service.limit_cycles as slc
+
+    real = hopf.critical_values
+
+    def slow(*args, **kwargs):
+        time.sleep(0.5)
+        return real(*args, **kwargs)
+
+    engine = make_engine(calibrated.url)
+    try:
+        with session_scope(engine) as s:
+            cal = result_of_row(get_calibration(s, calibrated.calibration_id))
+    finally:
+        engine.dispose()
+    gear = load_gear("bench-uav")
+    req = slc.CycleRequest(gear="bench-uav", speed_min=5.0, speed_max=20.0, load=150.0, points=20,
+                           calibration=str(calibrated.calibration_id))
+    fixed = slc.cycle_conditions(gear, req)
+    loaded = type("Loaded", (), {"id": calibrated.calibration_id, "result": cal})()
+    monkeypatch.setattr(hopf, "critical_values", slow)
+    t0 = time.perf_counter()
+    entry = slc.build_cycles(gear, loaded, 1, req, fixed, False, 3.0, None)
+    elapsed = time.perf_counter() - t0
+    monkeypatch.undo()
+    doc = entry["doc"]
+    assert elapsed < 3.0, elapsed
+    (branch,) = doc["branches"]
+    assert len(branch["points"]) == 20 and branch["stop_reason"] == "max_points"
+    (band,) = doc["band"]
+    assert band["hopf_std"] is None and "the band's share of the budget (" in band["note"] and "ran out" in band["note"]
+    assert any(pt["amplitude_std"] is not None for pt in branch["points"])     # the orbits' band has its own share
+
+
 def test_limit_cycles_count_as_expensive_reads():
     from service.ratelimit import is_expensive
 
@@ -150,10 +191,11 @@ def test_limit_cycles_count_as_expensive_reads():
 
 def test_every_calibrated_orbit_carries_its_amplitude_band(client, calibrated):
     """Under the stored calibration each orbit's amplitude_std, period_std and frequency_std are those of
-    calibration.cycles.branch_band (the linearisation of amplitude_band); nominal orbits have none, and say why."""
+    calibration.cycles.branch_band (the linearisation of amplitude_band), none near the Hopf point (with the reason);
+    nominal orbits have none, and say why."""
     from calibration.cycles import branch_band
 
-    doc = client.get("/api/v1/limit-cycles", params=BENCH).json()
+    doc = client.get("/api/v1/limit-cycles", params={**BENCH, "points": 20}).json()
     engine = make_engine(calibrated.url)
     try:
         with session_scope(engine) as s:
@@ -162,16 +204,22 @@ def test_every_calibrated_orbit_carries_its_amplitude_band(client, calibrated):
         engine.dispose()
     gear = load_gear("bench-uav")
     fixed = {"strut_outer_length": 0.17, "load": 150.0}
-    d = limit_cycles(gear, (5.0, 20.0), variant=cal.variant, max_points=8, keep_orbits=True, **fixed,
+    d = limit_cycles(gear, (5.0, 20.0), variant=cal.variant, max_points=20, keep_orbits=True, **fixed,
                      **calibrated_overrides(cal.values()))
     (want,) = branch_band(gear, cal, d, **fixed)
     (branch,) = doc["branches"]
     assert doc["band_note"] is None and doc["band"][0]["amplitude_note"] == want["note"]
     for pt, q in zip(branch["points"], want["points"], strict=True):
+        assert pt["amplitude_note"] == q["amplitude_note"]
+        if q["amplitude_std"] is None:
+            assert pt["amplitude_std"] is pt["period_std"] is pt["frequency_std"] is None
+            continue
         assert pt["amplitude_std"] == pytest.approx(q["amplitude_std"], rel=1e-9)
         assert pt["period_std"] == pytest.approx(q["period_std"], rel=1e-9)
         assert pt["frequency_std"] == pytest.approx(q["frequency_std"], rel=1e-9)
-    assert all(pt["amplitude_std"]["theta"] > 0 for pt in branch["points"])
+    first, last = branch["points"][0], branch["points"][-1]
+    assert first["amplitude_std"] is None and "of the Hopf point" in first["amplitude_note"]
+    assert last["amplitude_std"]["theta"] > 0 and last["amplitude_note"] is None
     off = client.get("/api/v1/limit-cycles", params={**BENCH, "band": "false"}).json()
     assert off["band"] is None and "band=false" in off["band_note"]
     assert all(pt["amplitude_std"] is None for b in off["branches"] for pt in b["points"])
@@ -180,8 +228,8 @@ def test_every_calibrated_orbit_carries_its_amplitude_band(client, calibrated):
     assert all(pt["amplitude_std"] is None and pt["period_std"] is None for b in nominal["branches"]
                for pt in b["points"])
     # the PNG shades the band: the calibrated picture is not the one without a band
-    png = client.get("/api/v1/limit-cycles", params={**BENCH, "format": "png"}).content
-    plain = client.get("/api/v1/limit-cycles", params={**BENCH, "format": "png", "band": "false"}).content
+    png = client.get("/api/v1/limit-cycles", params={**BENCH, "points": 20, "format": "png"}).content
+    plain = client.get("/api/v1/limit-cycles", params={**BENCH, "points": 20, "format": "png", "band": "false"}).content
     assert png[:8] == plain[:8] == b"\x89PNG\r\n\x1a\n" and png != plain
 
 
