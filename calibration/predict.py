@@ -216,7 +216,10 @@ def limit_cycle_band(gear: Gear, cal: CalibrationResult, orbit: Any, speed_range
     vibrometer velocity [m/s], frequency [Hz], period [s], stability, Hopf point) with the standard deviations
     of the amplitudes (``amplitude_std``), period (``period_std``) and frequency (``frequency_std``) from the
     calibration's covariance (:func:`calibration.cycles.amplitude_band`: each perturbed orbit corrected by
-    Newton's method from ``orbit``, linearised), ``band_method`` and ``band_note`` (why a std is None).
+    Newton's method from ``orbit``, linearised), ``band_method`` and ``band_note`` (why a std is None). As for the
+    limit-cycle branches, the stds are None with the reason in ``band_note`` within 2 standard deviations of the
+    branch's Hopf speed or of a fold it passed, or where they depend on the difference step: there the linearised
+    band does not hold.
     ``conditions``: the fixed conditions (the calibrated coefficients among them are replaced by the perturbed
     ones)."""
     from calibration.cycles import amplitude_band, orbit_summary

@@ -18,8 +18,11 @@ deviations of its amplitudes (``amplitude_std``: theta [rad], phi [rad], velocit
 (:func:`calibration.cycles.branch_band`, the linearisation of :func:`calibration.cycles.amplitude_band`), shaded
 as amplitude +- one standard deviation in the PNG, and ``band`` holds, per branch, the standard deviation of its
 Hopf speed and of its fold speed, by the linearisation of the critical speed
-(:func:`calibration.cycles.diagram_band`), and ``amplitude_note`` (why some orbits have no band). Without a band
-(nominal coefficients, ``band=false``) those fields are null and ``band_note`` says why.
+(:func:`calibration.cycles.diagram_band`), and ``amplitude_note`` (why some orbits have no band). Near a Hopf
+point or a fold (within 2 ``hopf_std`` or 2 ``fold_std``), or where it depends on the difference step, the
+linearised band does not hold: such an orbit's stds are null and its ``amplitude_note`` says why. Without a band
+(nominal coefficients, ``band=false``) those fields are null and ``band_note`` says why. The JSON's fields are in
+the OpenAPI schema ``LimitCyclesOut``.
 
 Envelope: the strut length, load, pressure and the speed range are checked against the gear's envelope before
 anything is computed (422 ``outside_envelope`` unless ``extrapolate=true``; 422 ``outside_model_domain`` outside
@@ -39,7 +42,7 @@ The route parses the query and shapes the answer; the use case is :func:`service
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
@@ -95,9 +98,92 @@ class LimitCycleQuery(BaseModel):
         return limit_cycles.CycleRequest(**self.model_dump())
 
 
+class _Open(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class OrbitOut(_Open):
+    """One periodic orbit of a branch."""
+
+    parameter: float = Field(description="speed of the orbit [m/s]")
+    period: float = Field(description="period [s]")
+    frequency_hz: float = Field(description="frequency [Hz]")
+    amplitudes: dict[str, float] = Field(description="half peak-to-peak amplitudes: theta [rad], phi [rad], "
+                                         "velocity (the vibrometer's, z_m phi') [m/s]")
+    stable: bool = Field(description="every nontrivial Floquet multiplier inside the unit circle")
+    multipliers: list[list[float]] = Field(description="nontrivial Floquet multipliers as [re, im], largest first")
+    amplitude_std: dict[str, float] | None = Field(description="standard deviations of the amplitudes from the "
+                                                   "calibration's covariance (linearised) [units of `amplitudes`]; "
+                                                   "null without a band (`band_note`) or where it does not hold "
+                                                   "(`amplitude_note`)")
+    period_std: float | None = Field(description="standard deviation of the period [s]; null as `amplitude_std`")
+    frequency_std: float | None = Field(description="standard deviation of the frequency [Hz]; null as "
+                                        "`amplitude_std`")
+    amplitude_note: str | None = Field(description="why this orbit has no band under a calibration (within 2 std of "
+                                       "the Hopf point or a fold, a band that depends on the difference step, the "
+                                       "budget); null when it has one, or when the answer has none (`band_note`)")
+
+
+class BranchOut(_Open):
+    """A branch of periodic orbits continued from a Hopf point."""
+
+    hopf: dict[str, Any] = Field(description="its Hopf point: parameter [m/s], frequency_hz [Hz], first_lyapunov, "
+                                 "slope [1/s per m/s], criticality, label")
+    parameter: str = Field(description="continuation parameter (`speed`)")
+    points: list[OrbitOut] = Field(description="the orbits in continuation order")
+    events: list[dict[str, Any]] = Field(description="folds, period-doubling and torus points (kind, parameter "
+                                         "[m/s], index, amplitudes, period [s])")
+    folds: list[float] = Field(description="speeds of the folds of cycles [m/s]")
+    hysteresis_interval: list[float] | None = Field(description="[V_lo, V_hi] between the Hopf point and the fold "
+                                                    "of a subcritical Hopf point [m/s]")
+    hysteresis_speed: float | None = Field(description="the fold below which no shimmy of this branch survives [m/s]")
+    hysteresis_reason: str | None = Field(description="why `hysteresis_speed` is null")
+    straight_rolling_stable_in_interval: bool | None = Field(description="straight rolling stable in the middle of "
+                                                             "the hysteresis interval")
+    stop_reason: str = Field(description="`range_end`, `max_points`, `time_budget`, `step_too_small`, "
+                             "`singular_jacobian`, `amplitude_zero` or `diverged`")
+    stop_message: str = Field(description="the stop in words, with where it happened")
+
+
+class SpeedBandOut(_Open):
+    """The band of one branch's Hopf and fold speeds under the calibration."""
+
+    hopf_std: float | None = Field(description="standard deviation of the Hopf speed [m/s]")
+    fold_std: float | None = Field(description="standard deviation of the first fold's speed [m/s]; null without one")
+    method: str = Field(description="`linearised`")
+    note: str | None = Field(None, description="why a standard deviation is null (e.g. the band's share of the "
+                             "budget ran out)")
+    amplitude_note: str | None = Field(None, description="why some orbits of the branch have no band")
+
+
+class LimitCyclesOut(_Open):
+    """The limit-cycle branches of a speed range (JSON)."""
+
+    gear: str
+    parameter: str = Field(description="`speed`")
+    unit: str = Field(description="unit of the parameter (`m/s`)")
+    range: list[float] = Field(description="[speed_min, speed_max] [m/s]")
+    conditions: dict[str, Any] = Field(description="the fixed conditions [SI]")
+    z_m: float | None = Field(description="vibrometer spot of the velocity amplitude [m]")
+    hysteresis_intervals: list[list[float]] = Field(description="every branch's hysteresis interval [m/s]")
+    hysteresis_speed: float | None = Field(description="the diagram's hysteresis speed [m/s]")
+    hysteresis_reason: str | None = Field(description="why `hysteresis_speed` is null")
+    branches: list[BranchOut]
+    band: list[SpeedBandOut] | None = Field(description="per branch, with a calibration: the band of its Hopf and "
+                                            "fold speeds; null without a band")
+    band_note: str | None = Field(description="why there is no band (nominal coefficients, `band=false`)")
+    calibration_id: int | None
+    calibration: str = Field(description="`nominal`, or the calibration id used")
+    gear_version: int
+    variant: str
+    extrapolated: bool
+    coefficients: dict[str, float] | str = Field(description="the fitted coefficients used, or `nominal`")
+    note: str = Field(description="what the standard deviations are")
+
+
 @router.get("/limit-cycles", summary="Limit-cycle branches past the shimmy boundary: amplitude, stability, folds "
             "and the hysteresis speed", response_class=Response,
-            responses={200: {"content": {"application/json": {}, "image/png": {}},
+            responses={200: {"model": LimitCyclesOut, "content": {"image/png": {}},
                              "description": "The branches as JSON, or the bifurcation diagram as PNG"},
                        **error_responses(401, 403, 404, 422, 429, 503)})
 async def get_limit_cycles(request: Request, query: Annotated[LimitCycleQuery, Query()],

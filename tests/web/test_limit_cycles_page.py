@@ -37,12 +37,14 @@ def test_the_note_gives_the_hysteresis_reason_and_nothing_is_shaded_without_a_hy
     assert "shaded" not in note and "survives up to the fold" not in note
     assert page.locator("#cycles").get_attribute("data-shaded") == "0"
     assert page.locator("#cycles").get_attribute("data-banded") == "0"      # nominal: no band
+    # one short sentence about the band, not the API's field documentation
+    assert "No band (nominal coefficients)." in note and "amplitude_std" not in note and "std from" not in note
     page.locator("#cycles").screenshot(path=str(tmp_path / "cycles-400kN.png"))
 
 
 def test_the_calibrated_diagram_shades_the_amplitude_band(server, page_as, tmp_path):
-    """Bench gear under the server's calibration, 150 N: every branch with a band is shaded around it, and the note
-    says what the shading is."""
+    """Bench gear under the server's calibration, 150 N: every branch with a band is shaded around it (not near
+    its Hopf point), and the note says in one sentence what the shading is."""
     page = page_as("reader")
     page.goto("/predictions")
     page.wait_for_selector("#verdict-card:not([hidden])", timeout=180_000)
@@ -54,6 +56,7 @@ def test_the_calibrated_diagram_shades_the_amplitude_band(server, page_as, tmp_p
     page.wait_for_selector("#cycles[data-load='150']", state="attached", timeout=120_000)
     page.wait_for_selector("#cycles:not([data-banded='0'])", state="attached", timeout=60_000)
     note = page.locator("#cycles-note").inner_text()
-    assert "standard deviation from the calibration" in note
+    assert "theta amplitude ± 1 std from the calibration" in note and "where it does not hold" in note
+    assert "amplitude_std" not in note and "`" not in note and "No band" not in note
     assert "supercritical Hopf point: the cycle is born small, no hysteresis" in note
     page.locator("#cycles").screenshot(path=str(tmp_path / "cycles-bench.png"))

@@ -568,9 +568,14 @@ const shimmy = (() => {
     let banded = 0;
     r.data.branches.forEach((b, n) => {
       const col = colors[b.hopf.label] || "#444";
-      // a calibration's band: theta amplitude +- one standard deviation (clipped at zero), where the orbits have one
-      const withStd = b.points.filter((pt) => pt.amplitude_std && Number.isFinite(pt.amplitude_std.theta));
-      if (withStd.length > 1) {
+      // a calibration's band: theta amplitude +- one standard deviation (clipped at zero), over each run of orbits
+      // that have one (none near a Hopf point or a fold, where the linearised band does not hold)
+      const runs = [[]];
+      b.points.forEach((pt) => {
+        if (pt.amplitude_std && Number.isFinite(pt.amplitude_std.theta)) runs[runs.length - 1].push(pt);
+        else if (runs[runs.length - 1].length) runs.push([]);
+      });
+      runs.filter((run) => run.length > 1).forEach((withStd) => {
         const up = withStd.map((pt) => 1e3 * (pt.amplitudes.theta + pt.amplitude_std.theta));
         const down = withStd.map((pt) => 1e3 * Math.max(pt.amplitudes.theta - pt.amplitude_std.theta, 0)).reverse();
         const xs = withStd.map((pt) => pt.parameter);
@@ -578,7 +583,7 @@ const shimmy = (() => {
                      fillcolor: fills[b.hopf.label] || "rgba(68,68,68,0.15)", line: {width: 0}, hoverinfo: "skip",
                      name: `±1 std (${esc(b.hopf.label)})`, showlegend: banded === 0});
         banded += 1;
-      }
+      });
       const pts = [{v: b.hopf.parameter, a: 0, s: b.points.length ? b.points[0].stable : false}].concat(
         b.points.map((pt) => ({v: pt.parameter, a: 1e3 * pt.amplitudes.theta, s: pt.stable})));
       let start = 0;
@@ -615,9 +620,10 @@ const shimmy = (() => {
       (b.hysteresis_speed !== null ? `shimmy once started survives up to the fold at ${fmt(b.hysteresis_speed)} m/s (hysteresis, shaded)`
                                    : (b.hysteresis_reason || "no hysteresis")) + ".");
     note.textContent = `Limit-cycle branches from every Hopf point in ${fmt(q.get("speed_min"))}–${fmt(q.get("speed_max"))} m/s: stable solid, unstable dashed; dotted: your speed.` +
-      (banded ? " Shaded along a branch: theta amplitude ± 1 standard deviation from the calibration (linearised)." : "") +
       (why.length ? ` ${why.join(" ")}` : "") +
-      (r.data.note ? ` ${r.data.note.charAt(0).toUpperCase()}${r.data.note.slice(1)}` : "");
+      // one short sentence on the band: shaded where some orbit has one; nominal coefficients have none
+      (banded ? " Shaded along a branch: theta amplitude ± 1 std from the calibration (linearised; not near a Hopf point or a fold, where it does not hold)."
+              : r.data.calibration === "nominal" ? " No band (nominal coefficients)." : "");
   }
 
   // ------------------------------------------------------------------ stability map

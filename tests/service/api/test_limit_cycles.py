@@ -266,3 +266,20 @@ def test_a_branch_that_cannot_start_is_an_answer_unless_none_starts(calibrated, 
     err = r.json()["error"]
     assert err["code"] == "singular_jacobian" and err["field"] == "speed_min"
     assert "no limit-cycle branch could start" in err["message"]
+
+
+def test_the_openapi_schema_documents_the_json_and_the_answers_validate(client):
+    """GET /limit-cycles declares its JSON (LimitCyclesOut, with the orbits' band fields) beside the PNG, and real
+    answers, nominal and calibrated, validate against it (the body itself is not reshaped by the model)."""
+    from service.api.limit_cycles import LimitCyclesOut
+
+    spec = client.get("/openapi.json").json()
+    content = spec["paths"]["/api/v1/limit-cycles"]["get"]["responses"]["200"]["content"]
+    assert content["application/json"]["schema"]["$ref"].endswith("/LimitCyclesOut") and "image/png" in content
+    orbit = spec["components"]["schemas"]["OrbitOut"]["properties"]
+    assert {"amplitude_std", "period_std", "frequency_std", "amplitude_note"} <= set(orbit)
+    assert {"band_note", "band", "branches"} <= set(spec["components"]["schemas"]["LimitCyclesOut"]["properties"])
+    for params in (PAPER, {**BENCH, "points": 20}):
+        body = client.get("/api/v1/limit-cycles", params=params).json()
+        LimitCyclesOut.model_validate(body)
+        assert LimitCyclesOut.model_validate(body).model_dump(mode="json") == body

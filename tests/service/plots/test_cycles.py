@@ -31,10 +31,14 @@ def test_the_band_is_shaded_and_a_fold_without_hysteresis_speed_is_not():
 
     bench = load_gear("bench-uav")
     cal = _calibration({"k_lambda": (1.0, 0.03), "c_theta": (0.3, 0.05)})
-    d = limit_cycles(bench, (5.0, 20.0), variant="paper", max_points=8, keep_orbits=True, **BENCH150,
+    d = limit_cycles(bench, (5.0, 20.0), variant="paper", max_points=40, keep_orbits=True, **BENCH150,
                      **calibrated_overrides(cal.values()))
-    fig = plot_limit_cycles(d, band=branch_band(bench, cal, d, **BENCH150))
+    band = branch_band(bench, cal, d, **BENCH150)
+    fig = plot_limit_cycles(d, band=band)
     assert "amplitude +- 1 std (calibration)" in _legend(fig) and fig.axes[0].patches
+    # the orbits within 2 std of the Hopf point have no band and are not shaded (the branch lies below it)
+    ((what, at, sd), *_) = band[0]["exclusions"]
+    assert what == "the Hopf point" and max(p.get_xy()[:, 0].max() for p in fig.axes[0].patches) < at - 2 * sd
     assert "amplitude +- 1 std (calibration)" not in _legend(plot_limit_cycles(d))
     paper = load_gear("paper-nlg")
     d400 = limit_cycles(paper, (4.0, 6.0), load=400e3, max_points=40)
