@@ -334,8 +334,16 @@ def test_model_branch_reports_outputs_and_budget(paper):
 
 def test_time_budget_is_shared_by_the_branches(paper):
     """Three Hopf points in 2..120 m/s and a budget far below what their 400-point branches need: each branch gets
-    its share and is continued beyond its first orbit, instead of the first one taking it all."""
-    d = limit_cycles(paper, (2.0, 120.0), max_points=400, max_seconds=0.9)
+    its share and is continued beyond its first orbit, instead of the first one taking it all. The budget is three
+    times what 3 orbits of every branch take on this machine (so each branch's share covers its 3 orbits about
+    three times over, loaded machine or not), far below what 400 need."""
+    import time
+
+    limit_cycles(paper, (2.0, 120.0), max_points=2)      # the kernels compiled, if not yet
+    t0 = time.perf_counter()
+    limit_cycles(paper, (2.0, 120.0), max_points=3)
+    budget = 3 * (time.perf_counter() - t0)
+    d = limit_cycles(paper, (2.0, 120.0), max_points=400, max_seconds=budget)
     assert len(d.branches) == 3
     assert {b.stop_reason for b in d.branches} == {"time_budget"}
     assert all(len(b.points) >= 3 for b in d.branches), [len(b.points) for b in d.branches]
