@@ -305,10 +305,12 @@ _frozen = False
 def _freeze_start_up_objects() -> None:
     """Once per process, at the first app's start: the objects that exist then (modules, compiled kernels, the
     app: ~300,000) moved out of the garbage collector's reach (:func:`gc.freeze`). A full collection over them took
-    160-240 ms, a pause of every request in flight: the cached predictions' p99 (BENCHMARKS.md)."""
+    160-240 ms, a pause of every request in flight: the cached predictions' p99 (BENCHMARKS.md). The garbage there
+    is collected first (once, before any request), or its cycles would never be freed."""
     global _frozen
     if not _frozen:
         _frozen = True
+        gc.collect()
         gc.freeze()
 
 

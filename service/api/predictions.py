@@ -231,8 +231,15 @@ async def get_prediction(request: Request, query: Annotated[PredictionQuery, Que
     body = predictions.cached(store, ask, pt)  # no database, no model
     if body is None:
         body = await computed(request, predictions.predict, store, ask, pt)
-    store.queries.put(bytes(request.scope.get("query_string", b"")), (ask, pt))
+    raw = bytes(request.scope.get("query_string", b""))
+    if len(raw) <= MAX_REMEMBERED_QUERY:     # a padded spelling of a query is answered, not kept
+        store.queries.put(raw, (ask, pt))
     return Response(body, media_type="application/json")
+
+
+#: The longest raw query string whose parse is remembered for the fast path [bytes] (a prediction's is about 100;
+#: the values' padding, e.g. ``speed=11.000...0``, would otherwise let one client keep up to ~64 kB per entry).
+MAX_REMEMBERED_QUERY = 1024
 
 
 def remembered_answer(store: Any, query_string: bytes) -> bytes | None:

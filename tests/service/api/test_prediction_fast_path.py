@@ -54,6 +54,20 @@ def test_a_repeated_query_gets_the_routes_bytes_and_headers_without_routing(make
     assert other.status_code == 200 and other.content == first.content
 
 
+def test_a_padded_spelling_is_answered_but_not_remembered(make_client):
+    """``speed=11.000...0`` padded to 20 kB is the same condition: answered from the cached prediction, but its
+    query string is not kept for the fast path (one client could otherwise hold ~64 kB per entry)."""
+    from service.api.predictions import MAX_REMEMBERED_QUERY
+
+    client = make_client()
+    first = client.get(PATH, params=PARAMS)
+    queries = client.app.state.calibration_store.queries
+    kept = len(queries)
+    padded = client.get(PATH, params={**PARAMS, "speed": "11." + "0" * 20_000})
+    assert padded.status_code == 200 and padded.content == first.content
+    assert len(queries) == kept and 20_000 > MAX_REMEMBERED_QUERY
+
+
 def test_a_cached_query_still_checks_the_key(make_client, calibrated):
     client = make_client()
     assert client.get(PATH, params=PARAMS).status_code == 200
