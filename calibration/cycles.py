@@ -108,6 +108,7 @@ de Boor, C., Swartz, B. (1973). Collocation at Gaussian points. SIAM J. Numer. A
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -406,9 +407,11 @@ class _Point:
         return np.concatenate([self.U.ravel(), [self.T, self.p]])
 
 
-#: Column orderings of the sparse LU: COLAMD for the bordered Newton matrix (two dense rows and columns; the
-#: natural order fills them in), the natural order for the block-banded matrix of the monodromy condensation.
-PERMC = "COLAMD"
+#: Column orderings of the sparse LU: the minimum degree ordering of A^T + A for the bordered Newton matrix (two
+#: dense rows and columns, which the natural order fills in; on 60 intervals, 1,442 unknowns, its factors hold a
+#: fifth of COLAMD's nonzeros, 52,000 against 266,000, and take 2.5x less time), the natural order for the
+#: block-banded matrix of the monodromy condensation.
+PERMC = "MMD_AT_PLUS_A"
 PERMC_OPEN = "NATURAL"
 #: Largest beta/beta_f at which the first-Lyapunov amplitude is within 2 % of that of the Bautin normal form
 #: rho' = rho (beta + l1 rho^2 + l2 rho^4) (fold at beta_f = l1^2/(4 l2)): the root x of
@@ -423,6 +426,9 @@ MIN_PARAMETER_SCALE = 1e-3
 CHORD_EASY = 6
 #: A chord iteration that shrinks the update by less than this factor triggers a new factorisation.
 CHORD_RATE = 0.3
+#: Chord iterations of :meth:`Orbit.corrected` on the factorisation at the orbit it starts from, at most; past
+#: them, or when an iteration shrinks the update by less than :data:`CHORD_RATE`, Newton's method from the start.
+CORRECTION_CHORD_ITER = 12
 
 
 class _Collocation:
@@ -960,7 +966,7 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
                     max_step: float = 0.5, min_step: float = 1e-6, first_step: float | None = None,
                     max_angle: float = 0.35, stop_at_fold: bool = False, max_seconds: float | None = None,
                     max_amplitude: float = 50.0, check: Callable[[], None] | None = None,
-                    keep_orbits: bool = False) -> CycleBranch:
+                    keep_orbits: bool = False, multipliers: bool = True) -> CycleBranch:
     """Continue the branch of periodic orbits born at ``hopf`` through ``value_range`` (module docstring).
 
     Parameters
@@ -998,6 +1004,10 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
         Called before each step; may raise to abandon the computation (a service's budget).
     keep_orbits : bool
         Keep the node values of every orbit (:meth:`CycleBranch.orbit`).
+    multipliers : bool
+        Compute each orbit's Floquet multipliers (its stability and the period-doubling and torus points between
+        orbits); False: every point has none (empty), is reported unstable, and the branch has no such points
+        (:func:`orbit_at` with ``fast``: only the end orbit's, on the default mesh, are asked for).
 
     Returns
     -------
@@ -1066,6 +1076,10 @@ def continue_cycles(system: OdeSystem, hopf: HopfStart, value_range: tuple[float
     events: list[CycleEvent] = []
 
     def make_point(y: np.ndarray, vals: np.ndarray) -> BranchPoint:
+        if not multipliers:
+            amp = _amplitudes(mesh, y[:size].reshape(-1, n), C)
+            return BranchPoint(float(y[-1]), float(y[-2]),
+                               {nm: float(a) for nm, a in zip(names, amp, strict=True)}, np.zeros(0, complex), False)
         mu = col.multipliers_from(vals)
         amp = _amplitudes(mesh, y[:size].reshape(-1, n), C)
         return BranchPoint(float(y[-1]), float(y[-2]), {nm: float(a) for nm, a in zip(names, amp, strict=True)},
@@ -1540,6 +1554,11 @@ def _lagrange_eval(tau: np.ndarray, Y: np.ndarray, N: int, m: int, nodes: np.nda
                 out[q, c] += w * Y[row, c]
 
 
+#: Serialises the first factorisation of an orbit's matrix (:meth:`Orbit._factor`) among the threads correcting
+#: perturbed orbits from it.
+_FACTOR_LOCK = threading.Lock()
+
+
 @dataclass(frozen=True)
 class Orbit:
     """One periodic orbit of the model at one speed, with its collocation polynomials (module docstring).
@@ -1573,6 +1592,8 @@ class Orbit:
     #: The orbits :meth:`corrected` gave, by the system's parameter row at this orbit's speed (not copied by
     #: :func:`dataclasses.replace`: a new orbit starts empty).
     _corrections: dict[Any, Orbit] = field(default_factory=dict, init=False, repr=False, compare=False)
+    #: The factorisation of the bordered fixed-speed matrix at this orbit (:meth:`_factor`), made once.
+    _factors: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def period(self) -> float:
@@ -1619,6 +1640,53 @@ class Orbit:
             self._corrections[key] = out
         return out
 
+    def _factor(self) -> tuple[Any, np.ndarray]:
+        """The sparse LU of the bordered collocation matrix K of :attr:`system` at this orbit, with the phase row
+        against this orbit and the fixed-parameter row (the matrix of the first Newton iterate of
+        :meth:`corrected` for this system), and that phase row; made once per orbit (a lock: the perturbed orbits
+        are corrected on threads). Raises :class:`SingularJacobianError`."""
+        with _FACTOR_LOCK:
+            done = self._factors.get("bordered")
+            if done is None:
+                n = self.system.n
+                mesh = _Mesh(n, self.intervals, self.degree)
+                p, T = self.point.parameter, self.period
+                col = _Collocation(self.system, mesh, T, max(abs(p), 1.0))
+                e = np.zeros(mesh.size + 2)
+                e[-1] = 1.0
+                try:
+                    lu, _, phase, _ = col.settle(np.concatenate([self.nodes.ravel(), [T, p]]), e)
+                except _SingularError as exc:
+                    raise SingularJacobianError(f"singular collocation Jacobian at p = {p:g}: {exc}") from exc
+                done = self._factors["bordered"] = (lu, phase)
+            return done
+
+    def _chord(self, col: _Collocation, y0: np.ndarray, tol: float = 1e-10) -> np.ndarray | None:
+        """The orbit of ``col``'s system at this orbit's parameter by chord iterations from ``y0`` (this orbit) on
+        :meth:`_factor`: y <- y - K^-1 (R(y), g_phase(y), p(y) - p), R the collocation residual of that system,
+        until the update's weighted norm is below ``tol`` (Newton's test in :meth:`_Collocation.newton`). None
+        when an iteration shrinks the update by less than :data:`CHORD_RATE` (the systems differ too much for the
+        shared matrix) or after :data:`CORRECTION_CHORD_ITER` iterations."""
+        lu, phase = self._factor()
+        size = col.mesh.size
+        p = self.point.parameter
+        w = col.weights
+        y = y0.copy()
+        last = math.inf
+        for _ in range(CORRECTION_CHORD_ITER):
+            r = np.concatenate([col.residual(y), [float(phase @ y[:size]), float(y[-1] - p)]])
+            if not np.all(np.isfinite(r)):
+                return None
+            dy = lu.solve(r)
+            y -= dy
+            step = math.sqrt(float(np.sum(w * dy * dy)))
+            if not math.isfinite(step) or step > CHORD_RATE * last:
+                return None
+            if step < tol:
+                return y
+            last = step
+        return None
+
     def _corrected(self, system: OdeSystem, multipliers: bool) -> Orbit:
         n = system.n
         mesh = _Mesh(n, self.intervals, self.degree)
@@ -1628,7 +1696,11 @@ class Orbit:
         e[-1] = 1.0
         y0 = np.concatenate([self.nodes.ravel(), [self.period, p]])
         try:
-            y, _, _ = col.newton(y0, mesh.phase_row(self.nodes), e, lambda yy: float(yy[-1] - p), max_iter=12)
+            # chord iterations on this orbit's matrix (one factorisation for every system corrected from it),
+            # Newton's method when they do not contract
+            y = self._chord(col, y0) if system is not self.system else None
+            if y is None:
+                y, _, _ = col.newton(y0, mesh.phase_row(self.nodes), e, lambda yy: float(yy[-1] - p), max_iter=12)
         except _SingularError as exc:
             raise SingularJacobianError(f"singular collocation Jacobian at p = {p:g}: {exc}") from exc
         except _NoConvergenceError as exc:
@@ -1664,14 +1736,8 @@ class Orbit:
         mesh = _Mesh(n, self.intervals, self.degree)
         size = mesh.size
         p, T = self.point.parameter, self.period
-        col = _Collocation(self.system, mesh, T, max(abs(p), 1.0))
         y = np.concatenate([self.nodes.ravel(), [T, p]])
-        e = np.zeros(size + 2)
-        e[-1] = 1.0
-        try:
-            lu, _, phase, _ = col.settle(y, e)
-        except _SingularError as exc:
-            raise SingularJacobianError(f"singular collocation Jacobian at p = {p:g}: {exc}") from exc
+        lu, phase = self._factor()
         Xc, Dc = mesh.at_gauss(self.nodes)
         X, D = Xc.reshape(-1, n), Dc.reshape(-1, n)
         rhs = np.zeros((size + 2, len(systems)))
@@ -1793,7 +1859,7 @@ def orbit_at(gear: Gear, speed: float, speed_range: tuple[float, float], *, vari
         rng = (lo, speed) if speed > hs.parameter else (speed, hi)
         try:
             b = continue_cycles(system, hs, rng, outputs=C, output_names=names, max_points=max_points,
-                                max_seconds=left, keep_orbits=True, **settings)
+                                max_seconds=left, keep_orbits=True, multipliers=not fast, **settings)
         except SingularJacobianError:      # a degenerate Hopf point starts no branch: try the next one
             continue
         end = b.points[-1]

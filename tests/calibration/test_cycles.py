@@ -105,6 +105,18 @@ def test_normal_form_fold_is_located(bautin_branch):
     assert not stable[:k].any() and stable[k + 2:].all()
 
 
+def test_a_branch_without_multipliers_follows_the_same_orbits(bautin_branch):
+    # orbit_at's coarse continuation skips the multipliers: the same orbits, amplitudes and folds, no stability
+    system = _bautin_system()
+    hopf = hopf_start(system, 0.0, l1=2 * A3 / OMEGA, slope=1.0)
+    br = continue_cycles(system, hopf, (-1.0, 1.0), max_points=80, step=0.05, multipliers=False)
+    assert [pt.parameter for pt in br.points] == [pt.parameter for pt in bautin_branch.points]
+    assert [pt.amplitudes for pt in br.points] == [pt.amplitudes for pt in bautin_branch.points]
+    assert [f.parameter for f in br.folds] == [f.parameter for f in bautin_branch.folds]
+    assert all(pt.multipliers.size == 0 and not pt.stable for pt in br.points)
+    assert [e.kind for e in br.events] == ["fold"]
+
+
 def test_finite_difference_jacobian_gives_the_same_branch(bautin_branch):
     system = _bautin_system(analytic=False)
     hopf = hopf_start(system, 0.0, l1=2 * A3 / OMEGA, slope=1.0)

@@ -149,3 +149,50 @@ def test_a_perturbed_orbit_is_corrected_once_per_system(bench_gear):
     other = orbit.corrected(system(0.999), multipliers=False)
     assert other is not first and not np.array_equal(other.nodes, first.nodes)
     assert orbit.corrected(system(1.001), multipliers=True) is not first       # multipliers asked: computed
+
+
+@pytest.mark.parametrize("scale", [1.001, 0.999, 1.05, 1.3])
+def test_a_perturbed_orbit_from_the_shared_factorisation_equals_newtons(bench_gear, scale):
+    # the perturbed orbits are corrected by chord iterations on the centre orbit's one factorisation (Newton's
+    # method where they do not contract): the orbit, period and amplitudes are Newton's to its tolerance (1e-10 in
+    # the weighted norm), the multipliers too
+    from calibration.cycles import ModelSystem, _Collocation, _Mesh
+
+    theta = nominal_coefficients(bench_gear)
+    two = _two_channels(bench_gear, 0.131, 12.0, 250.0)
+    orbit = _orbit(bench_gear, two, theta)
+    kw = {"strut_outer_length": 0.131, "load": 250.0, **{k: float(v) for k, v in calibrated_overrides(theta).items()}}
+    system = ModelSystem(bench_gear, "speed", None, **{**kw, "C_theta": kw["C_theta"] * scale})
+    got = orbit._corrected(system, multipliers=True)
+    p = orbit.point.parameter
+    assert "bordered" in orbit._factors            # the shared factorisation was used
+    col = _Collocation(system, _Mesh(system.n, orbit.intervals, orbit.degree), orbit.period, max(abs(p), 1.0))
+    e = np.zeros(col.mesh.size + 2)
+    e[-1] = 1.0
+    y0 = np.concatenate([orbit.nodes.ravel(), [orbit.period, p]])
+    y, _, _ = col.newton(y0, col.mesh.phase_row(orbit.nodes), e, lambda yy: float(yy[-1] - p), max_iter=12)
+    d = np.concatenate([got.nodes.ravel(), [got.period, got.point.parameter]]) - y
+    assert math.sqrt(float(np.sum(col.weights * d * d))) < 1e-10
+    assert got.point.parameter == p
+    np.testing.assert_allclose(got.period, y[-2], rtol=1e-12)
+    np.testing.assert_allclose(got.point.multipliers, col.multipliers(y), rtol=1e-8, atol=1e-12)
+    assert got.point.stable == bool(np.all(np.abs(col.multipliers(y)) < 1.0))
+
+
+def test_a_perturbed_orbit_too_far_for_the_chord_is_corrected_by_newton(bench_gear):
+    # a change the shared matrix does not contract on: the chord gives up and Newton's method gives the orbit
+    from calibration.cycles import ModelSystem, _Collocation, _Mesh
+
+    theta = nominal_coefficients(bench_gear)
+    two = _two_channels(bench_gear, 0.131, 12.0, 250.0)
+    orbit = _orbit(bench_gear, two, theta)
+    kw = {"strut_outer_length": 0.131, "load": 250.0, **{k: float(v) for k, v in calibrated_overrides(theta).items()}}
+    system = ModelSystem(bench_gear, "speed", None, **{**kw, "C_theta": kw["C_theta"] * 1.6})
+    p = orbit.point.parameter
+    col = _Collocation(system, _Mesh(system.n, orbit.intervals, orbit.degree), orbit.period, max(abs(p), 1.0))
+    y0 = np.concatenate([orbit.nodes.ravel(), [orbit.period, p]])
+    assert orbit._chord(col, y0) is None
+    got = orbit._corrected(system, multipliers=False)
+    r = col.residual(np.concatenate([got.nodes.ravel(), [got.period, got.point.parameter]]))
+    assert np.max(np.abs(r)) < 1e-8 * np.max(np.abs(got.nodes))
+    assert got.period != orbit.period
