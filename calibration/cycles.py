@@ -373,6 +373,8 @@ class _Mesh:
         self.const = np.broadcast_to((self.Ld[:, :, None, None] * np.eye(n)[None, None])[None],
                                      (N, m, m + 1, n, n)).ravel().copy()
         self.Lv5 = self.Lv[None, :, :, None, None]
+        #: The CSC pattern of the bordered Newton matrix (:meth:`_Collocation._matrix`), made at its first use.
+        self.bordered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def at_gauss(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States and d/dtau at the Gauss points, (N, m, n) each, from node values U (N m, n)."""
@@ -577,13 +579,24 @@ class _Collocation:
 
     def _matrix(self, vals: np.ndarray, dT: np.ndarray, dP: np.ndarray, phase: np.ndarray,
                 extra_row: np.ndarray) -> sp.csc_matrix:
+        """The bordered matrix [[J, dT, dP], [phase, 0, 0], [extra_row]] in CSC form. Its pattern is the same at
+        every orbit of the mesh: the CSC index arrays and the order of the entries are made once per mesh, the
+        same matrix to the bit as the conversion from coordinates (0.03 ms against 0.11 ms on 12 intervals,
+        0.07 ms against 0.36 ms on 60)."""
         mesh = self.mesh
         size = mesh.size
-        ar = np.arange(size)
-        rows = np.concatenate([mesh.rows, ar, ar, np.full(size, size), np.full(size + 2, size + 1)])
-        cols = np.concatenate([mesh.cols, np.full(size, size), np.full(size, size + 1), ar, np.arange(size + 2)])
+        pattern = mesh.bordered
         data = np.concatenate([vals, dT, dP, phase, extra_row])
-        return sp.csc_matrix((data, (rows, cols)), shape=(size + 2, size + 2))
+        if pattern is None:
+            ar = np.arange(size)
+            rows = np.concatenate([mesh.rows, ar, ar, np.full(size, size), np.full(size + 2, size + 1)])
+            cols = np.concatenate([mesh.cols, np.full(size, size), np.full(size, size + 1), ar, np.arange(size + 2)])
+            where = sp.csc_matrix((np.arange(1.0, data.size + 1.0), (rows, cols)), shape=(size + 2, size + 2))
+            if where.nnz != data.size:      # repeated entries (summed): convert every time
+                return sp.csc_matrix((data, (rows, cols)), shape=(size + 2, size + 2))
+            pattern = mesh.bordered = (where.data.astype(np.int64) - 1, where.indices.copy(), where.indptr.copy())
+        order, indices, indptr = pattern
+        return sp.csc_matrix((data[order], indices, indptr), shape=(size + 2, size + 2))
 
     def multipliers(self, y: np.ndarray) -> np.ndarray:
         """Nontrivial Floquet multipliers (n - 1,) of the orbit y, by condensation of the open collocation system."""
