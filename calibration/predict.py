@@ -220,8 +220,20 @@ def limit_cycle_band(gear: Gear, cal: CalibrationResult, orbit: Any, speed_range
     limit-cycle branches, the stds are None with the reason in ``band_note`` within 2 standard deviations of the
     branch's Hopf speed or of a fold it passed, or where they depend on the difference step: there the linearised
     band does not hold.
-    ``conditions``: the fixed conditions (the calibrated coefficients among them are replaced by the perturbed
-    ones)."""
+
+    Parameters
+    ----------
+    gear : Gear
+        The gear of the calibration.
+    cal : CalibrationResult
+        The calibration: point values, covariance [internal units squared], variant.
+    orbit : Orbit
+        The branch's orbit at the condition (:func:`calibration.cycles.orbit_at`), at the point values.
+    speed_range : (float, float)
+        Speeds of the branch [m/s], in which its Hopf point was found.
+    **conditions
+        The fixed conditions (the calibrated coefficients among them are replaced by the perturbed ones).
+    """
     from calibration.cycles import amplitude_band, orbit_summary
 
     out = orbit_summary(orbit)
