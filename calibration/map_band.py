@@ -73,15 +73,18 @@ def crossings_along_x(x: np.ndarray, least_damping: np.ndarray) -> list[tuple[np
         growing x, -1 the reverse).
     """
     z = np.asarray(least_damping, dtype=float)
-    out = []
-    for row in z:
-        ok = np.isfinite(row)
-        s = np.where(row >= 0.0, 1, -1)
-        flips = np.nonzero((s[:-1] != s[1:]) & ok[:-1] & ok[1:])[0]
-        z0, z1 = row[flips], row[flips + 1]
-        t = np.where(z0 != z1, z0 / np.where(z0 != z1, z0 - z1, 1.0), 0.5)
-        out.append((x[flips] + t * (x[flips + 1] - x[flips]), np.where(z0 >= 0.0, 1, -1)))
-    return out
+    if z.shape[0] == 0:
+        return []
+    x = np.asarray(x)
+    ok = np.isfinite(z)
+    s = np.where(z >= 0.0, 1, -1)
+    rows, flips = np.nonzero((s[:, :-1] != s[:, 1:]) & ok[:, :-1] & ok[:, 1:])  # all rows at once, row-major
+    z0, z1 = z[rows, flips], z[rows, flips + 1]
+    t = np.where(z0 != z1, z0 / np.where(z0 != z1, z0 - z1, 1.0), 0.5)
+    pos = x[flips] + t * (x[flips + 1] - x[flips])
+    dirs = np.where(z0 >= 0.0, 1, -1)
+    cut = np.searchsorted(rows, np.arange(1, z.shape[0]))
+    return list(zip(np.split(pos, cut), np.split(dirs, cut), strict=True))
 
 
 @dataclass(frozen=True)
@@ -132,7 +135,11 @@ class BoundaryBand:
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python JSON shape (NaN -> None)."""
         def clean(a: np.ndarray) -> list:
-            return [None if not math.isfinite(float(v)) else float(v) for v in a]
+            v = np.asarray(a, dtype=float)
+            out = v.tolist()
+            for i in np.flatnonzero(~np.isfinite(v)):
+                out[i] = None
+            return out
 
         return {
             "along": self.x_name, "across": self.y_name, "y": clean(self.y), "samples": int(self.samples),
@@ -140,9 +147,9 @@ class BoundaryBand:
             "method": "sign changes of the least damping ratio along x on the map grid, linearly interpolated, "
                       "at the calibrated values and for each parameter sample",
             "boundaries": [{"index": k, "estimate": clean(self.estimate[k]),
-                            "direction": [int(d) for d in self.direction[k]], "lo": clean(self.lo[k]),
+                            "direction": self.direction[k].astype(int).tolist(), "lo": clean(self.lo[k]),
                             "hi": clean(self.hi[k]), "mean": clean(self.mean[k]), "std": clean(self.std[k]),
-                            "n": [int(v) for v in self.n[k]]} for k in range(self.count)],
+                            "n": self.n[k].astype(int).tolist()} for k in range(self.count)],
         }
 
 

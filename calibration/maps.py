@@ -9,7 +9,6 @@ least-damped damping ratio, and carries the Hopf curves and double-Hopf points o
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,7 +16,7 @@ import numpy as np
 
 from calibration.gear import Gear
 from calibration.hopf import HopfDiagram, HopfError, ParameterPlane, hopf_curves
-from calibration.model import model_parameters
+from calibration.model import ModelParameters, model_parameters
 from calibration.parameters import condition_kwargs, parameter_unit
 from calibration.stability import modes
 
@@ -102,7 +101,13 @@ def _cell_widths(v: np.ndarray) -> np.ndarray:
 
 
 def _nan_to_none(a: np.ndarray) -> list:
-    return [[None if not math.isfinite(v) else float(v) for v in row] for row in a]
+    """Nested lists of Python floats of the 2-D ``a``, None where not finite (one ``tolist``, then only the
+    non-finite entries are visited)."""
+    a = np.asarray(a, dtype=float)
+    out = a.tolist()
+    for i, j in zip(*np.nonzero(~np.isfinite(a)), strict=True):
+        out[i][j] = None
+    return out
 
 
 def classify(gear: Gear, points: dict[str, Any], *, variant: str | None = None, **conditions: Any) -> np.ndarray:
@@ -162,7 +167,8 @@ def stability_map(gear: Gear, x: tuple[str, float, float], y: tuple[str, float, 
     sx = np.linspace(0.0, 1.0, nx)
     sy = np.linspace(0.0, 1.0, ny)
     SX, SY = np.meshgrid(sx, sy)
-    m = modes(plane.params(np.column_stack([SX.ravel(), SY.ravel()])))
+    rows = plane.rows(np.column_stack([SX.ravel(), SY.ravel()]), count=False)  # the plane's count: the curves'
+    m = modes(ModelParameters(rows, (rows.shape[0],), plane.variant, gear.name))
     cls = m.unstable_label().reshape(ny, nx)
     zeta = np.where(np.isnan(m.damping_ratio), np.inf, m.damping_ratio)
     j = np.argmin(zeta, axis=-1)
@@ -170,7 +176,7 @@ def stability_map(gear: Gear, x: tuple[str, float, float], y: tuple[str, float, 
     freq = np.take_along_axis(m.frequency_hz, j[:, None], axis=-1)[:, 0].reshape(ny, nx)
     diagram = None
     if curves:
-        diagram = hopf_curves(gear, x, y, variant=variant, max_step=max_step, scan=scan, **conditions)
+        diagram = hopf_curves(gear, x, y, variant=variant, max_step=max_step, scan=scan, plane=plane, **conditions)
     xs = plane.to_physical(np.column_stack([sx, np.zeros(nx)]))[:, 0]
     ys = plane.to_physical(np.column_stack([np.zeros(ny), sy]))[:, 1]
     return StabilityMap(plane.names, xs, ys, cls, least, freq, diagram, gear.name, plane.variant, dict(plane.fixed))

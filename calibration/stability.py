@@ -51,7 +51,15 @@ def _pair_shape(A: np.ndarray, lam: complex) -> tuple[complex, complex]:
 
 
 @njit(cache=True)
+def _lt(a: float, b: float) -> bool:
+    """NumPy's (and numba's) sort order of floats: NaN last."""
+    return a < b or (np.isnan(b) and not np.isnan(a))
+
+
+@njit(cache=True)
 def _modes_kernel(J: np.ndarray, lam: np.ndarray, inertia: np.ndarray):  # noqa: ANN202
+    # The orderings are insertion sorts with NaN last: the order numba's ``np.argsort`` gives arrays this short
+    # (it switches to an insertion sort below 15 elements), without its per-row allocations.
     n = J.shape[0]
     eig = np.empty((n, 6), dtype=np.complex128)
     freq = np.full((n, MAX_PAIRS), np.nan)
@@ -60,23 +68,38 @@ def _modes_kernel(J: np.ndarray, lam: np.ndarray, inertia: np.ndarray):  # noqa:
     pair = np.full((n, MAX_PAIRS), np.nan + 0j)
     label = np.full((n, MAX_PAIRS), NO_MODE, dtype=np.int8)
     max_re = np.empty(n)
+    order = np.empty(6, dtype=np.int64)
+    ims = np.empty(MAX_PAIRS)
+    sel = np.empty(MAX_PAIRS, dtype=np.complex128)
+    idx = np.empty(MAX_PAIRS, dtype=np.int64)
     for k in range(n):
         row = lam[k]
-        order = np.argsort(-row.real)
+        # all eigenvalues by real part, largest first (the order of argsort(-row.real))
+        for i in range(6):
+            v = -row[i].real
+            j = i
+            while j > 0 and _lt(v, -row[order[j - 1]].real):
+                order[j] = order[j - 1]
+                j -= 1
+            order[j] = i
         for i in range(6):
             eig[k, i] = row[order[i]]
         max_re[k] = eig[k, 0].real
         # oscillatory pairs: the member with Im > 0, sorted by frequency
         m = 0
-        ims = np.empty(MAX_PAIRS)
-        sel = np.empty(MAX_PAIRS, dtype=np.complex128)
         for i in range(6):
             z = row[i]
             if z.imag > 1e-9 * (abs(z) + 1e-300) and m < MAX_PAIRS:
                 sel[m] = z
                 ims[m] = z.imag
                 m += 1
-        idx = np.argsort(ims[:m])
+        for i in range(m):
+            v = ims[i]
+            j = i
+            while j > 0 and _lt(v, ims[idx[j - 1]]):
+                idx[j] = idx[j - 1]
+                j -= 1
+            idx[j] = i
         for jj in range(m):
             z = sel[idx[jj]]
             a, b = _pair_shape(J[k], z)

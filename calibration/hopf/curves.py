@@ -236,15 +236,15 @@ def _island_seeds(plane: ParameterPlane, P: np.ndarray) -> list[tuple[np.ndarray
     R = P.real
     pad = np.full((ny + 2, nx + 2, 3), np.nan + 0j)
     pad[1:-1, 1:-1] = P
-    nbs = []
-    for dy_, dx_ in ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)):
-        Nb = pad[1 + dy_:ny + 1 + dy_, 1 + dx_:nx + 1 + dx_]
-        dist = np.abs(P[..., :, None] - Nb[..., None, :])
-        dist = np.where(np.isnan(dist), np.inf, dist)
-        k = np.argmin(dist, axis=-1)
-        val = np.take_along_axis(Nb.real, k, axis=-1)
-        nbs.append(np.where(np.isfinite(np.min(dist, axis=-1)), val, np.nan))
-    NB = np.stack(nbs)                                  # (8, ny, nx, 3)
+    # the eight neighbours of every node at once (8, ny, nx, 3), each pair matched by nearest eigenvalue
+    Nb = np.stack([pad[1 + dy_:ny + 1 + dy_, 1 + dx_:nx + 1 + dx_]
+                   for dy_, dx_ in ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1))])
+    dist = np.abs(P[None, ..., :, None] - Nb[..., None, :])
+    dist[np.isnan(dist)] = np.inf
+    k = np.argmin(dist, axis=-1)
+    val = np.take_along_axis(Nb.real, k, axis=-1)
+    nearest = np.take_along_axis(dist, k[..., None], axis=-1)[..., 0]  # the minimum distance
+    NB = np.where(np.isfinite(nearest), val, np.nan)    # (8, ny, nx, 3)
     valid = np.isfinite(NB)
     count = valid.sum(axis=0)
     ge = np.all(~valid | (R[None] >= NB), axis=0)
@@ -335,7 +335,7 @@ def _point_to_polyline(points: np.ndarray, poly: np.ndarray, closed: bool) -> tu
 def hopf_curves(gear: Gear, x: tuple[str, float, float], y: tuple[str, float, float], *,
                 variant: str | None = None, scan: int | tuple[int, int] = 31, max_step: float = 0.01,
                 max_angle: float = 0.15, max_points: int = 20000, islands: bool = True,
-                **conditions: Any) -> HopfDiagram:
+                plane: ParameterPlane | None = None, **conditions: Any) -> HopfDiagram:
     """Hopf curves and double-Hopf points of a box of two parameters, by pseudo-arclength continuation.
 
     Parameters
@@ -357,6 +357,9 @@ def hopf_curves(gear: Gear, x: tuple[str, float, float], y: tuple[str, float, fl
         Cap on points per curve.
     islands : bool
         Look for closed curves smaller than a scan cell (local extrema of Re lambda near zero).
+    plane : ParameterPlane, optional
+        The box already built from the same ``gear``, axes, ``variant`` and ``conditions`` (e.g. by
+        :func:`calibration.maps.stability_map`), used instead of building it again; its row count goes on.
     **conditions
         Fixed conditions and overrides [SI units].
 
@@ -368,7 +371,8 @@ def hopf_curves(gear: Gear, x: tuple[str, float, float], y: tuple[str, float, fl
         same accuracy (far below the 1e-6 relative required).
     """
     t_start = time.perf_counter()
-    plane = ParameterPlane(gear, [x, y], variant, conditions)
+    if plane is None:
+        plane = ParameterPlane(gear, [x, y], variant, conditions)
     nx, ny = (scan, scan) if isinstance(scan, int) else scan
     if nx < 3 or ny < 3:
         raise HopfError("scan: expected at least 3 nodes per axis")
