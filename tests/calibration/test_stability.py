@@ -113,3 +113,24 @@ def test_point_json_shape(paper_gear):
     for mode in d["modes"]:
         assert set(mode) == {"eigenvalue", "frequency_hz", "damping_ratio", "torsional_fraction", "label"}
         assert mode["label"] in ("torsional", "lateral")
+
+
+def test_orderings_match_numpy_sorts_with_ties_and_nan():
+    """The kernel's orders are NumPy's stable sorts (NaN last): all eigenvalues by real part, largest first
+    (a conjugate pair keeps its order), the oscillatory pairs by frequency."""
+    from calibration.stability import _modes_kernel
+
+    rng = np.random.default_rng(5)
+    J = rng.standard_normal((400, 6, 6))
+    lam = np.linalg.eigvals(J)
+    lam[::5, 1] = lam[::5, 4]                      # equal eigenvalues in one row
+    lam[::7, 2] = complex(np.nan, np.nan)
+    lam[::9, 0] = complex(np.nan, 2.0)
+    eig, pair, freq, *_ = _modes_kernel(J, lam, rng.uniform(0.1, 1.0, (400, 2)))
+    order = np.argsort(-lam.real, axis=1, kind="stable")
+    np.testing.assert_array_equal(eig, np.take_along_axis(lam, order, axis=1))
+    for k in range(len(lam)):
+        z = [v for v in lam[k] if v.imag > 1e-9 * (abs(v) + 1e-300)][:3]
+        z = [z[i] for i in np.argsort([v.imag for v in z], kind="stable")]
+        np.testing.assert_array_equal(pair[k, :len(z)], z)
+        np.testing.assert_array_equal(freq[k, :len(z)], [v.imag / (2 * np.pi) for v in z])
