@@ -124,6 +124,16 @@ def test_bad_input_is_a_4xx_naming_the_field(client, params, status, code, field
     assert err["code"] == code and err["field"] == field
 
 
+def _stored(calibrated):
+    """The stored calibration of the ``calibrated`` database, as a CalibrationResult."""
+    engine = make_engine(calibrated.url)
+    try:
+        with session_scope(engine) as s:
+            return result_of_row(get_calibration(s, calibrated.calibration_id))
+    finally:
+        engine.dispose()
+
+
 def test_the_time_budget_cuts_the_branches_or_answers_503(calibrated):
     engine = make_engine(calibrated.url)
     app = create_app(fast_settings(calibrated.url, compute_time_budget_s=3.0), engine=engine)
@@ -157,12 +167,7 @@ def test_a_tight_budget_answers_the_diagram_with_a_band_note(calibrated, monkeyp
         time.sleep(0.5)
         return real(*args, **kwargs)
 
-    engine = make_engine(calibrated.url)
-    try:
-        with session_scope(engine) as s:
-            cal = result_of_row(get_calibration(s, calibrated.calibration_id))
-    finally:
-        engine.dispose()
+    cal = _stored(calibrated)
     gear = load_gear("bench-uav")
     req = slc.CycleRequest(gear="bench-uav", speed_min=5.0, speed_max=20.0, load=150.0, points=20,
                            calibration=str(calibrated.calibration_id))
@@ -196,12 +201,7 @@ def test_every_calibrated_orbit_carries_its_amplitude_band(client, calibrated):
     from calibration.cycles import branch_band
 
     doc = client.get("/api/v1/limit-cycles", params={**BENCH, "points": 20}).json()
-    engine = make_engine(calibrated.url)
-    try:
-        with session_scope(engine) as s:
-            cal = result_of_row(get_calibration(s, calibrated.calibration_id))
-    finally:
-        engine.dispose()
+    cal = _stored(calibrated)
     gear = load_gear("bench-uav")
     fixed = {"strut_outer_length": 0.17, "load": 150.0}
     d = limit_cycles(gear, (5.0, 20.0), variant=cal.variant, max_points=20, keep_orbits=True, **fixed,
