@@ -104,12 +104,14 @@ def test_bench_predictions_reproduce_bench_md_table(bench_gear):
 # ------------------------------------------------------------------------------- uncertainty (5.3)
 
 
-def test_jackknife_u_matches_record_to_record_scatter():
-    """20 independent 60 s records: the scatter of each feature is comparable to its mean u (factor 2)."""
+@pytest.mark.parametrize("n", [8, pytest.param(20, marks=pytest.mark.study)])
+def test_jackknife_u_matches_record_to_record_scatter(n):
+    """n independent 60 s records: the scatter of each feature is comparable to its mean u (factor 2; with 8
+    records the scatter's own relative error is about 27 %, with 20 (``-m study``) about 16 %)."""
     fn, zeta, fs = 10.0, 0.02, 250.0
     rng = np.random.default_rng(5)
     rows = []
-    for _ in range(20):
+    for _ in range(n):
         y = simulate_sdof(fn, zeta, fs, 60.0, rng)
         F = measure_features(y + 0.05 * np.std(y) * rng.standard_normal(y.size), fs)
         assert F.resolved and F.n_segments == 11
@@ -121,8 +123,8 @@ def test_jackknife_u_matches_record_to_record_scatter():
         u = math.sqrt(np.mean(r[:, k + 1] ** 2))
         assert 0.5 < scatter / u < 2.0, (k, scatter, u)
     # and the features are unbiased within the Monte Carlo error of the mean
-    assert abs(r[:, 0].mean() - fn) < 3 * np.std(r[:, 0], ddof=1) / math.sqrt(20)
-    assert abs(r[:, 4].mean() - zeta) < 3 * np.std(r[:, 4], ddof=1) / math.sqrt(20) + 0.05 * zeta
+    assert abs(r[:, 0].mean() - fn) < 3 * np.std(r[:, 0], ddof=1) / math.sqrt(n)
+    assert abs(r[:, 4].mean() - zeta) < 3 * np.std(r[:, 4], ddof=1) / math.sqrt(n) + 0.05 * zeta
 
 
 def test_without_uncertainty_stds_are_nan(sdof_record):
