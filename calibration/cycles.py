@@ -1608,6 +1608,13 @@ class Orbit:
     #: The factorisation of the bordered fixed-speed matrix at this orbit (:meth:`_factor`), made once.
     _factors: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without the factorisation (a SuperLU object does not pickle; the copy makes its own)."""
+        return {**self.__dict__, "_factors": {}}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+
     @property
     def period(self) -> float:
         """T [s]."""

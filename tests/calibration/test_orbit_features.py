@@ -196,3 +196,21 @@ def test_a_perturbed_orbit_too_far_for_the_chord_is_corrected_by_newton(bench_ge
     r = col.residual(np.concatenate([got.nodes.ravel(), [got.period, got.point.parameter]]))
     assert np.max(np.abs(r)) < 1e-8 * np.max(np.abs(got.nodes))
     assert got.period != orbit.period
+
+
+def test_an_orbit_pickles_after_its_factorisation_was_used(bench_gear):
+    # the shared factorisation (not picklable) stays behind: the copy is the same orbit and corrects the same
+    import pickle
+
+    from calibration.cycles import ModelSystem
+
+    theta = nominal_coefficients(bench_gear)
+    two = _two_channels(bench_gear, 0.131, 12.0, 250.0)
+    orbit = _orbit(bench_gear, two, theta)
+    kw = {"strut_outer_length": 0.131, "load": 250.0, **{k: float(v) for k, v in calibrated_overrides(theta).items()}}
+    system = ModelSystem(bench_gear, "speed", None, **{**kw, "C_theta": kw["C_theta"] * 1.001})
+    first = orbit._corrected(system, multipliers=False)
+    copy = pickle.loads(pickle.dumps(orbit))
+    assert orbit._factors and not copy._factors
+    np.testing.assert_array_equal(copy.nodes, orbit.nodes)
+    np.testing.assert_array_equal(copy._corrected(system, multipliers=False).nodes, first.nodes)
