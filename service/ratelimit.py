@@ -82,17 +82,22 @@ class TokenBucketLimiter:
 #: Paths of the expensive reads (model computations and rendered plots), below ``/api/v1``.
 _EXPENSIVE_PATH = re.compile(r"^/api/v1/(predictions|stability-map|limit-cycles|calibrations/[^/]+/plot\.png)/?$")
 _SPECTRUM_PATH = re.compile(r"^/api/v1/runs/[^/]+/(channels/[^/]+/)?spectrum/?$")
+_RUN_TABLE_PATH = re.compile(r"^/api/v1/runs/?$")
 
 
 def is_expensive(method: str, path: str, query: str, accept: str) -> bool:
     """True for the requests limited by ``expensive_rate_limit_per_minute``: ``/predictions`` (GET, POST),
-    ``/stability-map``, ``/limit-cycles``, ``/calibrations/{id}/plot.png`` and a run's or a channel's spectrum as PNG
-    (``format=png``, percent-encoded or not, or an ``Accept`` of images without JSON). Preflights (OPTIONS)
-    and HEAD are not."""
+    ``/stability-map``, ``/limit-cycles``, ``/calibrations/{id}/plot.png``, a run's or a channel's spectrum as PNG
+    (``format=png``, percent-encoded or not, or an ``Accept`` of images without JSON) and the run table as CSV or
+    Parquet (``GET /runs?format=csv``: every matching run, not one page). Preflights (OPTIONS) and HEAD are
+    not."""
     if method not in ("GET", "POST"):
         return False
     if _EXPENSIVE_PATH.match(path):
         return True
+    if _RUN_TABLE_PATH.match(path):
+        formats = [v.strip().lower() for v in urllib.parse.parse_qs(query, keep_blank_values=True).get("format", [])]
+        return bool({"csv", "parquet"} & set(formats))
     if _SPECTRUM_PATH.match(path):
         # the query as the route parses it (percent-decoded: format=%70ng is format=png)
         formats = [v.strip().lower() for v in urllib.parse.parse_qs(query, keep_blank_values=True).get("format", [])]

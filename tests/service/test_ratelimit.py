@@ -31,9 +31,12 @@ def test_which_requests_are_expensive():
     for method, path, query, accept in (("GET", PREDICTION, "gear=x", ""), ("POST", PREDICTION, "", ""),
                                         ("GET", MAP, "", ""), ("GET", "/api/v1/calibrations/3/plot.png", "", ""),
                                         ("GET", "/api/v1/runs/3/spectrum", "format=png", ""),
-                                        ("GET", "/api/v1/runs/3/spectrum", "", "image/png")):
+                                        ("GET", "/api/v1/runs/3/spectrum", "", "image/png"),
+                                        ("GET", "/api/v1/runs", "format=csv", ""),          # every run, not a page
+                                        ("GET", "/api/v1/runs/", "per=channel&format=%70arquet", "")):
         assert is_expensive(method, path, query, accept), (method, path, query, accept)
-    for method, path, query, accept in (("GET", "/api/v1/runs", "", ""), ("GET", "/api/v1/runs/3/spectrum", "", ""),
+    for method, path, query, accept in (("GET", "/api/v1/runs", "", ""), ("GET", "/api/v1/runs", "format=json", ""),
+                                        ("GET", "/api/v1/runs/3/spectrum", "", ""),
                                         ("GET", "/api/v1/runs/3/spectrum", "format=json", "image/png"),
                                         ("OPTIONS", PREDICTION, "", ""), ("GET", "/health", "", "")):
         assert not is_expensive(method, path, query, accept), (method, path, query, accept)
@@ -60,6 +63,7 @@ def test_expensive_reads_are_limited_per_client_and_a_key_lifts_it(make_app, key
         assert err["code"] == "rate_limited" and "uploader" in err["message"]
         assert client.post(PREDICTION, json={}).status_code == 429  # same client, same bucket
         assert client.get("/api/v1/runs").status_code == 200        # cheap reads are not limited
+        assert client.get("/api/v1/runs", params={"format": "csv"}).status_code == 429   # the whole table is not
         reader = auth(keys["reader"])  # a reader key is a client of its own, still limited
         assert [client.get(MAP, params=query, headers=reader).status_code for _ in range(3)][-1] == 429
         for role in ("uploader", "admin"):  # these keys lift the limit
