@@ -1997,44 +1997,34 @@ def diagram_band(gear: Gear, cal: Any, diagram: LimitCycleDiagram, *, z_m: float
         Per branch: ``hopf_std`` [m/s] and ``fold_std`` [m/s] (None without a fold), ``method`` ``linearised``,
         ``note`` (why a std is None, else None); the stds None when the calibration has no covariance.
     """
-    from calibration.bench import calibrated_overrides
     from calibration.hopf import critical_values
 
     t0 = time.perf_counter()
-    names = list(cal.parameters)
-    cov = cal.log_covariance()
+    perturbed = _perturbed_conditions(cal, conditions)
     out: list[dict[str, Any]] = [{"hopf_std": None, "fold_std": None, "method": "linearised", "note": None}
                                  for _ in diagram.branches]
-    if cov is None or not np.all(np.isfinite(cov)) or not names:
+    if perturbed is None:
         for o in out:
             o["note"] = NO_COVARIANCE
         return out
+    overs, cov = perturbed
     ran_out = f"the band's share of the budget ({max_seconds:.3g} s) ran out" if max_seconds is not None else ""
 
     def late(deadline: float | None) -> bool:
         return deadline is not None and time.perf_counter() > deadline
 
-    logs = [cal.parameters[n].log for n in names]
-    centre = np.array([math.log(cal.parameters[n].value) if lg else cal.parameters[n].value
-                       for n, lg in zip(names, logs, strict=True)])
     lo, hi = diagram.value_range
     end = None if max_seconds is None else t0 + max_seconds
     # 1. the perturbed Hopf points, +step then -step in each coefficient: one search for every branch
     models = []
-    for j in range(len(names)):
-        for sign in (1.0, -1.0):
-            if late(end):
-                for o in out:
-                    o["note"] = f"{ran_out} in the Hopf points' search: no band of the Hopf and fold speeds"
-                return out
-            x = centre.copy()
-            x[j] += sign * BAND_STEP
-            theta = dict(cal.fixed)
-            theta.update({n: (math.exp(v) if lg else v) for n, lg, v in zip(names, logs, x, strict=True)})
-            over = {**conditions, **calibrated_overrides(theta)}
-            found = critical_values(gear, diagram.parameter, (lo, hi), variant=cal.variant, samples=hopf_samples,
-                                    **over)
-            models.append((ModelSystem(gear, diagram.parameter, cal.variant, **over), found))
+    for over in overs:
+        if late(end):
+            for o in out:
+                o["note"] = f"{ran_out} in the Hopf points' search: no band of the Hopf and fold speeds"
+            return out
+        found = critical_values(gear, diagram.parameter, (lo, hi), variant=cal.variant, samples=hopf_samples,
+                                **over)
+        models.append((ModelSystem(gear, diagram.parameter, cal.variant, **over), found))
     C, out_names = model_outputs(z_m)
     folding = [k for k, b in enumerate(diagram.branches) if b.folds]
     for k, b in enumerate(diagram.branches):
@@ -2289,11 +2279,11 @@ def amplitude_band(gear: Gear, cal: Any, speed: float, speed_range: tuple[float,
 NO_COVARIANCE = "the calibration has no covariance: no standard deviations"
 
 
-def _perturbed_systems(gear: Gear, cal: Any, parameter: str, conditions: dict[str, Any], step: float = BAND_STEP
-                       ) -> tuple[list[ModelSystem], np.ndarray] | None:
-    """The 2p models of the band's central differences, +``step`` then -``step`` in each fitted internal
-    coefficient (ln theta for positive ones) in turn, and the calibration's covariance of those coefficients; None
-    without a (finite) covariance."""
+def _perturbed_conditions(cal: Any, conditions: dict[str, Any], step: float = BAND_STEP
+                          ) -> tuple[list[dict[str, Any]], np.ndarray] | None:
+    """The model conditions of the band's 2p central differences, +``step`` then -``step`` in each fitted internal
+    coefficient (ln theta for positive ones) in turn (``conditions`` with the calibrated overrides), and the
+    calibration's covariance of those coefficients; None without a (finite) covariance."""
     from calibration.bench import calibrated_overrides
 
     names = list(cal.parameters)
@@ -2303,15 +2293,26 @@ def _perturbed_systems(gear: Gear, cal: Any, parameter: str, conditions: dict[st
     logs = [cal.parameters[n].log for n in names]
     centre = np.array([math.log(cal.parameters[n].value) if lg else cal.parameters[n].value
                        for n, lg in zip(names, logs, strict=True)])
-    systems = []
+    out = []
     for j in range(len(names)):
         for sign in (1.0, -1.0):
             x = centre.copy()
             x[j] += sign * step
             theta = dict(cal.fixed)
             theta.update({n: (math.exp(v) if lg else v) for n, lg, v in zip(names, logs, x, strict=True)})
-            systems.append(ModelSystem(gear, parameter, cal.variant, **{**conditions, **calibrated_overrides(theta)}))
-    return systems, cov
+            out.append({**conditions, **calibrated_overrides(theta)})
+    return out, cov
+
+
+def _perturbed_systems(gear: Gear, cal: Any, parameter: str, conditions: dict[str, Any], step: float = BAND_STEP
+                       ) -> tuple[list[ModelSystem], np.ndarray] | None:
+    """The 2p models of :func:`_perturbed_conditions`, continued in ``parameter``, and the covariance; None
+    without a (finite) covariance."""
+    perturbed = _perturbed_conditions(cal, conditions, step)
+    if perturbed is None:
+        return None
+    overs, cov = perturbed
+    return [ModelSystem(gear, parameter, cal.variant, **over) for over in overs], cov
 
 
 def _no_band(note: str | None) -> dict[str, Any]:

@@ -131,11 +131,13 @@ def build_cycles(gear: Gear, loaded: LoadedCalibration | None, version: int, req
             raise ServiceError(str(exc), code="singular_jacobian", field="speed_min") from None
         band = orbit_bands = None
         if banded:
-            left = None if budget_s <= 0 else max(BAND_SHARE * budget_s - (time.perf_counter() - t0), 0.0)
+            def left() -> float | None:   # the band's time left [s], None: no budget
+                return None if budget_s <= 0 else max(BAND_SHARE * budget_s - (time.perf_counter() - t0), 0.0)
+
+            share = left()
             band = diagram_band(gear, loaded.result, diagram, z_m=req.z_m, max_points=req.points,
-                                max_seconds=None if left is None else SPEEDS_BAND_SHARE * left, **fixed)
-            left = None if budget_s <= 0 else max(BAND_SHARE * budget_s - (time.perf_counter() - t0), 0.0)
-            orbit_bands = branch_band(gear, loaded.result, diagram, max_seconds=left, **fixed)
+                                max_seconds=None if share is None else SPEEDS_BAND_SHARE * share, **fixed)
+            orbit_bands = branch_band(gear, loaded.result, diagram, max_seconds=left(), **fixed)
             for entry_band, ob in zip(band, orbit_bands, strict=True):
                 entry_band["amplitude_note"] = ob["note"]
             # the orbits' node values served their purpose: not cached, not sent back from the worker

@@ -85,6 +85,11 @@ _SPECTRUM_PATH = re.compile(r"^/api/v1/runs/[^/]+/(channels/[^/]+/)?spectrum/?$"
 _RUN_TABLE_PATH = re.compile(r"^/api/v1/runs/?$")
 
 
+def _formats(query: str) -> set[str]:
+    """The ``format`` values of ``query`` as the route parses them (percent-decoded: ``format=%70ng`` is png)."""
+    return {v.strip().lower() for v in urllib.parse.parse_qs(query, keep_blank_values=True).get("format", [])}
+
+
 def is_expensive(method: str, path: str, query: str, accept: str) -> bool:
     """True for the requests limited by ``expensive_rate_limit_per_minute``: ``/predictions`` (GET, POST),
     ``/stability-map``, ``/limit-cycles``, ``/calibrations/{id}/plot.png``, a run's or a channel's spectrum as PNG
@@ -96,11 +101,9 @@ def is_expensive(method: str, path: str, query: str, accept: str) -> bool:
     if _EXPENSIVE_PATH.match(path):
         return True
     if _RUN_TABLE_PATH.match(path):
-        formats = [v.strip().lower() for v in urllib.parse.parse_qs(query, keep_blank_values=True).get("format", [])]
-        return bool({"csv", "parquet"} & set(formats))
+        return bool({"csv", "parquet"} & _formats(query))
     if _SPECTRUM_PATH.match(path):
-        # the query as the route parses it (percent-decoded: format=%70ng is format=png)
-        formats = [v.strip().lower() for v in urllib.parse.parse_qs(query, keep_blank_values=True).get("format", [])]
+        formats = _formats(query)
         if "png" in formats:
             return True
         return "json" not in formats and ("image/png" in accept or "image/*" in accept) and \

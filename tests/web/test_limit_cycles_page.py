@@ -9,22 +9,31 @@ import pytest
 pytestmark = pytest.mark.slow
 
 
+def _predict(page, length: str, speed: str, load: str, *, gear: str | None = None,
+             calibration: str | None = None) -> None:
+    """Open the prediction page, ask at L1 ``length`` [m], V ``speed`` [m/s] and F_z ``load`` [N] (and the gear
+    and calibration if given), and wait until the limit-cycle diagram of that load is drawn."""
+    page.goto("/predictions")
+    page.wait_for_selector("#verdict-card:not([hidden])", timeout=180_000)   # the shared server may be busy
+    if gear is not None:
+        page.select_option("#p-gear", gear)
+    page.fill("#p-length", length)
+    page.fill("#p-speed", speed)
+    page.fill("#p-load", load)
+    if calibration is not None:
+        page.fill("#p-cal", calibration)
+    page.click("#predict-button")
+    page.wait_for_selector(f"#verdict:has-text('L1 = {length}')")
+    page.wait_for_selector(f"#cycles[data-load='{load}']", state="attached", timeout=120_000)
+
+
 def test_the_note_gives_the_hysteresis_reason_and_nothing_is_shaded_without_a_hysteresis_speed(server, page_as,
                                                                                                tmp_path):
     """Paper gear, nominal, 400 kN, 5 m/s: a subcritical torsional Hopf point at 5.27 m/s whose branch folds, the
     cycle past the fold unstable (the lateral pair is unstable there): no hysteresis speed, and the note says why
     (it used to shade the interval all the same)."""
     page = page_as("reader")
-    page.goto("/predictions")
-    page.wait_for_selector("#verdict-card:not([hidden])", timeout=180_000)   # the shared server may be busy
-    page.select_option("#p-gear", "paper-nlg")
-    page.fill("#p-length", "1.688")
-    page.fill("#p-speed", "5")
-    page.fill("#p-load", "400000")
-    page.fill("#p-cal", "nominal")
-    page.click("#predict-button")
-    page.wait_for_selector("#verdict:has-text('L1 = 1.688')")
-    page.wait_for_selector("#cycles[data-load='400000']", state="attached", timeout=120_000)
+    _predict(page, "1.688", "5", "400000", gear="paper-nlg", calibration="nominal")
     lo, hi = page.locator("#cycles").get_attribute("data-range").split(":")
     api = httpx.get(f"{server.base}/api/v1/limit-cycles", params={
         "gear": "paper-nlg", "calibration": "nominal", "strut_outer_length": 1.688, "load": 400000,
@@ -46,14 +55,7 @@ def test_the_calibrated_diagram_shades_the_amplitude_band(server, page_as, tmp_p
     """Bench gear under the server's calibration, 150 N: every branch with a band is shaded around it (not near
     its Hopf point), and the note says in one sentence what the shading is."""
     page = page_as("reader")
-    page.goto("/predictions")
-    page.wait_for_selector("#verdict-card:not([hidden])", timeout=180_000)
-    page.fill("#p-length", "0.125")
-    page.fill("#p-speed", "12")
-    page.fill("#p-load", "150")
-    page.click("#predict-button")
-    page.wait_for_selector("#verdict:has-text('L1 = 0.125')")
-    page.wait_for_selector("#cycles[data-load='150']", state="attached", timeout=120_000)
+    _predict(page, "0.125", "12", "150")
     page.wait_for_selector("#cycles:not([data-banded='0'])", state="attached", timeout=60_000)
     note = page.locator("#cycles-note").inner_text()
     assert "theta amplitude ± 1 std from the calibration" in note and "where it does not hold" in note
