@@ -411,6 +411,14 @@ const shimmy = (() => {
     else if (calibrated) select.value = calibrated;
   }
 
+  // a horizontal legend under the x axis's title, at the bottom of the figure in pixels (a legend placed in plot
+  // fractions lands on the axis title when the plot is short, as on a phone), with the bottom margin to hold both
+  function legendBelow(el, margin) {
+    const narrow = el.clientWidth < 440;
+    return {margin: {...margin, b: narrow ? 120 : 90},
+            legend: {orientation: "h", x: 0, xanchor: "left", y: 0, yref: "container", yanchor: "bottom"}};
+  }
+
   function linspace(lo, hi, n) { return Array.from({length: n}, (_, i) => lo + (hi - lo) * i / (n - 1)); }
 
   function predictions(gears, tested) {
@@ -536,9 +544,9 @@ const shimmy = (() => {
     const sp = g.envelope.speed;
     const shapes = tested.map((L) => ({type: "line", xref: "x", yref: "paper", x0: L, x1: L, y0: 0, y1: 1, line: {dash: "dot", color: "#888"}}));
     const annotations = tested.map((L) => ({x: L, y: 1, xref: "x", yref: "paper", text: "tested", showarrow: false, yanchor: "bottom", font: {size: 10, color: "#666"}}));
-    Plotly.newPlot(el, traces, {...layoutBase, shapes, annotations, margin: {l: 60, r: 20, t: 30, b: 50},
-      xaxis: {title: {text: "strut outer length L1 [m]"}}, yaxis: {title: {text: "critical speed [m/s]"}, range: [0, sp.hi * 1.6]},
-      legend: {orientation: "h", y: -0.3, yanchor: "top"}}, plotCfg);
+    Plotly.newPlot(el, traces, {...layoutBase, shapes, annotations, ...legendBelow(el, {l: 60, r: 20, t: 30}),
+      xaxis: {title: {text: "strut outer length L1 [m]"}}, yaxis: {title: {text: "critical speed [m/s]"}, range: [0, sp.hi * 1.6]}},
+      plotCfg);
     el.dataset.points = String(r.data.items.length);
     note.dataset.load = String(r.data.items[0]?.condition.load ?? "");
   }
@@ -607,9 +615,9 @@ const shimmy = (() => {
     const hyst = r.data.branches.filter((b) => b.hysteresis_speed !== null && b.hysteresis_interval);
     hyst.forEach((b) => shapes.push({type: "rect", xref: "x", yref: "paper", x0: b.hysteresis_interval[0], x1: b.hysteresis_interval[1],
       y0: 0, y1: 1, fillcolor: "#fee08b", opacity: 0.5, line: {width: 0}}));
-    Plotly.newPlot(el, traces, {...layoutBase, shapes, margin: {l: 60, r: 20, t: 20, b: 50},
-      xaxis: {title: {text: "speed V [m/s]"}}, yaxis: {title: {text: "theta amplitude [mrad]"}, rangemode: "tozero"},
-      legend: {orientation: "h", y: -0.3, yanchor: "top"}}, plotCfg);
+    Plotly.newPlot(el, traces, {...layoutBase, shapes, ...legendBelow(el, {l: 60, r: 20, t: 20}),
+      xaxis: {title: {text: "speed V [m/s]"}}, yaxis: {title: {text: "theta amplitude [mrad]"}, rangemode: "tozero"}},
+      plotCfg);
     el.dataset.range = `${q.get("speed_min")}:${q.get("speed_max")}`;
     el.dataset.load = String(c.load);
     el.dataset.shaded = String(hyst.length);
